@@ -1,0 +1,52 @@
+"""The cagecap exception tree.
+
+Every error a user can meet derives from :class:`CagecapError`; messages say what went wrong,
+where (file, key path, camera) and, where possible, what to do.  Third-party errors are
+translated at the edge with ``raise ... from exc``.
+"""
+
+from __future__ import annotations
+
+
+class CagecapError(Exception):
+    """Base of every cagecap error."""
+
+
+class ConfigError(CagecapError):
+    """A rig file or setting is wrong.  ``problems`` lists ``path: message`` strings."""
+
+    def __init__(self, problems: list[str] | str, source: str | None = None):
+        if isinstance(problems, str):
+            problems = [problems]
+        self.problems = list(problems)
+        self.source = source
+        head = f"{source}: " if source else ""
+        if len(self.problems) == 1:
+            msg = head + self.problems[0]
+        else:
+            msg = head + f"{len(self.problems)} problems:\n  " + "\n  ".join(self.problems)
+        super().__init__(msg)
+
+
+class AcquisitionError(CagecapError):
+    """A camera or backend failed (open, configure, grab)."""
+
+
+class SessionError(CagecapError):
+    """A recorded session folder is missing, malformed or cannot be written."""
+
+
+class CalibrationError(CagecapError):
+    """Calibration could not be computed from the given input."""
+
+
+class MessageError(CagecapError):
+    """A wire message is malformed or of the wrong version."""
+
+
+class DetectionError(CagecapError):
+    """A frame cannot be processed by the detector (wrong size, type or format)."""
+
+
+class TrackingError(CagecapError):
+    """Reconstruction or tracking failed in a way the caller must handle."""

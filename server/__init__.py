@@ -1,0 +1,1 @@
+"""server: the control server (FastAPI + uvicorn), supervision, monitoring and the `cagecap` CLI."""

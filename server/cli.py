@@ -1,0 +1,72 @@
+"""The `cagecap` command: one subcommand per job.
+
+Each job lives in the package that owns it and exposes ``register(subparsers)``, which adds its
+subcommand with a ``func(args) -> int`` default.  Errors of the CagecapError tree are printed
+as one clear message (exit 2) instead of a traceback.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import importlib.util
+import sys
+from collections.abc import Sequence
+
+from acquire.errors import CagecapError
+
+# Modules contributing subcommands, in the order `cagecap --help` lists them.
+COMMAND_MODULES = (
+    "server.serve_cli",     # serve, demo
+    "acquire.synth.cli",    # synth
+    "acquire.cli",          # worker, record, trigger
+    "detect.cli",           # detect
+    "track.cli",            # tracker, replay
+    "track.calib.cli",      # calibrate intrinsics|extrinsics|wand
+    "track.model_cli",      # model build
+    "acquire.rig_cli",      # rig check|convert
+)
+
+
+def _module_exists(name: str) -> bool:
+    try:
+        return importlib.util.find_spec(name) is not None
+    except ModuleNotFoundError:
+        return False
+
+
+def build_parser() -> argparse.ArgumentParser:
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        ver = version("cagecap")
+    except PackageNotFoundError:
+        ver = "dev"
+    parser = argparse.ArgumentParser(prog="cagecap", description="Live acquisition for optical motion-capture "
+                                     "camera cages: capture, detect, reconstruct, track, record, replay.")
+    parser.add_argument("--version", action="version", version=f"cagecap {ver}")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    for name in COMMAND_MODULES:
+        if _module_exists(name):
+            importlib.import_module(name).register(sub)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if not getattr(args, "func", None):
+        parser.print_help()
+        return 1
+    try:
+        return int(args.func(args) or 0)
+    except CagecapError as exc:
+        print(f"cagecap {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"cagecap {args.command}: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

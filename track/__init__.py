@@ -1,0 +1,1 @@
+"""track: 3D reconstruction, tracking, skeleton fitting, calibration and the replay outputs."""
