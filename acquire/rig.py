@@ -146,8 +146,10 @@ def _calibration(p: v.Problems, raw: Any, path: str, resolution: tuple[int, int]
         p.add(v.join(path, "dist"), f"expected 4, 5, 8, 12 or 14 coefficients, got {dist.size}")
     rvec = v.array(p, m, "rvec", path, (3,), default=None)
     tvec = v.array(p, m, "tvec", path, (3,), default=None)
-    if (rvec is None) != (tvec is None) and ("rvec" in m) != ("tvec" in m):
-        p.add(path, "rvec and tvec must be given together")
+    if (rvec is None) != (tvec is None):
+        if ("rvec" in m) != ("tvec" in m):
+            p.add(path, "rvec and tvec must be given together")
+        rvec = tvec = None
     if K is None:
         return None
     if K[2, 0] != 0 or K[2, 1] != 0 or K[2, 2] != 1 or K[1, 0] != 0 or K[0, 0] <= 0 or K[1, 1] <= 0:
