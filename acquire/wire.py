@@ -1,0 +1,482 @@
+"""The wire: every message cagecap sends over ZeroMQ, and its one encoding.
+
+A message is a multipart ZeroMQ message::
+
+    frame 0   topic   ASCII kind, e.g. b"blobs" (PUB/SUB filters on it)
+    frame 1   header  msgpack map: {"v": WIRE_VERSION, "kind": ..., fields...}
+    frame 2+  raw     array buffers (C order, little endian) or opaque bytes (JPEG)
+
+``encode(msg) -> list[bytes]`` and ``decode(frames) -> Message``; ``decode`` raises
+:class:`MessageError` for anything malformed or of another version.  A receiver should use
+:class:`SafeDecoder`, which counts and drops such messages and never raises.  Arrays travel as
+raw buffers described by ``dtype``/``shape`` in the header: a :class:`BlobPacket` carries its
+blobs as one ``BLOB_DTYPE`` buffer, never as a Python object per blob.  No pickle, ever.
+
+Every message class is a frozen dataclass registered with ``@_register("kind")`` and implements
+``_fields() -> dict`` (msgpack-able header fields), ``_buffers() -> list[bytes-like]`` and
+``_from_wire(header, buffers)``.  The tracker (track/) adds its 3D-frame and scene-description
+messages *to this module*, in the section marked "3D frames" at the end, so that both sides
+import one definition.  The protocol is documented in docs/protocol.md.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, field
+from typing import Any, ClassVar, TypeVar
+
+import msgpack
+import numpy as np
+
+from detect.blobs import BLOB_DTYPE, empty_blobs
+
+from .errors import MessageError
+
+WIRE_VERSION = 1
+
+# Drop causes counted by workers (the tracker adds "late" for packets past the frame deadline).
+DROP_CAUSES: tuple[str, ...] = ("device", "host", "detect", "network")
+
+# BlobPacket.flags bits.
+FLAG_GAP_BEFORE = 1 << 0        # one or more frames of this camera were lost just before this one
+FLAG_BLOBS_TRUNCATED = 1 << 1   # more blobs were found than the detector's max_markers; the brightest kept
+FLAG_DETECT_FAILED = 1 << 2     # the detector raised on this frame; blobs is empty
+FLAG_TRIGGER_EMULATED = 1 << 3  # software trigger emulated on the host (the camera has no trigger node)
+FLAG_FREE_RUN = 1 << 4          # no trigger: frame numbers come from the device/host sequence
+FLAG_REPLAY = 1 << 5            # the frame comes from a recorded session or a synthetic source
+
+CONTROL_COMMANDS = ("configure", "start", "stop", "set_detector", "preview", "status", "shutdown")
+
+_BLOB_DESCR = [list(x) for x in BLOB_DTYPE.descr]
+# Plain array dtypes a message may declare; anything else is rejected before numpy sees it.
+_SIMPLE_DTYPES = frozenset({"|u1", "|i1", "<u2", "<i2", "<u4", "<i4", "<u8", "<i8", "<f4", "<f8", "|b1"})
+_MAX_DIMS = 4
+
+M = TypeVar("M", bound="Message")
+_KINDS: dict[str, type[Message]] = {}
+
+
+def _register(kind: str) -> Callable[[type[M]], type[M]]:
+    def deco(cls: type[M]) -> type[M]:
+        if kind in _KINDS:
+            raise RuntimeError(f"wire kind {kind!r} registered twice")
+        cls.KIND = kind
+        _KINDS[kind] = cls
+        return cls
+    return deco
+
+
+class Message:
+    """Base of every wire message (subclasses are frozen dataclasses)."""
+
+    KIND: ClassVar[str] = ""
+
+    def _fields(self) -> dict[str, Any]:
+        raise NotImplementedError
+
+    def _buffers(self) -> list[Any]:
+        return []
+
+    @classmethod
+    def _from_wire(cls: type[M], h: _Header, buffers: Sequence[memoryview]) -> M:
+        raise NotImplementedError
+
+
+def encode(msg: Message) -> list[bytes]:
+    """Message -> multipart frames ``[topic, header, *buffers]`` (buffers may be memoryviews)."""
+    if type(msg).KIND not in _KINDS:
+        raise MessageError(f"{type(msg).__name__} is not a registered wire message")
+    head = {"v": WIRE_VERSION, "kind": msg.KIND}
+    head.update(msg._fields())
+    return [msg.KIND.encode(), msgpack.packb(head, use_bin_type=True), *msg._buffers()]
+
+
+def decode(frames: Sequence[Any]) -> Message:
+    """Multipart frames (bytes, memoryview or zmq.Frame) -> Message; MessageError if malformed."""
+    if not isinstance(frames, list | tuple) or len(frames) < 2:
+        raise MessageError("a message needs at least a topic and a header frame")
+    bufs = [_view(f) for f in frames]
+    try:
+        topic = bytes(bufs[0]).decode("ascii")
+    except UnicodeDecodeError as exc:
+        raise MessageError("topic is not ASCII") from exc
+    try:
+        raw = msgpack.unpackb(bufs[1], raw=False, strict_map_key=True, max_bin_len=1 << 20,
+                              max_str_len=1 << 16, max_array_len=1 << 16, max_map_len=1 << 12)
+    except (ValueError, TypeError, msgpack.UnpackException) as exc:
+        raise MessageError(f"header is not valid msgpack: {exc}") from exc
+    if not isinstance(raw, dict):
+        raise MessageError("header is not a map")
+    version = raw.get("v")
+    if version != WIRE_VERSION:
+        raise MessageError(f"wire version {version!r} is not supported (this cagecap speaks {WIRE_VERSION})")
+    kind = raw.get("kind")
+    if kind != topic:
+        raise MessageError(f"topic {topic!r} does not match header kind {kind!r}")
+    cls = _KINDS.get(kind) if isinstance(kind, str) else None
+    if cls is None:
+        raise MessageError(f"unknown message kind {kind!r}")
+    try:
+        return cls._from_wire(_Header(kind, raw), bufs[2:])
+    except MessageError:
+        raise
+    except (KeyError, TypeError, ValueError, OverflowError) as exc:  # defensive: never leak a crash
+        raise MessageError(f"{kind}: malformed ({type(exc).__name__}: {exc})") from exc
+
+
+@dataclass
+class SafeDecoder:
+    """Decodes for a receiver: malformed or wrong-version messages are counted and dropped (None)."""
+
+    malformed: int = 0
+    wrong_version: int = 0
+    last_error: str = ""
+
+    def __call__(self, frames: Sequence[Any]) -> Message | None:
+        try:
+            return decode(frames)
+        except MessageError as exc:
+            if "wire version" in str(exc):
+                self.wrong_version += 1
+            else:
+                self.malformed += 1
+            self.last_error = str(exc)
+            return None
+
+    @property
+    def rejected(self) -> int:
+        return self.malformed + self.wrong_version
+
+
+def _view(f: Any) -> memoryview:
+    if isinstance(f, bytes | bytearray | memoryview):
+        return memoryview(f)
+    buf = getattr(f, "buffer", None)  # zmq.Frame received with copy=False
+    if buf is not None:
+        return memoryview(buf)
+    raise MessageError(f"a frame of type {type(f).__name__} is not a buffer")
+
+
+class _Header:
+    """Typed, checked access to a decoded header map; every failure is a MessageError."""
+
+    def __init__(self, kind: str, raw: dict):
+        self.kind = kind
+        self.raw = raw
+
+    def _get(self, key: str, default: Any) -> Any:
+        if key not in self.raw:
+            if default is _REQUIRED:
+                raise MessageError(f"{self.kind}: missing field {key!r}")
+            return default
+        return self.raw[key]
+
+    def integer(self, key: str, default: Any = None) -> int:
+        val = self._get(key, _REQUIRED if default is None else default)
+        if isinstance(val, bool) or not isinstance(val, int):
+            raise MessageError(f"{self.kind}.{key}: expected an integer, got {type(val).__name__}")
+        return val
+
+    def number(self, key: str, default: Any = None) -> float:
+        val = self._get(key, _REQUIRED if default is None else default)
+        if isinstance(val, bool) or not isinstance(val, int | float):
+            raise MessageError(f"{self.kind}.{key}: expected a number, got {type(val).__name__}")
+        return float(val)
+
+    def opt_number(self, key: str) -> float | None:
+        val = self._get(key, None)
+        return None if val is None else self.number(key)
+
+    def string(self, key: str, default: Any = None) -> str:
+        val = self._get(key, _REQUIRED if default is None else default)
+        if not isinstance(val, str):
+            raise MessageError(f"{self.kind}.{key}: expected a string, got {type(val).__name__}")
+        return val
+
+    def boolean(self, key: str, default: Any = None) -> bool:
+        val = self._get(key, _REQUIRED if default is None else default)
+        if not isinstance(val, bool):
+            raise MessageError(f"{self.kind}.{key}: expected true/false, got {type(val).__name__}")
+        return val
+
+    def mapping(self, key: str, value_type: type | tuple[type, ...] | None = None) -> dict[str, Any]:
+        val = self._get(key, {})
+        if not isinstance(val, dict) or not all(isinstance(k, str) for k in val):
+            raise MessageError(f"{self.kind}.{key}: expected a map with string keys")
+        if value_type is not None:
+            for k, x in val.items():
+                if isinstance(x, bool) or not isinstance(x, value_type):
+                    raise MessageError(f"{self.kind}.{key}.{k}: expected a number, got {type(x).__name__}")
+        return val
+
+
+_REQUIRED = object()
+
+
+def array_meta(a: np.ndarray) -> dict[str, Any]:
+    """Header description of a raw array buffer: dtype (descr) and shape."""
+    descr = a.dtype.descr if a.dtype.names else a.dtype.str
+    return {"dtype": [list(x) for x in descr] if isinstance(descr, list) else descr, "shape": list(a.shape)}
+
+
+def array_from_wire(kind: str, meta: Any, buf: memoryview, expected_descr: Any = None) -> np.ndarray:
+    """Raw buffer + {"dtype", "shape"} -> read-only ndarray view, checked against ``expected_descr``."""
+    if not isinstance(meta, dict):
+        raise MessageError(f"{kind}: array description is not a map")
+    descr, shape = meta.get("dtype"), meta.get("shape")
+    if expected_descr is not None:
+        if descr != expected_descr:
+            raise MessageError(f"{kind}: array dtype {descr!r} is not the expected {expected_descr!r}")
+        dtype = np.dtype(BLOB_DTYPE) if expected_descr == _BLOB_DESCR else np.dtype(expected_descr)
+    elif isinstance(descr, str) and descr in _SIMPLE_DTYPES:
+        dtype = np.dtype(descr)
+    else:
+        raise MessageError(f"{kind}: array dtype {descr!r} is not allowed on the wire")
+    if (not isinstance(shape, list) or len(shape) > _MAX_DIMS
+            or not all(isinstance(s, int) and not isinstance(s, bool) and s >= 0 for s in shape)):
+        raise MessageError(f"{kind}: bad array shape {shape!r}")
+    n = math.prod(shape) if shape else 1
+    if n * dtype.itemsize != buf.nbytes:
+        raise MessageError(f"{kind}: array buffer has {buf.nbytes} bytes, shape {shape} of {dtype} needs "
+                           f"{n * dtype.itemsize}")
+    return np.frombuffer(buf, dtype=dtype).reshape(shape)
+
+
+def _need(kind: str, buffers: Sequence[memoryview], n: int) -> None:
+    if len(buffers) != n:
+        raise MessageError(f"{kind}: expected {n} raw frame(s), got {len(buffers)}")
+
+
+# --------------------------------------------------------------------------------------------------
+# 2D: capture workers -> tracker
+
+
+@_register("blobs")
+@dataclass(frozen=True, eq=False)
+class BlobPacket(Message):
+    """One camera frame's detections: header + (N,) BLOB_DTYPE px as one raw buffer.
+
+    ``trigger`` is the trigger number (-1 in free run), ``device_timestamp_ns`` the camera's clock
+    (-1 when the device gives none), ``host_timestamp_ns`` wall clock when the frame reached the
+    host, ``exposure_us`` NaN when unknown, ``detect_us`` the detector's time on this frame,
+    ``sent_ns`` wall clock when the packet was handed to ZeroMQ (0 = not stamped).
+    """
+
+    camera_id: str
+    frame: int
+    trigger: int
+    device_timestamp_ns: int
+    host_timestamp_ns: int
+    exposure_us: float
+    detect_us: float
+    flags: int
+    blobs: np.ndarray = field(default_factory=empty_blobs)
+    sent_ns: int = 0
+
+    def _fields(self) -> dict[str, Any]:
+        if self.blobs.dtype != BLOB_DTYPE or self.blobs.ndim != 1:
+            raise MessageError(f"BlobPacket.blobs must be a (N,) BLOB_DTYPE array, got {self.blobs.dtype}")
+        return {"cam": self.camera_id, "frame": int(self.frame), "trigger": int(self.trigger),
+                "dev_ns": int(self.device_timestamp_ns), "host_ns": int(self.host_timestamp_ns),
+                "exposure_us": float(self.exposure_us), "detect_us": float(self.detect_us),
+                "flags": int(self.flags), "sent_ns": int(self.sent_ns), "blobs": array_meta(self.blobs)}
+
+    def _buffers(self) -> list[Any]:
+        return [np.ascontiguousarray(self.blobs).data]
+
+    @classmethod
+    def _from_wire(cls, h: _Header, buffers: Sequence[memoryview]) -> BlobPacket:
+        _need(h.kind, buffers, 1)
+        blobs = array_from_wire(h.kind, h.raw.get("blobs"), buffers[0], _BLOB_DESCR)
+        if blobs.ndim != 1:
+            raise MessageError(f"{h.kind}: blobs must be one-dimensional")
+        return cls(camera_id=h.string("cam"), frame=h.integer("frame"), trigger=h.integer("trigger"),
+                   device_timestamp_ns=h.integer("dev_ns"), host_timestamp_ns=h.integer("host_ns"),
+                   exposure_us=h.number("exposure_us"), detect_us=h.number("detect_us"),
+                   flags=h.integer("flags"), blobs=blobs, sent_ns=h.integer("sent_ns", 0))
+
+
+@_register("stats")
+@dataclass(frozen=True, eq=False)
+class WorkerStats(Message):
+    """A worker's heartbeat (about 2 per second on PUB): counters since start, rates over the last second.
+
+    ``drops`` / ``drop_permille`` are keyed by DROP_CAUSES; ``seq`` increases by one per heartbeat, so
+    a subscriber sees PUB's silent drops as gaps; ``control_endpoint`` is where the worker's REP listens.
+    """
+
+    camera_id: str
+    seq: int
+    time_ns: int
+    state: str                      # "starting" | "running" | "stopped" | "error"
+    frames: int                     # frames delivered by the camera since start
+    frames_sent: int
+    last_frame: int
+    fps: float                      # over the last second
+    drops: Mapping[str, int]
+    drop_permille: Mapping[str, float]
+    detect_ms: float                # mean over the last second
+    detect_ms_p99: float
+    blob_count: float               # mean blobs per frame over the last second
+    queue_depths: Mapping[str, int]
+    temperature_c: float | None = None
+    host: str = ""
+    pid: int = 0
+    control_endpoint: str = ""
+    backend: str = ""
+    error: str = ""
+
+    def _fields(self) -> dict[str, Any]:
+        return {"cam": self.camera_id, "seq": int(self.seq), "time_ns": int(self.time_ns), "state": self.state,
+                "frames": int(self.frames), "frames_sent": int(self.frames_sent),
+                "last_frame": int(self.last_frame), "fps": float(self.fps),
+                "drops": {k: int(v) for k, v in self.drops.items()},
+                "drop_permille": {k: float(v) for k, v in self.drop_permille.items()},
+                "detect_ms": float(self.detect_ms), "detect_ms_p99": float(self.detect_ms_p99),
+                "blob_count": float(self.blob_count),
+                "queues": {k: int(v) for k, v in self.queue_depths.items()},
+                "temperature_c": None if self.temperature_c is None else float(self.temperature_c),
+                "host": self.host, "pid": int(self.pid), "control": self.control_endpoint,
+                "backend": self.backend, "error": self.error}
+
+    @classmethod
+    def _from_wire(cls, h: _Header, buffers: Sequence[memoryview]) -> WorkerStats:
+        _need(h.kind, buffers, 0)
+        return cls(camera_id=h.string("cam"), seq=h.integer("seq"), time_ns=h.integer("time_ns"),
+                   state=h.string("state"), frames=h.integer("frames"), frames_sent=h.integer("frames_sent"),
+                   last_frame=h.integer("last_frame"), fps=h.number("fps"), drops=h.mapping("drops", int),
+                   drop_permille=h.mapping("drop_permille", (int, float)),
+                   detect_ms=h.number("detect_ms"), detect_ms_p99=h.number("detect_ms_p99"),
+                   blob_count=h.number("blob_count"), queue_depths=h.mapping("queues", int),
+                   temperature_c=h.opt_number("temperature_c"), host=h.string("host", ""), pid=h.integer("pid", 0),
+                   control_endpoint=h.string("control", ""), backend=h.string("backend", ""),
+                   error=h.string("error", ""))
+
+
+@_register("trigger")
+@dataclass(frozen=True, eq=False)
+class Trigger(Message):
+    """A software trigger from the trigger master: ``number`` counts from 0, ``time_ns`` master wall clock."""
+
+    number: int
+    time_ns: int
+    fps: float
+
+    def _fields(self) -> dict[str, Any]:
+        return {"number": int(self.number), "time_ns": int(self.time_ns), "fps": float(self.fps)}
+
+    @classmethod
+    def _from_wire(cls, h: _Header, buffers: Sequence[memoryview]) -> Trigger:
+        _need(h.kind, buffers, 0)
+        return cls(number=h.integer("number"), time_ns=h.integer("time_ns"), fps=h.number("fps"))
+
+
+# --------------------------------------------------------------------------------------------------
+# Control: server -> worker (REQ -> REP), one reply per request
+
+
+def _plain(value: Any, path: str) -> Any:
+    """Check that control params are plain msgpack data (no objects smuggled through)."""
+    if value is None or isinstance(value, bool | int | float | str):
+        return value
+    if isinstance(value, list | tuple):
+        return [_plain(x, f"{path}[{i}]") for i, x in enumerate(value)]
+    if isinstance(value, dict):
+        if not all(isinstance(k, str) for k in value):
+            raise MessageError(f"{path}: map keys must be strings")
+        return {k: _plain(x, f"{path}.{k}") for k, x in value.items()}
+    raise MessageError(f"{path}: {type(value).__name__} cannot travel on the wire")
+
+
+@_register("control")
+@dataclass(frozen=True, eq=False)
+class Control(Message):
+    """A command to a worker: configure, start, stop, set_detector, preview, status or shutdown.
+
+    ``params``: configure -> camera settings (exposure_us, gain_db, fps); set_detector -> a detector
+    mapping (as in the rig file); preview -> {"max_width": px, "quality": 1-100}.
+    """
+
+    command: str
+    request_id: int = 0
+    camera_id: str = ""             # "" = whichever camera the worker runs
+    params: Mapping[str, Any] = field(default_factory=dict)
+
+    def _fields(self) -> dict[str, Any]:
+        if self.command not in CONTROL_COMMANDS:
+            raise MessageError(f"control: unknown command {self.command!r} (one of {', '.join(CONTROL_COMMANDS)})")
+        return {"command": self.command, "request_id": int(self.request_id), "cam": self.camera_id,
+                "params": _plain(dict(self.params), "params")}
+
+    @classmethod
+    def _from_wire(cls, h: _Header, buffers: Sequence[memoryview]) -> Control:
+        _need(h.kind, buffers, 0)
+        command = h.string("command")
+        if command not in CONTROL_COMMANDS:
+            raise MessageError(f"control: unknown command {command!r}")
+        return cls(command=command, request_id=h.integer("request_id", 0), camera_id=h.string("cam", ""),
+                   params=h.mapping("params"))
+
+
+@_register("reply")
+@dataclass(frozen=True, eq=False)
+class ControlReply(Message):
+    """The answer to a Control that is not a preview: ok, a human message, optional data."""
+
+    request_id: int
+    ok: bool
+    message: str = ""
+    data: Mapping[str, Any] = field(default_factory=dict)
+
+    def _fields(self) -> dict[str, Any]:
+        return {"request_id": int(self.request_id), "ok": bool(self.ok), "message": self.message,
+                "data": _plain(dict(self.data), "data")}
+
+    @classmethod
+    def _from_wire(cls, h: _Header, buffers: Sequence[memoryview]) -> ControlReply:
+        _need(h.kind, buffers, 0)
+        return cls(request_id=h.integer("request_id"), ok=h.boolean("ok"), message=h.string("message", ""),
+                   data=h.mapping("data"))
+
+
+@_register("preview")
+@dataclass(frozen=True, eq=False)
+class PreviewReply(Message):
+    """The answer to Control("preview"): the latest frame as JPEG bytes (one raw frame)."""
+
+    request_id: int
+    camera_id: str
+    frame: int
+    width: int                      # px of the JPEG (may be downscaled from the sensor)
+    height: int
+    jpeg: bytes
+    blobs: np.ndarray = field(default_factory=empty_blobs)  # detections of that frame, sensor px
+
+    def _fields(self) -> dict[str, Any]:
+        return {"request_id": int(self.request_id), "cam": self.camera_id, "frame": int(self.frame),
+                "width": int(self.width), "height": int(self.height), "blobs": array_meta(self.blobs)}
+
+    def _buffers(self) -> list[Any]:
+        return [self.jpeg, np.ascontiguousarray(self.blobs).data]
+
+    @classmethod
+    def _from_wire(cls, h: _Header, buffers: Sequence[memoryview]) -> PreviewReply:
+        _need(h.kind, buffers, 2)
+        jpeg = bytes(buffers[0])
+        if jpeg[:2] != b"\xff\xd8":
+            raise MessageError("preview: payload is not a JPEG")
+        blobs = array_from_wire(h.kind, h.raw.get("blobs"), buffers[1], _BLOB_DESCR)
+        return cls(request_id=h.integer("request_id"), camera_id=h.string("cam"), frame=h.integer("frame"),
+                   width=h.integer("width"), height=h.integer("height"), jpeg=jpeg, blobs=blobs)
+
+
+def kinds() -> tuple[str, ...]:
+    """The registered message kinds (topics)."""
+    return tuple(_KINDS)
+
+
+# --------------------------------------------------------------------------------------------------
+# 3D frames: tracker -> clients.  The tracker helper adds its messages here (e.g. a 3D frame with
+# (M, 3) mm points as a raw "<f8" buffer via array_meta/array_from_wire, and a scene description),
+# each a frozen dataclass decorated with @_register("<kind>").
