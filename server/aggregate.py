@@ -1,0 +1,263 @@
+"""Camera health and the live 3D scene, gathered in the server from the workers' and tracker's PUBs.
+
+The server binds one SUB socket on the rig's stats endpoint (workers connect their stats PUB to
+it, local or remote) and connects a second SUB to the tracker's 3D-frame PUB.  A thread decodes
+every message with :class:`acquire.wire.SafeDecoder` (malformed ones are counted, never fatal) and
+keeps the latest state; readers take thread-safe snapshots.  This replaces prometheus
+multiprocess mode: the workers are separate processes, possibly on other hosts.
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+import time
+from collections import deque
+from collections.abc import Iterable
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import zmq
+
+from acquire import wire
+
+DROP_CAUSES_ALL: tuple[str, ...] = (*wire.DROP_CAUSES, "late")
+STALE_AFTER_S = 2.5     # no heartbeat for this long: the camera is "stale"
+OFFLINE_AFTER_S = 10.0  # ... and then "offline"
+# Histogram buckets of the end-to-end latency (frame at the worker -> 3D frame published), ms.
+LATENCY_BUCKETS_MS = (0.5, 1, 2, 3, 5, 7.5, 10, 15, 25, 50, 100, 250, 1000)
+
+
+@dataclass
+class Histogram:
+    """Cumulative Prometheus-style histogram over fixed bucket bounds (ms)."""
+
+    bounds: tuple[float, ...] = LATENCY_BUCKETS_MS
+    counts: np.ndarray = field(default_factory=lambda: np.zeros(len(LATENCY_BUCKETS_MS) + 1, np.int64))
+    total: float = 0.0
+    n: int = 0
+
+    def observe(self, values_ms: np.ndarray) -> None:
+        v = np.asarray(values_ms, dtype=np.float64).reshape(-1)
+        v = v[np.isfinite(v)]
+        if v.size:
+            idx = np.searchsorted(np.asarray(self.bounds), v, side="left")
+            np.add.at(self.counts, idx, 1)
+            self.total += float(v.sum())
+            self.n += int(v.size)
+
+    def buckets(self) -> list[tuple[str, int]]:
+        cum = np.cumsum(self.counts)
+        out = [(f"{b:g}", int(c)) for b, c in zip(self.bounds, cum[:-1])]
+        out.append(("+Inf", int(cum[-1])))
+        return out
+
+
+@dataclass
+class CameraEntry:
+    id: str
+    expected: bool                       # in the rig file
+    remote: bool = False                 # its worker runs on another host
+    stats: wire.WorkerStats | None = None
+    received_mono: float = 0.0
+    frames_changed_mono: float = 0.0
+    late: int = 0                        # counted by the tracker
+    late_window: deque = field(default_factory=lambda: deque(maxlen=64))  # (mono, late, frames)
+    seq_gaps: int = 0                    # heartbeats lost on PUB
+
+
+class Aggregator:
+    """Context manager running the receive thread.  ``stats_bind`` is bound, ``frames_connect`` connected."""
+
+    def __init__(self, camera_ids: Iterable[str], stats_bind: str, frames_connect: str | None = None, *,
+                 remote: Iterable[str] = (), context: zmq.Context | None = None):
+        self._ctx = context or zmq.Context.instance()
+        self._lock = threading.Lock()
+        remote_set = set(remote)
+        self.cameras: dict[str, CameraEntry] = {c: CameraEntry(c, True, c in remote_set) for c in camera_ids}
+        self.decoder = wire.SafeDecoder()
+        self.messages = 0
+        self.frame3d: Any = None          # the latest 3D frame message from the tracker
+        self.frame3d_mono = 0.0
+        self.frames3d = 0
+        self.description: Any = None      # the tracker's latest scene description (labels, skeleton)
+        self.tracker_stats: Any = None
+        self.latency = Histogram()
+        self._stop = threading.Event()
+        self.stats_bind = stats_bind
+        self._stats = self._ctx.socket(zmq.SUB)
+        self._stats.setsockopt(zmq.LINGER, 0)
+        self._stats.setsockopt(zmq.RCVHWM, 10000)
+        self._stats.setsockopt(zmq.SUBSCRIBE, b"")
+        self._stats.bind(stats_bind)
+        self.stats_endpoint = self._stats.getsockopt_string(zmq.LAST_ENDPOINT)
+        self._frames: zmq.Socket | None = None
+        if frames_connect:
+            self._frames = self._ctx.socket(zmq.SUB)
+            self._frames.setsockopt(zmq.LINGER, 0)
+            self._frames.setsockopt(zmq.RCVHWM, 1000)
+            self._frames.setsockopt(zmq.SUBSCRIBE, b"")
+            self._frames.connect(frames_connect)
+        self._thread = threading.Thread(target=self._run, name="cagecap-aggregator", daemon=True)
+        self._thread.start()
+
+    # -- receive ------------------------------------------------------------------------------
+    def _run(self) -> None:
+        poller = zmq.Poller()
+        poller.register(self._stats, zmq.POLLIN)
+        if self._frames is not None:
+            poller.register(self._frames, zmq.POLLIN)
+        while not self._stop.is_set():
+            try:
+                ready = dict(poller.poll(100))
+            except zmq.ZMQError:
+                break
+            for sock in ready:
+                for _ in range(1000):  # drain, but let the stop flag be seen
+                    try:
+                        frames = sock.recv_multipart(zmq.NOBLOCK, copy=False)
+                    except zmq.Again:
+                        break
+                    except zmq.ZMQError:
+                        return
+                    msg = self.decoder(frames)
+                    if msg is not None:
+                        self.handle(msg)
+
+    def handle(self, msg: wire.Message) -> None:
+        """Apply one decoded message (public so that tests and in-process sources can feed it)."""
+        now = time.monotonic()
+        with self._lock:
+            self.messages += 1
+            if isinstance(msg, wire.WorkerStats):
+                self._on_stats(msg, now)
+            elif msg.KIND in ("frame3d", "frame", "markers3d"):
+                self._on_frame3d(msg, now)
+            elif msg.KIND in ("description", "scene"):
+                self.description = msg
+            elif msg.KIND in ("tracker_stats", "tracker"):
+                self._on_tracker_stats(msg, now)
+
+    def _on_stats(self, s: wire.WorkerStats, now: float) -> None:
+        cam = self.cameras.get(s.camera_id)
+        if cam is None:  # a worker the rig does not name: show it, flagged
+            cam = self.cameras[s.camera_id] = CameraEntry(s.camera_id, expected=False, remote=True)
+        prev = cam.stats
+        if prev is not None and s.pid == prev.pid and s.seq > prev.seq + 1:
+            cam.seq_gaps += s.seq - prev.seq - 1
+        if prev is None or s.frames != prev.frames or s.pid != prev.pid:
+            cam.frames_changed_mono = now
+        cam.stats, cam.received_mono = s, now
+
+    def _on_tracker_stats(self, msg: Any, now: float) -> None:
+        self.tracker_stats = msg
+        late = getattr(msg, "late", None) or {}
+        for cam_id, n in dict(late).items():
+            cam = self.cameras.get(cam_id)
+            if cam is not None:
+                cam.late = int(n)
+                frames = cam.stats.frames if cam.stats else 0
+                cam.late_window.append((now, int(n), frames))
+
+    def _on_frame3d(self, msg: Any, now: float) -> None:
+        self.frame3d, self.frame3d_mono = msg, now
+        self.frames3d += 1
+        pub = getattr(msg, "published_ns", 0) or 0
+        exp = getattr(msg, "exposure_ns", 0) or getattr(msg, "timestamp_ns", 0) or 0
+        if pub and exp:
+            self.latency.observe(np.array([(pub - exp) / 1e6]))
+        late = getattr(msg, "late", None)
+        if isinstance(late, dict):
+            self._on_tracker_stats(msg, now)
+
+    # -- snapshots ------------------------------------------------------------------------------
+    def camera_rows(self) -> list[dict]:
+        """The per-camera table of GET /api/cameras."""
+        now = time.monotonic()
+        with self._lock:
+            return [_camera_row(c, now) for c in self.cameras.values()]
+
+    def control_endpoint(self, cam_id: str) -> str | None:
+        with self._lock:
+            cam = self.cameras.get(cam_id)
+            if cam is None or cam.stats is None or not cam.stats.control_endpoint:
+                return None
+            return cam.stats.control_endpoint
+
+    def scene(self) -> tuple[Any, Any, float]:
+        """(latest 3D frame message or None, scene description or None, age s)."""
+        with self._lock:
+            age = time.monotonic() - self.frame3d_mono if self.frame3d is not None else math.inf
+            return self.frame3d, self.description, age
+
+    def counters(self) -> dict[str, int]:
+        with self._lock:
+            return {"messages": self.messages, "malformed": self.decoder.malformed,
+                    "wrong_version": self.decoder.wrong_version, "frames3d": self.frames3d}
+
+    def latency_snapshot(self) -> Histogram:
+        with self._lock:
+            return Histogram(self.latency.bounds, self.latency.counts.copy(), self.latency.total, self.latency.n)
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join(timeout=2)
+        self._stats.close(0)
+        if self._frames is not None:
+            self._frames.close(0)
+
+    def __enter__(self) -> Aggregator:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+def _late_permille(cam: CameraEntry, now: float) -> float:
+    win = [w for w in cam.late_window if now - w[0] <= 1.5]
+    if len(win) < 2:
+        return 0.0
+    d_late = win[-1][1] - win[0][1]
+    d_frames = win[-1][2] - win[0][2]
+    total = d_late + max(d_frames, 0)
+    return 1000.0 * d_late / total if total > 0 else 0.0
+
+
+def _camera_row(cam: CameraEntry, now: float) -> dict:
+    s = cam.stats
+    row: dict[str, Any] = {"id": cam.id, "in_rig": cam.expected, "remote": cam.remote}
+    if s is None:
+        row.update({"state": "waiting", "fps": 0.0, "frames": 0, "last_frame": None, "last_frame_age_s": None,
+                    "dropped": {c: 0 for c in DROP_CAUSES_ALL} | {"late": cam.late},
+                    "dropped_permille": {c: 0.0 for c in DROP_CAUSES_ALL}, "dropped_total": cam.late,
+                    "detect_ms": None, "detect_ms_p99": None, "blob_count": None, "temperature_c": None,
+                    "host": None, "pid": None, "backend": None, "queues": {}, "heartbeat_age_s": None,
+                    "error": ""})
+        return row
+    hb_age = now - cam.received_mono
+    state = s.state
+    if hb_age > OFFLINE_AFTER_S:
+        state = "offline"
+    elif hb_age > STALE_AFTER_S:
+        state = "stale"
+    dropped = {c: int(s.drops.get(c, 0)) for c in wire.DROP_CAUSES}
+    dropped["late"] = cam.late
+    permille = {c: float(s.drop_permille.get(c, 0.0)) for c in wire.DROP_CAUSES}
+    permille["late"] = _late_permille(cam, now)
+    last_ns = getattr(s, "last_frame_ns", 0)
+    age: float | None
+    if last_ns:
+        age = max(0.0, (time.time_ns() - last_ns) / 1e9)
+    else:  # heartbeats carry no frame time: the last frame came by the heartbeat that saw the counter move
+        age = now - cam.frames_changed_mono if s.frames else None
+    row.update({"state": state, "fps": round(s.fps, 2) if hb_age <= STALE_AFTER_S else 0.0,
+                "frames": s.frames, "frames_sent": s.frames_sent, "last_frame": s.last_frame,
+                "last_frame_age_s": None if age is None else round(age, 3),
+                "dropped": dropped, "dropped_permille": {k: round(v, 2) for k, v in permille.items()},
+                "dropped_total": sum(dropped.values()),
+                "detect_ms": round(s.detect_ms, 3), "detect_ms_p99": round(s.detect_ms_p99, 3),
+                "blob_count": round(s.blob_count, 2), "temperature_c": s.temperature_c, "host": s.host,
+                "pid": s.pid, "backend": s.backend, "queues": dict(s.queue_depths),
+                "heartbeat_age_s": round(hb_age, 3), "heartbeat_gaps": cam.seq_gaps, "error": s.error})
+    return row

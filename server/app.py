@@ -1,0 +1,206 @@
+"""The HTTP face of the server: REST API, /metrics, /ws/live and the dashboard (FastAPI).
+
+``create_app(make_controller, policy)`` builds the app; the controller is created in the lifespan
+(so uvicorn owns start-up and shut-down) and closed on exit.  Errors of the cagecap tree map to
+status codes in one place: TransitionError 409, bad names/settings 422, unknown things 404,
+unreachable workers 503.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+from collections.abc import AsyncIterator, Callable
+from contextlib import asynccontextmanager
+from pathlib import Path
+from typing import Any
+
+from fastapi import APIRouter, Body, Depends, FastAPI, HTTPException, Request, WebSocket, WebSocketDisconnect
+from fastapi.responses import FileResponse, JSONResponse, Response
+from fastapi.staticfiles import StaticFiles
+
+from acquire.errors import AcquisitionError, CagecapError, ConfigError, SessionError
+
+from . import metrics
+from .control import WorkerUnreachable
+from .controller import Controller
+from .jobs import JobNotFound
+from .schemas import ReplayRequest, StartSession
+from .security import TokenPolicy
+
+STATIC = Path(__file__).resolve().parent / "static"
+STATS_EVERY_S = 0.25  # camera table to WebSocket clients at 4 Hz; 3D frames at live_hz
+
+
+def create_app(make_controller: Callable[[], Controller], policy: TokenPolicy,
+               on_ready: Callable[[Controller], None] | None = None) -> FastAPI:
+    holder: dict[str, Controller] = {}
+
+    def ctl() -> Controller:
+        c = holder.get("c")
+        if c is None:
+            raise HTTPException(503, "the server is starting")
+        return c
+
+    @asynccontextmanager
+    async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+        controller = await asyncio.to_thread(make_controller)
+        holder["c"] = controller
+        try:
+            await asyncio.to_thread(controller.start)
+            if on_ready is not None:
+                on_ready(controller)
+            yield
+        finally:
+            holder.pop("c", None)
+            await asyncio.to_thread(controller.close)
+
+    app = FastAPI(title="cagecap", version="0.1.0", lifespan=lifespan,
+                  description="Control server of a motion-capture camera cage: sessions, camera health, "
+                              "3D markers, recordings and replays.  With a token, send "
+                              "`Authorization: Bearer <token>` on every /api call, /metrics and /ws/live.")
+    registry = metrics.make_registry(ctl)
+
+    def require_token(request: Request) -> None:
+        if not policy.check_header(request.headers.get("authorization")):
+            raise HTTPException(401, "missing or wrong bearer token (send 'Authorization: Bearer <token>')",
+                                headers={"WWW-Authenticate": "Bearer"})
+
+    api = APIRouter(prefix="/api", dependencies=[Depends(require_token)])
+
+    @api.get("/status", summary="state, rig, current session, uptime, supervised processes")
+    def status() -> dict:
+        return ctl().status()
+
+    @api.get("/cameras", summary="per-camera health: state, fps, frames, drops by cause, detection, blobs")
+    def cameras() -> list[dict]:
+        return ctl().cameras()
+
+    @api.post("/session/start", summary="start a session (409 if one runs)")
+    def session_start(req: StartSession) -> dict:
+        return ctl().start_session(req)
+
+    @api.post("/session/stop", summary="stop the running session (409 if none)")
+    def session_stop() -> dict:
+        return ctl().stop_session()
+
+    @api.get("/sessions", summary="the recordings in the sessions folder")
+    def sessions() -> list[dict]:
+        return ctl().sessions()
+
+    @api.post("/replay", status_code=202, summary="replay a recording through the pipeline; returns a job")
+    def replay(req: ReplayRequest) -> dict:
+        return ctl().replay(req).to_dict()
+
+    @api.get("/jobs", summary="all jobs")
+    def jobs() -> list[dict]:
+        return [j.to_dict() for j in ctl().jobs.list()]
+
+    @api.get("/jobs/{job_id}", summary="a job's state, progress, outputs and report")
+    def job(job_id: str) -> dict:
+        return ctl().job(job_id).to_dict()
+
+    @api.get("/jobs/{job_id}/files/{name}", summary="download one output file of a job")
+    def job_file(job_id: str, name: str) -> FileResponse:
+        j = ctl().job(job_id)
+        files = {f["name"] for f in j.files()}
+        if name not in files:
+            raise HTTPException(404, f"job {job_id} has no output {name!r} (has: {', '.join(sorted(files))})")
+        return FileResponse(j.out / name, filename=name)
+
+    @api.put("/cameras/{cam_id}/detector", summary="change a camera's detector settings live")
+    def detector(cam_id: str, settings: dict[str, Any] = Body(..., examples=[{"threshold": 80}])) -> dict:
+        return ctl().set_detector(cam_id, settings)
+
+    @api.get("/cameras/{cam_id}/preview.jpg", response_class=Response,
+             responses={200: {"content": {"image/jpeg": {}}}}, summary="latest frame with the detected blobs")
+    def preview(cam_id: str, max_width: int = 640, quality: int = 80) -> Response:
+        if not (16 <= max_width <= 4096 and 1 <= quality <= 100):
+            raise HTTPException(422, "max_width must be 16..4096 and quality 1..100")
+        jpeg, info = ctl().preview(cam_id, max_width, quality)
+        return Response(jpeg, media_type="image/jpeg",
+                        headers={"Cache-Control": "no-store", "X-Cagecap-Frame": str(info["frame"]),
+                                 "X-Cagecap-Blobs": str(info["blobs"])})
+
+    @api.get("/scene", summary="the latest 3D frame (markers in mm)")
+    def scene() -> dict:
+        return ctl().scene_json() or {"frame": None, "markers": []}
+
+    app.include_router(api)
+
+    @app.get("/metrics", include_in_schema=False, dependencies=[Depends(require_token)])
+    def prometheus() -> Response:
+        return Response(metrics.render(registry), media_type=metrics.CONTENT_TYPE)
+
+    @app.websocket("/ws/live")
+    async def live(ws: WebSocket) -> None:
+        proto = None
+        if policy.required:
+            proto = policy.check_subprotocols(ws.scope.get("subprotocols", []))
+            if proto is None and not policy.check_header(ws.headers.get("authorization")):
+                await _deny(ws)
+                return
+        await ws.accept(subprotocol=proto)
+        await _live_loop(ws, ctl)
+
+    @app.get("/", include_in_schema=False)
+    def index() -> FileResponse:
+        return FileResponse(STATIC / "index.html", headers={"Cache-Control": "no-cache"})
+
+    app.mount("/static", StaticFiles(directory=STATIC), name="static")
+
+    def _error(status: int) -> Callable[[Request, Exception], JSONResponse]:
+        def handler(request: Request, exc: Exception) -> JSONResponse:
+            body: dict[str, Any] = {"detail": str(exc)}
+            if isinstance(exc, ConfigError):
+                body["problems"] = exc.problems
+            return JSONResponse(body, status_code=status)
+        return handler
+
+    from .state import TransitionError
+
+    app.add_exception_handler(TransitionError, _error(409))
+    app.add_exception_handler(ConfigError, _error(422))
+    app.add_exception_handler(JobNotFound, _error(404))
+    app.add_exception_handler(KeyError, lambda r, e: JSONResponse({"detail": f"no camera {e}"}, status_code=404))
+    app.add_exception_handler(SessionError, _error(404))
+    app.add_exception_handler(WorkerUnreachable, _error(504))
+    app.add_exception_handler(AcquisitionError, _error(503))
+    app.add_exception_handler(CagecapError, _error(500))
+    return app
+
+
+async def _deny(ws: WebSocket) -> None:
+    """Refuse the handshake with HTTP 401 where the server supports it (uvicorn does), else close."""
+    if "websocket.http.response" in ws.scope.get("extensions", {}):
+        await ws.send_denial_response(JSONResponse({"detail": "missing or wrong bearer token"}, status_code=401))
+    else:
+        await ws.close(code=4401, reason="missing or wrong bearer token")
+
+
+async def _live_loop(ws: WebSocket, ctl: Callable[[], Controller]) -> None:
+    """Send 3D frames at up to live_hz (only new ones) and the camera table at 4 Hz."""
+    controller = ctl()
+    controller.ws_clients += 1
+    period = 1.0 / max(1.0, controller.config.live_hz)
+    loop = asyncio.get_running_loop()
+    last_frame: int | None = None
+    next_stats = 0.0
+    try:
+        while True:
+            now = loop.time()
+            scene = controller.scene_json()
+            if scene is not None and scene["frame"] != last_frame:
+                last_frame = scene["frame"]
+                await ws.send_text(json.dumps({"type": "frame", **scene}))
+            if now >= next_stats:
+                next_stats = now + STATS_EVERY_S
+                m = controller.machine
+                await ws.send_text(json.dumps({"type": "stats", "state": m.state.value,
+                                               "session": m.session.name if m.session else None,
+                                               "cameras": controller.cameras()}))
+            await asyncio.sleep(max(0.0, period - (loop.time() - now)))
+    except (WebSocketDisconnect, RuntimeError):
+        pass  # the browser went away
+    finally:
+        controller.ws_clients -= 1

@@ -1,0 +1,50 @@
+"""Requests to one capture worker's control socket (REQ -> the worker's REP), with a timeout.
+
+A fresh REQ socket per request: REQ is a strict send/recv state machine, and after a timeout the
+only safe thing is to close it; on loopback a connect costs well under a millisecond.
+"""
+
+from __future__ import annotations
+
+import itertools
+import threading
+
+import zmq
+
+from acquire import wire
+from acquire.errors import AcquisitionError
+
+DEFAULT_TIMEOUT_MS = 1500
+
+
+class WorkerUnreachable(AcquisitionError):
+    """The worker did not answer in time (HTTP 503/504)."""
+
+
+class ControlClient:
+    def __init__(self, context: zmq.Context | None = None, timeout_ms: int = DEFAULT_TIMEOUT_MS):
+        self._ctx = context or zmq.Context.instance()
+        self.timeout_ms = timeout_ms
+        self._ids = itertools.count(1)
+        self._lock = threading.Lock()
+
+    def request(self, endpoint: str, msg: wire.Control, timeout_ms: int | None = None) -> wire.Message:
+        with self._lock:
+            rid = next(self._ids)
+        msg = wire.Control(command=msg.command, request_id=rid, camera_id=msg.camera_id, params=msg.params)
+        sock = self._ctx.socket(zmq.REQ)
+        sock.setsockopt(zmq.LINGER, 0)
+        t = self.timeout_ms if timeout_ms is None else timeout_ms
+        sock.setsockopt(zmq.RCVTIMEO, t)
+        sock.setsockopt(zmq.SNDTIMEO, t)
+        try:
+            sock.connect(endpoint)
+            sock.send_multipart(wire.encode(msg))
+            frames = sock.recv_multipart()
+        except zmq.Again as exc:
+            raise WorkerUnreachable(f"worker at {endpoint} did not answer {msg.command!r} within {t} ms") from exc
+        except zmq.ZMQError as exc:
+            raise WorkerUnreachable(f"worker at {endpoint}: {exc}") from exc
+        finally:
+            sock.close(0)
+        return wire.decode(frames)

@@ -1,0 +1,271 @@
+"""The server's core: one rig, its supervised pipeline, the session lifecycle, camera health.
+
+The HTTP layer (app.py) is a thin shell over :class:`Controller`; everything here is plain
+Python so that it is testable without HTTP and owns every resource through ``close()``.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+import zmq
+
+from acquire import wire
+from acquire.errors import AcquisitionError, ConfigError, SessionError
+from acquire.rig import Rig, load_rig
+
+from . import recordings
+from .aggregate import Aggregator
+from .control import ControlClient
+from .jobs import Job, JobRunner
+from .pipeline import Pipeline, PipelineEndpoints
+from .schemas import ReplayRequest, StartSession
+from .state import SessionInfo, SessionMachine, SessionState, TransitionError
+from .supervisor import ProcessEvent, Supervisor
+
+
+@dataclass(frozen=True)
+class ServerConfig:
+    rig: str                                   # path or bundled rig name
+    sessions_dir: Path = Path("sessions")
+    run_dir: Path = Path(".cagecap")           # process logs, replay outputs
+    host: str = "127.0.0.1"
+    port: int = 8000
+    launch: bool = True                        # start local workers and the tracker
+    remote_cameras: tuple[str, ...] = ()       # cameras whose workers run elsewhere and connect in
+    endpoints: PipelineEndpoints | None = None  # None: from the rig's network section / defaults
+    extra_worker_args: tuple[str, ...] = ()
+    extra_tracker_args: tuple[str, ...] = ()
+    live_hz: float = 30.0
+
+
+@dataclass
+class _Events:
+    items: list[dict] = field(default_factory=list)
+
+    def add(self, ev: ProcessEvent) -> None:
+        self.items.append(ev.to_dict())
+        del self.items[:-200]
+
+
+class Controller:
+    def __init__(self, config: ServerConfig, context: zmq.Context | None = None):
+        self.config = config
+        self.rig: Rig = load_rig(config.rig)
+        self.started_mono = time.monotonic()
+        self.started_ns = time.time_ns()
+        self.sessions_dir = Path(config.sessions_dir).resolve()
+        self.sessions_dir.mkdir(parents=True, exist_ok=True)
+        self.run_dir = Path(config.run_dir).resolve()
+        self.run_dir.mkdir(parents=True, exist_ok=True)
+        self.ws_clients = 0
+        self.machine = SessionMachine()
+        self._ctx = context or zmq.Context()
+        remote = set(config.remote_cameras) | _remote_by_host(self.rig)
+        unknown = sorted(remote - set(self.rig.camera_ids))
+        if unknown:
+            raise ConfigError(f"--remote: no camera {', '.join(unknown)} in rig {self.rig.name!r}")
+        self.remote_cameras = tuple(c for c in self.rig.camera_ids if c in remote)
+        self.local_cameras = tuple(c for c in self.rig.camera_ids if c not in remote)
+        self.endpoints = config.endpoints or PipelineEndpoints.from_rig(self.rig, config.host)
+        self.aggregator = Aggregator(self.rig.camera_ids, self.endpoints.stats_bind, self.endpoints.frames_connect,
+                                     remote=self.remote_cameras, context=self._ctx)
+        self._events = _Events()
+        self.supervisor = Supervisor(self.run_dir / "logs", on_event=self._events.add)
+        self.jobs = JobRunner(self.run_dir / "replays")
+        self.control = ControlClient(self._ctx)
+        self.pipeline = Pipeline(self.rig, self.endpoints, self.local_cameras, self.supervisor,
+                                 worker_args=config.extra_worker_args, tracker_args=config.extra_tracker_args)
+        self._detector_overrides: dict[str, dict[str, Any]] = {}
+
+    # -- lifecycle ------------------------------------------------------------------------------
+    def start(self) -> None:
+        if self.config.launch:
+            self.pipeline.launch(record_to=None)
+
+    def close(self) -> None:
+        try:
+            if self.machine.state in (SessionState.LIVE, SessionState.RECORDING):
+                self.stop_session()
+        except (TransitionError, SessionError, AcquisitionError):
+            pass
+        self.jobs.close()
+        self.supervisor.close()
+        self.aggregator.close()
+        self._ctx.term()
+
+    # -- reading --------------------------------------------------------------------------------
+    def status(self) -> dict:
+        m = self.machine
+        sess = m.session
+        return {
+            "state": m.state.value, "reason": m.reason,
+            "rig": {"name": self.rig.name, "path": self.rig.source_path, "fps": self.rig.fps,
+                    "sync": self.rig.sync.mode, "cameras": self.rig.camera_ids},
+            "session": _session_dict(sess), "last_session": _session_dict(m.last_session),
+            "uptime_s": round(time.monotonic() - self.started_mono, 3), "started_ns": self.started_ns,
+            "processes": self.process_status(), "process_events": self._events.items[-50:],
+            "local_cameras": list(self.local_cameras), "remote_cameras": list(self.remote_cameras),
+            "endpoints": self.endpoints.public(), "messages": self.aggregator.counters(),
+            "sessions_dir": str(self.sessions_dir),
+        }
+
+    def process_status(self) -> list[dict]:
+        return self.supervisor.status()
+
+    def cameras(self) -> list[dict]:
+        rows = self.aggregator.camera_rows()
+        for r in rows:
+            if r["id"] in self.rig.camera_ids:
+                cfg = self.rig.camera(r["id"])
+                r["resolution"] = list(cfg.resolution)
+                r["detector"] = {**dict(cfg.detector), **self._detector_overrides.get(r["id"], {})}
+        return rows
+
+    def scene_json(self) -> dict | None:
+        msg, desc, age = self.aggregator.scene()
+        if msg is None:
+            return None
+        return scene_to_json(msg, desc, age)
+
+    def sessions(self) -> list[dict]:
+        return recordings.list_sessions(self.sessions_dir)
+
+    # -- session lifecycle -----------------------------------------------------------------------
+    def start_session(self, req: StartSession) -> dict:
+        path = recordings.session_path(self.sessions_dir, req.name)
+        if req.record and path.exists() and any(path.iterdir()):
+            raise TransitionError(f"a recording named {req.name!r} exists already; choose another name")
+        info = SessionInfo(req.name, req.record, time.time_ns(), str(path) if req.record else None)
+        self.machine.begin_start(info)
+        try:
+            if req.record:
+                self.pipeline.relaunch_workers(record_to=path)
+        except Exception as exc:  # noqa: BLE001 -- any failure must leave the machine in ERROR, then re-raise
+            self.machine.fail(f"start of {req.name!r} failed: {exc}")
+            raise
+        self.machine.finish_start()
+        return self.status()
+
+    def stop_session(self) -> dict:
+        info = self.machine.begin_stop()
+        try:
+            if info.record:
+                self.pipeline.relaunch_workers(record_to=None)
+                self.pipeline.finish_recording(Path(info.path or ""))
+        except Exception as exc:  # noqa: BLE001
+            self.machine.fail(f"stop of {info.name!r} failed: {exc}")
+            raise
+        self.machine.finish_stop(time.time_ns())
+        out = self.status()
+        if info.record and info.path:
+            out["recording"] = recordings.summarise(Path(info.path))
+        return out
+
+    # -- cameras -------------------------------------------------------------------------------
+    def _endpoint(self, cam_id: str) -> str:
+        if cam_id not in self.rig.camera_ids and cam_id not in {r["id"] for r in self.aggregator.camera_rows()}:
+            raise KeyError(cam_id)
+        ep = self.aggregator.control_endpoint(cam_id)
+        if ep is None:
+            raise AcquisitionError(f"camera {cam_id!r} has not reported yet (no heartbeat from its worker); "
+                                   "is the worker running?")
+        return ep
+
+    def set_detector(self, cam_id: str, changes: dict[str, Any]) -> dict:
+        from acquire import _validate as v
+        from detect.config import validate_detector
+
+        p = v.Problems()
+        validate_detector(p, changes, "detector")
+        if p.items:
+            raise ConfigError(p.items)
+        ep = self._endpoint(cam_id)
+        reply = self.control.request(ep, wire.Control("set_detector", camera_id=cam_id, params=changes))
+        if not isinstance(reply, wire.ControlReply) or not reply.ok:
+            raise ConfigError(f"camera {cam_id}: the worker refused the detector settings: "
+                              f"{getattr(reply, 'message', type(reply).__name__)}")
+        self._detector_overrides.setdefault(cam_id, {}).update(changes)
+        base = dict(self.rig.camera(cam_id).detector) if cam_id in self.rig.camera_ids else {}
+        return {"camera": cam_id, "detector": {**base, **self._detector_overrides[cam_id]},
+                "worker": reply.message}
+
+    def preview(self, cam_id: str, max_width: int = 640, quality: int = 80) -> tuple[bytes, dict]:
+        ep = self._endpoint(cam_id)
+        reply = self.control.request(ep, wire.Control("preview", camera_id=cam_id,
+                                                      params={"max_width": max_width, "quality": quality}))
+        if not isinstance(reply, wire.PreviewReply):
+            raise AcquisitionError(f"camera {cam_id}: no preview ({getattr(reply, 'message', '')})")
+        cfg = self.rig.camera(cam_id) if cam_id in self.rig.camera_ids else None
+        sensor_w = cfg.resolution[0] if cfg else reply.width
+        return draw_blobs(reply.jpeg, reply.blobs, reply.width / sensor_w, quality), {
+            "frame": reply.frame, "blobs": int(reply.blobs.size)}
+
+    # -- replay ----------------------------------------------------------------------------------
+    def replay(self, req: ReplayRequest) -> Job:
+        path = recordings.session_path(self.sessions_dir, req.session)
+        if not (path / "session.json").is_file():
+            raise SessionError(f"no recording named {req.session!r} under {self.sessions_dir}")
+        return self.jobs.submit_replay(path, blobs=req.blobs)
+
+    def job(self, jid: str) -> Job:
+        return self.jobs.get(jid)
+
+
+def _remote_by_host(rig: Rig) -> set[str]:
+    import socket
+
+    local = {None, "", "localhost", "127.0.0.1", "::1", socket.gethostname(), socket.getfqdn()}
+    return {c.id for c in rig.cameras if c.host not in local}
+
+
+def _session_dict(s: SessionInfo | None) -> dict | None:
+    if s is None:
+        return None
+    return {"name": s.name, "record": s.record, "started_ns": s.started_ns, "stopped_ns": s.stopped_ns,
+            "path": s.path}
+
+
+def draw_blobs(jpeg: bytes, blobs: np.ndarray, scale: float, quality: int = 80) -> bytes:
+    """JPEG + (N,) BLOB_DTYPE in sensor px -> JPEG with a green circle per blob (scale: jpeg px / sensor px)."""
+    img = cv2.imdecode(np.frombuffer(jpeg, np.uint8), cv2.IMREAD_COLOR)
+    if img is None:
+        raise AcquisitionError("the worker's preview is not a decodable JPEG")
+    if blobs.size:
+        # sensor px (origin at the centre of the top-left pixel) -> preview px
+        pts = np.stack([(blobs["x"] + 0.5) * scale - 0.5, (blobs["y"] + 0.5) * scale - 0.5], axis=1)
+        radii = np.maximum(4.0, blobs["radius"].astype(np.float64) * scale * 2.0)
+        for (x, y), r in zip(np.round(pts * 16).astype(np.int64), np.round(radii * 16).astype(np.int64)):
+            cv2.circle(img, (int(x), int(y)), int(r), (60, 220, 60), 1, cv2.LINE_AA, shift=4)
+    ok, out = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, int(quality)])
+    if not ok:
+        raise AcquisitionError("cannot encode the preview JPEG")
+    return out.tobytes()
+
+
+def scene_to_json(msg: Any, desc: Any, age_s: float) -> dict:
+    """A tracker 3D frame -> the dashboard's JSON: markers (M, 3) mm as lists, ids, labels, bones."""
+    pts = np.asarray(getattr(msg, "points", getattr(msg, "positions", np.zeros((0, 3)))), dtype=np.float64)
+    pts = pts.reshape(-1, 3)
+    ok = np.all(np.isfinite(pts), axis=1)
+    ids = np.asarray(getattr(msg, "ids", np.arange(pts.shape[0]))).reshape(-1)
+    labels = list(getattr(msg, "labels", ()) or ())
+    out: dict[str, Any] = {
+        "frame": int(getattr(msg, "frame", -1)), "age_s": round(age_s, 3),
+        "markers": np.round(pts[ok], 1).tolist(),
+        "ids": [int(i) for i in ids[ok]] if ids.size == pts.shape[0] else [],
+        "labels": [labels[i] for i in np.flatnonzero(ok)] if len(labels) == pts.shape[0] else [],
+    }
+    joints = getattr(msg, "joints", None)
+    if joints is not None:
+        j = np.asarray(joints, dtype=np.float64).reshape(-1, 3)
+        out["joints"] = np.round(np.nan_to_num(j, nan=0.0), 1).tolist()
+        parents = getattr(desc, "joint_parents", None) if desc is not None else None
+        if parents is not None:
+            out["bones"] = [[int(p), i] for i, p in enumerate(parents) if int(p) >= 0]
+    return out

@@ -1,0 +1,72 @@
+"""The recordings under the sessions folder, summarised for GET /api/sessions.
+
+Every sub-folder with a session.json is opened with :class:`acquire.session.SessionReader`;
+one that does not open is still listed, with the reader's error, so the operator sees it.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+from acquire.errors import CagecapError, SessionError
+from acquire.session import SessionReader
+
+from .schemas import check_session_name
+
+
+def session_path(root: Path, name: str) -> Path:
+    """The folder of session ``name`` under ``root``; refuses names that would leave it."""
+    try:
+        check_session_name(name)
+    except ValueError as exc:
+        raise SessionError(f"session name {name!r} {exc}") from exc
+    path = (root / name).resolve()
+    if path.parent != root.resolve():
+        raise SessionError(f"session name {name!r} leaves the sessions folder")
+    return path
+
+
+def _folder_bytes(path: Path) -> int:
+    total = 0
+    for dirpath, _, files in os.walk(path):
+        for f in files:
+            try:
+                total += os.stat(os.path.join(dirpath, f)).st_size
+            except OSError:
+                continue
+    return total
+
+
+def summarise(path: Path) -> dict:
+    """One recording: cameras, fps, frame range, frames and missing (dropped) frames per camera."""
+    out: dict = {"name": path.name, "path": str(path), "modified_ns": int(path.stat().st_mtime_ns)}
+    try:
+        reader = SessionReader(path)
+        cams = {}
+        lo, hi = None, None
+        for take in reader.cameras():
+            n = int(take.frames.size)
+            first = int(take.frames.min()) if n else None
+            last = int(take.frames.max()) if n else None
+            missing = (last - first + 1 - n) if n and first is not None and last is not None else 0
+            cams[take.id] = {"frames": n, "first": first, "last": last, "missing": missing,
+                             "images": take.has_images, "blobs": take.has_blobs()}
+            if n:
+                lo = first if lo is None else min(lo, first)  # type: ignore[type-var]
+                hi = last if hi is None else max(hi, last)  # type: ignore[type-var]
+        out.update({"ok": True, "rig": reader.rig.name, "fps": reader.fps, "cameras": cams,
+                    "first_frame": lo, "last_frame": hi,
+                    "duration_s": ((hi - lo + 1) / reader.fps) if lo is not None and hi is not None else 0.0})
+    except CagecapError as exc:
+        out.update({"ok": False, "error": str(exc)})
+    out["bytes"] = _folder_bytes(path)
+    return out
+
+
+def list_sessions(root: Path) -> list[dict]:
+    if not root.is_dir():
+        return []
+    found = [p for p in root.iterdir() if p.is_dir() and (p / "session.json").is_file()]
+    found.sort(key=lambda p: p.stat().st_mtime_ns, reverse=True)
+    return [summarise(p) for p in found]

@@ -1,0 +1,46 @@
+"""Request bodies of the REST API, validated by pydantic (errors answer 422 naming the field).
+
+Session names become folder names under the sessions directory, so they are restricted to a
+safe alphabet: no separators, no leading dot, no ``..``, at most 64 characters.
+"""
+
+from __future__ import annotations
+
+import re
+from typing import Annotated
+
+from pydantic import AfterValidator, BaseModel, ConfigDict, Field
+
+SESSION_NAME_RE = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]{0,63}")
+
+
+def check_session_name(name: str) -> str:
+    """Return ``name`` if it is a safe session folder name, else raise ValueError saying why."""
+    if not name:
+        raise ValueError("must not be empty")
+    if "/" in name or "\\" in name:
+        raise ValueError("must not contain path separators ('/' or '\\')")
+    if ".." in name:
+        raise ValueError("must not contain '..'")
+    if len(name) > 64:
+        raise ValueError(f"must be at most 64 characters (got {len(name)})")
+    if not SESSION_NAME_RE.fullmatch(name):
+        raise ValueError("must start with a letter or digit and contain only letters, digits, '_', '-' and '.'")
+    return name
+
+
+SessionName = Annotated[str, AfterValidator(check_session_name),
+                        Field(description="folder name of the session: [A-Za-z0-9][A-Za-z0-9_.-]{0,63}",
+                              examples=["take-001"])]
+
+
+class StartSession(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    name: SessionName
+    record: bool = Field(False, description="write the take to the sessions folder")
+
+
+class ReplayRequest(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    session: SessionName = Field(description="a recording listed by GET /api/sessions")
+    blobs: bool = Field(False, description="use the recorded blobs.csv instead of detecting again")

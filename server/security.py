@@ -1,0 +1,68 @@
+"""Who may talk to the server: loopback binds are open, any other bind needs a bearer token.
+
+The token travels as ``Authorization: Bearer T`` on every API call.  Browsers cannot set headers
+on a WebSocket, so /ws/live also accepts the token as a subprotocol ``bearer.T`` (the way the
+Kubernetes API does it); the dashboard reads the token from the URL fragment (``/#token=T``), which
+never reaches the server's access log.
+"""
+
+from __future__ import annotations
+
+import hmac
+import ipaddress
+import secrets
+from dataclasses import dataclass
+
+LOOPBACK_NAMES = ("localhost", "ip6-localhost")
+WS_PROTOCOL_PREFIX = "bearer."
+
+
+def is_loopback(host: str) -> bool:
+    if host in LOOPBACK_NAMES:
+        return True
+    try:
+        return ipaddress.ip_address(host.strip("[]")).is_loopback
+    except ValueError:
+        return False
+
+
+def generate_token() -> str:
+    return secrets.token_urlsafe(24)
+
+
+@dataclass(frozen=True)
+class TokenPolicy:
+    """``token`` None means open access (allowed only on a loopback bind)."""
+
+    token: str | None
+
+    @classmethod
+    def for_bind(cls, host: str, token: str | None) -> tuple[TokenPolicy, bool]:
+        """The policy for a bind address and a given token; returns (policy, token_was_generated)."""
+        if token:
+            return cls(token), False
+        if is_loopback(host):
+            return cls(None), False
+        return cls(generate_token()), True
+
+    @property
+    def required(self) -> bool:
+        return self.token is not None
+
+    def check_header(self, authorization: str | None) -> bool:
+        if self.token is None:
+            return True
+        if not authorization:
+            return False
+        scheme, _, value = authorization.partition(" ")
+        return scheme.lower() == "bearer" and hmac.compare_digest(value.strip().encode(), self.token.encode())
+
+    def check_subprotocols(self, protocols: list[str]) -> str | None:
+        """The offered subprotocol that carries the right token, or None."""
+        if self.token is None:
+            return None
+        for proto in protocols:
+            if proto.startswith(WS_PROTOCOL_PREFIX) and hmac.compare_digest(
+                    proto[len(WS_PROTOCOL_PREFIX):].encode(), self.token.encode()):
+                return proto
+        return None

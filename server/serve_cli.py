@@ -1,0 +1,120 @@
+"""`cagecap serve` (the control server for a rig) and `cagecap demo` (the synthetic cage, live)."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from acquire.errors import ConfigError
+
+DEMO_RIG = "synthetic-8cam"
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("serve", help="run the control server: supervise workers and tracker, REST API, dashboard",
+                       description="Start the local capture workers and the tracker of RIG, supervise them, "
+                                   "and serve the REST API (/docs), /metrics, /ws/live and the dashboard (/).")
+    p.add_argument("--rig", required=True, help="rig YAML (or a bundled rig name such as synthetic-8cam)")
+    _common(p)
+    p.set_defaults(func=_serve)
+    d = sub.add_parser("demo", help="serve the synthetic 8-camera cage live (no hardware) and print the URL",
+                       description="The live demo: the bundled synthetic 8-camera rig, its workers and "
+                                   "tracker, and the dashboard.  Stop with Ctrl-C.")
+    d.add_argument("--rig", default=DEMO_RIG, help=f"rig to run (default: {DEMO_RIG})")
+    _common(d)
+    d.set_defaults(func=_demo)
+
+
+def _common(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--host", default="127.0.0.1",
+                   help="address to bind (default 127.0.0.1; any other address requires a token)")
+    p.add_argument("--port", type=int, default=8000, help="HTTP port (default 8000; 0 = any free port)")
+    p.add_argument("--token", help="bearer token for the API (generated and printed when binding a "
+                                   "non-loopback address without one)")
+    p.add_argument("--sessions", type=Path, default=Path("sessions"),
+                   help="folder of recordings (default ./sessions)")
+    p.add_argument("--run-dir", type=Path, default=Path(".cagecap"),
+                   help="folder for process logs and replay outputs (default ./.cagecap)")
+    p.add_argument("--remote", default="", metavar="CAMS",
+                   help="comma-separated cameras whose workers run on other hosts and connect in")
+    p.add_argument("--no-launch", action="store_true",
+                   help="start no local workers or tracker (they are started elsewhere)")
+    p.add_argument("--log-level", default="warning", choices=("debug", "info", "warning", "error"))
+
+
+def _serve(args: argparse.Namespace) -> int:
+    return run_server(args, demo=False)
+
+
+def _demo(args: argparse.Namespace) -> int:
+    return run_server(args, demo=True)
+
+
+def run_server(args: argparse.Namespace, demo: bool) -> int:
+    import socket
+
+    import uvicorn
+
+    from acquire.rig import load_rig
+
+    from .app import create_app
+    from .controller import Controller, ServerConfig
+    from .security import TokenPolicy
+
+    if not 0 <= args.port <= 65535:
+        raise ConfigError(f"--port {args.port}: expected 0..65535")
+    load_rig(args.rig)  # fail early, with the rig's own error message
+    policy, generated = TokenPolicy.for_bind(args.host, args.token)
+    remote = tuple(c for c in args.remote.split(",") if c)
+    # bind the HTTP socket first so that the printed URL is right even with --port 0
+    family = socket.AF_INET6 if ":" in args.host else socket.AF_INET
+    sock = socket.socket(family, socket.SOCK_STREAM)
+    sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+    try:
+        sock.bind((args.host, args.port))
+    except OSError as exc:
+        sock.close()
+        raise ConfigError(f"cannot listen on {args.host}:{args.port}: {exc.strerror} "
+                          "(is another cagecap running? choose --port)") from exc
+    port = sock.getsockname()[1]
+    cfg = ServerConfig(rig=args.rig, sessions_dir=args.sessions, run_dir=args.run_dir, host=args.host,
+                       port=port, launch=not args.no_launch, remote_cameras=remote)
+    shown = "127.0.0.1" if args.host in ("0.0.0.0", "::") else args.host
+    url = f"http://{'[' + shown + ']' if ':' in shown else shown}:{port}/"
+    if policy.token:
+        url += f"#token={policy.token}"
+
+    def ready(ctl: Controller) -> None:
+        what = "demo: synthetic cage" if demo else "serving"
+        print(f"cagecap {what} {ctl.rig.name!r}: {len(ctl.local_cameras)} local camera(s), "
+              f"{len(ctl.remote_cameras)} remote; sessions in {ctl.sessions_dir}", flush=True)
+        if generated:
+            print(f"API token (send 'Authorization: Bearer <token>'): {policy.token}", flush=True)
+        print(f"dashboard: {url}", flush=True)
+        print(f"API docs:  {url.split('#')[0]}docs    metrics: {url.split('#')[0]}metrics", flush=True)
+        if ctl.remote_cameras:
+            ep = ctl.endpoints.public()
+            print(f"remote workers: cagecap worker --rig RIG --cameras CAM --connect {ep['blobs']} "
+                  f"--stats {ep['stats']}  (use this host's address)", flush=True)
+        print("stop with Ctrl-C", flush=True)
+
+    app = create_app(lambda: Controller(cfg), policy, on_ready=ready)
+    server = uvicorn.Server(uvicorn.Config(app, log_level=args.log_level, lifespan="on", ws="websockets-sansio"
+                                           if _has_sansio() else "auto"))
+    server.run(sockets=[sock])
+    return 0 if server.started else 1
+
+
+def _has_sansio() -> bool:
+    try:
+        import uvicorn.protocols.websockets.websockets_sansio_impl  # noqa: F401
+    except ImportError:
+        return False
+    return True
+
+
+if __name__ == "__main__":
+    from .cli import main
+
+    sys.exit(main())

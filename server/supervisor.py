@@ -1,0 +1,236 @@
+"""Starts the pipeline's processes (capture workers, tracker) and keeps them running.
+
+Each process is described by a :class:`ProcessSpec` (an argv, usually ``python -m server.cli
+worker ...``).  A monitor thread polls them; one that exits while it should run is restarted
+after a back-off (0.5 s doubling to 10 s, reset once it has run 30 s), and every crash is kept
+as an event with its exit code and the tail of its log, which /api/status reports.  Output goes
+to one log file per process (never a pipe that could fill up and block the child).
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from collections import deque
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+from acquire.errors import CagecapError
+
+BACKOFF_FIRST_S = 0.5
+BACKOFF_MAX_S = 10.0
+STABLE_AFTER_S = 30.0
+STOP_TIMEOUT_S = 5.0
+
+
+@dataclass(frozen=True)
+class ProcessSpec:
+    name: str                      # unique, e.g. "worker-cam0" or "tracker"
+    argv: tuple[str, ...]
+    env: tuple[tuple[str, str], ...] = ()
+    restart: bool = True
+
+
+def cagecap_argv(*args: str) -> tuple[str, ...]:
+    """argv running a cagecap subcommand with this interpreter (works without the console script)."""
+    return (sys.executable, "-m", "server.cli", *args)
+
+
+@dataclass
+class ProcessEvent:
+    time_ns: int
+    name: str
+    kind: str                 # "started" | "exited" | "restarted" | "gave-up"
+    returncode: int | None = None
+    log_tail: str = ""
+
+    def to_dict(self) -> dict:
+        return {"time_ns": self.time_ns, "process": self.name, "event": self.kind,
+                "returncode": self.returncode, "log_tail": self.log_tail}
+
+
+@dataclass
+class _Proc:
+    spec: ProcessSpec
+    log_path: Path
+    popen: subprocess.Popen | None = None
+    started_mono: float = 0.0
+    restarts: int = 0
+    backoff_s: float = BACKOFF_FIRST_S
+    restart_at: float | None = None
+    last_returncode: int | None = None
+    wanted: bool = True
+
+
+def _tail(path: Path, n_bytes: int = 2000) -> str:
+    try:
+        with open(path, "rb") as f:
+            f.seek(0, os.SEEK_END)
+            size = f.tell()
+            f.seek(max(0, size - n_bytes))
+            return f.read().decode("utf-8", "replace")
+    except OSError:
+        return ""
+
+
+class Supervisor:
+    """Context manager owning a set of child processes; ``start(spec)`` adds one."""
+
+    def __init__(self, log_dir: str | Path, *, poll_s: float = 0.2,
+                 on_event: Callable[[ProcessEvent], None] | None = None, max_restarts: int = 50):
+        self.log_dir = Path(log_dir)
+        self.log_dir.mkdir(parents=True, exist_ok=True)
+        self.poll_s = poll_s
+        self.on_event = on_event
+        self.max_restarts = max_restarts
+        self._procs: dict[str, _Proc] = {}
+        self._lock = threading.RLock()
+        self._events: deque[ProcessEvent] = deque(maxlen=200)
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._monitor, name="cagecap-supervisor", daemon=True)
+        self._thread.start()
+
+    # -- public -----------------------------------------------------------------------------
+    def start(self, spec: ProcessSpec) -> None:
+        with self._lock:
+            if spec.name in self._procs and self._procs[spec.name].wanted:
+                raise CagecapError(f"process {spec.name!r} is already supervised")
+            proc = _Proc(spec, self.log_dir / f"{spec.name}.log")
+            self._procs[spec.name] = proc
+            self._spawn(proc)
+
+    def stop(self, name: str, timeout_s: float = STOP_TIMEOUT_S) -> int | None:
+        """Ask one process to end (SIGINT, then SIGTERM, then SIGKILL); returns its exit code."""
+        with self._lock:
+            proc = self._procs.get(name)
+            if proc is None:
+                return None
+            proc.wanted = False
+            popen = proc.popen
+        rc = _terminate(popen, timeout_s) if popen is not None else None
+        with self._lock:
+            proc.last_returncode = rc
+            self._procs.pop(name, None)
+        return rc
+
+    def stop_all(self, timeout_s: float = STOP_TIMEOUT_S) -> None:
+        with self._lock:
+            names = list(self._procs)
+            for n in names:
+                self._procs[n].wanted = False
+            popens = [(n, self._procs[n].popen) for n in names]
+        for _, p in popens:  # signal all first so they wind down in parallel
+            if p is not None and p.poll() is None:
+                _signal(p, signal.SIGINT)
+        for n, _ in popens:
+            self.stop(n, timeout_s)
+
+    def events(self) -> list[dict]:
+        with self._lock:
+            return [e.to_dict() for e in self._events]
+
+    def status(self) -> list[dict]:
+        now = time.monotonic()
+        with self._lock:
+            out = []
+            for p in self._procs.values():
+                running = p.popen is not None and p.popen.poll() is None
+                out.append({"name": p.spec.name, "pid": p.popen.pid if p.popen else None,
+                            "state": "running" if running else ("restarting" if p.restart_at else "exited"),
+                            "restarts": p.restarts, "uptime_s": round(now - p.started_mono, 3) if running else 0.0,
+                            "last_returncode": p.last_returncode, "log": str(p.log_path)})
+            return out
+
+    def pid(self, name: str) -> int | None:
+        with self._lock:
+            p = self._procs.get(name)
+            return p.popen.pid if p and p.popen and p.popen.poll() is None else None
+
+    def close(self) -> None:
+        self.stop_all()
+        self._stop.set()
+        self._thread.join(timeout=2)
+
+    def __enter__(self) -> Supervisor:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    # -- internals --------------------------------------------------------------------------
+    def _emit(self, ev: ProcessEvent) -> None:
+        self._events.append(ev)
+        if self.on_event is not None:
+            self.on_event(ev)
+
+    def _spawn(self, proc: _Proc) -> None:
+        env = dict(os.environ)
+        env.update(dict(proc.spec.env))
+        env.setdefault("PYTHONUNBUFFERED", "1")
+        with open(proc.log_path, "ab") as log:
+            log.write(f"--- {time.strftime('%Y-%m-%d %H:%M:%S')} start: {' '.join(proc.spec.argv)}\n".encode())
+            log.flush()
+            try:
+                # own process group: a Ctrl-C in the server's terminal does not hit the children twice
+                proc.popen = subprocess.Popen(proc.spec.argv, stdin=subprocess.DEVNULL, stdout=log,
+                                              stderr=subprocess.STDOUT, env=env, start_new_session=True)
+            except OSError as exc:
+                raise CagecapError(f"cannot start {proc.spec.name}: {exc}") from exc
+        proc.started_mono = time.monotonic()
+        proc.restart_at = None
+        self._emit(ProcessEvent(time.time_ns(), proc.spec.name, "started" if proc.restarts == 0 else "restarted"))
+
+    def _monitor(self) -> None:
+        while not self._stop.wait(self.poll_s):
+            now = time.monotonic()
+            with self._lock:
+                for proc in list(self._procs.values()):
+                    if not proc.wanted or proc.popen is None:
+                        continue
+                    if proc.restart_at is not None:
+                        if now >= proc.restart_at:
+                            proc.restarts += 1
+                            self._spawn(proc)
+                        continue
+                    rc = proc.popen.poll()
+                    if rc is None:
+                        if now - proc.started_mono > STABLE_AFTER_S:
+                            proc.backoff_s = BACKOFF_FIRST_S
+                        continue
+                    proc.last_returncode = rc
+                    self._emit(ProcessEvent(time.time_ns(), proc.spec.name, "exited", rc, _tail(proc.log_path)))
+                    if proc.spec.restart and proc.restarts < self.max_restarts:
+                        proc.restart_at = now + proc.backoff_s
+                        proc.backoff_s = min(BACKOFF_MAX_S, proc.backoff_s * 2)
+                    else:
+                        proc.wanted = False
+                        self._emit(ProcessEvent(time.time_ns(), proc.spec.name, "gave-up", rc))
+
+
+def _signal(p: subprocess.Popen, sig: int) -> None:
+    try:
+        p.send_signal(sig)
+    except ProcessLookupError:
+        pass
+
+
+def _terminate(p: subprocess.Popen, timeout_s: float) -> int | None:
+    if p.poll() is not None:
+        return p.returncode
+    for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGKILL):
+        _signal(p, sig)
+        try:
+            return p.wait(timeout=timeout_s if sig != signal.SIGKILL else 2.0)
+        except subprocess.TimeoutExpired:
+            continue
+    return p.poll()
+
+
+def run_all(specs: Sequence[ProcessSpec], supervisor: Supervisor) -> None:
+    for s in specs:
+        supervisor.start(s)
