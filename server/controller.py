@@ -82,6 +82,7 @@ class Controller:
         self.pipeline = Pipeline(self.rig, self.endpoints, self.local_cameras, self.supervisor,
                                  worker_args=config.extra_worker_args, tracker_args=config.extra_tracker_args)
         self._detector_overrides: dict[str, dict[str, Any]] = {}
+        self._rig_info = rig_summary(self.rig)
 
     # -- lifecycle ------------------------------------------------------------------------------
     def start(self) -> None:
@@ -105,8 +106,7 @@ class Controller:
         sess = m.session
         return {
             "state": m.state.value, "reason": m.reason,
-            "rig": {"name": self.rig.name, "path": self.rig.source_path, "fps": self.rig.fps,
-                    "sync": self.rig.sync.mode, "cameras": self.rig.camera_ids},
+            "rig": self._rig_info,
             "session": _session_dict(sess), "last_session": _session_dict(m.last_session),
             "uptime_s": round(time.monotonic() - self.started_mono, 3), "started_ns": self.started_ns,
             "processes": self.process_status(), "process_events": self._events.items[-50:],
@@ -215,6 +215,20 @@ class Controller:
 
     def job(self, jid: str) -> Job:
         return self.jobs.get(jid)
+
+
+def rig_summary(rig: Rig) -> dict:
+    """Rig facts the dashboard draws: camera centres and viewing directions (world mm), the volume."""
+    cams = []
+    for c in rig.cameras:
+        d: dict[str, Any] = {"id": c.id, "backend": c.backend, "resolution": list(c.resolution)}
+        if c.calibrated and c.calibration is not None:
+            d["center_mm"] = np.round(c.calibration.center, 1).tolist()
+            d["axis"] = np.round(c.calibration.R[2], 4).tolist()  # optical axis in world (row 3 of R)
+        cams.append(d)
+    vol = [list(rig.volume_mm[0]), list(rig.volume_mm[1])] if rig.volume_mm else None
+    return {"name": rig.name, "path": rig.source_path, "fps": rig.fps, "sync": rig.sync.mode,
+            "cameras": rig.camera_ids, "camera_info": cams, "volume_mm": vol}
 
 
 def _remote_by_host(rig: Rig) -> set[str]:
