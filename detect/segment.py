@@ -1,0 +1,183 @@
+"""Segmentation: what makes a pixel a marker pixel, as a cheap full-frame pass plus a window score.
+
+Each segmenter turns a checked frame into a ``Prepared`` frame: an (H, W) ``plane`` and a
+threshold ``thr`` such that marker pixels are exactly those with plane > thr (the pre-scan reads
+only this), plus whatever the window score needs.  ``score(win, prep)`` then gives, for the few
+candidate windows only, the ``strength`` (> 0 inside a marker; the centroid weight) and the
+``value`` (brightness, 8-bit DN) of each pixel.
+
+- intensity: plane = intensity (luma for colour, raw mosaic or demosaiced luma for Bayer),
+  inverted for dark markers, or |frame - background| with background subtraction;
+  strength = plane - threshold.
+- colour rgb: plane = cv2.inRange(target +- tolerance) (per-channel tolerance, the thesis's
+  choice); strength = tolerance + 0.5 - max channel deviation.
+- colour hsv: plane = hue within hue_tolerance of the target hue, saturation and value above
+  their minimums; strength = hue_tolerance + 0.5 - hue distance (hue units of 256 per turn).
+Background subtraction and chroma keying add a foreground mask ANDed into the plane.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from acquire.errors import ConfigError
+
+from .config import DetectorConfig
+from .formats import PixelFormat, demosaic_code, target_in_order, to_gray
+from .measure import Windows
+
+_LUMA = np.array([0.299, 0.587, 0.114])  # R, G, B
+
+
+@dataclass
+class Prepared:
+    plane: np.ndarray             # (H, W) uint8/uint16, marker pixels are plane > thr
+    thr: float
+    colour: np.ndarray | None     # (H, W, C) colour image the score reads (frame order or BGR)
+    hsv: np.ndarray | None = None
+
+
+def rgb_to_hue256(rgb: tuple[int, int, int]) -> float:
+    """RGB 0-255 -> OpenCV's full-range 8-bit hue (0-255 per turn)."""
+    px = np.array([[[rgb[2], rgb[1], rgb[0]]]], dtype=np.uint8)
+    return float(cv2.cvtColor(px, cv2.COLOR_BGR2HSV_FULL)[0, 0, 0])
+
+
+class Segmenter:
+    """Compiled segmentation of one config, pixel format and background image."""
+
+    def __init__(self, cfg: DetectorConfig, fmt: PixelFormat, background: np.ndarray | None):
+        self.cfg, self.fmt = cfg, fmt
+        self.mode = cfg.segmentation
+        self.colour_input = fmt.is_colour or (fmt.order == "bayer" and cfg.bayer == "demosaic")
+        if self.mode == "colour" and not self.colour_input:
+            why = " (set bayer: demosaic)" if fmt.order == "bayer" else ""
+            raise ConfigError(f"detector.segmentation: colour needs a colour pixel format, camera sends "
+                              f"{fmt.name}{why}")
+        if cfg.background.mode == "chroma" and not self.colour_input:
+            raise ConfigError(f"detector.background.mode: chroma needs a colour pixel format, camera sends {fmt.name}")
+        # the colour image the score reads: the frame itself, or BGR after demosaicing
+        self.corder = fmt.order if fmt.is_colour else "bgr"
+        self.nch = fmt.channels if fmt.is_colour else 3
+        order_fmt = PixelFormat("x", self.nch, fmt.dtype, 1.0, self.corder, 255)
+        self.target = target_in_order(cfg.colour.target, order_fmt)
+        self.chroma = target_in_order(cfg.background.colour, order_fmt)
+        self.luma = np.array(_LUMA if self.corder in ("rgb", "rgba") else _LUMA[::-1])
+        self.hue = rgb_to_hue256(cfg.colour.target)
+        self.hue_tol = cfg.colour.hue_tolerance_deg * 256.0 / 360.0
+        self.background = None
+        if background is not None:
+            self.background = self._blur(background)
+
+    # -- full-frame pass -------------------------------------------------------------------------
+    def _blur(self, img: np.ndarray) -> np.ndarray:
+        k = self.cfg.background.blur_px
+        return cv2.blur(img, (k, k)) if k > 1 else img
+
+    def colour_image(self, frame: np.ndarray) -> np.ndarray | None:
+        if self.fmt.is_colour:
+            return frame
+        if self.colour_input:
+            return cv2.cvtColor(frame, demosaic_code(self.fmt.name))
+        return None
+
+    def gray(self, frame: np.ndarray, colour: np.ndarray | None) -> np.ndarray:
+        if self.fmt.order == "bayer":
+            return cv2.cvtColor(colour, cv2.COLOR_BGR2GRAY) if colour is not None else frame
+        return to_gray(frame, self.fmt)
+
+    def _bounds(self, centre: np.ndarray, tol: float) -> tuple[np.ndarray, np.ndarray]:
+        lo, hi = np.clip(centre - tol, 0, 255), np.clip(centre + tol, 0, 255)
+        if self.nch == 4:
+            lo, hi = np.r_[lo, 0.0], np.r_[hi, 255.0]
+        return lo, hi
+
+    def foreground(self, frame: np.ndarray, colour: np.ndarray | None) -> np.ndarray | None:
+        """(H, W) uint8 255 = not background, or None when no background model applies here."""
+        bg = self.cfg.background
+        if bg.mode == "chroma" and colour is not None:
+            lo, hi = self._bounds(self.chroma, bg.tolerance)
+            return cv2.bitwise_not(cv2.inRange(colour, lo, hi))
+        if bg.mode == "subtract" and self.mode != "intensity" and self.background is not None:
+            diff = cv2.absdiff(self._blur(self.gray(frame, colour)), self.background)
+            return cv2.threshold(diff, bg.threshold * self.fmt.scale, 255, cv2.THRESH_BINARY)[1].astype(np.uint8)
+        return None
+
+    def prepare(self, frame: np.ndarray, tighten: float = 0.0) -> Prepared:
+        """Checked frame -> Prepared; ``tighten`` raises the threshold / narrows the tolerance (DN)."""
+        colour = self.colour_image(frame)
+        cfg = self.cfg
+        if self.mode == "colour":
+            if colour is None:  # excluded by __init__'s format check
+                raise ConfigError("detector.segmentation: colour needs a colour frame")
+            hsv = None
+            if cfg.colour.space == "rgb":
+                lo, hi = self._bounds(self.target, max(cfg.colour.tolerance - tighten, 0.0))
+                plane = cv2.inRange(colour, lo, hi)
+            else:
+                hsv = self._hsv(colour)
+                plane = self._hue_mask(hsv, max(self.hue_tol - tighten * 256.0 / 360.0, 0.0))
+            fg = self.foreground(frame, colour)
+            if fg is not None:
+                plane = cv2.bitwise_and(plane, fg)
+            return Prepared(plane, 0.0, colour, hsv)
+        plane = self.gray(frame, colour)
+        if cfg.background.mode == "subtract" and self.background is not None:
+            plane = cv2.absdiff(self._blur(plane), self.background)
+        elif cfg.polarity == "dark":
+            plane = cv2.bitwise_not(plane) if plane.dtype == np.uint8 else (np.uint16(self.fmt.max_value) - plane).astype(np.uint16)
+        fg = self.foreground(frame, colour)
+        if fg is not None:
+            plane = cv2.bitwise_and(plane, plane, mask=fg)
+        return Prepared(plane, (cfg.threshold + tighten) * self.fmt.scale, colour)
+
+    def _hsv(self, colour: np.ndarray) -> np.ndarray:
+        if self.nch == 4:
+            colour = cv2.cvtColor(colour, cv2.COLOR_RGBA2RGB if self.corder == "rgba" else cv2.COLOR_BGRA2BGR)
+        code = cv2.COLOR_RGB2HSV_FULL if self.corder in ("rgb", "rgba") else cv2.COLOR_BGR2HSV_FULL
+        return cv2.cvtColor(colour, code)
+
+    def _hue_mask(self, hsv: np.ndarray, tol: float) -> np.ndarray:
+        c = self.cfg.colour
+        lo_h, hi_h = self.hue - tol, self.hue + tol
+        sv_lo = (c.min_saturation, c.min_value)
+        spans = [(max(lo_h, 0.0), min(hi_h, 255.0))]
+        if lo_h < 0:
+            spans.append((lo_h + 256.0, 255.0))
+        if hi_h > 255:
+            spans.append((0.0, hi_h - 256.0))
+        mask = None
+        for a, b in spans:
+            m = cv2.inRange(hsv, (np.ceil(a), sv_lo[0], sv_lo[1]), (np.floor(b), 255, 255))
+            mask = m if mask is None else cv2.bitwise_or(mask, m)
+        return mask if mask is not None else np.zeros(hsv.shape[:2], np.uint8)
+
+    # -- window score ----------------------------------------------------------------------------
+    def score(self, win: Windows, prep: Prepared, tighten: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+        """Windows -> (N, sh, sw) float32 strength (> 0 = marker pixel) and value (8-bit DN)."""
+        plane = win.gather(prep.plane)
+        if self.mode != "colour":
+            strength = plane.astype(np.float32) - np.float32(prep.thr)
+            value = plane.astype(np.float32) / np.float32(self.fmt.scale) if self.fmt.scale != 1 else plane
+            return strength, value.astype(np.float32, copy=False)
+        if prep.colour is None:
+            raise ConfigError("detector.segmentation: colour needs a colour frame")
+        pix = win.gather(prep.colour)[..., :3].astype(np.float32)
+        value = pix @ self.luma.astype(np.float32)
+        inside = plane > 0
+        if self.cfg.colour.space == "rgb":
+            dev = np.abs(pix - self.target.astype(np.float32)).max(axis=-1)
+            tol = max(self.cfg.colour.tolerance - tighten, 0.0)
+            strength = np.float32(tol + 0.5) - dev
+        else:
+            if prep.hsv is None:
+                raise ConfigError("detector.colour.space: hsv plane missing")
+            hue = win.gather(prep.hsv)[..., 0].astype(np.float32)
+            d = np.abs(hue - np.float32(self.hue))
+            d = np.minimum(d, 256.0 - d)
+            strength = np.float32(max(self.hue_tol - tighten * 256.0 / 360.0, 0.0) + 0.5) - d
+        strength = np.where(inside, np.maximum(strength, 0.01), np.float32(-1.0))
+        return strength.astype(np.float32, copy=False), value
