@@ -128,7 +128,10 @@ class Segmenter:
         if cfg.background.mode == "subtract" and self.background is not None:
             plane = cv2.absdiff(self._blur(plane), self.background)
         elif cfg.polarity == "dark":
-            plane = cv2.bitwise_not(plane) if plane.dtype == np.uint8 else (np.uint16(self.fmt.max_value) - plane).astype(np.uint16)
+            if plane.dtype == np.uint8:
+                plane = cv2.bitwise_not(plane)
+            else:
+                plane = (np.uint16(self.fmt.max_value) - plane).astype(np.uint16)
         fg = self.foreground(frame, colour)
         if fg is not None:
             plane = cv2.bitwise_and(plane, plane, mask=fg)
