@@ -255,7 +255,7 @@ def draw_blobs(jpeg: bytes, blobs: np.ndarray, scale: float, quality: int = 80) 
         pts = np.stack([(blobs["x"] + 0.5) * scale - 0.5, (blobs["y"] + 0.5) * scale - 0.5], axis=1)
         radii = np.maximum(4.0, blobs["radius"].astype(np.float64) * scale * 2.0)
         for (x, y), r in zip(np.round(pts * 16).astype(np.int64), np.round(radii * 16).astype(np.int64)):
-            cv2.circle(img, (int(x), int(y)), int(r), (60, 220, 60), 1, cv2.LINE_AA, shift=4)
+            cv2.circle(img, (int(x), int(y)), int(r), (40, 255, 40), 2, cv2.LINE_AA, shift=4)
     ok, out = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, int(quality)])
     if not ok:
         raise AcquisitionError("cannot encode the preview JPEG")

@@ -1,0 +1,61 @@
+"""Run the real server (FastAPI app under uvicorn) on a random loopback port in a thread."""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections.abc import Iterator
+from contextlib import contextmanager
+
+import httpx
+import uvicorn
+
+from server.app import create_app
+from server.controller import Controller, ServerConfig
+from server.security import TokenPolicy
+from tests.conftest import free_port
+
+
+@contextmanager
+def running_server(config: ServerConfig, token: str | None = None,
+                   timeout_s: float = 30.0) -> Iterator[tuple[str, Controller]]:
+    """Yields (base_url, controller) once uvicorn serves; shuts it down (lifespan closes the controller)."""
+    holder: dict[str, Controller] = {}
+
+    def make() -> Controller:
+        holder["c"] = Controller(config)
+        return holder["c"]
+
+    port = free_port()
+    app = create_app(make, TokenPolicy(token))
+    server = uvicorn.Server(uvicorn.Config(app, host="127.0.0.1", port=port, log_level="warning",
+                                           lifespan="on"))
+    thread = threading.Thread(target=server.run, name="uvicorn", daemon=True)
+    thread.start()
+    deadline = time.monotonic() + timeout_s
+    while not server.started:
+        if not thread.is_alive() or time.monotonic() > deadline:
+            raise RuntimeError("uvicorn did not start")
+        time.sleep(0.02)
+    try:
+        yield f"http://127.0.0.1:{port}", holder["c"]
+    finally:
+        server.should_exit = True
+        thread.join(timeout=30)
+
+
+def wait_for(pred, timeout_s: float = 10.0, every_s: float = 0.05, what: str = "condition"):  # noqa: ANN001
+    """Poll ``pred()`` until it returns a truthy value; returns it, or raises AssertionError."""
+    deadline = time.monotonic() + timeout_s
+    last = None
+    while time.monotonic() < deadline:
+        last = pred()
+        if last:
+            return last
+        time.sleep(every_s)
+    raise AssertionError(f"timed out after {timeout_s} s waiting for {what} (last: {last!r})")
+
+
+def client(base: str, token: str | None = None) -> httpx.Client:
+    headers = {"Authorization": f"Bearer {token}"} if token else {}
+    return httpx.Client(base_url=base, headers=headers, timeout=20.0)
