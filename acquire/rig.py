@@ -32,7 +32,8 @@ BACKEND_OPTIONS: dict[str, tuple[str, ...]] = {
                   "spot_gain"),
     "file": ("session", "camera", "pace"),
     "genicam": ("cti", "serial", "user_id", "model", "vendor", "trigger_source", "trigger_activation",
-                "num_buffers", "buffer_mode", "chunk_data", "fetch_timeout_ms", "acquisition_frame_rate"),
+                "num_buffers", "buffer_mode", "chunk_data", "fetch_timeout_ms", "acquisition_frame_rate",
+                "device_id", "offset_x", "offset_y"),
     "v4l2": ("device", "fourcc", "buffer_count", "api"),
 }
 

@@ -1,0 +1,203 @@
+"""Synchronisation: the software trigger master, a worker's trigger listener, and frame numbering.
+
+Modes (rig ``sync.mode``):
+
+- ``software``: :func:`run_trigger` binds a PUB and broadcasts numbered :class:`wire.Trigger`
+  messages at the rig rate.  A worker's :class:`TriggerListener` fires the camera's TriggerSoftware
+  (:class:`TriggeredNumbering`) or, where the camera has none (Viky, webcams), lets it free-run
+  faster than the rig and takes the first frame that reaches the host after each trigger
+  (:class:`EmulatedTriggerNumbering`).  The frame number is the trigger number, so frames of all
+  cameras match.  A trigger number skipped on the wire is a ``network`` drop; a trigger without
+  a frame before the next one is a ``device`` drop.
+- ``hardware``: all cameras armed (TriggerMode=On) before the first pulse; frame numbers are the
+  device frame ids counted from the first frame, gaps are device drops (:class:`SequenceNumbering`).
+- ``freerun``: the same numbering; frames are grouped across cameras later by timestamp.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections import deque
+from collections.abc import Callable
+from dataclasses import dataclass, replace
+
+import zmq
+
+from . import wire
+from .backends.base import CameraSource, CapturedFrame
+
+
+@dataclass(frozen=True)
+class TriggerSpec:
+    """The trigger master: PUB ``bind`` (e.g. tcp://*:5560), ``fps``, ``count`` triggers (None = forever)."""
+
+    bind: str
+    fps: float
+    count: int | None = None
+    start_number: int = 0
+    start_delay_s: float = 0.0   # after binding, before the first trigger (lets subscribers join)
+
+
+def run_trigger(spec: TriggerSpec, stop: threading.Event | None = None,
+                on_bound: Callable[[str], None] | None = None) -> int:
+    """Broadcast numbered triggers on a fixed monotonic schedule; returns how many were sent.
+
+    A late tick is sent at once (numbers never skip), so a stall shows as jitter, not as gaps.
+    """
+    stop = stop or threading.Event()
+    ctx: zmq.Context = zmq.Context.instance()
+    sock = ctx.socket(zmq.PUB)
+    sock.setsockopt(zmq.LINGER, 0)
+    sent = 0
+    try:
+        sock.bind(spec.bind)
+        if on_bound is not None:
+            on_bound(sock.getsockopt_string(zmq.LAST_ENDPOINT))
+        if stop.wait(spec.start_delay_s):
+            return 0
+        period = int(round(1e9 / spec.fps))
+        t0 = time.monotonic_ns()
+        n = spec.start_number
+        while not stop.is_set() and (spec.count is None or sent < spec.count):
+            due = t0 + sent * period
+            wait = (due - time.monotonic_ns()) / 1e9
+            if wait > 0 and stop.wait(wait):
+                break
+            sock.send_multipart(wire.encode(wire.Trigger(number=n, time_ns=time.time_ns(), fps=spec.fps)))
+            n += 1
+            sent += 1
+    finally:
+        sock.close(0)
+    return sent
+
+
+class TriggerListener:
+    """A thread receiving triggers: fires the camera (native) or records arrivals (emulated)."""
+
+    def __init__(self, endpoint: str, source: CameraSource, numbering: TriggeredNumbering | EmulatedTriggerNumbering,
+                 ctx: zmq.Context | None = None):
+        self.endpoint = endpoint
+        self.source = source
+        self.numbering = numbering
+        self.ctx = ctx or zmq.Context.instance()
+        self.received = 0
+        self.malformed = wire.SafeDecoder()
+        self.last_number: int | None = None
+        self.missed = 0          # trigger numbers never received (network)
+        self._stop = threading.Event()
+        self._ready = threading.Event()
+        self._thread = threading.Thread(target=self._run, name=f"trigger-{source.camera_id}", daemon=True)
+
+    def start(self) -> None:
+        self._thread.start()
+        self._ready.wait(2.0)
+
+    def stop(self) -> None:
+        self._stop.set()
+        self._thread.join(2.0)
+
+    def _run(self) -> None:
+        sock = self.ctx.socket(zmq.SUB)
+        sock.setsockopt(zmq.LINGER, 0)
+        sock.setsockopt(zmq.SUBSCRIBE, wire.Trigger.KIND.encode())
+        sock.connect(self.endpoint)
+        self._ready.set()
+        try:
+            while not self._stop.is_set():
+                if not sock.poll(100):
+                    continue
+                msg = self.malformed(sock.recv_multipart())
+                if not isinstance(msg, wire.Trigger):
+                    continue
+                if self.last_number is not None and msg.number > self.last_number + 1:
+                    self.missed += msg.number - self.last_number - 1
+                self.last_number = msg.number
+                self.received += 1
+                if isinstance(self.numbering, TriggeredNumbering):
+                    self.numbering.fired(msg.number)
+                    self.source.fire_trigger(msg.number)
+                else:
+                    self.numbering.arrived(msg.number, time.monotonic_ns())
+        finally:
+            sock.close(0)
+
+
+class SequenceNumbering:
+    """Hardware trigger and free run: frame number = recorded number, else sequence from the first frame."""
+
+    def __init__(self, free_run: bool):
+        self.flags = wire.FLAG_FREE_RUN if free_run else 0
+        self.device_lost = 0
+
+    def number(self, f: CapturedFrame) -> CapturedFrame | None:
+        self.device_lost += f.lost_before
+        n = f.frame_number if f.frame_number >= 0 else f.sequence
+        return replace(f, frame_number=n)
+
+
+class TriggeredNumbering:
+    """Native software trigger: the k-th frame after arming answers the k-th trigger fired.
+
+    A device frame-id gap of g before a frame means the frames of the g oldest pending triggers
+    were lost (device drops).
+    """
+
+    def __init__(self) -> None:
+        self.flags = 0
+        self._pending: deque[int] = deque()
+        self._lock = threading.Lock()
+        self.device_lost = 0
+
+    def fired(self, number: int) -> None:
+        with self._lock:
+            self._pending.append(number)
+
+    def number(self, f: CapturedFrame) -> CapturedFrame | None:
+        with self._lock:
+            for _ in range(min(f.lost_before, len(self._pending))):
+                self._pending.popleft()
+                self.device_lost += 1
+            if not self._pending:
+                return None  # a frame nobody triggered (e.g. left over from before arming)
+            n = self._pending.popleft()
+        return replace(f, frame_number=n, trigger=n)
+
+
+class EmulatedTriggerNumbering:
+    """Emulated software trigger: each trigger claims the first frame that reaches the host after it.
+
+    Frames that no trigger claims are discarded (never requested, not drops).  When a frame arrives
+    after several unclaimed triggers, it answers the newest and the older ones are device drops.
+    A claim waits at most ``max_wait_periods`` for its frame.
+    """
+
+    def __init__(self, fps: float, max_wait_periods: float = 1.5):
+        self.flags = wire.FLAG_TRIGGER_EMULATED
+        self.period_ns = 1e9 / fps
+        self.max_wait_ns = int(max_wait_periods * self.period_ns)
+        self._pending: deque[tuple[int, int]] = deque()
+        self._lock = threading.Lock()
+        self.device_lost = 0
+        self.unclaimed = 0
+
+    def arrived(self, number: int, mono_ns: int) -> None:
+        with self._lock:
+            self._pending.append((number, mono_ns))
+
+    def number(self, f: CapturedFrame) -> CapturedFrame | None:
+        t = f.host_monotonic_ns
+        with self._lock:
+            # triggers whose frame never came in time: lost on the device side
+            while self._pending and t - self._pending[0][1] > self.max_wait_ns:
+                self._pending.popleft()
+                self.device_lost += 1
+            due = [p for p in self._pending if p[1] <= t]
+            if not due:
+                self.unclaimed += 1
+                return None
+            for _ in range(len(due)):
+                self._pending.popleft()
+            self.device_lost += len(due) - 1
+        n = due[-1][0]
+        return replace(f, frame_number=n, trigger=n)

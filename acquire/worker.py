@@ -1,0 +1,426 @@
+"""The capture worker: one camera, one process -- capture, number, detect, send, record, report.
+
+Threads inside the process (the camera loop never waits for the network or the disk):
+
+- capture: ``source.read`` -> numbering (acquire/trigger.py) -> a bounded frame queue; when the
+  queue is full the frame is dropped as a ``detect`` overrun (the worker is too slow);
+- trigger listener (software sync only): fires the camera or records trigger arrivals;
+- main: detection, one :class:`wire.BlobPacket` per frame on a PUSH socket with NOBLOCK
+  (``zmq.Again`` = ``network`` drop), optional recording, previews and control on a REP socket,
+  and a :class:`wire.WorkerStats` heartbeat on PUB every ``heartbeat_s``.
+
+``run_worker(spec)`` is the process entry point (multiprocessing target or ``cagecap worker``);
+:class:`CaptureWorker` is the same loop with its parts injected, for tests.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import queue
+import signal
+import socket
+import threading
+import time
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Protocol
+
+import numpy as np
+import zmq
+
+from detect.blobs import BLOB_DTYPE, empty_blobs
+
+from . import wire
+from .backends import open_source
+from .backends.base import CameraSource, CapturedFrame, storable
+from .drops import DropCounter, Window
+from .errors import AcquisitionError, CagecapError, SessionError
+from .rig import CameraConfig, Rig, load_rig
+from .session import CameraRecorder
+from .trigger import EmulatedTriggerNumbering, SequenceNumbering, TriggeredNumbering, TriggerListener
+
+RECORD_COLUMNS = ("device_timestamp_ns", "device_frame", "trigger", "exposure_us")
+
+
+class DetectorLike(Protocol):
+    def detect(self, image: np.ndarray) -> np.ndarray: ...
+    def update(self, mapping: Mapping[str, Any]) -> Any: ...
+
+
+@dataclass(frozen=True)
+class RecordSpec:
+    """Record this camera into ``session/<camera>/`` (the session folder must already exist)."""
+
+    session: str
+    images: bool = True
+    blobs: bool = True
+    flush_every: int = 1
+
+
+@dataclass(frozen=True)
+class WorkerSpec:
+    """Everything one worker process needs; picklable, so it can be a multiprocessing argument."""
+
+    rig_path: str
+    camera_id: str
+    blobs_endpoint: str | None = None      # PUSH connects here (the tracker's PULL binds)
+    stats_endpoint: str | None = None      # PUB connects here (the server's SUB binds)
+    control_bind: str = "tcp://127.0.0.1:0"  # REP binds here; the bound address is in every heartbeat
+    trigger_endpoint: str | None = None    # software sync: the trigger master's PUB (default: rig's)
+    record: RecordSpec | None = None
+    seconds: float | None = None           # stop after this long (None = until told)
+    max_frames: int | None = None
+    heartbeat_s: float = 0.5
+    queue_frames: int = 4                  # frames between capture and detection
+    send_hwm: int = 1000                   # packets ZeroMQ may hold before NOBLOCK sends fail
+    start_acquiring: bool = True
+
+
+class CaptureWorker:
+    """One camera's loop with injected parts; ``run(stop)`` returns an exit code (0 ok, 3 error)."""
+
+    def __init__(self, camera: CameraConfig, source: CameraSource, detector: DetectorLike | None, *,
+                 sync_mode: str, fps: float, ctx: zmq.Context, blobs_endpoint: str | None = None,
+                 stats_endpoint: str | None = None, control_bind: str | None = None,
+                 trigger_endpoint: str | None = None, recorder: CameraRecorder | None = None,
+                 record_images: bool = True, seconds: float | None = None, max_frames: int | None = None,
+                 heartbeat_s: float = 0.5, queue_frames: int = 4, send_hwm: int = 1000,
+                 start_acquiring: bool = True):
+        self.camera = camera
+        self.source = source
+        self.detector = detector
+        self.fps = fps
+        self.ctx = ctx
+        self.recorder = recorder
+        self.record_images = record_images
+        self.seconds = seconds
+        self.max_frames = max_frames
+        self.heartbeat_s = heartbeat_s
+        self.start_acquiring = start_acquiring
+        self.sync_mode = sync_mode
+        self.drops = DropCounter()
+        self.detect_ms = Window()
+        self.blob_count = Window()
+        self.frames_sent = 0
+        self.frames = 0
+        self.last_frame = -1
+        self.state = "starting"
+        self.error = ""
+        self.seq = 0
+        self.frames_q: queue.Queue[CapturedFrame] = queue.Queue(maxsize=queue_frames)
+        self._detect_overruns = 0  # written by the capture thread only
+        self._acquiring = threading.Event()
+        self._stop = threading.Event()
+        self._latest: tuple[CapturedFrame, np.ndarray] | None = None
+        self._seen = {"device": 0, "host": 0, "network_trigger": 0, "detect": 0}
+        self.numbering: SequenceNumbering | TriggeredNumbering | EmulatedTriggerNumbering
+        self.listener: TriggerListener | None = None
+        if sync_mode == "software" and source.capabilities.paced and trigger_endpoint:
+            self.numbering = (TriggeredNumbering() if source.capabilities.software_trigger
+                              else EmulatedTriggerNumbering(fps))
+            self.listener = TriggerListener(trigger_endpoint, source, self.numbering, ctx)
+        else:
+            self.numbering = SequenceNumbering(free_run=sync_mode == "freerun")
+        self.push = self._socket(zmq.PUSH, blobs_endpoint, hwm=send_hwm)
+        self.pub = self._socket(zmq.PUB, stats_endpoint, hwm=100)
+        self.rep: zmq.Socket | None = None
+        self.control_endpoint = ""
+        if control_bind:
+            self.rep = ctx.socket(zmq.REP)
+            self.rep.setsockopt(zmq.LINGER, 0)
+            self.rep.bind(control_bind)
+            self.control_endpoint = _advertised(self.rep.getsockopt_string(zmq.LAST_ENDPOINT))
+
+    def _socket(self, kind: int, endpoint: str | None, hwm: int) -> zmq.Socket | None:
+        if not endpoint:
+            return None
+        s = self.ctx.socket(kind)
+        s.setsockopt(zmq.LINGER, 0)
+        s.setsockopt(zmq.SNDHWM, hwm)
+        s.connect(endpoint)
+        return s
+
+    # -- capture thread --------------------------------------------------------------------------
+    def _capture(self) -> None:
+        while not self._stop.is_set():
+            if not self._acquiring.is_set():
+                self._acquiring.wait(0.05)
+                continue
+            try:
+                f = self.source.read(0.1)
+            except CagecapError as exc:
+                self.error = str(exc)
+                self._stop.set()
+                return
+            if f is None:
+                continue
+            f = self.numbering.number(f)
+            if f is None:
+                continue
+            try:
+                self.frames_q.put_nowait(f)
+            except queue.Full:
+                self._detect_overruns += 1
+
+    # -- main thread -----------------------------------------------------------------------------
+    def run(self, stop: threading.Event | None = None) -> int:
+        """Acquire until stop/seconds/max_frames/end of source; returns 0, or 3 after an error."""
+        external = stop or threading.Event()
+        cap = threading.Thread(target=self._capture, name=f"capture-{self.camera.id}", daemon=True)
+        if self.listener is not None:
+            self.listener.start()
+        if self.start_acquiring:
+            self._start_acquisition()
+        else:
+            self.state = "stopped"
+        cap.start()
+        t_end = None if self.seconds is None else time.monotonic() + self.seconds
+        next_beat = 0.0
+        try:
+            while not (external.is_set() or self._stop.is_set()):
+                now = time.monotonic()
+                if now >= next_beat:
+                    self._heartbeat()
+                    next_beat = now + self.heartbeat_s
+                if t_end is not None and now >= t_end:
+                    break
+                if self.max_frames is not None and self.frames >= self.max_frames:
+                    break
+                if getattr(self.source, "finished", False) and self.frames_q.empty():
+                    break
+                self._serve_control()
+                try:
+                    f = self.frames_q.get(timeout=0.02)
+                except queue.Empty:
+                    self._account()
+                    continue
+                self._process(f)
+        finally:
+            self._stop.set()
+            cap.join(2.0)
+            if self.listener is not None:
+                self.listener.stop()
+            self._stop_acquisition()
+            self._account()
+            if self.state != "error":
+                self.state = "error" if self.error else "stopped"
+            self._heartbeat()
+        return 3 if self.error else 0
+
+    def _start_acquisition(self) -> None:
+        self.source.start()
+        self._acquiring.set()
+        self.state = "running"
+
+    def _stop_acquisition(self) -> None:
+        if self._acquiring.is_set():
+            self._acquiring.clear()
+            self.source.stop()
+
+    def _account(self) -> None:
+        """Fold counters written by other threads and the source into the drop counter."""
+        now = time.monotonic_ns()
+        for cause, value in (("device", self.numbering.device_lost), ("host", self.source.host_drops),
+                             ("detect", self._detect_overruns),
+                             ("network_trigger", self.listener.missed if self.listener else 0)):
+            delta = value - self._seen[cause]
+            if delta > 0:
+                self._seen[cause] = value
+                self.drops.drop("network" if cause == "network_trigger" else cause, delta, now)
+
+    def _process(self, f: CapturedFrame) -> None:
+        flags = self.numbering.flags | (wire.FLAG_GAP_BEFORE if f.lost_before else 0)
+        t0 = time.perf_counter_ns()
+        if f.image.size == 0 or self.detector is None:
+            blobs = f.blobs if f.blobs is not None else empty_blobs()
+        else:
+            try:
+                blobs = self.detector.detect(f.image)
+            except CagecapError as exc:
+                blobs = empty_blobs()
+                flags |= wire.FLAG_DETECT_FAILED
+                self.error = self.error or f"detection failed on frame {f.frame_number}: {exc}"
+        detect_us = (time.perf_counter_ns() - t0) / 1000.0
+        if blobs.dtype != BLOB_DTYPE:
+            raise AcquisitionError(f"camera {self.camera.id}: detector returned {blobs.dtype}, not BLOB_DTYPE")
+        self.frames += 1
+        self.last_frame = f.frame_number
+        self.drops.frame()
+        self.detect_ms.add(detect_us / 1000.0)
+        self.blob_count.add(blobs.size)
+        self._account()
+        self._latest = (f, blobs)
+        if self.push is not None:
+            pkt = wire.BlobPacket(camera_id=self.camera.id, frame=f.frame_number, trigger=f.trigger,
+                                  device_timestamp_ns=f.device_timestamp_ns, host_timestamp_ns=f.host_timestamp_ns,
+                                  exposure_us=f.exposure_us, detect_us=detect_us, flags=flags, blobs=blobs,
+                                  sent_ns=time.time_ns())
+            try:
+                self.push.send_multipart(wire.encode(pkt), flags=zmq.NOBLOCK, copy=False)
+                self.frames_sent += 1
+            except zmq.Again:
+                self.drops.drop("network")
+        if self.recorder is not None:
+            try:
+                image = storable(f.image, self.camera.pixel_format) if self.record_images and f.image.size else None
+                self.recorder.write(f.frame_number, f.host_timestamp_ns, image, blobs,
+                                    (f.device_timestamp_ns, f.device_frame_id, f.trigger, f.exposure_us))
+            except SessionError as exc:
+                self.error = str(exc)
+                self.state = "error"
+                self.recorder.close()
+                self.recorder = None
+                self._stop.set()  # a full disk ends the recording; everything before is kept
+
+    # -- control and stats -----------------------------------------------------------------------
+    def _serve_control(self) -> None:
+        if self.rep is None:
+            return
+        try:
+            frames = self.rep.recv_multipart(zmq.NOBLOCK)
+        except zmq.Again:
+            return
+        decoder = wire.SafeDecoder()
+        msg = decoder(frames)
+        reply: wire.Message
+        if not isinstance(msg, wire.Control):
+            reply = wire.ControlReply(request_id=-1, ok=False, message=f"not a control message: {decoder.last_error}")
+        else:
+            try:
+                reply = self._handle(msg)
+            except CagecapError as exc:
+                reply = wire.ControlReply(request_id=msg.request_id, ok=False, message=str(exc))
+        self.rep.send_multipart(wire.encode(reply))
+
+    def _handle(self, msg: wire.Control) -> wire.Message:
+        rid = msg.request_id
+        if msg.camera_id and msg.camera_id != self.camera.id:
+            return wire.ControlReply(rid, False, f"this worker runs {self.camera.id}, not {msg.camera_id}")
+        if msg.command == "preview":
+            return self._preview(rid, msg.params)
+        if msg.command == "start":
+            if not self._acquiring.is_set():
+                self._start_acquisition()
+            return wire.ControlReply(rid, True, "running")
+        if msg.command == "stop":
+            self._stop_acquisition()
+            self.state = "stopped"
+            return wire.ControlReply(rid, True, "stopped")
+        if msg.command == "shutdown":
+            self._stop.set()
+            return wire.ControlReply(rid, True, "shutting down")
+        if msg.command == "configure":
+            result = self.source.configure(msg.params)
+            return wire.ControlReply(rid, all(v == "ok" for v in result.values()), "configure", dict(result))
+        if msg.command == "set_detector":
+            if self.detector is None:
+                return wire.ControlReply(rid, False, "this worker has no detector")
+            self.detector.update(msg.params)
+            return wire.ControlReply(rid, True, "detector updated")
+        return wire.ControlReply(rid, True, self.state, {"stats": self.stats()._fields(), "notes": self.source.notes,
+                                                        "device": self.source.describe()})
+
+    def _preview(self, rid: int, params: Mapping[str, Any]) -> wire.Message:
+        import cv2
+
+        if self._latest is None or self._latest[0].image.size == 0:
+            return wire.ControlReply(rid, False, "no frame yet (is the camera acquiring?)")
+        f, blobs = self._latest
+        img = f.image
+        max_w = int(params.get("max_width", 640))
+        if img.shape[1] > max_w:
+            scale = max_w / img.shape[1]
+            img = cv2.resize(img, (max_w, max(1, round(img.shape[0] * scale))), interpolation=cv2.INTER_AREA)
+        ok, jpg = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, int(params.get("quality", 80))])
+        if not ok:
+            return wire.ControlReply(rid, False, "JPEG encoding failed")
+        return wire.PreviewReply(rid, self.camera.id, f.frame_number, img.shape[1], img.shape[0], jpg.tobytes(),
+                                 np.ascontiguousarray(blobs))
+
+    def stats(self) -> wire.WorkerStats:
+        temp = self.source.temperature_c()
+        return wire.WorkerStats(
+            camera_id=self.camera.id, seq=self.seq, time_ns=time.time_ns(), state=self.state, frames=self.frames,
+            frames_sent=self.frames_sent, last_frame=self.last_frame, fps=self.drops.fps(),
+            drops=dict(self.drops.totals), drop_permille=self.drops.permille(), detect_ms=self.detect_ms.mean(),
+            detect_ms_p99=self.detect_ms.p99(), blob_count=self.blob_count.mean(),
+            queue_depths={"frames": self.frames_q.qsize()},
+            temperature_c=None if temp is None or math.isnan(temp) else temp, host=socket.gethostname(),
+            pid=os.getpid(), control_endpoint=self.control_endpoint, backend=self.camera.backend,
+            error=self.error)
+
+    def _heartbeat(self) -> None:
+        self.seq += 1
+        if self.pub is not None:
+            self.pub.send_multipart(wire.encode(self.stats()), flags=zmq.NOBLOCK)  # PUB never blocks
+
+    def close(self) -> None:
+        for s in (self.push, self.pub, self.rep):
+            if s is not None:
+                s.close(0)
+        if self.recorder is not None:
+            self.recorder.close()
+
+
+def _advertised(endpoint: str) -> str:
+    """tcp://0.0.0.0:PORT (bound to every interface) -> tcp://<this host>:PORT for others to dial."""
+    if endpoint.startswith("tcp://0.0.0.0:"):
+        return "tcp://" + socket.gethostname() + endpoint[len("tcp://0.0.0.0"):]
+    return endpoint
+
+
+def make_detector(camera: CameraConfig) -> DetectorLike:
+    """The detection helper's Detector for this camera (detect/)."""
+    try:
+        from detect import Detector
+    except ImportError as exc:
+        raise AcquisitionError("detect.Detector is not available in this installation") from exc
+    return Detector.from_camera(camera)
+
+
+def build_worker(spec: WorkerSpec, ctx: zmq.Context, rig: Rig | None = None,
+                 detector_factory: Callable[[CameraConfig], DetectorLike | None] = make_detector) -> CaptureWorker:
+    rig = rig or load_rig(spec.rig_path)
+    cam = rig.camera(spec.camera_id)
+    base = Path(spec.rig_path).parent if spec.rig_path else None
+    source = open_source(rig, cam, base_dir=base)
+    recorder = None
+    try:
+        detector = detector_factory(cam)
+        if spec.record is not None:
+            recorder = CameraRecorder(Path(spec.record.session) / cam.id, RECORD_COLUMNS,
+                                      write_images=spec.record.images, write_blobs=spec.record.blobs,
+                                      flush_every=spec.record.flush_every)
+        trig = spec.trigger_endpoint or (rig.sync.trigger_endpoint if rig.sync.mode == "software" else None)
+        return CaptureWorker(cam, source, detector, sync_mode=rig.sync.mode, fps=float(cam.fps or rig.fps), ctx=ctx,
+                             blobs_endpoint=spec.blobs_endpoint, stats_endpoint=spec.stats_endpoint,
+                             control_bind=spec.control_bind, trigger_endpoint=trig, recorder=recorder,
+                             record_images=spec.record.images if spec.record else False, seconds=spec.seconds,
+                             max_frames=spec.max_frames, heartbeat_s=spec.heartbeat_s,
+                             queue_frames=spec.queue_frames, send_hwm=spec.send_hwm,
+                             start_acquiring=spec.start_acquiring)
+    except BaseException:
+        if recorder is not None:
+            recorder.close()
+        source.close()
+        raise
+
+
+def run_worker(spec: WorkerSpec) -> int:
+    """Process entry point: run one camera until told to stop (SIGTERM/SIGINT, shutdown, seconds)."""
+    stop = threading.Event()
+    ctx = zmq.Context()
+    try:
+        worker = build_worker(spec, ctx)
+        try:
+            if threading.current_thread() is threading.main_thread():
+                for sig in (signal.SIGTERM, signal.SIGINT):  # after the camera opened: harvesters replaces SIGINT
+                    signal.signal(sig, lambda *_: stop.set())
+            return worker.run(stop)
+        finally:
+            worker.close()
+            worker.source.close()
+    finally:
+        ctx.destroy(linger=0)
