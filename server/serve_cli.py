@@ -102,7 +102,10 @@ def run_server(args: argparse.Namespace, demo: bool) -> int:
     app = create_app(lambda: Controller(cfg), policy, on_ready=ready)
     server = uvicorn.Server(uvicorn.Config(app, log_level=args.log_level, lifespan="on", ws="websockets-sansio"
                                            if _has_sansio() else "auto"))
-    server.run(sockets=[sock])
+    try:
+        server.run(sockets=[sock])
+    except KeyboardInterrupt:  # uvicorn re-raises the Ctrl-C it handled; stopping is the normal end
+        pass
     return 0 if server.started else 1
 
 
