@@ -1,18 +1,91 @@
-"""Schema of the rig file's ``tracker:`` section (see docs/rig.md)."""
+"""The rig file's ``tracker:`` section: schema, defaults and the frozen :class:`TrackerConfig`.
+
+``validate_tracker(problems, raw, path)`` is called by acquire.rig while a rig loads and reports
+every problem with its path; :meth:`TrackerConfig.from_mapping` builds the settings the tracker
+runs with (docs/tracking.md lists every key).
+"""
 
 from __future__ import annotations
 
 from collections.abc import Mapping
+from dataclasses import dataclass, fields, replace
 from typing import Any
 
 from acquire import _validate as v
+from acquire.errors import ConfigError
 
-TRACKER_KEYS = ("epipolar_px", "reprojection_px", "min_cameras", "deadline_periods")
+MULTI_VIEW_METHODS = ("dlt_lm", "dlt", "midpoint")
+TWO_VIEW_METHODS = ("hartley_sturm", "midpoint", "dlt_lm", "dlt")
+
+
+@dataclass(frozen=True)
+class TrackerConfig:
+    """Reconstruction, tracking and frame-assembly settings (units in the names)."""
+
+    # reconstruction (method.md section 4)
+    epipolar_px: float = 2.0          # max distance of a candidate to the epipolar line
+    reprojection_px: float = 1.0      # max reprojection error of an observation joining a point
+    min_cameras: int = 3              # a new marker needs this many cameras (or confirmation)
+    two_camera: bool = True           # allow 2-camera points (binocular step, tentative tracks)
+    triangulation: str = "dlt_lm"     # many views: dlt_lm | dlt | midpoint
+    two_view: str = "hartley_sturm"   # exactly two views: hartley_sturm | midpoint | dlt_lm | dlt
+    lm_iterations: int = 3
+    volume_margin_mm: float = 300.0   # points outside the rig volume + margin are rejected
+    # tracking (method.md section 5)
+    search_2d_px: float = 4.0         # 2D fast path: search radius around the predicted blob
+    search_3d_mm: float = 25.0        # 3D tracking: search radius around the predicted point
+    search_scale: float = 3.0         # enlarged-region retry: radii times this factor
+    correlation_radius_mm: float = 300.0  # neighbours whose motion predicts a new marker's
+    max_gap_frames: int = 10          # predict across gaps up to this long, then end the track
+    confirm_frames: int = 3           # a tentative (2-camera) track is published after this many
+    max_speed_mm_per_frame: float = 80.0  # displacements above this are not one marker
+    label_prefix: str = "M"           # generated labels: M0001, M0002, ...
+    # frame assembly
+    deadline_periods: float = 2.0     # a frame is closed this many frame periods after its first packet
+    dead_after_frames: int = 20       # a camera missing this many frames in a row is dead (not waited for)
+
+    @classmethod
+    def from_mapping(cls, raw: Mapping[str, Any] | None, source: str | None = None) -> TrackerConfig:
+        """Validate ``raw`` (a rig's tracker section) and return the settings; raises ConfigError."""
+        p = v.Problems()
+        cfg = _parse(p, raw or {}, "tracker")
+        p.raise_if_any(source)
+        return cfg
+
+    def with_overrides(self, **kw: Any) -> TrackerConfig:
+        bad = [k for k in kw if k not in {f.name for f in fields(self)}]
+        if bad:
+            raise ConfigError(f"tracker: unknown setting(s) {', '.join(bad)}")
+        return replace(self, **kw)
+
+
+TRACKER_KEYS = tuple(f.name for f in fields(TrackerConfig))
+
+_POSITIVE = ("epipolar_px", "reprojection_px", "search_2d_px", "search_3d_mm", "correlation_radius_mm",
+             "max_speed_mm_per_frame", "deadline_periods")
+
+
+def _parse(p: v.Problems, raw: Mapping[str, Any], path: str) -> TrackerConfig:
+    m = v.mapping(p, raw, path, TRACKER_KEYS)
+    d = TrackerConfig()
+    kw: dict[str, Any] = {}
+    for name in _POSITIVE:
+        kw[name] = v.number(p, m, name, path, getattr(d, name), minimum=0, exclusive_min=True)
+    kw["volume_margin_mm"] = v.number(p, m, "volume_margin_mm", path, d.volume_margin_mm, minimum=0)
+    kw["search_scale"] = v.number(p, m, "search_scale", path, d.search_scale, minimum=1)
+    kw["min_cameras"] = v.number(p, m, "min_cameras", path, d.min_cameras, minimum=2, integer=True)
+    kw["lm_iterations"] = v.number(p, m, "lm_iterations", path, d.lm_iterations, minimum=0, integer=True)
+    kw["max_gap_frames"] = v.number(p, m, "max_gap_frames", path, d.max_gap_frames, minimum=0, integer=True)
+    kw["confirm_frames"] = v.number(p, m, "confirm_frames", path, d.confirm_frames, minimum=1, integer=True)
+    kw["dead_after_frames"] = v.number(p, m, "dead_after_frames", path, d.dead_after_frames, minimum=1,
+                                       integer=True)
+    kw["two_camera"] = v.boolean(p, m, "two_camera", path, d.two_camera)
+    kw["triangulation"] = v.string(p, m, "triangulation", path, d.triangulation, choices=MULTI_VIEW_METHODS)
+    kw["two_view"] = v.string(p, m, "two_view", path, d.two_view, choices=TWO_VIEW_METHODS)
+    kw["label_prefix"] = v.string(p, m, "label_prefix", path, d.label_prefix, pattern=r"[A-Za-z_][A-Za-z0-9_]*")
+    return TrackerConfig(**kw)
 
 
 def validate_tracker(p: v.Problems, raw: Mapping[str, Any], path: str) -> None:
-    v.mapping(p, raw, path, TRACKER_KEYS)
-    v.number(p, raw, "epipolar_px", path, 0, minimum=0)
-    v.number(p, raw, "reprojection_px", path, 0, minimum=0)
-    v.number(p, raw, "min_cameras", path, 0, minimum=2, integer=True)
-    v.number(p, raw, "deadline_periods", path, 0, minimum=0)
+    """Append every problem of a rig's ``tracker:`` mapping to ``p`` (paths under ``path``)."""
+    _parse(p, raw, path)

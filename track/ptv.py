@@ -1,0 +1,144 @@
+"""The four-frame sliding window of particle tracking velocimetry (Malik, Dracos & Papantoniou 1993).
+
+Works for 2D (px) and 3D (mm) points alike, on whole arrays of tracks: a track's history holds
+its positions at frames t-2, t-1, t (NaN where unknown); :func:`predict` gives p(t+1) from the own
+displacement (plus the change of displacement, i.e. acceleration, when three frames exist), from
+the mean displacement of correlated neighbours, or a default; :func:`match` links predictions to
+the candidates of frame t+1 inside a search region, resolving several candidates by the smoothest
+acceleration (optionally by looking one frame further, to t+2, as the original method does) and
+conflicts between tracks with a greedy global assignment.
+
+Not here: what the points are (track.tracking decides), reconstruction.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+_MAX_CANDIDATES = 4  # candidates per track considered in a search region
+
+
+def predict(hist: np.ndarray, default: np.ndarray | None = None,
+            correlation_radius: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+    """(T, 3, D) positions at t-2, t-1, t -> (T, D) predicted p(t+1), (T,) bool "own motion known".
+
+    Tracks without a predecessor take the mean displacement of neighbours within
+    ``correlation_radius`` that have one, else ``default`` (D,) (zero when None).
+    Tracks with no position at t give NaN.
+    """
+    T, _, D = hist.shape
+    p0, p1, p2 = hist[:, 0], hist[:, 1], hist[:, 2]
+    v = p2 - p1
+    own = np.all(np.isfinite(v), axis=1)
+    acc = v - (p1 - p0)
+    has_acc = own & np.all(np.isfinite(acc), axis=1)
+    disp = np.where(own[:, None], v, 0.0)
+    disp = disp + np.where(has_acc[:, None], acc, 0.0)
+    orphan = ~own & np.all(np.isfinite(p2), axis=1)
+    if np.any(orphan):
+        fallback = np.zeros(D) if default is None else np.asarray(default, dtype=np.float64)
+        disp[orphan] = fallback
+        if correlation_radius > 0 and np.any(own):
+            d = np.linalg.norm(p2[orphan][:, None, :] - p2[own][None, :, :], axis=2)
+            near = d <= correlation_radius
+            n = near.sum(axis=1)
+            has = n > 0
+            if np.any(has):
+                mean_v = (near[has].astype(np.float64) @ v[own]) / n[has][:, None]
+                idx = np.flatnonzero(orphan)[has]
+                disp[idx] = mean_v
+    return p2 + disp, own
+
+
+def greedy_assign(rows: np.ndarray, cols: np.ndarray, cost: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Edges (E,) row ids, (E,) col ids, (E,) cost -> the accepted (K,) rows and (K,) cols.
+
+    Each round accepts every edge that is the cheapest of both its row and its column, then
+    removes those rows and columns; this is the greedy (nearly optimal for well separated
+    points) one-to-one assignment, done in array operations.
+    """
+    rows = np.asarray(rows, dtype=np.int64)
+    cols = np.asarray(cols, dtype=np.int64)
+    cost = np.asarray(cost, dtype=np.float64)
+    out_r: list[np.ndarray] = []
+    out_c: list[np.ndarray] = []
+    while rows.size:
+        order = np.lexsort((cols, rows, cost))  # cheapest first, ties broken by ids (deterministic)
+        r, c = rows[order], cols[order]
+        _, first_r = np.unique(r, return_index=True)
+        best_r = np.zeros(r.size, bool)
+        best_r[first_r] = True
+        _, first_c = np.unique(c, return_index=True)
+        best_c = np.zeros(c.size, bool)
+        best_c[first_c] = True
+        take = best_r & best_c
+        ar, ac = r[take], c[take]
+        out_r.append(ar)
+        out_c.append(ac)
+        keep = ~np.isin(r, ar) & ~np.isin(c, ac)
+        rows, cols, cost = r[keep], c[keep], cost[order][keep]
+    if not out_r:
+        return np.zeros(0, np.int64), np.zeros(0, np.int64)
+    return np.concatenate(out_r), np.concatenate(out_c)
+
+
+def candidates(pred: np.ndarray, points: np.ndarray, radius: float | np.ndarray,
+               tree: cKDTree | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(T, D) predictions, (M, D) points -> edges (E,) track, (E,) point, (E,) distance within radius."""
+    T = pred.shape[0]
+    if T == 0 or points.shape[0] == 0:
+        z = np.zeros(0, np.int64)
+        return z, z, np.zeros(0)
+    ok = np.all(np.isfinite(pred), axis=1)
+    if tree is None:
+        tree = cKDTree(points)
+    k = min(_MAX_CANDIDATES, points.shape[0])
+    rmax = float(np.max(radius))
+    q = np.where(ok[:, None], pred, 0.0)
+    dist, idx = tree.query(q, k=k, distance_upper_bound=rmax)
+    dist = dist.reshape(T, k)
+    idx = idx.reshape(T, k)
+    lim = np.broadcast_to(np.asarray(radius, dtype=np.float64), (T,))[:, None]
+    good = np.isfinite(dist) & (dist <= lim) & ok[:, None]
+    tr = np.broadcast_to(np.arange(T)[:, None], (T, k))
+    return tr[good], idx[good], dist[good]
+
+
+def match(pred: np.ndarray, points: np.ndarray, radius: float | np.ndarray,
+          last: np.ndarray | None = None, next_points: np.ndarray | None = None,
+          tree: cKDTree | None = None) -> np.ndarray:
+    """(T, D) predictions, (M, D) candidates of t+1 -> (T,) index of the linked candidate or -1.
+
+    One candidate in the search region is taken; with several, the smoothest acceleration wins
+    (the distance to the constant-acceleration prediction); with ``last`` (T, D) positions at t and
+    ``next_points`` (K, D) of frame t+2, candidates whose own t+2 region holds exactly one point are
+    preferred, as in the original four-frame method.  Conflicts: greedy global assignment.
+    """
+    T = pred.shape[0]
+    out = np.full(T, -1, dtype=np.int64)
+    tr, pt, dist = candidates(pred, points, radius, tree)
+    if tr.size == 0:
+        return out
+    cost = dist.copy()
+    if next_points is not None and last is not None and next_points.shape[0]:
+        # look one frame further: p(t+2) = c + (c - p_t) + (c - pred) (the acceleration carries on)
+        c = points[pt]
+        p2 = c + (c - last[tr]) + (c - pred[tr])
+        r = np.broadcast_to(np.asarray(radius, dtype=np.float64), (T,))[tr]
+        counts = cKDTree(next_points).query_ball_point(p2, r, return_length=True)
+        n_per_track = np.bincount(tr, minlength=T)
+        ambiguous = n_per_track[tr] > 1
+        # unique continuation first; within each class the smoothest acceleration
+        cost = cost + np.where(ambiguous & (counts != 1), 1e6, 0.0)
+    r_sel, c_sel = greedy_assign(tr, pt, cost)
+    out[r_sel] = c_sel
+    return out
+
+
+def roll(hist: np.ndarray, new: np.ndarray) -> np.ndarray:
+    """(T, 3, D) history, (T, D) positions at t+1 (NaN = none) -> the history shifted by one frame."""
+    out = np.empty_like(hist)
+    out[:, :2] = hist[:, 1:]
+    out[:, 2] = new
+    return out

@@ -1,0 +1,322 @@
+"""Correspondence and 3D reconstruction of markers from the 2D blobs of C cameras (method.md section 4).
+
+:class:`CameraSet` holds the calibrated cameras as stacked arrays (normalised projections,
+focal lengths, pairwise fundamental matrices on undistorted pixels).  :func:`reconstruct` finds
+which blobs belong to one marker: epipolar search (a candidate in camera j lies within
+``epipolar_px`` of the epipolar line of a blob of camera i), triangulation of every candidate
+pair, reprojection into all other cameras where the nearest blob within ``reprojection_px``
+joins the point, re-triangulation from all its blobs with outlier rejection, then a greedy
+one-blob-one-marker selection that prefers points with more cameras and lower residuals.
+The guard ``min_support`` (>= 3 cameras, or 2 for the binocular step) keeps false
+correspondences out.  Any number of cameras works; all inner work is array code.
+
+Not here: the triangulation formulas (track.triangulate), tracking over time (track.tracking).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from acquire.geometry import CameraModel, fundamental_matrix
+
+from .config import TrackerConfig
+from .triangulate import dlt, hartley_sturm, midpoint_multi, refine_lm, reprojection_errors
+
+_BIG_N = 400  # above this many blobs, candidate pairs are built per primary camera (memory)
+
+
+@dataclass(frozen=True, eq=False)
+class CameraSet:
+    """C calibrated cameras as arrays: P (C, 3, 4) normalised, f (C, 2) px, c (C, 2) px, F (C, C, 3, 3)."""
+
+    models: tuple[CameraModel, ...]
+    P: np.ndarray
+    f: np.ndarray
+    c: np.ndarray
+    F: np.ndarray
+    sizes: np.ndarray  # (C, 2) width, height px
+    volume: np.ndarray | None = None  # (2, 3) min, max mm (with margin)
+
+    @classmethod
+    def from_models(cls, models: list[CameraModel] | tuple[CameraModel, ...],
+                    volume_mm: tuple | None = None, margin_mm: float = 0.0) -> CameraSet:
+        models = tuple(models)
+        C = len(models)
+        P = np.stack([np.hstack([m.R, m.t[:, None]]) for m in models]) if C else np.zeros((0, 3, 4))
+        f = np.array([[m.K[0, 0], m.K[1, 1]] for m in models]).reshape(C, 2)
+        c = np.array([[m.K[0, 2], m.K[1, 2]] for m in models]).reshape(C, 2)
+        F = np.zeros((C, C, 3, 3))
+        for i in range(C):
+            for j in range(C):
+                if i != j:
+                    F[i, j] = fundamental_matrix(models[i], models[j])
+        sizes = np.array([m.image_size or (0, 0) for m in models], dtype=np.float64).reshape(C, 2)
+        vol = None
+        if volume_mm is not None:
+            vol = np.array(volume_mm, dtype=np.float64) + np.array([[-margin_mm], [margin_mm]])
+        return cls(models, P, f, c, F, sizes, vol)
+
+    @property
+    def n(self) -> int:
+        return len(self.models)
+
+    def normalise(self, cam: int, uv: np.ndarray) -> np.ndarray:
+        """(N, 2) raw px of camera ``cam`` -> (N, 2) ideal normalised coordinates."""
+        return self.models[cam].pixels_to_normalised(uv)
+
+    def to_pixels(self, xn: np.ndarray) -> np.ndarray:
+        """(C, N, 2) normalised -> (C, N, 2) undistorted px (skew ignored: zero in practice)."""
+        return xn * self.f[:, None, :] + self.c[:, None, :]
+
+    def in_volume(self, X: np.ndarray) -> np.ndarray:
+        """(N, 3) mm -> (N,) bool: finite and inside the volume (everywhere when the rig has none)."""
+        ok = np.all(np.isfinite(X), axis=1)
+        if self.volume is not None:
+            with np.errstate(invalid="ignore"):
+                ok &= np.all((X >= self.volume[0]) & (X <= self.volume[1]), axis=1)
+        return ok
+
+
+@dataclass(frozen=True)
+class Points:
+    """Reconstructed points: X (M, 3) mm, obs (C, M) blob index or -1, residual (M,) RMS px."""
+
+    X: np.ndarray
+    obs: np.ndarray
+    residual: np.ndarray
+
+    @property
+    def support(self) -> np.ndarray:
+        return np.sum(self.obs >= 0, axis=0)
+
+    @classmethod
+    def empty(cls, n_cams: int) -> Points:
+        return cls(np.zeros((0, 3)), np.zeros((n_cams, 0), np.int64), np.zeros(0))
+
+
+def gather(xn: list[np.ndarray], obs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Per-camera (N_c, 2) arrays, (C, M) blob indices -> (C, M, 2) coordinates, (C, M) mask."""
+    C, M = obs.shape
+    x = np.full((C, M, 2), np.nan)
+    mask = obs >= 0
+    for k in range(C):
+        if np.any(mask[k]):
+            x[k, mask[k]] = xn[k][obs[k, mask[k]]]
+    return x, mask
+
+
+def triangulate_obs(cams: CameraSet, cfg: TrackerConfig, x: np.ndarray, mask: np.ndarray) -> np.ndarray:
+    """(C, M, 2) normalised, (C, M) mask -> (M, 3) mm with the configured methods.
+
+    Points with exactly two views use ``cfg.two_view``; the others ``cfg.triangulation``."""
+    M = mask.shape[1]
+    X = np.full((M, 3), np.nan)
+    if M == 0:
+        return X
+    n = mask.sum(axis=0)
+    two = n == 2
+    many = n > 2
+    for sel, method in ((two, cfg.two_view), (many, cfg.triangulation)):
+        if not np.any(sel):
+            continue
+        xs, ms = x[:, sel], mask[:, sel]
+        if method == "hartley_sturm":
+            X[sel] = _hartley_sturm_pairs(cams, xs, ms)
+        elif method == "midpoint":
+            X[sel] = midpoint_multi(cams.P, xs, ms)
+        else:
+            X0 = dlt(cams.P, xs, ms)
+            X[sel] = refine_lm(cams.P, cams.f, xs, ms, X0, cfg.lm_iterations) if method == "dlt_lm" else X0
+    return X
+
+
+def _hartley_sturm_pairs(cams: CameraSet, x: np.ndarray, mask: np.ndarray) -> np.ndarray:
+    """Two-view points (exactly two True per column) -> (M, 3) mm, all camera pairs in one batch."""
+    M = mask.shape[1]
+    idx = np.argsort(~mask, axis=0, kind="stable")[:2]  # the two camera indices per point
+    ci, cj = idx[0], idx[1]
+    cols = np.arange(M)
+    up = cams.to_pixels(x)
+    y1, y2 = hartley_sturm(cams.F[ci, cj], up[ci, cols], up[cj, cols])
+    xs = np.full_like(x, np.nan)
+    xs[ci, cols] = (y1 - cams.c[ci]) / cams.f[ci]
+    xs[cj, cols] = (y2 - cams.c[cj]) / cams.f[cj]
+    return dlt(cams.P, xs, mask)
+
+
+def _pair_candidates(cams: CameraSet, up: list[np.ndarray], avail: list[np.ndarray],
+                     eps_px: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Epipolar candidate pairs among the available blobs -> (E,) cam_a, blob_a, cam_b, blob_b (cam_a < cam_b)."""
+    cam_ids = np.concatenate([np.full(int(a.sum()), k, np.int64) for k, a in enumerate(avail)])
+    blob_ids = np.concatenate([np.flatnonzero(a) for a in avail])
+    pts = np.concatenate([u[a] for u, a in zip(up, avail)]).reshape(-1, 2)
+    N = cam_ids.size
+    empty = np.zeros(0, np.int64)
+    if N < 2:
+        return empty, empty, empty, empty
+    h = np.hstack([pts, np.ones((N, 1))])
+    chunks = [np.arange(N)] if N <= _BIG_N else [np.flatnonzero(cam_ids == k) for k in range(cams.n)]
+    out = []
+    for a_idx in chunks:
+        b_idx = np.arange(N)
+        ca, cb = cam_ids[a_idx], cam_ids[b_idx]
+        # pairs (a, b) with cam_a < cam_b only
+        valid = ca[:, None] < cb[None, :]
+        if not np.any(valid):
+            continue
+        Fab = cams.F[ca[:, None], cb[None, :]]  # (A, B, 3, 3): x_b^T F x_a = 0
+        lines = np.einsum("abij,aj->abi", Fab, h[a_idx])
+        num = np.abs(np.einsum("abi,bi->ab", lines, h[b_idx]))
+        with np.errstate(invalid="ignore", divide="ignore"):
+            d_ab = num / np.hypot(lines[..., 0], lines[..., 1])
+            back = np.einsum("abji,bj->abi", Fab, h[b_idx])  # lines of b in image a
+            d_ba = num / np.hypot(back[..., 0], back[..., 1])
+        good = valid & (np.maximum(d_ab, d_ba) <= eps_px)
+        ia, ib = np.nonzero(good)
+        out.append((a_idx[ia], b_idx[ib]))
+    if not out:
+        return empty, empty, empty, empty
+    A = np.concatenate([o[0] for o in out])
+    B = np.concatenate([o[1] for o in out])
+    return cam_ids[A], blob_ids[A], cam_ids[B], blob_ids[B]
+
+
+def reconstruct(cams: CameraSet, cfg: TrackerConfig, xn: list[np.ndarray], avail: list[np.ndarray] | None = None,
+                min_support: int | None = None) -> Points:
+    """Per-camera (N_c, 2) normalised blobs (and (N_c,) bool availability) -> new :class:`Points`.
+
+    Every available blob is used by at most one point; points have >= ``min_support`` cameras
+    (default ``cfg.min_cameras``) and every observation within ``cfg.reprojection_px``.
+    """
+    C = cams.n
+    min_support = cfg.min_cameras if min_support is None else min_support
+    if avail is None:
+        avail = [np.ones(x.shape[0], bool) for x in xn]
+    up = [x * cams.f[k] + cams.c[k] for k, x in enumerate(xn)]
+    ca, ba, cb, bb = _pair_candidates(cams, up, avail, cfg.epipolar_px)
+    E = ca.size
+    if E == 0:
+        return Points.empty(C)
+    # two-view seeds (linear; refined after the other cameras joined)
+    obs = np.full((C, E), -1, np.int64)
+    obs[ca, np.arange(E)] = ba
+    obs[cb, np.arange(E)] = bb
+    x, mask = gather(xn, obs)
+    X = dlt(cams.P, x, mask)
+    keep = cams.in_volume(X)
+    obs, X = obs[:, keep], X[keep]
+    if X.shape[0] == 0:
+        return Points.empty(C)
+    # reprojection into every camera: the nearest available blob within the bound joins
+    join_px = cfg.reprojection_px + cfg.epipolar_px  # seeds are two-view points: be generous once
+    obs = _join(cams, up, avail, X, obs, join_px)
+    obs = obs[:, np.sum(obs >= 0, axis=0) >= min_support]
+    X, obs, res = _refine(cams, cfg, xn, obs)
+    ok = (np.sum(obs >= 0, axis=0) >= min_support) & cams.in_volume(X)
+    X, obs, res = X[ok], obs[:, ok], res[ok]
+    if X.shape[0] == 0:
+        return Points.empty(C)
+    sel = _select(obs, res, up, min_support)
+    X, obs, res = X[sel], obs[:, sel], res[sel]
+    # blobs may have been dropped from a point during selection: final re-triangulation
+    X, obs, res = _refine(cams, cfg, xn, obs)
+    ok = np.sum(obs >= 0, axis=0) >= min_support
+    return Points(X[ok], obs[:, ok], res[ok])
+
+
+def _join(cams: CameraSet, up: list[np.ndarray], avail: list[np.ndarray], X: np.ndarray, obs: np.ndarray,
+          radius_px: float) -> np.ndarray:
+    proj_n = np.einsum("cij,nj->cni", cams.P[:, :, :3], X) + cams.P[:, None, :, 3]
+    z = proj_n[..., 2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        uv = proj_n[..., :2] / z[..., None] * cams.f[:, None, :] + cams.c[:, None, :]
+    obs = obs.copy()
+    for k in range(cams.n):
+        ids = np.flatnonzero(avail[k])
+        if ids.size == 0:
+            continue
+        todo = (obs[k] < 0) & (z[k] > 0)
+        if not np.any(todo):
+            continue
+        d, i = cKDTree(up[k][ids]).query(uv[k, todo], k=1, distance_upper_bound=radius_px)
+        hit = np.isfinite(d)
+        t_idx = np.flatnonzero(todo)[hit]
+        obs[k, t_idx] = ids[i[hit]]
+    return obs
+
+
+def _refine(cams: CameraSet, cfg: TrackerConfig, xn: list[np.ndarray],
+            obs: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Triangulate from all observations, drop the worst observation above the bound, repeat once."""
+    obs = obs.copy()
+    for _ in range(2):
+        x, mask = gather(xn, obs)
+        X = triangulate_obs(cams, cfg, x, mask)
+        err = reprojection_errors(cams.P, cams.f, x, mask, X)
+        err_f = np.where(np.isfinite(err), err, -1.0)
+        worst = np.argmax(err_f, axis=0)
+        cols = np.arange(obs.shape[1])
+        bad = err_f[worst, cols] > cfg.reprojection_px
+        bad &= mask.sum(axis=0) > 2  # a two-view point cannot lose a view; judged by residual below
+        if not np.any(bad):
+            break
+        obs[worst[bad], cols[bad]] = -1
+    x, mask = gather(xn, obs)
+    X = triangulate_obs(cams, cfg, x, mask)
+    err = reprojection_errors(cams.P, cams.f, x, mask, X)
+    with np.errstate(invalid="ignore"):
+        res = np.sqrt(np.nanmean(err * err, axis=0)) if err.size else np.zeros(obs.shape[1])
+        over = np.nanmax(np.where(mask, err, 0.0), axis=0) > cfg.reprojection_px if err.size else res > 0
+    obs[:, over | ~np.isfinite(res)] = -1
+    return X, obs, np.where(np.isfinite(res), res, np.inf)
+
+
+def _select(obs: np.ndarray, res: np.ndarray, up: list[np.ndarray], min_support: int) -> np.ndarray:
+    """(C, K) observations, (K,) residuals -> indices of points that share no blob (greedy by quality)."""
+    C, K = obs.shape
+    offsets = np.concatenate([[0], np.cumsum([u.shape[0] for u in up])])
+    gid = np.where(obs >= 0, obs + offsets[:C, None], -1)  # global blob id per observation
+    support = np.sum(gid >= 0, axis=0)
+    score = support * 1000.0 - np.minimum(res, 999.0)  # more cameras first, then lower residual
+    alive = support >= min_support
+    chosen: list[np.ndarray] = []
+    used = np.zeros(int(offsets[-1]) + 1, bool)
+    while np.any(alive):
+        cand = np.flatnonzero(alive)
+        g = gid[:, cand]
+        best_score = np.full(used.size, -np.inf)
+        valid = g >= 0
+        cam_idx, col = np.nonzero(valid)
+        np.maximum.at(best_score, g[cam_idx, col], score[cand[col]])
+        # a point wins when it is the best for every one of its blobs (ties: lowest index)
+        is_best = np.ones(cand.size, bool)
+        worse = score[cand[col]] < best_score[g[cam_idx, col]]
+        is_best[np.unique(col[worse])] = False
+        win = cand[is_best]
+        # among exact ties for a blob keep only the first
+        gw = gid[:, win]
+        flat = gw[gw >= 0]
+        owner = np.broadcast_to(np.arange(win.size), gw.shape)[gw >= 0]
+        first = np.full(used.size, win.size, np.int64)
+        np.minimum.at(first, flat, owner)
+        lose = np.zeros(win.size, bool)
+        lose[owner[first[flat] != owner]] = True
+        win = win[~lose]
+        if win.size == 0:
+            break
+        chosen.append(win)
+        gw = gid[:, win]
+        used[gw[gw >= 0]] = True
+        alive[win] = False
+        # the rest lose the blobs just taken; those left with too few cameras are out
+        taken = (gid >= 0) & used[np.maximum(gid, 0)]
+        taken[:, ~alive] = False  # the winners keep their blobs
+        gid[taken] = -1
+        obs[taken] = -1
+        support = np.sum(gid >= 0, axis=0)
+        score = support * 1000.0 - np.minimum(res, 999.0)
+        alive &= support >= min_support
+    return np.concatenate(chosen) if chosen else np.zeros(0, np.int64)

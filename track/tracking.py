@@ -1,0 +1,280 @@
+"""The global per-frame tracking algorithm (method.md section 5): 2D blobs in, labelled 3D markers out.
+
+Per frame, for the tracks alive at t (all state in arrays, one row per track):
+
+1. **2D fast path.** Each track's blob in every camera is predicted with the four-frame window
+   (its own 2D history where it has one, else the projection of its predicted 3D position) and
+   linked to the nearest blob in the search region (track.ptv, one assignment over all cameras);
+   the track is re-triangulated from the linked blobs, observations with a reprojection error
+   above the bound are dropped, and the result must lie near the 3D prediction.
+2. **Binocular / new reconstruction** from the blobs nobody claimed (track.reconstruct), 2-camera
+   points allowed.
+3. **3D tracking** of tracks still unlinked against those new points with the 3D window, then again
+   with regions enlarged by ``search_scale``.
+4. **Prediction**: tracks still missing continue at constant velocity, flagged predicted, for at most
+   ``max_gap_frames``; then they end.
+
+New markers are acquired in any frame: a new point with >= ``min_cameras`` cameras starts a track at
+once; with ``min_cameras: 2`` a 2-camera point starts a tentative track that is published after
+``confirm_frames`` frames in a row (ghosts do not persist and never become tracks).  Ids are stable
+and never reused.
+
+Not here: frame assembly (track.assembly), the process and its sockets (track.tracker).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from . import ptv
+from .config import TrackerConfig
+from .reconstruct import CameraSet, Points, _refine, reconstruct
+
+FLAG_PREDICTED = 1 << 0   # no measurement this frame: position extrapolated
+FLAG_TWO_CAMERA = 1 << 1  # reconstructed from exactly two cameras
+FLAG_NEW = 1 << 2         # first frame of this marker id
+
+_CAM_OFFSET_PX = 1.0e5  # separates cameras in one KD tree: no search region spans two cameras
+
+
+@dataclass(frozen=True)
+class TrackFrame:
+    """One frame's published markers (K of them).
+
+    ids (K,) int64, X (K, 3) mm, residual (K,) px RMS (-1 when predicted), cameras (C, K) bool,
+    flags (K,) uint8 (FLAG_*).
+    """
+
+    ids: np.ndarray
+    X: np.ndarray
+    residual: np.ndarray
+    cameras: np.ndarray
+    flags: np.ndarray
+
+    @property
+    def n_cameras(self) -> np.ndarray:
+        return self.cameras.sum(axis=0)
+
+    @property
+    def measured(self) -> np.ndarray:
+        return (self.flags & FLAG_PREDICTED) == 0
+
+
+class Tracker:
+    """Stateful tracker over frames: ``step(xn)`` with per-camera (N_c, 2) normalised blobs."""
+
+    def __init__(self, cams: CameraSet, cfg: TrackerConfig):
+        self.cams = cams
+        self.cfg = cfg
+        C = cams.n
+        self.next_id = 1
+        self.ids = np.zeros(0, np.int64)
+        self.hist = np.zeros((0, 3, 3))       # (T, 3, 3) mm at t-2, t-1, t (NaN unknown; predicted kept)
+        self.hist2 = np.zeros((0, C, 3, 2))   # (T, C, 3, 2) undistorted px of the track's blob per camera
+        self.vel = np.zeros((0, 3))           # (T, 3) mm/frame at the last measurement
+        self.vel_ok = np.zeros(0, bool)       # vel was measured (not a just-born track)
+        self.missing = np.zeros(0, np.int64)  # frames since the last measurement
+        self.age = np.zeros(0, np.int64)      # measured frames
+        self.confirmed = np.zeros(0, bool)
+        self.frames = 0
+
+    @property
+    def n_tracks(self) -> int:
+        return int(self.ids.size)
+
+    # ------------------------------------------------------------------ prediction
+    def _predict(self) -> tuple[np.ndarray, np.ndarray]:
+        """(T, 3) predicted mm, (T,) bool own motion known."""
+        pred, own = ptv.predict(self.hist, correlation_radius=self.cfg.correlation_radius_mm)
+        # across gaps, and just after one, constant velocity from the last measurement
+        gap = (self.missing > 0) | (~own & self.vel_ok)
+        if np.any(gap):
+            pred[gap] = self.hist[gap, 2] + self.vel[gap]
+        return pred, own & (self.missing == 0)
+
+    # ------------------------------------------------------------------ the frame
+    def step(self, xn: list[np.ndarray]) -> TrackFrame:
+        """Per-camera (N_c, 2) normalised blobs of one frame -> the frame's :class:`TrackFrame`."""
+        cams, cfg = self.cams, self.cfg
+        C, T = cams.n, self.n_tracks
+        up = [x * cams.f[k] + cams.c[k] for k, x in enumerate(xn)]
+        pred, own = self._predict()
+        obs = np.full((C, T), -1, np.int64)
+        if T:
+            obs = self._fast_path(up, pred, own)
+        X, obs, res = _refine(cams, cfg, xn, obs) if T else (np.zeros((0, 3)), obs, np.zeros(0))
+        support = np.sum(obs >= 0, axis=0)
+        jump = np.linalg.norm(X - pred, axis=1)
+        grow = 1.0 + 0.25 * self.missing  # prediction error grows with the gap
+        limit = cfg.search_3d_mm * np.where(own, 1.0, np.where(self.missing > 0, grow, cfg.search_scale))
+        with np.errstate(invalid="ignore"):
+            linked = (support >= 2) & (jump <= limit) & cams.in_volume(X)
+        # a 2-camera link continues a track only near its prediction: a drifting prediction
+        # would too easily meet an epipolar-consistent pair of other markers' blobs
+        linked &= (support >= 3) | (cfg.two_camera & (own | (self.missing > 0)))
+        obs[:, ~linked] = -1
+        avail = [np.ones(x.shape[0], bool) for x in xn]
+        for k in range(C):
+            claimed = obs[k, linked]
+            avail[k][claimed] = False
+        # 2: binocular and new reconstruction from the unclaimed blobs
+        new = reconstruct(cams, cfg, xn, avail, min_support=2 if cfg.two_camera else cfg.min_cameras)
+        new = self._drop_duplicates(new, X[linked])
+        # 3: 3D tracking of the unlinked tracks against the new points, then with enlarged regions
+        unl = np.flatnonzero(~linked)
+        taken = np.zeros(new.X.shape[0], bool)
+        if unl.size and new.X.shape[0]:
+            # the region grows with the gap (prediction error grows with it), but slowly: a lost
+            # marker must not be handed a neighbour's point
+            base = cfg.search_3d_mm * (1.0 + 0.25 * self.missing[unl])
+            for radius in (base, base * cfg.search_scale):
+                todo = unl[~linked[unl]]
+                free = np.flatnonzero(~taken)
+                if todo.size == 0 or free.size == 0:
+                    break
+                r = radius[np.searchsorted(unl, todo)]
+                # tracks back from a gap only take points of >= 3 cameras (see the fast path)
+                a = ptv.match(pred[todo], new.X[free], r)
+                weak = (a >= 0) & (self.missing[todo] > 0)
+                weak[weak] = new.support[free[a[weak]]] < 3
+                a[weak] = -1
+                hit = a >= 0
+                tr, pt = todo[hit], free[a[hit]]
+                X[tr], obs[:, tr], res[tr] = new.X[pt], new.obs[:, pt], new.residual[pt]
+                linked[tr] = True
+                taken[pt] = True
+        # 4: what is still missing is predicted (or ends); new points start tracks
+        self._update(X, obs, res, linked, up)
+        return self._births_and_output(new, taken, up, pred)
+
+    def _fast_path(self, up: list[np.ndarray], pred: np.ndarray, own: np.ndarray) -> np.ndarray:
+        """(T, 3) predictions -> (C, T) blob index per camera (-1 none): one assignment, all cameras."""
+        cams, cfg = self.cams, self.cfg
+        C, T = cams.n, pred.shape[0]
+        proj, z = _project_px(cams, pred)  # (C, T, 2) undistorted px
+        # the track's own 2D window wins where it has two measured frames in that camera
+        h2 = self.hist2.transpose(1, 0, 2, 3).reshape(C * T, 3, 2)
+        p2, own2 = ptv.predict(h2)
+        p2 = p2.reshape(C, T, 2)
+        own2 = own2.reshape(C, T) & (self.missing == 0)[None, :]
+        q = np.where(own2[..., None], p2, proj)
+        q[~(z > 0)] = np.nan
+        grow = np.minimum(1.0 + 0.25 * self.missing, cfg.search_scale)
+        radius = cfg.search_2d_px * np.where(own, 1.0, np.where(self.missing > 0, grow, cfg.search_scale))
+        sizes = [u.shape[0] for u in up]
+        if sum(sizes) == 0:
+            return np.full((C, T), -1, np.int64)
+        offs = np.concatenate([[0], np.cumsum(sizes)])
+        cam_of = np.repeat(np.arange(C), sizes)
+        pts = np.concatenate(up).reshape(-1, 2) + np.stack([cam_of * _CAM_OFFSET_PX, np.zeros(cam_of.size)], 1)
+        qq = (q + np.stack([np.arange(C) * _CAM_OFFSET_PX, np.zeros(C)], 1)[:, None, :]).reshape(C * T, 2)
+        a = ptv.match(qq, pts, np.tile(radius, C), tree=cKDTree(pts))
+        a = a.reshape(C, T)
+        hit = a >= 0
+        out = np.full((C, T), -1, np.int64)
+        out[hit] = a[hit] - offs[np.nonzero(hit)[0]]
+        return out
+
+    def _drop_duplicates(self, new: Points, X_linked: np.ndarray) -> Points:
+        """New points closer than half the 3D search radius to a linked track are that track seen again."""
+        if new.X.shape[0] == 0 or X_linked.shape[0] == 0:
+            return new
+        d, _ = cKDTree(X_linked).query(new.X, k=1)
+        keep = d > 0.5 * self.cfg.search_3d_mm
+        return Points(new.X[keep], new.obs[:, keep], new.residual[keep])
+
+    def _update(self, X: np.ndarray, obs: np.ndarray, res: np.ndarray, linked: np.ndarray,
+                up: list[np.ndarray]) -> None:
+        cfg = self.cfg
+        T = self.n_tracks
+        if T == 0:
+            self._res, self._obs, self._linked = res, obs, linked
+            return
+        gap = ~linked
+        newpos = np.where(linked[:, None], X, self.hist[:, 2] + self.vel)
+        fresh = linked & (self.missing == 0)
+        vel = np.where(fresh[:, None], X - self.hist[:, 2], self.vel)
+        self.vel_ok = self.vel_ok | fresh
+        refound = linked & (self.missing > 0)
+        hist = ptv.roll(self.hist, newpos)
+        hist[refound, :2] = np.nan  # the window restarts after a gap (predicted positions are not data)
+        self.hist = hist
+        self.vel = np.where(np.isfinite(vel), vel, 0.0)
+        C = self.cams.n
+        px = np.full((C, T, 2), np.nan)
+        for k in range(C):
+            m = obs[k] >= 0
+            px[k, m] = up[k][obs[k, m]]
+        self.hist2 = ptv.roll(self.hist2.transpose(1, 0, 2, 3).reshape(C * T, 3, 2),
+                              px.reshape(C * T, 2)).reshape(C, T, 3, 2).transpose(1, 0, 2, 3)
+        self.missing = np.where(linked, 0, self.missing + 1)
+        self.age = self.age + linked
+        self.confirmed = self.confirmed | (self.age >= cfg.confirm_frames)
+        self._res, self._obs, self._linked = res, obs, linked
+        keep = (self.missing <= cfg.max_gap_frames) & (self.confirmed | ~gap)
+        self._select(keep)
+
+    def _select(self, keep: np.ndarray) -> None:
+        self.ids, self.hist, self.hist2 = self.ids[keep], self.hist[keep], self.hist2[keep]
+        self.vel, self.missing, self.age = self.vel[keep], self.missing[keep], self.age[keep]
+        self.vel_ok = self.vel_ok[keep]
+        self.confirmed = self.confirmed[keep]
+        self._res, self._obs, self._linked = self._res[keep], self._obs[:, keep], self._linked[keep]
+
+    def _births_and_output(self, new: Points, taken: np.ndarray, up: list[np.ndarray],
+                           pred: np.ndarray) -> TrackFrame:
+        cfg = self.cfg
+        C = self.cams.n
+        free = ~taken
+        sup = new.support
+        start_now = free & (sup >= cfg.min_cameras)
+        tentative = free & (sup == 2) & (cfg.min_cameras <= 2) & cfg.two_camera
+        born = np.flatnonzero(start_now | tentative)
+        n = born.size
+        old = self.ids.size
+        if n:
+            Xb = new.X[born]
+            ids = np.arange(self.next_id, self.next_id + n, dtype=np.int64)
+            self.next_id += n
+            px = np.full((n, C, 3, 2), np.nan)
+            for k in range(C):
+                m = new.obs[k, born] >= 0
+                px[np.flatnonzero(m), k, 2] = up[k][new.obs[k, born][m]]
+            hist = np.full((n, 3, 3), np.nan)
+            hist[:, 2] = Xb
+            self.ids = np.concatenate([self.ids, ids])
+            self.hist = np.concatenate([self.hist, hist])
+            self.hist2 = np.concatenate([self.hist2, px])
+            self.vel = np.concatenate([self.vel, np.zeros((n, 3))])
+            self.vel_ok = np.concatenate([self.vel_ok, np.zeros(n, bool)])
+            self.missing = np.concatenate([self.missing, np.zeros(n, np.int64)])
+            self.age = np.concatenate([self.age, np.ones(n, np.int64)])
+            conf = start_now[born] | (cfg.confirm_frames <= 1)
+            self.confirmed = np.concatenate([self.confirmed, conf])
+            self._res = np.concatenate([self._res, new.residual[born]])
+            self._obs = np.concatenate([self._obs, new.obs[:, born]], axis=1)
+            self._linked = np.concatenate([self._linked, np.ones(n, bool)])
+        self.frames += 1
+        show = self.confirmed
+        flags = np.zeros(self.ids.size, np.uint8)
+        measured = self._linked
+        flags[~measured] |= FLAG_PREDICTED
+        ncam = np.sum(self._obs >= 0, axis=0)
+        flags[measured & (ncam == 2)] |= FLAG_TWO_CAMERA
+        flags[old:] |= FLAG_NEW
+        residual = np.where(measured, self._res, -1.0)
+        cams_mask = (self._obs >= 0) & measured[None, :]
+        return TrackFrame(ids=self.ids[show].copy(), X=self.hist[show, 2].copy(), residual=residual[show],
+                          cameras=cams_mask[:, show], flags=flags[show])
+
+
+def _project_px(cams: CameraSet, X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(T, 3) mm -> (C, T, 2) undistorted px, (C, T) depth."""
+    Xc = np.einsum("cij,nj->cni", cams.P[:, :, :3], X) + cams.P[:, None, :, 3]
+    z = Xc[..., 2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        uv = Xc[..., :2] / z[..., None] * cams.f[:, None, :] + cams.c[:, None, :]
+    return uv, z
