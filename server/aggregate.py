@@ -13,7 +13,7 @@ import math
 import threading
 import time
 from collections import deque
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -71,7 +71,8 @@ class Aggregator:
     """Context manager running the receive thread.  ``stats_bind`` is bound, ``frames_connect`` connected."""
 
     def __init__(self, camera_ids: Iterable[str], stats_bind: str, frames_connect: str | None = None, *,
-                 remote: Iterable[str] = (), context: zmq.Context | None = None):
+                 remote: Iterable[str] = (), context: zmq.Context | None = None,
+                 on_new_worker: Callable[[str, str], None] | None = None):
         self._ctx = context or zmq.Context.instance()
         self._lock = threading.Lock()
         remote_set = set(remote)
@@ -85,6 +86,7 @@ class Aggregator:
         self.tracker_stats: Any = None
         self.latency = Histogram()
         self._stop = threading.Event()
+        self.on_new_worker = on_new_worker  # (camera, control endpoint): a worker (re)started
         self.stats_bind = stats_bind
         self._stats = self._ctx.socket(zmq.SUB)
         self._stats.setsockopt(zmq.LINGER, 0)
@@ -149,6 +151,8 @@ class Aggregator:
         if prev is None or s.frames != prev.frames or s.pid != prev.pid:
             cam.frames_changed_mono = now
         cam.stats, cam.received_mono = s, now
+        if (prev is None or s.pid != prev.pid) and self.on_new_worker is not None and s.control_endpoint:
+            self.on_new_worker(s.camera_id, s.control_endpoint)
 
     def _on_tracker_stats(self, msg: Any, now: float) -> None:
         self.tracker_stats = msg

@@ -6,6 +6,7 @@ Python so that it is testable without HTTP and owns every resource through ``clo
 
 from __future__ import annotations
 
+import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -74,7 +75,8 @@ class Controller:
         self.local_cameras = tuple(c for c in self.rig.camera_ids if c not in remote)
         self.endpoints = config.endpoints or PipelineEndpoints.from_rig(self.rig, config.host)
         self.aggregator = Aggregator(self.rig.camera_ids, self.endpoints.stats_bind, self.endpoints.frames_connect,
-                                     remote=self.remote_cameras, context=self._ctx)
+                                     remote=self.remote_cameras, context=self._ctx,
+                                     on_new_worker=self._on_new_worker)
         self._events = _Events()
         self.supervisor = Supervisor(self.run_dir / "logs", on_event=self._events.add)
         self.jobs = JobRunner(self.run_dir / "replays")
@@ -145,6 +147,7 @@ class Controller:
         self.machine.begin_start(info)
         try:
             if req.record:
+                recordings.prepare_session(path, self.rig, self.local_cameras, self._detector_overrides)
                 self.pipeline.relaunch_workers(record_to=path)
         except Exception as exc:  # noqa: BLE001 -- any failure must leave the machine in ERROR, then re-raise
             self.machine.fail(f"start of {req.name!r} failed: {exc}")
@@ -166,6 +169,20 @@ class Controller:
         if info.record and info.path:
             out["recording"] = recordings.summarise(Path(info.path))
         return out
+
+    def _on_new_worker(self, cam_id: str, endpoint: str) -> None:
+        """A worker (re)started, e.g. for a recording: give it the detector changes made live."""
+        changes = self._detector_overrides.get(cam_id)
+        if not changes:
+            return
+
+        def send() -> None:
+            try:
+                self.control.request(endpoint, wire.Control("set_detector", camera_id=cam_id, params=changes))
+            except (AcquisitionError, zmq.ZMQError):
+                pass  # the tile shows the worker's state; the next restart tries again
+
+        threading.Thread(target=send, name=f"reapply-{cam_id}", daemon=True).start()
 
     # -- cameras -------------------------------------------------------------------------------
     def _endpoint(self, cam_id: str) -> str:

@@ -6,11 +6,16 @@ one that does not open is still listed, with the reader's error, so the operator
 
 from __future__ import annotations
 
+import json
 import os
+from collections.abc import Mapping, Sequence
+from dataclasses import replace
 from pathlib import Path
+from typing import Any
 
 from acquire.errors import CagecapError, SessionError
-from acquire.session import SessionReader
+from acquire.rig import Rig, dump_rig
+from acquire.session import SESSION_FORMAT, SESSION_VERSION, SessionReader
 
 from .schemas import check_session_name
 
@@ -70,3 +75,19 @@ def list_sessions(root: Path) -> list[dict]:
     found = [p for p in root.iterdir() if p.is_dir() and (p / "session.json").is_file()]
     found.sort(key=lambda p: p.stat().st_mtime_ns, reverse=True)
     return [summarise(p) for p in found]
+
+
+def prepare_session(path: Path, rig: Rig, cameras: Sequence[str],
+                    detector_overrides: Mapping[str, Mapping[str, Any]] | None = None) -> None:
+    """Create a session folder's session.json and rig.yaml (the rig as used, with live detector
+    changes applied); each worker then writes its own ``<camera>/`` folder into it."""
+    if path.exists() and any(path.iterdir()):
+        raise SessionError(f"{path}: exists and is not empty; choose another session name")
+    overrides = detector_overrides or {}
+    used = rig.with_cameras([replace(c, detector={**dict(c.detector), **dict(overrides.get(c.id, {}))})
+                             for c in rig.cameras])
+    path.mkdir(parents=True, exist_ok=True)
+    (path / "rig.yaml").write_text(dump_rig(used))
+    meta = {"format": SESSION_FORMAT, "version": SESSION_VERSION, "fps": float(rig.fps), "cameras": list(cameras),
+            "rig": "rig.yaml"}
+    (path / "session.json").write_text(json.dumps(meta, indent=2) + "\n")

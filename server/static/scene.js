@@ -32,7 +32,7 @@ class SceneView {
       this.volume = rig.volume_mm;
       const [lo, hi] = rig.volume_mm;
       this.target = [(lo[0] + hi[0]) / 2, (lo[1] + hi[1]) / 2, (lo[2] + hi[2]) / 2];
-      this.dist = 2.2 * Math.hypot(hi[0] - lo[0], hi[1] - lo[1], hi[2] - lo[2]);
+      this.dist = 1.3 * Math.hypot(hi[0] - lo[0], hi[1] - lo[1], hi[2] - lo[2]);
     }
     this.cameras = (rig.camera_info || []).filter((c) => c.center_mm);
     if (this.cameras.length && !rig.volume_mm) {
@@ -106,7 +106,7 @@ class SceneView {
       }
       const pts = fr.markers.map((m, i) => [proj(m), i]).filter((x) => x[0]).sort((a, b) => b[0][2] - a[0][2]);
       for (const [p, i] of pts) {
-        const r = Math.max(2 * dpr, Math.min(8 * dpr, focal * 14 / p[2]));
+        const r = Math.max(3 * dpr, Math.min(9 * dpr, focal * 25 / p[2]));
         g.fillStyle = markerColour(fr.ids && fr.ids.length ? fr.ids[i] : i);
         g.beginPath(); g.arc(p[0], p[1], r, 0, 2 * Math.PI); g.fill();
         drawn++;

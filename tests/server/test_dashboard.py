@@ -1,0 +1,118 @@
+"""The dashboard in a real headless browser (Debian's chromium driven by Playwright)."""
+
+from __future__ import annotations
+
+import os
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from tests.server.harness import running_server, wait_for
+
+CHROMIUM = Path("/usr/bin/chromium")
+pytestmark = pytest.mark.skipif(not CHROMIUM.exists(), reason="Debian's chromium is not installed at /usr/bin/chromium")
+CHROME_ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
+               "--disable-component-update", "--no-first-run"]
+
+
+@pytest.fixture
+def browser_page(tmp_path: Path):
+    from playwright.sync_api import sync_playwright
+
+    with sync_playwright() as pw:
+        ctx = pw.chromium.launch_persistent_context(str(tmp_path / "chrome-profile"), executable_path=str(CHROMIUM),
+                                                    args=CHROME_ARGS, headless=True,
+                                                    viewport={"width": 1500, "height": 950})
+        try:
+            page = ctx.new_page()
+            errors: list[str] = []
+            page.on("pageerror", lambda e: errors.append(str(e)))
+            yield page, errors
+        finally:
+            ctx.close()
+
+
+def tile_numbers(page, cam: str) -> tuple[int, str]:
+    tile = page.locator(f'.tile[data-camera="{cam}"]')
+    return int(tile.locator('[data-k="frames"]').inner_text()), tile.locator('[data-k="fps"]').inner_text()
+
+
+@dataclass
+class _Frame3D:
+    """Stand-in for the tracker's 3D frame until the tests use the live tracker (same attributes)."""
+
+    frame: int
+    points: np.ndarray
+    ids: np.ndarray
+    labels: tuple = ()
+    published_ns: int = 0
+    exposure_ns: int = 0
+    KIND: str = field(default="frame3d")
+
+
+def _feed_scene(controller, stop: threading.Event, n: int = 12) -> None:
+    rng = np.random.default_rng(3)
+    base = rng.uniform([-800, -800, 200], [800, 800, 1800], size=(n, 3))
+    k = 0
+    while not stop.wait(0.02):
+        t = k * 0.02
+        pts = base + np.array([300 * np.cos(t), 300 * np.sin(t), 0.0])
+        now = time.time_ns()
+        controller.aggregator.handle(_Frame3D(k, pts, np.arange(n), published_ns=now, exposure_ns=now - 2_000_000))
+        k += 1
+
+
+def test_dashboard_tiles_update_and_scene_draws(offline_config, fake_workers, browser_page, tmp_path):
+    page, errors = browser_page
+    with running_server(offline_config) as (base, controller):
+        workers = [fake_workers(f"cam{i}") for i in range(8)]
+        workers[2].inject("device", 4)
+        stop = threading.Event()
+        feeder = threading.Thread(target=_feed_scene, args=(controller, stop), daemon=True)
+        feeder.start()
+        try:
+            page.goto(base + "/")
+            page.wait_for_selector('.tile[data-camera="cam7"]', timeout=15000)
+            assert page.locator(".tile").count() == 8
+            wait_for(lambda: tile_numbers(page, "cam0")[0] > 0, what="frames in the cam0 tile")
+            f1, fps = tile_numbers(page, "cam0")
+            assert fps == "100.0"
+            wait_for(lambda: tile_numbers(page, "cam0")[0] > f1 + 20, what="the frame counter to move")
+            # the injected device drops turn cam2's device counter red (per mille > 0 in the last second)
+            drop = page.locator('.tile[data-camera="cam2"] .drop[data-cause="device"]')
+            wait_for(lambda: drop.inner_text().startswith("4") and "now" in (drop.get_attribute("class") or ""),
+                     what="a red device drop counter")
+            assert "now" not in (page.locator('.tile[data-camera="cam0"] .drop[data-cause="device"]')
+                                 .get_attribute("class") or "")
+            # the 3D view draws the markers and follows new frames
+            canvas = page.locator("canvas#scene")
+            wait_for(lambda: canvas.get_attribute("data-markers") == "12", what="12 markers drawn")
+            fr1 = int(canvas.get_attribute("data-frame") or -1)
+            wait_for(lambda: int(canvas.get_attribute("data-frame") or -1) > fr1 + 5, what="new 3D frames")
+            # pixels: markers are drawn in colour (the background and grid are grey)
+            colourful = page.evaluate("""() => { const c = document.querySelector('canvas#scene');
+                const d = c.getContext('2d').getImageData(0, 0, c.width, c.height).data; let n = 0;
+                for (let i = 0; i < d.length; i += 4) { const mx = Math.max(d[i], d[i+1], d[i+2]),
+                    mn = Math.min(d[i], d[i+1], d[i+2]); if (mx - mn > 80 && mx > 120) n++; } return n; }""")
+            assert colourful > 100
+            # previews arrive (fake workers answer with a JPEG)
+            page.wait_for_function("""() => [...document.querySelectorAll('.tile img')]
+                .filter(i => i.complete && i.naturalWidth > 0).length >= 4""", timeout=15000)
+            # session controls drive the server
+            page.fill("#session-name", "browser-take")
+            page.uncheck("#session-record")
+            page.click("#btn-start")
+            wait_for(lambda: page.locator("#state").inner_text().lower() == "live", what="state live")
+            assert controller.machine.session is not None and controller.machine.session.name == "browser-take"
+            page.fill("#session-name", "bad/name")
+            page.click("#btn-stop")
+            wait_for(lambda: page.locator("#state").inner_text().lower() == "idle", what="state idle")
+            page.screenshot(path=os.environ.get("CAGECAP_SCREENSHOT") or str(tmp_path / "dashboard.png"))
+        finally:
+            stop.set()
+            feeder.join(timeout=2)
+    assert errors == []
