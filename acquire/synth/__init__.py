@@ -1,0 +1,20 @@
+"""acquire.synth: the synthetic camera cage -- a virtual actor rendered by a rig's cameras.
+
+Public surface::
+
+    take = SyntheticTake(rig, motion="walk", n_frames=N, seed=0, start_frame=0, **options)
+    take.markers(frame), take.joints(frame), take.projections(cam, frame), take.visible(cam, frame)
+    take.blobs(cam, frame, noise_px=0.0), take.render(cam, frame)
+    write_session(take, out_dir)        # a recorded session folder + SESSION/truth/
+    truth = load_truth(session_dir)     # the truth arrays back
+
+See docs/synthetic.md.
+"""
+
+from .actor import Actor, actor_from_dict, default_actor, load_actor
+from .motions import MOTIONS
+from .take import SyntheticTake
+from .truth import Truth, load_truth, write_session, write_truth
+
+__all__ = ["Actor", "actor_from_dict", "default_actor", "load_actor", "MOTIONS", "SyntheticTake", "Truth",
+           "load_truth", "write_session", "write_truth"]
