@@ -1,0 +1,227 @@
+"""Recording a take: one worker process per camera writing into one session folder.
+
+``run_record(spec)`` writes session.json and rig.yaml (acquire.session), starts a worker per camera
+with recording on (each writes its own ``<cam>/`` folder: frames as PNG, blobs.csv, frames.csv
+with extra columns ``device_timestamp_ns,device_frame,trigger,exposure_us``), waits until every
+worker is acquiring, then drives the take: in software sync it runs the trigger master for
+``seconds * fps`` numbered triggers (frame number = trigger number on every camera); in hardware
+sync and free run the workers simply record for ``seconds``.  Then it shuts the workers down over
+their control sockets and reports per-camera frames and drops by cause.
+
+PNG, not video: a killed worker must leave a readable session (a video container without its
+trailer is not), and PNG level 1 encodes a 1280x1024 mono frame in a few ms, in parallel with
+detection in each worker process (see docs/cameras.md for the measured figures).
+
+Processes are spawned (not forked): harvesters and ZeroMQ contexts must not cross a fork.
+"""
+
+from __future__ import annotations
+
+import multiprocessing as mp
+import sys
+import threading
+import time
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+import zmq
+
+from . import wire
+from .errors import AcquisitionError, CagecapError, SessionError
+from .rig import Rig, load_rig, save_rig
+from .session import SessionWriter
+from .trigger import TriggerSpec, run_trigger
+from .worker import RecordSpec, WorkerSpec, run_worker
+
+
+@dataclass(frozen=True)
+class RecordJob:
+    rig_path: str
+    out: str
+    seconds: float
+    cameras: tuple[str, ...] = ()      # () = every camera of the rig
+    images: bool = True
+    blobs: bool = True
+    blobs_endpoint: str | None = None  # also stream blob packets (e.g. to a live tracker)
+    sync_mode: str | None = None       # override the rig's sync.mode
+    startup_timeout_s: float = 60.0
+    overwrite: bool = False
+
+
+@dataclass
+class CameraResult:
+    camera_id: str
+    frames: int = 0
+    drops: dict[str, int] = field(default_factory=dict)
+    exit_code: int | None = None
+    error: str = ""
+
+
+def worker_main(spec: WorkerSpec) -> None:
+    """multiprocessing target: run_worker with the CLI's error handling (exit 2 on a user error)."""
+    try:
+        code = run_worker(spec)
+    except CagecapError as exc:
+        print(f"cagecap worker {spec.camera_id}: error: {exc}", file=sys.stderr, flush=True)
+        code = 2
+    sys.exit(code)
+
+
+def spawn_workers(specs: list[WorkerSpec]) -> list[Any]:
+    """One spawned process per camera (daemonic: they die with the parent)."""
+    ctx = mp.get_context("spawn")
+    procs = []
+    for spec in specs:
+        p = ctx.Process(target=worker_main, args=(spec,), name=f"cagecap-worker-{spec.camera_id}", daemon=True)
+        p.start()
+        procs.append(p)
+    return procs
+
+
+def stop_processes(procs: list[Any], timeout_s: float = 10.0) -> None:
+    """Wait for exit, then SIGTERM, then SIGKILL, only our own children."""
+    deadline = time.monotonic() + timeout_s
+    for p in procs:
+        p.join(max(0.0, deadline - time.monotonic()))
+    for p in procs:
+        if p.is_alive():
+            p.terminate()
+            p.join(3.0)
+        if p.is_alive():
+            p.kill()
+            p.join(1.0)
+
+
+def run_record(job: RecordJob, on_event: Any = None) -> dict[str, CameraResult]:
+    """Record a take into ``job.out``; returns per-camera results; raises on a failed camera."""
+    rig = load_rig(job.rig_path)
+    if job.sync_mode:
+        rig = replace(rig, sync=replace(rig.sync, mode=job.sync_mode))
+    cams = list(job.cameras) or rig.camera_ids
+    for c in cams:
+        rig.camera(c)
+    say = on_event or (lambda msg: None)
+    out = Path(job.out)
+    SessionWriter(out, rig, cams, write_images=job.images, write_blobs=job.blobs, overwrite=job.overwrite).close()
+    rig_file = out / "rig.yaml"  # the workers read the rig as recorded (with any override applied)
+    save_rig(rig, rig_file)
+    ctx = zmq.Context()
+    sub = ctx.socket(zmq.SUB)
+    sub.setsockopt(zmq.LINGER, 0)
+    sub.setsockopt(zmq.SUBSCRIBE, b"stats")
+    stats_ep = _bind_random(sub)
+    trig_ep = ""
+    if rig.sync.mode == "software":
+        probe = ctx.socket(zmq.PUB)  # reserve a free port for the trigger master
+        trig_ep = _bind_random(probe)
+        probe.close(0)
+    record = RecordSpec(str(out), images=job.images, blobs=job.blobs)
+    specs = [WorkerSpec(rig_path=str(rig_file), camera_id=c, blobs_endpoint=job.blobs_endpoint,
+                        stats_endpoint=stats_ep, trigger_endpoint=trig_ep or None, record=record) for c in cams]
+    results = {c: CameraResult(c) for c in cams}
+    procs = spawn_workers(specs)
+    latest: dict[str, wire.WorkerStats] = {}
+    decode = wire.SafeDecoder()
+    try:
+        say(f"starting {len(cams)} worker(s): {', '.join(cams)}")
+        _wait_running(sub, decode, latest, cams, procs, job.startup_timeout_s)
+        say(f"recording {job.seconds:g} s at {rig.fps:g} Hz ({rig.sync.mode} sync) into {out}")
+        if rig.sync.mode == "software":
+            stop = threading.Event()
+            n = max(1, int(round(job.seconds * rig.fps)))
+            t = threading.Thread(target=run_trigger, args=(TriggerSpec(trig_ep, rig.fps, count=n,
+                                                                       start_delay_s=0.3), stop), daemon=True)
+            t.start()
+            while t.is_alive():
+                _drain(sub, decode, latest, 0.1)
+                _check_alive(procs, latest)
+            _drain(sub, decode, latest, 3.0 / rig.fps + 0.3)  # let the last frames through
+        else:
+            t_end = time.monotonic() + job.seconds
+            while time.monotonic() < t_end:
+                _drain(sub, decode, latest, 0.1)
+                _check_alive(procs, latest)
+        for c in cams:
+            if c in latest and latest[c].control_endpoint:
+                _shutdown(ctx, latest[c].control_endpoint)
+        deadline = time.monotonic() + 15.0
+        while any(p.is_alive() for p in procs) and time.monotonic() < deadline:
+            _drain(sub, decode, latest, 0.1)
+    finally:
+        stop_processes(procs, 5.0)
+        _drain(sub, decode, latest, 0.05)
+        sub.close(0)
+        ctx.destroy(linger=0)
+    for c, p in zip(cams, procs):
+        r = results[c]
+        r.exit_code = p.exitcode
+        if c in latest:
+            r.frames, r.drops, r.error = latest[c].frames, dict(latest[c].drops), latest[c].error
+    failed = [r for r in results.values() if r.exit_code not in (0,) or r.error]
+    if failed:
+        lines = [f"{r.camera_id}: exit {r.exit_code}; {r.error or 'see its messages above'}" for r in failed]
+        err = SessionError if any("disk full" in r.error for r in failed) else AcquisitionError
+        raise err(f"recording into {out} failed for {len(failed)} camera(s) (what was written is kept):\n  "
+                  + "\n  ".join(lines))
+    return results
+
+
+def _bind_random(sock: zmq.Socket) -> str:
+    port = sock.bind_to_random_port("tcp://127.0.0.1")
+    return f"tcp://127.0.0.1:{port}"
+
+
+def _drain(sub: zmq.Socket, decode: wire.SafeDecoder, latest: dict[str, wire.WorkerStats], wait_s: float) -> None:
+    deadline = time.monotonic() + wait_s
+    while True:
+        left = deadline - time.monotonic()
+        if left <= 0 or not sub.poll(max(1, int(left * 1000))):
+            return
+        msg = decode(sub.recv_multipart())
+        if isinstance(msg, wire.WorkerStats):
+            prev = latest.get(msg.camera_id)
+            if prev is None or msg.seq > prev.seq or msg.pid != prev.pid:
+                latest[msg.camera_id] = msg
+
+
+def _check_alive(procs: list[Any], latest: dict[str, wire.WorkerStats]) -> None:
+    for p in procs:
+        if not p.is_alive() and p.exitcode != 0:
+            cam = p.name.removeprefix("cagecap-worker-")
+            err = latest[cam].error if cam in latest else ""
+            raise AcquisitionError(f"worker for camera {cam} exited with code {p.exitcode}: {err or 'see above'}")
+
+
+def _wait_running(sub: zmq.Socket, decode: wire.SafeDecoder, latest: dict[str, wire.WorkerStats],
+                  cams: list[str], procs: list[Any], timeout_s: float) -> None:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        _drain(sub, decode, latest, 0.1)
+        _check_alive(procs, latest)
+        if all(c in latest and latest[c].state == "running" for c in cams):
+            return
+    missing = [c for c in cams if c not in latest or latest[c].state != "running"]
+    raise AcquisitionError(f"camera(s) {', '.join(missing)} did not start within {timeout_s:g} s")
+
+
+def _shutdown(ctx: zmq.Context, endpoint: str, timeout_ms: int = 2000) -> bool:
+    req = ctx.socket(zmq.REQ)
+    req.setsockopt(zmq.LINGER, 0)
+    try:
+        req.connect(endpoint)
+        req.send_multipart(wire.encode(wire.Control("shutdown", request_id=1)))
+        if req.poll(timeout_ms):
+            req.recv_multipart()
+            return True
+        return False
+    finally:
+        req.close(0)
+
+
+def summary(results: dict[str, CameraResult], rig: Rig | None = None) -> str:
+    lines = []
+    for r in results.values():
+        drops = ", ".join(f"{k} {v}" for k, v in r.drops.items() if v) or "none"
+        lines.append(f"  {r.camera_id}: {r.frames} frames, drops: {drops}")
+    return "\n".join(lines)
