@@ -32,7 +32,7 @@ class InitResult:
     registered: np.ndarray   # (C,) bool
     reference: int           # camera index with the identity pose
     X: np.ndarray            # (F, M, 3) mm triangulated markers (NaN: fewer than 2 cameras)
-    xn: np.ndarray           # (F, C, M, 2) normalised observations (2-marker order resolved)
+    swapped: np.ndarray      # (F, C) bool: 2-marker wand sightings whose marker order was reversed
 
 
 def normalise(obs: np.ndarray, cams: list[CameraModel]) -> np.ndarray:
@@ -82,6 +82,7 @@ def initialise(xn: np.ndarray, spec: WandSpec, f_px: np.ndarray, min_frames: int
     """(F, C, M, 2) normalised wand observations -> initial poses of every camera that can be reached."""
     F, C, M, _ = xn.shape
     xn = xn.copy()
+    swapped = np.zeros((F, C), bool)
     full = ~np.any(np.isnan(xn[..., 0]), axis=2)                             # (F, C)
     pairs = _pair_counts(full)
     a, b = np.unravel_index(int(np.argmax(pairs)), pairs.shape)
@@ -107,6 +108,7 @@ def initialise(xn: np.ndarray, spec: WandSpec, f_px: np.ndarray, min_frames: int
         sb = _sampson(E, pa.reshape(-1, 2), pb[:, ::-1].reshape(-1, 2)).reshape(-1, 2).sum(1)
         swap = np.flatnonzero(both)[sb < sa]
         xn[swap, b] = xn[swap, b, ::-1]
+        swapped[swap, b] = ~swapped[swap, b]
         pb = xn[both, b]
         ea, eb = pa.reshape(-1, 2), pb.reshape(-1, 2)
     _, Rb, tb, _ = cv2.recoverPose(E, ea, eb, np.eye(3))
@@ -130,7 +132,7 @@ def initialise(xn: np.ndarray, spec: WandSpec, f_px: np.ndarray, min_frames: int
             break
         fr = full[:, c] & known
         if M == 2:
-            _order_by_reprojection(xn, X, fr, c, R, t, reg)
+            _order_by_reprojection(xn, X, fr, c, swapped)
         obj = X[fr].reshape(-1, 3)
         img = xn[fr, c].reshape(-1, 2)
         ok, rv, tv, inl = cv2.solvePnPRansac(obj, img, np.eye(3), None, reprojectionError=3.0 / f_px[c],
@@ -143,7 +145,11 @@ def initialise(xn: np.ndarray, spec: WandSpec, f_px: np.ndarray, min_frames: int
         reg[c] = True
         X, _ = triangulate(_by_point(xn), np.nan_to_num(R), np.nan_to_num(t), reg)
         X = X.reshape(F, M, 3)
-    return InitResult(R, t, reg, int(a), X, xn)
+    if M == 2:
+        for _ in range(2):  # frames outside the pairwise steps: order them against the full rig
+            _reorder_all(xn, X, R, t, reg, swapped)
+            X = triangulate(_by_point(xn), np.nan_to_num(R), np.nan_to_num(t), reg)[0].reshape(F, M, 3)
+    return InitResult(R, t, reg, int(a), X, swapped)
 
 
 def _sampson(E: np.ndarray, x1: np.ndarray, x2: np.ndarray) -> np.ndarray:
@@ -155,8 +161,7 @@ def _sampson(E: np.ndarray, x1: np.ndarray, x2: np.ndarray) -> np.ndarray:
     return num / (Ex1[:, 0] ** 2 + Ex1[:, 1] ** 2 + Etx2[:, 0] ** 2 + Etx2[:, 1] ** 2)
 
 
-def _order_by_reprojection(xn: np.ndarray, X: np.ndarray, fr: np.ndarray, c: int, R: np.ndarray,
-                           t: np.ndarray, reg: np.ndarray) -> None:
+def _order_by_reprojection(xn: np.ndarray, X: np.ndarray, fr: np.ndarray, c: int, swapped: np.ndarray) -> None:
     """2-marker wand: order camera c's two markers per frame like the registered cameras' order.
 
     RANSAC PnP on all frames with each order taken as-is: the true order wins about half the
@@ -180,9 +185,28 @@ def _order_by_reprojection(xn: np.ndarray, X: np.ndarray, fr: np.ndarray, c: int
     swap = np.sum(np.linalg.norm(proj - img[:, ::-1], axis=2), axis=1)
     idx = np.flatnonzero(fr)[swap < keep]
     xn[idx, c] = xn[idx, c, ::-1]
+    swapped[idx, c] = ~swapped[idx, c]
 
 
 def _by_point(xn: np.ndarray) -> np.ndarray:
     """(F, C, M, 2) -> (F * M, C, 2): one row per (frame, marker), as triangulate wants."""
     F, C, M, _ = xn.shape
     return xn.transpose(0, 2, 1, 3).reshape(F * M, C, 2)
+
+
+def _reorder_all(xn: np.ndarray, X: np.ndarray, R: np.ndarray, t: np.ndarray, reg: np.ndarray,
+                 swapped: np.ndarray) -> None:
+    """2-marker wand: in every registered camera, keep per frame the marker order closer to the reprojection."""
+    known = ~np.any(np.isnan(X[..., 0]), axis=1)
+    for c in np.flatnonzero(reg):
+        fr = known & ~np.any(np.isnan(xn[:, c, :, 0]), axis=1)
+        if not fr.any():
+            continue
+        Xc = X[fr] @ R[c].T + t[c]
+        proj = Xc[..., :2] / Xc[..., 2:3]
+        img = xn[fr, c]
+        keep = np.sum(np.linalg.norm(proj - img, axis=2), axis=1)
+        swap = np.sum(np.linalg.norm(proj - img[:, ::-1], axis=2), axis=1)
+        idx = np.flatnonzero(fr)[swap < keep]
+        xn[idx, c] = xn[idx, c, ::-1]
+        swapped[idx, c] = ~swapped[idx, c]

@@ -24,7 +24,7 @@ DEFAULT_LFRAME_MM = ((0.0, 0.0, 0.0), (400.0, 0.0, 0.0), (800.0, 0.0, 0.0), (0.0
 
 
 def wand_motion(n_frames: int, offsets_mm: tuple[float, ...] = DEFAULT_OFFSETS_MM,
-                volume_mm: tuple[tuple[float, ...], tuple[float, ...]] = ((-1500, -1500, 300), (1500, 1500, 2200)),
+                volume_mm: tuple[tuple[float, ...], tuple[float, ...]] = ((-1800, -1800, 200), (1800, 1800, 2300)),
                 seed: int = 0) -> np.ndarray:
     """-> (F, M, 3) mm marker positions of a wand waved smoothly (random walk) through the volume."""
     rng = np.random.default_rng(seed)
