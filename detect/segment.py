@@ -10,7 +10,7 @@ candidate windows only, the ``strength`` (> 0 inside a marker; the centroid weig
   inverted for dark markers, or |frame - background| with background subtraction;
   strength = plane - threshold.
 - colour rgb: plane = cv2.inRange(target +- tolerance) (per-channel tolerance, the thesis's
-  choice); strength = tolerance + 0.5 - max channel deviation.
+  choice); strength = tolerance + 0.5 - max channel deviation, as a ramp to 1 (see score).
 - colour hsv: plane = hue within hue_tolerance of the target hue, saturation and value above
   their minimums; strength = hue_tolerance + 0.5 - hue distance (hue units of 256 per turn).
 Background subtraction and chroma keying add a foreground mask ANDed into the plane.
@@ -182,5 +182,13 @@ class Segmenter:
             d = np.abs(hue - np.float32(self.hue))
             d = np.minimum(d, 256.0 - d)
             strength = np.float32(max(self.hue_tol - tighten * 256.0 / 360.0, 0.0) + 0.5) - d
-        strength = np.where(inside, np.maximum(strength, 0.01), np.float32(-1.0))
+        # weight 1 inside, a ramp over the outer quarter of the tolerance: the anti-aliased rim gives
+        # sub-pixel edges, while shading inside the marker (top of a ball lighter) does not pull the centre
+        ramp = np.float32(max(0.25 * self._tol_units(tighten), 1.0))
+        strength = np.where(inside, np.clip(strength / ramp, 0.01, 1.0), np.float32(-1.0))
         return strength.astype(np.float32, copy=False), value
+
+    def _tol_units(self, tighten: float) -> float:
+        if self.cfg.colour.space == "rgb":
+            return max(self.cfg.colour.tolerance - tighten, 0.0)
+        return max(self.hue_tol - tighten * 256.0 / 360.0, 0.0)
