@@ -480,3 +480,138 @@ def kinds() -> tuple[str, ...]:
 # 3D frames: tracker -> clients.  The tracker helper adds its messages here (e.g. a 3D frame with
 # (M, 3) mm points as a raw "<f8" buffer via array_meta/array_from_wire, and a scene description),
 # each a frozen dataclass decorated with @_register("<kind>").
+
+# Frame3D.flags bits per marker (track.tracking uses the same values).
+MARKER_PREDICTED = 1 << 0   # no measurement in this frame: extrapolated across a short gap
+MARKER_TWO_CAMERA = 1 << 1  # reconstructed from exactly two cameras (less reliable depth)
+MARKER_NEW = 1 << 2         # first frame of this marker id
+
+
+@_register("frame3d")
+@dataclass(frozen=True, eq=False)
+class Frame3D(Message):
+    """One tracked 3D frame (K markers), tracker -> clients (PUB -> SUB).
+
+    Arrays, one raw buffer each: ``ids`` (K,) <i8 stable marker ids, ``xyz`` (K, 3) <f8 mm,
+    ``residual`` (K,) <f4 mm (RMS distance to the observing rays; -1 when predicted), ``flags``
+    (K,) |u1 (MARKER_*), ``cameras`` (K, B) |u1 bit mask of contributing cameras in rig order
+    (``np.packbits(..., bitorder="little")``, B = ceil(C / 8)), and ``labels``, the K labels joined by
+    ``\\n`` (ASCII).  ``seq`` increases by one per published frame (PUB drops show as gaps);
+    ``description`` is the ``revision`` of the :class:`SceneDescription` the labels belong to.
+    Timestamps: ``exposure_ns`` (earliest camera timestamp of the frame), ``received_ns`` (wall
+    clock when the frame was complete or its deadline passed), ``published_ns`` (wall clock at send).
+    """
+
+    frame: int
+    seq: int
+    exposure_ns: int
+    received_ns: int
+    published_ns: int
+    ids: np.ndarray
+    xyz: np.ndarray
+    residual: np.ndarray
+    flags: np.ndarray
+    cameras: np.ndarray
+    labels: tuple[str, ...] = ()
+    n_cameras: int = 0              # cameras in the rig (bits used in ``cameras``)
+    cameras_reported: int = 0       # cameras whose packet made it into this frame
+    description: int = 0
+    first_sent_ns: int = 0          # earliest BlobPacket.sent_ns of the frame (latency from the workers)
+
+    def _checked(self) -> tuple[np.ndarray, ...]:
+        K = int(np.asarray(self.ids).shape[0])
+        ids = np.ascontiguousarray(self.ids, dtype="<i8").reshape(K)
+        xyz = np.ascontiguousarray(self.xyz, dtype="<f8").reshape(K, 3)
+        res = np.ascontiguousarray(self.residual, dtype="<f4").reshape(K)
+        flags = np.ascontiguousarray(self.flags, dtype="|u1").reshape(K)
+        cams = np.ascontiguousarray(self.cameras, dtype="|u1")
+        if cams.ndim != 2 or cams.shape[0] != K:
+            raise MessageError(f"frame3d: cameras must be (K, B) packed bits, got shape {cams.shape}")
+        if len(self.labels) not in (0, K):
+            raise MessageError(f"frame3d: {len(self.labels)} labels for {K} markers")
+        return ids, xyz, res, flags, cams
+
+    def _fields(self) -> dict[str, Any]:
+        ids, xyz, res, flags, cams = self._checked()
+        return {"frame": int(self.frame), "seq": int(self.seq), "exposure_ns": int(self.exposure_ns),
+                "received_ns": int(self.received_ns), "published_ns": int(self.published_ns),
+                "n_cameras": int(self.n_cameras), "cameras_reported": int(self.cameras_reported),
+                "description": int(self.description), "first_sent_ns": int(self.first_sent_ns),
+                "ids": array_meta(ids), "xyz": array_meta(xyz), "residual": array_meta(res),
+                "flags": array_meta(flags), "cameras": array_meta(cams)}
+
+    def _buffers(self) -> list[Any]:
+        ids, xyz, res, flags, cams = self._checked()
+        text = "\n".join(self.labels).encode("ascii")
+        return [ids.data, xyz.data, res.data, flags.data, cams.data, text]
+
+    @classmethod
+    def _from_wire(cls, h: _Header, buffers: Sequence[memoryview]) -> Frame3D:
+        _need(h.kind, buffers, 6)
+        ids = array_from_wire(h.kind, h.raw.get("ids"), buffers[0], "<i8")
+        xyz = array_from_wire(h.kind, h.raw.get("xyz"), buffers[1], "<f8")
+        res = array_from_wire(h.kind, h.raw.get("residual"), buffers[2], "<f4")
+        flags = array_from_wire(h.kind, h.raw.get("flags"), buffers[3], "|u1")
+        cams = array_from_wire(h.kind, h.raw.get("cameras"), buffers[4], "|u1")
+        K = ids.shape[0] if ids.ndim == 1 else -1
+        if (ids.ndim != 1 or xyz.shape != (K, 3) or res.shape != (K,) or flags.shape != (K,)
+                or cams.ndim != 2 or cams.shape[0] != K):
+            raise MessageError(f"{h.kind}: array shapes do not agree (ids {ids.shape}, xyz {xyz.shape}, "
+                               f"residual {res.shape}, flags {flags.shape}, cameras {cams.shape})")
+        try:
+            text = bytes(buffers[5]).decode("ascii")
+        except UnicodeDecodeError as exc:
+            raise MessageError(f"{h.kind}: labels are not ASCII") from exc
+        labels = tuple(text.split("\n")) if text else ()
+        if len(labels) not in (0, K):
+            raise MessageError(f"{h.kind}: {len(labels)} labels for {K} markers")
+        return cls(frame=h.integer("frame"), seq=h.integer("seq"), exposure_ns=h.integer("exposure_ns"),
+                   received_ns=h.integer("received_ns"), published_ns=h.integer("published_ns"),
+                   ids=ids, xyz=xyz, residual=res, flags=flags, cameras=cams, labels=labels,
+                   n_cameras=h.integer("n_cameras", 0), cameras_reported=h.integer("cameras_reported", 0),
+                   description=h.integer("description", 0), first_sent_ns=h.integer("first_sent_ns", 0))
+
+    def camera_mask(self) -> np.ndarray:
+        """(K, C) bool: which rig cameras contributed to each marker."""
+        bits = np.unpackbits(self.cameras, axis=1, bitorder="little")
+        return bits[:, : self.n_cameras].astype(bool)
+
+
+@_register("scene")
+@dataclass(frozen=True, eq=False)
+class SceneDescription(Message):
+    """What the 3D frames refer to (sent when it changes and about once a second, for late joiners).
+
+    ``revision`` increases with every change; ``cameras`` the rig's camera ids (the bit order of
+    Frame3D.cameras); ``markers`` maps marker id (as a string) -> label; ``models`` lists marker
+    sets / skeletons as plain maps (``{"name", "kind", "labels", ...}``), empty without a model.
+    """
+
+    revision: int
+    rig: str
+    fps: float
+    cameras: tuple[str, ...]
+    markers: Mapping[str, str] = field(default_factory=dict)
+    models: tuple[Mapping[str, Any], ...] = ()
+    units: str = "mm"
+
+    def _fields(self) -> dict[str, Any]:
+        return {"revision": int(self.revision), "rig": self.rig, "fps": float(self.fps),
+                "cameras": [str(c) for c in self.cameras],
+                "markers": {str(k): str(v) for k, v in self.markers.items()},
+                "models": _plain([dict(m) for m in self.models], "models"), "units": self.units}
+
+    @classmethod
+    def _from_wire(cls, h: _Header, buffers: Sequence[memoryview]) -> SceneDescription:
+        _need(h.kind, buffers, 0)
+        cams = h.raw.get("cameras", [])
+        models = h.raw.get("models", [])
+        markers = h.mapping("markers")
+        if not isinstance(cams, list) or not all(isinstance(c, str) for c in cams):
+            raise MessageError(f"{h.kind}.cameras: expected a list of strings")
+        if not isinstance(models, list) or not all(isinstance(m, dict) for m in models):
+            raise MessageError(f"{h.kind}.models: expected a list of maps")
+        if not all(isinstance(v, str) for v in markers.values()):
+            raise MessageError(f"{h.kind}.markers: expected labels (strings)")
+        return cls(revision=h.integer("revision"), rig=h.string("rig", ""), fps=h.number("fps"),
+                   cameras=tuple(cams), markers=markers, models=tuple(models), units=h.string("units", "mm"))
