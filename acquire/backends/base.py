@@ -158,6 +158,11 @@ class MemorySource(CameraSource):
         self._next_ns = 0
         self.exposure_us = float(config.exposure_us) if config.exposure_us else 1000.0
 
+    @property
+    def finished(self) -> bool:
+        """All ``n_frames`` were played (the worker ends when its queue is drained)."""
+        return self.n_frames is not None and self._seq >= self.n_frames
+
     def start(self) -> None:
         self._running.set()
         self._next_ns = time.monotonic_ns()

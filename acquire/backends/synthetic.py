@@ -3,7 +3,8 @@
 Free run / hardware sync: frames are paced at the camera's fps and numbered from 0; software
 trigger: each trigger renders the frame whose number is the trigger number, so every synthetic
 camera shows the same instant of the take.  Frames the take marks as dropped (``source.drop_frames``)
-are not delivered and come out as a device gap before the next frame, like a real frame-id jump.
+are not delivered and come out as a device gap before the next frame, like a real frame-id jump;
+so are triggers that arrive while more than MAX_BACKLOG are waiting to be rendered.
 The take is wrapped around after ``LIVE_TAKE_S`` seconds of frames.
 """
 
@@ -17,6 +18,7 @@ from ..rig import CameraConfig, Rig
 from .base import CameraSource, Capabilities, CapturedFrame, stamp
 
 LIVE_TAKE_S = 600.0
+MAX_BACKLOG = 4  # triggers waiting to be rendered before the oldest are skipped
 
 
 class SyntheticSource(CameraSource):
@@ -71,6 +73,12 @@ class SyntheticSource(CameraSource):
                 except queue.Empty:
                     return None
                 n = n if n >= 0 else self._seq
+                if self._fires.qsize() >= MAX_BACKLOG:
+                    # rendering fell behind the triggers: like a camera that cannot keep up, this
+                    # frame is never exposed and shows as a device gap before the next one
+                    lost += 1
+                    self._seq = n + 1
+                    continue
             else:
                 wait = (self._next_ns - time.monotonic_ns()) / 1e9
                 if time.monotonic() + wait > deadline:

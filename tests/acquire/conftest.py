@@ -1,0 +1,49 @@
+"""Fixtures for acquisition tests: a ZeroMQ context that is always torn down, small rigs, spot images."""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Iterator
+from pathlib import Path
+
+import numpy as np
+import pytest
+import zmq
+
+from acquire.rig import Rig, rig_from_dict
+
+REPO = Path(__file__).resolve().parents[2]
+W, H = 160, 120
+
+
+@pytest.fixture
+def zctx() -> Iterator[zmq.Context]:
+    ctx = zmq.Context()
+    yield ctx
+    ctx.destroy(linger=0)
+
+
+def spot_image(x: float, y: float, w: int = W, h: int = H, sigma: float = 1.5) -> np.ndarray:
+    """(H, W) uint8 with one Gaussian spot of peak 200 DN centred at (x, y) px on a black background."""
+    yy, xx = np.mgrid[0:h, 0:w]
+    img = 200.0 * np.exp(-((xx - x) ** 2 + (yy - y) ** 2) / (2 * sigma ** 2))
+    return np.clip(np.round(img), 0, 255).astype(np.uint8)
+
+
+def truth_xy(seq: int) -> tuple[float, float]:
+    """Where the spot of frame ``seq`` is (moves 0.5 px right and 0.25 px down per frame)."""
+    return 20.0 + 0.5 * (seq % 200), 30.0 + 0.25 * (seq % 200)
+
+
+@pytest.fixture
+def render() -> Callable[[int], np.ndarray]:
+    return lambda seq: spot_image(*truth_xy(seq))
+
+
+@pytest.fixture
+def small_rig() -> Rig:
+    return rig_from_dict({
+        "name": "memory", "fps": 100,
+        "sync": {"mode": "freerun"},
+        "cameras": [{"id": "m0", "backend": "synthetic", "resolution": [W, H],
+                     "detector": {"threshold": 40, "min_area_px": 2}}],
+    })

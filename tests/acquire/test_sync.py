@@ -1,0 +1,130 @@
+"""Sync: trigger master over real ZeroMQ, trigger numbering (native and emulated), software-synced workers."""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections.abc import Callable
+
+import numpy as np
+import pytest
+import zmq
+
+from acquire import wire
+from acquire.backends import MemorySource
+from acquire.backends.base import stamp
+from acquire.rig import Rig
+from acquire.trigger import EmulatedTriggerNumbering, TriggeredNumbering, TriggerSpec, run_trigger
+from acquire.worker import CaptureWorker
+
+pytestmark = pytest.mark.timeout(60)
+
+IMG = np.zeros((2, 2), np.uint8)
+
+
+def _frame(mono_ns: int, lost: int = 0):
+    f = stamp(IMG, 0, lost_before=lost)
+    from dataclasses import replace
+
+    return replace(f, host_monotonic_ns=mono_ns)
+
+
+def test_trigger_master_numbers_and_rate(zctx: zmq.Context) -> None:
+    sub = zctx.socket(zmq.SUB)
+    sub.setsockopt(zmq.LINGER, 0)
+    sub.setsockopt(zmq.SUBSCRIBE, b"trigger")
+    bound: list[str] = []
+    ev = threading.Event()
+    t = threading.Thread(target=run_trigger, args=(TriggerSpec("tcp://127.0.0.1:*", 100.0, count=50,
+                                                               start_number=7, start_delay_s=0.3),),
+                         kwargs={"on_bound": lambda ep: (bound.append(ep), ev.set())}, daemon=True)
+    t.start()
+    assert ev.wait(5)
+    sub.connect(bound[0])
+    got = []
+    while len(got) < 50 and sub.poll(2000):
+        m = wire.decode(sub.recv_multipart())
+        got.append((m.number, time.monotonic_ns()))
+    t.join(5)
+    sub.close(0)
+    nums = [n for n, _ in got]
+    assert nums == list(range(7, 57))
+    span_s = (got[-1][1] - got[0][1]) / 1e9
+    assert span_s == pytest.approx(0.49, abs=0.1)  # 49 periods of 10 ms, on a loaded machine
+
+
+def test_triggered_numbering_skips_lost_frames() -> None:
+    num = TriggeredNumbering()
+    for n in range(10, 15):
+        num.fired(n)
+    assert num.number(_frame(0)).frame_number == 10
+    f = num.number(_frame(0, lost=2))  # frames of triggers 11 and 12 never came
+    assert f.frame_number == 13 and f.trigger == 13
+    assert num.device_lost == 2
+    assert num.number(_frame(0)).frame_number == 14
+    assert num.number(_frame(0)) is None  # nobody triggered this one
+
+
+def test_emulated_trigger_claims_first_frame_after_each_trigger() -> None:
+    ms = 1_000_000
+    num = EmulatedTriggerNumbering(fps=100.0)  # 10 ms period, a claim waits at most 15 ms
+    assert num.number(_frame(1 * ms)) is None  # free-running frame before any trigger: discarded
+    num.arrived(0, 2 * ms)
+    assert num.number(_frame(3 * ms)).frame_number == 0
+    assert num.number(_frame(5 * ms)) is None  # a second frame for the same trigger: not a drop
+    num.arrived(1, 12 * ms)
+    num.arrived(2, 22 * ms)
+    f = num.number(_frame(24 * ms))  # no frame between triggers 1 and 2: trigger 1 lost on the device
+    assert f.frame_number == 2 and num.device_lost == 1
+    num.arrived(3, 32 * ms)
+    num.arrived(4, 42 * ms)
+    f = num.number(_frame(50 * ms))  # trigger 3 waited 18 ms > 15 ms: expired; 4 gets this frame
+    assert f.frame_number == 4 and num.device_lost == 2
+    assert f.trigger == 4 and num.unclaimed == 2
+
+
+def test_software_sync_workers_agree_on_frame_numbers(small_rig: Rig, render: Callable[[int], np.ndarray],
+                                                      zctx: zmq.Context) -> None:
+    """Two workers (native and emulated trigger) on one trigger master: same frame numbers."""
+    cam = small_rig.cameras[0]
+    bound: list[str] = []
+    ev = threading.Event()
+    stop = threading.Event()
+    pub = threading.Thread(target=run_trigger, args=(TriggerSpec("tcp://127.0.0.1:*", 50.0, count=40,
+                                                                 start_number=100, start_delay_s=0.5), stop),
+                           kwargs={"on_bound": lambda ep: (bound.append(ep), ev.set())}, daemon=True)
+    pub.start()
+    assert ev.wait(5)
+    pull = zctx.socket(zmq.PULL)
+    pull.setsockopt(zmq.LINGER, 0)
+    port = pull.bind_to_random_port("tcp://127.0.0.1")
+    native = MemorySource(cam, 50.0, render, triggered=True)
+    emulated = MemorySource(cam, 200.0, render, paced=True)  # free-runs 4x faster, no trigger used
+    emulated.capabilities = type(emulated.capabilities)(software_trigger=False, paced=True)
+    workers = [CaptureWorker(cam, s, None, sync_mode="software", fps=50.0, ctx=zctx,
+                             blobs_endpoint=f"tcp://127.0.0.1:{port}", control_bind=None,
+                             trigger_endpoint=bound[0]) for s in (native, emulated)]
+    threads = [threading.Thread(target=w.run, daemon=True) for w in workers]
+    for t in threads:
+        t.start()
+    pub.join(10)
+    time.sleep(0.2)
+    for w in workers:
+        w._stop.set()
+    for t in threads:
+        t.join(5)
+    packets = []
+    while pull.poll(200):
+        packets.append(wire.decode(pull.recv_multipart()))
+    pull.close(0)
+    for w in workers:
+        w.close()
+    by_src = [[p.frame for p in packets if p.flags & wire.FLAG_TRIGGER_EMULATED == flag]
+              for flag in (0, wire.FLAG_TRIGGER_EMULATED)]
+    for frames, w in zip(by_src, workers):
+        s = w.stats()
+        assert frames == sorted(frames) and set(frames) <= set(range(100, 140))
+        assert len(frames) + sum(s.drops.values()) == 40  # every trigger accounted for
+        assert len(frames) >= 36
+        assert all(p.trigger == p.frame for p in packets)
+    assert len(set(by_src[0]) & set(by_src[1])) >= 34
