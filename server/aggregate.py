@@ -21,6 +21,7 @@ import numpy as np
 import zmq
 
 from acquire import wire
+from acquire.errors import ConfigError
 
 DROP_CAUSES_ALL: tuple[str, ...] = (*wire.DROP_CAUSES, "late")
 STALE_AFTER_S = 2.5     # no heartbeat for this long: the camera is "stale"
@@ -92,7 +93,12 @@ class Aggregator:
         self._stats.setsockopt(zmq.LINGER, 0)
         self._stats.setsockopt(zmq.RCVHWM, 10000)
         self._stats.setsockopt(zmq.SUBSCRIBE, b"")
-        self._stats.bind(stats_bind)
+        try:
+            self._stats.bind(stats_bind)
+        except zmq.ZMQError as exc:
+            self._stats.close(0)
+            raise ConfigError(f"cannot listen for worker heartbeats on {stats_bind}: {exc.strerror} "
+                              "(is another cagecap serve running? set network.stats_endpoint in the rig)") from exc
         self.stats_endpoint = self._stats.getsockopt_string(zmq.LAST_ENDPOINT)
         self._frames: zmq.Socket | None = None
         if frames_connect:
@@ -181,6 +187,23 @@ class Aggregator:
         now = time.monotonic()
         with self._lock:
             return [_camera_row(c, now) for c in self.cameras.values()]
+
+    def pids(self) -> dict[str, int]:
+        with self._lock:
+            return {c: e.stats.pid for c, e in self.cameras.items() if e.stats is not None}
+
+    def wait_running(self, cams: Iterable[str], not_pids: dict[str, int], timeout_s: float) -> list[str]:
+        """Wait until each camera reports ``running`` from a process other than ``not_pids[cam]``;
+        returns the cameras that did not within the timeout."""
+        deadline = time.monotonic() + timeout_s
+        cams = list(cams)
+        while True:
+            with self._lock:
+                missing = [c for c in cams if (e := self.cameras.get(c)) is None or e.stats is None
+                           or e.stats.pid == not_pids.get(c) or e.stats.state != "running"]
+            if not missing or time.monotonic() >= deadline:
+                return missing
+            time.sleep(0.05)
 
     def control_endpoint(self, cam_id: str) -> str | None:
         with self._lock:

@@ -43,6 +43,7 @@ class ServerConfig:
     extra_worker_args: tuple[str, ...] = ()
     extra_tracker_args: tuple[str, ...] = ()
     live_hz: float = 30.0
+    worker_start_timeout_s: float = 30.0
 
 
 @dataclass
@@ -148,7 +149,7 @@ class Controller:
         try:
             if req.record:
                 recordings.prepare_session(path, self.rig, self.local_cameras, self._detector_overrides)
-                self.pipeline.relaunch_workers(record_to=path)
+                self._relaunch(record_to=path)
         except Exception as exc:  # noqa: BLE001 -- any failure must leave the machine in ERROR, then re-raise
             self.machine.fail(f"start of {req.name!r} failed: {exc}")
             raise
@@ -159,7 +160,7 @@ class Controller:
         info = self.machine.begin_stop()
         try:
             if info.record:
-                self.pipeline.relaunch_workers(record_to=None)
+                self._relaunch(record_to=None)
                 self.pipeline.finish_recording(Path(info.path or ""))
         except Exception as exc:  # noqa: BLE001
             self.machine.fail(f"stop of {info.name!r} failed: {exc}")
@@ -169,6 +170,17 @@ class Controller:
         if info.record and info.path:
             out["recording"] = recordings.summarise(Path(info.path))
         return out
+
+    def _relaunch(self, record_to: Path | None) -> None:
+        """Restart the local workers (to start or end a recording) and wait until they all run again."""
+        if not self.config.launch:
+            return
+        old = self.aggregator.pids()
+        self.pipeline.relaunch_workers(record_to=record_to)
+        late = self.aggregator.wait_running(self.local_cameras, old, self.config.worker_start_timeout_s)
+        if late:
+            raise AcquisitionError(f"camera(s) {', '.join(late)} did not start within "
+                                   f"{self.config.worker_start_timeout_s:g} s; see {self.run_dir / 'logs'}")
 
     def _on_new_worker(self, cam_id: str, endpoint: str) -> None:
         """A worker (re)started, e.g. for a recording: give it the detector changes made live."""

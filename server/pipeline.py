@@ -7,6 +7,7 @@ bind the sockets listen on every interface so that workers on other hosts can co
 
 from __future__ import annotations
 
+import importlib.util
 import socket
 from dataclasses import dataclass
 from pathlib import Path
@@ -17,6 +18,7 @@ from .security import is_loopback
 from .supervisor import ProcessSpec, Supervisor, cagecap_argv
 
 DEFAULT_PORTS = {"blobs": 5555, "frames": 5556, "stats": 5557}
+DEFAULT_TRIGGER_PORT = 5560
 
 
 def free_tcp_port(host: str = "127.0.0.1") -> int:
@@ -35,6 +37,7 @@ class PipelineEndpoints:
     frames: str           # tracker PUB of 3D frames (bound by the tracker)
     stats_bind: str       # server SUB (bound by the server)
     stats_connect: str    # what local workers connect to
+    trigger: str = f"tcp://127.0.0.1:{DEFAULT_TRIGGER_PORT}"  # software trigger master PUB (bound by it)
 
     @property
     def frames_connect(self) -> str:
@@ -42,26 +45,46 @@ class PipelineEndpoints:
 
     @property
     def blobs_connect(self) -> str:
-        return self.blobs.replace("tcp://*:", "tcp://127.0.0.1:").replace("tcp://0.0.0.0:", "tcp://127.0.0.1:")
+        return _local(self.blobs)
+
+    @property
+    def trigger_connect(self) -> str:
+        return _local(self.trigger)
 
     @classmethod
     def from_rig(cls, rig: Rig, host: str = "127.0.0.1") -> PipelineEndpoints:
         net = dict(rig.network)
         iface = "127.0.0.1" if is_loopback(host) else "*"
         ports = {k: _port(net[f"{k}_endpoint"]) if f"{k}_endpoint" in net else p for k, p in DEFAULT_PORTS.items()}
+        trig = _port(rig.sync.trigger_endpoint) if rig.sync.trigger_endpoint.startswith("tcp://") \
+            else DEFAULT_TRIGGER_PORT
         return cls(blobs=f"tcp://{iface}:{ports['blobs']}", frames=f"tcp://{iface}:{ports['frames']}",
-                   stats_bind=f"tcp://{iface}:{ports['stats']}", stats_connect=f"tcp://127.0.0.1:{ports['stats']}")
+                   stats_bind=f"tcp://{iface}:{ports['stats']}", stats_connect=f"tcp://127.0.0.1:{ports['stats']}",
+                   trigger=f"tcp://{iface}:{trig}")
 
     @classmethod
     def random(cls) -> PipelineEndpoints:
         """Free loopback ports (tests, and the demo when the default ports are taken)."""
-        b, f, s = (free_tcp_port() for _ in range(3))
+        b, f, s, t = (free_tcp_port() for _ in range(4))
         return cls(blobs=f"tcp://127.0.0.1:{b}", frames=f"tcp://127.0.0.1:{f}",
-                   stats_bind=f"tcp://127.0.0.1:{s}", stats_connect=f"tcp://127.0.0.1:{s}")
+                   stats_bind=f"tcp://127.0.0.1:{s}", stats_connect=f"tcp://127.0.0.1:{s}",
+                   trigger=f"tcp://127.0.0.1:{t}")
 
     def public(self) -> dict:
         """What a remote worker needs (GET /api/status)."""
-        return {"blobs": self.blobs, "frames": self.frames, "stats": self.stats_bind}
+        return {"blobs": self.blobs, "frames": self.frames, "stats": self.stats_bind, "trigger": self.trigger}
+
+
+def _local(endpoint: str) -> str:
+    """A bind address as a local client connects to it."""
+    return endpoint.replace("tcp://*:", "tcp://127.0.0.1:").replace("tcp://0.0.0.0:", "tcp://127.0.0.1:")
+
+
+def tracker_available() -> bool:
+    try:
+        return importlib.util.find_spec("track.tracker") is not None
+    except ModuleNotFoundError:
+        return False
 
 
 class Pipeline:
@@ -83,22 +106,32 @@ class Pipeline:
                             *self.tracker_args)
         return ProcessSpec("tracker", argv)
 
+    @property
+    def software_sync(self) -> bool:
+        return self.rig.sync.mode == "software"
+
+    def trigger_spec(self) -> ProcessSpec:
+        return ProcessSpec("trigger", cagecap_argv("trigger", "--rig", self.rig_path, "--bind", self.endpoints.trigger))
+
     def worker_spec(self, cam: str, record_to: Path | None) -> ProcessSpec:
         argv = cagecap_argv("worker", "--rig", self.rig_path, "--cameras", cam,
                             "--connect", self.endpoints.blobs_connect, "--stats", self.endpoints.stats_connect,
+                            *(("--trigger", self.endpoints.trigger_connect) if self.software_sync else ()),
                             *self.worker_args)
         if record_to is not None:
             argv = (*argv, "--record", str(record_to))
         return ProcessSpec(f"worker-{cam}", argv)
 
     def launch(self, record_to: Path | None) -> None:
-        self.supervisor.start(self.tracker_spec())
+        if tracker_available():
+            self.supervisor.start(self.tracker_spec())
+        if self.software_sync:
+            self.supervisor.start(self.trigger_spec())
         for cam in self.local_cameras:
             self.supervisor.start(self.worker_spec(cam, record_to))
 
     def relaunch_workers(self, record_to: Path | None) -> None:
-        for cam in self.local_cameras:
-            self.supervisor.stop(f"worker-{cam}")
+        self.supervisor.stop_many([f"worker-{cam}" for cam in self.local_cameras])
         for cam in self.local_cameras:
             self.supervisor.start(self.worker_spec(cam, record_to))
 

@@ -60,6 +60,7 @@ def run_server(args: argparse.Namespace, demo: bool) -> int:
 
     from .app import create_app
     from .controller import Controller, ServerConfig
+    from .pipeline import PipelineEndpoints
     from .security import TokenPolicy
 
     if not 0 <= args.port <= 65535:
@@ -78,8 +79,15 @@ def run_server(args: argparse.Namespace, demo: bool) -> int:
         raise ConfigError(f"cannot listen on {args.host}:{args.port}: {exc.strerror} "
                           "(is another cagecap running? choose --port)") from exc
     port = sock.getsockname()[1]
+    # the demo runs on one machine: free ports for its ZeroMQ sockets, so it never clashes with a server
+    endpoints = PipelineEndpoints.random() if demo else None
     cfg = ServerConfig(rig=args.rig, sessions_dir=args.sessions, run_dir=args.run_dir, host=args.host,
-                       port=port, launch=not args.no_launch, remote_cameras=remote)
+                       port=port, launch=not args.no_launch, remote_cameras=remote, endpoints=endpoints)
+    try:
+        controller = Controller(cfg)  # binds the ZeroMQ sockets: fail here with a clear message
+    except BaseException:
+        sock.close()
+        raise
     shown = "127.0.0.1" if args.host in ("0.0.0.0", "::") else args.host
     url = f"http://{'[' + shown + ']' if ':' in shown else shown}:{port}/"
     if policy.token:
@@ -99,7 +107,7 @@ def run_server(args: argparse.Namespace, demo: bool) -> int:
                   f"--stats {ep['stats']}  (use this host's address)", flush=True)
         print("stop with Ctrl-C", flush=True)
 
-    app = create_app(lambda: Controller(cfg), policy, on_ready=ready)
+    app = create_app(lambda: controller, policy, on_ready=ready)
     server = uvicorn.Server(uvicorn.Config(app, log_level=args.log_level, lifespan="on", ws="websockets-sansio"
                                            if _has_sansio() else "auto"))
     try:

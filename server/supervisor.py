@@ -121,13 +121,21 @@ class Supervisor:
     def stop_all(self, timeout_s: float = STOP_TIMEOUT_S) -> None:
         with self._lock:
             names = list(self._procs)
+        self.stop_many(names, timeout_s)
+
+    def stop_many(self, names: Sequence[str], timeout_s: float = STOP_TIMEOUT_S) -> None:
+        """Stop several processes; all are signalled first so that they wind down in parallel."""
+        with self._lock:
+            popens = []
             for n in names:
-                self._procs[n].wanted = False
-            popens = [(n, self._procs[n].popen) for n in names]
-        for _, p in popens:  # signal all first so they wind down in parallel
+                proc = self._procs.get(n)
+                if proc is not None:
+                    proc.wanted = False
+                    popens.append(proc.popen)
+        for p in popens:
             if p is not None and p.poll() is None:
                 _signal(p, signal.SIGINT)
-        for n, _ in popens:
+        for n in names:
             self.stop(n, timeout_s)
 
     def events(self) -> list[dict]:

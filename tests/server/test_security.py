@@ -35,7 +35,8 @@ def test_policy_for_bind_addresses():
     assert given.token == "abc" and not gen
     assert given.check_header("Bearer abc") and given.check_header("bearer abc")
     assert not given.check_header("Bearer abcd") and not given.check_header("Basic abc") and not given.check_header("")
-    assert given.check_subprotocols(["x", "bearer.abc"]) == "bearer.abc" and given.check_subprotocols(["bearer.x"]) is None
+    assert given.check_subprotocols(["x", "bearer.abc"]) == "bearer.abc"
+    assert given.check_subprotocols(["bearer.x"]) is None
 
 
 def test_every_api_call_and_websocket_need_the_token(offline_config):

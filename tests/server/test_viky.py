@@ -1,0 +1,70 @@
+"""The Viky GenICam rig (three simulated GenTL devices) live through the server: real workers."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+
+from server.controller import ServerConfig
+from tests.server.harness import client, running_server, wait_for
+
+pytest.importorskip("harvesters")
+
+
+def _rows(c) -> dict[str, dict]:
+    return {r["id"]: r for r in c.get("/api/cameras").json()}
+
+
+def test_viky_rig_live_preview_record(tmp_path, endpoints):
+    cfg = ServerConfig(rig="viky", sessions_dir=tmp_path / "sessions", run_dir=tmp_path / "run",
+                       endpoints=endpoints)
+    with running_server(cfg) as (base, controller), client(base) as c:
+        rows = wait_for(lambda: (r := _rows(c)) and all(x["state"] == "running" and x["frames"] > 40
+                                                         for x in r.values()) and r,
+                        timeout_s=40, what="three Viky cameras running")
+        assert set(rows) == {"red", "green", "blue"}
+        for r in rows.values():
+            assert r["backend"] == "genicam" and r["fps"] == pytest.approx(25, abs=6)
+            assert r["blob_count"] == pytest.approx(1.0, abs=0.2)  # the moving square
+            assert r["temperature_c"] is None  # Viky has no sensor
+        names = {p["name"]: p for p in c.get("/api/status").json()["processes"]}
+        assert {"trigger", "worker-red", "worker-green", "worker-blue"} <= set(names)
+        f0 = rows["red"]["frames"]
+        wait_for(lambda: _rows(c)["red"]["frames"] >= f0 + 10, what="red frames to advance")
+
+        r = c.get("/api/cameras/green/preview.jpg", params={"max_width": 400})
+        assert r.status_code == 200 and r.headers["x-cagecap-blobs"] == "1"
+        img = cv2.imdecode(np.frombuffer(r.content, np.uint8), cv2.IMREAD_COLOR)
+        assert img.shape == (400, 400, 3)
+        green = (img[..., 1].astype(int) - img[..., 2].astype(int)) > 60
+        dark = img.max(axis=2) < 60  # the black 20x20 square
+        ys, xs = np.nonzero(dark)
+        assert 250 < xs.size < 600
+        cy, cx = ys.mean(), xs.mean()
+        gy, gx = np.nonzero(green)
+        assert gx.size > 20
+        # the blob ring is centred on the square (within 2 px)
+        assert abs(gx.mean() - cx) < 2 and abs(gy.mean() - cy) < 2
+
+        r = c.post("/api/session/start", json={"name": "viky-take", "record": True})
+        assert r.status_code == 200 and r.json()["state"] == "recording", r.text
+        rec_pids = {k: v["pid"] for k, v in _rows(c).items()}
+        wait_for(lambda: all(x["frames"] > 25 for x in _rows(c).values()), timeout_s=20,
+                 what="one second of recording")
+        r = c.post("/api/session/stop")
+        assert r.status_code == 200 and r.json()["state"] == "idle"
+        rec = r.json()["recording"]
+        assert rec["ok"] and set(rec["cameras"]) == {"red", "green", "blue"}
+        for cam in rec["cameras"].values():
+            assert cam["frames"] >= 25 and cam["images"] and cam["blobs"]
+        # all three cameras share frame numbers (one software trigger): their ranges overlap
+        lo = max(cam["first"] for cam in rec["cameras"].values())
+        hi = min(cam["last"] for cam in rec["cameras"].values())
+        assert hi - lo >= 20
+        listed = c.get("/api/sessions").json()
+        assert [s["name"] for s in listed] == ["viky-take"]
+        # the workers were restarted for the recording and again after it
+        assert all(x["pid"] != rec_pids[k] for k, x in _rows(c).items())
+        r = c.post("/api/session/start", json={"name": "viky-take", "record": True})
+        assert r.status_code == 409 and "exists already" in r.json()["detail"]
