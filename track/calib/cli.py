@@ -136,9 +136,9 @@ def _intrinsics(args: argparse.Namespace) -> int:
         panel = rp.CameraPanel(name, res.points_px, res.residuals_px, size,  # type: ignore[arg-type]
                                (f"RMS {res.rms_px:.3f} px, {len(res.used)} views, {res.points_px.shape[0]} corners",
                                 f"fx {K[0, 0]:.1f} fy {K[1, 1]:.1f} cx {K[0, 2]:.1f} cy {K[1, 2]:.1f}"),
-                               bool(res.warnings))
+                               False)
         head = [f"Intrinsic calibration: {name} ({board.spec}, model {args.model})", *res.warnings]
-        rp.write_png(out, rp.compose(head, [rp.camera_tile(panel, 480)], 1, [rp.bars(labels, vals, bad, 492)]))
+        rp.write_png(out, rp.compose(head, [rp.camera_tile(panel, 640)], 1, [rp.bars(labels, vals, bad, 652)]))
         print(f"  report: {out}")
     return 0
 

@@ -112,7 +112,7 @@ def bars(labels: list[str], values: list[float], bad: list[bool], width: int = 7
         y0 = int(bottom - (bottom - top) * v / vmax)
         cv2.rectangle(img, (x0 + 1, y0), (int(x0 + bw) - 2, bottom), RED if b else BLUE, -1)
         if bw > 14:
-            short = Path(lab.split("#")[-1]).stem[-6:]
+            short = Path(lab.split("#")[-1]).stem[-8:]
             cv2.putText(img, short, (x0 + 2, bottom + 12 + 10 * (i % 2)), FONT, 0.3, BLACK, 1, cv2.LINE_AA)
     _text(img, f"{vmax:.2f}", (2, top + 5), 0.35)
     return img
@@ -147,10 +147,22 @@ def compose(header: list[str], tiles: list[np.ndarray], cols: int = 3, extra: li
     for e in extra or []:
         e = cv2.resize(e, (W, int(e.shape[0] * W / e.shape[1]))) if e.shape[1] != W else e
         panels.append(e)
+    header = [part for line in header for part in _wrap(line, max(20, (W - 16) // (10 if line is header[0] else 8)))]
     head = np.full((14 + 20 * len(header), W, 3), 255, np.uint8)
     for i, line in enumerate(header):
         _text(head, line, (8, 22 + 20 * i), 0.55 if i == 0 else 0.45, BLACK, 2 if i == 0 else 1)
     return np.vstack([head, *panels, grid])
+
+
+def _wrap(line: str, width: int) -> list[str]:
+    out, cur = [], ""
+    for word in line.split(" "):
+        if cur and len(cur) + 1 + len(word) > width:
+            out.append(cur)
+            cur = "  " + word
+        else:
+            cur = f"{cur} {word}" if cur else word
+    return out + [cur]
 
 
 def write_png(path: str | Path, img: np.ndarray) -> None:
