@@ -292,23 +292,33 @@ def draw_blobs(jpeg: bytes, blobs: np.ndarray, scale: float, quality: int = 80) 
 
 
 def scene_to_json(msg: Any, desc: Any, age_s: float) -> dict:
-    """A tracker 3D frame -> the dashboard's JSON: markers (M, 3) mm as lists, ids, labels, bones."""
-    pts = np.asarray(getattr(msg, "points", getattr(msg, "positions", np.zeros((0, 3)))), dtype=np.float64)
-    pts = pts.reshape(-1, 3)
+    """A tracker :class:`wire.Frame3D` -> the dashboard's JSON: markers (K, 3) mm as lists, ids, labels,
+    predicted flags; joints and bones when the frame carries a skeleton."""
+    pts = np.asarray(getattr(msg, "xyz", getattr(msg, "points", np.zeros((0, 3)))), dtype=np.float64).reshape(-1, 3)
     ok = np.all(np.isfinite(pts), axis=1)
     ids = np.asarray(getattr(msg, "ids", np.arange(pts.shape[0]))).reshape(-1)
+    if ids.size != pts.shape[0]:
+        ids = np.arange(pts.shape[0])
     labels = list(getattr(msg, "labels", ()) or ())
+    if len(labels) != pts.shape[0]:
+        names = dict(getattr(desc, "markers", {}) or {})
+        labels = [names.get(str(int(i)), "") for i in ids]
+    flags = np.asarray(getattr(msg, "flags", np.zeros(pts.shape[0], np.uint8))).reshape(-1)
+    predicted = (flags & wire.MARKER_PREDICTED) != 0 if flags.size == pts.shape[0] else np.zeros(pts.shape[0], bool)
+    keep = np.flatnonzero(ok)
     out: dict[str, Any] = {
         "frame": int(getattr(msg, "frame", -1)), "age_s": round(age_s, 3),
-        "markers": np.round(pts[ok], 1).tolist(),
-        "ids": [int(i) for i in ids[ok]] if ids.size == pts.shape[0] else [],
-        "labels": [labels[i] for i in np.flatnonzero(ok)] if len(labels) == pts.shape[0] else [],
+        "markers": np.round(pts[keep], 1).tolist(), "ids": [int(ids[i]) for i in keep],
+        "labels": [labels[i] for i in keep], "predicted": [bool(predicted[i]) for i in keep],
+        "cameras_reported": int(getattr(msg, "cameras_reported", 0)),
     }
     joints = getattr(msg, "joints", None)
     if joints is not None:
         j = np.asarray(joints, dtype=np.float64).reshape(-1, 3)
         out["joints"] = np.round(np.nan_to_num(j, nan=0.0), 1).tolist()
-        parents = getattr(desc, "joint_parents", None) if desc is not None else None
+        parents = getattr(msg, "parents", None)
+        if parents is None and desc is not None:
+            parents = next((m.get("parents") for m in getattr(desc, "models", ()) if m.get("parents")), None)
         if parents is not None:
             out["bones"] = [[int(p), i] for i, p in enumerate(parents) if int(p) >= 0]
     return out

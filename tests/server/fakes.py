@@ -116,3 +116,47 @@ class FakeWorker:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+
+class FakeTracker:
+    """Publishes :class:`acquire.wire.Frame3D` on a bound PUB like the tracker: ``n`` markers circling."""
+
+    def __init__(self, frames_bind: str, *, n: int = 12, fps: float = 100.0, context: zmq.Context | None = None):
+        self._ctx = context or zmq.Context.instance()
+        self._pub = self._ctx.socket(zmq.PUB)
+        self._pub.setsockopt(zmq.LINGER, 0)
+        self._pub.bind(frames_bind)
+        self.n, self.fps = n, fps
+        self.published = 0
+        rng = np.random.default_rng(3)
+        self.base = rng.uniform([-800, -800, 200], [800, 800, 1800], size=(n, 3))
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        k = 0
+        labels = tuple(f"M{i:02d}" for i in range(self.n))
+        while not self._stop.wait(1.0 / self.fps):
+            t = k / self.fps
+            xyz = self.base + np.array([300 * np.cos(t), 300 * np.sin(t), 0.0])
+            now = time.time_ns()
+            msg = wire.Frame3D(frame=k, seq=k, exposure_ns=now - 3_000_000, received_ns=now - 1_000_000,
+                               published_ns=now, ids=np.arange(self.n), xyz=xyz,
+                               residual=np.full(self.n, 0.2), flags=np.zeros(self.n, np.uint8),
+                               cameras=np.full((self.n, 1), 0xFF, np.uint8), labels=labels, n_cameras=8,
+                               cameras_reported=8)
+            self._pub.send_multipart(wire.encode(msg))
+            self.published += 1
+            k += 1
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join(timeout=2)
+        self._pub.close(0)
+
+    def __enter__(self) -> FakeTracker:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()

@@ -3,14 +3,11 @@
 from __future__ import annotations
 
 import os
-import threading
-import time
-from dataclasses import dataclass, field
 from pathlib import Path
 
-import numpy as np
 import pytest
 
+from tests.server.fakes import FakeTracker
 from tests.server.harness import running_server, wait_for
 
 CHROMIUM = Path("/usr/bin/chromium")
@@ -41,39 +38,12 @@ def tile_numbers(page, cam: str) -> tuple[int, str]:
     return int(tile.locator('[data-k="frames"]').inner_text()), tile.locator('[data-k="fps"]').inner_text()
 
 
-@dataclass
-class _Frame3D:
-    """Stand-in for the tracker's 3D frame until the tests use the live tracker (same attributes)."""
-
-    frame: int
-    points: np.ndarray
-    ids: np.ndarray
-    labels: tuple = ()
-    published_ns: int = 0
-    exposure_ns: int = 0
-    KIND: str = field(default="frame3d")
-
-
-def _feed_scene(controller, stop: threading.Event, n: int = 12) -> None:
-    rng = np.random.default_rng(3)
-    base = rng.uniform([-800, -800, 200], [800, 800, 1800], size=(n, 3))
-    k = 0
-    while not stop.wait(0.02):
-        t = k * 0.02
-        pts = base + np.array([300 * np.cos(t), 300 * np.sin(t), 0.0])
-        now = time.time_ns()
-        controller.aggregator.handle(_Frame3D(k, pts, np.arange(n), published_ns=now, exposure_ns=now - 2_000_000))
-        k += 1
-
-
-def test_dashboard_tiles_update_and_scene_draws(offline_config, fake_workers, browser_page, tmp_path):
+def test_dashboard_tiles_update_and_scene_draws(offline_config, endpoints, fake_workers, browser_page, tmp_path):
     page, errors = browser_page
     with running_server(offline_config) as (base, controller):
         workers = [fake_workers(f"cam{i}") for i in range(8)]
         workers[2].inject("device", 4)
-        stop = threading.Event()
-        feeder = threading.Thread(target=_feed_scene, args=(controller, stop), daemon=True)
-        feeder.start()
+        tracker = FakeTracker(endpoints.frames)
         try:
             page.goto(base + "/")
             page.wait_for_selector('.tile[data-camera="cam7"]', timeout=15000)
@@ -113,6 +83,5 @@ def test_dashboard_tiles_update_and_scene_draws(offline_config, fake_workers, br
             wait_for(lambda: page.locator("#state").inner_text().lower() == "idle", what="state idle")
             page.screenshot(path=os.environ.get("CAGECAP_SCREENSHOT") or str(tmp_path / "dashboard.png"))
         finally:
-            stop.set()
-            feeder.join(timeout=2)
+            tracker.close()
     assert errors == []
