@@ -1,0 +1,158 @@
+"""Wand calibration on a synthetic wand dance of the synthetic 8-camera cage (0.2 px noise)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import yaml
+
+from acquire.geometry import CameraModel
+from acquire.rig import load_rig
+from server.cli import main
+from track.calib.origin import kabsch
+from track.calib.projection import block_sparsity, project_obs, rodrigues_batch
+from track.calib.wand import WandFinder, WandSpec, find_wand
+from track.calib.wand_synth import observe, wand_motion, write_lframe_session, write_wand_session
+
+N_FRAMES = 400  # the bench runs 3000 frames x 12 cameras; tests keep to a few seconds
+
+
+@pytest.fixture(scope="module")
+def truth():
+    return load_rig("synthetic-8cam")
+
+
+@pytest.fixture(scope="module")
+def wand_run(tmp_path_factory, truth):
+    base = tmp_path_factory.mktemp("wand")
+    session, X = write_wand_session(base / "dance", truth, n_frames=N_FRAMES, seed=0, clutter_per_frame=0.3)
+    lframe = write_lframe_session(base / "lframe", truth)
+    out = base / "rig.yaml"
+    rc = main(["calibrate", "wand", str(session), "--wand-mm", "500", "--middle-mm", "200", "--out", str(out),
+               "--lframe", str(lframe), "--quiet"])
+    return rc, out, base
+
+
+def _centres(rig) -> np.ndarray:
+    return np.array([c.calibration.center for c in rig.cameras])
+
+
+def _angle_deg(R: np.ndarray) -> float:
+    return float(np.degrees(np.arccos(np.clip((np.trace(R) - 1) / 2, -1, 1))))
+
+
+def test_session_holds_intrinsics_only(wand_run) -> None:
+    _, _, base = wand_run
+    raw = yaml.safe_load((base / "dance" / "rig.yaml").read_text())
+    for cam in raw["cameras"]:
+        assert set(cam["calibration"]) == {"K", "dist"}
+    assert (base / "dance" / "cam0" / "blobs.csv").is_file() and not (base / "dance" / "cam0" / "frames").exists()
+
+
+def test_camera_centres_and_scale_after_rigid_alignment(wand_run, truth) -> None:
+    rc, out, _ = wand_run
+    assert rc == 0
+    rig = load_rig(out)
+    est, ref = _centres(rig), _centres(truth)
+    # rigid (not similarity) alignment: the recovered scale must be right by itself
+    R, t, _ = kabsch(est, ref)
+    err = np.linalg.norm(est @ R.T + t - ref, axis=1)
+    assert err.max() < 2.0, err
+    for c_est, c_ref in zip(rig.cameras, truth.cameras):
+        assert _angle_deg(c_est.calibration.R @ R.T @ c_ref.calibration.R.T) < 0.05
+        np.testing.assert_allclose(c_est.calibration.K, c_ref.calibration.K)  # intrinsics kept
+
+
+def test_lframe_sets_origin_and_floor(wand_run, truth) -> None:
+    rig = load_rig(wand_run[1])
+    # the L-frame (0.8 m x 0.6 m, 0.2 px noise) fixes the world to about 0.05 deg, i.e. a few mm at 4-5 m
+    err = np.linalg.norm(_centres(rig) - _centres(truth), axis=1)
+    assert err.max() < 10.0, err
+    for c_est, c_ref in zip(rig.cameras, truth.cameras):
+        assert _angle_deg(c_est.calibration.R @ c_ref.calibration.R.T) < 0.15
+
+
+def test_wand_length_error_and_report(wand_run, capsys) -> None:
+    _, out, _ = wand_run
+    text = out.read_text()
+    assert text.startswith("# cagecap rig (wand calibration)") and "world: L-frame" in text
+    rows = [ln for ln in text.splitlines() if ln.startswith("# cam")]
+    assert len(rows) == 8
+    for ln in rows:
+        mean = float(ln.split("wand ")[1].split(" +-")[0])
+        assert abs(mean) < 0.5  # mm: freely triangulated wand length minus 500 mm
+        rms = float(ln.split("RMS ")[1].split(" px")[0])
+        assert 0.2 < rms < 0.35  # 0.2 px per axis -> about 0.28 px per point
+    assert (out.parent / "rig.report.png").is_file()
+
+
+def test_default_world_without_lframe(tmp_path, truth) -> None:
+    session, _ = write_wand_session(tmp_path / "dance", truth, n_frames=150, seed=4)
+    out = tmp_path / "rig.yaml"
+    assert main(["calibrate", "wand", str(session), "--wand-mm", "500", "--middle-mm", "200", "--out", str(out),
+                 "--quiet", "--no-report", "--first-camera-height-mm", "2250"]) == 0
+    rig = load_rig(out)
+    C = _centres(rig)
+    assert C[0, 2] == pytest.approx(2250.0, abs=1e-6)
+    # the synthetic cameras alternate 2250 / 2550 mm high, level ring: heights come out the same
+    assert np.ptp(C[0::2, 2]) < 5.0 and np.ptp(C[1::2, 2]) < 5.0
+    assert np.mean(C[1::2, 2]) - np.mean(C[0::2, 2]) == pytest.approx(300.0, abs=5.0)
+
+
+def test_two_marker_wand(tmp_path, truth) -> None:
+    session, _ = write_wand_session(tmp_path / "dance", truth, n_frames=300, offsets_mm=(0.0, 600.0), seed=7)
+    out = tmp_path / "rig.yaml"
+    assert main(["calibrate", "wand", str(session), "--wand-mm", "600", "--markers", "2", "--out", str(out),
+                 "--quiet", "--no-report"]) == 0
+    est, ref = _centres(load_rig(out)), _centres(truth)
+    R, t, _ = kabsch(est, ref)
+    assert np.linalg.norm(est @ R.T + t - ref, axis=1).max() < 3.0
+
+
+def test_wand_finder_identifies_markers_among_clutter(truth) -> None:
+    cam = truth.cameras[0].calibration
+    X = wand_motion(200, seed=3)
+    uv = observe([cam], X, noise_px=0.2, seed=4)[:, 0]            # (F, 3, 2)
+    rng = np.random.default_rng(5)
+    frames = []
+    for f in range(uv.shape[0]):
+        pts = uv[f][~np.isnan(uv[f, :, 0])]
+        extra = rng.uniform((0, 0), (1279, 1023), (rng.integers(0, 3), 2))
+        frames.append(rng.permutation(np.vstack([pts, extra])))
+    found = find_wand(frames, cam, WandSpec((0.0, 200.0, 500.0)), WandFinder())
+    ok = ~np.isnan(found[:, 0, 0])
+    assert ok.mean() > 0.8
+    np.testing.assert_allclose(found[ok], uv[ok], atol=1e-9)       # right markers, right order
+    assert find_wand([np.zeros((0, 2))], cam, WandSpec((0.0, 200.0, 500.0))).shape == (1, 3, 2)
+
+
+def test_sparsity_pattern_covers_the_jacobian() -> None:
+    rng = np.random.default_rng(0)
+    C, N = 3, 12
+    cams = rng.normal(0, 0.1, (C, 6))
+    cams[:, 5] += 3000
+    pts = rng.normal(0, 300, (4, 3))
+    oc, op = rng.integers(0, C, N), rng.integers(0, 4, N)
+    K = np.array([[1000.0, 0, 640], [0, 1000.0, 512], [0, 0, 1]])
+
+    def fun(x: np.ndarray) -> np.ndarray:
+        cp, pp = x[: 6 * C].reshape(C, 6), x[6 * C:].reshape(4, 3)
+        return project_obs(rodrigues_batch(cp[:, :3])[oc], cp[oc, 3:], pp[op], K, np.zeros(5)).ravel()
+
+    x0 = np.concatenate([cams.ravel(), pts.ravel()])
+    J = np.zeros((2 * N, x0.size))
+    for j in range(x0.size):
+        h = np.zeros(x0.size)
+        h[j] = 1e-6 * max(1.0, abs(x0[j]))
+        J[:, j] = (fun(x0 + h) - fun(x0 - h)) / (2 * h[j])
+    sp = block_sparsity(N, x0.size, [(oc, 6, 0), (op, 3, 6 * C)]).toarray()
+    assert np.all(sp[np.abs(J) > 1e-9] == 1)      # every non-zero derivative is in the pattern
+    assert sp.sum() == 2 * N * 9                    # and nothing else
+
+
+def test_batched_projection_matches_camera_model(truth) -> None:
+    cam: CameraModel = truth.cameras[3].calibration
+    X = np.random.default_rng(1).uniform(-1000, 1000, (50, 3))
+    uv = project_obs(np.broadcast_to(cam.R, (50, 3, 3)), np.broadcast_to(cam.t, (50, 3)), X, cam.K,
+                     np.broadcast_to(cam.dist, (50, 5)))
+    np.testing.assert_allclose(uv, cam.project(X), atol=1e-9)
