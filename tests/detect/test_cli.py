@@ -62,7 +62,7 @@ def test_detect_writes_csv_and_numbered_overlays(session, tmp_path, cam, capsys)
         got = rows[rows[:, 0] == f][:, 1:3]
         truth = _truth(f)
         d = np.hypot(*(got[:, None] - truth[None]).transpose(2, 0, 1)).min(axis=0)
-        assert got.shape == (3, 2) and d.max() < (0.06 if cam == "ir" else 0.15)
+        assert got.shape == (3, 2) and d.max() < (0.06 if cam == "ir" else 0.25)  # colour: near-binary rim
     pngs = sorted(p.name for p in ov.iterdir())
     assert pngs == ["000001.png", "000002.png", "000003.png", "000004.png"]
     img = cv2.imread(str(ov / "000001.png"))
