@@ -135,7 +135,9 @@ class SyntheticTake:
         if cam_ids is not None and len(cams_cfg) != len(cam_ids):
             problems.append(f"cameras: unknown camera id in {list(cam_ids)!r} (rig has {', '.join(rig.camera_ids)})")
         self.cameras: list[SynthCamera] = []
-        for i, cfg in enumerate(cams_cfg):
+        rig_index = {c.id: i for i, c in enumerate(rig.cameras)}
+        for cfg in cams_cfg:
+            i = rig_index[cfg.id]  # default seeds follow the rig order, so a camera subset renders the same
             if not cfg.calibrated:
                 problems.append(f"cameras[{cfg.id}]: the synthetic cage needs a calibrated camera "
                                 "(K, dist, rvec, tvec)")

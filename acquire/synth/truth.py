@@ -10,6 +10,8 @@ from __future__ import annotations
 
 import io
 import json
+import os
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -111,17 +113,23 @@ def write_session(take: SyntheticTake, out_dir: str | Path, images: bool = True,
         from tqdm import tqdm
 
         it = tqdm(frames, desc=f"synth {take.motion}", unit="frame")
+    # PNG encoding dominates (OpenCV releases the GIL): encode cameras in a small thread pool; the
+    # take itself is only used from this thread, and each camera's frames stay in order.
     with SessionWriter(out, rig, take.camera_ids, write_images=images, write_blobs=blobs,
-                       flush_every=64, overwrite=overwrite) as writer:
+                       flush_every=64, overwrite=overwrite) as writer, \
+            ThreadPoolExecutor(max_workers=max(1, min(4, os.cpu_count() or 1))) as pool:
         for f in it:
             frame = int(f)
             ts = take.timestamp_ns(frame)
+            jobs = []
             for cam in take.cameras:
                 if take.is_dropped(cam.index, frame):
                     continue
                 img = take.render(cam.index, frame) if images else None
                 bl = take.blobs(cam.index, frame, blob_noise_px) if blobs else None
-                writer.write(cam.id, frame, ts, img, bl)
+                jobs.append(pool.submit(writer.write, cam.id, frame, ts, img, bl))
+            for job in jobs:
+                job.result()
     write_truth(take, out / "truth", blob_noise_px)
     return out
 
