@@ -99,7 +99,7 @@ def bundle_adjust(obs_px: np.ndarray, cams: list[CameraModel], R0: np.ndarray, t
         dist0[i, : c.dist.size] = c.dist
     ncam = 6 + (N_INTR if opt.refine_intrinsics else 0)
     cam_x0 = np.zeros((C, ncam))
-    for i in np.flatnonzero(registered):
+    for i in np.flatnonzero(registered).tolist():
         cam_x0[i, :3] = rodrigues_inv(R0[i])
         cam_x0[i, 3:6] = t0[i]
     # free parameters: every registered camera's block except the reference camera's pose
@@ -149,7 +149,8 @@ def bundle_adjust(obs_px: np.ndarray, cams: list[CameraModel], R0: np.ndarray, t
 
     keep = np.ones(obs_f.size, bool)
     x = x_full0[free_cols]
-    nfev = iters = 0
+    nfev = 0
+    iters = 0
     cost0 = None
     dropped = 0
     for _pass in range(2):
@@ -161,7 +162,7 @@ def bundle_adjust(obs_px: np.ndarray, cams: list[CameraModel], R0: np.ndarray, t
                             tr_solver="lsmr", x_scale="jac", ftol=opt.ftol, xtol=1e-10, gtol=1e-10,
                             max_nfev=opt.max_nfev, verbose=0)
         x = sol.x
-        nfev += sol.nfev
+        nfev += int(sol.nfev)
         iters += int(getattr(sol, "njev", 0) or sol.nfev)
         r = fun(x).reshape(-1, 2)
         err = np.linalg.norm(r, axis=1)

@@ -167,7 +167,10 @@ def _extrinsics(args: argparse.Namespace) -> int:
     unknown = [k for k in intr_files if k not in cam_inputs]
     if unknown:
         raise CalibrationError(f"--intrinsics for {', '.join(unknown)}: no such --camera")
-    cams, sizes, all_inputs, notes = [], {}, [], []
+    cams: list[CameraViews] = []
+    sizes: dict[str, tuple[int, int]] = {}
+    all_inputs: list[str] = []
+    notes: list[str] = []
     for cid, patterns in cam_inputs.items():
         inputs = expand_inputs(patterns)
         all_inputs += inputs
@@ -182,9 +185,10 @@ def _extrinsics(args: argparse.Namespace) -> int:
                                        f"{intr.image_size[1]} images, its board images are {size[0]}x{size[1]}")
             intr = CameraModel(K=intr.K, dist=intr.dist, image_size=size)
         else:
-            res = calibrate_intrinsics(views, size, IntrinsicsOptions(), camera=f"camera {cid}")  # type: ignore
-            intr = res.camera
-            notes.append(f"camera {cid}: intrinsics calibrated from its {len(res.used)} views, RMS {res.rms_px:.3f} px")
+            ires = calibrate_intrinsics(views, size, IntrinsicsOptions(), camera=f"camera {cid}")  # type: ignore
+            intr = ires.camera
+            notes.append(f"camera {cid}: intrinsics calibrated from its {len(ires.used)} views, "
+                         f"RMS {ires.rms_px:.3f} px")
         keyed: dict[str, tuple[str, object]] = {}
         for name, v in views:
             k = view_key(name)
@@ -193,7 +197,7 @@ def _extrinsics(args: argparse.Namespace) -> int:
                                        "name the images so that one number identifies one moment")
             keyed[k] = (name, v)
         cams.append(CameraViews(cid, intr, keyed))  # type: ignore[arg-type]
-        sizes[cid] = size
+        sizes[cid] = size  # type: ignore[assignment]
     res = calibrate_extrinsics(cams, toward_cameras=not args.raw_board_frame)
     prov = provenance(all_inputs, _command(args))
     rig = _rig_with(args, {f.id: f.camera for f in res.cameras}, sizes)

@@ -96,7 +96,7 @@ def lframe_transform(cams: list[CameraModel | None], frames_xy: list[list[np.nda
     centres = {i: cams[i].center for i in have}  # type: ignore[union-attr]
     a, b = max(itertools.combinations(have, 2), key=lambda p: np.linalg.norm(centres[p[0]] - centres[p[1]]))
     ca, cb = cams[a], cams[b]
-    ua, ub = ca.undistort_points(obs[a]), cb.undistort_points(obs[b])  # type: ignore[union-attr]
+    ua, ub = ca.undistort_points(obs[a]), cb.undistort_points(obs[b])  # type: ignore[union-attr,arg-type]
     F = fundamental_matrix(ca, cb)  # type: ignore[arg-type]
     ha, hb = np.hstack([ua, np.ones((n, 1))]), np.hstack([ub, np.ones((n, 1))])
     la = ha @ F.T

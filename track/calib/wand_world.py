@@ -26,7 +26,7 @@ def place_world(cal: WandCalibration, args: argparse.Namespace, lframe_mm: np.nd
     if args.lframe:
         try:
             reader = SessionReader(args.lframe)
-            frames_xy = []
+            frames_xy: list[list[np.ndarray]] = []
             for cid in ids:
                 if cid not in reader.camera_ids:
                     frames_xy.append([])
