@@ -85,6 +85,20 @@ def _paste_add(img: np.ndarray, x0: np.ndarray, y0: np.ndarray, wins: np.ndarray
         region[...] = np.minimum(region + np.rint(patch), 255.0).astype(np.uint8)
 
 
+def add_spots(img: np.ndarray, uv: np.ndarray, sigma: np.ndarray, amp: np.ndarray) -> np.ndarray:
+    """Add Gaussian spots ((N, 2) px, (N,) px sigma, (N,) DN peak) to a uint8 image in place (white on BGR)."""
+    if uv.shape[0] == 0:
+        return img
+    half = int(np.ceil(3.5 * float(np.max(sigma)))) + 1
+    x0, y0, wins = gaussian_spot_windows(uv, sigma, amp, half)
+    if img.ndim == 3:
+        for c in range(img.shape[2]):
+            _paste_add(img[:, :, c], x0, y0, wins)
+    else:
+        _paste_add(img, x0, y0, wins)
+    return img
+
+
 class FrameRenderer:
     """One camera's renderer; holds the noise tile and (colour mode) the background."""
 
@@ -128,17 +142,7 @@ class FrameRenderer:
     def render_ir(self, frame: int, uv: np.ndarray, sigma: np.ndarray, amp: np.ndarray) -> np.ndarray:
         """(N, 2) px spot centres, (N,) px sigma, (N,) DN peaks -> the frame (H, W) uint8
         (or (H, W, 3) on a colour background: the spots are white)."""
-        img = self.base(frame)
-        if uv.shape[0] == 0:
-            return img
-        half = int(np.ceil(3.5 * float(np.max(sigma)))) + 1
-        x0, y0, wins = gaussian_spot_windows(uv, sigma, amp, half)
-        if img.ndim == 3:
-            for c in range(3):
-                _paste_add(img[:, :, c], x0, y0, wins)
-        else:
-            _paste_add(img, x0, y0, wins)
-        return img
+        return add_spots(self.base(frame), uv, sigma, amp)
 
     def render_colour(self, frame: int, uv: np.ndarray, radius: np.ndarray) -> np.ndarray:
         """(N, 2) px ball centres, (N,) px radii -> the BGR frame (H, W, 3) uint8, far balls first."""

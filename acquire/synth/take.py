@@ -16,6 +16,7 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
+from scipy.special import erf
 
 from acquire.errors import AcquisitionError, ConfigError
 from acquire.geometry import CameraModel
@@ -24,7 +25,7 @@ from detect.blobs import BLOB_DTYPE, empty_blobs
 
 from .actor import Actor, default_actor
 from .motions import MOTIONS, MotionContext, motion_params
-from .render import FrameRenderer, RenderOptions, splitmix64, unit_hash
+from .render import FrameRenderer, RenderOptions, add_spots, splitmix64, unit_hash
 from .visibility import facing, occluded
 
 CHUNK = 128
@@ -358,9 +359,9 @@ class SyntheticTake:
         if c.marker_style == "colour":
             balls = idx >= 0
             img = r.render_colour(frame, uv[balls], rad[balls])
-            if np.any(~balls):  # reflections stay specular white spots
-                return _add_ir(r, img, uv[~balls], rad[~balls], peak[~balls])
-            return img
+            # reflections stay specular white spots
+            sig = np.maximum(rad[~balls] * SPOT_SIGMA_PER_RADIUS, MIN_SIGMA_PX)
+            return add_spots(img, uv[~balls], sig, peak[~balls])
         sigma = np.maximum(rad * SPOT_SIGMA_PER_RADIUS, MIN_SIGMA_PX)
         return r.render_ir(frame, uv, sigma, peak)
 
@@ -388,9 +389,9 @@ class SyntheticTake:
             r_thr = np.maximum(sigma * np.sqrt(2 * np.log(ratio)), 0.5)
             area = np.maximum(np.pi * r_thr ** 2, 1.0)
             flux = peak * 2 * np.pi * sigma ** 2
-            with np.errstate(divide="ignore", invalid="ignore"):
-                mean = np.where(r_thr > 0, peak * (1 - np.exp(-r_thr ** 2 / (2 * sigma ** 2)))
-                                * 2 * sigma ** 2 / r_thr ** 2, peak)
+            # mean of the profile over the above-threshold disc; peak = the centre pixel's value
+            mean = peak * (1 - np.exp(-r_thr ** 2 / (2 * sigma ** 2))) * 2 * sigma ** 2 / r_thr ** 2
+            peak = flux * erf(1 / (2 * np.sqrt(2) * sigma)) ** 2
         groups = _touching_groups(uv, r_thr)
         n = int(groups.max()) + 1
         wsum = np.bincount(groups, flux, n)
@@ -424,14 +425,3 @@ def _touching_groups(uv: np.ndarray, radius: np.ndarray) -> np.ndarray:
 
     _, labels = connected_components(csr_matrix(adj), directed=False)
     return np.asarray(labels, dtype=np.int64)
-
-
-def _add_ir(r: FrameRenderer, img: np.ndarray, uv: np.ndarray, rad: np.ndarray, peak: np.ndarray) -> np.ndarray:
-    from .render import _paste_add, gaussian_spot_windows
-
-    sigma = np.maximum(rad * SPOT_SIGMA_PER_RADIUS, MIN_SIGMA_PX)
-    half = int(np.ceil(3.5 * float(np.max(sigma)))) + 1
-    x0, y0, wins = gaussian_spot_windows(uv, sigma, peak, half)
-    for ch in range(img.shape[2]):
-        _paste_add(img[:, :, ch], x0, y0, wins)
-    return img
