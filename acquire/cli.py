@@ -15,7 +15,6 @@ import signal
 import sys
 import threading
 import time
-from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -82,15 +81,6 @@ def _worker(args: argparse.Namespace) -> int:
 
     path = _rig_path(args.rig)
     rig = load_rig(path)
-    if args.sync:
-        import tempfile
-
-        from .rig import save_rig
-
-        rig = replace(rig, sync=replace(rig.sync, mode=args.sync))
-        tmp = Path(tempfile.mkdtemp(prefix="cagecap-rig-")) / Path(path).name
-        save_rig(rig, tmp)  # the workers read the overridden rig (paths inside stay absolute or rig-relative)
-        path = str(tmp)
     cams = _cameras(rig, args.cameras)
     blobs = args.connect or rig.network.get("blobs_endpoint")
     if not blobs:
@@ -102,7 +92,7 @@ def _worker(args: argparse.Namespace) -> int:
                           "or omit --record)")
     specs = [WorkerSpec(rig_path=path, camera_id=c, blobs_endpoint=blobs, stats_endpoint=stats,
                         control_bind=args.control, trigger_endpoint=args.trigger, record=record,
-                        seconds=args.seconds, max_frames=args.frames) for c in cams]
+                        seconds=args.seconds, max_frames=args.frames, sync_mode=args.sync) for c in cams]
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())

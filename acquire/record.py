@@ -73,6 +73,7 @@ def spawn_workers(specs: list[WorkerSpec]) -> list[Any]:
     ctx = mp.get_context("spawn")
     procs = []
     for spec in specs:
+        spec = replace(spec, exit_with_parent=True)
         p = ctx.Process(target=worker_main, args=(spec,), name=f"cagecap-worker-{spec.camera_id}", daemon=True)
         p.start()
         procs.append(p)
@@ -153,11 +154,15 @@ def run_record(job: RecordJob, on_event: Any = None) -> dict[str, CameraResult]:
         _drain(sub, decode, latest, 0.05)
         sub.close(0)
         ctx.destroy(linger=0)
+    n_trig = int(round(job.seconds * rig.fps)) if rig.sync.mode == "software" else None
     for c, p in zip(cams, procs):
         r = results[c]
         r.exit_code = p.exitcode
         if c in latest:
             r.frames, r.drops, r.error = latest[c].frames, dict(latest[c].drops), latest[c].error
+            if n_trig is not None and r.frames + sum(r.drops.values()) < n_trig:
+                # triggers the worker never heard of, after its last received one: lost on the network
+                r.drops["network"] = r.drops.get("network", 0) + n_trig - r.frames - sum(r.drops.values())
     failed = [r for r in results.values() if r.exit_code not in (0,) or r.error]
     if failed:
         lines = [f"{r.camera_id}: exit {r.exit_code}; {r.error or 'see its messages above'}" for r in failed]

@@ -130,6 +130,9 @@ class SequenceNumbering:
         self.flags = wire.FLAG_FREE_RUN if free_run else 0
         self.device_lost = 0
 
+    def flush(self) -> None:
+        """Nothing is pending without triggers."""
+
     def number(self, f: CapturedFrame) -> CapturedFrame | None:
         self.device_lost += f.lost_before
         n = f.frame_number if f.frame_number >= 0 else f.sequence
@@ -153,6 +156,12 @@ class TriggeredNumbering:
         with self._lock:
             self._pending.append(number)
 
+    def flush(self) -> None:
+        """At stop: triggers still waiting for their frame are device drops."""
+        with self._lock:
+            self.device_lost += len(self._pending)
+            self._pending.clear()
+
     def number(self, f: CapturedFrame) -> CapturedFrame | None:
         with self._lock:
             for _ in range(min(f.lost_before, len(self._pending))):
@@ -167,12 +176,13 @@ class TriggeredNumbering:
 class EmulatedTriggerNumbering:
     """Emulated software trigger: each trigger claims the first frame that reaches the host after it.
 
-    Frames that no trigger claims are discarded (never requested, not drops).  When a frame arrives
-    after several unclaimed triggers, it answers the newest and the older ones are device drops.
-    A claim waits at most ``max_wait_periods`` for its frame.
+    The camera free-runs faster than the triggers.  Pending triggers are served first in, first out,
+    so a scheduling stall that delivers a burst of buffered frames late still gives every trigger
+    its own frame.  Frames no trigger is waiting for are discarded (never requested, not drops).  A
+    trigger still without a frame ``max_wait_periods`` after it arrived is a device drop.
     """
 
-    def __init__(self, fps: float, max_wait_periods: float = 1.5):
+    def __init__(self, fps: float, max_wait_periods: float = 3.0):
         self.flags = wire.FLAG_TRIGGER_EMULATED
         self.period_ns = 1e9 / fps
         self.max_wait_ns = int(max_wait_periods * self.period_ns)
@@ -185,19 +195,20 @@ class EmulatedTriggerNumbering:
         with self._lock:
             self._pending.append((number, mono_ns))
 
+    def flush(self) -> None:
+        """At stop: triggers still waiting for their frame are device drops."""
+        with self._lock:
+            self.device_lost += len(self._pending)
+            self._pending.clear()
+
     def number(self, f: CapturedFrame) -> CapturedFrame | None:
         t = f.host_monotonic_ns
         with self._lock:
-            # triggers whose frame never came in time: lost on the device side
             while self._pending and t - self._pending[0][1] > self.max_wait_ns:
-                self._pending.popleft()
+                self._pending.popleft()  # its frame never came in time
                 self.device_lost += 1
-            due = [p for p in self._pending if p[1] <= t]
-            if not due:
+            if not self._pending or self._pending[0][1] > t:
                 self.unclaimed += 1
                 return None
-            for _ in range(len(due)):
-                self._pending.popleft()
-            self.device_lost += len(due) - 1
-        n = due[-1][0]
+            n = self._pending.popleft()[0]
         return replace(f, frame_number=n, trigger=n)

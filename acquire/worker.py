@@ -23,7 +23,7 @@ import socket
 import threading
 import time
 from collections.abc import Callable, Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any, Protocol
 
@@ -73,9 +73,11 @@ class WorkerSpec:
     seconds: float | None = None           # stop after this long (None = until told)
     max_frames: int | None = None
     heartbeat_s: float = 0.5
-    queue_frames: int = 4                  # frames between capture and detection
+    queue_frames: int = 8                  # frames between capture and detection
     send_hwm: int = 1000                   # packets ZeroMQ may hold before NOBLOCK sends fail
     start_acquiring: bool = True
+    sync_mode: str | None = None           # override the rig's sync.mode
+    exit_with_parent: bool = False         # stop when the supervising process dies (even by SIGKILL)
 
 
 class CaptureWorker:
@@ -86,7 +88,7 @@ class CaptureWorker:
                  stats_endpoint: str | None = None, control_bind: str | None = None,
                  trigger_endpoint: str | None = None, recorder: CameraRecorder | None = None,
                  record_images: bool = True, seconds: float | None = None, max_frames: int | None = None,
-                 heartbeat_s: float = 0.5, queue_frames: int = 4, send_hwm: int = 1000,
+                 heartbeat_s: float = 0.5, queue_frames: int = 8, send_hwm: int = 1000,
                  start_acquiring: bool = True):
         self.camera = camera
         self.source = source
@@ -203,6 +205,9 @@ class CaptureWorker:
             if self.listener is not None:
                 self.listener.stop()
             self._stop_acquisition()
+            while not self.frames_q.empty() and (self.max_frames is None or self.frames < self.max_frames):
+                self._process(self.frames_q.get_nowait())  # frames already captured are still sent
+            self.numbering.flush()
             self._account()
             if self.state != "error":
                 self.state = "error" if self.error else "stopped"
@@ -364,6 +369,17 @@ class CaptureWorker:
             self.recorder.close()
 
 
+def _watch_parent(stop: threading.Event) -> None:
+    parent = os.getppid()
+
+    def watch() -> None:
+        while not stop.wait(0.5):
+            if os.getppid() != parent:  # re-parented: the supervisor is gone
+                stop.set()
+
+    threading.Thread(target=watch, name="parent-watch", daemon=True).start()
+
+
 def _advertised(endpoint: str) -> str:
     """tcp://0.0.0.0:PORT (bound to every interface) -> tcp://<this host>:PORT for others to dial."""
     if endpoint.startswith("tcp://0.0.0.0:"):
@@ -383,6 +399,8 @@ def make_detector(camera: CameraConfig) -> DetectorLike:
 def build_worker(spec: WorkerSpec, ctx: zmq.Context, rig: Rig | None = None,
                  detector_factory: Callable[[CameraConfig], DetectorLike | None] = make_detector) -> CaptureWorker:
     rig = rig or load_rig(spec.rig_path)
+    if spec.sync_mode and spec.sync_mode != rig.sync.mode:
+        rig = replace(rig, sync=replace(rig.sync, mode=spec.sync_mode))
     cam = rig.camera(spec.camera_id)
     base = Path(spec.rig_path).parent if spec.rig_path else None
     source = open_source(rig, cam, base_dir=base)
@@ -415,6 +433,8 @@ def run_worker(spec: WorkerSpec) -> int:
     try:
         worker = build_worker(spec, ctx)
         try:
+            if spec.exit_with_parent:
+                _watch_parent(stop)
             if threading.current_thread() is threading.main_thread():
                 for sig in (signal.SIGTERM, signal.SIGINT):  # after the camera opened: harvesters replaces SIGINT
                     signal.signal(sig, lambda *_: stop.set())

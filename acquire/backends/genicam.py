@@ -85,6 +85,7 @@ class GenICamSource(CameraSource):
         self._first_id: int | None = None
         self._underrun0 = 0
         self._trigger_node: Any = None
+        self._info: dict[str, str] = {}
         self._started = False
 
     # -- lifecycle -------------------------------------------------------------------------------
@@ -97,18 +98,23 @@ class GenICamSource(CameraSource):
             for cti in ctis:
                 self._h.add_file(str(cti), check_existence=True)
             self._h.update()
-            key = self._search_key()
+            infos = self._h.device_info_list
+            matches = [d for d in infos if _matches(d, self._search_key())]
+            if not matches:
+                avail = ", ".join(f"{_info(d, 'id_')} (serial {_info(d, 'serial_number')}, model {_info(d, 'model')})"
+                                  for d in infos) or "none"
+                raise AcquisitionError(f"camera {self.camera_id}: no GenICam device matches {self._search_key()} "
+                                       f"in {', '.join(map(str, ctis))}; devices found: {avail}")
+            self._info = {k: _info(matches[0], g) for k, g in (("device_id", "id_"), ("serial", "serial_number"),
+                                                                ("model", "model"), ("vendor", "vendor"))}
             previous = signal.getsignal(signal.SIGINT)
             try:
-                self._ia = self._h.create(key) if key is not None else self._h.create(0)
+                self._ia = self._h.create(matches[0])
             finally:
                 signal.signal(signal.SIGINT, previous)  # harvesters replaced it (and swallows Ctrl-C)
-        except (ValueError, IndexError) as exc:
-            avail = ", ".join(f"{d.id_} (serial {d.serial_number}, model {d.model})"
-                              for d in self._h.device_info_list) or "none"
+        except AcquisitionError:
             self.close()
-            raise AcquisitionError(f"camera {self.camera_id}: no GenICam device matches {self._search_key()} "
-                                   f"in {', '.join(map(str, ctis))}; devices found: {avail}") from exc
+            raise
         except Exception as exc:  # genicam raises its own tree; translate at the edge
             self.close()
             raise AcquisitionError(f"camera {self.camera_id}: cannot open GenICam device: {exc}") from exc
@@ -259,11 +265,8 @@ class GenICamSource(CameraSource):
             return 0
 
     def describe(self) -> dict[str, Any]:
-        info = self._ia.remote_device.module.device_info if self._ia is not None else None
         d = super().describe()
-        if info is not None:
-            d.update({"model": str(info.model), "vendor": str(info.vendor), "serial": str(info.serial_number),
-                      "device_id": str(info.id_)})
+        d.update(self._info)
         return d
 
     # -- frames ----------------------------------------------------------------------------------
@@ -317,6 +320,17 @@ class GenICamSource(CameraSource):
             if time.monotonic() >= deadline:
                 return None
             time.sleep(POLL_S)
+
+
+def _info(d: Any, attr: str) -> str:
+    try:
+        return str(getattr(d, attr))
+    except Exception:  # e.g. Viky: user_defined_name raises NotAvailable
+        return ""
+
+
+def _matches(d: Any, key: dict[str, str] | None) -> bool:
+    return key is None or all(_info(d, attr) == val for attr, val in key.items())
 
 
 def _timestamp_ns(buf: Any) -> int:

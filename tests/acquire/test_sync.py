@@ -5,6 +5,7 @@ from __future__ import annotations
 import threading
 import time
 from collections.abc import Callable
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -12,7 +13,7 @@ import zmq
 
 from acquire import wire
 from acquire.backends import MemorySource
-from acquire.backends.base import stamp
+from acquire.backends.base import CapturedFrame, stamp
 from acquire.rig import Rig
 from acquire.trigger import EmulatedTriggerNumbering, TriggeredNumbering, TriggerSpec, run_trigger
 from acquire.worker import CaptureWorker
@@ -22,11 +23,8 @@ pytestmark = pytest.mark.timeout(60)
 IMG = np.zeros((2, 2), np.uint8)
 
 
-def _frame(mono_ns: int, lost: int = 0):
-    f = stamp(IMG, 0, lost_before=lost)
-    from dataclasses import replace
-
-    return replace(f, host_monotonic_ns=mono_ns)
+def _frame(mono_ns: int, lost: int = 0) -> CapturedFrame:
+    return replace(stamp(IMG, 0, lost_before=lost), host_monotonic_ns=mono_ns)
 
 
 def test_trigger_master_numbers_and_rate(zctx: zmq.Context) -> None:
@@ -67,20 +65,21 @@ def test_triggered_numbering_skips_lost_frames() -> None:
 
 def test_emulated_trigger_claims_first_frame_after_each_trigger() -> None:
     ms = 1_000_000
-    num = EmulatedTriggerNumbering(fps=100.0)  # 10 ms period, a claim waits at most 15 ms
+    num = EmulatedTriggerNumbering(fps=100.0)  # 10 ms period, a trigger waits at most 30 ms for its frame
     assert num.number(_frame(1 * ms)) is None  # free-running frame before any trigger: discarded
     num.arrived(0, 2 * ms)
     assert num.number(_frame(3 * ms)).frame_number == 0
     assert num.number(_frame(5 * ms)) is None  # a second frame for the same trigger: not a drop
+    # a stall: triggers 1 and 2 arrive, then buffered frames come in a burst; each trigger gets its own
     num.arrived(1, 12 * ms)
     num.arrived(2, 22 * ms)
-    f = num.number(_frame(24 * ms))  # no frame between triggers 1 and 2: trigger 1 lost on the device
-    assert f.frame_number == 2 and num.device_lost == 1
+    assert [num.number(_frame(t * ms)).frame_number for t in (24, 25)] == [1, 2]
+    assert num.device_lost == 0
     num.arrived(3, 32 * ms)
-    num.arrived(4, 42 * ms)
-    f = num.number(_frame(50 * ms))  # trigger 3 waited 18 ms > 15 ms: expired; 4 gets this frame
-    assert f.frame_number == 4 and num.device_lost == 2
-    assert f.trigger == 4 and num.unclaimed == 2
+    num.arrived(4, 60 * ms)
+    f = num.number(_frame(70 * ms))  # trigger 3 waited 38 ms > 30 ms: lost on the device; 4 gets this frame
+    assert f.frame_number == 4 and f.trigger == 4 and num.device_lost == 1
+    assert num.unclaimed == 2
 
 
 def test_software_sync_workers_agree_on_frame_numbers(small_rig: Rig, render: Callable[[int], np.ndarray],

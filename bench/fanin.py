@@ -1,0 +1,119 @@
+"""Fan-in benchmark: 8 senders x 120 Hz of BlobPackets (30 blobs) into one PULL over tcp loopback.
+
+Each sender is its own process (like capture workers) and stamps ``sent_ns`` just before
+``send_multipart``; the receiver decodes every packet with the real wire code and records
+receive - sent latency.  Baseline in the same run: one sender of raw bytes of the same size,
+no encode/decode.  Usage: python bench/fanin.py [--senders 8] [--fps 120] [--seconds 5] [--blobs 30]
+"""
+
+from __future__ import annotations
+
+import argparse
+import multiprocessing as mp
+import sys
+import time
+from pathlib import Path
+
+# bench/detect.py would shadow the detect package when this file runs as a script
+sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != Path(__file__).resolve().parent]
+
+import numpy as np  # noqa: E402
+import zmq  # noqa: E402
+
+from acquire import wire  # noqa: E402
+from detect.blobs import make_blobs  # noqa: E402
+
+
+def sender(endpoint: str, cam: str, fps: float, seconds: float, n_blobs: int, raw: bool) -> None:
+    ctx = zmq.Context()
+    push = ctx.socket(zmq.PUSH)
+    push.setsockopt(zmq.LINGER, 1000)
+    push.setsockopt(zmq.SNDHWM, 1000)
+    push.connect(endpoint)
+    rng = np.random.default_rng(0)
+    blobs = make_blobs(rng.uniform(0, 1280, n_blobs), rng.uniform(0, 1024, n_blobs), area=np.full(n_blobs, 12.0))
+    time.sleep(0.5)  # let every sender connect
+    period = 1.0 / fps
+    t0 = time.perf_counter()
+    k = 0
+    dropped = 0
+    while time.perf_counter() - t0 < seconds:
+        due = t0 + k * period
+        wait = due - time.perf_counter()
+        if wait > 0:
+            time.sleep(wait)
+        now = time.time_ns()
+        if raw:
+            frames: list = [b"raw", now.to_bytes(8, "little"), blobs.tobytes()]
+        else:
+            frames = wire.encode(wire.BlobPacket(cam, k, k, -1, now, 500.0, 800.0, 0, blobs, sent_ns=time.time_ns()))
+        try:
+            push.send_multipart(frames, flags=zmq.NOBLOCK, copy=False)
+        except zmq.Again:
+            dropped += 1
+        k += 1
+    push.send_multipart([b"done", str(dropped).encode()])
+    push.close()
+    ctx.term()
+
+
+def run(senders: int, fps: float, seconds: float, n_blobs: int, raw: bool) -> dict:
+    ctx = zmq.Context()
+    pull = ctx.socket(zmq.PULL)
+    pull.setsockopt(zmq.LINGER, 0)
+    port = pull.bind_to_random_port("tcp://127.0.0.1")
+    mpc = mp.get_context("spawn")
+    procs = [mpc.Process(target=sender, args=(f"tcp://127.0.0.1:{port}", f"cam{i}", fps, seconds, n_blobs, raw))
+             for i in range(senders)]
+    for p in procs:
+        p.start()
+    lat: list[int] = []
+    done = 0
+    dropped = 0
+    decode = wire.SafeDecoder()
+    cpu0 = time.process_time()
+    while done < senders and pull.poll(20000):
+        frames = pull.recv_multipart(copy=False)
+        now = time.time_ns()
+        head = bytes(frames[0].buffer)
+        if head == b"done":
+            done += 1
+            dropped += int(bytes(frames[1].buffer))
+            continue
+        if raw:
+            lat.append(now - int.from_bytes(bytes(frames[1].buffer), "little"))
+        else:
+            msg = decode(frames)
+            if isinstance(msg, wire.BlobPacket):
+                lat.append(now - msg.sent_ns)
+    cpu = time.process_time() - cpu0
+    for p in procs:
+        p.join(10)
+    pull.close(0)
+    ctx.term()
+    a = np.array(lat) / 1e6
+    return {"received": a.size, "expected": int(senders * fps * seconds), "dropped": dropped,
+            "p50_ms": float(np.percentile(a, 50)), "p99_ms": float(np.percentile(a, 99)),
+            "max_ms": float(a.max()), "receiver_cpu_pct": 100 * cpu / seconds, "rejected": decode.rejected}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--senders", type=int, default=8)
+    ap.add_argument("--fps", type=float, default=120.0)
+    ap.add_argument("--seconds", type=float, default=5.0)
+    ap.add_argument("--blobs", type=int, default=30)
+    a = ap.parse_args()
+    base = run(1, a.fps, min(a.seconds, 3.0), a.blobs, raw=True)
+    res = run(a.senders, a.fps, a.seconds, a.blobs, raw=False)
+    print(f"baseline: 1 raw sender x {a.fps:g} Hz: p50 {base['p50_ms']:.3f} ms, p99 {base['p99_ms']:.3f} ms")
+    print(f"fan-in: {a.senders} senders x {a.fps:g} Hz, {a.blobs} blobs/packet "
+          f"({36 * a.blobs + 200} B): received {res['received']}/{res['expected']}, "
+          f"send drops {res['dropped']}, rejected {res['rejected']}")
+    print(f"  send->receive latency p50 {res['p50_ms']:.3f} ms, p99 {res['p99_ms']:.3f} ms, max {res['max_ms']:.2f} ms"
+          f"  (x{res['p50_ms'] / base['p50_ms']:.2f} / x{res['p99_ms'] / base['p99_ms']:.2f} the baseline)")
+    print(f"  receiver CPU {res['receiver_cpu_pct']:.1f} % of one core for {a.senders * a.fps:g} packets/s")
+
+
+if __name__ == "__main__":
+    main()
