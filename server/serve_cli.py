@@ -7,8 +7,10 @@ import sys
 from pathlib import Path
 
 from acquire.errors import ConfigError
+from acquire.rig import Rig
 
 DEMO_RIG = "synthetic-8cam"
+DEMO_FPS = 30.0
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -22,6 +24,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                        description="The live demo: the bundled synthetic 8-camera rig, its workers and "
                                    "tracker, and the dashboard.  Stop with Ctrl-C.")
     d.add_argument("--rig", default=DEMO_RIG, help=f"rig to run (default: {DEMO_RIG})")
+    d.add_argument("--fps", type=float, default=DEMO_FPS,
+                   help=f"frame rate of the demo (default {DEMO_FPS:g}; the rig's own rate, 100 Hz, needs about "
+                        "one core per two cameras)")
     _common(d)
     d.set_defaults(func=_demo)
 
@@ -65,7 +70,9 @@ def run_server(args: argparse.Namespace, demo: bool) -> int:
 
     if not 0 <= args.port <= 65535:
         raise ConfigError(f"--port {args.port}: expected 0..65535")
-    load_rig(args.rig)  # fail early, with the rig's own error message
+    rig = load_rig(args.rig)  # fail early, with the rig's own error message
+    if demo and args.fps and args.fps != rig.fps:
+        args.rig = str(_rig_at_rate(rig, args.fps, args.run_dir))
     policy, generated = TokenPolicy.for_bind(args.host, args.token)
     remote = tuple(c for c in args.remote.split(",") if c)
     # bind the HTTP socket first so that the printed URL is right even with --port 0
@@ -115,6 +122,21 @@ def run_server(args: argparse.Namespace, demo: bool) -> int:
     except KeyboardInterrupt:  # uvicorn re-raises the Ctrl-C it handled; stopping is the normal end
         pass
     return 0 if server.started else 1
+
+
+def _rig_at_rate(rig: Rig, fps: float, run_dir: Path) -> Path:
+    """The rig with another frame rate, written to the run folder (cameras follow the rig's rate)."""
+    from dataclasses import replace
+
+    from acquire.rig import save_rig
+
+    if not 1 <= fps <= 1000:
+        raise ConfigError(f"--fps {fps:g}: expected 1..1000 Hz")
+    slow = replace(rig, fps=float(fps), cameras=tuple(replace(c, fps=None) for c in rig.cameras))
+    run_dir.mkdir(parents=True, exist_ok=True)
+    out = run_dir / f"{rig.name}-{fps:g}hz.yaml"
+    save_rig(slow, out, header=f"{rig.name} at {fps:g} Hz for cagecap demo (from {rig.source_path})")
+    return out
 
 
 def _has_sansio() -> bool:

@@ -1,0 +1,133 @@
+"""The synthetic cage through the server, end to end: real workers (and tracker) as child processes.
+
+A 4-camera cut of the synthetic 8-camera rig at 20 Hz (the machine running the suite has 2 cores),
+one camera losing 20 % of its frames on the "device".  Through the HTTP API: frames are counted,
+the injected drops show under ``device`` on that camera only, a take is recorded, stopped, listed,
+replayed, and the replay's outputs are fetched.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import os
+import signal
+from pathlib import Path
+
+import pytest
+import yaml
+
+from acquire.rig import load_rig
+from server.controller import ServerConfig
+from tests.conftest import RIG_CONFIGS
+from tests.server.harness import client, running_server, wait_for
+
+CAMS = ("cam0", "cam2", "cam4", "cam6")
+DROPPY = "cam2"
+FPS = 20.0
+
+
+def small_rig(tmp_path: Path) -> Path:
+    raw = yaml.safe_load((RIG_CONFIGS / "synthetic-8cam.yaml").read_text())
+    raw["name"] = "synthetic-4cam-test"
+    raw["fps"] = FPS
+    raw["cameras"] = [c for c in raw["cameras"] if c["id"] in CAMS]
+    for c in raw["cameras"]:
+        if c["id"] == DROPPY:
+            c["source"]["drop_frames"] = 0.2
+    path = tmp_path / "rig.yaml"
+    path.write_text(yaml.safe_dump(raw, sort_keys=False))
+    load_rig(path)  # valid
+    return path
+
+
+def _rows(c) -> dict[str, dict]:
+    return {r["id"]: r for r in c.get("/api/cameras").json()}
+
+
+def test_synthetic_session_live_record_replay(tmp_path, endpoints):
+    cfg = ServerConfig(rig=str(small_rig(tmp_path)), sessions_dir=tmp_path / "sessions", run_dir=tmp_path / "run",
+                       endpoints=endpoints)
+    with running_server(cfg) as (base, controller), client(base) as c:
+        rows = wait_for(lambda: (r := _rows(c)) and all(x["state"] == "running" and x["frames"] >= 60
+                                                         for x in r.values()) and r,
+                        timeout_s=60, what="four synthetic cameras with 3 s of frames")
+        assert set(rows) == set(CAMS)
+        for cam, r in rows.items():
+            assert r["fps"] == pytest.approx(FPS * (0.8 if cam == DROPPY else 1.0), abs=5), cam
+            assert r["blob_count"] > 10  # the virtual actor's markers
+            assert r["detect_ms"] > 0
+        # injected device drops: about 20 % of cam2's frames, attributed to "device" on cam2 only
+        d = rows[DROPPY]
+        lost = d["dropped"]["device"]
+        ratio = lost / (lost + d["frames"])
+        assert 0.05 < ratio < 0.35, d["dropped"]
+        assert d["dropped"]["host"] == 0 and d["dropped"]["late"] == 0
+        others = [rows[x]["dropped"]["device"] / (rows[x]["dropped"]["device"] + rows[x]["frames"])
+                  for x in CAMS if x != DROPPY]
+        assert max(others) < ratio / 2, (ratio, others)
+        # and they show per mille over the last second while they happen
+        wait_for(lambda: _rows(c)[DROPPY]["dropped_permille"]["device"] > 20, timeout_s=10,
+                 what="device drops per mille on cam2")
+        metrics = c.get("/metrics").text
+        assert f'cagecap_camera_dropped_frames_total{{camera="{DROPPY}",cause="device"}}' in metrics
+
+        # the scene: 3D markers from the tracker
+        scene = wait_for(lambda: (s := c.get("/api/scene").json())["markers"] and s, timeout_s=30,
+                         what="3D markers from the tracker")
+        assert len(scene["markers"]) > 10
+        assert all(-2500 < m[0] < 2500 and -2500 < m[1] < 2500 and -100 < m[2] < 2600 for m in scene["markers"])
+
+        # supervision: the tracker crashes, it is restarted and reported, 3D frames come back
+        pid = controller.supervisor.pid("tracker")
+        assert pid is not None
+        os.kill(pid, signal.SIGKILL)
+        ev = wait_for(lambda: [e for e in c.get("/api/status").json()["process_events"]
+                               if e["process"] == "tracker" and e["event"] == "exited"],
+                      timeout_s=20, what="the crash reported")
+        assert ev[0]["returncode"] == -signal.SIGKILL
+        wait_for(lambda: next(p for p in c.get("/api/status").json()["processes"]
+                              if p["name"] == "tracker")["restarts"] >= 1, timeout_s=20, what="a restart")
+        seen = c.get("/api/scene").json()["frame"]
+        wait_for(lambda: (f := c.get("/api/scene").json()["frame"]) is not None and f > seen, timeout_s=30,
+                 what="3D frames after the restart")
+
+        # record a take
+        r = c.post("/api/session/start", json={"name": "synth-take", "record": True})
+        assert r.status_code == 200 and r.json()["state"] == "recording", r.text
+        start = {k: v["frames"] for k, v in _rows(c).items()}
+        wait_for(lambda: all(_rows(c)[k]["frames"] >= 40 for k in start), timeout_s=40,
+                 what="two seconds recorded")
+        r = c.post("/api/session/stop")
+        assert r.status_code == 200, r.text
+        rec = r.json()["recording"]
+        assert rec["ok"] and set(rec["cameras"]) == set(CAMS) and rec["fps"] == FPS
+        for cam, info in rec["cameras"].items():
+            assert info["frames"] >= 30 and info["images"] and info["blobs"], cam
+        assert rec["cameras"][DROPPY]["missing"] > 0  # dropped frames are gaps in frames.csv
+        listed = c.get("/api/sessions").json()
+        assert [s["name"] for s in listed] == ["synth-take"]
+
+        # replay it through the API and fetch the results
+        r = c.post("/api/replay", json={"session": "synth-take", "blobs": True})
+        assert r.status_code == 202, r.text
+        job = r.json()
+        done = wait_for(lambda: (j := c.get(f"/api/jobs/{job['id']}").json())["state"] in ("done", "failed") and j,
+                        timeout_s=120, every_s=0.5, what="the replay job")
+        assert done["state"] == "done", done.get("error")
+        names = {f["name"] for f in done["files"]}
+        assert {"markers.c3d", "markers.csv", "report.json"} <= names
+        report = done["report"]
+        assert set(report["cameras"]) == set(CAMS) if isinstance(report.get("cameras"), dict) else True
+        text = c.get(f"/api/jobs/{job['id']}/files/markers.csv").text
+        rows_csv = list(csv.DictReader(io.StringIO(text)))
+        assert rows_csv and set(rows_csv[0]) >= {"frame", "label", "x", "y", "z", "residual", "cameras"}
+        frames = {int(x["frame"]) for x in rows_csv}
+        assert len(frames) >= 20
+        raw = c.get(f"/api/jobs/{job['id']}/files/report.json").json()
+        assert raw == json.loads(json.dumps(report))
+        assert c.get(f"/api/jobs/{job['id']}/files/../../etc/passwd").status_code == 404
+    # the lifespan closed the controller: every child is gone
+    assert controller.supervisor.status() == []
+

@@ -1,0 +1,52 @@
+"""The process supervisor with real child processes: restart after a crash, events, clean stop."""
+
+from __future__ import annotations
+
+import signal
+import sys
+import time
+
+from server.supervisor import ProcessSpec, Supervisor
+from tests.server.harness import wait_for
+
+CRASHER = "import sys, time; print('up', flush=True); time.sleep(0.3); print('boom', flush=True); sys.exit(3)"
+SLEEPER = "import signal, sys, time; signal.signal(signal.SIGINT, lambda *a: sys.exit(0)); time.sleep(60)"
+
+
+def test_crashed_process_is_restarted_and_reported(tmp_path):
+    with Supervisor(tmp_path / "logs", poll_s=0.05) as sup:
+        sup.start(ProcessSpec("crasher", (sys.executable, "-c", CRASHER)))
+        wait_for(lambda: sup.status()[0]["restarts"] >= 2, timeout_s=15, what="two restarts")
+        events = sup.events()
+        exits = [e for e in events if e["event"] == "exited"]
+        assert len(exits) >= 2 and all(e["returncode"] == 3 for e in exits)
+        assert "boom" in exits[0]["log_tail"]
+        assert [e["event"] for e in events[:3]] == ["started", "exited", "restarted"]
+        # back-off: the second restart waited longer than the first
+        t = [e["time_ns"] for e in events]
+        assert (t[4] - t[3]) > (t[2] - t[1])
+        assert (tmp_path / "logs" / "crasher.log").read_text().count("boom") >= 2
+
+
+def test_stop_is_graceful_and_not_a_crash(tmp_path):
+    with Supervisor(tmp_path / "logs", poll_s=0.05) as sup:
+        sup.start(ProcessSpec("sleeper", (sys.executable, "-c", SLEEPER)))
+        time.sleep(0.5)
+        pid = sup.pid("sleeper")
+        assert pid is not None and sup.status()[0]["state"] == "running"
+        t0 = time.monotonic()
+        rc = sup.stop("sleeper")
+        assert rc == 0 and time.monotonic() - t0 < 3  # SIGINT was enough
+        assert sup.status() == [] and not [e for e in sup.events() if e["event"] == "exited"]
+
+
+def test_kill_is_reported_with_the_signal(tmp_path):
+    with Supervisor(tmp_path / "logs", poll_s=0.05) as sup:
+        sup.start(ProcessSpec("victim", (sys.executable, "-c", SLEEPER)))
+        pid = wait_for(lambda: sup.pid("victim"), what="pid")
+        import os
+
+        os.kill(pid, signal.SIGKILL)
+        ev = wait_for(lambda: [e for e in sup.events() if e["event"] == "exited"], what="exit event")
+        assert ev[0]["returncode"] == -signal.SIGKILL
+        wait_for(lambda: sup.pid("victim") not in (None, pid), timeout_s=5, what="a new process")
