@@ -25,11 +25,15 @@ class TrackerConfig:
     # reconstruction (method.md section 4)
     epipolar_px: float = 2.0          # max distance of a candidate to the epipolar line
     reprojection_px: float = 1.0      # max reprojection error of an observation joining a point
+    outlier_ratio: float = 4.0        # an observation this many times the others' RMS error is dropped
+    outlier_floor_px: float = 0.3     # ... when it is also above this
+    leave_one_out: bool = False       # judge views of >= 4-camera points against the fit without them
     min_cameras: int = 3              # a new marker needs this many cameras (or confirmation)
     two_camera: bool = True           # allow 2-camera points (binocular step, tentative tracks)
+    two_camera_jump_mm: float = 6.0   # a 2-camera point continues a track only this close to its prediction
     triangulation: str = "dlt_lm"     # many views: dlt_lm | dlt | midpoint
-    two_view: str = "hartley_sturm"   # exactly two views: hartley_sturm | midpoint | dlt_lm | dlt
-    lm_iterations: int = 3
+    two_view: str = "dlt_lm"          # exactly two views: dlt_lm | hartley_sturm | midpoint | dlt
+    lm_iterations: int = 2            # after the DLT start two LM steps reach the optimum (< 1e-3 px)
     volume_margin_mm: float = 300.0   # points outside the rig volume + margin are rejected
     # tracking (method.md section 5)
     search_2d_px: float = 4.0         # 2D fast path: search radius around the predicted blob
@@ -61,7 +65,8 @@ class TrackerConfig:
 
 TRACKER_KEYS = tuple(f.name for f in fields(TrackerConfig))
 
-_POSITIVE = ("epipolar_px", "reprojection_px", "search_2d_px", "search_3d_mm", "correlation_radius_mm",
+_POSITIVE = ("two_camera_jump_mm", "epipolar_px", "reprojection_px", "outlier_ratio", "outlier_floor_px",
+             "search_2d_px", "search_3d_mm", "correlation_radius_mm",
              "max_speed_mm_per_frame", "deadline_periods")
 
 
@@ -80,6 +85,7 @@ def _parse(p: v.Problems, raw: Mapping[str, Any], path: str) -> TrackerConfig:
     kw["dead_after_frames"] = v.number(p, m, "dead_after_frames", path, d.dead_after_frames, minimum=1,
                                        integer=True)
     kw["two_camera"] = v.boolean(p, m, "two_camera", path, d.two_camera)
+    kw["leave_one_out"] = v.boolean(p, m, "leave_one_out", path, d.leave_one_out)
     kw["triangulation"] = v.string(p, m, "triangulation", path, d.triangulation, choices=MULTI_VIEW_METHODS)
     kw["two_view"] = v.string(p, m, "two_view", path, d.two_view, choices=TWO_VIEW_METHODS)
     kw["label_prefix"] = v.string(p, m, "label_prefix", path, d.label_prefix, pattern=r"[A-Za-z_][A-Za-z0-9_]*")

@@ -61,6 +61,11 @@ def greedy_assign(rows: np.ndarray, cols: np.ndarray, cost: np.ndarray) -> tuple
     rows = np.asarray(rows, dtype=np.int64)
     cols = np.asarray(cols, dtype=np.int64)
     cost = np.asarray(cost, dtype=np.float64)
+    if rows.size == 0:
+        return rows, cols
+    # the common case: no track has two candidates and no candidate two tracks
+    if np.bincount(rows).max() == 1 and np.bincount(cols).max() == 1:
+        return rows, cols
     out_r: list[np.ndarray] = []
     out_c: list[np.ndarray] = []
     while rows.size:
@@ -107,13 +112,14 @@ def candidates(pred: np.ndarray, points: np.ndarray, radius: float | np.ndarray,
 
 def match(pred: np.ndarray, points: np.ndarray, radius: float | np.ndarray,
           last: np.ndarray | None = None, next_points: np.ndarray | None = None,
-          tree: cKDTree | None = None) -> np.ndarray:
+          tree: cKDTree | None = None, exclusive: bool = False) -> np.ndarray:
     """(T, D) predictions, (M, D) candidates of t+1 -> (T,) index of the linked candidate or -1.
 
     One candidate in the search region is taken; with several, the smoothest acceleration wins
     (the distance to the constant-acceleration prediction); with ``last`` (T, D) positions at t and
     ``next_points`` (K, D) of frame t+2, candidates whose own t+2 region holds exactly one point are
-    preferred, as in the original four-frame method.  Conflicts: greedy global assignment.
+    preferred, as in the original four-frame method.  Conflicts: greedy global assignment; with
+    ``exclusive`` a candidate that is the nearest one of several tracks is given to none of them.
     """
     T = pred.shape[0]
     out = np.full(T, -1, dtype=np.int64)
@@ -133,6 +139,27 @@ def match(pred: np.ndarray, points: np.ndarray, radius: float | np.ndarray,
         cost = cost + np.where(ambiguous & (counts != 1), 1e6, 0.0)
     r_sel, c_sel = greedy_assign(tr, pt, cost)
     out[r_sel] = c_sel
+    if exclusive:
+        # a candidate that is the nearest of two or more tracks is ambiguous (e.g. two markers
+        # merged into one blob): nobody gets it
+        # (two markers merged into one blob): unless it is clearly one track's (a third of the
+        # other's distance, the case of a marker simply hidden behind another) nobody gets it
+        order = np.lexsort((cost, tr))
+        first = order[np.r_[True, tr[order][1:] != tr[order][:-1]]]
+        fp, fc = pt[first], dist[first]
+        o2 = np.lexsort((fc, fp))
+        fp, fc = fp[o2], fc[o2]
+        start = np.r_[True, fp[1:] != fp[:-1]]
+        d1 = np.full(points.shape[0], np.inf)
+        d2 = np.full(points.shape[0], np.inf)
+        d1[fp[start]] = fc[start]
+        second = np.flatnonzero(~start & np.r_[False, start[:-1]])  # the second entry of each run
+        d2[fp[second]] = fc[second]
+        got = out >= 0
+        blob = out[got]
+        unclear = np.isfinite(d2[blob]) & (d1[blob] * 3.0 > d2[blob])
+        idx = np.flatnonzero(got)[unclear]
+        out[idx] = -1
     return out
 
 

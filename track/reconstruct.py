@@ -185,11 +185,14 @@ def _pair_candidates(cams: CameraSet, up: list[np.ndarray], avail: list[np.ndarr
 
 
 def reconstruct(cams: CameraSet, cfg: TrackerConfig, xn: list[np.ndarray], avail: list[np.ndarray] | None = None,
-                min_support: int | None = None) -> Points:
+                min_support: int | None = None,
+                near: tuple[np.ndarray, np.ndarray] | None = None) -> Points:
     """Per-camera (N_c, 2) normalised blobs (and (N_c,) bool availability) -> new :class:`Points`.
 
     Every available blob is used by at most one point; points have >= ``min_support`` cameras
-    (default ``cfg.min_cameras``) and every observation within ``cfg.reprojection_px``.
+    (default ``cfg.min_cameras``) and every observation within ``cfg.reprojection_px``.  With
+    ``near`` = ((U, 3) mm, (U,) mm radii), points with fewer than ``cfg.min_cameras`` cameras are
+    kept only within a radius of one of those positions (the binocular step of tracking).
     """
     C = cams.n
     min_support = cfg.min_cameras if min_support is None else min_support
@@ -213,8 +216,19 @@ def reconstruct(cams: CameraSet, cfg: TrackerConfig, xn: list[np.ndarray], avail
     # reprojection into every camera: the nearest available blob within the bound joins
     join_px = cfg.reprojection_px + cfg.epipolar_px  # seeds are two-view points: be generous once
     obs = _join(cams, up, avail, X, obs, join_px)
-    obs = obs[:, np.sum(obs >= 0, axis=0) >= min_support]
-    X, obs, res = _refine(cams, cfg, xn, obs)
+    sup = np.sum(obs >= 0, axis=0)
+    keep = sup >= min_support
+    if near is not None and min_support < cfg.min_cameras:
+        # weak (few-camera) candidates are only wanted close to where a lost track is expected
+        weak = keep & (sup < cfg.min_cameras)
+        if np.any(weak):
+            ok_w = np.zeros(int(weak.sum()), bool)
+            if near[0].shape[0]:
+                d, i = cKDTree(near[0]).query(X[weak], k=1)
+                ok_w = d <= near[1][np.minimum(i, near[0].shape[0] - 1)]
+            keep[np.flatnonzero(weak)[~ok_w]] = False
+    obs = obs[:, keep]
+    X, obs, res = _refine(cams, cfg, xn, obs, final=False)
     ok = (np.sum(obs >= 0, axis=0) >= min_support) & cams.in_volume(X)
     X, obs, res = X[ok], obs[:, ok], res[ok]
     if X.shape[0] == 0:
@@ -248,30 +262,93 @@ def _join(cams: CameraSet, up: list[np.ndarray], avail: list[np.ndarray], X: np.
     return obs
 
 
-def _refine(cams: CameraSet, cfg: TrackerConfig, xn: list[np.ndarray],
-            obs: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Triangulate from all observations, drop the worst observation above the bound, repeat once."""
+def _screen(cams: CameraSet, cfg: TrackerConfig, x: np.ndarray, mask: np.ndarray) -> np.ndarray:
+    """DLT + LM, whatever the configured methods: the triangulation used to judge observations."""
+    return refine_lm(cams.P, cams.f, x, mask, dlt(cams.P, x, mask), max(1, cfg.lm_iterations))
+
+
+def _leave_one_out(cams: CameraSet, cfg: TrackerConfig, x: np.ndarray, mask: np.ndarray) -> np.ndarray:
+    """(C, S, 2), (C, S) -> (C, S) px: each view's error against the point triangulated without it (0 elsewhere)."""
+    C, S = mask.shape
+    out = np.zeros((C, S))
+    for c in range(C):
+        sub = np.flatnonzero(mask[c])
+        if sub.size == 0:
+            continue
+        m = mask[:, sub].copy()
+        m[c] = False
+        Xc = _screen(cams, cfg, x[:, sub], m)
+        e = reprojection_errors(cams.P[c:c + 1], cams.f[c:c + 1], x[c:c + 1, sub], mask[c:c + 1, sub], Xc)[0]
+        out[c, sub] = np.where(np.isfinite(e), e, 1e6)
+    return out
+
+
+def _refine(cams: CameraSet, cfg: TrackerConfig, xn: list[np.ndarray], obs: np.ndarray,
+            final: bool = True) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(C, M) observations -> X (M, 3) mm, obs with outliers removed (-1), residual (M,) RMS px.
+
+    Triangulates from all observations, drops the worst one while it exceeds the bound (twice at
+    most, never below two views) and re-triangulates those points; ``final`` applies the
+    configured triangulation methods to the result.  Points left with an observation over the
+    bound, or fewer than two, lose all observations (obs column all -1, residual inf).
+    """
     obs = obs.copy()
+    M = obs.shape[1]
+    x, mask = gather(xn, obs)
+    X = _screen(cams, cfg, x, mask)
+    err = reprojection_errors(cams.P, cams.f, x, mask, X)
+    cols = np.arange(M)
     for _ in range(2):
-        x, mask = gather(xn, obs)
-        X = triangulate_obs(cams, cfg, x, mask)
-        err = reprojection_errors(cams.P, cams.f, x, mask, X)
-        err_f = np.where(np.isfinite(err), err, -1.0)
+        if M == 0:
+            break
+        err_f = np.where(mask, np.where(np.isfinite(err), err, np.inf), -1.0)
         worst = np.argmax(err_f, axis=0)
-        cols = np.arange(obs.shape[1])
-        bad = err_f[worst, cols] > cfg.reprojection_px
-        bad &= mask.sum(axis=0) > 2  # a two-view point cannot lose a view; judged by residual below
+        w = err_f[worst, cols]
+        n = mask.sum(axis=0)
+        # relative test: a merged or wrong blob stands out against the other views' residuals
+        with np.errstate(invalid="ignore", divide="ignore"):
+            rest = np.sqrt((np.sum(np.where(mask, np.minimum(err_f, 1e6) ** 2, 0.0), axis=0) - w * w)
+                           / np.maximum(n - 1, 1))
+        rel = np.maximum(cfg.outlier_floor_px, cfg.outlier_ratio * rest)
+        bad = ((w > cfg.reprojection_px) | (w > rel)) & (n > 2)
+        # the least-squares fit spreads one bad view over all: where the worst view is above the
+        # floor, judge each view against the fit without it (leave one out)
+        sus = (np.flatnonzero(~bad & (n > 3) & (w > cfg.outlier_floor_px)) if final and cfg.leave_one_out
+               else np.zeros(0, np.int64))
+        if sus.size:
+            loo = _leave_one_out(cams, cfg, x[:, sus], mask[:, sus])
+            lw = np.argmax(loo, axis=0)
+            lv = loo[lw, np.arange(sus.size)]
+            srt = np.sort(loo, axis=0)
+            second = srt[-2] if srt.shape[0] >= 2 else np.zeros(sus.size)
+            hit = (lv > cfg.reprojection_px) | (lv > np.maximum(2 * cfg.outlier_floor_px,
+                                                                  cfg.outlier_ratio * second))
+            bad[sus[hit]] = True
+            worst[sus[hit]] = lw[hit]
         if not np.any(bad):
             break
-        obs[worst[bad], cols[bad]] = -1
-    x, mask = gather(xn, obs)
-    X = triangulate_obs(cams, cfg, x, mask)
-    err = reprojection_errors(cams.P, cams.f, x, mask, X)
-    with np.errstate(invalid="ignore"):
-        res = np.sqrt(np.nanmean(err * err, axis=0)) if err.size else np.zeros(obs.shape[1])
-        over = np.nanmax(np.where(mask, err, 0.0), axis=0) > cfg.reprojection_px if err.size else res > 0
-    obs[:, over | ~np.isfinite(res)] = -1
-    return X, obs, np.where(np.isfinite(res), res, np.inf)
+        sub = cols[bad]
+        mask[worst[bad], sub] = False
+        obs[worst[bad], sub] = -1
+        X[sub] = _screen(cams, cfg, x[:, sub], mask[:, sub])
+        err[:, sub] = reprojection_errors(cams.P, cams.f, x[:, sub], mask[:, sub], X[sub])
+    if final and M:
+        n = mask.sum(axis=0)
+        redo = np.zeros(M, bool)
+        if cfg.two_view != "dlt_lm":
+            redo |= n == 2
+        if cfg.triangulation != "dlt_lm" or cfg.lm_iterations < 1:
+            redo |= n > 2
+        if np.any(redo):
+            X[redo] = triangulate_obs(cams, cfg, x[:, redo], mask[:, redo])
+            err[:, redo] = reprojection_errors(cams.P, cams.f, x[:, redo], mask[:, redo], X[redo])
+    err = np.where(mask, np.where(np.isfinite(err), err, np.inf), 0.0)
+    n = mask.sum(axis=0)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        res = np.sqrt(np.sum(err * err, axis=0) / n)
+    bad = (n < 2) | (np.max(err, axis=0, initial=0.0) > cfg.reprojection_px) | ~np.isfinite(res)
+    obs[:, bad] = -1
+    return X, obs, np.where(bad, np.inf, res)
 
 
 def _select(obs: np.ndarray, res: np.ndarray, up: list[np.ndarray], min_support: int) -> np.ndarray:

@@ -44,13 +44,15 @@ _CAM_OFFSET_PX = 1.0e5  # separates cameras in one KD tree: no search region spa
 class TrackFrame:
     """One frame's published markers (K of them).
 
-    ids (K,) int64, X (K, 3) mm, residual (K,) px RMS (-1 when predicted), cameras (C, K) bool,
+    ids (K,) int64, X (K, 3) mm, residual (K,) px RMS reprojection error (-1 when predicted),
+    residual_mm (K,) the same as a distance to the rays at the marker's depth, cameras (C, K) bool,
     flags (K,) uint8 (FLAG_*).
     """
 
     ids: np.ndarray
     X: np.ndarray
     residual: np.ndarray
+    residual_mm: np.ndarray
     cameras: np.ndarray
     flags: np.ndarray
 
@@ -112,6 +114,9 @@ class Tracker:
         limit = cfg.search_3d_mm * np.where(own, 1.0, np.where(self.missing > 0, grow, cfg.search_scale))
         with np.errstate(invalid="ignore"):
             linked = (support >= 2) & (jump <= limit) & cams.in_volume(X)
+            # two views fix depth poorly and have no redundancy against a wrong blob: hold them
+            # closer to the prediction
+            linked &= (support >= 3) | (jump <= cfg.two_camera_jump_mm)
         # a 2-camera link continues a track only near its prediction: a drifting prediction
         # would too easily meet an epipolar-consistent pair of other markers' blobs
         linked &= (support >= 3) | (cfg.two_camera & (own | (self.missing > 0)))
@@ -121,10 +126,14 @@ class Tracker:
             claimed = obs[k, linked]
             avail[k][claimed] = False
         # 2: binocular and new reconstruction from the unclaimed blobs
-        new = reconstruct(cams, cfg, xn, avail, min_support=2 if cfg.two_camera else cfg.min_cameras)
+        unl = np.flatnonzero(~linked)
+        near = None
+        if cfg.min_cameras > 2:
+            r_near = cfg.search_3d_mm * cfg.search_scale * (1.0 + 0.25 * self.missing[unl])
+            near = (pred[unl], r_near)
+        new = reconstruct(cams, cfg, xn, avail, min_support=2 if cfg.two_camera else cfg.min_cameras, near=near)
         new = self._drop_duplicates(new, X[linked])
         # 3: 3D tracking of the unlinked tracks against the new points, then with enlarged regions
-        unl = np.flatnonzero(~linked)
         taken = np.zeros(new.X.shape[0], bool)
         if unl.size and new.X.shape[0]:
             # the region grows with the gap (prediction error grows with it), but slowly: a lost
@@ -171,7 +180,7 @@ class Tracker:
         cam_of = np.repeat(np.arange(C), sizes)
         pts = np.concatenate(up).reshape(-1, 2) + np.stack([cam_of * _CAM_OFFSET_PX, np.zeros(cam_of.size)], 1)
         qq = (q + np.stack([np.arange(C) * _CAM_OFFSET_PX, np.zeros(C)], 1)[:, None, :]).reshape(C * T, 2)
-        a = ptv.match(qq, pts, np.tile(radius, C), tree=cKDTree(pts))
+        a = ptv.match(qq, pts, np.tile(radius, C), tree=cKDTree(pts), exclusive=True)
         a = a.reshape(C, T)
         hit = a >= 0
         out = np.full((C, T), -1, np.int64)
@@ -267,8 +276,14 @@ class Tracker:
         flags[old:] |= FLAG_NEW
         residual = np.where(measured, self._res, -1.0)
         cams_mask = (self._obs >= 0) & measured[None, :]
-        return TrackFrame(ids=self.ids[show].copy(), X=self.hist[show, 2].copy(), residual=residual[show],
-                          cameras=cams_mask[:, show], flags=flags[show])
+        Xs = self.hist[show, 2].copy()
+        cm = cams_mask[:, show]
+        _, z = _project_px(self.cams, Xs)
+        mm_per_px = np.where(cm, z / self.cams.f.mean(axis=1)[:, None], 0.0).sum(axis=0) / np.maximum(1, cm.sum(0))
+        res_px = residual[show]
+        res_mm = np.where(res_px >= 0, res_px * mm_per_px, -1.0)
+        return TrackFrame(ids=self.ids[show].copy(), X=Xs, residual=res_px, residual_mm=res_mm,
+                          cameras=cm, flags=flags[show])
 
 
 def _project_px(cams: CameraSet, X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

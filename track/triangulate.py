@@ -37,9 +37,9 @@ def dlt(P: np.ndarray, x: np.ndarray, mask: np.ndarray) -> np.ndarray:
     w = mask.astype(np.float64)
     # rows: x * P3 - P1 and y * P3 - P2, weighted by the mask: (C, N, 2, 4)
     rows = xc[..., None] * Ps[:, None, 2:3, :] - Ps[:, None, 0:2, :]
-    rows = rows * w[..., None, None]
+    rows *= w[..., None, None]
     A = rows.transpose(1, 0, 2, 3).reshape(N, 2 * C, 4)
-    M = np.einsum("nki,nkj->nij", A, A)
+    M = np.matmul(A.transpose(0, 2, 1), A)
     _, vecs = np.linalg.eigh(M)
     Xh = vecs[:, :, 0]
     with np.errstate(divide="ignore", invalid="ignore"):
@@ -50,7 +50,7 @@ def dlt(P: np.ndarray, x: np.ndarray, mask: np.ndarray) -> np.ndarray:
 
 def project_normalised(P: np.ndarray, X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(C, 3, 4), (N, 3) mm -> (C, N, 2) normalised coordinates and (C, N) depth mm."""
-    Xc = np.einsum("cij,nj->cni", P[:, :, :3], X) + P[:, None, :, 3]
+    Xc = np.matmul(X[None], P[:, :, :3].transpose(0, 2, 1)) + P[:, None, :, 3]
     z = Xc[..., 2]
     with np.errstate(divide="ignore", invalid="ignore"):
         return Xc[..., :2] / z[..., None], z
@@ -76,39 +76,46 @@ def refine_lm(P: np.ndarray, f: np.ndarray, x: np.ndarray, mask: np.ndarray, X0:
     """
     X = np.array(X0, dtype=np.float64, copy=True)
     N = X.shape[0]
+    C = P.shape[0]
     if N == 0:
         return X
     ok = np.all(np.isfinite(X), axis=1)
     X[~ok] = 0.0
-    w = mask.astype(np.float64)
     xc = _clean(x, mask)
     R, t = P[:, :, :3], P[:, :, 3]
+    RT = R.transpose(0, 2, 1)
+    fw = f[:, None, :] * mask[..., None]  # (C, N, 2): px scale, zero where not observed
     lam = np.full(N, _LM_LAMBDA0)
+    eye = np.eye(3)
 
-    def cost_and_parts(Xq: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        Xc = np.einsum("cij,nj->cni", R, Xq) + t[:, None, :]
+    def parts(Xq: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        Xc = np.matmul(Xq[None], RT) + t[:, None, :]
         z = Xc[..., 2]
         zs = np.where(np.abs(z) > 1e-9, z, 1e-9)
         u = Xc[..., :2] / zs[..., None]
-        r = (u - xc) * f[:, None, :] * w[..., None]  # (C, N, 2) px
-        return np.einsum("cnk,cnk->n", r, r), r, u, zs
+        r = (u - xc) * fw  # (C, N, 2) px
+        return (r * r).sum(axis=(0, 2)), r, u, zs
 
-    cost, r, u, z = cost_and_parts(X)
+    cost, r, u, z = parts(X)
     for _ in range(iterations):
         # d(u_k)/dX = f_k (R_k - u_k R_2) / z, rows k = 0, 1: (C, N, 2, 3)
-        J = (R[:, None, :2, :] - u[..., None] * R[:, None, 2:3, :]) / z[..., None, None]
-        J = J * (f[:, None, :, None] * w[..., None, None])
-        JTJ = np.einsum("cnki,cnkj->nij", J, J)
-        JTr = np.einsum("cnki,cnk->ni", J, r)
-        diag = np.einsum("nii->ni", JTJ)
-        A = JTJ + (lam[:, None] * (diag + 1e-12))[:, :, None] * np.eye(3)
-        step = np.linalg.solve(A, -JTr[..., None])[..., 0]
+        J = (R[:, None, :2, :] - u[..., None] * R[:, None, 2:3, :]) * (fw / z[..., None])[..., None]
+        Jr = J.transpose(1, 0, 2, 3).reshape(N, 2 * C, 3)
+        JrT = Jr.transpose(0, 2, 1)
+        JTJ = np.matmul(JrT, Jr)
+        JTr = np.matmul(JrT, r.transpose(1, 0, 2).reshape(N, 2 * C, 1))
+        diag = JTJ[:, [0, 1, 2], [0, 1, 2]]
+        A = JTJ + (lam[:, None] * (diag + 1e-12))[:, :, None] * eye
+        step = np.linalg.solve(A, -JTr)[..., 0]
         Xn = X + step
-        cost_n, r_n, u_n, z_n = cost_and_parts(Xn)
+        cost_n, r_n, u_n, z_n = parts(Xn)
         better = cost_n < cost
-        X[better] = Xn[better]
-        cost = np.where(better, cost_n, cost)
-        r[:, better], u[:, better], z[:, better] = r_n[:, better], u_n[:, better], z_n[:, better]
+        if np.all(better):
+            X, cost, r, u, z = Xn, cost_n, r_n, u_n, z_n
+        else:
+            X[better] = Xn[better]
+            cost = np.where(better, cost_n, cost)
+            r[:, better], u[:, better], z[:, better] = r_n[:, better], u_n[:, better], z_n[:, better]
         lam = np.where(better, lam * 0.1, lam * 10.0)
     X[~ok] = np.nan
     return X
@@ -176,13 +183,13 @@ def midpoint_multi(P: np.ndarray, x: np.ndarray, mask: np.ndarray) -> np.ndarray
 
 
 def _hs_frame(x: np.ndarray, e: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Per point: translation to the origin then rotation taking the epipole to (1, 0, f).
+    """Per point: translation to the origin then rotation taking the epipole (N, 3) to (s, 0, e3).
 
     Returns T (N, 3, 3) = R_e @ T_x and the transformed epipole (N, 3)."""
     N = x.shape[0]
     T = np.tile(np.eye(3), (N, 1, 1))
     T[:, 0, 2], T[:, 1, 2] = -x[:, 0], -x[:, 1]
-    et = np.einsum("nij,j->ni", T, e)
+    et = np.einsum("nij,nj->ni", T, e)
     s = np.hypot(et[:, 0], et[:, 1])
     s = np.where(s > 0, s, 1.0)
     c, sn = et[:, 0] / s, et[:, 1] / s
@@ -192,20 +199,22 @@ def _hs_frame(x: np.ndarray, e: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 def hartley_sturm(F: np.ndarray, x1: np.ndarray, x2: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(3, 3) F with ``x2^T F x1 = 0``, (N, 2), (N, 2) -> corrected (N, 2), (N, 2) (same units).
+    """(3, 3) or (N, 3, 3) F with ``x2^T F x1 = 0``, (N, 2), (N, 2) -> corrected (N, 2), (N, 2).
 
     Optimal two-view correction (Hartley-Zisserman algorithm 12.1): moves both points onto a
     pair of corresponding epipolar lines ``l(t)`` minimising ``d(x1, l1(t))^2 + d(x2, l2(t))^2``;
     t is the best real root of a degree-6 polynomial (companion-matrix eigenvalues, batched)
     or t = infinity.  Triangulating the corrected pair with :func:`dlt` is then exact.
+    Coordinates are in the units F was made for (undistorted px, or normalised with F = E).
     """
     N = x1.shape[0]
     if N == 0:
         return x1.copy(), x2.copy()
+    F = np.broadcast_to(np.asarray(F, dtype=np.float64), (N, 3, 3))
     _, _, Vt = np.linalg.svd(F)
-    e1 = Vt[-1]  # F e1 = 0
-    _, _, Vt2 = np.linalg.svd(F.T)
-    e2 = Vt2[-1]  # F^T e2 = 0
+    e1 = Vt[:, -1]  # F e1 = 0
+    _, _, Vt2 = np.linalg.svd(F.transpose(0, 2, 1))
+    e2 = Vt2[:, -1]  # F^T e2 = 0
     # per point: move x to the origin and rotate its epipole onto the x axis (HZ steps i-v)
     T1, et1 = _hs_frame(x1, e1)
     T2, et2 = _hs_frame(x2, e2)
@@ -214,7 +223,7 @@ def hartley_sturm(F: np.ndarray, x1: np.ndarray, x2: np.ndarray) -> tuple[np.nda
     f1 = et1[:, 2] / np.where(n1 > 0, n1, 1.0)
     f2 = et2[:, 2] / np.where(n2 > 0, n2, 1.0)
     # F' = T2^-T F T1^-1
-    Fp = np.einsum("nji,jk,nkl->nil", np.linalg.inv(T2), F, np.linalg.inv(T1))
+    Fp = np.einsum("nji,njk,nkl->nil", np.linalg.inv(T2), F, np.linalg.inv(T1))
     a, b, c, d = Fp[:, 1, 1], Fp[:, 1, 2], Fp[:, 2, 1], Fp[:, 2, 2]
     ff1, ff2 = f1 * f1, f2 * f2
     poly = np.zeros((N, 7))

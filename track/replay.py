@@ -1,0 +1,144 @@
+"""Replay a recorded session through the live pipeline: file-backend workers -> ZeroMQ -> tracker.
+
+``replay(session, out)`` writes a rig for the replay (every camera a ``file`` source of the
+session, paced as fast as the pipeline runs, frame numbers as recorded), binds the tracker's
+sockets on free loopback ports, starts one worker process per camera (acquire.worker: the same
+capture loop as live, detecting again unless ``use_blobs``), and tracks until every recorded frame
+is assembled.  The frame assembler waits for exactly the cameras that recorded each frame (no
+deadline), and no socket drops (unbounded queues), so the result does not depend on timing:
+replaying twice gives identical markers.csv.  With ``use_blobs`` the workers read a blobs-only
+view of the session (frames.csv + blobs.csv, no images), so nothing is decoded or detected.
+
+Not here: the tracker loop (track.tracker), the worker (acquire.worker).
+"""
+
+from __future__ import annotations
+
+import multiprocessing as mp
+import os
+import shutil
+import tempfile
+import time
+from collections.abc import Mapping
+from dataclasses import replace
+from pathlib import Path
+from typing import Any
+
+import zmq
+
+from acquire.errors import SessionError
+from acquire.rig import Rig, save_rig
+from acquire.session import SessionReader
+
+from .tracker import TrackerService, TrackerSpec
+
+
+def _worker_main(spec: Any, use_blobs: bool) -> int:
+    """One replay worker process: the live CaptureWorker on a file source; flushes before exit."""
+    from acquire.worker import build_worker, make_detector
+
+    ctx = zmq.Context()
+    try:
+        worker = build_worker(spec, ctx, detector_factory=(lambda cam: None) if use_blobs else make_detector)
+        try:
+            code = worker.run()
+            if worker.push is not None:
+                worker.push.close(linger=30_000)  # deliver every packet before the process ends
+            return code
+        finally:
+            worker.close()
+            worker.source.close()
+    finally:
+        ctx.term()
+
+
+def _blobs_view(reader: SessionReader, folder: Path) -> Path:
+    """A session folder with frames.csv + blobs.csv of every camera (symlinks) and no images."""
+    folder.mkdir(parents=True)
+    for name in ("session.json", reader.meta.get("rig", "rig.yaml")):
+        shutil.copy(reader.path / name, folder / name)
+    for cam in reader.camera_ids:
+        src = reader.path / cam
+        if not (src / "blobs.csv").is_file():
+            raise SessionError(f"{src}: no blobs.csv; replay without --blobs to detect from the images")
+        (folder / cam).mkdir()
+        for name in ("frames.csv", "blobs.csv"):
+            os.symlink((src / name).resolve(), folder / cam / name)
+    return folder
+
+
+def replay_rig(reader: SessionReader, source_session: Path) -> Rig:
+    """The session's rig with every camera a fast file source of ``source_session``."""
+    rig = reader.rig
+    cams = []
+    for cam in rig.cameras:
+        if cam.id not in reader.camera_ids:
+            continue
+        cams.append(replace(cam, backend="file",
+                            source={"session": str(source_session.resolve()), "camera": cam.id, "pace": "fast"}))
+    # hardware sync: a worker numbers frames as recorded (a software trigger master is not involved)
+    return replace(rig.with_cameras(cams), sync=replace(rig.sync, mode="hardware"), network={})
+
+
+def replay(session: str | Path, out: str | Path, use_blobs: bool = False,
+           overrides: Mapping[str, Any] | None = None, progress: bool = True) -> dict[str, Any]:
+    """Replay ``session`` into ``out`` (markers.csv, markers.c3d, report.json); returns the report."""
+    from acquire.worker import WorkerSpec
+
+    reader = SessionReader(session)
+    out = Path(out)
+    if not use_blobs:
+        for cam in reader.camera_ids:
+            if not reader.camera(cam).has_images:
+                raise SessionError(f"{reader.path / cam}: no images recorded; use --blobs to replay the blobs")
+    out.mkdir(parents=True, exist_ok=True)
+    with tempfile.TemporaryDirectory(prefix="cagecap-replay-") as tmp:
+        source = _blobs_view(reader, Path(tmp) / "session") if use_blobs else reader.path
+        rig_path = Path(tmp) / "replay-rig.yaml"
+        save_rig(replay_rig(reader, source), rig_path, header="written by cagecap replay")
+        spec = TrackerSpec(rig_path=str(rig_path), blobs_endpoint="tcp://127.0.0.1:*", frames_endpoint="tcp://127.0.0.1:*",
+                           stats_endpoint="tcp://127.0.0.1:*", out=str(out), overrides=dict(overrides or {}),
+                           session=str(reader.path), rcv_hwm=0)
+        ctx = zmq.Context()
+        procs: list[Any] = []
+        try:
+            with TrackerService(spec, ctx) as svc:
+                bar = _progress(svc.n_expected or 0, progress)
+                if bar is not None:
+                    svc.on_frame = lambda _f: bar.update(1)
+                spawn = mp.get_context("spawn")
+                for cam in reader.camera_ids:
+                    ws = WorkerSpec(rig_path=str(rig_path), camera_id=cam, blobs_endpoint=svc.blobs_endpoint,
+                                    stats_endpoint=svc.stats_endpoint, control_bind="", send_hwm=0,
+                                    heartbeat_s=0.2, queue_frames=64)
+                    p = spawn.Process(target=_worker_main, args=(ws, use_blobs), name=f"replay-{cam}", daemon=True)
+                    p.start()
+                    procs.append(p)
+                t0 = time.monotonic()
+                svc.run(done=lambda: all(not p.is_alive() for p in procs))
+                wall = time.monotonic() - t0
+                for p in procs:
+                    p.join(10)
+                if bar is not None:
+                    bar.close()
+                realtime = (svc.frames_done / float(reader.fps)) / max(wall, 1e-9)
+                svc.extra_report["replay"] = {"wall_s": round(wall, 3), "use_blobs": use_blobs,
+                                              "realtime_factor": round(realtime, 3),
+                                              "worker_exit_codes": {c: p.exitcode for c, p in
+                                                                    zip(reader.camera_ids, procs)}}
+                report = svc.report()
+        finally:
+            for p in procs:
+                if p.is_alive():
+                    p.terminate()
+                    p.join(5)
+            ctx.destroy(linger=0)
+    return report
+
+
+def _progress(total: int, enabled: bool) -> Any:
+    if not enabled:
+        return None
+    from tqdm import tqdm
+
+    return tqdm(total=total, unit="frame", desc="replay", leave=False)

@@ -1,0 +1,345 @@
+"""The tracker process: blob packets in (ZeroMQ PULL), 3D frames out (ZeroMQ PUB) and recorded.
+
+``run_tracker(spec)`` is the process entry point (``cagecap tracker`` and replay use it);
+:class:`TrackerService` is the same loop with its parts reachable for tests.  The loop polls the
+PULL socket until the oldest pending frame's deadline, feeds packets to the
+:class:`~track.assembly.FrameAssembler`, runs each closed frame through the :class:`Pipeline`
+(undistort -> track.tracking), publishes a ``Frame3D`` (and a ``SceneDescription`` when the set
+of markers changes, and every second for late joiners), and optionally records markers.csv /
+markers.c3d / report.json.  Worker heartbeats (``WorkerStats``) are read when a stats endpoint is
+bound, so the report can give drops by the workers' causes next to the tracker's own (late,
+missing).
+
+Not here: the algorithms (track.tracking, track.reconstruct), the CLI (track.cli).
+"""
+
+from __future__ import annotations
+
+import math
+import signal
+import threading
+import time
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import zmq
+
+from acquire import wire
+from acquire.errors import CagecapError, ConfigError
+from acquire.rig import Rig, load_rig
+from detect.blobs import blobs_xy
+
+from .assembly import AssembledFrame, FrameAssembler
+from .config import TrackerConfig
+from .outputs import MarkerRecording, timing_summary, write_report
+from .reconstruct import CameraSet
+from .tracking import Tracker, TrackFrame
+
+DEFAULT_BLOBS_ENDPOINT = "tcp://127.0.0.1:5555"
+DEFAULT_FRAMES_ENDPOINT = "tcp://127.0.0.1:5557"
+_DESCRIPTION_EVERY_NS = 1_000_000_000
+
+
+@dataclass(frozen=True)
+class TrackerSpec:
+    """Everything one tracker process needs (picklable)."""
+
+    rig_path: str
+    blobs_endpoint: str | None = None      # PULL binds here (workers connect); default rig network / 5555
+    frames_endpoint: str | None = None     # PUB binds here; default rig network / 5557; "" = no PUB
+    stats_endpoint: str | None = None      # SUB binds here for worker heartbeats (replay; live: the server)
+    out: str | None = None                 # record markers.csv / markers.c3d / report.json here
+    seconds: float | None = None
+    max_frames: int | None = None
+    overrides: Mapping[str, Any] = field(default_factory=dict)  # tracker settings over the rig's
+    session: str | None = None             # replay: wait for exactly the frames each camera recorded
+    idle_exit_s: float | None = None       # stop when no packet came for this long (after the first)
+    rcv_hwm: int = 10000
+
+
+class Pipeline:
+    """Per frame: per-camera blobs (px) -> undistorted normalised -> tracked 3D markers."""
+
+    def __init__(self, rig: Rig, cfg: TrackerConfig):
+        self.cfg = cfg
+        self.cams = CameraSet.from_models(rig.models(), rig.volume_mm, cfg.volume_margin_mm)
+        self.tracker = Tracker(self.cams, cfg)
+        self._empty = np.zeros((0, 2))
+
+    def normalise(self, packets: list[wire.BlobPacket | None]) -> list[np.ndarray]:
+        return [self._empty if p is None or p.blobs.size == 0 else self.cams.normalise(k, blobs_xy(p.blobs))
+                for k, p in enumerate(packets)]
+
+    def process(self, frame: AssembledFrame) -> TrackFrame:
+        return self.tracker.step(self.normalise(frame.packets))
+
+    def labels(self, ids: np.ndarray) -> tuple[str, ...]:
+        return tuple(f"{self.cfg.label_prefix}{int(i):04d}" for i in ids)
+
+
+class TrackerService:
+    """The tracker loop with its sockets; a context manager (sockets closed on exit)."""
+
+    def __init__(self, spec: TrackerSpec, ctx: zmq.Context, rig: Rig | None = None):
+        self.spec = spec
+        self.rig = rig or load_rig(spec.rig_path)
+        cfg = TrackerConfig.from_mapping(self.rig.tracker, self.rig.source_path)
+        self.cfg = cfg.with_overrides(**dict(spec.overrides)) if spec.overrides else cfg
+        self.pipeline = Pipeline(self.rig, self.cfg)
+        self.ctx = ctx
+        net = self.rig.network
+        expected = None
+        first_frame = None
+        self.n_expected: int | None = None
+        if spec.session:
+            from acquire.session import SessionReader
+
+            reader = SessionReader(spec.session)
+            expected = {c: set(int(f) for f in reader.camera(c).frames) for c in reader.camera_ids}
+            first_frame = reader.frame_range()[0]
+            self.n_expected = len(set().union(*expected.values())) if expected else 0
+        deadline = math.inf if spec.session else self.cfg.deadline_periods
+        self.assembler = FrameAssembler(self.rig.camera_ids, float(self.rig.fps), deadline,
+                                        self.cfg.dead_after_frames, by_timestamp=self.rig.sync.mode == "freerun",
+                                        expected=expected)
+        self.pull = ctx.socket(zmq.PULL)
+        self.pull.setsockopt(zmq.LINGER, 0)
+        self.pull.setsockopt(zmq.RCVHWM, spec.rcv_hwm)
+        self.sockets: list[zmq.Socket] = [self.pull]
+        try:
+            self.blobs_endpoint = _bind(self.pull, spec.blobs_endpoint or net.get("blobs_endpoint")
+                                        or DEFAULT_BLOBS_ENDPOINT, "blobs")
+            self.pub: zmq.Socket | None = None
+            self.frames_endpoint = ""
+            fe = spec.frames_endpoint if spec.frames_endpoint is not None else (net.get("frames_endpoint")
+                                                                               or DEFAULT_FRAMES_ENDPOINT)
+            if fe:
+                self.pub = ctx.socket(zmq.PUB)
+                self.pub.setsockopt(zmq.LINGER, 0)
+                self.sockets.append(self.pub)
+                self.frames_endpoint = _bind(self.pub, fe, "frames")
+            self.sub: zmq.Socket | None = None
+            self.stats_endpoint = ""
+            if spec.stats_endpoint:
+                self.sub = ctx.socket(zmq.SUB)
+                self.sub.setsockopt(zmq.LINGER, 0)
+                self.sub.setsockopt(zmq.SUBSCRIBE, b"stats")
+                self.sockets.append(self.sub)
+                self.stats_endpoint = _bind(self.sub, spec.stats_endpoint, "stats")
+        except BaseException:
+            self.close()
+            raise
+        self.recording = (MarkerRecording(spec.out, self.rig.fps, self.cfg.label_prefix, first_frame)
+                          if spec.out else None)
+        self.decoder = wire.SafeDecoder()
+        self.worker_stats: dict[str, wire.WorkerStats] = {}
+        self.seq = 0
+        self.revision = 0
+        self._known_ids: set[int] = set()
+        self._last_description = 0
+        self.process_ms: list[float] = []
+        self.latency_ms: list[float] = []   # last camera's frame at its host -> published
+        self.wait_ms: list[float] = []      # first packet arrival -> frame closed
+        self.frames_done = 0
+        self.markers_published = 0
+        self._last_packet_mono = 0
+        self.on_frame: Callable[[int], None] | None = None
+        self.extra_report: dict[str, Any] = {}
+
+    # ------------------------------------------------------------------ loop
+    def run(self, stop: threading.Event | None = None, done: Callable[[], bool] | None = None) -> int:
+        """Track until stop / seconds / max_frames / all expected frames / ``done()`` and drained."""
+        stop = stop or threading.Event()
+        poller = zmq.Poller()
+        poller.register(self.pull, zmq.POLLIN)
+        if self.sub is not None:
+            poller.register(self.sub, zmq.POLLIN)
+        t_end = None if self.spec.seconds is None else time.monotonic() + self.spec.seconds
+        quiet_since: int | None = None
+        while not stop.is_set():
+            now = time.monotonic_ns()
+            dl = self.assembler.next_deadline_ns()
+            timeout_ms = 50 if not math.isfinite(dl) else max(0, min(50, int(math.ceil((dl - now) / 1e6))))
+            events = dict(poller.poll(timeout_ms))
+            if self.sub is not None and self.sub in events:
+                self._read_stats()
+            got = False
+            if self.pull in events:
+                got = self._read_packets()
+            now = time.monotonic_ns()
+            for fr in self.assembler.pop_ready(now):
+                self._handle(fr)
+            if self._finished():
+                break
+            if t_end is not None and time.monotonic() >= t_end:
+                break
+            if got:
+                quiet_since = None
+            elif quiet_since is None:
+                quiet_since = now
+            idle = (now - quiet_since) / 1e9 if quiet_since is not None else 0.0
+            if done is not None and done() and idle > 0.3:
+                break  # every source finished and nothing is in flight
+            if (self.spec.idle_exit_s is not None and self._last_packet_mono
+                    and (now - self._last_packet_mono) / 1e9 > self.spec.idle_exit_s):
+                break
+        for fr in self.assembler.flush(time.monotonic_ns()):
+            self._handle(fr)
+        return 0
+
+    def _finished(self) -> bool:
+        if self.spec.max_frames is not None and self.frames_done >= self.spec.max_frames:
+            return True
+        return self.n_expected is not None and self.assembler.frames_out >= self.n_expected
+
+    def _read_packets(self) -> bool:
+        got = False
+        while True:
+            try:
+                frames = self.pull.recv_multipart(zmq.NOBLOCK, copy=False)
+            except zmq.Again:
+                return got
+            now = time.monotonic_ns()
+            msg = self.decoder(frames)
+            if isinstance(msg, wire.BlobPacket):
+                self.assembler.add(msg, now)
+                self._last_packet_mono = now
+                got = True
+            elif msg is not None:
+                self.decoder.malformed += 1
+                self.decoder.last_error = f"unexpected {msg.KIND} message on the blobs socket"
+
+    def _read_stats(self) -> None:
+        if self.sub is None:
+            return
+        while True:
+            try:
+                frames = self.sub.recv_multipart(zmq.NOBLOCK, copy=False)
+            except zmq.Again:
+                return
+            msg = self.decoder(frames)
+            if isinstance(msg, wire.WorkerStats):
+                self.worker_stats[msg.camera_id] = msg
+
+    def _handle(self, fr: AssembledFrame) -> None:
+        t0 = time.perf_counter_ns()
+        out = self.pipeline.process(fr)
+        t1 = time.perf_counter_ns()
+        self.process_ms.append((t1 - t0) / 1e6)
+        self.wait_ms.append((fr.closed_ns - fr.first_arrival_ns) / 1e6)
+        labels = self.pipeline.labels(out.ids)
+        if self.pub is not None:
+            self._publish(fr, out, labels)
+        if self.recording is not None:
+            m = out.measured
+            self.recording.add(fr.frame, out.ids[m], out.X[m], out.residual_mm[m], out.n_cameras[m])
+        self.frames_done += 1
+        self.markers_published += int(out.ids.size)
+        if self.on_frame is not None:
+            self.on_frame(fr.frame)
+
+    def _publish(self, fr: AssembledFrame, out: TrackFrame, labels: tuple[str, ...]) -> None:
+        if self.pub is None:
+            return
+        now_wall = time.time_ns()
+        new_ids = set(int(i) for i in out.ids) - self._known_ids
+        if new_ids or now_wall - self._last_description > _DESCRIPTION_EVERY_NS:
+            self._known_ids = set(int(i) for i in out.ids)
+            self.revision += bool(new_ids)
+            desc = wire.SceneDescription(revision=self.revision, rig=self.rig.name, fps=float(self.rig.fps),
+                                         cameras=tuple(self.rig.camera_ids),
+                                         markers={str(int(i)): lab for i, lab in zip(out.ids, labels)})
+            self.pub.send_multipart(wire.encode(desc), copy=False)
+            self._last_description = now_wall
+        cams = np.packbits(out.cameras.T, axis=1, bitorder="little") if out.ids.size else \
+            np.zeros((0, (self.pipeline.cams.n + 7) // 8), np.uint8)
+        published = time.time_ns()
+        msg = wire.Frame3D(frame=fr.frame, seq=self.seq, exposure_ns=fr.exposure_ns,
+                           received_ns=published - (time.monotonic_ns() - fr.closed_ns), published_ns=published,
+                           ids=out.ids, xyz=out.X, residual=out.residual_mm, flags=out.flags, cameras=cams,
+                           labels=labels, n_cameras=self.pipeline.cams.n, cameras_reported=fr.cameras_reported,
+                           description=self.revision, first_sent_ns=fr.first_sent_ns)
+        self.pub.send_multipart(wire.encode(msg), copy=False)
+        self.seq += 1
+        hosts = [p.host_timestamp_ns for p in fr.packets if p is not None and p.host_timestamp_ns > 0]
+        if hosts:
+            self.latency_ms.append((published - max(hosts)) / 1e6)
+
+    # ------------------------------------------------------------------ report
+    def report(self) -> dict[str, Any]:
+        cams: dict[str, Any] = {}
+        for cid in self.rig.camera_ids:
+            c = self.assembler.counters[cid]
+            ws = self.worker_stats.get(cid)
+            dropped = {k: int(ws.drops.get(k, 0)) if ws else 0 for k in wire.DROP_CAUSES}
+            dropped["late"] = c.late
+            dropped["missing"] = c.missing
+            cams[cid] = {"frames_received": c.received, "dropped": dropped, "duplicates": c.duplicate,
+                         "dead": c.dead, "worker": ({"frames": ws.frames, "frames_sent": ws.frames_sent,
+                                                     "detect_ms": ws.detect_ms, "state": ws.state}
+                                                    if ws else None)}
+        return {
+            "format": "cagecap.report", "version": 1, "rig": self.rig.name, "fps": float(self.rig.fps),
+            "session": self.spec.session,
+            "frames": {"assembled": self.assembler.frames_out, "complete": self.assembler.frames_complete,
+                       "incomplete": self.assembler.frames_out - self.assembler.frames_complete,
+                       "expected": self.n_expected,
+                       "first": self.recording.first_frame if self.recording else None,
+                       "last": self.recording.last_frame if self.recording else None},
+            "markers": {"ids": int(self.pipeline.tracker.next_id - 1),
+                        "published_per_frame": self.markers_published / max(1, self.frames_done)},
+            "cameras": cams,
+            "messages_rejected": {"malformed": self.decoder.malformed, "wrong_version": self.decoder.wrong_version,
+                                  "unknown_camera": self.assembler.unknown_camera},
+            "timings_ms": {"reconstruct_track": timing_summary(np.array(self.process_ms)),
+                           "assembly_wait": timing_summary(np.array(self.wait_ms)),
+                           "frame_at_host_to_published": timing_summary(np.array(self.latency_ms))},
+            "tracker": {k: getattr(self.cfg, k) for k in self.cfg.__dataclass_fields__},
+            **self.extra_report,
+        }
+
+    def close(self) -> None:
+        rec = getattr(self, "recording", None)
+        if rec is not None and not rec.closed:
+            rec.close()
+            write_report(Path(self.spec.out or ".") / "report.json", self.report())
+        for s in self.sockets:
+            s.close(linger=0)
+        self.sockets = []
+
+    def __enter__(self) -> TrackerService:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+def _bind(sock: zmq.Socket, endpoint: str, what: str) -> str:
+    try:
+        sock.bind(endpoint)
+    except zmq.ZMQError as exc:
+        raise ConfigError(f"tracker: cannot bind the {what} socket to {endpoint}: {exc} "
+                          "(is another tracker running? choose another endpoint)") from exc
+    return str(sock.getsockopt_string(zmq.LAST_ENDPOINT))
+
+
+def run_tracker(spec: TrackerSpec, stop: threading.Event | None = None,
+                on_ready: Callable[[TrackerService], None] | None = None) -> int:
+    """Process entry point: track until stopped (SIGTERM/SIGINT), seconds, max_frames or end of replay."""
+    stop = stop or threading.Event()
+    ctx = zmq.Context()
+    try:
+        with TrackerService(spec, ctx) as svc:
+            if threading.current_thread() is threading.main_thread():
+                for sig in (signal.SIGTERM, signal.SIGINT):
+                    signal.signal(sig, lambda *_: stop.set())
+            if on_ready is not None:
+                on_ready(svc)
+            return svc.run(stop)
+    except CagecapError:
+        raise
+    finally:
+        ctx.destroy(linger=0)
