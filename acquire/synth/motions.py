@@ -4,10 +4,10 @@ Each motion maps take-relative frame indices (F,) to poses (F, P) of the actor's
 index (random access: the take is evaluated lazily in chunks), from smooth closed-form curves.
 
 - ``gym``: range of motion.  The root, then every joint (left and right together) in turn is
-  exercised through wide angles on all its rotational axes at once (Lissajous curves at
-  co-prime frequencies, faded in and out), the rest of the body in a neutral stance.  Exercise
-  length is ``max(1 s, n_frames / n_exercises)``, so a take of any length reaches every joint
-  when it is long enough (>= n_exercises seconds at the rig's fps); it loops afterwards.
+  exercised through wide angles on all its rotational axes at once (Lissajous curves of 1, 1.5
+  and 2.5 cycles per exercise, ramped in and out), the rest of the body in a neutral stance.
+  An exercise lasts ``gym_exercise_s`` if given, else ``max(2 s, n_frames / n_exercises)``: a
+  take of 24 s (2400 frames at 100 Hz) or more reaches every joint; the schedule loops after it.
 - ``walk``: walking around a circle (a loop) inside the volume at 1.2 m/s, 1.1 s gait cycle.
 - ``jumps``: jumping jacks, 0.9 s per cycle (arms 0 -> 160 deg abduction, two hops per cycle).
 
@@ -40,6 +40,7 @@ class MotionContext:
     seed: int
     centre_xy: tuple[float, float] = (0.0, 0.0)
     room_radius_mm: float = 1500.0  # the largest circle around centre_xy inside the volume
+    gym_exercise_s: float | None = None  # None: max(GYM_MIN_EXERCISE_S, take length / exercises)
 
 
 def _neutral(actor: Actor, F: int) -> PoseBuilder:
@@ -51,14 +52,17 @@ def _neutral(actor: Actor, F: int) -> PoseBuilder:
     return pose
 
 
-def _window(tau: np.ndarray) -> np.ndarray:
-    """Fade in and out over an exercise: 0 at both ends, 1 in the middle (C1-smooth)."""
-    return np.sin(np.pi * np.clip(tau, 0.0, 1.0)) ** 2
+def _window(tau: np.ndarray, ramp: float = 0.12) -> np.ndarray:
+    """Ramp in and out over an exercise: 0 at both ends, 1 on the plateau between (C1-smooth)."""
+    a = np.clip(tau / ramp, 0.0, 1.0)
+    b = np.clip((1.0 - tau) / ramp, 0.0, 1.0)
+    return (a * a * (3 - 2 * a)) * (b * b * (3 - 2 * b))
 
 
 # Gym exercises: joint group -> per DOF (centre, amplitude) in degrees (left side; the right side
 # mirrors abduction, i.e. rx and rz, by its side sign).  Frequencies are cycles per exercise.
-_FREQS = (2.0, 3.0, 5.0)
+_FREQS = (1.0, 1.5, 2.5)
+GYM_MIN_EXERCISE_S = 2.0
 _GYM: list[tuple[str, list[tuple[str, float, float]]]] = [
     ("pelvis", [("rz", 0, 60), ("ry", 0, 25), ("rx", 0, 20)]),
     ("spine", [("ry", 10, 30), ("rx", 0, 25), ("rz", 0, 35)]),
@@ -78,7 +82,9 @@ GYM_JOINT_GROUPS = tuple(g for g, _ in _GYM)
 
 def gym_schedule(ctx: MotionContext) -> tuple[int, int]:
     """-> (frames per exercise, number of exercises)."""
-    per = max(int(round(ctx.fps)), ctx.n_frames // len(_GYM))
+    if ctx.gym_exercise_s is not None:
+        return max(2, int(round(ctx.gym_exercise_s * ctx.fps))), len(_GYM)
+    per = max(int(round(GYM_MIN_EXERCISE_S * ctx.fps)), ctx.n_frames // len(_GYM))
     return per, len(_GYM)
 
 

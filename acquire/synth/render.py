@@ -19,6 +19,7 @@ from scipy.special import erf
 
 TILE_MARGIN = 256  # noise tile = frame + margin in each axis: 65536 distinct offsets
 ORANGE_BGR = np.array([20.0, 115.0, 245.0])
+IR_CLUTTER_GAIN = 0.15  # a cluttered room in an IR frame: at most about 35 DN
 
 
 def splitmix64(*keys: int) -> int:
@@ -117,6 +118,9 @@ class FrameRenderer:
             mean = self._offset_dn
         else:
             mean = opts.black_level_dn
+            if opts.background == "cluttered":  # the room as an IR camera sees it: dim, well below threshold
+                grey = cv2.cvtColor(cluttered_background(W, H, rng), cv2.COLOR_BGR2GRAY)
+                self.background = np.asarray(cv2.convertScaleAbs(grey, alpha=IR_CLUTTER_GAIN))
         if opts.noise_dn > 0:
             noise = rng.standard_normal(shape, dtype=np.float32) * np.float32(opts.noise_dn) + np.float32(mean)
             self.tile: np.ndarray | None = np.clip(np.rint(noise), 0, 255).astype(np.uint8)
@@ -136,7 +140,7 @@ class FrameRenderer:
                 return cv2.add(self.background, noise)
             return noise.copy()
         if self.background is not None:
-            return cv2.add(self.background, np.full_like(self.background, self._flat))
+            return np.asarray(cv2.add(self.background, np.full_like(self.background, self._flat)))
         return np.full((H, W), self._flat, np.uint8)
 
     def render_ir(self, frame: int, uv: np.ndarray, sigma: np.ndarray, amp: np.ndarray) -> np.ndarray:

@@ -37,7 +37,7 @@ MIN_SIGMA_PX = 0.55
 COLOUR_MARKER_RADIUS_MM = 20.0  # table-tennis balls
 TAKE_OPTIONS = ("noise_dn", "static_reflections", "drop_frames", "marker_style", "background", "spot_gain",
                 "colour_markers", "actor_height_mm", "marker_radius_mm", "black_level_dn", "facing_limit_deg",
-                "cameras", "actor")
+                "cameras", "actor", "gym_exercise_s")
 MARKER_STYLES = ("ir", "colour")
 BACKGROUNDS = ("none", "cluttered")
 
@@ -167,7 +167,9 @@ class SyntheticTake:
             room = min(vol[1][0] - vol[0][0], vol[1][1] - vol[0][1]) / 2
         else:
             centre, room = (0.0, 0.0), 1500.0
-        self._ctx = MotionContext(self.actor, self.n_frames, float(rig.fps), self.seed, centre, room)
+        ex_s = options.get("gym_exercise_s")
+        self._ctx = MotionContext(self.actor, self.n_frames, float(rig.fps), self.seed, centre, room,
+                                  None if ex_s is None else float(ex_s))
         self._chunks: OrderedDict[int, dict[str, np.ndarray]] = OrderedDict()
         self._cam_chunks: OrderedDict[tuple[int, int], dict[str, np.ndarray]] = OrderedDict()
         self._renderers: dict[int, FrameRenderer] = {}

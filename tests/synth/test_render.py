@@ -112,3 +112,14 @@ def test_colour_markers_frame(rig8) -> None:
     assert hits >= 0.9 * len(uv)
     assert orange.mean() < 0.02  # the cluttered background holds no orange
     assert img.reshape(-1, 3).std(axis=0).min() > 20  # cluttered, unevenly lit background
+
+
+def test_ir_frame_on_a_cluttered_background(rig8) -> None:
+    plain = SyntheticTake(rig8, motion="walk", n_frames=5, seed=1, noise_dn=0.0)
+    room = SyntheticTake(rig8, motion="walk", n_frames=5, seed=1, noise_dn=0.0, background="cluttered")
+    a, b = plain.render(4, 2), room.render(4, 2)
+    assert a.ndim == b.ndim == 2
+    diff = b.astype(int) - a.astype(int)
+    assert diff.min() >= 0 and 5 < diff.mean() < 40 and np.percentile(b, 99) < 60  # dim room, below threshold
+    uv = plain.projections(4, 2)[plain.visible(4, 2)]
+    assert np.all(b[np.round(uv[:, 1]).astype(int), np.round(uv[:, 0]).astype(int)] > 100)

@@ -93,9 +93,9 @@ def test_bone_lengths_preserved_over_every_frame(motion: str) -> None:
 def test_gym_exercises_every_joint_in_two_axes() -> None:
     actor = default_actor()
     sk = actor.skeleton
-    ctx = MotionContext(actor, 1200, 100.0, seed=0)
+    ctx = MotionContext(actor, 2400, 100.0, seed=0)
     per, n_ex = gym_schedule(ctx)
-    assert per * n_ex <= 1200
+    assert per * n_ex <= 2400
     q = motion_params("gym", ctx, np.arange(per * n_ex))
     for joint in sk.joints:
         rot = [k for k, d in enumerate(joint.dofs) if d[0] == "r"]
