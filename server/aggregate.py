@@ -63,8 +63,9 @@ class CameraEntry:
     stats: wire.WorkerStats | None = None
     received_mono: float = 0.0
     frames_changed_mono: float = 0.0
-    late: int = 0                        # counted by the tracker
-    late_window: deque = field(default_factory=lambda: deque(maxlen=64))  # (mono, late, frames)
+    late: int = 0                        # counted by the tracker: packets after their frame closed
+    missing: int = 0                     # frames the tracker closed without this camera
+    late_window: deque = field(default_factory=lambda: deque(maxlen=64))  # (mono, late, received)
     seq_gaps: int = 0                    # heartbeats lost on PUB
 
 
@@ -144,8 +145,6 @@ class Aggregator:
                 self._on_frame3d(msg, now)
             elif msg.KIND in ("description", "scene"):
                 self.description = msg
-            elif msg.KIND in ("tracker_stats", "tracker"):
-                self._on_tracker_stats(msg, now)
 
     def _on_stats(self, s: wire.WorkerStats, now: float) -> None:
         cam = self.cameras.get(s.camera_id)
@@ -160,26 +159,27 @@ class Aggregator:
         if (prev is None or s.pid != prev.pid) and self.on_new_worker is not None and s.control_endpoint:
             self.on_new_worker(s.camera_id, s.control_endpoint)
 
-    def _on_tracker_stats(self, msg: Any, now: float) -> None:
-        self.tracker_stats = msg
-        late = getattr(msg, "late", None) or {}
-        for cam_id, n in dict(late).items():
-            cam = self.cameras.get(cam_id)
-            if cam is not None:
-                cam.late = int(n)
-                frames = cam.stats.frames if cam.stats else 0
-                cam.late_window.append((now, int(n), frames))
+    def tracker_status(self, data: dict) -> None:
+        """The tracker host's status reply: per camera {received, late, missing, dead}."""
+        now = time.monotonic()
+        with self._lock:
+            self.tracker_stats = data
+            for cam_id, c in dict(data.get("cameras", {})).items():
+                cam = self.cameras.get(cam_id)
+                if cam is None or not isinstance(c, dict):
+                    continue
+                if c.get("late", 0) < cam.late:  # the tracker restarted: its counters began again
+                    cam.late_window.clear()
+                cam.late, cam.missing = int(c.get("late", 0)), int(c.get("missing", 0))
+                cam.late_window.append((now, cam.late, int(c.get("received", 0))))
 
     def _on_frame3d(self, msg: Any, now: float) -> None:
         self.frame3d, self.frame3d_mono = msg, now
         self.frames3d += 1
-        pub = getattr(msg, "published_ns", 0) or 0
-        exp = getattr(msg, "exposure_ns", 0) or getattr(msg, "timestamp_ns", 0) or 0
-        if pub and exp:
-            self.latency.observe(np.array([(pub - exp) / 1e6]))
-        late = getattr(msg, "late", None)
-        if isinstance(late, dict):
-            self._on_tracker_stats(msg, now)
+        # wall clock, both ends: the first worker's send of the frame -> the tracker's publish
+        pub, sent = getattr(msg, "published_ns", 0), getattr(msg, "first_sent_ns", 0)
+        if pub and sent and 0 <= pub - sent < 60_000_000_000:
+            self.latency.observe(np.array([(pub - sent) / 1e6]))
 
     # -- snapshots ------------------------------------------------------------------------------
     def camera_rows(self) -> list[dict]:
@@ -242,18 +242,20 @@ class Aggregator:
 
 
 def _late_permille(cam: CameraEntry, now: float) -> float:
-    win = [w for w in cam.late_window if now - w[0] <= 1.5]
+    """Late packets per mille of this camera's packets over about the last second."""
+    win = [w for w in cam.late_window if now - w[0] <= 1.2]
     if len(win) < 2:
         return 0.0
     d_late = win[-1][1] - win[0][1]
-    d_frames = win[-1][2] - win[0][2]
-    total = d_late + max(d_frames, 0)
+    d_recv = win[-1][2] - win[0][2]
+    total = d_late + max(d_recv, 0)
     return 1000.0 * d_late / total if total > 0 else 0.0
 
 
 def _camera_row(cam: CameraEntry, now: float) -> dict:
     s = cam.stats
-    row: dict[str, Any] = {"id": cam.id, "in_rig": cam.expected, "remote": cam.remote}
+    row: dict[str, Any] = {"id": cam.id, "in_rig": cam.expected, "remote": cam.remote,
+                           "tracker_missing": cam.missing}
     if s is None:
         row.update({"state": "waiting", "fps": 0.0, "frames": 0, "last_frame": None, "last_frame_age_s": None,
                     "dropped": {c: 0 for c in DROP_CAUSES_ALL} | {"late": cam.late},

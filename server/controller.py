@@ -29,6 +29,8 @@ from .schemas import ReplayRequest, StartSession
 from .state import SessionInfo, SessionMachine, SessionState, TransitionError
 from .supervisor import ProcessEvent, Supervisor
 
+TRACKER_POLL_S = 0.5
+
 
 @dataclass(frozen=True)
 class ServerConfig:
@@ -86,13 +88,31 @@ class Controller:
                                  worker_args=config.extra_worker_args, tracker_args=config.extra_tracker_args)
         self._detector_overrides: dict[str, dict[str, Any]] = {}
         self._rig_info = rig_summary(self.rig)
+        self._stop = threading.Event()
+        self._poller = threading.Thread(target=self._poll_tracker, name="cagecap-tracker-poll", daemon=True)
 
     # -- lifecycle ------------------------------------------------------------------------------
     def start(self) -> None:
         if self.config.launch:
             self.pipeline.launch(record_to=None)
+        self._poller.start()
+
+    def _poll_tracker(self) -> None:
+        """Ask the tracker host for its per-camera counters (late packets) twice a second."""
+        while not self._stop.wait(TRACKER_POLL_S):
+            if not self.config.launch or self.supervisor.pid("tracker") is None:
+                continue
+            try:
+                reply = self.control.request(self.endpoints.tracker_status, wire.Control("status"), timeout_ms=1000)
+            except (AcquisitionError, zmq.ZMQError):
+                continue  # starting or restarting; the process table shows it
+            if isinstance(reply, wire.ControlReply) and reply.ok:
+                self.aggregator.tracker_status(dict(reply.data))
 
     def close(self) -> None:
+        self._stop.set()
+        if self._poller.is_alive():
+            self._poller.join(timeout=3)
         try:
             if self.machine.state in (SessionState.LIVE, SessionState.RECORDING):
                 self.stop_session()

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import importlib.util
 import socket
+import sys
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -17,8 +18,9 @@ from acquire.rig import Rig
 from .security import is_loopback
 from .supervisor import ProcessSpec, Supervisor, cagecap_argv
 
-DEFAULT_PORTS = {"blobs": 5555, "frames": 5556, "stats": 5557}
+DEFAULT_PORTS = {"blobs": 5555, "stats": 5556, "frames": 5557}  # as track.tracker and docs/protocol.md
 DEFAULT_TRIGGER_PORT = 5560
+DEFAULT_STATUS_PORT = 5558
 
 
 def free_tcp_port(host: str = "127.0.0.1") -> int:
@@ -38,6 +40,7 @@ class PipelineEndpoints:
     stats_bind: str       # server SUB (bound by the server)
     stats_connect: str    # what local workers connect to
     trigger: str = f"tcp://127.0.0.1:{DEFAULT_TRIGGER_PORT}"  # software trigger master PUB (bound by it)
+    tracker_status: str = f"tcp://127.0.0.1:{DEFAULT_STATUS_PORT}"  # tracker host REP (loopback only)
 
     @property
     def frames_connect(self) -> str:
@@ -65,10 +68,10 @@ class PipelineEndpoints:
     @classmethod
     def random(cls) -> PipelineEndpoints:
         """Free loopback ports (tests, and the demo when the default ports are taken)."""
-        b, f, s, t = (free_tcp_port() for _ in range(4))
+        b, f, s, t, q = (free_tcp_port() for _ in range(5))
         return cls(blobs=f"tcp://127.0.0.1:{b}", frames=f"tcp://127.0.0.1:{f}",
                    stats_bind=f"tcp://127.0.0.1:{s}", stats_connect=f"tcp://127.0.0.1:{s}",
-                   trigger=f"tcp://127.0.0.1:{t}")
+                   trigger=f"tcp://127.0.0.1:{t}", tracker_status=f"tcp://127.0.0.1:{q}")
 
     def public(self) -> dict:
         """What a remote worker needs (GET /api/status)."""
@@ -101,9 +104,8 @@ class Pipeline:
         self.tracker_args = tracker_args
 
     def tracker_spec(self) -> ProcessSpec:
-        argv = cagecap_argv("tracker", "--rig", self.rig_path, "--bind", self.endpoints.blobs,
-                            "--publish", self.endpoints.frames, "--stats", self.endpoints.stats_connect,
-                            *self.tracker_args)
+        argv = (sys.executable, "-m", "server.tracker_host", "--rig", self.rig_path, "--blobs", self.endpoints.blobs,
+                "--frames", self.endpoints.frames, "--status", self.endpoints.tracker_status, *self.tracker_args)
         return ProcessSpec("tracker", argv)
 
     @property

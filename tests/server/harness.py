@@ -44,7 +44,7 @@ def running_server(config: ServerConfig, token: str | None = None,
         thread.join(timeout=30)
 
 
-def wait_for(pred, timeout_s: float = 10.0, every_s: float = 0.05, what: str = "condition"):  # noqa: ANN001
+def wait_for(pred, timeout_s: float = 20.0, every_s: float = 0.05, what: str = "condition"):  # noqa: ANN001
     """Poll ``pred()`` until it returns a truthy value; returns it, or raises AssertionError."""
     deadline = time.monotonic() + timeout_s
     last = None

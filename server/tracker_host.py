@@ -1,0 +1,78 @@
+"""The live tracker as the server runs it: ``track.tracker.run_tracker`` plus a status socket.
+
+``python -m server.tracker_host --rig RIG --blobs EP --frames EP --status EP`` runs the same
+tracker loop as ``cagecap tracker`` and answers ``Control("status")`` on a REP socket with the
+frame assembler's per-camera counters (packets received, late, missing, dead), which the server
+polls to show the ``late`` drop cause next to the workers' own causes.  The tracker loop itself is
+untouched; the REP thread only reads its counters.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import threading
+from typing import Any
+
+import zmq
+
+from acquire import wire
+from acquire.errors import CagecapError
+
+
+def _serve_status(svc: Any, endpoint: str, stop: threading.Event) -> None:
+    ctx: zmq.Context = zmq.Context.instance()
+    rep = ctx.socket(zmq.REP)
+    rep.setsockopt(zmq.LINGER, 0)
+    rep.bind(endpoint)
+    decode = wire.SafeDecoder()
+    try:
+        while not stop.is_set():
+            if not rep.poll(100):
+                continue
+            msg = decode(rep.recv_multipart())
+            rid = msg.request_id if isinstance(msg, wire.Control) else 0
+            if isinstance(msg, wire.Control) and msg.command == "status":
+                cams = {cid: dict(c.as_dict()) for cid, c in list(svc.assembler.counters.items())}
+                data = {"cameras": cams, "frames": int(svc.frames_done),
+                        "complete": int(svc.assembler.frames_complete), "markers": int(svc.markers_published),
+                        "rejected": int(svc.decoder.rejected)}
+                reply = wire.ControlReply(rid, True, "ok", data)
+            else:
+                reply = wire.ControlReply(rid, False, "the tracker answers only 'status'")
+            rep.send_multipart(wire.encode(reply))
+    finally:
+        rep.close(0)
+
+
+def main(argv: list[str] | None = None) -> int:
+    from track.tracker import TrackerSpec, run_tracker
+
+    p = argparse.ArgumentParser(prog="python -m server.tracker_host")
+    p.add_argument("--rig", required=True)
+    p.add_argument("--blobs", required=True, help="PULL bind endpoint for blob packets")
+    p.add_argument("--frames", required=True, help="PUB bind endpoint for 3D frames")
+    p.add_argument("--status", required=True, help="REP bind endpoint for the server's status polls")
+    args = p.parse_args(argv)
+    stop = threading.Event()
+    threads: list[threading.Thread] = []
+
+    def ready(svc: Any) -> None:
+        t = threading.Thread(target=_serve_status, args=(svc, args.status, stop), daemon=True)
+        t.start()
+        threads.append(t)
+
+    try:
+        return run_tracker(TrackerSpec(rig_path=args.rig, blobs_endpoint=args.blobs, frames_endpoint=args.frames),
+                           on_ready=ready)
+    except CagecapError as exc:
+        print(f"tracker: error: {exc}", file=sys.stderr)
+        return 2
+    finally:
+        stop.set()
+        for t in threads:
+            t.join(timeout=1)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
