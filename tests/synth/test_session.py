@@ -13,8 +13,9 @@ import pytest
 from acquire.errors import ConfigError
 from acquire.rig import load_rig, rig_from_dict
 from acquire.session import SessionReader
-from acquire.synth import SyntheticTake, load_truth, write_session
+from acquire.synth import SyntheticTake, load_actor, load_truth, write_session
 from server.cli import main as cagecap
+from track.skeleton import load_skeleton
 
 
 @pytest.fixture(scope="module")
@@ -76,6 +77,11 @@ def test_session_reader_and_truth_agree_with_the_take(small_session) -> None:
     assert truth.reflections["cam2"].shape == (2, 4)
     np.testing.assert_allclose(truth.params[2], take.params(102), atol=1e-8)
     assert truth.actor is not None and truth.actor.labels == tuple(take.labels)
+    sk = load_skeleton(out / "truth" / "actor.yaml")  # the skeleton template reads an actor file too
+    assert sk.param_names == truth.param_names
+    again = SyntheticTake(take.rig, motion="jumps", n_frames=10, seed=9, start_frame=100,
+                          actor=load_actor(out / "truth" / "actor.yaml"))
+    np.testing.assert_allclose(again.markers(104), take.markers(104), atol=1e-3)
     np.testing.assert_allclose(truth.actor.skeleton.positions(truth.params), truth.joints, atol=1e-3)
     # blobs.csv = the take's ideal blobs; every frame of frames.csv has its entry
     cam2 = reader.camera("cam2")
