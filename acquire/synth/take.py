@@ -20,7 +20,7 @@ from scipy.special import erf
 
 from acquire.errors import AcquisitionError, ConfigError
 from acquire.geometry import CameraModel
-from acquire.rig import Rig
+from acquire.rig import CameraConfig, Rig
 from detect.blobs import BLOB_DTYPE, empty_blobs
 
 from .actor import Actor, default_actor
@@ -97,6 +97,29 @@ _CAMERA_KEYS = {"seed": "count", "noise_dn": "number", "static_reflections": "co
                 "marker_style": "style", "background": "background", "spot_gain": "number"}
 
 
+def _resolve_camera(cfg: CameraConfig, rig_index: int, index: int, options: Mapping[str, Any], colour_all: bool,
+                    problems: list[str]) -> SynthCamera | None:
+    """One camera's settings: keyword options > its ``source:`` > the rig-wide defaults."""
+    if not cfg.calibrated:
+        problems.append(f"cameras[{cfg.id}]: the synthetic cage needs a calibrated camera (K, dist, rvec, tvec)")
+        return None
+    # default seeds follow the rig order, so that a take of a camera subset renders those cameras the same
+    vals: dict[str, Any] = {"seed": 1000 + rig_index, "noise_dn": 2.0, "static_reflections": 0, "drop_frames": (),
+                            "marker_style": "colour" if colour_all else "ir",
+                            "background": "cluttered" if colour_all else "none", "spot_gain": 1.0}
+    for key, kind in _CAMERA_KEYS.items():
+        for where, src in ((f"cameras[{cfg.id}].source.{key}", cfg.source), (key, options)):
+            if key in src:
+                val = _opt(problems, where, src[key], kind)
+                if val is not None:
+                    vals[key] = val
+    if vals["marker_style"] == "colour" and "background" not in cfg.source and "background" not in options:
+        vals["background"] = "cluttered"
+    threshold = float(cfg.detector.get("threshold", 50)) if cfg.detector else 50.0
+    return SynthCamera(id=cfg.id, index=index, model=cfg.calibration,  # type: ignore[arg-type]
+                       width=cfg.resolution[0], height=cfg.resolution[1], threshold_dn=threshold, **vals)
+
+
 class SyntheticTake:
     """The virtual actor in a rig: truth (3D markers, joints), projections, visibility, blobs, frames."""
 
@@ -112,22 +135,24 @@ class SyntheticTake:
         self.motion = str(motion if motion is not None else syn.get("motion", "walk"))
         if self.motion not in MOTIONS:
             problems.append(f"synthetic.motion: expected one of {', '.join(MOTIONS)}, got {self.motion!r}")
-        self.seed = int(seed if seed is not None else syn.get("seed", 0))
-        self.start_frame = int(start_frame if start_frame is not None else syn.get("start_frame", 0))
+        self.seed = _opt(problems, "synthetic.seed", seed if seed is not None else syn.get("seed", 0), "count") or 0
+        self.start_frame = _opt(problems, "synthetic.start_frame",
+                                start_frame if start_frame is not None else syn.get("start_frame", 0), "count") or 0
         self.n_frames = int(n_frames)
         if self.n_frames < 1:
             problems.append(f"n_frames: expected >= 1, got {n_frames}")
-        colour_all = options.get("colour_markers", syn.get("colour_markers", False))
-        colour_all = _opt(problems, "synthetic.colour_markers", colour_all, "bool")
+        colour_all = bool(_opt(problems, "synthetic.colour_markers",
+                               options.get("colour_markers", syn.get("colour_markers", False)), "bool"))
         actor = options.get("actor")
         if actor is None:
             height = _opt(problems, "synthetic.actor_height_mm",
                           options.get("actor_height_mm", syn.get("actor_height_mm", 1770.0)), "number")
+            default_r = COLOUR_MARKER_RADIUS_MM if colour_all else 7.0
             radius = _opt(problems, "synthetic.marker_radius_mm",
-                          options.get("marker_radius_mm", syn.get("marker_radius_mm",
-                                                                   COLOUR_MARKER_RADIUS_MM if colour_all else 7.0)),
-                          "number")
-            if not problems:
+                          options.get("marker_radius_mm", syn.get("marker_radius_mm", default_r)), "number")
+            if height is not None and not 500 <= height <= 2500:
+                problems.append(f"synthetic.actor_height_mm: expected 500..2500 mm, got {height}")
+            elif not problems:
                 actor = default_actor(height, radius)
         self.black_level_dn = float(options.get("black_level_dn", 4.0))
         self.facing_limit_deg = float(options.get("facing_limit_deg", 90.0))
@@ -135,29 +160,12 @@ class SyntheticTake:
         cams_cfg = [c for c in rig.cameras if cam_ids is None or c.id in cam_ids]
         if cam_ids is not None and len(cams_cfg) != len(cam_ids):
             problems.append(f"cameras: unknown camera id in {list(cam_ids)!r} (rig has {', '.join(rig.camera_ids)})")
-        self.cameras: list[SynthCamera] = []
         rig_index = {c.id: i for i, c in enumerate(rig.cameras)}
+        self.cameras: list[SynthCamera] = []
         for cfg in cams_cfg:
-            i = rig_index[cfg.id]  # default seeds follow the rig order, so a camera subset renders the same
-            if not cfg.calibrated:
-                problems.append(f"cameras[{cfg.id}]: the synthetic cage needs a calibrated camera "
-                                "(K, dist, rvec, tvec)")
-                continue
-            vals: dict[str, Any] = {"seed": 1000 + i, "noise_dn": 2.0, "static_reflections": 0, "drop_frames": (),
-                                    "marker_style": "colour" if colour_all else "ir",
-                                    "background": "cluttered" if colour_all else "none", "spot_gain": 1.0}
-            for key, kind in _CAMERA_KEYS.items():
-                for where, src in ((f"cameras[{cfg.id}].source.{key}", cfg.source), (key, options)):
-                    if key in src:
-                        val = _opt(problems, where, src[key], kind)
-                        if val is not None:
-                            vals[key] = val
-            if vals["marker_style"] == "colour" and "background" not in cfg.source and "background" not in options:
-                vals["background"] = "cluttered"
-            self.cameras.append(SynthCamera(
-                id=cfg.id, index=len(self.cameras), model=cfg.calibration,  # type: ignore[arg-type]
-                width=cfg.resolution[0], height=cfg.resolution[1],
-                threshold_dn=float(cfg.detector.get("threshold", 50)) if cfg.detector else 50.0, **vals))
+            cam = _resolve_camera(cfg, rig_index[cfg.id], len(self.cameras), options, colour_all, problems)
+            if cam is not None:
+                self.cameras.append(cam)
         if problems:
             raise ConfigError(problems, rig.source_path)
         self.actor: Actor = actor  # type: ignore[assignment]
