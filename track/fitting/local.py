@@ -1,0 +1,316 @@
+"""Local skeleton fitting: joint positions in every frame from rigid marker groups (method.md 7.2-7.3).
+
+- End joints: the weighted mean of their segment's markers.
+- Inner joints: rotation centres.  A marker of one segment, expressed in the moving frame of the
+  adjacent segment, stays on a sphere around the joint (a circle for a hinge).  The centre is fitted
+  minimising ``sum_k w_k (||p_k - c|| - r)^2`` with ``w_k = 1 / n_cell`` (n_cell = samples in the
+  sample's cell of a regular grid over the trajectory's bounding box, so dwelling does not dominate).
+  The joint is the weighted mean of the centres of all marker/segment pairs, weight = marker weight /
+  the centre's standard error (the method says / radius; the standard error also sees how much of
+  the sphere the trajectory covers).  For a hinge the centre is only known up to a slide along the
+  axis; the joint is put at the foot of the perpendicular from its neighbouring joints onto the
+  axis (bones perpendicular to the hinge axis, as in the skeleton templates).
+
+Segment frames are tracked with a weighted Kabsch fit of the group's reference shape to the visible
+markers (any three), rather than from three fixed axis markers, so a frame survives the loss of
+one marker; the reference frame itself is built as method.md describes (origin = weighted mean,
+X toward the farthest marker, Y toward the marker farthest from X, Z = X x Y).
+
+Not here: the segmentation (segmentation.py), the kinematic fit (globalfit.py).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+
+_GRID_CELLS = 8          # cells along the longest side of a trajectory's bounding box
+_PLANAR_RATIO = 0.06     # smallest / largest principal spread below which a trajectory is a circle
+_MIN_SAMPLES = 20
+_MIN_TRAVEL_MM = 25.0  # smallest trajectory extent (1-99 percentile range) that defines a centre
+
+
+@dataclass(frozen=True)
+class JointSpec:
+    """One joint for the local method: markers rigid with the segment above it (``parent``) and
+    below it (``child``; empty for an end joint), and its neighbouring joints (for hinges)."""
+
+    name: str
+    parent: np.ndarray
+    child: np.ndarray
+    neighbours: tuple[str, ...] = ()
+
+    @property
+    def is_end(self) -> bool:
+        return self.child.size == 0
+
+
+@dataclass(frozen=True)
+class SphereFit:
+    """A rotation centre: ``centre`` (3,) and ``radius`` mm, ``rms`` mm geometric residual,
+    ``axis`` (3,) unit normal for a circle (hinge) or None for a sphere, ``n`` samples used,
+    ``sigma`` mm the centre's standard error (in the circle's plane for a circle)."""
+
+    centre: np.ndarray
+    radius: float
+    rms: float
+    axis: np.ndarray | None
+    n: int
+    sigma: float = float("nan")
+
+
+@dataclass(frozen=True)
+class LocalResult:
+    """``joints`` (F, J, 3) mm (NaN where not estimable), ``names`` the J joint names,
+    ``hinge`` names of joints found to be hinges, ``fits`` per joint the rotation-centre fits."""
+
+    joints: np.ndarray
+    names: tuple[str, ...]
+    hinge: tuple[str, ...]
+    fits: dict[str, list[SphereFit]] = field(default_factory=dict)
+
+
+def grid_weights(P: np.ndarray, cells: int = _GRID_CELLS) -> np.ndarray:
+    """(N, 3) mm -> (N,) weights 1 / n_cell over a regular grid on the bounding box."""
+    if len(P) == 0:
+        return np.zeros(0)
+    lo = P.min(axis=0)
+    size = max(float(np.max(P.max(axis=0) - lo)) / cells, 1e-9)
+    idx = np.floor((P - lo) / size).astype(np.int64)
+    _, inverse, counts = np.unique(idx, axis=0, return_inverse=True, return_counts=True)
+    return 1.0 / counts[inverse.ravel()]
+
+
+def fit_sphere(P: np.ndarray, w: np.ndarray | None = None, iterations: int = 10) -> SphereFit:
+    """(N, 3) mm points, (N,) weights -> weighted geometric sphere fit (algebraic start, Gauss-Newton).
+
+    Near-planar point sets are fitted as a circle instead (the sphere centre is then unobservable
+    along the plane normal): centre in the plane, ``axis`` = the plane normal.
+    """
+    P = np.asarray(P, dtype=np.float64)
+    n = len(P)
+    w = np.ones(n) if w is None else np.asarray(w, dtype=np.float64)
+    if n < 4:
+        return SphereFit(np.full(3, np.nan), np.nan, np.nan, None, n)
+    wn = w / w.sum()
+    mu = wn @ P
+    Q = P - mu
+    evals, evecs = np.linalg.eigh((Q * wn[:, None]).T @ Q)
+    if np.sqrt(max(evals[0], 0.0)) < _PLANAR_RATIO * np.sqrt(max(evals[2], 1e-12)):
+        return _fit_circle(P, w, mu, evecs)
+    sw = np.sqrt(w)
+    A = np.hstack([2.0 * Q, np.ones((n, 1))]) * sw[:, None]
+    b = np.sum(Q * Q, axis=1) * sw
+    sol = np.linalg.lstsq(A, b, rcond=None)[0]
+    c = sol[:3]
+    r = float(np.sqrt(max(sol[3] + c @ c, 1e-12)))
+    for _ in range(iterations):
+        v = Q - c
+        dist = np.linalg.norm(v, axis=1)
+        e = dist - r
+        J = np.hstack([-v / np.maximum(dist, 1e-12)[:, None], -np.ones((n, 1))])
+        step = np.linalg.lstsq(J * sw[:, None], -e * sw, rcond=None)[0]
+        c = c + step[:3]
+        r += float(step[3])
+        if np.linalg.norm(step) < 1e-6:
+            break
+    v = Q - c
+    dist = np.linalg.norm(v, axis=1)
+    e = dist - r
+    rms = float(np.sqrt(wn @ (e * e)))
+    J = np.hstack([-v / np.maximum(dist, 1e-12)[:, None], -np.ones((n, 1))])
+    return SphereFit(c + mu, abs(r), rms, None, n, _centre_sigma(J, wn, rms, 3))
+
+
+def _centre_sigma(J: np.ndarray, wn: np.ndarray, rms: float, k: int) -> float:
+    """Standard error (mm) of the first k parameters of a weighted least-squares fit with Jacobian J,
+    normalised weights wn and residual RMS: sqrt(trace(rms^2 (J^T W J)^-1) / n_eff)."""
+    n_eff = 1.0 / float(np.sum(wn * wn))
+    H = (J * wn[:, None]).T @ J
+    try:
+        cov = np.linalg.inv(H) * (max(rms, 1e-3) ** 2) / n_eff
+    except np.linalg.LinAlgError:
+        return float("inf")
+    return float(np.sqrt(max(np.trace(cov[:k, :k]), 1e-12)))
+
+
+def _fit_circle(P: np.ndarray, w: np.ndarray, mu: np.ndarray, evecs: np.ndarray) -> SphereFit:
+    """Weighted circle fit in the best plane (algebraic Kasa fit, then Gauss-Newton)."""
+    axis = evecs[:, 0]
+    U = evecs[:, 1:]
+    q = (P - mu) @ U
+    sw = np.sqrt(w)
+    A = np.hstack([2.0 * q, np.ones((len(q), 1))]) * sw[:, None]
+    b = np.sum(q * q, axis=1) * sw
+    sol = np.linalg.lstsq(A, b, rcond=None)[0]
+    c = sol[:2]
+    r = float(np.sqrt(max(sol[2] + c @ c, 1e-12)))
+    for _ in range(10):
+        v = q - c
+        dist = np.linalg.norm(v, axis=1)
+        J = np.hstack([-v / np.maximum(dist, 1e-12)[:, None], -np.ones((len(q), 1))])
+        step = np.linalg.lstsq(J * sw[:, None], -(dist - r) * sw, rcond=None)[0]
+        c = c + step[:2]
+        r += float(step[2])
+        if np.linalg.norm(step) < 1e-6:
+            break
+    wn = w / w.sum()
+    e3 = (P - mu) @ axis
+    v = q - c
+    dist = np.linalg.norm(v, axis=1)
+    e = dist - r
+    rms = float(np.sqrt(wn @ (e * e + e3 * e3)))
+    J = np.hstack([-v / np.maximum(dist, 1e-12)[:, None], -np.ones((len(q), 1))])
+    return SphereFit(mu + U @ c, abs(r), rms, axis, len(P), _centre_sigma(J, wn, rms, 2))
+
+
+def reference_frame(S: np.ndarray, w: np.ndarray) -> np.ndarray:
+    """(k, 3) mm shape, (k,) weights -> (k, 3) the shape in its local frame (method.md 7.3 axes)."""
+    o = (w @ S) / w.sum()
+    Q = S - o
+    if len(S) < 3:
+        return Q
+    ix = int(np.argmax(np.linalg.norm(Q, axis=1)))
+    x = Q[ix] / max(np.linalg.norm(Q[ix]), 1e-12)
+    off = Q - np.outer(Q @ x, x)
+    iy = int(np.argmax(np.linalg.norm(off, axis=1)))
+    y = off[iy] / max(np.linalg.norm(off[iy]), 1e-12)
+    z = np.cross(x, y)
+    return Q @ np.stack([x, y, z], axis=1)
+
+
+def kabsch(ref: np.ndarray, X: np.ndarray, w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(k, 3) local shape, (F, k, 3) mm observations (NaN = missing), (k,) weights ->
+    R (F, 3, 3), o (F, 3) with ``X ~ R @ ref + o``; NaN for frames with fewer than 3 markers seen."""
+    seen = np.all(np.isfinite(X), axis=2)
+    W = seen * w[None, :]
+    Xc = np.where(seen[..., None], X, 0.0)
+    sw = W.sum(axis=1)
+    ok = (seen.sum(axis=1) >= 3) & (sw > 0)
+    sw = np.where(ok, sw, 1.0)
+    mx = np.einsum("fk,fki->fi", W, Xc) / sw[:, None]
+    mr = (W @ ref) / sw[:, None]
+    H = np.einsum("fk,fki,fkj->fij", W, ref[None] - mr[:, None], Xc - mx[:, None])
+    U, _, Vt = np.linalg.svd(H)
+    d = np.sign(np.linalg.det(np.einsum("fij,fjk->fik", U, Vt)))
+    D = np.ones((len(X), 3))
+    D[:, 2] = d
+    R = np.einsum("fji,fj,fkj->fik", Vt, D, U)  # V diag(d) U^T
+    o = mx - np.einsum("fij,fj->fi", R, mr)
+    R[~ok] = np.nan
+    o[~ok] = np.nan
+    return R, o
+
+
+def segment_frames(X: np.ndarray, idx: np.ndarray, w: np.ndarray, iterations: int = 2,
+                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(F, M, 3) mm, group marker indices (k,), weights (M,) -> R (F, 3, 3), o (F, 3), ref (k, 3).
+
+    The reference shape starts from the frame where most group markers are seen and is refined
+    as the mean of the aligned observations.
+    """
+    G = X[:, idx]
+    wg = w[idx]
+    seen = np.all(np.isfinite(G), axis=2)
+    f0 = int(np.argmax(seen.sum(axis=1)))
+    keep = seen[f0]
+    ref = np.zeros((idx.size, 3))
+    ref[keep] = reference_frame(G[f0, keep], wg[keep])
+    wk = np.where(keep, wg, 0.0)
+    R, o = kabsch(ref, G, wk)
+    for _ in range(iterations):
+        local = np.einsum("fji,fkj->fki", R, G - o[:, None])  # R^T (x - o)
+        ok = np.all(np.isfinite(local), axis=2)
+        cnt = ok.sum(axis=0)
+        ref = np.where(ok[..., None], local, 0.0).sum(axis=0) / np.maximum(cnt, 1)[:, None]
+        wk = np.where(cnt >= _MIN_SAMPLES, wg, 0.0)
+        R, o = kabsch(ref, G, wk)
+    return R, o, ref
+
+
+def _centres(X: np.ndarray, frame: tuple[np.ndarray, np.ndarray], markers: np.ndarray, w: np.ndarray,
+             ) -> list[tuple[SphereFit, float, np.ndarray, np.ndarray, np.ndarray]]:
+    """Rotation centres of ``markers`` in a moving frame -> (fit, weight, world (F, 3), R, o)."""
+    R, o = frame
+    out = []
+    for m in markers:
+        local = np.einsum("fji,fj->fi", R, X[:, m] - o)
+        ok = np.all(np.isfinite(local), axis=1)
+        if ok.sum() < _MIN_SAMPLES:
+            continue
+        P = local[ok]
+        lo, hi = np.percentile(P, [1.0, 99.0], axis=0)
+        if np.max(hi - lo) < _MIN_TRAVEL_MM:
+            continue  # the marker hardly moves in this frame (it sits on the joint axis): no centre
+        fit = fit_sphere(P, grid_weights(P))
+        if not np.isfinite(fit.radius) or fit.radius < 1.0 or not np.isfinite(fit.sigma):
+            continue
+        world = np.einsum("fij,j->fi", R, fit.centre) + o
+        # weight: marker weight over the centre's standard error.  The method's marker weight /
+        # radius ignores how much of the sphere the trajectory covers; a short arc near the axis
+        # has a small radius but a poorly determined centre.
+        out.append((fit, float(w[m] / max(fit.sigma, 1e-3)), world, R, o))
+    return out
+
+
+def local_joints(X: np.ndarray, specs: Sequence[JointSpec], weights: np.ndarray) -> LocalResult:
+    """(F, M, 3) mm trajectories, joint specs, (M,) marker weights -> joints (F, J, 3) mm per frame."""
+    X = np.asarray(X, dtype=np.float64)
+    F = X.shape[0]
+    names = tuple(s.name for s in specs)
+    joints = np.full((F, len(specs), 3), np.nan)
+    frames: dict[bytes, tuple[np.ndarray, np.ndarray]] = {}
+
+    def frame_of(idx: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+        if idx.size < 3:
+            return None
+        key = idx.tobytes()
+        if key not in frames:
+            R, o, _ = segment_frames(X, idx, weights)
+            frames[key] = (R, o)
+        return frames[key]
+
+    fits: dict[str, list[SphereFit]] = {}
+    axes: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+    for j, s in enumerate(specs):
+        if s.is_end:
+            G = X[:, s.parent]
+            seen = np.all(np.isfinite(G), axis=2)
+            W = seen * weights[s.parent][None, :]
+            with np.errstate(invalid="ignore", divide="ignore"):
+                joints[:, j] = np.einsum("fk,fki->fi", W, np.where(seen[..., None], G, 0.0)) \
+                    / W.sum(axis=1)[:, None]
+            continue
+        est: list[tuple[SphereFit, float, np.ndarray, np.ndarray, np.ndarray]] = []
+        for frame_idx, moving in ((s.parent, s.child), (s.child, s.parent)):
+            fr = frame_of(frame_idx)
+            if fr is not None:
+                est += _centres(X, fr, moving, weights)
+        if not est:
+            continue
+        fits[s.name] = [e[0] for e in est]
+        P = np.stack([e[2] for e in est])            # (E, F, 3)
+        W = np.array([e[1] for e in est])[:, None] * np.all(np.isfinite(P), axis=2)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            joints[:, j] = np.einsum("ef,efi->fi", W, np.nan_to_num(P)) / W.sum(axis=0)[:, None]
+        hinge = [e for e in est if e[0].axis is not None]
+        if len(hinge) * 2 > len(est):
+            # the axis in world per frame, from the strongest hinge estimate's moving frame
+            fit, _, _, R, o = max(hinge, key=lambda e: e[1])
+            axis = fit.axis if fit.axis is not None else np.zeros(3)
+            axes[j] = (np.einsum("fij,j->fi", R, axis), joints[:, j].copy())
+    hinges = []
+    for j, (u, a) in axes.items():
+        ts = []
+        for nb in specs[j].neighbours:
+            if nb in names:
+                t = np.einsum("fi,fi->f", u, joints[:, names.index(nb)] - a)
+                ts.append(t)
+        if ts:
+            t_all = np.concatenate(ts)
+            t_med = float(np.nanmedian(t_all)) if np.any(np.isfinite(t_all)) else 0.0
+            joints[:, j] = a + t_med * u
+            hinges.append(names[j])
+    return LocalResult(joints, names, tuple(hinges), fits)

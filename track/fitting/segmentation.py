@@ -1,0 +1,149 @@
+"""Segmentation of markers into rigid groups by the stability of their pairwise distances.
+
+Method (method.md section 7.1): for every marker pair, the distance over all frames in which both
+are seen; a pair is rigid when its distance spread (robust max - min) stays within a tolerance.
+Groups are formed so that *every* pair inside a group is rigid (complete-linkage clustering with
+the spread as the dissimilarity, cut at the tolerance), and each marker gets a weight from how
+stable its distances to the rest of its group are.
+
+Not here: which body segment a group belongs to (track.fitting.association).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.cluster.hierarchy import fcluster, linkage
+from scipy.spatial.distance import squareform
+
+from acquire.errors import TrackingError
+
+_UNLINKABLE = 1e9  # dissimilarity of pairs that are never seen together
+
+
+@dataclass(frozen=True)
+class SegmentationConfig:
+    """Settings of the rigid-group segmentation.
+
+    ``tolerance_mm``: largest allowed spread (robust max - min) of a pair's distance inside a group.
+    ``trim_percent``: the spread uses the [p, 100 - p] percentiles instead of the raw extremes, so
+    a few noisy or mis-reconstructed frames do not break a rigid pair.
+    ``min_common_frames``: pairs seen together in fewer frames are not linked.
+    ``min_frames``: markers seen in fewer frames are left ungrouped (short track fragments).
+    ``max_frames``: frames are subsampled evenly to at most this many (speed, memory).
+    ``weight_floor_mm``: noise floor added to the spreads in the weights, so a perfectly rigid pair
+    does not get an infinite weight.
+    """
+
+    tolerance_mm: float = 10.0
+    trim_percent: float = 1.0
+    min_common_frames: int = 30
+    min_frames: int = 30
+    max_frames: int = 3000
+    weight_floor_mm: float = 0.5
+
+
+@dataclass(frozen=True)
+class Segmentation:
+    """Result: ``groups`` (marker index arrays, largest first), ``group_of`` (M,) int (-1 = none),
+    ``weights`` (M,) in (0, 1] (0 for ungrouped markers), ``mean_mm`` (M, M) mean pair distances,
+    ``spread_mm`` (M, M) robust distance spreads (inf where never seen together)."""
+
+    groups: tuple[np.ndarray, ...]
+    group_of: np.ndarray
+    weights: np.ndarray
+    mean_mm: np.ndarray
+    spread_mm: np.ndarray
+
+
+def pair_statistics(X: np.ndarray, trim_percent: float = 1.0, min_common_frames: int = 30,
+                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(F, M, 3) mm (NaN = missing) -> mean (M, M) mm, spread (M, M) mm, std (M, M) mm.
+
+    The spread of a pair is ``percentile(d, 100 - p) - percentile(d, p)`` of its distance over the
+    frames where both markers are seen; pairs with fewer than ``min_common_frames`` such frames
+    get spread and std = inf and mean = NaN.
+    """
+    F, M, _ = X.shape
+    d = np.linalg.norm(X[:, :, None, :] - X[:, None, :, :], axis=-1)  # (F, M, M), NaN if missing
+    n = np.sum(np.isfinite(d), axis=0)
+    ok = n >= max(min_common_frames, 2)
+    mean = np.full((M, M), np.nan)
+    spread = np.full((M, M), np.inf)
+    std = np.full((M, M), np.inf)
+    iu, ju = np.triu_indices(M, 1)
+    sel = ok[iu, ju]
+    iu, ju = iu[sel], ju[sel]
+    if iu.size:
+        dp = d[:, iu, ju]  # (F, P)
+        with np.errstate(invalid="ignore"):
+            lo, hi = np.nanpercentile(dp, [trim_percent, 100.0 - trim_percent], axis=0)
+            mu = np.nanmean(dp, axis=0)
+            sd = np.nanstd(dp, axis=0)
+        for a, b in ((iu, ju), (ju, iu)):
+            mean[a, b] = mu
+            spread[a, b] = hi - lo
+            std[a, b] = sd
+    np.fill_diagonal(mean, 0.0)
+    np.fill_diagonal(spread, 0.0)
+    np.fill_diagonal(std, 0.0)
+    return mean, spread, std
+
+
+def _reassign(groups: list[np.ndarray], spread: np.ndarray, tol: float) -> list[np.ndarray]:
+    """Move each marker to the group it is most rigid with (smallest worst-pair spread).
+
+    A marker on a joint axis (an ankle marker on the malleolus) is nearly rigid with both adjacent
+    segments; complete linkage may put it in either, this puts it where its spreads are smallest.
+    """
+    S = np.where(np.isfinite(spread), spread, np.inf)
+    member = {int(m): k for k, g in enumerate(groups) for m in g}
+    for m in list(member):
+        worst = []
+        for k, g in enumerate(groups):
+            mates = [int(i) for i in g if int(i) != m and member.get(int(i)) == k]
+            worst.append(max(S[m, mates]) if mates else np.inf)
+        k_best = int(np.argmin(worst))
+        if worst[k_best] <= tol and k_best != member[m] and worst[k_best] < worst[member[m]]:
+            member[m] = k_best
+    out = [np.array(sorted(m for m, k in member.items() if k == kk), dtype=np.int64) for kk in range(len(groups))]
+    return [g for g in out if g.size]
+
+
+def segment_markers(X: np.ndarray, config: SegmentationConfig = SegmentationConfig()) -> Segmentation:
+    """(F, M, 3) mm marker trajectories (NaN = missing) -> rigid groups and marker weights."""
+    X = np.asarray(X, dtype=np.float64)
+    if X.ndim != 3 or X.shape[2] != 3:
+        raise TrackingError(f"segment_markers: expected (F, M, 3) trajectories, got shape {X.shape}")
+    F, M, _ = X.shape
+    if F > config.max_frames:
+        X = X[np.linspace(0, F - 1, config.max_frames).round().astype(int)]
+    seen = np.sum(np.all(np.isfinite(X), axis=2), axis=0)
+    usable = np.flatnonzero(seen >= config.min_frames)
+    mean, spread, std = pair_statistics(X, config.trim_percent, config.min_common_frames)
+    group_of = np.full(M, -1, dtype=np.int64)
+    weights = np.zeros(M)
+    groups: list[np.ndarray] = []
+    if usable.size == 1:
+        groups = [usable]
+    elif usable.size > 1:
+        S = spread[np.ix_(usable, usable)].copy()
+        S[~np.isfinite(S)] = _UNLINKABLE
+        S = np.maximum(S, S.T)
+        np.fill_diagonal(S, 0.0)
+        Z = linkage(squareform(S, checks=False), method="complete")
+        cluster = fcluster(Z, t=config.tolerance_mm, criterion="distance")
+        groups = [usable[cluster == c] for c in np.unique(cluster)]
+    groups = _reassign(groups, spread, config.tolerance_mm)
+    groups.sort(key=lambda g: (-g.size, int(g[0])))
+    for k, g in enumerate(groups):
+        group_of[g] = k
+        if g.size == 1:
+            weights[g] = 1.0
+            continue
+        sub = std[np.ix_(g, g)]
+        s = sub.sum(axis=1) / (g.size - 1)  # each marker's mean distance std to its group mates
+        w = (s.min() + config.weight_floor_mm) / (s + config.weight_floor_mm)
+        weights[g] = w
+    return Segmentation(tuple(groups), group_of, weights, mean, spread)
