@@ -22,6 +22,7 @@ from acquire.errors import AcquisitionError, ConfigError
 from acquire.geometry import CameraModel
 from acquire.rig import CameraConfig, Rig
 from detect.blobs import BLOB_DTYPE, empty_blobs
+from detect.config import DetectorConfig
 
 from .actor import Actor, default_actor
 from .motions import MOTIONS, MotionContext, motion_params
@@ -115,7 +116,7 @@ def _resolve_camera(cfg: CameraConfig, rig_index: int, index: int, options: Mapp
                     vals[key] = val
     if vals["marker_style"] == "colour" and "background" not in cfg.source and "background" not in options:
         vals["background"] = "cluttered"
-    threshold = float(cfg.detector.get("threshold", 50)) if cfg.detector else 50.0
+    threshold = float((cfg.detector or {}).get("threshold", DetectorConfig.threshold))
     return SynthCamera(id=cfg.id, index=index, model=cfg.calibration,  # type: ignore[arg-type]
                        width=cfg.resolution[0], height=cfg.resolution[1], threshold_dn=threshold, **vals)
 
