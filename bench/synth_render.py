@@ -9,13 +9,20 @@ Run: PYTHONPATH=. python bench/synth_render.py [--frames 200]
 from __future__ import annotations
 
 import argparse
+import os
+import sys
 import time
 
-import numpy as np
+# running as `python bench/synth_render.py` puts bench/ first on sys.path, where bench/detect.py would
+# shadow the detect package
+_HERE = os.path.dirname(os.path.abspath(__file__))
+sys.path[:] = [p for p in sys.path if os.path.abspath(p or ".") != _HERE]
 
-from acquire.rig import load_rig
-from acquire.synth import SyntheticTake
-from acquire.synth.take import CHUNK
+import numpy as np  # noqa: E402
+
+from acquire.rig import load_rig  # noqa: E402
+from acquire.synth import SyntheticTake  # noqa: E402
+from acquire.synth.take import CHUNK  # noqa: E402
 
 
 def _stats(samples: list[float]) -> str:

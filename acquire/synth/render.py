@@ -153,23 +153,31 @@ class FrameRenderer:
         img = self.base(frame)
         if img.ndim == 2:
             img = cv2.cvtColor(img, cv2.COLOR_GRAY2BGR)
+        if uv.shape[0] == 0:
+            return img
         H, W = img.shape[:2]
-        for i in np.argsort(radius):  # small = far: paint far balls first so near ones cover them
-            r = float(radius[i])
-            cx, cy = float(uv[i, 0]), float(uv[i, 1])
-            h = int(np.ceil(r)) + 1
-            xa, ya = max(int(np.floor(cx)) - h, 0), max(int(np.floor(cy)) - h, 0)
-            xb, yb = min(int(np.floor(cx)) + h + 2, W), min(int(np.floor(cy)) + h + 2, H)
-            if xa >= xb or ya >= yb:
+        order = np.argsort(radius)  # small = far: paint far balls first so near ones cover them
+        uv, radius = uv[order], radius[order]
+        # all windows at once: coverage (anti-aliased edge) and top-lit orange, (N, w, w)
+        h = int(np.ceil(float(radius.max()))) + 1
+        x0 = np.floor(uv[:, 0]).astype(np.int64) - h
+        y0 = np.floor(uv[:, 1]).astype(np.int64) - h
+        offs = np.arange(2 * h + 2, dtype=np.float64)
+        xs = x0[:, None] + offs[None, :] - uv[:, 0:1]  # (N, w) pixel centre - ball centre
+        ys = y0[:, None] + offs[None, :] - uv[:, 1:2]
+        d = np.hypot(xs[:, None, :], ys[:, :, None])
+        cov = np.clip(radius[:, None, None] + 0.5 - d, 0.0, 1.0)[..., None]
+        shade = np.clip(0.78 - 0.35 * ys / np.maximum(radius, 1.0)[:, None], 0.45, 1.2)[:, :, None, None]
+        ball = np.clip(ORANGE_BGR * shade + 25.0 * (shade - 0.78), 0, 255)  # (N, w, 1, 3), constant along x
+        w = offs.size
+        for i in range(uv.shape[0]):
+            xa, ya = int(x0[i]), int(y0[i])
+            cx0, cy0, cx1, cy1 = max(xa, 0), max(ya, 0), min(xa + w, W), min(ya + w, H)
+            if cx0 >= cx1 or cy0 >= cy1:
                 continue
-            xs = np.arange(xa, xb, dtype=np.float64) - cx
-            ys = np.arange(ya, yb, dtype=np.float64) - cy
-            d = np.hypot(xs[None, :], ys[:, None])
-            cov = np.clip(r + 0.5 - d, 0.0, 1.0)[..., None]
-            shade = np.clip(0.78 - 0.35 * ys / max(r, 1.0), 0.45, 1.2)[:, None, None]  # lighter on top
-            ball = np.clip(ORANGE_BGR * shade + 25.0 * (shade - 0.78), 0, 255)
-            region = img[ya:yb, xa:xb].astype(np.float64)
-            img[ya:yb, xa:xb] = np.rint(region * (1 - cov) + ball * cov).astype(np.uint8)
+            c = cov[i, cy0 - ya:cy1 - ya, cx0 - xa:cx1 - xa]
+            region = img[cy0:cy1, cx0:cx1]
+            region[...] = np.rint(region * (1 - c) + ball[i, cy0 - ya:cy1 - ya] * c).astype(np.uint8)
         return img
 
 
