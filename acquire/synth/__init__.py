@@ -6,7 +6,7 @@ Public surface::
     take.markers(frame), take.joints(frame), take.projections(cam, frame), take.visible(cam, frame)
     take.blobs(cam, frame, noise_px=0.0), take.render(cam, frame)
     write_session(take, out_dir)        # a recorded session folder + SESSION/truth/
-    truth = load_truth(session_dir)     # the truth arrays back
+    truth = load_truth(session_dir)     # the truth arrays back (truth_of(take): the same, in memory)
 
 See docs/synthetic.md.
 """
@@ -14,7 +14,7 @@ See docs/synthetic.md.
 from .actor import Actor, actor_from_dict, default_actor, load_actor
 from .motions import MOTIONS
 from .take import SyntheticTake
-from .truth import Truth, load_truth, write_session, write_truth
+from .truth import Truth, load_truth, truth_of, write_session, write_truth
 
 __all__ = ["Actor", "actor_from_dict", "default_actor", "load_actor", "MOTIONS", "SyntheticTake", "Truth",
-           "load_truth", "write_session", "write_truth"]
+           "load_truth", "truth_of", "write_session", "write_truth"]

@@ -60,28 +60,18 @@ def _csv_rows(frames: np.ndarray, names: list[str], values: np.ndarray, fmt: str
     return buf.getvalue()
 
 
-def write_truth(take: SyntheticTake, folder: str | Path, blob_noise_px: float = 0.0) -> Path:
-    """Write the take's truth files into ``folder`` (created); returns the folder."""
-    out = Path(folder)
-    out.mkdir(parents=True, exist_ok=True)
+def truth_of(take: SyntheticTake, blob_noise_px: float = 0.0) -> Truth:
+    """The take's ground truth in memory (the arrays ``load_truth`` returns, without the files)."""
     frames = take.frames
     F = frames.size
-    markers = take.range_arrays("markers", take.start_frame, F)
-    joints = take.range_arrays("joints", take.start_frame, F)
-    params = take.range_arrays("params", take.start_frame, F)
-    (out / "markers.csv").write_text("frame,label,x,y,z\n" + _csv_rows(frames, take.labels, markers, "{:.4f}"))
-    (out / "joints.csv").write_text("frame,joint,x,y,z\n" + _csv_rows(frames, take.joint_names, joints, "{:.4f}"))
-    names = take.actor.skeleton.param_names
-    buf = io.StringIO()
-    np.savetxt(buf, np.column_stack([frames, params]), delimiter=",", fmt=["%d"] + ["%.10g"] * len(names))
-    (out / "pose.csv").write_text("frame," + ",".join(names) + "\n" + buf.getvalue())
+    C = len(take.cameras)
+    proj = np.zeros((C, F, len(take.labels), 2))
+    vis = np.zeros((C, F, len(take.labels)), dtype=bool)
     for cam in take.cameras:
-        uv = np.stack([take.projections(cam.index, int(f)) for f in frames])
-        vis = np.stack([take.visible(cam.index, int(f)) for f in frames]).astype(np.float64)
-        vals = np.concatenate([uv, vis[..., None]], axis=2)
-        text = _csv_rows(frames, take.labels, vals, "{:.5f}").replace(".00000\n", "\n")
-        (out / f"{cam.id}.csv").write_text("frame,label,x,y,visible\n" + text)
-    take.actor.save(out / "actor.yaml")
+        for k, f in enumerate(frames.tolist()):
+            proj[cam.index, k] = take.projections(cam.index, f)
+            vis[cam.index, k] = take.visible(cam.index, f)
+    names = take.actor.skeleton.param_names
     meta = {
         "format": TRUTH_FORMAT, "version": TRUTH_VERSION, "motion": take.motion, "seed": take.seed,
         "start_frame": take.start_frame, "n_frames": take.n_frames, "fps": take.fps,
@@ -94,7 +84,32 @@ def write_truth(take: SyntheticTake, folder: str | Path, blob_noise_px: float = 
                                   "marker_style": c.marker_style, "background": c.background,
                                   "spot_gain": c.spot_gain} for c in take.cameras},
     }
-    (out / "truth.json").write_text(json.dumps(meta, indent=1) + "\n")
+    return Truth(frames=frames, labels=take.labels, markers=take.range_arrays("markers", take.start_frame, F),
+                 joint_names=take.joint_names, joints=take.range_arrays("joints", take.start_frame, F),
+                 cameras=take.camera_ids, proj=proj, visible=vis, param_names=list(names),
+                 params=take.range_arrays("params", take.start_frame, F),
+                 dropped={k: np.asarray(v, dtype=np.int64) for k, v in meta["dropped"].items()},
+                 reflections={c.id: take.static_reflections(c.index) for c in take.cameras},
+                 actor=take.actor, meta=meta)
+
+
+def write_truth(take: SyntheticTake, folder: str | Path, blob_noise_px: float = 0.0) -> Path:
+    """Write the take's truth files into ``folder`` (created); returns the folder."""
+    out = Path(folder)
+    out.mkdir(parents=True, exist_ok=True)
+    t = truth_of(take, blob_noise_px)
+    (out / "markers.csv").write_text("frame,label,x,y,z\n" + _csv_rows(t.frames, t.labels, t.markers, "{:.4f}"))
+    (out / "joints.csv").write_text("frame,joint,x,y,z\n" + _csv_rows(t.frames, t.joint_names, t.joints, "{:.4f}"))
+    buf = io.StringIO()
+    np.savetxt(buf, np.column_stack([t.frames, t.params]), delimiter=",",
+               fmt=["%d"] + ["%.10g"] * len(t.param_names))
+    (out / "pose.csv").write_text("frame," + ",".join(t.param_names) + "\n" + buf.getvalue())
+    for i, cam in enumerate(t.cameras):
+        vals = np.concatenate([t.proj[i], t.visible[i, ..., None].astype(np.float64)], axis=2)
+        text = _csv_rows(t.frames, t.labels, vals, "{:.5f}").replace(".00000\n", "\n")
+        (out / f"{cam}.csv").write_text("frame,label,x,y,visible\n" + text)
+    take.actor.save(out / "actor.yaml")
+    (out / "truth.json").write_text(json.dumps(t.meta, indent=1) + "\n")
     return out
 
 

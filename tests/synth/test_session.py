@@ -13,7 +13,7 @@ import pytest
 from acquire.errors import ConfigError
 from acquire.rig import load_rig, rig_from_dict
 from acquire.session import SessionReader
-from acquire.synth import SyntheticTake, load_actor, load_truth, write_session
+from acquire.synth import SyntheticTake, load_actor, load_truth, truth_of, write_session
 from server.cli import main as cagecap
 from track.skeleton import load_skeleton
 
@@ -66,6 +66,10 @@ def test_session_reader_and_truth_agree_with_the_take(small_session) -> None:
     reader = SessionReader(out)
     assert reader.frame_range() == (100, 109)
     truth = load_truth(out)
+    mem = truth_of(take)
+    for key in ("markers", "joints", "proj", "params"):
+        np.testing.assert_allclose(getattr(truth, key), getattr(mem, key), atol=1e-4)
+    assert np.array_equal(truth.visible, mem.visible) and truth.meta == mem.meta
     assert truth.markers.shape == (10, 59, 3) and truth.joints.shape == (10, 23, 3)
     assert truth.proj.shape == (3, 10, 59, 2) and truth.visible.shape == (3, 10, 59)
     assert list(truth.frames) == list(range(100, 110)) and truth.labels == take.labels
