@@ -59,3 +59,25 @@ def wait_for(pred, timeout_s: float = 20.0, every_s: float = 0.05, what: str = "
 def client(base: str, token: str | None = None) -> httpx.Client:
     headers = {"Authorization": f"Bearer {token}"} if token else {}
     return httpx.Client(base_url=base, headers=headers, timeout=20.0)
+
+
+CHROMIUM = "/usr/bin/chromium"
+CHROME_ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
+               "--disable-component-update", "--no-first-run"]
+
+
+@contextmanager
+def chromium_page(profile_dir: str, errors: list[str] | None = None) -> Iterator[object]:
+    """A Playwright page in Debian's headless chromium with a fresh profile; page errors go to ``errors``."""
+    from playwright.sync_api import sync_playwright
+
+    with sync_playwright() as pw:
+        ctx = pw.chromium.launch_persistent_context(profile_dir, executable_path=CHROMIUM, args=CHROME_ARGS,
+                                                    headless=True, viewport={"width": 1500, "height": 950})
+        try:
+            page = ctx.new_page()
+            if errors is not None:
+                page.on("pageerror", lambda e: errors.append(str(e)))
+            yield page
+        finally:
+            ctx.close()

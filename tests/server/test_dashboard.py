@@ -8,29 +8,17 @@ from pathlib import Path
 import pytest
 
 from tests.server.fakes import FakeTracker
-from tests.server.harness import running_server, wait_for
+from tests.server.harness import CHROMIUM, chromium_page, running_server, wait_for
 
-CHROMIUM = Path("/usr/bin/chromium")
-pytestmark = pytest.mark.skipif(not CHROMIUM.exists(), reason="Debian's chromium is not installed at /usr/bin/chromium")
-CHROME_ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
-               "--disable-component-update", "--no-first-run"]
+pytestmark = pytest.mark.skipif(not Path(CHROMIUM).exists(),
+                                reason="Debian's chromium is not installed at /usr/bin/chromium")
 
 
 @pytest.fixture
 def browser_page(tmp_path: Path):
-    from playwright.sync_api import sync_playwright
-
-    with sync_playwright() as pw:
-        ctx = pw.chromium.launch_persistent_context(str(tmp_path / "chrome-profile"), executable_path=str(CHROMIUM),
-                                                    args=CHROME_ARGS, headless=True,
-                                                    viewport={"width": 1500, "height": 950})
-        try:
-            page = ctx.new_page()
-            errors: list[str] = []
-            page.on("pageerror", lambda e: errors.append(str(e)))
-            yield page, errors
-        finally:
-            ctx.close()
+    errors: list[str] = []
+    with chromium_page(str(tmp_path / "chrome-profile"), errors) as page:
+        yield page, errors
 
 
 def tile_numbers(page, cam: str) -> tuple[int, str]:

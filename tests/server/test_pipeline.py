@@ -21,7 +21,7 @@ import yaml
 from acquire.rig import load_rig
 from server.controller import ServerConfig
 from tests.conftest import RIG_CONFIGS
-from tests.server.harness import client, running_server, wait_for
+from tests.server.harness import CHROMIUM, chromium_page, client, running_server, wait_for
 
 CAMS = ("cam0", "cam2", "cam4", "cam6")
 DROPPY = "cam2"
@@ -78,6 +78,23 @@ def test_synthetic_session_live_record_replay(tmp_path, endpoints):
         scene = wait_for(lambda: len((s := c.get("/api/scene").json())["markers"]) > 10 and s, timeout_s=30,
                          what="more than 10 3D markers from the tracker")
         assert all(-2500 < m[0] < 2500 and -2500 < m[1] < 2500 and -100 < m[2] < 2600 for m in scene["markers"])
+
+        # the dashboard in a real browser shows the live cameras and draws the markers
+        if Path(CHROMIUM).exists():
+            errors: list[str] = []
+            with chromium_page(str(tmp_path / "chrome"), errors) as page:
+                page.goto(base + "/")  # type: ignore[attr-defined]
+                page.wait_for_selector('.tile[data-camera="cam6"]', timeout=20000)  # type: ignore[attr-defined]
+                frames = page.locator('.tile[data-camera="cam0"] [data-k="frames"]')  # type: ignore[attr-defined]
+                n0 = wait_for(lambda: int(frames.inner_text() or 0), what="frames in a tile")
+                wait_for(lambda: int(frames.inner_text()) > n0, what="the tile's frame counter to move")
+                canvas = page.locator("canvas#scene")  # type: ignore[attr-defined]
+                wait_for(lambda: int(canvas.get_attribute("data-markers") or 0) > 10, what="markers drawn")
+                page.wait_for_function("""() => [...document.querySelectorAll('.tile img')]  // previews
+                    .filter(i => i.complete && i.naturalWidth > 0).length === 4""", timeout=20000)
+                if os.environ.get("CAGECAP_SCREENSHOT"):
+                    page.screenshot(path=os.environ["CAGECAP_SCREENSHOT"].replace(".png", "-live.png"))
+            assert errors == []
 
         # supervision: the tracker crashes, it is restarted and reported, 3D frames come back
         pid = wait_for(lambda: controller.supervisor.pid("tracker"), what="a running tracker")
