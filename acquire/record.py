@@ -118,8 +118,11 @@ def run_record(job: RecordJob, on_event: Any = None) -> dict[str, CameraResult]:
         trig_ep = _bind_random(probe)
         probe.close(0)
     record = RecordSpec(str(out), images=job.images, blobs=job.blobs)
+    # free run: frame numbers are host time slots counted from one shared instant (shared across cameras)
+    epoch = time.time_ns() if rig.sync.mode == "freerun" else None
     specs = [WorkerSpec(rig_path=str(rig_file), camera_id=c, blobs_endpoint=job.blobs_endpoint,
-                        stats_endpoint=stats_ep, trigger_endpoint=trig_ep or None, record=record) for c in cams]
+                        stats_endpoint=stats_ep, trigger_endpoint=trig_ep or None, record=record,
+                        freerun_epoch_ns=epoch) for c in cams]
     results = {c: CameraResult(c) for c in cams}
     procs = spawn_workers(specs)
     latest: dict[str, wire.WorkerStats] = {}

@@ -11,7 +11,8 @@ Modes (rig ``sync.mode``):
   a frame before the next one is a ``device`` drop.
 - ``hardware``: all cameras armed (TriggerMode=On) before the first pulse; frame numbers are the
   device frame ids counted from the first frame, gaps are device drops (:class:`SequenceNumbering`).
-- ``freerun``: the same numbering; frames are grouped across cameras later by timestamp.
+- ``freerun``: the same numbering, flagged FLAG_FREE_RUN; frames are grouped across cameras later by
+  host timestamp.  When recording, numbers are host time slots from a shared epoch instead.
 """
 
 from __future__ import annotations
@@ -124,17 +125,32 @@ class TriggerListener:
 
 
 class SequenceNumbering:
-    """Hardware trigger and free run: frame number = recorded number, else sequence from the first frame."""
+    """Hardware trigger and free run: frame number = recorded number, else sequence from the first frame.
 
-    def __init__(self, free_run: bool):
+    With ``epoch_ns`` (free run while recording, so that frame numbers are shared across cameras as
+    the session format requires) the number is the host time slot instead:
+    ``round((host_timestamp_ns - epoch_ns) * fps / 1e9)``, i.e. frames within half a period of the
+    same instant get the same number; a second frame in an already used slot is discarded.
+    """
+
+    def __init__(self, free_run: bool, fps: float = 0.0, epoch_ns: int | None = None):
         self.flags = wire.FLAG_FREE_RUN if free_run else 0
         self.device_lost = 0
+        self.fps = fps
+        self.epoch_ns = epoch_ns if free_run and fps > 0 else None
+        self._last = -1
 
     def flush(self) -> None:
         """Nothing is pending without triggers."""
 
     def number(self, f: CapturedFrame) -> CapturedFrame | None:
         self.device_lost += f.lost_before
+        if self.epoch_ns is not None and f.frame_number < 0:
+            n = int(round((f.host_timestamp_ns - self.epoch_ns) * self.fps / 1e9))
+            if n <= self._last or n < 0:
+                return None
+            self._last = n
+            return replace(f, frame_number=n)
         n = f.frame_number if f.frame_number >= 0 else f.sequence
         return replace(f, frame_number=n)
 

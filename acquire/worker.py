@@ -78,6 +78,7 @@ class WorkerSpec:
     start_acquiring: bool = True
     sync_mode: str | None = None           # override the rig's sync.mode
     exit_with_parent: bool = False         # stop when the supervising process dies (even by SIGKILL)
+    freerun_epoch_ns: int | None = None    # free run: number frames by host time slot from this instant
 
 
 class CaptureWorker:
@@ -89,7 +90,7 @@ class CaptureWorker:
                  trigger_endpoint: str | None = None, recorder: CameraRecorder | None = None,
                  record_images: bool = True, seconds: float | None = None, max_frames: int | None = None,
                  heartbeat_s: float = 0.5, queue_frames: int = 8, send_hwm: int = 1000,
-                 start_acquiring: bool = True):
+                 start_acquiring: bool = True, freerun_epoch_ns: int | None = None):
         self.camera = camera
         self.source = source
         self.detector = detector
@@ -124,7 +125,7 @@ class CaptureWorker:
                               else EmulatedTriggerNumbering(fps))
             self.listener = TriggerListener(trigger_endpoint, source, self.numbering, ctx)
         else:
-            self.numbering = SequenceNumbering(free_run=sync_mode == "freerun")
+            self.numbering = SequenceNumbering(free_run=sync_mode == "freerun", fps=fps, epoch_ns=freerun_epoch_ns)
         self.push = self._socket(zmq.PUSH, blobs_endpoint, hwm=send_hwm)
         self.pub = self._socket(zmq.PUB, stats_endpoint, hwm=100)
         self.rep: zmq.Socket | None = None
@@ -418,7 +419,7 @@ def build_worker(spec: WorkerSpec, ctx: zmq.Context, rig: Rig | None = None,
                              record_images=spec.record.images if spec.record else False, seconds=spec.seconds,
                              max_frames=spec.max_frames, heartbeat_s=spec.heartbeat_s,
                              queue_frames=spec.queue_frames, send_hwm=spec.send_hwm,
-                             start_acquiring=spec.start_acquiring)
+                             start_acquiring=spec.start_acquiring, freerun_epoch_ns=spec.freerun_epoch_ns)
     except BaseException:
         if recorder is not None:
             recorder.close()

@@ -212,9 +212,10 @@ class GenICamSource(CameraSource):
                 self._set("TriggerMode", "Off")
         # Emulated software trigger: the device free-runs faster than the rig and the worker takes the
         # first frame after each trigger, so the rate must exceed the rig's.
-        rate = self.opts.get("acquisition_frame_rate")
-        if rate is None:
-            rate = self.fps if (mode == "freerun" or self._trigger_node is not None) else None
+        if mode == "software" and self._trigger_node is None:
+            rate = self.opts.get("acquisition_frame_rate", min(4 * self.fps, self._max_rate()))
+        else:
+            rate = self.fps if mode == "freerun" else None
         if rate is not None and mode != "hardware":
             if nodes.has_node("AcquisitionFrameRateEnable"):
                 self._set("AcquisitionFrameRateEnable", True)
@@ -232,6 +233,12 @@ class GenICamSource(CameraSource):
             settable=tuple(k for k, n in (("exposure_us", "ExposureTime"), ("gain_db", "Gain"),
                                           ("fps", "AcquisitionFrameRate")) if nodes.has_node(n)),
             device_timestamps=False, paced=True)
+
+    def _max_rate(self) -> float:
+        try:
+            return float(self._nodes().AcquisitionFrameRate.max)
+        except Exception:  # no such node, or no maximum
+            return 4 * self.fps
 
     def configure(self, settings: Mapping[str, Any]) -> dict[str, str]:
         names = {"exposure_us": "ExposureTime", "gain_db": "Gain", "fps": "AcquisitionFrameRate"}

@@ -110,7 +110,7 @@ def test_worker_killed_mid_recording_leaves_valid_session(tmp_path: Path, zctx: 
                     pid = st.pid
         assert pid is not None and pid != proc.pid  # the camera runs in its own process
         csv = out / "red" / "frames.csv"
-        assert _wait_for(lambda: csv.read_text().count("\n") > 40, 20)
+        assert _wait_for(lambda: csv.read_text().count("\n") > 41, 20)  # header + more than 40 frames
         os.kill(pid, signal.SIGKILL)
         time.sleep(0.3)
         proc.send_signal(signal.SIGTERM)
@@ -128,7 +128,7 @@ def test_worker_killed_mid_recording_leaves_valid_session(tmp_path: Path, zctx: 
     for f in frames:  # every listed frame is complete: image readable, its blob written
         assert take.image(f).shape == (400, 400)
         assert blobs[f].size == 1
-    assert not list((out / "red" / "frames").glob("*.tmp")) or True  # a half-written temp file is harmless
+    assert len(list((out / "red" / "frames").glob("*.tmp"))) <= 1  # at most the one being written when killed
 
 
 @pytest.mark.timeout(30)
