@@ -64,6 +64,15 @@ def register(sub: Any) -> None:
     t.set_defaults(func=_trigger)
 
 
+def _stop_on_signals() -> threading.Event:
+    """An event set by SIGINT/SIGTERM (only the main thread may install handlers; tests call from others)."""
+    stop = threading.Event()
+    if threading.current_thread() is threading.main_thread():
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(sig, lambda *_: stop.set())
+    return stop
+
+
 def _rig_path(arg: str) -> str:
     return str(resolve_rig_path(arg))
 
@@ -93,9 +102,7 @@ def _worker(args: argparse.Namespace) -> int:
     specs = [WorkerSpec(rig_path=path, camera_id=c, blobs_endpoint=blobs, stats_endpoint=stats,
                         control_bind=args.control, trigger_endpoint=args.trigger, record=record,
                         seconds=args.seconds, max_frames=args.frames, sync_mode=args.sync) for c in cams]
-    stop = threading.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: stop.set())
+    stop = _stop_on_signals()
     procs = spawn_workers(specs)
     print(f"cagecap worker: {len(procs)} camera process(es) for {', '.join(cams)} -> {blobs}", file=sys.stderr)
     try:
@@ -131,9 +138,7 @@ def _trigger(args: argparse.Namespace) -> int:
     fps = args.fps or rig.fps
     bind = args.bind or rig.sync.trigger_endpoint
     count = args.count if args.count is not None else (int(args.seconds * fps) if args.seconds else None)
-    stop = threading.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: stop.set())
+    stop = _stop_on_signals()
     print(f"cagecap trigger: {fps:g} Hz on {bind}" + (f", {count} triggers" if count else ""), file=sys.stderr)
     sent = run_trigger(TriggerSpec(bind, fps, count=count, start_delay_s=args.start_delay), stop)
     print(f"sent {sent} triggers")
