@@ -14,7 +14,6 @@ from acquire.errors import ConfigError
 from acquire.rig import load_rig, rig_from_dict
 from acquire.session import SessionReader
 from acquire.synth import SyntheticTake, load_actor, load_truth, truth_of, write_session
-from server.cli import main as cagecap
 from track.skeleton import load_skeleton
 
 
@@ -136,6 +135,23 @@ def test_options_from_rig_and_errors(make_rig) -> None:
         take.markers(49)
 
 
+def cagecap(argv: list[str]) -> int:
+    """`cagecap synth ...` through the dispatcher's error handling, with only this subcommand registered
+    (so that another package's half-written command cannot break this test)."""
+    import argparse
+
+    from acquire.errors import CagecapError
+    from acquire.synth import cli
+
+    parser = argparse.ArgumentParser(prog="cagecap")
+    cli.register(parser.add_subparsers(dest="command"))
+    args = parser.parse_args(argv)
+    try:
+        return int(args.func(args))
+    except CagecapError:
+        return 2
+
+
 def test_cli_synth(tmp_path, capsys) -> None:
     out = tmp_path / "cli"
     rc = cagecap(["synth", "--rig", "synthetic-8cam", "--motion", "gym", "--frames", "6", "--out", str(out),
@@ -147,3 +163,15 @@ def test_cli_synth(tmp_path, capsys) -> None:
     assert len(SessionReader(out).camera("cam3").frames) == 6
     # the folder is not overwritten by accident
     assert cagecap(["synth", "--rig", "synthetic-8cam", "--frames", "2", "--out", str(out), "--quiet"]) == 2
+
+
+def test_colour_session_pngs_are_the_rendered_frames(rig8, tmp_path) -> None:
+    take = SyntheticTake(rig8, motion="walk", n_frames=3, seed=1, colour_markers=True, cameras=["cam2", "cam6"])
+    write_session(take, tmp_path / "C")
+    reader = SessionReader(tmp_path / "C")
+    assert reader.camera_ids == ["cam2", "cam6"]
+    assert load_rig(tmp_path / "C" / "rig.yaml").camera_ids == ["cam2", "cam6"]
+    for k, cam in enumerate(reader.camera_ids):
+        img = reader.camera(cam).image(1)
+        assert img.shape == (1024, 1280, 3)
+        assert np.array_equal(img, take.render(k, 1))  # PNG is lossless: exactly the rendered frame
