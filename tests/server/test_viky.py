@@ -2,11 +2,17 @@
 
 from __future__ import annotations
 
+import os
+import signal
+import subprocess
+import sys
+
 import cv2
 import numpy as np
 import pytest
 
 from server.controller import ServerConfig
+from tests.conftest import REPO
 from tests.server.harness import client, running_server, wait_for
 
 pytest.importorskip("harvesters")
@@ -17,8 +23,26 @@ def _rows(c) -> dict[str, dict]:
 
 
 def test_viky_rig_live_preview_record(tmp_path, endpoints):
+    """red and green are started by the server; blue is a "remote" worker that connects in by itself."""
     cfg = ServerConfig(rig="viky", sessions_dir=tmp_path / "sessions", run_dir=tmp_path / "run",
-                       endpoints=endpoints)
+                       endpoints=endpoints, remote_cameras=("blue",))
+    remote = subprocess.Popen([sys.executable, "-m", "server.cli", "worker", "--rig", "viky", "--cameras", "blue",
+                               "--connect", endpoints.blobs_connect, "--stats", endpoints.stats_connect,
+                               "--trigger", endpoints.trigger_connect, "--control", "tcp://127.0.0.1:0"],
+                              env=dict(os.environ, PYTHONPATH=str(REPO)), stdout=subprocess.DEVNULL,
+                              stderr=subprocess.DEVNULL)
+    try:
+        _run(tmp_path, cfg)
+    finally:
+        remote.send_signal(signal.SIGINT)
+        try:
+            remote.wait(timeout=15)
+        except subprocess.TimeoutExpired:
+            remote.kill()
+            remote.wait()
+
+
+def _run(tmp_path, cfg) -> None:
     with running_server(cfg) as (base, controller), client(base) as c:
         rows = wait_for(lambda: (r := _rows(c)) and all(x["state"] == "running" and x["frames"] > 40
                                                          for x in r.values()) and r,
@@ -29,7 +53,9 @@ def test_viky_rig_live_preview_record(tmp_path, endpoints):
             assert r["blob_count"] == pytest.approx(1.0, abs=0.2)  # the moving square
             assert r["temperature_c"] is None  # Viky has no sensor
         names = {p["name"]: p for p in c.get("/api/status").json()["processes"]}
-        assert {"trigger", "worker-red", "worker-green", "worker-blue"} <= set(names)
+        assert {"trigger", "worker-red", "worker-green"} <= set(names) and "worker-blue" not in names
+        assert rows["blue"]["remote"] and not rows["red"]["remote"]
+        assert c.get("/api/status").json()["remote_cameras"] == ["blue"]
         f0 = rows["red"]["frames"]
         wait_for(lambda: _rows(c)["red"]["frames"] >= f0 + 10, what="red frames to advance")
 
@@ -55,7 +81,7 @@ def test_viky_rig_live_preview_record(tmp_path, endpoints):
         r = c.post("/api/session/stop")
         assert r.status_code == 200 and r.json()["state"] == "idle"
         rec = r.json()["recording"]
-        assert rec["ok"] and set(rec["cameras"]) == {"red", "green", "blue"}
+        assert rec["ok"] and set(rec["cameras"]) == {"red", "green"}  # the remote camera records on its host
         for cam in rec["cameras"].values():
             assert cam["frames"] >= 25 and cam["images"] and cam["blobs"]
         # all three cameras share frame numbers (one software trigger): their ranges overlap
@@ -64,7 +90,9 @@ def test_viky_rig_live_preview_record(tmp_path, endpoints):
         assert hi - lo >= 20
         listed = c.get("/api/sessions").json()
         assert [s["name"] for s in listed] == ["viky-take"]
-        # the workers were restarted for the recording and again after it
-        assert all(x["pid"] != rec_pids[k] for k, x in _rows(c).items())
+        # the local workers were restarted for the recording and again after it; the remote one was not
+        now = _rows(c)
+        assert now["red"]["pid"] != rec_pids["red"] and now["green"]["pid"] != rec_pids["green"]
+        assert now["blue"]["pid"] == rec_pids["blue"]
         r = c.post("/api/session/start", json={"name": "viky-take", "record": True})
         assert r.status_code == 409 and "exists already" in r.json()["detail"]
