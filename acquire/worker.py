@@ -107,6 +107,8 @@ class CaptureWorker:
         self.detect_ms = Window()
         self.blob_count = Window()
         self.frames_sent = 0
+        self.detect_failures = 0
+        self.last_detect_error = ""
         self.frames = 0
         self.last_frame = -1
         self.state = "starting"
@@ -155,6 +157,10 @@ class CaptureWorker:
                 f = self.source.read(0.1)
             except CagecapError as exc:
                 self.error = str(exc)
+                self._stop.set()
+                return
+            except Exception as exc:  # a backend bug must end the worker visibly, not leave it idle
+                self.error = f"camera {self.camera.id}: capture failed: {type(exc).__name__}: {exc}"
                 self._stop.set()
                 return
             if f is None:
@@ -244,10 +250,11 @@ class CaptureWorker:
         else:
             try:
                 blobs = self.detector.detect(f.image)
-            except CagecapError as exc:
+            except CagecapError as exc:  # one bad frame is flagged and counted, the worker goes on
                 blobs = empty_blobs()
                 flags |= wire.FLAG_DETECT_FAILED
-                self.error = self.error or f"detection failed on frame {f.frame_number}: {exc}"
+                self.detect_failures += 1
+                self.last_detect_error = f"frame {f.frame_number}: {exc}"
         detect_us = (time.perf_counter_ns() - t0) / 1000.0
         if blobs.dtype != BLOB_DTYPE:
             raise AcquisitionError(f"camera {self.camera.id}: detector returned {blobs.dtype}, not BLOB_DTYPE")
@@ -325,8 +332,9 @@ class CaptureWorker:
                 return wire.ControlReply(rid, False, "this worker has no detector")
             self.detector.update(msg.params)
             return wire.ControlReply(rid, True, "detector updated")
-        return wire.ControlReply(rid, True, self.state, {"stats": self.stats()._fields(), "notes": self.source.notes,
-                                                        "device": self.source.describe()})
+        return wire.ControlReply(rid, True, self.state, {
+            "stats": self.stats()._fields(), "notes": self.source.notes, "device": self.source.describe(),
+            "detect_failures": self.detect_failures, "last_detect_error": self.last_detect_error})
 
     def _preview(self, rid: int, params: Mapping[str, Any]) -> wire.Message:
         import cv2
