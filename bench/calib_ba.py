@@ -3,7 +3,9 @@
 Prints the time of each stage (wand finding, initialisation, bundle adjustment), the solver's
 iterations and function evaluations, the final RMS, and the accuracy against the truth (camera
 centres after rigid alignment).  The floor is one residual evaluation of the same problem, so
-"BA / floor" says how many residual-equivalents the solve costs.
+"BA / floor" says how many residual-equivalents the solve costs.  ``--perturb-deg 2`` starts the
+bundle adjustment from poses 2 degrees / 100 mm off the initialisation to show convergence from
+a poor start.
 
     PYTHONPATH=. python bench/calib_ba.py [--cameras 12] [--frames 3000]
 """
@@ -20,10 +22,9 @@ sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != Path(__file__)
 
 import numpy as np  # noqa: E402
 
-from acquire.geometry import CameraModel  # noqa: E402
+from acquire.geometry import CameraModel, rodrigues  # noqa: E402
 from track.calib.bundle import BundleOptions, bundle_adjust  # noqa: E402
 from track.calib.origin import kabsch  # noqa: E402
-from track.calib.projection import project_obs, rodrigues_batch  # noqa: E402
 from track.calib.wand import WandSpec, find_wand  # noqa: E402
 from track.calib.wand_init import initialise, normalise  # noqa: E402
 from track.calib.wand_synth import observe, wand_motion  # noqa: E402
@@ -44,6 +45,8 @@ def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--cameras", type=int, default=12)
     ap.add_argument("--frames", type=int, default=3000)
+    ap.add_argument("--perturb-deg", type=float, default=0.0,
+                    help="also perturb the initial poses by this rotation (deg) and 50 mm/deg translation")
     args = ap.parse_args()
     spec = WandSpec((0.0, 200.0, 500.0))
     truth = ring(args.cameras)
@@ -60,15 +63,13 @@ def main() -> None:
     init = initialise(normalise(obs, intr), spec, np.array([c.K[0, 0] for c in intr]))
     t_init = time.perf_counter() - t0
 
-    # floor: one evaluation of the same residual (all observations, all cameras)
-    seen = ~np.isnan(obs[..., 0])
-    f, c, m = np.nonzero(seen)
-    R = rodrigues_batch(np.stack([np.zeros(3)] * C))
-    t0 = time.perf_counter()
-    for _ in range(5):
-        project_obs(R[c], np.zeros((c.size, 3)) + 3000, X[f, m], np.stack([k.K for k in intr])[c],
-                    np.stack([k.dist for k in intr])[c])
-    t_floor = (time.perf_counter() - t0) / 5
+    if args.perturb_deg:
+        rng = np.random.default_rng(9)
+        for i in range(C):
+            if i != init.reference:
+                axis = rng.normal(size=3)
+                init.R[i] = rodrigues(axis / np.linalg.norm(axis) * np.radians(args.perturb_deg)) @ init.R[i]
+                init.t[i] += rng.normal(0, 50 * args.perturb_deg, 3)
 
     res = bundle_adjust(obs, intr, init.R, init.t, init.registered, init.reference, init.X, spec,
                         BundleOptions(progress=False))
@@ -88,6 +89,7 @@ def main() -> None:
           f"cost {res.cost_initial:.4g} -> {res.cost_final:.4g}")
     print(f"final RMS     {rms:7.3f} px   (noise 0.2 px per axis -> 0.28 px expected)")
     print(f"centres       max {err.max():.3f} mm, mean {err.mean():.3f} mm after rigid alignment")
+    t_floor = res.residual_seconds
     print(f"floor         {t_floor * 1e3:7.1f} ms per residual evaluation; BA / floor = {res.seconds / t_floor:.0f}")
     print("budget        60 s for the bundle adjustment:", "OK" if res.seconds < 60 else "OVER")
 

@@ -156,3 +156,41 @@ def test_batched_projection_matches_camera_model(truth) -> None:
     uv = project_obs(np.broadcast_to(cam.R, (50, 3, 3)), np.broadcast_to(cam.t, (50, 3)), X, cam.K,
                      np.broadcast_to(cam.dist, (50, 5)))
     np.testing.assert_allclose(uv, cam.project(X), atol=1e-9)
+
+
+@pytest.mark.parametrize("refine", [False, True])
+def test_analytic_jacobian_matches_finite_differences(truth, refine) -> None:
+    from track.calib.wand_problem import N_INTR, WandProblem, frame_basis
+
+    rng = np.random.default_rng(2)
+    cams = [c.calibration for c in truth.cameras[:3]]
+    C, G, M = 3, 4, 3
+    off = np.array([-233.3, -33.3, 266.7])
+    X0 = wand_motion(G, seed=1)
+    Q = frame_basis(X0[:, -1] - X0[:, 0] + rng.normal(0, 20, (G, 3)))     # start away from a = b = 0
+    of, oc, om = np.repeat(np.arange(G), C * M), np.tile(np.repeat(np.arange(C), M), G), np.tile(np.arange(M), G * C)
+    ncam = 6 + (N_INTR if refine else 0)
+    cam_x = np.zeros((C, ncam))
+    for i, c in enumerate(cams):
+        cam_x[i, :3], cam_x[i, 3:6] = c.rvec, c.tvec
+    if refine:
+        cam_x[:, 6:] = rng.normal(0, 0.01, (C, N_INTR)) * [1, 100, 100, 1, 1]
+    wp = np.concatenate([X0.mean(axis=1), rng.normal(0, 0.1, (G, 2))], axis=1)
+    x = np.concatenate([cam_x.ravel(), wp.ravel()])
+    free = np.ones(x.size, bool)
+    free[:6] = False                                                         # the reference camera's pose
+    K0 = np.stack([c.K for c in cams])
+    dist0 = np.stack([np.r_[c.dist, 0.001, -0.002, 0.0] for c in cams])       # tangential + k3 too
+    dist0[:, 2:4] = [0.001, -0.0005]
+    p = WandProblem(of, oc, om, np.zeros((of.size, 2)), C, G, off, Q, K0, dist0, refine, free)
+    J = p.jacobian(x).toarray()
+    idx = np.flatnonzero(free)
+    J_fd = np.zeros_like(J)
+    for k, j in enumerate(idx):
+        h = 1e-6 * max(1.0, abs(x[j]))
+        xp, xm = x.copy(), x.copy()
+        xp[j] += h
+        xm[j] -= h
+        J_fd[:, k] = (p.residuals(xp) - p.residuals(xm)) / (2 * h)
+    scale = np.abs(J_fd).max(axis=0) + 1e-12
+    assert np.max(np.abs(J - J_fd) / scale) < 1e-5

@@ -6,13 +6,14 @@ sit at their known offsets along the direction, so the wand length fixes the sca
 collinearity is exact.  The reference camera's pose is held fixed (it removes the 6-DOF gauge).
 
 Residuals are reprojection errors in raw pixels (distortion included) with a robust loss
-(``soft_l1``, scale ``f_scale_px``); scipy ``least_squares`` (trf + lsmr) uses the explicit
-sparsity pattern of the Jacobian (each residual depends on one camera and one frame), so finite
-differences cost about (camera params + 5) residual evaluations per iteration.
+(``soft_l1``, scale ``f_scale_px``); scipy ``least_squares`` (trf + lsmr) gets the analytic
+Jacobian as a sparse CSR matrix (each residual row depends on one camera block and one frame
+block; see :mod:`track.calib.wand_problem`).
 """
 
 from __future__ import annotations
 
+import contextlib
 import time
 from dataclasses import dataclass
 
@@ -21,10 +22,8 @@ from scipy.optimize import least_squares
 
 from acquire.geometry import CameraModel, rodrigues_inv
 
-from .projection import block_sparsity, project_obs, rodrigues_batch
 from .wand import WandSpec
-
-N_INTR = 5  # focal scale, cx, cy, k1, k2 (deltas)
+from .wand_problem import N_INTR, WandProblem, frame_basis
 
 
 @dataclass(frozen=True)
@@ -34,6 +33,9 @@ class BundleOptions:
     f_scale_px: float = 1.0
     outlier_px: float = 4.0       # observations worse than this after the first pass are dropped
     max_nfev: int = 60
+    # lsmr iterations per trust-region step: an inexact step is far cheaper and, from a good start,
+    # costs one or two extra outer iterations (measured: 3000 frames x 12 cameras, 4x faster)
+    lsmr_maxiter: int = 100
     ftol: float = 1e-8
     progress: bool = True
 
@@ -53,16 +55,7 @@ class BundleResult:
     seconds: float
     cost_initial: float
     cost_final: float
-
-
-def _frame_basis(d: np.ndarray) -> np.ndarray:
-    """(F, 3) unit directions -> (F, 3, 3) rotations Q with Q @ [0, 0, 1] = d."""
-    z = d / np.linalg.norm(d, axis=1, keepdims=True)
-    helper = np.where(np.abs(z[:, [0]]) < 0.9, np.array([[1.0, 0, 0]]), np.array([[0, 1.0, 0]]))
-    x = np.cross(helper, z)
-    x /= np.linalg.norm(x, axis=1, keepdims=True)
-    y = np.cross(z, x)
-    return np.stack([x, y, z], axis=2)
+    residual_seconds: float = 0.0  # one evaluation of all residuals (the floor of any solver)
 
 
 def bundle_adjust(obs_px: np.ndarray, cams: list[CameraModel], R0: np.ndarray, t0: np.ndarray,
@@ -88,10 +81,7 @@ def bundle_adjust(obs_px: np.ndarray, cams: list[CameraModel], R0: np.ndarray, t
     off = np.asarray(spec.offsets_mm, float)
     off_c = off - off.mean()
     Xf = X0[frames]
-    centre0 = Xf.mean(axis=1)
-    d0 = Xf[:, -1] - Xf[:, 0]
-    Q = _frame_basis(d0)
-
+    Q = frame_basis(Xf[:, -1] - Xf[:, 0])
     K0 = np.stack([c.K for c in cams])
     D = max(5, max(c.dist.size for c in cams))
     dist0 = np.zeros((C, D))
@@ -102,92 +92,78 @@ def bundle_adjust(obs_px: np.ndarray, cams: list[CameraModel], R0: np.ndarray, t
     for i in np.flatnonzero(registered).tolist():
         cam_x0[i, :3] = rodrigues_inv(R0[i])
         cam_x0[i, 3:6] = t0[i]
-    # free parameters: every registered camera's block except the reference camera's pose
-    free = np.zeros((C, ncam), bool)
-    free[registered] = True
-    free[reference, :6] = False
-    free_cols = np.concatenate([free.ravel(), np.ones(frames.size * 5, bool)])
-    x_full0 = np.concatenate([cam_x0.ravel(), np.concatenate([centre0, np.zeros((frames.size, 2))], 1).ravel()])
+    # free parameters: every registered camera's block except the reference camera's pose (the gauge)
+    free_cam = np.zeros((C, ncam), bool)
+    free_cam[registered] = True
+    free_cam[reference, :6] = False
+    free = np.concatenate([free_cam.ravel(), np.ones(frames.size * 5, bool)])
+    x_full = np.concatenate([cam_x0.ravel(), np.concatenate([Xf.mean(axis=1), np.zeros((frames.size, 2))], 1).ravel()])
 
-    def unpack(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        full = x_full0.copy()
-        full[free_cols] = x
-        return full[: C * ncam].reshape(C, ncam), full[C * ncam:].reshape(frames.size, 5)
+    def problem(keep: np.ndarray) -> WandProblem:
+        return WandProblem(fidx[obs_f[keep]], obs_c[keep], obs_m[keep], uv[keep], C, frames.size, off_c, Q, K0,
+                           dist0, opt.refine_intrinsics, free)
 
-    def model(cp: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        Rc = rodrigues_batch(cp[:, :3])
-        K = K0.copy()
-        dist = dist0.copy()
-        if opt.refine_intrinsics:
-            s = 1 + cp[:, 6]
-            K[:, 0, 0] *= s
-            K[:, 1, 1] *= s
-            K[:, 0, 1] *= s
-            K[:, 0, 2] += cp[:, 7]
-            K[:, 1, 2] += cp[:, 8]
-            dist[:, 0] += cp[:, 9]
-            dist[:, 1] += cp[:, 10]
-        return Rc, cp[:, 3:6], K, dist
-
-    def markers(wp: np.ndarray) -> np.ndarray:
-        local = np.concatenate([wp[:, 3:5], np.ones((wp.shape[0], 1))], axis=1)
-        d = np.einsum("fij,fj->fi", Q, local / np.linalg.norm(local, axis=1, keepdims=True))
-        return wp[:, None, :3] + off_c[None, :, None] * d[:, None, :]                      # (G, M, 3)
-
-    def residual_fn(keep: np.ndarray):
-        of, oc, om, ou = fidx[obs_f[keep]], obs_c[keep], obs_m[keep], uv[keep]
-
-        def fun(x: np.ndarray) -> np.ndarray:
-            cp, wp = unpack(x)
-            Rc, tc, K, dist = model(cp)
-            X = markers(wp)[of, om]
-            return (project_obs(Rc[oc], tc[oc], X, K[oc], dist[oc]) - ou).ravel()
-
-        n = int(keep.sum())
-        sp = block_sparsity(n, x_full0.size, [(oc, ncam, 0), (of, 5, C * ncam)])
-        return fun, sp[:, free_cols]
+    def full(x: np.ndarray) -> np.ndarray:
+        xf = x_full.copy()
+        xf[free] = x
+        return xf
 
     keep = np.ones(obs_f.size, bool)
-    x = x_full0[free_cols]
+    x = x_full[free]
     nfev = 0
     iters = 0
     cost0 = None
     dropped = 0
-    for _pass in range(2):
-        fun, sp = residual_fn(keep)
-        r_init = fun(x)
-        if cost0 is None:
-            cost0 = float(0.5 * np.sum(r_init ** 2))
-        sol = least_squares(fun, x, jac_sparsity=sp, loss=opt.loss, f_scale=opt.f_scale_px, method="trf",
-                            tr_solver="lsmr", x_scale="jac", ftol=opt.ftol, xtol=1e-10, gtol=1e-10,
-                            max_nfev=opt.max_nfev, verbose=0)
-        x = sol.x
-        nfev += int(sol.nfev)
-        iters += int(getattr(sol, "njev", 0) or sol.nfev)
-        r = fun(x).reshape(-1, 2)
-        err = np.linalg.norm(r, axis=1)
-        bad = np.zeros(obs_f.size, bool)
-        bad[np.flatnonzero(keep)] = err > opt.outlier_px
-        # drop whole (frame, camera) wand sightings: one bad marker means a misidentified wand
-        key = obs_f * C + obs_c
-        bad = np.isin(key, key[bad])
-        if not bad.any():
-            break
-        dropped += int(bad.sum())
-        keep &= ~bad
-    fun, _ = residual_fn(keep)
-    res_final = fun(x).reshape(-1, 2)
-    cp, wp = unpack(x)
-    Rc, tc, K, dist = model(cp)
+    # OpenBLAS threads only contend on the small vector products inside lsmr (measured 2-6x slower on a
+    # loaded 2-core machine); the heavy work here is single-threaded numpy and sparse products anyway
+    with _single_blas_thread():
+        for _pass in range(2):
+            prob = problem(keep)
+            if cost0 is None:
+                cost0 = float(0.5 * np.sum(prob.residuals(full(x)) ** 2))
+            sol = least_squares(lambda v, p=prob: p.residuals(full(v)), x, jac=lambda v, p=prob: p.jacobian(full(v)),
+                                loss=opt.loss, f_scale=opt.f_scale_px, method="trf", tr_solver="lsmr",
+                                tr_options={"maxiter": opt.lsmr_maxiter}, x_scale="jac", ftol=opt.ftol, xtol=1e-10,
+                                gtol=1e-10, max_nfev=opt.max_nfev, verbose=0)
+            x = sol.x
+            nfev += int(sol.nfev)
+            iters += int(getattr(sol, "njev", 0) or sol.nfev)
+            err = np.linalg.norm(prob.residuals(full(x)).reshape(-1, 2), axis=1)
+            bad = np.zeros(obs_f.size, bool)
+            bad[np.flatnonzero(keep)[prob.order]] = err > opt.outlier_px
+            # drop whole (frame, camera) wand sightings: one bad marker means a misidentified wand
+            key = obs_f * C + obs_c
+            bad = np.isin(key, key[bad])
+            if not bad.any():
+                break
+            dropped += int(bad.sum())
+            keep &= ~bad
+    prob = problem(keep)
+    xf = full(x)
+    t_res = time.perf_counter()
+    res_sorted = prob.residuals(xf).reshape(-1, 2)
+    t_res = time.perf_counter() - t_res
+    res_final = np.empty_like(res_sorted)
+    res_final[prob.order] = res_sorted  # back to the order of obs_f[keep]
+    cp, wp = prob.split(xf)
     out: list[CameraModel | None] = []
     for i, c in enumerate(cams):
         if not registered[i]:
             out.append(None)
             continue
-        out.append(CameraModel(K=K[i], dist=dist[i, : max(c.dist.size, 5 if opt.refine_intrinsics else 0)],
-                               rvec=cp[i, :3], tvec=tc[i], image_size=c.image_size))
+        R, t, K, dist = prob.camera(cp, i)
+        out.append(CameraModel(K=K, dist=dist[: max(c.dist.size, 5 if opt.refine_intrinsics else 0)],
+                               rvec=cp[i, :3], tvec=t, image_size=c.image_size))
     wand_X = np.full((F, M, 3), np.nan)
-    wand_X[frames] = markers(wp)
+    wand_X[frames] = prob.markers(wp)
     return BundleResult(out, obs_f[keep], obs_c[keep], obs_m[keep], uv[keep], res_final, wand_X, dropped, iters,
                         nfev, time.perf_counter() - t_start, cost0 or 0.0,
-                        float(0.5 * np.sum(res_final ** 2)))
+                        float(0.5 * np.sum(res_final ** 2)), t_res)
+
+
+def _single_blas_thread() -> contextlib.AbstractContextManager:
+    try:
+        from threadpoolctl import threadpool_limits
+    except ImportError:  # optional: without it BLAS keeps its default thread count
+        return contextlib.nullcontext()
+    return threadpool_limits(limits=1, user_api="blas")

@@ -84,3 +84,54 @@ def block_sparsity(n_obs: int, n_cols: int, blocks: list[tuple[np.ndarray, int, 
     rows = np.concatenate(rows_l) if rows_l else np.zeros(0, np.int64)
     cols = np.concatenate(cols_l) if cols_l else np.zeros(0, np.int64)
     return csr_matrix((np.ones(rows.size), (rows, cols)), shape=(rows_per_obs * n_obs, n_cols))
+
+
+def right_jacobian_so3(rvec: np.ndarray) -> np.ndarray:
+    """(3,) Rodrigues vector -> (3, 3) right Jacobian J_r: R(r + d) ~ R(r) Exp(J_r d)."""
+    r = np.asarray(rvec, dtype=np.float64).reshape(3)
+    th = float(np.linalg.norm(r))
+    S = _skew_batch(r[None])[0]
+    if th < 1e-8:
+        return np.eye(3) - 0.5 * S
+    return np.eye(3) - (1 - np.cos(th)) / th ** 2 * S + (th - np.sin(th)) / th ** 3 * (S @ S)
+
+
+def project_camera_jac(Xc: np.ndarray, K: np.ndarray, dist: np.ndarray
+                       ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """One camera: (N, 3) camera-frame mm, (3, 3) K, (D,) dist (D <= 8) ->
+    (N, 2) px, (N, 2, 3) d px / d Xc, (N, 2, 5) d px / d (focal scale, cx, cy, k1, k2)."""
+    d = np.zeros(8)
+    d[: min(8, dist.size)] = dist[:8]
+    k1, k2, p1, p2, k3, k4, k5, k6 = d
+    z = np.maximum(Xc[:, 2], 1e-6)
+    x, y = Xc[:, 0] / z, Xc[:, 1] / z
+    r2 = x * x + y * y
+    num = 1 + r2 * (k1 + r2 * (k2 + r2 * k3))
+    den = 1 + r2 * (k4 + r2 * (k5 + r2 * k6))
+    radial = num / den
+    dnum = k1 + r2 * (2 * k2 + 3 * k3 * r2)
+    dden = k4 + r2 * (2 * k5 + 3 * k6 * r2)
+    drad = (dnum * den - num * dden) / (den * den)          # d radial / d r2
+    xd = x * radial + 2 * p1 * x * y + p2 * (r2 + 2 * x * x)
+    yd = y * radial + p1 * (r2 + 2 * y * y) + 2 * p2 * x * y
+    fx, s, cx, fy, cy = K[0, 0], K[0, 1], K[0, 2], K[1, 1], K[1, 2]
+    uv = np.stack([fx * xd + s * yd + cx, fy * yd + cy], axis=1)
+    # d(xd, yd) / d(x, y)
+    a11 = radial + 2 * x * x * drad + 2 * p1 * y + 6 * p2 * x
+    a12 = 2 * x * y * drad + 2 * p1 * x + 2 * p2 * y
+    a22 = radial + 2 * y * y * drad + 6 * p1 * y + 2 * p2 * x
+    # d(u, v) / d(x, y) = Kp @ A
+    b11, b12 = fx * a11 + s * a12, fx * a12 + s * a22
+    b21, b22 = fy * a12, fy * a22
+    iz = 1 / z
+    J = np.empty((Xc.shape[0], 2, 3))
+    J[:, 0, 0], J[:, 0, 1], J[:, 0, 2] = b11 * iz, b12 * iz, -(b11 * x + b12 * y) * iz
+    J[:, 1, 0], J[:, 1, 1], J[:, 1, 2] = b21 * iz, b22 * iz, -(b21 * x + b22 * y) * iz
+    Ji = np.zeros((Xc.shape[0], 2, 5))
+    Ji[:, 0, 0], Ji[:, 1, 0] = fx * xd + s * yd, fy * yd       # focal scale (fx, fy and skew together)
+    Ji[:, 0, 1] = 1.0
+    Ji[:, 1, 2] = 1.0
+    for j, rr in ((3, r2 / den), (4, r2 * r2 / den)):           # k1, k2
+        Ji[:, 0, j] = (fx * x + s * y) * rr
+        Ji[:, 1, j] = fy * y * rr
+    return uv, J, Ji
