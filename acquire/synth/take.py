@@ -298,6 +298,10 @@ class SyntheticTake:
         depth = Xc[..., 2]
         uv = m.project(X.reshape(-1, 3)).reshape(F, M, 2)
         ok = (depth > 1.0) & m.in_image(uv.reshape(-1, 2)).reshape(F, M)
+        # beyond the field of view a distortion polynomial can fold points back into the image
+        with np.errstate(divide="ignore", invalid="ignore"):
+            r2 = (Xc[..., 0] ** 2 + Xc[..., 1] ** 2) / depth ** 2
+        ok &= r2 <= self._fov_r2(cam)
         ok &= facing(X, d["normals"], m.center, self.facing_limit_deg)
         a = self.actor
         ok &= ~occluded(X, m.center, d["cap_a"], d["cap_b"], a.capsule_radius, d["sph_c"], a.sphere_radius)
@@ -306,6 +310,13 @@ class SyntheticTake:
         while len(self._cam_chunks) > _CACHE_CHUNKS * max(1, len(self.cameras)):
             self._cam_chunks.popitem(last=False)
         return out
+
+    def _fov_r2(self, cam: SynthCamera) -> float:
+        """Squared normalised radius just beyond the image corners (undistorted), with 10 % margin."""
+        w, h = cam.width, cam.height
+        corners = np.array([[-0.5, -0.5], [w - 0.5, -0.5], [-0.5, h - 0.5], [w - 0.5, h - 0.5]])
+        xn = cam.model.pixels_to_normalised(corners)
+        return float(np.max(np.sum(xn ** 2, axis=1))) * 1.21
 
     def _cam_get(self, cam: int | str, key: str, frame: int) -> np.ndarray:
         c = self.camera(cam)
@@ -415,7 +426,14 @@ class SyntheticTake:
         out["peak"] = gpeak
         out["mean"] = np.bincount(groups, mean * area, n) / out["area"]
         counts = np.bincount(groups, minlength=n)
-        out["roundness"] = np.where(counts > 1, 0.5, 1.0)
+        out["roundness"] = 1.0
+        for g in np.flatnonzero(counts > 1):  # merged spots: minor/major axis ratio of the union's moments
+            sel = groups == g
+            w = flux[sel] / flux[sel].sum()
+            d = uv[sel] - (out["x"][g], out["y"][g])
+            cov = np.einsum("k,ki,kj->ij", w, d, d) + np.eye(2) * np.sum(w * sigma[sel] ** 2)
+            ev = np.linalg.eigvalsh(cov)
+            out["roundness"][g] = np.sqrt(max(ev[0], 0.0) / ev[1])
         out["radius"] = np.sqrt(out["area"] / np.pi)
         if noise_px > 0:
             rng = np.random.default_rng([self.seed, c.seed, int(frame), 0xB10B])
