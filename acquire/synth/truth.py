@@ -72,13 +72,14 @@ def truth_of(take: SyntheticTake, blob_noise_px: float = 0.0) -> Truth:
             proj[cam.index, k] = take.projections(cam.index, f)
             vis[cam.index, k] = take.visible(cam.index, f)
     names = take.actor.skeleton.param_names
-    meta = {
+    dropped = {c.id: take.dropped_frames(c.index) for c in take.cameras}
+    meta: dict[str, Any] = {
         "format": TRUTH_FORMAT, "version": TRUTH_VERSION, "motion": take.motion, "seed": take.seed,
         "start_frame": take.start_frame, "n_frames": take.n_frames, "fps": take.fps,
         "cameras": take.camera_ids, "labels": take.labels, "joint_names": take.joint_names,
         "param_names": names, "marker_radius_mm": take.actor.marker_radius_mm,
         "blob_noise_px": float(blob_noise_px),
-        "dropped": {c.id: take.dropped_frames(c.index).tolist() for c in take.cameras},
+        "dropped": {k: v.tolist() for k, v in dropped.items()},
         "reflections": {c.id: np.round(take.static_reflections(c.index), 4).tolist() for c in take.cameras},
         "camera_options": {c.id: {"seed": c.seed, "noise_dn": c.noise_dn, "static_reflections": c.static_reflections,
                                   "marker_style": c.marker_style, "background": c.background,
@@ -88,8 +89,7 @@ def truth_of(take: SyntheticTake, blob_noise_px: float = 0.0) -> Truth:
                  joint_names=take.joint_names, joints=take.range_arrays("joints", take.start_frame, F),
                  cameras=take.camera_ids, proj=proj, visible=vis, param_names=list(names),
                  params=take.range_arrays("params", take.start_frame, F),
-                 dropped={k: np.asarray(v, dtype=np.int64) for k, v in meta["dropped"].items()},
-                 reflections={c.id: take.static_reflections(c.index) for c in take.cameras},
+                 dropped=dropped, reflections={c.id: take.static_reflections(c.index) for c in take.cameras},
                  actor=take.actor, meta=meta)
 
 
