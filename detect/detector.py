@@ -28,7 +28,7 @@ from .config import DetectorConfig
 from .formats import PixelFormat, check_frame, to_gray
 from .formats import pixel_format as _pixel_format
 from .masks import AutomaskLearner, keep_maps, load_mask, rasterise, save_mask
-from .measure import Morphology, measure, prescan, windows
+from .measure import Buffers, Morphology, measure, prescan, windows
 from .segment import Segmenter
 from .temporal import correlate, nearest_distance
 
@@ -63,6 +63,7 @@ class Detector:
         self._prev: np.ndarray | None = None
         self._tighten_steps = 0
         self.last_tighten_steps = 0
+        self._bufs = Buffers()
         self._plan = self._compile(cfg, load_files=True)
 
     @classmethod
@@ -118,7 +119,7 @@ class Detector:
             if path.is_file():
                 self._automask = load_mask(path, self.resolution, "detector.automask.image")
         bg = self._background if bg_cfg.mode == "subtract" else None
-        seg = Segmenter(cfg, self.format, bg)
+        seg = Segmenter(cfg, self.format, bg, self._bufs)
         mc = cfg.morphology
         morph = None
         if mc.op != "none":
@@ -248,14 +249,15 @@ class Detector:
     def _run(self, plan: _Plan, frame: np.ndarray, tighten: float) -> np.ndarray:
         cfg = plan.cfg
         prep = plan.seg.prepare(frame, tighten)
-        regions = prescan(prep.plane, prep.thr, plan.keep_cells)
+        regions = prescan(prep.plane, prep.thr, plan.keep_cells, self._bufs)
         if regions is None:
             return empty_blobs()
         h_w = (self.resolution[1], self.resolution[0])
         parts, aspects = [], []
         for win in windows(regions, h_w, plan.keep):
-            strength, value = plan.seg.score(win, prep, tighten)
-            blobs, aspect, extra = measure(win, strength, value, 0.0, plan.morph, cfg.centre == "circle_fit")
+            strength, value, offset, scale = plan.seg.score(win, prep, tighten)
+            blobs, aspect, extra = measure(win, strength, value, offset, plan.morph, cfg.centre == "circle_fit",
+                                           scale)
             if blobs.size:
                 if cfg.centre == "mean":
                     blobs["x"], blobs["y"] = extra["mean_x"], extra["mean_y"]

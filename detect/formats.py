@@ -93,13 +93,13 @@ def demosaic_code(name: str) -> int:
     return int(code)
 
 
-def to_gray(frame: np.ndarray, fmt: PixelFormat) -> np.ndarray:
+def to_gray(frame: np.ndarray, fmt: PixelFormat, dst: np.ndarray | None = None) -> np.ndarray:
     """(H, W[, C]) frame -> (H, W) intensity plane in the native dtype (colour: luma)."""
     if fmt.channels == 1:
         return frame
     code = {"rgb": cv2.COLOR_RGB2GRAY, "bgr": cv2.COLOR_BGR2GRAY,
             "rgba": cv2.COLOR_RGBA2GRAY, "bgra": cv2.COLOR_BGRA2GRAY}[fmt.order]
-    return cv2.cvtColor(frame, code)
+    return cv2.cvtColor(frame, code, dst=dst)
 
 
 def target_in_order(rgb: tuple[int, int, int], fmt: PixelFormat) -> np.ndarray:

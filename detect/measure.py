@@ -20,20 +20,9 @@ import numpy as np
 from .blobs import BLOB_DTYPE
 
 CELL = 4          # pre-scan cell side, px; the max-pool keeps every lit pixel (no subsampling)
-MARGIN = 1        # zero border around each window so stacked windows never touch
-BATCH_CAP_PX = 48  # windows up to this side share one batch; larger regions get their own
-
-
-@dataclass(frozen=True)
-class Regions:
-    """Candidate regions of the pre-scan: (K,) px boxes of lit cells and the (Hc, Wc) cell labels."""
-
-    labels: np.ndarray
-    ids: np.ndarray
-    y0: np.ndarray
-    x0: np.ndarray
-    h: np.ndarray
-    w: np.ndarray
+SUPER = 2         # cells per super-cell side for grouping lit cells
+SMALL_PX = 16     # windows up to this side form the small batch (most single markers)
+BATCH_CAP_PX = 48  # windows up to this side share the medium batch; larger regions get their own
 
 
 def pad_to_cells(plane: np.ndarray) -> np.ndarray:
@@ -45,77 +34,173 @@ def pad_to_cells(plane: np.ndarray) -> np.ndarray:
     return plane
 
 
-def lit_cells(plane: np.ndarray, thr: float) -> np.ndarray:
+_TOP = {np.dtype(np.uint8).char: 255, np.dtype(np.uint16).char: 65535}
+
+
+def _nz(a: np.ndarray) -> np.ndarray:
+    """Flat indices of the non-zero elements (np.flatnonzero without its Python wrappers)."""
+    return a.ravel().nonzero()[0]
+
+
+class Buffers:
+    """Reusable per-frame arrays by name.  Frame-sized temporaries allocated per call cost page faults
+    (glibc returns big blocks to the OS), which at 1280x1024 cost more than the arithmetic."""
+
+    def __init__(self) -> None:
+        self._arrays: dict[str, np.ndarray] = {}
+
+    def get(self, name: str, shape: tuple[int, ...], dtype: np.dtype | type) -> np.ndarray:
+        a = self._arrays.get(name)
+        if a is None or a.shape != shape or a.dtype != np.dtype(dtype):
+            a = self._arrays[name] = np.empty(shape, dtype=dtype)
+        return a
+
+
+BAND_ROWS = 256   # rows pooled per pass so that the intermediates stay in the L2 cache
+
+
+def lit_cells(plane: np.ndarray, thr: float, bufs: Buffers | None = None) -> np.ndarray:
     """(H, W) plane, H and W multiples of 4 -> (Hc*Wc,) flat indices of cells holding a pixel > thr."""
-    rows = cv2.max(cv2.max(plane[0::4], plane[1::4]), cv2.max(plane[2::4], plane[3::4]))
-    lit = np.greater(rows, thr)
+    top = _TOP.get(plane.dtype.char, np.inf)
+    if thr >= top:
+        return np.zeros(0, dtype=np.intp)
+    bufs = bufs or Buffers()
+    h, w = plane.shape
+    rows = bufs.get("rows", (h // CELL, w), plane.dtype)
+    t1 = bufs.get("t1", (BAND_ROWS // CELL, w), plane.dtype)
+    t2 = bufs.get("t2", (BAND_ROWS // CELL, w), plane.dtype)
+    for y in range(0, h, BAND_ROWS):
+        band = plane[y:y + BAND_ROWS]
+        n = band.shape[0] // CELL
+        cv2.max(band[0::4], band[1::4], dst=t1[:n])
+        cv2.max(band[2::4], band[3::4], dst=t2[:n])
+        cv2.max(t1[:n], t2[:n], dst=rows[y // CELL:y // CELL + n])
+    lit = bufs.get("lit", rows.shape, np.bool_)
+    # integer pixels: p > thr <=> p > floor(thr); compare in the plane's dtype (a float scalar would
+    # promote the whole comparison to float64, 20x slower)
+    np.greater(rows, plane.dtype.type(np.floor(thr)) if plane.dtype.kind == "u" else thr, out=lit)
     # four adjacent booleans are one uint32: non-zero iff any of the four pixels is lit
     # (nonzero() on bool is ~15x faster than on uint32)
-    return np.flatnonzero(lit.view(np.uint32) != 0)
+    return _nz(lit.view(np.uint32) != 0)
 
 
-def prescan(plane: np.ndarray, thr: float, keep_cells: np.ndarray | None = None) -> Regions | None:
-    """(H, W) plane, threshold in its DN -> candidate regions (None when nothing is lit)."""
+@dataclass(frozen=True)
+class Regions:
+    """Candidate regions of the pre-scan: (K,) px boxes (cell-aligned) of groups of lit cells.
+
+    ``cells`` (L,) are the flat indices of the lit cells in the (hc, wc) cell grid and ``group``
+    (L,) the region of each (0..K-1).
+    """
+
+    y0: np.ndarray
+    x0: np.ndarray
+    h: np.ndarray
+    w: np.ndarray
+    cells: np.ndarray
+    group: np.ndarray
+    grid_shape: tuple[int, int]
+
+    def cell_labels(self) -> np.ndarray:
+        """(hc, wc) int32: region index + 1 of each lit cell, 0 elsewhere."""
+        lab = np.zeros(self.grid_shape[0] * self.grid_shape[1], dtype=np.int32)
+        lab[self.cells] = self.group + 1
+        return lab.reshape(self.grid_shape)
+
+
+def prescan(plane: np.ndarray, thr: float, keep_cells: np.ndarray | None = None,
+            bufs: Buffers | None = None) -> Regions | None:
+    """(H, W) plane, threshold in its DN -> candidate regions (None when nothing is lit).
+
+    Lit cells are grouped by 8-connectivity of 2x2-cell super-cells (8 px), which costs a
+    labelling of a 64x smaller grid than the frame; a group may hold several markers close together,
+    which are measured apart later.
+    """
     plane = pad_to_cells(plane)
     hc, wc = plane.shape[0] // CELL, plane.shape[1] // CELL
-    nz = lit_cells(plane, thr)
+    nz = lit_cells(plane, thr, bufs)
     if keep_cells is not None and nz.size:
         nz = nz[keep_cells.ravel()[nz]]
     if nz.size == 0:
         return None
-    grid = np.zeros(hc * wc, dtype=np.uint8)
-    grid[nz] = 1
-    grid = grid.reshape(hc, wc)
-    _, labels = cv2.connectedComponentsWithAlgorithm(grid, 8, cv2.CV_32S, cv2.CCL_BBDT)
-    lab = labels.ravel()[nz]
+    cy, cx = nz // wc, nz % wc
+    hs, ws = -(-hc // SUPER), -(-wc // SUPER)
+    sidx = (cy // SUPER) * ws + cx // SUPER
+    grid = np.zeros(hs * ws, dtype=np.uint8)
+    grid[sidx] = 1
+    _, slab = cv2.connectedComponentsWithAlgorithm(grid.reshape(hs, ws), 8, cv2.CV_32S, cv2.CCL_BBDT)
+    lab = slab.ravel()[sidx]
     order = np.argsort(lab, kind="stable")
-    lab, cells = lab[order], nz[order]
-    starts = np.flatnonzero(np.r_[True, lab[1:] != lab[:-1]])
-    cy, cx = cells // wc, cells % wc
+    lab, cy, cx, nz = lab[order], cy[order], cx[order], nz[order]
+    head = np.r_[True, lab[1:] != lab[:-1]]
+    starts = _nz(head)
+    group = np.cumsum(head) - 1
     cy0, cy1 = np.minimum.reduceat(cy, starts), np.maximum.reduceat(cy, starts)
     cx0, cx1 = np.minimum.reduceat(cx, starts), np.maximum.reduceat(cx, starts)
-    return Regions(labels=labels, ids=lab[starts], y0=cy0 * CELL, x0=cx0 * CELL,
-                   h=(cy1 - cy0 + 1) * CELL, w=(cx1 - cx0 + 1) * CELL)
+    return Regions(y0=cy0 * CELL, x0=cx0 * CELL, h=(cy1 - cy0 + 1) * CELL, w=(cx1 - cx0 + 1) * CELL,
+                   cells=nz, group=group, grid_shape=(hc, wc))
 
 
 @dataclass(frozen=True)
 class Windows:
-    """N equal windows of (sh, sw) px: top-left (N,) px, clipped index grids, member mask (N, sh, sw)."""
+    """N equal windows of (sh, sw) px: top-left (N,) px, flat pixel indices, optional member mask."""
 
     y0: np.ndarray
     x0: np.ndarray
-    ys: np.ndarray      # (N, sh) row indices, clipped into the frame
-    xs: np.ndarray      # (N, sw)
-    member: np.ndarray  # (N, sh, sw) bool: pixel in the frame, in the region's cells, not masked
+    idx: np.ndarray             # (N, sh, sw) flat indices into the (H, W) frame, inside the frame
+    member: np.ndarray | None   # (N, sh, sw) bool: pixel of this region and not masked; None = all
 
     @property
     def shape(self) -> tuple[int, int, int]:
-        return self.member.shape  # type: ignore[return-value]
+        return self.idx.shape  # type: ignore[return-value]
 
     def gather(self, image: np.ndarray) -> np.ndarray:
-        """(H, W[, C]) -> (N, sh, sw[, C]) pixels of the windows (clipped pixels repeat; see member)."""
-        return image[self.ys[:, :, None], self.xs[:, None, :]]
+        """(H, W[, C]) contiguous -> (N, sh, sw[, C]) pixels of the windows (np.take on flat indices:
+        several times faster than 2-D fancy indexing)."""
+        flat = image.reshape(image.shape[0] * image.shape[1], *image.shape[2:])
+        return flat.take(self.idx, axis=0)
 
 
 def windows(regions: Regions, frame_hw: tuple[int, int], keep: np.ndarray | None = None) -> list[Windows]:
-    """Candidate regions -> batches of equal-size windows (a zero margin of MARGIN px all round)."""
-    big = (regions.h > BATCH_CAP_PX) | (regions.w > BATCH_CAP_PX)
-    groups = [np.flatnonzero(~big)] + [np.array([i]) for i in np.flatnonzero(big)]
-    return [_batch(regions, g, frame_hw, keep) for g in groups if g.size]
+    """Candidate regions -> batches of equal-size windows; big regions get a batch each."""
+    side = np.maximum(regions.h, regions.w)
+    small, big = side <= SMALL_PX, side > BATCH_CAP_PX
+    if small.all():  # the usual case: one batch
+        return [_batch(regions, np.arange(side.size), frame_hw, keep, [])]
+    groups = [_nz(small), _nz(~small & ~big)] + [np.array([i]) for i in _nz(big)]
+    labels: list[np.ndarray] = []  # computed once, only if some batch needs it
+    return [_batch(regions, g, frame_hw, keep, labels) for g in groups if g.size]
 
 
-def _batch(r: Regions, idx: np.ndarray, frame_hw: tuple[int, int], keep: np.ndarray | None) -> Windows:
+def _batch(r: Regions, idx: np.ndarray, frame_hw: tuple[int, int], keep: np.ndarray | None,
+           labels: list[np.ndarray]) -> Windows:
     h, w = frame_hw
-    sh, sw = int(r.h[idx].max()) + 2 * MARGIN, int(r.w[idx].max()) + 2 * MARGIN
-    y0, x0 = r.y0[idx] - MARGIN, r.x0[idx] - MARGIN
+    sh, sw = int(r.h[idx].max()), int(r.w[idx].max())
+    # shift windows inward so they never leave the frame (no clipped, repeated pixels)
+    y0 = np.minimum(r.y0[idx], max(h - sh, 0))
+    x0 = np.minimum(r.x0[idx], max(w - sw, 0))
     ys, xs = y0[:, None] + np.arange(sh), x0[:, None] + np.arange(sw)
-    vy, vx = (ys >= 0) & (ys < h), (xs >= 0) & (xs < w)
-    ysc, xsc = np.clip(ys, 0, h - 1), np.clip(xs, 0, w - 1)
-    cells = r.labels[(ysc // CELL)[:, :, None], (xsc // CELL)[:, None, :]]
-    member = (cells == r.ids[idx][:, None, None]) & vy[:, :, None] & vx[:, None, :]
-    if keep is not None:
-        member &= keep[ysc[:, :, None], xsc[:, None, :]]
-    return Windows(y0=y0, x0=x0, ys=ysc, xs=xsc, member=member)
+    clipped = sh > h or sw > w
+    # a window larger than its region's box may reach into another region's lit cells
+    over = ((y0[:, None] < r.y0 + r.h) & (r.y0 < (y0 + sh)[:, None])
+            & (x0[:, None] < r.x0 + r.w) & (r.x0 < (x0 + sw)[:, None]))
+    over[np.arange(idx.size), idx] = False
+    member = None
+    if clipped or keep is not None or over.any():
+        if not labels:
+            labels.append(r.cell_labels())
+        ysc, xsc = np.clip(ys, 0, h - 1), np.clip(xs, 0, w - 1)
+        cells = labels[0][(ysc // CELL)[:, :, None], (xsc // CELL)[:, None, :]]
+        member = cells == (idx + 1)[:, None, None]
+        if clipped:
+            member &= ((ys >= 0) & (ys < h))[:, :, None] & ((xs >= 0) & (xs < w))[:, None, :]
+        if keep is not None:
+            member &= keep[ysc[:, :, None], xsc[:, None, :]]
+        ys, xs = ysc, xsc
+    flat = (ys * w)[:, :, None] + xs[:, None, :]
+    return Windows(y0=y0, x0=x0, idx=flat, member=member)
+
+
+_SLOTS = np.arange(9)
 
 
 @dataclass(frozen=True)
@@ -125,17 +210,29 @@ class Morphology:
     iterations: int
 
 
-def measure(win: Windows, strength: np.ndarray, value: np.ndarray, offset: float = 0.0,
-                 morph: Morphology | None = None, circle_fit: bool = False
-                 ) -> tuple[np.ndarray, np.ndarray, dict[str, np.ndarray]]:
+def measure(win: Windows, strength: np.ndarray, value: np.ndarray | None, offset: float = 0.0,
+            morph: Morphology | None = None, circle_fit: bool = False, value_scale: float = 1.0,
+            ) -> tuple[np.ndarray, np.ndarray, dict[str, np.ndarray]]:
     """Windows + (N, sh, sw) strength (> offset = blob pixel) and value (8-bit DN) -> (M,) blobs, (M,) aspect, extra.
 
+    ``strength`` may be the raw plane pixels (intensity: offset = threshold, value None = the
+    strength divided by ``value_scale``) or a float score (colour: offset 0).
     Blobs are BLOB_DTYPE with the intensity-weighted centroid (weights strength - offset) in x, y;
     ``aspect`` is the bounding box's long/short side; ``extra`` holds mean_x/mean_y (unweighted
     pixel mean) and, when asked, fit_x/fit_y/fit_r (circle fit, NaN where degenerate).
     """
     n, sh, sw = win.shape
-    binary = (strength > offset) & win.member
+    # one zero row under each window so that stacked windows never touch
+    binary = np.zeros((n, sh + 1, sw), dtype=bool)
+    if strength.dtype.kind == "u":  # integer pixels: p > t <=> p > floor(t), compared in their dtype
+        if offset >= _TOP.get(strength.dtype.char, np.inf):
+            return np.zeros(0, dtype=BLOB_DTYPE), np.zeros(0), {}
+        np.greater(strength, strength.dtype.type(max(np.floor(offset), 0)), out=binary[:, :sh])
+    else:
+        np.greater(strength, offset, out=binary[:, :sh])
+    if win.member is not None:
+        binary[:, :sh] &= win.member
+    sh += 1
     mosaic = binary.reshape(n * sh, sw).view(np.uint8)
     if morph is not None and morph.op != "none" and morph.kernel is not None:
         cvop = cv2.MORPH_ERODE if morph.op == "erode" else cv2.MORPH_OPEN
@@ -147,36 +244,46 @@ def measure(win: Windows, strength: np.ndarray, value: np.ndarray, offset: float
     if m <= 0:
         return np.zeros(0, dtype=BLOB_DTYPE), np.zeros(0), {}
     flat = labels.ravel()
-    sel = np.flatnonzero(flat)
+    sel = _nz(mosaic.view(np.bool_))  # 0/1 bytes; nonzero() on bool is the fast path
     lab = flat[sel] - 1
-    row, col = sel // sw, sel % sw
+    row = sel // sw
     k = row // sh
-    gy = (win.y0[k] + row % sh).astype(np.float64)
-    gx = (win.x0[k] + col).astype(np.float64)
-    wgt = strength.reshape(-1)[sel].astype(np.float64) - offset
-    wgt = np.maximum(wgt, 1e-6)  # eroded-in pixels keep a tiny weight
-    val = value.reshape(-1)[sel].astype(np.float64)
+    local = sel - k * sw  # index into the (n, sh - 1, sw) inputs (the mosaic has one more row per window)
+    pix = strength.ravel()[local]
+    wgt = np.maximum(pix - offset, 1e-6)  # (float64) pixels eroded in by morphology keep a tiny weight
+    # per-label sums in one bincount: weight, weighted x/y, x, y, x^2, y^2, xy, value (window-local px)
+    cols = np.empty((9, sel.size))
+    cols[3] = sel - row * sw
+    cols[4] = row - k * sh
+    cols[0] = wgt
+    np.multiply(cols[0], cols[3], out=cols[1])
+    np.multiply(cols[0], cols[4], out=cols[2])
+    np.multiply(cols[3], cols[3], out=cols[5])
+    np.multiply(cols[4], cols[4], out=cols[6])
+    np.multiply(cols[3], cols[4], out=cols[7])
+    val = value.ravel()[local] if value is not None else pix
+    np.multiply(val, 1.0 / value_scale, out=cols[8])
+    sums = np.bincount((lab + _SLOTS[:, None] * m).ravel(), cols.ravel(), 9 * m).reshape(9, m)
 
     area = stats[1:, cv2.CC_STAT_AREA].astype(np.float64)
-    sw_ = np.bincount(lab, wgt, m)
-    cx = np.bincount(lab, wgt * gx, m) / sw_
-    cy = np.bincount(lab, wgt * gy, m) / sw_
-    mx = np.bincount(lab, gx, m) / area
-    my = np.bincount(lab, gy, m) / area
-    dx, dy = gx - mx[lab], gy - my[lab]
-    sxx = np.bincount(lab, dx * dx, m) / area + 1.0 / 12.0
-    syy = np.bincount(lab, dy * dy, m) / area + 1.0 / 12.0
-    sxy = np.bincount(lab, dx * dy, m) / area
+    kwin = stats[1:, cv2.CC_STAT_TOP] // sh  # the window each blob lies in
+    ox, oy = win.x0[kwin], win.y0[kwin]
+    cx, cy = ox + sums[1] / sums[0], oy + sums[2] / sums[0]
+    lmx, lmy = sums[3] / area, sums[4] / area
+    sxx = sums[5] / area - lmx * lmx + 1.0 / 12.0
+    syy = sums[6] / area - lmy * lmy + 1.0 / 12.0
+    sxy = sums[7] / area - lmx * lmy
     half_tr, diff = (sxx + syy) / 2.0, np.sqrt(((sxx - syy) / 2.0) ** 2 + sxy ** 2)
     roundness = np.sqrt(np.maximum(half_tr - diff, 0.0) / (half_tr + diff))
     peak = np.zeros(m)
-    np.maximum.at(peak, lab, val)
+    np.maximum.at(peak, lab, cols[8])
     bw, bh = stats[1:, cv2.CC_STAT_WIDTH], stats[1:, cv2.CC_STAT_HEIGHT]
     aspect = np.maximum(bw, bh) / np.maximum(np.minimum(bw, bh), 1)
+    mx, my = ox + lmx, oy + lmy
 
     out = np.zeros(m, dtype=BLOB_DTYPE)
     out["x"], out["y"], out["area"] = cx, cy, area
-    out["peak"], out["mean"] = peak, np.bincount(lab, val, m) / area
+    out["peak"], out["mean"] = peak, sums[8] / area
     out["roundness"], out["radius"] = roundness, np.sqrt(area / np.pi)
     extra = {"mean_x": mx, "mean_y": my}
     if circle_fit:
@@ -186,11 +293,12 @@ def measure(win: Windows, strength: np.ndarray, value: np.ndarray, offset: float
 
 def _circle_fit(mosaic: np.ndarray, labels: np.ndarray, win: Windows, m: int) -> dict[str, np.ndarray]:
     """Kåsa algebraic circle fit to each blob's boundary pixels (batched 3x3 solves); NaN if degenerate."""
-    n, sh, sw = win.shape
+    n, sw = win.y0.size, mosaic.shape[1]
+    sh = mosaic.shape[0] // n  # window rows + the separating zero row
     inner = cv2.erode(mosaic, cv2.getStructuringElement(cv2.MORPH_CROSS, (3, 3)),
                       borderType=cv2.BORDER_CONSTANT, borderValue=0)
     edge = (mosaic > 0) & (inner == 0)
-    sel = np.flatnonzero(edge.ravel())
+    sel = _nz(edge)
     lab = labels.ravel()[sel] - 1
     row, col = sel // sw, sel % sw
     k = row // sh

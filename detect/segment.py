@@ -27,7 +27,7 @@ from acquire.errors import ConfigError
 
 from .config import DetectorConfig
 from .formats import PixelFormat, demosaic_code, target_in_order, to_gray
-from .measure import Windows
+from .measure import Buffers, Windows
 
 _LUMA = np.array([0.299, 0.587, 0.114])  # R, G, B
 
@@ -49,8 +49,10 @@ def rgb_to_hue256(rgb: tuple[int, int, int]) -> float:
 class Segmenter:
     """Compiled segmentation of one config, pixel format and background image."""
 
-    def __init__(self, cfg: DetectorConfig, fmt: PixelFormat, background: np.ndarray | None):
+    def __init__(self, cfg: DetectorConfig, fmt: PixelFormat, background: np.ndarray | None,
+                 bufs: Buffers | None = None):
         self.cfg, self.fmt = cfg, fmt
+        self.bufs = bufs or Buffers()  # frame-sized outputs reused frame to frame (no page faults)
         self.mode = cfg.segmentation
         self.colour_input = fmt.is_colour or (fmt.order == "bayer" and cfg.bayer == "demosaic")
         if self.mode == "colour" and not self.colour_input:
@@ -81,13 +83,18 @@ class Segmenter:
         if self.fmt.is_colour:
             return frame
         if self.colour_input:
-            return cv2.cvtColor(frame, demosaic_code(self.fmt.name))
+            h, w = frame.shape
+            return cv2.cvtColor(frame, demosaic_code(self.fmt.name), dst=self.bufs.get("demosaic", (h, w, 3), np.uint8))
         return None
 
     def gray(self, frame: np.ndarray, colour: np.ndarray | None) -> np.ndarray:
         if self.fmt.order == "bayer":
-            return cv2.cvtColor(colour, cv2.COLOR_BGR2GRAY) if colour is not None else frame
-        return to_gray(frame, self.fmt)
+            if colour is None:
+                return frame
+            return cv2.cvtColor(colour, cv2.COLOR_BGR2GRAY, dst=self.bufs.get("gray", frame.shape, np.uint8))
+        if self.fmt.channels == 1:
+            return frame
+        return to_gray(frame, self.fmt, self.bufs.get("gray", frame.shape[:2], frame.dtype))
 
     def _bounds(self, centre: np.ndarray, tol: float) -> tuple[np.ndarray, np.ndarray]:
         lo, hi = np.clip(centre - tol, 0, 255), np.clip(centre + tol, 0, 255)
@@ -116,7 +123,7 @@ class Segmenter:
             hsv = None
             if cfg.colour.space == "rgb":
                 lo, hi = self._bounds(self.target, max(cfg.colour.tolerance - tighten, 0.0))
-                plane = cv2.inRange(colour, lo, hi)
+                plane = cv2.inRange(colour, lo, hi, dst=self.bufs.get("mask", colour.shape[:2], np.uint8))
             else:
                 hsv = self._hsv(colour)
                 plane = self._hue_mask(hsv, max(self.hue_tol - tighten * 256.0 / 360.0, 0.0))
@@ -126,10 +133,10 @@ class Segmenter:
             return Prepared(plane, 0.0, colour, hsv)
         plane = self.gray(frame, colour)
         if cfg.background.mode == "subtract" and self.background is not None:
-            plane = cv2.absdiff(self._blur(plane), self.background)
+            plane = cv2.absdiff(self._blur(plane), self.background, dst=self.bufs.get("diff", plane.shape, plane.dtype))
         elif cfg.polarity == "dark":
             if plane.dtype == np.uint8:
-                plane = cv2.bitwise_not(plane)
+                plane = cv2.bitwise_not(plane, dst=self.bufs.get("inv", plane.shape, np.uint8))
             else:
                 plane = (np.uint16(self.fmt.max_value) - plane).astype(np.uint16)
         fg = self.foreground(frame, colour)
@@ -141,7 +148,7 @@ class Segmenter:
         if self.nch == 4:
             colour = cv2.cvtColor(colour, cv2.COLOR_RGBA2RGB if self.corder == "rgba" else cv2.COLOR_BGRA2BGR)
         code = cv2.COLOR_RGB2HSV_FULL if self.corder in ("rgb", "rgba") else cv2.COLOR_BGR2HSV_FULL
-        return cv2.cvtColor(colour, code)
+        return cv2.cvtColor(colour, code, dst=self.bufs.get("hsv", colour.shape[:2] + (3,), np.uint8))
 
     def _hue_mask(self, hsv: np.ndarray, tol: float) -> np.ndarray:
         c = self.cfg.colour
@@ -159,22 +166,29 @@ class Segmenter:
         return mask if mask is not None else np.zeros(hsv.shape[:2], np.uint8)
 
     # -- window score ----------------------------------------------------------------------------
-    def score(self, win: Windows, prep: Prepared, tighten: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
-        """Windows -> (N, sh, sw) float32 strength (> 0 = marker pixel) and value (8-bit DN)."""
+    def score(self, win: Windows, prep: Prepared, tighten: float = 0.0
+              ) -> tuple[np.ndarray, np.ndarray | None, float, float]:
+        """Windows -> (N, sh, sw) strength, value (8-bit DN; None = strength / scale), offset, scale.
+
+        Marker pixels are strength > offset; the centroid weight is strength - offset.  For
+        intensity the strength is the plane itself (offset = threshold, no conversion here).
+        """
         plane = win.gather(prep.plane)
         if self.mode != "colour":
-            strength = plane.astype(np.float32) - np.float32(prep.thr)
-            value = plane.astype(np.float32) / np.float32(self.fmt.scale) if self.fmt.scale != 1 else plane
-            return strength, value.astype(np.float32, copy=False)
+            return plane, None, prep.thr, self.fmt.scale
         if prep.colour is None:
             raise ConfigError("detector.segmentation: colour needs a colour frame")
-        pix = win.gather(prep.colour)[..., :3].astype(np.float32)
-        value = pix @ self.luma.astype(np.float32)
+        n, sh, sw = win.shape
+        pix = win.gather(prep.colour).reshape(n * sh, sw, self.nch)  # a small image: OpenCV ops apply
+        gray_code = {"rgb": cv2.COLOR_RGB2GRAY, "bgr": cv2.COLOR_BGR2GRAY, "rgba": cv2.COLOR_RGBA2GRAY,
+                     "bgra": cv2.COLOR_BGRA2GRAY}[self.corder]
+        value = cv2.cvtColor(pix, gray_code).reshape(n, sh, sw)
         inside = plane > 0
         if self.cfg.colour.space == "rgb":
-            dev = np.abs(pix - self.target.astype(np.float32)).max(axis=-1)
-            tol = max(self.cfg.colour.tolerance - tighten, 0.0)
-            strength = np.float32(tol + 0.5) - dev
+            tgt = tuple(float(t) for t in self.target) + ((0.0,) if self.nch == 4 else ())
+            d = cv2.absdiff(pix, tgt)
+            dev = np.maximum(np.maximum(d[..., 0], d[..., 1]), d[..., 2]).reshape(n, sh, sw)
+            strength = np.float32(max(self.cfg.colour.tolerance - tighten, 0.0) + 0.5) - dev
         else:
             if prep.hsv is None:
                 raise ConfigError("detector.colour.space: hsv plane missing")
@@ -184,9 +198,10 @@ class Segmenter:
             strength = np.float32(max(self.hue_tol - tighten * 256.0 / 360.0, 0.0) + 0.5) - d
         # weight 1 inside, a ramp over the outer quarter of the tolerance: the anti-aliased rim gives
         # sub-pixel edges, while shading inside the marker (top of a ball lighter) does not pull the centre
-        ramp = np.float32(max(0.25 * self._tol_units(tighten), 1.0))
-        strength = np.where(inside, np.clip(strength / ramp, 0.01, 1.0), np.float32(-1.0))
-        return strength.astype(np.float32, copy=False), value
+        ramp = np.float32(1.0 / max(0.25 * self._tol_units(tighten), 1.0))
+        strength = np.minimum(strength * ramp, np.float32(1.0))
+        strength[~inside] = -1.0
+        return strength, value, 0.0, 1.0
 
     def _tol_units(self, tighten: float) -> float:
         if self.cfg.colour.space == "rgb":
