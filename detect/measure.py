@@ -233,7 +233,7 @@ def measure(win: Windows, strength: np.ndarray, value: np.ndarray | None, offset
     if win.member is not None:
         binary[:, :sh] &= win.member
     sh += 1
-    mosaic = binary.reshape(n * sh, sw).view(np.uint8)
+    mosaic: np.ndarray = binary.reshape(n * sh, sw).view(np.uint8)
     if morph is not None and morph.op != "none" and morph.kernel is not None:
         cvop = cv2.MORPH_ERODE if morph.op == "erode" else cv2.MORPH_OPEN
         mosaic = cv2.morphologyEx(mosaic, cvop, morph.kernel, iterations=morph.iterations,

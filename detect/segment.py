@@ -186,7 +186,7 @@ class Segmenter:
         inside = plane > 0
         if self.cfg.colour.space == "rgb":
             tgt = tuple(float(t) for t in self.target) + ((0.0,) if self.nch == 4 else ())
-            d = cv2.absdiff(pix, tgt)
+            d = cv2.absdiff(pix, tgt)  # type: ignore[call-overload]  # a scalar per channel
             dev = np.maximum(np.maximum(d[..., 0], d[..., 1]), d[..., 2]).reshape(n, sh, sw)
             strength = np.float32(max(self.cfg.colour.tolerance - tighten, 0.0) + 0.5) - dev
         else:
