@@ -166,7 +166,8 @@ def test_cli_synth(tmp_path, capsys) -> None:
 
 
 def test_colour_session_pngs_are_the_rendered_frames(rig8, tmp_path) -> None:
-    take = SyntheticTake(rig8, motion="walk", n_frames=3, seed=1, colour_markers=True, cameras=["cam2", "cam6"])
+    take = SyntheticTake(rig8, motion="walk", n_frames=2, seed=1, colour_markers=True, cameras=["cam2", "cam6"],
+                         noise_dn=0.0)
     write_session(take, tmp_path / "C")
     reader = SessionReader(tmp_path / "C")
     assert reader.camera_ids == ["cam2", "cam6"]

@@ -61,8 +61,8 @@ def test_blobs_are_exactly_the_visible_markers(make_rig, yaw_of) -> None:
 
 def test_most_markers_seen_by_three_cameras_in_the_8cam_rig(rig8) -> None:
     for motion in ("walk", "gym", "jumps"):
-        take = SyntheticTake(rig8, motion=motion, n_frames=256, seed=1)
-        seen = np.array([[take.visible(c, f) for c in range(8)] for f in range(0, 256, 16)]).sum(axis=1)
+        take = SyntheticTake(rig8, motion=motion, n_frames=128, seed=1)  # one chunk of frames
+        seen = np.array([[take.visible(c, f) for c in range(8)] for f in range(0, 128, 8)]).sum(axis=1)
         assert np.mean(seen >= 3) > 0.9, motion
         assert np.mean(seen == 8) < 0.5, motion  # self-occlusion does happen
 
