@@ -31,6 +31,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="orange table-tennis balls on a cluttered background (BGR frames)")
     p.add_argument("--blob-noise-px", type=float, default=0.0,
                    help="Gaussian noise (px per axis) added to the ideal blobs of blobs.csv (default 0)")
+    p.add_argument("--actor", help="an actor.yaml (e.g. SESSION/truth/actor.yaml) instead of the default actor")
+    p.add_argument("--actor-height-mm", type=float, help="scale the default actor to this height (default 1770)")
     p.add_argument("--cameras", help="comma-separated camera ids (default: all)")
     p.add_argument("--overwrite", action="store_true", help="write into a non-empty --out folder")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -55,6 +57,12 @@ def run(args: argparse.Namespace) -> int:
         opts["drop_frames"] = args.drop_rate
     if args.colour_markers:
         opts["colour_markers"] = True
+    if args.actor:
+        from .actor import load_actor
+
+        opts["actor"] = load_actor(args.actor)
+    if args.actor_height_mm is not None:
+        opts["actor_height_mm"] = args.actor_height_mm
     if args.cameras:
         opts["cameras"] = [c.strip() for c in args.cameras.split(",") if c.strip()]
     take = SyntheticTake(rig, motion=args.motion, n_frames=args.frames, seed=args.seed,

@@ -161,6 +161,10 @@ def test_cli_synth(tmp_path, capsys) -> None:
     truth = load_truth(out)
     assert truth.meta["motion"] == "gym" and truth.meta["seed"] == 2 and truth.markers.shape[0] == 6
     assert len(SessionReader(out).camera("cam3").frames) == 6
+    # a custom actor from a previous session's truth
+    rc = cagecap(["synth", "--rig", "synthetic-8cam", "--frames", "2", "--out", str(tmp_path / "again"), "--quiet",
+                  "--no-images", "--actor", str(out / "truth" / "actor.yaml"), "--motion", "walk"])
+    assert rc == 0 and load_truth(tmp_path / "again").actor.labels == truth.actor.labels
     # the folder is not overwritten by accident
     assert cagecap(["synth", "--rig", "synthetic-8cam", "--frames", "2", "--out", str(out), "--quiet"]) == 2
 
