@@ -194,3 +194,33 @@ def test_analytic_jacobian_matches_finite_differences(truth, refine) -> None:
         J_fd[:, k] = (p.residuals(xp) - p.residuals(xm)) / (2 * h)
     scale = np.abs(J_fd).max(axis=0) + 1e-12
     assert np.max(np.abs(J - J_fd) / scale) < 1e-5
+
+
+def test_refine_intrinsics_recovers_a_wrong_focal_length(tmp_path, truth) -> None:
+    from dataclasses import replace
+
+    from track.calib.wand_synth import write_observations
+
+    X = wand_motion(250, seed=11)
+    uv = observe(truth.models(), X, noise_px=0.2, seed=12)
+    wrong = []
+    for i, c in enumerate(truth.cameras):
+        cal = c.calibration
+        K = cal.K.copy()
+        if i % 3 == 1:  # every third camera starts 1 % off in focal length and 4 px off in cx
+            K[0, 0] *= 1.01
+            K[1, 1] *= 1.01
+            K[0, 2] += 4.0
+        wrong.append(replace(c, calibration=CameraModel(K=K, dist=cal.dist, image_size=cal.image_size)))
+    session = write_observations(tmp_path / "dance", truth.with_cameras(wrong), uv)
+    out = tmp_path / "rig.yaml"
+    assert main(["calibrate", "wand", str(session), "--wand-mm", "500", "--middle-mm", "200", "--out", str(out),
+                 "--quiet", "--no-report", "--refine-intrinsics"]) == 0
+    rig = load_rig(out)
+    for c_est, c_ref in zip(rig.cameras, truth.cameras):
+        K, K_ref = c_est.calibration.K, c_ref.calibration.K
+        assert abs(K[0, 0] / K_ref[0, 0] - 1) < 0.002
+        assert abs(K[0, 2] - K_ref[0, 2]) < 1.5 and abs(K[1, 2] - K_ref[1, 2]) < 1.5
+    est, ref = _centres(rig), _centres(truth)
+    R, t, _ = kabsch(est, ref)
+    assert np.linalg.norm(est @ R.T + t - ref, axis=1).max() < 5.0

@@ -19,6 +19,7 @@ from dataclasses import dataclass
 
 import numpy as np
 from scipy.optimize import least_squares
+from tqdm import tqdm
 
 from acquire.geometry import CameraModel, rodrigues_inv
 
@@ -36,7 +37,7 @@ class BundleOptions:
     # lsmr iterations per trust-region step: an inexact step is far cheaper and, from a good start,
     # costs one or two extra outer iterations (measured: 3000 frames x 12 cameras, 4x faster)
     lsmr_maxiter: int = 100
-    ftol: float = 1e-8
+    ftol: float = 1e-6   # relative cost change; 1e-8 only burns evaluations on cost noise (measured)
     progress: bool = True
 
 
@@ -116,12 +117,18 @@ def bundle_adjust(obs_px: np.ndarray, cams: list[CameraModel], R0: np.ndarray, t
     dropped = 0
     # OpenBLAS threads only contend on the small vector products inside lsmr (measured 2-6x slower on a
     # loaded 2-core machine); the heavy work here is single-threaded numpy and sparse products anyway
-    with _single_blas_thread():
+    bar = tqdm(total=2 * opt.max_nfev, desc="bundle adjustment", unit="eval", disable=not opt.progress, leave=False)
+
+    def fun(v: np.ndarray, p: WandProblem) -> np.ndarray:
+        bar.update(1)
+        return p.residuals(full(v))
+
+    with _single_blas_thread(), bar:
         for _pass in range(2):
             prob = problem(keep)
             if cost0 is None:
                 cost0 = float(0.5 * np.sum(prob.residuals(full(x)) ** 2))
-            sol = least_squares(lambda v, p=prob: p.residuals(full(v)), x, jac=lambda v, p=prob: p.jacobian(full(v)),
+            sol = least_squares(fun, x, jac=lambda v, p=prob: p.jacobian(full(v)), args=(prob,),
                                 loss=opt.loss, f_scale=opt.f_scale_px, method="trf", tr_solver="lsmr",
                                 tr_options={"maxiter": opt.lsmr_maxiter}, x_scale="jac", ftol=opt.ftol, xtol=1e-10,
                                 gtol=1e-10, max_nfev=opt.max_nfev, verbose=0)
