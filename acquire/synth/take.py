@@ -315,8 +315,8 @@ class SyntheticTake:
         """Squared normalised radius just beyond the image corners (undistorted), with 10 % margin."""
         w, h = cam.width, cam.height
         corners = np.array([[-0.5, -0.5], [w - 0.5, -0.5], [-0.5, h - 0.5], [w - 0.5, h - 0.5]])
-        xn = cam.model.pixels_to_normalised(corners)
-        return float(np.max(np.sum(xn ** 2, axis=1))) * 1.21
+        r2 = float(np.max(np.sum(cam.model.pixels_to_normalised(corners) ** 2, axis=1))) * 1.21
+        return r2 if np.isfinite(r2) else np.inf  # undistortion diverged: no extra limit
 
     def _cam_get(self, cam: int | str, key: str, frame: int) -> np.ndarray:
         c = self.camera(cam)
