@@ -54,6 +54,16 @@ class FakeWorker:
             self.drops[cause] += n
             self._window.append((time.monotonic(), cause, n))
 
+    def keep_dropping(self, cause: str, every_s: float) -> None:
+        """Drop one frame of ``cause`` every ``every_s`` from now on (the per-mille stays above 0)."""
+        def run() -> None:
+            while not self._stop.wait(every_s):
+                self.inject(cause, 1)
+
+        t = threading.Thread(target=run, daemon=True)
+        t.start()
+        self._threads.append(t)
+
     def frames(self) -> int:
         return int((time.monotonic() - self._t0) * self.fps)
 

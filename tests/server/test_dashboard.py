@@ -31,6 +31,7 @@ def test_dashboard_tiles_update_and_scene_draws(offline_config, endpoints, fake_
     with running_server(offline_config) as (base, controller):
         workers = [fake_workers(f"cam{i}") for i in range(8)]
         workers[2].inject("device", 4)
+        workers[2].keep_dropping("device", 0.2)
         tracker = FakeTracker(endpoints.frames)
         try:
             page.goto(base + "/")
@@ -42,8 +43,10 @@ def test_dashboard_tiles_update_and_scene_draws(offline_config, endpoints, fake_
             wait_for(lambda: tile_numbers(page, "cam0")[0] > f1 + 20, what="the frame counter to move")
             # the injected device drops turn cam2's device counter red (per mille > 0 in the last second)
             drop = page.locator('.tile[data-camera="cam2"] .drop[data-cause="device"]')
-            wait_for(lambda: drop.inner_text().startswith("4") and "now" in (drop.get_attribute("class") or ""),
-                     what="a red device drop counter")
+            wait_for(lambda: int(drop.locator("span").inner_text()) >= 4
+                     and "now" in (drop.get_attribute("class") or ""), what="a red device drop counter")
+            n_drop = int(drop.locator("span").inner_text())
+            wait_for(lambda: int(drop.locator("span").inner_text()) > n_drop, what="the drop counter to count")
             assert "now" not in (page.locator('.tile[data-camera="cam0"] .drop[data-cause="device"]')
                                  .get_attribute("class") or "")
             # the 3D view draws the markers and follows new frames
