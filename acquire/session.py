@@ -104,7 +104,9 @@ def _blob_rows(frame: int, blobs: np.ndarray) -> str:
 def _write_png(path: Path, image: np.ndarray) -> None:
     import cv2
 
-    ok, data = cv2.imencode(".png", image, [cv2.IMWRITE_PNG_COMPRESSION, 1])
+    # level 1 + Z_RLE: measured fastest and smallest on noisy and black-level IR frames (docs/cameras.md)
+    ok, data = cv2.imencode(".png", image, [cv2.IMWRITE_PNG_COMPRESSION, 1,
+                                            cv2.IMWRITE_PNG_STRATEGY, cv2.IMWRITE_PNG_STRATEGY_RLE])
     if not ok:
         raise SessionError(f"{path}: PNG encoding failed for an image of shape {image.shape}")
     tmp = path.with_suffix(".png.tmp")

@@ -36,7 +36,8 @@ from . import wire
 from .backends import open_source
 from .backends.base import CameraSource, CapturedFrame, storable
 from .drops import DropCounter, Window
-from .errors import AcquisitionError, CagecapError, SessionError
+from .errors import AcquisitionError, CagecapError
+from .frame_writer import AsyncRecorder
 from .rig import CameraConfig, Rig, load_rig
 from .session import CameraRecorder
 from .trigger import EmulatedTriggerNumbering, SequenceNumbering, TriggeredNumbering, TriggerListener
@@ -96,7 +97,7 @@ class CaptureWorker:
         self.detector = detector
         self.fps = fps
         self.ctx = ctx
-        self.recorder = recorder
+        self.recorder = AsyncRecorder(recorder) if recorder is not None else None
         self.record_images = record_images
         self.seconds = seconds
         self.max_frames = max_frames
@@ -216,6 +217,11 @@ class CaptureWorker:
                 self._process(self.frames_q.get_nowait())  # frames already captured are still sent
             self.numbering.flush()
             self._account()
+            if self.recorder is not None:
+                self.recorder.close()  # writes what is queued
+                if self.recorder.error:
+                    self._recording_failed()
+                self.recorder = None
             if self.state != "error":
                 self.state = "error" if self.error else "stopped"
             self._heartbeat()
@@ -276,16 +282,20 @@ class CaptureWorker:
             except zmq.Again:
                 self.drops.drop("network")
         if self.recorder is not None:
-            try:
-                image = storable(f.image, self.camera.pixel_format) if self.record_images and f.image.size else None
-                self.recorder.write(f.frame_number, f.host_timestamp_ns, image, blobs,
-                                    (f.device_timestamp_ns, f.device_frame_id, f.trigger, f.exposure_us))
-            except SessionError as exc:
-                self.error = str(exc)
-                self.state = "error"
-                self.recorder.close()
-                self.recorder = None
-                self._stop.set()  # a full disk ends the recording; everything before is kept
+            image = storable(f.image, self.camera.pixel_format) if self.record_images and f.image.size else None
+            ok = self.recorder.write(f.frame_number, f.host_timestamp_ns, image, blobs,
+                                     (f.device_timestamp_ns, f.device_frame_id, f.trigger, f.exposure_us))
+            if not ok:
+                self._recording_failed()
+
+    def _recording_failed(self) -> None:
+        """A full disk (or any write error) ends the recording; everything before it is kept."""
+        if self.recorder is not None:
+            self.recorder.close()
+            self.error = self.recorder.error or "recording stopped"
+            self.recorder = None
+        self.state = "error"
+        self._stop.set()
 
     # -- control and stats -----------------------------------------------------------------------
     def _serve_control(self) -> None:
@@ -360,7 +370,8 @@ class CaptureWorker:
             frames_sent=self.frames_sent, last_frame=self.last_frame, fps=self.drops.fps(),
             drops=dict(self.drops.totals), drop_permille=self.drops.permille(), detect_ms=self.detect_ms.mean(),
             detect_ms_p99=self.detect_ms.p99(), blob_count=self.blob_count.mean(),
-            queue_depths={"frames": self.frames_q.qsize()},
+            queue_depths={"frames": self.frames_q.qsize(),
+                          **({"record": self.recorder.depth} if self.recorder is not None else {})},
             temperature_c=None if temp is None or math.isnan(temp) else temp, host=socket.gethostname(),
             pid=os.getpid(), control_endpoint=self.control_endpoint, backend=self.camera.backend,
             error=self.error)
