@@ -287,7 +287,13 @@ class GenICamSource(CameraSource):
             image = to_image(comp.data, int(comp.width), int(comp.height), self.config.pixel_format)
             frame_id = int(buf.frame_id)
             dev_ns = _timestamp_ns(buf)
-            exposure = _chunk(self._nodes(), "ChunkExposureTime") if self.opts.get("chunk_data") else NAN
+            exposure = NAN
+            if self.opts.get("chunk_data"):  # harvesters updates the chunk nodes from this buffer
+                nodes = self._nodes()
+                exposure = _chunk(nodes, "ChunkExposureTime")
+                if dev_ns < 0:
+                    chunk_ts = _chunk(nodes, "ChunkTimestamp")  # device ticks; ns on GigE Vision 2 / USB3
+                    dev_ns = int(chunk_ts) if chunk_ts == chunk_ts and chunk_ts > 0 else -1
         except AcquisitionError:
             raise
         except Exception as exc:
