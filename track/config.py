@@ -27,9 +27,12 @@ class TrackerConfig:
     reprojection_px: float = 1.0      # max reprojection error of an observation joining a point
     outlier_ratio: float = 4.0        # an observation this many times the others' RMS error is dropped
     outlier_floor_px: float = 0.3     # ... when it is also above this
+    min_roundness: float = 0.7        # rounder blobs are sound; others (maybe merged) are used only when needed
     leave_one_out: bool = False       # judge views of >= 4-camera points against the fit without them
     min_cameras: int = 3              # a new marker needs this many cameras (or confirmation)
     two_camera: bool = True           # allow 2-camera points (binocular step, tentative tracks)
+    prior_sigma_mm: float = 2.0       # 2-camera points are fused with the predicted position (0 = off) ...
+    blob_sigma_px: float = 0.2        # ... weighted by these two uncertainties
     two_camera_jump_mm: float = 6.0   # a 2-camera point continues a track only this close to its prediction
     triangulation: str = "dlt_lm"     # many views: dlt_lm | dlt | midpoint
     two_view: str = "dlt_lm"          # exactly two views: dlt_lm | hartley_sturm | midpoint | dlt
@@ -65,7 +68,7 @@ class TrackerConfig:
 
 TRACKER_KEYS = tuple(f.name for f in fields(TrackerConfig))
 
-_POSITIVE = ("two_camera_jump_mm", "epipolar_px", "reprojection_px", "outlier_ratio", "outlier_floor_px",
+_POSITIVE = ("two_camera_jump_mm", "blob_sigma_px", "epipolar_px", "reprojection_px", "outlier_ratio", "outlier_floor_px",
              "search_2d_px", "search_3d_mm", "correlation_radius_mm",
              "max_speed_mm_per_frame", "deadline_periods")
 
@@ -76,6 +79,8 @@ def _parse(p: v.Problems, raw: Mapping[str, Any], path: str) -> TrackerConfig:
     kw: dict[str, Any] = {}
     for name in _POSITIVE:
         kw[name] = v.number(p, m, name, path, getattr(d, name), minimum=0, exclusive_min=True)
+    kw["min_roundness"] = v.number(p, m, "min_roundness", path, d.min_roundness, minimum=0, maximum=1)
+    kw["prior_sigma_mm"] = v.number(p, m, "prior_sigma_mm", path, d.prior_sigma_mm, minimum=0)
     kw["volume_margin_mm"] = v.number(p, m, "volume_margin_mm", path, d.volume_margin_mm, minimum=0)
     kw["search_scale"] = v.number(p, m, "search_scale", path, d.search_scale, minimum=1)
     kw["min_cameras"] = v.number(p, m, "min_cameras", path, d.min_cameras, minimum=2, integer=True)

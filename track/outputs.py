@@ -122,6 +122,8 @@ def write_c3d(path: str | Path, fps: float, first_frame: int, last_frame: int, f
     c["data"]["points"] = pts
     c["data"]["meta_points"] = {"residuals": res, "camera_masks": np.zeros((7, P, F), bool)}
     c["header"]["points"]["first_frame"] = int(first_frame)
+    if F == 0:
+        del c["data"]["rotations"]  # ezc3d divides by the frame count when checking rotations
     try:
         c.write(str(path))
     except (RuntimeError, OSError) as exc:

@@ -73,8 +73,14 @@ class Pipeline:
         return [self._empty if p is None or p.blobs.size == 0 else self.cams.normalise(k, blobs_xy(p.blobs))
                 for k, p in enumerate(packets)]
 
+    def doubtful(self, packets: list[wire.BlobPacket | None]) -> list[np.ndarray]:
+        """Per camera (N,) bool: elongated blobs (roundness known and below the bound), maybe merged."""
+        lim = self.cfg.min_roundness
+        return [np.zeros(0, bool) if p is None else (p.blobs["roundness"] > 0) & (p.blobs["roundness"] < lim)
+                for p in packets]
+
     def process(self, frame: AssembledFrame) -> TrackFrame:
-        return self.tracker.step(self.normalise(frame.packets))
+        return self.tracker.step(self.normalise(frame.packets), self.doubtful(frame.packets))
 
     def labels(self, ids: np.ndarray) -> tuple[str, ...]:
         return tuple(f"{self.cfg.label_prefix}{int(i):04d}" for i in ids)
@@ -86,8 +92,8 @@ class TrackerService:
     def __init__(self, spec: TrackerSpec, ctx: zmq.Context, rig: Rig | None = None):
         self.spec = spec
         self.rig = rig or load_rig(spec.rig_path)
-        cfg = TrackerConfig.from_mapping(self.rig.tracker, self.rig.source_path)
-        self.cfg = cfg.with_overrides(**dict(spec.overrides)) if spec.overrides else cfg
+        self.cfg = TrackerConfig.from_mapping({**dict(self.rig.tracker), **dict(spec.overrides)},
+                                              self.rig.source_path)
         self.pipeline = Pipeline(self.rig, self.cfg)
         self.ctx = ctx
         net = self.rig.network

@@ -98,8 +98,12 @@ class Tracker:
         return pred, own & (self.missing == 0)
 
     # ------------------------------------------------------------------ the frame
-    def step(self, xn: list[np.ndarray]) -> TrackFrame:
-        """Per-camera (N_c, 2) normalised blobs of one frame -> the frame's :class:`TrackFrame`."""
+    def step(self, xn: list[np.ndarray], doubtful: list[np.ndarray] | None = None) -> TrackFrame:
+        """Per-camera (N_c, 2) normalised blobs of one frame -> the frame's :class:`TrackFrame`.
+
+        ``doubtful`` (per camera (N_c,) bool, e.g. elongated blobs that may be two merged markers)
+        marks blobs a track uses only when it has fewer than three other views.
+        """
         cams, cfg = self.cams, self.cfg
         C, T = cams.n, self.n_tracks
         up = [x * cams.f[k] + cams.c[k] for k, x in enumerate(xn)]
@@ -107,6 +111,8 @@ class Tracker:
         obs = np.full((C, T), -1, np.int64)
         if T:
             obs = self._fast_path(up, pred, own)
+            if doubtful is not None:
+                obs = _drop_doubtful(obs, doubtful)
         X, obs, res = _refine(cams, cfg, xn, obs) if T else (np.zeros((0, 3)), obs, np.zeros(0))
         support = np.sum(obs >= 0, axis=0)
         jump = np.linalg.norm(X - pred, axis=1)
@@ -121,10 +127,13 @@ class Tracker:
         # would too easily meet an epipolar-consistent pair of other markers' blobs
         linked &= (support >= 3) | (cfg.two_camera & (own | (self.missing > 0)))
         obs[:, ~linked] = -1
+        two = linked & (support == 2) & own
+        if np.any(two) and cfg.prior_sigma_mm > 0:
+            X[two] = self._with_prior(xn, obs[:, two], X[two], pred[two])
         avail = [np.ones(x.shape[0], bool) for x in xn]
         for k in range(C):
             claimed = obs[k, linked]
-            avail[k][claimed] = False
+            avail[k][claimed[claimed >= 0]] = False
         # 2: binocular and new reconstruction from the unclaimed blobs
         unl = np.flatnonzero(~linked)
         near = None
@@ -158,6 +167,16 @@ class Tracker:
         # 4: what is still missing is predicted (or ends); new points start tracks
         self._update(X, obs, res, linked, up)
         return self._births_and_output(new, taken, up, pred)
+
+    def _with_prior(self, xn: list[np.ndarray], obs: np.ndarray, X: np.ndarray, pred: np.ndarray) -> np.ndarray:
+        """Two-view points: least squares with the predicted position as a prior (sigma_blob / sigma_pred)^2."""
+        from .reconstruct import gather
+        from .triangulate import refine_lm
+
+        x, mask = gather(xn, obs)
+        w = (self.cfg.blob_sigma_px / self.cfg.prior_sigma_mm) ** 2
+        return refine_lm(self.cams.P, self.cams.f, x, mask, X, max(2, self.cfg.lm_iterations), prior=pred,
+                         prior_weight=w)
 
     def _fast_path(self, up: list[np.ndarray], pred: np.ndarray, own: np.ndarray) -> np.ndarray:
         """(T, 3) predictions -> (C, T) blob index per camera (-1 none): one assignment, all cameras."""
@@ -284,6 +303,21 @@ class Tracker:
         res_mm = np.where(res_px >= 0, res_px * mm_per_px, -1.0)
         return TrackFrame(ids=self.ids[show].copy(), X=Xs, residual=res_px, residual_mm=res_mm,
                           cameras=cm, flags=flags[show])
+
+
+def _drop_doubtful(obs: np.ndarray, doubtful: list[np.ndarray]) -> np.ndarray:
+    """(C, T) blob indices -> the same without doubtful blobs where >= 3 sound views remain."""
+    C, T = obs.shape
+    bad = np.zeros((C, T), bool)
+    for k in range(C):
+        m = obs[k] >= 0
+        if np.any(m) and doubtful[k].size:
+            bad[k, m] = doubtful[k][obs[k, m]]
+    sound = np.sum((obs >= 0) & ~bad, axis=0)
+    drop = bad & (sound >= 2)[None, :]
+    out = obs.copy()
+    out[drop] = -1
+    return out
 
 
 def _project_px(cams: CameraSet, X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -67,12 +67,16 @@ def reprojection_errors(P: np.ndarray, f: np.ndarray, x: np.ndarray, mask: np.nd
 
 
 def refine_lm(P: np.ndarray, f: np.ndarray, x: np.ndarray, mask: np.ndarray, X0: np.ndarray,
-              iterations: int = 5) -> np.ndarray:
+              iterations: int = 5, prior: np.ndarray | None = None,
+              prior_weight: np.ndarray | float = 0.0) -> np.ndarray:
     """(C, 3, 4), (C, 2) px, (C, N, 2), (C, N) bool, (N, 3) mm -> (N, 3) mm.
 
     Levenberg-Marquardt on ``sum_i ||f_i (proj(P_i, X) - x_i)||^2`` per point, batched: each
     iteration builds the (N, 3, 3) normal equations with the analytic Jacobian and accepts a
-    step only where it lowers that point's cost (else raises its damping).
+    step only where it lowers that point's cost (else raises its damping).  With ``prior``
+    (N, 3) mm the cost gains ``prior_weight * ||X - prior||^2`` (weight in px^2 / mm^2, per point
+    or scalar; 0 = none): a position expected from the motion, which fixes the poorly determined
+    depth of two-view points.
     """
     X = np.array(X0, dtype=np.float64, copy=True)
     N = X.shape[0]
@@ -87,6 +91,7 @@ def refine_lm(P: np.ndarray, f: np.ndarray, x: np.ndarray, mask: np.ndarray, X0:
     fw = f[:, None, :] * mask[..., None]  # (C, N, 2): px scale, zero where not observed
     lam = np.full(N, _LM_LAMBDA0)
     eye = np.eye(3)
+    pw = np.broadcast_to(np.asarray(prior_weight, dtype=np.float64), (N,))
 
     def parts(Xq: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         Xc = np.matmul(Xq[None], RT) + t[:, None, :]
@@ -94,7 +99,11 @@ def refine_lm(P: np.ndarray, f: np.ndarray, x: np.ndarray, mask: np.ndarray, X0:
         zs = np.where(np.abs(z) > 1e-9, z, 1e-9)
         u = Xc[..., :2] / zs[..., None]
         r = (u - xc) * fw  # (C, N, 2) px
-        return (r * r).sum(axis=(0, 2)), r, u, zs
+        c = (r * r).sum(axis=(0, 2))
+        if prior is not None:
+            dp = Xq - prior
+            c = c + pw * np.einsum("ni,ni->n", dp, dp)
+        return c, r, u, zs
 
     cost, r, u, z = parts(X)
     for _ in range(iterations):
@@ -104,6 +113,9 @@ def refine_lm(P: np.ndarray, f: np.ndarray, x: np.ndarray, mask: np.ndarray, X0:
         JrT = Jr.transpose(0, 2, 1)
         JTJ = np.matmul(JrT, Jr)
         JTr = np.matmul(JrT, r.transpose(1, 0, 2).reshape(N, 2 * C, 1))
+        if prior is not None:
+            JTJ = JTJ + pw[:, None, None] * eye
+            JTr = JTr + (pw[:, None] * np.where(np.isfinite(prior), X - prior, 0.0))[..., None]
         diag = JTJ[:, [0, 1, 2], [0, 1, 2]]
         A = JTJ + (lam[:, None] * (diag + 1e-12))[:, :, None] * eye
         step = np.linalg.solve(A, -JTr)[..., 0]

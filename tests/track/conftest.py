@@ -25,6 +25,7 @@ class Take:
     truth_id: list[list[np.ndarray]]  # [F][C] (N,) marker index of each blob, -1 = reflection
     volume: tuple
     fps: float = 100.0
+    doubtful: list[list[np.ndarray]] | None = None  # [F][C] (N,) bool: merged-looking blobs
 
 
 def ring_cameras(n: int, radius_mm: float = 4500.0) -> list[CameraModel]:

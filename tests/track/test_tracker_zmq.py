@@ -1,0 +1,100 @@
+"""The tracker process over real ZeroMQ sockets: blob packets in, Frame3D / SceneDescription out."""
+
+from __future__ import annotations
+
+import threading
+import time
+
+import numpy as np
+import pytest
+import zmq
+
+from acquire import wire
+from acquire.rig import load_rig, save_rig
+from detect.blobs import make_blobs
+from track.tracker import TrackerService, TrackerSpec
+
+from .conftest import walking_take
+
+
+@pytest.fixture
+def rig_file(tmp_path):
+    rig = load_rig("synthetic-8cam")
+    path = tmp_path / "rig.yaml"
+    save_rig(rig, path)
+    return path
+
+
+def _packets(take, f, cams, t_ns, skip=()):
+    out = []
+    for c, cid in enumerate(cams):
+        if cid in skip:
+            continue
+        uv = take.blobs[f][c]
+        b = make_blobs(uv[:, 0], uv[:, 1], area=np.full(len(uv), 12.0), roundness=np.ones(len(uv)))
+        out.append(wire.BlobPacket(camera_id=cid, frame=f, trigger=f, device_timestamp_ns=-1, host_timestamp_ns=t_ns,
+                                   exposure_us=float("nan"), detect_us=0.0, flags=0, blobs=b, sent_ns=time.time_ns()))
+    return out
+
+
+def test_live_tracking_over_zeromq_with_a_dead_camera(rig_file, tmp_path):
+    take = walking_take(n_frames=80, n_markers=30, seed=2)
+    rig = load_rig(rig_file)
+    cams = rig.camera_ids
+    spec = TrackerSpec(rig_path=str(rig_file), blobs_endpoint="tcp://127.0.0.1:*",
+                       frames_endpoint="tcp://127.0.0.1:*", out=str(tmp_path / "out"), max_frames=80,
+                       overrides={"deadline_periods": 2.0, "dead_after_frames": 5})
+    ctx = zmq.Context()
+    stop = threading.Event()
+    got: list[wire.Message] = []
+    try:
+        with TrackerService(spec, ctx) as svc:
+            sub = ctx.socket(zmq.SUB)
+            sub.setsockopt(zmq.LINGER, 0)
+            sub.setsockopt(zmq.SUBSCRIBE, b"")
+            sub.connect(svc.frames_endpoint)
+            push = ctx.socket(zmq.PUSH)
+            push.setsockopt(zmq.LINGER, 0)
+            push.connect(svc.blobs_endpoint)
+            th = threading.Thread(target=svc.run, args=(stop,), daemon=True)
+            th.start()
+            time.sleep(0.3)  # slow joiner
+            t0 = time.monotonic()
+            for f in range(80):
+                # cam7 dies after frame 20: the tracker must go on without waiting for it
+                for p in _packets(take, f, cams, time.time_ns(), skip=("cam7",) if f > 20 else ()):
+                    push.send_multipart(wire.encode(p))
+                time.sleep(0.01)
+                while sub.poll(0):
+                    got.append(wire.decode(sub.recv_multipart()))
+            th.join(10)
+            elapsed = time.monotonic() - t0
+            while sub.poll(200):
+                got.append(wire.decode(sub.recv_multipart()))
+            sub.close()
+            push.close()
+            assert not th.is_alive()
+            report = svc.report()
+    finally:
+        stop.set()
+        ctx.destroy(linger=0)
+    frames = [m for m in got if isinstance(m, wire.Frame3D)]
+    scenes = [m for m in got if isinstance(m, wire.SceneDescription)]
+    assert len(frames) >= 75 and scenes
+    assert elapsed < 80 * 0.01 + 3.0  # a dead camera costs at most a few deadlines, not one per frame
+    seqs = [m.seq for m in frames]
+    assert seqs == sorted(seqs)
+    last = frames[-1]
+    f = last.frame
+    d = np.linalg.norm(last.xyz[:, None] - take.X[f][None], axis=2)
+    assert np.all(d.min(axis=1) < 2.0)  # every published marker is a real one (mm)
+    assert last.xyz.shape[0] >= 0.9 * np.sum(take.vis[f].sum(axis=0) >= 3)
+    assert last.labels[0].startswith("M") and len(last.labels) == last.ids.size
+    mask = last.camera_mask()
+    assert mask.shape == (last.ids.size, 8) and not mask[:, 7].any()  # the dead camera contributed nothing
+    assert last.published_ns >= last.received_ns >= last.exposure_ns > 0
+    assert scenes[-1].cameras == tuple(cams)
+    cam7 = report["cameras"]["cam7"]
+    assert cam7["dead"] and cam7["dropped"]["missing"] >= 55
+    assert report["cameras"]["cam0"]["frames_received"] == 80
+    assert (tmp_path / "out" / "markers.csv").is_file() and (tmp_path / "out" / "report.json").is_file()

@@ -1,0 +1,81 @@
+"""``cagecap tracker`` (live) and ``cagecap replay`` (a recorded session through the same pipeline)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+from typing import Any
+
+import yaml
+
+from acquire.errors import ConfigError
+
+
+def _overrides(items: list[str] | None) -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for item in items or []:
+        key, sep, val = item.partition("=")
+        if not sep or not key:
+            raise ConfigError(f"--set {item!r}: expected KEY=VALUE (a tracker setting, see docs/tracking.md)")
+        out[key.strip()] = yaml.safe_load(val)
+    return out
+
+
+def _tracker(args: argparse.Namespace) -> int:
+    from .tracker import TrackerSpec, run_tracker
+
+    spec = TrackerSpec(rig_path=args.rig, blobs_endpoint=args.listen, frames_endpoint=args.publish,
+                       stats_endpoint=args.stats, out=args.out, seconds=args.seconds, max_frames=args.frames,
+                       overrides=_overrides(args.set))
+
+    def ready(svc: Any) -> None:
+        print(f"tracker: {len(svc.rig.cameras)} cameras, blobs on {svc.blobs_endpoint}, "
+              f"3D frames on {svc.frames_endpoint or '(not published)'}", flush=True)
+
+    return run_tracker(spec, on_ready=ready)
+
+
+def _replay(args: argparse.Namespace) -> int:
+    from .replay import replay
+
+    report = replay(args.session, args.out, use_blobs=args.blobs, overrides=_overrides(args.set),
+                    progress=not args.no_progress)
+    fr = report["frames"]
+    rp = report.get("replay", {})
+    print(f"replay: {fr['assembled']} frames ({fr['complete']} complete), {report['markers']['ids']} marker ids, "
+          f"{rp.get('wall_s', 0):.1f} s ({rp.get('realtime_factor', 0):.1f}x real time) -> {args.out}")
+    if args.json:
+        print(json.dumps(report, indent=2))
+    bad = {c: code for c, code in rp.get("worker_exit_codes", {}).items() if code not in (0, None)}
+    if bad:
+        print(f"replay: workers failed: {bad}")
+        return 3
+    return 0
+
+
+def register(sub: Any) -> None:
+    p = sub.add_parser("tracker", help="receive blob packets, reconstruct and track 3D markers, publish them",
+                       description="Live tracker: binds a PULL socket for the workers' blob packets and a PUB "
+                       "socket for 3D frames (docs/protocol.md); optionally records markers.csv/.c3d.")
+    p.add_argument("--rig", required=True, help="rig file or bundled rig name")
+    p.add_argument("--listen", default=None, help="blob packets endpoint to bind (default: rig network.blobs_endpoint "
+                   "or tcp://127.0.0.1:5555)")
+    p.add_argument("--publish", default=None, help="3D frames PUB endpoint to bind ('' = none; default: rig "
+                   "network.frames_endpoint or tcp://127.0.0.1:5557)")
+    p.add_argument("--stats", default=None, help="bind a SUB for worker heartbeats here (drops by cause in the report)")
+    p.add_argument("--out", default=None, help="record markers.csv, markers.c3d and report.json into this folder")
+    p.add_argument("--seconds", type=float, default=None, help="stop after this long")
+    p.add_argument("--frames", type=int, default=None, help="stop after this many frames")
+    p.add_argument("--set", action="append", metavar="KEY=VALUE", help="tracker setting over the rig's (repeatable)")
+    p.set_defaults(func=_tracker)
+
+    r = sub.add_parser("replay", help="replay a recorded session through the live pipeline",
+                       description="File-backend workers (one process per camera) -> ZeroMQ -> tracker; writes "
+                       "OUT/markers.c3d, OUT/markers.csv and OUT/report.json.")
+    r.add_argument("session", help="recorded session folder")
+    r.add_argument("--out", required=True, help="output folder")
+    r.add_argument("--blobs", action="store_true", help="use the recorded blobs.csv instead of detecting again")
+    r.add_argument("--set", action="append", metavar="KEY=VALUE", help="tracker setting over the rig's (repeatable)")
+    r.add_argument("--no-progress", action="store_true", help="no progress bar")
+    r.add_argument("--json", action="store_true", help="print the report")
+    r.set_defaults(func=_replay)
