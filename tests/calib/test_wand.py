@@ -224,3 +224,48 @@ def test_refine_intrinsics_recovers_a_wrong_focal_length(tmp_path, truth) -> Non
     est, ref = _centres(rig), _centres(truth)
     R, t, _ = kabsch(est, ref)
     assert np.linalg.norm(est @ R.T + t - ref, axis=1).max() < 5.0
+
+
+def _render_floor_board(cam: CameraModel, cols: int = 9, rows: int = 6, sq: float = 120.0, ss: int = 2):
+    """An image of a chessboard lying on the floor with its inner corner (0, 0) at the world origin, its
+    X along world X and Y along world -Y (so the calibration's "Z toward the cameras" is world Z).
+    Rendered by casting each (2x supersampled) pixel's ray onto Z = 0, distortion included."""
+    import cv2
+
+    corners = np.array([[-sq, sq, 0], [cols * sq, sq, 0], [cols * sq, -rows * sq, 0], [-sq, -rows * sq, 0]])
+    uv = cam.project(corners)
+    w, h = cam.image_size
+    x0, y0 = np.maximum(np.floor(uv.min(0)).astype(int) - 20, 0)
+    x1, y1 = np.minimum(np.ceil(uv.max(0)).astype(int) + 20, (w, h))
+    gx, gy = np.meshgrid(np.arange(x0 * ss, x1 * ss) / ss + (1 / ss - 1) / 2,
+                         np.arange(y0 * ss, y1 * ss) / ss + (1 / ss - 1) / 2)
+    C, d = cam.rays(np.stack([gx.ravel(), gy.ravel()], 1))
+    P = C + (-C[2] / d[:, 2])[:, None] * d
+    bx, by = P[:, 0] / sq, -P[:, 1] / sq
+    inside = (bx >= -1) & (bx < cols) & (by >= -1) & (by < rows)
+    # this colour phase makes OpenCV's corner order start at our (0, 0) corner
+    val = np.where(inside, ((np.floor(bx) + np.floor(by)) % 2 == 1) * 220.0 + 20, 200.0).astype(np.float32)
+    img = np.full((h, w), 200, np.uint8)
+    img[y0:y1, x0:x1] = np.clip(cv2.resize(val.reshape(gx.shape), (x1 - x0, y1 - y0),
+                                           interpolation=cv2.INTER_AREA), 0, 255).astype(np.uint8)
+    return img
+
+
+def test_floor_board_sets_the_world(tmp_path, truth) -> None:
+    import cv2
+
+    session, _ = write_wand_session(tmp_path / "dance", truth, n_frames=150, seed=21)
+    argv = ["calibrate", "wand", str(session), "--wand-mm", "500", "--middle-mm", "200", "--out",
+            str(tmp_path / "rig.yaml"), "--quiet", "--no-report", "--floor-board", "chessboard:9x6:120"]
+    for i in (0, 3, 6):
+        path = tmp_path / f"floor{i}.png"
+        cv2.imwrite(str(path), _render_floor_board(truth.cameras[i].calibration))
+        argv += ["--floor-image", f"cam{i}={path}"]
+    assert main(argv) == 0
+    rig = load_rig(tmp_path / "rig.yaml")
+    assert "world: floor board chessboard:9x6:120 seen by 3 camera(s)" in (tmp_path / "rig.yaml").read_text()
+    # three single board views (0.01-0.03 deg, ~1 mm each) fix the world: a few mm at 4-5 m
+    err = np.linalg.norm(_centres(rig) - _centres(truth), axis=1)
+    assert err.max() < 10.0, err
+    for c_est, c_ref in zip(rig.cameras, truth.cameras):
+        assert _angle_deg(c_est.calibration.R @ c_ref.calibration.R.T) < 0.1

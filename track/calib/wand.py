@@ -85,10 +85,12 @@ def find_wand(blobs_xy: list[np.ndarray], cam: CameraModel, spec: WandSpec,
     out = np.full((F, M, 2), np.nan)
     counts = np.array([b.shape[0] for b in blobs_xy], dtype=np.int64)
     if M == 2:
-        for f in np.flatnonzero(counts == 2):
-            und = cam.undistort_points(blobs_xy[f])
-            if np.linalg.norm(und[1] - und[0]) >= finder.min_length_px:
-                out[f] = blobs_xy[f]
+        frames = np.flatnonzero(counts == 2)
+        if frames.size:
+            raw = np.stack([blobs_xy[f] for f in frames])                  # (G, 2, 2)
+            und = cam.undistort_points(raw.reshape(-1, 2)).reshape(raw.shape)
+            ok = np.linalg.norm(und[:, 1] - und[:, 0], axis=1) >= finder.min_length_px
+            out[frames[ok]] = raw[ok]
         return out
     for n in range(3, finder.max_blobs + 1):
         frames = np.flatnonzero(counts == n)
