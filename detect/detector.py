@@ -257,7 +257,7 @@ class Detector:
         for win in windows(regions, h_w, plan.keep):
             strength, value, offset, scale = plan.seg.score(win, prep, tighten)
             blobs, aspect, extra = measure(win, strength, value, offset, plan.morph, cfg.centre == "circle_fit",
-                                           scale)
+                                           scale, want_aspect=bool(cfg.max_aspect))
             if blobs.size:
                 if cfg.centre == "mean":
                     blobs["x"], blobs["y"] = extra["mean_x"], extra["mean_y"]
@@ -269,7 +269,10 @@ class Detector:
                 aspects.append(aspect)
         if not parts:
             return empty_blobs()
-        blobs = self._filter(plan, np.concatenate(parts), np.concatenate(aspects))
+        if len(parts) == 1:
+            blobs = self._filter(plan, parts[0], aspects[0])
+        else:
+            blobs = self._filter(plan, np.concatenate(parts), np.concatenate(aspects))
         if cfg.centre == "hough" and blobs.size:
             blobs = shape.refine_hough(blobs, prep.plane, cfg, self.format.scale)
         return blobs

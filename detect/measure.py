@@ -127,15 +127,15 @@ def prescan(plane: np.ndarray, thr: float, keep_cells: np.ndarray | None = None,
     sidx = (cy // SUPER) * ws + cx // SUPER
     grid = np.zeros(hs * ws, dtype=np.uint8)
     grid[sidx] = 1
-    _, slab = cv2.connectedComponentsWithAlgorithm(grid.reshape(hs, ws), 8, cv2.CV_32S, cv2.CCL_BBDT)
-    lab = slab.ravel()[sidx]
-    order = np.argsort(lab, kind="stable")
-    lab, cy, cx, nz = lab[order], cy[order], cx[order], nz[order]
-    head = np.r_[True, lab[1:] != lab[:-1]]
-    starts = _nz(head)
-    group = np.cumsum(head) - 1
-    cy0, cy1 = np.minimum.reduceat(cy, starts), np.maximum.reduceat(cy, starts)
-    cx0, cx1 = np.minimum.reduceat(cx, starts), np.maximum.reduceat(cx, starts)
+    count, slab = cv2.connectedComponentsWithAlgorithm(grid.reshape(hs, ws), 8, cv2.CV_32S, cv2.CCL_BBDT)
+    group = slab.ravel()[sidx] - 1
+    g = count - 1
+    cy0, cy1 = np.full(g, hc, dtype=cy.dtype), np.zeros(g, dtype=cy.dtype)
+    cx0, cx1 = np.full(g, wc, dtype=cx.dtype), np.zeros(g, dtype=cx.dtype)
+    np.minimum.at(cy0, group, cy)
+    np.maximum.at(cy1, group, cy)
+    np.minimum.at(cx0, group, cx)
+    np.maximum.at(cx1, group, cx)
     return Regions(y0=cy0 * CELL, x0=cx0 * CELL, h=(cy1 - cy0 + 1) * CELL, w=(cx1 - cx0 + 1) * CELL,
                    cells=nz, group=group, grid_shape=(hc, wc))
 
@@ -212,13 +212,13 @@ class Morphology:
 
 def measure(win: Windows, strength: np.ndarray, value: np.ndarray | None, offset: float = 0.0,
             morph: Morphology | None = None, circle_fit: bool = False, value_scale: float = 1.0,
-            ) -> tuple[np.ndarray, np.ndarray, dict[str, np.ndarray]]:
+            want_aspect: bool = True) -> tuple[np.ndarray, np.ndarray, dict[str, np.ndarray]]:
     """Windows + (N, sh, sw) strength (> offset = blob pixel) and value (8-bit DN) -> (M,) blobs, (M,) aspect, extra.
 
     ``strength`` may be the raw plane pixels (intensity: offset = threshold, value None = the
     strength divided by ``value_scale``) or a float score (colour: offset 0).
     Blobs are BLOB_DTYPE with the intensity-weighted centroid (weights strength - offset) in x, y;
-    ``aspect`` is the bounding box's long/short side; ``extra`` holds mean_x/mean_y (unweighted
+    ``aspect`` is the bounding box's long/short side (ones unless ``want_aspect``); ``extra`` holds mean_x/mean_y (unweighted
     pixel mean) and, when asked, fit_x/fit_y/fit_r (circle fit, NaN where degenerate).
     """
     n, sh, sw = win.shape
@@ -238,8 +238,8 @@ def measure(win: Windows, strength: np.ndarray, value: np.ndarray | None, offset
         cvop = cv2.MORPH_ERODE if morph.op == "erode" else cv2.MORPH_OPEN
         mosaic = cv2.morphologyEx(mosaic, cvop, morph.kernel, iterations=morph.iterations,
                                   borderType=cv2.BORDER_CONSTANT, borderValue=0)
-    count, labels, stats, _ = cv2.connectedComponentsWithStatsWithAlgorithm(mosaic, 8, cv2.CV_32S,
-                                                                            cv2.CCL_BBDT)
+    # without stats: 3x cheaper; area and window come from the pixels, the box only if filtered on
+    count, labels = cv2.connectedComponentsWithAlgorithm(mosaic, 8, cv2.CV_32S, cv2.CCL_BBDT)
     m = count - 1
     if m <= 0:
         return np.zeros(0, dtype=BLOB_DTYPE), np.zeros(0), {}
@@ -265,8 +265,9 @@ def measure(win: Windows, strength: np.ndarray, value: np.ndarray | None, offset
     np.multiply(val, 1.0 / value_scale, out=cols[8])
     sums = np.bincount((lab + _SLOTS[:, None] * m).ravel(), cols.ravel(), 9 * m).reshape(9, m)
 
-    area = stats[1:, cv2.CC_STAT_AREA].astype(np.float64)
-    kwin = stats[1:, cv2.CC_STAT_TOP] // sh  # the window each blob lies in
+    area = np.bincount(lab, minlength=m).astype(np.float64)
+    kwin = np.empty(m, dtype=k.dtype)
+    kwin[lab] = k  # the window each blob lies in
     ox, oy = win.x0[kwin], win.y0[kwin]
     cx, cy = ox + sums[1] / sums[0], oy + sums[2] / sums[0]
     lmx, lmy = sums[3] / area, sums[4] / area
@@ -277,8 +278,7 @@ def measure(win: Windows, strength: np.ndarray, value: np.ndarray | None, offset
     roundness = np.sqrt(np.maximum(half_tr - diff, 0.0) / (half_tr + diff))
     peak = np.zeros(m)
     np.maximum.at(peak, lab, cols[8])
-    bw, bh = stats[1:, cv2.CC_STAT_WIDTH], stats[1:, cv2.CC_STAT_HEIGHT]
-    aspect = np.maximum(bw, bh) / np.maximum(np.minimum(bw, bh), 1)
+    aspect = _aspect(lab, cols[3], cols[4], m) if want_aspect else np.ones(m)
     mx, my = ox + lmx, oy + lmy
 
     out = np.zeros(m, dtype=BLOB_DTYPE)
@@ -289,6 +289,18 @@ def measure(win: Windows, strength: np.ndarray, value: np.ndarray | None, offset
     if circle_fit:
         extra.update(_circle_fit(mosaic, labels, win, m))
     return out, aspect.astype(np.float64), extra
+
+
+def _aspect(lab: np.ndarray, x: np.ndarray, y: np.ndarray, m: int) -> np.ndarray:
+    """Per label: bounding box long side / short side (px, inclusive)."""
+    box = np.full((4, m), np.inf)
+    box[2:] = -np.inf
+    np.minimum.at(box[0], lab, x)
+    np.minimum.at(box[1], lab, y)
+    np.maximum.at(box[2], lab, x)
+    np.maximum.at(box[3], lab, y)
+    bw, bh = box[2] - box[0] + 1, box[3] - box[1] + 1
+    return np.maximum(bw, bh) / np.minimum(bw, bh)
 
 
 def _circle_fit(mosaic: np.ndarray, labels: np.ndarray, win: Windows, m: int) -> dict[str, np.ndarray]:
