@@ -117,3 +117,28 @@ def test_cli_writes_cam_yaml(tmp_path, capsys) -> None:
     # OpenCV's own file reads as well
     ref = read_camera_file(STEREO / "left_intrinsics.yml")
     assert ref.K[0, 0] == pytest.approx(535.9157, abs=1e-3)
+
+
+def test_frames_from_a_session_camera_and_a_video(tmp_path) -> None:
+    from acquire.rig import CameraConfig, Rig
+    from acquire.session import SessionWriter
+
+    images = [cv2.imread(str(p), cv2.IMREAD_GRAYSCALE) for p in sorted(STEREO.glob("left*.jpg"))]
+    rig = Rig(name="bench", fps=10.0, cameras=(CameraConfig(id="left", backend="v4l2", resolution=(640, 480)),))
+    with SessionWriter(tmp_path / "session", rig) as w:
+        for i, img in enumerate(images):
+            w.write("left", i, i * 100_000_000, image=img)
+    board = parse_board(CHESS)
+    views, missing, size = detect_views(board, iter_images([str(tmp_path / "session" / "left")]), progress=False)
+    assert len(views) == 13 and size == (640, 480) and views[0][0].endswith("left#000000")
+    video = tmp_path / "left.avi"
+    vw = cv2.VideoWriter(str(video), cv2.VideoWriter_fourcc(*"MJPG"), 10.0, (640, 480))
+    assert vw.isOpened()
+    for img in images:
+        vw.write(cv2.cvtColor(img, cv2.COLOR_GRAY2BGR))
+    vw.release()
+    names = [n for n, _ in iter_images([str(video)], step=2)]
+    assert names == [f"{video}#{i}" for i in range(0, 13, 2)]
+    views, _, _ = detect_views(board, iter_images([str(video)]), progress=False)
+    res = calibrate_intrinsics(views, size, IntrinsicsOptions())
+    assert abs(res.camera.K[0, 0] / 533.4 - 1) < 0.01 and res.rms_px < 0.45  # JPEG-in-AVI costs a little
