@@ -200,6 +200,12 @@ class _Header:
             raise MessageError(f"{self.kind}.{key}: expected true/false, got {type(val).__name__}")
         return val
 
+    def strings(self, key: str) -> tuple[str, ...]:
+        val = self._get(key, [])
+        if not isinstance(val, list) or not all(isinstance(x, str) for x in val):
+            raise MessageError(f"{self.kind}.{key}: expected a list of strings")
+        return tuple(val)
+
     def mapping(self, key: str, value_type: type | tuple[type, ...] | None = None) -> dict[str, Any]:
         val = self._get(key, {})
         if not isinstance(val, dict) or not all(isinstance(k, str) for k in val):
@@ -326,6 +332,7 @@ class WorkerStats(Message):
     control_endpoint: str = ""
     backend: str = ""
     error: str = ""
+    notes: tuple[str, ...] = ()     # settings the camera could not apply, said once per worker start
 
     def _fields(self) -> dict[str, Any]:
         return {"cam": self.camera_id, "seq": int(self.seq), "time_ns": int(self.time_ns), "state": self.state,
@@ -338,7 +345,7 @@ class WorkerStats(Message):
                 "queues": {k: int(v) for k, v in self.queue_depths.items()},
                 "temperature_c": None if self.temperature_c is None else float(self.temperature_c),
                 "host": self.host, "pid": int(self.pid), "control": self.control_endpoint,
-                "backend": self.backend, "error": self.error}
+                "backend": self.backend, "error": self.error, "notes": [str(n) for n in self.notes]}
 
     @classmethod
     def _from_wire(cls, h: _Header, buffers: Sequence[memoryview]) -> WorkerStats:
@@ -351,7 +358,7 @@ class WorkerStats(Message):
                    blob_count=h.number("blob_count"), queue_depths=h.mapping("queues", int),
                    temperature_c=h.opt_number("temperature_c"), host=h.string("host", ""), pid=h.integer("pid", 0),
                    control_endpoint=h.string("control", ""), backend=h.string("backend", ""),
-                   error=h.string("error", ""))
+                   error=h.string("error", ""), notes=h.strings("notes"))
 
 
 @_register("trigger")

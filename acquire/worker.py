@@ -20,6 +20,7 @@ import os
 import queue
 import signal
 import socket
+import sys
 import threading
 import time
 from collections.abc import Callable, Mapping
@@ -374,7 +375,7 @@ class CaptureWorker:
                           **({"record": self.recorder.depth} if self.recorder is not None else {})},
             temperature_c=None if temp is None or math.isnan(temp) else temp, host=socket.gethostname(),
             pid=os.getpid(), control_endpoint=self.control_endpoint, backend=self.camera.backend,
-            error=self.error)
+            error=self.error, notes=tuple(self.source.notes[:8]))
 
     def _heartbeat(self) -> None:
         self.seq += 1
@@ -453,6 +454,8 @@ def run_worker(spec: WorkerSpec) -> int:
     try:
         worker = build_worker(spec, ctx)
         try:
+            for note in worker.source.notes:  # e.g. "the device has no ExposureTime node": say it at start
+                print(f"cagecap worker {spec.camera_id}: note: {note}", file=sys.stderr, flush=True)
             if spec.exit_with_parent:
                 _watch_parent(stop)
             if threading.current_thread() is threading.main_thread():

@@ -127,3 +127,44 @@ def test_software_sync_workers_agree_on_frame_numbers(small_rig: Rig, render: Ca
         assert len(frames) >= 36
         assert all(p.trigger == p.frame for p in packets)
     assert len(set(by_src[0]) & set(by_src[1])) >= 34
+
+
+def test_trigger_numbers_missing_on_the_wire_are_network_drops(small_rig: Rig,
+                                                              render: Callable[[int], np.ndarray],
+                                                              zctx: zmq.Context) -> None:
+    cam = small_rig.cameras[0]
+    pub = zctx.socket(zmq.PUB)
+    pub.setsockopt(zmq.LINGER, 0)
+    port = pub.bind_to_random_port("tcp://127.0.0.1")
+    src = MemorySource(cam, 100.0, render, triggered=True)
+    worker = CaptureWorker(cam, src, None, sync_mode="software", fps=100.0, ctx=zctx, control_bind=None,
+                           trigger_endpoint=f"tcp://127.0.0.1:{port}")
+    t = threading.Thread(target=worker.run, daemon=True)
+    t.start()
+    try:
+        time.sleep(0.5)  # slow joiner: let the subscription reach the publisher
+        sent = [0, 1, 2, 5, 6, 7, 10]  # 3, 4, 8, 9 never sent
+        for n in sent:
+            pub.send_multipart(wire.encode(wire.Trigger(number=n, time_ns=time.time_ns(), fps=100.0)))
+            time.sleep(0.01)
+        pub.send_multipart([b"trigger", b"not msgpack"])  # counted by the listener, ignored
+        assert _wait(lambda: worker.frames == len(sent), 5)
+        time.sleep(0.1)
+    finally:
+        worker._stop.set()
+        t.join(5)
+        pub.close(0)
+        worker.close()
+    s = worker.stats()
+    assert s.drops["network"] == 4 and s.drops["device"] == 0
+    assert s.last_frame == 10
+    assert worker.listener is not None and worker.listener.malformed.malformed == 1
+
+
+def _wait(cond: Callable[[], bool], timeout_s: float) -> bool:
+    t_end = time.monotonic() + timeout_s
+    while time.monotonic() < t_end:
+        if cond():
+            return True
+        time.sleep(0.02)
+    return cond()

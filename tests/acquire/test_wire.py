@@ -58,7 +58,8 @@ def test_other_messages_round_trip() -> None:
                              drops={"device": 3, "host": 1, "detect": 2, "network": 10},
                              drop_permille={"device": 10.0, "host": 0.0, "detect": 0.0, "network": 0.5},
                              detect_ms=0.9, detect_ms_p99=1.7, blob_count=31.5, queue_depths={"frames": 2},
-                             temperature_c=41.5, host="h", pid=12, control_endpoint="tcp://h:1", backend="genicam")
+                             temperature_c=41.5, host="h", pid=12, control_endpoint="tcp://h:1", backend="genicam",
+                             notes=("the device has no ExposureTime node",))
     jpeg = b"\xff\xd8\xff\xe0" + bytes(100)
     msgs = [stats, wire.Trigger(number=5, time_ns=123, fps=120.0),
             wire.Control("set_detector", request_id=3, camera_id="red", params={"threshold": 80, "masks": [[1, 2]]}),
