@@ -192,11 +192,15 @@ class Controller:
         return out
 
     def _relaunch(self, record_to: Path | None) -> None:
-        """Restart the local workers (to start or end a recording) and wait until they all run again."""
+        """Restart the local workers to start or end a recording.  Starting waits until every camera
+        runs again (the state says "recording" only when it is true); ending returns once the old
+        workers have exited, i.e. the recording is closed, while the live workers come back."""
         if not self.config.launch:
             return
         old = self.aggregator.pids()
         self.pipeline.relaunch_workers(record_to=record_to)
+        if record_to is None:
+            return
         late = self.aggregator.wait_running(self.local_cameras, old, self.config.worker_start_timeout_s)
         if late:
             raise AcquisitionError(f"camera(s) {', '.join(late)} did not start within "

@@ -91,8 +91,9 @@ def _run(tmp_path, cfg) -> None:
         listed = c.get("/api/sessions").json()
         assert [s["name"] for s in listed] == ["viky-take"]
         # the local workers were restarted for the recording and again after it; the remote one was not
-        now = _rows(c)
-        assert now["red"]["pid"] != rec_pids["red"] and now["green"]["pid"] != rec_pids["green"]
+        now = wait_for(lambda: (r := _rows(c)) and all(r[k]["pid"] != rec_pids[k] and r[k]["state"] == "running"
+                                                         for k in ("red", "green")) and r,
+                       timeout_s=40, what="live workers back after the recording")
         assert now["blue"]["pid"] == rec_pids["blue"]
         r = c.post("/api/session/start", json={"name": "viky-take", "record": True})
         assert r.status_code == 409 and "exists already" in r.json()["detail"]
