@@ -200,7 +200,7 @@ def _batch(r: Regions, idx: np.ndarray, frame_hw: tuple[int, int], keep: np.ndar
     return Windows(y0=y0, x0=x0, idx=flat, member=member)
 
 
-_SLOTS = np.arange(9)
+_SLOTS = np.arange(8)
 
 
 @dataclass(frozen=True)
@@ -250,40 +250,44 @@ def measure(win: Windows, strength: np.ndarray, value: np.ndarray | None, offset
     k = row // sh
     local = sel - k * sw  # index into the (n, sh - 1, sw) inputs (the mosaic has one more row per window)
     pix = strength.ravel()[local]
-    wgt = np.maximum(pix - offset, 1e-6)  # (float64) pixels eroded in by morphology keep a tiny weight
-    # per-label sums in one bincount: weight, weighted x/y, x, y, x^2, y^2, xy, value (window-local px)
-    cols = np.empty((9, sel.size))
-    cols[3] = sel - row * sw
-    cols[4] = row - k * sh
-    cols[0] = wgt
-    np.multiply(cols[0], cols[3], out=cols[1])
-    np.multiply(cols[0], cols[4], out=cols[2])
-    np.multiply(cols[3], cols[3], out=cols[5])
-    np.multiply(cols[4], cols[4], out=cols[6])
+    # per-label sums in one bincount: weight, weighted x/y, x, y, x^2, y^2, xy (window-local px).
+    # Every labelled pixel has strength > offset (morphology only removes pixels): weights are > 0.
+    cols = np.empty((8, sel.size))
+    np.subtract(sel, row * sw, out=cols[3])
+    np.subtract(row, k * sh, out=cols[4])
+    np.subtract(pix, offset, out=cols[0])
+    np.multiply(cols[0:1], cols[3:5], out=cols[1:3])
+    np.multiply(cols[3:5], cols[3:5], out=cols[5:7])
     np.multiply(cols[3], cols[4], out=cols[7])
-    val = value.ravel()[local] if value is not None else pix
-    np.multiply(val, 1.0 / value_scale, out=cols[8])
-    sums = np.bincount((lab + _SLOTS[:, None] * m).ravel(), cols.ravel(), 9 * m).reshape(9, m)
+    sums = np.bincount((lab + _SLOTS[:, None] * m).ravel(), cols.ravel(), 8 * m).reshape(8, m)
 
     area = np.bincount(lab, minlength=m).astype(np.float64)
     kwin = np.empty(m, dtype=k.dtype)
-    kwin[lab] = k  # the window each blob lies in
+    kwin[lab] = k  # the window each blob lies in (all its pixels agree)
     ox, oy = win.x0[kwin], win.y0[kwin]
     cx, cy = ox + sums[1] / sums[0], oy + sums[2] / sums[0]
-    lmx, lmy = sums[3] / area, sums[4] / area
-    sxx = sums[5] / area - lmx * lmx + 1.0 / 12.0
-    syy = sums[6] / area - lmy * lmy + 1.0 / 12.0
-    sxy = sums[7] / area - lmx * lmy
+    mom = sums[3:8] / area  # mean x, mean y, E[x^2], E[y^2], E[xy]
+    lmx, lmy = mom[0], mom[1]
+    sxx = mom[2] - lmx * lmx + 1.0 / 12.0
+    syy = mom[3] - lmy * lmy + 1.0 / 12.0
+    sxy = mom[4] - lmx * lmy
     half_tr, diff = (sxx + syy) / 2.0, np.sqrt(((sxx - syy) / 2.0) ** 2 + sxy ** 2)
     roundness = np.sqrt(np.maximum(half_tr - diff, 0.0) / (half_tr + diff))
     peak = np.zeros(m)
-    np.maximum.at(peak, lab, cols[8])
+    if value is None:  # the value is the strength itself, on the 8-bit scale
+        np.maximum.at(peak, lab, pix)
+        peak /= value_scale
+        mean = (sums[0] / area + offset) / value_scale
+    else:
+        val = value.ravel()[local]
+        np.maximum.at(peak, lab, val)
+        mean = np.bincount(lab, val, m) / area
     aspect = _aspect(lab, cols[3], cols[4], m) if want_aspect else np.ones(m)
     mx, my = ox + lmx, oy + lmy
 
     out = np.zeros(m, dtype=BLOB_DTYPE)
     out["x"], out["y"], out["area"] = cx, cy, area
-    out["peak"], out["mean"] = peak, sums[8] / area
+    out["peak"], out["mean"] = peak, mean
     out["roundness"], out["radius"] = roundness, np.sqrt(area / np.pi)
     extra = {"mean_x": mx, "mean_y": my}
     if circle_fit:
