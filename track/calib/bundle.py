@@ -13,7 +13,6 @@ block; see :mod:`track.calib.wand_problem`).
 
 from __future__ import annotations
 
-import contextlib
 import time
 from dataclasses import dataclass
 
@@ -23,6 +22,7 @@ from tqdm import tqdm
 
 from acquire.geometry import CameraModel, rodrigues_inv
 
+from .projection import single_blas_thread
 from .wand import WandSpec
 from .wand_problem import N_INTR, WandProblem, frame_basis
 
@@ -123,7 +123,7 @@ def bundle_adjust(obs_px: np.ndarray, cams: list[CameraModel], R0: np.ndarray, t
         bar.update(1)
         return p.residuals(full(v))
 
-    with _single_blas_thread(), bar:
+    with single_blas_thread(), bar:
         for _pass in range(2):
             prob = problem(keep)
             if cost0 is None:
@@ -167,10 +167,3 @@ def bundle_adjust(obs_px: np.ndarray, cams: list[CameraModel], R0: np.ndarray, t
                         nfev, time.perf_counter() - t_start, cost0 or 0.0,
                         float(0.5 * np.sum(res_final ** 2)), t_res)
 
-
-def _single_blas_thread() -> contextlib.AbstractContextManager:
-    try:
-        from threadpoolctl import threadpool_limits
-    except ImportError:  # optional: without it BLAS keeps its default thread count
-        return contextlib.nullcontext()
-    return threadpool_limits(limits=1, user_api="blas")

@@ -27,7 +27,7 @@ from acquire.errors import CalibrationError
 from acquire.geometry import CameraModel, rodrigues, rodrigues_inv
 
 from .boards import BoardView
-from .projection import block_sparsity, project_obs, rodrigues_batch
+from .projection import block_sparsity, project_obs, rodrigues_batch, single_blas_thread
 
 # world = board frame rotated 180 deg about X, so Z points toward the cameras (Z up for a floor board)
 TOWARD_CAMERAS = np.diag([1.0, -1.0, -1.0])
@@ -177,8 +177,14 @@ def _refine(cams: list[CameraViews], seen: dict[str, list[int]], world: str, T_w
 
     n = ci_a.size
     sp = block_sparsity(n, 6 * (C + B), [(ci_a, 6, 0), (np.where(bi_a >= 0, bi_a, -1), 6, 6 * C)])
-    sol = least_squares(residuals, pack(), jac_sparsity=sp, loss="huber", f_scale=1.0, x_scale="jac",
-                        method="trf", tr_solver="lsmr", xtol=1e-12, ftol=1e-12, max_nfev=200)
+    x0 = pack()
+    # small problems (a few cameras and boards): a dense exact trust-region step converges in a few
+    # iterations; large ones keep the sparse pattern and lsmr
+    dense = x0.size <= 600
+    with single_blas_thread():
+        sol = least_squares(residuals, x0, jac_sparsity=None if dense else sp, loss="huber", f_scale=1.0,
+                            x_scale="jac", method="trf", tr_solver="exact" if dense else "lsmr", xtol=1e-12,
+                            ftol=1e-12, max_nfev=100)
     Rc, tc, _, _ = unpack(sol.x)
     r = residuals(sol.x).reshape(-1, 2)
     fits = []

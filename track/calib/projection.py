@@ -7,7 +7,19 @@ expression.  Conventions as everywhere: ``Xc = R X + t``, rvec Rodrigues, dist O
 
 from __future__ import annotations
 
+import contextlib
+
 import numpy as np
+
+
+def single_blas_thread() -> contextlib.AbstractContextManager:
+    """Limit BLAS to one thread for a block: on a loaded 2-core machine OpenBLAS threads contend on
+    the small dense products of least_squares (measured 2-10x slower); no-op without threadpoolctl."""
+    try:
+        from threadpoolctl import threadpool_limits
+    except ImportError:
+        return contextlib.nullcontext()
+    return threadpool_limits(limits=1, user_api="blas")
 
 
 def rodrigues_batch(rvec: np.ndarray) -> np.ndarray:
