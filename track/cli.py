@@ -43,7 +43,8 @@ def _replay(args: argparse.Namespace) -> int:
     fr = report["frames"]
     rp = report.get("replay", {})
     print(f"replay: {fr['assembled']} frames ({fr['complete']} complete), {report['markers']['ids']} marker ids, "
-          f"{rp.get('wall_s', 0):.1f} s ({rp.get('realtime_factor', 0):.1f}x real time) -> {args.out}")
+          f"{rp.get('wall_s', 0):.1f} s, streaming {rp.get('streaming_s', 0):.1f} s "
+          f"({rp.get('realtime_factor', 0):.1f}x real time) -> {args.out}")
     if args.json:
         print(json.dumps(report, indent=2))
     bad = {c: code for c, code in rp.get("worker_exit_codes", {}).items() if code not in (0, None)}

@@ -33,6 +33,40 @@ from acquire.session import SessionReader
 from .tracker import TrackerService, TrackerSpec
 
 
+class _Backpressure:
+    """Wraps a file source so that a replay never drops a frame (live workers must, replay must not).
+
+    ``read`` waits while the worker's frame queue is full instead of letting the capture thread
+    overrun it, and ``finished`` turns true only a moment after the last frame was handed over,
+    once it is surely queued.
+    """
+
+    _SETTLE_S = 0.1
+
+    def __init__(self, inner: Any, frames_q: Any):
+        self._inner = inner
+        self._q = frames_q
+        self._last = time.monotonic()
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self._inner, name)
+
+    def read(self, timeout_s: float) -> Any:
+        t_end = time.monotonic() + timeout_s
+        while self._q.full():
+            if time.monotonic() >= t_end:
+                return None
+            time.sleep(0.001)
+        f = self._inner.read(timeout_s)
+        if f is not None:
+            self._last = time.monotonic()
+        return f
+
+    @property
+    def finished(self) -> bool:
+        return bool(self._inner.finished) and time.monotonic() - self._last > self._SETTLE_S
+
+
 def _worker_main(spec: Any, use_blobs: bool) -> int:
     """One replay worker process: the live CaptureWorker on a file source; flushes before exit."""
     from acquire.worker import build_worker, make_detector
@@ -40,6 +74,8 @@ def _worker_main(spec: Any, use_blobs: bool) -> int:
     ctx = zmq.Context()
     try:
         worker = build_worker(spec, ctx, detector_factory=(lambda cam: None) if use_blobs else make_detector)
+        source = worker.source
+        worker.source = _Backpressure(source, worker.frames_q)  # type: ignore[assignment]
         try:
             code = worker.run()
             if worker.push is not None:
@@ -47,7 +83,7 @@ def _worker_main(spec: Any, use_blobs: bool) -> int:
             return code
         finally:
             worker.close()
-            worker.source.close()
+            source.close()
     finally:
         ctx.term()
 
@@ -110,19 +146,22 @@ def replay(session: str | Path, out: str | Path, use_blobs: bool = False,
                 for cam in reader.camera_ids:
                     ws = WorkerSpec(rig_path=str(rig_path), camera_id=cam, blobs_endpoint=svc.blobs_endpoint,
                                     stats_endpoint=svc.stats_endpoint, control_bind="", send_hwm=0,
-                                    heartbeat_s=0.2, queue_frames=64)
+                                    heartbeat_s=0.2, queue_frames=16)
                     p = spawn.Process(target=_worker_main, args=(ws, use_blobs), name=f"replay-{cam}", daemon=True)
                     p.start()
                     procs.append(p)
                 t0 = time.monotonic()
                 svc.run(done=lambda: all(not p.is_alive() for p in procs))
                 wall = time.monotonic() - t0
+                # throughput from the first packet on (worker start-up is not replay speed)
+                span = (time.monotonic_ns() - svc.first_packet_mono) / 1e9 if svc.first_packet_mono else wall
                 for p in procs:
                     p.join(10)
                 if bar is not None:
                     bar.close()
-                realtime = (svc.frames_done / float(reader.fps)) / max(wall, 1e-9)
-                svc.extra_report["replay"] = {"wall_s": round(wall, 3), "use_blobs": use_blobs,
+                realtime = (svc.frames_done / float(reader.fps)) / max(span, 1e-9)
+                svc.extra_report["replay"] = {"wall_s": round(wall, 3), "streaming_s": round(span, 3),
+                                              "use_blobs": use_blobs,
                                               "realtime_factor": round(realtime, 3),
                                               "worker_exit_codes": {c: p.exitcode for c, p in
                                                                     zip(reader.camera_ids, procs)}}

@@ -152,6 +152,7 @@ class TrackerService:
         self.frames_done = 0
         self.markers_published = 0
         self._last_packet_mono = 0
+        self.first_packet_mono = 0
         self.on_frame: Callable[[int], None] | None = None
         self.extra_report: dict[str, Any] = {}
 
@@ -212,6 +213,8 @@ class TrackerService:
             msg = self.decoder(frames)
             if isinstance(msg, wire.BlobPacket):
                 self.assembler.add(msg, now)
+                if not self._last_packet_mono:
+                    self.first_packet_mono = now
                 self._last_packet_mono = now
                 got = True
             elif msg is not None:

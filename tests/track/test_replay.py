@@ -1,0 +1,83 @@
+"""`cagecap replay`: recorded session -> file-backend worker processes -> ZeroMQ -> tracker -> outputs."""
+
+from __future__ import annotations
+
+import json
+
+import ezc3d
+import numpy as np
+import pytest
+
+from acquire.rig import load_rig
+from acquire.synth import SyntheticTake, load_truth, write_session
+from server.cli import main as cagecap
+
+N_FRAMES = 120
+
+
+@pytest.fixture(scope="module")
+def blob_session(tmp_path_factory):
+    rig = load_rig("synthetic-8cam")
+    take = SyntheticTake(rig, motion="walk", n_frames=N_FRAMES, seed=4, static_reflections=2, start_frame=1000)
+    return write_session(take, tmp_path_factory.mktemp("sess") / "walk", images=False, blobs=True,
+                         blob_noise_px=0.1)
+
+
+def _rows(path):
+    return (path / "markers.csv").read_text()
+
+
+def _score(session, out):
+    truth = load_truth(session)
+    rows = np.loadtxt(out / "markers.csv", delimiter=",", skiprows=1, usecols=(0, 2, 3, 4))
+    X = np.asarray(truth.markers)
+    first = int(np.asarray(truth.frames)[0])
+    err = []
+    for fr, x, y, z in rows:
+        d = np.linalg.norm(X[int(fr) - first] - [x, y, z], axis=1)
+        err.append(d.min())
+    return np.asarray(err)
+
+
+def test_replay_from_blobs_twice_is_identical_and_complete(blob_session, tmp_path, capsys):
+    out1, out2 = tmp_path / "a", tmp_path / "b"
+    assert cagecap(["replay", str(blob_session), "--out", str(out1), "--blobs", "--no-progress"]) == 0
+    assert cagecap(["replay", str(blob_session), "--out", str(out2), "--blobs", "--no-progress"]) == 0
+    assert "real time" in capsys.readouterr().out
+    text = _rows(out1)
+    assert text == _rows(out2)  # deterministic
+    assert text.startswith("frame,label,x,y,z,residual,cameras\n")
+    err = _score(blob_session, out1)
+    assert err.size > 40 * N_FRAMES * 0.9
+    assert np.sqrt(np.mean(err ** 2)) < 0.6 and np.max(err) < 10
+    c = ezc3d.c3d(str(out1 / "markers.c3d"))
+    assert c["header"]["points"]["first_frame"] == 1000
+    assert c["data"]["points"].shape[2] == N_FRAMES
+    assert float(c["parameters"]["POINT"]["RATE"]["value"][0]) == 100.0
+    report = json.loads((out1 / "report.json").read_text())
+    assert report["frames"]["assembled"] == N_FRAMES
+    for cam, r in report["cameras"].items():
+        assert r["frames_received"] + r["dropped"]["missing"] <= N_FRAMES, cam
+        assert r["dropped"]["late"] == 0
+    assert report["replay"]["use_blobs"] is True
+    assert all(code == 0 for code in report["replay"]["worker_exit_codes"].values())
+    assert report["timings_ms"]["reconstruct_track"]["n"] == N_FRAMES
+
+
+def test_replay_detects_from_rendered_images(tmp_path):
+    rig = load_rig("synthetic-8cam")
+    take = SyntheticTake(rig, motion="walk", n_frames=40, seed=6, static_reflections=2)
+    session = write_session(take, tmp_path / "img", images=True, blobs=False)
+    out = tmp_path / "out"
+    assert cagecap(["replay", str(session), "--out", str(out), "--no-progress"]) == 0
+    err = _score(session, out)
+    assert err.size > 35 * 40
+    assert np.sqrt(np.mean(err ** 2)) <= 1.0  # mm, detection from rendered frames
+
+
+def test_replay_errors_are_clear(tmp_path, blob_session, capsys):
+    assert cagecap(["replay", str(tmp_path / "nope"), "--out", str(tmp_path / "o")]) == 2
+    assert "not a session folder" in capsys.readouterr().err
+    # a blobs-only session cannot be detected again
+    assert cagecap(["replay", str(blob_session), "--out", str(tmp_path / "o")]) == 2
+    assert "--blobs" in capsys.readouterr().err
