@@ -77,8 +77,9 @@ class TriggerListener:
     """A thread receiving triggers: fires the camera (native) or records arrivals (emulated)."""
 
     def __init__(self, endpoint: str, source: CameraSource, numbering: TriggeredNumbering | EmulatedTriggerNumbering,
-                 ctx: zmq.Context | None = None):
+                 ctx: zmq.Context | None = None, armed: threading.Event | None = None):
         self.endpoint = endpoint
+        self.armed = armed  # triggers while the camera is stopped are ignored (neither fired nor dropped)
         self.source = source
         self.numbering = numbering
         self.ctx = ctx or zmq.Context.instance()
@@ -110,6 +111,9 @@ class TriggerListener:
                     continue
                 msg = self.malformed(sock.recv_multipart())
                 if not isinstance(msg, wire.Trigger):
+                    continue
+                if self.armed is not None and not self.armed.is_set():
+                    self.last_number = None
                     continue
                 if self.last_number is not None and msg.number > self.last_number + 1:
                     self.missed += msg.number - self.last_number - 1

@@ -117,8 +117,9 @@ class CaptureWorker:
         self.error = ""
         self.seq = 0
         self.frames_q: queue.Queue[CapturedFrame] = queue.Queue(maxsize=queue_frames)
-        self._detect_overruns = 0  # written by the capture thread only
         self._acquiring = threading.Event()
+        self._source_lock = threading.Lock()  # start/stop never run while the capture thread is in read()
+        self._detect_overruns = 0  # written by the capture thread only
         self._stop = threading.Event()
         self._latest: tuple[CapturedFrame, np.ndarray] | None = None
         self._seen = {"device": 0, "host": 0, "network_trigger": 0, "detect": 0}
@@ -127,7 +128,7 @@ class CaptureWorker:
         if sync_mode == "software" and source.capabilities.paced and trigger_endpoint:
             self.numbering = (TriggeredNumbering() if source.capabilities.software_trigger
                               else EmulatedTriggerNumbering(fps))
-            self.listener = TriggerListener(trigger_endpoint, source, self.numbering, ctx)
+            self.listener = TriggerListener(trigger_endpoint, source, self.numbering, ctx, armed=self._acquiring)
         else:
             self.numbering = SequenceNumbering(free_run=sync_mode == "freerun", fps=fps, epoch_ns=freerun_epoch_ns)
         self.push = self._socket(zmq.PUSH, blobs_endpoint, hwm=send_hwm)
@@ -156,7 +157,8 @@ class CaptureWorker:
                 self._acquiring.wait(0.05)
                 continue
             try:
-                f = self.source.read(0.1)
+                with self._source_lock:
+                    f = self.source.read(0.1) if self._acquiring.is_set() else None
             except CagecapError as exc:
                 self.error = str(exc)
                 self._stop.set()
@@ -229,14 +231,16 @@ class CaptureWorker:
         return 3 if self.error else 0
 
     def _start_acquisition(self) -> None:
-        self.source.start()
-        self._acquiring.set()
+        with self._source_lock:
+            self.source.start()
+            self._acquiring.set()
         self.state = "running"
 
     def _stop_acquisition(self) -> None:
         if self._acquiring.is_set():
-            self._acquiring.clear()
-            self.source.stop()
+            with self._source_lock:
+                self._acquiring.clear()
+                self.source.stop()
 
     def _account(self) -> None:
         """Fold counters written by other threads and the source into the drop counter."""

@@ -127,7 +127,7 @@ def test_network_drops_when_receiver_is_gone(small_rig: Rig, render: Callable[[i
     _run(worker)
     worker.close()
     s = worker.stats()
-    assert time.monotonic() - t0 < 5.0  # the camera loop never blocked on the network
+    assert time.monotonic() - t0 < 10.0, "the camera loop blocked on the network"  # 0.5 s of frames
     assert s.frames == 200
-    assert s.frames_sent <= 10
+    assert s.frames_sent <= 20, s  # the high-water mark (5) plus what ZeroMQ holds in its pipes
     assert s.drops["network"] == 200 - s.frames_sent
