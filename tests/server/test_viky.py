@@ -59,15 +59,20 @@ def _run(tmp_path, cfg) -> None:
         f0 = rows["red"]["frames"]
         wait_for(lambda: _rows(c)["red"]["frames"] >= f0 + 10, what="red frames to advance")
 
-        r = c.get("/api/cameras/green/preview.jpg", params={"max_width": 400})
-        assert r.status_code == 200 and r.headers["x-cagecap-blobs"] == "1"
-        img = cv2.imdecode(np.frombuffer(r.content, np.uint8), cv2.IMREAD_COLOR)
-        assert img.shape == (400, 400, 3)
-        green = (img[..., 1].astype(int) - img[..., 2].astype(int)) > 60
-        dark = img.max(axis=2) < 60  # the black 20x20 square
-        ys, xs = np.nonzero(dark)
+        for _ in range(10):  # (the square wraps around the frame: skip previews where it touches the border)
+            r = c.get("/api/cameras/green/preview.jpg", params={"max_width": 400})
+            assert r.status_code == 200 and r.headers["x-cagecap-blobs"] == "1"
+            img = cv2.imdecode(np.frombuffer(r.content, np.uint8), cv2.IMREAD_COLOR)
+            assert img.shape == (400, 400, 3)
+            dark = img.max(axis=2) < 60  # the black 20x20 square
+            ys, xs = np.nonzero(dark)
+            if xs.size and 30 < xs.min() and xs.max() < 370 and 30 < ys.min() and ys.max() < 370:
+                break
+        else:
+            pytest.fail("the square stayed at the border in 10 previews")
         assert 250 < xs.size < 600
         cy, cx = ys.mean(), xs.mean()
+        green = (img[..., 1].astype(int) - img[..., 2].astype(int)) > 60
         gy, gx = np.nonzero(green)
         assert gx.size > 20
         # the blob ring is centred on the square (within 2 px)
