@@ -56,32 +56,50 @@ class Buffers:
         return a
 
 
-BAND_ROWS = 256   # rows pooled per pass so that the intermediates stay in the L2 cache
+def _pool_rows(plane: np.ndarray, bufs: Buffers, full_rows: int) -> np.ndarray:
+    """(4k, W) -> (k, W) max over each 4 rows, into reused buffers (views of full-frame-sized ones)."""
+    h, w = plane.shape
+    k = h // CELL
+
+    def buf(name: str) -> np.ndarray:
+        return bufs.get(name, (full_rows, w), plane.dtype)[:k]
+
+    rows = buf("rows")
+    cv2.max(cv2.max(plane[0::4], plane[1::4], dst=buf("rows1")), cv2.max(plane[2::4], plane[3::4], dst=buf("rows2")),
+            dst=rows)
+    return rows
 
 
 def lit_cells(plane: np.ndarray, thr: float, bufs: Buffers | None = None) -> np.ndarray:
-    """(H, W) plane, H and W multiples of 4 -> (Hc*Wc,) flat indices of cells holding a pixel > thr."""
+    """(H, W) plane, H and W multiples of 4 -> (Hc*Wc,) flat indices of cells holding a pixel > thr.
+
+    First the maximum of every row (one vectorised read at near memory speed); only the 4-row
+    bands holding a lit row are then max-pooled (markers light a quarter of the rows or less).
+    """
     top = _TOP.get(plane.dtype.char, np.inf)
     if thr >= top:
         return np.zeros(0, dtype=np.intp)
     bufs = bufs or Buffers()
     h, w = plane.shape
-    rows = bufs.get("rows", (h // CELL, w), plane.dtype)
-    t1 = bufs.get("t1", (BAND_ROWS // CELL, w), plane.dtype)
-    t2 = bufs.get("t2", (BAND_ROWS // CELL, w), plane.dtype)
-    for y in range(0, h, BAND_ROWS):
-        band = plane[y:y + BAND_ROWS]
-        n = band.shape[0] // CELL
-        cv2.max(band[0::4], band[1::4], dst=t1[:n])
-        cv2.max(band[2::4], band[3::4], dst=t2[:n])
-        cv2.max(t1[:n], t2[:n], dst=rows[y // CELL:y // CELL + n])
-    lit = bufs.get("lit", rows.shape, np.bool_)
     # integer pixels: p > thr <=> p > floor(thr); compare in the plane's dtype (a float scalar would
     # promote the whole comparison to float64, 20x slower)
-    np.greater(rows, plane.dtype.type(np.floor(thr)) if plane.dtype.kind == "u" else thr, out=lit)
+    t = plane.dtype.type(np.floor(thr)) if plane.dtype.kind == "u" else thr
+    band_lit = plane.reshape(h // CELL, CELL * w).max(axis=1) > t  # a band of 4 rows is contiguous
+    bands = _nz(band_lit)
+    if bands.size == 0:
+        return bands
+    if bands.size > 0.6 * band_lit.size:  # dense: pool the whole frame
+        bands, sub = np.arange(band_lit.size), plane
+    else:
+        sub = plane.reshape(h // CELL, CELL * w).take(bands, axis=0).reshape(bands.size * CELL, w)
+    rows = _pool_rows(sub, bufs, band_lit.size)
+    lit = bufs.get("lit", (band_lit.size, w), np.bool_)[:rows.shape[0]]
+    np.greater(rows, t, out=lit)
     # four adjacent booleans are one uint32: non-zero iff any of the four pixels is lit
     # (nonzero() on bool is ~15x faster than on uint32)
-    return _nz(lit.view(np.uint32) != 0)
+    local = _nz(lit.view(np.uint32) != 0)
+    wc = w // CELL
+    return bands[local // wc] * wc + local % wc
 
 
 @dataclass(frozen=True)
