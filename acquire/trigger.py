@@ -135,6 +135,8 @@ class SequenceNumbering:
     the session format requires) the number is the host time slot instead:
     ``round((host_timestamp_ns - epoch_ns) * fps / 1e9)``, i.e. frames within half a period of the
     same instant get the same number; a second frame in an already used slot is discarded.
+    After a stop/start the device's count restarts; numbers continue after the last one instead
+    (in hardware sync, restart every camera together while the sync generator is off).
     """
 
     def __init__(self, free_run: bool, fps: float = 0.0, epoch_ns: int | None = None):
@@ -143,6 +145,7 @@ class SequenceNumbering:
         self.fps = fps
         self.epoch_ns = epoch_ns if free_run and fps > 0 else None
         self._last = -1
+        self._offset = 0
 
     def flush(self) -> None:
         """Nothing is pending without triggers."""
@@ -155,7 +158,13 @@ class SequenceNumbering:
                 return None
             self._last = n
             return replace(f, frame_number=n)
-        n = f.frame_number if f.frame_number >= 0 else f.sequence
+        if f.frame_number >= 0:
+            return f
+        if f.sequence + self._offset <= self._last:
+            # the device restarted its count (stop/start): continue after the last number, never repeat
+            self._offset = self._last + 1 - f.sequence
+        n = f.sequence + self._offset
+        self._last = n
         return replace(f, frame_number=n)
 
 

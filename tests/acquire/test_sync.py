@@ -168,3 +168,14 @@ def _wait(cond: Callable[[], bool], timeout_s: float) -> bool:
             return True
         time.sleep(0.02)
     return cond()
+
+
+def test_sequence_numbering_never_repeats_after_restart() -> None:
+    from acquire.trigger import SequenceNumbering
+
+    num = SequenceNumbering(free_run=False)
+    seqs = [0, 1, 2, 4, 0, 1, 3]  # a gap, then the device restarted its count
+    out = [num.number(replace(stamp(IMG, s, lost_before=1 if s in (3, 4) else 0), sequence=s)).frame_number
+           for s in seqs]
+    assert out == [0, 1, 2, 4, 5, 6, 8]
+    assert num.device_lost == 2
