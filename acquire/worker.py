@@ -125,7 +125,7 @@ class CaptureWorker:
         self._seen = {"device": 0, "host": 0, "network_trigger": 0, "detect": 0}
         self.numbering: SequenceNumbering | TriggeredNumbering | EmulatedTriggerNumbering
         self.listener: TriggerListener | None = None
-        if sync_mode == "software" and source.capabilities.paced and trigger_endpoint:
+        if sync_mode == "software" and not source.capabilities.numbered and trigger_endpoint:
             self.numbering = (TriggeredNumbering() if source.capabilities.software_trigger
                               else EmulatedTriggerNumbering(fps))
             self.listener = TriggerListener(trigger_endpoint, source, self.numbering, ctx, armed=self._acquiring)

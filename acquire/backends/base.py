@@ -61,6 +61,7 @@ class Capabilities:
     settable: tuple[str, ...] = ()   # keys configure() accepts (exposure_us, gain_db, fps)
     device_timestamps: bool = False
     paced: bool = True               # frames arrive at a real rate (False: as fast as read)
+    numbered: bool = False           # frames carry the shared frame number already (a recorded session)
 
 
 class CameraSource:

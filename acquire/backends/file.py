@@ -35,7 +35,8 @@ class FileSource(CameraSource):
         if pace not in PACES:
             raise ConfigError(f"cameras[{config.id}].source.pace: expected one of {', '.join(PACES)}, got {pace!r}")
         self.pace = pace
-        self.capabilities = Capabilities(software_trigger=False, device_timestamps=True, paced=pace != "fast")
+        self.capabilities = Capabilities(software_trigger=False, device_timestamps=True, paced=pace != "fast",
+                                         numbered=True)
         self._take: CameraTake | None = None
         self._blobs: dict[int, np.ndarray] | None = None
         self._idx = 0

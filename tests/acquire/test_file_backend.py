@@ -80,7 +80,10 @@ def test_recorded_pace(tmp_path: Path, small_rig: Rig) -> None:
     assert span - 0.02 < dt < span + 0.4
 
 
-def test_worker_on_file_source_streams_the_recording(tmp_path: Path, small_rig: Rig, zctx: zmq.Context) -> None:
+@pytest.mark.parametrize("sync_mode", ["freerun", "software", "hardware"])
+def test_worker_on_file_source_streams_the_recording(tmp_path: Path, small_rig: Rig, zctx: zmq.Context,
+                                                     sync_mode: str) -> None:
+    """Whatever the rig's sync mode, a recording keeps its own frame numbers (no trigger is awaited)."""
     session = _record(tmp_path, small_rig)
     rig = _file_rig(session, "fast")
     cam = rig.cameras[0]
@@ -88,8 +91,9 @@ def test_worker_on_file_source_streams_the_recording(tmp_path: Path, small_rig: 
     pull.setsockopt(zmq.LINGER, 0)
     port = pull.bind_to_random_port("tcp://127.0.0.1")
     src = open_source(rig, cam)
-    worker = CaptureWorker(cam, src, Detector.from_camera(cam), sync_mode="freerun", fps=100.0, ctx=zctx,
-                           blobs_endpoint=f"tcp://127.0.0.1:{port}", control_bind=None, queue_frames=len(FRAMES))
+    worker = CaptureWorker(cam, src, Detector.from_camera(cam), sync_mode=sync_mode, fps=100.0, ctx=zctx,
+                           blobs_endpoint=f"tcp://127.0.0.1:{port}", control_bind=None, queue_frames=len(FRAMES),
+                           trigger_endpoint="tcp://127.0.0.1:9")
     t = threading.Thread(target=worker.run, daemon=True)
     t.start()
     t.join(20)
