@@ -84,7 +84,8 @@ class Aggregator:
         self.frame3d: Any = None          # the latest 3D frame message from the tracker
         self.frame3d_mono = 0.0
         self.frames3d = 0
-        self.description: Any = None      # the tracker's latest scene description (labels, skeleton)
+        self.description: Any = None      # the tracker's latest scene description (labels, models)
+        self.skeleton: Any = None         # the latest fitted skeleton pose, if the tracker sends one
         self.tracker_stats: Any = None
         self.latency = Histogram()
         self._stop = threading.Event()
@@ -145,6 +146,8 @@ class Aggregator:
                 self._on_frame3d(msg, now)
             elif msg.KIND in ("description", "scene"):
                 self.description = msg
+            elif msg.KIND in ("skeleton", "pose", "skeleton3d"):  # the fitted pose, when a model is in use
+                self.skeleton = msg
 
     def _on_stats(self, s: wire.WorkerStats, now: float) -> None:
         cam = self.cameras.get(s.camera_id)
@@ -212,11 +215,11 @@ class Aggregator:
                 return None
             return cam.stats.control_endpoint
 
-    def scene(self) -> tuple[Any, Any, float]:
-        """(latest 3D frame message or None, scene description or None, age s)."""
+    def scene(self) -> tuple[Any, Any, float, Any]:
+        """(latest 3D frame message or None, scene description or None, age s, skeleton pose or None)."""
         with self._lock:
             age = time.monotonic() - self.frame3d_mono if self.frame3d is not None else math.inf
-            return self.frame3d, self.description, age
+            return self.frame3d, self.description, age, self.skeleton
 
     def counters(self) -> dict[str, int]:
         with self._lock:

@@ -151,13 +151,17 @@ class Controller:
         return rows
 
     def scene_json(self) -> dict | None:
-        msg, desc, age = self.aggregator.scene()
+        msg, desc, age, pose = self.aggregator.scene()
         if msg is None:
             return None
-        return scene_to_json(msg, desc, age)
+        return scene_to_json(msg, desc, age, pose)
 
     def sessions(self) -> list[dict]:
-        return recordings.list_sessions(self.sessions_dir)
+        current = self.machine.session
+        rows = recordings.list_sessions(self.sessions_dir)
+        for r in rows:
+            r["in_progress"] = bool(current is not None and current.record and current.path == r["path"])
+        return rows
 
     # -- session lifecycle -----------------------------------------------------------------------
     def start_session(self, req: StartSession) -> dict:
@@ -315,9 +319,10 @@ def draw_blobs(jpeg: bytes, blobs: np.ndarray, scale: float, quality: int = 80) 
     return out.tobytes()
 
 
-def scene_to_json(msg: Any, desc: Any, age_s: float) -> dict:
+def scene_to_json(msg: Any, desc: Any, age_s: float, pose: Any = None) -> dict:
     """A tracker :class:`wire.Frame3D` -> the dashboard's JSON: markers (K, 3) mm as lists, ids, labels,
-    predicted flags; joints and bones when the frame carries a skeleton."""
+    predicted flags; joints (J, 3) mm and bones [parent, child] when a skeleton pose comes with the
+    frame (``joints``/``parents`` on the frame, or a separate pose message)."""
     pts = np.asarray(getattr(msg, "xyz", getattr(msg, "points", np.zeros((0, 3)))), dtype=np.float64).reshape(-1, 3)
     ok = np.all(np.isfinite(pts), axis=1)
     ids = np.asarray(getattr(msg, "ids", np.arange(pts.shape[0]))).reshape(-1)
@@ -336,11 +341,12 @@ def scene_to_json(msg: Any, desc: Any, age_s: float) -> dict:
         "labels": [labels[i] for i in keep], "predicted": [bool(predicted[i]) for i in keep],
         "cameras_reported": int(getattr(msg, "cameras_reported", 0)),
     }
-    joints = getattr(msg, "joints", None)
+    src = msg if getattr(msg, "joints", None) is not None else pose
+    joints = getattr(src, "joints", None) if src is not None else None
     if joints is not None:
         j = np.asarray(joints, dtype=np.float64).reshape(-1, 3)
         out["joints"] = np.round(np.nan_to_num(j, nan=0.0), 1).tolist()
-        parents = getattr(msg, "parents", None)
+        parents = getattr(src, "parents", None)
         if parents is None and desc is not None:
             parents = next((m.get("parents") for m in getattr(desc, "models", ()) if m.get("parents")), None)
         if parents is not None:

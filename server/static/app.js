@@ -157,7 +157,7 @@ async function refreshRecordings() {
     const tb = $("#recordings tbody"); tb.innerHTML = "";
     for (const s of list) {
       const tr = tb.insertRow();
-      tr.insertCell().textContent = s.name;
+      tr.insertCell().textContent = s.name + (s.in_progress ? " (recording)" : "");
       if (!s.ok) { const c = tr.insertCell(); c.colSpan = 4; c.textContent = s.error; c.className = "muted"; tr.insertCell(); continue; }
       const cams = Object.values(s.cameras);
       tr.insertCell().textContent = cams.length;

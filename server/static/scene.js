@@ -97,11 +97,11 @@ class SceneView {
       g.fillStyle = "#8b95a3"; g.fillText(cam.id, p[0] + 5 * dpr, p[1] - 5 * dpr);
     }
     const fr = this.frame;
-    let drawn = 0;
+    let drawn = 0, bones = 0;
     if (fr) {
       if (fr.joints && fr.bones) {  // skeleton
         g.strokeStyle = "#d2a8ff"; g.lineWidth = 2.5 * dpr;
-        for (const [a, b] of fr.bones) if (fr.joints[a] && fr.joints[b]) line(fr.joints[a], fr.joints[b]);
+        for (const [a, b] of fr.bones) if (fr.joints[a] && fr.joints[b]) { line(fr.joints[a], fr.joints[b]); bones++; }
         g.lineWidth = dpr;
       }
       const pts = fr.markers.map((m, i) => [proj(m), i]).filter((x) => x[0]).sort((a, b) => b[0][2] - a[0][2]);
@@ -113,6 +113,7 @@ class SceneView {
       }
     }
     this.canvas.dataset.markers = String(drawn);
+    this.canvas.dataset.bones = String(bones);
     this.canvas.dataset.frame = fr ? String(fr.frame) : "";
   }
 }

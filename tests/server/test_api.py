@@ -125,3 +125,22 @@ def test_preview_has_blobs_drawn_and_detector_is_forwarded(offline_config, fake_
         assert _cam(c.get("/api/cameras").json(), "cam3")["detector"]["threshold"] == 90
         assert c.get("/api/cameras/cam5/preview.jpg").status_code == 503  # no worker reported
         assert c.get("/api/cameras/nope/preview.jpg").status_code == 404
+
+
+def test_scene_json_markers_labels_and_skeleton():
+    from types import SimpleNamespace
+
+    from acquire import wire
+    from server.controller import scene_to_json
+
+    xyz = np.array([[0.0, 0.0, 1000.0], [np.nan, 0.0, 0.0], [100.0, 200.0, 300.0]])
+    msg = SimpleNamespace(frame=7, xyz=xyz, ids=np.array([4, 5, 6]), labels=(),
+                          flags=np.array([0, 0, wire.MARKER_PREDICTED], np.uint8), cameras_reported=8)
+    desc = SimpleNamespace(markers={"4": "LASI", "6": "RASI"}, models=({"name": "actor", "parents": [-1, 0, 1]},))
+    pose = SimpleNamespace(joints=np.array([[0, 0, 900.0], [0, 0, 1400.0], [0, 200.0, 1400.0]]))
+    out = scene_to_json(msg, desc, 0.01, pose)
+    assert out["frame"] == 7 and out["markers"] == [[0.0, 0.0, 1000.0], [100.0, 200.0, 300.0]]  # NaN dropped
+    assert out["ids"] == [4, 6] and out["labels"] == ["LASI", "RASI"] and out["predicted"] == [False, True]
+    assert out["joints"][1] == [0.0, 0.0, 1400.0] and out["bones"] == [[0, 1], [1, 2]]
+    empty = scene_to_json(SimpleNamespace(frame=1, xyz=np.zeros((0, 3)), ids=np.zeros(0, np.int64)), None, 0.0)
+    assert empty["markers"] == [] and "joints" not in empty

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import os
 from pathlib import Path
+from types import SimpleNamespace
 
 import pytest
 
@@ -54,6 +55,11 @@ def test_dashboard_tiles_update_and_scene_draws(offline_config, endpoints, fake_
             wait_for(lambda: canvas.get_attribute("data-markers") == "12", what="12 markers drawn")
             fr1 = int(canvas.get_attribute("data-frame") or -1)
             wait_for(lambda: int(canvas.get_attribute("data-frame") or -1) > fr1 + 5, what="new 3D frames")
+            # a skeleton pose (once the tracker fits one) is drawn as bones
+            controller.aggregator.handle(SimpleNamespace(KIND="skeleton", joints=[[0, 0, 950], [0, 0, 1450],
+                                                                                  [0, 250, 1400], [0, -250, 1400]],
+                                                         parents=[-1, 0, 1, 1]))
+            wait_for(lambda: canvas.get_attribute("data-bones") == "3", what="3 bones drawn")
             # pixels: markers are drawn in colour (the background and grid are grey)
             colourful = page.evaluate("""() => { const c = document.querySelector('canvas#scene');
                 const d = c.getContext('2d').getImageData(0, 0, c.width, c.height).data; let n = 0;
