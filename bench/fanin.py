@@ -108,7 +108,7 @@ def main() -> None:
     res = run(a.senders, a.fps, a.seconds, a.blobs, raw=False)
     print(f"baseline: 1 raw sender x {a.fps:g} Hz: p50 {base['p50_ms']:.3f} ms, p99 {base['p99_ms']:.3f} ms")
     print(f"fan-in: {a.senders} senders x {a.fps:g} Hz, {a.blobs} blobs/packet "
-          f"({36 * a.blobs + 200} B): received {res['received']}/{res['expected']}, "
+          f"({36 * a.blobs + 200} B): received {res['received']} (about {res['expected']} sent), "
           f"send drops {res['dropped']}, rejected {res['rejected']}")
     print(f"  send->receive latency p50 {res['p50_ms']:.3f} ms, p99 {res['p99_ms']:.3f} ms, max {res['max_ms']:.2f} ms"
           f"  (x{res['p50_ms'] / base['p50_ms']:.2f} / x{res['p99_ms'] / base['p99_ms']:.2f} the baseline)")
