@@ -213,6 +213,12 @@ def _extrinsics(args: argparse.Namespace) -> int:
         c = f.camera.center
         print(f"  {f.id:<10} centre [{c[0]:9.1f} {c[1]:9.1f} {c[2]:9.1f}] mm  RMS {f.rms_px:.3f} px  "
               f"{f.observations} corners")
+    first = res.cameras[0].camera
+    for f in res.cameras[1:]:
+        R_rel = f.camera.R @ first.R.T
+        ang = float(np.degrees(np.arccos(np.clip((np.trace(R_rel) - 1) / 2, -1, 1))))
+        print(f"  {res.cameras[0].id} -> {f.id}: baseline {np.linalg.norm(f.camera.center - first.center):.2f} mm, "
+              f"rotation {ang:.3f} deg")
     for n in notes + res.warnings:
         print(f"  note: {n}")
     out = _report_out(args)
@@ -222,7 +228,10 @@ def _extrinsics(args: argparse.Namespace) -> int:
                                                f.rms_px > 1.0)) for f in res.cameras]
         head = [f"Extrinsic calibration ({board.spec}): world = board of view {res.world_view}",
                 f"RMS {res.rms_px:.3f} px; {res.shared_views} shared board poses", *res.warnings]
-        rp.write_png(out, rp.compose(head, tiles))
+        cs = [f.camera for f in res.cameras]
+        plan = rp.layout_top_view(np.array([c.center for c in cs]), np.array([c.R[2] for c in cs]),
+                                  [f.id for f in res.cameras], None, width=740, height=300)
+        rp.write_png(out, rp.compose(head, tiles, extra=[plan]))
         print(f"  report: {out}")
     return 0
 
@@ -274,7 +283,7 @@ def _wand(args: argparse.Namespace) -> int:
         print(f"{args.session}: {data.frames.size} frames, {len(data.camera_ids)} cameras; bundle adjustment ...",
               file=sys.stderr)
     cal = calibrate_wand(data, opt)
-    cams, world = place_world(cal, args, _points(args.lframe_mm))
+    cams, world, T_world = place_world(cal, args, _points(args.lframe_mm))
     models = dict(zip(data.camera_ids, cams))
     cfgs = []
     for c in data.rig.cameras:
@@ -298,6 +307,6 @@ def _wand(args: argparse.Namespace) -> int:
               f"{r.wand_error_mean_mm:>+7.2f} +- {r.wand_error_std_mm:<5.2f}" + (f"  FLAG: {r.flag}" if r.flag else ""))
     out = _report_out(args)
     if out is not None:
-        rp.write_png(out, wand_report(cal, world))
+        rp.write_png(out, wand_report(cal, world, cams, T_world))
         print(f"  report: {out}")
     return 0

@@ -165,6 +165,45 @@ def _wrap(line: str, width: int) -> list[str]:
     return out + [cur]
 
 
+def layout_top_view(centres: np.ndarray, axes: np.ndarray, labels: list[str], points: np.ndarray | None = None,
+                    width: int = 720, height: int = 420, title: str = "top view (X right, Y up), mm") -> np.ndarray:
+    """(C, 3) mm camera centres, (C, 3) viewing directions, (N, 3) mm points -> a BGR plan of the cage."""
+    img = np.full((height, width, 3), 255, np.uint8)
+    _text(img, title, (8, 16), 0.45)
+    xy = [centres[:, :2]]
+    if points is not None and points.size:
+        pts = points[~np.isnan(points[:, 0])]
+        xy.append(pts[:, :2])
+    else:
+        pts = np.zeros((0, 3))
+    allxy = np.vstack(xy + [np.zeros((1, 2))])
+    lo, hi = allxy.min(0), allxy.max(0)
+    span = float(max(hi[0] - lo[0], hi[1] - lo[1], 1.0)) * 1.15
+    mid = (lo + hi) / 2
+    s = min(width - 20, height - 40) / span
+
+    def px(p: np.ndarray) -> np.ndarray:
+        return np.stack([width / 2 + (p[..., 0] - mid[0]) * s, 24 + (height - 24) / 2 - (p[..., 1] - mid[1]) * s],
+                        axis=-1).astype(int)
+
+    step = max(1, len(pts) // 3000)
+    for x, y in px(pts[::step]):
+        cv2.circle(img, (int(x), int(y)), 1, GREY, -1)
+    o = px(np.zeros(2))
+    for d, col, name in (((1, 0), RED, "X"), ((0, 1), (40, 160, 40), "Y")):
+        e = px(np.asarray(d, float) * 0.08 * span)
+        cv2.arrowedLine(img, tuple(int(v) for v in o), tuple(int(v) for v in e), col, 2, tipLength=0.2)
+        _text(img, name, (int(e[0]) + 3, int(e[1]) - 3), 0.4, col)
+    for c, a, lab in zip(centres, axes, labels):
+        p0 = px(c[:2])
+        h = a[:2] / (np.linalg.norm(a[:2]) or 1.0)
+        p1 = px(c[:2] + h * 0.07 * span)
+        cv2.line(img, (int(p0[0]), int(p0[1])), (int(p1[0]), int(p1[1])), BLUE, 2)
+        cv2.circle(img, (int(p0[0]), int(p0[1])), 5, BLACK, -1)
+        _text(img, f"{lab} z={c[2]:.0f}", (int(p0[0]) + 7, int(p0[1]) + 4), 0.38)
+    return img
+
+
 def write_png(path: str | Path, img: np.ndarray) -> None:
     path = Path(path)
     if not cv2.imwrite(str(path), img):

@@ -19,8 +19,8 @@ from .wand_calib import WandCalibration
 
 
 def place_world(cal: WandCalibration, args: argparse.Namespace, lframe_mm: np.ndarray
-                ) -> tuple[list[CameraModel], str]:
-    """-> cameras in the chosen world and a one-line description of how it was set."""
+                ) -> tuple[list[CameraModel], str, np.ndarray]:
+    """-> cameras in the chosen world, a one-line description of how it was set, and T_new_old (4, 4)."""
     cams: list[CameraModel | None] = list(cal.cameras)
     ids = cal.data.camera_ids
     if args.lframe:
@@ -61,11 +61,12 @@ def place_world(cal: WandCalibration, args: argparse.Namespace, lframe_mm: np.nd
         how = (f"default: Z up = mean camera up vector, origin under the wand volume centre, "
                f"{ids[0]} at height {args.first_camera_height_mm:g} mm")
     out = transform_cameras(cams, T)
-    return [c for c in out if c is not None], how
+    return [c for c in out if c is not None], how, T
 
 
-def wand_report(cal: WandCalibration, world: str) -> np.ndarray:
-    """The PNG report of a wand calibration: per camera coverage + residual histogram."""
+def wand_report(cal: WandCalibration, world: str, cams: list[CameraModel] | None = None,
+                T_new_old: np.ndarray | None = None) -> np.ndarray:
+    """The PNG report of a wand calibration: a plan of the cage, per camera coverage + residual histogram."""
     b = cal.bundle
     tiles = []
     for ci, r in enumerate(cal.reports):
@@ -81,4 +82,11 @@ def wand_report(cal: WandCalibration, world: str) -> np.ndarray:
             f"RMS {rms:.3f} px; wand length error {cal.wand_error_mean_mm:+.3f} +- {cal.wand_error_std_mm:.3f} mm; "
             f"{b.nfev} evaluations in {b.seconds:.1f} s; {b.dropped} outlier observations dropped",
             f"world: {world}", *cal.warnings]
-    return rp.compose(head, tiles, cols=4)
+    extra = []
+    if cams:
+        pts = cal.bundle.wand_X.reshape(-1, 3)
+        if T_new_old is not None:
+            pts = pts @ T_new_old[:3, :3].T + T_new_old[:3, 3]
+        extra.append(rp.layout_top_view(np.array([c.center for c in cams]), np.array([c.R[2] for c in cams]),
+                                        cal.data.camera_ids, pts, width=372 * min(4, len(tiles)), height=560))
+    return rp.compose(head, tiles, cols=4, extra=extra)
