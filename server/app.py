@@ -26,14 +26,14 @@ from .control import WorkerUnreachable
 from .controller import Controller
 from .jobs import JobNotFound
 from .schemas import ReplayRequest, StartSession
-from .security import TokenPolicy
+from .security import TokenPolicy, cross_site, host_allowed
 
 STATIC = Path(__file__).resolve().parent / "static"
 STATS_EVERY_S = 0.25  # camera table to WebSocket clients at 4 Hz; 3D frames at live_hz
 
 
 def create_app(make_controller: Callable[[], Controller], policy: TokenPolicy,
-               on_ready: Callable[[Controller], None] | None = None) -> FastAPI:
+               on_ready: Callable[[Controller], None] | None = None, bind_host: str = "127.0.0.1") -> FastAPI:
     holder: dict[str, Controller] = {}
 
     def ctl() -> Controller:
@@ -60,6 +60,15 @@ def create_app(make_controller: Callable[[], Controller], policy: TokenPolicy,
                               "3D markers, recordings and replays.  With a token, send "
                               "`Authorization: Bearer <token>` on every /api call, /metrics and /ws/live.")
     registry = metrics.make_registry(ctl)
+
+    @app.middleware("http")
+    async def same_origin(request: Request, call_next: Callable) -> Response:
+        if not host_allowed(bind_host, request.headers.get("host")):
+            return JSONResponse({"detail": "this server answers only to a loopback host name"}, status_code=421)
+        if request.url.path.startswith(("/api", "/metrics")) and cross_site(request.headers.get("origin"),
+                                                                           request.headers.get("host")):
+            return JSONResponse({"detail": "cross-origin requests are refused"}, status_code=403)
+        return await call_next(request)
 
     def require_token(request: Request) -> None:
         if not policy.check_header(request.headers.get("authorization")):
@@ -135,6 +144,10 @@ def create_app(make_controller: Callable[[], Controller], policy: TokenPolicy,
     @app.websocket("/ws/live")
     async def live(ws: WebSocket) -> None:
         proto = None
+        if not host_allowed(bind_host, ws.headers.get("host")) or cross_site(ws.headers.get("origin"),
+                                                                              ws.headers.get("host")):
+            await _deny(ws, 403, "cross-origin WebSocket refused")
+            return
         if policy.required:
             proto = policy.check_subprotocols(ws.scope.get("subprotocols", []))
             if proto is None and not policy.check_header(ws.headers.get("authorization")):
@@ -170,12 +183,12 @@ def create_app(make_controller: Callable[[], Controller], policy: TokenPolicy,
     return app
 
 
-async def _deny(ws: WebSocket) -> None:
-    """Refuse the handshake with HTTP 401 where the server supports it (uvicorn does), else close."""
+async def _deny(ws: WebSocket, status: int = 401, reason: str = "missing or wrong bearer token") -> None:
+    """Refuse the handshake with an HTTP status where the server supports it (uvicorn does), else close."""
     if "websocket.http.response" in ws.scope.get("extensions", {}):
-        await ws.send_denial_response(JSONResponse({"detail": "missing or wrong bearer token"}, status_code=401))
+        await ws.send_denial_response(JSONResponse({"detail": reason}, status_code=status))
     else:
-        await ws.close(code=4401, reason="missing or wrong bearer token")
+        await ws.close(code=4000 + status, reason=reason)
 
 
 async def _live_loop(ws: WebSocket, ctl: Callable[[], Controller]) -> None:

@@ -4,6 +4,11 @@ The token travels as ``Authorization: Bearer T`` on every API call.  Browsers ca
 on a WebSocket, so /ws/live also accepts the token as a subprotocol ``bearer.T`` (the way the
 Kubernetes API does it); the dashboard reads the token from the URL fragment (``/#token=T``), which
 never reaches the server's access log.
+
+Without a token (loopback), a web page from another site open in the operator's browser could
+still send requests to 127.0.0.1: :func:`cross_site` refuses any request whose ``Origin`` is not
+the server itself (CSRF, cross-site WebSockets), and :func:`host_allowed` refuses a loopback
+server reached under another host name (DNS rebinding).
 """
 
 from __future__ import annotations
@@ -12,6 +17,7 @@ import hmac
 import ipaddress
 import secrets
 from dataclasses import dataclass
+from urllib.parse import urlsplit
 
 LOOPBACK_NAMES = ("localhost", "ip6-localhost")
 WS_PROTOCOL_PREFIX = "bearer."
@@ -66,3 +72,27 @@ class TokenPolicy:
                     proto[len(WS_PROTOCOL_PREFIX):].encode(), self.token.encode()):
                 return proto
         return None
+
+
+def _split_host(value: str) -> str:
+    """'host:port' or '[v6]:port' -> host (lower case, no brackets)."""
+    value = value.strip().lower()
+    if value.startswith("["):
+        return value[1:value.find("]")] if "]" in value else value
+    return value.rsplit(":", 1)[0] if value.count(":") == 1 else value
+
+
+def host_allowed(bind_host: str, host_header: str | None) -> bool:
+    """A loopback server answers only to loopback host names; other binds to any name."""
+    if not is_loopback(bind_host) or not host_header:
+        return True
+    return is_loopback(_split_host(host_header))
+
+
+def cross_site(origin: str | None, host_header: str | None) -> bool:
+    """True when the request comes from a page of another origin (browsers always send Origin then)."""
+    if not origin:
+        return False  # not a browser page (curl, Prometheus, scripts)
+    if origin == "null" or not host_header:
+        return True  # sandboxed or file:// pages
+    return urlsplit(origin).netloc.lower() != host_header.strip().lower()

@@ -114,7 +114,7 @@ def run_server(args: argparse.Namespace, demo: bool) -> int:
                   f"--stats {ep['stats']}  (use this host's address)", flush=True)
         print("stop with Ctrl-C", flush=True)
 
-    app = create_app(lambda: controller, policy, on_ready=ready)
+    app = create_app(lambda: controller, policy, on_ready=ready, bind_host=args.host)
     server = uvicorn.Server(uvicorn.Config(app, log_level=args.log_level, lifespan="on", ws="websockets-sansio"
                                            if _has_sansio() else "auto"))
     try:

@@ -126,3 +126,23 @@ def test_serve_on_all_interfaces_generates_and_prints_a_token(tmp_path: Path):
 def test_wait_for_reports_timeouts():
     with pytest.raises(AssertionError, match="timed out"):
         wait_for(lambda: False, timeout_s=0.1, what="nothing")
+
+
+def test_cross_site_pages_and_rebinding_are_refused(offline_config):
+    """Without a token a loopback server still refuses other web sites (CSRF) and foreign host names."""
+    with running_server(offline_config) as (base, _), client(base) as c:
+        host = base.split("//")[1]
+        r = c.post("/api/session/start", json={"name": "evil"}, headers={"Origin": "http://evil.example"})
+        assert r.status_code == 403
+        assert c.post("/api/session/stop", headers={"Origin": "null"}).status_code == 403
+        assert c.get("/api/status").json()["state"] == "idle"
+        r = c.post("/api/session/start", json={"name": "ok1"}, headers={"Origin": f"http://{host}"})
+        assert r.status_code == 200  # the dashboard itself (same origin)
+        assert c.get("/api/status", headers={"Host": "evil.example"}).status_code == 421
+        assert c.get("/api/status", headers={"Host": f"localhost:{host.split(':')[1]}"}).status_code == 200
+        ws_url = base.replace("http://", "ws://") + "/ws/live"
+        with pytest.raises(websockets.exceptions.InvalidStatus) as info:
+            websockets.sync.client.connect(ws_url, origin="http://evil.example", open_timeout=5)  # type: ignore[arg-type]
+        assert info.value.response.status_code == 403
+        with websockets.sync.client.connect(ws_url, origin=f"http://{host}", open_timeout=5) as ws:  # type: ignore[arg-type]
+            assert json.loads(ws.recv(timeout=5))["type"] == "stats"
