@@ -13,6 +13,7 @@ Pixel coordinates follow architecture.md: origin at the centre of the top-left p
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import lru_cache
 
 import cv2
 import numpy as np
@@ -171,6 +172,11 @@ class Windows:
     def shape(self) -> tuple[int, int, int]:
         return self.idx.shape  # type: ignore[return-value]
 
+    @property
+    def origin(self) -> np.ndarray:
+        """(2, N) px: x0, y0 of each window."""
+        return np.stack([self.x0, self.y0])
+
     def gather(self, image: np.ndarray) -> np.ndarray:
         """(H, W[, C]) contiguous -> (N, sh, sw[, C]) pixels of the windows (np.take on flat indices:
         several times faster than 2-D fancy indexing)."""
@@ -219,6 +225,29 @@ def _batch(r: Regions, idx: np.ndarray, frame_hw: tuple[int, int], keep: np.ndar
 
 
 _SLOTS = np.arange(8)
+_I0, _I1 = np.array([0, 1, 0]), np.array([0, 1, 1])
+
+
+@dataclass(frozen=True)
+class _Grid:
+    xy: np.ndarray      # (2, P) float64 window-local x, y of each mosaic pixel
+    window: np.ndarray  # (P,) window index
+    local: np.ndarray   # (P,) index into the (n, sh - 1, sw) window stack
+
+
+@lru_cache(maxsize=64)
+def _grid_cached(sh: int, sw: int, n: int) -> _Grid:
+    p = np.arange(n * sh * sw)
+    row, col = p // sw, p % sw
+    k = row // sh
+    xy = np.stack([col, row - k * sh]).astype(np.float64)
+    return _Grid(xy=xy, window=k, local=p - k * sw)
+
+
+def _mosaic_grid(sh: int, sw: int, n: int) -> _Grid:
+    """Per-pixel coordinates of a mosaic of n windows of (sh - 1) x sw px + a separating row; cached
+    for n rounded up to a power of two (constants, shared read-only)."""
+    return _grid_cached(sh, sw, 1 << max(int(n - 1).bit_length(), 4))
 
 
 @dataclass(frozen=True)
@@ -236,8 +265,9 @@ def measure(win: Windows, strength: np.ndarray, value: np.ndarray | None, offset
     ``strength`` may be the raw plane pixels (intensity: offset = threshold, value None = the
     strength divided by ``value_scale``) or a float score (colour: offset 0).
     Blobs are BLOB_DTYPE with the intensity-weighted centroid (weights strength - offset) in x, y;
-    ``aspect`` is the bounding box's long/short side (ones unless ``want_aspect``); ``extra`` holds mean_x/mean_y (unweighted
-    pixel mean) and, when asked, fit_x/fit_y/fit_r (circle fit, NaN where degenerate).
+    ``aspect`` is the bounding box's long/short side (ones unless ``want_aspect``); ``extra`` holds
+    mean_x/mean_y (unweighted pixel mean) and, when asked, fit_x/fit_y/fit_r (circle fit, NaN where
+    degenerate).
     """
     n, sh, sw = win.shape
     # one zero row under each window so that stacked windows never touch
@@ -264,15 +294,13 @@ def measure(win: Windows, strength: np.ndarray, value: np.ndarray | None, offset
     flat = labels.ravel()
     sel = _nz(mosaic.view(np.bool_))  # 0/1 bytes; nonzero() on bool is the fast path
     lab = flat[sel] - 1
-    row = sel // sw
-    k = row // sh
-    local = sel - k * sw  # index into the (n, sh - 1, sw) inputs (the mosaic has one more row per window)
-    pix = strength.ravel()[local]
+    grid = _mosaic_grid(sh, sw, n)
+    local = grid.local[sel]  # index into the (n, sh - 1, sw) inputs (the mosaic has one more row per window)
     # per-label sums in one bincount: weight, weighted x/y, x, y, x^2, y^2, xy (window-local px).
     # Every labelled pixel has strength > offset (morphology only removes pixels): weights are > 0.
     cols = np.empty((8, sel.size))
-    np.subtract(sel, row * sw, out=cols[3])
-    np.subtract(row, k * sh, out=cols[4])
+    np.take(grid.xy, sel, axis=1, out=cols[3:5])
+    pix = strength.ravel()[local]
     np.subtract(pix, offset, out=cols[0])
     np.multiply(cols[0:1], cols[3:5], out=cols[1:3])
     np.multiply(cols[3:5], cols[3:5], out=cols[5:7])
@@ -280,34 +308,33 @@ def measure(win: Windows, strength: np.ndarray, value: np.ndarray | None, offset
     sums = np.bincount((lab + _SLOTS[:, None] * m).ravel(), cols.ravel(), 8 * m).reshape(8, m)
 
     area = np.bincount(lab, minlength=m).astype(np.float64)
-    kwin = np.empty(m, dtype=k.dtype)
-    kwin[lab] = k  # the window each blob lies in (all its pixels agree)
-    ox, oy = win.x0[kwin], win.y0[kwin]
-    cx, cy = ox + sums[1] / sums[0], oy + sums[2] / sums[0]
+    kwin = np.empty(m, dtype=np.intp)
+    kwin[lab] = grid.window[sel]  # the window each blob lies in (all its pixels agree)
+    origin = win.origin[:, kwin]  # (2, m) px
+    centre = origin + sums[1:3] / sums[0]
     mom = sums[3:8] / area  # mean x, mean y, E[x^2], E[y^2], E[xy]
-    lmx, lmy = mom[0], mom[1]
-    sxx = mom[2] - lmx * lmx + 1.0 / 12.0
-    syy = mom[3] - lmy * lmy + 1.0 / 12.0
-    sxy = mom[4] - lmx * lmy
-    half_tr, diff = (sxx + syy) / 2.0, np.sqrt(((sxx - syy) / 2.0) ** 2 + sxy ** 2)
+    cov = mom[2:5] - mom[_I0] * mom[_I1]  # var x, var y, cov xy
+    cov[0:2] += 1.0 / 12.0  # a pixel's own extent
+    half_tr = (cov[0] + cov[1]) * 0.5
+    diff = np.hypot((cov[0] - cov[1]) * 0.5, cov[2])
     roundness = np.sqrt(np.maximum(half_tr - diff, 0.0) / (half_tr + diff))
     peak = np.zeros(m)
     if value is None:  # the value is the strength itself, on the 8-bit scale
-        np.maximum.at(peak, lab, pix)
-        peak /= value_scale
+        np.maximum.at(peak, lab, cols[0])  # float64 both sides: ufunc.at's fast path
+        peak = (peak + offset) / value_scale
         mean = (sums[0] / area + offset) / value_scale
     else:
-        val = value.ravel()[local]
+        val = value.ravel()[local].astype(np.float64)
         np.maximum.at(peak, lab, val)
         mean = np.bincount(lab, val, m) / area
     aspect = _aspect(lab, cols[3], cols[4], m) if want_aspect else np.ones(m)
-    mx, my = ox + lmx, oy + lmy
+    mxy = origin + mom[0:2]
 
     out = np.zeros(m, dtype=BLOB_DTYPE)
-    out["x"], out["y"], out["area"] = cx, cy, area
+    out["x"], out["y"], out["area"] = centre[0], centre[1], area
     out["peak"], out["mean"] = peak, mean
     out["roundness"], out["radius"] = roundness, np.sqrt(area / np.pi)
-    extra = {"mean_x": mx, "mean_y": my}
+    extra = {"mean_x": mxy[0], "mean_y": mxy[1]}
     if circle_fit:
         extra.update(_circle_fit(mosaic, labels, win, m))
     return out, aspect.astype(np.float64), extra
