@@ -47,3 +47,17 @@ def small_rig() -> Rig:
         "cameras": [{"id": "m0", "backend": "synthetic", "resolution": [W, H],
                      "detector": {"threshold": 40, "min_area_px": 2}}],
     })
+
+
+def viky_square_centre(frame_id: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(N,) Viky device frame ids -> centre (x, y) px of its 20 x 20 square (400 x 400 frame).
+
+    The square moves 1 px per frame on both axes and bounces off the edges: a triangle wave of
+    period 760 between 9.5 and 389.5 (measured: x turns at ids 380, 760; y at 341, 721).
+    """
+    def tri(t: np.ndarray) -> np.ndarray:
+        m = np.mod(t, 760)
+        return np.where(m <= 380, m, 760 - m)
+
+    ids = np.asarray(frame_id, dtype=np.float64)
+    return 9.5 + tri(ids + 1), 9.5 + tri(ids + 40)

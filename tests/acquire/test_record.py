@@ -27,7 +27,7 @@ from acquire.worker import RECORD_COLUMNS, CaptureWorker
 from detect import Detector
 from server.cli import main as cagecap
 
-from .conftest import REPO
+from .conftest import REPO, viky_square_centre
 
 VIKY = str(REPO / "rig_configs" / "viky.yaml")
 SYNTH = str(REPO / "rig_configs" / "synthetic-8cam.yaml")
@@ -50,9 +50,10 @@ def test_record_viky_rig(tmp_path: Path) -> None:
         assert r.frames == len(frames) and r.frames + sum(r.drops.values()) == n_trig  # every trigger accounted
         blobs = take.blobs()
         assert all(blobs[f].size == 1 for f in frames)  # one blob (the square) per frame
-        # the square moves 1 px per *device* frame: x - device_frame is the same on every frame
-        offset = np.array([blobs[f]["x"][0] for f in frames]) - take.columns["device_frame"]
-        assert np.ptp(offset) == 0.0
+        # the blob is exactly where Viky drew the square in that device frame (1 px per device frame)
+        ex, ey = viky_square_centre(take.columns["device_frame"])
+        assert np.array_equal([blobs[f]["x"][0] for f in frames], ex)
+        assert np.array_equal([blobs[f]["y"][0] for f in frames], ey)
         assert np.all(take.columns["trigger"] == take.frames)
         img = take.image(frames[len(frames) // 2])
         b = blobs[frames[len(frames) // 2]]

@@ -14,7 +14,7 @@ from acquire import wire
 from acquire.rig import load_rig
 from acquire.worker import WorkerSpec, build_worker
 
-from .conftest import REPO
+from .conftest import REPO, viky_square_centre
 
 pytestmark = pytest.mark.timeout(60)
 VIKY = str(REPO / "rig_configs" / "viky.yaml")
@@ -57,6 +57,8 @@ def test_viky_worker_streams_the_moving_square(zctx: zmq.Context) -> None:
     x = np.array([p.blobs["x"][0] for p in packets])
     y = np.array([p.blobs["y"][0] for p in packets])
     assert np.all(np.diff(x) == 1.0) and np.all(np.diff(y) == 1.0)  # 1 px per frame, exactly
+    ex, ey = viky_square_centre(np.arange(1, n + 1))  # device frame ids count from 1
+    assert np.array_equal(x, ex) and np.array_equal(y, ey)
     assert np.all(np.abs(packets[0].blobs["area"] - 400) < 1)  # the 20 x 20 square
     assert all(p.device_timestamp_ns == -1 for p in packets)  # Viky has no device clock
     assert all(p.host_timestamp_ns > 0 and p.flags & wire.FLAG_FREE_RUN for p in packets)
