@@ -1,7 +1,7 @@
 # The Viky GenTL simulator (shipped inside the `genicam` wheel) as a three-camera rig.
 #
 # Each Viky device shows a white 400x400 frame with a 20x20 coloured square that moves 1 px per
-# *device* frame diagonally; in Mono8 the square is black (0) on white (255), so the detector looks
+# *device* frame diagonally (bouncing off the edges); in Mono8 the square is black (0) on white (255), so the detector looks
 # for one dark blob of about 400 px.  Viky has no trigger nodes, no exposure/gain and no buffer
 # timestamps: frames are stamped on the host, and software sync is emulated -- each camera
 # free-runs at acquisition_frame_rate (4x the rig rate) and every trigger claims the first frame
