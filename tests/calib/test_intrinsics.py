@@ -142,3 +142,59 @@ def test_frames_from_a_session_camera_and_a_video(tmp_path) -> None:
     views, _, _ = detect_views(board, iter_images([str(video)]), progress=False)
     res = calibrate_intrinsics(views, size, IntrinsicsOptions())
     assert abs(res.camera.K[0, 0] / 533.4 - 1) < 0.01 and res.rms_px < 0.45  # JPEG-in-AVI costs a little
+
+
+def _charuco_views(n: int = 12, seed: int = 0):
+    """ChArUco images through a known camera: a 2x pinhole rendering (warpPerspective of the board
+    texture), then the lens distortion applied with one remap map (raw pixel -> ideal pixel)."""
+    from acquire.geometry import CameraModel
+
+    K = np.array([[800.0, 0, 319.5], [0, 800.0, 239.5], [0, 0, 1]])
+    dist = np.array([-0.2, 0.05, 0.001, -0.001, 0.0])
+    board = parse_board("charuco:5x7:40:20:DICT_6X6_250")
+    tex = cv2.aruco.CharucoBoard((5, 7), 40.0, 20.0, cv2.aruco.getPredefinedDictionary(cv2.aruco.DICT_6X6_250)
+                                 ).generateImage((1000, 1400), marginSize=0, borderBits=1)  # 5 px per mm
+    w, h = 640, 480
+    gx, gy = np.meshgrid(np.arange(w, dtype=float), np.arange(h, dtype=float))
+    ideal = CameraModel(K=K, dist=dist).undistort_points(np.stack([gx.ravel(), gy.ravel()], 1))
+    S = np.array([[2.0, 0, 0.5], [0, 2.0, 0.5], [0, 0, 1]])  # ideal px -> 2x image px (pixel centres)
+    map2 = (ideal @ S[:2, :2].T + S[:2, 2]).astype(np.float32).reshape(h, w, 2)
+    rng = np.random.default_rng(seed)
+    out = []
+    for i in range(n):
+        centre = np.array([100.0, 140.0, 0.0]) + rng.uniform(-60, 60, 3) * [1, 1, 0]
+        C = centre + np.array([rng.uniform(-150, 150), rng.uniform(-150, 150), -rng.uniform(380, 520)])
+        cam = CameraModel.look_at(K, C, centre + rng.uniform(-40, 40, 3), up=(0, -1, 0))
+        H = S @ K @ np.column_stack([cam.R[:, 0], cam.R[:, 1], cam.t]) @ np.diag([0.2, 0.2, 1.0])
+        pin = cv2.warpPerspective(tex, H, (2 * w, 2 * h), flags=cv2.INTER_AREA, borderValue=255)
+        pin = cv2.GaussianBlur(pin, (0, 0), 0.7)  # the 2x -> 1x sampling below must not alias
+        out.append((f"view{i:02d}", cv2.remap(pin, map2, None, cv2.INTER_LINEAR, borderValue=255)))
+    return board, K, dist, out
+
+
+def test_charuco_calibration_recovers_a_known_camera() -> None:
+    board, K, dist, images = _charuco_views()
+    views, missing, size = detect_views(board, images, progress=False)
+    assert not missing and all(v.count >= 16 for _, v in views)  # partly seen boards are used too
+    res = calibrate_intrinsics(views, size, IntrinsicsOptions())
+    assert abs(res.camera.K[0, 0] / K[0, 0] - 1) < 0.002 and abs(res.camera.K[1, 1] / K[1, 1] - 1) < 0.002
+    assert np.linalg.norm(res.camera.K[:2, 2] - K[:2, 2]) < 2.0
+    # k2 and k3 trade off, so compare the lens model itself: ideal pixels over the image agree
+    from acquire.geometry import CameraModel
+
+    gx, gy = np.meshgrid(np.linspace(20, 620, 13), np.linspace(20, 460, 10))
+    grid = np.stack([gx.ravel(), gy.ravel()], 1)
+    diff = res.camera.undistort_points(grid) - CameraModel(K=K, dist=dist).undistort_points(grid)
+    assert np.abs(diff).max() < 0.5
+    assert res.rms_px < 0.2
+
+
+@pytest.mark.parametrize("model, n_free", [("radial", 2), ("radial3", 3), ("rational", 8)])
+def test_distortion_models(model, n_free) -> None:
+    board = parse_board(CHESS)
+    views, _, size = detect_views(board, iter_images([str(STEREO / "left*.jpg")]), progress=False)
+    res = calibrate_intrinsics(views, size, IntrinsicsOptions(model=model))
+    d = res.camera.dist
+    assert d.size == (8 if model == "rational" else 5)
+    assert np.count_nonzero(d) == n_free
+    assert res.rms_px < 0.45
