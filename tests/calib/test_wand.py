@@ -296,3 +296,23 @@ def test_blobs_are_detected_when_the_session_has_only_images(tmp_path, truth) ->
     est, ref = _centres(load_rig(out)), _centres(truth)
     R, t, _ = kabsch(est, ref)
     assert np.linalg.norm(est @ R.T + t - ref, axis=1).max() < 2.0
+
+
+def test_camera_that_saw_little_is_flagged(tmp_path, truth) -> None:
+    from track.calib.wand_synth import write_observations
+
+    uv = observe(truth.models(), wand_motion(250, seed=31), seed=32)
+    uv[60:, 5] = np.nan  # cam5 only sees the start of the dance
+    session = write_observations(tmp_path / "dance", truth, uv)
+    out = tmp_path / "rig.yaml"
+    assert main(["calibrate", "wand", str(session), "--wand-mm", "500", "--middle-mm", "200", "--out", str(out),
+                 "--quiet", "--max-frames", "200"]) == 0
+    rows = {ln.split(":")[0][2:]: ln for ln in out.read_text().splitlines() if ln.startswith("# cam")}
+    import re
+
+    seen = re.search(r"FLAG: saw the whole wand in only (\d+) frames", rows["cam5"])
+    assert seen and 40 <= int(seen.group(1)) <= 60  # 60 of 250 frames, thinned to 200 by --max-frames
+    assert not any("FLAG" in r for k, r in rows.items() if k != "cam5")
+    est, ref = _centres(load_rig(out)), _centres(truth)
+    R, t, _ = kabsch(est, ref)
+    assert np.linalg.norm(est @ R.T + t - ref, axis=1).max() < 3.0
