@@ -165,7 +165,7 @@ def build_model(X: np.ndarray, labels: Sequence[str], template: Skeleton | None 
     F, M, _ = X.shape
     seg = segment_markers(X, config.segmentation)
     assoc = associate(X, seg.groups, template)
-    segment, labels = assoc.segment, list(labels)
+    segment, labels = assoc.segment, [str(lab) for lab in labels]
     if mapping:
         segment, labels = apply_mapping(segment, labels, mapping, template)
     used = np.flatnonzero(segment >= 0)

@@ -64,30 +64,31 @@ def solve_points(kin: Kinematics, q0: np.ndarray, targets: np.ndarray, joint: np
 
     def evaluate(qq: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         R, t, ax, pv = kin.forward(qq)
-        X = np.einsum("fmij,mj->fmi", R[:, joint], local) + t[:, joint]
+        X = (R[:, joint] @ local[:, :, None])[..., 0] + t[:, joint]
         r = (X - Tc) * seen[..., None]
-        cost = np.einsum("fm,fmi,fmi->f", W, r, r) + np.einsum("p,fp,fp->f", lam, qq - qr, qq - qr)
+        dq = qq - qr
+        cost = np.sum(W * np.sum(r * r, axis=2), axis=1) + np.sum(lam * dq * dq, axis=1)
         return X, r, cost, ax, pv
 
     X, r, cost, ax, pv = evaluate(q)
     mu = np.full(F, _MU0)
     eye = np.eye(P)
+    W3 = np.repeat(W, 3, axis=1)[:, :, None]                  # (F, 3M, 1)
     for _ in range(config.iterations):
-        Jm = kin.point_jacobian(X, joint, ax, pv, kin.frame_dofs)        # (F, M, 3, P)
-        Jw = Jm * W[:, :, None, None]
-        H = np.einsum("fmip,fmiq->fpq", Jw, Jm) + lam * eye
-        g = np.einsum("fmip,fmi->fp", Jw, r) + lam * (q - qr)
+        Jm = kin.point_jacobian(X, joint, ax, pv, kin.frame_dofs).reshape(F, 3 * M, P)
+        JwT = (Jm * W3).transpose(0, 2, 1)                    # (F, P, 3M)
+        H = JwT @ Jm + lam * eye
+        g = (JwT @ r.reshape(F, 3 * M, 1))[..., 0] + lam * (q - qr)
         D = np.einsum("fpp->fp", H) + 1e-9
         step = np.linalg.solve(H + mu[:, None, None] * D[:, :, None] * eye, -g[..., None])[..., 0]
         q_new = np.clip(q + step, lo, hi)
         X_new, r_new, cost_new, ax_new, pv_new = evaluate(q_new)
         better = cost_new < cost
+        moved = float(np.max(np.abs(X_new - X))) if better.any() else 0.0
         q[better] = q_new[better]
         X[better], r[better], cost[better] = X_new[better], r_new[better], cost_new[better]
         ax[better], pv[better] = ax_new[better], pv_new[better]
         mu = np.where(better, mu * 0.3, mu * 10.0)
-        moved = np.abs(X_new - X).max() if not better.all() else np.nanmax(np.abs(np.einsum(
-            "fmip,fp->fmi", Jm, step)))
         if better.all() and moved < config.tol_mm:
             break
     n = np.maximum(seen.sum(axis=1), 1)

@@ -197,9 +197,17 @@ class Kinematics:
         """(F, M, 3) mm points moving with ``joint`` (M,), FK axes/pivots, DOF mask (J, P) ->
         (F, M, 3, P) d point / d pose (mm per rad or mm per mm)."""
         mask = dofs[joint]                                        # (M, P)
-        rot = np.cross(axes[:, None, :, :], X[:, :, None, :] - piv[:, None, :, :])  # (F, M, P, 3)
-        Jm = np.where(self.dof_rot[None, None, :, None], rot, axes[:, None, :, :])
-        Jm = Jm * mask[None, :, :, None]
+        a = axes[:, None, :, :]
+        v = X[:, :, None, :] - piv[:, None, :, :]                 # (F, M, P, 3)
+        Jm = np.empty(v.shape[:3] + (3,))
+        # axis x v, written out: np.cross is slow on small arrays
+        Jm[..., 0] = a[..., 1] * v[..., 2] - a[..., 2] * v[..., 1]
+        Jm[..., 1] = a[..., 2] * v[..., 0] - a[..., 0] * v[..., 2]
+        Jm[..., 2] = a[..., 0] * v[..., 1] - a[..., 1] * v[..., 0]
+        tr = ~self.dof_rot
+        if tr.any():
+            Jm[:, :, tr] = axes[:, None, tr]
+        Jm *= mask[None, :, :, None]
         return Jm.transpose(0, 1, 3, 2)
 
 

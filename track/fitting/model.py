@@ -61,7 +61,7 @@ class ActorModel:
             out["built"] = self.info
         out["skeleton"] = self.skeleton.to_dict()
         out["markers"] = [
-            {"label": lab, "joint": names[int(j)], "offset_mm": r(o), "distance_mm": round(float(d), 2),
+            {"label": str(lab), "joint": names[int(j)], "offset_mm": r(o), "distance_mm": round(float(d), 2),
              "weight": round(float(w), 3)}
             for lab, j, o, d, w in zip(self.labels, self.marker_joint, self.marker_offset, self.marker_distance,
                                        self.marker_weight)]
