@@ -272,27 +272,29 @@ def test_floor_board_sets_the_world(tmp_path, truth) -> None:
 
 
 def test_blobs_are_detected_when_the_session_has_only_images(tmp_path, truth) -> None:
-    from acquire.session import SessionWriter
-    from track.calib.wand_synth import intrinsics_only
+    import cv2
 
-    F = 20
+    from acquire.session import frame_name
+    from track.calib.wand_synth import write_observations
+
+    F = 40
     uv = observe(truth.models(), wand_motion(F, seed=3), noise_px=0.0, seed=1)
-    yy, xx = np.mgrid[0:13, 0:13]
-    with SessionWriter(tmp_path / "dance", intrinsics_only(truth), write_blobs=False) as w:
-        for c in range(len(truth.cameras)):
-            for f in range(F):
-                img = np.zeros((1024, 1280), np.float32)
-                for x, y in uv[f, c][~np.isnan(uv[f, c, :, 0])]:
-                    x0, y0 = int(x) - 6, int(y) - 6  # a Gaussian spot (sigma 1.5 px) centred on the projection
-                    spot = 230 * np.exp(-((xx + x0 - x) ** 2 + (yy + y0 - y) ** 2) / (2 * 1.5 ** 2))
-                    ys, xs = slice(max(y0, 0), y0 + 13), slice(max(x0, 0), x0 + 13)
-                    img[ys, xs] += spot[ys.start - y0:ys.start - y0 + img[ys, xs].shape[0],
-                                        xs.start - x0:xs.start - x0 + img[ys, xs].shape[1]]
-                w.write(f"cam{c}", f, f * 10_000_000, image=np.clip(img, 0, 255).astype(np.uint8))
-    assert not (tmp_path / "dance" / "cam0" / "blobs.csv").exists()
+    session = write_observations(tmp_path / "dance", truth, uv)
+    # cam0 keeps only images (Gaussian spots, sigma 1.5 px, at the projections): its blobs must be detected
+    (session / "cam0" / "blobs.csv").unlink()
+    (session / "cam0" / "frames").mkdir()
+    yy, xx = np.mgrid[0:1024, 0:1280]
+    for f in range(F):
+        img = np.zeros((1024, 1280), np.float32)
+        for x, y in uv[f, 0][~np.isnan(uv[f, 0, :, 0])]:
+            ys, xs = slice(max(int(y) - 6, 0), int(y) + 7), slice(max(int(x) - 6, 0), int(x) + 7)
+            img[ys, xs] += 230 * np.exp(-((xx[ys, xs] - x) ** 2 + (yy[ys, xs] - y) ** 2) / (2 * 1.5 ** 2))
+        cv2.imwrite(str(session / "cam0" / "frames" / frame_name(f)), np.clip(img, 0, 255).astype(np.uint8))
     out = tmp_path / "rig.yaml"
-    assert main(["calibrate", "wand", str(tmp_path / "dance"), "--wand-mm", "500", "--middle-mm", "200",
+    assert main(["calibrate", "wand", str(session), "--wand-mm", "500", "--middle-mm", "200",
                  "--out", str(out), "--quiet", "--no-report"]) == 0
+    rows = [ln for ln in out.read_text().splitlines() if ln.startswith("# cam0:")]
+    assert float(rows[0].split("RMS ")[1].split(" px")[0]) < 0.1  # detected centroids of noise-free spots
     est, ref = _centres(load_rig(out)), _centres(truth)
     R, t, _ = kabsch(est, ref)
     assert np.linalg.norm(est @ R.T + t - ref, axis=1).max() < 2.0
