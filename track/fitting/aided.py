@@ -306,7 +306,7 @@ class ModelAidedTracker:
             sub = kin.ancestors[self._mj, j]                   # markers in j's subtree
             if len(rots) < 2 or sub.sum() < 3:
                 continue
-            def cost(qq: np.ndarray) -> float:
+            def cost(qq: np.ndarray, sub: np.ndarray = sub) -> float:
                 # one point per marker: a limb folded onto its neighbour must not look good
                 Xp, _ = self._markers(qq)
                 D = np.minimum(np.linalg.norm(Xp[sub][:, None] - X[None], axis=2), 100.0)
@@ -388,6 +388,8 @@ class ModelAidedTracker:
         """(k, 3) marker and (k, 3) joint positions -> (k, len(cams)) bool: the visibility test (angle
         joint->marker vs joint->camera < 90 deg) and the occlusion test (the body's cylinders and head
         sphere do not cut the segment marker->camera)."""
+        if self.centres is None:
+            return np.ones((Xm.shape[0], len(cams)), bool)
         C = self.centres[cams]                                                      # (c, 3)
         # facing: the method's joint -> marker direction, measured from the nearest point of the
         # marker's bone (for a marker far down a long bone, the joint itself lies along the bone)
