@@ -208,6 +208,13 @@ class Aggregator:
                 return missing
             time.sleep(0.05)
 
+    def state(self, cam_id: str) -> str:
+        """The camera's state as GET /api/cameras reports it."""
+        now = time.monotonic()
+        with self._lock:
+            cam = self.cameras.get(cam_id)
+            return "unknown" if cam is None else _camera_row(cam, now)["state"]
+
     def control_endpoint(self, cam_id: str) -> str | None:
         with self._lock:
             cam = self.cameras.get(cam_id)

@@ -254,6 +254,9 @@ class Controller:
 
     def preview(self, cam_id: str, max_width: int = 640, quality: int = 80) -> tuple[bytes, dict]:
         ep = self._endpoint(cam_id)
+        state = self.aggregator.state(cam_id)
+        if state != "running":  # a starting or stopping worker answers late or never: do not tie up a thread
+            raise AcquisitionError(f"camera {cam_id!r} is {state}; no preview until it runs")
         reply = self.control.request(ep, wire.Control("preview", camera_id=cam_id,
                                                       params={"max_width": max_width, "quality": quality}))
         if not isinstance(reply, wire.PreviewReply):

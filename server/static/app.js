@@ -56,7 +56,7 @@ function tileFor(cam) {
         <dt>detect ms</dt><dt>last frame</dt><dt>temp</dt><dd data-k="detect"></dd><dd data-k="age"></dd><dd data-k="temp"></dd></dl>
     <div class="drops">${CAUSES.map((c) => `<div class="drop" data-cause="${c}"><span>0</span><small>${c}</small></div>`).join("")}</div>`;
   $("#cameras").appendChild(el);
-  t = { el, img: el.querySelector("img"), busy: false, url: null, lastOk: 0 };
+  t = { el, img: el.querySelector("img"), busy: false, url: null, lastOk: 0, retryAt: 0, running: false };
   tiles.set(cam.id, t);
   return t;
 }
@@ -65,6 +65,7 @@ function renderCameras(cams) {
   let running = 0, dropping = 0;
   for (const cam of cams) {
     const t = tileFor(cam), el = t.el;
+    t.running = cam.state === "running";
     const st = el.querySelector(".cam-state");
     st.textContent = cam.state + (cam.remote ? " · remote" : ""); st.className = `cam-state ${cam.state}`;
     const set = (k, v) => { el.querySelector(`[data-k="${k}"]`).textContent = v; };
@@ -90,7 +91,7 @@ function renderCameras(cams) {
 
 async function refreshPreview(id) {
   const t = tiles.get(id);
-  if (!t || t.busy || document.hidden) return;
+  if (!t || t.busy || document.hidden || !t.running || Date.now() < t.retryAt) return;
   t.busy = true;
   try {
     const r = await api("GET", `/api/cameras/${encodeURIComponent(id)}/preview.jpg?max_width=320&quality=70`);
@@ -100,6 +101,7 @@ async function refreshPreview(id) {
     t.el.querySelector(".noimg").style.display = "none";
     t.lastOk = Date.now();
   } catch (e) {
+    t.retryAt = Date.now() + 2000;  // back off: the worker is restarting or busy
     if (Date.now() - t.lastOk > 5000) t.el.querySelector(".noimg").style.display = "";
   } finally { t.busy = false; }
 }
