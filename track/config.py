@@ -33,6 +33,7 @@ class TrackerConfig:
     two_camera: bool = True           # allow 2-camera points (binocular step, tentative tracks)
     prior_sigma_mm: float = 2.0       # 2-camera points are fused with the predicted position (0 = off) ...
     blob_sigma_px: float = 0.2        # ... weighted by these two uncertainties
+    two_camera_residual_px: float = 0.3  # ... and only with at most this reprojection error
     two_camera_jump_mm: float = 6.0   # a 2-camera point continues a track only this close to its prediction
     triangulation: str = "dlt_lm"     # many views: dlt_lm | dlt | midpoint
     two_view: str = "dlt_lm"          # exactly two views: dlt_lm | hartley_sturm | midpoint | dlt
@@ -68,8 +69,8 @@ class TrackerConfig:
 
 TRACKER_KEYS = tuple(f.name for f in fields(TrackerConfig))
 
-_POSITIVE = ("two_camera_jump_mm", "blob_sigma_px", "epipolar_px", "reprojection_px", "outlier_ratio", "outlier_floor_px",
-             "search_2d_px", "search_3d_mm", "correlation_radius_mm",
+_POSITIVE = ("two_camera_jump_mm", "two_camera_residual_px", "blob_sigma_px", "epipolar_px", "reprojection_px", "outlier_ratio",
+             "outlier_floor_px", "search_2d_px", "search_3d_mm", "correlation_radius_mm",
              "max_speed_mm_per_frame", "deadline_periods")
 
 

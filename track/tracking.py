@@ -37,7 +37,9 @@ FLAG_PREDICTED = 1 << 0   # no measurement this frame: position extrapolated
 FLAG_TWO_CAMERA = 1 << 1  # reconstructed from exactly two cameras
 FLAG_NEW = 1 << 2         # first frame of this marker id
 
-_CAM_OFFSET_PX = 1.0e5  # separates cameras in one KD tree: no search region spans two cameras
+_CAM_OFFSET_PX = 1.0e5
+_FAST_RELINK_FRAMES = 2  # tracks missing longer than this are re-found in 3D only
+_AMBIGUITY_RATIO = 2.0   # a lost track takes a point only when it is this much closer than any other  # separates cameras in one KD tree: no search region spans two cameras
 
 
 @dataclass(frozen=True)
@@ -110,7 +112,10 @@ class Tracker:
         pred, own = self._predict()
         obs = np.full((C, T), -1, np.int64)
         if T:
-            obs = self._fast_path(up, pred, own)
+            # after a gap of a few frames the prediction has drifted: such tracks are found again
+            # only in 3D, where ambiguity between lost neighbours can be seen
+            fast = np.where((self.missing <= _FAST_RELINK_FRAMES)[:, None], pred, np.nan)
+            obs = self._fast_path(up, fast, own)
             if doubtful is not None:
                 obs = _drop_doubtful(obs, doubtful)
         X, obs, res = _refine(cams, cfg, xn, obs) if T else (np.zeros((0, 3)), obs, np.zeros(0))
@@ -122,11 +127,12 @@ class Tracker:
             linked = (support >= 2) & (jump <= limit) & cams.in_volume(X)
             # two views fix depth poorly and have no redundancy against a wrong blob: hold them
             # closer to the prediction
-            linked &= (support >= 3) | (jump <= cfg.two_camera_jump_mm)
+            linked &= (support >= 3) | ((jump <= cfg.two_camera_jump_mm) & (res <= cfg.two_camera_residual_px))
         # a 2-camera link continues a track only near its prediction: a drifting prediction
         # would too easily meet an epipolar-consistent pair of other markers' blobs
         linked &= (support >= 3) | (cfg.two_camera & (own | (self.missing > 0)))
         obs[:, ~linked] = -1
+        # two-view points of tracks in motion: fused with the prediction (depth is their weak axis)
         two = linked & (support == 2) & own
         if np.any(two) and cfg.prior_sigma_mm > 0:
             X[two] = self._with_prior(xn, obs[:, two], X[two], pred[two])
@@ -159,6 +165,17 @@ class Tracker:
                 weak = (a >= 0) & (self.missing[todo] > 0)
                 weak[weak] = new.support[free[a[weak]]] < 3
                 a[weak] = -1
+                # a two-view point continues a track only as close as in the fast path
+                two_v = (a >= 0)
+                two_v[two_v] = new.support[free[a[two_v]]] < 3
+                bad_res = np.zeros_like(two_v)
+                bad_res[two_v] = new.residual[free[a[two_v]]] > cfg.two_camera_residual_px
+                a[bad_res] = -1
+                two_v &= ~bad_res
+                if np.any(two_v):
+                    d2 = np.linalg.norm(new.X[free[a[two_v]]] - pred[todo[two_v]], axis=1)
+                    a[np.flatnonzero(two_v)[d2 > 2.0 * cfg.two_camera_jump_mm]] = -1
+                a = self._unambiguous(a, todo, free, pred, new.X)
                 hit = a >= 0
                 tr, pt = todo[hit], free[a[hit]]
                 X[tr], obs[:, tr], res[tr] = new.X[pt], new.obs[:, pt], new.residual[pt]
@@ -168,6 +185,23 @@ class Tracker:
         self._update(X, obs, res, linked, up)
         return self._births_and_output(new, taken, up, pred)
 
+    def _unambiguous(self, a: np.ndarray, todo: np.ndarray, free: np.ndarray, pred: np.ndarray,
+                     Xn: np.ndarray) -> np.ndarray:
+        """Refuse a relink after a gap when another lost track expects that point almost as well.
+
+        A fragment (a new id) is better than an identity switch."""
+        gap = np.flatnonzero((a >= 0) & (self.missing[todo] > 0))
+        if gap.size == 0 or todo.size < 2:
+            return a
+        P = Xn[free[a[gap]]]
+        D = np.linalg.norm(P[:, None, :] - pred[todo][None, :, :], axis=2)
+        mine = D[np.arange(gap.size), gap].copy()
+        D[np.arange(gap.size), gap] = np.inf
+        amb = D.min(axis=1) < _AMBIGUITY_RATIO * mine
+        out = a.copy()
+        out[gap[amb]] = -1
+        return out
+
     def _with_prior(self, xn: list[np.ndarray], obs: np.ndarray, X: np.ndarray, pred: np.ndarray) -> np.ndarray:
         """Two-view points: least squares with the predicted position as a prior (sigma_blob / sigma_pred)^2."""
         from .reconstruct import gather
@@ -175,8 +209,8 @@ class Tracker:
 
         x, mask = gather(xn, obs)
         w = (self.cfg.blob_sigma_px / self.cfg.prior_sigma_mm) ** 2
-        return refine_lm(self.cams.P, self.cams.f, x, mask, X, max(2, self.cfg.lm_iterations), prior=pred,
-                         prior_weight=w)
+        # one Gauss-Newton step from the two-view optimum: the added term is quadratic
+        return refine_lm(self.cams.P, self.cams.f, x, mask, X, 1, prior=pred, prior_weight=w)
 
     def _fast_path(self, up: list[np.ndarray], pred: np.ndarray, own: np.ndarray) -> np.ndarray:
         """(T, 3) predictions -> (C, T) blob index per camera (-1 none): one assignment, all cameras."""
