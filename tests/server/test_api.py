@@ -144,3 +144,32 @@ def test_scene_json_markers_labels_and_skeleton():
     assert out["joints"][1] == [0.0, 0.0, 1400.0] and out["bones"] == [[0, 1], [1, 2]]
     empty = scene_to_json(SimpleNamespace(frame=1, xyz=np.zeros((0, 3)), ids=np.zeros(0, np.int64)), None, 0.0)
     assert empty["markers"] == [] and "joints" not in empty
+
+
+def test_recordings_listing(offline_config):
+    from acquire.rig import load_rig
+    from acquire.session import SessionWriter
+
+    root = offline_config.sessions_dir
+    rig = load_rig("synthetic-8cam")
+    with SessionWriter(root / "take-ok", rig, ["cam0", "cam1"], write_images=False) as w:
+        for f in (10, 11, 12, 14):  # frame 13 of cam0 is missing: a dropped frame
+            w.write("cam0", f, 1000 * f)
+        for f in (10, 11, 12, 13, 14):
+            w.write("cam1", f, 1000 * f)
+    bad = root / "take-bad"
+    bad.mkdir(parents=True)
+    (bad / "session.json").write_text('{"format": "something-else"}')
+    (root / "not-a-session").mkdir()
+    with running_server(offline_config) as (base, _), client(base) as c:
+        rows = {r["name"]: r for r in c.get("/api/sessions").json()}
+        assert set(rows) == {"take-ok", "take-bad"}
+        ok = rows["take-ok"]
+        assert ok["ok"] and ok["rig"] == "synthetic-8cam" and ok["fps"] == 100.0
+        assert ok["cameras"]["cam0"] == {"frames": 4, "first": 10, "last": 14, "missing": 1, "images": False,
+                                         "blobs": True}
+        assert ok["cameras"]["cam1"]["missing"] == 0 and ok["first_frame"] == 10 and ok["last_frame"] == 14
+        assert ok["duration_s"] == pytest.approx(0.05) and ok["bytes"] > 0 and not ok["in_progress"]
+        assert not rows["take-bad"]["ok"] and "format" in rows["take-bad"]["error"]
+        r = c.post("/api/session/start", json={"name": "take-ok", "record": True})
+        assert r.status_code == 409 and "exists already" in r.json()["detail"]
