@@ -110,7 +110,7 @@ class Controller:
                 self.aggregator.tracker_status(dict(reply.data))
 
     def close(self) -> None:
-        self._stop.set()
+        self._stop.set()  # also tells _relaunch not to start workers again: the supervisor stops them all
         if self._poller.is_alive():
             self._poller.join(timeout=3)
         try:
@@ -200,6 +200,9 @@ class Controller:
         runs again (the state says "recording" only when it is true); ending returns once the old
         workers have exited, i.e. the recording is closed, while the live workers come back."""
         if not self.config.launch:
+            return
+        if self._stop.is_set():  # shutting down: stopping the workers closes their recordings
+            self.supervisor.stop_many([f"worker-{cam}" for cam in self.local_cameras])
             return
         old = self.aggregator.pids()
         self.pipeline.relaunch_workers(record_to=record_to)
