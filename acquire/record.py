@@ -113,10 +113,26 @@ def run_record(job: RecordJob, on_event: Any = None) -> dict[str, CameraResult]:
     sub.setsockopt(zmq.SUBSCRIBE, b"stats")
     stats_ep = _bind_random(sub)
     trig_ep = ""
+    stop, go = threading.Event(), threading.Event()
+    trig_thread: threading.Thread | None = None
+    n_trig = max(1, int(round(job.seconds * rig.fps)))
     if rig.sync.mode == "software":
-        probe = ctx.socket(zmq.PUB)  # reserve a free port for the trigger master
-        trig_ep = _bind_random(probe)
-        probe.close(0)
+        # the master binds a random port now and starts sending once every worker is armed
+        bound: list[str] = []
+        ready = threading.Event()
+
+        def on_bound(endpoint: str) -> None:
+            bound.append(endpoint)
+            ready.set()
+
+        trig_thread = threading.Thread(
+            target=run_trigger, args=(TriggerSpec("tcp://127.0.0.1:*", rig.fps, count=n_trig, start_delay_s=0.3),
+                                      stop),
+            kwargs={"on_bound": on_bound, "go": go}, daemon=True)
+        trig_thread.start()
+        if not ready.wait(5.0):
+            raise AcquisitionError("the trigger master could not bind a loopback port")
+        trig_ep = bound[0]
     record = RecordSpec(str(out), images=job.images, blobs=job.blobs)
     # free run: frame numbers are host time slots counted from one shared instant (shared across cameras)
     epoch = time.time_ns() if rig.sync.mode == "freerun" else None
@@ -131,13 +147,9 @@ def run_record(job: RecordJob, on_event: Any = None) -> dict[str, CameraResult]:
         say(f"starting {len(cams)} worker(s): {', '.join(cams)}")
         _wait_running(sub, decode, latest, cams, procs, job.startup_timeout_s)
         say(f"recording {job.seconds:g} s at {rig.fps:g} Hz ({rig.sync.mode} sync) into {out}")
-        if rig.sync.mode == "software":
-            stop = threading.Event()
-            n = max(1, int(round(job.seconds * rig.fps)))
-            t = threading.Thread(target=run_trigger, args=(TriggerSpec(trig_ep, rig.fps, count=n,
-                                                                       start_delay_s=0.3), stop), daemon=True)
-            t.start()
-            while t.is_alive():
+        if trig_thread is not None:
+            go.set()
+            while trig_thread.is_alive():
                 _drain(sub, decode, latest, 0.1)
                 _check_alive(procs, latest)
             _drain(sub, decode, latest, 3.0 / rig.fps + 0.3)  # let the last frames through
@@ -153,17 +165,17 @@ def run_record(job: RecordJob, on_event: Any = None) -> dict[str, CameraResult]:
         while any(p.is_alive() for p in procs) and time.monotonic() < deadline:
             _drain(sub, decode, latest, 0.1)
     finally:
+        stop.set()
         stop_processes(procs, 5.0)
         _drain(sub, decode, latest, 0.05)
         sub.close(0)
         ctx.destroy(linger=0)
-    n_trig = int(round(job.seconds * rig.fps)) if rig.sync.mode == "software" else None
     for c, p in zip(cams, procs):
         r = results[c]
         r.exit_code = p.exitcode
         if c in latest:
             r.frames, r.drops, r.error = latest[c].frames, dict(latest[c].drops), latest[c].error
-            if n_trig is not None and r.frames + sum(r.drops.values()) < n_trig:
+            if trig_thread is not None and r.frames + sum(r.drops.values()) < n_trig:
                 # triggers the worker never heard of, after its last received one: lost on the network
                 r.drops["network"] = r.drops.get("network", 0) + n_trig - r.frames - sum(r.drops.values())
     failed = [r for r in results.values() if r.exit_code not in (0,) or r.error]

@@ -41,10 +41,12 @@ class TriggerSpec:
 
 
 def run_trigger(spec: TriggerSpec, stop: threading.Event | None = None,
-                on_bound: Callable[[str], None] | None = None) -> int:
+                on_bound: Callable[[str], None] | None = None, go: threading.Event | None = None) -> int:
     """Broadcast numbered triggers on a fixed monotonic schedule; returns how many were sent.
 
-    A late tick is sent at once (numbers never skip), so a stall shows as jitter, not as gaps.
+    ``on_bound`` gets the bound endpoint (useful with a ``*`` port); with ``go`` the master binds
+    at once but sends only once ``go`` is set (e.g. when every worker is armed).  A late tick is
+    sent at once (numbers never skip), so a stall shows as jitter, not as gaps.
     """
     stop = stop or threading.Event()
     ctx: zmq.Context = zmq.Context.instance()
@@ -55,6 +57,9 @@ def run_trigger(spec: TriggerSpec, stop: threading.Event | None = None,
         sock.bind(spec.bind)
         if on_bound is not None:
             on_bound(sock.getsockopt_string(zmq.LAST_ENDPOINT))
+        while go is not None and not go.wait(0.05):
+            if stop.is_set():
+                return 0
         if stop.wait(spec.start_delay_s):
             return 0
         period = int(round(1e9 / spec.fps))
