@@ -100,6 +100,20 @@ def test_chaining_when_no_view_is_shared_by_all(noise_px, tol_deg, tol_mm) -> No
         assert np.linalg.norm(C_e - C_t) < tol_mm
 
 
+def test_sparse_refinement_path_agrees(monkeypatch) -> None:
+    import track.calib.extrinsics as ext
+
+    truth, views = _synthetic_views(noise_px=0.1)
+    cams = [CameraViews(f"cam{i}", CameraModel(K=c.K, dist=c.dist, image_size=c.image_size), views[i])
+            for i, c in enumerate(truth)]
+    dense = calibrate_extrinsics(cams)
+    monkeypatch.setattr(ext, "DENSE_MAX_PARAMS", 0)  # what a big rig with many board poses uses
+    sparse = calibrate_extrinsics(cams)
+    for a, b in zip(dense.cameras, sparse.cameras):
+        assert np.linalg.norm(a.camera.center - b.camera.center) < 0.05
+        assert _angle_deg(a.camera.R @ b.camera.R.T) < 0.002
+
+
 def test_camera_without_shared_view_is_named() -> None:
     truth, views = _synthetic_views(noise_px=0.0)
     views[2] = {f"9{k}": v for k, v in views[2].items()}  # cam2's views now match nobody's

@@ -29,6 +29,10 @@ from acquire.geometry import CameraModel, rodrigues, rodrigues_inv
 from .boards import BoardView
 from .projection import block_sparsity, project_obs, rodrigues_batch, single_blas_thread
 
+# up to this many unknowns the refinement takes dense exact trust-region steps (few iterations);
+# above it the sparse pattern with lsmr keeps memory and time linear in the views
+DENSE_MAX_PARAMS = 600
+
 # world = board frame rotated 180 deg about X, so Z points toward the cameras (Z up for a floor board)
 TOWARD_CAMERAS = np.diag([1.0, -1.0, -1.0])
 
@@ -180,7 +184,7 @@ def _refine(cams: list[CameraViews], seen: dict[str, list[int]], world: str, T_w
     x0 = pack()
     # small problems (a few cameras and boards): a dense exact trust-region step converges in a few
     # iterations; large ones keep the sparse pattern and lsmr
-    dense = x0.size <= 600
+    dense = x0.size <= DENSE_MAX_PARAMS
     with single_blas_thread():
         sol = least_squares(residuals, x0, jac_sparsity=None if dense else sp, loss="huber", f_scale=1.0,
                             x_scale="jac", method="trf", tr_solver="exact" if dense else "lsmr", xtol=1e-12,
