@@ -257,7 +257,8 @@ class Detector:
         for win in windows(regions, h_w, plan.keep):
             strength, value, offset, scale = plan.seg.score(win, prep, tighten)
             blobs, aspect, extra = measure(win, strength, value, offset, plan.morph, cfg.centre == "circle_fit",
-                                           scale, want_aspect=bool(cfg.max_aspect))
+                                           scale, want_aspect=bool(cfg.max_aspect),
+                                           mean_centre=cfg.centre == "mean")
             if blobs.size:
                 if cfg.centre == "mean":
                     blobs["x"], blobs["y"] = extra["mean_x"], extra["mean_y"]

@@ -224,13 +224,14 @@ def _batch(r: Regions, idx: np.ndarray, frame_hw: tuple[int, int], keep: np.ndar
     return Windows(y0=y0, x0=x0, idx=flat, member=member)
 
 
-_SLOTS = np.arange(8)
+_SLOTS = np.arange(6)
 _I0, _I1 = np.array([0, 1, 0]), np.array([0, 1, 1])
 
 
 @dataclass(frozen=True)
 class _Grid:
-    xy: np.ndarray      # (2, P) float64 window-local x, y of each mosaic pixel
+    x: np.ndarray       # (P,) float64 window-local x of each mosaic pixel
+    y: np.ndarray       # (P,) float64 window-local y
     window: np.ndarray  # (P,) window index
     local: np.ndarray   # (P,) index into the (n, sh - 1, sw) window stack
 
@@ -240,8 +241,7 @@ def _grid_cached(sh: int, sw: int, n: int) -> _Grid:
     p = np.arange(n * sh * sw)
     row, col = p // sw, p % sw
     k = row // sh
-    xy = np.stack([col, row - k * sh]).astype(np.float64)
-    return _Grid(xy=xy, window=k, local=p - k * sw)
+    return _Grid(x=col.astype(np.float64), y=(row - k * sh).astype(np.float64), window=k, local=p - k * sw)
 
 
 def _mosaic_grid(sh: int, sw: int, n: int) -> _Grid:
@@ -259,15 +259,16 @@ class Morphology:
 
 def measure(win: Windows, strength: np.ndarray, value: np.ndarray | None, offset: float = 0.0,
             morph: Morphology | None = None, circle_fit: bool = False, value_scale: float = 1.0,
-            want_aspect: bool = True) -> tuple[np.ndarray, np.ndarray, dict[str, np.ndarray]]:
+            want_aspect: bool = True, mean_centre: bool = False
+            ) -> tuple[np.ndarray, np.ndarray, dict[str, np.ndarray]]:
     """Windows + (N, sh, sw) strength (> offset = blob pixel) and value (8-bit DN) -> (M,) blobs, (M,) aspect, extra.
 
     ``strength`` may be the raw plane pixels (intensity: offset = threshold, value None = the
     strength divided by ``value_scale``) or a float score (colour: offset 0).
     Blobs are BLOB_DTYPE with the intensity-weighted centroid (weights strength - offset) in x, y;
-    ``aspect`` is the bounding box's long/short side (ones unless ``want_aspect``); ``extra`` holds
-    mean_x/mean_y (unweighted pixel mean) and, when asked, fit_x/fit_y/fit_r (circle fit, NaN where
-    degenerate).
+    ``roundness`` comes from the weighted second moments.  ``aspect`` is the bounding box's long/short
+    side (ones unless ``want_aspect``); ``extra`` holds, when asked, mean_x/mean_y (unweighted pixel
+    mean) and fit_x/fit_y/fit_r (circle fit, NaN where degenerate).
     """
     n, sh, sw = win.shape
     # one zero row under each window so that stacked windows never touch
@@ -296,45 +297,58 @@ def measure(win: Windows, strength: np.ndarray, value: np.ndarray | None, offset
     lab = flat[sel] - 1
     grid = _mosaic_grid(sh, sw, n)
     local = grid.local[sel]  # index into the (n, sh - 1, sw) inputs (the mosaic has one more row per window)
-    # per-label sums in one bincount: weight, weighted x/y, x, y, x^2, y^2, xy (window-local px).
+    # per-label sums: w, w x, w y, w x^2, w y^2, w x y (window-local px, w = weight).
     # Every labelled pixel has strength > offset (morphology only removes pixels): weights are > 0.
-    cols = np.empty((8, sel.size))
-    np.take(grid.xy, sel, axis=1, out=cols[3:5])
+    xy = np.empty((2, sel.size))
+    np.take(grid.x, sel, out=xy[0])
+    np.take(grid.y, sel, out=xy[1])
+    cols = np.empty((6, sel.size))
     pix = strength.ravel()[local]
     np.subtract(pix, offset, out=cols[0])
-    np.multiply(cols[0:1], cols[3:5], out=cols[1:3])
-    np.multiply(cols[3:5], cols[3:5], out=cols[5:7])
-    np.multiply(cols[3], cols[4], out=cols[7])
-    sums = np.bincount((lab + _SLOTS[:, None] * m).ravel(), cols.ravel(), 8 * m).reshape(8, m)
-
-    area = np.bincount(lab, minlength=m).astype(np.float64)
-    kwin = np.empty(m, dtype=np.intp)
-    kwin[lab] = grid.window[sel]  # the window each blob lies in (all its pixels agree)
+    np.multiply(cols[0:1], xy, out=cols[1:3])
+    np.multiply(cols[1:3], xy, out=cols[3:5])
+    np.multiply(cols[1], xy[1], out=cols[5])
+    val = None if value is None else value.ravel()[local].astype(np.float64)
+    # The labels usually come sorted (raster order, one blob per window): then contiguous runs are
+    # reduced with reduceat, 3-5x cheaper than bincount/ufunc.at; otherwise the general path.
+    if m == 1 or bool((lab[1:] >= lab[:-1]).all()):
+        starts = _nz(np.diff(lab, prepend=-1))
+        sums = np.add.reduceat(cols, starts, axis=1)
+        area = np.diff(np.append(starts, sel.size)).astype(np.float64)
+        kwin = grid.window[sel[starts]]
+        peak = np.maximum.reduceat(cols[0] if val is None else val, starts)
+        vsum = None if val is None else np.add.reduceat(val, starts)
+    else:
+        sums = np.bincount((lab + _SLOTS[:, None] * m).ravel(), cols.ravel(), 6 * m).reshape(6, m)
+        area = np.bincount(lab, minlength=m).astype(np.float64)
+        kwin = np.zeros(m, dtype=np.intp)
+        np.maximum.at(kwin, lab, grid.window[sel])  # the window each blob lies in (all its pixels agree)
+        peak = np.zeros(m)
+        np.maximum.at(peak, lab, cols[0] if val is None else val)
+        vsum = None if val is None else np.bincount(lab, val, m)
     origin = win.origin[:, kwin]  # (2, m) px
-    centre = origin + sums[1:3] / sums[0]
-    mom = sums[3:8] / area  # mean x, mean y, E[x^2], E[y^2], E[xy]
+    mom = sums[1:6] / sums[0]  # weighted mean x, mean y, E[x^2], E[y^2], E[xy]
+    centre = origin + mom[0:2]
     cov = mom[2:5] - mom[_I0] * mom[_I1]  # var x, var y, cov xy
     cov[0:2] += 1.0 / 12.0  # a pixel's own extent
     half_tr = (cov[0] + cov[1]) * 0.5
     diff = np.hypot((cov[0] - cov[1]) * 0.5, cov[2])
     roundness = np.sqrt(np.maximum(half_tr - diff, 0.0) / (half_tr + diff))
-    peak = np.zeros(m)
-    if value is None:  # the value is the strength itself, on the 8-bit scale
-        np.maximum.at(peak, lab, cols[0])  # float64 both sides: ufunc.at's fast path
+    if vsum is None:  # the value is the strength itself, on the 8-bit scale
         peak = (peak + offset) / value_scale
         mean = (sums[0] / area + offset) / value_scale
     else:
-        val = value.ravel()[local].astype(np.float64)
-        np.maximum.at(peak, lab, val)
-        mean = np.bincount(lab, val, m) / area
-    aspect = _aspect(lab, cols[3], cols[4], m) if want_aspect else np.ones(m)
-    mxy = origin + mom[0:2]
+        mean = vsum / area
+    aspect = _aspect(lab, xy[0], xy[1], m) if want_aspect else np.ones(m)
 
     out = np.zeros(m, dtype=BLOB_DTYPE)
     out["x"], out["y"], out["area"] = centre[0], centre[1], area
     out["peak"], out["mean"] = peak, mean
     out["roundness"], out["radius"] = roundness, np.sqrt(area / np.pi)
-    extra = {"mean_x": mxy[0], "mean_y": mxy[1]}
+    extra: dict[str, np.ndarray] = {}
+    if mean_centre:  # the unweighted pixel mean, only when asked for
+        extra["mean_x"] = origin[0] + np.bincount(lab, xy[0], m) / area
+        extra["mean_y"] = origin[1] + np.bincount(lab, xy[1], m) / area
     if circle_fit:
         extra.update(_circle_fit(mosaic, labels, win, m))
     return out, aspect.astype(np.float64), extra

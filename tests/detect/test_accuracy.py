@@ -109,3 +109,14 @@ def test_other_centre_estimators_on_discs(draw, centre, tol):
     assert np.sqrt(np.mean(dist ** 2)) <= tol, f"{centre}: RMS {np.sqrt(np.mean(dist ** 2)):.3f} px"
     if centre == "circle_fit":
         assert np.all(np.abs(blobs["radius"] - 7.0) < 0.5)
+
+
+def test_close_markers_sharing_a_window_are_measured_apart(draw):
+    # 7 px apart side by side: one pre-scan region, two blobs whose rows interleave in the window
+    truth = np.array([[100.3, 80.6], [107.4, 81.1], [60.2, 150.7], [60.9, 157.8], [200.5, 40.5], [206.5, 46.3]])
+    img = draw.gaussian_image(W, H, truth, 1.0, 200.0)
+    blobs = Detector({"threshold": 50}, resolution=(W, H)).detect(draw.to_format(img, "Mono8",
+                                                                               np.random.default_rng(8), 2.0))
+    idx, dist = draw.match(np.c_[blobs["x"], blobs["y"]], truth, 0.5)
+    assert blobs.size == 6 and (idx >= 0).all() and len(set(idx.tolist())) == 6
+    assert np.sqrt(np.mean(dist ** 2)) < 0.05
