@@ -236,7 +236,8 @@ class EmulatedTriggerNumbering:
             self._pending.clear()
 
     def number(self, f: CapturedFrame) -> CapturedFrame | None:
-        t = f.host_monotonic_ns
+        # the capture instant when the driver gives it on our clock (V4L2), else arrival on the host
+        t = f.capture_monotonic_ns if f.capture_monotonic_ns >= 0 else f.host_monotonic_ns
         with self._lock:
             while self._pending and t - self._pending[0][1] > self.max_wait_ns:
                 self._pending.popleft()  # its frame never came in time

@@ -50,6 +50,7 @@ class CapturedFrame:
     trigger: int = -1
     device_frame_id: int = -1
     blobs: np.ndarray | None = None  # detections that came with the frame (recorded or synthetic truth)
+    capture_monotonic_ns: int = -1   # when the frame was captured, on this host's monotonic clock, if known
 
 
 @dataclass(frozen=True)

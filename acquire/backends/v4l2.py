@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable, Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any, Protocol
 
 import numpy as np
@@ -19,6 +19,8 @@ import numpy as np
 from ..errors import AcquisitionError
 from ..rig import CameraConfig, SyncConfig
 from .base import NAN, CameraSource, Capabilities, CapturedFrame, stamp
+
+MONOTONIC_PLAUSIBLE_NS = 1_000_000_000  # a kernel timestamp at most 1 s old is on the monotonic clock
 
 
 class Capture(Protocol):
@@ -185,5 +187,10 @@ class V4L2Source(CameraSource):
         seq = self._seq
         self._seq += 1
         exposure = self.applied.get("exposure_us", NAN)
-        return stamp(to_gray_or_bgr(img, self.config.pixel_format), seq, device_ns=ts_ns if ts_ns > 0 else -1,
-                     exposure_us=exposure * 100.0 if not math.isnan(exposure) else NAN, lost_before=lost)
+        f = stamp(to_gray_or_bgr(img, self.config.pixel_format), seq, device_ns=ts_ns if ts_ns > 0 else -1,
+                  exposure_us=exposure * 100.0 if not math.isnan(exposure) else NAN, lost_before=lost)
+        # uvcvideo and most drivers stamp buffers with CLOCK_MONOTONIC, this host's monotonic clock: then
+        # the emulated trigger can compare capture (not arrival) times with trigger arrivals
+        if 0 < f.host_monotonic_ns - ts_ns < MONOTONIC_PLAUSIBLE_NS:
+            f = replace(f, capture_monotonic_ns=ts_ns)
+        return f

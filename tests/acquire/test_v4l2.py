@@ -102,3 +102,33 @@ def test_source_errors_say_what_to_do() -> None:
     src.open()  # a refused frame rate is a note, not an error
     assert any("fps" in n for n in src.notes)
     src.close()
+
+
+def test_kernel_monotonic_timestamps_are_used_as_capture_time() -> None:
+    import time
+
+    class MonoCapture(FakeCapture):
+        def __init__(self, device):
+            super().__init__(device)
+            now_ms = time.monotonic_ns() / 1e6
+            self.ts_ms = [now_ms - 30.0 + k for k in range(3)]  # captured 30 ms ago (driver latency)
+
+    src = V4L2Source(_cam(), 30.0, SyncConfig("software"), capture_factory=MonoCapture)
+    src.open()
+    src.start()
+    f = src.read(0.1)
+    src.close()
+    assert f.capture_monotonic_ns == f.device_timestamp_ns
+    assert 25e6 < f.host_monotonic_ns - f.capture_monotonic_ns < 1e9
+    # an emulated trigger that arrived 10 ms ago must not claim a frame captured 30 ms ago
+    from acquire.trigger import EmulatedTriggerNumbering
+
+    num = EmulatedTriggerNumbering(fps=30.0)
+    num.arrived(0, f.host_monotonic_ns - 10_000_000)
+    assert num.number(f) is None
+    # other clocks (a camera's own epoch) are left alone
+    src = V4L2Source(_cam(), 30.0, SyncConfig("freerun"), capture_factory=FakeCapture)
+    src.open()
+    src.start()
+    assert src.read(0.1).capture_monotonic_ns == -1
+    src.close()
