@@ -62,7 +62,8 @@ class Detector:
         self._learner: AutomaskLearner | None = None
         self._prev: np.ndarray | None = None
         self._tighten_steps = 0
-        self.last_tighten_steps = 0
+        self._last_count_ok = True
+        self.last_tighten_steps = 0  # tightening steps the last frame needed (max_markers)
         self._bufs = Buffers()
         self._plan = self._compile(cfg, load_files=True)
 
@@ -243,8 +244,6 @@ class Detector:
         self._tighten_steps = steps
         self.last_tighten_steps = steps
         return blobs
-
-    _last_count_ok = True
 
     def _run(self, plan: _Plan, frame: np.ndarray, tighten: float) -> np.ndarray:
         cfg = plan.cfg
