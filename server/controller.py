@@ -166,6 +166,9 @@ class Controller:
     # -- session lifecycle -----------------------------------------------------------------------
     def start_session(self, req: StartSession) -> dict:
         path = recordings.session_path(self.sessions_dir, req.name)
+        if req.record and (not self.config.launch or not self.local_cameras):
+            raise TransitionError("this server runs no local workers (--no-launch or only remote cameras), so it "
+                                  "cannot record; record on the camera hosts (cagecap worker --record)")
         if req.record and path.exists() and any(path.iterdir()):
             raise TransitionError(f"a recording named {req.name!r} exists already; choose another name")
         info = SessionInfo(req.name, req.record, time.time_ns(), str(path) if req.record else None)

@@ -171,5 +171,10 @@ def test_recordings_listing(offline_config):
         assert ok["cameras"]["cam1"]["missing"] == 0 and ok["first_frame"] == 10 and ok["last_frame"] == 14
         assert ok["duration_s"] == pytest.approx(0.05) and ok["bytes"] > 0 and not ok["in_progress"]
         assert not rows["take-bad"]["ok"] and "format" in rows["take-bad"]["error"]
-        r = c.post("/api/session/start", json={"name": "take-ok", "record": True})
-        assert r.status_code == 409 and "exists already" in r.json()["detail"]
+
+
+def test_recording_needs_local_workers(offline_config):
+    with running_server(offline_config) as (base, _), client(base) as c:
+        r = c.post("/api/session/start", json={"name": "take-x", "record": True})
+        assert r.status_code == 409 and "cannot record" in r.json()["detail"]
+        assert not (offline_config.sessions_dir / "take-x").exists()
