@@ -42,13 +42,14 @@ def test_trigger_master_numbers_and_rate(zctx: zmq.Context) -> None:
     got = []
     while len(got) < 50 and sub.poll(2000):
         m = wire.decode(sub.recv_multipart())
-        got.append((m.number, time.monotonic_ns()))
+        got.append((m.number, m.time_ns))  # the master's clock when it sent trigger m
     t.join(5)
     sub.close(0)
     nums = [n for n, _ in got]
     assert nums == list(range(7, 57))
-    span_s = (got[-1][1] - got[0][1]) / 1e9
-    assert span_s == pytest.approx(0.49, abs=0.1)  # 49 periods of 10 ms, on a loaded machine
+    sent = np.array([t for _, t in got], dtype=np.float64)
+    slope_ms = np.polyfit(np.arange(50), sent, 1)[0] / 1e6
+    assert slope_ms == pytest.approx(10.0, abs=0.5)  # a fixed schedule: late ticks catch up, no drift
 
 
 def test_triggered_numbering_skips_lost_frames() -> None:
