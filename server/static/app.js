@@ -54,8 +54,18 @@ function tileFor(cam) {
     <div class="head"><span>${cam.id}</span><span class="cam-state"></span></div>
     <dl><dt>fps</dt><dt>frames</dt><dt>blobs</dt><dd data-k="fps"></dd><dd data-k="frames"></dd><dd data-k="blobs"></dd>
         <dt>detect ms</dt><dt>last frame</dt><dt>temp</dt><dd data-k="detect"></dd><dd data-k="age"></dd><dd data-k="temp"></dd></dl>
-    <div class="drops">${CAUSES.map((c) => `<div class="drop" data-cause="${c}"><span>0</span><small>${c}</small></div>`).join("")}</div>`;
+    <div class="drops">${CAUSES.map((c) => `<div class="drop" data-cause="${c}"><span>0</span><small>${c}</small></div>`).join("")}</div>
+    <form class="detector" title="detector threshold (DN), applied live"><label>threshold
+      <input type="number" min="0" max="65535" step="1" name="threshold"></label></form>`;
   $("#cameras").appendChild(el);
+  const thr = el.querySelector('input[name="threshold"]');
+  el.querySelector("form.detector").addEventListener("submit", (e) => e.preventDefault());
+  thr.addEventListener("change", async () => {
+    try {
+      const r = await api("PUT", `/api/cameras/${encodeURIComponent(cam.id)}/detector`, { threshold: Number(thr.value) });
+      const d = await r.json(); say(`${cam.id}: threshold ${d.detector.threshold}`, "info");
+    } catch (err) { say(`${cam.id} detector: ${err.message}`); }
+  });
   t = { el, img: el.querySelector("img"), busy: false, url: null, lastOk: 0, retryAt: 0, running: false };
   tiles.set(cam.id, t);
   return t;
@@ -66,6 +76,8 @@ function renderCameras(cams) {
   for (const cam of cams) {
     const t = tileFor(cam), el = t.el;
     t.running = cam.state === "running";
+    const thr = el.querySelector('input[name="threshold"]');
+    if (document.activeElement !== thr && cam.detector && cam.detector.threshold !== undefined) thr.value = cam.detector.threshold;
     const st = el.querySelector(".cam-state");
     st.textContent = cam.state + (cam.remote ? " · remote" : ""); st.className = `cam-state ${cam.state}`;
     const set = (k, v) => { el.querySelector(`[data-k="${k}"]`).textContent = v; };

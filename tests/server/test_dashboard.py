@@ -69,6 +69,12 @@ def test_dashboard_tiles_update_and_scene_draws(offline_config, endpoints, fake_
             # previews arrive (fake workers answer with a JPEG)
             page.wait_for_function("""() => [...document.querySelectorAll('.tile img')]
                 .filter(i => i.complete && i.naturalWidth > 0).length >= 4""", timeout=15000)
+            # the detector threshold is changed live from a tile
+            thr = page.locator('.tile[data-camera="cam3"] input[name="threshold"]')
+            assert thr.input_value() == "60"  # from the rig file
+            thr.fill("75")
+            thr.dispatch_event("change")
+            wait_for(lambda: workers[3].detector.get("threshold") == 75, what="the worker to get threshold 75")
             # session controls drive the server
             page.fill("#session-name", "browser-take")
             page.uncheck("#session-record")
