@@ -227,3 +227,13 @@ def storable(image: np.ndarray, pixel_format: str) -> np.ndarray:
     if pixel_format in codes and image.ndim == 3:
         return cv2.cvtColor(image, codes[pixel_format])
     return image
+
+
+def from_storable(image: np.ndarray, pixel_format: str) -> np.ndarray:
+    """A session image (mono, or BGR as OpenCV reads PNGs) -> the camera's pixel format layout (inverse of storable)."""
+    import cv2
+
+    codes = {"RGB8": cv2.COLOR_BGR2RGB, "RGBa8": cv2.COLOR_BGR2RGBA, "BGRa8": cv2.COLOR_BGR2BGRA}
+    if pixel_format in codes and image.ndim == 3 and image.shape[2] == 3:
+        return cv2.cvtColor(image, codes[pixel_format])
+    return image

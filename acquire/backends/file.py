@@ -18,7 +18,7 @@ import numpy as np
 from ..errors import ConfigError
 from ..rig import CameraConfig
 from ..session import CameraTake, SessionReader
-from .base import NAN, CameraSource, Capabilities, CapturedFrame, stamp
+from .base import NAN, CameraSource, Capabilities, CapturedFrame, from_storable, stamp
 
 PACES = ("recorded", "fps", "fast")
 
@@ -98,7 +98,8 @@ class FileSource(CameraSource):
                 time.sleep(wait)
         self._idx += 1
         lost = 0 if i == 0 else max(0, frame - int(take.frames[i - 1]) - 1)
-        image = take.image(frame) if take.has_images else np.zeros((0, 0), np.uint8)
+        image = (from_storable(take.image(frame), self.config.pixel_format) if take.has_images
+                 else np.zeros((0, 0), np.uint8))
         exposure = float(self._exposure[i]) if self._exposure is not None else NAN
         f = stamp(image, i, device_ns=int(take.timestamps_ns[i]), exposure_us=exposure, lost_before=lost,
                   frame_number=frame)

@@ -120,3 +120,26 @@ def test_blobs_only_session_replays_recorded_blobs(tmp_path: Path, small_rig: Ri
     src.close()
     assert f is not None and f.image.size == 0 and f.blobs is not None
     assert f.blobs["x"][0] == pytest.approx(truth_xy(FRAMES[0])[0], abs=1e-6)
+
+
+def test_colour_frames_round_trip_through_a_session(tmp_path: Path) -> None:
+    """An RGBa8 camera is recorded as BGR PNG and replayed in RGBa8 again, pixel for pixel."""
+    from acquire.backends.base import storable
+
+    rig = rig_from_dict({"name": "c", "fps": 50, "cameras": [
+        {"id": "c0", "backend": "synthetic", "resolution": [W, H], "pixel_format": "RGBa8"}]})
+    rng = np.random.default_rng(1)
+    frames = [np.dstack([rng.integers(0, 256, (H, W, 3), dtype=np.uint8), np.full((H, W), 255, np.uint8)])
+              for _ in range(3)]
+    with SessionWriter(tmp_path / "s", rig) as w:
+        for k, img in enumerate(frames):
+            w.write("c0", k, T0 + k, storable(img, "RGBa8"), make_blobs([], []))
+    replay = rig_from_dict({"name": "r", "fps": 50, "cameras": [
+        {"id": "c0", "backend": "file", "resolution": [W, H], "pixel_format": "RGBa8",
+         "source": {"session": str(tmp_path / "s"), "pace": "fast"}}]})
+    src = open_source(replay, replay.cameras[0])
+    src.start()
+    got = [src.read(0.1) for _ in range(3)]
+    src.close()
+    for f, img in zip(got, frames):
+        assert f is not None and np.array_equal(f.image, img)
