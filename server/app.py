@@ -23,7 +23,7 @@ from acquire.errors import AcquisitionError, CagecapError, ConfigError, SessionE
 
 from . import metrics
 from .control import WorkerUnreachable
-from .controller import Controller
+from .controller import Controller, UnknownCamera
 from .jobs import JobNotFound
 from .schemas import ReplayRequest, StartSession
 from .security import TokenPolicy, cross_site, host_allowed
@@ -175,7 +175,7 @@ def create_app(make_controller: Callable[[], Controller], policy: TokenPolicy,
     app.add_exception_handler(TransitionError, _error(409))
     app.add_exception_handler(ConfigError, _error(422))
     app.add_exception_handler(JobNotFound, _error(404))
-    app.add_exception_handler(KeyError, lambda r, e: JSONResponse({"detail": f"no camera {e}"}, status_code=404))
+    app.add_exception_handler(UnknownCamera, _error(404))
     app.add_exception_handler(SessionError, _error(404))
     app.add_exception_handler(WorkerUnreachable, _error(504))
     app.add_exception_handler(AcquisitionError, _error(503))

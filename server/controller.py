@@ -17,7 +17,7 @@ import numpy as np
 import zmq
 
 from acquire import wire
-from acquire.errors import AcquisitionError, ConfigError, SessionError
+from acquire.errors import AcquisitionError, CagecapError, ConfigError, SessionError
 from acquire.rig import Rig, load_rig
 
 from . import recordings
@@ -30,6 +30,10 @@ from .state import SessionInfo, SessionMachine, SessionState, TransitionError
 from .supervisor import ProcessEvent, Supervisor
 
 TRACKER_POLL_S = 0.5
+
+
+class UnknownCamera(CagecapError):
+    """A camera id neither in the rig nor reporting (HTTP 404)."""
 
 
 @dataclass(frozen=True)
@@ -233,7 +237,7 @@ class Controller:
     # -- cameras -------------------------------------------------------------------------------
     def _endpoint(self, cam_id: str) -> str:
         if cam_id not in self.rig.camera_ids and cam_id not in {r["id"] for r in self.aggregator.camera_rows()}:
-            raise KeyError(cam_id)
+            raise UnknownCamera(f"no camera {cam_id!r} (the rig has {', '.join(self.rig.camera_ids)})")
         ep = self.aggregator.control_endpoint(cam_id)
         if ep is None:
             raise AcquisitionError(f"camera {cam_id!r} has not reported yet (no heartbeat from its worker); "

@@ -124,7 +124,9 @@ def test_preview_has_blobs_drawn_and_detector_is_forwarded(offline_config, fake_
         assert w.detector == {"threshold": 90, "min_area_px": 3}
         assert _cam(c.get("/api/cameras").json(), "cam3")["detector"]["threshold"] == 90
         assert c.get("/api/cameras/cam5/preview.jpg").status_code == 503  # no worker reported
-        assert c.get("/api/cameras/nope/preview.jpg").status_code == 404
+        r = c.get("/api/cameras/nope/preview.jpg")
+        assert r.status_code == 404 and "no camera 'nope'" in r.json()["detail"]
+        assert c.put("/api/cameras/nope/detector", json={"threshold": 1}).status_code == 404
 
 
 def test_scene_json_markers_labels_and_skeleton():
