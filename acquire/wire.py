@@ -40,11 +40,11 @@ DROP_CAUSES: tuple[str, ...] = ("device", "host", "detect", "network")
 
 # BlobPacket.flags bits.
 FLAG_GAP_BEFORE = 1 << 0        # one or more frames of this camera were lost just before this one
-FLAG_BLOBS_TRUNCATED = 1 << 1   # more blobs were found than the detector's max_markers; the brightest kept
+FLAG_BLOBS_TRUNCATED = 1 << 1   # more than max_markers were found: the detector tightened / kept the best
 FLAG_DETECT_FAILED = 1 << 2     # the detector raised on this frame; blobs is empty
 FLAG_TRIGGER_EMULATED = 1 << 3  # software trigger emulated on the host (the camera has no trigger node)
 FLAG_FREE_RUN = 1 << 4          # no trigger: frame numbers come from the device/host sequence
-FLAG_REPLAY = 1 << 5            # the frame comes from a recorded session or a synthetic source
+FLAG_REPLAY = 1 << 5            # the frame comes from a recorded session (file) or the synthetic cage
 
 CONTROL_COMMANDS = ("configure", "start", "stop", "set_detector", "preview", "status", "shutdown")
 

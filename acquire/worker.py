@@ -105,6 +105,7 @@ class CaptureWorker:
         self.heartbeat_s = heartbeat_s
         self.start_acquiring = start_acquiring
         self.sync_mode = sync_mode
+        self.base_flags = wire.FLAG_REPLAY if camera.backend in ("file", "synthetic") else 0
         self.drops = DropCounter()
         self.detect_ms = Window()
         self.blob_count = Window()
@@ -254,7 +255,7 @@ class CaptureWorker:
                 self.drops.drop("network" if cause == "network_trigger" else cause, delta, now)
 
     def _process(self, f: CapturedFrame) -> None:
-        flags = self.numbering.flags | (wire.FLAG_GAP_BEFORE if f.lost_before else 0)
+        flags = self.base_flags | self.numbering.flags | (wire.FLAG_GAP_BEFORE if f.lost_before else 0)
         t0 = time.perf_counter_ns()
         if f.image.size == 0 or self.detector is None:
             blobs = f.blobs if f.blobs is not None else empty_blobs()
@@ -267,6 +268,8 @@ class CaptureWorker:
                 self.detect_failures += 1
                 self.last_detect_error = f"frame {f.frame_number}: {exc}"
         detect_us = (time.perf_counter_ns() - t0) / 1000.0
+        if getattr(self.detector, "last_tighten_steps", 0):  # more than max_markers were found
+            flags |= wire.FLAG_BLOBS_TRUNCATED
         if blobs.dtype != BLOB_DTYPE:
             raise AcquisitionError(f"camera {self.camera.id}: detector returned {blobs.dtype}, not BLOB_DTYPE")
         self.frames += 1

@@ -104,3 +104,27 @@ def test_control_and_heartbeats(small_rig: Rig, render: Callable[[int], np.ndarr
         sub.close(0)
         pull.close(0)
         worker.close()
+
+
+def test_flags_for_replay_and_truncation(small_rig: Rig, zctx: zmq.Context) -> None:
+    """Three spots with max_markers 2: the packet says the detector had to cut; synthetic-backend frames are
+    flagged as not live."""
+    from dataclasses import replace
+
+    from .conftest import spot_image
+
+    cam = replace(small_rig.cameras[0], detector={"threshold": 40, "min_area_px": 2, "max_markers": 2})
+    img = np.maximum(np.maximum(spot_image(30, 30), spot_image(80, 60)), spot_image(120, 90))
+    pull = zctx.socket(zmq.PULL)
+    pull.setsockopt(zmq.LINGER, 0)
+    port = pull.bind_to_random_port("tcp://127.0.0.1")
+    worker = CaptureWorker(cam, MemorySource(cam, 100.0, lambda _s: img, n_frames=3), Detector.from_camera(cam),
+                           sync_mode="freerun", fps=100.0, ctx=zctx, blobs_endpoint=f"tcp://127.0.0.1:{port}",
+                           control_bind=None)
+    worker.run()
+    worker.close()
+    packets = [wire.decode(pull.recv_multipart()) for _ in range(3) if pull.poll(1000)]
+    pull.close(0)
+    assert len(packets) == 3
+    assert all(p.blobs.size == 2 and p.flags & wire.FLAG_BLOBS_TRUNCATED for p in packets)
+    assert all(p.flags & wire.FLAG_REPLAY and p.flags & wire.FLAG_FREE_RUN for p in packets)
