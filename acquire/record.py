@@ -29,7 +29,7 @@ import zmq
 
 from . import wire
 from .errors import AcquisitionError, CagecapError, SessionError
-from .rig import Rig, load_rig, save_rig
+from .rig import load_rig, save_rig
 from .session import SessionWriter
 from .trigger import TriggerSpec, run_trigger
 from .worker import RecordSpec, WorkerSpec, run_worker
@@ -239,7 +239,8 @@ def _shutdown(ctx: zmq.Context, endpoint: str, timeout_ms: int = 2000) -> bool:
         req.close(0)
 
 
-def summary(results: dict[str, CameraResult], rig: Rig | None = None) -> str:
+def summary(results: dict[str, CameraResult]) -> str:
+    """One line per camera: frames and drops by cause."""
     lines = []
     for r in results.values():
         drops = ", ".join(f"{k} {v}" for k, v in r.drops.items() if v) or "none"
