@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import threading
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -27,7 +27,7 @@ from .jobs import Job, JobRunner
 from .pipeline import Pipeline, PipelineEndpoints
 from .schemas import ReplayRequest, StartSession
 from .state import SessionInfo, SessionMachine, SessionState, TransitionError
-from .supervisor import ProcessEvent, Supervisor
+from .supervisor import Supervisor
 
 TRACKER_POLL_S = 0.5
 
@@ -50,15 +50,6 @@ class ServerConfig:
     extra_tracker_args: tuple[str, ...] = ()
     live_hz: float = 30.0
     worker_start_timeout_s: float = 30.0
-
-
-@dataclass
-class _Events:
-    items: list[dict] = field(default_factory=list)
-
-    def add(self, ev: ProcessEvent) -> None:
-        self.items.append(ev.to_dict())
-        del self.items[:-200]
 
 
 class Controller:
@@ -84,8 +75,7 @@ class Controller:
         self.aggregator = Aggregator(self.rig.camera_ids, self.endpoints.stats_bind, self.endpoints.frames_connect,
                                      remote=self.remote_cameras, context=self._ctx,
                                      on_new_worker=self._on_new_worker)
-        self._events = _Events()
-        self.supervisor = Supervisor(self.run_dir / "logs", on_event=self._events.add)
+        self.supervisor = Supervisor(self.run_dir / "logs")
         self.jobs = JobRunner(self.run_dir / "replays")
         self.control = ControlClient(self._ctx)
         self.pipeline = Pipeline(self.rig, self.endpoints, self.local_cameras, self.supervisor,
@@ -136,7 +126,7 @@ class Controller:
             "rig": self._rig_info,
             "session": _session_dict(sess), "last_session": _session_dict(m.last_session),
             "uptime_s": round(time.monotonic() - self.started_mono, 3), "started_ns": self.started_ns,
-            "processes": self.process_status(), "process_events": self._events.items[-50:],
+            "processes": self.process_status(), "process_events": self.supervisor.events()[-50:],
             "local_cameras": list(self.local_cameras), "remote_cameras": list(self.remote_cameras),
             "endpoints": self.endpoints.public(), "messages": self.aggregator.counters(),
             "sessions_dir": str(self.sessions_dir),
@@ -183,6 +173,11 @@ class Controller:
                 self._relaunch(record_to=path)
         except Exception as exc:  # noqa: BLE001 -- any failure must leave the machine in ERROR, then re-raise
             self.machine.fail(f"start of {req.name!r} failed: {exc}")
+            if req.record:  # do not leave workers recording a session that is not running
+                try:
+                    self._relaunch(record_to=None)
+                except (CagecapError, OSError):
+                    pass  # the process table and the logs tell the rest
             raise
         self.machine.finish_start()
         return self.status()
