@@ -154,7 +154,10 @@ class Tracker:
             # the region grows with the gap (prediction error grows with it), but slowly: a lost
             # marker must not be handed a neighbour's point
             base = cfg.search_3d_mm * (1.0 + 0.25 * self.missing[unl])
-            for radius in (base, base * cfg.search_scale):
+            # enlarged regions are for tracks whose motion is unknown: a track with a measured
+            # velocity is predicted to a few mm, and a neighbour 40 mm away is not it
+            wide = base * np.where(own[unl], 1.0, cfg.search_scale)
+            for radius in (base, wide):
                 todo = unl[~linked[unl]]
                 free = np.flatnonzero(~taken)
                 if todo.size == 0 or free.size == 0:
