@@ -126,8 +126,14 @@ setInterval(() => {  // round-robin: about 2 previews per camera per second for 
 }, 60);
 
 // -- status, session controls ---------------------------------------------------------------------
+const restartsSeen = new Map();
 function renderStatus(s) {
   status = s;
+  for (const p of s.processes) {  // tell the operator when the supervisor had to restart something
+    const before = restartsSeen.get(p.name);
+    if (before !== undefined && p.restarts > before) say(`${p.name} crashed (exit ${p.last_returncode}) and was restarted`);
+    restartsSeen.set(p.name, p.restarts);
+  }
   $("#rig-name").textContent = `${s.rig.name} · ${s.rig.cameras.length} cameras · ${s.rig.fps} Hz · ${s.rig.sync}`;
   const b = $("#state"); b.textContent = s.state; b.dataset.state = s.state;
   const sess = s.session;
