@@ -128,9 +128,21 @@ class TriggerListener:
                     self.numbering.fired(msg.number)
                     self.source.fire_trigger(msg.number)
                 else:
-                    self.numbering.arrived(msg.number, time.monotonic_ns())
+                    now = time.monotonic_ns()
+                    self.numbering.arrived(msg.number, trigger_time(msg.time_ns, now, self.numbering.period_ns))
         finally:
             sock.close(0)
+
+
+def trigger_time(sent_wall_ns: int, arrival_mono_ns: int, period_ns: float, max_correction: float = 2.0) -> int:
+    """When a trigger was sent, on this host's monotonic clock.
+
+    The master's wall-clock stamp, converted, undoes the listener's scheduling delay; it is trusted
+    up to ``max_correction`` periods before the arrival (clocks of other hosts may be off) and never
+    after it.
+    """
+    sent_mono = sent_wall_ns - (time.time_ns() - time.monotonic_ns())
+    return int(min(arrival_mono_ns, max(sent_mono, arrival_mono_ns - max_correction * period_ns)))
 
 
 class SequenceNumbering:

@@ -16,6 +16,7 @@ import math
 import queue
 import threading
 import time
+from collections import deque
 from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass, field
 from typing import Any
@@ -237,3 +238,50 @@ def from_storable(image: np.ndarray, pixel_format: str) -> np.ndarray:
     if pixel_format in codes and image.ndim == 3 and image.shape[2] == 3:
         return cv2.cvtColor(image, codes[pixel_format])
     return image
+
+
+class CaptureClock:
+    """Capture times of frames from a camera that has no usable clock, from their frame ids.
+
+    A frame reaches the host some latency after its capture; the least-delayed recent frames bound
+    it.  The device period is fitted to the least-delayed 30 % of the last ``window_s`` of (id,
+    arrival) pairs (a nominal rate is often a few % off: Viky asked for 100 Hz runs at 95-98 Hz), and
+    frame i was captured at about ``min_j(arrival_j + (i - id_j) * period)``.  A burst of frames
+    fetched late after a stall thus gets the capture times it had, not its arrival; never later
+    than the frame's own arrival.
+    """
+
+    def __init__(self, rate_hz: float, window_s: float = 2.0, refit_every: int = 16):
+        self.nominal_ns = 1e9 / rate_hz
+        self.period_ns = self.nominal_ns
+        self.window_ns = int(window_s * 1e9)
+        self.refit_every = refit_every
+        self._hist: deque[tuple[int, int]] = deque()  # (frame id, arrival ns)
+        self._n = 0
+
+    def reset(self) -> None:
+        self._hist.clear()
+        self.period_ns = self.nominal_ns
+
+    def _refit(self) -> None:
+        ids = np.fromiter((h[0] for h in self._hist), np.float64, len(self._hist))
+        arr = np.fromiter((h[1] for h in self._hist), np.float64, len(self._hist))
+        if ids.size < 20 or ids[-1] - ids[0] < 20:
+            return
+        arr = arr - arr[0]
+        slope, icpt = np.polyfit(ids, arr, 1)
+        low = arr - (icpt + slope * ids) <= np.percentile(arr - (icpt + slope * ids), 30)
+        if np.count_nonzero(low) >= 10 and np.ptp(ids[low]) >= 10:
+            slope = np.polyfit(ids[low], arr[low], 1)[0]
+        self.period_ns = float(np.clip(slope, 0.5 * self.nominal_ns, 2.0 * self.nominal_ns))
+
+    def capture_ns(self, frame_id: int, arrival_mono_ns: int) -> int:
+        self._hist.append((frame_id, arrival_mono_ns))
+        while self._hist and self._hist[0][1] < arrival_mono_ns - self.window_ns:
+            self._hist.popleft()
+        self._n += 1
+        if self._n % self.refit_every == 0:
+            self._refit()
+        p = self.period_ns
+        best = min(a - i * p for i, a in self._hist)
+        return int(min(arrival_mono_ns, best + frame_id * p))

@@ -17,6 +17,7 @@ import os
 import signal
 import time
 from collections.abc import Mapping
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -24,7 +25,7 @@ import numpy as np
 
 from ..errors import AcquisitionError, ConfigError
 from ..rig import CameraConfig, SyncConfig
-from .base import NAN, CameraSource, Capabilities, CapturedFrame, stamp
+from .base import NAN, CameraSource, Capabilities, CaptureClock, CapturedFrame, stamp
 
 POLL_S = 0.0005  # sleep between buffer polls (releases the GIL); adds at most this latency
 VIKY = "viky"  # `cti: viky` = the simulator shipped inside the genicam wheel
@@ -86,6 +87,7 @@ class GenICamSource(CameraSource):
         self._underrun0 = 0
         self._trigger_node: Any = None
         self._info: dict[str, str] = {}
+        self._clock: CaptureClock | None = None
         self._started = False
 
     # -- lifecycle -------------------------------------------------------------------------------
@@ -147,6 +149,8 @@ class GenICamSource(CameraSource):
         except Exception as exc:
             raise AcquisitionError(f"camera {self.camera_id}: AcquisitionStart failed: {exc}") from exc
         self._started = True
+        if self._clock is not None:
+            self._clock.reset()
 
     def stop(self) -> None:
         if self._ia is not None and self._started:
@@ -219,7 +223,9 @@ class GenICamSource(CameraSource):
         if rate is not None and mode != "hardware":
             if nodes.has_node("AcquisitionFrameRateEnable"):
                 self._set("AcquisitionFrameRateEnable", True)
-            self._set("AcquisitionFrameRate", float(rate))
+            if self._set("AcquisitionFrameRate", float(rate)) and mode == "software" and self._trigger_node is None:
+                # emulated trigger: capture times from frame ids at the device rate (no device clock on our host)
+                self._clock = CaptureClock(float(rate))
         if "buffer_mode" in self.opts:
             ds = self._ia._data_streams[0].node_map  # harvesters exposes no public handle for this node map
             if ds.has_node("StreamBufferHandlingMode"):
@@ -312,8 +318,11 @@ class GenICamSource(CameraSource):
             self._underrun0 = underrun
         if np.isnan(exposure) and self.config.exposure_us is not None:
             exposure = float(self.config.exposure_us)
-        return stamp(image, frame_id - self._first_id, device_ns=dev_ns, exposure_us=exposure,
-                     lost_before=lost, device_frame_id=frame_id)
+        f = stamp(image, frame_id - self._first_id, device_ns=dev_ns, exposure_us=exposure,
+                  lost_before=lost, device_frame_id=frame_id)
+        if self._clock is not None:
+            f = replace(f, capture_monotonic_ns=self._clock.capture_ns(frame_id, f.host_monotonic_ns))
+        return f
 
 
     def _poll(self, timeout_s: float) -> Any:
