@@ -27,6 +27,7 @@ from acquire.errors import ConfigError
 from track.skeleton import Skeleton
 
 _YAWS = 48
+_TRUNC_MM = 40.0
 
 
 @dataclass(frozen=True)
@@ -124,16 +125,24 @@ def associate(X: np.ndarray, groups: Sequence[np.ndarray], skeleton: Skeleton, r
 
 def _costs(Xf: np.ndarray, seen: np.ndarray, groups: Sequence[np.ndarray], lines: np.ndarray, owner: np.ndarray,
            n_joints: int) -> np.ndarray:
-    """-> (G, J) mean distance of each group's visible markers to each joint's bones (inf if unseen)."""
+    """-> (G, J) distance of each group's centroid to each joint's bones (inf if unseen).
+
+    The centroid, not the markers: markers stand off the bone on all sides, their centroid lies
+    near the bone, which makes the cost far more selective (left/right, front/back)."""
     C = np.full((len(groups), n_joints), np.inf)
+    cents = []
+    rows = []
     for gi, g in enumerate(groups):
         v = g[seen[g]]
-        if v.size == 0:
-            continue
-        d = _point_segment_distance(Xf[v], lines)            # (n, L)
-        per_joint = np.full((v.size, n_joints), np.inf)
-        np.minimum.at(per_joint.T, owner, d.T)
-        C[gi] = per_joint.mean(axis=0)
+        if v.size:
+            cents.append(Xf[v].mean(axis=0))
+            rows.append(gi)
+    if not rows:
+        return C
+    d = _point_segment_distance(np.array(cents), lines)       # (n, L)
+    per_joint = np.full((len(rows), n_joints), np.inf)
+    np.minimum.at(per_joint.T, owner, d.T)
+    C[rows] = per_joint
     return C
 
 
@@ -148,30 +157,32 @@ def _assign(Xf, seen, groups, lines, owner, can, n_joints) -> tuple[float, np.nd
     assign = np.argmin(Cf, axis=1)              # groups left over by a one-to-one match: nearest segment
     assign[r] = c
     sizes = np.array([g.size for g in groups], dtype=np.float64)
-    total = float(np.sum(Cf[np.arange(len(groups)), assign] * sizes) / sizes.sum())
+    # truncated: a limb held away from the rest pose costs at most _TRUNC_MM, so the heading is
+    # decided by the parts that match (the feet point forward, which tells left from right)
+    per = np.minimum(Cf[np.arange(len(groups)), assign], _TRUNC_MM)
+    total = float(np.sum(per * sizes) / sizes.sum())
     return total, assign
 
 
 def _mean_residual(Xf, seen, groups, assign, lines, owner) -> np.ndarray:
-    """Mean offset from each assigned marker's closest bone point to the marker, minus the mean
-    bone-to-marker standoff (markers sit outside the bones in every direction, so this is small)."""
+    """Mean offset from each assigned group's closest bone point to the group's centroid: the
+    translation that best fits the template to the assignment."""
     res = []
     for g, j in zip(groups, assign):
         v = g[seen[g]]
         L = lines[owner == j]
         if v.size == 0 or L.size == 0:
             continue
+        c = Xf[v].mean(axis=0)
         a, b = L[:, 0], L[:, 1]
         ab = b - a
-        den = np.maximum(np.einsum("li,li->l", ab, ab), 1e-9)
-        t = np.clip(np.einsum("nli,li->nl", Xf[v][:, None] - a[None], ab) / den, 0, 1)
-        cl = a[None] + t[..., None] * ab[None]
-        d = np.linalg.norm(Xf[v][:, None] - cl, axis=-1)
-        k = np.argmin(d, axis=1)
-        res.append(Xf[v] - cl[np.arange(v.size), k])
+        t = np.clip(np.einsum("li,li->l", c - a, ab) / np.maximum(np.einsum("li,li->l", ab, ab), 1e-9), 0, 1)
+        cl = a + t[:, None] * ab
+        k = int(np.argmin(np.linalg.norm(c - cl, axis=1)))
+        res.append(c - cl[k])
     if not res:
         return np.zeros(3)
-    return np.concatenate(res).mean(axis=0)
+    return np.mean(res, axis=0)
 
 
 # ---------------------------------------------------------------- mapping file
