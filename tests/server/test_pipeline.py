@@ -137,7 +137,9 @@ def test_synthetic_session_live_record_replay(tmp_path, endpoints):
         names = {f["name"] for f in done["files"]}
         assert {"markers.c3d", "markers.csv", "report.json"} <= names
         report = done["report"]
-        assert set(report["cameras"]) == set(CAMS) if isinstance(report.get("cameras"), dict) else True
+        assert report["format"] == "cagecap.report" and set(report["cameras"]) == set(CAMS)
+        assert report["frames"]["assembled"] >= 30
+        assert all(report["cameras"][cam]["frames_received"] >= 25 for cam in CAMS)
         text = c.get(f"/api/jobs/{job['id']}/files/markers.csv").text
         rows_csv = list(csv.DictReader(io.StringIO(text)))
         assert rows_csv and set(rows_csv[0]) >= {"frame", "label", "x", "y", "z", "residual", "cameras"}
