@@ -27,6 +27,7 @@ from .controller import Controller, UnknownCamera
 from .jobs import JobNotFound
 from .schemas import ReplayRequest, StartSession
 from .security import TokenPolicy, cross_site, host_allowed
+from .state import TransitionError
 
 STATIC = Path(__file__).resolve().parent / "static"
 STATS_EVERY_S = 0.25  # camera table to WebSocket clients at 4 Hz; 3D frames at live_hz
@@ -169,8 +170,6 @@ def create_app(make_controller: Callable[[], Controller], policy: TokenPolicy,
                 body["problems"] = exc.problems
             return JSONResponse(body, status_code=status)
         return handler
-
-    from .state import TransitionError
 
     app.add_exception_handler(TransitionError, _error(409))
     app.add_exception_handler(ConfigError, _error(422))
