@@ -86,9 +86,10 @@ def associate(X: np.ndarray, groups: Sequence[np.ndarray], skeleton: Skeleton, r
                                      [int(np.argmax(counts[: max(F // 20, 1)]))]]))
     grouped = [g for g in groups if g.size]
     coarse: list[tuple[float, int, np.ndarray]] = []      # (cost, frame, template joints)
+    enough = 0.5 * max(int(counts.max()), 1)
     for f in cand:
         vis = seen[f]
-        if vis.sum() < 0.5 * M:
+        if vis.sum() < enough:
             continue
         P = X[f, vis]
         extent = P[:, 2].max() - P[:, 2].min()

@@ -35,7 +35,7 @@ from .globalfit import SolveConfig, fit_all_frames, fit_distances, solve_points
 from .kinematics import Kinematics
 from .local import JointSpec, LocalResult, local_joints
 from .model import ActorModel, body_from_markers
-from .segmentation import Segmentation, SegmentationConfig, segment_markers
+from .segmentation import Segmentation, SegmentationConfig, segment_markers, stitch_fragments
 
 _TWIST_PRIOR = 20.0  # mm/rad
 
@@ -158,6 +158,7 @@ def build_model(X: np.ndarray, labels: Sequence[str], template: Skeleton | None 
     if X.ndim != 3 or X.shape[1] != len(labels):
         raise TrackingError(f"build_model: trajectories {X.shape} do not match {len(labels)} labels")
     template = default_human() if template is None else template
+    X, labels = stitch_fragments(X, [str(lab) for lab in labels])
     F_all = X.shape[0]
     stride = max(1, int(np.ceil(F_all / config.max_frames)))
     frames = np.arange(0, F_all, stride)

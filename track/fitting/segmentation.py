@@ -147,3 +147,44 @@ def segment_markers(X: np.ndarray, config: SegmentationConfig = SegmentationConf
         w = (s.min() + config.weight_floor_mm) / (s + config.weight_floor_mm)
         weights[g] = w
     return Segmentation(tuple(groups), group_of, weights, mean, spread)
+
+
+def stitch_fragments(X: np.ndarray, labels: list[str], max_gap_frames: int = 20, max_jump_mm: float = 30.0,
+                     ) -> tuple[np.ndarray, list[str]]:
+    """(F, M, 3) mm trajectories whose markers may have been lost and found again under new labels
+    -> (F, M', 3), M' labels: a trajectory that starts within ``max_gap_frames`` after another one
+    ended, near where that one was heading, continues it (greedy, nearest first).  The label of
+    the first fragment is kept.  Never merges trajectories that overlap in time."""
+    F, M, _ = X.shape
+    seen = np.all(np.isfinite(X), axis=2)
+    has = seen.any(axis=0)
+    first = np.where(has, np.argmax(seen, axis=0), F)
+    last = np.where(has, F - 1 - np.argmax(seen[::-1], axis=0), -1)
+    cand = []
+    for a in np.flatnonzero(has):
+        fa = int(last[a])
+        pa = X[fa, a]
+        va = pa - X[fa - 1, a] if fa >= 1 and seen[fa - 1, a] else np.zeros(3)
+        for b in np.flatnonzero(has & (first > fa) & (first <= fa + max_gap_frames)):
+            fb = int(first[b])
+            d = float(np.linalg.norm(X[fb, b] - (pa + va * (fb - fa))))
+            if d <= max_jump_mm:
+                cand.append((d, int(a), int(b)))
+    cand.sort()
+    nxt: dict[int, int] = {}
+    prv: dict[int, int] = {}
+    for _, a, b in cand:
+        if a not in nxt and b not in prv:
+            nxt[a], prv[b] = b, a
+    keep, out = [], []
+    for a in range(M):
+        if a in prv:
+            continue
+        traj = X[:, a].copy()
+        k = a
+        while k in nxt:
+            k = nxt[k]
+            traj = np.where(seen[:, k, None], X[:, k], traj)
+        keep.append(labels[a])
+        out.append(traj)
+    return (np.stack(out, axis=1) if out else np.zeros((F, 0, 3))), keep
