@@ -64,7 +64,7 @@ def write_bvh(path: str | Path, skeleton: Skeleton, poses: np.ndarray, fps: floa
         Rl = _C @ Rl @ _C.T
         ang = np.degrees(_unwrap(euler_zxy(Rl)))
         if p < 0:
-            cols.append((t[:, j] @ _C.T))
+            cols.append(t[:, j] @ _C.T)
         cols.append(ang)
     motion = np.concatenate(cols, axis=1) if cols else np.zeros((F, 0))
 
