@@ -110,8 +110,10 @@ def run_server(args: argparse.Namespace, demo: bool) -> int:
         print(f"API docs:  {url.split('#')[0]}docs    metrics: {url.split('#')[0]}metrics", flush=True)
         if ctl.remote_cameras:
             ep = ctl.endpoints.public()
+            trig = f" --trigger {ep['trigger']}" if ctl.rig.sync.mode == "software" else ""
             print(f"remote workers: cagecap worker --rig RIG --cameras CAM --connect {ep['blobs']} "
-                  f"--stats {ep['stats']}  (use this host's address)", flush=True)
+                  f"--stats {ep['stats']}{trig} --control 'tcp://*:0'  (with this host's address for *)",
+                  flush=True)
         print("stop with Ctrl-C", flush=True)
 
     app = create_app(lambda: controller, policy, on_ready=ready, bind_host=args.host)
