@@ -6,7 +6,7 @@ with extra columns ``device_timestamp_ns,device_frame,trigger,exposure_us``), wa
 worker is acquiring, then drives the take: in software sync it runs the trigger master for
 ``seconds * fps`` numbered triggers (frame number = trigger number on every camera); in hardware
 sync and free run the workers simply record for ``seconds``.  Then it shuts the workers down over
-their control sockets and reports per-camera frames and drops by cause.
+their control sockets and reports per-camera frames and drops by cause (also in SESSION/capture.json).
 
 PNG, not video: a killed worker must leave a readable session (a video container without its
 trailer is not), and PNG level 1 encodes a 1280x1024 mono frame in a few ms, in parallel with
@@ -17,7 +17,9 @@ Processes are spawned (not forked): harvesters and ZeroMQ contexts must not cros
 
 from __future__ import annotations
 
+import json
 import multiprocessing as mp
+import os
 import sys
 import threading
 import time
@@ -178,6 +180,7 @@ def run_record(job: RecordJob, on_event: Any = None) -> dict[str, CameraResult]:
             if trig_thread is not None and r.frames + sum(r.drops.values()) < n_trig:
                 # triggers the worker never heard of, after its last received one: lost on the network
                 r.drops["network"] = r.drops.get("network", 0) + n_trig - r.frames - sum(r.drops.values())
+    _write_capture_report(out, rig.sync.mode, n_trig if trig_thread is not None else None, results)
     failed = [r for r in results.values() if r.exit_code not in (0,) or r.error]
     if failed:
         lines = [f"{r.camera_id}: exit {r.exit_code}; {r.error or 'see its messages above'}" for r in failed]
@@ -185,6 +188,22 @@ def run_record(job: RecordJob, on_event: Any = None) -> dict[str, CameraResult]:
         raise err(f"recording into {out} failed for {len(failed)} camera(s) (what was written is kept):\n  "
                   + "\n  ".join(lines))
     return results
+
+
+def _write_capture_report(out: Path, sync_mode: str, triggers: int | None, results: dict[str, CameraResult]) -> None:
+    """SESSION/capture.json: how the take went per camera (frames, drops by cause, exit code).
+
+    Not part of the fixed session format (readers ignore it); written atomically, also when a camera failed.
+    """
+    report = {"format": "cagecap.capture", "version": 1, "sync": sync_mode, "triggers": triggers,
+              "cameras": {c: {"frames": r.frames, "drops": r.drops, "exit_code": r.exit_code, "error": r.error}
+                          for c, r in results.items()}}
+    tmp = out / "capture.json.tmp"
+    try:
+        tmp.write_text(json.dumps(report, indent=2) + "\n")
+        os.replace(tmp, out / "capture.json")
+    except OSError as exc:  # a full disk must not hide the recording's own error
+        print(f"cagecap record: cannot write {out / 'capture.json'}: {exc}", file=sys.stderr)
 
 
 def _bind_random(sock: zmq.Socket) -> str:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import errno
+import json
 import os
 import signal
 import subprocess
@@ -65,6 +66,9 @@ def test_record_viky_rig(tmp_path: Path) -> None:
     # count nor the timing is asserted more tightly here.
     common = sorted(set.intersection(*sets))
     assert len(common) >= n_trig // 2
+    cap = json.loads((out / "capture.json").read_text())
+    assert cap["triggers"] == n_trig and cap["sync"] == "software"
+    assert {c: v["frames"] for c, v in cap["cameras"].items()} == {c: r.frames for c, r in results.items()}
 
 
 @pytest.mark.timeout(90)
