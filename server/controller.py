@@ -274,6 +274,9 @@ class Controller:
     # -- replay ----------------------------------------------------------------------------------
     def replay(self, req: ReplayRequest) -> Job:
         path = recordings.session_path(self.sessions_dir, req.session)
+        current = self.machine.session
+        if current is not None and current.record and current.path == str(path):
+            raise TransitionError(f"{req.session!r} is being recorded; stop the session before replaying it")
         if not (path / "session.json").is_file():
             raise SessionError(f"no recording named {req.session!r} under {self.sessions_dir}")
         return self.jobs.submit_replay(path, blobs=req.blobs)
