@@ -81,6 +81,10 @@ def _run(tmp_path, cfg) -> None:
         r = c.post("/api/session/start", json={"name": "viky-take", "record": True})
         assert r.status_code == 200 and r.json()["state"] == "recording", r.text
         rec_pids = {k: v["pid"] for k, v in _rows(c).items()}
+        r = c.post("/api/replay", json={"session": "viky-take"})
+        assert r.status_code == 409 and "being recorded" in r.json()["detail"]
+        listed = {x["name"]: x for x in c.get("/api/sessions").json()}
+        assert listed["viky-take"]["in_progress"]
         wait_for(lambda: all(x["frames"] > 25 for x in _rows(c).values()), timeout_s=20,
                  what="one second of recording")
         r = c.post("/api/session/stop")
