@@ -37,9 +37,10 @@ FLAG_PREDICTED = 1 << 0   # no measurement this frame: position extrapolated
 FLAG_TWO_CAMERA = 1 << 1  # reconstructed from exactly two cameras
 FLAG_NEW = 1 << 2         # first frame of this marker id
 
-_CAM_OFFSET_PX = 1.0e5
+_CAM_OFFSET_PX = 1.0e5   # separates cameras in one KD tree: no search region spans two cameras
 _FAST_RELINK_FRAMES = 2  # tracks missing longer than this are re-found in 3D only
-_AMBIGUITY_RATIO = 2.0   # a lost track takes a point only when it is this much closer than any other  # separates cameras in one KD tree: no search region spans two cameras
+_STATIC_PX = 0.5         # an unclaimed blob this close to last frame's is the same (a static reflection)
+_AMBIGUITY_RATIO = 2.0   # a lost track takes a point only when it is this much closer than any other
 
 
 @dataclass(frozen=True)
@@ -84,6 +85,7 @@ class Tracker:
         self.age = np.zeros(0, np.int64)      # measured frames
         self.confirmed = np.zeros(0, bool)
         self.frames = 0
+        self._duds: list[np.ndarray] | None = None  # last frame's unclaimed blobs, if they explained nothing
 
     @property
     def n_tracks(self) -> int:
@@ -146,7 +148,13 @@ class Tracker:
         if cfg.min_cameras > 2:
             r_near = cfg.search_3d_mm * cfg.search_scale * (1.0 + 0.25 * self.missing[unl])
             near = (pred[unl], r_near)
-        new = reconstruct(cams, cfg, xn, avail, min_support=2 if cfg.two_camera else cfg.min_cameras, near=near)
+        left = [up[k][avail[k]] for k in range(C)]
+        if not np.any(self.missing[unl] == 0) and self._same_leftovers(left):
+            new = Points.empty(C)  # the same unexplained blobs as last frame (static reflections)
+        else:
+            new = reconstruct(cams, cfg, xn, avail, min_support=2 if cfg.two_camera else cfg.min_cameras,
+                              near=near)
+        self._duds = left if new.X.shape[0] == 0 else None
         new = self._drop_duplicates(new, X[linked])
         # 3: 3D tracking of the unlinked tracks against the new points, then with enlarged regions
         taken = np.zeros(new.X.shape[0], bool)
@@ -187,6 +195,22 @@ class Tracker:
         # 4: what is still missing is predicted (or ends); new points start tracks
         self._update(X, obs, res, linked, up)
         return self._births_and_output(new, taken, up, pred)
+
+    def _same_leftovers(self, left: list[np.ndarray]) -> bool:
+        """Every unclaimed blob sits (within 0.5 px) where an unclaimed blob that explained nothing
+        sat last frame: reconstruction would find nothing again, so it is skipped."""
+        duds = self._duds
+        if duds is None:
+            return False
+        for now, before in zip(left, duds):
+            if now.shape[0] == 0:
+                continue
+            if before.shape[0] == 0:
+                return False
+            d, _ = cKDTree(before).query(now, k=1)
+            if np.any(d > _STATIC_PX):
+                return False
+        return True
 
     def _unambiguous(self, a: np.ndarray, todo: np.ndarray, free: np.ndarray, pred: np.ndarray,
                      Xn: np.ndarray) -> np.ndarray:
