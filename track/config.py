@@ -69,8 +69,8 @@ class TrackerConfig:
 
 TRACKER_KEYS = tuple(f.name for f in fields(TrackerConfig))
 
-_POSITIVE = ("two_camera_jump_mm", "two_camera_residual_px", "blob_sigma_px", "epipolar_px", "reprojection_px", "outlier_ratio",
-             "outlier_floor_px", "search_2d_px", "search_3d_mm", "correlation_radius_mm",
+_POSITIVE = ("two_camera_jump_mm", "two_camera_residual_px", "blob_sigma_px", "epipolar_px", "reprojection_px",
+             "outlier_ratio", "outlier_floor_px", "search_2d_px", "search_3d_mm", "correlation_radius_mm",
              "max_speed_mm_per_frame", "deadline_periods")
 
 
