@@ -191,6 +191,12 @@ class Aggregator:
         with self._lock:
             return [_camera_row(c, now) for c in self.cameras.values()]
 
+    def latest(self, cam_id: str) -> tuple[wire.WorkerStats | None, int, int]:
+        """(last heartbeat, tracker late count, tracker missing count) of a camera."""
+        with self._lock:
+            cam = self.cameras.get(cam_id)
+            return (None, 0, 0) if cam is None else (cam.stats, cam.late, cam.missing)
+
     def pids(self) -> dict[str, int]:
         with self._lock:
             return {c: e.stats.pid for c, e in self.cameras.items() if e.stats is not None}

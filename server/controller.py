@@ -6,6 +6,8 @@ Python so that it is testable without HTTP and owns every resource through ``clo
 
 from __future__ import annotations
 
+import json
+import os
 import threading
 import time
 from dataclasses import dataclass
@@ -30,6 +32,7 @@ from .state import SessionInfo, SessionMachine, SessionState, TransitionError
 from .supervisor import Supervisor
 
 TRACKER_POLL_S = 0.5
+FINAL_HEARTBEAT_S = 0.3
 
 
 class UnknownCamera(CagecapError):
@@ -82,6 +85,7 @@ class Controller:
                                  worker_args=config.extra_worker_args, tracker_args=config.extra_tracker_args)
         self._detector_overrides: dict[str, dict[str, Any]] = {}
         self._rig_info = rig_summary(self.rig)
+        self._late_at_start: dict[str, int] = {}
         self._stop = threading.Event()
         self._poller = threading.Thread(target=self._poll_tracker, name="cagecap-tracker-poll", daemon=True)
 
@@ -187,7 +191,6 @@ class Controller:
         try:
             if info.record:
                 self._relaunch(record_to=None)
-                self.pipeline.finish_recording(Path(info.path or ""))
         except Exception as exc:  # noqa: BLE001
             self.machine.fail(f"stop of {info.name!r} failed: {exc}")
             raise
@@ -204,16 +207,48 @@ class Controller:
         if not self.config.launch:
             return
         if self._stop.is_set():  # shutting down: stopping the workers closes their recordings
-            self.supervisor.stop_many([f"worker-{cam}" for cam in self.local_cameras])
+            old = self.aggregator.pids()
+            codes = self.pipeline.stop_workers()
+            if record_to is None and self.machine.session is not None and self.machine.session.path:
+                self._write_capture_report(Path(self.machine.session.path), old, codes)
             return
         old = self.aggregator.pids()
-        self.pipeline.relaunch_workers(record_to=record_to)
+        codes = self.pipeline.stop_workers()
+        recording = self.machine.session.path if self.machine.session and self.machine.session.record else None
+        if record_to is None and recording:
+            self._write_capture_report(Path(recording), old, codes)
+        self.pipeline.start_workers(record_to)
         if record_to is None:
             return
+        self._late_at_start = {c: self.aggregator.latest(c)[1] for c in self.local_cameras}
         late = self.aggregator.wait_running(self.local_cameras, old, self.config.worker_start_timeout_s)
         if late:
             raise AcquisitionError(f"camera(s) {', '.join(late)} did not start within "
                                    f"{self.config.worker_start_timeout_s:g} s; see {self.run_dir / 'logs'}")
+
+    def _write_capture_report(self, path: Path, pids: dict[str, int], codes: dict[str, int | None]) -> None:
+        """SESSION/capture.json (as ``cagecap record`` writes it): per camera the recording workers'
+        frames and drops by cause, from their last heartbeat (sent on exit), and the tracker's late
+        packets during the take."""
+        time.sleep(FINAL_HEARTBEAT_S)  # the exiting workers' last heartbeats are in flight
+        cams: dict[str, Any] = {}
+        for cam in self.local_cameras:
+            s, late, _ = self.aggregator.latest(cam)
+            mine = s is not None and s.pid == pids.get(cam)
+            drops = {k: int(s.drops.get(k, 0)) for k in wire.DROP_CAUSES} if mine and s is not None else {}
+            if mine:
+                drops["late"] = max(0, late - self._late_at_start.get(cam, late))
+            cams[cam] = {"frames": int(s.frames) if mine and s is not None else None, "drops": drops,
+                         "exit_code": codes.get(cam), "error": (s.error if mine and s is not None else
+                                                                "no final heartbeat from the recording worker")}
+        report = {"format": "cagecap.capture", "version": 1, "sync": self.rig.sync.mode, "triggers": None,
+                  "cameras": cams, "written_by": "cagecap serve"}
+        try:
+            tmp = path / "capture.json.tmp"
+            tmp.write_text(json.dumps(report, indent=2) + "\n")
+            os.replace(tmp, path / "capture.json")
+        except OSError:
+            pass  # a full disk must not hide the recording itself; the session stays readable
 
     def _on_new_worker(self, cam_id: str, endpoint: str) -> None:
         """A worker (re)started, e.g. for a recording: give it the detector changes made live."""

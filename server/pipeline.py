@@ -132,10 +132,11 @@ class Pipeline:
         for cam in self.local_cameras:
             self.supervisor.start(self.worker_spec(cam, record_to))
 
-    def relaunch_workers(self, record_to: Path | None) -> None:
-        self.supervisor.stop_many([f"worker-{cam}" for cam in self.local_cameras])
+    def stop_workers(self) -> dict[str, int | None]:
+        """Stop every local worker (a recording worker closes its files on the way); camera -> exit code."""
+        codes = self.supervisor.stop_many([f"worker-{cam}" for cam in self.local_cameras])
+        return {name.removeprefix("worker-"): rc for name, rc in codes.items()}
+
+    def start_workers(self, record_to: Path | None) -> None:
         for cam in self.local_cameras:
             self.supervisor.start(self.worker_spec(cam, record_to))
-
-    def finish_recording(self, path: Path) -> None:
-        """Nothing to do when each worker finalises its own camera folder on exit."""

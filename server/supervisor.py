@@ -123,8 +123,8 @@ class Supervisor:
             names = list(self._procs)
         self.stop_many(names, timeout_s)
 
-    def stop_many(self, names: Sequence[str], timeout_s: float = STOP_TIMEOUT_S) -> None:
-        """Stop several processes; all are signalled first so that they wind down in parallel."""
+    def stop_many(self, names: Sequence[str], timeout_s: float = STOP_TIMEOUT_S) -> dict[str, int | None]:
+        """Stop several processes (all signalled first, so they wind down in parallel); name -> exit code."""
         with self._lock:
             popens = []
             for n in names:
@@ -135,8 +135,7 @@ class Supervisor:
         for p in popens:
             if p is not None and p.poll() is None:
                 _signal(p, signal.SIGINT)
-        for n in names:
-            self.stop(n, timeout_s)
+        return {n: self.stop(n, timeout_s) for n in names}
 
     def events(self) -> list[dict]:
         with self._lock:

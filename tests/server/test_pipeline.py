@@ -124,6 +124,12 @@ def test_synthetic_session_live_record_replay(tmp_path, endpoints):
         for cam, info in rec["cameras"].items():
             assert info["frames"] >= 30 and info["images"] and info["blobs"], cam
         assert rec["cameras"][DROPPY]["missing"] > 0  # dropped frames are gaps in frames.csv
+        # SESSION/capture.json: the recording workers' own account, from their last heartbeats
+        cap = json.loads((tmp_path / "sessions" / "synth-take" / "capture.json").read_text())
+        assert cap["format"] == "cagecap.capture" and set(cap["cameras"]) == set(CAMS)
+        for cam, info in cap["cameras"].items():
+            assert info["exit_code"] == 0 and info["frames"] >= rec["cameras"][cam]["frames"] - 2, (cam, info)
+        assert cap["cameras"][DROPPY]["drops"]["device"] > 0
         listed = c.get("/api/sessions").json()
         assert [s["name"] for s in listed] == ["synth-take"]
 
