@@ -161,15 +161,15 @@ def stitch_fragments(X: np.ndarray, labels: list[str], max_gap_frames: int = 20,
     first = np.where(has, np.argmax(seen, axis=0), F)
     last = np.where(has, F - 1 - np.argmax(seen[::-1], axis=0), -1)
     cand = []
-    for a in np.flatnonzero(has):
+    for a in np.flatnonzero(has).tolist():
         fa = int(last[a])
         pa = X[fa, a]
         va = pa - X[fa - 1, a] if fa >= 1 and seen[fa - 1, a] else np.zeros(3)
-        for b in np.flatnonzero(has & (first > fa) & (first <= fa + max_gap_frames)):
+        for b in np.flatnonzero(has & (first > fa) & (first <= fa + max_gap_frames)).tolist():
             fb = int(first[b])
             d = float(np.linalg.norm(X[fb, b] - (pa + va * (fb - fa))))
             if d <= max_jump_mm:
-                cand.append((d, int(a), int(b)))
+                cand.append((d, a, b))
     cand.sort()
     nxt: dict[int, int] = {}
     prv: dict[int, int] = {}
