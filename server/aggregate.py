@@ -87,7 +87,8 @@ class Aggregator:
         self.description: Any = None      # the tracker's latest scene description (labels, models)
         self.skeleton: Any = None         # the latest fitted skeleton pose, if the tracker sends one
         self.tracker_stats: Any = None
-        self.latency = Histogram()
+        # ms, wall clock: first worker send -> published (end to end), -> frame closed (assembly), closed -> published
+        self.latency = {"end_to_end": Histogram(), "assembly": Histogram(), "processing": Histogram()}
         self._stop = threading.Event()
         self.on_new_worker = on_new_worker  # (camera, control endpoint): a worker (re)started
         self.stats_bind = stats_bind
@@ -181,8 +182,12 @@ class Aggregator:
         self.frames3d += 1
         # wall clock, both ends: the first worker's send of the frame -> the tracker's publish
         pub, sent = getattr(msg, "published_ns", 0), getattr(msg, "first_sent_ns", 0)
+        recv = getattr(msg, "received_ns", 0)
         if pub and sent and 0 <= pub - sent < 60_000_000_000:
-            self.latency.observe(np.array([(pub - sent) / 1e6]))
+            self.latency["end_to_end"].observe(np.array([(pub - sent) / 1e6]))
+            if recv and sent <= recv <= pub:
+                self.latency["assembly"].observe(np.array([(recv - sent) / 1e6]))
+                self.latency["processing"].observe(np.array([(pub - recv) / 1e6]))
 
     # -- snapshots ------------------------------------------------------------------------------
     def camera_rows(self) -> list[dict]:
@@ -239,9 +244,9 @@ class Aggregator:
             return {"messages": self.messages, "malformed": self.decoder.malformed,
                     "wrong_version": self.decoder.wrong_version, "frames3d": self.frames3d}
 
-    def latency_snapshot(self) -> Histogram:
+    def latency_snapshot(self) -> dict[str, Histogram]:
         with self._lock:
-            return Histogram(self.latency.bounds, self.latency.counts.copy(), self.latency.total, self.latency.n)
+            return {k: Histogram(h.bounds, h.counts.copy(), h.total, h.n) for k, h in self.latency.items()}
 
     def close(self) -> None:
         self._stop.set()

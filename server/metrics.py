@@ -74,10 +74,13 @@ class CagecapCollector(Collector):
         bad.add_metric(["malformed"], float(counts["malformed"]))
         bad.add_metric(["wrong_version"], float(counts["wrong_version"]))
         yield from (f3d, bad)
-        h = ctl.aggregator.latency_snapshot()
-        lat = HistogramMetricFamily("cagecap_pipeline_latency_ms",
-                                    "frame at the worker -> 3D frame published by the tracker, ms")
-        lat.add_metric([], h.buckets(), sum_value=h.total)
+        hists = ctl.aggregator.latency_snapshot()
+        lat = HistogramMetricFamily("cagecap_pipeline_latency_ms", "per 3D frame, ms (wall clock): stage="
+                                    "end_to_end (first blob packet sent by a worker -> 3D frame published), "
+                                    "assembly (-> frame complete or deadline), processing (-> published)",
+                                    labels=["stage"])
+        for stage, h in hists.items():
+            lat.add_metric([stage], h.buckets(), sum_value=h.total)
         yield lat
         restarts = CounterMetricFamily("cagecap_process_restarts", "restarts of supervised processes",
                                        labels=["process"])

@@ -155,7 +155,7 @@ class FakeTracker:
                                published_ns=now, ids=np.arange(self.n), xyz=xyz,
                                residual=np.full(self.n, 0.2), flags=np.zeros(self.n, np.uint8),
                                cameras=np.full((self.n, 1), 0xFF, np.uint8), labels=labels, n_cameras=8,
-                               cameras_reported=8)
+                               cameras_reported=8, first_sent_ns=now - 4_000_000)
             self._pub.send_multipart(wire.encode(msg))
             self.published += 1
             k += 1

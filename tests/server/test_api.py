@@ -55,7 +55,8 @@ def test_frames_counted_and_drops_attributed_by_cause(offline_config, fake_worke
         assert 'cagecap_camera_dropped_frames_total{camera="cam0",cause="device"} 3.0' in text
         assert 'cagecap_camera_dropped_frames_total{camera="cam1",cause="detect"} 5.0' in text
         assert 'cagecap_camera_fps{camera="cam0"} 100.0' in text
-        assert 'cagecap_pipeline_latency_ms_bucket' in text and "cagecap_tracked_markers" in text
+        assert 'cagecap_pipeline_latency_ms_bucket{le="+Inf",stage="end_to_end"} 0.0' in text
+        assert "cagecap_tracked_markers 0.0" in text
 
 
 def test_session_transitions_and_409(offline_config):

@@ -3,9 +3,11 @@
 from __future__ import annotations
 
 import os
+import re
 from pathlib import Path
 from types import SimpleNamespace
 
+import httpx
 import pytest
 
 from tests.server.fakes import FakeTracker
@@ -60,6 +62,20 @@ def test_dashboard_tiles_update_and_scene_draws(offline_config, endpoints, fake_
                                                                                   [0, 250, 1400], [0, -250, 1400]],
                                                          parents=[-1, 0, 1, 1]))
             wait_for(lambda: canvas.get_attribute("data-bones") == "3", what="3 bones drawn")
+            # the latency histograms fill from the Frame3D timestamps (fake: 3 ms assembly, 1 ms processing...)
+            text = httpx.get(base + "/metrics").text
+            assert 'cagecap_tracked_markers 12.0' in text
+            def metric(name: str) -> float:
+                m = re.search(re.escape(name) + r" (\S+)", text)
+                assert m, name
+                return float(m.group(1))
+
+            n = metric('cagecap_pipeline_latency_ms_count{stage="processing"}')
+            assert n > 10  # the fake tracker: sent -> 3 ms -> received -> 1 ms -> published
+            assert metric('cagecap_pipeline_latency_ms_bucket{le="1",stage="processing"}') == n
+            assert metric('cagecap_pipeline_latency_ms_bucket{le="2",stage="assembly"}') == 0
+            assert metric('cagecap_pipeline_latency_ms_bucket{le="3",stage="assembly"}') >= n
+            assert metric('cagecap_pipeline_latency_ms_bucket{le="3",stage="end_to_end"}') == 0
             # pixels: markers are drawn in colour (the background and grid are grey)
             colourful = page.evaluate("""() => { const c = document.querySelector('canvas#scene');
                 const d = c.getContext('2d').getImageData(0, 0, c.width, c.height).data; let n = 0;
