@@ -77,6 +77,7 @@ class AidedFrame:
     pose: np.ndarray
     joints: np.ndarray
     fit_rms_mm: float
+    mono_camera: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))  # (M,) camera or -1
 
     @property
     def measured(self) -> np.ndarray:
@@ -149,8 +150,9 @@ class ModelAidedTracker:
             q, rms = self._fit(q_pred, obs, st.q)
             Xf, Jf = self._markers(q)
         source = np.where(hit, SRC_TRACKED, SRC_MISSING).astype(np.int8)
+        mono_cam = np.full(M, -1, np.int64)
         if unused is not None and self.centres is not None:
-            mono = self._monocular(np.flatnonzero(~hit), Xf, Jf, unused)
+            mono, mono_cam = self._monocular(np.flatnonzero(~hit), Xf, Jf, unused)
             got = np.all(np.isfinite(mono), axis=1)
             obs[got] = mono[got]
             source[got] = SRC_MONOCULAR
@@ -175,7 +177,7 @@ class ModelAidedTracker:
         flags[newly] |= FLAG_IDENTIFIED
         st.bound = {int(t): m for m, t in enumerate(track_id) if t >= 0}
         st.q_prev, st.q = st.q, q
-        return AidedFrame(obs, source, flags, track_id, q.copy(), Jf, rms)
+        return AidedFrame(obs, source, flags, track_id, q.copy(), Jf, rms, mono_cam)
 
     # ------------------------------------------------------------------ steps
     def _markers(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -245,8 +247,8 @@ class ModelAidedTracker:
         M = self.model.n_markers
         skel = self.kin.skeleton
         empty = AidedFrame(np.full((M, 3), np.nan), np.zeros(M, np.int8), np.zeros(M, np.uint8),
-                           np.full(M, -1, np.int64), skel.zero_params(), np.full((skel.n_joints, 3), np.nan),
-                           float("nan"))
+                           np.full(M, -1, np.int64), np.full(skel.n_params, np.nan),
+                           np.full((skel.n_joints, 3), np.nan), float("nan"), np.full(M, -1, np.int64))
         if ids.size < self.config.min_fit_markers:
             return empty
         best: tuple[float, np.ndarray, np.ndarray] | None = None
@@ -330,16 +332,18 @@ class ModelAidedTracker:
         return q
 
     def _monocular(self, missing: np.ndarray, Xf: np.ndarray, Jf: np.ndarray, unused: list[np.ndarray]
-                   ) -> np.ndarray:
-        """(k,) missing markers -> (M, 3) mm ray/sphere intersections (NaN where none)."""
+                   ) -> tuple[np.ndarray, np.ndarray]:
+        """(k,) missing markers -> (M, 3) mm ray/sphere intersections (NaN where none), (M,) a camera
+        that saw each (-1 none)."""
         cfg = self.config
         M = self.model.n_markers
         out = np.full((M, 3), np.nan)
+        cam_of = np.full(M, -1, np.int64)
         if missing.size == 0 or self.centres is None or self.rotations is None:
-            return out
+            return out, cam_of
         cams = [c for c in range(len(unused)) if unused[c].shape[0]]
         if not cams:
-            return out
+            return out, cam_of
         vis = self.visible(Xf[missing], Jf[self._mj[missing]], missing, cams)      # (k, c)
         acc = np.zeros((missing.size, 3))
         cnt = np.zeros(missing.size)
@@ -380,9 +384,10 @@ class ModelAidedTracker:
                     used[k // 2] = True
                     acc[sel[s]] += P[s, k // 2, k % 2]
                     cnt[sel[s]] += 1
+                    cam_of[ms[s]] = c
         got = cnt > 0
         out[missing[got]] = acc[got] / cnt[got, None]
-        return out
+        return out, cam_of
 
     def visible(self, Xm: np.ndarray, Jm: np.ndarray, markers: np.ndarray, cams: list[int]) -> np.ndarray:
         """(k, 3) marker and (k, 3) joint positions -> (k, len(cams)) bool: the visibility test (angle
