@@ -26,7 +26,7 @@ def _tracker(args: argparse.Namespace) -> int:
 
     spec = TrackerSpec(rig_path=args.rig, blobs_endpoint=args.listen, frames_endpoint=args.publish,
                        stats_endpoint=args.stats, out=args.out, seconds=args.seconds, max_frames=args.frames,
-                       overrides=_overrides(args.set))
+                       overrides=_overrides(args.set), model=args.model)
 
     def ready(svc: Any) -> None:
         print(f"tracker: {len(svc.rig.cameras)} cameras, blobs on {svc.blobs_endpoint}, "
@@ -39,7 +39,7 @@ def _replay(args: argparse.Namespace) -> int:
     from .replay import replay
 
     report = replay(args.session, args.out, use_blobs=args.blobs, overrides=_overrides(args.set),
-                    progress=not args.no_progress)
+                    progress=not args.no_progress, model=args.model)
     fr = report["frames"]
     rp = report.get("replay", {})
     print(f"replay: {fr['assembled']} frames ({fr['complete']} complete), {report['markers']['ids']} marker ids, "
@@ -68,6 +68,8 @@ def register(sub: Any) -> None:
     p.add_argument("--seconds", type=float, default=None, help="stop after this long")
     p.add_argument("--frames", type=int, default=None, help="stop after this many frames")
     p.add_argument("--set", action="append", metavar="KEY=VALUE", help="tracker setting over the rig's (repeatable)")
+    p.add_argument("--model", default=None, help="actor model (actor.yaml from `cagecap model build`): "
+                   "model-aided tracking, model labels, skeleton (skeleton.bvh, joints.csv with --out)")
     p.set_defaults(func=_tracker)
 
     r = sub.add_parser("replay", help="replay a recorded session through the live pipeline",
@@ -78,5 +80,7 @@ def register(sub: Any) -> None:
     r.add_argument("--blobs", action="store_true", help="use the recorded blobs.csv instead of detecting again")
     r.add_argument("--set", action="append", metavar="KEY=VALUE", help="tracker setting over the rig's (repeatable)")
     r.add_argument("--no-progress", action="store_true", help="no progress bar")
+    r.add_argument("--model", default=None, help="actor model (actor.yaml): model labels, OUT/skeleton.bvh, "
+                   "OUT/joints.csv")
     r.add_argument("--json", action="store_true", help="print the report")
     r.set_defaults(func=_replay)

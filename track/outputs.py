@@ -51,9 +51,10 @@ class MarkerRecording:
         self._xyz: list[np.ndarray] = []
         self._res: list[np.ndarray] = []
         self.closed = False
+        self.names: dict[int, str] = {}  # id -> label overrides (model labels, track.fitting.hook)
 
     def label(self, ids: np.ndarray) -> list[str]:
-        return [f"{self.prefix}{int(i):04d}" for i in ids]
+        return [self.names.get(int(i), f"{self.prefix}{int(i):04d}") for i in ids]
 
     def add(self, frame: int, ids: np.ndarray, xyz: np.ndarray, residual_mm: np.ndarray,
             n_cameras: np.ndarray) -> None:
@@ -87,7 +88,7 @@ class MarkerRecording:
                   np.concatenate(self._frames) if self._frames else np.zeros(0, np.int64),
                   np.concatenate(self._ids) if self._ids else np.zeros(0, np.int64),
                   np.concatenate(self._xyz) if self._xyz else np.zeros((0, 3)),
-                  np.concatenate(self._res) if self._res else np.zeros(0), self.prefix)
+                  np.concatenate(self._res) if self._res else np.zeros(0), self.prefix, self.names)
 
     def __enter__(self) -> MarkerRecording:
         return self
@@ -97,7 +98,8 @@ class MarkerRecording:
 
 
 def write_c3d(path: str | Path, fps: float, first_frame: int, last_frame: int, frames: np.ndarray,
-              ids: np.ndarray, xyz: np.ndarray, residual_mm: np.ndarray, prefix: str = "M") -> None:
+              ids: np.ndarray, xyz: np.ndarray, residual_mm: np.ndarray, prefix: str = "M",
+              names: dict[int, str] | None = None) -> None:
     """Rows (R,) frame, (R,) id, (R, 3) mm, (R,) mm -> a C3D file, one point per id (sorted)."""
     import ezc3d
 
@@ -115,7 +117,8 @@ def write_c3d(path: str | Path, fps: float, first_frame: int, last_frame: int, f
     c = ezc3d.c3d()
     c["parameters"]["POINT"]["RATE"]["value"] = [float(fps)]
     c["parameters"]["POINT"]["UNITS"]["value"] = ["mm"]
-    c["parameters"]["POINT"]["LABELS"]["value"] = [f"{prefix}{int(i):04d}" for i in uid]
+    names = names or {}
+    c["parameters"]["POINT"]["LABELS"]["value"] = [names.get(int(i), f"{prefix}{int(i):04d}") for i in uid]
     c["parameters"]["POINT"]["DESCRIPTIONS"]["value"] = ["cagecap marker" for _ in uid]
     big = float(np.nanmax(np.abs(xyz))) if xyz.size else 1.0
     c["parameters"]["POINT"]["SCALE"]["value"] = [-max(big, 1.0) / _C3D_INT_RANGE]

@@ -117,7 +117,8 @@ def replay_rig(reader: SessionReader, source_session: Path) -> Rig:
 
 
 def replay(session: str | Path, out: str | Path, use_blobs: bool = False,
-           overrides: Mapping[str, Any] | None = None, progress: bool = True) -> dict[str, Any]:
+           overrides: Mapping[str, Any] | None = None, progress: bool = True,
+           model: str | None = None) -> dict[str, Any]:
     """Replay ``session`` into ``out`` (markers.csv, markers.c3d, report.json); returns the report."""
     from acquire.worker import WorkerSpec
 
@@ -134,7 +135,7 @@ def replay(session: str | Path, out: str | Path, use_blobs: bool = False,
         save_rig(replay_rig(reader, source), rig_path, header="written by cagecap replay")
         spec = TrackerSpec(rig_path=str(rig_path), blobs_endpoint="tcp://127.0.0.1:*", frames_endpoint="tcp://127.0.0.1:*",
                            stats_endpoint="tcp://127.0.0.1:*", out=str(out), overrides=dict(overrides or {}),
-                           session=str(reader.path), rcv_hwm=0)
+                           session=str(reader.path), rcv_hwm=0, model=model)
         ctx = zmq.Context()
         procs: list[Any] = []
         try:

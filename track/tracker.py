@@ -58,16 +58,22 @@ class TrackerSpec:
     session: str | None = None             # replay: wait for exactly the frames each camera recorded
     idle_exit_s: float | None = None       # stop when no packet came for this long (after the first)
     rcv_hwm: int = 10000
+    model: str | None = None               # actor.yaml: model-aided tracking + skeleton (track.fitting.hook)
 
 
 class Pipeline:
     """Per frame: per-camera blobs (px) -> undistorted normalised -> tracked 3D markers."""
 
-    def __init__(self, rig: Rig, cfg: TrackerConfig):
+    def __init__(self, rig: Rig, cfg: TrackerConfig, model: str | None = None):
         self.cfg = cfg
         self.cams = CameraSet.from_models(rig.models(), rig.volume_mm, cfg.volume_margin_mm)
         self.tracker = Tracker(self.cams, cfg)
         self._empty = np.zeros((0, 2))
+        self.model_stage = None
+        if model:
+            from .fitting.hook import ModelStage
+
+            self.model_stage = ModelStage(model, self.cams, float(rig.fps))
 
     def normalise(self, packets: list[wire.BlobPacket | None]) -> list[np.ndarray]:
         return [self._empty if p is None or p.blobs.size == 0 else self.cams.normalise(k, blobs_xy(p.blobs))
@@ -80,9 +86,15 @@ class Pipeline:
                 for p in packets]
 
     def process(self, frame: AssembledFrame) -> TrackFrame:
-        return self.tracker.step(self.normalise(frame.packets), self.doubtful(frame.packets))
+        xn = self.normalise(frame.packets)
+        out = self.tracker.step(xn, self.doubtful(frame.packets))
+        if self.model_stage is not None:
+            out = self.model_stage.process(frame.frame, out, xn)
+        return out
 
     def labels(self, ids: np.ndarray) -> tuple[str, ...]:
+        if self.model_stage is not None:
+            return self.model_stage.label(ids, self.cfg.label_prefix)
         return tuple(f"{self.cfg.label_prefix}{int(i):04d}" for i in ids)
 
 
@@ -94,7 +106,7 @@ class TrackerService:
         self.rig = rig or load_rig(spec.rig_path)
         self.cfg = TrackerConfig.from_mapping({**dict(self.rig.tracker), **dict(spec.overrides)},
                                               self.rig.source_path)
-        self.pipeline = Pipeline(self.rig, self.cfg)
+        self.pipeline = Pipeline(self.rig, self.cfg, spec.model)
         self.ctx = ctx
         net = self.rig.network
         expected = None
@@ -140,6 +152,8 @@ class TrackerService:
             raise
         self.recording = (MarkerRecording(spec.out, self.rig.fps, self.cfg.label_prefix, first_frame)
                           if spec.out else None)
+        if self.recording is not None and self.pipeline.model_stage is not None:
+            self.recording.names = self.pipeline.model_stage.names
         self.decoder = wire.SafeDecoder()
         self.worker_stats: dict[str, wire.WorkerStats] = {}
         self.seq = 0
@@ -314,6 +328,10 @@ class TrackerService:
         rec = getattr(self, "recording", None)
         if rec is not None and not rec.closed:
             rec.close()
+            stage = self.pipeline.model_stage
+            if stage is not None:
+                stage.write(self.spec.out or ".")
+                self.extra_report.update(stage.report())
             write_report(Path(self.spec.out or ".") / "report.json", self.report())
         for s in self.sockets:
             s.close(linger=0)
