@@ -239,9 +239,14 @@ class CaptureWorker:
 
     def _stop_acquisition(self) -> None:
         if self._acquiring.is_set():
-            with self._source_lock:
-                self._acquiring.clear()
+            self._acquiring.clear()
+            # a read() honours its 0.1 s timeout; never hang here if a backend does not
+            locked = self._source_lock.acquire(timeout=5.0)
+            try:
                 self.source.stop()
+            finally:
+                if locked:
+                    self._source_lock.release()
 
     def _account(self) -> None:
         """Fold counters written by other threads and the source into the drop counter."""

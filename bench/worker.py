@@ -40,7 +40,7 @@ class Unpaced(SyntheticSource):
         if not self._running:
             time.sleep(0.001)
             return None
-        while self.worker is not None and self.worker.frames_q.qsize() >= 2:
+        while self.worker is not None and self.worker.frames_q.qsize() >= 2 and not self.worker._stop.is_set():
             time.sleep(0.001)
         self._next_ns = 0
         return super().read(timeout_s)
