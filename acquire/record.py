@@ -156,6 +156,8 @@ def run_record(job: RecordJob, on_event: Any = None) -> dict[str, CameraResult]:
                 _check_alive(procs, latest)
             _drain(sub, decode, latest, 3.0 / rig.fps + 0.3)  # let the last frames through
         else:
+            if rig.sync.mode == "hardware":
+                say("every camera is armed (TriggerMode=On): start the sync generator now")
             t_end = time.monotonic() + job.seconds
             while time.monotonic() < t_end:
                 _drain(sub, decode, latest, 0.1)
