@@ -133,7 +133,7 @@ class Controller:
             "processes": self.process_status(), "process_events": self.supervisor.events()[-50:],
             "local_cameras": list(self.local_cameras), "remote_cameras": list(self.remote_cameras),
             "endpoints": self.endpoints.public(), "messages": self.aggregator.counters(),
-            "sessions_dir": str(self.sessions_dir),
+            "sessions_dir": str(self.sessions_dir), "notes": list(self.pipeline.notes),
         }
 
     def process_status(self) -> list[dict]:

@@ -102,6 +102,7 @@ class Pipeline:
         self.supervisor = supervisor
         self.worker_args = worker_args
         self.tracker_args = tracker_args
+        self.notes: list[str] = []  # what was not launched, and why (GET /api/status)
 
     def tracker_spec(self) -> ProcessSpec:
         argv = (sys.executable, "-m", "server.tracker_host", "--rig", self.rig_path, "--blobs", self.endpoints.blobs,
@@ -125,7 +126,13 @@ class Pipeline:
         return ProcessSpec(f"worker-{cam}", argv)
 
     def launch(self, record_to: Path | None) -> None:
-        if tracker_available():
+        if not tracker_available():
+            self.notes.append("tracker not started: track.tracker is not installed")
+        elif not all(c.calibrated for c in self.rig.cameras):
+            missing = ", ".join(c.id for c in self.rig.cameras if not c.calibrated)
+            self.notes.append(f"tracker not started: cameras {missing} have no calibration (K, dist, rvec, tvec); "
+                              "camera health and recording work without it (cagecap calibrate)")
+        else:
             self.supervisor.start(self.tracker_spec())
         if self.software_sync:
             self.supervisor.start(self.trigger_spec())

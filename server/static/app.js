@@ -245,6 +245,7 @@ async function refreshStatus() {
   try {
     const s = await (await api("GET", "/api/status")).json();
     renderStatus(s); scene.setRig(s.rig);
+    if (s.notes && s.notes.length) say(s.notes.join("; "), "info");
     renderCameras(await (await api("GET", "/api/cameras")).json());
   } catch (err) {
     say(err.status === 401 ? "this server needs a token: open the URL it printed (…/#token=…)" : `status: ${err.message}`);

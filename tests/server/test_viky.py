@@ -55,7 +55,10 @@ def _run(tmp_path, cfg) -> None:
         names = {p["name"]: p for p in c.get("/api/status").json()["processes"]}
         assert {"trigger", "worker-red", "worker-green"} <= set(names) and "worker-blue" not in names
         assert rows["blue"]["remote"] and not rows["red"]["remote"]
-        assert c.get("/api/status").json()["remote_cameras"] == ["blue"]
+        status = c.get("/api/status").json()
+        assert status["remote_cameras"] == ["blue"]
+        # Viky is not calibrated: no tracker (it could not reconstruct), said so instead of a crash loop
+        assert "tracker" not in names and any("no calibration" in n for n in status["notes"])
         f0 = rows["red"]["frames"]
         wait_for(lambda: _rows(c)["red"]["frames"] >= f0 + 10, what="red frames to advance")
 
