@@ -245,7 +245,11 @@ async function refreshStatus() {
   try {
     const s = await (await api("GET", "/api/status")).json();
     renderStatus(s); scene.setRig(s.rig);
-    if (s.notes && s.notes.length) say(s.notes.join("; "), "info");
+    if (s.notes && s.notes.length) {
+      say(s.notes.join("; "), "info");
+      const t = s.notes.find((n) => n.startsWith("tracker not started"));
+      if (t) $("#scene-info").textContent = "no tracker: " + t.split(": ").slice(1).join(": ").split(";")[0];
+    }
     renderCameras(await (await api("GET", "/api/cameras")).json());
   } catch (err) {
     say(err.status === 401 ? "this server needs a token: open the URL it printed (…/#token=…)" : `status: ${err.message}`);
