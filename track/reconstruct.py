@@ -99,12 +99,14 @@ class Points:
 
 def gather(xn: list[np.ndarray], obs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Per-camera (N_c, 2) arrays, (C, M) blob indices -> (C, M, 2) coordinates, (C, M) mask."""
-    C, M = obs.shape
-    x = np.full((C, M, 2), np.nan)
     mask = obs >= 0
-    for k in range(C):
-        if np.any(mask[k]):
-            x[k, mask[k]] = xn[k][obs[k, mask[k]]]
+    sizes = [x.shape[0] for x in xn]
+    if sum(sizes) == 0:
+        return np.full(obs.shape + (2,), np.nan), mask
+    flat = np.concatenate(xn).reshape(-1, 2)
+    offs = np.cumsum([0] + sizes[:-1])
+    x = flat[np.where(mask, obs + offs[:, None], 0)]
+    x[~mask] = np.nan
     return x, mask
 
 

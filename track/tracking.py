@@ -202,15 +202,13 @@ class Tracker:
         duds = self._duds
         if duds is None:
             return False
-        for now, before in zip(left, duds):
-            if now.shape[0] == 0:
-                continue
-            if before.shape[0] == 0:
-                return False
-            d, _ = cKDTree(before).query(now, k=1)
-            if np.any(d > _STATIC_PX):
-                return False
-        return True
+        now, before = _stack_cams(left), _stack_cams(duds)
+        if now.shape[0] == 0:
+            return True
+        if before.shape[0] == 0:
+            return False
+        d, _ = cKDTree(before).query(now, k=1, distance_upper_bound=_STATIC_PX)
+        return bool(np.all(np.isfinite(d)))
 
     def _unambiguous(self, a: np.ndarray, todo: np.ndarray, free: np.ndarray, pred: np.ndarray,
                      Xn: np.ndarray) -> np.ndarray:
@@ -364,6 +362,16 @@ class Tracker:
         res_mm = np.where(res_px >= 0, res_px * mm_per_px, -1.0)
         return TrackFrame(ids=self.ids[show].copy(), X=Xs, residual=res_px, residual_mm=res_mm,
                           cameras=cm, flags=flags[show])
+
+
+def _stack_cams(pts: list[np.ndarray]) -> np.ndarray:
+    """Per camera (N_c, 2) px -> (sum N_c, 2) with cameras moved apart (one KD tree for all)."""
+    if not pts:
+        return np.zeros((0, 2))
+    cam = np.repeat(np.arange(len(pts)), [p.shape[0] for p in pts])
+    out = np.concatenate(pts).reshape(-1, 2).copy()
+    out[:, 0] += cam * _CAM_OFFSET_PX
+    return out
 
 
 def _drop_doubtful(obs: np.ndarray, doubtful: list[np.ndarray]) -> np.ndarray:
