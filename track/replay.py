@@ -138,6 +138,7 @@ def replay(session: str | Path, out: str | Path, use_blobs: bool = False,
                            session=str(reader.path), rcv_hwm=0, model=model)
         ctx = zmq.Context()
         procs: list[Any] = []
+        restore = _interrupt_on_sigterm()
         try:
             with TrackerService(spec, ctx) as svc:
                 bar = _progress(svc.n_expected or 0, progress)
@@ -173,7 +174,23 @@ def replay(session: str | Path, out: str | Path, use_blobs: bool = False,
                     p.terminate()
                     p.join(5)
             ctx.destroy(linger=0)
+            restore()
     return report
+
+
+def _interrupt_on_sigterm() -> Any:
+    """SIGTERM (e.g. the server cancelling a replay job) ends the replay like Ctrl-C: workers are stopped."""
+    import signal
+    import threading
+
+    if threading.current_thread() is not threading.main_thread():
+        return lambda: None
+
+    def handler(signum: int, frame: Any) -> None:
+        raise KeyboardInterrupt
+
+    old = signal.signal(signal.SIGTERM, handler)
+    return lambda: signal.signal(signal.SIGTERM, old)
 
 
 def _progress(total: int, enabled: bool) -> Any:
