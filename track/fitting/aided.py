@@ -285,16 +285,26 @@ class ModelAidedTracker:
         self.state.q_prev = self.state.q  # no velocity yet
         return out
 
-    def _icp(self, q: np.ndarray, X: np.ndarray, solve: SolveConfig, gates: tuple[float, ...]) -> np.ndarray:
+    def _icp(self, q: np.ndarray, X: np.ndarray, solve: SolveConfig, gates: tuple[float, ...],
+             only: np.ndarray | None = None) -> np.ndarray:
+        """Alternate nearest-point association (Hungarian) and fit with a shrinking gate; ``only``
+        (M,) bool restricts the association to some markers (the others are held by the prior)."""
         M = self.model.n_markers
+        sel = np.arange(M) if only is None else np.flatnonzero(only)
         for gate in gates:
             Xp, _ = self._markers(q)
-            D = np.linalg.norm(X[:, None] - Xp[None], axis=2)
+            D = np.linalg.norm(X[:, None] - Xp[sel][None], axis=2)
             r, c = linear_sum_assignment(D)
             obs = np.full((M, 3), np.nan)
             keep = D[r, c] < gate
-            obs[c[keep]] = X[r[keep]]
-            q, _ = self._fit(q, obs, None, solve)
+            obs[sel[c[keep]]] = X[r[keep]]
+            if only is not None:
+                if keep.sum() < 2:
+                    break
+                q, _ = solve_points(self.kin, q[None], obs[None], self._mj, self._off, self._w, config=solve)
+                q = q[0]
+            else:
+                q, _ = self._fit(q, obs, None, solve)
         return q
 
     def _relocate_limbs(self, q: np.ndarray, X: np.ndarray, solve: SolveConfig) -> np.ndarray:
@@ -317,19 +327,26 @@ class ModelAidedTracker:
             c0 = cost(q)
             if c0 < 15.0:
                 continue
+            # a grid over the joint's rotations (all three for a leaf like the head, whose heading
+            # only its own markers fix; else the first two); the best few candidates and the
+            # current pose are each refined on the subtree (ICP), the lowest cost wins
+            axes = rots if sk.children(j).size == 0 else rots[:2]
+            n = 7 if len(axes) == 3 else 9
+            grids = [np.linspace(max(sk.lower[i], -np.pi), min(sk.upper[i], np.pi), n) for i in axes]
+            cands = []
+            for vals in np.stack(np.meshgrid(*grids, indexing="ij"), axis=-1).reshape(-1, len(axes)):
+                qq = q.copy()
+                qq[axes] = vals
+                cands.append((cost(qq), qq))
+            cands.sort(key=lambda e: e[0])
             best = (c0, q)
-            a, b = rots[0], rots[1]
-            ga = np.linspace(max(sk.lower[a], -np.pi), min(sk.upper[a], np.pi), 9)
-            gb = np.linspace(max(sk.lower[b], -np.pi), min(sk.upper[b], np.pi), 9)
-            for va in ga:
-                for vb in gb:
-                    qq = q.copy()
-                    qq[a], qq[b] = va, vb
-                    c = cost(qq)
-                    if c < best[0]:
-                        best = (c, qq)
-            q = self._icp(best[1], X, solve, (100.0, 60.0, 40.0))
-        return q
+            for _, qq in [(c0, q)] + cands[:4]:
+                qr = self._icp(qq, X, solve, (60.0, 40.0, 25.0), sub)
+                c = cost(qr)
+                if c < best[0] - 1e-9:
+                    best = (c, qr)
+            q = best[1]
+        return self._icp(q, X, solve, (40.0, 25.0))
 
     def _monocular(self, missing: np.ndarray, Xf: np.ndarray, Jf: np.ndarray, unused: list[np.ndarray]
                    ) -> tuple[np.ndarray, np.ndarray]:
