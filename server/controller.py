@@ -53,12 +53,15 @@ class ServerConfig:
     extra_tracker_args: tuple[str, ...] = ()
     live_hz: float = 30.0
     worker_start_timeout_s: float = 30.0
+    model: str | None = None                   # actor.yaml: model-aided tracking, labels, skeleton (tracker, replays)
 
 
 class Controller:
     def __init__(self, config: ServerConfig, context: zmq.Context | None = None):
         self.config = config
         self.rig: Rig = load_rig(config.rig)
+        if config.model and not Path(config.model).is_file():
+            raise ConfigError(f"--model {config.model}: no such file (build one with cagecap model build)")
         self.started_mono = time.monotonic()
         self.started_ns = time.time_ns()
         self.sessions_dir = Path(config.sessions_dir).resolve()
@@ -82,7 +85,8 @@ class Controller:
         self.jobs = JobRunner(self.run_dir / "replays")
         self.control = ControlClient(self._ctx)
         self.pipeline = Pipeline(self.rig, self.endpoints, self.local_cameras, self.supervisor,
-                                 worker_args=config.extra_worker_args, tracker_args=config.extra_tracker_args)
+                                 worker_args=config.extra_worker_args, tracker_args=config.extra_tracker_args,
+                                 model=str(Path(config.model).resolve()) if config.model else None)
         self._detector_overrides: dict[str, dict[str, Any]] = {}
         self._rig_info = rig_summary(self.rig)
         self._late_at_start: dict[str, int] = {}
@@ -314,7 +318,7 @@ class Controller:
             raise TransitionError(f"{req.session!r} is being recorded; stop the session before replaying it")
         if not (path / "session.json").is_file():
             raise SessionError(f"no recording named {req.session!r} under {self.sessions_dir}")
-        return self.jobs.submit_replay(path, blobs=req.blobs)
+        return self.jobs.submit_replay(path, blobs=req.blobs, model=self.pipeline.model)
 
     def job(self, jid: str) -> Job:
         return self.jobs.get(jid)

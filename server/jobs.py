@@ -89,10 +89,11 @@ class JobRunner:
         self._lock = threading.Lock()
         self._closed = False
 
-    def submit_replay(self, session_dir: Path, *, blobs: bool = False) -> Job:
+    def submit_replay(self, session_dir: Path, *, blobs: bool = False, model: str | None = None) -> Job:
         jid = uuid.uuid4().hex[:12]
         out = self.out_root / f"{session_dir.name}-{jid}"
-        argv = cagecap_argv("replay", str(session_dir), "--out", str(out), *(("--blobs",) if blobs else ()))
+        argv = cagecap_argv("replay", str(session_dir), "--out", str(out), *(("--blobs",) if blobs else ()),
+                            *(("--model", model) if model else ()))
         job = Job(jid, "replay", session_dir.name, out, argv)
         with self._lock:
             if self._closed:

@@ -94,7 +94,8 @@ class Pipeline:
     """Builds and (re)launches the child processes under a :class:`Supervisor`."""
 
     def __init__(self, rig: Rig, endpoints: PipelineEndpoints, local_cameras: tuple[str, ...],
-                 supervisor: Supervisor, *, worker_args: tuple[str, ...] = (), tracker_args: tuple[str, ...] = ()):
+                 supervisor: Supervisor, *, worker_args: tuple[str, ...] = (), tracker_args: tuple[str, ...] = (),
+                 model: str | None = None):
         self.rig = rig
         self.rig_path = str(rig.source_path)
         self.endpoints = endpoints
@@ -103,10 +104,12 @@ class Pipeline:
         self.worker_args = worker_args
         self.tracker_args = tracker_args
         self.notes: list[str] = []  # what was not launched, and why (GET /api/status)
+        self.model = model
 
     def tracker_spec(self) -> ProcessSpec:
         argv = (sys.executable, "-m", "server.tracker_host", "--rig", self.rig_path, "--blobs", self.endpoints.blobs,
-                "--frames", self.endpoints.frames, "--status", self.endpoints.tracker_status, *self.tracker_args)
+                "--frames", self.endpoints.frames, "--status", self.endpoints.tracker_status,
+                *(("--model", self.model) if self.model else ()), *self.tracker_args)
         return ProcessSpec("tracker", argv)
 
     @property

@@ -45,6 +45,8 @@ def _common(p: argparse.ArgumentParser) -> None:
                    help="comma-separated cameras whose workers run on other hosts and connect in")
     p.add_argument("--no-launch", action="store_true",
                    help="start no local workers or tracker (they are started elsewhere)")
+    p.add_argument("--model", help="actor model (actor.yaml from `cagecap model build`): model-aided tracking, "
+                                   "marker labels and the skeleton, live and in replays")
     p.add_argument("--log-level", default="warning", choices=("debug", "info", "warning", "error"))
 
 
@@ -89,7 +91,8 @@ def run_server(args: argparse.Namespace, demo: bool) -> int:
     # the demo runs on one machine: free ports for its ZeroMQ sockets, so it never clashes with a server
     endpoints = PipelineEndpoints.random() if demo else None
     cfg = ServerConfig(rig=args.rig, sessions_dir=args.sessions, run_dir=args.run_dir, host=args.host,
-                       port=port, launch=not args.no_launch, remote_cameras=remote, endpoints=endpoints)
+                       port=port, launch=not args.no_launch, remote_cameras=remote, endpoints=endpoints,
+                       model=args.model)
     try:
         controller = Controller(cfg)  # binds the ZeroMQ sockets: fail here with a clear message
     except BaseException:

@@ -53,6 +53,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--blobs", required=True, help="PULL bind endpoint for blob packets")
     p.add_argument("--frames", required=True, help="PUB bind endpoint for 3D frames")
     p.add_argument("--status", required=True, help="REP bind endpoint for the server's status polls")
+    p.add_argument("--model", default=None, help="actor model (actor.yaml): model-aided tracking and skeleton")
     args = p.parse_args(argv)
     stop = threading.Event()
     threads: list[threading.Thread] = []
@@ -63,8 +64,9 @@ def main(argv: list[str] | None = None) -> int:
         threads.append(t)
 
     try:
-        return run_tracker(TrackerSpec(rig_path=args.rig, blobs_endpoint=args.blobs, frames_endpoint=args.frames),
-                           on_ready=ready)
+        spec = TrackerSpec(rig_path=args.rig, blobs_endpoint=args.blobs, frames_endpoint=args.frames,
+                           **({"model": args.model} if args.model else {}))
+        return run_tracker(spec, on_ready=ready)
     except CagecapError as exc:
         print(f"tracker: error: {exc}", file=sys.stderr)
         return 2

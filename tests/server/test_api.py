@@ -181,3 +181,23 @@ def test_recording_needs_local_workers(offline_config):
         r = c.post("/api/session/start", json={"name": "take-x", "record": True})
         assert r.status_code == 409 and "cannot record" in r.json()["detail"]
         assert not (offline_config.sessions_dir / "take-x").exists()
+
+
+def test_actor_model_goes_to_the_tracker(tmp_path, offline_config):
+    from dataclasses import replace
+
+    from server.controller import Controller
+
+    model = tmp_path / "actor.yaml"
+    model.write_text("# an actor model\n")
+    ctl = Controller(replace(offline_config, model=str(model)))
+    try:
+        argv = ctl.pipeline.tracker_spec().argv
+        assert argv[argv.index("--model") + 1] == str(model.resolve())
+        assert "--trigger" in ctl.pipeline.worker_spec("cam0", None).argv  # software sync
+    finally:
+        ctl.close()
+    from acquire.errors import ConfigError
+
+    with pytest.raises(ConfigError, match="no such file"):
+        Controller(replace(offline_config, model=str(tmp_path / "missing.yaml")))
