@@ -25,7 +25,10 @@ from acquire.geometry import CameraModel, fundamental_matrix
 from .config import TrackerConfig
 from .triangulate import dlt, hartley_sturm, midpoint_multi, refine_lm, reprojection_errors
 
+_UNDISTORT_MAX_ITER = 100  # as acquire.geometry: the fixed point is run to convergence
+_UNDISTORT_EPS = 1e-15
 _BIG_N = 400  # above this many blobs, candidate pairs are built per primary camera (memory)
+_DENSE_MAX = 200_000  # up to this many query-point distances a brute-force array beats KD trees
 
 
 @dataclass(frozen=True, eq=False)
@@ -39,6 +42,8 @@ class CameraSet:
     F: np.ndarray
     sizes: np.ndarray  # (C, 2) width, height px
     volume: np.ndarray | None = None  # (2, 3) min, max mm (with margin)
+    d12: np.ndarray | None = None  # (C, 12) distortion coefficients (OpenCV order, zero padded)
+    skew: np.ndarray | None = None  # (C,) K[0, 1]
 
     @classmethod
     def from_models(cls, models: list[CameraModel] | tuple[CameraModel, ...],
@@ -57,7 +62,9 @@ class CameraSet:
         vol = None
         if volume_mm is not None:
             vol = np.array(volume_mm, dtype=np.float64) + np.array([[-margin_mm], [margin_mm]])
-        return cls(models, P, f, c, F, sizes, vol)
+        d12 = np.array([m._d12 for m in models], dtype=np.float64).reshape(C, 12)  # type: ignore[attr-defined]
+        skew = np.array([m.K[0, 1] for m in models], dtype=np.float64).reshape(C)
+        return cls(models, P, f, c, F, sizes, vol, d12, skew)
 
     @property
     def n(self) -> int:
@@ -66,6 +73,47 @@ class CameraSet:
     def normalise(self, cam: int, uv: np.ndarray) -> np.ndarray:
         """(N, 2) raw px of camera ``cam`` -> (N, 2) ideal normalised coordinates."""
         return self.models[cam].pixels_to_normalised(uv)
+
+    def normalise_all(self, uv: list[np.ndarray]) -> list[np.ndarray]:
+        """Per camera (N_c, 2) raw px -> per camera (N_c, 2) ideal normalised coordinates.
+
+        The same fixed-point undistortion as CameraModel.pixels_to_normalised, run on the blobs of
+        all cameras at once (one loop instead of one per camera: the per-call overhead dominates)."""
+        C = self.n
+        if self.d12 is None or self.skew is None or len(uv) != C:
+            return [self.normalise(k, u) for k, u in enumerate(uv)]
+        sizes = [u.shape[0] for u in uv]
+        if sum(sizes) == 0:
+            return [np.zeros((0, 2)) for _ in range(C)]
+        cam = np.repeat(np.arange(C), sizes)
+        pts = np.concatenate(uv).reshape(-1, 2).astype(np.float64, copy=False)
+        f, c = self.f[cam], self.c[cam]
+        y0 = (pts[:, 1] - c[:, 1]) / f[:, 1]
+        x0 = (pts[:, 0] - c[:, 0] - self.skew[cam] * y0) / f[:, 0]
+        used = np.flatnonzero(np.any(self.d12 != 0, axis=0))
+        if used.size:
+            k1, k2, p1, p2, k3, k4, k5, k6, s1, s2, s3, s4 = (self.d12[cam, i] if i in used else 0.0
+                                                              for i in range(12))
+            radial_only = bool(np.all(np.isin(used, (0, 1, 4))))
+            x, y = x0, y0
+            for _ in range(_UNDISTORT_MAX_ITER):
+                r2 = x * x + y * y
+                if radial_only:  # the same numbers as the full model with its zero terms left out
+                    icdist = 1 / (1 + ((k3 * r2 + k2) * r2 + k1) * r2)
+                    xn_, yn_ = x0 * icdist, y0 * icdist
+                else:
+                    r4 = r2 * r2
+                    icdist = (1 + ((k6 * r2 + k5) * r2 + k4) * r2) / (1 + ((k3 * r2 + k2) * r2 + k1) * r2)
+                    dx = 2 * p1 * x * y + p2 * (r2 + 2 * x * x) + s1 * r2 + s2 * r4
+                    dy = p1 * (r2 + 2 * y * y) + 2 * p2 * x * y + s3 * r2 + s4 * r4
+                    xn_, yn_ = (x0 - dx) * icdist, (y0 - dy) * icdist
+                step = np.nanmax(np.abs(xn_ - x) + np.abs(yn_ - y))
+                x, y = xn_, yn_
+                if not step > _UNDISTORT_EPS:
+                    break
+            x0, y0 = x, y
+        out = np.stack([x0, y0], axis=1)
+        return np.split(out, np.cumsum(sizes)[:-1])
 
     def to_pixels(self, xn: np.ndarray) -> np.ndarray:
         """(C, N, 2) normalised -> (C, N, 2) undistorted px (skew ignored: zero in practice)."""
@@ -250,18 +298,46 @@ def _join(cams: CameraSet, up: list[np.ndarray], avail: list[np.ndarray], X: np.
     with np.errstate(divide="ignore", invalid="ignore"):
         uv = proj_n[..., :2] / z[..., None] * cams.f[:, None, :] + cams.c[:, None, :]
     obs = obs.copy()
+    todo = (obs < 0) & (z > 0)
+    pad = padded([np.where(a[:, None], u, np.nan) for u, a in zip(up, avail)])
+    if pad.shape[1] == 0:
+        return obs
+    if todo.size * pad.shape[1] <= _DENSE_MAX:
+        # few points (the usual case after tracking): one brute-force distance array beats a
+        # KD tree per camera (its build costs more than the whole search)
+        d = _nearest_dense(uv, pad)
+        best = np.argmin(np.where(np.isnan(d), np.inf, d), axis=2)
+        dmin = np.take_along_axis(d, best[..., None], axis=2)[..., 0]
+        with np.errstate(invalid="ignore"):
+            hit = todo & (dmin <= radius_px)
+        obs[hit] = best[hit]
+        return obs
     for k in range(cams.n):
         ids = np.flatnonzero(avail[k])
-        if ids.size == 0:
+        if ids.size == 0 or not np.any(todo[k]):
             continue
-        todo = (obs[k] < 0) & (z[k] > 0)
-        if not np.any(todo):
-            continue
-        d, i = cKDTree(up[k][ids]).query(uv[k, todo], k=1, distance_upper_bound=radius_px)
+        d, i = cKDTree(up[k][ids]).query(uv[k, todo[k]], k=1, distance_upper_bound=radius_px)
         hit = np.isfinite(d)
-        t_idx = np.flatnonzero(todo)[hit]
+        t_idx = np.flatnonzero(todo[k])[hit]
         obs[k, t_idx] = ids[i[hit]]
     return obs
+
+
+def padded(pts: list[np.ndarray]) -> np.ndarray:
+    """Per camera (N_c, 2) -> (C, max N_c, 2), NaN where a camera has fewer points."""
+    C = len(pts)
+    sizes = [p.shape[0] for p in pts]
+    n = max(sizes, default=0)
+    out = np.full((C, n, 2), np.nan)
+    for k, p in enumerate(pts):
+        out[k, :sizes[k]] = p
+    return out
+
+
+def _nearest_dense(q: np.ndarray, pad: np.ndarray) -> np.ndarray:
+    """(C, M, 2) query px, (C, N, 2) points (NaN padded) -> (C, M, N) distances px (NaN: no point)."""
+    diff = q[:, :, None, :] - pad[:, None, :, :]
+    return np.sqrt(np.einsum("cmnk,cmnk->cmn", diff, diff))
 
 
 def _screen(cams: CameraSet, cfg: TrackerConfig, x: np.ndarray, mask: np.ndarray) -> np.ndarray:

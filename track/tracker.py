@@ -76,8 +76,9 @@ class Pipeline:
             self.model_stage = ModelStage(model, self.cams, float(rig.fps))
 
     def normalise(self, packets: list[wire.BlobPacket | None]) -> list[np.ndarray]:
-        return [self._empty if p is None or p.blobs.size == 0 else self.cams.normalise(k, blobs_xy(p.blobs))
-                for k, p in enumerate(packets)]
+        # all cameras in one undistortion pass: per-camera calls cost about 0.25 ms each
+        return self.cams.normalise_all([self._empty if p is None or p.blobs.size == 0 else blobs_xy(p.blobs)
+                                        for p in packets])
 
     def doubtful(self, packets: list[wire.BlobPacket | None]) -> list[np.ndarray]:
         """Per camera (N,) bool: elongated blobs (roundness known and below the bound), maybe merged."""
