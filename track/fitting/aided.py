@@ -51,6 +51,7 @@ class AidedConfig:
     ``bad_fit_mm``: a bound point farther than this from the fitted skeleton's marker is unbound.
     ``estimate_missing``: output the skeleton's estimate for markers no camera saw.
     ``min_fit_markers``: fewer identified markers than this: no fit, the pose is held.
+    ``init_every_frames``: while there is no start pose, search for one every this many frames.
     """
 
     gate_mm: float = 45.0
@@ -61,6 +62,7 @@ class AidedConfig:
     bad_fit_mm: float = 10.0
     estimate_missing: bool = True
     min_fit_markers: int = 6
+    init_every_frames: int = 3
     solve: SolveConfig = SolveConfig(iterations=3, prior=5.0, tol_mm=0.1)
 
 
@@ -89,6 +91,7 @@ class _State:
     q: np.ndarray | None = None
     q_prev: np.ndarray | None = None
     bound: dict[int, int] = field(default_factory=dict)  # tracker id -> marker
+    frames_waiting: int = 0                               # frames without a start pose
 
 
 class ModelAidedTracker:
@@ -251,25 +254,24 @@ class ModelAidedTracker:
                            np.full((skel.n_joints, 3), np.nan), float("nan"), np.full(M, -1, np.int64))
         if ids.size < self.config.min_fit_markers:
             return empty
+        st = self.state
+        st.frames_waiting += 1
+        if (st.frames_waiting - 1) % self.config.init_every_frames:
+            return empty  # the start search is costly: not on every frame while it fails
         best: tuple[float, np.ndarray, np.ndarray] | None = None
         init = SolveConfig(iterations=12, prior=1.0, tol_mm=0.05)
+        starts = []
         for yaw in np.radians(np.arange(0, 360, 30)):
-            q = _place(skel, X, yaw)
-            for gate in (400.0, 250.0, 150.0, 100.0, 60.0, 40.0, 40.0, 40.0):
-                # alternate nearest-point association and fit (ICP with a skeleton), gate shrinking
-                Xp, _ = self._markers(q)
-                D = np.linalg.norm(X[:, None] - Xp[None], axis=2)
-                r, c = linear_sum_assignment(D)
-                obs = np.full((M, 3), np.nan)
-                keep = D[r, c] < gate
-                obs[c[keep]] = X[r[keep]]
-                q, _ = self._fit(q, obs, None, init)
+            # nearest-point association and fit with a shrinking gate (ICP with a skeleton)
+            q = self._icp(_place(skel, X, yaw), X, init, (400.0, 250.0, 150.0, 100.0, 60.0, 40.0, 40.0, 40.0))
+            starts.append((self._cloud_cost(q, X), q))
+        starts.sort(key=lambda e: e[0])
+        for _, q in starts[:3]:  # the per-limb start search from the best headings
             q = self._relocate_limbs(q, X, init)
-            Xp, _ = self._markers(q)
-            D = np.linalg.norm(X[:, None] - Xp[None], axis=2)
-            r, c = linear_sum_assignment(D)
-            cost = float(np.mean(np.minimum(D[r, c], 100.0)))
+            cost = self._cloud_cost(q, X)
             if best is None or cost < best[0]:
+                Xp, _ = self._markers(q)
+                r, c = linear_sum_assignment(np.linalg.norm(X[:, None] - Xp[None], axis=2))
                 best = (cost, q, np.stack([r, c]))
             if cost < 5.0:
                 break
@@ -284,6 +286,21 @@ class ModelAidedTracker:
         out = self.process(ids, X, ncam, None)
         self.state.q_prev = self.state.q  # no velocity yet
         return out
+
+    def _median_fit(self, q: np.ndarray, X: np.ndarray, sub: np.ndarray) -> float:
+        """Median distance of the ``sub`` markers to their (one-to-one) points: robust to a marker
+        that no camera saw."""
+        Xp, _ = self._markers(q)
+        D = np.linalg.norm(Xp[sub][:, None] - X[None], axis=2)
+        r, c = linear_sum_assignment(D)
+        return float(np.median(D[r, c])) if r.size else float("inf")
+
+    def _cloud_cost(self, q: np.ndarray, X: np.ndarray) -> float:
+        """Mean distance (capped at 100 mm) of the points to their markers (one-to-one)."""
+        Xp, _ = self._markers(q)
+        D = np.linalg.norm(X[:, None] - Xp[None], axis=2)
+        r, c = linear_sum_assignment(D)
+        return float(np.mean(np.minimum(D[r, c], 100.0)))
 
     def _icp(self, q: np.ndarray, X: np.ndarray, solve: SolveConfig, gates: tuple[float, ...],
              only: np.ndarray | None = None) -> np.ndarray:
@@ -325,19 +342,25 @@ class ModelAidedTracker:
                 r, c = linear_sum_assignment(D)
                 return float(D[r, c].sum() + 100.0 * (D.shape[0] - r.size)) / D.shape[0]
             c0 = cost(q)
-            if c0 < 15.0:
-                continue
+            if self._median_fit(q, X, sub) < 15.0:
+                continue  # most of the subtree's markers sit on points: not a wrong basin
             # a grid over the joint's rotations (all three for a leaf like the head, whose heading
             # only its own markers fix; else the first two); the best few candidates and the
             # current pose are each refined on the subtree (ICP), the lowest cost wins
             axes = rots if sk.children(j).size == 0 else rots[:2]
             n = 7 if len(axes) == 3 else 9
             grids = [np.linspace(max(sk.lower[i], -np.pi), min(sk.upper[i], np.pi), n) for i in axes]
+            vals = np.stack(np.meshgrid(*grids, indexing="ij"), axis=-1).reshape(-1, len(axes))
+            Q = np.repeat(q[None], len(vals), axis=0)
+            Q[:, axes] = vals
+            Rb, tb, _, _ = kin.forward(Q)                      # all candidates in one batch
+            ms = np.flatnonzero(sub)
+            Xs = (Rb[:, self._mj[ms]] @ self._off[ms][..., None])[..., 0] + tb[:, self._mj[ms]]
+            Db = np.minimum(np.linalg.norm(Xs[:, :, None] - X[None, None], axis=3), 100.0)  # (n, s, K)
             cands = []
-            for vals in np.stack(np.meshgrid(*grids, indexing="ij"), axis=-1).reshape(-1, len(axes)):
-                qq = q.copy()
-                qq[axes] = vals
-                cands.append((cost(qq), qq))
+            for k in range(len(vals)):
+                r, c = linear_sum_assignment(Db[k])
+                cands.append((float(Db[k][r, c].sum() + 100.0 * (len(ms) - r.size)) / len(ms), Q[k]))
             cands.sort(key=lambda e: e[0])
             best = (c0, q)
             for _, qq in [(c0, q)] + cands[:4]:
