@@ -104,15 +104,17 @@ class Supervisor:
             self._procs[spec.name] = proc
             self._spawn(proc)
 
-    def stop(self, name: str, timeout_s: float = STOP_TIMEOUT_S) -> int | None:
-        """Ask one process to end (SIGINT, then SIGTERM, then SIGKILL); returns its exit code."""
+    def stop(self, name: str, timeout_s: float = STOP_TIMEOUT_S, *, interrupted: bool = False) -> int | None:
+        """Ask one process to end (SIGINT, then SIGTERM, then SIGKILL); returns its exit code.
+        ``interrupted``: SIGINT was sent already (never twice: a second one can land while the child's
+        interpreter is finalising, with the default handler back, and kill it mid-cleanup)."""
         with self._lock:
             proc = self._procs.get(name)
             if proc is None:
                 return None
             proc.wanted = False
             popen = proc.popen
-        rc = _terminate(popen, timeout_s) if popen is not None else None
+        rc = _terminate(popen, timeout_s, interrupted) if popen is not None else None
         with self._lock:
             proc.last_returncode = rc
             self._procs.pop(name, None)
@@ -135,7 +137,7 @@ class Supervisor:
         for p in popens:
             if p is not None and p.poll() is None:
                 _signal(p, signal.SIGINT)
-        return {n: self.stop(n, timeout_s) for n in names}
+        return {n: self.stop(n, timeout_s, interrupted=True) for n in names}
 
     def events(self) -> list[dict]:
         with self._lock:
@@ -226,11 +228,12 @@ def _signal(p: subprocess.Popen, sig: int) -> None:
         pass
 
 
-def _terminate(p: subprocess.Popen, timeout_s: float) -> int | None:
+def _terminate(p: subprocess.Popen, timeout_s: float, interrupted: bool = False) -> int | None:
     if p.poll() is not None:
         return p.returncode
     for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGKILL):
-        _signal(p, sig)
+        if not (sig == signal.SIGINT and interrupted):
+            _signal(p, sig)
         try:
             return p.wait(timeout=timeout_s if sig != signal.SIGKILL else 2.0)
         except subprocess.TimeoutExpired:
@@ -238,6 +241,3 @@ def _terminate(p: subprocess.Popen, timeout_s: float) -> int | None:
     return p.poll()
 
 
-def run_all(specs: Sequence[ProcessSpec], supervisor: Supervisor) -> None:
-    for s in specs:
-        supervisor.start(s)

@@ -50,3 +50,24 @@ def test_kill_is_reported_with_the_signal(tmp_path):
         ev = wait_for(lambda: [e for e in sup.events() if e["event"] == "exited"], what="exit event")
         assert ev[0]["returncode"] == -signal.SIGKILL
         wait_for(lambda: sup.pid("victim") not in (None, pid), timeout_s=5, what="a new process")
+
+
+TWICE = ("import signal, sys, time\n"
+         "hits = []\n"
+         "def h(*a):\n"
+         "    hits.append(1)\n"
+         "    if len(hits) > 1: sys.exit(9)  # a second Ctrl-C: give up cleaning\n"
+         "signal.signal(signal.SIGINT, h)\n"
+         "print('ready', flush=True)\n"
+         "while not hits: time.sleep(0.01)\n"
+         "time.sleep(0.5)  # cleaning up (closing files)\n"
+         "sys.exit(0)\n")
+
+
+def test_stop_many_interrupts_once(tmp_path):
+    with Supervisor(tmp_path / "logs", poll_s=0.05) as sup:
+        for i in range(3):
+            sup.start(ProcessSpec(f"p{i}", (sys.executable, "-c", TWICE)))
+        wait_for(lambda: all("ready" in (tmp_path / "logs" / f"p{i}.log").read_text() for i in range(3)),
+                 what="children ready")
+        assert sup.stop_many(["p0", "p1", "p2"]) == {"p0": 0, "p1": 0, "p2": 0}
