@@ -68,6 +68,6 @@ def test_stop_many_interrupts_once(tmp_path):
     with Supervisor(tmp_path / "logs", poll_s=0.05) as sup:
         for i in range(3):
             sup.start(ProcessSpec(f"p{i}", (sys.executable, "-c", TWICE)))
-        wait_for(lambda: all("ready" in (tmp_path / "logs" / f"p{i}.log").read_text() for i in range(3)),
-                 what="children ready")
+        wait_for(lambda: all("ready" in (tmp_path / "logs" / f"p{i}.log").read_text().splitlines()
+                             for i in range(3)), what="children ready")  # (the header line quotes the argv)
         assert sup.stop_many(["p0", "p1", "p2"]) == {"p0": 0, "p1": 0, "p2": 0}
