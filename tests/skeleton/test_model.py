@@ -82,7 +82,7 @@ def test_mapping_file_corrects_the_association(gym_csv, tmp_path):
     mapping.write_text("markers:\n  LKNE: lhip\n  RKNE: {segment: rhip, label: RKNEE}\n  T10: {segment: null}\n")
     out = tmp_path / "actor.yaml"
     assert main(["model", "build", str(gym_csv), "--out", str(out), "--mapping", str(mapping),
-                 "--max-frames", "300"]) == 0
+                 "--max-frames", "200"]) == 0
     m = load_model(out)
     seg = dict(zip(m.labels, (m.skeleton.joint_names[int(j)] for j in m.marker_joint)))
     assert seg["LKNE"] == "lhip" and seg["RKNEE"] == "rhip" and "T10" not in seg
