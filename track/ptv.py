@@ -16,7 +16,7 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial import cKDTree
 
-_MAX_CANDIDATES = 4  # candidates per track considered in a search region
+MAX_CANDIDATES = 4  # candidates per track considered in a search region
 
 
 def predict(hist: np.ndarray, default: np.ndarray | None = None,
@@ -63,11 +63,16 @@ def greedy_assign(rows: np.ndarray, cols: np.ndarray, cost: np.ndarray) -> tuple
     cost = np.asarray(cost, dtype=np.float64)
     if rows.size == 0:
         return rows, cols
-    # the common case: no track has two candidates and no candidate two tracks
-    if np.bincount(rows).max() == 1 and np.bincount(cols).max() == 1:
+    # an edge alone in its row and its column is accepted in the first round and touches no
+    # other: take those at once (the common case: all of them), loop over the rest
+    nr, nc = np.bincount(rows), np.bincount(cols)
+    alone = (nr[rows] == 1) & (nc[cols] == 1)
+    if alone.all():
         return rows, cols
-    out_r: list[np.ndarray] = []
-    out_c: list[np.ndarray] = []
+    out_r: list[np.ndarray] = [rows[alone]]
+    out_c: list[np.ndarray] = [cols[alone]]
+    rows, cols, cost = rows[~alone], cols[~alone], cost[~alone]
+    done_r, done_c = np.zeros(nr.size, bool), np.zeros(nc.size, bool)
     while rows.size:
         order = np.lexsort((cols, rows, cost))  # cheapest first, ties broken by ids (deterministic)
         r, c = rows[order], cols[order]
@@ -81,7 +86,8 @@ def greedy_assign(rows: np.ndarray, cols: np.ndarray, cost: np.ndarray) -> tuple
         ar, ac = r[take], c[take]
         out_r.append(ar)
         out_c.append(ac)
-        keep = ~np.isin(r, ar) & ~np.isin(c, ac)
+        done_r[ar], done_c[ac] = True, True
+        keep = ~done_r[r] & ~done_c[c]
         rows, cols, cost = r[keep], c[keep], cost[order][keep]
     if not out_r:
         return np.zeros(0, np.int64), np.zeros(0, np.int64)
@@ -98,7 +104,7 @@ def candidates(pred: np.ndarray, points: np.ndarray, radius: float | np.ndarray,
     ok = np.all(np.isfinite(pred), axis=1)
     if tree is None:
         tree = cKDTree(points)
-    k = min(_MAX_CANDIDATES, points.shape[0])
+    k = min(MAX_CANDIDATES, points.shape[0])
     rmax = float(np.max(radius))
     q = np.where(ok[:, None], pred, 0.0)
     dist, idx = tree.query(q, k=k, distance_upper_bound=rmax)
@@ -121,9 +127,16 @@ def match(pred: np.ndarray, points: np.ndarray, radius: float | np.ndarray,
     preferred, as in the original four-frame method.  Conflicts: greedy global assignment; with
     ``exclusive`` a candidate that is the nearest one of several tracks is given to none of them.
     """
+    tr, pt, dist = candidates(pred, points, radius, tree)
+    return match_edges(pred, points, radius, tr, pt, dist, last, next_points, exclusive)
+
+
+def match_edges(pred: np.ndarray, points: np.ndarray, radius: float | np.ndarray, tr: np.ndarray, pt: np.ndarray,
+                dist: np.ndarray, last: np.ndarray | None = None, next_points: np.ndarray | None = None,
+                exclusive: bool = False) -> np.ndarray:
+    """:func:`match` from the candidate edges (E,) track, (E,) point, (E,) distance -> (T,) index or -1."""
     T = pred.shape[0]
     out = np.full(T, -1, dtype=np.int64)
-    tr, pt, dist = candidates(pred, points, radius, tree)
     if tr.size == 0:
         return out
     cost = dist.copy()
@@ -139,7 +152,8 @@ def match(pred: np.ndarray, points: np.ndarray, radius: float | np.ndarray,
         cost = cost + np.where(ambiguous & (counts != 1), 1e6, 0.0)
     r_sel, c_sel = greedy_assign(tr, pt, cost)
     out[r_sel] = c_sel
-    if exclusive:
+    # a candidate of one track only cannot be the nearest of two
+    if exclusive and np.bincount(pt).max() > 1:
         # a candidate that is the nearest of two or more tracks is ambiguous (e.g. two markers
         # merged into one blob): nobody gets it
         # (two markers merged into one blob): unless it is clearly one track's (a third of the

@@ -16,6 +16,7 @@ Not here: the triangulation formulas (track.triangulate), tracking over time (tr
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 from scipy.spatial import cKDTree
@@ -23,7 +24,7 @@ from scipy.spatial import cKDTree
 from acquire.geometry import CameraModel, fundamental_matrix
 
 from .config import TrackerConfig
-from .triangulate import dlt, hartley_sturm, midpoint_multi, refine_lm, reprojection_errors
+from .triangulate import dlt, dlt_inhomogeneous, hartley_sturm, midpoint_multi, refine_lm, reprojection_errors
 
 _UNDISTORT_MAX_ITER = 100  # as acquire.geometry: the fixed point is run to convergence
 _UNDISTORT_EPS = 1e-15
@@ -115,6 +116,16 @@ class CameraSet:
         out = np.stack([x0, y0], axis=1)
         return np.split(out, np.cumsum(sizes)[:-1])
 
+    @cached_property
+    def _R2t(self) -> tuple[np.ndarray, np.ndarray]:
+        C = self.n
+        return np.ascontiguousarray(self.P[:, :, :3].reshape(3 * C, 3).T), self.P[:, :, 3].reshape(3 * C).copy()
+
+    def camera_coords(self, X: np.ndarray) -> np.ndarray:
+        """(N, 3) mm -> (C, N, 3) mm in every camera's frame (one matrix product for all cameras)."""
+        R2, t = self._R2t
+        return (X @ R2 + t).reshape(X.shape[0], self.n, 3).transpose(1, 0, 2)
+
     def to_pixels(self, xn: np.ndarray) -> np.ndarray:
         """(C, N, 2) normalised -> (C, N, 2) undistorted px (skew ignored: zero in practice)."""
         return xn * self.f[:, None, :] + self.c[:, None, :]
@@ -178,8 +189,10 @@ def triangulate_obs(cams: CameraSet, cfg: TrackerConfig, x: np.ndarray, mask: np
         elif method == "midpoint":
             X[sel] = midpoint_multi(cams.P, xs, ms)
         else:
-            X0 = dlt(cams.P, xs, ms)
-            X[sel] = refine_lm(cams.P, cams.f, xs, ms, X0, cfg.lm_iterations) if method == "dlt_lm" else X0
+            if method == "dlt_lm":  # LM reaches the same optimum from the cheaper linear start
+                X[sel] = refine_lm(cams.P, cams.f, xs, ms, dlt_inhomogeneous(cams.P, xs, ms), cfg.lm_iterations)
+            else:
+                X[sel] = dlt(cams.P, xs, ms)
     return X
 
 
@@ -208,6 +221,9 @@ def _pair_candidates(cams: CameraSet, up: list[np.ndarray], avail: list[np.ndarr
     if N < 2:
         return empty, empty, empty, empty
     h = np.hstack([pts, np.ones((N, 1))])
+    # every blob's epipolar line in every camera, once (N, C, 3): x_b^T F[ca, cb] x_a = 0
+    fwd = (cams.F[cam_ids] @ h[:, None, :, None])[..., 0]  # line of blob a in image j
+    bwd = (h[:, None, None, :] @ cams.F[:, cam_ids].transpose(1, 0, 2, 3))[..., 0, :]  # of blob b in image i
     chunks = [np.arange(N)] if N <= _BIG_N else [np.flatnonzero(cam_ids == k) for k in range(cams.n)]
     out = []
     for a_idx in chunks:
@@ -217,12 +233,12 @@ def _pair_candidates(cams: CameraSet, up: list[np.ndarray], avail: list[np.ndarr
         valid = ca[:, None] < cb[None, :]
         if not np.any(valid):
             continue
-        Fab = cams.F[ca[:, None], cb[None, :]]  # (A, B, 3, 3): x_b^T F x_a = 0
-        lines = np.einsum("abij,aj->abi", Fab, h[a_idx])
-        num = np.abs(np.einsum("abi,bi->ab", lines, h[b_idx]))
+        lines = fwd[a_idx[:, None], cb[None, :]]  # (A, B, 3)
+        hb = h[b_idx]
+        num = np.abs(lines[..., 0] * hb[:, 0] + lines[..., 1] * hb[:, 1] + lines[..., 2])
         with np.errstate(invalid="ignore", divide="ignore"):
             d_ab = num / np.hypot(lines[..., 0], lines[..., 1])
-            back = np.einsum("abji,bj->abi", Fab, h[b_idx])  # lines of b in image a
+            back = bwd[b_idx[None, :], ca[:, None]]  # lines of b in image a
             d_ba = num / np.hypot(back[..., 0], back[..., 1])
         good = valid & (np.maximum(d_ab, d_ba) <= eps_px)
         ia, ib = np.nonzero(good)
@@ -258,7 +274,7 @@ def reconstruct(cams: CameraSet, cfg: TrackerConfig, xn: list[np.ndarray], avail
     obs[ca, np.arange(E)] = ba
     obs[cb, np.arange(E)] = bb
     x, mask = gather(xn, obs)
-    X = dlt(cams.P, x, mask)
+    X = dlt_inhomogeneous(cams.P, x, mask)
     keep = cams.in_volume(X)
     obs, X = obs[:, keep], X[keep]
     if X.shape[0] == 0:
@@ -293,7 +309,7 @@ def reconstruct(cams: CameraSet, cfg: TrackerConfig, xn: list[np.ndarray], avail
 
 def _join(cams: CameraSet, up: list[np.ndarray], avail: list[np.ndarray], X: np.ndarray, obs: np.ndarray,
           radius_px: float) -> np.ndarray:
-    proj_n = np.einsum("cij,nj->cni", cams.P[:, :, :3], X) + cams.P[:, None, :, 3]
+    proj_n = cams.camera_coords(X)
     z = proj_n[..., 2]
     with np.errstate(divide="ignore", invalid="ignore"):
         uv = proj_n[..., :2] / z[..., None] * cams.f[:, None, :] + cams.c[:, None, :]
@@ -305,7 +321,7 @@ def _join(cams: CameraSet, up: list[np.ndarray], avail: list[np.ndarray], X: np.
     if todo.size * pad.shape[1] <= _DENSE_MAX:
         # few points (the usual case after tracking): one brute-force distance array beats a
         # KD tree per camera (its build costs more than the whole search)
-        d = _nearest_dense(uv, pad)
+        d = dense_distances(uv, pad)
         best = np.argmin(np.where(np.isnan(d), np.inf, d), axis=2)
         dmin = np.take_along_axis(d, best[..., None], axis=2)[..., 0]
         with np.errstate(invalid="ignore"):
@@ -334,15 +350,16 @@ def padded(pts: list[np.ndarray]) -> np.ndarray:
     return out
 
 
-def _nearest_dense(q: np.ndarray, pad: np.ndarray) -> np.ndarray:
+def dense_distances(q: np.ndarray, pad: np.ndarray) -> np.ndarray:
     """(C, M, 2) query px, (C, N, 2) points (NaN padded) -> (C, M, N) distances px (NaN: no point)."""
-    diff = q[:, :, None, :] - pad[:, None, :, :]
-    return np.sqrt(np.einsum("cmnk,cmnk->cmn", diff, diff))
+    dx = q[:, :, None, 0] - pad[:, None, :, 0]
+    dy = q[:, :, None, 1] - pad[:, None, :, 1]
+    return np.sqrt(dx * dx + dy * dy)
 
 
 def _screen(cams: CameraSet, cfg: TrackerConfig, x: np.ndarray, mask: np.ndarray) -> np.ndarray:
     """DLT + LM, whatever the configured methods: the triangulation used to judge observations."""
-    return refine_lm(cams.P, cams.f, x, mask, dlt(cams.P, x, mask), max(1, cfg.lm_iterations))
+    return refine_lm(cams.P, cams.f, x, mask, dlt_inhomogeneous(cams.P, x, mask), max(1, cfg.lm_iterations))
 
 
 def _leave_one_out(cams: CameraSet, cfg: TrackerConfig, x: np.ndarray, mask: np.ndarray) -> np.ndarray:

@@ -31,7 +31,7 @@ from scipy.spatial import cKDTree
 
 from . import ptv
 from .config import TrackerConfig
-from .reconstruct import CameraSet, Points, _refine, reconstruct
+from .reconstruct import _DENSE_MAX, CameraSet, Points, _refine, dense_distances, padded, reconstruct
 
 FLAG_PREDICTED = 1 << 0   # no measurement this frame: position extrapolated
 FLAG_TWO_CAMERA = 1 << 1  # reconstructed from exactly two cameras
@@ -255,10 +255,27 @@ class Tracker:
         if sum(sizes) == 0:
             return np.full((C, T), -1, np.int64)
         offs = np.concatenate([[0], np.cumsum(sizes)])
-        cam_of = np.repeat(np.arange(C), sizes)
-        pts = np.concatenate(up).reshape(-1, 2) + np.stack([cam_of * _CAM_OFFSET_PX, np.zeros(cam_of.size)], 1)
-        qq = (q + np.stack([np.arange(C) * _CAM_OFFSET_PX, np.zeros(C)], 1)[:, None, :]).reshape(C * T, 2)
-        a = ptv.match(qq, pts, np.tile(radius, C), tree=cKDTree(pts), exclusive=True)
+        if C * T * max(sizes) <= _DENSE_MAX:
+            # one (C, T, N) distance array: cheaper than building and querying a KD tree
+            d = dense_distances(q, padded(up))
+            with np.errstate(invalid="ignore"):
+                c_i, t_i, n_i = np.nonzero(d <= radius[None, :, None])
+            rows, cols, dist = c_i * T + t_i, offs[c_i] + n_i, d[c_i, t_i, n_i]
+            if rows.size and np.bincount(rows).max() > ptv.MAX_CANDIDATES:
+                # the nearest few per track and camera, as the KD-tree query gives them
+                order = np.lexsort((dist, rows))
+                rows, cols, dist = rows[order], cols[order], dist[order]
+                start = np.flatnonzero(np.r_[True, rows[1:] != rows[:-1]])
+                rank = np.arange(rows.size) - np.repeat(start, np.diff(np.r_[start, rows.size]))
+                keep = rank < ptv.MAX_CANDIDATES
+                rows, cols, dist = rows[keep], cols[keep], dist[keep]
+            a = ptv.match_edges(q.reshape(C * T, 2), np.zeros((int(offs[-1]), 2)), np.tile(radius, C),
+                                rows, cols, dist, exclusive=True)
+        else:
+            cam_of = np.repeat(np.arange(C), sizes)
+            pts = np.concatenate(up).reshape(-1, 2) + np.stack([cam_of * _CAM_OFFSET_PX, np.zeros(cam_of.size)], 1)
+            qq = (q + np.stack([np.arange(C) * _CAM_OFFSET_PX, np.zeros(C)], 1)[:, None, :]).reshape(C * T, 2)
+            a = ptv.match(qq, pts, np.tile(radius, C), tree=cKDTree(pts), exclusive=True)
         a = a.reshape(C, T)
         hit = a >= 0
         out = np.full((C, T), -1, np.int64)
@@ -391,7 +408,7 @@ def _drop_doubtful(obs: np.ndarray, doubtful: list[np.ndarray]) -> np.ndarray:
 
 def _project_px(cams: CameraSet, X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(T, 3) mm -> (C, T, 2) undistorted px, (C, T) depth."""
-    Xc = np.einsum("cij,nj->cni", cams.P[:, :, :3], X) + cams.P[:, None, :, 3]
+    Xc = cams.camera_coords(X)
     z = Xc[..., 2]
     with np.errstate(divide="ignore", invalid="ignore"):
         uv = Xc[..., :2] / z[..., None] * cams.f[:, None, :] + cams.c[:, None, :]

@@ -66,6 +66,53 @@ def reprojection_errors(P: np.ndarray, f: np.ndarray, x: np.ndarray, mask: np.nd
     return err
 
 
+def solve_sym3(A: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """(N, 3, 3) symmetric, (N, 3) -> (N, 3): x with A x = b by the adjugate (NaN/inf where singular).
+
+    Closed form on (N,) columns: for the tiny systems of triangulation this is several times
+    cheaper than a batched LAPACK call, whose fixed cost per matrix dominates."""
+    a, bb, c = A[:, 0, 0], A[:, 0, 1], A[:, 0, 2]
+    d, e, f = A[:, 1, 1], A[:, 1, 2], A[:, 2, 2]
+    c00 = d * f - e * e
+    c01 = c * e - bb * f
+    c02 = bb * e - c * d
+    c11 = a * f - c * c
+    c12 = bb * c - a * e
+    c22 = a * d - bb * bb
+    with np.errstate(divide="ignore", invalid="ignore"):
+        inv = 1.0 / (a * c00 + bb * c01 + c * c02)
+        g0, g1, g2 = b[:, 0], b[:, 1], b[:, 2]
+        out = np.empty_like(b)
+        out[:, 0] = (c00 * g0 + c01 * g1 + c02 * g2) * inv
+        out[:, 1] = (c01 * g0 + c11 * g1 + c12 * g2) * inv
+        out[:, 2] = (c02 * g0 + c12 * g1 + c22 * g2) * inv
+    return out
+
+
+def dlt_inhomogeneous(P: np.ndarray, x: np.ndarray, mask: np.ndarray) -> np.ndarray:
+    """(C, 3, 4) normalised P, (C, N, 2) normalised x, (C, N) bool -> (N, 3) mm.
+
+    The linear triangulation with the point's fourth coordinate fixed to 1 (the inhomogeneous
+    form of Hartley-Zisserman 12.2): a 3x3 least-squares system per point instead of an
+    eigen-decomposition.  A start for :func:`refine_lm` (which reaches the same optimum from
+    either form); points seen by fewer than two cameras come back NaN.
+    """
+    C, N = mask.shape
+    if N == 0:
+        return np.zeros((0, 3))
+    Ps = P.copy()
+    Ps[:, :, 3] /= _DLT_SCALE_MM
+    xw = np.where(mask[..., None], x, 0.0)
+    rows = xw[..., None] * Ps[:, None, 2:3, :] - Ps[:, None, 0:2, :]  # (C, N, 2, 4)
+    rows *= mask[..., None, None]
+    A = rows.transpose(1, 0, 2, 3).reshape(N, 2 * C, 4)
+    M = np.matmul(A.transpose(0, 2, 1), A)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        X = solve_sym3(M[:, :3, :3], -M[:, :3, 3]) * _DLT_SCALE_MM
+    X[mask.sum(axis=0) < 2] = np.nan
+    return X
+
+
 def refine_lm(P: np.ndarray, f: np.ndarray, x: np.ndarray, mask: np.ndarray, X0: np.ndarray,
               iterations: int = 5, prior: np.ndarray | None = None,
               prior_weight: np.ndarray | float = 0.0) -> np.ndarray:
@@ -83,51 +130,56 @@ def refine_lm(P: np.ndarray, f: np.ndarray, x: np.ndarray, mask: np.ndarray, X0:
     C = P.shape[0]
     if N == 0:
         return X
-    ok = np.all(np.isfinite(X), axis=1)
+    ok = np.isfinite(X).all(axis=1)
     X[~ok] = 0.0
-    xc = _clean(x, mask)
-    R, t = P[:, :, :3], P[:, :, 3]
-    RT = R.transpose(0, 2, 1)
-    fw = f[:, None, :] * mask[..., None]  # (C, N, 2): px scale, zero where not observed
+    # point-major layout (N, C, ...) throughout: reshapes are free, no transposes per iteration
+    R = P[:, :, :3]
+    R2 = np.ascontiguousarray(R.reshape(3 * C, 3).T)  # X @ R2 -> (N, 3C) camera coordinates
+    t = P[:, :, 3].reshape(3 * C)
+    Rxy, Rz = R[None, :, :2, :], R[None, :, 2:3, :]
+    m = mask.T
+    xc = np.where(m[..., None], x.transpose(1, 0, 2), 0.0)  # (N, C, 2)
+    fw = f[None, :, :] * m[..., None]  # (N, C, 2): px scale, zero where not observed
     lam = np.full(N, _LM_LAMBDA0)
-    eye = np.eye(3)
     pw = np.broadcast_to(np.asarray(prior_weight, dtype=np.float64), (N,))
+    use_prior = prior is not None
 
     def parts(Xq: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        Xc = np.matmul(Xq[None], RT) + t[:, None, :]
+        Xc = (Xq @ R2 + t).reshape(N, C, 3)
         z = Xc[..., 2]
         zs = np.where(np.abs(z) > 1e-9, z, 1e-9)
         u = Xc[..., :2] / zs[..., None]
-        r = (u - xc) * fw  # (C, N, 2) px
-        c = (r * r).sum(axis=(0, 2))
-        if prior is not None:
+        r = (u - xc) * fw  # (N, C, 2) px
+        rr = r.reshape(N, 2 * C)
+        c = (rr * rr).sum(axis=1)
+        if use_prior:
             dp = Xq - prior
-            c = c + pw * np.einsum("ni,ni->n", dp, dp)
+            c = c + pw * (dp * dp).sum(axis=1)
         return c, r, u, zs
 
     cost, r, u, z = parts(X)
     for _ in range(iterations):
-        # d(u_k)/dX = f_k (R_k - u_k R_2) / z, rows k = 0, 1: (C, N, 2, 3)
-        J = (R[:, None, :2, :] - u[..., None] * R[:, None, 2:3, :]) * (fw / z[..., None])[..., None]
-        Jr = J.transpose(1, 0, 2, 3).reshape(N, 2 * C, 3)
+        # d(u_k)/dX = f_k (R_k - u_k R_2) / z, rows k = 0, 1: (N, C, 2, 3)
+        J = (Rxy - u[..., None] * Rz) * (fw / z[..., None])[..., None]
+        Jr = J.reshape(N, 2 * C, 3)
         JrT = Jr.transpose(0, 2, 1)
         JTJ = np.matmul(JrT, Jr)
-        JTr = np.matmul(JrT, r.transpose(1, 0, 2).reshape(N, 2 * C, 1))
-        if prior is not None:
-            JTJ = JTJ + pw[:, None, None] * eye
-            JTr = JTr + (pw[:, None] * np.where(np.isfinite(prior), X - prior, 0.0))[..., None]
-        diag = JTJ[:, [0, 1, 2], [0, 1, 2]]
-        A = JTJ + (lam[:, None] * (diag + 1e-12))[:, :, None] * eye
-        step = np.linalg.solve(A, -JTr)[..., 0]
-        Xn = X + step
+        JTr = np.matmul(JrT, r.reshape(N, 2 * C, 1))[..., 0]
+        diag = JTJ.reshape(N, 9)[:, ::4]  # a view of the diagonals
+        if use_prior:
+            diag += pw[:, None]
+            JTr = JTr + pw[:, None] * np.where(np.isfinite(prior), X - prior, 0.0)  # type: ignore[arg-type]
+        diag *= 1.0 + lam[:, None]
+        diag += lam[:, None] * 1e-12
+        Xn = X - solve_sym3(JTJ, JTr)
         cost_n, r_n, u_n, z_n = parts(Xn)
         better = cost_n < cost
-        if np.all(better):
+        if better.all():
             X, cost, r, u, z = Xn, cost_n, r_n, u_n, z_n
         else:
             X[better] = Xn[better]
             cost = np.where(better, cost_n, cost)
-            r[:, better], u[:, better], z[:, better] = r_n[:, better], u_n[:, better], z_n[:, better]
+            r[better], u[better], z[better] = r_n[better], u_n[better], z_n[better]
         lam = np.where(better, lam * 0.1, lam * 10.0)
     X[~ok] = np.nan
     return X
