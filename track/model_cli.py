@@ -83,7 +83,6 @@ def run_build(args: argparse.Namespace) -> int:
     print(f"model: {m.n_markers} markers on {len(set(m.marker_joint.tolist()))} segments, "
           f"{len(res.segmentation.groups)} rigid groups, scale {res.report['scale']}, "
           f"marker fit RMS {res.report['marker_rms_mm']} mm -> {args.out}")
-    left = [lab for lab in labels if lab not in m.labels]
-    if left:
-        print(f"not in the model (no rigid group / segment): {', '.join(left)}")
+    if res.report.get("left_out"):
+        print(f"not in the model (no rigid group / segment): {', '.join(res.report['left_out'])}")
     return 0

@@ -248,7 +248,9 @@ def build_model(X: np.ndarray, labels: Sequence[str], template: Skeleton | None 
     cj, ca, cb, cr, sj, sc_, sr = body_from_markers(skel, mj, offsets)
     info = {"source": source, "frames": int(F), "stride": int(stride), "scale": round(scale, 4),
             "markers": int(used.size), "marker_rms_mm": round(float(np.nanmedian(rms)), 3),
-            "distance_changes_mm": history, "association_cost_mm": round(float(assoc.cost_mm), 1),
+            "distance_changes_mm": history,
+            "left_out": [labels[i] for i in np.flatnonzero(segment < 0)],
+            "association_cost_mm": round(float(assoc.cost_mm), 1),
             "seconds": round(time.perf_counter() - t0, 2)}
     model = ActorModel(skeleton=skel, labels=tuple(labels[i] for i in used), marker_joint=mj,
                        marker_offset=offsets, marker_distance=distances, marker_weight=w,
