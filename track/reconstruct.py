@@ -24,7 +24,15 @@ from scipy.spatial import cKDTree
 from acquire.geometry import CameraModel, fundamental_matrix
 
 from .config import TrackerConfig
-from .triangulate import dlt, dlt_inhomogeneous, hartley_sturm, midpoint_multi, refine_lm, reprojection_errors
+from .triangulate import (
+    dlt,
+    dlt_inhomogeneous,
+    hartley_sturm,
+    midpoint_multi,
+    refine_lm,
+    refine_lm_errors,
+    reprojection_errors,
+)
 
 _UNDISTORT_MAX_ITER = 100  # as acquire.geometry: the fixed point is run to convergence
 _UNDISTORT_EPS = 1e-15
@@ -357,6 +365,13 @@ def dense_distances(q: np.ndarray, pad: np.ndarray) -> np.ndarray:
     return np.sqrt(dx * dx + dy * dy)
 
 
+def _screen_errors(cams: CameraSet, cfg: TrackerConfig, x: np.ndarray,
+                   mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`_screen` -> (M, 3) mm and the (C, M) px reprojection errors at them."""
+    X0 = dlt_inhomogeneous(cams.P, x, mask)
+    return refine_lm_errors(cams.P, cams.f, x, mask, X0, max(1, cfg.lm_iterations))
+
+
 def _screen(cams: CameraSet, cfg: TrackerConfig, x: np.ndarray, mask: np.ndarray) -> np.ndarray:
     """DLT + LM, whatever the configured methods: the triangulation used to judge observations."""
     return refine_lm(cams.P, cams.f, x, mask, dlt_inhomogeneous(cams.P, x, mask), max(1, cfg.lm_iterations))
@@ -390,8 +405,7 @@ def _refine(cams: CameraSet, cfg: TrackerConfig, xn: list[np.ndarray], obs: np.n
     obs = obs.copy()
     M = obs.shape[1]
     x, mask = gather(xn, obs)
-    X = _screen(cams, cfg, x, mask)
-    err = reprojection_errors(cams.P, cams.f, x, mask, X)
+    X, err = _screen_errors(cams, cfg, x, mask)
     cols = np.arange(M)
     for _ in range(2):
         if M == 0:
@@ -425,8 +439,7 @@ def _refine(cams: CameraSet, cfg: TrackerConfig, xn: list[np.ndarray], obs: np.n
         sub = cols[bad]
         mask[worst[bad], sub] = False
         obs[worst[bad], sub] = -1
-        X[sub] = _screen(cams, cfg, x[:, sub], mask[:, sub])
-        err[:, sub] = reprojection_errors(cams.P, cams.f, x[:, sub], mask[:, sub], X[sub])
+        X[sub], err[:, sub] = _screen_errors(cams, cfg, x[:, sub], mask[:, sub])
     if final and M:
         n = mask.sum(axis=0)
         redo = np.zeros(M, bool)

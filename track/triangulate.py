@@ -125,11 +125,20 @@ def refine_lm(P: np.ndarray, f: np.ndarray, x: np.ndarray, mask: np.ndarray, X0:
     or scalar; 0 = none): a position expected from the motion, which fixes the poorly determined
     depth of two-view points.
     """
+    return refine_lm_errors(P, f, x, mask, X0, iterations, prior, prior_weight)[0]
+
+
+def refine_lm_errors(P: np.ndarray, f: np.ndarray, x: np.ndarray, mask: np.ndarray, X0: np.ndarray,
+                     iterations: int = 5, prior: np.ndarray | None = None,
+                     prior_weight: np.ndarray | float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`refine_lm` -> (N, 3) mm and the (C, N) px reprojection errors at the result
+    (as :func:`reprojection_errors`: NaN where not observed or behind the camera), which the
+    last iteration has computed anyway."""
     X = np.array(X0, dtype=np.float64, copy=True)
     N = X.shape[0]
     C = P.shape[0]
     if N == 0:
-        return X
+        return X, np.zeros((C, 0))
     ok = np.isfinite(X).all(axis=1)
     X[~ok] = 0.0
     # point-major layout (N, C, ...) throughout: reshapes are free, no transposes per iteration
@@ -182,7 +191,9 @@ def refine_lm(P: np.ndarray, f: np.ndarray, x: np.ndarray, mask: np.ndarray, X0:
             r[better], u[better], z[better] = r_n[better], u_n[better], z_n[better]
         lam = np.where(better, lam * 0.1, lam * 10.0)
     X[~ok] = np.nan
-    return X
+    err = np.sqrt(np.sum(r * r, axis=2)).T  # (C, N); r is zero where not observed
+    err[~mask | ~(z.T > 1e-9) | ~ok[None, :]] = np.nan
+    return X, err
 
 
 def triangulate(P: np.ndarray, f: np.ndarray, x: np.ndarray, mask: np.ndarray,
