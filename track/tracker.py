@@ -15,6 +15,7 @@ Not here: the algorithms (track.tracking, track.reconstruct), the CLI (track.cli
 
 from __future__ import annotations
 
+import gc
 import math
 import signal
 import threading
@@ -366,6 +367,10 @@ def run_tracker(spec: TrackerSpec, stop: threading.Event | None = None,
                     signal.signal(sig, lambda *_: stop.set())
             if on_ready is not None:
                 on_ready(svc)
+            # this process is the tracker: the objects of start-up (modules, rig, sockets) are never
+            # garbage; frozen, a collection no longer walks them (a full one took about 7 ms here)
+            gc.collect()
+            gc.freeze()
             return svc.run(stop)
     except CagecapError:
         raise
