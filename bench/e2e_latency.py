@@ -5,10 +5,11 @@ Eight sender processes stand in for the capture workers: each loads its camera's
 (acquire.synth, 0.1 px noise, 2 static reflections), waits for a common start time, and at
 ``T0 + k / fps`` stamps frame k as available (host_timestamp_ns) and PUSHes its BlobPacket.  The
 real tracker process (track.tracker.run_tracker) assembles, reconstructs, tracks and PUBlishes;
-a SUB in this process receives every Frame3D.  Printed: the tracker's own "frame at host ->
-published" (from its report) and "available -> received by a subscriber" measured here.
+a SUB in this process receives every Frame3D.  Printed: "frame available at the last
+worker -> published" per frame after the warm-up (the bar), the tracker's own report (all frames),
+and "due time -> received by a subscriber" (includes the senders' wake-up lateness).
 
-Run: PYTHONPATH=. python bench/e2e_latency.py [--frames 1000]
+Run: python bench/e2e_latency.py [--frames 1000]
 """
 
 from __future__ import annotations
@@ -24,7 +25,7 @@ import time
 from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
-sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != HERE]
+sys.path[0] = str(HERE.parent)  # not bench/: bench/track.py would shadow the track package
 
 import numpy as np  # noqa: E402
 import zmq  # noqa: E402
@@ -47,6 +48,7 @@ def _sender(cam: str, path: str, endpoint: str, t0_ns: int, fps: float, first: i
     push.setsockopt(zmq.LINGER, 2000)
     push.connect(endpoint)
     period = 1e9 / fps
+    avails = np.zeros(counts.size, np.int64)
     for k in range(counts.size):
         due = t0_ns + int(k * period)
         while True:
@@ -55,10 +57,12 @@ def _sender(cam: str, path: str, endpoint: str, t0_ns: int, fps: float, first: i
                 break
             time.sleep(min(0.002, (due - now) / 1e9))
         avail = time.time_ns()
+        avails[k] = avail
         pkt = wire.BlobPacket(camera_id=cam, frame=first + k, trigger=first + k, device_timestamp_ns=-1,
                               host_timestamp_ns=avail, exposure_us=float("nan"), detect_us=0.0, flags=0,
                               blobs=blobs[offs[k]:offs[k + 1]], sent_ns=time.time_ns())
         push.send_multipart(wire.encode(pkt), copy=False)
+    np.save(path + ".avail.npy", avails)
     push.close()
     ctx.term()
 
@@ -103,6 +107,7 @@ def main() -> int:
     from acquire import wire
 
     lat: dict[int, float] = {}
+    published: dict[int, int] = {}
     complete = 0
     deadline = time.time() + 4 + args.frames / fps + 20
     while time.time() < deadline and len(lat) < args.frames:
@@ -115,6 +120,7 @@ def main() -> int:
         if isinstance(msg, wire.Frame3D):
             k = msg.frame - first
             lat[k] = (recv - (t0 + k * 1e9 / fps)) / 1e6
+            published[k] = msg.published_ns
             complete += msg.cameras_reported == len(take.camera_ids)
     for p in senders:
         p.join(10)
@@ -124,17 +130,24 @@ def main() -> int:
     sub.close()
     ctx.term()
     keep = np.array([v for k, v in lat.items() if k >= args.warmup])
+    # frame available at its last worker (the frame cannot be complete before) -> published
+    avail = np.max([np.load(files[c] + ".avail.npy") for c in take.camera_ids], axis=0)
+    e2e = np.array([(published[k] - avail[k]) / 1e6 for k in sorted(published) if k >= args.warmup])
     report = json.loads((tmp / "out" / "report.json").read_text()) if (tmp / "out" / "report.json").is_file() else {}
     t = report.get("timings_ms", {})
     host = t.get("frame_at_host_to_published", {})
     proc = t.get("reconstruct_track", {})
     print(f"load average: {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores; {len(lat)} of {args.frames} frames "
           f"published, {complete} with all 8 cameras")
-    print(f"tracker: frame at host -> published p50 {host.get('p50', float('nan')):.2f} ms, "
-          f"p99 {host.get('p99', float('nan')):.2f} ms (bars 3 / 10 ms); reconstruct+track p50 "
+    print(f"tracker report (all frames, start-up included): frame at host -> published p50 "
+          f"{host.get('p50', float('nan')):.2f} ms, p99 {host.get('p99', float('nan')):.2f} ms; reconstruct+track p50 "
           f"{proc.get('p50', float('nan')):.2f} ms, p99 {proc.get('p99', float('nan')):.2f} ms")
+    if e2e.size:
+        print(f"frame available at the last worker -> 3D frame published: p50 {np.percentile(e2e, 50):.2f} ms, "
+              f"p99 {np.percentile(e2e, 99):.2f} ms, max {e2e.max():.2f} ms over {e2e.size} frames after "
+              f"{args.warmup} warm-up frames (bars 3 / 10 ms)")
     if keep.size:
-        print(f"subscriber: available -> received p50 {np.percentile(keep, 50):.2f} ms, "
+        print(f"subscriber: due time -> received p50 {np.percentile(keep, 50):.2f} ms, "
               f"p99 {np.percentile(keep, 99):.2f} ms, max {keep.max():.2f} ms (after {args.warmup} warm-up frames)")
     return 0
 
