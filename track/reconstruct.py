@@ -221,9 +221,12 @@ def _hartley_sturm_pairs(cams: CameraSet, x: np.ndarray, mask: np.ndarray) -> np
 def _pair_candidates(cams: CameraSet, up: list[np.ndarray], avail: list[np.ndarray],
                      eps_px: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Epipolar candidate pairs among the available blobs -> (E,) cam_a, blob_a, cam_b, blob_b (cam_a < cam_b)."""
-    cam_ids = np.concatenate([np.full(int(a.sum()), k, np.int64) for k, a in enumerate(avail)])
-    blob_ids = np.concatenate([np.flatnonzero(a) for a in avail])
-    pts = np.concatenate([u[a] for u, a in zip(up, avail)]).reshape(-1, 2)
+    sizes = [a.size for a in avail]
+    sel = np.flatnonzero(np.concatenate(avail)) if sum(sizes) else np.zeros(0, np.int64)
+    cam_all = np.repeat(np.arange(len(avail)), sizes)
+    cam_ids = cam_all[sel]
+    blob_ids = sel - np.concatenate([[0], np.cumsum(sizes)])[cam_ids]
+    pts = np.concatenate(up).reshape(-1, 2)[sel]
     N = cam_ids.size
     empty = np.zeros(0, np.int64)
     if N < 2:
@@ -260,7 +263,7 @@ def _pair_candidates(cams: CameraSet, up: list[np.ndarray], avail: list[np.ndarr
 
 def reconstruct(cams: CameraSet, cfg: TrackerConfig, xn: list[np.ndarray], avail: list[np.ndarray] | None = None,
                 min_support: int | None = None,
-                near: tuple[np.ndarray, np.ndarray] | None = None) -> Points:
+                near: tuple[np.ndarray, np.ndarray] | None = None, up: list[np.ndarray] | None = None) -> Points:
     """Per-camera (N_c, 2) normalised blobs (and (N_c,) bool availability) -> new :class:`Points`.
 
     Every available blob is used by at most one point; points have >= ``min_support`` cameras
@@ -272,7 +275,8 @@ def reconstruct(cams: CameraSet, cfg: TrackerConfig, xn: list[np.ndarray], avail
     min_support = cfg.min_cameras if min_support is None else min_support
     if avail is None:
         avail = [np.ones(x.shape[0], bool) for x in xn]
-    up = [x * cams.f[k] + cams.c[k] for k, x in enumerate(xn)]
+    if up is None:  # the blobs in undistorted px (the tracker has them already)
+        up = [x * cams.f[k] + cams.c[k] for k, x in enumerate(xn)]
     ca, ba, cb, bb = _pair_candidates(cams, up, avail, cfg.epipolar_px)
     E = ca.size
     if E == 0:
@@ -298,7 +302,7 @@ def reconstruct(cams: CameraSet, cfg: TrackerConfig, xn: list[np.ndarray], avail
         if np.any(weak):
             ok_w = np.zeros(int(weak.sum()), bool)
             if near[0].shape[0]:
-                d, i = cKDTree(near[0]).query(X[weak], k=1)
+                d, i = nearest(X[weak], near[0])
                 ok_w = d <= near[1][np.minimum(i, near[0].shape[0] - 1)]
             keep[np.flatnonzero(weak)[~ok_w]] = False
     obs = obs[:, keep]
@@ -345,6 +349,19 @@ def _join(cams: CameraSet, up: list[np.ndarray], avail: list[np.ndarray], X: np.
         t_idx = np.flatnonzero(todo[k])[hit]
         obs[k, t_idx] = ids[i[hit]]
     return obs
+
+
+def nearest(q: np.ndarray, pts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(M, D) queries, (N, D) points (N >= 1) -> (M,) distance to the nearest point, (M,) its index.
+
+    A brute-force distance array for small sets (a KD tree's build costs more than the search)."""
+    if q.shape[0] * pts.shape[0] > _DENSE_MAX:
+        d, i = cKDTree(pts).query(q, k=1)
+        return d, i
+    diff = q[:, None, :] - pts[None, :, :]
+    d2 = (diff * diff).sum(axis=2)
+    i = np.argmin(d2, axis=1)
+    return np.sqrt(d2[np.arange(q.shape[0]), i]), i
 
 
 def padded(pts: list[np.ndarray]) -> np.ndarray:

@@ -31,7 +31,7 @@ from scipy.spatial import cKDTree
 
 from . import ptv
 from .config import TrackerConfig
-from .reconstruct import _DENSE_MAX, CameraSet, Points, _refine, dense_distances, padded, reconstruct
+from .reconstruct import _DENSE_MAX, CameraSet, Points, _refine, dense_distances, nearest, padded, reconstruct
 
 FLAG_PREDICTED = 1 << 0   # no measurement this frame: position extrapolated
 FLAG_TWO_CAMERA = 1 << 1  # reconstructed from exactly two cameras
@@ -153,7 +153,7 @@ class Tracker:
             new = Points.empty(C)  # the same unexplained blobs as last frame (static reflections)
         else:
             new = reconstruct(cams, cfg, xn, avail, min_support=2 if cfg.two_camera else cfg.min_cameras,
-                              near=near)
+                              near=near, up=up)
         self._duds = left if new.X.shape[0] == 0 else None
         new = self._drop_duplicates(new, X[linked])
         # 3: 3D tracking of the unlinked tracks against the new points, then with enlarged regions
@@ -207,8 +207,8 @@ class Tracker:
             return True
         if before.shape[0] == 0:
             return False
-        d, _ = cKDTree(before).query(now, k=1, distance_upper_bound=_STATIC_PX)
-        return bool(np.all(np.isfinite(d)))
+        d, _ = nearest(now, before)
+        return bool(np.all(d <= _STATIC_PX))
 
     def _unambiguous(self, a: np.ndarray, todo: np.ndarray, free: np.ndarray, pred: np.ndarray,
                      Xn: np.ndarray) -> np.ndarray:
@@ -286,7 +286,7 @@ class Tracker:
         """New points closer than half the 3D search radius to a linked track are that track seen again."""
         if new.X.shape[0] == 0 or X_linked.shape[0] == 0:
             return new
-        d, _ = cKDTree(X_linked).query(new.X, k=1)
+        d, _ = nearest(new.X, X_linked)
         keep = d > 0.5 * self.cfg.search_3d_mm
         return Points(new.X[keep], new.obs[:, keep], new.residual[keep])
 
