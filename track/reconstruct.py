@@ -306,15 +306,23 @@ def reconstruct(cams: CameraSet, cfg: TrackerConfig, xn: list[np.ndarray], avail
                 ok_w = d <= near[1][np.minimum(i, near[0].shape[0] - 1)]
             keep[np.flatnonzero(weak)[~ok_w]] = False
     obs = obs[:, keep]
-    X, obs, res = _refine(cams, cfg, xn, obs, final=False)
+    X, obs, res, settled = _refine_settled(cams, cfg, xn, obs, final=False)
     ok = (np.sum(obs >= 0, axis=0) >= min_support) & cams.in_volume(X)
-    X, obs, res = X[ok], obs[:, ok], res[ok]
+    X, obs, res, settled = X[ok], obs[:, ok], res[ok], settled[ok]
     if X.shape[0] == 0:
         return Points.empty(C)
+    before = obs.copy()  # _select takes blobs away from points in place
     sel = _select(obs, res, up, min_support)
     X, obs, res = X[sel], obs[:, sel], res[sel]
-    # blobs may have been dropped from a point during selection: final re-triangulation
-    X, obs, res = _refine(cams, cfg, xn, obs)
+    # blobs may have been dropped from a point during selection: final re-triangulation (of
+    # those points only when it would change nothing else: per-point results do not depend on
+    # the batch)
+    redo = (np.ones(sel.size, bool) if not _final_is_screen(cfg)
+            else ~(settled[sel] & np.all(obs == before[:, sel], axis=0)))
+    if np.all(redo):
+        X, obs, res = _refine(cams, cfg, xn, obs)
+    elif np.any(redo):
+        X[redo], obs[:, redo], res[redo] = _refine(cams, cfg, xn, obs[:, redo])
     ok = np.sum(obs >= 0, axis=0) >= min_support
     return Points(X[ok], obs[:, ok], res[ok])
 
@@ -419,12 +427,26 @@ def _refine(cams: CameraSet, cfg: TrackerConfig, xn: list[np.ndarray], obs: np.n
     configured triangulation methods to the result.  Points left with an observation over the
     bound, or fewer than two, lose all observations (obs column all -1, residual inf).
     """
+    return _refine_settled(cams, cfg, xn, obs, final)[:3]
+
+
+def _final_is_screen(cfg: TrackerConfig) -> bool:
+    """The final pass of :func:`_refine` does nothing beyond its screening one (the defaults)."""
+    return (not cfg.leave_one_out and cfg.two_view == "dlt_lm" and cfg.triangulation == "dlt_lm"
+            and cfg.lm_iterations >= 1)
+
+
+def _refine_settled(cams: CameraSet, cfg: TrackerConfig, xn: list[np.ndarray], obs: np.ndarray,
+                    final: bool = True) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`_refine` and (M,) bool "settled": refining the result again would not change it
+    (its last outlier test passed; False where the two rounds ran out with this point still bad)."""
     obs = obs.copy()
     M = obs.shape[1]
+    settled = np.ones(M, bool)
     x, mask = gather(xn, obs)
     X, err = _screen_errors(cams, cfg, x, mask)
     cols = np.arange(M)
-    for _ in range(2):
+    for rnd in range(2):
         if M == 0:
             break
         err_f = np.where(mask, np.where(np.isfinite(err), err, np.inf), -1.0)
@@ -453,6 +475,8 @@ def _refine(cams: CameraSet, cfg: TrackerConfig, xn: list[np.ndarray], obs: np.n
             worst[sus[hit]] = lw[hit]
         if not np.any(bad):
             break
+        if rnd == 1:
+            settled = ~bad  # re-screened but not tested again
         sub = cols[bad]
         mask[worst[bad], sub] = False
         obs[worst[bad], sub] = -1
@@ -473,7 +497,7 @@ def _refine(cams: CameraSet, cfg: TrackerConfig, xn: list[np.ndarray], obs: np.n
         res = np.sqrt(np.sum(err * err, axis=0) / n)
     bad = (n < 2) | (np.max(err, axis=0, initial=0.0) > cfg.reprojection_px) | ~np.isfinite(res)
     obs[:, bad] = -1
-    return X, obs, np.where(bad, np.inf, res)
+    return X, obs, np.where(bad, np.inf, res), settled
 
 
 def _select(obs: np.ndarray, res: np.ndarray, up: list[np.ndarray], min_support: int) -> np.ndarray:
