@@ -103,24 +103,36 @@ class CameraSet:
         if used.size:
             k1, k2, p1, p2, k3, k4, k5, k6, s1, s2, s3, s4 = (self.d12[cam, i] if i in used else 0.0
                                                               for i in range(12))
-            radial_only = bool(np.all(np.isin(used, (0, 1, 4))))
-            x, y = x0, y0
-            for _ in range(_UNDISTORT_MAX_ITER):
-                r2 = x * x + y * y
-                if radial_only:  # the same numbers as the full model with its zero terms left out
-                    icdist = 1 / (1 + ((k3 * r2 + k2) * r2 + k1) * r2)
-                    xn_, yn_ = x0 * icdist, y0 * icdist
-                else:
+            if np.all(np.isin(used, (0, 1, 4))):
+                # radial only: x = x0 s, y = y0 s with one factor s per point, so iterate on s
+                # (OpenCV's fixed point written for the factor: the same root, fewer operations)
+                rho0 = x0 * x0 + y0 * y0
+                l1 = np.abs(x0) + np.abs(y0)
+                sc = np.ones_like(x0)
+                for i in range(_UNDISTORT_MAX_ITER):
+                    R = rho0 * sc * sc
+                    sn = 1 / (1 + ((k3 * R + k2) * R + k1) * R)
+                    check = i % 3 == 2
+                    if check:
+                        step = np.nanmax(np.abs(sn - sc) * l1)
+                    sc = sn
+                    if check and not step > _UNDISTORT_EPS:
+                        break
+                x0, y0 = x0 * sc, y0 * sc
+            else:
+                x, y = x0, y0
+                for _ in range(_UNDISTORT_MAX_ITER):
+                    r2 = x * x + y * y
                     r4 = r2 * r2
                     icdist = (1 + ((k6 * r2 + k5) * r2 + k4) * r2) / (1 + ((k3 * r2 + k2) * r2 + k1) * r2)
                     dx = 2 * p1 * x * y + p2 * (r2 + 2 * x * x) + s1 * r2 + s2 * r4
                     dy = p1 * (r2 + 2 * y * y) + 2 * p2 * x * y + s3 * r2 + s4 * r4
                     xn_, yn_ = (x0 - dx) * icdist, (y0 - dy) * icdist
-                step = np.nanmax(np.abs(xn_ - x) + np.abs(yn_ - y))
-                x, y = xn_, yn_
-                if not step > _UNDISTORT_EPS:
-                    break
-            x0, y0 = x, y
+                    step = np.nanmax(np.abs(xn_ - x) + np.abs(yn_ - y))
+                    x, y = xn_, yn_
+                    if not step > _UNDISTORT_EPS:
+                        break
+                x0, y0 = x, y
         out = np.stack([x0, y0], axis=1)
         return np.split(out, np.cumsum(sizes)[:-1])
 
