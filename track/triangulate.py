@@ -139,7 +139,7 @@ def refine_lm_errors(P: np.ndarray, f: np.ndarray, x: np.ndarray, mask: np.ndarr
     C = P.shape[0]
     if N == 0:
         return X, np.zeros((C, 0))
-    ok = np.isfinite(X).all(axis=1)
+    ok = np.all(np.isfinite(X), axis=1)
     X[~ok] = 0.0
     # point-major layout (N, C, ...) throughout: reshapes are free, no transposes per iteration
     R = P[:, :, :3]
@@ -175,9 +175,9 @@ def refine_lm_errors(P: np.ndarray, f: np.ndarray, x: np.ndarray, mask: np.ndarr
         JTJ = np.matmul(JrT, Jr)
         JTr = np.matmul(JrT, r.reshape(N, 2 * C, 1))[..., 0]
         diag = JTJ.reshape(N, 9)[:, ::4]  # a view of the diagonals
-        if use_prior:
+        if prior is not None:
             diag += pw[:, None]
-            JTr = JTr + pw[:, None] * np.where(np.isfinite(prior), X - prior, 0.0)  # type: ignore[arg-type]
+            JTr = JTr + pw[:, None] * np.where(np.isfinite(prior), X - prior, 0.0)
         diag *= 1.0 + lam[:, None]
         diag += lam[:, None] * 1e-12
         Xn = X - solve_sym3(JTJ, JTr)
