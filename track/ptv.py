@@ -30,21 +30,21 @@ def predict(hist: np.ndarray, default: np.ndarray | None = None,
     T, _, D = hist.shape
     p0, p1, p2 = hist[:, 0], hist[:, 1], hist[:, 2]
     v = p2 - p1
-    own = np.all(np.isfinite(v), axis=1)
+    own = np.isfinite(v).all(axis=1)
     acc = v - (p1 - p0)
-    has_acc = own & np.all(np.isfinite(acc), axis=1)
+    has_acc = own & np.isfinite(acc).all(axis=1)
     disp = np.where(own[:, None], v, 0.0)
     disp = disp + np.where(has_acc[:, None], acc, 0.0)
-    orphan = ~own & np.all(np.isfinite(p2), axis=1)
-    if np.any(orphan):
+    orphan = ~own & np.isfinite(p2).all(axis=1)
+    if orphan.any():
         fallback = np.zeros(D) if default is None else np.asarray(default, dtype=np.float64)
         disp[orphan] = fallback
-        if correlation_radius > 0 and np.any(own):
+        if correlation_radius > 0 and own.any():
             d = np.linalg.norm(p2[orphan][:, None, :] - p2[own][None, :, :], axis=2)
             near = d <= correlation_radius
             n = near.sum(axis=1)
             has = n > 0
-            if np.any(has):
+            if has.any():
                 mean_v = (near[has].astype(np.float64) @ v[own]) / n[has][:, None]
                 idx = np.flatnonzero(orphan)[has]
                 disp[idx] = mean_v
@@ -101,7 +101,7 @@ def candidates(pred: np.ndarray, points: np.ndarray, radius: float | np.ndarray,
     if T == 0 or points.shape[0] == 0:
         z = np.zeros(0, np.int64)
         return z, z, np.zeros(0)
-    ok = np.all(np.isfinite(pred), axis=1)
+    ok = np.isfinite(pred).all(axis=1)
     if tree is None:
         tree = cKDTree(points)
     k = min(MAX_CANDIDATES, points.shape[0])
@@ -159,21 +159,30 @@ def match_edges(pred: np.ndarray, points: np.ndarray, radius: float | np.ndarray
         # (two markers merged into one blob): unless it is clearly one track's (a third of the
         # other's distance, the case of a marker simply hidden behind another) nobody gets it
         order = np.lexsort((cost, tr))
-        first = order[np.r_[True, tr[order][1:] != tr[order][:-1]]]
+        first = order[_run_starts(tr[order])]
         fp, fc = pt[first], dist[first]
         o2 = np.lexsort((fc, fp))
         fp, fc = fp[o2], fc[o2]
-        start = np.r_[True, fp[1:] != fp[:-1]]
+        start = _run_starts(fp)
         d1 = np.full(points.shape[0], np.inf)
         d2 = np.full(points.shape[0], np.inf)
         d1[fp[start]] = fc[start]
-        second = np.flatnonzero(~start & np.r_[False, start[:-1]])  # the second entry of each run
+        second = np.flatnonzero(~start & np.concatenate(([False], start[:-1])))  # the second entry of each run
         d2[fp[second]] = fc[second]
         got = out >= 0
         blob = out[got]
         unclear = np.isfinite(d2[blob]) & (d1[blob] * 3.0 > d2[blob])
         idx = np.flatnonzero(got)[unclear]
         out[idx] = -1
+    return out
+
+
+def _run_starts(a: np.ndarray) -> np.ndarray:
+    """(E,) sorted keys -> (E,) bool: first entry of each run of equal keys (np.r_ costs more)."""
+    out = np.empty(a.size, bool)
+    if a.size:
+        out[0] = True
+        np.not_equal(a[1:], a[:-1], out=out[1:])
     return out
 
 

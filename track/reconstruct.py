@@ -99,11 +99,11 @@ class CameraSet:
         f, c = self.f[cam], self.c[cam]
         y0 = (pts[:, 1] - c[:, 1]) / f[:, 1]
         x0 = (pts[:, 0] - c[:, 0] - self.skew[cam] * y0) / f[:, 0]
-        used = np.flatnonzero(np.any(self.d12 != 0, axis=0))
+        used = np.flatnonzero((self.d12 != 0).any(axis=0))
         if used.size:
             k1, k2, p1, p2, k3, k4, k5, k6, s1, s2, s3, s4 = (self.d12[cam, i] if i in used else 0.0
                                                               for i in range(12))
-            if np.all(np.isin(used, (0, 1, 4))):
+            if np.isin(used, (0, 1, 4)).all():
                 # radial only: x = x0 s, y = y0 s with one factor s per point, so iterate on s
                 # (OpenCV's fixed point written for the factor: the same root, fewer operations)
                 rho0 = x0 * x0 + y0 * y0
@@ -152,10 +152,9 @@ class CameraSet:
 
     def in_volume(self, X: np.ndarray) -> np.ndarray:
         """(N, 3) mm -> (N,) bool: finite and inside the volume (everywhere when the rig has none)."""
-        ok = np.all(np.isfinite(X), axis=1)
+        ok = np.isfinite(X).all(axis=1)
         if self.volume is not None:
-            with np.errstate(invalid="ignore"):
-                ok &= np.all((X >= self.volume[0]) & (X <= self.volume[1]), axis=1)
+            ok &= ((X >= self.volume[0]) & (X <= self.volume[1])).all(axis=1)  # NaN compares False, silently
         return ok
 
 
@@ -169,7 +168,7 @@ class Points:
 
     @property
     def support(self) -> np.ndarray:
-        return np.sum(self.obs >= 0, axis=0)
+        return (self.obs >= 0).sum(axis=0)
 
     @classmethod
     def empty(cls, n_cams: int) -> Points:
@@ -201,7 +200,7 @@ def triangulate_obs(cams: CameraSet, cfg: TrackerConfig, x: np.ndarray, mask: np
     two = n == 2
     many = n > 2
     for sel, method in ((two, cfg.two_view), (many, cfg.triangulation)):
-        if not np.any(sel):
+        if not sel.any():
             continue
         xs, ms = x[:, sel], mask[:, sel]
         if method == "hartley_sturm":
@@ -230,9 +229,12 @@ def _hartley_sturm_pairs(cams: CameraSet, x: np.ndarray, mask: np.ndarray) -> np
     return dlt(cams.P, xs, mask)
 
 
-def _pair_candidates(cams: CameraSet, up: list[np.ndarray], avail: list[np.ndarray],
-                     eps_px: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Epipolar candidate pairs among the available blobs -> (E,) cam_a, blob_a, cam_b, blob_b (cam_a < cam_b)."""
+def _pair_candidates(cams: CameraSet, up: list[np.ndarray], avail: list[np.ndarray], eps_px: float,
+                     fresh: list[np.ndarray] | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Epipolar candidate pairs among the available blobs -> (E,) cam_a, blob_a, cam_b, blob_b (cam_a < cam_b).
+
+    With ``fresh`` (per camera (N_c,) bool), only pairs with at least one fresh blob (the others
+    were paired already and explained nothing)."""
     sizes = [a.size for a in avail]
     sel = np.flatnonzero(np.concatenate(avail)) if sum(sizes) else np.zeros(0, np.int64)
     cam_all = np.repeat(np.arange(len(avail)), sizes)
@@ -247,6 +249,8 @@ def _pair_candidates(cams: CameraSet, up: list[np.ndarray], avail: list[np.ndarr
     # every blob's epipolar line in every camera, once (N, C, 3): x_b^T F[ca, cb] x_a = 0
     fwd = (cams.F[cam_ids] @ h[:, None, :, None])[..., 0]  # line of blob a in image j
     bwd = (h[:, None, None, :] @ cams.F[:, cam_ids].transpose(1, 0, 2, 3))[..., 0, :]  # of blob b in image i
+    if fresh is not None:
+        return _fresh_pairs(cam_ids, blob_ids, h, fwd, bwd, np.concatenate(fresh)[sel], eps_px)
     chunks = [np.arange(N)] if N <= _BIG_N else [np.flatnonzero(cam_ids == k) for k in range(cams.n)]
     out = []
     for a_idx in chunks:
@@ -254,7 +258,7 @@ def _pair_candidates(cams: CameraSet, up: list[np.ndarray], avail: list[np.ndarr
         ca, cb = cam_ids[a_idx], cam_ids[b_idx]
         # pairs (a, b) with cam_a < cam_b only
         valid = ca[:, None] < cb[None, :]
-        if not np.any(valid):
+        if not valid.any():
             continue
         lines = fwd[a_idx[:, None], cb[None, :]]  # (A, B, 3)
         hb = h[b_idx]
@@ -273,15 +277,42 @@ def _pair_candidates(cams: CameraSet, up: list[np.ndarray], avail: list[np.ndarr
     return cam_ids[A], blob_ids[A], cam_ids[B], blob_ids[B]
 
 
+def _fresh_pairs(cam_ids: np.ndarray, blob_ids: np.ndarray, h: np.ndarray, fwd: np.ndarray, bwd: np.ndarray,
+                 fresh: np.ndarray, eps_px: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`_pair_candidates` for the pairs of a fresh blob only: the same test on (F, N) instead of (N, N)."""
+    a_idx = np.flatnonzero(fresh)
+    b_idx = np.arange(cam_ids.size)
+    ca, cb = cam_ids[a_idx][:, None], cam_ids[None, :]
+    first = ca < cb
+    # each pair once: (fresh, any) with the fresh blob's camera first, or (any, fresh) from a stale blob
+    valid = (ca != cb) & (first | ~fresh[None, :])
+    lo = np.where(first, a_idx[:, None], b_idx[None, :])
+    hi = np.where(first, b_idx[None, :], a_idx[:, None])
+    lines = fwd[lo, cam_ids[hi]]  # (F, N, 3) line of the first blob in the second one's image
+    hb = h[hi]
+    num = np.abs(lines[..., 0] * hb[..., 0] + lines[..., 1] * hb[..., 1] + lines[..., 2])
+    with np.errstate(invalid="ignore", divide="ignore"):
+        d_ab = num / np.hypot(lines[..., 0], lines[..., 1])
+        back = bwd[hi, cam_ids[lo]]
+        d_ba = num / np.hypot(back[..., 0], back[..., 1])
+    good = valid & (np.maximum(d_ab, d_ba) <= eps_px)
+    A, B = lo[good], hi[good]
+    order = np.lexsort((B, A))  # the order of the full search
+    A, B = A[order], B[order]
+    return cam_ids[A], blob_ids[A], cam_ids[B], blob_ids[B]
+
+
 def reconstruct(cams: CameraSet, cfg: TrackerConfig, xn: list[np.ndarray], avail: list[np.ndarray] | None = None,
                 min_support: int | None = None,
-                near: tuple[np.ndarray, np.ndarray] | None = None, up: list[np.ndarray] | None = None) -> Points:
+                near: tuple[np.ndarray, np.ndarray] | None = None, up: list[np.ndarray] | None = None,
+                fresh: list[np.ndarray] | None = None) -> Points:
     """Per-camera (N_c, 2) normalised blobs (and (N_c,) bool availability) -> new :class:`Points`.
 
     Every available blob is used by at most one point; points have >= ``min_support`` cameras
     (default ``cfg.min_cameras``) and every observation within ``cfg.reprojection_px``.  With
     ``near`` = ((U, 3) mm, (U,) mm radii), points with fewer than ``cfg.min_cameras`` cameras are
-    kept only within a radius of one of those positions (the binocular step of tracking).
+    kept only within a radius of one of those positions (the binocular step of tracking).  With
+    ``fresh`` (per camera (N_c,) bool), only points seeded by a pair with a fresh blob are sought.
     """
     C = cams.n
     min_support = cfg.min_cameras if min_support is None else min_support
@@ -289,7 +320,7 @@ def reconstruct(cams: CameraSet, cfg: TrackerConfig, xn: list[np.ndarray], avail
         avail = [np.ones(x.shape[0], bool) for x in xn]
     if up is None:  # the blobs in undistorted px (the tracker has them already)
         up = [x * cams.f[k] + cams.c[k] for k, x in enumerate(xn)]
-    ca, ba, cb, bb = _pair_candidates(cams, up, avail, cfg.epipolar_px)
+    ca, ba, cb, bb = _pair_candidates(cams, up, avail, cfg.epipolar_px, fresh)
     E = ca.size
     if E == 0:
         return Points.empty(C)
@@ -306,20 +337,22 @@ def reconstruct(cams: CameraSet, cfg: TrackerConfig, xn: list[np.ndarray], avail
     # reprojection into every camera: the nearest available blob within the bound joins
     join_px = cfg.reprojection_px + cfg.epipolar_px  # seeds are two-view points: be generous once
     obs = _join(cams, up, avail, X, obs, join_px)
-    sup = np.sum(obs >= 0, axis=0)
+    sup = (obs >= 0).sum(axis=0)
     keep = sup >= min_support
     if near is not None and min_support < cfg.min_cameras:
         # weak (few-camera) candidates are only wanted close to where a lost track is expected
         weak = keep & (sup < cfg.min_cameras)
-        if np.any(weak):
+        if weak.any():
             ok_w = np.zeros(int(weak.sum()), bool)
             if near[0].shape[0]:
                 d, i = nearest(X[weak], near[0])
                 ok_w = d <= near[1][np.minimum(i, near[0].shape[0] - 1)]
             keep[np.flatnonzero(weak)[~ok_w]] = False
+    if not keep.any():
+        return Points.empty(C)
     obs = obs[:, keep]
     X, obs, res, settled = _refine_settled(cams, cfg, xn, obs, final=False)
-    ok = (np.sum(obs >= 0, axis=0) >= min_support) & cams.in_volume(X)
+    ok = ((obs >= 0).sum(axis=0) >= min_support) & cams.in_volume(X)
     X, obs, res, settled = X[ok], obs[:, ok], res[ok], settled[ok]
     if X.shape[0] == 0:
         return Points.empty(C)
@@ -330,12 +363,12 @@ def reconstruct(cams: CameraSet, cfg: TrackerConfig, xn: list[np.ndarray], avail
     # those points only when it would change nothing else: per-point results do not depend on
     # the batch)
     redo = (np.ones(sel.size, bool) if not _final_is_screen(cfg)
-            else ~(settled[sel] & np.all(obs == before[:, sel], axis=0)))
-    if np.all(redo):
+            else ~(settled[sel] & (obs == before[:, sel]).all(axis=0)))
+    if redo.all():
         X, obs, res = _refine(cams, cfg, xn, obs)
-    elif np.any(redo):
+    elif redo.any():
         X[redo], obs[:, redo], res[redo] = _refine(cams, cfg, xn, obs[:, redo])
-    ok = np.sum(obs >= 0, axis=0) >= min_support
+    ok = (obs >= 0).sum(axis=0) >= min_support
     return Points(X[ok], obs[:, ok], res[ok])
 
 
@@ -362,7 +395,7 @@ def _join(cams: CameraSet, up: list[np.ndarray], avail: list[np.ndarray], X: np.
         return obs
     for k in range(cams.n):
         ids = np.flatnonzero(avail[k])
-        if ids.size == 0 or not np.any(todo[k]):
+        if ids.size == 0 or not todo[k].any():
             continue
         d, i = cKDTree(up[k][ids]).query(uv[k, todo[k]], k=1, distance_upper_bound=radius_px)
         hit = np.isfinite(d)
@@ -467,7 +500,7 @@ def _refine_settled(cams: CameraSet, cfg: TrackerConfig, xn: list[np.ndarray], o
         n = mask.sum(axis=0)
         # relative test: a merged or wrong blob stands out against the other views' residuals
         with np.errstate(invalid="ignore", divide="ignore"):
-            rest = np.sqrt((np.sum(np.where(mask, np.minimum(err_f, 1e6) ** 2, 0.0), axis=0) - w * w)
+            rest = np.sqrt((np.where(mask, np.minimum(err_f, 1e6) ** 2, 0.0).sum(axis=0) - w * w)
                            / np.maximum(n - 1, 1))
         rel = np.maximum(cfg.outlier_floor_px, cfg.outlier_ratio * rest)
         bad = ((w > cfg.reprojection_px) | (w > rel)) & (n > 2)
@@ -485,7 +518,7 @@ def _refine_settled(cams: CameraSet, cfg: TrackerConfig, xn: list[np.ndarray], o
                                                                   cfg.outlier_ratio * second))
             bad[sus[hit]] = True
             worst[sus[hit]] = lw[hit]
-        if not np.any(bad):
+        if not bad.any():
             break
         if rnd == 1:
             settled = ~bad  # re-screened but not tested again
@@ -500,13 +533,13 @@ def _refine_settled(cams: CameraSet, cfg: TrackerConfig, xn: list[np.ndarray], o
             redo |= n == 2
         if cfg.triangulation != "dlt_lm" or cfg.lm_iterations < 1:
             redo |= n > 2
-        if np.any(redo):
+        if redo.any():
             X[redo] = triangulate_obs(cams, cfg, x[:, redo], mask[:, redo])
             err[:, redo] = reprojection_errors(cams.P, cams.f, x[:, redo], mask[:, redo], X[redo])
     err = np.where(mask, np.where(np.isfinite(err), err, np.inf), 0.0)
     n = mask.sum(axis=0)
     with np.errstate(invalid="ignore", divide="ignore"):
-        res = np.sqrt(np.sum(err * err, axis=0) / n)
+        res = np.sqrt((err * err).sum(axis=0) / n)
     bad = (n < 2) | (np.max(err, axis=0, initial=0.0) > cfg.reprojection_px) | ~np.isfinite(res)
     obs[:, bad] = -1
     return X, obs, np.where(bad, np.inf, res), settled
@@ -517,12 +550,12 @@ def _select(obs: np.ndarray, res: np.ndarray, up: list[np.ndarray], min_support:
     C, K = obs.shape
     offsets = np.concatenate([[0], np.cumsum([u.shape[0] for u in up])])
     gid = np.where(obs >= 0, obs + offsets[:C, None], -1)  # global blob id per observation
-    support = np.sum(gid >= 0, axis=0)
+    support = (gid >= 0).sum(axis=0)
     score = support * 1000.0 - np.minimum(res, 999.0)  # more cameras first, then lower residual
     alive = support >= min_support
     chosen: list[np.ndarray] = []
     used = np.zeros(int(offsets[-1]) + 1, bool)
-    while np.any(alive):
+    while alive.any():
         cand = np.flatnonzero(alive)
         g = gid[:, cand]
         best_score = np.full(used.size, -np.inf)
@@ -554,7 +587,7 @@ def _select(obs: np.ndarray, res: np.ndarray, up: list[np.ndarray], min_support:
         taken[:, ~alive] = False  # the winners keep their blobs
         gid[taken] = -1
         obs[taken] = -1
-        support = np.sum(gid >= 0, axis=0)
+        support = (gid >= 0).sum(axis=0)
         score = support * 1000.0 - np.minimum(res, 999.0)
         alive &= support >= min_support
     return np.concatenate(chosen) if chosen else np.zeros(0, np.int64)

@@ -31,7 +31,8 @@ from scipy.spatial import cKDTree
 
 from . import ptv
 from .config import TrackerConfig
-from .reconstruct import _DENSE_MAX, CameraSet, Points, _refine, dense_distances, nearest, padded, reconstruct
+from .reconstruct import _DENSE_MAX, CameraSet, Points, _refine, dense_distances, gather, nearest, padded, reconstruct
+from .triangulate import refine_lm
 
 FLAG_PREDICTED = 1 << 0   # no measurement this frame: position extrapolated
 FLAG_TWO_CAMERA = 1 << 1  # reconstructed from exactly two cameras
@@ -97,7 +98,7 @@ class Tracker:
         pred, own = ptv.predict(self.hist, correlation_radius=self.cfg.correlation_radius_mm)
         # across gaps, and just after one, constant velocity from the last measurement
         gap = (self.missing > 0) | (~own & self.vel_ok)
-        if np.any(gap):
+        if gap.any():
             pred[gap] = self.hist[gap, 2] + self.vel[gap]
         return pred, own & (self.missing == 0)
 
@@ -110,7 +111,12 @@ class Tracker:
         """
         cams, cfg = self.cams, self.cfg
         C, T = cams.n, self.n_tracks
-        up = [x * cams.f[k] + cams.c[k] for k, x in enumerate(xn)]
+        # all cameras' blobs in one flat (sum N_c, 2) array, per-camera views into it
+        sizes = [x.shape[0] for x in xn]
+        offs = np.cumsum([0] + sizes)
+        cam_of = np.repeat(np.arange(C), sizes)
+        flat_up = np.concatenate(xn).reshape(-1, 2) * cams.f[cam_of] + cams.c[cam_of]
+        up = [flat_up[offs[k]:offs[k + 1]] for k in range(C)]
         pred, own = self._predict()
         obs = np.full((C, T), -1, np.int64)
         if T:
@@ -121,39 +127,45 @@ class Tracker:
             if doubtful is not None:
                 obs = _drop_doubtful(obs, doubtful)
         X, obs, res = _refine(cams, cfg, xn, obs) if T else (np.zeros((0, 3)), obs, np.zeros(0))
-        support = np.sum(obs >= 0, axis=0)
+        support = (obs >= 0).sum(axis=0)
         jump = np.linalg.norm(X - pred, axis=1)
         grow = 1.0 + 0.25 * self.missing  # prediction error grows with the gap
         limit = cfg.search_3d_mm * np.where(own, 1.0, np.where(self.missing > 0, grow, cfg.search_scale))
-        with np.errstate(invalid="ignore"):
-            linked = (support >= 2) & (jump <= limit) & cams.in_volume(X)
-            # two views fix depth poorly and have no redundancy against a wrong blob: hold them
-            # closer to the prediction
-            linked &= (support >= 3) | ((jump <= cfg.two_camera_jump_mm) & (res <= cfg.two_camera_residual_px))
+        # (comparisons with NaN are False and raise no warning)
+        linked = (support >= 2) & (jump <= limit) & cams.in_volume(X)
+        # two views fix depth poorly and have no redundancy against a wrong blob: hold them
+        # closer to the prediction
+        linked &= (support >= 3) | ((jump <= cfg.two_camera_jump_mm) & (res <= cfg.two_camera_residual_px))
         # a 2-camera link continues a track only near its prediction: a drifting prediction
         # would too easily meet an epipolar-consistent pair of other markers' blobs
         linked &= (support >= 3) | (cfg.two_camera & (own | (self.missing > 0)))
         obs[:, ~linked] = -1
         # two-view points of tracks in motion: fused with the prediction (depth is their weak axis)
         two = linked & (support == 2) & own
-        if np.any(two) and cfg.prior_sigma_mm > 0:
+        if two.any() and cfg.prior_sigma_mm > 0:
             X[two] = self._with_prior(xn, obs[:, two], X[two], pred[two])
-        avail = [np.ones(x.shape[0], bool) for x in xn]
-        for k in range(C):
-            claimed = obs[k, linked]
-            avail[k][claimed[claimed >= 0]] = False
+        avail_flat = np.ones(flat_up.shape[0], bool)
+        claimed = obs[:, linked]
+        hit = claimed >= 0
+        avail_flat[(claimed + offs[:C, None])[hit]] = False
+        avail = [avail_flat[offs[k]:offs[k + 1]] for k in range(C)]
         # 2: binocular and new reconstruction from the unclaimed blobs
         unl = np.flatnonzero(~linked)
         near = None
         if cfg.min_cameras > 2:
             r_near = cfg.search_3d_mm * cfg.search_scale * (1.0 + 0.25 * self.missing[unl])
             near = (pred[unl], r_near)
-        left = [up[k][avail[k]] for k in range(C)]
-        if not np.any(self.missing[unl] == 0) and self._same_leftovers(left):
-            new = Points.empty(C)  # the same unexplained blobs as last frame (static reflections)
+        left_flat = flat_up[avail_flat]
+        left_offs = np.cumsum([0] + [int(a.sum()) for a in avail])
+        left = [left_flat[left_offs[k]:left_offs[k + 1]] for k in range(C)]
+        # blobs that sat unclaimed and explained nothing last frame (static reflections, lone
+        # views) are paired again only with fresh ones: their own pairs found nothing then
+        fresh = None if (self.missing[unl] == 0).any() else self._fresh_leftovers(left, avail)
+        if fresh is not None and not any(f.any() for f in fresh):
+            new = Points.empty(C)  # the same unexplained blobs as last frame
         else:
             new = reconstruct(cams, cfg, xn, avail, min_support=2 if cfg.two_camera else cfg.min_cameras,
-                              near=near, up=up)
+                              near=near, up=up, fresh=fresh)
         self._duds = left if new.X.shape[0] == 0 else None
         new = self._drop_duplicates(new, X[linked])
         # 3: 3D tracking of the unlinked tracks against the new points, then with enlarged regions
@@ -183,7 +195,7 @@ class Tracker:
                 bad_res[two_v] = new.residual[free[a[two_v]]] > cfg.two_camera_residual_px
                 a[bad_res] = -1
                 two_v &= ~bad_res
-                if np.any(two_v):
+                if two_v.any():
                     d2 = np.linalg.norm(new.X[free[a[two_v]]] - pred[todo[two_v]], axis=1)
                     a[np.flatnonzero(two_v)[d2 > 2.0 * cfg.two_camera_jump_mm]] = -1
                 a = self._unambiguous(a, todo, free, pred, new.X)
@@ -196,19 +208,22 @@ class Tracker:
         self._update(X, obs, res, linked, up)
         return self._births_and_output(new, taken, up, pred)
 
-    def _same_leftovers(self, left: list[np.ndarray]) -> bool:
-        """Every unclaimed blob sits (within 0.5 px) where an unclaimed blob that explained nothing
-        sat last frame: reconstruction would find nothing again, so it is skipped."""
+    def _fresh_leftovers(self, left: list[np.ndarray], avail: list[np.ndarray]) -> list[np.ndarray] | None:
+        """Per camera (N_c,) bool: available blobs not within 0.5 px of an unclaimed blob that
+        explained nothing last frame (None: no such record, every blob is fresh)."""
         duds = self._duds
         if duds is None:
-            return False
+            return None
         now, before = _stack_cams(left), _stack_cams(duds)
-        if now.shape[0] == 0:
-            return True
-        if before.shape[0] == 0:
-            return False
-        d, _ = nearest(now, before)
-        return bool(np.all(d <= _STATIC_PX))
+        if now.shape[0] and before.shape[0]:
+            new = nearest(now, before)[0] > _STATIC_PX
+        else:
+            new = np.ones(now.shape[0], bool)
+        out = [np.zeros(a.size, bool) for a in avail]
+        offs = np.cumsum([0] + [lf.shape[0] for lf in left])
+        for k, a in enumerate(avail):
+            out[k][a] = new[offs[k]:offs[k + 1]]
+        return out
 
     def _unambiguous(self, a: np.ndarray, todo: np.ndarray, free: np.ndarray, pred: np.ndarray,
                      Xn: np.ndarray) -> np.ndarray:
@@ -229,9 +244,6 @@ class Tracker:
 
     def _with_prior(self, xn: list[np.ndarray], obs: np.ndarray, X: np.ndarray, pred: np.ndarray) -> np.ndarray:
         """Two-view points: least squares with the predicted position as a prior (sigma_blob / sigma_pred)^2."""
-        from .reconstruct import gather
-        from .triangulate import refine_lm
-
         x, mask = gather(xn, obs)
         w = (self.cfg.blob_sigma_px / self.cfg.prior_sigma_mm) ** 2
         # one Gauss-Newton step from the two-view optimum: the added term is quadratic
@@ -258,8 +270,7 @@ class Tracker:
         if C * T * max(sizes) <= _DENSE_MAX:
             # one (C, T, N) distance array: cheaper than building and querying a KD tree
             d = dense_distances(q, padded(up))
-            with np.errstate(invalid="ignore"):
-                c_i, t_i, n_i = np.nonzero(d <= radius[None, :, None])
+            c_i, t_i, n_i = np.nonzero(d <= radius[None, :, None])
             rows, cols, dist = c_i * T + t_i, offs[c_i] + n_i, d[c_i, t_i, n_i]
             if rows.size and np.bincount(rows).max() > ptv.MAX_CANDIDATES:
                 # the nearest few per track and camera, as the KD-tree query gives them
@@ -308,10 +319,7 @@ class Tracker:
         self.hist = hist
         self.vel = np.where(np.isfinite(vel), vel, 0.0)
         C = self.cams.n
-        px = np.full((C, T, 2), np.nan)
-        for k in range(C):
-            m = obs[k] >= 0
-            px[k, m] = up[k][obs[k, m]]
+        px = _gather_px(up, obs)
         self.hist2 = ptv.roll(self.hist2.transpose(1, 0, 2, 3).reshape(C * T, 3, 2),
                               px.reshape(C * T, 2)).reshape(C, T, 3, 2).transpose(1, 0, 2, 3)
         self.missing = np.where(linked, 0, self.missing + 1)
@@ -366,7 +374,7 @@ class Tracker:
         flags = np.zeros(self.ids.size, np.uint8)
         measured = self._linked
         flags[~measured] |= FLAG_PREDICTED
-        ncam = np.sum(self._obs >= 0, axis=0)
+        ncam = (self._obs >= 0).sum(axis=0)
         flags[measured & (ncam == 2)] |= FLAG_TWO_CAMERA
         flags[old:] |= FLAG_NEW
         residual = np.where(measured, self._res, -1.0)
@@ -391,15 +399,27 @@ def _stack_cams(pts: list[np.ndarray]) -> np.ndarray:
     return out
 
 
+def _gather_px(up: list[np.ndarray], obs: np.ndarray) -> np.ndarray:
+    """Per camera (N_c, 2) px, (C, T) blob indices (-1 none) -> (C, T, 2) px (NaN where none)."""
+    flat = np.concatenate(up).reshape(-1, 2)
+    m = obs >= 0
+    if flat.shape[0] == 0:
+        return np.full(obs.shape + (2,), np.nan)
+    offs = np.cumsum([0] + [u.shape[0] for u in up[:-1]])
+    px = flat[np.where(m, obs + offs[:, None], 0)]
+    px[~m] = np.nan
+    return px
+
+
 def _drop_doubtful(obs: np.ndarray, doubtful: list[np.ndarray]) -> np.ndarray:
     """(C, T) blob indices -> the same without doubtful blobs where >= 3 sound views remain."""
     C, T = obs.shape
     bad = np.zeros((C, T), bool)
     for k in range(C):
         m = obs[k] >= 0
-        if np.any(m) and doubtful[k].size:
+        if m.any() and doubtful[k].size:
             bad[k, m] = doubtful[k][obs[k, m]]
-    sound = np.sum((obs >= 0) & ~bad, axis=0)
+    sound = ((obs >= 0) & ~bad).sum(axis=0)
     drop = bad & (sound >= 2)[None, :]
     out = obs.copy()
     out[drop] = -1

@@ -61,7 +61,7 @@ def reprojection_errors(P: np.ndarray, f: np.ndarray, x: np.ndarray, mask: np.nd
     """(C, 3, 4), (C, 2) px, (C, N, 2), (C, N) bool, (N, 3) mm -> (C, N) px (NaN where not observed)."""
     proj, z = project_normalised(P, X)
     d = (proj - x) * f[:, None, :]
-    err = np.sqrt(np.sum(d * d, axis=-1))
+    err = np.sqrt((d * d).sum(axis=-1))
     err[~mask | ~(z > 0)] = np.nan
     return err
 
@@ -89,6 +89,15 @@ def solve_sym3(A: np.ndarray, b: np.ndarray) -> np.ndarray:
     return out
 
 
+def solve3(A: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """(N, 3, 3) symmetric, (N, 3) -> (N, 3): one batched LAPACK solve (about half the cost of
+    :func:`solve_sym3` for tens of points), :func:`solve_sym3` where a matrix is singular or not finite."""
+    try:
+        return np.linalg.solve(A, b[..., None])[..., 0]
+    except np.linalg.LinAlgError:
+        return solve_sym3(A, b)
+
+
 def dlt_inhomogeneous(P: np.ndarray, x: np.ndarray, mask: np.ndarray) -> np.ndarray:
     """(C, 3, 4) normalised P, (C, N, 2) normalised x, (C, N) bool -> (N, 3) mm.
 
@@ -107,9 +116,11 @@ def dlt_inhomogeneous(P: np.ndarray, x: np.ndarray, mask: np.ndarray) -> np.ndar
     rows *= mask[..., None, None]
     A = rows.transpose(1, 0, 2, 3).reshape(N, 2 * C, 4)
     M = np.matmul(A.transpose(0, 2, 1), A)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        X = solve_sym3(M[:, :3, :3], -M[:, :3, 3]) * _DLT_SCALE_MM
-    X[mask.sum(axis=0) < 2] = np.nan
+    few = mask.sum(axis=0) < 2
+    if few.any():  # no solution wanted there: keep their systems regular
+        M[few, :3, :3] += np.eye(3)
+    X = solve3(M[:, :3, :3], -M[:, :3, 3]) * _DLT_SCALE_MM
+    X[few] = np.nan
     return X
 
 
@@ -180,7 +191,7 @@ def refine_lm_errors(P: np.ndarray, f: np.ndarray, x: np.ndarray, mask: np.ndarr
             JTr = JTr + pw[:, None] * np.where(np.isfinite(prior), X - prior, 0.0)
         diag *= 1.0 + lam[:, None]
         diag += lam[:, None] * 1e-12
-        Xn = X - solve_sym3(JTJ, JTr)
+        Xn = X - solve3(JTJ, JTr)
         cost_n, r_n, u_n, z_n = parts(Xn)
         better = cost_n < cost
         if better.all():
@@ -191,7 +202,7 @@ def refine_lm_errors(P: np.ndarray, f: np.ndarray, x: np.ndarray, mask: np.ndarr
             r[better], u[better], z[better] = r_n[better], u_n[better], z_n[better]
         lam = np.where(better, lam * 0.1, lam * 10.0)
     X[~ok] = np.nan
-    err = np.sqrt(np.sum(r * r, axis=2)).T  # (C, N); r is zero where not observed
+    err = np.sqrt((r * r).sum(axis=2)).T  # (C, N); r is zero where not observed
     err[~mask | ~(z.T > 1e-9) | ~ok[None, :]] = np.nan
     return X, err
 
@@ -222,7 +233,7 @@ def midpoint(c1: np.ndarray, d1: np.ndarray, c2: np.ndarray, d2: np.ndarray,
     det = np.linalg.det(A)
     good = np.abs(det) > 1e-12 * np.linalg.norm(d1, axis=1) * np.linalg.norm(d2, axis=1)
     abc = np.full((d1.shape[0], 3), np.nan)
-    if np.any(good):
+    if good.any():
         abc[good] = np.linalg.solve(A[good], T[good][..., None])[..., 0]
     p1 = c1 + abc[:, :1] * d1
     p2 = c2 + abc[:, 1:2] * d2
@@ -245,11 +256,11 @@ def midpoint_multi(P: np.ndarray, x: np.ndarray, mask: np.ndarray) -> np.ndarray
         ci, di = rays_from_normalised(P[i], _clean(x[i], mask[i]))
         for j in range(i + 1, C):
             both = mask[i] & mask[j]
-            if not np.any(both):
+            if not both.any():
                 continue
             cj, dj = rays_from_normalised(P[j], _clean(x[j][both], mask[j][both]))
             m = midpoint(np.broadcast_to(ci, dj.shape), di[both], np.broadcast_to(cj, dj.shape), dj)
-            fin = np.all(np.isfinite(m), axis=1)
+            fin = np.isfinite(m).all(axis=1)
             idx = np.flatnonzero(both)[fin]
             acc[idx] += m[fin]
             cnt[idx] += 1
