@@ -36,6 +36,7 @@ from .kinematics import Kinematics
 from .local import JointSpec, LocalResult, local_joints
 from .model import ActorModel, body_from_markers
 from .segmentation import Segmentation, SegmentationConfig, segment_markers, stitch_fragments
+from .stitching import StitchConfig, clean_trajectories
 
 _TWIST_PRIOR = 20.0  # mm/rad
 
@@ -45,10 +46,14 @@ class BuildConfig:
     """``max_frames``: frames used (evenly strided); ``distance_frames``: frames in the per-frame
     global method; ``distance_iterations``: its re-estimation rounds at most (stops when the
     distances move < ``stable_mm``); ``offset_iterations``: final rounds on the 3D marker model;
-    ``all_frames``: also run the all-frames variant on ``all_frames_count`` frames."""
+    ``all_frames``: also run the all-frames variant on ``all_frames_count`` frames;
+    ``association_frames``: candidate frames searched for the rest stance (association.py);
+    ``stitching``: how a real tracker's fragments and identity switches are repaired first."""
 
     segmentation: SegmentationConfig = SegmentationConfig()
+    stitching: StitchConfig = StitchConfig()
     max_frames: int = 600
+    association_frames: int = 48
     distance_frames: int = 60
     distance_iterations: int = 4
     stable_mm: float = 0.2
@@ -158,14 +163,15 @@ def build_model(X: np.ndarray, labels: Sequence[str], template: Skeleton | None 
     if X.ndim != 3 or X.shape[1] != len(labels):
         raise TrackingError(f"build_model: trajectories {X.shape} do not match {len(labels)} labels")
     template = default_human() if template is None else template
-    X, labels = stitch_fragments(X, [str(lab) for lab in labels])
+    X, labels, stitched = clean_trajectories(X, [str(lab) for lab in labels], config.stitching)
+    X, labels = stitch_fragments(X, labels)
     F_all = X.shape[0]
     stride = max(1, int(np.ceil(F_all / config.max_frames)))
     frames = np.arange(0, F_all, stride)
     X = X[frames]
     F, M, _ = X.shape
     seg = segment_markers(X, config.segmentation)
-    assoc = associate(X, seg.groups, template)
+    assoc = associate(X, seg.groups, template, candidates=config.association_frames)
     segment, labels = assoc.segment, [str(lab) for lab in labels]
     if mapping:
         segment, labels = apply_mapping(segment, labels, mapping, template)
@@ -248,7 +254,7 @@ def build_model(X: np.ndarray, labels: Sequence[str], template: Skeleton | None 
     cj, ca, cb, cr, sj, sc_, sr = body_from_markers(skel, mj, offsets)
     info = {"source": source, "frames": int(F), "stride": int(stride), "scale": round(scale, 4),
             "markers": int(used.size), "marker_rms_mm": round(float(np.nanmedian(rms)), 3),
-            "distance_changes_mm": history,
+            "distance_changes_mm": history, "stitching": stitched.as_dict(),
             "left_out": [labels[i] for i in np.flatnonzero(segment < 0)],
             "association_cost_mm": round(float(assoc.cost_mm), 1),
             "seconds": round(time.perf_counter() - t0, 2)}
