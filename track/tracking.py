@@ -32,7 +32,7 @@ from scipy.spatial import cKDTree
 from . import ptv
 from .config import TrackerConfig
 from .reconstruct import _DENSE_MAX, CameraSet, Points, _refine, dense_distances, gather, nearest, padded, reconstruct
-from .triangulate import refine_lm
+from .triangulate import prior_step
 
 FLAG_PREDICTED = 1 << 0   # no measurement this frame: position extrapolated
 FLAG_TWO_CAMERA = 1 << 1  # reconstructed from exactly two cameras
@@ -247,7 +247,7 @@ class Tracker:
         x, mask = gather(xn, obs)
         w = (self.cfg.blob_sigma_px / self.cfg.prior_sigma_mm) ** 2
         # one Gauss-Newton step from the two-view optimum: the added term is quadratic
-        return refine_lm(self.cams.P, self.cams.f, x, mask, X, 1, prior=pred, prior_weight=w)
+        return prior_step(self.cams.P, self.cams.f, x, mask, X, pred, w)
 
     def _fast_path(self, up: list[np.ndarray], pred: np.ndarray, own: np.ndarray) -> np.ndarray:
         """(T, 3) predictions -> (C, T) blob index per camera (-1 none): one assignment, all cameras."""

@@ -207,6 +207,37 @@ def refine_lm_errors(P: np.ndarray, f: np.ndarray, x: np.ndarray, mask: np.ndarr
     return X, err
 
 
+def prior_step(P: np.ndarray, f: np.ndarray, x: np.ndarray, mask: np.ndarray, X0: np.ndarray,
+               prior: np.ndarray, prior_weight: float) -> np.ndarray:
+    """(C, 3, 4), (C, 2) px, (C, N, 2), (C, N) bool, (N, 3) mm, (N, 3) mm -> (N, 3) mm.
+
+    One Gauss-Newton step on ``sum_i ||f_i (proj(P_i, X) - x_i)||^2 + w ||X - prior||^2`` from
+    ``X0`` (the reprojection optimum of a two-view point): the added term is quadratic, so one
+    step reaches its optimum; :func:`refine_lm` with one iteration without its cost test and its
+    residuals (half the array operations)."""
+    N, C = X0.shape[0], P.shape[0]
+    if N == 0:
+        return X0.copy()
+    m = mask.T
+    xc = np.where(m[..., None], x.transpose(1, 0, 2), 0.0)  # (N, C, 2)
+    fw = f[None, :, :] * m[..., None]
+    R = P[:, :, :3]
+    Xc = (X0 @ R.reshape(3 * C, 3).T + P[:, :, 3].reshape(3 * C)).reshape(N, C, 3)
+    z = Xc[..., 2]
+    z = np.where(np.abs(z) > 1e-9, z, 1e-9)
+    u = Xc[..., :2] / z[..., None]
+    r = ((u - xc) * fw).reshape(N, 2 * C, 1)
+    J = ((R[None, :, :2, :] - u[..., None] * R[None, :, 2:3, :]) * (fw / z[..., None])[..., None]).reshape(N, 2 * C, 3)
+    JT = J.transpose(0, 2, 1)
+    JTJ = JT @ J
+    diag = JTJ.reshape(N, 9)[:, ::4]
+    diag += prior_weight
+    diag *= 1.0 + _LM_LAMBDA0
+    diag += _LM_LAMBDA0 * 1e-12
+    g = (JT @ r)[..., 0] + prior_weight * np.where(np.isfinite(prior), X0 - prior, 0.0)
+    return X0 - solve3(JTJ, g)
+
+
 def triangulate(P: np.ndarray, f: np.ndarray, x: np.ndarray, mask: np.ndarray,
                 iterations: int = 3) -> np.ndarray:
     """(C, 3, 4), (C, 2), (C, N, 2), (C, N) bool -> (N, 3) mm: multi-view DLT then LM."""
