@@ -105,15 +105,35 @@ def associate(X: np.ndarray, groups: Sequence[np.ndarray], skeleton: Skeleton, r
             if assign is not None:
                 coarse.append((cost, int(f), pos))
     coarse.sort(key=lambda e: e[0])
-    best: tuple[float, int, float, np.ndarray] | None = None
-    for cost, f, pos in coarse[:8]:  # refine the best few: re-centre the template on its assignment
+    # refine the best few, and the best heading of every frame: re-centre the template on its assignment
+    top = coarse[:8]
+    per_frame: dict[int, tuple[float, int, np.ndarray]] = {}
+    for e in coarse:
+        per_frame.setdefault(e[1], e)
+    refined: list[tuple[float, int, np.ndarray, np.ndarray]] = []
+    for cost, f, pos in top + [e for e in per_frame.values() if not any(e is t for t in top)]:
         for _ in range(3):
             lines, owner, can = segment_lines(skeleton, pos)
             cost, assign = _assign(X[f], seen[f], grouped, lines, owner, can, skeleton.n_joints)
             if assign is None:
                 break
             pos = pos + _mean_residual(X[f], seen[f], grouped, assign, lines, owner)
-        if assign is not None and (best is None or cost < best[0]):
+        if assign is not None:
+            refined.append((cost, f, pos, assign))
+    # consensus: one frame's costs hardly tell left from right when the actor is away from the rest
+    # stance (most groups at the cap); the assignment that fits the best frames together wins
+    refined.sort(key=lambda e: e[0])
+    pool = refined[:max(8, len(refined) // 3)]
+    best: tuple[float, int, float, np.ndarray] | None = None
+    best_total = np.inf
+    tried: set[bytes] = set()
+    for cost, f, pos, assign in pool:
+        if assign.tobytes() in tried:
+            continue
+        tried.add(assign.tobytes())
+        total = sum(_fixed_cost(X[g], seen[g], grouped, skeleton, p, assign) for _, g, p, _ in pool)
+        if total < best_total:
+            best_total = total
             d = pos[skeleton.children(0)[0]] - pos[0] if skeleton.n_joints > 1 else np.zeros(3)
             best = (cost, f, float(np.degrees(np.arctan2(d[1], d[0]))), assign)
     segment = np.full(M, -1, dtype=np.int64)
@@ -163,6 +183,16 @@ def _assign(Xf, seen, groups, lines, owner, can, n_joints) -> tuple[float, np.nd
     per = np.minimum(Cf[np.arange(len(groups)), assign], _TRUNC_MM)
     total = float(np.sum(per * sizes) / sizes.sum())
     return total, assign
+
+
+def _fixed_cost(Xf, seen, groups, skeleton, pos, assign) -> float:
+    """Truncated cost of a given assignment with the template at ``pos`` (as ``_assign``)."""
+    lines, owner, can = segment_lines(skeleton, pos)
+    C = _costs(Xf, seen, groups, lines, owner, skeleton.n_joints)
+    C[:, ~can] = np.inf
+    per = np.minimum(np.where(np.isfinite(C), C, 1e9)[np.arange(len(groups)), assign], _TRUNC_MM)
+    sizes = np.array([g.size for g in groups], dtype=np.float64)
+    return float(np.sum(per * sizes) / sizes.sum())
 
 
 def _mean_residual(Xf, seen, groups, assign, lines, owner) -> np.ndarray:

@@ -45,7 +45,7 @@ class StitchConfig:
     min_support: int = 2
     max_speed_mm: float = 160.0  # per frame: position gate between the end of a and the start of b
     passes: int = 3
-    switch_step_mm: float = 4.0  # 0: no cuts at switches without a jump (cut_at_switches)
+    switch_step_mm: float = 0.0  # > 0: also cut at switches without a jump (cut_at_switches; see docs)
     gap_cost_mm: float = 5.0     # per missing frame, in the ranking of equally good matches
 
 
