@@ -249,8 +249,9 @@ def _pair_candidates(cams: CameraSet, up: list[np.ndarray], avail: list[np.ndarr
     # every blob's epipolar line in every camera, once (N, C, 3): x_b^T F[ca, cb] x_a = 0
     fwd = (cams.F[cam_ids] @ h[:, None, :, None])[..., 0]  # line of blob a in image j
     bwd = (h[:, None, None, :] @ cams.F[:, cam_ids].transpose(1, 0, 2, 3))[..., 0, :]  # of blob b in image i
-    if fresh is not None:
-        return _fresh_pairs(cam_ids, blob_ids, h, fwd, bwd, np.concatenate(fresh)[sel], eps_px)
+    fr = None if fresh is None else np.concatenate(fresh)[sel]
+    if fr is not None and int(fr.sum()) * N <= _BIG_N * _BIG_N:  # else the full search (a superset)
+        return _fresh_pairs(cam_ids, blob_ids, h, fwd, bwd, fr, eps_px)
     chunks = [np.arange(N)] if N <= _BIG_N else [np.flatnonzero(cam_ids == k) for k in range(cams.n)]
     out = []
     for a_idx in chunks:
