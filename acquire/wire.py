@@ -622,3 +622,60 @@ class SceneDescription(Message):
             raise MessageError(f"{h.kind}.markers: expected labels (strings)")
         return cls(revision=h.integer("revision"), rig=h.string("rig", ""), fps=h.number("fps"),
                    cameras=tuple(cams), markers=markers, models=tuple(models), units=h.string("units", "mm"))
+
+
+@_register("pose")
+@dataclass(frozen=True, eq=False)
+class Pose(Message):
+    """The fitted skeleton of one 3D frame, tracker -> clients (PUB, topic ``pose``), sent right after
+    the frame's :class:`Frame3D` when the tracker runs with an actor model.
+
+    Arrays, one raw buffer each: ``joints`` (J, 3) <f8 mm world joint positions (NaN = not fitted
+    yet), ``parents`` (J,) <i8 parent joint index (-1 = root); ``names`` the J joint names joined by
+    ``\\n`` (ASCII).  ``frame`` / ``seq`` are those of the Frame3D it belongs to; ``skeleton`` the
+    skeleton's name.
+    """
+
+    frame: int
+    seq: int
+    joints: np.ndarray
+    parents: np.ndarray
+    names: tuple[str, ...] = ()
+    skeleton: str = ""
+
+    def _checked(self) -> tuple[np.ndarray, np.ndarray]:
+        J = int(np.asarray(self.parents).shape[0])
+        joints = np.ascontiguousarray(self.joints, dtype="<f8").reshape(J, 3)
+        parents = np.ascontiguousarray(self.parents, dtype="<i8").reshape(J)
+        if len(self.names) not in (0, J):
+            raise MessageError(f"pose: {len(self.names)} names for {J} joints")
+        return joints, parents
+
+    def _fields(self) -> dict[str, Any]:
+        joints, parents = self._checked()
+        return {"frame": int(self.frame), "seq": int(self.seq), "skeleton": self.skeleton,
+                "joints": array_meta(joints), "parents": array_meta(parents)}
+
+    def _buffers(self) -> list[Any]:
+        joints, parents = self._checked()
+        return [joints.data, parents.data, "\n".join(self.names).encode("ascii")]
+
+    @classmethod
+    def _from_wire(cls, h: _Header, buffers: Sequence[memoryview]) -> Pose:
+        _need(h.kind, buffers, 3)
+        joints = array_from_wire(h.kind, h.raw.get("joints"), buffers[0], "<f8")
+        parents = array_from_wire(h.kind, h.raw.get("parents"), buffers[1], "<i8")
+        J = parents.shape[0] if parents.ndim == 1 else -1
+        if parents.ndim != 1 or joints.shape != (J, 3):
+            raise MessageError(f"{h.kind}: array shapes do not agree (joints {joints.shape}, parents {parents.shape})")
+        if np.any((parents < -1) | (parents >= J)):
+            raise MessageError(f"{h.kind}: parent index out of range")
+        try:
+            text = bytes(buffers[2]).decode("ascii")
+        except UnicodeDecodeError as exc:
+            raise MessageError(f"{h.kind}: names are not ASCII") from exc
+        names = tuple(text.split("\n")) if text else ()
+        if len(names) not in (0, J):
+            raise MessageError(f"{h.kind}: {len(names)} names for {J} joints")
+        return cls(frame=h.integer("frame"), seq=h.integer("seq"), joints=joints, parents=parents, names=names,
+                   skeleton=h.string("skeleton", ""))

@@ -288,6 +288,12 @@ class TrackerService:
                            labels=labels, n_cameras=self.pipeline.cams.n, cameras_reported=fr.cameras_reported,
                            description=self.revision, first_sent_ns=fr.first_sent_ns)
         self.pub.send_multipart(wire.encode(msg), copy=False)
+        stage = self.pipeline.model_stage
+        if stage is not None and stage.joints:  # the fitted skeleton of this frame (docs/protocol.md)
+            sk = stage.model.skeleton
+            self.pub.send_multipart(wire.encode(wire.Pose(
+                frame=fr.frame, seq=self.seq, joints=stage.joints[-1], parents=sk.parents,
+                names=tuple(sk.joint_names), skeleton=sk.name)), copy=False)
         self.seq += 1
         hosts = [p.host_timestamp_ns for p in fr.packets if p is not None and p.host_timestamp_ns > 0]
         if hosts:
