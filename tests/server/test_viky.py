@@ -6,6 +6,7 @@ import os
 import signal
 import subprocess
 import sys
+import time
 
 import cv2
 import numpy as np
@@ -62,7 +63,11 @@ def _run(tmp_path, cfg) -> None:
         f0 = rows["red"]["frames"]
         wait_for(lambda: _rows(c)["red"]["frames"] >= f0 + 10, what="red frames to advance")
 
-        for _ in range(10):  # (the square wraps around the frame: skip previews where it touches the border)
+        # The square bounces off the frame edges at 1 px per frame (25 fps here): it can sit within
+        # 30 px of a border for over a second, so space the previews out instead of taking them back to back.
+        for attempt in range(20):
+            if attempt:
+                time.sleep(0.4)
             r = c.get("/api/cameras/green/preview.jpg", params={"max_width": 400})
             assert r.status_code == 200 and r.headers["x-cagecap-blobs"] == "1"
             img = cv2.imdecode(np.frombuffer(r.content, np.uint8), cv2.IMREAD_COLOR)
@@ -72,7 +77,7 @@ def _run(tmp_path, cfg) -> None:
             if xs.size and 30 < xs.min() and xs.max() < 370 and 30 < ys.min() and ys.max() < 370:
                 break
         else:
-            pytest.fail("the square stayed at the border in 10 previews")
+            pytest.fail("the square stayed at the border in 20 previews over 8 s")
         assert 250 < xs.size < 600
         cy, cx = ys.mean(), xs.mean()
         green = (img[..., 1].astype(int) - img[..., 2].astype(int)) > 60
