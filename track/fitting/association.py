@@ -174,9 +174,13 @@ def _assign(Xf, seen, groups, lines, owner, can, n_joints) -> tuple[float, np.nd
     if not rows_ok.any():
         return float("inf"), None
     Cf = np.where(np.isfinite(C), C, 1e9)
-    r, c = linear_sum_assignment(Cf)
+    # one-to-one over the joints that can carry markers only: with more groups than such joints
+    # (a marker split into two trajectories splits its group) the extra groups must not be pushed
+    # onto a bone end (a hand group on a toe); they join their nearest segment instead
+    cols = np.flatnonzero(can)
+    r, c = linear_sum_assignment(Cf[:, cols])
     assign = np.argmin(Cf, axis=1)              # groups left over by a one-to-one match: nearest segment
-    assign[r] = c
+    assign[r] = cols[c]
     sizes = np.array([g.size for g in groups], dtype=np.float64)
     # truncated: a limb held away from the rest pose costs at most _TRUNC_MM, so the heading is
     # decided by the parts that match (the feet point forward, which tells left from right)
