@@ -188,20 +188,7 @@ class CameraModel:
         x0 = (uv[:, 0] - K[0, 2] - K[0, 1] * y0) / K[0, 0]
         if not self.is_distorted:
             return np.stack([x0, y0], axis=1)
-        k1, k2, p1, p2, k3, k4, k5, k6, s1, s2, s3, s4 = self._d12  # type: ignore[attr-defined]
-        x, y = x0.copy(), y0.copy()
-        # OpenCV's fixed-point iteration, run to convergence rather than a fixed 5 steps.
-        for _ in range(_UNDISTORT_MAX_ITER):
-            r2 = x * x + y * y
-            r4 = r2 * r2
-            icdist = (1 + ((k6 * r2 + k5) * r2 + k4) * r2) / (1 + ((k3 * r2 + k2) * r2 + k1) * r2)
-            dx = 2 * p1 * x * y + p2 * (r2 + 2 * x * x) + s1 * r2 + s2 * r4
-            dy = p1 * (r2 + 2 * y * y) + 2 * p2 * x * y + s3 * r2 + s4 * r4
-            xn_, yn_ = (x0 - dx) * icdist, (y0 - dy) * icdist
-            step = np.nanmax(np.abs(xn_ - x) + np.abs(yn_ - y)) if x.size else 0.0
-            x, y = xn_, yn_
-            if not step > _UNDISTORT_EPS:
-                break
+        x, y = undistort_normalised(x0, y0, self._d12)  # type: ignore[attr-defined]
         return np.stack([x, y], axis=1)
 
     def undistort_points(self, uv: np.ndarray) -> np.ndarray:
@@ -224,6 +211,29 @@ class CameraModel:
         with np.errstate(invalid="ignore"):
             return ((u >= -0.5 + margin_px) & (u <= w - 0.5 - margin_px)
                     & (v >= -0.5 + margin_px) & (v <= h - 0.5 - margin_px))
+
+
+def undistort_normalised(x0: np.ndarray, y0: np.ndarray, d12: Any) -> tuple[np.ndarray, np.ndarray]:
+    """(N,), (N,) distorted normalised -> (N,), (N,) ideal normalised coordinates.
+
+    ``d12`` is the 12 OpenCV coefficients ``k1 k2 p1 p2 k3 k4 k5 k6 s1 s2 s3 s4``, each a scalar or
+    an (N,) array (per-point coefficients let callers undistort the points of many cameras at once).
+    OpenCV's fixed-point iteration, run to convergence rather than a fixed 5 steps.
+    """
+    k1, k2, p1, p2, k3, k4, k5, k6, s1, s2, s3, s4 = d12
+    x, y = x0, y0
+    for _ in range(_UNDISTORT_MAX_ITER):
+        r2 = x * x + y * y
+        r4 = r2 * r2
+        icdist = (1 + ((k6 * r2 + k5) * r2 + k4) * r2) / (1 + ((k3 * r2 + k2) * r2 + k1) * r2)
+        dx = 2 * p1 * x * y + p2 * (r2 + 2 * x * x) + s1 * r2 + s2 * r4
+        dy = p1 * (r2 + 2 * y * y) + 2 * p2 * x * y + s3 * r2 + s4 * r4
+        xn_, yn_ = (x0 - dx) * icdist, (y0 - dy) * icdist
+        step = np.nanmax(np.abs(xn_ - x) + np.abs(yn_ - y)) if x.size else 0.0
+        x, y = xn_, yn_
+        if not step > _UNDISTORT_EPS:
+            break
+    return x, y
 
 
 def fundamental_matrix(cam_i: CameraModel, cam_j: CameraModel) -> np.ndarray:

@@ -21,7 +21,7 @@ from functools import cached_property
 import numpy as np
 from scipy.spatial import cKDTree
 
-from acquire.geometry import CameraModel, fundamental_matrix
+from acquire.geometry import _UNDISTORT_EPS, _UNDISTORT_MAX_ITER, CameraModel, fundamental_matrix, undistort_normalised
 
 from .config import TrackerConfig
 from .triangulate import (
@@ -34,8 +34,6 @@ from .triangulate import (
     reprojection_errors,
 )
 
-_UNDISTORT_MAX_ITER = 100  # as acquire.geometry: the fixed point is run to convergence
-_UNDISTORT_EPS = 1e-15
 _BIG_N = 400  # above this many blobs, candidate pairs are built per primary camera (memory)
 _DENSE_MAX = 200_000  # up to this many query-point distances a brute-force array beats KD trees
 
@@ -120,19 +118,7 @@ class CameraSet:
                         break
                 x0, y0 = x0 * sc, y0 * sc
             else:
-                x, y = x0, y0
-                for _ in range(_UNDISTORT_MAX_ITER):
-                    r2 = x * x + y * y
-                    r4 = r2 * r2
-                    icdist = (1 + ((k6 * r2 + k5) * r2 + k4) * r2) / (1 + ((k3 * r2 + k2) * r2 + k1) * r2)
-                    dx = 2 * p1 * x * y + p2 * (r2 + 2 * x * x) + s1 * r2 + s2 * r4
-                    dy = p1 * (r2 + 2 * y * y) + 2 * p2 * x * y + s3 * r2 + s4 * r4
-                    xn_, yn_ = (x0 - dx) * icdist, (y0 - dy) * icdist
-                    step = np.nanmax(np.abs(xn_ - x) + np.abs(yn_ - y))
-                    x, y = xn_, yn_
-                    if not step > _UNDISTORT_EPS:
-                        break
-                x0, y0 = x, y
+                x0, y0 = undistort_normalised(x0, y0, (k1, k2, p1, p2, k3, k4, k5, k6, s1, s2, s3, s4))
         out = np.stack([x0, y0], axis=1)
         return np.split(out, np.cumsum(sizes)[:-1])
 
