@@ -9,9 +9,11 @@ from __future__ import annotations
 import math
 import re
 from collections.abc import Iterable, Mapping
+from pathlib import Path
 from typing import Any
 
 import numpy as np
+import yaml
 
 from .errors import ConfigError
 
@@ -132,3 +134,16 @@ def array(p: Problems, raw: Mapping, key: str, path: str, shape: tuple[int | Non
     if not np.all(np.isfinite(a)):
         p.add(sub, "contains a non-finite value")
     return a
+
+
+def read_yaml(path: str | Path, what: str = "file") -> Any:
+    """Parse a YAML file; ConfigError naming the file (and the line of a syntax error) otherwise."""
+    path = Path(path)
+    try:
+        return yaml.safe_load(path.read_text())
+    except yaml.YAMLError as exc:
+        mark = getattr(exc, "problem_mark", None)
+        where = f" at line {mark.line + 1}, column {mark.column + 1}" if mark else ""
+        raise ConfigError(f"not valid YAML{where}: {getattr(exc, 'problem', exc)}", str(path)) from exc
+    except OSError as exc:
+        raise ConfigError(f"cannot read {what}: {exc.strerror or exc}", str(path)) from exc

@@ -289,14 +289,7 @@ def list_bundled_rigs() -> list[str]:
 def load_rig(path: str | Path) -> Rig:
     """Load and validate a rig YAML file (a path, or the name of a bundled rig)."""
     path = resolve_rig_path(path)
-    try:
-        raw = yaml.safe_load(path.read_text())
-    except yaml.YAMLError as exc:
-        mark = getattr(exc, "problem_mark", None)
-        where = f" at line {mark.line + 1}, column {mark.column + 1}" if mark else ""
-        raise ConfigError(f"not valid YAML{where}: {getattr(exc, 'problem', exc)}", str(path)) from exc
-    except OSError as exc:
-        raise ConfigError(f"cannot read: {exc.strerror}", str(path)) from exc
+    raw = v.read_yaml(path, "rig file")
     return rig_from_dict(raw, str(path))
 
 

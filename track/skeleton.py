@@ -29,6 +29,7 @@ from typing import Any
 import numpy as np
 import yaml
 
+from acquire._validate import read_yaml
 from acquire.errors import ConfigError
 
 DOF_KINDS = ("tx", "ty", "tz", "rx", "ry", "rz")
@@ -305,10 +306,7 @@ def skeleton_from_dict(raw: Any, source: str | None = None) -> Skeleton:
 def load_skeleton(path: str | Path) -> Skeleton:
     """A skeleton template YAML file -> :class:`Skeleton`."""
     path = Path(path)
-    try:
-        raw = yaml.safe_load(path.read_text())
-    except (OSError, yaml.YAMLError) as exc:
-        raise ConfigError(f"cannot read skeleton template: {exc}", str(path)) from exc
+    raw = read_yaml(path, "skeleton template")
     if isinstance(raw, Mapping) and "skeleton" in raw:  # an actor.yaml holds the skeleton under a key
         raw = raw["skeleton"]
     return skeleton_from_dict(raw, str(path))

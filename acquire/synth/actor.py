@@ -18,6 +18,7 @@ from typing import Any
 import numpy as np
 import yaml
 
+from acquire._validate import read_yaml
 from acquire.errors import ConfigError
 from track.skeleton import DEFAULT_HEIGHT_MM, DEFAULT_PELVIS_HEIGHT_MM, Skeleton, default_human, skeleton_from_dict
 
@@ -111,10 +112,7 @@ def actor_from_dict(raw: Any, source: str | None = None) -> Actor:
 
 def load_actor(path: str | Path) -> Actor:
     path = Path(path)
-    try:
-        raw = yaml.safe_load(path.read_text())
-    except (OSError, yaml.YAMLError) as exc:
-        raise ConfigError(f"cannot read actor file: {exc}", str(path)) from exc
+    raw = read_yaml(path, "actor file")
     return actor_from_dict(raw, str(path))
 
 

@@ -19,6 +19,7 @@ from typing import Any
 import numpy as np
 import yaml
 
+from acquire._validate import read_yaml
 from acquire.errors import ConfigError
 from track.skeleton import Skeleton, skeleton_from_dict
 
@@ -144,10 +145,7 @@ def model_from_dict(raw: Any, source: str | None = None) -> ActorModel:
 def load_model(path: str | Path) -> ActorModel:
     """actor.yaml -> :class:`ActorModel` (errors name the file and the key)."""
     path = Path(path)
-    try:
-        raw = yaml.safe_load(path.read_text())
-    except (OSError, yaml.YAMLError) as exc:
-        raise ConfigError(f"cannot read actor model: {exc}", str(path)) from exc
+    raw = read_yaml(path, "actor model")
     return model_from_dict(raw, str(path))
 
 
