@@ -161,17 +161,104 @@ class Points:
         return cls(np.zeros((0, 3)), np.zeros((n_cams, 0), np.int64), np.zeros(0))
 
 
-def gather(xn: list[np.ndarray], obs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Per-camera (N_c, 2) arrays, (C, M) blob indices -> (C, M, 2) coordinates, (C, M) mask."""
-    mask = obs >= 0
+@dataclass(frozen=True, eq=False)
+class FrameBlobs:
+    """One frame's blobs of all C cameras in flat arrays (built once per frame, shared by every stage).
+
+    ``xn_flat`` (n + 1, 2) normalised and ``up_flat`` (n + 1, 2) undistorted px coordinates of the n
+    blobs, cameras one after another, with a NaN row at index n: what a missing observation
+    (-1) gathers.  ``offs`` (C + 1,) is where each camera's blobs start, ``cam`` (n,) the camera of
+    each blob, ``slot`` (n,) its index within its camera.
+    """
+
+    xn_flat: np.ndarray
+    up_flat: np.ndarray
+    offs: np.ndarray
+    cam: np.ndarray
+    slot: np.ndarray
+
+    @classmethod
+    def of(cls, xn: list[np.ndarray], cams: CameraSet) -> FrameBlobs:
+        """Per camera (N_c, 2) normalised blobs of the cameras ``cams``."""
+        xf, offs = _flat_with_nan(xn)
+        n = xf.shape[0] - 1
+        cam = np.repeat(np.arange(len(xn)), np.diff(offs))
+        slot = np.arange(n) - offs[cam]
+        uf = np.empty_like(xf)
+        np.multiply(xf[:n], cams.f[cam], out=uf[:n])
+        uf[:n] += cams.c[cam]
+        uf[n] = np.nan
+        return cls(xf, uf, offs, cam, slot)
+
+    @property
+    def n(self) -> int:
+        return int(self.cam.size)
+
+    @property
+    def n_cams(self) -> int:
+        return int(self.offs.size - 1)
+
+    @cached_property
+    def sizes(self) -> list[int]:
+        return np.diff(self.offs).tolist()
+
+    @cached_property
+    def xn(self) -> list[np.ndarray]:
+        """Per camera (N_c, 2) views of the normalised coordinates."""
+        return [self.xn_flat[a:b] for a, b in zip(self.offs[:-1].tolist(), self.offs[1:].tolist())]
+
+    @cached_property
+    def up(self) -> list[np.ndarray]:
+        """Per camera (N_c, 2) views of the undistorted px coordinates."""
+        return [self.up_flat[a:b] for a, b in zip(self.offs[:-1].tolist(), self.offs[1:].tolist())]
+
+    @cached_property
+    def pad_up(self) -> np.ndarray:
+        """(C, max N_c, 2) undistorted px, NaN where a camera has fewer blobs."""
+        out = np.full((self.n_cams, max(self.sizes, default=0), 2), np.nan)
+        out[self.cam, self.slot] = self.up_flat[:self.n]
+        return out
+
+    @cached_property
+    def uph(self) -> np.ndarray:
+        """(n, 3) homogeneous undistorted px."""
+        out = np.ones((self.n, 3))
+        out[:, :2] = self.up_flat[:self.n]
+        return out
+
+    def index(self, obs: np.ndarray) -> np.ndarray:
+        """(C, M) blob index per camera (-1 none) -> (C, M) flat index (n: the NaN row)."""
+        return np.where(obs >= 0, obs + self.offs[:-1, None], self.n)
+
+    def flat(self, per_cam: list[np.ndarray] | np.ndarray | None, default: bool = True) -> np.ndarray:
+        """Per camera (N_c,) bool (or already flat (n,), or None: ``default``) -> (n,) bool."""
+        if per_cam is None:
+            return np.full(self.n, default)
+        if isinstance(per_cam, np.ndarray):
+            return per_cam
+        return np.concatenate(per_cam) if self.n else np.zeros(0, bool)
+
+
+def _flat_with_nan(xn: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+    """Per camera (N_c, 2) -> (n + 1, 2) all cameras' rows then a NaN row, (C + 1,) offsets."""
     sizes = [x.shape[0] for x in xn]
-    if sum(sizes) == 0:
-        return np.full(obs.shape + (2,), np.nan), mask
-    flat = np.concatenate(xn).reshape(-1, 2)
-    offs = np.cumsum([0] + sizes[:-1])
-    x = flat[np.where(mask, obs + offs[:, None], 0)]
-    x[~mask] = np.nan
-    return x, mask
+    n = sum(sizes)
+    flat = np.empty((n + 1, 2))
+    if n:
+        np.concatenate([x.reshape(-1, 2) for x in xn], out=flat[:n])
+    flat[n] = np.nan
+    offs = np.zeros(len(xn) + 1, np.int64)
+    np.cumsum(sizes, out=offs[1:])
+    return flat, offs
+
+
+def gather(xn: list[np.ndarray] | FrameBlobs, obs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Per-camera (N_c, 2) arrays (or a frame's :class:`FrameBlobs`), (C, M) blob indices
+    -> (C, M, 2) normalised coordinates (NaN where none), (C, M) mask."""
+    if isinstance(xn, FrameBlobs):
+        return xn.xn_flat[xn.index(obs)], obs >= 0
+    flat, offs = _flat_with_nan(xn)
+    return flat[np.where(obs >= 0, obs + offs[:-1, None], flat.shape[0] - 1)], obs >= 0
 
 
 def triangulate_obs(cams: CameraSet, cfg: TrackerConfig, x: np.ndarray, mask: np.ndarray) -> np.ndarray:
@@ -215,27 +302,25 @@ def _hartley_sturm_pairs(cams: CameraSet, x: np.ndarray, mask: np.ndarray) -> np
     return dlt(cams.P, xs, mask)
 
 
-def _pair_candidates(cams: CameraSet, up: list[np.ndarray], avail: list[np.ndarray], eps_px: float,
-                     fresh: list[np.ndarray] | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Epipolar candidate pairs among the available blobs -> (E,) cam_a, blob_a, cam_b, blob_b (cam_a < cam_b).
+def _pair_candidates(cams: CameraSet, fb: FrameBlobs, avail: np.ndarray, eps_px: float,
+                     fresh: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Epipolar candidate pairs among the available blobs ((n,) bool) -> (E,) cam_a, blob_a, cam_b,
+    blob_b (cam_a < cam_b).
 
-    With ``fresh`` (per camera (N_c,) bool), only pairs with at least one fresh blob (the others
-    were paired already and explained nothing)."""
-    sizes = [a.size for a in avail]
-    sel = np.flatnonzero(np.concatenate(avail)) if sum(sizes) else np.zeros(0, np.int64)
-    cam_all = np.repeat(np.arange(len(avail)), sizes)
-    cam_ids = cam_all[sel]
-    blob_ids = sel - np.concatenate([[0], np.cumsum(sizes)])[cam_ids]
-    pts = np.concatenate(up).reshape(-1, 2)[sel]
+    With ``fresh`` ((n,) bool), only pairs with at least one fresh blob (the others were paired
+    already and explained nothing)."""
+    sel = np.flatnonzero(avail)
+    cam_ids = fb.cam[sel]
+    blob_ids = fb.slot[sel]
     N = cam_ids.size
     empty = np.zeros(0, np.int64)
     if N < 2:
         return empty, empty, empty, empty
-    h = np.hstack([pts, np.ones((N, 1))])
+    h = fb.uph[sel]
     # every blob's epipolar line in every camera, once (N, C, 3): x_b^T F[ca, cb] x_a = 0
     fwd = (cams.F[cam_ids] @ h[:, None, :, None])[..., 0]  # line of blob a in image j
     bwd = (h[:, None, None, :] @ cams.F[:, cam_ids].transpose(1, 0, 2, 3))[..., 0, :]  # of blob b in image i
-    fr = None if fresh is None else np.concatenate(fresh)[sel]
+    fr = None if fresh is None else fresh[sel]
     if fr is not None and int(fr.sum()) * N <= _BIG_N * _BIG_N:  # else the full search (a superset)
         return _fresh_pairs(cam_ids, blob_ids, h, fwd, bwd, fr, eps_px)
     chunks = [np.arange(N)] if N <= _BIG_N else [np.flatnonzero(cam_ids == k) for k in range(cams.n)]
@@ -289,25 +374,25 @@ def _fresh_pairs(cam_ids: np.ndarray, blob_ids: np.ndarray, h: np.ndarray, fwd: 
     return cam_ids[A], blob_ids[A], cam_ids[B], blob_ids[B]
 
 
-def reconstruct(cams: CameraSet, cfg: TrackerConfig, xn: list[np.ndarray], avail: list[np.ndarray] | None = None,
-                min_support: int | None = None,
-                near: tuple[np.ndarray, np.ndarray] | None = None, up: list[np.ndarray] | None = None,
-                fresh: list[np.ndarray] | None = None) -> Points:
-    """Per-camera (N_c, 2) normalised blobs (and (N_c,) bool availability) -> new :class:`Points`.
+def reconstruct(cams: CameraSet, cfg: TrackerConfig, xn: list[np.ndarray] | FrameBlobs,
+                avail: list[np.ndarray] | np.ndarray | None = None, min_support: int | None = None,
+                near: tuple[np.ndarray, np.ndarray] | None = None,
+                fresh: list[np.ndarray] | np.ndarray | None = None) -> Points:
+    """Per-camera (N_c, 2) normalised blobs (or the frame's :class:`FrameBlobs`) -> new :class:`Points`.
 
+    ``avail`` (per camera (N_c,) bool, or flat (n,) with FrameBlobs): the blobs that may be used.
     Every available blob is used by at most one point; points have >= ``min_support`` cameras
     (default ``cfg.min_cameras``) and every observation within ``cfg.reprojection_px``.  With
     ``near`` = ((U, 3) mm, (U,) mm radii), points with fewer than ``cfg.min_cameras`` cameras are
     kept only within a radius of one of those positions (the binocular step of tracking).  With
-    ``fresh`` (per camera (N_c,) bool), only points seeded by a pair with a fresh blob are sought.
+    ``fresh`` (like ``avail``), only points seeded by a pair with a fresh blob are sought.
     """
     C = cams.n
+    fb = xn if isinstance(xn, FrameBlobs) else FrameBlobs.of(xn, cams)
     min_support = cfg.min_cameras if min_support is None else min_support
-    if avail is None:
-        avail = [np.ones(x.shape[0], bool) for x in xn]
-    if up is None:  # the blobs in undistorted px (the tracker has them already)
-        up = [x * cams.f[k] + cams.c[k] for k, x in enumerate(xn)]
-    ca, ba, cb, bb = _pair_candidates(cams, up, avail, cfg.epipolar_px, fresh)
+    av = fb.flat(avail)
+    fr = None if fresh is None else fb.flat(fresh)
+    ca, ba, cb, bb = _pair_candidates(cams, fb, av, cfg.epipolar_px, fr)
     E = ca.size
     if E == 0:
         return Points.empty(C)
@@ -315,7 +400,7 @@ def reconstruct(cams: CameraSet, cfg: TrackerConfig, xn: list[np.ndarray], avail
     obs = np.full((C, E), -1, np.int64)
     obs[ca, np.arange(E)] = ba
     obs[cb, np.arange(E)] = bb
-    x, mask = gather(xn, obs)
+    x, mask = gather(fb, obs)
     X = dlt_inhomogeneous(cams.P, x, mask)
     keep = cams.in_volume(X)
     obs, X = obs[:, keep], X[keep]
@@ -323,7 +408,7 @@ def reconstruct(cams: CameraSet, cfg: TrackerConfig, xn: list[np.ndarray], avail
         return Points.empty(C)
     # reprojection into every camera: the nearest available blob within the bound joins
     join_px = cfg.reprojection_px + cfg.epipolar_px  # seeds are two-view points: be generous once
-    obs = _join(cams, up, avail, X, obs, join_px)
+    obs = _join(cams, fb, av, X, obs, join_px)
     sup = (obs >= 0).sum(axis=0)
     keep = sup >= min_support
     if near is not None and min_support < cfg.min_cameras:
@@ -338,13 +423,13 @@ def reconstruct(cams: CameraSet, cfg: TrackerConfig, xn: list[np.ndarray], avail
     if not keep.any():
         return Points.empty(C)
     obs = obs[:, keep]
-    X, obs, res, settled = _refine_settled(cams, cfg, xn, obs, final=False)
+    X, obs, res, settled = _refine_settled(cams, cfg, fb, obs, final=False)
     ok = ((obs >= 0).sum(axis=0) >= min_support) & cams.in_volume(X)
     X, obs, res, settled = X[ok], obs[:, ok], res[ok], settled[ok]
     if X.shape[0] == 0:
         return Points.empty(C)
     before = obs.copy()  # _select takes blobs away from points in place
-    sel = _select(obs, res, up, min_support)
+    sel = _select(obs, res, fb.offs, min_support)
     X, obs, res = X[sel], obs[:, sel], res[sel]
     # blobs may have been dropped from a point during selection: final re-triangulation (of
     # those points only when it would change nothing else: per-point results do not depend on
@@ -352,39 +437,46 @@ def reconstruct(cams: CameraSet, cfg: TrackerConfig, xn: list[np.ndarray], avail
     redo = (np.ones(sel.size, bool) if not _final_is_screen(cfg)
             else ~(settled[sel] & (obs == before[:, sel]).all(axis=0)))
     if redo.all():
-        X, obs, res = _refine(cams, cfg, xn, obs)
+        X, obs, res = _refine(cams, cfg, fb, obs)
     elif redo.any():
-        X[redo], obs[:, redo], res[redo] = _refine(cams, cfg, xn, obs[:, redo])
+        X[redo], obs[:, redo], res[redo] = _refine(cams, cfg, fb, obs[:, redo])
     ok = (obs >= 0).sum(axis=0) >= min_support
     return Points(X[ok], obs[:, ok], res[ok])
 
 
-def _join(cams: CameraSet, up: list[np.ndarray], avail: list[np.ndarray], X: np.ndarray, obs: np.ndarray,
+def _join(cams: CameraSet, fb: FrameBlobs, avail: np.ndarray, X: np.ndarray, obs: np.ndarray,
           radius_px: float) -> np.ndarray:
+    """(M, 3) points, (C, M) observations -> the same with, where a camera has none, the nearest
+    available blob ((n,) bool) within ``radius_px`` of the point's projection."""
     proj_n = cams.camera_coords(X)
     z = proj_n[..., 2]
     with np.errstate(divide="ignore", invalid="ignore"):
         uv = proj_n[..., :2] / z[..., None] * cams.f[:, None, :] + cams.c[:, None, :]
     obs = obs.copy()
     todo = (obs < 0) & (z > 0)
-    pad = padded([np.where(a[:, None], u, np.nan) for u, a in zip(up, avail)])
+    pad = fb.pad_up
     if pad.shape[1] == 0:
         return obs
+    if not avail.all():
+        pad = pad.copy()
+        gone = ~avail
+        pad[fb.cam[gone], fb.slot[gone]] = np.nan
     if todo.size * pad.shape[1] <= _DENSE_MAX:
         # few points (the usual case after tracking): one brute-force distance array beats a
         # KD tree per camera (its build costs more than the whole search)
         d = dense_distances(uv, pad)
-        best = np.argmin(np.where(np.isnan(d), np.inf, d), axis=2)
-        dmin = np.take_along_axis(d, best[..., None], axis=2)[..., 0]
-        with np.errstate(invalid="ignore"):
-            hit = todo & (dmin <= radius_px)
+        d[np.isnan(d)] = np.inf
+        best = np.argmin(d, axis=2)
+        dmin = d.min(axis=2)
+        hit = todo & (dmin <= radius_px)
         obs[hit] = best[hit]
         return obs
     for k in range(cams.n):
-        ids = np.flatnonzero(avail[k])
+        lo, hi = int(fb.offs[k]), int(fb.offs[k + 1])
+        ids = np.flatnonzero(avail[lo:hi])
         if ids.size == 0 or not todo[k].any():
             continue
-        d, i = cKDTree(up[k][ids]).query(uv[k, todo[k]], k=1, distance_upper_bound=radius_px)
+        d, i = cKDTree(fb.up_flat[lo:hi][ids]).query(uv[k, todo[k]], k=1, distance_upper_bound=radius_px)
         hit = np.isfinite(d)
         t_idx = np.flatnonzero(todo[k])[hit]
         obs[k, t_idx] = ids[i[hit]]
@@ -402,17 +494,6 @@ def nearest(q: np.ndarray, pts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     d2 = (diff * diff).sum(axis=2)
     i = np.argmin(d2, axis=1)
     return np.sqrt(d2[np.arange(q.shape[0]), i]), i
-
-
-def padded(pts: list[np.ndarray]) -> np.ndarray:
-    """Per camera (N_c, 2) -> (C, max N_c, 2), NaN where a camera has fewer points."""
-    C = len(pts)
-    sizes = [p.shape[0] for p in pts]
-    n = max(sizes, default=0)
-    out = np.full((C, n, 2), np.nan)
-    for k, p in enumerate(pts):
-        out[k, :sizes[k]] = p
-    return out
 
 
 def dense_distances(q: np.ndarray, pad: np.ndarray) -> np.ndarray:
@@ -450,7 +531,7 @@ def _leave_one_out(cams: CameraSet, cfg: TrackerConfig, x: np.ndarray, mask: np.
     return out
 
 
-def _refine(cams: CameraSet, cfg: TrackerConfig, xn: list[np.ndarray], obs: np.ndarray,
+def _refine(cams: CameraSet, cfg: TrackerConfig, xn: list[np.ndarray] | FrameBlobs, obs: np.ndarray,
             final: bool = True) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(C, M) observations -> X (M, 3) mm, obs with outliers removed (-1), residual (M,) RMS px.
 
@@ -468,7 +549,7 @@ def _final_is_screen(cfg: TrackerConfig) -> bool:
             and cfg.lm_iterations >= 1)
 
 
-def _refine_settled(cams: CameraSet, cfg: TrackerConfig, xn: list[np.ndarray], obs: np.ndarray,
+def _refine_settled(cams: CameraSet, cfg: TrackerConfig, xn: list[np.ndarray] | FrameBlobs, obs: np.ndarray,
                     final: bool = True) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """:func:`_refine` and (M,) bool "settled": refining the result again would not change it
     (its last outlier test passed; False where the two rounds ran out with this point still bad)."""
@@ -532,10 +613,10 @@ def _refine_settled(cams: CameraSet, cfg: TrackerConfig, xn: list[np.ndarray], o
     return X, obs, np.where(bad, np.inf, res), settled
 
 
-def _select(obs: np.ndarray, res: np.ndarray, up: list[np.ndarray], min_support: int) -> np.ndarray:
-    """(C, K) observations, (K,) residuals -> indices of points that share no blob (greedy by quality)."""
+def _select(obs: np.ndarray, res: np.ndarray, offsets: np.ndarray, min_support: int) -> np.ndarray:
+    """(C, K) observations, (K,) residuals, (C + 1,) flat blob offsets per camera -> indices of
+    points that share no blob (greedy by quality)."""
     C, K = obs.shape
-    offsets = np.concatenate([[0], np.cumsum([u.shape[0] for u in up])])
     gid = np.where(obs >= 0, obs + offsets[:C, None], -1)  # global blob id per observation
     support = (gid >= 0).sum(axis=0)
     score = support * 1000.0 - np.minimum(res, 999.0)  # more cameras first, then lower residual

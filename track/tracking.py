@@ -31,7 +31,7 @@ from scipy.spatial import cKDTree
 
 from . import ptv
 from .config import TrackerConfig
-from .reconstruct import _DENSE_MAX, CameraSet, Points, _refine, dense_distances, gather, nearest, padded, reconstruct
+from .reconstruct import _DENSE_MAX, CameraSet, FrameBlobs, Points, _refine, gather, nearest, reconstruct
 from .triangulate import prior_step
 
 FLAG_PREDICTED = 1 << 0   # no measurement this frame: position extrapolated
@@ -86,7 +86,7 @@ class Tracker:
         self.age = np.zeros(0, np.int64)      # measured frames
         self.confirmed = np.zeros(0, bool)
         self.frames = 0
-        self._duds: list[np.ndarray] | None = None  # last frame's unclaimed blobs, if they explained nothing
+        self._duds: np.ndarray | None = None  # last frame's unclaimed blobs (cameras apart), if they explained nothing
 
     @property
     def n_tracks(self) -> int:
@@ -111,22 +111,18 @@ class Tracker:
         """
         cams, cfg = self.cams, self.cfg
         C, T = cams.n, self.n_tracks
-        # all cameras' blobs in one flat (sum N_c, 2) array, per-camera views into it
-        sizes = [x.shape[0] for x in xn]
-        offs = np.cumsum([0] + sizes)
-        cam_of = np.repeat(np.arange(C), sizes)
-        flat_up = np.concatenate(xn).reshape(-1, 2) * cams.f[cam_of] + cams.c[cam_of]
-        up = [flat_up[offs[k]:offs[k + 1]] for k in range(C)]
+        # all cameras' blobs in flat arrays, built once (every stage gathers from them)
+        fb = FrameBlobs.of(xn, cams)
         pred, own = self._predict()
         obs = np.full((C, T), -1, np.int64)
         if T:
             # after a gap of a few frames the prediction has drifted: such tracks are found again
             # only in 3D, where ambiguity between lost neighbours can be seen
             fast = np.where((self.missing <= _FAST_RELINK_FRAMES)[:, None], pred, np.nan)
-            obs = self._fast_path(up, fast, own)
+            obs = self._fast_path(fb, fast, own)
             if doubtful is not None:
-                obs = _drop_doubtful(obs, doubtful)
-        X, obs, res = _refine(cams, cfg, xn, obs) if T else (np.zeros((0, 3)), obs, np.zeros(0))
+                obs = _drop_doubtful(fb, obs, doubtful)
+        X, obs, res = _refine(cams, cfg, fb, obs) if T else (np.zeros((0, 3)), obs, np.zeros(0))
         support = (obs >= 0).sum(axis=0)
         jump = np.linalg.norm(X - pred, axis=1)
         grow = 1.0 + 0.25 * self.missing  # prediction error grows with the gap
@@ -143,29 +139,26 @@ class Tracker:
         # two-view points of tracks in motion: fused with the prediction (depth is their weak axis)
         two = linked & (support == 2) & own
         if two.any() and cfg.prior_sigma_mm > 0:
-            X[two] = self._with_prior(xn, obs[:, two], X[two], pred[two])
-        avail_flat = np.ones(flat_up.shape[0], bool)
-        claimed = obs[:, linked]
-        hit = claimed >= 0
-        avail_flat[(claimed + offs[:C, None])[hit]] = False
-        avail = [avail_flat[offs[k]:offs[k + 1]] for k in range(C)]
+            X[two] = self._with_prior(fb, obs[:, two], X[two], pred[two])
+        avail = np.ones(fb.n, bool)
+        claimed = fb.index(obs[:, linked])
+        avail[claimed[claimed < fb.n]] = False
         # 2: binocular and new reconstruction from the unclaimed blobs
         unl = np.flatnonzero(~linked)
         near = None
         if cfg.min_cameras > 2:
             r_near = cfg.search_3d_mm * cfg.search_scale * (1.0 + 0.25 * self.missing[unl])
             near = (pred[unl], r_near)
-        left_flat = flat_up[avail_flat]
-        left_offs = np.cumsum([0] + [int(a.sum()) for a in avail])
-        left = [left_flat[left_offs[k]:left_offs[k + 1]] for k in range(C)]
+        left = fb.up_flat[:fb.n][avail]
+        left[:, 0] += fb.cam[avail] * _CAM_OFFSET_PX  # cameras apart: one nearest-point search for all
         # blobs that sat unclaimed and explained nothing last frame (static reflections, lone
         # views) are paired again only with fresh ones: their own pairs found nothing then
         fresh = None if (self.missing[unl] == 0).any() else self._fresh_leftovers(left, avail)
-        if fresh is not None and not any(f.any() for f in fresh):
+        if fresh is not None and not fresh.any():
             new = Points.empty(C)  # the same unexplained blobs as last frame
         else:
-            new = reconstruct(cams, cfg, xn, avail, min_support=2 if cfg.two_camera else cfg.min_cameras,
-                              near=near, up=up, fresh=fresh)
+            new = reconstruct(cams, cfg, fb, avail, min_support=2 if cfg.two_camera else cfg.min_cameras,
+                              near=near, fresh=fresh)
         self._duds = left if new.X.shape[0] == 0 else None
         new = self._drop_duplicates(new, X[linked])
         # 3: 3D tracking of the unlinked tracks against the new points, then with enlarged regions
@@ -205,24 +198,20 @@ class Tracker:
                 linked[tr] = True
                 taken[pt] = True
         # 4: what is still missing is predicted (or ends); new points start tracks
-        self._update(X, obs, res, linked, up)
-        return self._births_and_output(new, taken, up, pred)
+        self._update(X, obs, res, linked, fb)
+        return self._births_and_output(new, taken, fb)
 
-    def _fresh_leftovers(self, left: list[np.ndarray], avail: list[np.ndarray]) -> list[np.ndarray] | None:
-        """Per camera (N_c,) bool: available blobs not within 0.5 px of an unclaimed blob that
-        explained nothing last frame (None: no such record, every blob is fresh)."""
-        duds = self._duds
-        if duds is None:
+    def _fresh_leftovers(self, left: np.ndarray, avail: np.ndarray) -> np.ndarray | None:
+        """(n,) bool: available blobs (``left``, their (K, 2) px with cameras apart) not within 0.5 px
+        of an unclaimed blob that explained nothing last frame (None: no such record, all fresh)."""
+        before = self._duds
+        if before is None:
             return None
-        now, before = _stack_cams(left), _stack_cams(duds)
-        if now.shape[0] and before.shape[0]:
-            new = nearest(now, before)[0] > _STATIC_PX
+        out = np.zeros(avail.size, bool)
+        if left.shape[0] and before.shape[0]:
+            out[avail] = nearest(left, before)[0] > _STATIC_PX
         else:
-            new = np.ones(now.shape[0], bool)
-        out = [np.zeros(a.size, bool) for a in avail]
-        offs = np.cumsum([0] + [lf.shape[0] for lf in left])
-        for k, a in enumerate(avail):
-            out[k][a] = new[offs[k]:offs[k + 1]]
+            out[avail] = True
         return out
 
     def _unambiguous(self, a: np.ndarray, todo: np.ndarray, free: np.ndarray, pred: np.ndarray,
@@ -242,36 +231,40 @@ class Tracker:
         out[gap[amb]] = -1
         return out
 
-    def _with_prior(self, xn: list[np.ndarray], obs: np.ndarray, X: np.ndarray, pred: np.ndarray) -> np.ndarray:
+    def _with_prior(self, fb: FrameBlobs, obs: np.ndarray, X: np.ndarray, pred: np.ndarray) -> np.ndarray:
         """Two-view points: least squares with the predicted position as a prior (sigma_blob / sigma_pred)^2."""
-        x, mask = gather(xn, obs)
+        x, mask = gather(fb, obs)
         w = (self.cfg.blob_sigma_px / self.cfg.prior_sigma_mm) ** 2
         # one Gauss-Newton step from the two-view optimum: the added term is quadratic
         return prior_step(self.cams.P, self.cams.f, x, mask, X, pred, w)
 
-    def _fast_path(self, up: list[np.ndarray], pred: np.ndarray, own: np.ndarray) -> np.ndarray:
+    def _fast_path(self, fb: FrameBlobs, pred: np.ndarray, own: np.ndarray) -> np.ndarray:
         """(T, 3) predictions -> (C, T) blob index per camera (-1 none): one assignment, all cameras."""
         cams, cfg = self.cams, self.cfg
         C, T = cams.n, pred.shape[0]
         proj, z = _project_px(cams, pred)  # (C, T, 2) undistorted px
         # the track's own 2D window wins where it has two measured frames in that camera
-        h2 = self.hist2.transpose(1, 0, 2, 3).reshape(C * T, 3, 2)
-        p2, own2 = ptv.predict(h2)
-        p2 = p2.reshape(C, T, 2)
-        own2 = own2.reshape(C, T) & (self.missing == 0)[None, :]
+        p2, own2 = ptv.predict(self.hist2.reshape(T * C, 3, 2))
+        p2 = p2.reshape(T, C, 2).transpose(1, 0, 2)
+        own2 = own2.reshape(T, C).T & (self.missing == 0)[None, :]
         q = np.where(own2[..., None], p2, proj)
         q[~(z > 0)] = np.nan
         grow = np.minimum(1.0 + 0.25 * self.missing, cfg.search_scale)
         radius = cfg.search_2d_px * np.where(own, 1.0, np.where(self.missing > 0, grow, cfg.search_scale))
-        sizes = [u.shape[0] for u in up]
-        if sum(sizes) == 0:
+        if fb.n == 0:
             return np.full((C, T), -1, np.int64)
-        offs = np.concatenate([[0], np.cumsum(sizes)])
-        if C * T * max(sizes) <= _DENSE_MAX:
+        offs = fb.offs
+        pad = fb.pad_up
+        N = pad.shape[1]
+        if C * T * N <= _DENSE_MAX:
             # one (C, T, N) distance array: cheaper than building and querying a KD tree
-            d = dense_distances(q, padded(up))
-            c_i, t_i, n_i = np.nonzero(d <= radius[None, :, None])
-            rows, cols, dist = c_i * T + t_i, offs[c_i] + n_i, d[c_i, t_i, n_i]
+            dx = q[:, :, None, 0] - pad[:, None, :, 0]
+            dy = q[:, :, None, 1] - pad[:, None, :, 1]
+            d2 = dx * dx + dy * dy
+            k = np.flatnonzero(d2 <= (radius * radius)[None, :, None])
+            rows, n_i = np.divmod(k, N)  # rows = c * T + t
+            c_i = rows // T
+            cols, dist = offs[c_i] + n_i, np.sqrt(d2.reshape(-1)[k])
             if rows.size and np.bincount(rows).max() > ptv.MAX_CANDIDATES:
                 # the nearest few per track and camera, as the KD-tree query gives them
                 order = np.lexsort((dist, rows))
@@ -280,18 +273,15 @@ class Tracker:
                 rank = np.arange(rows.size) - np.repeat(start, np.diff(np.r_[start, rows.size]))
                 keep = rank < ptv.MAX_CANDIDATES
                 rows, cols, dist = rows[keep], cols[keep], dist[keep]
-            a = ptv.match_edges(q.reshape(C * T, 2), np.zeros((int(offs[-1]), 2)), np.tile(radius, C),
+            a = ptv.match_edges(q.reshape(C * T, 2), np.zeros((fb.n, 2)), np.tile(radius, C),
                                 rows, cols, dist, exclusive=True)
         else:
-            cam_of = np.repeat(np.arange(C), sizes)
-            pts = np.concatenate(up).reshape(-1, 2) + np.stack([cam_of * _CAM_OFFSET_PX, np.zeros(cam_of.size)], 1)
+            pts = fb.up_flat[:fb.n].copy()
+            pts[:, 0] += fb.cam * _CAM_OFFSET_PX
             qq = (q + np.stack([np.arange(C) * _CAM_OFFSET_PX, np.zeros(C)], 1)[:, None, :]).reshape(C * T, 2)
             a = ptv.match(qq, pts, np.tile(radius, C), tree=cKDTree(pts), exclusive=True)
         a = a.reshape(C, T)
-        hit = a >= 0
-        out = np.full((C, T), -1, np.int64)
-        out[hit] = a[hit] - offs[np.nonzero(hit)[0]]
-        return out
+        return np.where(a >= 0, a - offs[:C, None], -1)
 
     def _drop_duplicates(self, new: Points, X_linked: np.ndarray) -> Points:
         """New points closer than half the 3D search radius to a linked track are that track seen again."""
@@ -301,8 +291,7 @@ class Tracker:
         keep = d > 0.5 * self.cfg.search_3d_mm
         return Points(new.X[keep], new.obs[:, keep], new.residual[keep])
 
-    def _update(self, X: np.ndarray, obs: np.ndarray, res: np.ndarray, linked: np.ndarray,
-                up: list[np.ndarray]) -> None:
+    def _update(self, X: np.ndarray, obs: np.ndarray, res: np.ndarray, linked: np.ndarray, fb: FrameBlobs) -> None:
         cfg = self.cfg
         T = self.n_tracks
         if T == 0:
@@ -319,15 +308,15 @@ class Tracker:
         self.hist = hist
         self.vel = np.where(np.isfinite(vel), vel, 0.0)
         C = self.cams.n
-        px = _gather_px(up, obs)
-        self.hist2 = ptv.roll(self.hist2.transpose(1, 0, 2, 3).reshape(C * T, 3, 2),
-                              px.reshape(C * T, 2)).reshape(C, T, 3, 2).transpose(1, 0, 2, 3)
+        px = fb.up_flat[fb.index(obs).T]  # (T, C, 2), NaN where none
+        self.hist2 = ptv.roll(self.hist2.reshape(T * C, 3, 2), px.reshape(T * C, 2)).reshape(T, C, 3, 2)
         self.missing = np.where(linked, 0, self.missing + 1)
         self.age = self.age + linked
         self.confirmed = self.confirmed | (self.age >= cfg.confirm_frames)
         self._res, self._obs, self._linked = res, obs, linked
         keep = (self.missing <= cfg.max_gap_frames) & (self.confirmed | ~gap)
-        self._select(keep)
+        if not keep.all():
+            self._select(keep)
 
     def _select(self, keep: np.ndarray) -> None:
         self.ids, self.hist, self.hist2 = self.ids[keep], self.hist[keep], self.hist2[keep]
@@ -336,10 +325,8 @@ class Tracker:
         self.confirmed = self.confirmed[keep]
         self._res, self._obs, self._linked = self._res[keep], self._obs[:, keep], self._linked[keep]
 
-    def _births_and_output(self, new: Points, taken: np.ndarray, up: list[np.ndarray],
-                           pred: np.ndarray) -> TrackFrame:
+    def _births_and_output(self, new: Points, taken: np.ndarray, fb: FrameBlobs) -> TrackFrame:
         cfg = self.cfg
-        C = self.cams.n
         free = ~taken
         sup = new.support
         start_now = free & (sup >= cfg.min_cameras)
@@ -351,10 +338,8 @@ class Tracker:
             Xb = new.X[born]
             ids = np.arange(self.next_id, self.next_id + n, dtype=np.int64)
             self.next_id += n
-            px = np.full((n, C, 3, 2), np.nan)
-            for k in range(C):
-                m = new.obs[k, born] >= 0
-                px[np.flatnonzero(m), k, 2] = up[k][new.obs[k, born][m]]
+            px = np.full((n, self.cams.n, 3, 2), np.nan)
+            px[:, :, 2] = fb.up_flat[fb.index(new.obs[:, born]).T]
             hist = np.full((n, 3, 3), np.nan)
             hist[:, 2] = Xb
             self.ids = np.concatenate([self.ids, ids])
@@ -371,59 +356,44 @@ class Tracker:
             self._linked = np.concatenate([self._linked, np.ones(n, bool)])
         self.frames += 1
         show = self.confirmed
-        flags = np.zeros(self.ids.size, np.uint8)
         measured = self._linked
-        flags[~measured] |= FLAG_PREDICTED
-        ncam = (self._obs >= 0).sum(axis=0)
-        flags[measured & (ncam == 2)] |= FLAG_TWO_CAMERA
+        seen = self._obs >= 0
+        flags = np.where(measured, np.where(seen.sum(axis=0) == 2, FLAG_TWO_CAMERA, 0), FLAG_PREDICTED).astype(np.uint8)
         flags[old:] |= FLAG_NEW
-        residual = np.where(measured, self._res, -1.0)
-        cams_mask = (self._obs >= 0) & measured[None, :]
-        Xs = self.hist[show, 2].copy()
-        cm = cams_mask[:, show]
-        _, z = _project_px(self.cams, Xs)
-        mm_per_px = np.where(cm, z / self.cams.f.mean(axis=1)[:, None], 0.0).sum(axis=0) / np.maximum(1, cm.sum(0))
-        res_px = residual[show]
+        if not show.all():
+            flags, measured, seen = flags[show], measured[show], seen[:, show]
+            res_px = np.where(measured, self._res[show], -1.0)
+            ids, Xs = self.ids[show], self.hist[show, 2]
+        else:
+            res_px = np.where(measured, self._res, -1.0)
+            ids, Xs = self.ids.copy(), self.hist[:, 2].copy()
+        cm = seen & measured[None, :]
+        # the residual as a distance at the marker's depth: mean of depth / focal length over its cameras
+        z = Xs @ self.cams.P[:, 2, :3].T + self.cams.P[:, 2, 3]  # (K, C) depth mm
+        mm_per_px = np.where(cm, z.T / self.cams.f.mean(axis=1)[:, None], 0.0).sum(axis=0) / np.maximum(1, cm.sum(0))
         res_mm = np.where(res_px >= 0, res_px * mm_per_px, -1.0)
-        return TrackFrame(ids=self.ids[show].copy(), X=Xs, residual=res_px, residual_mm=res_mm,
-                          cameras=cm, flags=flags[show])
+        return TrackFrame(ids=ids, X=Xs, residual=res_px, residual_mm=res_mm, cameras=cm, flags=flags)
 
 
-def _stack_cams(pts: list[np.ndarray]) -> np.ndarray:
-    """Per camera (N_c, 2) px -> (sum N_c, 2) with cameras moved apart (one KD tree for all)."""
-    if not pts:
-        return np.zeros((0, 2))
-    cam = np.repeat(np.arange(len(pts)), [p.shape[0] for p in pts])
-    out = np.concatenate(pts).reshape(-1, 2).copy()
-    out[:, 0] += cam * _CAM_OFFSET_PX
-    return out
+def _drop_doubtful(fb: FrameBlobs, obs: np.ndarray, doubtful: list[np.ndarray]) -> np.ndarray:
+    """(C, T) blob indices -> the same without doubtful blobs where >= 2 sound views remain.
 
-
-def _gather_px(up: list[np.ndarray], obs: np.ndarray) -> np.ndarray:
-    """Per camera (N_c, 2) px, (C, T) blob indices (-1 none) -> (C, T, 2) px (NaN where none)."""
-    flat = np.concatenate(up).reshape(-1, 2)
-    m = obs >= 0
-    if flat.shape[0] == 0:
-        return np.full(obs.shape + (2,), np.nan)
-    offs = np.cumsum([0] + [u.shape[0] for u in up[:-1]])
-    px = flat[np.where(m, obs + offs[:, None], 0)]
-    px[~m] = np.nan
-    return px
-
-
-def _drop_doubtful(obs: np.ndarray, doubtful: list[np.ndarray]) -> np.ndarray:
-    """(C, T) blob indices -> the same without doubtful blobs where >= 3 sound views remain."""
-    C, T = obs.shape
-    bad = np.zeros((C, T), bool)
-    for k in range(C):
-        m = obs[k] >= 0
-        if m.any() and doubtful[k].size:
-            bad[k, m] = doubtful[k][obs[k, m]]
+    ``doubtful``: per camera (N_c,) bool (an empty array: none of that camera's blobs)."""
+    flat = np.zeros(fb.n + 1, bool)
+    sizes = fb.sizes
+    if all(d.size == n for d, n in zip(doubtful, sizes)):
+        if fb.n:
+            np.concatenate(doubtful, out=flat[:fb.n])
+    else:
+        for k, d in enumerate(doubtful):
+            if d.size == sizes[k]:
+                flat[fb.offs[k]:fb.offs[k + 1]] = d
+    if not flat.any():
+        return obs
+    bad = flat[fb.index(obs)]
     sound = ((obs >= 0) & ~bad).sum(axis=0)
     drop = bad & (sound >= 2)[None, :]
-    out = obs.copy()
-    out[drop] = -1
-    return out
+    return np.where(drop, -1, obs)
 
 
 def _project_px(cams: CameraSet, X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
