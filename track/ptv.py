@@ -19,6 +19,15 @@ from scipy.spatial import cKDTree
 MAX_CANDIDATES = 4  # candidates per track considered in a search region
 
 
+def finite_rows(a: np.ndarray) -> np.ndarray:
+    """(T, D) -> (T,) bool: every coordinate finite (a sum of the few columns: cheaper than
+    ``isfinite(a).all(axis=1)``, whose reduction over a short axis costs more than the test)."""
+    s = a[:, 0].copy()
+    for k in range(1, a.shape[1]):
+        s += a[:, k]
+    return np.isfinite(s)
+
+
 def predict(hist: np.ndarray, default: np.ndarray | None = None,
             correlation_radius: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
     """(T, 3, D) positions at t-2, t-1, t -> (T, D) predicted p(t+1), (T,) bool "own motion known".
@@ -30,12 +39,12 @@ def predict(hist: np.ndarray, default: np.ndarray | None = None,
     T, _, D = hist.shape
     p0, p1, p2 = hist[:, 0], hist[:, 1], hist[:, 2]
     v = p2 - p1
-    own = np.isfinite(v).all(axis=1)
+    own = finite_rows(v)
     acc = v - (p1 - p0)
-    has_acc = own & np.isfinite(acc).all(axis=1)
+    has_acc = own & finite_rows(acc)
     disp = np.where(own[:, None], v, 0.0)
     disp = disp + np.where(has_acc[:, None], acc, 0.0)
-    orphan = ~own & np.isfinite(p2).all(axis=1)
+    orphan = ~own & finite_rows(p2)
     if orphan.any():
         fallback = np.zeros(D) if default is None else np.asarray(default, dtype=np.float64)
         disp[orphan] = fallback
@@ -74,21 +83,20 @@ def greedy_assign(rows: np.ndarray, cols: np.ndarray, cost: np.ndarray) -> tuple
     rows, cols, cost = rows[~alone], cols[~alone], cost[~alone]
     done_r, done_c = np.zeros(nr.size, bool), np.zeros(nc.size, bool)
     while rows.size:
-        order = np.lexsort((cols, rows, cost))  # cheapest first, ties broken by ids (deterministic)
-        r, c = rows[order], cols[order]
-        _, first_r = np.unique(r, return_index=True)
-        best_r = np.zeros(r.size, bool)
-        best_r[first_r] = True
-        _, first_c = np.unique(c, return_index=True)
-        best_c = np.zeros(c.size, bool)
-        best_c[first_c] = True
-        take = best_r & best_c
-        ar, ac = r[take], c[take]
+        # each row's cheapest edge and each column's (ties broken by the other id: deterministic)
+        by_r = np.lexsort((cols, cost, rows))
+        by_c = np.lexsort((rows, cost, cols))
+        take = np.zeros(rows.size, bool)
+        take[by_r[_run_starts(rows[by_r])]] = True
+        best_c = np.zeros(rows.size, bool)
+        best_c[by_c[_run_starts(cols[by_c])]] = True
+        take &= best_c
+        ar, ac = rows[take], cols[take]
         out_r.append(ar)
         out_c.append(ac)
         done_r[ar], done_c[ac] = True, True
-        keep = ~done_r[r] & ~done_c[c]
-        rows, cols, cost = r[keep], c[keep], cost[order][keep]
+        keep = ~done_r[rows] & ~done_c[cols]
+        rows, cols, cost = rows[keep], cols[keep], cost[keep]
     if not out_r:
         return np.zeros(0, np.int64), np.zeros(0, np.int64)
     return np.concatenate(out_r), np.concatenate(out_c)
@@ -101,7 +109,7 @@ def candidates(pred: np.ndarray, points: np.ndarray, radius: float | np.ndarray,
     if T == 0 or points.shape[0] == 0:
         z = np.zeros(0, np.int64)
         return z, z, np.zeros(0)
-    ok = np.isfinite(pred).all(axis=1)
+    ok = finite_rows(pred)
     if tree is None:
         tree = cKDTree(points)
     k = min(MAX_CANDIDATES, points.shape[0])

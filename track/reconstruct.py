@@ -24,6 +24,7 @@ from scipy.spatial import cKDTree
 from acquire.geometry import _UNDISTORT_EPS, _UNDISTORT_MAX_ITER, CameraModel, fundamental_matrix, undistort_normalised
 
 from .config import TrackerConfig
+from .ptv import finite_rows
 from .triangulate import (
     dlt,
     dlt_inhomogeneous,
@@ -138,7 +139,7 @@ class CameraSet:
 
     def in_volume(self, X: np.ndarray) -> np.ndarray:
         """(N, 3) mm -> (N,) bool: finite and inside the volume (everywhere when the rig has none)."""
-        ok = np.isfinite(X).all(axis=1)
+        ok = finite_rows(X)
         if self.volume is not None:
             ok &= ((X >= self.volume[0]) & (X <= self.volume[1])).all(axis=1)  # NaN compares False, silently
         return ok

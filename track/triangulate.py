@@ -150,7 +150,7 @@ def refine_lm_errors(P: np.ndarray, f: np.ndarray, x: np.ndarray, mask: np.ndarr
     C = P.shape[0]
     if N == 0:
         return X, np.zeros((C, 0))
-    ok = np.all(np.isfinite(X), axis=1)
+    ok = np.isfinite(X[:, 0] + X[:, 1] + X[:, 2])
     X[~ok] = 0.0
     # point-major layout (N, C, ...) throughout: reshapes are free, no transposes per iteration
     R = P[:, :, :3]
@@ -161,8 +161,8 @@ def refine_lm_errors(P: np.ndarray, f: np.ndarray, x: np.ndarray, mask: np.ndarr
     xc = np.where(m[..., None], x.transpose(1, 0, 2), 0.0)  # (N, C, 2)
     fw = f[None, :, :] * m[..., None]  # (N, C, 2): px scale, zero where not observed
     lam = np.full(N, _LM_LAMBDA0)
-    pw = np.broadcast_to(np.asarray(prior_weight, dtype=np.float64), (N,))
     use_prior = prior is not None
+    pw = np.broadcast_to(np.asarray(prior_weight, dtype=np.float64), (N,)) if use_prior else np.zeros(N)
 
     def parts(Xq: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         Xc = (Xq @ R2 + t).reshape(N, C, 3)
