@@ -27,6 +27,7 @@ from .config import TrackerConfig
 from .ptv import finite_rows
 from .triangulate import (
     dlt,
+    dlt_gn_errors,
     dlt_inhomogeneous,
     hartley_sturm,
     midpoint_multi,
@@ -505,14 +506,21 @@ def dense_distances(q: np.ndarray, pad: np.ndarray) -> np.ndarray:
 
 
 def _screen_errors(cams: CameraSet, cfg: TrackerConfig, x: np.ndarray,
-                   mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """:func:`_screen` -> (M, 3) mm and the (C, M) px reprojection errors at them."""
+                   mask: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+    """:func:`_screen` -> (M, 3) mm, the (C, M) px reprojection errors at them and the (M, 3, 3)
+    Gauss-Newton normal matrices of the fit (None with LM iterations)."""
+    if cfg.lm_iterations <= 1:  # one Gauss-Newton step from the linear start
+        X, err, JTJ = dlt_gn_errors(cams.P, cams.f, x, mask, normal=True)
+        return X, err, JTJ
     X0 = dlt_inhomogeneous(cams.P, x, mask)
-    return refine_lm_errors(cams.P, cams.f, x, mask, X0, max(1, cfg.lm_iterations))
+    X, err = refine_lm_errors(cams.P, cams.f, x, mask, X0, max(1, cfg.lm_iterations))
+    return X, err, None
 
 
 def _screen(cams: CameraSet, cfg: TrackerConfig, x: np.ndarray, mask: np.ndarray) -> np.ndarray:
     """DLT + LM, whatever the configured methods: the triangulation used to judge observations."""
+    if cfg.lm_iterations <= 1:
+        return dlt_gn_errors(cams.P, cams.f, x, mask)[0]
     return refine_lm(cams.P, cams.f, x, mask, dlt_inhomogeneous(cams.P, x, mask), max(1, cfg.lm_iterations))
 
 
@@ -544,6 +552,15 @@ def _refine(cams: CameraSet, cfg: TrackerConfig, xn: list[np.ndarray] | FrameBlo
     return _refine_settled(cams, cfg, xn, obs, final)[:3]
 
 
+def refine_with_normal(cams: CameraSet, cfg: TrackerConfig, xn: list[np.ndarray] | FrameBlobs,
+                       obs: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray | None]:
+    """:func:`_refine` and the (M, 3, 3) Gauss-Newton normal matrices J^T J (px^2 / mm^2) of the
+    final fits (None when the configured methods do not end with that fit), to add a prior with
+    :func:`track.triangulate.prior_from_normal`."""
+    X, obs, res, _, normal = _refine_settled(cams, cfg, xn, obs, True, with_normal=True)
+    return X, obs, res, normal
+
+
 def _final_is_screen(cfg: TrackerConfig) -> bool:
     """The final pass of :func:`_refine` does nothing beyond its screening one (the defaults)."""
     return (not cfg.leave_one_out and cfg.two_view == "dlt_lm" and cfg.triangulation == "dlt_lm"
@@ -551,14 +568,15 @@ def _final_is_screen(cfg: TrackerConfig) -> bool:
 
 
 def _refine_settled(cams: CameraSet, cfg: TrackerConfig, xn: list[np.ndarray] | FrameBlobs, obs: np.ndarray,
-                    final: bool = True) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+                    final: bool = True, with_normal: bool = False) -> tuple:
     """:func:`_refine` and (M,) bool "settled": refining the result again would not change it
-    (its last outlier test passed; False where the two rounds ran out with this point still bad)."""
+    (its last outlier test passed; False where the two rounds ran out with this point still bad);
+    ``with_normal``: and the normal matrices of :func:`refine_with_normal`."""
     obs = obs.copy()
     M = obs.shape[1]
     settled = np.ones(M, bool)
     x, mask = gather(xn, obs)
-    X, err = _screen_errors(cams, cfg, x, mask)
+    X, err, normal = _screen_errors(cams, cfg, x, mask)
     cols = np.arange(M)
     for rnd in range(2):
         if M == 0:
@@ -594,7 +612,9 @@ def _refine_settled(cams: CameraSet, cfg: TrackerConfig, xn: list[np.ndarray] | 
         sub = cols[bad]
         mask[worst[bad], sub] = False
         obs[worst[bad], sub] = -1
-        X[sub], err[:, sub] = _screen_errors(cams, cfg, x[:, sub], mask[:, sub])
+        X[sub], err[:, sub], normal_sub = _screen_errors(cams, cfg, x[:, sub], mask[:, sub])
+        if normal is not None and normal_sub is not None:
+            normal[sub] = normal_sub
     if final and M:
         n = mask.sum(axis=0)
         redo = np.zeros(M, bool)
@@ -605,12 +625,15 @@ def _refine_settled(cams: CameraSet, cfg: TrackerConfig, xn: list[np.ndarray] | 
         if redo.any():
             X[redo] = triangulate_obs(cams, cfg, x[:, redo], mask[:, redo])
             err[:, redo] = reprojection_errors(cams.P, cams.f, x[:, redo], mask[:, redo], X[redo])
+            normal = None
     err = np.where(mask, np.where(np.isfinite(err), err, np.inf), 0.0)
     n = mask.sum(axis=0)
     with np.errstate(invalid="ignore", divide="ignore"):
         res = np.sqrt((err * err).sum(axis=0) / n)
     bad = (n < 2) | (np.max(err, axis=0, initial=0.0) > cfg.reprojection_px) | ~np.isfinite(res)
     obs[:, bad] = -1
+    if with_normal:
+        return X, obs, np.where(bad, np.inf, res), settled, normal
     return X, obs, np.where(bad, np.inf, res), settled
 
 

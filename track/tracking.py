@@ -31,8 +31,8 @@ from scipy.spatial import cKDTree
 
 from . import ptv
 from .config import TrackerConfig
-from .reconstruct import _DENSE_MAX, CameraSet, FrameBlobs, Points, _refine, gather, nearest, reconstruct
-from .triangulate import prior_step
+from .reconstruct import _DENSE_MAX, CameraSet, FrameBlobs, Points, gather, nearest, reconstruct, refine_with_normal
+from .triangulate import prior_from_normal, prior_step
 
 FLAG_PREDICTED = 1 << 0   # no measurement this frame: position extrapolated
 FLAG_TWO_CAMERA = 1 << 1  # reconstructed from exactly two cameras
@@ -122,7 +122,7 @@ class Tracker:
             obs = self._fast_path(fb, fast, own)
             if doubtful is not None:
                 obs = _drop_doubtful(fb, obs, doubtful)
-        X, obs, res = _refine(cams, cfg, fb, obs) if T else (np.zeros((0, 3)), obs, np.zeros(0))
+        X, obs, res, normal = refine_with_normal(cams, cfg, fb, obs)
         support = (obs >= 0).sum(axis=0)
         jump = np.linalg.norm(X - pred, axis=1)
         grow = 1.0 + 0.25 * self.missing  # prediction error grows with the gap
@@ -139,7 +139,11 @@ class Tracker:
         # two-view points of tracks in motion: fused with the prediction (depth is their weak axis)
         two = linked & (support == 2) & own
         if two.any() and cfg.prior_sigma_mm > 0:
-            X[two] = self._with_prior(fb, obs[:, two], X[two], pred[two])
+            if normal is not None:  # the fit's normal matrices: one 3x3 solve per point
+                w = (cfg.blob_sigma_px / cfg.prior_sigma_mm) ** 2
+                X[two] = prior_from_normal(normal[two], X[two], pred[two], w)
+            else:
+                X[two] = self._with_prior(fb, obs[:, two], X[two], pred[two])
         avail = np.ones(fb.n, bool)
         claimed = fb.index(obs[:, linked])
         avail[claimed[claimed < fb.n]] = False

@@ -207,6 +207,75 @@ def refine_lm_errors(P: np.ndarray, f: np.ndarray, x: np.ndarray, mask: np.ndarr
     return X, err
 
 
+def dlt_gn_errors(P: np.ndarray, f: np.ndarray, x: np.ndarray, mask: np.ndarray,
+                  normal: bool = False) -> tuple[np.ndarray, ...]:
+    """(C, 3, 4), (C, 2) px, (C, N, 2), (C, N) bool -> (N, 3) mm and (C, N) px reprojection errors.
+
+    The inhomogeneous DLT (:func:`dlt_inhomogeneous`) followed by one Gauss-Newton step on the
+    px reprojection error: from the linear start one step reaches the optimum to about 1e-6 mm
+    for well-measured points (what two LM iterations reach), in a third of the array operations
+    of :func:`refine_lm_errors` (no cost test: the linear start is never far).  Errors as
+    :func:`reprojection_errors` (NaN where not observed or behind a camera); points seen by fewer
+    than two cameras come back NaN.  With ``normal``, also the (N, 3, 3) Gauss-Newton normal
+    matrix J^T J (px^2 / mm^2) of the step, e.g. to add a prior afterwards.
+    """
+    C, N = mask.shape
+    if N == 0:
+        out: tuple[np.ndarray, ...] = (np.zeros((0, 3)), np.zeros((C, 0)))
+        return out + (np.zeros((0, 3, 3)),) if normal else out
+    # point-major (N, C, ...) layout: reshapes are free
+    m = mask.T
+    xc = np.where(m[..., None], x.transpose(1, 0, 2), 0.0)  # (N, C, 2)
+    Ps = P.copy()
+    Ps[:, :, 3] /= _DLT_SCALE_MM
+    rows = xc[..., None] * Ps[None, :, 2:3, :] - Ps[None, :, 0:2, :]  # (N, C, 2, 4)
+    rows *= m[..., None, None]
+    A = rows.reshape(N, 2 * C, 4)
+    M = np.matmul(A.transpose(0, 2, 1), A)
+    n_obs = m.sum(axis=1)
+    few = n_obs < 2
+    if few.any():  # no solution wanted there: keep their systems regular
+        M[few, :3, :3] += np.eye(3)
+    X = solve3(M[:, :3, :3], -M[:, :3, 3]) * _DLT_SCALE_MM
+    # one Gauss-Newton step: d(u_k)/dX = f_k (R_k - u_k R_2) / z for rows k = 0, 1
+    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):  # degenerate (singular) points
+        R = P[:, :, :3]
+        R2 = R.reshape(3 * C, 3).T
+        t = P[:, :, 3].reshape(3 * C)
+        fw = f[None, :, :] * m[..., None]  # (N, C, 2): px scale, zero where not observed
+        Xc = (X @ R2 + t).reshape(N, C, 3)
+        z = Xc[..., 2:3]
+        z = np.where(np.abs(z) > 1e-9, z, 1e-9)  # (cameras that do not see the point have fw = 0)
+        u = Xc[..., :2] / z
+        r = (u - xc) * fw
+        J = (R[None, :, :2, :] - u[..., None] * R[None, :, 2:3, :]) * (fw / z)[..., None]  # (N, C, 2, 3)
+        Jr = J.reshape(N, 2 * C, 3)
+        JT = Jr.transpose(0, 2, 1)
+        JTJ = np.matmul(JT, Jr)
+        X = X - solve3(JTJ, np.matmul(JT, r.reshape(N, 2 * C, 1))[..., 0])
+        Xc = (X @ R2 + t).reshape(N, C, 3)
+        z2 = Xc[..., 2]
+        d = (Xc[..., :2] / z2[..., None] - xc) * fw
+        err = np.sqrt(d[..., 0] * d[..., 0] + d[..., 1] * d[..., 1]).T  # (C, N)
+        err[~mask | ~(z2.T > 1e-9)] = np.nan
+        X[few] = np.nan
+        err[:, few] = np.nan
+    return (X, err, JTJ) if normal else (X, err)
+
+
+def prior_from_normal(JTJ: np.ndarray, X0: np.ndarray, prior: np.ndarray, prior_weight: float) -> np.ndarray:
+    """(N, 3, 3) Gauss-Newton normal matrices at the reprojection optimum ``X0`` (N, 3) mm, (N, 3)
+    prior mm -> (N, 3) mm: the optimum of ``sum ||f (proj - x)||^2 + w ||X - prior||^2``.
+
+    At the optimum the reprojection gradient is zero, so the step is ``(J^T J + w I)^-1 w (prior -
+    X0)``: :func:`prior_step` without building the Jacobian again (the fit has it)."""
+    if X0.shape[0] == 0:
+        return X0.copy()
+    A = JTJ.copy()
+    A.reshape(-1, 9)[:, ::4] += prior_weight
+    return X0 - solve3(A, prior_weight * np.where(np.isfinite(prior), X0 - prior, 0.0))
+
+
 def prior_step(P: np.ndarray, f: np.ndarray, x: np.ndarray, mask: np.ndarray, X0: np.ndarray,
                prior: np.ndarray, prior_weight: float) -> np.ndarray:
     """(C, 3, 4), (C, 2) px, (C, N, 2), (C, N) bool, (N, 3) mm, (N, 3) mm -> (N, 3) mm.
