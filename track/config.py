@@ -37,7 +37,7 @@ class TrackerConfig:
     two_camera_jump_mm: float = 6.0   # a 2-camera point continues a track only this close to its prediction
     triangulation: str = "dlt_lm"     # many views: dlt_lm | dlt | midpoint
     two_view: str = "dlt_lm"          # exactly two views: dlt_lm | hartley_sturm | midpoint | dlt
-    lm_iterations: int = 1            # 1: one Gauss-Newton step from the DLT (reaches the optimum); > 1: LM steps
+    lm_iterations: int = 1            # 1: one Gauss-Newton step from the DLT (at the optimum to 1e-3 mm); > 1: LM steps
     volume_margin_mm: float = 300.0   # points outside the rig volume + margin are rejected
     # tracking (method.md section 5)
     search_2d_px: float = 4.0         # 2D fast path: search radius around the predicted blob

@@ -29,6 +29,7 @@ from .triangulate import (
     dlt,
     dlt_gn_errors,
     dlt_inhomogeneous,
+    gn_constants,
     hartley_sturm,
     midpoint_multi,
     refine_lm,
@@ -123,6 +124,11 @@ class CameraSet:
                 x0, y0 = undistort_normalised(x0, y0, (k1, k2, p1, p2, k3, k4, k5, k6, s1, s2, s3, s4))
         out = np.stack([x0, y0], axis=1)
         return np.split(out, np.cumsum(sizes)[:-1])
+
+    @cached_property
+    def gn_consts(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The per-camera constants of :func:`track.triangulate.dlt_gn_errors` (computed once)."""
+        return gn_constants(self.P)
 
     @cached_property
     def _R2t(self) -> tuple[np.ndarray, np.ndarray]:
@@ -510,7 +516,7 @@ def _screen_errors(cams: CameraSet, cfg: TrackerConfig, x: np.ndarray,
     """:func:`_screen` -> (M, 3) mm, the (C, M) px reprojection errors at them and the (M, 3, 3)
     Gauss-Newton normal matrices of the fit (None with LM iterations)."""
     if cfg.lm_iterations <= 1:  # one Gauss-Newton step from the linear start
-        X, err, JTJ = dlt_gn_errors(cams.P, cams.f, x, mask, normal=True)
+        X, err, JTJ = dlt_gn_errors(cams.P, cams.f, x, mask, normal=True, consts=cams.gn_consts)
         return X, err, JTJ
     X0 = dlt_inhomogeneous(cams.P, x, mask)
     X, err = refine_lm_errors(cams.P, cams.f, x, mask, X0, max(1, cfg.lm_iterations))
@@ -520,7 +526,7 @@ def _screen_errors(cams: CameraSet, cfg: TrackerConfig, x: np.ndarray,
 def _screen(cams: CameraSet, cfg: TrackerConfig, x: np.ndarray, mask: np.ndarray) -> np.ndarray:
     """DLT + LM, whatever the configured methods: the triangulation used to judge observations."""
     if cfg.lm_iterations <= 1:
-        return dlt_gn_errors(cams.P, cams.f, x, mask)[0]
+        return dlt_gn_errors(cams.P, cams.f, x, mask, consts=cams.gn_consts)[0]
     return refine_lm(cams.P, cams.f, x, mask, dlt_inhomogeneous(cams.P, x, mask), max(1, cfg.lm_iterations))
 
 

@@ -13,6 +13,13 @@ from __future__ import annotations
 
 import numpy as np
 
+try:  # the gufunc behind np.linalg.solve (numpy 1.x and 2.x); the public wrapper is the fallback
+    from numpy.linalg import _umath_linalg
+
+    _solve1 = getattr(_umath_linalg, "solve1", None)
+except ImportError:  # pragma: no cover
+    _solve1 = None
+
 _DLT_SCALE_MM = 1000.0  # DLT in metres: keeps A^T A well conditioned with t ~ 5000 mm
 _LM_LAMBDA0 = 1e-3
 
@@ -90,12 +97,22 @@ def solve_sym3(A: np.ndarray, b: np.ndarray) -> np.ndarray:
 
 
 def solve3(A: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """(N, 3, 3) symmetric, (N, 3) -> (N, 3): one batched LAPACK solve (about half the cost of
-    :func:`solve_sym3` for tens of points), :func:`solve_sym3` where a matrix is singular or not finite."""
-    try:
-        return np.linalg.solve(A, b[..., None])[..., 0]
-    except np.linalg.LinAlgError:
-        return solve_sym3(A, b)
+    """(N, 3, 3) symmetric, (N, 3) -> (N, 3): one batched LAPACK solve, :func:`solve_sym3` where a
+    matrix is singular or not finite.
+
+    Calls the solve gufunc behind ``np.linalg.solve`` directly where numpy has it: the wrapper's
+    checks cost more than the solve for tens of points."""
+    if _solve1 is None:
+        try:
+            return np.linalg.solve(A, b[..., None])[..., 0]
+        except np.linalg.LinAlgError:
+            return solve_sym3(A, b)
+    with np.errstate(all="ignore"):  # singular matrices give NaN rows, handled below
+        x = _solve1(A, b, signature="dd->d")
+    bad = ~np.isfinite(x[:, 0] + x[:, 1] + x[:, 2])
+    if bad.any():
+        x[bad] = solve_sym3(A[bad], b[bad])
+    return x
 
 
 def dlt_inhomogeneous(P: np.ndarray, x: np.ndarray, mask: np.ndarray) -> np.ndarray:
@@ -207,52 +224,93 @@ def refine_lm_errors(P: np.ndarray, f: np.ndarray, x: np.ndarray, mask: np.ndarr
     return X, err
 
 
-def dlt_gn_errors(P: np.ndarray, f: np.ndarray, x: np.ndarray, mask: np.ndarray,
-                  normal: bool = False) -> tuple[np.ndarray, ...]:
+def gn_constants(P: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(C, 3, 4) normalised P -> the per-camera constants of :func:`dlt_gn_errors`' normal equations.
+
+    Both normal matrices are sums over the observations of outer products of rows that are
+    linear in the observation: ``(x_k P_3 - P_k)`` for the DLT (k = 0, 1: x, y), ``s (R_k - u_k
+    R_2)`` for the Gauss-Newton Jacobian.  Expanding the products leaves per-camera constant
+    outer products weighted by 1, -x_k, x_k^2 per observation, so each normal matrix of all
+    points is one (N, 6C) x (6C, 16 or 9) matrix product instead of building the (N, 2C, 4) or
+    (N, 2C, 3) row arrays and a batched product.  Returns (6C, 16) for the DLT (in metres),
+    (6C, 9) for Gauss-Newton and (4C, 3) for its gradient J^T r = sum s r (R_k - u_k R_2).
+    """
+    C = P.shape[0]
+    Ps = P.copy()
+    Ps[:, :, 3] /= _DLT_SCALE_MM
+    Pk, P3 = Ps[:, :2, :], Ps[:, 2:3, :]  # (C, 2, 4), (C, 1, 4)
+    # (x P3 - Pk)(x P3 - Pk)^T = x^2 P3 P3^T - x (P3 Pk^T + Pk P3^T) + Pk Pk^T
+    o33 = np.broadcast_to(P3[:, :, :, None] * P3[:, :, None, :], (C, 2, 4, 4))
+    ok3 = Pk[:, :, :, None] * P3[:, :, None, :]
+    okk = Pk[:, :, :, None] * Pk[:, :, None, :]
+    dlt_c = np.concatenate([okk.reshape(2 * C, 16), (ok3 + ok3.transpose(0, 1, 3, 2)).reshape(2 * C, 16),
+                            o33.reshape(2 * C, 16)])  # weights 1, -x, x^2
+    R = P[:, :, :3]
+    Rk, R2 = R[:, :2, :], R[:, 2:3, :]
+    g33 = np.broadcast_to(R2[:, :, :, None] * R2[:, :, None, :], (C, 2, 3, 3))
+    gk3 = Rk[:, :, :, None] * R2[:, :, None, :]
+    gkk = Rk[:, :, :, None] * Rk[:, :, None, :]
+    gn_c = np.concatenate([gkk.reshape(2 * C, 9), (gk3 + gk3.transpose(0, 1, 3, 2)).reshape(2 * C, 9),
+                           g33.reshape(2 * C, 9)])  # weights s^2, -s^2 u, s^2 u^2
+    grad_c = np.concatenate([Rk.reshape(2 * C, 3), -np.repeat(R2, 2, axis=1).reshape(2 * C, 3)])  # weights s r, s r u
+    return np.ascontiguousarray(dlt_c), np.ascontiguousarray(gn_c), grad_c
+
+
+def dlt_gn_errors(P: np.ndarray, f: np.ndarray, x: np.ndarray, mask: np.ndarray, normal: bool = False,
+                  consts: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None) -> tuple[np.ndarray, ...]:
     """(C, 3, 4), (C, 2) px, (C, N, 2), (C, N) bool -> (N, 3) mm and (C, N) px reprojection errors.
 
     The inhomogeneous DLT (:func:`dlt_inhomogeneous`) followed by one Gauss-Newton step on the
-    px reprojection error: from the linear start one step reaches the optimum to about 1e-6 mm
-    for well-measured points (what two LM iterations reach), in a third of the array operations
-    of :func:`refine_lm_errors` (no cost test: the linear start is never far).  Errors as
-    :func:`reprojection_errors` (NaN where not observed or behind a camera); points seen by fewer
-    than two cameras come back NaN.  With ``normal``, also the (N, 3, 3) Gauss-Newton normal
-    matrix J^T J (px^2 / mm^2) of the step, e.g. to add a prior afterwards.
+    px reprojection error: from the linear start one step reaches the optimum to within 1e-3 mm
+    at 0.3 px noise (a thousandth of the noise's own effect), with a fraction of the array
+    operations of :func:`refine_lm_errors` (no cost test: the linear start is never far; the
+    normal matrices as products with :func:`gn_constants`, ``consts`` when the caller keeps
+    them).  Errors as :func:`reprojection_errors` (NaN where not observed or behind a camera);
+    points seen by fewer than two cameras come back NaN.  With ``normal``, also the (N, 3, 3)
+    Gauss-Newton normal matrix J^T J (px^2 / mm^2) of the step, e.g. to add a prior afterwards.
     """
     C, N = mask.shape
     if N == 0:
         out: tuple[np.ndarray, ...] = (np.zeros((0, 3)), np.zeros((C, 0)))
         return out + (np.zeros((0, 3, 3)),) if normal else out
-    # point-major (N, C, ...) layout: reshapes are free
-    m = mask.T
-    xc = np.where(m[..., None], x.transpose(1, 0, 2), 0.0)  # (N, C, 2)
-    Ps = P.copy()
-    Ps[:, :, 3] /= _DLT_SCALE_MM
-    rows = xc[..., None] * Ps[None, :, 2:3, :] - Ps[None, :, 0:2, :]  # (N, C, 2, 4)
-    rows *= m[..., None, None]
-    A = rows.reshape(N, 2 * C, 4)
-    M = np.matmul(A.transpose(0, 2, 1), A)
+    dlt_c, gn_c, grad_c = gn_constants(P) if consts is None else consts
+    # point-major (N, C, 2) layout: reshapes are free
+    m = mask.T.astype(np.float64)
+    xc = x.transpose(1, 0, 2) * m[..., None]
+    xc[np.isnan(xc)] = 0.0  # (0 * NaN where not observed)
+    W = np.empty((N, 3, C, 2))
+    W[:, 0] = m[..., None]
+    np.negative(xc, out=W[:, 1])
+    np.multiply(xc, xc, out=W[:, 2])
+    M = (W.reshape(N, 6 * C) @ dlt_c).reshape(N, 4, 4)
     n_obs = m.sum(axis=1)
     few = n_obs < 2
     if few.any():  # no solution wanted there: keep their systems regular
         M[few, :3, :3] += np.eye(3)
     X = solve3(M[:, :3, :3], -M[:, :3, 3]) * _DLT_SCALE_MM
-    # one Gauss-Newton step: d(u_k)/dX = f_k (R_k - u_k R_2) / z for rows k = 0, 1
+    # one Gauss-Newton step: d(u_k)/dX = s_k (R_k - u_k R_2), s_k = f_k / z (rows k = 0, 1)
     with np.errstate(divide="ignore", invalid="ignore", over="ignore"):  # degenerate (singular) points
-        R = P[:, :, :3]
-        R2 = R.reshape(3 * C, 3).T
+        R2 = P[:, :, :3].reshape(3 * C, 3).T
         t = P[:, :, 3].reshape(3 * C)
         fw = f[None, :, :] * m[..., None]  # (N, C, 2): px scale, zero where not observed
         Xc = (X @ R2 + t).reshape(N, C, 3)
         z = Xc[..., 2:3]
         z = np.where(np.abs(z) > 1e-9, z, 1e-9)  # (cameras that do not see the point have fw = 0)
         u = Xc[..., :2] / z
-        r = (u - xc) * fw
-        J = (R[None, :, :2, :] - u[..., None] * R[None, :, 2:3, :]) * (fw / z)[..., None]  # (N, C, 2, 3)
-        Jr = J.reshape(N, 2 * C, 3)
-        JT = Jr.transpose(0, 2, 1)
-        JTJ = np.matmul(JT, Jr)
-        X = X - solve3(JTJ, np.matmul(JT, r.reshape(N, 2 * C, 1))[..., 0])
+        sc = fw / z
+        g = (u - xc) * fw * sc  # s_k r_k
+        s2 = sc * sc
+        W[:, 0] = s2
+        W[:, 1] = s2 * u
+        np.negative(W[:, 1], out=W[:, 1])
+        W[:, 2] = -W[:, 1] * u
+        JTJ = (W.reshape(N, 6 * C) @ gn_c).reshape(N, 3, 3)
+        # J^T r = sum s r (R_k - u_k R_2)
+        Gv = np.empty((N, 2, C, 2))
+        Gv[:, 0] = g
+        np.multiply(g, u, out=Gv[:, 1])
+        JTr = Gv.reshape(N, 4 * C) @ grad_c
+        X = X - solve3(JTJ, JTr)
         Xc = (X @ R2 + t).reshape(N, C, 3)
         z2 = Xc[..., 2]
         d = (Xc[..., :2] / z2[..., None] - xc) * fw

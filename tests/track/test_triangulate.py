@@ -8,13 +8,19 @@ import pytest
 from acquire.geometry import CameraModel, skew
 from track.triangulate import (
     dlt,
+    dlt_gn_errors,
+    dlt_inhomogeneous,
     hartley_sturm,
     midpoint,
     midpoint_multi,
+    prior_from_normal,
+    prior_step,
     project_normalised,
     rays_from_normalised,
     refine_lm,
+    refine_lm_errors,
     reprojection_errors,
+    solve3,
     triangulate,
 )
 
@@ -128,3 +134,50 @@ def test_triangulate_many_cameras():
     Xt = triangulate(P, f, xn, mask)
     # 0.1 px is 0.43 mm per view; ~25 views average it down
     assert np.sqrt(np.mean(np.sum((Xt - X) ** 2, axis=1))) < 0.25
+
+
+def test_dlt_gn_reaches_the_lm_optimum_with_its_errors_and_normal_matrix():
+    # one Gauss-Newton step from the linear start = many LM iterations (the optimum), at 0.3 px noise
+    _, P, f, _, xn, mask = setup(8, 300, 0.3, seed=4)
+    mask[:, :5] = False
+    mask[0, :5] = True  # seen once: NaN
+    X, err, JTJ = dlt_gn_errors(P, f, xn, mask, normal=True)
+    Xo = refine_lm(P, f, xn, mask, dlt_inhomogeneous(P, xn, mask), iterations=20)
+    assert np.isnan(X[:5]).all() and np.isnan(err[:, :5]).all()
+    assert np.abs(X[5:] - Xo[5:]).max() < 1e-3  # mm; the noise itself moves points by about 1 mm
+    np.testing.assert_allclose(err[:, 5:], reprojection_errors(P, f, xn, mask, X)[:, 5:], atol=1e-9, equal_nan=True)
+    # the normal matrix is J^T J of the px residuals (finite differences of the projection)
+    k = 7
+    h = 1e-4
+    cams_k = mask[:, k]
+    J = []
+    for d in range(3):
+        dX = np.zeros((1, 3))
+        dX[0, d] = h
+        up = (project_normalised(P, X[k:k + 1] + dX)[0] - project_normalised(P, X[k:k + 1] - dX)[0]) / (2 * h)
+        J.append((up[cams_k, 0] * f[cams_k]).reshape(-1))
+    J = np.stack(J, axis=1)
+    np.testing.assert_allclose(JTJ[k], J.T @ J, rtol=1e-3)
+    # a prior from the normal matrix = the Gauss-Newton prior step
+    prior = X[5:] + np.array([1.0, -2.0, 0.5])
+    a = prior_from_normal(JTJ[5:], X[5:], prior, 0.01)
+    b = prior_step(P, f, xn[:, 5:], mask[:, 5:], X[5:], prior, 0.01)
+    assert np.abs(a - b).max() < 2e-3  # mm (b damps its step by 1e-3)
+
+
+def test_solve3_handles_singular_rows():
+    rng = np.random.default_rng(5)
+    B = rng.normal(size=(6, 5, 3))
+    A = B.transpose(0, 2, 1) @ B
+    A[2] = 0.0
+    b = rng.normal(size=(6, 3))
+    x = solve3(A, b)
+    good = np.array([0, 1, 3, 4, 5])
+    np.testing.assert_allclose(x[good], np.linalg.solve(A[good], b[good][..., None])[..., 0], rtol=1e-10)
+    assert not np.isfinite(x[2]).all()
+
+
+def test_lm_errors_match_reprojection_errors():
+    _, P, f, _, xn, mask = setup(6, 40, 0.2, seed=6)
+    X, err = refine_lm_errors(P, f, xn, mask, dlt(P, xn, mask), 3)
+    np.testing.assert_allclose(err, reprojection_errors(P, f, xn, mask, X), atol=1e-9, equal_nan=True)
