@@ -60,6 +60,21 @@ def predict(hist: np.ndarray, default: np.ndarray | None = None,
     return p2 + disp, own
 
 
+def predict_window(hist: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`predict` for tracks that need no correlation or default (the 2D windows): (T, 3, D)
+    -> (T, D) p(t+1) where the own displacement is known (NaN elsewhere), (T,) bool known.
+
+    The same numbers as :func:`predict` in those rows, in half the array operations (a point's
+    coordinates are NaN together, so the first one tells)."""
+    p0, p1, p2 = hist[:, 0], hist[:, 1], hist[:, 2]
+    v = p2 - p1
+    acc = v - (p1 - p0)
+    cv = p2 + v  # constant velocity
+    ca = p2 + (v + acc)  # constant acceleration, where three frames exist
+    out = np.where(np.isnan(ca), cv, ca)
+    return out, ~np.isnan(cv[:, 0])
+
+
 def greedy_assign(rows: np.ndarray, cols: np.ndarray, cost: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Edges (E,) row ids, (E,) col ids, (E,) cost -> the accepted (K,) rows and (K,) cols.
 

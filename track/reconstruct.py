@@ -223,9 +223,10 @@ class FrameBlobs:
     @cached_property
     def pad_up(self) -> np.ndarray:
         """(C, max N_c, 2) undistorted px, NaN where a camera has fewer blobs."""
-        out = np.full((self.n_cams, max(self.sizes, default=0), 2), np.nan)
-        out[self.cam, self.slot] = self.up_flat[:self.n]
-        return out
+        width = max(self.sizes, default=0)
+        out = np.full((self.n_cams * width, 2), np.nan)
+        out[self.cam * width + self.slot] = self.up_flat[:self.n]
+        return out.reshape(self.n_cams, width, 2)
 
     @cached_property
     def uph(self) -> np.ndarray:

@@ -248,7 +248,7 @@ class Tracker:
         C, T = cams.n, pred.shape[0]
         proj, z = _project_px(cams, pred)  # (C, T, 2) undistorted px
         # the track's own 2D window wins where it has two measured frames in that camera
-        p2, own2 = ptv.predict(self.hist2.reshape(T * C, 3, 2))
+        p2, own2 = ptv.predict_window(self.hist2.reshape(T * C, 3, 2))
         p2 = p2.reshape(T, C, 2).transpose(1, 0, 2)
         own2 = own2.reshape(T, C).T & (self.missing == 0)[None, :]
         q = np.where(own2[..., None], p2, proj)
