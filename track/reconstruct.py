@@ -96,15 +96,30 @@ class CameraSet:
         if sum(sizes) == 0:
             return [np.zeros((0, 2)) for _ in range(C)]
         cam = np.repeat(np.arange(C), sizes)
-        pts = np.concatenate(uv).reshape(-1, 2).astype(np.float64, copy=False)
+        out = self.normalise_flat(np.concatenate(uv).reshape(-1, 2), cam)
+        return np.split(out, np.cumsum(sizes)[:-1])
+
+    def normalise_flat(self, pts: np.ndarray, cam: np.ndarray) -> np.ndarray:
+        """(n, 2) raw px of the cameras ``cam`` (n,) -> (n, 2) ideal normalised coordinates
+        (:meth:`normalise_all` on one flat array)."""
+        pts = pts.astype(np.float64, copy=False)
+        if self.d12 is None or self.skew is None:
+            out = np.empty_like(pts)
+            for k in range(self.n):
+                sel = cam == k
+                out[sel] = self.normalise(k, pts[sel])
+            return out
         f, c = self.f[cam], self.c[cam]
         y0 = (pts[:, 1] - c[:, 1]) / f[:, 1]
-        x0 = (pts[:, 0] - c[:, 0] - self.skew[cam] * y0) / f[:, 0]
-        used = np.flatnonzero((self.d12 != 0).any(axis=0))
+        x0 = pts[:, 0] - c[:, 0]
+        if self._skewed:
+            x0 -= self.skew[cam] * y0
+        x0 /= f[:, 0]
+        used, radial = self._distortion_terms
         if used.size:
-            k1, k2, p1, p2, k3, k4, k5, k6, s1, s2, s3, s4 = (self.d12[cam, i] if i in used else 0.0
-                                                              for i in range(12))
-            if np.isin(used, (0, 1, 4)).all():
+            coef = [self.d12[cam, i] if i in used else 0.0 for i in range(12)]
+            if radial:
+                k1, k2, k3 = coef[0], coef[1], coef[4]
                 # radial only: x = x0 s, y = y0 s with one factor s per point, so iterate on s
                 # (OpenCV's fixed point written for the factor: the same root, fewer operations)
                 rho0 = x0 * x0 + y0 * y0
@@ -115,15 +130,26 @@ class CameraSet:
                     sn = 1 / (1 + ((k3 * R + k2) * R + k1) * R)
                     check = i % 3 == 2
                     if check:
-                        step = np.nanmax(np.abs(sn - sc) * l1)
+                        step = np.fmax.reduce(np.abs(sn - sc) * l1)  # NaN-ignoring, without nanmax's checks
                     sc = sn
                     if check and not step > _UNDISTORT_EPS:
                         break
                 x0, y0 = x0 * sc, y0 * sc
             else:
-                x0, y0 = undistort_normalised(x0, y0, (k1, k2, p1, p2, k3, k4, k5, k6, s1, s2, s3, s4))
-        out = np.stack([x0, y0], axis=1)
-        return np.split(out, np.cumsum(sizes)[:-1])
+                x0, y0 = undistort_normalised(x0, y0, tuple(coef))
+        return np.stack([x0, y0], axis=1)
+
+    @cached_property
+    def _distortion_terms(self) -> tuple[np.ndarray, bool]:
+        """The distortion coefficients any camera uses (indices in OpenCV order), and whether
+        they are radial only (k1, k2, k3)."""
+        assert self.d12 is not None
+        used = np.flatnonzero((self.d12 != 0).any(axis=0))
+        return used, bool(np.isin(used, (0, 1, 4)).all())
+
+    @cached_property
+    def _skewed(self) -> bool:
+        return self.skew is not None and bool(np.any(self.skew != 0))
 
     @cached_property
     def gn_consts(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -191,6 +217,31 @@ class FrameBlobs:
         xf, offs = _flat_with_nan(xn)
         n = xf.shape[0] - 1
         cam = np.repeat(np.arange(len(xn)), np.diff(offs))
+        slot = np.arange(n) - offs[cam]
+        uf = np.empty_like(xf)
+        np.multiply(xf[:n], cams.f[cam], out=uf[:n])
+        uf[:n] += cams.c[cam]
+        uf[n] = np.nan
+        return cls(xf, uf, offs, cam, slot)
+
+    @classmethod
+    def from_px(cls, cams: CameraSet, uv: list[np.ndarray] | np.ndarray, sizes: list[int] | None = None) -> FrameBlobs:
+        """Raw (distorted) px blobs, per camera (N_c, 2) or flat (n, 2) with per-camera ``sizes``,
+        undistorted in one pass (:meth:`CameraSet.normalise_flat`)."""
+        if sizes is None:
+            assert isinstance(uv, list)
+            sizes = [u.shape[0] for u in uv]
+            flat = np.concatenate(uv).reshape(-1, 2) if sum(sizes) else np.zeros((0, 2))
+        else:
+            flat = np.asarray(uv).reshape(-1, 2)
+        n = flat.shape[0]
+        offs = np.zeros(len(sizes) + 1, np.int64)
+        np.cumsum(sizes, out=offs[1:])
+        cam = np.repeat(np.arange(len(sizes)), sizes)
+        xf = np.empty((n + 1, 2))
+        if n:
+            xf[:n] = cams.normalise_flat(flat, cam)
+        xf[n] = np.nan
         slot = np.arange(n) - offs[cam]
         uf = np.empty_like(xf)
         np.multiply(xf[:n], cams.f[cam], out=uf[:n])

@@ -31,12 +31,12 @@ import zmq
 from acquire import wire
 from acquire.errors import CagecapError, ConfigError
 from acquire.rig import Rig, load_rig
-from detect.blobs import blobs_xy
+from detect.blobs import BLOB_DTYPE
 
 from .assembly import AssembledFrame, FrameAssembler
 from .config import TrackerConfig
 from .outputs import MarkerRecording, timing_summary, write_report
-from .reconstruct import CameraSet
+from .reconstruct import CameraSet, FrameBlobs
 from .tracking import Tracker, TrackFrame
 
 DEFAULT_BLOBS_ENDPOINT = "tcp://127.0.0.1:5555"
@@ -69,7 +69,7 @@ class Pipeline:
         self.cfg = cfg
         self.cams = CameraSet.from_models(rig.models(), rig.volume_mm, cfg.volume_margin_mm)
         self.tracker = Tracker(self.cams, cfg)
-        self._empty = np.zeros((0, 2))
+        self._empty_blobs = np.zeros(0, BLOB_DTYPE)
         self.model_stage = None
         if model:
             from .fitting.hook import ModelStage
@@ -77,9 +77,21 @@ class Pipeline:
             self.model_stage = ModelStage(model, self.cams, float(rig.fps))
 
     def normalise(self, packets: list[wire.BlobPacket | None]) -> list[np.ndarray]:
-        # all cameras in one undistortion pass: per-camera calls cost about 0.25 ms each
-        return self.cams.normalise_all([self._empty if p is None or p.blobs.size == 0 else blobs_xy(p.blobs)
-                                        for p in packets])
+        """Per camera (N_c, 2) normalised blobs of a frame's packets."""
+        return self.frame_blobs(packets)[0].xn
+
+    def frame_blobs(self, packets: list[wire.BlobPacket | None]) -> tuple[FrameBlobs, np.ndarray]:
+        """A frame's packets -> its :class:`FrameBlobs` (all cameras undistorted in one pass: per-camera
+        calls cost about 0.25 ms each) and the flat (n,) "doubtful" mask (elongated blobs, roundness
+        known and below the bound: maybe two merged markers)."""
+        blobs = [self._empty_blobs if p is None else p.blobs for p in packets]
+        sizes = [b.size for b in blobs]
+        allb = np.concatenate(blobs) if sum(sizes) else self._empty_blobs
+        xy = np.empty((allb.size, 2))
+        xy[:, 0] = allb["x"]
+        xy[:, 1] = allb["y"]
+        r = allb["roundness"]
+        return FrameBlobs.from_px(self.cams, xy, sizes), (r > 0) & (r < self.cfg.min_roundness)
 
     def doubtful(self, packets: list[wire.BlobPacket | None]) -> list[np.ndarray]:
         """Per camera (N,) bool: elongated blobs (roundness known and below the bound), maybe merged."""
@@ -88,10 +100,10 @@ class Pipeline:
                 for p in packets]
 
     def process(self, frame: AssembledFrame) -> TrackFrame:
-        xn = self.normalise(frame.packets)
-        out = self.tracker.step(xn, self.doubtful(frame.packets))
+        fb, doubtful = self.frame_blobs(frame.packets)
+        out = self.tracker.step(fb, doubtful)
         if self.model_stage is not None:
-            out = self.model_stage.process(frame.frame, out, xn)
+            out = self.model_stage.process(frame.frame, out, fb.xn)
         return out
 
     def labels(self, ids: np.ndarray) -> tuple[str, ...]:

@@ -103,16 +103,18 @@ class Tracker:
         return pred, own & (self.missing == 0)
 
     # ------------------------------------------------------------------ the frame
-    def step(self, xn: list[np.ndarray], doubtful: list[np.ndarray] | None = None) -> TrackFrame:
-        """Per-camera (N_c, 2) normalised blobs of one frame -> the frame's :class:`TrackFrame`.
+    def step(self, xn: list[np.ndarray] | FrameBlobs,
+             doubtful: list[np.ndarray] | np.ndarray | None = None) -> TrackFrame:
+        """Per-camera (N_c, 2) normalised blobs of one frame (or its :class:`FrameBlobs`) -> the
+        frame's :class:`TrackFrame`.
 
-        ``doubtful`` (per camera (N_c,) bool, e.g. elongated blobs that may be two merged markers)
-        marks blobs a track uses only when it has fewer than three other views.
+        ``doubtful`` (per camera (N_c,) bool, or flat (n,) bool, e.g. elongated blobs that may be
+        two merged markers) marks blobs a track uses only when it has fewer than three other views.
         """
         cams, cfg = self.cams, self.cfg
         C, T = cams.n, self.n_tracks
         # all cameras' blobs in flat arrays, built once (every stage gathers from them)
-        fb = FrameBlobs.of(xn, cams)
+        fb = xn if isinstance(xn, FrameBlobs) else FrameBlobs.of(xn, cams)
         pred, own = self._predict()
         obs = np.full((C, T), -1, np.int64)
         if T:
@@ -379,13 +381,15 @@ class Tracker:
         return TrackFrame(ids=ids, X=Xs, residual=res_px, residual_mm=res_mm, cameras=cm, flags=flags)
 
 
-def _drop_doubtful(fb: FrameBlobs, obs: np.ndarray, doubtful: list[np.ndarray]) -> np.ndarray:
+def _drop_doubtful(fb: FrameBlobs, obs: np.ndarray, doubtful: list[np.ndarray] | np.ndarray) -> np.ndarray:
     """(C, T) blob indices -> the same without doubtful blobs where >= 2 sound views remain.
 
-    ``doubtful``: per camera (N_c,) bool (an empty array: none of that camera's blobs)."""
+    ``doubtful``: per camera (N_c,) bool (an empty array: none of that camera's blobs), or flat (n,)."""
     flat = np.zeros(fb.n + 1, bool)
     sizes = fb.sizes
-    if all(d.size == n for d, n in zip(doubtful, sizes)):
+    if isinstance(doubtful, np.ndarray):
+        flat[:fb.n] = doubtful
+    elif all(d.size == n for d, n in zip(doubtful, sizes)):
         if fb.n:
             np.concatenate(doubtful, out=flat[:fb.n])
     else:
