@@ -15,7 +15,6 @@ Not here: what is tracked (track.tracking), when to write (track.tracker).
 
 from __future__ import annotations
 
-import io
 import json
 from pathlib import Path
 from typing import Any
@@ -54,7 +53,8 @@ class MarkerRecording:
         self.names: dict[int, str] = {}  # id -> label overrides (model labels, track.fitting.hook)
 
     def label(self, ids: np.ndarray) -> list[str]:
-        return [self.names.get(int(i), f"{self.prefix}{int(i):04d}") for i in ids]
+        names, prefix = self.names, self.prefix
+        return [names[i] if i in names else f"{prefix}{i:04d}" for i in ids.tolist()]
 
     def add(self, frame: int, ids: np.ndarray, xyz: np.ndarray, residual_mm: np.ndarray,
             n_cameras: np.ndarray) -> None:
@@ -65,11 +65,14 @@ class MarkerRecording:
         order = np.argsort(ids, kind="stable")
         ids, xyz, residual_mm, n_cameras = ids[order], xyz[order], residual_mm[order], n_cameras[order]
         if ids.size:
-            buf = io.StringIO()
-            labels = self.label(ids)
-            for lab, p, r, n in zip(labels, np.round(xyz, 3), np.round(residual_mm, 4), n_cameras):
-                buf.write(f"{int(frame)},{lab},{p[0]:.3f},{p[1]:.3f},{p[2]:.3f},{r:.4f},{int(n)}\n")
-            self._csv.write(buf.getvalue())
+            # rows formatted from Python floats (several times faster than from numpy scalars; the
+            # same text: both format the same rounded doubles)
+            p = np.round(xyz, 3)
+            rows = zip(self.label(ids), p[:, 0].tolist(), p[:, 1].tolist(), p[:, 2].tolist(),
+                       np.round(residual_mm, 4).tolist(), np.asarray(n_cameras).astype(np.int64).tolist())
+            fr = int(frame)
+            self._csv.write("".join([f"{fr},{lab},{x:.3f},{y:.3f},{z:.3f},{r:.4f},{n}\n"
+                                     for lab, x, y, z, r, n in rows]))
         self._frames.append(np.full(ids.size, int(frame), np.int64))
         self._ids.append(ids.astype(np.int64))
         self._xyz.append(np.asarray(xyz, np.float64))

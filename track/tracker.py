@@ -70,6 +70,7 @@ class Pipeline:
         self.cams = CameraSet.from_models(rig.models(), rig.volume_mm, cfg.volume_margin_mm)
         self.tracker = Tracker(self.cams, cfg)
         self._empty_blobs = np.zeros(0, BLOB_DTYPE)
+        self._labels: dict[int, str] = {}  # generated label per id (ids are never reused)
         self.model_stage = None
         if model:
             from .fitting.hook import ModelStage
@@ -86,7 +87,9 @@ class Pipeline:
         known and below the bound: maybe two merged markers)."""
         blobs = [self._empty_blobs if p is None else p.blobs for p in packets]
         sizes = [b.size for b in blobs]
-        allb = np.concatenate(blobs) if sum(sizes) else self._empty_blobs
+        # concatenated as bytes: numpy's field-by-field promotion of structured dtypes costs more
+        allb = (np.concatenate([np.ascontiguousarray(b).view(np.uint8) for b in blobs]).view(BLOB_DTYPE)
+                if sum(sizes) else self._empty_blobs)
         xy = np.empty((allb.size, 2))
         xy[:, 0] = allb["x"]
         xy[:, 1] = allb["y"]
@@ -109,7 +112,14 @@ class Pipeline:
     def labels(self, ids: np.ndarray) -> tuple[str, ...]:
         if self.model_stage is not None:
             return self.model_stage.label(ids, self.cfg.label_prefix)
-        return tuple(f"{self.cfg.label_prefix}{int(i):04d}" for i in ids)
+        cache = self._labels
+        try:
+            return tuple([cache[i] for i in ids.tolist()])
+        except KeyError:
+            for i in ids.tolist():
+                if i not in cache:
+                    cache[i] = f"{self.cfg.label_prefix}{i:04d}"
+            return tuple([cache[i] for i in ids.tolist()])
 
 
 class TrackerService:
@@ -282,9 +292,10 @@ class TrackerService:
         if self.pub is None:
             return
         now_wall = time.time_ns()
-        new_ids = set(int(i) for i in out.ids) - self._known_ids
+        ids_now = set(out.ids.tolist())
+        new_ids = ids_now - self._known_ids
         if new_ids or now_wall - self._last_description > _DESCRIPTION_EVERY_NS:
-            self._known_ids = set(int(i) for i in out.ids)
+            self._known_ids = ids_now
             self.revision += bool(new_ids)
             desc = wire.SceneDescription(revision=self.revision, rig=self.rig.name, fps=float(self.rig.fps),
                                          cameras=tuple(self.rig.camera_ids),
