@@ -636,63 +636,77 @@ def _refine_settled(cams: CameraSet, cfg: TrackerConfig, xn: list[np.ndarray] | 
     x, mask = gather(xn, obs)
     X, err, normal = _screen_errors(cams, cfg, x, mask)
     cols = np.arange(M)
+    n = np.add.reduce(mask.view(np.uint8), axis=0, dtype=np.int64)
+    # observed errors (inf where the fit failed), -1 where not observed
+    err_f = np.where(mask, err, -1.0)
+    err_f[np.isnan(err_f)] = np.inf
+    changed = False
     for rnd in range(2):
         if M == 0:
             break
-        err_f = np.where(mask, np.where(np.isfinite(err), err, np.inf), -1.0)
-        worst = np.argmax(err_f, axis=0)
+        worst = err_f.argmax(axis=0)
         w = err_f[worst, cols]
-        n = mask.sum(axis=0)
         # relative test: a merged or wrong blob stands out against the other views' residuals
+        e2 = np.minimum(err_f, 1e6)
+        e2 *= e2
+        e2[~mask] = 0.0
         with np.errstate(invalid="ignore", divide="ignore"):
-            rest = np.sqrt((np.where(mask, np.minimum(err_f, 1e6) ** 2, 0.0).sum(axis=0) - w * w)
-                           / np.maximum(n - 1, 1))
+            rest = np.sqrt((e2.sum(axis=0) - w * w) / np.maximum(n - 1, 1))
         rel = np.maximum(cfg.outlier_floor_px, cfg.outlier_ratio * rest)
         bad = ((w > cfg.reprojection_px) | (w > rel)) & (n > 2)
         # the least-squares fit spreads one bad view over all: where the worst view is above the
         # floor, judge each view against the fit without it (leave one out)
-        sus = (np.flatnonzero(~bad & (n > 3) & (w > cfg.outlier_floor_px)) if final and cfg.leave_one_out
-               else np.zeros(0, np.int64))
-        if sus.size:
-            loo = _leave_one_out(cams, cfg, x[:, sus], mask[:, sus])
-            lw = np.argmax(loo, axis=0)
-            lv = loo[lw, np.arange(sus.size)]
-            srt = np.sort(loo, axis=0)
-            second = srt[-2] if srt.shape[0] >= 2 else np.zeros(sus.size)
-            hit = (lv > cfg.reprojection_px) | (lv > np.maximum(2 * cfg.outlier_floor_px,
-                                                                  cfg.outlier_ratio * second))
-            bad[sus[hit]] = True
-            worst[sus[hit]] = lw[hit]
-        if not bad.any():
+        if final and cfg.leave_one_out:
+            sus = np.flatnonzero(~bad & (n > 3) & (w > cfg.outlier_floor_px))
+            if sus.size:
+                loo = _leave_one_out(cams, cfg, x[:, sus], mask[:, sus])
+                lw = np.argmax(loo, axis=0)
+                lv = loo[lw, np.arange(sus.size)]
+                srt = np.sort(loo, axis=0)
+                second = srt[-2] if srt.shape[0] >= 2 else np.zeros(sus.size)
+                hit = (lv > cfg.reprojection_px) | (lv > np.maximum(2 * cfg.outlier_floor_px,
+                                                                      cfg.outlier_ratio * second))
+                bad[sus[hit]] = True
+                worst[sus[hit]] = lw[hit]
+        if not np.count_nonzero(bad):
             break
         if rnd == 1:
             settled = ~bad  # re-screened but not tested again
         sub = cols[bad]
         mask[worst[bad], sub] = False
         obs[worst[bad], sub] = -1
-        X[sub], err[:, sub], normal_sub = _screen_errors(cams, cfg, x[:, sub], mask[:, sub])
+        n[sub] -= 1
+        X[sub], err_s, normal_sub = _screen_errors(cams, cfg, x[:, sub], mask[:, sub])
         if normal is not None and normal_sub is not None:
             normal[sub] = normal_sub
+        ef = np.where(mask[:, sub], err_s, -1.0)
+        ef[np.isnan(ef)] = np.inf
+        err_f[:, sub] = ef
+        changed = True
     if final and M:
-        n = mask.sum(axis=0)
         redo = np.zeros(M, bool)
         if cfg.two_view != "dlt_lm":
             redo |= n == 2
         if cfg.triangulation != "dlt_lm" or cfg.lm_iterations < 1:
             redo |= n > 2
-        if redo.any():
+        if np.count_nonzero(redo):
             X[redo] = triangulate_obs(cams, cfg, x[:, redo], mask[:, redo])
-            err[:, redo] = reprojection_errors(cams.P, cams.f, x[:, redo], mask[:, redo], X[redo])
+            e = reprojection_errors(cams.P, cams.f, x[:, redo], mask[:, redo], X[redo])
+            e = np.where(mask[:, redo], e, -1.0)
+            e[np.isnan(e)] = np.inf
+            err_f[:, redo] = e
             normal = None
-    err = np.where(mask, np.where(np.isfinite(err), err, np.inf), 0.0)
-    n = mask.sum(axis=0)
+            changed = True
+    err = np.maximum(err_f, 0.0)  # 0 where not observed
     with np.errstate(invalid="ignore", divide="ignore"):
         res = np.sqrt((err * err).sum(axis=0) / n)
-    bad = (n < 2) | (np.max(err, axis=0, initial=0.0) > cfg.reprojection_px) | ~np.isfinite(res)
+    wmax = err.max(axis=0, initial=0.0) if changed or M == 0 else np.maximum(w, 0.0)
+    bad = (n < 2) | (wmax > cfg.reprojection_px) | ~np.isfinite(res)
     obs[:, bad] = -1
+    res[bad] = np.inf
     if with_normal:
-        return X, obs, np.where(bad, np.inf, res), settled, normal
-    return X, obs, np.where(bad, np.inf, res), settled
+        return X, obs, res, settled, normal
+    return X, obs, res, settled
 
 
 def _select(obs: np.ndarray, res: np.ndarray, offsets: np.ndarray, min_support: int) -> np.ndarray:
