@@ -173,14 +173,23 @@ def match_edges(pred: np.ndarray, points: np.ndarray, radius: float | np.ndarray
         ambiguous = n_per_track[tr] > 1
         # unique continuation first; within each class the smoothest acceleration
         cost = cost + np.where(ambiguous & (counts != 1), 1e6, 0.0)
+    # an edge alone in its row and its column is taken and can be nobody else's nearest: only the
+    # others go through the assignment rounds and the ambiguity test
+    nr, nc = np.bincount(tr), np.bincount(pt)
+    alone = (nr[tr] == 1) & (nc[pt] == 1)
+    if np.count_nonzero(alone) == tr.size:
+        out[tr] = pt
+        return out
+    out[tr[alone]] = pt[alone]
+    rest = ~alone
+    tr, pt, cost, dist = tr[rest], pt[rest], cost[rest], dist[rest]
     r_sel, c_sel = greedy_assign(tr, pt, cost)
     out[r_sel] = c_sel
     # a candidate of one track only cannot be the nearest of two
-    if exclusive and np.bincount(pt).max() > 1:
-        # a candidate that is the nearest of two or more tracks is ambiguous (e.g. two markers
-        # merged into one blob): nobody gets it
-        # (two markers merged into one blob): unless it is clearly one track's (a third of the
-        # other's distance, the case of a marker simply hidden behind another) nobody gets it
+    if exclusive and nc.max() > 1:
+        # a candidate that is the nearest of two or more tracks is ambiguous (two markers merged
+        # into one blob): unless it is clearly one track's (a third of the other's distance, the
+        # case of a marker simply hidden behind another) nobody gets it
         order = np.lexsort((cost, tr))
         first = order[_run_starts(tr[order])]
         fp, fc = pt[first], dist[first]
