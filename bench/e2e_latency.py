@@ -37,6 +37,24 @@ def _port() -> int:
         return int(s.getsockname()[1])
 
 
+def _dlt_floor_ms() -> float:
+    """Median CPU time of one batched multi-view DLT of 40 points in 8 cameras (bench/track.py's floor):
+    how fast this machine is right now."""
+    from track.triangulate import dlt
+
+    rng = np.random.default_rng(0)
+    P = np.concatenate([np.linalg.qr(rng.normal(size=(8, 3, 3)))[0], rng.normal(0, 1, (8, 3, 1)) * 100
+                        + np.array([0, 0, 4000.0])[None, :, None]], axis=2)
+    x = rng.normal(0, 0.2, (8, 40, 2))
+    mask = rng.random((8, 40)) < 0.6
+    ts = []
+    for _ in range(300):
+        c0 = time.thread_time()
+        dlt(P, x, mask)
+        ts.append(time.thread_time() - c0)
+    return 1e3 * float(np.median(ts))
+
+
 def _sender(cam: str, path: str, endpoint: str, t0_ns: int, fps: float, first: int) -> None:
     from acquire import wire
 
@@ -51,11 +69,12 @@ def _sender(cam: str, path: str, endpoint: str, t0_ns: int, fps: float, first: i
     avails = np.zeros(counts.size, np.int64)
     for k in range(counts.size):
         due = t0_ns + int(k * period)
-        while True:
-            now = time.time_ns()
-            if now >= due:
-                break
-            time.sleep(min(0.002, (due - now) / 1e9))
+        # one sleep until the frame is due, as a worker blocks on its camera (a polling loop of
+        # short sleeps would add 8 processes' wake-ups to the tracker's 2 cores); the latency
+        # counts from the wake-up, so the sleep's own lateness does not enter it
+        now = time.time_ns()
+        if now < due:
+            time.sleep((due - now) / 1e9)
         avail = time.time_ns()
         avails[k] = avail
         pkt = wire.BlobPacket(camera_id=cam, frame=first + k, trigger=first + k, device_timestamp_ns=-1,
@@ -76,6 +95,7 @@ def main() -> int:
     from acquire.synth import SyntheticTake
     from track.tracker import TrackerSpec, run_tracker
 
+    floor_ms = _dlt_floor_ms()
     rig_path = str(resolve_rig_path("synthetic-8cam"))
     rig = load_rig(rig_path)
     fps = float(rig.fps)
@@ -137,11 +157,15 @@ def main() -> int:
     t = report.get("timings_ms", {})
     host = t.get("frame_at_host_to_published", {})
     proc = t.get("reconstruct_track", {})
+    cpu = t.get("reconstruct_track_cpu", {})
     print(f"load average: {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores; {len(lat)} of {args.frames} frames "
           f"published, {complete} with all 8 cameras")
     print(f"tracker report (all frames, start-up included): frame at host -> published p50 "
           f"{host.get('p50', float('nan')):.2f} ms, p99 {host.get('p99', float('nan')):.2f} ms; reconstruct+track p50 "
-          f"{proc.get('p50', float('nan')):.2f} ms, p99 {proc.get('p99', float('nan')):.2f} ms")
+          f"{proc.get('p50', float('nan')):.2f} ms, p99 {proc.get('p99', float('nan')):.2f} ms wall, "
+          f"CPU p50 {cpu.get('p50', float('nan')):.2f} ms")
+    print(f"machine speed: batched DLT of 40 points {floor_ms:.3f} ms before the run, {_dlt_floor_ms():.3f} ms after "
+          "(0.11 ms on this machine when quiet; the figures scale with it)")
     if e2e.size:
         print(f"frame available at the last worker -> 3D frame published: p50 {np.percentile(e2e, 50):.2f} ms, "
               f"p99 {np.percentile(e2e, 99):.2f} ms, max {e2e.max():.2f} ms over {e2e.size} frames after "

@@ -17,6 +17,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 MAX_CANDIDATES = 4  # candidates per track considered in a search region
+_DENSE_CANDIDATES = 4096  # up to this many track-point distances, a distance array instead of a KD tree
 
 
 def finite_rows(a: np.ndarray) -> np.ndarray:
@@ -37,27 +38,23 @@ def predict(hist: np.ndarray, default: np.ndarray | None = None,
     Tracks with no position at t give NaN.
     """
     T, _, D = hist.shape
-    p0, p1, p2 = hist[:, 0], hist[:, 1], hist[:, 2]
-    v = p2 - p1
-    own = finite_rows(v)
-    acc = v - (p1 - p0)
-    has_acc = own & finite_rows(acc)
-    disp = np.where(own[:, None], v, 0.0)
-    disp = disp + np.where(has_acc[:, None], acc, 0.0)
+    out, own = predict_window(hist)
+    p2 = hist[:, 2]
     orphan = ~own & finite_rows(p2)
-    if orphan.any():
-        fallback = np.zeros(D) if default is None else np.asarray(default, dtype=np.float64)
-        disp[orphan] = fallback
-        if correlation_radius > 0 and own.any():
+    if np.count_nonzero(orphan):
+        disp = np.zeros((int(orphan.sum()), D))
+        if default is not None:
+            disp[:] = np.asarray(default, dtype=np.float64)
+        if correlation_radius > 0 and np.count_nonzero(own):
+            v = p2[own] - hist[own, 1]
             d = np.linalg.norm(p2[orphan][:, None, :] - p2[own][None, :, :], axis=2)
             near = d <= correlation_radius
             n = near.sum(axis=1)
             has = n > 0
-            if has.any():
-                mean_v = (near[has].astype(np.float64) @ v[own]) / n[has][:, None]
-                idx = np.flatnonzero(orphan)[has]
-                disp[idx] = mean_v
-    return p2 + disp, own
+            if np.count_nonzero(has):
+                disp[has] = (near[has].astype(np.float64) @ v) / n[has][:, None]
+        out[orphan] = p2[orphan] + disp
+    return out, own
 
 
 def predict_window(hist: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -125,9 +122,20 @@ def candidates(pred: np.ndarray, points: np.ndarray, radius: float | np.ndarray,
         z = np.zeros(0, np.int64)
         return z, z, np.zeros(0)
     ok = finite_rows(pred)
+    k = min(MAX_CANDIDATES, points.shape[0])
+    if tree is None and T * points.shape[0] <= _DENSE_CANDIDATES:
+        # few tracks and points (the 3D search for lost tracks): a distance array and a sort per
+        # row cost less than building a KD tree; the same candidates, nearest first
+        diff = np.where(ok[:, None], pred, 0.0)[:, None, :] - points[None, :, :]
+        d = np.sqrt((diff * diff).sum(axis=2))
+        idx = np.argsort(d, axis=1, kind="stable")[:, :k]
+        dist = np.take_along_axis(d, idx, axis=1)
+        lim = np.broadcast_to(np.asarray(radius, dtype=np.float64), (T,))[:, None]
+        good = (dist <= lim) & ok[:, None]
+        tr = np.broadcast_to(np.arange(T)[:, None], (T, k))
+        return tr[good], idx[good], dist[good]
     if tree is None:
         tree = cKDTree(points)
-    k = min(MAX_CANDIDATES, points.shape[0])
     rmax = float(np.max(radius))
     q = np.where(ok[:, None], pred, 0.0)
     dist, idx = tree.query(q, k=k, distance_upper_bound=rmax)

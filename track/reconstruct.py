@@ -21,7 +21,7 @@ from functools import cached_property
 import numpy as np
 from scipy.spatial import cKDTree
 
-from acquire.geometry import _UNDISTORT_EPS, _UNDISTORT_MAX_ITER, CameraModel, fundamental_matrix, undistort_normalised
+from acquire.geometry import _UNDISTORT_MAX_ITER, CameraModel, fundamental_matrix, undistort_normalised
 
 from .config import TrackerConfig
 from .ptv import finite_rows
@@ -37,6 +37,7 @@ from .triangulate import (
     reprojection_errors,
 )
 
+_NORMALISE_EPS = 1e-12  # undistortion of blobs converged (normalised units: 1e-9 px at f = 1000 px)
 _BIG_N = 400  # above this many blobs, candidate pairs are built per primary camera (memory)
 _DENSE_MAX = 200_000  # up to this many query-point distances a brute-force array beats KD trees
 
@@ -121,18 +122,27 @@ class CameraSet:
             if radial:
                 k1, k2, k3 = coef[0], coef[1], coef[4]
                 # radial only: x = x0 s, y = y0 s with one factor s per point, so iterate on s
-                # (OpenCV's fixed point written for the factor: the same root, fewer operations)
+                # (OpenCV's fixed point written for the factor: the same root, fewer operations),
+                # to 1e-12 (1e-9 px): far below the blobs' noise, and a third fewer iterations
                 rho0 = x0 * x0 + y0 * y0
                 l1 = np.abs(x0) + np.abs(y0)
                 sc = np.ones_like(x0)
+                cubic = 4 in used
                 for i in range(_UNDISTORT_MAX_ITER):
-                    R = rho0 * sc * sc
-                    sn = 1 / (1 + ((k3 * R + k2) * R + k1) * R)
+                    R = rho0 * sc
+                    R *= sc
+                    poly = (k3 * R + k2) if cubic else k2 * R
+                    if cubic:
+                        poly *= R
+                    poly += k1
+                    poly *= R
+                    poly += 1.0
+                    sn = 1.0 / poly
                     check = i % 3 == 2
                     if check:
                         step = np.fmax.reduce(np.abs(sn - sc) * l1)  # NaN-ignoring, without nanmax's checks
                     sc = sn
-                    if check and not step > _UNDISTORT_EPS:
+                    if check and not step > _NORMALISE_EPS:
                         break
                 x0, y0 = x0 * sc, y0 * sc
             else:

@@ -185,6 +185,7 @@ class TrackerService:
         self._known_ids: set[int] = set()
         self._last_description = 0
         self.process_ms: list[float] = []
+        self.process_cpu_ms: list[float] = []  # the same, CPU time of this thread (wall - CPU: waiting for a core)
         self.latency_ms: list[float] = []   # last camera's frame at its host -> published
         self.wait_ms: list[float] = []      # first packet arrival -> frame closed
         self.frames_done = 0
@@ -272,10 +273,11 @@ class TrackerService:
                 self.worker_stats[msg.camera_id] = msg
 
     def _handle(self, fr: AssembledFrame) -> None:
-        t0 = time.perf_counter_ns()
+        t0, c0 = time.perf_counter_ns(), time.thread_time_ns()
         out = self.pipeline.process(fr)
-        t1 = time.perf_counter_ns()
+        t1, c1 = time.perf_counter_ns(), time.thread_time_ns()
         self.process_ms.append((t1 - t0) / 1e6)
+        self.process_cpu_ms.append((c1 - c0) / 1e6)
         self.wait_ms.append((fr.closed_ns - fr.first_arrival_ns) / 1e6)
         labels = self.pipeline.labels(out.ids)
         if self.pub is not None:
@@ -349,6 +351,7 @@ class TrackerService:
             "messages_rejected": {"malformed": self.decoder.malformed, "wrong_version": self.decoder.wrong_version,
                                   "unknown_camera": self.assembler.unknown_camera},
             "timings_ms": {"reconstruct_track": timing_summary(np.array(self.process_ms)),
+                           "reconstruct_track_cpu": timing_summary(np.array(self.process_cpu_ms)),
                            "assembly_wait": timing_summary(np.array(self.wait_ms)),
                            "frame_at_host_to_published": timing_summary(np.array(self.latency_ms))},
             "tracker": {k: getattr(self.cfg, k) for k in self.cfg.__dataclass_fields__},
