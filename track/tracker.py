@@ -186,6 +186,7 @@ class TrackerService:
         self._last_description = 0
         self.process_ms: list[float] = []
         self.process_cpu_ms: list[float] = []  # the same, CPU time of this thread (wall - CPU: waiting for a core)
+        self.prepare_cpu_ms: list[float] = []  # the next frame's predictions, after publishing (off the latency path)
         self.latency_ms: list[float] = []   # last camera's frame at its host -> published
         self.wait_ms: list[float] = []      # first packet arrival -> frame closed
         self.frames_done = 0
@@ -289,6 +290,10 @@ class TrackerService:
         self.markers_published += int(out.ids.size)
         if self.on_frame is not None:
             self.on_frame(fr.frame)
+        # the next frame's predictions and search regions now, while its packets are on their way
+        c2 = time.thread_time_ns()
+        self.pipeline.tracker.prepare()
+        self.prepare_cpu_ms.append((time.thread_time_ns() - c2) / 1e6)
 
     def _publish(self, fr: AssembledFrame, out: TrackFrame, labels: tuple[str, ...]) -> None:
         if self.pub is None:
@@ -352,6 +357,7 @@ class TrackerService:
                                   "unknown_camera": self.assembler.unknown_camera},
             "timings_ms": {"reconstruct_track": timing_summary(np.array(self.process_ms)),
                            "reconstruct_track_cpu": timing_summary(np.array(self.process_cpu_ms)),
+                           "prepare_next_cpu": timing_summary(np.array(self.prepare_cpu_ms)),
                            "assembly_wait": timing_summary(np.array(self.wait_ms)),
                            "frame_at_host_to_published": timing_summary(np.array(self.latency_ms))},
             "tracker": {k: getattr(self.cfg, k) for k in self.cfg.__dataclass_fields__},

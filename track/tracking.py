@@ -86,6 +86,7 @@ class Tracker:
         self.age = np.zeros(0, np.int64)      # measured frames
         self.confirmed = np.zeros(0, bool)
         self.frames = 0
+        self._prep: tuple | None = None  # prepare()'s result for the next step
         self._duds: np.ndarray | None = None  # last frame's unclaimed blobs (cameras apart), if they explained nothing
 
     @property
@@ -102,6 +103,25 @@ class Tracker:
             pred[gap] = self.hist[gap, 2] + self.vel[gap]
         return pred, own & (self.missing == 0)
 
+    def prepare(self) -> None:
+        """Compute what the next :meth:`step` needs from the tracks alone (predictions, 2D search
+        regions, 3D gates) now, e.g. while waiting for the next frame's packets: the step then
+        has less to do once they are there.  Optional; the state must not change in between."""
+        self._prep = self._prepare()
+
+    def _prepare(self) -> tuple:
+        """(key, (T, 3) predicted mm, (T,) own motion known, (C, T, 2) predicted undistorted px of the
+        2D fast path (NaN: not looked for), (T,) its px radii, (T,) 3D link gates mm)."""
+        cfg = self.cfg
+        pred, own = self._predict()
+        grow = 1.0 + 0.25 * self.missing  # prediction error grows with the gap
+        limit = cfg.search_3d_mm * np.where(own, 1.0, np.where(self.missing > 0, grow, cfg.search_scale))
+        # after a gap of a few frames the prediction has drifted: such tracks are found again
+        # only in 3D, where ambiguity between lost neighbours can be seen
+        fast = np.where((self.missing <= _FAST_RELINK_FRAMES)[:, None], pred, np.nan)
+        q, radius = self._fast_regions(fast, own)
+        return (self.frames, self.n_tracks), pred, own, q, radius, limit
+
     # ------------------------------------------------------------------ the frame
     def step(self, xn: list[np.ndarray] | FrameBlobs,
              doubtful: list[np.ndarray] | np.ndarray | None = None) -> TrackFrame:
@@ -115,20 +135,17 @@ class Tracker:
         C, T = cams.n, self.n_tracks
         # all cameras' blobs in flat arrays, built once (every stage gathers from them)
         fb = xn if isinstance(xn, FrameBlobs) else FrameBlobs.of(xn, cams)
-        pred, own = self._predict()
+        prep = self._prep if self._prep is not None and self._prep[0] == (self.frames, T) else self._prepare()
+        self._prep = None
+        _, pred, own, q, radius, limit = prep
         obs = np.full((C, T), -1, np.int64)
         if T:
-            # after a gap of a few frames the prediction has drifted: such tracks are found again
-            # only in 3D, where ambiguity between lost neighbours can be seen
-            fast = np.where((self.missing <= _FAST_RELINK_FRAMES)[:, None], pred, np.nan)
-            obs = self._fast_path(fb, fast, own)
+            obs = self._fast_path(fb, q, radius)
             if doubtful is not None:
                 obs = _drop_doubtful(fb, obs, doubtful)
         X, obs, res, normal = refine_with_normal(cams, cfg, fb, obs)
         support = (obs >= 0).sum(axis=0)
         jump = np.linalg.norm(X - pred, axis=1)
-        grow = 1.0 + 0.25 * self.missing  # prediction error grows with the gap
-        limit = cfg.search_3d_mm * np.where(own, 1.0, np.where(self.missing > 0, grow, cfg.search_scale))
         # (comparisons with NaN are False and raise no warning)
         linked = (support >= 2) & (jump <= limit) & cams.in_volume(X)
         # two views fix depth poorly and have no redundancy against a wrong blob: hold them
@@ -244,8 +261,9 @@ class Tracker:
         # one Gauss-Newton step from the two-view optimum: the added term is quadratic
         return prior_step(self.cams.P, self.cams.f, x, mask, X, pred, w)
 
-    def _fast_path(self, fb: FrameBlobs, pred: np.ndarray, own: np.ndarray) -> np.ndarray:
-        """(T, 3) predictions -> (C, T) blob index per camera (-1 none): one assignment, all cameras."""
+    def _fast_regions(self, pred: np.ndarray, own: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(T, 3) predictions -> (C, T, 2) undistorted px where each track's blob is looked for in
+        each camera (NaN: not looked for), (T,) search radii px."""
         cams, cfg = self.cams, self.cfg
         C, T = cams.n, pred.shape[0]
         proj, z = _project_px(cams, pred)  # (C, T, 2) undistorted px
@@ -257,6 +275,12 @@ class Tracker:
         q[~(z > 0)] = np.nan
         grow = np.minimum(1.0 + 0.25 * self.missing, cfg.search_scale)
         radius = cfg.search_2d_px * np.where(own, 1.0, np.where(self.missing > 0, grow, cfg.search_scale))
+        return q, radius
+
+    def _fast_path(self, fb: FrameBlobs, q: np.ndarray, radius: np.ndarray) -> np.ndarray:
+        """(C, T, 2) predicted px, (T,) radii (:meth:`_fast_regions`) -> (C, T) blob index per camera
+        (-1 none): one assignment, all cameras."""
+        C, T = q.shape[:2]
         if fb.n == 0:
             return np.full((C, T), -1, np.int64)
         offs = fb.offs

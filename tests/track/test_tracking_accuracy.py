@@ -13,7 +13,7 @@ from acquire.rig import load_rig
 from acquire.synth import SyntheticTake
 from detect.blobs import blobs_xy
 from track.config import TrackerConfig
-from track.reconstruct import CameraSet
+from track.reconstruct import CameraSet, FrameBlobs
 from track.tracking import FLAG_NEW, FLAG_PREDICTED, Tracker
 
 from .conftest import Take, evaluate, walking_take
@@ -115,3 +115,25 @@ def test_any_number_of_cameras(n_cams, n_markers):
     assert s.switches == 0
     assert s.recall >= (0.9 if n_cams == 2 else 0.99), s
     assert s.rms_mm <= (1.5 if n_cams == 2 else 0.5), s
+
+
+def test_prepare_between_frames_changes_nothing_and_pipeline_blobs_match():
+    # the live tracker computes the next frame's predictions after publishing (Tracker.prepare):
+    # the result must be what a step without it gives, bit for bit; and the pipeline's one-pass
+    # FrameBlobs (flat undistortion) must equal the per-camera normalisation
+    take = walking_take(n_frames=80, n_markers=30, seed=7)
+    cfg = TrackerConfig()
+    cams = CameraSet.from_models(take.cams, take.volume, cfg.volume_margin_mm)
+    a, b = Tracker(cams, cfg), Tracker(cams, cfg)
+    for f in range(80):
+        raw = take.blobs[f]
+        fb = FrameBlobs.from_px(cams, raw)
+        xn = [cams.normalise(c, raw[c]) for c in range(cams.n)]
+        for k in range(cams.n):
+            np.testing.assert_allclose(fb.xn[k], xn[k], atol=1e-12)
+        fa = a.step(xn)
+        fbr = b.step(fb)
+        b.prepare()
+        assert np.array_equal(fa.ids, fbr.ids) and np.array_equal(fa.flags, fbr.flags)
+        np.testing.assert_allclose(fa.X, fbr.X, atol=1e-9)
+    assert a.n_tracks >= 25
