@@ -4,8 +4,12 @@
 Run: python bench/track.py [--frames N]
 Prints per-frame CPU time (thread_time: what this process spent, the fair figure on a shared
 machine) and wall time, median / p99 / mean, for the tracker step alone and with the
-undistortion of the raw blobs (CameraSet.normalise_all, which the live pipeline runs first), and
-the ratio to the DLT floor measured in the same run.
+undistortion of the raw blobs (FrameBlobs.from_px, which the live pipeline runs first), and
+the ratio to the DLT floor measured in the same run (the machine's speed varies by 2x over
+minutes on a shared host: the ratio is the stable figure).  A third case runs the synthetic
+walking actor of the accuracy tests and bench/e2e_latency.py (59 markers, body occlusion,
+merged spots, 2 static reflections per camera, doubtful blobs marked): heavier than the marker
+cloud of the two issue cases.
 """
 
 from __future__ import annotations
@@ -26,7 +30,7 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 import numpy as np  # noqa: E402
 
 from track.config import TrackerConfig  # noqa: E402
-from track.reconstruct import CameraSet  # noqa: E402
+from track.reconstruct import CameraSet, FrameBlobs  # noqa: E402
 from track.tracking import Tracker  # noqa: E402
 from track.triangulate import dlt  # noqa: E402
 
@@ -41,19 +45,44 @@ def _testdata():
     return mod
 
 
-def bench(n_cams: int, n_markers: int, n_frames: int, warm: int = 20) -> dict:
+def _walking_actor(n_frames: int):
+    """The accuracy tests' synthetic walk (tests/track/test_tracking_accuracy.py: synth_take)."""
+    from acquire.rig import load_rig
+    from acquire.synth import SyntheticTake
+    from detect.blobs import blobs_xy
+
+    rig = load_rig("synthetic-8cam")
+    st = SyntheticTake(rig, motion="walk", n_frames=n_frames, seed=0, static_reflections=2)
+    C = len(st.camera_ids)
+    X = np.stack([st.markers(f) for f in st.frames])
+    vis = np.stack([np.stack([st.visible(c, f) for c in range(C)]) for f in st.frames])
+    raw = [[st.blobs(c, f, noise_px=0.1) for c in range(C)] for f in st.frames]
+    lim = TrackerConfig().min_roundness
+    blobs = [[blobs_xy(b) for b in row] for row in raw]
+    doubt = [np.concatenate([(b["roundness"] > 0) & (b["roundness"] < lim) for b in row]) for row in raw]
+    return _testdata().Take(rig.models(), X, vis, blobs, [], rig.volume_mm, doubtful=doubt)
+
+
+def bench(n_cams: int, n_markers: int, n_frames: int, warm: int = 20, actor: bool = False) -> dict:
     data = _testdata()
-    take = data.walking_take(n_frames=n_frames + warm, n_markers=n_markers, n_cams=n_cams, seed=1,
-                             use_rig=n_cams == 8)
+    if actor:
+        take = _walking_actor(n_frames + warm)
+    else:
+        take = data.walking_take(n_frames=n_frames + warm, n_markers=n_markers, n_cams=n_cams, seed=1,
+                                 use_rig=n_cams == 8)
     cfg = TrackerConfig()
     cams = CameraSet.from_models(take.cams, take.volume, cfg.volume_margin_mm)
     tr = Tracker(cams, cfg)
-    wall, cpu, cpu_norm, out = [], [], [], []
+    wall, cpu, cpu_norm, out, ts = [], [], [], [], []
+    # floor: one batched multi-view DLT of a frame's true points with their visibility, timed
+    # after every frame (interleaved: the machine's speed drifts, the ratio stays honest)
+    x = np.stack([cams.normalise(c, cams.models[c].project(take.X[warm])) for c in range(cams.n)])
+    mask = take.vis[warm]
     for f in range(n_frames + warm):
         c0 = time.thread_time()
-        xn = cams.normalise_all(take.blobs[f])
+        fb = FrameBlobs.from_px(cams, take.blobs[f])
         t0, c1 = time.perf_counter(), time.thread_time()
-        fr = tr.step(xn)
+        fr = tr.step(fb, take.doubtful[f] if take.doubtful else None)
         t1, c2 = time.perf_counter(), time.thread_time()
         if f >= warm:
             wall.append(t1 - t0)
@@ -61,18 +90,14 @@ def bench(n_cams: int, n_markers: int, n_frames: int, warm: int = 20) -> dict:
             cpu_norm.append(c1 - c0)
         m = fr.measured
         out.append((fr.ids[m], fr.X[m]))
-    score = data.evaluate(take, out)
-    # floor: one batched multi-view DLT of the frame's true points with their visibility
-    x = np.stack([cams.normalise(c, cams.models[c].project(take.X[warm])) for c in range(cams.n)])
-    mask = take.vis[warm]
-    ts = []
-    for _ in range(200):
-        c0 = time.thread_time()
+        c3 = time.thread_time()
         dlt(cams.P, x, mask)
-        ts.append(time.thread_time() - c0)
+        if f >= warm:
+            ts.append(time.thread_time() - c3)
+    score = data.evaluate(take, out)
     ms = lambda v, q: 1e3 * float(np.percentile(v, q))  # noqa: E731
     both = np.array(cpu) + np.array(cpu_norm)
-    return {"cams": n_cams, "markers": n_markers, "wall_p50": ms(wall, 50), "wall_p99": ms(wall, 99),
+    return {"cams": cams.n, "markers": take.X.shape[1], "wall_p50": ms(wall, 50), "wall_p99": ms(wall, 99),
             "cpu_p50": ms(cpu, 50), "cpu_p99": ms(cpu, 99), "cpu_mean": 1e3 * float(np.mean(cpu)),
             "undistort_p50": ms(cpu_norm, 50), "total_p50": ms(both, 50), "total_mean": 1e3 * float(both.mean()),
             "dlt_floor": ms(ts, 50), "recall": score.recall, "rms_mm": score.rms_mm}
@@ -83,11 +108,13 @@ def main() -> int:
     ap.add_argument("--frames", type=int, default=300)
     args = ap.parse_args()
     print(f"load average: {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores (figures measured under this load)")
-    for cams, markers, bar in ((8, 40, 1.0), (16, 100, 5.0)):
-        r = bench(cams, markers, args.frames)
-        print(f"{cams:2d} cams x {markers:3d} markers, tracker step per frame: CPU p50 {r['cpu_p50']:.3f} ms, "
-              f"p99 {r['cpu_p99']:.3f} ms, mean {r['cpu_mean']:.3f} ms; wall p50 {r['wall_p50']:.3f} ms, "
-              f"p99 {r['wall_p99']:.3f} ms (bar {bar} ms: {'met' if r['cpu_p50'] <= bar else 'NOT met'} on CPU p50)")
+    for cams, markers, bar, actor in ((8, 40, 1.0, False), (16, 100, 5.0, False), (8, 59, None, True)):
+        r = bench(cams, markers, args.frames, actor=actor)
+        what = "walking actor" if actor else "marker cloud"
+        verdict = "" if bar is None else f" (bar {bar} ms: {'met' if r['cpu_p50'] <= bar else 'NOT met'} on CPU p50)"
+        print(f"{r['cams']:2d} cams x {r['markers']:3d} markers ({what}), tracker step per frame: CPU p50 "
+              f"{r['cpu_p50']:.3f} ms, p99 {r['cpu_p99']:.3f} ms, mean {r['cpu_mean']:.3f} ms; wall p50 "
+              f"{r['wall_p50']:.3f} ms, p99 {r['wall_p99']:.3f} ms{verdict}")
         print(f"    with undistortion ({r['undistort_p50']:.3f} ms): CPU p50 {r['total_p50']:.3f} ms, "
               f"mean {r['total_mean']:.3f} ms; batched DLT floor {r['dlt_floor']:.3f} ms "
               f"(step / floor {r['cpu_p50'] / r['dlt_floor']:.1f}x); "
