@@ -1,7 +1,7 @@
 """Reconstruction + tracking speed per frame on one core (issue: 8 cams x 40 markers <= 1 ms,
 16 cams x 100 markers <= 5 ms), with a batched multi-view DLT of the same points as the floor.
 
-Run: python bench/track.py [--frames N]
+Run: python bench/track.py [--frames N] [--anipose-python PATH]
 Prints per-frame CPU time (thread_time: what this process spent, the fair figure on a shared
 machine) and wall time, median / p99 / mean, for the tracker step alone and with the
 undistortion of the raw blobs (FrameBlobs.from_px, which the live pipeline runs first), and
@@ -9,15 +9,20 @@ the ratio to the DLT floor measured in the same run (the machine's speed varies 
 minutes on a shared host: the ratio is the stable figure).  A third case runs the synthetic
 walking actor of the accuracy tests and bench/e2e_latency.py (59 markers, body occlusion,
 merged spots, 2 static reflections per camera, doubtful blobs marked): heavier than the marker
-cloud of the two issue cases.
+cloud of the two issue cases.  With ``--anipose-python`` (a venv with aniposelib, see
+bench/anipose_baseline.py) aniposelib's ``CameraGroup.triangulate`` of the 8 x 40 frames' true points
+(known correspondences, 0.1 px noise) is timed too: the baseline the issue names.
 """
 
 from __future__ import annotations
 
 import argparse
 import importlib.util
+import json
 import os
+import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -103,11 +108,36 @@ def bench(n_cams: int, n_markers: int, n_frames: int, warm: int = 20, actor: boo
             "dlt_floor": ms(ts, 50), "recall": score.recall, "rms_mm": score.rms_mm}
 
 
+def anipose_baseline(python: str, n_frames: int = 100) -> dict:
+    """aniposelib's triangulation of the 8 x 40 take's true points (bench/anipose_baseline.py in its venv)."""
+    data = _testdata()
+    take = data.walking_take(n_frames=n_frames, n_markers=40, n_cams=8, seed=1, use_rig=True)
+    rng = np.random.default_rng(2)
+    pts = np.full((n_frames, len(take.cams), take.X.shape[1], 2), np.nan)
+    for f in range(n_frames):
+        for c, m in enumerate(take.cams):
+            uv = m.project(take.X[f]) + rng.normal(0, 0.1, (take.X.shape[1], 2))
+            pts[f, c][take.vis[f, c]] = uv[take.vis[f, c]]
+    with tempfile.TemporaryDirectory() as tmp:
+        path = os.path.join(tmp, "frames.npz")
+        np.savez(path, K=np.stack([m.K for m in take.cams]), dist=np.stack([m.dist[:5] for m in take.cams]),
+                 R=np.stack([m.R for m in take.cams]), t=np.stack([m.t for m in take.cams]),
+                 size=np.array([m.image_size for m in take.cams]), pts=pts, X=take.X)
+        run = subprocess.run([python, str(HERE / "anipose_baseline.py"), path], capture_output=True, text=True,
+                             timeout=600, env={**os.environ, "JAX_PLATFORMS": "cpu"})
+    if run.returncode != 0:
+        raise RuntimeError(f"aniposelib baseline failed: {run.stderr.strip().splitlines()[-1:]}")
+    return dict(json.loads(run.stdout.strip().splitlines()[-1]))
+
+
 def main() -> int:
     ap = argparse.ArgumentParser()
     ap.add_argument("--frames", type=int, default=300)
+    ap.add_argument("--anipose-python", default=os.environ.get("CAGECAP_ANIPOSE_PYTHON"),
+                    help="python of a venv with aniposelib: time its triangulation as the baseline")
     args = ap.parse_args()
     print(f"load average: {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores (figures measured under this load)")
+    step_840 = float("nan")
     for cams, markers, bar, actor in ((8, 40, 1.0, False), (16, 100, 5.0, False), (8, 59, None, True)):
         r = bench(cams, markers, args.frames, actor=actor)
         what = "walking actor" if actor else "marker cloud"
@@ -119,6 +149,16 @@ def main() -> int:
               f"mean {r['total_mean']:.3f} ms; batched DLT floor {r['dlt_floor']:.3f} ms "
               f"(step / floor {r['cpu_p50'] / r['dlt_floor']:.1f}x); "
               f"recall {100 * r['recall']:.2f} %, RMS {r['rms_mm']:.3f} mm")
+        if cams == 8 and not actor:
+            step_840 = r["total_p50"]
+    if args.anipose_python:
+        a = anipose_baseline(args.anipose_python)
+        print(f"aniposelib CameraGroup.triangulate, the 8 x 40 take's true points (known correspondences, "
+              f"0.1 px): p50 {a['p50_ms']:.3f} ms, p99 {a['p99_ms']:.3f} ms per frame, "
+              f"RMS {a.get('rms_mm', -1):.3f} mm; "
+              f"cagecap's whole step with undistortion is {a['p50_ms'] / step_840:.1f}x faster")
+    else:
+        print("aniposelib baseline: not run (give --anipose-python, see bench/anipose_baseline.py)")
     return 0
 
 
