@@ -88,7 +88,7 @@ def greedy_assign(rows: np.ndarray, cols: np.ndarray, cost: np.ndarray) -> tuple
     # other: take those at once (the common case: all of them), loop over the rest
     nr, nc = np.bincount(rows), np.bincount(cols)
     alone = (nr[rows] == 1) & (nc[cols] == 1)
-    if alone.all():
+    if np.count_nonzero(alone) == alone.size:
         return rows, cols
     out_r: list[np.ndarray] = [rows[alone]]
     out_c: list[np.ndarray] = [cols[alone]]

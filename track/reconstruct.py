@@ -29,6 +29,7 @@ from .triangulate import (
     dlt,
     dlt_gn_errors,
     dlt_inhomogeneous,
+    dlt_linear,
     gn_constants,
     hartley_sturm,
     midpoint_multi,
@@ -182,10 +183,10 @@ class CameraSet:
 
     def in_volume(self, X: np.ndarray) -> np.ndarray:
         """(N, 3) mm -> (N,) bool: finite and inside the volume (everywhere when the rig has none)."""
-        ok = finite_rows(X)
-        if self.volume is not None:
-            ok &= ((X >= self.volume[0]) & (X <= self.volume[1])).all(axis=1)  # NaN compares False, silently
-        return ok
+        if self.volume is None:
+            return finite_rows(X)
+        # NaN compares False (silently): inside the volume implies finite
+        return ((X >= self.volume[0]) & (X <= self.volume[1])).all(axis=1)
 
 
 @dataclass(frozen=True)
@@ -471,7 +472,7 @@ def reconstruct(cams: CameraSet, cfg: TrackerConfig, xn: list[np.ndarray] | Fram
     obs[ca, np.arange(E)] = ba
     obs[cb, np.arange(E)] = bb
     x, mask = gather(fb, obs)
-    X = dlt_inhomogeneous(cams.P, x, mask)
+    X = dlt_linear(cams.P, x, mask, cams.gn_consts)
     keep = cams.in_volume(X)
     obs, X = obs[:, keep], X[keep]
     if X.shape[0] == 0:
@@ -484,13 +485,13 @@ def reconstruct(cams: CameraSet, cfg: TrackerConfig, xn: list[np.ndarray] | Fram
     if near is not None and min_support < cfg.min_cameras:
         # weak (few-camera) candidates are only wanted close to where a lost track is expected
         weak = keep & (sup < cfg.min_cameras)
-        if weak.any():
+        if np.count_nonzero(weak):
             ok_w = np.zeros(int(weak.sum()), bool)
             if near[0].shape[0]:
                 d, i = nearest(X[weak], near[0])
                 ok_w = d <= near[1][np.minimum(i, near[0].shape[0] - 1)]
             keep[np.flatnonzero(weak)[~ok_w]] = False
-    if not keep.any():
+    if not np.count_nonzero(keep):
         return Points.empty(C)
     obs = obs[:, keep]
     X, obs, res, settled = _refine_settled(cams, cfg, fb, obs, final=False)
@@ -506,9 +507,10 @@ def reconstruct(cams: CameraSet, cfg: TrackerConfig, xn: list[np.ndarray] | Fram
     # the batch)
     redo = (np.ones(sel.size, bool) if not _final_is_screen(cfg)
             else ~(settled[sel] & (obs == before[:, sel]).all(axis=0)))
-    if redo.all():
+    n_redo = np.count_nonzero(redo)
+    if n_redo == redo.size:
         X, obs, res = _refine(cams, cfg, fb, obs)
-    elif redo.any():
+    elif n_redo:
         X[redo], obs[:, redo], res[redo] = _refine(cams, cfg, fb, obs[:, redo])
     ok = (obs >= 0).sum(axis=0) >= min_support
     return Points(X[ok], obs[:, ok], res[ok])
@@ -527,7 +529,7 @@ def _join(cams: CameraSet, fb: FrameBlobs, avail: np.ndarray, X: np.ndarray, obs
     pad = fb.pad_up
     if pad.shape[1] == 0:
         return obs
-    if not avail.all():
+    if np.count_nonzero(avail) < avail.size:
         pad = pad.copy()
         gone = ~avail
         pad[fb.cam[gone], fb.slot[gone]] = np.nan
@@ -729,7 +731,7 @@ def _select(obs: np.ndarray, res: np.ndarray, offsets: np.ndarray, min_support: 
     alive = support >= min_support
     chosen: list[np.ndarray] = []
     used = np.zeros(int(offsets[-1]) + 1, bool)
-    while alive.any():
+    while np.count_nonzero(alive):
         cand = np.flatnonzero(alive)
         g = gid[:, cand]
         best_score = np.full(used.size, -np.inf)

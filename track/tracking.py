@@ -99,7 +99,7 @@ class Tracker:
         pred, own = ptv.predict(self.hist, correlation_radius=self.cfg.correlation_radius_mm)
         # across gaps, and just after one, constant velocity from the last measurement
         gap = (self.missing > 0) | (~own & self.vel_ok)
-        if gap.any():
+        if np.count_nonzero(gap):
             pred[gap] = self.hist[gap, 2] + self.vel[gap]
         return pred, own & (self.missing == 0)
 
@@ -157,7 +157,7 @@ class Tracker:
         obs[:, ~linked] = -1
         # two-view points of tracks in motion: fused with the prediction (depth is their weak axis)
         two = linked & (support == 2) & own
-        if two.any() and cfg.prior_sigma_mm > 0:
+        if np.count_nonzero(two) and cfg.prior_sigma_mm > 0:
             if normal is not None:  # the fit's normal matrices: one 3x3 solve per point
                 w = (cfg.blob_sigma_px / cfg.prior_sigma_mm) ** 2
                 X[two] = prior_from_normal(normal[two], X[two], pred[two], w)
@@ -176,8 +176,8 @@ class Tracker:
         left[:, 0] += fb.cam[avail] * _CAM_OFFSET_PX  # cameras apart: one nearest-point search for all
         # blobs that sat unclaimed and explained nothing last frame (static reflections, lone
         # views) are paired again only with fresh ones: their own pairs found nothing then
-        fresh = None if (self.missing[unl] == 0).any() else self._fresh_leftovers(left, avail)
-        if fresh is not None and not fresh.any():
+        fresh = None if np.count_nonzero(self.missing[unl] == 0) else self._fresh_leftovers(left, avail)
+        if fresh is not None and not np.count_nonzero(fresh):
             new = Points.empty(C)  # the same unexplained blobs as last frame
         else:
             new = reconstruct(cams, cfg, fb, avail, min_support=2 if cfg.two_camera else cfg.min_cameras,
@@ -345,7 +345,7 @@ class Tracker:
         self.confirmed = self.confirmed | (self.age >= cfg.confirm_frames)
         self._res, self._obs, self._linked = res, obs, linked
         keep = (self.missing <= cfg.max_gap_frames) & (self.confirmed | ~gap)
-        if not keep.all():
+        if np.count_nonzero(keep) < keep.size:
             self._select(keep)
 
     def _select(self, keep: np.ndarray) -> None:
@@ -390,7 +390,7 @@ class Tracker:
         seen = self._obs >= 0
         flags = np.where(measured, np.where(seen.sum(axis=0) == 2, FLAG_TWO_CAMERA, 0), FLAG_PREDICTED).astype(np.uint8)
         flags[old:] |= FLAG_NEW
-        if not show.all():
+        if np.count_nonzero(show) < show.size:
             flags, measured, seen = flags[show], measured[show], seen[:, show]
             res_px = np.where(measured, self._res[show], -1.0)
             ids, Xs = self.ids[show], self.hist[show, 2]
@@ -420,7 +420,7 @@ def _drop_doubtful(fb: FrameBlobs, obs: np.ndarray, doubtful: list[np.ndarray] |
         for k, d in enumerate(doubtful):
             if d.size == sizes[k]:
                 flat[fb.offs[k]:fb.offs[k + 1]] = d
-    if not flat.any():
+    if not np.count_nonzero(flat):
         return obs
     bad = flat[fb.index(obs)]
     sound = ((obs >= 0) & ~bad).sum(axis=0)

@@ -110,7 +110,7 @@ def solve3(A: np.ndarray, b: np.ndarray) -> np.ndarray:
     with np.errstate(all="ignore"):  # singular matrices give NaN rows, handled below
         x = _solve1(A, b, signature="dd->d")
     bad = ~np.isfinite(x[:, 0] + x[:, 1] + x[:, 2])
-    if bad.any():
+    if np.count_nonzero(bad):
         x[bad] = solve_sym3(A[bad], b[bad])
     return x
 
@@ -256,6 +256,37 @@ def gn_constants(P: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return np.ascontiguousarray(dlt_c), np.ascontiguousarray(gn_c), grad_c
 
 
+def _dlt_normal(x: np.ndarray, mask: np.ndarray, dlt_c: np.ndarray) -> tuple[np.ndarray, ...]:
+    """The inhomogeneous DLT from the normal matrices as one product with :func:`gn_constants`' DLT
+    constants -> (N, 3) mm (finite for points of fewer than two views: mask them), the (N, C) float
+    mask, the (N, C, 2) observations (0 where none), the (N, 3, C, 2) weight buffer, (N,) few views."""
+    C, N = mask.shape
+    m = mask.T.astype(np.float64)
+    xc = x.transpose(1, 0, 2) * m[..., None]
+    xc[np.isnan(xc)] = 0.0  # (0 * NaN where not observed)
+    W = np.empty((N, 3, C, 2))
+    W[:, 0] = m[..., None]
+    np.negative(xc, out=W[:, 1])
+    np.multiply(xc, xc, out=W[:, 2])
+    M = (W.reshape(N, 6 * C) @ dlt_c).reshape(N, 4, 4)
+    few = np.add.reduce(mask.view(np.uint8), axis=0) < 2
+    if np.count_nonzero(few):  # no solution wanted there: keep their systems regular
+        M[few, :3, :3] += np.eye(3)
+    X = solve3(M[:, :3, :3], -M[:, :3, 3]) * _DLT_SCALE_MM
+    return X, m, xc, W, few
+
+
+def dlt_linear(P: np.ndarray, x: np.ndarray, mask: np.ndarray,
+               consts: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None) -> np.ndarray:
+    """:func:`dlt_inhomogeneous` through :func:`gn_constants` (one matrix product for all points'
+    normal equations; ``consts`` when the caller keeps them): (N, 3) mm, NaN below two views."""
+    if mask.shape[1] == 0:
+        return np.zeros((0, 3))
+    X, _, _, _, few = _dlt_normal(x, mask, (gn_constants(P) if consts is None else consts)[0])
+    X[few] = np.nan
+    return X
+
+
 def dlt_gn_errors(P: np.ndarray, f: np.ndarray, x: np.ndarray, mask: np.ndarray, normal: bool = False,
                   consts: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None) -> tuple[np.ndarray, ...]:
     """(C, 3, 4), (C, 2) px, (C, N, 2), (C, N) bool -> (N, 3) mm and (C, N) px reprojection errors.
@@ -274,20 +305,7 @@ def dlt_gn_errors(P: np.ndarray, f: np.ndarray, x: np.ndarray, mask: np.ndarray,
         out: tuple[np.ndarray, ...] = (np.zeros((0, 3)), np.zeros((C, 0)))
         return out + (np.zeros((0, 3, 3)),) if normal else out
     dlt_c, gn_c, grad_c = gn_constants(P) if consts is None else consts
-    # point-major (N, C, 2) layout: reshapes are free
-    m = mask.T.astype(np.float64)
-    xc = x.transpose(1, 0, 2) * m[..., None]
-    xc[np.isnan(xc)] = 0.0  # (0 * NaN where not observed)
-    W = np.empty((N, 3, C, 2))
-    W[:, 0] = m[..., None]
-    np.negative(xc, out=W[:, 1])
-    np.multiply(xc, xc, out=W[:, 2])
-    M = (W.reshape(N, 6 * C) @ dlt_c).reshape(N, 4, 4)
-    n_obs = m.sum(axis=1)
-    few = n_obs < 2
-    if few.any():  # no solution wanted there: keep their systems regular
-        M[few, :3, :3] += np.eye(3)
-    X = solve3(M[:, :3, :3], -M[:, :3, 3]) * _DLT_SCALE_MM
+    X, m, xc, W, few = _dlt_normal(x, mask, dlt_c)
     # one Gauss-Newton step: d(u_k)/dX = s_k (R_k - u_k R_2), s_k = f_k / z (rows k = 0, 1)
     with np.errstate(divide="ignore", invalid="ignore", over="ignore"):  # degenerate (singular) points
         R2 = P[:, :, :3].reshape(3 * C, 3).T
