@@ -42,6 +42,7 @@ _CAM_OFFSET_PX = 1.0e5   # separates cameras in one KD tree: no search region sp
 _FAST_RELINK_FRAMES = 2  # tracks missing longer than this are re-found in 3D only
 _STATIC_PX = 0.5         # an unclaimed blob this close to last frame's is the same (a static reflection)
 _AMBIGUITY_RATIO = 2.0   # a lost track takes a point only when it is this much closer than any other
+_ON_TRACK_PX = 2.0       # an unclaimed blob this close to a linked track's reprojection is a view of it
 
 
 @dataclass(frozen=True)
@@ -177,6 +178,8 @@ class Tracker:
         # blobs that sat unclaimed and explained nothing last frame (static reflections, lone
         # views) are paired again only with fresh ones: their own pairs found nothing then
         fresh = None if np.count_nonzero(self.missing[unl] == 0) else self._fresh_leftovers(left, avail)
+        if fresh is not None and np.count_nonzero(fresh):
+            fresh = self._not_on_linked(fb, fresh, X[linked])
         if fresh is not None and not np.count_nonzero(fresh):
             new = Points.empty(C)  # the same unexplained blobs as last frame
         else:
@@ -235,6 +238,21 @@ class Tracker:
             out[avail] = nearest(left, before)[0] > _STATIC_PX
         else:
             out[avail] = True
+        return out
+
+    def _not_on_linked(self, fb: FrameBlobs, fresh: np.ndarray, X_linked: np.ndarray) -> np.ndarray:
+        """(n,) fresh blobs -> those farther than ``_ON_TRACK_PX`` from every linked track's
+        reprojection in their camera.  The others are views of tracked markers the fast path did
+        not take (merged, doubtful or outlying): a point seeded by one lies on that marker's ray,
+        where a second marker would have merged with it; they are paired only with fresh blobs."""
+        idx = np.flatnonzero(fresh)
+        if X_linked.shape[0] == 0:
+            return fresh
+        uv, z = _project_px(self.cams, X_linked)  # (C, L, 2)
+        d = uv[fb.cam[idx]] - fb.up_flat[idx][:, None, :]  # (F, L, 2)
+        on = ((d[..., 0] * d[..., 0] + d[..., 1] * d[..., 1]) <= _ON_TRACK_PX ** 2).any(axis=1)
+        out = fresh.copy()
+        out[idx[on]] = False
         return out
 
     def _unambiguous(self, a: np.ndarray, todo: np.ndarray, free: np.ndarray, pred: np.ndarray,
