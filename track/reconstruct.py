@@ -226,14 +226,7 @@ class FrameBlobs:
     def of(cls, xn: list[np.ndarray], cams: CameraSet) -> FrameBlobs:
         """Per camera (N_c, 2) normalised blobs of the cameras ``cams``."""
         xf, offs = _flat_with_nan(xn)
-        n = xf.shape[0] - 1
-        cam = np.repeat(np.arange(len(xn)), np.diff(offs))
-        slot = np.arange(n) - offs[cam]
-        uf = np.empty_like(xf)
-        np.multiply(xf[:n], cams.f[cam], out=uf[:n])
-        uf[:n] += cams.c[cam]
-        uf[n] = np.nan
-        return cls(xf, uf, offs, cam, slot)
+        return cls._build(cams, xf, offs)
 
     @classmethod
     def from_px(cls, cams: CameraSet, uv: list[np.ndarray] | np.ndarray, sizes: list[int] | None = None) -> FrameBlobs:
@@ -248,17 +241,22 @@ class FrameBlobs:
         n = flat.shape[0]
         offs = np.zeros(len(sizes) + 1, np.int64)
         np.cumsum(sizes, out=offs[1:])
-        cam = np.repeat(np.arange(len(sizes)), sizes)
         xf = np.empty((n + 1, 2))
         if n:
-            xf[:n] = cams.normalise_flat(flat, cam)
+            xf[:n] = cams.normalise_flat(flat, np.repeat(np.arange(len(sizes)), sizes))
         xf[n] = np.nan
-        slot = np.arange(n) - offs[cam]
+        return cls._build(cams, xf, offs)
+
+    @classmethod
+    def _build(cls, cams: CameraSet, xf: np.ndarray, offs: np.ndarray) -> FrameBlobs:
+        """(n + 1, 2) normalised rows ending in the NaN row, (C + 1,) offsets -> the frame's blobs."""
+        n = xf.shape[0] - 1
+        cam = np.repeat(np.arange(offs.size - 1), np.diff(offs))
         uf = np.empty_like(xf)
         np.multiply(xf[:n], cams.f[cam], out=uf[:n])
         uf[:n] += cams.c[cam]
         uf[n] = np.nan
-        return cls(xf, uf, offs, cam, slot)
+        return cls(xf, uf, offs, cam, np.arange(n) - offs[cam])
 
     @property
     def n(self) -> int:
