@@ -163,7 +163,7 @@ class CameraSet:
         return self.skew is not None and bool(np.any(self.skew != 0))
 
     @cached_property
-    def gn_consts(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def gn_consts(self) -> tuple[np.ndarray, ...]:
         """The per-camera constants of :func:`track.triangulate.dlt_gn_errors` (computed once)."""
         return gn_constants(self.P)
 

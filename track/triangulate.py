@@ -96,9 +96,10 @@ def solve_sym3(A: np.ndarray, b: np.ndarray) -> np.ndarray:
     return out
 
 
-def solve3(A: np.ndarray, b: np.ndarray) -> np.ndarray:
+def solve3(A: np.ndarray, b: np.ndarray, singular_nan: bool = False) -> np.ndarray:
     """(N, 3, 3) symmetric, (N, 3) -> (N, 3): one batched LAPACK solve, :func:`solve_sym3` where a
-    matrix is singular or not finite.
+    matrix is singular or not finite (``singular_nan``: leave those rows NaN, for callers that reject
+    non-finite results anyway).
 
     Calls the solve gufunc behind ``np.linalg.solve`` directly where numpy has it: the wrapper's
     checks cost more than the solve for tens of points."""
@@ -109,6 +110,8 @@ def solve3(A: np.ndarray, b: np.ndarray) -> np.ndarray:
             return solve_sym3(A, b)
     with np.errstate(all="ignore"):  # singular matrices give NaN rows, handled below
         x = _solve1(A, b, signature="dd->d")
+    if singular_nan:
+        return x
     bad = ~np.isfinite(x[:, 0] + x[:, 1] + x[:, 2])
     if np.count_nonzero(bad):
         x[bad] = solve_sym3(A[bad], b[bad])
@@ -224,7 +227,7 @@ def refine_lm_errors(P: np.ndarray, f: np.ndarray, x: np.ndarray, mask: np.ndarr
     return X, err
 
 
-def gn_constants(P: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def gn_constants(P: np.ndarray) -> tuple[np.ndarray, ...]:
     """(C, 3, 4) normalised P -> the per-camera constants of :func:`dlt_gn_errors`' normal equations.
 
     Both normal matrices are sums over the observations of outer products of rows that are
@@ -233,7 +236,8 @@ def gn_constants(P: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     outer products weighted by 1, -x_k, x_k^2 per observation, so each normal matrix of all
     points is one (N, 6C) x (6C, 16 or 9) matrix product instead of building the (N, 2C, 4) or
     (N, 2C, 3) row arrays and a batched product.  Returns (6C, 16) for the DLT (in metres),
-    (6C, 9) for Gauss-Newton and (4C, 3) for its gradient J^T r = sum s r (R_k - u_k R_2).
+    (6C, 9) for Gauss-Newton, (4C, 3) for its gradient J^T r = sum s r (R_k - u_k R_2), and the
+    (3, 3C) rotation rows and (3C,) translations that map X to all cameras in one product.
     """
     C = P.shape[0]
     Ps = P.copy()
@@ -253,7 +257,9 @@ def gn_constants(P: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     gn_c = np.concatenate([gkk.reshape(2 * C, 9), (gk3 + gk3.transpose(0, 1, 3, 2)).reshape(2 * C, 9),
                            g33.reshape(2 * C, 9)])  # weights s^2, -s^2 u, s^2 u^2
     grad_c = np.concatenate([Rk.reshape(2 * C, 3), -np.repeat(R2, 2, axis=1).reshape(2 * C, 3)])  # weights s r, s r u
-    return np.ascontiguousarray(dlt_c), np.ascontiguousarray(gn_c), grad_c
+    R2rows = np.ascontiguousarray(R.reshape(3 * C, 3).T)
+    return (np.ascontiguousarray(dlt_c), np.ascontiguousarray(gn_c), grad_c, R2rows,
+            np.ascontiguousarray(P[:, :, 3].reshape(3 * C)))
 
 
 def _dlt_normal(x: np.ndarray, mask: np.ndarray, dlt_c: np.ndarray) -> tuple[np.ndarray, ...]:
@@ -272,12 +278,12 @@ def _dlt_normal(x: np.ndarray, mask: np.ndarray, dlt_c: np.ndarray) -> tuple[np.
     few = np.add.reduce(mask.view(np.uint8), axis=0) < 2
     if np.count_nonzero(few):  # no solution wanted there: keep their systems regular
         M[few, :3, :3] += np.eye(3)
-    X = solve3(M[:, :3, :3], -M[:, :3, 3]) * _DLT_SCALE_MM
+    X = solve3(M[:, :3, :3], -M[:, :3, 3], singular_nan=True) * _DLT_SCALE_MM  # (no point: NaN)
     return X, m, xc, W, few
 
 
 def dlt_linear(P: np.ndarray, x: np.ndarray, mask: np.ndarray,
-               consts: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None) -> np.ndarray:
+               consts: tuple[np.ndarray, ...] | None = None) -> np.ndarray:
     """:func:`dlt_inhomogeneous` through :func:`gn_constants` (one matrix product for all points'
     normal equations; ``consts`` when the caller keeps them): (N, 3) mm, NaN below two views."""
     if mask.shape[1] == 0:
@@ -288,7 +294,7 @@ def dlt_linear(P: np.ndarray, x: np.ndarray, mask: np.ndarray,
 
 
 def dlt_gn_errors(P: np.ndarray, f: np.ndarray, x: np.ndarray, mask: np.ndarray, normal: bool = False,
-                  consts: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None) -> tuple[np.ndarray, ...]:
+                  consts: tuple[np.ndarray, ...] | None = None) -> tuple[np.ndarray, ...]:
     """(C, 3, 4), (C, 2) px, (C, N, 2), (C, N) bool -> (N, 3) mm and (C, N) px reprojection errors.
 
     The inhomogeneous DLT (:func:`dlt_inhomogeneous`) followed by one Gauss-Newton step on the
@@ -304,12 +310,11 @@ def dlt_gn_errors(P: np.ndarray, f: np.ndarray, x: np.ndarray, mask: np.ndarray,
     if N == 0:
         out: tuple[np.ndarray, ...] = (np.zeros((0, 3)), np.zeros((C, 0)))
         return out + (np.zeros((0, 3, 3)),) if normal else out
-    dlt_c, gn_c, grad_c = gn_constants(P) if consts is None else consts
+    dlt_c, gn_c, grad_c = (gn_constants(P) if consts is None else consts)[:3]
     X, m, xc, W, few = _dlt_normal(x, mask, dlt_c)
     # one Gauss-Newton step: d(u_k)/dX = s_k (R_k - u_k R_2), s_k = f_k / z (rows k = 0, 1)
     with np.errstate(divide="ignore", invalid="ignore", over="ignore"):  # degenerate (singular) points
-        R2 = P[:, :, :3].reshape(3 * C, 3).T
-        t = P[:, :, 3].reshape(3 * C)
+        R2, t = (P[:, :, :3].reshape(3 * C, 3).T, P[:, :, 3].reshape(3 * C)) if consts is None else consts[3:5]
         fw = f[None, :, :] * m[..., None]  # (N, C, 2): px scale, zero where not observed
         Xc = (X @ R2 + t).reshape(N, C, 3)
         z = Xc[..., 2:3]
@@ -328,7 +333,7 @@ def dlt_gn_errors(P: np.ndarray, f: np.ndarray, x: np.ndarray, mask: np.ndarray,
         Gv[:, 0] = g
         np.multiply(g, u, out=Gv[:, 1])
         JTr = Gv.reshape(N, 4 * C) @ grad_c
-        X = X - solve3(JTJ, JTr)
+        X = X - solve3(JTJ, JTr, singular_nan=True)  # (a singular J^T J: a point no camera fixes)
         Xc = (X @ R2 + t).reshape(N, C, 3)
         z2 = Xc[..., 2]
         d = (Xc[..., :2] / z2[..., None] - xc) * fw
