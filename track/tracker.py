@@ -77,30 +77,24 @@ class Pipeline:
 
             self.model_stage = ModelStage(model, self.cams, float(rig.fps))
 
-    def normalise(self, packets: list[wire.BlobPacket | None]) -> list[np.ndarray]:
-        """Per camera (N_c, 2) normalised blobs of a frame's packets."""
-        return self.frame_blobs(packets)[0].xn
-
     def frame_blobs(self, packets: list[wire.BlobPacket | None]) -> tuple[FrameBlobs, np.ndarray]:
         """A frame's packets -> its :class:`FrameBlobs` (all cameras undistorted in one pass: per-camera
         calls cost about 0.25 ms each) and the flat (n,) "doubtful" mask (elongated blobs, roundness
         known and below the bound: maybe two merged markers)."""
         blobs = [self._empty_blobs if p is None else p.blobs for p in packets]
         sizes = [b.size for b in blobs]
-        # concatenated as bytes: numpy's field-by-field promotion of structured dtypes costs more
-        allb = (np.concatenate([np.ascontiguousarray(b).view(np.uint8) for b in blobs]).view(BLOB_DTYPE)
-                if sum(sizes) else self._empty_blobs)
+        if not sum(sizes):
+            allb = self._empty_blobs
+        elif all(b.dtype == BLOB_DTYPE for b in blobs):
+            # concatenated as bytes: numpy's field-by-field promotion of structured dtypes costs more
+            allb = np.concatenate([np.ascontiguousarray(b).view(np.uint8) for b in blobs]).view(BLOB_DTYPE)
+        else:  # blobs from elsewhere than the wire (which enforces BLOB_DTYPE): by field
+            allb = np.concatenate([b[["x", "y", "roundness"]] for b in blobs])
         xy = np.empty((allb.size, 2))
         xy[:, 0] = allb["x"]
         xy[:, 1] = allb["y"]
         r = allb["roundness"]
         return FrameBlobs.from_px(self.cams, xy, sizes), (r > 0) & (r < self.cfg.min_roundness)
-
-    def doubtful(self, packets: list[wire.BlobPacket | None]) -> list[np.ndarray]:
-        """Per camera (N,) bool: elongated blobs (roundness known and below the bound), maybe merged."""
-        lim = self.cfg.min_roundness
-        return [np.zeros(0, bool) if p is None else (p.blobs["roundness"] > 0) & (p.blobs["roundness"] < lim)
-                for p in packets]
 
     def process(self, frame: AssembledFrame) -> TrackFrame:
         fb, doubtful = self.frame_blobs(frame.packets)
