@@ -254,6 +254,18 @@ def _need(kind: str, buffers: Sequence[memoryview], n: int) -> None:
         raise MessageError(f"{kind}: expected {n} raw frame(s), got {len(buffers)}")
 
 
+def _ascii_lines(kind: str, buf: memoryview, what: str, count: int, of: str) -> tuple[str, ...]:
+    """A raw frame of newline-separated ASCII names -> the names: none, or exactly ``count`` of them."""
+    try:
+        text = bytes(buf).decode("ascii")
+    except UnicodeDecodeError as exc:
+        raise MessageError(f"{kind}: {what} are not ASCII") from exc
+    names = tuple(text.split("\n")) if text else ()
+    if len(names) not in (0, count):
+        raise MessageError(f"{kind}: {len(names)} {what} for {count} {of}")
+    return names
+
+
 # --------------------------------------------------------------------------------------------------
 # 2D: capture workers -> tracker
 
@@ -565,13 +577,7 @@ class Frame3D(Message):
                 or cams.ndim != 2 or cams.shape[0] != K):
             raise MessageError(f"{h.kind}: array shapes do not agree (ids {ids.shape}, xyz {xyz.shape}, "
                                f"residual {res.shape}, flags {flags.shape}, cameras {cams.shape})")
-        try:
-            text = bytes(buffers[5]).decode("ascii")
-        except UnicodeDecodeError as exc:
-            raise MessageError(f"{h.kind}: labels are not ASCII") from exc
-        labels = tuple(text.split("\n")) if text else ()
-        if len(labels) not in (0, K):
-            raise MessageError(f"{h.kind}: {len(labels)} labels for {K} markers")
+        labels = _ascii_lines(h.kind, buffers[5], "labels", K, "markers")
         return cls(frame=h.integer("frame"), seq=h.integer("seq"), exposure_ns=h.integer("exposure_ns"),
                    received_ns=h.integer("received_ns"), published_ns=h.integer("published_ns"),
                    ids=ids, xyz=xyz, residual=res, flags=flags, cameras=cams, labels=labels,
@@ -670,12 +676,6 @@ class Pose(Message):
             raise MessageError(f"{h.kind}: array shapes do not agree (joints {joints.shape}, parents {parents.shape})")
         if np.any((parents < -1) | (parents >= J)):
             raise MessageError(f"{h.kind}: parent index out of range")
-        try:
-            text = bytes(buffers[2]).decode("ascii")
-        except UnicodeDecodeError as exc:
-            raise MessageError(f"{h.kind}: names are not ASCII") from exc
-        names = tuple(text.split("\n")) if text else ()
-        if len(names) not in (0, J):
-            raise MessageError(f"{h.kind}: {len(names)} names for {J} joints")
+        names = _ascii_lines(h.kind, buffers[2], "names", J, "joints")
         return cls(frame=h.integer("frame"), seq=h.integer("seq"), joints=joints, parents=parents, names=names,
                    skeleton=h.string("skeleton", ""))

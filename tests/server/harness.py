@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import signal
+import subprocess
 import threading
 import time
 from collections.abc import Iterator
@@ -42,6 +44,18 @@ def running_server(config: ServerConfig, token: str | None = None,
     finally:
         server.should_exit = True
         thread.join(timeout=30)
+
+
+def stop_process(proc: subprocess.Popen, timeout_s: float) -> None:
+    """Ctrl-C a `cagecap` subprocess and reap it (killed when it does not exit within ``timeout_s``)."""
+    proc.send_signal(signal.SIGINT)
+    try:
+        proc.wait(timeout=timeout_s)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        proc.wait()
+    if proc.stdout is not None:
+        proc.stdout.close()
 
 
 def wait_for(pred, timeout_s: float = 20.0, every_s: float = 0.05, what: str = "condition"):  # noqa: ANN001

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import os
 import re
-import signal
 import subprocess
 import sys
 import time
@@ -12,7 +11,7 @@ import time
 import httpx
 
 from tests.conftest import REPO
-from tests.server.harness import wait_for
+from tests.server.harness import stop_process, wait_for
 
 
 def _alive(pid: int) -> bool:
@@ -52,14 +51,7 @@ def test_demo_runs_the_synthetic_cage_live(tmp_path):
             pids = [p["pid"] for p in c.get("/api/status").json()["processes"] if p["pid"]]
             assert len(pids) == 10  # 8 workers, the tracker, the trigger master
     finally:
-        proc.send_signal(signal.SIGINT)
-        try:
-            proc.wait(timeout=30)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait()
-        if proc.stdout is not None:
-            proc.stdout.close()
+        stop_process(proc, 30)
     assert proc.returncode == 0
     wait_for(lambda: not any(_alive(p) for p in pids), timeout_s=10, what="every child gone")
     assert (tmp_path / "sessions").is_dir() and (tmp_path / ".cagecap" / "logs").is_dir()

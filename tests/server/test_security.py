@@ -5,7 +5,6 @@ from __future__ import annotations
 import json
 import os
 import re
-import signal
 import subprocess
 import sys
 import time
@@ -18,7 +17,7 @@ import websockets.sync.client
 
 from server.security import TokenPolicy, is_loopback
 from tests.conftest import REPO
-from tests.server.harness import client, running_server, wait_for
+from tests.server.harness import client, running_server, stop_process, wait_for
 
 TOKEN = "s3cret-token_value"
 
@@ -112,14 +111,7 @@ def test_serve_on_all_interfaces_generates_and_prints_a_token(tmp_path: Path):
         r = httpx.get(base + "/api/status", headers={"Authorization": f"Bearer {token}"}, timeout=10)
         assert r.status_code == 200 and r.json()["rig"]["name"] == "synthetic-8cam"
     finally:
-        proc.send_signal(signal.SIGINT)
-        try:
-            proc.wait(timeout=15)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait()
-        if proc.stdout is not None:
-            proc.stdout.close()
+        stop_process(proc, 15)
     assert proc.returncode == 0
 
 
