@@ -3,7 +3,13 @@
 from __future__ import annotations
 
 import socket
+import threading
+import time
+from collections.abc import Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import pytest
 
@@ -26,3 +32,53 @@ def port() -> int:
 @pytest.fixture(scope="session")
 def rig_dir() -> Path:
     return RIG_CONFIGS
+
+
+@dataclass
+class LiveTracker:
+    """A running TrackerService (thread) with a PUSH into its blobs socket and a SUB on its frames."""
+
+    svc: Any
+    push: Any
+    sub: Any
+    thread: threading.Thread
+    got: list = field(default_factory=list)
+
+    def drain(self, timeout_ms: int = 0) -> None:
+        """Decode every published message waiting (waiting up to ``timeout_ms`` for each) into ``got``."""
+        from acquire import wire
+
+        while self.sub.poll(timeout_ms):
+            self.got.append(wire.decode(self.sub.recv_multipart()))
+
+
+@contextmanager
+def live_tracker(spec: Any, topics: tuple[bytes, ...] = (b"",)) -> Iterator[LiveTracker]:
+    """Run the real tracker service of ``spec`` in a thread over real ZeroMQ sockets until the block ends."""
+    import zmq
+
+    from track.tracker import TrackerService
+
+    ctx = zmq.Context()
+    stop = threading.Event()
+    try:
+        with TrackerService(spec, ctx) as svc:
+            sub = ctx.socket(zmq.SUB)
+            sub.setsockopt(zmq.LINGER, 0)
+            for t in topics:
+                sub.setsockopt(zmq.SUBSCRIBE, t)
+            sub.connect(svc.frames_endpoint)
+            push = ctx.socket(zmq.PUSH)
+            push.setsockopt(zmq.LINGER, 0)
+            push.connect(svc.blobs_endpoint)
+            th = threading.Thread(target=svc.run, args=(stop,), daemon=True)
+            th.start()
+            time.sleep(0.3)  # slow joiner
+            try:
+                yield LiveTracker(svc, push, sub, th)
+            finally:
+                sub.close()
+                push.close()
+    finally:
+        stop.set()
+        ctx.destroy(linger=0)

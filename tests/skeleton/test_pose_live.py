@@ -2,16 +2,15 @@
 
 from __future__ import annotations
 
-import threading
 import time
 
 import numpy as np
-import zmq
 
 from acquire import wire
 from acquire.rig import save_rig
 from acquire.synth import SyntheticTake
-from track.tracker import TrackerService, TrackerSpec
+from tests.conftest import live_tracker
+from track.tracker import TrackerSpec
 
 FRAMES = 60
 
@@ -25,39 +24,18 @@ def test_tracker_publishes_the_fitted_pose(rig, tmp_path):
     spec = TrackerSpec(rig_path=str(rig_path), blobs_endpoint="tcp://127.0.0.1:*",
                        frames_endpoint="tcp://127.0.0.1:*", out=str(tmp_path / "out"), max_frames=FRAMES,
                        model=str(model), overrides={"deadline_periods": 5.0})
-    ctx = zmq.Context()
-    stop = threading.Event()
-    got: list[wire.Message] = []
-    try:
-        with TrackerService(spec, ctx) as svc:
-            sub = ctx.socket(zmq.SUB)
-            sub.setsockopt(zmq.LINGER, 0)
-            sub.setsockopt(zmq.SUBSCRIBE, b"pose")
-            sub.setsockopt(zmq.SUBSCRIBE, b"frame3d")
-            sub.connect(svc.frames_endpoint)
-            push = ctx.socket(zmq.PUSH)
-            push.setsockopt(zmq.LINGER, 0)
-            push.connect(svc.blobs_endpoint)
-            th = threading.Thread(target=svc.run, args=(stop,), daemon=True)
-            th.start()
-            time.sleep(0.3)  # slow joiner
-            for f in range(FRAMES):
-                for cam in take.cameras:
-                    b = take.blobs(cam.index, f)
-                    push.send_multipart(wire.encode(wire.BlobPacket(
-                        camera_id=cam.id, frame=f, trigger=f, device_timestamp_ns=-1, host_timestamp_ns=time.time_ns(),
-                        exposure_us=float("nan"), detect_us=0.0, flags=0, blobs=b, sent_ns=time.time_ns())))
-                time.sleep(0.02)
-                while sub.poll(0):
-                    got.append(wire.decode(sub.recv_multipart()))
-            th.join(20)
-            while sub.poll(300):
-                got.append(wire.decode(sub.recv_multipart()))
-            sub.close()
-            push.close()
-    finally:
-        stop.set()
-        ctx.destroy(linger=0)
+    with live_tracker(spec, (b"pose", b"frame3d")) as lt:
+        for f in range(FRAMES):
+            for cam in take.cameras:
+                b = take.blobs(cam.index, f)
+                lt.push.send_multipart(wire.encode(wire.BlobPacket(
+                    camera_id=cam.id, frame=f, trigger=f, device_timestamp_ns=-1, host_timestamp_ns=time.time_ns(),
+                    exposure_us=float("nan"), detect_us=0.0, flags=0, blobs=b, sent_ns=time.time_ns())))
+            time.sleep(0.02)
+            lt.drain(0)
+        lt.thread.join(20)
+        lt.drain(300)
+    got = lt.got
     poses = [m for m in got if isinstance(m, wire.Pose)]
     frames = {m.seq: m for m in got if isinstance(m, wire.Frame3D)}
     assert len(poses) >= FRAMES - 5

@@ -2,17 +2,16 @@
 
 from __future__ import annotations
 
-import threading
 import time
 
 import numpy as np
 import pytest
-import zmq
 
 from acquire import wire
 from acquire.rig import load_rig, save_rig
 from detect.blobs import make_blobs
-from track.tracker import TrackerService, TrackerSpec
+from tests.conftest import live_tracker
+from track.tracker import TrackerSpec
 
 from .conftest import walking_take
 
@@ -44,40 +43,20 @@ def test_live_tracking_over_zeromq_with_a_dead_camera(rig_file, tmp_path):
     spec = TrackerSpec(rig_path=str(rig_file), blobs_endpoint="tcp://127.0.0.1:*",
                        frames_endpoint="tcp://127.0.0.1:*", out=str(tmp_path / "out"), max_frames=80,
                        overrides={"deadline_periods": 2.0, "dead_after_frames": 5})
-    ctx = zmq.Context()
-    stop = threading.Event()
-    got: list[wire.Message] = []
-    try:
-        with TrackerService(spec, ctx) as svc:
-            sub = ctx.socket(zmq.SUB)
-            sub.setsockopt(zmq.LINGER, 0)
-            sub.setsockopt(zmq.SUBSCRIBE, b"")
-            sub.connect(svc.frames_endpoint)
-            push = ctx.socket(zmq.PUSH)
-            push.setsockopt(zmq.LINGER, 0)
-            push.connect(svc.blobs_endpoint)
-            th = threading.Thread(target=svc.run, args=(stop,), daemon=True)
-            th.start()
-            time.sleep(0.3)  # slow joiner
-            t0 = time.monotonic()
-            for f in range(80):
-                # cam7 dies after frame 20: the tracker must go on without waiting for it
-                for p in _packets(take, f, cams, time.time_ns(), skip=("cam7",) if f > 20 else ()):
-                    push.send_multipart(wire.encode(p))
-                time.sleep(0.01)
-                while sub.poll(0):
-                    got.append(wire.decode(sub.recv_multipart()))
-            th.join(10)
-            elapsed = time.monotonic() - t0
-            while sub.poll(200):
-                got.append(wire.decode(sub.recv_multipart()))
-            sub.close()
-            push.close()
-            assert not th.is_alive()
-            report = svc.report()
-    finally:
-        stop.set()
-        ctx.destroy(linger=0)
+    with live_tracker(spec) as lt:
+        t0 = time.monotonic()
+        for f in range(80):
+            # cam7 dies after frame 20: the tracker must go on without waiting for it
+            for p in _packets(take, f, cams, time.time_ns(), skip=("cam7",) if f > 20 else ()):
+                lt.push.send_multipart(wire.encode(p))
+            time.sleep(0.01)
+            lt.drain(0)
+        lt.thread.join(10)
+        elapsed = time.monotonic() - t0
+        lt.drain(200)
+        assert not lt.thread.is_alive()
+        report = lt.svc.report()
+    got = lt.got
     frames = [m for m in got if isinstance(m, wire.Frame3D)]
     scenes = [m for m in got if isinstance(m, wire.SceneDescription)]
     assert len(frames) >= 75 and scenes
