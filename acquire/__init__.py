@@ -1,23 +1,11 @@
-"""acquire: cameras and rigs -- the rig file, the camera model, recorded sessions, camera backends,
-capture workers and the ZeroMQ wire.  Importing this package imports no camera SDK."""
+"""cagecap.acquire: capture -- camera backends, capture workers, the software trigger, recording
+and dropped-frame accounting.  Importing this package imports no camera SDK.
 
-from .errors import (
-    AcquisitionError,
-    CagecapError,
-    CalibrationError,
-    ConfigError,
-    DetectionError,
-    MessageError,
-    SessionError,
-    TrackingError,
-)
-from .geometry import CameraModel, epipolar_lines, fundamental_matrix, point_line_distance, project_many
-from .rig import CameraConfig, Rig, SyncConfig, load_rig, rig_from_dict, save_rig
-from .session import SessionReader, SessionWriter
+The rig file, camera model, session folder and wire it uses live in cagecap.core; the detector it
+runs per frame in cagecap.detect.  Not here: reconstruction (cagecap.track), the synthetic cage
+(cagecap.synth, plugged in as the ``synthetic`` backend), the server (cagecap.server).
+"""
 
-__all__ = [
-    "AcquisitionError", "CagecapError", "CalibrationError", "ConfigError", "DetectionError", "MessageError",
-    "SessionError", "TrackingError", "CameraModel", "epipolar_lines", "fundamental_matrix",
-    "point_line_distance", "project_many", "CameraConfig", "Rig", "SyncConfig", "load_rig", "rig_from_dict",
-    "save_rig", "SessionReader", "SessionWriter",
-]
+from cagecap.acquire.backends import CameraSource, Capabilities, CapturedFrame, MemorySource, make_source, open_source
+
+__all__ = ["CameraSource", "Capabilities", "CapturedFrame", "MemorySource", "make_source", "open_source"]

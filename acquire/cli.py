@@ -18,9 +18,9 @@ import time
 from pathlib import Path
 from typing import Any
 
-from .errors import ConfigError
-from .rig import SYNC_MODES, load_rig, resolve_rig_path
-from .trigger import TriggerSpec, run_trigger
+from cagecap.acquire.trigger import TriggerSpec, run_trigger
+from cagecap.core.errors import ConfigError
+from cagecap.core.rig import SYNC_MODES, load_rig, resolve_rig_path
 
 
 def register(sub: Any) -> None:
@@ -85,8 +85,8 @@ def _cameras(rig: Any, arg: str | None) -> list[str]:
 
 
 def _worker(args: argparse.Namespace) -> int:
-    from .record import spawn_workers, stop_processes
-    from .worker import RecordSpec, WorkerSpec
+    from cagecap.acquire.record import spawn_workers, stop_processes
+    from cagecap.acquire.worker import RecordSpec, WorkerSpec
 
     path = _rig_path(args.rig)
     rig = load_rig(path)
@@ -118,7 +118,7 @@ def _worker(args: argparse.Namespace) -> int:
 
 
 def _record(args: argparse.Namespace) -> int:
-    from .record import RecordJob, run_record, summary
+    from cagecap.acquire.record import RecordJob, run_record, summary
 
     path = _rig_path(args.rig)
     rig = load_rig(path)

@@ -14,8 +14,7 @@ from collections import deque
 from collections.abc import Callable
 
 import numpy as np
-
-from .wire import DROP_CAUSES
+from cagecap.core.wire import DROP_CAUSES
 
 WINDOW_NS = 1_000_000_000
 

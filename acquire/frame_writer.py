@@ -16,9 +16,8 @@ from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
-
-from .errors import SessionError
-from .session import CameraRecorder
+from cagecap.core.errors import SessionError
+from cagecap.core.session import CameraRecorder
 
 _DONE = object()
 

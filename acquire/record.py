@@ -28,13 +28,12 @@ from pathlib import Path
 from typing import Any
 
 import zmq
-
-from . import wire
-from .errors import AcquisitionError, CagecapError, SessionError
-from .rig import load_rig, save_rig
-from .session import SessionWriter
-from .trigger import TriggerSpec, run_trigger
-from .worker import RecordSpec, WorkerSpec, run_worker
+from cagecap.acquire.trigger import TriggerSpec, run_trigger
+from cagecap.acquire.worker import RecordSpec, WorkerSpec, run_worker
+from cagecap.core import wire
+from cagecap.core.errors import AcquisitionError, CagecapError, SessionError
+from cagecap.core.rig import load_rig, save_rig
+from cagecap.core.session import SessionWriter
 
 
 @dataclass(frozen=True)

@@ -5,8 +5,8 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from .calib_io import export_calibration, import_calibration
-from .rig import load_rig, save_rig
+from cagecap.core.calib_io import export_calibration, import_calibration
+from cagecap.core.rig import load_rig, save_rig
 
 
 def register(sub: argparse._SubParsersAction) -> None:

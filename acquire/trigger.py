@@ -24,9 +24,8 @@ from collections.abc import Callable
 from dataclasses import dataclass, replace
 
 import zmq
-
-from . import wire
-from .backends.base import CameraSource, CapturedFrame
+from cagecap.acquire.backends.base import CameraSource, CapturedFrame
+from cagecap.core import wire
 
 
 @dataclass(frozen=True)

@@ -30,18 +30,16 @@ from typing import Any, Protocol
 
 import numpy as np
 import zmq
-
-from detect.blobs import BLOB_DTYPE, empty_blobs
-
-from . import wire
-from .backends import open_source
-from .backends.base import CameraSource, CapturedFrame, storable
-from .drops import DropCounter, Window
-from .errors import AcquisitionError, CagecapError
-from .frame_writer import AsyncRecorder
-from .rig import CameraConfig, Rig, load_rig
-from .session import CameraRecorder
-from .trigger import EmulatedTriggerNumbering, SequenceNumbering, TriggeredNumbering, TriggerListener
+from cagecap.acquire.backends import open_source
+from cagecap.acquire.backends.base import CameraSource, CapturedFrame, storable
+from cagecap.acquire.drops import DropCounter, Window
+from cagecap.acquire.frame_writer import AsyncRecorder
+from cagecap.acquire.trigger import EmulatedTriggerNumbering, SequenceNumbering, TriggeredNumbering, TriggerListener
+from cagecap.core import wire
+from cagecap.core.blobs import BLOB_DTYPE, empty_blobs
+from cagecap.core.errors import AcquisitionError, CagecapError
+from cagecap.core.rig import CameraConfig, Rig, load_rig
+from cagecap.core.session import CameraRecorder
 
 RECORD_COLUMNS = ("device_timestamp_ns", "device_frame", "trigger", "exposure_us")
 
@@ -423,7 +421,7 @@ def _advertised(endpoint: str) -> str:
 def make_detector(camera: CameraConfig) -> DetectorLike:
     """The detection helper's Detector for this camera (detect/)."""
     try:
-        from detect import Detector
+        from cagecap.detect import Detector
     except ImportError as exc:
         raise AcquisitionError("detect.Detector is not available in this installation") from exc
     return Detector.from_camera(camera)

@@ -21,13 +21,12 @@ from pathlib import Path
 sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != Path(__file__).resolve().parent]
 
 import numpy as np  # noqa: E402
-
-from acquire.geometry import CameraModel, rodrigues  # noqa: E402
-from track.calib.bundle import BundleOptions, bundle_adjust  # noqa: E402
-from track.calib.origin import kabsch  # noqa: E402
-from track.calib.wand import WandSpec, find_wand  # noqa: E402
-from track.calib.wand_init import initialise, normalise  # noqa: E402
-from track.calib.wand_synth import observe, wand_motion  # noqa: E402
+from cagecap.core.geometry import CameraModel, rodrigues  # noqa: E402
+from cagecap.synth.wand import observe, wand_motion  # noqa: E402
+from cagecap.track.calib.bundle import BundleOptions, bundle_adjust  # noqa: E402
+from cagecap.track.calib.origin import kabsch  # noqa: E402
+from cagecap.track.calib.wand import WandSpec, find_wand  # noqa: E402
+from cagecap.track.calib.wand_init import initialise, normalise  # noqa: E402
 
 
 def ring(n: int) -> list[CameraModel]:

@@ -24,7 +24,7 @@ from scipy.special import erf
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from detect import Detector  # noqa: E402
+from cagecap.detect import Detector  # noqa: E402
 
 CACHE_BYTES = 48 << 20
 

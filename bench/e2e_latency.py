@@ -40,7 +40,7 @@ def _port() -> int:
 def _dlt_floor_ms() -> float:
     """Median CPU time of one batched multi-view DLT of 40 points in 8 cameras (bench/track.py's floor):
     how fast this machine is right now."""
-    from track.triangulate import dlt
+    from cagecap.track.triangulate import dlt
 
     rng = np.random.default_rng(0)
     P = np.concatenate([np.linalg.qr(rng.normal(size=(8, 3, 3)))[0], rng.normal(0, 1, (8, 3, 1)) * 100
@@ -56,7 +56,7 @@ def _dlt_floor_ms() -> float:
 
 
 def _sender(cam: str, path: str, endpoint: str, t0_ns: int, fps: float, first: int) -> None:
-    from acquire import wire
+    from cagecap.core import wire
 
     data = np.load(path)
     counts, blobs = data["counts"], data["blobs"]
@@ -91,9 +91,9 @@ def main() -> int:
     ap.add_argument("--frames", type=int, default=1000)
     ap.add_argument("--warmup", type=int, default=100)
     args = ap.parse_args()
-    from acquire.rig import load_rig, resolve_rig_path
-    from acquire.synth import SyntheticTake
-    from track.tracker import TrackerSpec, run_tracker
+    from cagecap.core.rig import load_rig, resolve_rig_path
+    from cagecap.synth import SyntheticTake
+    from cagecap.track.tracker import TrackerSpec, run_tracker
 
     floor_ms = _dlt_floor_ms()
     rig_path = str(resolve_rig_path("synthetic-8cam"))
@@ -124,7 +124,7 @@ def main() -> int:
                for cam in take.camera_ids]
     for p in senders:
         p.start()
-    from acquire import wire
+    from cagecap.core import wire
 
     lat: dict[int, float] = {}
     published: dict[int, int] = {}

@@ -19,9 +19,8 @@ sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != Path(__file__)
 
 import numpy as np  # noqa: E402
 import zmq  # noqa: E402
-
-from acquire import wire  # noqa: E402
-from detect.blobs import make_blobs  # noqa: E402
+from cagecap.core import wire  # noqa: E402
+from cagecap.core.blobs import make_blobs  # noqa: E402
 
 
 def sender(endpoint: str, cam: str, fps: float, seconds: float, n_blobs: int, raw: bool) -> None:

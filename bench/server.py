@@ -20,8 +20,9 @@ import websockets.sync.client
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from server.controller import ServerConfig  # noqa: E402
-from server.pipeline import PipelineEndpoints  # noqa: E402
+from cagecap.server.controller import ServerConfig  # noqa: E402
+from cagecap.server.pipeline import PipelineEndpoints  # noqa: E402
+
 from tests.server.fakes import FakeTracker, FakeWorker  # noqa: E402
 from tests.server.harness import client, running_server, wait_for  # noqa: E402
 

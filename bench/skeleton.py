@@ -32,10 +32,10 @@ sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != Path(__file__)
 sys.path.insert(0, str(ROOT))
 sys.path.insert(1, str(ROOT / "tests" / "skeleton"))
 
-from acquire.rig import load_rig  # noqa: E402
-from acquire.synth import SyntheticTake, default_actor  # noqa: E402
-from track.fitting.aided import ModelAidedTracker  # noqa: E402
-from track.fitting.model import model_from_dict  # noqa: E402
+from cagecap.core.rig import load_rig  # noqa: E402
+from cagecap.synth import SyntheticTake, default_actor  # noqa: E402
+from cagecap.track.fitting.aided import ModelAidedTracker  # noqa: E402
+from cagecap.track.fitting.model import model_from_dict  # noqa: E402
 
 
 def floor_us() -> float:

@@ -19,10 +19,9 @@ _HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path[:] = [p for p in sys.path if os.path.abspath(p or ".") != _HERE]
 
 import numpy as np  # noqa: E402
-
-from acquire.rig import load_rig  # noqa: E402
-from acquire.synth import SyntheticTake  # noqa: E402
-from acquire.synth.take import CHUNK  # noqa: E402
+from cagecap.core.rig import load_rig  # noqa: E402
+from cagecap.synth import SyntheticTake  # noqa: E402
+from cagecap.synth.take import CHUNK  # noqa: E402
 
 
 def _stats(samples: list[float]) -> str:

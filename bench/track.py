@@ -33,11 +33,10 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")  # one core
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 import numpy as np  # noqa: E402
-
-from track.config import TrackerConfig  # noqa: E402
-from track.reconstruct import CameraSet, FrameBlobs  # noqa: E402
-from track.tracking import Tracker  # noqa: E402
-from track.triangulate import dlt  # noqa: E402
+from cagecap.track.config import TrackerConfig  # noqa: E402
+from cagecap.track.reconstruct import CameraSet, FrameBlobs  # noqa: E402
+from cagecap.track.tracking import Tracker  # noqa: E402
+from cagecap.track.triangulate import dlt  # noqa: E402
 
 
 def _testdata():
@@ -52,9 +51,9 @@ def _testdata():
 
 def _walking_actor(n_frames: int):
     """The accuracy tests' synthetic walk (tests/track/test_tracking_accuracy.py: synth_take)."""
-    from acquire.rig import load_rig
-    from acquire.synth import SyntheticTake
-    from detect.blobs import blobs_xy
+    from cagecap.core.blobs import blobs_xy
+    from cagecap.core.rig import load_rig
+    from cagecap.synth import SyntheticTake
 
     rig = load_rig("synthetic-8cam")
     st = SyntheticTake(rig, motion="walk", n_frames=n_frames, seed=0, static_reflections=2)

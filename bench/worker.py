@@ -20,12 +20,11 @@ sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != Path(__file__)
 
 import numpy as np  # noqa: E402
 import zmq  # noqa: E402
-
-from acquire import wire  # noqa: E402
-from acquire.backends.synthetic import SyntheticSource  # noqa: E402
-from acquire.rig import load_rig  # noqa: E402
-from acquire.worker import CaptureWorker  # noqa: E402
-from detect import Detector  # noqa: E402
+from cagecap.acquire.worker import CaptureWorker  # noqa: E402
+from cagecap.core import wire  # noqa: E402
+from cagecap.core.rig import load_rig  # noqa: E402
+from cagecap.detect import Detector  # noqa: E402
+from cagecap.synth.backend import SyntheticSource  # noqa: E402
 
 RIG = Path(__file__).resolve().parents[1] / "rig_configs" / "synthetic-8cam.yaml"
 

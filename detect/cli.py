@@ -19,15 +19,13 @@ from typing import Any
 import cv2
 import numpy as np
 import yaml
-
-from acquire.errors import ConfigError, DetectionError, SessionError
-from acquire.session import CameraTake, SessionReader
-
-from .blobs import BLOB_CSV_HEADER, BLOB_FIELDS
-from .colour import pick_colour
-from .config import DetectorConfig
-from .detector import Detector
-from .formats import PIXEL_FORMATS, format_for_image, to_bgr
+from cagecap.core.blobs import BLOB_CSV_HEADER, BLOB_FIELDS
+from cagecap.core.errors import ConfigError, DetectionError, SessionError
+from cagecap.core.session import CameraTake, SessionReader
+from cagecap.detect.colour import pick_colour
+from cagecap.detect.config import DetectorConfig
+from cagecap.detect.detector import Detector
+from cagecap.detect.formats import PIXEL_FORMATS, format_for_image, to_bgr
 
 
 def register(sub: argparse._SubParsersAction) -> None:

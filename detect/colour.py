@@ -11,10 +11,8 @@ from dataclasses import dataclass
 
 import cv2
 import numpy as np
-
-from acquire.errors import DetectionError
-
-from .formats import format_for_image, pixel_format, to_bgr
+from cagecap.core.errors import DetectionError
+from cagecap.detect.formats import format_for_image, pixel_format, to_bgr
 
 
 @dataclass(frozen=True)

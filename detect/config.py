@@ -13,8 +13,8 @@ from collections.abc import Mapping
 from dataclasses import asdict, dataclass, fields, replace
 from typing import Any
 
-from acquire import _validate as v
-from acquire.errors import ConfigError
+from cagecap.core import validation as v
+from cagecap.core.errors import ConfigError
 
 SEGMENTATIONS = ("intensity", "colour", "hough")
 POLARITIES = ("bright", "dark")

@@ -19,18 +19,16 @@ from typing import Any
 
 import cv2
 import numpy as np
-
-from acquire.errors import ConfigError, DetectionError
-
-from . import shape
-from .blobs import empty_blobs
-from .config import DetectorConfig
-from .formats import PixelFormat, check_frame, to_gray
-from .formats import pixel_format as _pixel_format
-from .masks import AutomaskLearner, keep_maps, load_mask, rasterise, save_mask
-from .measure import Buffers, Morphology, measure, prescan, windows
-from .segment import Segmenter
-from .temporal import correlate, nearest_distance
+from cagecap.core.blobs import empty_blobs
+from cagecap.core.errors import ConfigError, DetectionError
+from cagecap.detect import shape
+from cagecap.detect.config import DetectorConfig
+from cagecap.detect.formats import PixelFormat, check_frame, to_gray
+from cagecap.detect.formats import pixel_format as _pixel_format
+from cagecap.detect.masks import AutomaskLearner, keep_maps, load_mask, rasterise, save_mask
+from cagecap.detect.measure import Buffers, Morphology, measure, prescan, windows
+from cagecap.detect.segment import Segmenter
+from cagecap.detect.temporal import correlate, nearest_distance
 
 _MORPH_SHAPES = {"ellipse": cv2.MORPH_ELLIPSE, "rect": cv2.MORPH_RECT, "cross": cv2.MORPH_CROSS}
 

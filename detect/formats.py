@@ -13,8 +13,7 @@ from dataclasses import dataclass
 
 import cv2
 import numpy as np
-
-from acquire.errors import DetectionError
+from cagecap.core.errors import DetectionError
 
 # GenICam Bayer names give the 2x2 tile starting at the top-left pixel (BayerRG8 = R G / G B).
 _BAYER_TILES = {"BayerRG8": "RGGB", "BayerGR8": "GRBG", "BayerBG8": "BGGR", "BayerGB8": "GBRG"}

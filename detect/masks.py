@@ -12,11 +12,9 @@ from pathlib import Path
 
 import cv2
 import numpy as np
-
-from acquire.errors import ConfigError
-
-from .config import AutomaskConfig, MaskShape
-from .measure import CELL, pad_to_cells
+from cagecap.core.errors import ConfigError
+from cagecap.detect.config import AutomaskConfig, MaskShape
+from cagecap.detect.measure import CELL, pad_to_cells
 
 
 def rasterise(shapes: tuple[MaskShape, ...], resolution: tuple[int, int]) -> np.ndarray | None:

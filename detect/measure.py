@@ -17,8 +17,7 @@ from functools import lru_cache
 
 import cv2
 import numpy as np
-
-from .blobs import BLOB_DTYPE
+from cagecap.core.blobs import BLOB_DTYPE
 
 CELL = 4          # pre-scan cell side, px; the max-pool keeps every lit pixel (no subsampling)
 SUPER = 2         # cells per super-cell side for grouping lit cells

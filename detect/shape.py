@@ -10,10 +10,9 @@ from __future__ import annotations
 
 import cv2
 import numpy as np
-
-from .blobs import BLOB_DTYPE, empty_blobs
-from .config import DetectorConfig
-from .segment import Prepared
+from cagecap.core.blobs import BLOB_DTYPE, empty_blobs
+from cagecap.detect.config import DetectorConfig
+from cagecap.detect.segment import Prepared
 
 
 def _to8(plane: np.ndarray, scale: float) -> np.ndarray:

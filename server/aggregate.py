@@ -19,9 +19,8 @@ from typing import Any
 
 import numpy as np
 import zmq
-
-from acquire import wire
-from acquire.errors import ConfigError
+from cagecap.core import wire
+from cagecap.core.errors import ConfigError
 
 DROP_CAUSES_ALL: tuple[str, ...] = (*wire.DROP_CAUSES, "late")
 STALE_AFTER_S = 2.5     # no heartbeat for this long: the camera is "stale"

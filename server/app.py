@@ -15,19 +15,17 @@ from contextlib import asynccontextmanager
 from pathlib import Path
 from typing import Any
 
+from cagecap.core.errors import AcquisitionError, CagecapError, ConfigError, SessionError
+from cagecap.server import metrics
+from cagecap.server.control import WorkerUnreachable
+from cagecap.server.controller import Controller, UnknownCamera
+from cagecap.server.jobs import JobNotFound
+from cagecap.server.schemas import ReplayRequest, StartSession
+from cagecap.server.security import TokenPolicy, cross_site, host_allowed
+from cagecap.server.state import TransitionError
 from fastapi import APIRouter, Body, Depends, FastAPI, HTTPException, Request, WebSocket, WebSocketDisconnect
 from fastapi.responses import FileResponse, JSONResponse, Response
 from fastapi.staticfiles import StaticFiles
-
-from acquire.errors import AcquisitionError, CagecapError, ConfigError, SessionError
-
-from . import metrics
-from .control import WorkerUnreachable
-from .controller import Controller, UnknownCamera
-from .jobs import JobNotFound
-from .schemas import ReplayRequest, StartSession
-from .security import TokenPolicy, cross_site, host_allowed
-from .state import TransitionError
 
 STATIC = Path(__file__).resolve().parent / "static"
 STATS_EVERY_S = 0.25  # camera table to WebSocket clients at 4 Hz; 3D frames at live_hz

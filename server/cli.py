@@ -13,18 +13,18 @@ import importlib.util
 import sys
 from collections.abc import Sequence
 
-from acquire.errors import CagecapError
+from cagecap.core.errors import CagecapError
 
 # Modules contributing subcommands, in the order `cagecap --help` lists them.
 COMMAND_MODULES = (
-    "server.serve_cli",     # serve, demo
-    "acquire.synth.cli",    # synth
-    "acquire.cli",          # worker, record, trigger
-    "detect.cli",           # detect
-    "track.cli",            # tracker, replay
-    "track.calib.cli",      # calibrate intrinsics|extrinsics|wand
-    "track.model_cli",      # model build
-    "acquire.rig_cli",      # rig check|convert
+    "cagecap.server.serve_cli",    # serve, demo
+    "cagecap.synth.cli",           # synth
+    "cagecap.acquire.cli",         # worker, record, trigger
+    "cagecap.detect.cli",          # detect
+    "cagecap.track.cli",           # tracker, replay
+    "cagecap.track.calib.cli",     # calibrate intrinsics|extrinsics|wand
+    "cagecap.track.model_cli",     # model build
+    "cagecap.acquire.rig_cli",     # rig check|convert
 )
 
 

@@ -10,9 +10,8 @@ import itertools
 import threading
 
 import zmq
-
-from acquire import wire
-from acquire.errors import AcquisitionError
+from cagecap.core import wire
+from cagecap.core.errors import AcquisitionError
 
 DEFAULT_TIMEOUT_MS = 1500
 

@@ -17,19 +17,17 @@ from typing import Any
 import cv2
 import numpy as np
 import zmq
-
-from acquire import wire
-from acquire.errors import AcquisitionError, CagecapError, ConfigError, SessionError
-from acquire.rig import Rig, load_rig
-
-from . import recordings
-from .aggregate import Aggregator
-from .control import ControlClient
-from .jobs import Job, JobRunner
-from .pipeline import Pipeline, PipelineEndpoints
-from .schemas import ReplayRequest, StartSession
-from .state import SessionInfo, SessionMachine, SessionState, TransitionError
-from .supervisor import Supervisor
+from cagecap.core import wire
+from cagecap.core.errors import AcquisitionError, CagecapError, ConfigError, SessionError
+from cagecap.core.rig import Rig, load_rig
+from cagecap.server import recordings
+from cagecap.server.aggregate import Aggregator
+from cagecap.server.control import ControlClient
+from cagecap.server.jobs import Job, JobRunner
+from cagecap.server.pipeline import Pipeline, PipelineEndpoints
+from cagecap.server.schemas import ReplayRequest, StartSession
+from cagecap.server.state import SessionInfo, SessionMachine, SessionState, TransitionError
+from cagecap.server.supervisor import Supervisor
 
 TRACKER_POLL_S = 0.5
 FINAL_HEARTBEAT_S = 0.3
@@ -279,8 +277,8 @@ class Controller:
         return ep
 
     def set_detector(self, cam_id: str, changes: dict[str, Any]) -> dict:
-        from acquire import _validate as v
-        from detect.config import validate_detector
+        from cagecap.core import validation as v
+        from cagecap.detect.config import validate_detector
 
         p = v.Problems()
         validate_detector(p, changes, "detector")

@@ -16,9 +16,8 @@ import uuid
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from acquire.errors import CagecapError
-
-from .supervisor import cagecap_argv
+from cagecap.core.errors import CagecapError
+from cagecap.server.supervisor import cagecap_argv
 
 _PROGRESS_RE = re.compile(r"(\d+)/(\d+)")
 MAX_JOBS = 100

@@ -14,7 +14,7 @@ from prometheus_client.core import CounterMetricFamily, GaugeMetricFamily, Histo
 from prometheus_client.registry import Collector
 
 if TYPE_CHECKING:
-    from .controller import Controller
+    from cagecap.server.controller import Controller
 
 CONTENT_TYPE = "text/plain; version=0.0.4; charset=utf-8"
 

@@ -13,10 +13,9 @@ import sys
 from dataclasses import dataclass
 from pathlib import Path
 
-from acquire.rig import Rig
-
-from .security import is_loopback
-from .supervisor import ProcessSpec, Supervisor, cagecap_argv
+from cagecap.core.rig import Rig
+from cagecap.server.security import is_loopback
+from cagecap.server.supervisor import ProcessSpec, Supervisor, cagecap_argv
 
 DEFAULT_PORTS = {"blobs": 5555, "stats": 5556, "frames": 5557}  # as track.tracker and docs/protocol.md
 DEFAULT_TRIGGER_PORT = 5560
@@ -85,7 +84,7 @@ def _local(endpoint: str) -> str:
 
 def tracker_available() -> bool:
     try:
-        return importlib.util.find_spec("track.tracker") is not None
+        return importlib.util.find_spec("cagecap.track.tracker") is not None
     except ModuleNotFoundError:
         return False
 
@@ -107,7 +106,8 @@ class Pipeline:
         self.model = model
 
     def tracker_spec(self) -> ProcessSpec:
-        argv = (sys.executable, "-m", "server.tracker_host", "--rig", self.rig_path, "--blobs", self.endpoints.blobs,
+        argv = (sys.executable, "-m", "cagecap.server.tracker_host", "--rig", self.rig_path,
+                "--blobs", self.endpoints.blobs,
                 "--frames", self.endpoints.frames, "--status", self.endpoints.tracker_status,
                 *(("--model", self.model) if self.model else ()), *self.tracker_args)
         return ProcessSpec("tracker", argv)

@@ -13,11 +13,10 @@ from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
-from acquire.errors import CagecapError, SessionError
-from acquire.rig import Rig, dump_rig
-from acquire.session import SESSION_FORMAT, SESSION_VERSION, SessionReader
-
-from .schemas import check_session_name
+from cagecap.core.errors import CagecapError, SessionError
+from cagecap.core.rig import Rig, dump_rig
+from cagecap.core.session import SESSION_FORMAT, SESSION_VERSION, SessionReader
+from cagecap.server.schemas import check_session_name
 
 
 def session_path(root: Path, name: str) -> Path:

@@ -6,8 +6,8 @@ import argparse
 import sys
 from pathlib import Path
 
-from acquire.errors import ConfigError
-from acquire.rig import Rig
+from cagecap.core.errors import ConfigError
+from cagecap.core.rig import Rig
 
 DEMO_RIG = "synthetic-8cam"
 DEMO_FPS = 30.0
@@ -62,13 +62,11 @@ def run_server(args: argparse.Namespace, demo: bool) -> int:
     import socket
 
     import uvicorn
-
-    from acquire.rig import load_rig
-
-    from .app import create_app
-    from .controller import Controller, ServerConfig
-    from .pipeline import PipelineEndpoints
-    from .security import TokenPolicy
+    from cagecap.core.rig import load_rig
+    from cagecap.server.app import create_app
+    from cagecap.server.controller import Controller, ServerConfig
+    from cagecap.server.pipeline import PipelineEndpoints
+    from cagecap.server.security import TokenPolicy
 
     if not 0 <= args.port <= 65535:
         raise ConfigError(f"--port {args.port}: expected 0..65535")
@@ -133,7 +131,7 @@ def _rig_at_rate(rig: Rig, fps: float, run_dir: Path) -> Path:
     """The rig with another frame rate, written to the run folder (cameras follow the rig's rate)."""
     from dataclasses import replace
 
-    from acquire.rig import save_rig
+    from cagecap.core.rig import save_rig
 
     if not 1 <= fps <= 1000:
         raise ConfigError(f"--fps {fps:g}: expected 1..1000 Hz")
@@ -153,6 +151,6 @@ def _has_sansio() -> bool:
 
 
 if __name__ == "__main__":
-    from .cli import main
+    from cagecap.server.cli import main
 
     sys.exit(main())

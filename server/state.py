@@ -11,7 +11,7 @@ import enum
 import threading
 from dataclasses import dataclass, field
 
-from acquire.errors import CagecapError
+from cagecap.core.errors import CagecapError
 
 
 class SessionState(enum.StrEnum):

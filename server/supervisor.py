@@ -20,7 +20,7 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
-from acquire.errors import CagecapError
+from cagecap.core.errors import CagecapError
 
 BACKOFF_FIRST_S = 0.5
 BACKOFF_MAX_S = 10.0
@@ -38,7 +38,7 @@ class ProcessSpec:
 
 def cagecap_argv(*args: str) -> tuple[str, ...]:
     """argv running a cagecap subcommand with this interpreter (works without the console script)."""
-    return (sys.executable, "-m", "server.cli", *args)
+    return (sys.executable, "-m", "cagecap.server.cli", *args)
 
 
 @dataclass

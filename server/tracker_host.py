@@ -15,9 +15,8 @@ import threading
 from typing import Any
 
 import zmq
-
-from acquire import wire
-from acquire.errors import CagecapError
+from cagecap.core import wire
+from cagecap.core.errors import CagecapError
 
 
 def _serve_status(svc: Any, endpoint: str, stop: threading.Event) -> None:
@@ -46,7 +45,7 @@ def _serve_status(svc: Any, endpoint: str, stop: threading.Event) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from track.tracker import TrackerSpec, run_tracker
+    from cagecap.track.tracker import TrackerSpec, run_tracker
 
     p = argparse.ArgumentParser(prog="python -m server.tracker_host")
     p.add_argument("--rig", required=True)

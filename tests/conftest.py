@@ -25,6 +25,16 @@ def free_port() -> int:
 
 
 @pytest.fixture
+def zctx() -> Iterator[Any]:
+    """A ZeroMQ context that is always torn down (linger 0)."""
+    import zmq
+
+    ctx = zmq.Context()
+    yield ctx
+    ctx.destroy(linger=0)
+
+
+@pytest.fixture
 def port() -> int:
     return free_port()
 
@@ -46,7 +56,7 @@ class LiveTracker:
 
     def drain(self, timeout_ms: int = 0) -> None:
         """Decode every published message waiting (waiting up to ``timeout_ms`` for each) into ``got``."""
-        from acquire import wire
+        from cagecap.core import wire
 
         while self.sub.poll(timeout_ms):
             self.got.append(wire.decode(self.sub.recv_multipart()))
@@ -56,8 +66,7 @@ class LiveTracker:
 def live_tracker(spec: Any, topics: tuple[bytes, ...] = (b"",)) -> Iterator[LiveTracker]:
     """Run the real tracker service of ``spec`` in a thread over real ZeroMQ sockets until the block ends."""
     import zmq
-
-    from track.tracker import TrackerService
+    from cagecap.track.tracker import TrackerService
 
     ctx = zmq.Context()
     stop = threading.Event()

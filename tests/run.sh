@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # The whole cagecap test suite, from a fresh checkout: creates .venv, installs cagecap with its
 # test extras, installs Debian's chromium for the dashboard test when it can (root + apt-get),
-# then runs the same gates as CI: ruff, mypy, pytest (warnings are errors).
+# then runs the same gates as CI: ruff, the import-layer contract, mypy, pytest (warnings are errors).
 # Usage: bash tests/run.sh [pytest args...]
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -22,6 +22,14 @@ if ! command -v chromium >/dev/null 2>&1; then
 fi
 echo "== ruff"
 .venv/bin/ruff check .
+# The static checkers read the package under its installed name (cagecap.*) from a tree of links to
+# the repository's folders: they cannot follow the editable install's import hook.
+mkdir -p build/typecheck/cagecap
+for pkg in core detect acquire track synth server rig_configs; do
+  ln -sfn "../../../$pkg" "build/typecheck/cagecap/$pkg"
+done
+echo "== import layers (import-linter, the contract in pyproject.toml)"
+PYTHONPATH=build/typecheck .venv/bin/lint-imports --no-cache
 echo "== mypy"
 .venv/bin/mypy
 echo "== pytest"

@@ -20,7 +20,7 @@ import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 
-from acquire.wire import BlobPacket
+from cagecap.core.wire import BlobPacket
 
 _NS = 1_000_000_000
 

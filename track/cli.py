@@ -7,8 +7,7 @@ import json
 from typing import Any
 
 import yaml
-
-from acquire.errors import ConfigError
+from cagecap.core.errors import ConfigError
 
 
 def _overrides(items: list[str] | None) -> dict[str, Any]:
@@ -22,7 +21,7 @@ def _overrides(items: list[str] | None) -> dict[str, Any]:
 
 
 def _tracker(args: argparse.Namespace) -> int:
-    from .tracker import TrackerSpec, run_tracker
+    from cagecap.track.tracker import TrackerSpec, run_tracker
 
     spec = TrackerSpec(rig_path=args.rig, blobs_endpoint=args.listen, frames_endpoint=args.publish,
                        stats_endpoint=args.stats, out=args.out, seconds=args.seconds, max_frames=args.frames,
@@ -36,7 +35,7 @@ def _tracker(args: argparse.Namespace) -> int:
 
 
 def _replay(args: argparse.Namespace) -> int:
-    from .replay import replay
+    from cagecap.track.replay import replay
 
     report = replay(args.session, args.out, use_blobs=args.blobs, overrides=_overrides(args.set),
                     progress=not args.no_progress, model=args.model)

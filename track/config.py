@@ -11,8 +11,8 @@ from collections.abc import Mapping
 from dataclasses import dataclass, fields, replace
 from typing import Any
 
-from acquire import _validate as v
-from acquire.errors import ConfigError
+from cagecap.core import validation as v
+from cagecap.core.errors import ConfigError
 
 MULTI_VIEW_METHODS = ("dlt_lm", "dlt", "midpoint")
 TWO_VIEW_METHODS = ("hartley_sturm", "midpoint", "dlt_lm", "dlt")

@@ -11,8 +11,7 @@ import csv
 from pathlib import Path
 
 import numpy as np
-
-from acquire.errors import ConfigError, TrackingError
+from cagecap.core.errors import ConfigError, TrackingError
 
 
 def load_trajectories(result: str | Path) -> tuple[np.ndarray, list[str], np.ndarray]:
@@ -67,9 +66,9 @@ def register(sub: argparse._SubParsersAction) -> None:
 def run_build(args: argparse.Namespace) -> int:
     from dataclasses import replace
 
-    from track.fitting.association import load_mapping
-    from track.fitting.build import BuildConfig, build_model
-    from track.skeleton import default_human, load_skeleton
+    from cagecap.track.fitting.association import load_mapping
+    from cagecap.track.fitting.build import BuildConfig, build_model
+    from cagecap.track.skeleton import default_human, load_skeleton
 
     frames, labels, X = load_trajectories(args.result)
     template = load_skeleton(args.template) if args.template else default_human()

@@ -20,8 +20,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-
-from acquire.errors import SessionError
+from cagecap.core.errors import SessionError
 
 CSV_HEADER = "frame,label,x,y,z,residual,cameras"
 _C3D_INT_RANGE = 32000.0

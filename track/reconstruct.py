@@ -19,13 +19,10 @@ from dataclasses import dataclass
 from functools import cached_property
 
 import numpy as np
-from scipy.spatial import cKDTree
-
-from acquire.geometry import _UNDISTORT_MAX_ITER, CameraModel, fundamental_matrix, undistort_normalised
-
-from .config import TrackerConfig
-from .ptv import finite_rows
-from .triangulate import (
+from cagecap.core.geometry import _UNDISTORT_MAX_ITER, CameraModel, fundamental_matrix, undistort_normalised
+from cagecap.track.config import TrackerConfig
+from cagecap.track.ptv import finite_rows
+from cagecap.track.triangulate import (
     dlt,
     dlt_gn_errors,
     dlt_inhomogeneous,
@@ -37,6 +34,7 @@ from .triangulate import (
     refine_lm_errors,
     reprojection_errors,
 )
+from scipy.spatial import cKDTree
 
 _NORMALISE_EPS = 1e-12  # undistortion of blobs converged (normalised units: 1e-9 px at f = 1000 px)
 _BIG_N = 400  # above this many blobs, candidate pairs are built per primary camera (memory)

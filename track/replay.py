@@ -25,12 +25,10 @@ from pathlib import Path
 from typing import Any
 
 import zmq
-
-from acquire.errors import SessionError
-from acquire.rig import Rig, save_rig
-from acquire.session import SessionReader
-
-from .tracker import TrackerService, TrackerSpec
+from cagecap.core.errors import SessionError
+from cagecap.core.rig import Rig, save_rig
+from cagecap.core.session import SessionReader
+from cagecap.track.tracker import TrackerService, TrackerSpec
 
 
 class _Backpressure:
@@ -69,7 +67,7 @@ class _Backpressure:
 
 def _worker_main(spec: Any, use_blobs: bool) -> int:
     """One replay worker process: the live CaptureWorker on a file source; flushes before exit."""
-    from acquire.worker import build_worker, make_detector
+    from cagecap.acquire.worker import build_worker, make_detector
 
     ctx = zmq.Context()
     try:
@@ -120,7 +118,7 @@ def replay(session: str | Path, out: str | Path, use_blobs: bool = False,
            overrides: Mapping[str, Any] | None = None, progress: bool = True,
            model: str | None = None) -> dict[str, Any]:
     """Replay ``session`` into ``out`` (markers.csv, markers.c3d, report.json); returns the report."""
-    from acquire.worker import WorkerSpec
+    from cagecap.acquire.worker import WorkerSpec
 
     reader = SessionReader(session)
     out = Path(out)

@@ -28,9 +28,8 @@ from typing import Any
 
 import numpy as np
 import yaml
-
-from acquire._validate import read_yaml
-from acquire.errors import ConfigError
+from cagecap.core.errors import ConfigError
+from cagecap.core.validation import read_yaml
 
 DOF_KINDS = ("tx", "ty", "tz", "rx", "ry", "rz")
 _AXIS = {"x": 0, "y": 1, "z": 2}
@@ -259,7 +258,7 @@ def _tree_order(joints: Sequence[Joint]) -> list[Joint]:
 
 def skeleton_from_dict(raw: Any, source: str | None = None) -> Skeleton:
     """Validate a parsed skeleton mapping (the YAML of :meth:`Skeleton.to_dict`)."""
-    from acquire import _validate as v
+    from cagecap.core import validation as v
 
     p = v.Problems()
     m = v.mapping(p, raw, "", ("name", "units", "joints"), required=("joints",))

@@ -27,17 +27,15 @@ from typing import Any
 
 import numpy as np
 import zmq
-
-from acquire import wire
-from acquire.errors import CagecapError, ConfigError
-from acquire.rig import Rig, load_rig
-from detect.blobs import BLOB_DTYPE
-
-from .assembly import AssembledFrame, FrameAssembler
-from .config import TrackerConfig
-from .outputs import MarkerRecording, timing_summary, write_report
-from .reconstruct import CameraSet, FrameBlobs
-from .tracking import Tracker, TrackFrame
+from cagecap.core import wire
+from cagecap.core.blobs import BLOB_DTYPE
+from cagecap.core.errors import CagecapError, ConfigError
+from cagecap.core.rig import Rig, load_rig
+from cagecap.track.assembly import AssembledFrame, FrameAssembler
+from cagecap.track.config import TrackerConfig
+from cagecap.track.outputs import MarkerRecording, timing_summary, write_report
+from cagecap.track.reconstruct import CameraSet, FrameBlobs
+from cagecap.track.tracking import Tracker, TrackFrame
 
 DEFAULT_BLOBS_ENDPOINT = "tcp://127.0.0.1:5555"
 DEFAULT_FRAMES_ENDPOINT = "tcp://127.0.0.1:5557"
@@ -73,7 +71,7 @@ class Pipeline:
         self._labels: dict[int, str] = {}  # generated label per id (ids are never reused)
         self.model_stage = None
         if model:
-            from .fitting.hook import ModelStage
+            from cagecap.track.fitting.hook import ModelStage
 
             self.model_stage = ModelStage(model, self.cams, float(rig.fps))
 
@@ -131,7 +129,7 @@ class TrackerService:
         first_frame = None
         self.n_expected: int | None = None
         if spec.session:
-            from acquire.session import SessionReader
+            from cagecap.core.session import SessionReader
 
             reader = SessionReader(spec.session)
             expected = {c: set(int(f) for f in reader.camera(c).frames) for c in reader.camera_ids}

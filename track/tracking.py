@@ -27,12 +27,20 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from cagecap.track import ptv
+from cagecap.track.config import TrackerConfig
+from cagecap.track.reconstruct import (
+    _DENSE_MAX,
+    CameraSet,
+    FrameBlobs,
+    Points,
+    gather,
+    nearest,
+    reconstruct,
+    refine_with_normal,
+)
+from cagecap.track.triangulate import prior_from_normal, prior_step
 from scipy.spatial import cKDTree
-
-from . import ptv
-from .config import TrackerConfig
-from .reconstruct import _DENSE_MAX, CameraSet, FrameBlobs, Points, gather, nearest, reconstruct, refine_with_normal
-from .triangulate import prior_from_normal, prior_step
 
 FLAG_PREDICTED = 1 << 0   # no measurement this frame: position extrapolated
 FLAG_TWO_CAMERA = 1 << 1  # reconstructed from exactly two cameras

@@ -1,17 +1,18 @@
 """Camera backends behind one interface (:class:`CameraSource`); ``open_source`` picks one from the rig.
 
 ``genicam`` (harvesters + a GenTL producer), ``v4l2`` (OpenCV CAP_V4L2), ``file`` (a recorded
-session), ``synthetic`` (the virtual cage, acquire.synth), and :class:`MemorySource`, the in-memory
-twin for tests.  See docs/cameras.md.
+session), ``synthetic`` (the virtual cage, cagecap.synth, registered as an entry point), and
+:class:`MemorySource`, the in-memory twin for tests.  See docs/cameras.md.
 """
 
 from __future__ import annotations
 
 from pathlib import Path
 
-from ..errors import ConfigError
-from ..rig import CameraConfig, Rig
-from .base import CameraSource, Capabilities, CapturedFrame, MemorySource, stamp
+from cagecap.acquire.backends.base import CameraSource, Capabilities, CapturedFrame, MemorySource, stamp
+from cagecap.core import plugins
+from cagecap.core.errors import ConfigError
+from cagecap.core.rig import CameraConfig, Rig
 
 __all__ = ["Capabilities", "CameraSource", "CapturedFrame", "MemorySource", "make_source", "open_source", "stamp"]
 
@@ -20,22 +21,23 @@ def make_source(rig: Rig, camera: CameraConfig, base_dir: Path | None = None) ->
     """The backend object for a rig camera (not opened yet)."""
     fps = float(camera.fps or rig.fps)
     if camera.backend == "genicam":
-        from .genicam import GenICamSource
+        from cagecap.acquire.backends.genicam import GenICamSource
 
         return GenICamSource(camera, fps, rig.sync)
     if camera.backend == "v4l2":
-        from .v4l2 import V4L2Source
+        from cagecap.acquire.backends.v4l2 import V4L2Source
 
         return V4L2Source(camera, fps, rig.sync)
     if camera.backend == "file":
-        from .file import FileSource
+        from cagecap.acquire.backends.file import FileSource
 
         return FileSource(camera, fps, base_dir)
-    if camera.backend == "synthetic":
-        from .synthetic import SyntheticSource
-
-        return SyntheticSource(rig, camera, fps)
-    raise ConfigError(f"camera {camera.id}: unknown backend {camera.backend!r}")
+    # backends of upper layers (the synthetic cage) and of other packages register an entry point
+    try:
+        factory = plugins.lookup(plugins.BACKENDS, camera.backend)
+    except ConfigError as exc:
+        raise ConfigError(f"camera {camera.id}: unknown backend {camera.backend!r} ({exc})") from exc
+    return factory(rig, camera, fps, base_dir)
 
 
 def open_source(rig: Rig, camera: CameraConfig, base_dir: Path | None = None) -> CameraSource:

@@ -22,9 +22,8 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
-
-from ..errors import AcquisitionError
-from ..rig import CameraConfig
+from cagecap.core.errors import AcquisitionError
+from cagecap.core.rig import CameraConfig
 
 NAN = math.nan
 

@@ -14,11 +14,10 @@ from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
-
-from ..errors import ConfigError
-from ..rig import CameraConfig
-from ..session import CameraTake, SessionReader
-from .base import NAN, CameraSource, Capabilities, CapturedFrame, from_storable, stamp
+from cagecap.acquire.backends.base import NAN, CameraSource, Capabilities, CapturedFrame, from_storable, stamp
+from cagecap.core.errors import ConfigError
+from cagecap.core.rig import CameraConfig
+from cagecap.core.session import CameraTake, SessionReader
 
 PACES = ("recorded", "fps", "fast")
 

@@ -22,10 +22,9 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-
-from ..errors import AcquisitionError, ConfigError
-from ..rig import CameraConfig, SyncConfig
-from .base import NAN, CameraSource, Capabilities, CaptureClock, CapturedFrame, stamp
+from cagecap.acquire.backends.base import NAN, CameraSource, Capabilities, CaptureClock, CapturedFrame, stamp
+from cagecap.core.errors import AcquisitionError, ConfigError
+from cagecap.core.rig import CameraConfig, SyncConfig
 
 POLL_S = 0.0005  # sleep between buffer polls (releases the GIL); adds at most this latency
 VIKY = "viky"  # `cti: viky` = the simulator shipped inside the genicam wheel

@@ -15,10 +15,9 @@ from dataclasses import dataclass, replace
 from typing import Any, Protocol
 
 import numpy as np
-
-from ..errors import AcquisitionError
-from ..rig import CameraConfig, SyncConfig
-from .base import NAN, CameraSource, Capabilities, CapturedFrame, stamp
+from cagecap.acquire.backends.base import NAN, CameraSource, Capabilities, CapturedFrame, stamp
+from cagecap.core.errors import AcquisitionError
+from cagecap.core.rig import CameraConfig, SyncConfig
 
 MONOTONIC_PLAUSIBLE_NS = 1_000_000_000  # a kernel timestamp at most 1 s old is on the monotonic clock
 

@@ -2,24 +2,15 @@
 
 from __future__ import annotations
 
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
 import pytest
-import zmq
-
-from acquire.rig import Rig, rig_from_dict
+from cagecap.core.rig import Rig, rig_from_dict
 
 REPO = Path(__file__).resolve().parents[2]
 W, H = 160, 120
-
-
-@pytest.fixture
-def zctx() -> Iterator[zmq.Context]:
-    ctx = zmq.Context()
-    yield ctx
-    ctx.destroy(linger=0)
 
 
 def spot_image(x: float, y: float, w: int = W, h: int = H, sigma: float = 1.5) -> np.ndarray:

@@ -6,10 +6,9 @@ import threading
 
 import pytest
 import zmq
-
-from acquire import wire
-from acquire.rig import load_rig
-from server.cli import main as cagecap
+from cagecap.core import wire
+from cagecap.core.rig import load_rig
+from cagecap.server.cli import main as cagecap
 
 from .conftest import REPO
 

@@ -9,12 +9,11 @@ from collections.abc import Callable
 import numpy as np
 import pytest
 import zmq
-
-from acquire import wire
-from acquire.backends import MemorySource
-from acquire.rig import Rig
-from acquire.worker import CaptureWorker
-from detect import Detector
+from cagecap.acquire.backends import MemorySource
+from cagecap.acquire.worker import CaptureWorker
+from cagecap.core import wire
+from cagecap.core.rig import Rig
+from cagecap.detect import Detector
 
 pytestmark = pytest.mark.timeout(30)
 

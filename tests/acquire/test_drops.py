@@ -9,13 +9,12 @@ from collections.abc import Callable
 import numpy as np
 import pytest
 import zmq
-
-from acquire import wire
-from acquire.backends import MemorySource
-from acquire.drops import DropCounter
-from acquire.rig import Rig
-from acquire.worker import CaptureWorker
-from detect import Detector
+from cagecap.acquire.backends import MemorySource
+from cagecap.acquire.drops import DropCounter
+from cagecap.acquire.worker import CaptureWorker
+from cagecap.core import wire
+from cagecap.core.rig import Rig
+from cagecap.detect import Detector
 
 from .conftest import truth_xy
 

@@ -9,14 +9,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 import zmq
-
-from acquire import wire
-from acquire.backends import open_source
-from acquire.rig import Rig, rig_from_dict
-from acquire.session import SessionWriter
-from acquire.worker import CaptureWorker
-from detect import Detector
-from detect.blobs import make_blobs
+from cagecap.acquire.backends import open_source
+from cagecap.acquire.worker import CaptureWorker
+from cagecap.core import wire
+from cagecap.core.blobs import make_blobs
+from cagecap.core.rig import Rig, rig_from_dict
+from cagecap.core.session import SessionWriter
+from cagecap.detect import Detector
 
 from .conftest import H, W, spot_image, truth_xy
 
@@ -54,7 +53,7 @@ def test_replays_exactly(tmp_path: Path, small_rig: Rig) -> None:
         got.append(f)
     src.close()
     assert [f.frame_number for f in got] == FRAMES
-    from acquire.session import SessionReader
+    from cagecap.core.session import SessionReader
 
     take = SessionReader(session).camera("m0")
     assert [f.device_timestamp_ns for f in got] == take.timestamps_ns.tolist()
@@ -124,7 +123,7 @@ def test_blobs_only_session_replays_recorded_blobs(tmp_path: Path, small_rig: Ri
 
 def test_colour_frames_round_trip_through_a_session(tmp_path: Path) -> None:
     """An RGBa8 camera is recorded as BGR PNG and replayed in RGBa8 again, pixel for pixel."""
-    from acquire.backends.base import storable
+    from cagecap.acquire.backends.base import storable
 
     rig = rig_from_dict({"name": "c", "fps": 50, "cameras": [
         {"id": "c0", "backend": "synthetic", "resolution": [W, H], "pixel_format": "RGBa8"}]})

@@ -9,10 +9,9 @@ from typing import Any
 
 import numpy as np
 import pytest
-
-from acquire.backends.genicam import GenICamSource
-from acquire.errors import AcquisitionError
-from acquire.rig import SyncConfig, rig_from_dict
+from cagecap.acquire.backends.genicam import GenICamSource
+from cagecap.core.errors import AcquisitionError
+from cagecap.core.rig import SyncConfig, rig_from_dict
 
 pytestmark = pytest.mark.timeout(30)
 

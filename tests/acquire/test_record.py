@@ -13,20 +13,19 @@ import time
 from collections.abc import Callable
 from pathlib import Path
 
+import cagecap.core.session as session_mod
 import cv2
 import numpy as np
 import pytest
 import zmq
-
-import acquire.session as session_mod
-from acquire import wire
-from acquire.backends import MemorySource
-from acquire.record import RecordJob, run_record
-from acquire.rig import Rig, load_rig
-from acquire.session import CameraRecorder, SessionReader, SessionWriter
-from acquire.worker import RECORD_COLUMNS, CaptureWorker
-from detect import Detector
-from server.cli import main as cagecap
+from cagecap.acquire.backends import MemorySource
+from cagecap.acquire.record import RecordJob, run_record
+from cagecap.acquire.worker import RECORD_COLUMNS, CaptureWorker
+from cagecap.core import wire
+from cagecap.core.rig import Rig, load_rig
+from cagecap.core.session import CameraRecorder, SessionReader, SessionWriter
+from cagecap.detect import Detector
+from cagecap.server.cli import main as cagecap
 
 from .conftest import REPO, viky_square_centre
 
@@ -107,7 +106,7 @@ def test_worker_killed_mid_recording_leaves_valid_session(tmp_path: Path, zctx: 
     sub.setsockopt(zmq.LINGER, 0)
     sub.setsockopt(zmq.SUBSCRIBE, b"stats")
     sport = sub.bind_to_random_port("tcp://127.0.0.1")
-    proc = subprocess.Popen([sys.executable, "-m", "server.cli", "worker", "--rig", VIKY, "--cameras", "red",
+    proc = subprocess.Popen([sys.executable, "-m", "cagecap.server.cli", "worker", "--rig", VIKY, "--cameras", "red",
                              "--sync", "freerun", "--connect", f"tcp://127.0.0.1:{bport}",
                              "--stats", f"tcp://127.0.0.1:{sport}", "--record", str(out)], env=ENV, cwd=REPO)
     try:
@@ -179,7 +178,7 @@ def test_cagecap_worker_streams_synthetic_camera(zctx: zmq.Context) -> None:
     pull = zctx.socket(zmq.PULL)
     pull.setsockopt(zmq.LINGER, 0)
     port = pull.bind_to_random_port("tcp://127.0.0.1")
-    proc = subprocess.Popen([sys.executable, "-m", "server.cli", "worker", "--rig", SYNTH, "--cameras", "cam3",
+    proc = subprocess.Popen([sys.executable, "-m", "cagecap.server.cli", "worker", "--rig", SYNTH, "--cameras", "cam3",
                              "--sync", "freerun", "--frames", "30", "--connect", f"tcp://127.0.0.1:{port}"],
                             env=ENV, cwd=REPO)
     try:

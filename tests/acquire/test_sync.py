@@ -10,13 +10,12 @@ from dataclasses import replace
 import numpy as np
 import pytest
 import zmq
-
-from acquire import wire
-from acquire.backends import MemorySource
-from acquire.backends.base import CapturedFrame, stamp
-from acquire.rig import Rig
-from acquire.trigger import EmulatedTriggerNumbering, TriggeredNumbering, TriggerSpec, run_trigger
-from acquire.worker import CaptureWorker
+from cagecap.acquire.backends import MemorySource
+from cagecap.acquire.backends.base import CapturedFrame, stamp
+from cagecap.acquire.trigger import EmulatedTriggerNumbering, TriggeredNumbering, TriggerSpec, run_trigger
+from cagecap.acquire.worker import CaptureWorker
+from cagecap.core import wire
+from cagecap.core.rig import Rig
 
 pytestmark = pytest.mark.timeout(60)
 
@@ -172,7 +171,7 @@ def _wait(cond: Callable[[], bool], timeout_s: float) -> bool:
 
 
 def test_sequence_numbering_never_repeats_after_restart() -> None:
-    from acquire.trigger import SequenceNumbering
+    from cagecap.acquire.trigger import SequenceNumbering
 
     num = SequenceNumbering(free_run=False)
     seqs = [0, 1, 2, 4, 0, 1, 3]  # a gap, then the device restarted its count

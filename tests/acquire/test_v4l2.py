@@ -5,10 +5,9 @@ from __future__ import annotations
 import cv2
 import numpy as np
 import pytest
-
-from acquire.backends.v4l2 import TimestampGapCounter, V4L2Source, capture_settings
-from acquire.errors import AcquisitionError
-from acquire.rig import SyncConfig, rig_from_dict
+from cagecap.acquire.backends.v4l2 import TimestampGapCounter, V4L2Source, capture_settings
+from cagecap.core.errors import AcquisitionError
+from cagecap.core.rig import SyncConfig, rig_from_dict
 
 pytestmark = pytest.mark.timeout(30)
 
@@ -121,7 +120,7 @@ def test_kernel_monotonic_timestamps_are_used_as_capture_time() -> None:
     assert f.capture_monotonic_ns == f.device_timestamp_ns
     assert 25e6 < f.host_monotonic_ns - f.capture_monotonic_ns < 1e9
     # an emulated trigger that arrived 10 ms ago must not claim a frame captured 30 ms ago
-    from acquire.trigger import EmulatedTriggerNumbering
+    from cagecap.acquire.trigger import EmulatedTriggerNumbering
 
     num = EmulatedTriggerNumbering(fps=30.0)
     num.arrived(0, f.host_monotonic_ns - 10_000_000)

@@ -9,10 +9,9 @@ import cv2
 import numpy as np
 import pytest
 import zmq
-
-from acquire import wire
-from acquire.rig import load_rig
-from acquire.worker import WorkerSpec, build_worker
+from cagecap.acquire.worker import WorkerSpec, build_worker
+from cagecap.core import wire
+from cagecap.core.rig import load_rig
 
 from .conftest import REPO, viky_square_centre
 
@@ -74,8 +73,8 @@ def test_viky_worker_streams_the_moving_square(zctx: zmq.Context) -> None:
 
 
 def test_viky_genicam_settings_and_errors() -> None:
-    from acquire.backends.genicam import GenICamSource
-    from acquire.errors import AcquisitionError
+    from cagecap.acquire.backends.genicam import GenICamSource
+    from cagecap.core.errors import AcquisitionError
 
     rig = load_rig(VIKY)
     cam = rig.cameras[0]

@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-
-from detect import BLOB_DTYPE, Detector
+from cagecap.core.blobs import BLOB_DTYPE
+from cagecap.detect import Detector
 
 W, H = 320, 256
 FORMATS = ["Mono8", "Mono10", "Mono12", "Mono16", "RGB8", "BGRa8", "BayerRG8"]

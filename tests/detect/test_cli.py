@@ -10,10 +10,9 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
-
-from acquire.rig import rig_from_dict
-from acquire.session import SessionReader, SessionWriter
-from server.cli import main
+from cagecap.core.rig import rig_from_dict
+from cagecap.core.session import SessionReader, SessionWriter
+from cagecap.server.cli import main
 
 W, H = 160, 128
 REPO = Path(__file__).resolve().parents[2]
@@ -103,7 +102,7 @@ def test_pick_colour_learn_automask_and_bad_arguments(session, tmp_path, capsys)
 def test_cagecap_detect_as_a_real_process(session, tmp_path):
     out = tmp_path / "p.csv"
     env = {**os.environ, "PYTHONPATH": str(REPO)}
-    res = subprocess.run([sys.executable, "-m", "server.cli", "detect", str(session), "--camera", "ir",
+    res = subprocess.run([sys.executable, "-m", "cagecap.server.cli", "detect", str(session), "--camera", "ir",
                           "--csv", str(out)], capture_output=True, text=True, env=env, cwd=REPO, timeout=120)
     assert res.returncode == 0, res.stderr
     assert _read_csv(out).shape == (18, 8)

@@ -5,8 +5,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 import pytest
-
-from detect import Detector, pick_colour
+from cagecap.detect import Detector, pick_colour
 
 W, H = 480, 360
 ORANGE = np.array([245.0, 115.0, 20.0])  # RGB of a table-tennis ball under full light

@@ -4,10 +4,9 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-
-from acquire.errors import ConfigError, DetectionError
-from acquire.rig import rig_from_dict
-from detect import Detector, DetectorConfig
+from cagecap.core.errors import ConfigError, DetectionError
+from cagecap.core.rig import rig_from_dict
+from cagecap.detect import Detector, DetectorConfig
 
 W, H = 160, 128
 

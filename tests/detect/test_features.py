@@ -3,8 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
-
-from detect import Detector
+from cagecap.detect import Detector
 
 W, H = 320, 256
 

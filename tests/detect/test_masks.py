@@ -3,8 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
-
-from detect import Detector
+from cagecap.detect import Detector
 
 W, H = 320, 256
 REFLECTIONS = np.array([[40.4, 40.2], [250.7, 60.3], [100.2, 200.8], [300.5, 230.1]])

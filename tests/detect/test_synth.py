@@ -3,10 +3,9 @@
 from __future__ import annotations
 
 import numpy as np
-
-from acquire.rig import load_rig
-from acquire.synth.take import SyntheticTake
-from detect import Detector
+from cagecap.core.rig import load_rig
+from cagecap.detect import Detector
+from cagecap.synth.take import SyntheticTake
 
 
 def _isolated(uv: np.ndarray, others: np.ndarray, w: int, h: int, sep: float = 14.0) -> np.ndarray:

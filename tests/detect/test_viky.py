@@ -19,7 +19,7 @@ import json, os, sys
 import numpy as np
 import genicam
 from harvesters.core import Harvester
-from detect import Detector
+from cagecap.detect import Detector
 
 cfg = json.loads(sys.argv[1])
 h = Harvester()

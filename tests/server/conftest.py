@@ -6,9 +6,9 @@ from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import pytest
+from cagecap.server.controller import ServerConfig
+from cagecap.server.pipeline import PipelineEndpoints
 
-from server.controller import ServerConfig
-from server.pipeline import PipelineEndpoints
 from tests.server.fakes import FakeWorker
 
 

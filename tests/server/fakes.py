@@ -16,9 +16,8 @@ from collections import deque
 import cv2
 import numpy as np
 import zmq
-
-from acquire import wire
-from detect.blobs import make_blobs
+from cagecap.core import wire
+from cagecap.core.blobs import make_blobs
 
 
 class FakeWorker:

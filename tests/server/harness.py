@@ -11,10 +11,10 @@ from contextlib import contextmanager
 
 import httpx
 import uvicorn
+from cagecap.server.app import create_app
+from cagecap.server.controller import Controller, ServerConfig
+from cagecap.server.security import TokenPolicy
 
-from server.app import create_app
-from server.controller import Controller, ServerConfig
-from server.security import TokenPolicy
 from tests.conftest import free_port
 
 

@@ -133,8 +133,8 @@ def test_preview_has_blobs_drawn_and_detector_is_forwarded(offline_config, fake_
 def test_scene_json_markers_labels_and_skeleton():
     from types import SimpleNamespace
 
-    from acquire import wire
-    from server.controller import scene_to_json
+    from cagecap.core import wire
+    from cagecap.server.controller import scene_to_json
 
     xyz = np.array([[0.0, 0.0, 1000.0], [np.nan, 0.0, 0.0], [100.0, 200.0, 300.0]])
     msg = SimpleNamespace(frame=7, xyz=xyz, ids=np.array([4, 5, 6]), labels=(),
@@ -150,8 +150,8 @@ def test_scene_json_markers_labels_and_skeleton():
 
 
 def test_recordings_listing(offline_config):
-    from acquire.rig import load_rig
-    from acquire.session import SessionWriter
+    from cagecap.core.rig import load_rig
+    from cagecap.core.session import SessionWriter
 
     root = offline_config.sessions_dir
     rig = load_rig("synthetic-8cam")
@@ -186,7 +186,7 @@ def test_recording_needs_local_workers(offline_config):
 def test_actor_model_goes_to_the_tracker(tmp_path, offline_config):
     from dataclasses import replace
 
-    from server.controller import Controller
+    from cagecap.server.controller import Controller
 
     model = tmp_path / "actor.yaml"
     model.write_text("# an actor model\n")
@@ -197,7 +197,7 @@ def test_actor_model_goes_to_the_tracker(tmp_path, offline_config):
         assert "--trigger" in ctl.pipeline.worker_spec("cam0", None).argv  # software sync
     finally:
         ctl.close()
-    from acquire.errors import ConfigError
+    from cagecap.core.errors import ConfigError
 
     with pytest.raises(ConfigError, match="no such file"):
         Controller(replace(offline_config, model=str(tmp_path / "missing.yaml")))

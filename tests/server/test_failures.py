@@ -6,8 +6,8 @@ from __future__ import annotations
 from pathlib import Path
 
 import yaml
+from cagecap.server.controller import ServerConfig
 
-from server.controller import ServerConfig
 from tests.conftest import RIG_CONFIGS
 from tests.server.harness import client, running_server, wait_for
 

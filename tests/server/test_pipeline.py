@@ -16,9 +16,9 @@ import signal
 from pathlib import Path
 
 import yaml
+from cagecap.core.rig import load_rig
+from cagecap.server.controller import ServerConfig
 
-from acquire.rig import load_rig
-from server.controller import ServerConfig
 from tests.conftest import RIG_CONFIGS
 from tests.server.harness import CHROMIUM, chromium_page, client, running_server, wait_for
 

@@ -14,8 +14,8 @@ import httpx
 import pytest
 import websockets.exceptions
 import websockets.sync.client
+from cagecap.server.security import TokenPolicy, is_loopback
 
-from server.security import TokenPolicy, is_loopback
 from tests.conftest import REPO
 from tests.server.harness import client, running_server, stop_process, wait_for
 
@@ -85,7 +85,7 @@ def test_loopback_without_token_is_open(offline_config):
 def test_serve_on_all_interfaces_generates_and_prints_a_token(tmp_path: Path):
     """`cagecap serve --host 0.0.0.0` without --token: a token is generated, printed and enforced."""
     env = dict(os.environ, PYTHONPATH=str(REPO))
-    proc = subprocess.Popen([sys.executable, "-m", "server.cli", "serve", "--rig", "synthetic-8cam", "--host",
+    proc = subprocess.Popen([sys.executable, "-m", "cagecap.server.cli", "serve", "--rig", "synthetic-8cam", "--host",
                              "0.0.0.0", "--port", "0", "--no-launch", "--sessions", str(tmp_path / "s"),
                              "--run-dir", str(tmp_path / "r")], cwd=tmp_path, env=env,
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)

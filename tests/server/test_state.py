@@ -3,8 +3,7 @@
 from __future__ import annotations
 
 import pytest
-
-from server.state import SessionInfo, SessionMachine, SessionState, TransitionError
+from cagecap.server.state import SessionInfo, SessionMachine, SessionState, TransitionError
 
 
 def info(name: str = "t1", record: bool = False) -> SessionInfo:

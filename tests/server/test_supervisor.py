@@ -6,7 +6,8 @@ import signal
 import sys
 import time
 
-from server.supervisor import ProcessSpec, Supervisor
+from cagecap.server.supervisor import ProcessSpec, Supervisor
+
 from tests.server.harness import wait_for
 
 CRASHER = "import sys, time; print('up', flush=True); time.sleep(0.3); print('boom', flush=True); sys.exit(3)"

@@ -6,9 +6,8 @@ from collections.abc import Sequence
 
 import numpy as np
 import pytest
-
-from acquire.geometry import CameraModel
-from acquire.rig import Rig, load_rig, rig_from_dict
+from cagecap.core.geometry import CameraModel
+from cagecap.core.rig import Rig, load_rig, rig_from_dict
 
 K = [[1000.0, 0, 639.5], [0, 1000.0, 511.5], [0, 0, 1]]
 

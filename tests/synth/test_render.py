@@ -4,9 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-
-from acquire.synth import SyntheticTake
-from acquire.synth.render import FrameRenderer, RenderOptions
+from cagecap.synth import SyntheticTake
+from cagecap.synth.render import FrameRenderer, RenderOptions
 
 
 def _centroid(img: np.ndarray, x0: int, y0: int, x1: int, y1: int, background: float = 0.0) -> np.ndarray:

@@ -9,12 +9,11 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
-
-from acquire.errors import ConfigError
-from acquire.rig import load_rig, rig_from_dict
-from acquire.session import SessionReader
-from acquire.synth import SyntheticTake, load_actor, load_truth, truth_of, write_session
-from track.skeleton import load_skeleton
+from cagecap.core.errors import ConfigError
+from cagecap.core.rig import load_rig, rig_from_dict
+from cagecap.core.session import SessionReader
+from cagecap.synth import SyntheticTake, load_actor, load_truth, truth_of, write_session
+from cagecap.track.skeleton import load_skeleton
 
 
 @pytest.fixture(scope="module")
@@ -140,8 +139,8 @@ def cagecap(argv: list[str]) -> int:
     (so that another package's half-written command cannot break this test)."""
     import argparse
 
-    from acquire.errors import CagecapError
-    from acquire.synth import cli
+    from cagecap.core.errors import CagecapError
+    from cagecap.synth import cli
 
     parser = argparse.ArgumentParser(prog="cagecap")
     cli.register(parser.add_subparsers(dest="command"))

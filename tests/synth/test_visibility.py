@@ -3,9 +3,8 @@
 from __future__ import annotations
 
 import numpy as np
-
-from acquire.synth import SyntheticTake
-from acquire.synth.visibility import point_segment_distance, segment_segment_distance
+from cagecap.synth import SyntheticTake
+from cagecap.synth.visibility import point_segment_distance, segment_segment_distance
 
 FRONT = ("STRN", "CLAV", "LASI", "RASI")
 BACK = ("T10", "RBAK", "LPSI", "RPSI", "C7")

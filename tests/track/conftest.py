@@ -11,9 +11,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-
-from acquire.geometry import CameraModel
-from acquire.rig import load_rig
+from cagecap.core.geometry import CameraModel
+from cagecap.core.rig import load_rig
 
 
 @dataclass

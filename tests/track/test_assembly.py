@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import math
 
-from acquire.wire import BlobPacket
-from track.assembly import FrameAssembler
+from cagecap.core.wire import BlobPacket
+from cagecap.track.assembly import FrameAssembler
 
 MS = 1_000_000
 

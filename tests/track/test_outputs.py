@@ -4,8 +4,7 @@ from __future__ import annotations
 
 import ezc3d
 import numpy as np
-
-from track.outputs import CSV_HEADER, MarkerRecording, timing_summary
+from cagecap.track.outputs import CSV_HEADER, MarkerRecording, timing_summary
 
 
 def test_csv_and_c3d_round_trip(tmp_path):

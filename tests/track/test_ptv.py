@@ -3,8 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
-
-from track.ptv import greedy_assign, match, predict, roll
+from cagecap.track.ptv import greedy_assign, match, predict, roll
 
 
 def test_prediction_is_exact_for_constant_acceleration():

@@ -4,12 +4,11 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-
-from acquire import _validate as v
-from acquire.errors import ConfigError
-from acquire.rig import load_rig, rig_from_dict
-from track.config import TrackerConfig, validate_tracker
-from track.reconstruct import CameraSet, reconstruct
+from cagecap.core import validation as v
+from cagecap.core.errors import ConfigError
+from cagecap.core.rig import load_rig, rig_from_dict
+from cagecap.track.config import TrackerConfig, validate_tracker
+from cagecap.track.reconstruct import CameraSet, reconstruct
 
 from .conftest import walking_take
 

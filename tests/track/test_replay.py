@@ -7,10 +7,9 @@ import json
 import ezc3d
 import numpy as np
 import pytest
-
-from acquire.rig import load_rig
-from acquire.synth import SyntheticTake, load_truth, write_session
-from server.cli import main as cagecap
+from cagecap.core.rig import load_rig
+from cagecap.server.cli import main as cagecap
+from cagecap.synth import SyntheticTake, load_truth, write_session
 
 N_FRAMES = 120
 

@@ -6,12 +6,12 @@ import time
 
 import numpy as np
 import pytest
+from cagecap.core import wire
+from cagecap.core.blobs import make_blobs
+from cagecap.core.rig import load_rig, save_rig
+from cagecap.track.tracker import TrackerSpec
 
-from acquire import wire
-from acquire.rig import load_rig, save_rig
-from detect.blobs import make_blobs
 from tests.conftest import live_tracker
-from track.tracker import TrackerSpec
 
 from .conftest import walking_take
 

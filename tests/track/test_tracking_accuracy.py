@@ -8,13 +8,12 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-
-from acquire.rig import load_rig
-from acquire.synth import SyntheticTake
-from detect.blobs import blobs_xy
-from track.config import TrackerConfig
-from track.reconstruct import CameraSet, FrameBlobs
-from track.tracking import FLAG_NEW, FLAG_PREDICTED, Tracker
+from cagecap.core.blobs import blobs_xy
+from cagecap.core.rig import load_rig
+from cagecap.synth import SyntheticTake
+from cagecap.track.config import TrackerConfig
+from cagecap.track.reconstruct import CameraSet, FrameBlobs
+from cagecap.track.tracking import FLAG_NEW, FLAG_PREDICTED, Tracker
 
 from .conftest import Take, evaluate, walking_take
 

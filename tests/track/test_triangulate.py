@@ -4,9 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-
-from acquire.geometry import CameraModel, skew
-from track.triangulate import (
+from cagecap.core.geometry import CameraModel, skew
+from cagecap.track.triangulate import (
     dlt,
     dlt_gn_errors,
     dlt_inhomogeneous,

@@ -10,15 +10,21 @@ The command line is ``cagecap calibrate intrinsics|extrinsics|wand`` (track.cali
 conventions are in docs/calibration.md.
 """
 
-from .boards import Board, BoardView, parse_board
-from .bundle import BundleOptions, BundleResult, bundle_adjust
-from .camfile import read_camera_file, write_camera_file
-from .extrinsics import CameraViews, ExtrinsicsResult, calibrate_extrinsics, view_key
-from .intrinsics import IntrinsicsOptions, IntrinsicsResult, calibrate_intrinsics, detect_views
-from .origin import default_transform, floor_board_transform, lframe_transform, transform_cameras
-from .sources import iter_images
-from .wand import WandFinder, WandSpec, find_wand
-from .wand_calib import CameraReport, WandCalibration, WandOptions, calibrate_wand, load_wand_observations
+from cagecap.track.calib.boards import Board, BoardView, parse_board
+from cagecap.track.calib.bundle import BundleOptions, BundleResult, bundle_adjust
+from cagecap.track.calib.camfile import read_camera_file, write_camera_file
+from cagecap.track.calib.extrinsics import CameraViews, ExtrinsicsResult, calibrate_extrinsics, view_key
+from cagecap.track.calib.intrinsics import IntrinsicsOptions, IntrinsicsResult, calibrate_intrinsics, detect_views
+from cagecap.track.calib.origin import default_transform, floor_board_transform, lframe_transform, transform_cameras
+from cagecap.track.calib.sources import iter_images
+from cagecap.track.calib.wand import WandFinder, WandSpec, find_wand
+from cagecap.track.calib.wand_calib import (
+    CameraReport,
+    WandCalibration,
+    WandOptions,
+    calibrate_wand,
+    load_wand_observations,
+)
 
 __all__ = [
     "Board", "BoardView", "BundleOptions", "BundleResult", "CameraReport", "CameraViews", "ExtrinsicsResult",

@@ -18,8 +18,7 @@ from typing import Any
 
 import cv2
 import numpy as np
-
-from acquire.errors import CalibrationError
+from cagecap.core.errors import CalibrationError
 
 _SUBPIX_CRITERIA = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_MAX_ITER, 50, 1e-4)
 

@@ -17,14 +17,12 @@ import time
 from dataclasses import dataclass
 
 import numpy as np
+from cagecap.core.geometry import CameraModel, rodrigues_inv
+from cagecap.track.calib.projection import single_blas_thread
+from cagecap.track.calib.wand import WandSpec
+from cagecap.track.calib.wand_problem import N_INTR, WandProblem, frame_basis
 from scipy.optimize import least_squares
 from tqdm import tqdm
-
-from acquire.geometry import CameraModel, rodrigues_inv
-
-from .projection import single_blas_thread
-from .wand import WandSpec
-from .wand_problem import N_INTR, WandProblem, frame_basis
 
 
 @dataclass(frozen=True)

@@ -30,9 +30,8 @@ from typing import Any
 
 import numpy as np
 import yaml
-
-from acquire.errors import CagecapError, CalibrationError
-from acquire.geometry import CameraModel
+from cagecap.core.errors import CagecapError, CalibrationError
+from cagecap.core.geometry import CameraModel
 
 CAMERA_FORMAT = "cagecap.camera"
 
@@ -94,7 +93,7 @@ def read_camera_file(path: str | Path) -> CameraModel:
     except OSError as exc:
         raise CalibrationError(f"{p}: cannot read: {exc.strerror}") from exc
     if text.lstrip().startswith("%YAML") or p.suffix.lower() == ".xml":
-        from acquire.calib_io import read_opencv
+        from cagecap.core.calib_io import read_opencv
 
         try:
             cam, size = read_opencv(p)

@@ -12,20 +12,18 @@ from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
-
-from acquire.errors import CalibrationError
-from acquire.geometry import CameraModel
-from acquire.rig import CameraConfig, Rig, load_rig, save_rig
-
-from . import report as rp
-from .boards import parse_board
-from .bundle import BundleOptions
-from .camfile import provenance, provenance_header, read_camera_file, write_camera_file
-from .extrinsics import CameraViews, calibrate_extrinsics, view_key
-from .intrinsics import DIST_MODELS, IntrinsicsOptions, calibrate_intrinsics, detect_views
-from .sources import expand_inputs, iter_images
-from .wand import WandSpec
-from .wand_calib import WandOptions, calibrate_wand, load_wand_observations
+from cagecap.core.errors import CalibrationError
+from cagecap.core.geometry import CameraModel
+from cagecap.core.rig import CameraConfig, Rig, load_rig, save_rig
+from cagecap.track.calib import report as rp
+from cagecap.track.calib.boards import parse_board
+from cagecap.track.calib.bundle import BundleOptions
+from cagecap.track.calib.camfile import provenance, provenance_header, read_camera_file, write_camera_file
+from cagecap.track.calib.extrinsics import CameraViews, calibrate_extrinsics, view_key
+from cagecap.track.calib.intrinsics import DIST_MODELS, IntrinsicsOptions, calibrate_intrinsics, detect_views
+from cagecap.track.calib.sources import expand_inputs, iter_images
+from cagecap.track.calib.wand import WandSpec
+from cagecap.track.calib.wand_calib import WandOptions, calibrate_wand, load_wand_observations
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -269,7 +267,7 @@ def _points(spec: str) -> np.ndarray:
 
 
 def _wand(args: argparse.Namespace) -> int:
-    from .wand_world import place_world, wand_report
+    from cagecap.track.calib.wand_world import place_world, wand_report
 
     spec = WandSpec.from_args(args.wand_mm, args.markers, args.middle_mm)
     opt = WandOptions(spec=spec, bundle=BundleOptions(refine_intrinsics=args.refine_intrinsics,

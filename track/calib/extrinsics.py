@@ -21,13 +21,11 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+from cagecap.core.errors import CalibrationError
+from cagecap.core.geometry import CameraModel, rodrigues, rodrigues_inv
+from cagecap.track.calib.boards import BoardView
+from cagecap.track.calib.projection import block_sparsity, project_obs, rodrigues_batch, single_blas_thread
 from scipy.optimize import least_squares
-
-from acquire.errors import CalibrationError
-from acquire.geometry import CameraModel, rodrigues, rodrigues_inv
-
-from .boards import BoardView
-from .projection import block_sparsity, project_obs, rodrigues_batch, single_blas_thread
 
 # up to this many unknowns the refinement takes dense exact trust-region steps (few iterations);
 # above it the sparse pattern with lsmr keeps memory and time linear in the views

@@ -13,13 +13,11 @@ from dataclasses import dataclass, field
 
 import cv2
 import numpy as np
+from cagecap.core.errors import CalibrationError
+from cagecap.core.geometry import CameraModel
+from cagecap.track.calib.boards import Board, BoardView
+from cagecap.track.calib.sources import image_size
 from tqdm import tqdm
-
-from acquire.errors import CalibrationError
-from acquire.geometry import CameraModel
-
-from .boards import Board, BoardView
-from .sources import image_size
 
 # name -> (OpenCV flags, number of coefficients written)
 DIST_MODELS: dict[str, tuple[int, int]] = {

@@ -22,14 +22,12 @@ from __future__ import annotations
 import itertools
 
 import numpy as np
+from cagecap.core.errors import CalibrationError
+from cagecap.core.geometry import CameraModel, fundamental_matrix, rodrigues_inv
+from cagecap.track.calib.boards import Board
+from cagecap.track.calib.extrinsics import TOWARD_CAMERAS, board_pose
+from cagecap.track.calib.wand_init import triangulate
 from scipy.optimize import linear_sum_assignment
-
-from acquire.errors import CalibrationError
-from acquire.geometry import CameraModel, fundamental_matrix, rodrigues_inv
-
-from .boards import Board
-from .extrinsics import TOWARD_CAMERAS, board_pose
-from .wand_init import triangulate
 
 DEFAULT_LFRAME_MM = ((0.0, 0.0, 0.0), (400.0, 0.0, 0.0), (800.0, 0.0, 0.0), (0.0, 600.0, 0.0))
 

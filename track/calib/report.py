@@ -13,8 +13,7 @@ from pathlib import Path
 
 import cv2
 import numpy as np
-
-from acquire.errors import CalibrationError
+from cagecap.core.errors import CalibrationError
 
 WHITE = (255, 255, 255)
 BLACK = (0, 0, 0)

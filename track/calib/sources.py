@@ -14,8 +14,7 @@ from pathlib import Path
 
 import cv2
 import numpy as np
-
-from acquire.errors import CagecapError, CalibrationError
+from cagecap.core.errors import CagecapError, CalibrationError
 
 VIDEO_SUFFIXES = (".avi", ".mp4", ".mkv", ".mov", ".mjpg", ".mjpeg", ".webm", ".m4v")
 
@@ -78,7 +77,7 @@ def _video_images(path: Path, step: int) -> Iterator[tuple[str, np.ndarray]]:
 
 
 def _session_images(folder: Path, step: int) -> Iterator[tuple[str, np.ndarray]]:
-    from acquire.session import SessionReader
+    from cagecap.core.session import SessionReader
 
     try:
         take = SessionReader(folder.parent).camera(folder.name)

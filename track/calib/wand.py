@@ -17,9 +17,8 @@ import itertools
 from dataclasses import dataclass
 
 import numpy as np
-
-from acquire.errors import CalibrationError
-from acquire.geometry import CameraModel
+from cagecap.core.errors import CalibrationError
+from cagecap.core.geometry import CameraModel
 
 
 @dataclass(frozen=True)

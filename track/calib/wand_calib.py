@@ -12,17 +12,15 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+from cagecap.core.blobs import blobs_xy
+from cagecap.core.errors import CagecapError, CalibrationError
+from cagecap.core.geometry import CameraModel
+from cagecap.core.rig import Rig
+from cagecap.core.session import CameraTake, SessionReader
+from cagecap.track.calib.bundle import BundleOptions, BundleResult, bundle_adjust
+from cagecap.track.calib.wand import WandFinder, WandSpec, find_wand
+from cagecap.track.calib.wand_init import initialise, normalise, triangulate
 from tqdm import tqdm
-
-from acquire.errors import CagecapError, CalibrationError
-from acquire.geometry import CameraModel
-from acquire.rig import Rig
-from acquire.session import CameraTake, SessionReader
-from detect.blobs import blobs_xy
-
-from .bundle import BundleOptions, BundleResult, bundle_adjust
-from .wand import WandFinder, WandSpec, find_wand
-from .wand_init import initialise, normalise, triangulate
 
 
 @dataclass(frozen=True)
@@ -74,7 +72,7 @@ def _take_blobs(reader: SessionReader, cam_id: str, progress: bool) -> dict[int,
         return take.blobs()
     if not take.has_images:
         raise CalibrationError(f"camera {cam_id}: {take.folder} has neither blobs.csv nor images to detect from")
-    from detect.detector import Detector
+    from cagecap.detect.detector import Detector
 
     det = Detector.from_camera(reader.rig.camera(cam_id), base_dir=reader.path)
     out = {}

@@ -18,11 +18,9 @@ from dataclasses import dataclass
 
 import cv2
 import numpy as np
-
-from acquire.errors import CalibrationError
-from acquire.geometry import CameraModel, rodrigues
-
-from .wand import WandSpec
+from cagecap.core.errors import CalibrationError
+from cagecap.core.geometry import CameraModel, rodrigues
+from cagecap.track.calib.wand import WandSpec
 
 
 @dataclass

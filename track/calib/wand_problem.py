@@ -11,11 +11,9 @@ is one contiguous slice: projection is one matrix product per camera, not a gath
 from __future__ import annotations
 
 import numpy as np
+from cagecap.core.geometry import rodrigues
+from cagecap.track.calib.projection import distort, project_camera_jac, right_jacobian_so3
 from scipy.sparse import csr_matrix
-
-from acquire.geometry import rodrigues
-
-from .projection import distort, project_camera_jac, right_jacobian_so3
 
 N_INTR = 5  # focal scale, cx, cy, k1, k2 (deltas)
 

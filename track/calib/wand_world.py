@@ -6,16 +6,14 @@ import argparse
 
 import cv2
 import numpy as np
-
-from acquire.errors import CagecapError, CalibrationError
-from acquire.geometry import CameraModel
-from acquire.session import SessionReader
-from detect.blobs import blobs_xy
-
-from . import report as rp
-from .boards import parse_board
-from .origin import default_transform, floor_board_transform, lframe_transform, transform_cameras
-from .wand_calib import WandCalibration
+from cagecap.core.blobs import blobs_xy
+from cagecap.core.errors import CagecapError, CalibrationError
+from cagecap.core.geometry import CameraModel
+from cagecap.core.session import SessionReader
+from cagecap.track.calib import report as rp
+from cagecap.track.calib.boards import parse_board
+from cagecap.track.calib.origin import default_transform, floor_board_transform, lframe_transform, transform_cameras
+from cagecap.track.calib.wand_calib import WandCalibration
 
 
 def place_world(cal: WandCalibration, args: argparse.Namespace, lframe_mm: np.ndarray

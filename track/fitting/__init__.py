@@ -11,7 +11,7 @@ Building blocks: segment_markers (segmentation.py), associate (association.py), 
 (local.py), solve_points / fit_distances / fit_all_frames (globalfit.py), Kinematics (kinematics.py).
 """
 
-from .build import BuildConfig, BuildResult, build_model
-from .model import ActorModel, load_model, model_from_dict
+from cagecap.track.fitting.build import BuildConfig, BuildResult, build_model
+from cagecap.track.fitting.model import ActorModel, load_model, model_from_dict
 
 __all__ = ["ActorModel", "BuildConfig", "BuildResult", "build_model", "load_model", "model_from_dict"]

@@ -26,11 +26,10 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
+from cagecap.track.fitting.globalfit import SolveConfig, solve_points
+from cagecap.track.fitting.kinematics import Kinematics
+from cagecap.track.fitting.model import ActorModel
 from scipy.optimize import linear_sum_assignment
-
-from .globalfit import SolveConfig, solve_points
-from .kinematics import Kinematics
-from .model import ActorModel
 
 SRC_MISSING = 0      # no position
 SRC_TRACKED = 1      # a tracker point (its id bound to this marker)

@@ -21,10 +21,9 @@ from typing import Any
 
 import numpy as np
 import yaml
+from cagecap.core.errors import ConfigError
+from cagecap.track.skeleton import Skeleton
 from scipy.optimize import linear_sum_assignment
-
-from acquire.errors import ConfigError
-from track.skeleton import Skeleton
 
 _YAWS = 48
 _TRUNC_MM = 40.0

@@ -26,17 +26,15 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
-
-from acquire.errors import TrackingError
-from track.skeleton import Skeleton, default_human
-
-from .association import Association, apply_mapping, associate
-from .globalfit import SolveConfig, fit_all_frames, fit_distances, solve_points
-from .kinematics import Kinematics
-from .local import JointSpec, LocalResult, local_joints
-from .model import ActorModel, body_from_markers
-from .segmentation import Segmentation, SegmentationConfig, segment_markers, stitch_fragments
-from .stitching import StitchConfig, clean_trajectories
+from cagecap.core.errors import TrackingError
+from cagecap.track.fitting.association import Association, apply_mapping, associate
+from cagecap.track.fitting.globalfit import SolveConfig, fit_all_frames, fit_distances, solve_points
+from cagecap.track.fitting.kinematics import Kinematics
+from cagecap.track.fitting.local import JointSpec, LocalResult, local_joints
+from cagecap.track.fitting.model import ActorModel, body_from_markers
+from cagecap.track.fitting.segmentation import Segmentation, SegmentationConfig, segment_markers, stitch_fragments
+from cagecap.track.fitting.stitching import StitchConfig, clean_trajectories
+from cagecap.track.skeleton import Skeleton, default_human
 
 _TWIST_PRIOR = 20.0  # mm/rad
 

@@ -15,10 +15,8 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
-
-from track.skeleton import Skeleton
-
-from .kinematics import Kinematics
+from cagecap.track.fitting.kinematics import Kinematics
+from cagecap.track.skeleton import Skeleton
 
 # Z-up world -> Y-up BVH: (x, y, z) -> (x, z, -y)
 _C = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.0, -1.0, 0.0]])

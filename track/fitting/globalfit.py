@@ -20,10 +20,9 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from cagecap.track.fitting.kinematics import Kinematics
 from scipy import sparse
 from scipy.optimize import least_squares
-
-from .kinematics import Kinematics
 
 _MU0 = 1e-3
 

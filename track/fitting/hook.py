@@ -17,10 +17,9 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-
-from .aided import SRC_ESTIMATED, SRC_MONOCULAR, SRC_TRACKED, AidedConfig, ModelAidedTracker
-from .bvh import write_bvh
-from .model import ActorModel, load_model
+from cagecap.track.fitting.aided import SRC_ESTIMATED, SRC_MONOCULAR, SRC_TRACKED, AidedConfig, ModelAidedTracker
+from cagecap.track.fitting.bvh import write_bvh
+from cagecap.track.fitting.model import ActorModel, load_model
 
 MODEL_ID_BASE = 1_000_000  # ids of model markers in published frames (tracker ids stay below)
 _FLAG_PREDICTED = 1 << 0   # track.tracking.FLAG_PREDICTED: not written to markers.csv

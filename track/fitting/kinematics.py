@@ -13,8 +13,7 @@ Not here: the solvers (globalfit.py).
 from __future__ import annotations
 
 import numpy as np
-
-from track.skeleton import Skeleton
+from cagecap.track.skeleton import Skeleton
 
 _AXIS = {"x": 0, "y": 1, "z": 2}
 

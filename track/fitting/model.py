@@ -18,10 +18,9 @@ from typing import Any
 
 import numpy as np
 import yaml
-
-from acquire._validate import read_yaml
-from acquire.errors import ConfigError
-from track.skeleton import Skeleton, skeleton_from_dict
+from cagecap.core.errors import ConfigError
+from cagecap.core.validation import read_yaml
+from cagecap.track.skeleton import Skeleton, skeleton_from_dict
 
 MODEL_FORMAT = "cagecap.actor"
 MODEL_VERSION = 1

@@ -14,10 +14,9 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from cagecap.core.errors import TrackingError
 from scipy.cluster.hierarchy import fcluster, linkage
 from scipy.spatial.distance import squareform
-
-from acquire.errors import TrackingError
 
 _UNLINKABLE = 1e9  # dissimilarity of pairs that are never seen together
 

@@ -1,0 +1,320 @@
+"""The recorded session folder (a fixed contract, see architecture.md and docs/formats.md).
+
+``SessionWriter`` writes it so that a killed process leaves every frame up to the last flush
+readable: images are written to a temporary name and renamed, and a frame's row in frames.csv
+is appended only after its image (and blobs) exist.  ``SessionReader`` opens any folder in the
+format, also one written by another program, and tolerates a truncated last line.
+"""
+
+from __future__ import annotations
+
+import errno
+import io
+import json
+import os
+from collections.abc import Iterator, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from cagecap.core.blobs import BLOB_CSV_HEADER, BLOB_DTYPE, BLOB_FIELDS, empty_blobs
+from cagecap.core.errors import SessionError
+from cagecap.core.rig import Rig, dump_rig, load_rig
+
+SESSION_FORMAT = "cagecap.session"
+SESSION_VERSION = 1
+
+
+def frame_name(frame: int) -> str:
+    return f"{frame:06d}.png"
+
+
+class CameraRecorder:
+    """Appends one camera's frames, frames.csv rows and blobs.csv rows."""
+
+    def __init__(self, folder: Path, extra_columns: Sequence[str] = (), write_images: bool = True,
+                 write_blobs: bool = True, flush_every: int = 1):
+        self.folder = folder
+        self.write_images = write_images
+        self.write_blobs = write_blobs
+        self.extra_columns = tuple(extra_columns)
+        self.flush_every = max(1, int(flush_every))
+        folder.mkdir(parents=True, exist_ok=True)
+        if write_images:
+            (folder / "frames").mkdir(exist_ok=True)
+        self._frames = open(folder / "frames.csv", "w", buffering=1 << 16)  # noqa: SIM115
+        self._frames.write(",".join(("frame", "timestamp_ns") + self.extra_columns) + "\n")
+        self._blobs = None
+        if write_blobs:
+            self._blobs = open(folder / "blobs.csv", "w", buffering=1 << 16)  # noqa: SIM115
+            self._blobs.write(BLOB_CSV_HEADER + "\n")
+        self._pending = 0
+        self.frames_written = 0
+        self._flush()
+
+    def write(self, frame: int, timestamp_ns: int, image: np.ndarray | None = None,
+              blobs: np.ndarray | None = None, extra: Sequence[Any] = ()) -> None:
+        try:
+            if self.write_images and image is not None:
+                _write_png(self.folder / "frames" / frame_name(frame), image)
+            if self._blobs is not None and blobs is not None and blobs.size:
+                self._blobs.write(_blob_rows(frame, blobs))
+            row = [str(int(frame)), str(int(timestamp_ns))] + [_fmt(x) for x in extra]
+            self._frames.write(",".join(row) + "\n")
+        except OSError as exc:
+            if exc.errno == errno.ENOSPC:
+                raise SessionError(f"{self.folder}: disk full at frame {frame}; recording stopped, "
+                                   f"{self.frames_written} frames before it are kept") from exc
+            raise SessionError(f"{self.folder}: cannot write frame {frame}: {exc}") from exc
+        self.frames_written += 1
+        self._pending += 1
+        if self._pending >= self.flush_every:
+            self._flush()
+
+    def _flush(self) -> None:
+        if self._blobs is not None:
+            self._blobs.flush()
+        self._frames.flush()
+        self._pending = 0
+
+    def close(self) -> None:
+        for f in (self._blobs, self._frames):
+            if f is not None and not f.closed:
+                f.flush()
+                f.close()
+
+
+def _fmt(x: Any) -> str:
+    if isinstance(x, float | np.floating):
+        return repr(float(x))
+    return str(x)
+
+
+def _blob_rows(frame: int, blobs: np.ndarray) -> str:
+    buf = io.StringIO()
+    cols = np.column_stack([np.full(blobs.size, frame, dtype=np.float64)]
+                           + [blobs[f].astype(np.float64) for f in BLOB_FIELDS])
+    np.savetxt(buf, cols, fmt=["%d", "%.6f", "%.6f"] + ["%.6g"] * (len(BLOB_FIELDS) - 2), delimiter=",")
+    return buf.getvalue()
+
+
+def _write_png(path: Path, image: np.ndarray) -> None:
+    import cv2
+
+    # level 1 + Z_RLE: measured fastest and smallest on noisy and black-level IR frames (docs/cameras.md)
+    ok, data = cv2.imencode(".png", image, [cv2.IMWRITE_PNG_COMPRESSION, 1,
+                                            cv2.IMWRITE_PNG_STRATEGY, cv2.IMWRITE_PNG_STRATEGY_RLE])
+    if not ok:
+        raise SessionError(f"{path}: PNG encoding failed for an image of shape {image.shape}")
+    tmp = path.with_suffix(".png.tmp")
+    with open(tmp, "wb") as f:
+        f.write(data.tobytes())
+    os.replace(tmp, path)
+
+
+class SessionWriter:
+    """Context manager writing a session folder: session.json, rig.yaml, one folder per camera."""
+
+    def __init__(self, path: str | Path, rig: Rig, cameras: Sequence[str] | None = None, *,
+                 write_images: bool = True, write_blobs: bool = True,
+                 extra_columns: Sequence[str] = (), flush_every: int = 1, overwrite: bool = False):
+        self.path = Path(path)
+        self.rig = rig
+        self.cameras = list(cameras) if cameras is not None else rig.camera_ids
+        if self.path.exists() and any(self.path.iterdir()) and not overwrite:
+            raise SessionError(f"{self.path}: folder exists and is not empty (choose another --out)")
+        self.path.mkdir(parents=True, exist_ok=True)
+        meta = {"format": SESSION_FORMAT, "version": SESSION_VERSION, "fps": float(rig.fps),
+                "cameras": self.cameras, "rig": "rig.yaml"}
+        (self.path / "rig.yaml").write_text(dump_rig(rig))
+        (self.path / "session.json").write_text(json.dumps(meta, indent=2) + "\n")
+        self.recorders = {c: CameraRecorder(self.path / c, extra_columns, write_images, write_blobs, flush_every)
+                          for c in self.cameras}
+
+    def write(self, camera: str, frame: int, timestamp_ns: int, image: np.ndarray | None = None,
+              blobs: np.ndarray | None = None, extra: Sequence[Any] = ()) -> None:
+        self.recorders[camera].write(frame, timestamp_ns, image, blobs, extra)
+
+    def close(self) -> None:
+        for r in self.recorders.values():
+            r.close()
+
+    def __enter__(self) -> SessionWriter:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+@dataclass
+class CameraTake:
+    """One camera's recorded frames: ``frames`` (N,) int64 and ``timestamps_ns`` (N,) int64, csv order."""
+
+    id: str
+    folder: Path
+    frames: np.ndarray
+    timestamps_ns: np.ndarray
+    columns: dict[str, np.ndarray]
+
+    def __post_init__(self) -> None:
+        self._video: Any = None
+        self._video_pos = -1
+        vids = sorted(self.folder.glob("video.*"))
+        self.video_path = vids[0] if vids and not (self.folder / "frames").is_dir() else None
+
+    @property
+    def has_images(self) -> bool:
+        return self.video_path is not None or (self.folder / "frames").is_dir()
+
+    def image(self, frame: int) -> np.ndarray:
+        """The frame's image as stored (8-bit mono HxW or colour HxWx3 BGR)."""
+        import cv2
+
+        if self.video_path is not None:
+            idx = int(np.searchsorted(self.frames, frame))
+            if idx >= self.frames.size or self.frames[idx] != frame:
+                raise SessionError(f"{self.folder}: frame {frame} is not in frames.csv")
+            return self._video_frame(idx)
+        path = self.folder / "frames" / frame_name(frame)
+        img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+        if img is None:
+            raise SessionError(f"{path}: missing or unreadable image")
+        return img
+
+    def _video_frame(self, idx: int) -> np.ndarray:
+        import cv2
+
+        if self._video is None or idx != self._video_pos + 1:
+            if self._video is None:
+                self._video = cv2.VideoCapture(str(self.video_path))
+            self._video.set(cv2.CAP_PROP_POS_FRAMES, idx)
+        ok, img = self._video.read()
+        if not ok:
+            raise SessionError(f"{self.video_path}: cannot read video frame {idx}")
+        self._video_pos = idx
+        if img.ndim == 3 and np.array_equal(img[..., 0], img[..., 1]) and np.array_equal(img[..., 1], img[..., 2]):
+            img = img[..., 0].copy()
+        return img
+
+    def has_blobs(self) -> bool:
+        return (self.folder / "blobs.csv").is_file()
+
+    def blobs(self) -> dict[int, np.ndarray]:
+        """frame -> BLOB_DTYPE array (every frame of frames.csv has an entry, maybe empty)."""
+        out = {int(f): empty_blobs() for f in self.frames}
+        path = self.folder / "blobs.csv"
+        if not path.is_file():
+            raise SessionError(f"{path}: no blobs.csv for camera {self.id}")
+        header, data = _read_csv(path)
+        if "frame" not in header or "x" not in header or "y" not in header:
+            raise SessionError(f"{path}: header must start with frame,x,y (got {','.join(header)})")
+        if data.shape[0] == 0:
+            return out
+        fr = data[:, header.index("frame")].astype(np.int64)
+        arr = np.zeros(data.shape[0], dtype=BLOB_DTYPE)
+        for name in BLOB_FIELDS:
+            if name in header:
+                arr[name] = data[:, header.index(name)]
+        if "radius" not in header and "area" in header:
+            arr["radius"] = np.sqrt(arr["area"] / np.pi)
+        order = np.argsort(fr, kind="stable")
+        fr, arr = fr[order], arr[order]
+        cuts = np.flatnonzero(np.diff(fr)) + 1
+        for chunk_f, chunk in zip(np.split(fr, cuts), np.split(arr, cuts)):
+            out[int(chunk_f[0])] = chunk
+        return out
+
+    def close(self) -> None:
+        if self._video is not None:
+            self._video.release()
+            self._video = None
+
+
+def _read_csv(path: Path) -> tuple[list[str], np.ndarray]:
+    """A numeric csv -> (header, (N, C) float64); drops a truncated last line (killed writer)."""
+    text = path.read_text()
+    lines = text.split("\n")
+    if not lines or not lines[0].strip():
+        raise SessionError(f"{path}: empty file (no header)")
+    header = [h.strip() for h in lines[0].split(",")]
+    body = lines[1:]
+    if body and not text.endswith("\n"):
+        body = body[:-1]  # the last row was being written when the process died
+    body = [ln for ln in body if ln.strip()]
+    if not body:
+        return header, np.zeros((0, len(header)))
+    try:
+        data = np.loadtxt(body, delimiter=",", ndmin=2, dtype=np.float64)
+    except ValueError as exc:
+        raise SessionError(f"{path}: malformed row ({exc})") from exc
+    if data.shape[1] != len(header):
+        raise SessionError(f"{path}: rows have {data.shape[1]} columns, header has {len(header)}")
+    return header, data
+
+
+class SessionReader:
+    """Opens a recorded session folder; ``camera(id)`` gives its :class:`CameraTake`."""
+
+    def __init__(self, path: str | Path):
+        self.path = Path(path)
+        meta_path = self.path / "session.json"
+        if not meta_path.is_file():
+            raise SessionError(f"{self.path}: not a session folder (no session.json)")
+        try:
+            meta = json.loads(meta_path.read_text())
+        except json.JSONDecodeError as exc:
+            raise SessionError(f"{meta_path}: not valid JSON: {exc}") from exc
+        if meta.get("format") != SESSION_FORMAT:
+            raise SessionError(f"{meta_path}: format is {meta.get('format')!r}, expected {SESSION_FORMAT!r}")
+        if meta.get("version") != SESSION_VERSION:
+            raise SessionError(f"{meta_path}: version {meta.get('version')!r} is not supported "
+                               f"(this cagecap reads version {SESSION_VERSION})")
+        self.meta = meta
+        self.fps = float(meta["fps"])
+        self.camera_ids: list[str] = list(meta["cameras"])
+        self.rig = load_rig(self.path / meta.get("rig", "rig.yaml"))
+        self._takes: dict[str, CameraTake] = {}
+
+    def camera(self, cam_id: str) -> CameraTake:
+        if cam_id not in self.camera_ids:
+            raise SessionError(f"{self.path}: no camera {cam_id!r} (have: {', '.join(self.camera_ids)})")
+        if cam_id not in self._takes:
+            folder = self.path / cam_id
+            header, data = _read_csv(folder / "frames.csv") if (folder / "frames.csv").is_file() else ([], None)
+            if data is None:
+                raise SessionError(f"{folder}: missing frames.csv")
+            if header[:2] != ["frame", "timestamp_ns"]:
+                raise SessionError(f"{folder / 'frames.csv'}: header must start with frame,timestamp_ns")
+            frames = data[:, 0].astype(np.int64)
+            # integers above 2^53 lose precision through float64; re-read the timestamp column exactly
+            ts = _int_column(folder / "frames.csv", 1, frames.size)
+            cols = {h: data[:, i] for i, h in enumerate(header) if i >= 2}
+            self._takes[cam_id] = CameraTake(cam_id, folder, frames, ts, cols)
+        return self._takes[cam_id]
+
+    def cameras(self) -> Iterator[CameraTake]:
+        for c in self.camera_ids:
+            yield self.camera(c)
+
+    def frame_range(self) -> tuple[int, int]:
+        """(first, last) frame number over all cameras."""
+        lo, hi = None, None
+        for take in self.cameras():
+            if take.frames.size:
+                lo = int(take.frames.min()) if lo is None else min(lo, int(take.frames.min()))
+                hi = int(take.frames.max()) if hi is None else max(hi, int(take.frames.max()))
+        if lo is None or hi is None:
+            raise SessionError(f"{self.path}: no frames recorded")
+        return lo, hi
+
+
+def _int_column(path: Path, col: int, n: int) -> np.ndarray:
+    with open(path) as f:
+        next(f)
+        out = np.zeros(n, dtype=np.int64)
+        for i, line in enumerate(f):
+            if i >= n:
+                break
+            out[i] = int(line.split(",")[col])
+    return out

@@ -1,0 +1,679 @@
+"""The wire: every message cagecap sends over ZeroMQ, and its one encoding.
+
+A message is a multipart ZeroMQ message::
+
+    frame 0   topic   ASCII kind, e.g. b"blobs" (PUB/SUB filters on it)
+    frame 1   header  msgpack map: {"v": WIRE_VERSION, "kind": ..., fields...}
+    frame 2+  raw     array buffers (C order, little endian) or opaque bytes (JPEG)
+
+``encode(msg) -> list[bytes]`` and ``decode(frames) -> Message``; ``decode`` raises
+:class:`MessageError` for anything malformed or of another version.  A receiver should use
+:class:`SafeDecoder`, which counts and drops such messages and never raises.  Arrays travel as
+raw buffers described by ``dtype``/``shape`` in the header: a :class:`BlobPacket` carries its
+blobs as one ``BLOB_DTYPE`` buffer, never as a Python object per blob.  No pickle, ever.
+
+Every message class is a frozen dataclass registered with ``@_register("kind")`` and implements
+``_fields() -> dict`` (msgpack-able header fields), ``_buffers() -> list[bytes-like]`` and
+``_from_wire(header, buffers)``.  The tracker (track/) adds its 3D-frame and scene-description
+messages *to this module*, in the section marked "3D frames" at the end, so that both sides
+import one definition.  The protocol is documented in docs/protocol.md.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, field
+from typing import Any, ClassVar, TypeVar
+
+import msgpack
+import numpy as np
+from cagecap.core.blobs import BLOB_DTYPE, empty_blobs
+from cagecap.core.errors import MessageError
+
+WIRE_VERSION = 1
+
+# Drop causes counted by workers (the tracker adds "late" for packets past the frame deadline).
+DROP_CAUSES: tuple[str, ...] = ("device", "host", "detect", "network")
+
+# BlobPacket.flags bits.
+FLAG_GAP_BEFORE = 1 << 0        # one or more frames of this camera were lost just before this one
+FLAG_BLOBS_TRUNCATED = 1 << 1   # more than max_markers were found: the detector tightened / kept the best
+FLAG_DETECT_FAILED = 1 << 2     # the detector raised on this frame; blobs is empty
+FLAG_TRIGGER_EMULATED = 1 << 3  # software trigger emulated on the host (the camera has no trigger node)
+FLAG_FREE_RUN = 1 << 4          # no trigger: frame numbers come from the device/host sequence
+FLAG_REPLAY = 1 << 5            # the frame comes from a recorded session (file) or the synthetic cage
+
+CONTROL_COMMANDS = ("configure", "start", "stop", "set_detector", "preview", "status", "shutdown")
+
+_BLOB_DESCR = [list(x) for x in BLOB_DTYPE.descr]
+# Plain array dtypes a message may declare; anything else is rejected before numpy sees it.
+_SIMPLE_DTYPES = frozenset({"|u1", "|i1", "<u2", "<i2", "<u4", "<i4", "<u8", "<i8", "<f4", "<f8", "|b1"})
+_MAX_DIMS = 4
+
+M = TypeVar("M", bound="Message")
+_KINDS: dict[str, type[Message]] = {}
+
+
+def _register(kind: str) -> Callable[[type[M]], type[M]]:
+    def deco(cls: type[M]) -> type[M]:
+        if kind in _KINDS:
+            raise RuntimeError(f"wire kind {kind!r} registered twice")
+        cls.KIND = kind
+        _KINDS[kind] = cls
+        return cls
+    return deco
+
+
+class Message:
+    """Base of every wire message (subclasses are frozen dataclasses)."""
+
+    KIND: ClassVar[str] = ""
+
+    def _fields(self) -> dict[str, Any]:
+        raise NotImplementedError
+
+    def _buffers(self) -> list[Any]:
+        return []
+
+    @classmethod
+    def _from_wire(cls: type[M], h: _Header, buffers: Sequence[memoryview]) -> M:
+        raise NotImplementedError
+
+
+def encode(msg: Message) -> list[bytes]:
+    """Message -> multipart frames ``[topic, header, *buffers]`` (buffers may be memoryviews)."""
+    if type(msg).KIND not in _KINDS:
+        raise MessageError(f"{type(msg).__name__} is not a registered wire message")
+    head = {"v": WIRE_VERSION, "kind": msg.KIND}
+    head.update(msg._fields())
+    return [msg.KIND.encode(), msgpack.packb(head, use_bin_type=True), *msg._buffers()]
+
+
+def decode(frames: Sequence[Any]) -> Message:
+    """Multipart frames (bytes, memoryview or zmq.Frame) -> Message; MessageError if malformed."""
+    if not isinstance(frames, list | tuple) or len(frames) < 2:
+        raise MessageError("a message needs at least a topic and a header frame")
+    bufs = [_view(f) for f in frames]
+    try:
+        topic = bytes(bufs[0]).decode("ascii")
+    except UnicodeDecodeError as exc:
+        raise MessageError("topic is not ASCII") from exc
+    try:
+        raw = msgpack.unpackb(bufs[1], raw=False, strict_map_key=True, max_bin_len=1 << 20,
+                              max_str_len=1 << 16, max_array_len=1 << 16, max_map_len=1 << 12)
+    except (ValueError, TypeError, msgpack.UnpackException) as exc:
+        raise MessageError(f"header is not valid msgpack: {exc}") from exc
+    if not isinstance(raw, dict):
+        raise MessageError("header is not a map")
+    version = raw.get("v")
+    if version != WIRE_VERSION:
+        raise MessageError(f"wire version {version!r} is not supported (this cagecap speaks {WIRE_VERSION})")
+    kind = raw.get("kind")
+    if kind != topic:
+        raise MessageError(f"topic {topic!r} does not match header kind {kind!r}")
+    cls = _KINDS.get(kind) if isinstance(kind, str) else None
+    if cls is None:
+        raise MessageError(f"unknown message kind {kind!r}")
+    try:
+        return cls._from_wire(_Header(kind, raw), bufs[2:])
+    except MessageError:
+        raise
+    except (KeyError, TypeError, ValueError, OverflowError) as exc:  # defensive: never leak a crash
+        raise MessageError(f"{kind}: malformed ({type(exc).__name__}: {exc})") from exc
+
+
+@dataclass
+class SafeDecoder:
+    """Decodes for a receiver: malformed or wrong-version messages are counted and dropped (None)."""
+
+    malformed: int = 0
+    wrong_version: int = 0
+    last_error: str = ""
+
+    def __call__(self, frames: Sequence[Any]) -> Message | None:
+        try:
+            return decode(frames)
+        except MessageError as exc:
+            if "wire version" in str(exc):
+                self.wrong_version += 1
+            else:
+                self.malformed += 1
+            self.last_error = str(exc)
+            return None
+
+    @property
+    def rejected(self) -> int:
+        return self.malformed + self.wrong_version
+
+
+def _view(f: Any) -> memoryview:
+    if isinstance(f, bytes | bytearray | memoryview):
+        return memoryview(f)
+    buf = getattr(f, "buffer", None)  # zmq.Frame received with copy=False
+    if buf is not None:
+        return memoryview(buf)
+    raise MessageError(f"a frame of type {type(f).__name__} is not a buffer")
+
+
+class _Header:
+    """Typed, checked access to a decoded header map; every failure is a MessageError."""
+
+    def __init__(self, kind: str, raw: dict):
+        self.kind = kind
+        self.raw = raw
+
+    def _get(self, key: str, default: Any) -> Any:
+        if key not in self.raw:
+            if default is _REQUIRED:
+                raise MessageError(f"{self.kind}: missing field {key!r}")
+            return default
+        return self.raw[key]
+
+    def integer(self, key: str, default: Any = None) -> int:
+        val = self._get(key, _REQUIRED if default is None else default)
+        if isinstance(val, bool) or not isinstance(val, int):
+            raise MessageError(f"{self.kind}.{key}: expected an integer, got {type(val).__name__}")
+        return val
+
+    def number(self, key: str, default: Any = None) -> float:
+        val = self._get(key, _REQUIRED if default is None else default)
+        if isinstance(val, bool) or not isinstance(val, int | float):
+            raise MessageError(f"{self.kind}.{key}: expected a number, got {type(val).__name__}")
+        return float(val)
+
+    def opt_number(self, key: str) -> float | None:
+        val = self._get(key, None)
+        return None if val is None else self.number(key)
+
+    def string(self, key: str, default: Any = None) -> str:
+        val = self._get(key, _REQUIRED if default is None else default)
+        if not isinstance(val, str):
+            raise MessageError(f"{self.kind}.{key}: expected a string, got {type(val).__name__}")
+        return val
+
+    def boolean(self, key: str, default: Any = None) -> bool:
+        val = self._get(key, _REQUIRED if default is None else default)
+        if not isinstance(val, bool):
+            raise MessageError(f"{self.kind}.{key}: expected true/false, got {type(val).__name__}")
+        return val
+
+    def strings(self, key: str) -> tuple[str, ...]:
+        val = self._get(key, [])
+        if not isinstance(val, list) or not all(isinstance(x, str) for x in val):
+            raise MessageError(f"{self.kind}.{key}: expected a list of strings")
+        return tuple(val)
+
+    def mapping(self, key: str, value_type: type | tuple[type, ...] | None = None) -> dict[str, Any]:
+        val = self._get(key, {})
+        if not isinstance(val, dict) or not all(isinstance(k, str) for k in val):
+            raise MessageError(f"{self.kind}.{key}: expected a map with string keys")
+        if value_type is not None:
+            for k, x in val.items():
+                if isinstance(x, bool) or not isinstance(x, value_type):
+                    raise MessageError(f"{self.kind}.{key}.{k}: expected a number, got {type(x).__name__}")
+        return val
+
+
+_REQUIRED = object()
+
+
+def array_meta(a: np.ndarray) -> dict[str, Any]:
+    """Header description of a raw array buffer: dtype (descr) and shape."""
+    descr = a.dtype.descr if a.dtype.names else a.dtype.str
+    return {"dtype": [list(x) for x in descr] if isinstance(descr, list) else descr, "shape": list(a.shape)}
+
+
+def array_from_wire(kind: str, meta: Any, buf: memoryview, expected_descr: Any = None) -> np.ndarray:
+    """Raw buffer + {"dtype", "shape"} -> read-only ndarray view, checked against ``expected_descr``."""
+    if not isinstance(meta, dict):
+        raise MessageError(f"{kind}: array description is not a map")
+    descr, shape = meta.get("dtype"), meta.get("shape")
+    if expected_descr is not None:
+        if descr != expected_descr:
+            raise MessageError(f"{kind}: array dtype {descr!r} is not the expected {expected_descr!r}")
+        dtype = np.dtype(BLOB_DTYPE) if expected_descr == _BLOB_DESCR else np.dtype(expected_descr)
+    elif isinstance(descr, str) and descr in _SIMPLE_DTYPES:
+        dtype = np.dtype(descr)
+    else:
+        raise MessageError(f"{kind}: array dtype {descr!r} is not allowed on the wire")
+    if (not isinstance(shape, list) or len(shape) > _MAX_DIMS
+            or not all(isinstance(s, int) and not isinstance(s, bool) and s >= 0 for s in shape)):
+        raise MessageError(f"{kind}: bad array shape {shape!r}")
+    n = math.prod(shape) if shape else 1
+    if n * dtype.itemsize != buf.nbytes:
+        raise MessageError(f"{kind}: array buffer has {buf.nbytes} bytes, shape {shape} of {dtype} needs "
+                           f"{n * dtype.itemsize}")
+    return np.frombuffer(buf, dtype=dtype).reshape(shape)
+
+
+def _need(kind: str, buffers: Sequence[memoryview], n: int) -> None:
+    if len(buffers) != n:
+        raise MessageError(f"{kind}: expected {n} raw frame(s), got {len(buffers)}")
+
+
+def _ascii_lines(kind: str, buf: memoryview, what: str, count: int, of: str) -> tuple[str, ...]:
+    """A raw frame of newline-separated ASCII names -> the names: none, or exactly ``count`` of them."""
+    try:
+        text = bytes(buf).decode("ascii")
+    except UnicodeDecodeError as exc:
+        raise MessageError(f"{kind}: {what} are not ASCII") from exc
+    names = tuple(text.split("\n")) if text else ()
+    if len(names) not in (0, count):
+        raise MessageError(f"{kind}: {len(names)} {what} for {count} {of}")
+    return names
+
+
+# --------------------------------------------------------------------------------------------------
+# 2D: capture workers -> tracker
+
+
+@_register("blobs")
+@dataclass(frozen=True, eq=False)
+class BlobPacket(Message):
+    """One camera frame's detections: header + (N,) BLOB_DTYPE px as one raw buffer.
+
+    ``trigger`` is the trigger number (-1 in free run), ``device_timestamp_ns`` the camera's clock
+    (-1 when the device gives none), ``host_timestamp_ns`` wall clock when the frame reached the
+    host, ``exposure_us`` NaN when unknown, ``detect_us`` the detector's time on this frame,
+    ``sent_ns`` wall clock when the packet was handed to ZeroMQ (0 = not stamped).
+    """
+
+    camera_id: str
+    frame: int
+    trigger: int
+    device_timestamp_ns: int
+    host_timestamp_ns: int
+    exposure_us: float
+    detect_us: float
+    flags: int
+    blobs: np.ndarray = field(default_factory=empty_blobs)
+    sent_ns: int = 0
+
+    def _fields(self) -> dict[str, Any]:
+        if self.blobs.dtype != BLOB_DTYPE or self.blobs.ndim != 1:
+            raise MessageError(f"BlobPacket.blobs must be a (N,) BLOB_DTYPE array, got {self.blobs.dtype}")
+        return {"cam": self.camera_id, "frame": int(self.frame), "trigger": int(self.trigger),
+                "dev_ns": int(self.device_timestamp_ns), "host_ns": int(self.host_timestamp_ns),
+                "exposure_us": float(self.exposure_us), "detect_us": float(self.detect_us),
+                "flags": int(self.flags), "sent_ns": int(self.sent_ns), "blobs": array_meta(self.blobs)}
+
+    def _buffers(self) -> list[Any]:
+        return [np.ascontiguousarray(self.blobs).data]
+
+    @classmethod
+    def _from_wire(cls, h: _Header, buffers: Sequence[memoryview]) -> BlobPacket:
+        _need(h.kind, buffers, 1)
+        blobs = array_from_wire(h.kind, h.raw.get("blobs"), buffers[0], _BLOB_DESCR)
+        if blobs.ndim != 1:
+            raise MessageError(f"{h.kind}: blobs must be one-dimensional")
+        return cls(camera_id=h.string("cam"), frame=h.integer("frame"), trigger=h.integer("trigger"),
+                   device_timestamp_ns=h.integer("dev_ns"), host_timestamp_ns=h.integer("host_ns"),
+                   exposure_us=h.number("exposure_us"), detect_us=h.number("detect_us"),
+                   flags=h.integer("flags"), blobs=blobs, sent_ns=h.integer("sent_ns", 0))
+
+
+@_register("stats")
+@dataclass(frozen=True, eq=False)
+class WorkerStats(Message):
+    """A worker's heartbeat (about 2 per second on PUB): counters since start, rates over the last second.
+
+    ``drops`` / ``drop_permille`` are keyed by DROP_CAUSES; ``seq`` increases by one per heartbeat, so
+    a subscriber sees PUB's silent drops as gaps; ``control_endpoint`` is where the worker's REP listens.
+    """
+
+    camera_id: str
+    seq: int
+    time_ns: int
+    state: str                      # "starting" | "running" | "stopped" | "error"
+    frames: int                     # frames delivered by the camera since start
+    frames_sent: int
+    last_frame: int
+    fps: float                      # over the last second
+    drops: Mapping[str, int]
+    drop_permille: Mapping[str, float]
+    detect_ms: float                # mean over the last second
+    detect_ms_p99: float
+    blob_count: float               # mean blobs per frame over the last second
+    queue_depths: Mapping[str, int]
+    temperature_c: float | None = None
+    host: str = ""
+    pid: int = 0
+    control_endpoint: str = ""
+    backend: str = ""
+    error: str = ""
+    notes: tuple[str, ...] = ()     # settings the camera could not apply, said once per worker start
+
+    def _fields(self) -> dict[str, Any]:
+        return {"cam": self.camera_id, "seq": int(self.seq), "time_ns": int(self.time_ns), "state": self.state,
+                "frames": int(self.frames), "frames_sent": int(self.frames_sent),
+                "last_frame": int(self.last_frame), "fps": float(self.fps),
+                "drops": {k: int(v) for k, v in self.drops.items()},
+                "drop_permille": {k: float(v) for k, v in self.drop_permille.items()},
+                "detect_ms": float(self.detect_ms), "detect_ms_p99": float(self.detect_ms_p99),
+                "blob_count": float(self.blob_count),
+                "queues": {k: int(v) for k, v in self.queue_depths.items()},
+                "temperature_c": None if self.temperature_c is None else float(self.temperature_c),
+                "host": self.host, "pid": int(self.pid), "control": self.control_endpoint,
+                "backend": self.backend, "error": self.error, "notes": [str(n) for n in self.notes]}
+
+    @classmethod
+    def _from_wire(cls, h: _Header, buffers: Sequence[memoryview]) -> WorkerStats:
+        _need(h.kind, buffers, 0)
+        return cls(camera_id=h.string("cam"), seq=h.integer("seq"), time_ns=h.integer("time_ns"),
+                   state=h.string("state"), frames=h.integer("frames"), frames_sent=h.integer("frames_sent"),
+                   last_frame=h.integer("last_frame"), fps=h.number("fps"), drops=h.mapping("drops", int),
+                   drop_permille=h.mapping("drop_permille", (int, float)),
+                   detect_ms=h.number("detect_ms"), detect_ms_p99=h.number("detect_ms_p99"),
+                   blob_count=h.number("blob_count"), queue_depths=h.mapping("queues", int),
+                   temperature_c=h.opt_number("temperature_c"), host=h.string("host", ""), pid=h.integer("pid", 0),
+                   control_endpoint=h.string("control", ""), backend=h.string("backend", ""),
+                   error=h.string("error", ""), notes=h.strings("notes"))
+
+
+@_register("trigger")
+@dataclass(frozen=True, eq=False)
+class Trigger(Message):
+    """A software trigger from the trigger master: ``number`` counts from 0, ``time_ns`` master wall clock."""
+
+    number: int
+    time_ns: int
+    fps: float
+
+    def _fields(self) -> dict[str, Any]:
+        return {"number": int(self.number), "time_ns": int(self.time_ns), "fps": float(self.fps)}
+
+    @classmethod
+    def _from_wire(cls, h: _Header, buffers: Sequence[memoryview]) -> Trigger:
+        _need(h.kind, buffers, 0)
+        return cls(number=h.integer("number"), time_ns=h.integer("time_ns"), fps=h.number("fps"))
+
+
+# --------------------------------------------------------------------------------------------------
+# Control: server -> worker (REQ -> REP), one reply per request
+
+
+def _plain(value: Any, path: str) -> Any:
+    """Check that control params are plain msgpack data (no objects smuggled through)."""
+    if value is None or isinstance(value, bool | int | float | str):
+        return value
+    if isinstance(value, list | tuple):
+        return [_plain(x, f"{path}[{i}]") for i, x in enumerate(value)]
+    if isinstance(value, dict):
+        if not all(isinstance(k, str) for k in value):
+            raise MessageError(f"{path}: map keys must be strings")
+        return {k: _plain(x, f"{path}.{k}") for k, x in value.items()}
+    raise MessageError(f"{path}: {type(value).__name__} cannot travel on the wire")
+
+
+@_register("control")
+@dataclass(frozen=True, eq=False)
+class Control(Message):
+    """A command to a worker: configure, start, stop, set_detector, preview, status or shutdown.
+
+    ``params``: configure -> camera settings (exposure_us, gain_db, fps); set_detector -> a detector
+    mapping (as in the rig file); preview -> {"max_width": px, "quality": 1-100}.
+    """
+
+    command: str
+    request_id: int = 0
+    camera_id: str = ""             # "" = whichever camera the worker runs
+    params: Mapping[str, Any] = field(default_factory=dict)
+
+    def _fields(self) -> dict[str, Any]:
+        if self.command not in CONTROL_COMMANDS:
+            raise MessageError(f"control: unknown command {self.command!r} (one of {', '.join(CONTROL_COMMANDS)})")
+        return {"command": self.command, "request_id": int(self.request_id), "cam": self.camera_id,
+                "params": _plain(dict(self.params), "params")}
+
+    @classmethod
+    def _from_wire(cls, h: _Header, buffers: Sequence[memoryview]) -> Control:
+        _need(h.kind, buffers, 0)
+        command = h.string("command")
+        if command not in CONTROL_COMMANDS:
+            raise MessageError(f"control: unknown command {command!r}")
+        return cls(command=command, request_id=h.integer("request_id", 0), camera_id=h.string("cam", ""),
+                   params=h.mapping("params"))
+
+
+@_register("reply")
+@dataclass(frozen=True, eq=False)
+class ControlReply(Message):
+    """The answer to a Control that is not a preview: ok, a human message, optional data."""
+
+    request_id: int
+    ok: bool
+    message: str = ""
+    data: Mapping[str, Any] = field(default_factory=dict)
+
+    def _fields(self) -> dict[str, Any]:
+        return {"request_id": int(self.request_id), "ok": bool(self.ok), "message": self.message,
+                "data": _plain(dict(self.data), "data")}
+
+    @classmethod
+    def _from_wire(cls, h: _Header, buffers: Sequence[memoryview]) -> ControlReply:
+        _need(h.kind, buffers, 0)
+        return cls(request_id=h.integer("request_id"), ok=h.boolean("ok"), message=h.string("message", ""),
+                   data=h.mapping("data"))
+
+
+@_register("preview")
+@dataclass(frozen=True, eq=False)
+class PreviewReply(Message):
+    """The answer to Control("preview"): the latest frame as JPEG bytes (one raw frame)."""
+
+    request_id: int
+    camera_id: str
+    frame: int
+    width: int                      # px of the JPEG (may be downscaled from the sensor)
+    height: int
+    jpeg: bytes
+    blobs: np.ndarray = field(default_factory=empty_blobs)  # detections of that frame, sensor px
+
+    def _fields(self) -> dict[str, Any]:
+        return {"request_id": int(self.request_id), "cam": self.camera_id, "frame": int(self.frame),
+                "width": int(self.width), "height": int(self.height), "blobs": array_meta(self.blobs)}
+
+    def _buffers(self) -> list[Any]:
+        return [self.jpeg, np.ascontiguousarray(self.blobs).data]
+
+    @classmethod
+    def _from_wire(cls, h: _Header, buffers: Sequence[memoryview]) -> PreviewReply:
+        _need(h.kind, buffers, 2)
+        jpeg = bytes(buffers[0])
+        if jpeg[:2] != b"\xff\xd8":
+            raise MessageError("preview: payload is not a JPEG")
+        blobs = array_from_wire(h.kind, h.raw.get("blobs"), buffers[1], _BLOB_DESCR)
+        return cls(request_id=h.integer("request_id"), camera_id=h.string("cam"), frame=h.integer("frame"),
+                   width=h.integer("width"), height=h.integer("height"), jpeg=jpeg, blobs=blobs)
+
+
+def kinds() -> tuple[str, ...]:
+    """The registered message kinds (topics)."""
+    return tuple(_KINDS)
+
+
+# --------------------------------------------------------------------------------------------------
+# 3D frames: tracker -> clients.  The tracker helper adds its messages here (e.g. a 3D frame with
+# (M, 3) mm points as a raw "<f8" buffer via array_meta/array_from_wire, and a scene description),
+# each a frozen dataclass decorated with @_register("<kind>").
+
+# Frame3D.flags bits per marker (track.tracking uses the same values).
+MARKER_PREDICTED = 1 << 0   # no measurement in this frame: extrapolated across a short gap
+MARKER_TWO_CAMERA = 1 << 1  # reconstructed from exactly two cameras (less reliable depth)
+MARKER_NEW = 1 << 2         # first frame of this marker id
+
+
+@_register("frame3d")
+@dataclass(frozen=True, eq=False)
+class Frame3D(Message):
+    """One tracked 3D frame (K markers), tracker -> clients (PUB -> SUB).
+
+    Arrays, one raw buffer each: ``ids`` (K,) <i8 stable marker ids, ``xyz`` (K, 3) <f8 mm,
+    ``residual`` (K,) <f4 mm (RMS distance to the observing rays; -1 when predicted), ``flags``
+    (K,) |u1 (MARKER_*), ``cameras`` (K, B) |u1 bit mask of contributing cameras in rig order
+    (``np.packbits(..., bitorder="little")``, B = ceil(C / 8)), and ``labels``, the K labels joined by
+    ``\\n`` (ASCII).  ``seq`` increases by one per published frame (PUB drops show as gaps);
+    ``description`` is the ``revision`` of the :class:`SceneDescription` the labels belong to.
+    Timestamps: ``exposure_ns`` (earliest camera timestamp of the frame), ``received_ns`` (wall
+    clock when the frame was complete or its deadline passed), ``published_ns`` (wall clock at send).
+    """
+
+    frame: int
+    seq: int
+    exposure_ns: int
+    received_ns: int
+    published_ns: int
+    ids: np.ndarray
+    xyz: np.ndarray
+    residual: np.ndarray
+    flags: np.ndarray
+    cameras: np.ndarray
+    labels: tuple[str, ...] = ()
+    n_cameras: int = 0              # cameras in the rig (bits used in ``cameras``)
+    cameras_reported: int = 0       # cameras whose packet made it into this frame
+    description: int = 0
+    first_sent_ns: int = 0          # earliest BlobPacket.sent_ns of the frame (latency from the workers)
+
+    def _checked(self) -> tuple[np.ndarray, ...]:
+        K = int(np.asarray(self.ids).shape[0])
+        ids = np.ascontiguousarray(self.ids, dtype="<i8").reshape(K)
+        xyz = np.ascontiguousarray(self.xyz, dtype="<f8").reshape(K, 3)
+        res = np.ascontiguousarray(self.residual, dtype="<f4").reshape(K)
+        flags = np.ascontiguousarray(self.flags, dtype="|u1").reshape(K)
+        cams = np.ascontiguousarray(self.cameras, dtype="|u1")
+        if cams.ndim != 2 or cams.shape[0] != K:
+            raise MessageError(f"frame3d: cameras must be (K, B) packed bits, got shape {cams.shape}")
+        if len(self.labels) not in (0, K):
+            raise MessageError(f"frame3d: {len(self.labels)} labels for {K} markers")
+        return ids, xyz, res, flags, cams
+
+    def _fields(self) -> dict[str, Any]:
+        ids, xyz, res, flags, cams = self._checked()
+        return {"frame": int(self.frame), "seq": int(self.seq), "exposure_ns": int(self.exposure_ns),
+                "received_ns": int(self.received_ns), "published_ns": int(self.published_ns),
+                "n_cameras": int(self.n_cameras), "cameras_reported": int(self.cameras_reported),
+                "description": int(self.description), "first_sent_ns": int(self.first_sent_ns),
+                "ids": array_meta(ids), "xyz": array_meta(xyz), "residual": array_meta(res),
+                "flags": array_meta(flags), "cameras": array_meta(cams)}
+
+    def _buffers(self) -> list[Any]:
+        ids, xyz, res, flags, cams = self._checked()
+        text = "\n".join(self.labels).encode("ascii")
+        return [ids.data, xyz.data, res.data, flags.data, cams.data, text]
+
+    @classmethod
+    def _from_wire(cls, h: _Header, buffers: Sequence[memoryview]) -> Frame3D:
+        _need(h.kind, buffers, 6)
+        ids = array_from_wire(h.kind, h.raw.get("ids"), buffers[0], "<i8")
+        xyz = array_from_wire(h.kind, h.raw.get("xyz"), buffers[1], "<f8")
+        res = array_from_wire(h.kind, h.raw.get("residual"), buffers[2], "<f4")
+        flags = array_from_wire(h.kind, h.raw.get("flags"), buffers[3], "|u1")
+        cams = array_from_wire(h.kind, h.raw.get("cameras"), buffers[4], "|u1")
+        K = ids.shape[0] if ids.ndim == 1 else -1
+        if (ids.ndim != 1 or xyz.shape != (K, 3) or res.shape != (K,) or flags.shape != (K,)
+                or cams.ndim != 2 or cams.shape[0] != K):
+            raise MessageError(f"{h.kind}: array shapes do not agree (ids {ids.shape}, xyz {xyz.shape}, "
+                               f"residual {res.shape}, flags {flags.shape}, cameras {cams.shape})")
+        labels = _ascii_lines(h.kind, buffers[5], "labels", K, "markers")
+        return cls(frame=h.integer("frame"), seq=h.integer("seq"), exposure_ns=h.integer("exposure_ns"),
+                   received_ns=h.integer("received_ns"), published_ns=h.integer("published_ns"),
+                   ids=ids, xyz=xyz, residual=res, flags=flags, cameras=cams, labels=labels,
+                   n_cameras=h.integer("n_cameras", 0), cameras_reported=h.integer("cameras_reported", 0),
+                   description=h.integer("description", 0), first_sent_ns=h.integer("first_sent_ns", 0))
+
+    def camera_mask(self) -> np.ndarray:
+        """(K, C) bool: which rig cameras contributed to each marker."""
+        bits = np.unpackbits(self.cameras, axis=1, bitorder="little")
+        return bits[:, : self.n_cameras].astype(bool)
+
+
+@_register("scene")
+@dataclass(frozen=True, eq=False)
+class SceneDescription(Message):
+    """What the 3D frames refer to (sent when it changes and about once a second, for late joiners).
+
+    ``revision`` increases with every change; ``cameras`` the rig's camera ids (the bit order of
+    Frame3D.cameras); ``markers`` maps marker id (as a string) -> label; ``models`` lists marker
+    sets / skeletons as plain maps (``{"name", "kind", "labels", ...}``), empty without a model.
+    """
+
+    revision: int
+    rig: str
+    fps: float
+    cameras: tuple[str, ...]
+    markers: Mapping[str, str] = field(default_factory=dict)
+    models: tuple[Mapping[str, Any], ...] = ()
+    units: str = "mm"
+
+    def _fields(self) -> dict[str, Any]:
+        return {"revision": int(self.revision), "rig": self.rig, "fps": float(self.fps),
+                "cameras": [str(c) for c in self.cameras],
+                "markers": {str(k): str(v) for k, v in self.markers.items()},
+                "models": _plain([dict(m) for m in self.models], "models"), "units": self.units}
+
+    @classmethod
+    def _from_wire(cls, h: _Header, buffers: Sequence[memoryview]) -> SceneDescription:
+        _need(h.kind, buffers, 0)
+        cams = h.raw.get("cameras", [])
+        models = h.raw.get("models", [])
+        markers = h.mapping("markers")
+        if not isinstance(cams, list) or not all(isinstance(c, str) for c in cams):
+            raise MessageError(f"{h.kind}.cameras: expected a list of strings")
+        if not isinstance(models, list) or not all(isinstance(m, dict) for m in models):
+            raise MessageError(f"{h.kind}.models: expected a list of maps")
+        if not all(isinstance(v, str) for v in markers.values()):
+            raise MessageError(f"{h.kind}.markers: expected labels (strings)")
+        return cls(revision=h.integer("revision"), rig=h.string("rig", ""), fps=h.number("fps"),
+                   cameras=tuple(cams), markers=markers, models=tuple(models), units=h.string("units", "mm"))
+
+
+@_register("pose")
+@dataclass(frozen=True, eq=False)
+class Pose(Message):
+    """The fitted skeleton of one 3D frame, tracker -> clients (PUB, topic ``pose``), sent right after
+    the frame's :class:`Frame3D` when the tracker runs with an actor model.
+
+    Arrays, one raw buffer each: ``joints`` (J, 3) <f8 mm world joint positions (NaN = not fitted
+    yet), ``parents`` (J,) <i8 parent joint index (-1 = root); ``names`` the J joint names joined by
+    ``\\n`` (ASCII).  ``frame`` / ``seq`` are those of the Frame3D it belongs to; ``skeleton`` the
+    skeleton's name.
+    """
+
+    frame: int
+    seq: int
+    joints: np.ndarray
+    parents: np.ndarray
+    names: tuple[str, ...] = ()
+    skeleton: str = ""
+
+    def _checked(self) -> tuple[np.ndarray, np.ndarray]:
+        J = int(np.asarray(self.parents).shape[0])
+        joints = np.ascontiguousarray(self.joints, dtype="<f8").reshape(J, 3)
+        parents = np.ascontiguousarray(self.parents, dtype="<i8").reshape(J)
+        if len(self.names) not in (0, J):
+            raise MessageError(f"pose: {len(self.names)} names for {J} joints")
+        return joints, parents
+
+    def _fields(self) -> dict[str, Any]:
+        joints, parents = self._checked()
+        return {"frame": int(self.frame), "seq": int(self.seq), "skeleton": self.skeleton,
+                "joints": array_meta(joints), "parents": array_meta(parents)}
+
+    def _buffers(self) -> list[Any]:
+        joints, parents = self._checked()
+        return [joints.data, parents.data, "\n".join(self.names).encode("ascii")]
+
+    @classmethod
+    def _from_wire(cls, h: _Header, buffers: Sequence[memoryview]) -> Pose:
+        _need(h.kind, buffers, 3)
+        joints = array_from_wire(h.kind, h.raw.get("joints"), buffers[0], "<f8")
+        parents = array_from_wire(h.kind, h.raw.get("parents"), buffers[1], "<i8")
+        J = parents.shape[0] if parents.ndim == 1 else -1
+        if parents.ndim != 1 or joints.shape != (J, 3):
+            raise MessageError(f"{h.kind}: array shapes do not agree (joints {joints.shape}, parents {parents.shape})")
+        if np.any((parents < -1) | (parents >= J)):
+            raise MessageError(f"{h.kind}: parent index out of range")
+        names = _ascii_lines(h.kind, buffers[2], "names", J, "joints")
+        return cls(frame=h.integer("frame"), seq=h.integer("seq"), joints=joints, parents=parents, names=names,
+                   skeleton=h.string("skeleton", ""))

@@ -1,0 +1,49 @@
+"""The installed layout: one import package, cagecap, built from the repository's folders."""
+
+from __future__ import annotations
+
+import re
+import subprocess
+import sys
+import tomllib
+import zipfile
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[2]
+FOLDERS = ("core", "detect", "acquire", "track", "synth", "server", "rig_configs")
+OLD_IMPORT = re.compile(r"^\s*(from|import)\s+(core|detect|acquire|track|synth|server|rig_configs)\b", re.M)
+
+
+def _pyproject() -> dict:
+    return tomllib.loads((REPO / "pyproject.toml").read_text())
+
+
+def test_every_package_folder_is_listed_and_mapped() -> None:
+    st = _pyproject()["tool"]["setuptools"]
+    folders = {str(p.parent.relative_to(REPO)).replace("/", ".")
+               for top in FOLDERS for p in (REPO / top).rglob("__init__.py") if "__pycache__" not in p.parts}
+    assert {"cagecap." + f for f in folders} == set(st["packages"])
+    assert st["package-dir"] == {f"cagecap.{f}": f for f in FOLDERS}
+
+
+def test_no_module_imports_the_folders_by_their_bare_names() -> None:
+    # the repository root is on sys.path in tests: a bare `import track` would load a second copy
+    bad = [f"{p.relative_to(REPO)}: {m.group(0).strip()}"
+           for top in (*FOLDERS, "tests", "bench") for p in (REPO / top).rglob("*.py")
+           for m in OLD_IMPORT.finditer(p.read_text())]
+    assert bad == []
+
+
+def test_wheel_holds_only_the_cagecap_package(tmp_path: Path) -> None:
+    subprocess.run([sys.executable, "-m", "pip", "wheel", "--no-deps", "-q", "-w",
+                    str(tmp_path), str(REPO)], check=True, capture_output=True)
+    (wheel,) = tmp_path.glob("cagecap-*.whl")
+    names = zipfile.ZipFile(wheel).namelist()
+    tops = {n.split("/")[0] for n in names}
+    assert {t for t in tops if not t.endswith(".dist-info")} == {"cagecap"}
+    for must in ("cagecap/core/wire.py", "cagecap/server/static/index.html", "cagecap/rig_configs/viky.yaml",
+                 "cagecap/track/fitting/model.py"):
+        assert must in names
+    entry = next(n for n in names if n.endswith("entry_points.txt"))
+    text = zipfile.ZipFile(wheel).read(entry).decode()
+    assert "cagecap = cagecap.server.cli:main" in text and "synthetic = cagecap.synth.backend:make_source" in text

@@ -1,0 +1,168 @@
+"""The wire: round trips of every message, and every kind of malformed input rejected and counted."""
+
+from __future__ import annotations
+
+import math
+import time
+
+import msgpack
+import numpy as np
+import pytest
+import zmq
+from cagecap.core import wire
+from cagecap.core.blobs import BLOB_DTYPE, empty_blobs, make_blobs
+from cagecap.core.errors import MessageError
+
+pytestmark = pytest.mark.timeout(30)
+
+
+def _blobs(n: int) -> np.ndarray:
+    rng = np.random.default_rng(n)
+    return make_blobs(rng.uniform(0, 1280, n), rng.uniform(0, 1024, n), area=rng.uniform(2, 50, n),
+                      peak=rng.uniform(60, 255, n), mean=rng.uniform(60, 200, n), roundness=rng.uniform(0.5, 1, n))
+
+
+def _packet(n: int = 5, **kw) -> wire.BlobPacket:
+    fields = dict(camera_id="cam3", frame=123456, trigger=123456, device_timestamp_ns=-1,
+                  host_timestamp_ns=1_797_000_000_123_456_789, exposure_us=math.nan, detect_us=812.5,
+                  flags=wire.FLAG_TRIGGER_EMULATED | wire.FLAG_GAP_BEFORE, blobs=_blobs(n), sent_ns=42)
+    fields.update(kw)
+    return wire.BlobPacket(**fields)
+
+
+@pytest.mark.parametrize("n", [0, 1, 37])
+def test_blob_packet_round_trip_bit_exact(n: int) -> None:
+    p = _packet(n)
+    frames = wire.encode(p)
+    assert frames[0] == b"blobs" and len(frames) == 3
+    assert bytes(frames[2]) == p.blobs.tobytes()  # one raw buffer, 36 bytes per blob
+    assert len(bytes(frames[2])) == BLOB_DTYPE.itemsize * n == 36 * n
+    q = wire.decode([bytes(f) for f in frames])
+    assert isinstance(q, wire.BlobPacket)
+    for f in ("camera_id", "frame", "trigger", "device_timestamp_ns", "host_timestamp_ns", "detect_us", "flags",
+              "sent_ns"):
+        assert getattr(q, f) == getattr(p, f), f
+    assert math.isnan(q.exposure_us)
+    assert q.blobs.dtype == BLOB_DTYPE and q.blobs.shape == (n,)
+    assert q.blobs.tobytes() == p.blobs.tobytes()
+
+
+def test_header_is_small() -> None:
+    assert len(wire.encode(_packet(0))[1]) < 256
+
+
+def test_other_messages_round_trip() -> None:
+    stats = wire.WorkerStats(camera_id="red", seq=7, time_ns=time.time_ns(), state="running", frames=1000,
+                             frames_sent=990, last_frame=1003, fps=99.5,
+                             drops={"device": 3, "host": 1, "detect": 2, "network": 10},
+                             drop_permille={"device": 10.0, "host": 0.0, "detect": 0.0, "network": 0.5},
+                             detect_ms=0.9, detect_ms_p99=1.7, blob_count=31.5, queue_depths={"frames": 2},
+                             temperature_c=41.5, host="h", pid=12, control_endpoint="tcp://h:1", backend="genicam",
+                             notes=("the device has no ExposureTime node",))
+    jpeg = b"\xff\xd8\xff\xe0" + bytes(100)
+    msgs = [stats, wire.Trigger(number=5, time_ns=123, fps=120.0),
+            wire.Control("set_detector", request_id=3, camera_id="red", params={"threshold": 80, "masks": [[1, 2]]}),
+            wire.ControlReply(3, True, "ok", {"exposure_us": "ok"}),
+            wire.PreviewReply(3, "red", 17, 320, 256, jpeg, _blobs(3))]
+    for m in msgs:
+        back = wire.decode(wire.encode(m))
+        assert type(back) is type(m)
+        for name in m.__dataclass_fields__:
+            a, b = getattr(m, name), getattr(back, name)
+            if isinstance(a, np.ndarray):
+                assert a.tobytes() == b.tobytes()
+            else:
+                assert a == b, name
+
+
+def _mutated_header(**changes) -> list[bytes]:
+    frames = [bytes(f) for f in wire.encode(_packet(2))]
+    head = msgpack.unpackb(frames[1])
+    head.update(changes)
+    for k, v in list(head.items()):
+        if v is _DELETE:
+            del head[k]
+    frames[1] = msgpack.packb(head)
+    return frames
+
+
+_DELETE = object()
+GOOD = [bytes(f) for f in wire.encode(_packet(2))]
+
+MALFORMED = {
+    "empty": [],
+    "one frame": [b"blobs"],
+    "header not msgpack": [b"blobs", b"\xc1\xc1\xc1", GOOD[2]],
+    "header not a map": [b"blobs", msgpack.packb([1, 2]), GOOD[2]],
+    "topic mismatch": [b"stats"] + GOOD[1:],
+    "topic not ascii": [b"\xff\xfe"] + GOOD[1:],
+    "unknown kind": [b"frobnicate", msgpack.packb({"v": 1, "kind": "frobnicate"})],
+    "missing blob buffer": GOOD[:2],
+    "extra frame": GOOD + [b"x"],
+    "truncated blobs": GOOD[:2] + [GOOD[2][:-1]],
+    "frame is a string": _mutated_header(frame="12"),
+    "frame is a bool": _mutated_header(frame=True),
+    "missing camera": _mutated_header(cam=_DELETE),
+    "wrong dtype": _mutated_header(blobs={"dtype": "<f8", "shape": [10]}),
+    "negative shape": _mutated_header(blobs={"dtype": [list(x) for x in BLOB_DTYPE.descr], "shape": [-2]}),
+    "shape lies": _mutated_header(blobs={"dtype": [list(x) for x in BLOB_DTYPE.descr], "shape": [3]}),
+    "2-D blobs": _mutated_header(blobs={"dtype": [list(x) for x in BLOB_DTYPE.descr], "shape": [1, 2]}),
+    "bad control command": [b"control", msgpack.packb({"v": 1, "kind": "control", "command": "rm -rf"})],
+    "stats drops not numbers": [b"stats", msgpack.packb({"v": 1, "kind": "stats", "cam": "a", "seq": 1,
+                                                         "drops": {"device": "x"}})],
+    "preview not jpeg": [b"preview", msgpack.packb({"v": 1, "kind": "preview", "request_id": 1, "cam": "a",
+                                                    "frame": 1, "width": 1, "height": 1,
+                                                    "blobs": wire.array_meta(empty_blobs())}), b"GIF89a", b""],
+}
+
+
+@pytest.mark.parametrize("name", sorted(MALFORMED))
+def test_malformed_raises_message_error(name: str) -> None:
+    with pytest.raises(MessageError):
+        wire.decode(MALFORMED[name])
+
+
+def test_wrong_version_is_rejected_and_counted_separately() -> None:
+    dec = wire.SafeDecoder()
+    assert dec(_mutated_header(v=2)) is None
+    assert dec.wrong_version == 1 and dec.malformed == 0
+    assert "version" in dec.last_error
+
+
+def test_no_pickle_on_the_wire() -> None:
+    import pickle
+
+    with pytest.raises(MessageError):
+        wire.decode([b"blobs", pickle.dumps({"v": 1, "kind": "blobs"}), b""])
+    with pytest.raises(MessageError):
+        wire.encode(wire.Control("configure", params={"x": object()}))
+
+
+def test_receiver_counts_bad_messages_and_keeps_going(zctx: zmq.Context) -> None:
+    """A real PUSH/PULL pair: good packets interleaved with every malformed kind."""
+    pull = zctx.socket(zmq.PULL)
+    pull.setsockopt(zmq.LINGER, 0)
+    port = pull.bind_to_random_port("tcp://127.0.0.1")
+    push = zctx.socket(zmq.PUSH)
+    push.setsockopt(zmq.LINGER, 0)
+    push.connect(f"tcp://127.0.0.1:{port}")
+    try:
+        bad = [m for m in MALFORMED.values() if m]  # ZeroMQ cannot send an empty multipart
+        sent_good = 0
+        for i, m in enumerate(bad):
+            push.send_multipart(m)
+            push.send_multipart(wire.encode(_packet(i % 4, frame=i)))
+            sent_good += 1
+        push.send_multipart(_mutated_header(v=99))
+        dec = wire.SafeDecoder()
+        good = []
+        for _ in range(len(bad) + sent_good + 1):
+            assert pull.poll(2000)
+            msg = dec(pull.recv_multipart(copy=False))
+            if msg is not None:
+                good.append(msg)
+        assert [p.frame for p in good] == list(range(len(bad)))
+        assert dec.malformed == len(bad) and dec.wrong_version == 1
+    finally:
+        push.close(0)
+        pull.close(0)

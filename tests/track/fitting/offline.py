@@ -1,0 +1,44 @@
+"""Run the tracker's Pipeline over a recorded session's blobs in-process (no workers, no sockets):
+the same per-frame code as `cagecap replay --blobs`, fast enough for tests and the bench."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from cagecap.core.session import SessionReader
+from cagecap.track.config import TrackerConfig
+from cagecap.track.outputs import MarkerRecording
+from cagecap.track.tracker import Pipeline
+
+
+@dataclass
+class _Frame:
+    frame: int
+    packets: list
+
+
+@dataclass
+class _Packet:
+    blobs: np.ndarray
+
+
+def run_offline(session: str | Path, out: str | Path, model: str | None = None) -> Pipeline:
+    reader = SessionReader(session)
+    rig = reader.rig
+    cfg = TrackerConfig.from_mapping(dict(rig.tracker), rig.source_path)
+    pipe = Pipeline(rig, cfg, model)
+    blobs = {c: reader.camera(c).blobs() for c in rig.camera_ids}
+    first, last = reader.frame_range()
+    with MarkerRecording(out, rig.fps, cfg.label_prefix, first) as rec:
+        if pipe.model_stage is not None:
+            rec.names = pipe.model_stage.names
+        for f in range(first, last + 1):
+            packets = [_Packet(blobs[c][f]) if f in blobs[c] else None for c in rig.camera_ids]
+            res = pipe.process(_Frame(f, packets))  # type: ignore[arg-type]
+            m = res.measured
+            rec.add(f, res.ids[m], res.X[m], res.residual_mm[m], res.n_cameras[m])
+    if pipe.model_stage is not None:
+        pipe.model_stage.write(out)
+    return pipe

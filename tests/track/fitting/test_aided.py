@@ -1,0 +1,72 @@
+"""Model-aided tracking through the real tracker on synthetic walking and jumping takes with 20 % of
+the marker-camera views removed: misses with and without the model, labels, joints, outputs."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from cagecap.synth import SyntheticTake, load_truth, write_session
+
+N_FRAMES = 300
+OCCLUDE = 0.2
+
+
+def _session(rig, motion, folder):
+    take = SyntheticTake(rig, motion=motion, n_frames=N_FRAMES, seed=3)
+    write_session(take, folder, images=False, blobs=True, blob_noise_px=0.1)
+    rng = np.random.default_rng(5)
+    for p in sorted(folder.glob("*/blobs.csv")):  # occlude: drop a fifth of the marker-camera views
+        lines = p.read_text().splitlines()
+        p.write_text("\n".join([lines[0]] + [ln for ln in lines[1:] if rng.random() >= OCCLUDE]) + "\n")
+    return folder
+
+
+@pytest.fixture(scope="module")
+def model_file(built_model, tmp_path_factory):
+    path = tmp_path_factory.mktemp("aided") / "actor.yaml"
+    built_model.save(path)
+    return path
+
+
+@pytest.mark.parametrize("motion", ["walk", "jumps"])
+def test_model_aided_tracking_misses_fewer_and_labels_right(rig, model_file, tmp_path, motion):
+    from evaluate import score
+    from offline import run_offline
+
+    sess = _session(rig, motion, tmp_path / "session")
+    truth = load_truth(sess)
+    run_offline(sess, tmp_path / "plain")
+    if motion == "walk":  # the real thing: `cagecap replay --model` (worker processes, ZeroMQ)
+        from cagecap.server.cli import main
+
+        assert main(["replay", str(sess), "--out", str(tmp_path / "model"), "--blobs", "--no-progress",
+                     "--model", str(model_file)]) == 0
+        report = json.loads((tmp_path / "model" / "report.json").read_text())
+        assert report["model"]["frames"] == N_FRAMES
+    else:
+        run_offline(sess, tmp_path / "model", str(model_file))
+    plain = score(tmp_path / "plain", truth)
+    aided = score(tmp_path / "model", truth)
+    frac = aided["labelled_correct"] / max(aided["labelled_rows"], 1)
+    print(f"{motion}: missed marker-frames without model {plain['missed']}, with model {aided['missed']} "
+          f"of {plain['marker_frames']} ({1 - aided['missed'] / plain['missed']:.0%} fewer); "
+          f"labels {aided['labelled_correct']}/{aided['labelled_rows']} correct ({frac:.4%})")
+    assert aided["missed"] <= 0.5 * plain["missed"]
+    assert frac >= 0.999
+    assert aided["labelled_rows"] >= 0.9 * aided["marker_frames"]
+
+    # the skeleton: joints.csv against the true joints, and a BVH with one frame per frame
+    rows = np.genfromtxt(tmp_path / "model" / "joints.csv", delimiter=",", names=True, dtype=None, encoding=None)
+    jn = truth.joint_names
+    err = []
+    for r in rows:
+        T = truth.joints[int(r["frame"]), jn.index(str(r["joint"]))]
+        err.append(np.linalg.norm(np.array([r["x"], r["y"], r["z"]]) - T))
+    rms = float(np.sqrt(np.mean(np.square(err))))
+    print(f"{motion}: joint RMS {rms:.2f} mm over {len(rows) // len(jn)} frames")
+    assert rms <= 10.0
+    assert len(rows) >= 0.9 * N_FRAMES * len(jn)
+    bvh = (tmp_path / "model" / "skeleton.bvh").read_text()
+    assert f"Frames: {N_FRAMES}" in bvh

@@ -1,0 +1,48 @@
+"""The live tracker with an actor model publishes the fitted skeleton (wire.Pose) after each frame."""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+from cagecap.core import wire
+from cagecap.core.rig import save_rig
+from cagecap.synth import SyntheticTake
+from cagecap.track.tracker import TrackerSpec
+
+from tests.conftest import live_tracker
+
+FRAMES = 60
+
+
+def test_tracker_publishes_the_fitted_pose(rig, tmp_path):
+    take = SyntheticTake(rig, motion="walk", n_frames=FRAMES, seed=3)
+    rig_path = tmp_path / "rig.yaml"
+    save_rig(rig, rig_path)
+    model = tmp_path / "actor.yaml"
+    take.actor.save(model)              # the synthetic actor's own model (truth/actor.yaml)
+    spec = TrackerSpec(rig_path=str(rig_path), blobs_endpoint="tcp://127.0.0.1:*",
+                       frames_endpoint="tcp://127.0.0.1:*", out=str(tmp_path / "out"), max_frames=FRAMES,
+                       model=str(model), overrides={"deadline_periods": 5.0})
+    with live_tracker(spec, (b"pose", b"frame3d")) as lt:
+        for f in range(FRAMES):
+            for cam in take.cameras:
+                b = take.blobs(cam.index, f)
+                lt.push.send_multipart(wire.encode(wire.BlobPacket(
+                    camera_id=cam.id, frame=f, trigger=f, device_timestamp_ns=-1, host_timestamp_ns=time.time_ns(),
+                    exposure_us=float("nan"), detect_us=0.0, flags=0, blobs=b, sent_ns=time.time_ns())))
+            time.sleep(0.02)
+            lt.drain(0)
+        lt.thread.join(20)
+        lt.drain(300)
+    got = lt.got
+    poses = [m for m in got if isinstance(m, wire.Pose)]
+    frames = {m.seq: m for m in got if isinstance(m, wire.Frame3D)}
+    assert len(poses) >= FRAMES - 5
+    assert all(p.seq in frames and frames[p.seq].frame == p.frame for p in poses)
+    last = poses[-1]
+    assert last.names == tuple(take.joint_names) and np.array_equal(last.parents, take.actor.skeleton.parents)
+    fitted = [p for p in poses if np.all(np.isfinite(p.joints))]
+    assert len(fitted) >= FRAMES // 2
+    err = np.linalg.norm(fitted[-1].joints - take.joints(fitted[-1].frame), axis=1)
+    assert float(np.sqrt(np.mean(err ** 2))) < 10.0  # mm: the published skeleton is the actor's
