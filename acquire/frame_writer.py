@@ -1,7 +1,7 @@
 """A recording thread: PNG encoding (which releases the GIL) overlaps detection in the worker.
 
 The worker hands each frame over after sending its packet; the thread writes it with
-``acquire.session.CameraRecorder`` in order (image first, then its csv rows, so a killed process
+``core.session.CameraRecorder`` in order (image first, then its csv rows, so a killed process
 still leaves a readable session).  The hand-over queue is bounded: when the disk or the encoder
 is slower than the camera, the worker waits here, its frame queue fills, and the camera loop counts
 the next frames as ``detect`` drops (worker too slow) -- a frame is either sent and recorded, or

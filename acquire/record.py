@@ -1,6 +1,6 @@
 """Recording a take: one worker process per camera writing into one session folder.
 
-``run_record(spec)`` writes session.json and rig.yaml (acquire.session), starts a worker per camera
+``run_record(spec)`` writes session.json and rig.yaml (core.session), starts a worker per camera
 with recording on (each writes its own ``<cam>/`` folder: frames as PNG, blobs.csv, frames.csv
 with extra columns ``device_timestamp_ns,device_frame,trigger,exposure_us``), waits until every
 worker is acquiring, then drives the take: in software sync it runs the trigger master for

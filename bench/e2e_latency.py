@@ -2,9 +2,9 @@
 3D frame published by the tracker (issue bars: p50 <= 3 ms, p99 <= 10 ms).
 
 Eight sender processes stand in for the capture workers: each loads its camera's synthetic blobs
-(acquire.synth, 0.1 px noise, 2 static reflections), waits for a common start time, and at
+(synth, 0.1 px noise, 2 static reflections), waits for a common start time, and at
 ``T0 + k / fps`` stamps frame k as available (host_timestamp_ns) and PUSHes its BlobPacket.  The
-real tracker process (track.tracker.run_tracker) assembles, reconstructs, tracks and PUBlishes;
+real tracker process (track.service.run_tracker) assembles, reconstructs, tracks and PUBlishes;
 a SUB in this process receives every Frame3D.  Printed: "frame available at the last
 worker -> published" per frame after the warm-up (the bar), the tracker's own report (all frames),
 and "due time -> received by a subscriber" (includes the senders' wake-up lateness).
@@ -93,7 +93,7 @@ def main() -> int:
     args = ap.parse_args()
     from cagecap.core.rig import load_rig, resolve_rig_path
     from cagecap.synth import SyntheticTake
-    from cagecap.track.tracker import TrackerSpec, run_tracker
+    from cagecap.track.service import TrackerSpec, run_tracker
 
     floor_ms = _dlt_floor_ms()
     rig_path = str(resolve_rig_path("synthetic-8cam"))

@@ -93,7 +93,7 @@ class Rig:
     sync: SyncConfig = SyncConfig()
     volume_mm: tuple[tuple[float, float, float], tuple[float, float, float]] | None = None
     tracker: Mapping[str, Any] = field(default_factory=dict)  # validated by track.config
-    synthetic: Mapping[str, Any] = field(default_factory=dict)  # the virtual actor (acquire.synth)
+    synthetic: Mapping[str, Any] = field(default_factory=dict)  # the virtual actor (synth)
     network: Mapping[str, Any] = field(default_factory=dict)
     source_path: str | None = None
 

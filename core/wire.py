@@ -498,10 +498,12 @@ def kinds() -> tuple[str, ...]:
 # (M, 3) mm points as a raw "<f8" buffer via array_meta/array_from_wire, and a scene description),
 # each a frozen dataclass decorated with @_register("<kind>").
 
-# Frame3D.flags bits per marker (track.tracking uses the same values).
+# Frame3D.flags bits per marker: defined here only; the tracker and the model-aided steps set them.
 MARKER_PREDICTED = 1 << 0   # no measurement in this frame: extrapolated across a short gap
 MARKER_TWO_CAMERA = 1 << 1  # reconstructed from exactly two cameras (less reliable depth)
 MARKER_NEW = 1 << 2         # first frame of this marker id
+MARKER_CORRECTED = 1 << 4   # position pulled onto the actor model's sphere around its joint
+MARKER_IDENTIFIED = 1 << 5  # bound to this marker id in this frame by the actor model
 
 
 @_register("frame3d")

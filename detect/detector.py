@@ -1,6 +1,6 @@
 """The Detector: one camera's frames -> 2D blobs, configured from the rig, changeable while running.
 
-    det = Detector.from_camera(camera_config)            # acquire.rig.CameraConfig
+    det = Detector.from_camera(camera_config)            # core.rig.CameraConfig
     blobs = det.detect(frame)                           # (N,) BLOB_DTYPE, sorted by y then x
     det.update({"threshold": 80})                       # validated; ConfigError names the key
 
@@ -67,7 +67,7 @@ class Detector:
 
     @classmethod
     def from_camera(cls, camera: Any, base_dir: str | Path | None = None) -> Detector:
-        """A detector from an acquire.rig.CameraConfig (its resolution, pixel_format and detector mapping)."""
+        """A detector from an core.rig.CameraConfig (its resolution, pixel_format and detector mapping)."""
         cfg = DetectorConfig.from_mapping(camera.detector, f"cameras[{camera.id}].detector")
         return cls(cfg, resolution=tuple(camera.resolution), pixel_format=camera.pixel_format, base_dir=base_dir)
 

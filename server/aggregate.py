@@ -2,7 +2,7 @@
 
 The server binds one SUB socket on the rig's stats endpoint (workers connect their stats PUB to
 it, local or remote) and connects a second SUB to the tracker's 3D-frame PUB.  A thread decodes
-every message with :class:`acquire.wire.SafeDecoder` (malformed ones are counted, never fatal) and
+every message with :class:`core.wire.SafeDecoder` (malformed ones are counted, never fatal) and
 keeps the latest state; readers take thread-safe snapshots.  This replaces prometheus
 multiprocess mode: the workers are separate processes, possibly on other hosts.
 """

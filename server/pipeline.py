@@ -17,7 +17,7 @@ from cagecap.core.rig import Rig
 from cagecap.server.security import is_loopback
 from cagecap.server.supervisor import ProcessSpec, Supervisor, cagecap_argv
 
-DEFAULT_PORTS = {"blobs": 5555, "stats": 5556, "frames": 5557}  # as track.tracker and docs/protocol.md
+DEFAULT_PORTS = {"blobs": 5555, "stats": 5556, "frames": 5557}  # as track.service and docs/protocol.md
 DEFAULT_TRIGGER_PORT = 5560
 DEFAULT_STATUS_PORT = 5558
 
@@ -84,7 +84,7 @@ def _local(endpoint: str) -> str:
 
 def tracker_available() -> bool:
     try:
-        return importlib.util.find_spec("cagecap.track.tracker") is not None
+        return importlib.util.find_spec("cagecap.track.service") is not None
     except ModuleNotFoundError:
         return False
 
@@ -130,7 +130,7 @@ class Pipeline:
 
     def launch(self, record_to: Path | None) -> None:
         if not tracker_available():
-            self.notes.append("tracker not started: track.tracker is not installed")
+            self.notes.append("tracker not started: track.service is not installed")
         elif not all(c.calibrated for c in self.rig.cameras):
             missing = ", ".join(c.id for c in self.rig.cameras if not c.calibrated)
             self.notes.append(f"tracker not started: cameras {missing} have no calibration (K, dist, rvec, tvec); "

@@ -1,6 +1,6 @@
 """The recordings under the sessions folder, summarised for GET /api/sessions.
 
-Every sub-folder with a session.json is opened with :class:`acquire.session.SessionReader`;
+Every sub-folder with a session.json is opened with :class:`core.session.SessionReader`;
 one that does not open is still listed, with the reader's error, so the operator sees it.
 """
 

@@ -1,6 +1,6 @@
 """Starts the pipeline's processes (capture workers, tracker) and keeps them running.
 
-Each process is described by a :class:`ProcessSpec` (an argv, usually ``python -m server.cli
+Each process is described by a :class:`ProcessSpec` (an argv, usually ``python -m cagecap.server.cli
 worker ...``).  A monitor thread polls them; one that exits while it should run is restarted
 after a back-off (0.5 s doubling to 10 s, reset once it has run 30 s), and every crash is kept
 as an event with its exit code and the tail of its log, which /api/status reports.  Output goes

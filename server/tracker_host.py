@@ -1,6 +1,6 @@
-"""The live tracker as the server runs it: ``track.tracker.run_tracker`` plus a status socket.
+"""The live tracker as the server runs it: ``track.service.run_tracker`` plus a status socket.
 
-``python -m server.tracker_host --rig RIG --blobs EP --frames EP --status EP`` runs the same
+``python -m cagecap.server.tracker_host --rig RIG --blobs EP --frames EP --status EP`` runs the same
 tracker loop as ``cagecap tracker`` and answers ``Control("status")`` on a REP socket with the
 frame assembler's per-camera counters (packets received, late, missing, dead), which the server
 polls to show the ``late`` drop cause next to the workers' own causes.  The tracker loop itself is
@@ -45,9 +45,9 @@ def _serve_status(svc: Any, endpoint: str, stop: threading.Event) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from cagecap.track.tracker import TrackerSpec, run_tracker
+    from cagecap.track.service import TrackerSpec, run_tracker
 
-    p = argparse.ArgumentParser(prog="python -m server.tracker_host")
+    p = argparse.ArgumentParser(prog="python -m cagecap.server.tracker_host")
     p.add_argument("--rig", required=True)
     p.add_argument("--blobs", required=True, help="PULL bind endpoint for blob packets")
     p.add_argument("--frames", required=True, help="PUB bind endpoint for 3D frames")

@@ -1,4 +1,4 @@
-"""The virtual cage as a live camera: acquire.synth.SyntheticTake rendered at the rig's rate.
+"""The virtual cage as a live camera: synth.SyntheticTake rendered at the rig's rate.
 
 Free run / hardware sync: frames are paced at the camera's fps and numbered from 0; software
 trigger: each trigger renders the frame whose number is the trigger number, so every synthetic

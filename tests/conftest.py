@@ -66,7 +66,7 @@ class LiveTracker:
 def live_tracker(spec: Any, topics: tuple[bytes, ...] = (b"",)) -> Iterator[LiveTracker]:
     """Run the real tracker service of ``spec`` in a thread over real ZeroMQ sockets until the block ends."""
     import zmq
-    from cagecap.track.tracker import TrackerService
+    from cagecap.track.service import TrackerService
 
     ctx = zmq.Context()
     stop = threading.Event()

@@ -11,7 +11,7 @@ waited for (it comes back with its next packet), so a dead camera never stalls t
 With ``expected`` (replay: the frames each camera recorded), a frame waits for exactly the cameras
 that have it, and ``deadline_periods`` may be infinite: the outcome does not depend on timing.
 
-Not here: sockets (track.tracker), what a frame is used for (track.tracking).
+Not here: sockets (track.service), what a frame is used for (track.tracking).
 """
 
 from __future__ import annotations

@@ -21,7 +21,7 @@ def _overrides(items: list[str] | None) -> dict[str, Any]:
 
 
 def _tracker(args: argparse.Namespace) -> int:
-    from cagecap.track.tracker import TrackerSpec, run_tracker
+    from cagecap.track.service import TrackerSpec, run_tracker
 
     spec = TrackerSpec(rig_path=args.rig, blobs_endpoint=args.listen, frames_endpoint=args.publish,
                        stats_endpoint=args.stats, out=args.out, seconds=args.seconds, max_frames=args.frames,

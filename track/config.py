@@ -1,6 +1,6 @@
 """The rig file's ``tracker:`` section: schema, defaults and the frozen :class:`TrackerConfig`.
 
-``validate_tracker(problems, raw, path)`` is called by acquire.rig while a rig loads and reports
+``validate_tracker(problems, raw, path)`` is called by core.rig while a rig loads and reports
 every problem with its path; :meth:`TrackerConfig.from_mapping` builds the settings the tracker
 runs with (docs/tracking.md lists every key).
 """

@@ -10,7 +10,7 @@
   first frame = the session's first frame number.
 - ``report.json``: per camera frames received and dropped by cause, frame counts and pipeline timings.
 
-Not here: what is tracked (track.tracking), when to write (track.tracker).
+Not here: what is tracked (track.tracking), when to write (track.service).
 """
 
 from __future__ import annotations

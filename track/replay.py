@@ -9,7 +9,7 @@ deadline), and no socket drops (unbounded queues), so the result does not depend
 replaying twice gives identical markers.csv.  With ``use_blobs`` the workers read a blobs-only
 view of the session (frames.csv + blobs.csv, no images), so nothing is decoded or detected.
 
-Not here: the tracker loop (track.tracker), the worker (acquire.worker).
+Not here: the tracker loop (track.service), the worker (acquire.worker).
 """
 
 from __future__ import annotations
@@ -28,7 +28,7 @@ import zmq
 from cagecap.core.errors import SessionError
 from cagecap.core.rig import Rig, save_rig
 from cagecap.core.session import SessionReader
-from cagecap.track.tracker import TrackerService, TrackerSpec
+from cagecap.track.service import TrackerService, TrackerSpec
 
 
 class _Backpressure:

@@ -15,7 +15,7 @@ joint_index, local_mm)`` maps markers attached to joints to world positions, the
 a marker fit.  World frame: mm, Z up.  At zero rotations every joint frame is parallel to its
 parent's (``R_rest`` = identity in the default human), so the rest pose is the template's layout.
 
-Not here: the marker set and body shape of the synthetic actor (acquire.synth.actor), and fitting
+Not here: the marker set and body shape of the synthetic actor (synth.actor), and fitting
 (a later track module).
 """
 

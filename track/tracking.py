@@ -19,7 +19,7 @@ once; with ``min_cameras: 2`` a 2-camera point starts a tentative track that is 
 ``confirm_frames`` frames in a row (ghosts do not persist and never become tracks).  Ids are stable
 and never reused.
 
-Not here: frame assembly (track.assembly), the process and its sockets (track.tracker).
+Not here: frame assembly (track.assembly), the process and its sockets (track.service).
 """
 
 from __future__ import annotations
@@ -27,6 +27,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from cagecap.core.wire import MARKER_NEW, MARKER_PREDICTED, MARKER_TWO_CAMERA
 from cagecap.track import ptv
 from cagecap.track.config import TrackerConfig
 from cagecap.track.reconstruct import (
@@ -41,10 +42,6 @@ from cagecap.track.reconstruct import (
 )
 from cagecap.track.triangulate import prior_from_normal, prior_step
 from scipy.spatial import cKDTree
-
-FLAG_PREDICTED = 1 << 0   # no measurement this frame: position extrapolated
-FLAG_TWO_CAMERA = 1 << 1  # reconstructed from exactly two cameras
-FLAG_NEW = 1 << 2         # first frame of this marker id
 
 _CAM_OFFSET_PX = 1.0e5   # separates cameras in one KD tree: no search region spans two cameras
 _FAST_RELINK_FRAMES = 2  # tracks missing longer than this are re-found in 3D only
@@ -75,7 +72,7 @@ class TrackFrame:
 
     @property
     def measured(self) -> np.ndarray:
-        return (self.flags & FLAG_PREDICTED) == 0
+        return (self.flags & MARKER_PREDICTED) == 0
 
 
 class Tracker:
@@ -414,8 +411,9 @@ class Tracker:
         show = self.confirmed
         measured = self._linked
         seen = self._obs >= 0
-        flags = np.where(measured, np.where(seen.sum(axis=0) == 2, FLAG_TWO_CAMERA, 0), FLAG_PREDICTED).astype(np.uint8)
-        flags[old:] |= FLAG_NEW
+        two = np.where(seen.sum(axis=0) == 2, MARKER_TWO_CAMERA, 0)
+        flags = np.where(measured, two, MARKER_PREDICTED).astype(np.uint8)
+        flags[old:] |= MARKER_NEW
         if np.count_nonzero(show) < show.size:
             flags, measured, seen = flags[show], measured[show], seen[:, show]
             res_px = np.where(measured, self._res[show], -1.0)

@@ -6,7 +6,7 @@ internally the DLT runs in metres for conditioning.  A mask ``(C, N)`` says whic
 point; masked-out entries of ``x`` may hold anything (NaN included).  Pixel-scaled residuals use
 the per-camera focal lengths ``f`` (C, 2) px.
 
-Not here: correspondence (track.reconstruct), the camera model (acquire.geometry).
+Not here: correspondence (track.reconstruct), the camera model (core.geometry).
 """
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""Detection of the synthetic cage's rendered frames (acquire.synth) against its projection truth."""
+"""Detection of the synthetic cage's rendered frames (synth) against its projection truth."""
 
 from __future__ import annotations
 

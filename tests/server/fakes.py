@@ -1,6 +1,6 @@
 """An in-memory twin of a capture worker for the server's logic tests: real ZeroMQ, no camera.
 
-It publishes :class:`acquire.wire.WorkerStats` heartbeats to the server's stats SUB (connect, as a
+It publishes :class:`core.wire.WorkerStats` heartbeats to the server's stats SUB (connect, as a
 real worker does), answers control requests on its own REP (preview: a drawn JPEG with known blob
 positions; set_detector: ok), and lets a test inject drops by cause.
 """
@@ -128,7 +128,7 @@ class FakeWorker:
 
 
 class FakeTracker:
-    """Publishes :class:`acquire.wire.Frame3D` on a bound PUB like the tracker: ``n`` markers circling."""
+    """Publishes :class:`core.wire.Frame3D` on a bound PUB like the tracker: ``n`` markers circling."""
 
     def __init__(self, frames_bind: str, *, n: int = 12, fps: float = 100.0, context: zmq.Context | None = None):
         self._ctx = context or zmq.Context.instance()

@@ -9,7 +9,7 @@ import pytest
 from cagecap.core import wire
 from cagecap.core.blobs import make_blobs
 from cagecap.core.rig import load_rig, save_rig
-from cagecap.track.tracker import TrackerSpec
+from cagecap.track.service import TrackerSpec
 
 from tests.conftest import live_tracker
 

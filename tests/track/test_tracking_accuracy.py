@@ -1,6 +1,6 @@
 """Accuracy of reconstruction + tracking against generated truth (the issue's acceptance numbers).
 
-The synthetic cage (acquire.synth): 8 calibrated cameras, the walking actor's ~60 markers with
+The synthetic cage (synth): 8 calibrated cameras, the walking actor's ~60 markers with
 body self-occlusion, merged spots, 2 static reflections per camera, blobs with 0.1 px noise.
 """
 
@@ -10,10 +10,11 @@ import numpy as np
 import pytest
 from cagecap.core.blobs import blobs_xy
 from cagecap.core.rig import load_rig
+from cagecap.core.wire import MARKER_NEW, MARKER_PREDICTED
 from cagecap.synth import SyntheticTake
 from cagecap.track.config import TrackerConfig
 from cagecap.track.reconstruct import CameraSet, FrameBlobs
-from cagecap.track.tracking import FLAG_NEW, FLAG_PREDICTED, Tracker
+from cagecap.track.tracking import Tracker
 
 from .conftest import Take, evaluate, walking_take
 
@@ -67,7 +68,7 @@ def test_markers_are_acquired_in_any_frame(walk1000):
                walk1000.volume, doubtful=walk1000.doubtful[500:700])
     out, flags = track(sub)
     assert out[0][0].size >= 0.9 * np.sum(sub.vis[0].sum(axis=0) >= 3)
-    assert np.all(flags[0] & FLAG_NEW)
+    assert np.all(flags[0] & MARKER_NEW)
     s = evaluate(sub, out)
     assert s.recall >= 0.99 and s.switches == 0
 
@@ -86,7 +87,7 @@ def test_ids_survive_a_total_blackout_of_a_few_frames():
         if f == 59:
             before = set(fr.ids[fr.measured].tolist())
         if 60 <= f < 64:
-            assert np.all(fr.flags & FLAG_PREDICTED)  # predicted across the gap, flagged
+            assert np.all(fr.flags & MARKER_PREDICTED)  # predicted across the gap, flagged
         if f == 66:
             after = set(fr.ids[fr.measured].tolist())
     assert before and after

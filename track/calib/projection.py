@@ -1,6 +1,6 @@
 """Batched pinhole + OpenCV distortion projection for least-squares problems, one row per observation.
 
-Unlike :class:`acquire.geometry.CameraModel` (one camera, many points) these functions take
+Unlike :class:`core.geometry.CameraModel` (one camera, many points) these functions take
 per-observation parameter arrays so that a whole bundle-adjustment residual is one numpy
 expression.  Conventions as everywhere: ``Xc = R X + t``, rvec Rodrigues, dist OpenCV order.
 """

@@ -26,6 +26,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
+from cagecap.core.wire import MARKER_CORRECTED, MARKER_IDENTIFIED
 from cagecap.track.fitting.globalfit import SolveConfig, solve_points
 from cagecap.track.fitting.kinematics import Kinematics
 from cagecap.track.fitting.model import ActorModel
@@ -35,8 +36,6 @@ SRC_MISSING = 0      # no position
 SRC_TRACKED = 1      # a tracker point (its id bound to this marker)
 SRC_MONOCULAR = 2    # one camera's ray intersected with the model sphere
 SRC_ESTIMATED = 3    # the fitted skeleton's estimate (no measurement)
-FLAG_CORRECTED = 1 << 4  # position pulled onto the model sphere
-FLAG_IDENTIFIED = 1 << 5  # bound to the marker this frame by the model
 
 
 @dataclass(frozen=True)
@@ -169,14 +168,14 @@ class ModelAidedTracker:
             far = weak & (r > self._dist + cfg.correct_tol_mm)
             if far.any():
                 obs[far] = J[far] + v[far] * (self._dist[far] / r[far])[:, None]
-                flags[far] |= FLAG_CORRECTED
+                flags[far] |= MARKER_CORRECTED
         if cfg.estimate_missing:
             est = source == SRC_MISSING
             obs[est] = Xf[est]
             source[est] = SRC_ESTIMATED
         track_id = np.where(hit, ids[np.maximum(assign, 0)], -1)
         newly = hit & np.array([int(t) not in st.bound for t in track_id]) if hit.any() else hit
-        flags[newly] |= FLAG_IDENTIFIED
+        flags[newly] |= MARKER_IDENTIFIED
         st.bound = {int(t): m for m, t in enumerate(track_id) if t >= 0}
         st.q_prev, st.q = st.q, q
         return AidedFrame(obs, source, flags, track_id, q.copy(), Jf, rms, mono_cam)

@@ -17,13 +17,12 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from cagecap.core.wire import MARKER_PREDICTED
 from cagecap.track.fitting.aided import SRC_ESTIMATED, SRC_MONOCULAR, SRC_TRACKED, AidedConfig, ModelAidedTracker
 from cagecap.track.fitting.bvh import write_bvh
 from cagecap.track.fitting.model import ActorModel, load_model
 
 MODEL_ID_BASE = 1_000_000  # ids of model markers in published frames (tracker ids stay below)
-_FLAG_PREDICTED = 1 << 0   # track.tracking.FLAG_PREDICTED: not written to markers.csv
-_FLAG_TWO_CAMERA = 1 << 1
 
 
 class ModelStage:
@@ -70,7 +69,7 @@ class ModelStage:
         import time
 
         t0 = time.perf_counter()
-        measured = (out.flags & _FLAG_PREDICTED) == 0
+        measured = (out.flags & MARKER_PREDICTED) == 0
         ids, X = out.ids[measured], out.X[measured]
         ncam = out.cameras[:, measured].sum(axis=0)
         res = self.aided.process(ids, X, ncam, self._unused(X, xn))
@@ -98,7 +97,7 @@ class ModelStage:
                 resid[n], resid_mm[n] = 0.0, 0.0
                 cams_m[int(res.mono_camera[m]), n] = True
             elif res.source[m] == SRC_ESTIMATED:
-                flags[n] = _FLAG_PREDICTED
+                flags[n] = MARKER_PREDICTED
             flags[n] |= res.flags[m] & 0xF0
         self.process_ms.append((time.perf_counter() - t0) * 1e3)
         del M

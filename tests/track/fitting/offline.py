@@ -1,4 +1,4 @@
-"""Run the tracker's Pipeline over a recorded session's blobs in-process (no workers, no sockets):
+"""Run the tracker's FramePipeline over a recorded session's blobs in-process (no workers, no sockets):
 the same per-frame code as `cagecap replay --blobs`, fast enough for tests and the bench."""
 
 from __future__ import annotations
@@ -10,7 +10,7 @@ import numpy as np
 from cagecap.core.session import SessionReader
 from cagecap.track.config import TrackerConfig
 from cagecap.track.outputs import MarkerRecording
-from cagecap.track.tracker import Pipeline
+from cagecap.track.service import FramePipeline
 
 
 @dataclass
@@ -24,11 +24,11 @@ class _Packet:
     blobs: np.ndarray
 
 
-def run_offline(session: str | Path, out: str | Path, model: str | None = None) -> Pipeline:
+def run_offline(session: str | Path, out: str | Path, model: str | None = None) -> FramePipeline:
     reader = SessionReader(session)
     rig = reader.rig
     cfg = TrackerConfig.from_mapping(dict(rig.tracker), rig.source_path)
-    pipe = Pipeline(rig, cfg, model)
+    pipe = FramePipeline(rig, cfg, model)
     blobs = {c: reader.camera(c).blobs() for c in rig.camera_ids}
     first, last = reader.frame_range()
     with MarkerRecording(out, rig.fps, cfg.label_prefix, first) as rec:

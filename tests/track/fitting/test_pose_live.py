@@ -8,7 +8,7 @@ import numpy as np
 from cagecap.core import wire
 from cagecap.core.rig import save_rig
 from cagecap.synth import SyntheticTake
-from cagecap.track.tracker import TrackerSpec
+from cagecap.track.service import TrackerSpec
 
 from tests.conftest import live_tracker
 

@@ -1,4 +1,4 @@
-"""The fitted skeleton on the wire (acquire.wire.Pose) and as the dashboard draws it."""
+"""The fitted skeleton on the wire (core.wire.Pose) and as the dashboard draws it."""
 
 from __future__ import annotations
 

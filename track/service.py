@@ -3,7 +3,7 @@
 ``run_tracker(spec)`` is the process entry point (``cagecap tracker`` and replay use it);
 :class:`TrackerService` is the same loop with its parts reachable for tests.  The loop polls the
 PULL socket until the oldest pending frame's deadline, feeds packets to the
-:class:`~track.assembly.FrameAssembler`, runs each closed frame through the :class:`Pipeline`
+:class:`~track.assembly.FrameAssembler`, runs each closed frame through the :class:`FramePipeline`
 (undistort -> track.tracking), publishes a ``Frame3D`` (and a ``SceneDescription`` when the set
 of markers changes, and every second for late joiners), and optionally records markers.csv /
 markers.c3d / report.json.  Worker heartbeats (``WorkerStats``) are read when a stats endpoint is
@@ -60,7 +60,7 @@ class TrackerSpec:
     model: str | None = None               # actor.yaml: model-aided tracking + skeleton (track.fitting.hook)
 
 
-class Pipeline:
+class FramePipeline:
     """Per frame: per-camera blobs (px) -> undistorted normalised -> tracked 3D markers."""
 
     def __init__(self, rig: Rig, cfg: TrackerConfig, model: str | None = None):
@@ -122,7 +122,7 @@ class TrackerService:
         self.rig = rig or load_rig(spec.rig_path)
         self.cfg = TrackerConfig.from_mapping({**dict(self.rig.tracker), **dict(spec.overrides)},
                                               self.rig.source_path)
-        self.pipeline = Pipeline(self.rig, self.cfg, spec.model)
+        self.pipeline = FramePipeline(self.rig, self.cfg, spec.model)
         self.ctx = ctx
         net = self.rig.network
         expected = None
