@@ -1,7 +1,8 @@
 """Schema of a camera's ``detector:`` section in the rig file, and its frozen form.
 
 ``validate_detector(problems, raw, path)`` is what cagecap.core.rig calls (through the
-``cagecap.rig_sections`` entry point) while loading a rig: it appends every problem with its path (``cameras[2].detector.colour.tolerance: must be >= 0``).
+``cagecap.rig_sections`` entry point) while loading a rig: it appends every problem with its path
+(``cameras[2].detector.colour.tolerance: must be >= 0``).
 ``DetectorConfig.from_mapping(raw)`` validates and returns the frozen config (raising one
 ConfigError), and ``DetectorConfig.to_dict()`` gives back the rig mapping (only non-default keys),
 so ``from_mapping(cfg.to_dict()) == cfg``.  The keys are documented in docs/detection.md.
