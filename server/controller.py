@@ -2,6 +2,8 @@
 
 The HTTP layer (app.py) is a thin shell over :class:`Controller`; everything here is plain
 Python so that it is testable without HTTP and owns every resource through ``close()``.
+This module is control logic only: how a preview JPEG is drawn and how the scene and rig become
+JSON is in :mod:`cagecap.server.views`.
 """
 
 from __future__ import annotations
@@ -14,8 +16,6 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-import cv2
-import numpy as np
 import zmq
 from cagecap.core import wire
 from cagecap.core.errors import AcquisitionError, CagecapError, ConfigError, SessionError
@@ -28,6 +28,7 @@ from cagecap.server.pipeline import Pipeline, PipelineEndpoints
 from cagecap.server.schemas import ReplayRequest, StartSession
 from cagecap.server.state import SessionInfo, SessionMachine, SessionState, TransitionError
 from cagecap.server.supervisor import Supervisor
+from cagecap.server.views import draw_blobs, rig_summary, scene_to_json, session_dict
 
 TRACKER_POLL_S = 0.5
 FINAL_HEARTBEAT_S = 0.3
@@ -130,7 +131,7 @@ class Controller:
         return {
             "state": m.state.value, "reason": m.reason,
             "rig": self._rig_info,
-            "session": _session_dict(sess), "last_session": _session_dict(m.last_session),
+            "session": session_dict(sess), "last_session": session_dict(m.last_session),
             "uptime_s": round(time.monotonic() - self.started_mono, 3), "started_ns": self.started_ns,
             "processes": self.process_status(), "process_events": self.supervisor.events()[-50:],
             "local_cameras": list(self.local_cameras), "remote_cameras": list(self.remote_cameras),
@@ -322,81 +323,8 @@ class Controller:
         return self.jobs.get(jid)
 
 
-def rig_summary(rig: Rig) -> dict:
-    """Rig facts the dashboard draws: camera centres and viewing directions (world mm), the volume."""
-    cams = []
-    for c in rig.cameras:
-        d: dict[str, Any] = {"id": c.id, "backend": c.backend, "resolution": list(c.resolution)}
-        if c.calibrated and c.calibration is not None:
-            d["center_mm"] = np.round(c.calibration.center, 1).tolist()
-            d["axis"] = np.round(c.calibration.R[2], 4).tolist()  # optical axis in world (row 3 of R)
-        cams.append(d)
-    vol = [list(rig.volume_mm[0]), list(rig.volume_mm[1])] if rig.volume_mm else None
-    return {"name": rig.name, "path": rig.source_path, "fps": rig.fps, "sync": rig.sync.mode,
-            "cameras": rig.camera_ids, "camera_info": cams, "volume_mm": vol}
-
-
 def _remote_by_host(rig: Rig) -> set[str]:
     import socket
 
     local = {None, "", "localhost", "127.0.0.1", "::1", socket.gethostname(), socket.getfqdn()}
     return {c.id for c in rig.cameras if c.host not in local}
-
-
-def _session_dict(s: SessionInfo | None) -> dict | None:
-    if s is None:
-        return None
-    return {"name": s.name, "record": s.record, "started_ns": s.started_ns, "stopped_ns": s.stopped_ns,
-            "path": s.path}
-
-
-def draw_blobs(jpeg: bytes, blobs: np.ndarray, scale: float, quality: int = 80) -> bytes:
-    """JPEG + (N,) BLOB_DTYPE in sensor px -> JPEG with a green circle per blob (scale: jpeg px / sensor px)."""
-    img = cv2.imdecode(np.frombuffer(jpeg, np.uint8), cv2.IMREAD_COLOR)
-    if img is None:
-        raise AcquisitionError("the worker's preview is not a decodable JPEG")
-    if blobs.size:
-        # sensor px (origin at the centre of the top-left pixel) -> preview px
-        pts = np.stack([(blobs["x"] + 0.5) * scale - 0.5, (blobs["y"] + 0.5) * scale - 0.5], axis=1)
-        radii = np.maximum(4.0, blobs["radius"].astype(np.float64) * scale * 2.0)
-        for (x, y), r in zip(np.round(pts * 16).astype(np.int64), np.round(radii * 16).astype(np.int64)):
-            cv2.circle(img, (int(x), int(y)), int(r), (40, 255, 40), 2, cv2.LINE_AA, shift=4)
-    ok, out = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, int(quality)])
-    if not ok:
-        raise AcquisitionError("cannot encode the preview JPEG")
-    return out.tobytes()
-
-
-def scene_to_json(msg: Any, desc: Any, age_s: float, pose: Any = None) -> dict:
-    """A tracker :class:`wire.Frame3D` -> the dashboard's JSON: markers (K, 3) mm as lists, ids, labels,
-    predicted flags; joints (J, 3) mm and bones [parent, child] when a skeleton pose comes with the
-    frame (``joints``/``parents`` on the frame, or a separate pose message)."""
-    pts = np.asarray(getattr(msg, "xyz", getattr(msg, "points", np.zeros((0, 3)))), dtype=np.float64).reshape(-1, 3)
-    ok = np.all(np.isfinite(pts), axis=1)
-    ids = np.asarray(getattr(msg, "ids", np.arange(pts.shape[0]))).reshape(-1)
-    if ids.size != pts.shape[0]:
-        ids = np.arange(pts.shape[0])
-    labels = list(getattr(msg, "labels", ()) or ())
-    if len(labels) != pts.shape[0]:
-        names = dict(getattr(desc, "markers", {}) or {})
-        labels = [names.get(str(int(i)), "") for i in ids]
-    flags = np.asarray(getattr(msg, "flags", np.zeros(pts.shape[0], np.uint8))).reshape(-1)
-    predicted = (flags & wire.MARKER_PREDICTED) != 0 if flags.size == pts.shape[0] else np.zeros(pts.shape[0], bool)
-    keep = np.flatnonzero(ok)
-    out: dict[str, Any] = {
-        "frame": int(getattr(msg, "frame", -1)), "age_s": round(age_s, 3),
-        "markers": np.round(pts[keep], 1).tolist(), "ids": [int(ids[i]) for i in keep],
-        "labels": [labels[i] for i in keep], "predicted": [bool(predicted[i]) for i in keep],
-        "cameras_reported": int(getattr(msg, "cameras_reported", 0)),
-    }
-    src = msg if getattr(msg, "joints", None) is not None else pose
-    joints = getattr(src, "joints", None) if src is not None else None
-    if joints is not None:
-        j = np.asarray(joints, dtype=np.float64).reshape(-1, 3)
-        out["joints"] = np.round(np.nan_to_num(j, nan=0.0), 1).tolist()
-        parents = getattr(src, "parents", None)
-        if parents is None and desc is not None:
-            parents = next((m.get("parents") for m in getattr(desc, "models", ()) if m.get("parents")), None)
-        if parents is not None:
-            out["bones"] = [[int(p), i] for i, p in enumerate(parents) if int(p) >= 0]
-    return out

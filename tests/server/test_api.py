@@ -134,7 +134,7 @@ def test_scene_json_markers_labels_and_skeleton():
     from types import SimpleNamespace
 
     from cagecap.core import wire
-    from cagecap.server.controller import scene_to_json
+    from cagecap.server.views import scene_to_json
 
     xyz = np.array([[0.0, 0.0, 1000.0], [np.nan, 0.0, 0.0], [100.0, 200.0, 300.0]])
     msg = SimpleNamespace(frame=7, xyz=xyz, ids=np.array([4, 5, 6]), labels=(),

@@ -18,7 +18,7 @@ def test_pose_round_trips_and_is_drawn_as_bones():
     assert np.array_equal(back.joints, J) and np.array_equal(back.parents, sk.parents)
     assert back.names == tuple(sk.joint_names) and back.skeleton == sk.name
 
-    from cagecap.server.controller import scene_to_json
+    from cagecap.server.views import scene_to_json
 
     frame = wire.Frame3D(frame=12, seq=4, exposure_ns=0, received_ns=0, published_ns=0, ids=np.zeros(0, np.int64),
                          xyz=np.zeros((0, 3)), residual=np.zeros(0, np.float32), flags=np.zeros(0, np.uint8),
