@@ -20,6 +20,7 @@ import numpy as np
 import yaml
 from cagecap.core.errors import ConfigError
 from cagecap.core.validation import read_yaml
+from cagecap.track.rigid import RigidBodyDef, rigid_bodies_from_list
 from cagecap.track.skeleton import Skeleton, skeleton_from_dict
 
 MODEL_FORMAT = "cagecap.actor"
@@ -45,6 +46,7 @@ class ActorModel:
     sphere_centre: np.ndarray      # (H, 3) mm
     sphere_radius: np.ndarray      # (H,) mm
     info: dict[str, Any] = field(default_factory=dict)
+    rigid_bodies: tuple[RigidBodyDef, ...] = ()    # props with a 6-DoF pose each (track.rigid)
 
     @property
     def n_markers(self) -> int:
@@ -70,6 +72,8 @@ class ActorModel:
                                                    self.capsule_radius)]
         out["spheres"] = [{"joint": names[int(j)], "centre_mm": r(c), "radius_mm": round(float(rad), 1)}
                           for j, c, rad in zip(self.sphere_joint, self.sphere_centre, self.sphere_radius)]
+        if self.rigid_bodies:
+            out["rigid_bodies"] = [b.to_dict() for b in self.rigid_bodies]
         return out
 
     def save(self, path: str | Path) -> None:
@@ -124,6 +128,11 @@ def model_from_dict(raw: Any, source: str | None = None) -> ActorModel:
 
     caps = prims("capsules", ("a_mm", "b_mm", "radius_mm"))
     sph = prims("spheres", ("centre_mm", "radius_mm"))
+    try:
+        bodies = rigid_bodies_from_list(raw.get("rigid_bodies"))
+    except ConfigError as exc:
+        problems.extend(exc.problems)
+        bodies = ()
     if problems:
         raise ConfigError(problems, source)
     return ActorModel(
@@ -138,6 +147,7 @@ def model_from_dict(raw: Any, source: str | None = None) -> ActorModel:
         sphere_centre=np.array([s[1] for s in sph], dtype=np.float64).reshape(-1, 3),
         sphere_radius=np.array([float(s[2]) for s in sph], dtype=np.float64),
         info=dict(raw.get("built") or {}),
+        rigid_bodies=bodies,
     )
 
 

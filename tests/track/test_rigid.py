@@ -1,0 +1,116 @@
+"""Rigid bodies (track.rigid): the closed-form pose against generated truth, the model-file entry."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from cagecap.core.errors import ConfigError
+from cagecap.track.fitting.model import load_model, model_from_dict
+from cagecap.track.rigid import RigidBodyDef, RigidSolver, quaternion_matrix, quaternions, solve_poses
+
+
+def _random_rotations(rng: np.random.Generator, n: int) -> np.ndarray:
+    q = rng.normal(size=(n, 4))
+    return quaternion_matrix(q / np.linalg.norm(q, axis=1, keepdims=True))
+
+
+def _angle_deg(Ra: np.ndarray, Rb: np.ndarray) -> np.ndarray:
+    c = (np.einsum("fij,fij->f", Ra, Rb) - 1.0) / 2.0
+    return np.degrees(np.arccos(np.clip(c, -1.0, 1.0)))
+
+
+@pytest.mark.parametrize("seed", [11, 12, 13])
+def test_kabsch_recovers_pose_with_missing_markers(seed):
+    rng = np.random.default_rng(seed)
+    K, F = 6, 400
+    # a prop: markers near the corners of a 200 x 150 x 100 mm box, jittered
+    corners = np.array([[x, y, z] for x in (-100, 100) for y in (-75, 75) for z in (-50, 50)], float)
+    ref = corners[rng.permutation(8)[:K]] + rng.uniform(-15, 15, size=(K, 3))
+    ref -= ref.mean(axis=0)
+    R = _random_rotations(rng, F)
+    t = rng.uniform(-1500, 1500, size=(F, 3))
+    X = np.einsum("fij,kj->fki", R, ref) + t[:, None] + rng.normal(scale=0.2, size=(F, K, 3))
+    drop = rng.random((F, K)) < 0.3
+    X[drop] = np.nan
+    Rs, ts, res, ok = solve_poses(ref, X)
+    n_seen = (~drop).sum(axis=1)
+    assert np.array_equal(ok, n_seen >= 3)
+    assert np.allclose(np.linalg.det(Rs), 1.0)
+    # the error of the pose's origin (the markers' centroid) and of its rotation
+    pos = np.linalg.norm(ts[ok] - t[ok], axis=1)
+    ang = _angle_deg(Rs[ok], R[ok])
+    assert np.percentile(pos, 95) < 0.5 and np.percentile(ang, 95) < 0.5, (pos.max(), ang.max())
+    assert 0.05 < np.median(res[ok]) < 0.4  # the residual measures the noise (0.2 mm per axis)
+    assert np.all(np.isnan(res[~ok])) and np.all(np.isnan(ts[~ok]))
+
+
+def test_collinear_markers_give_no_pose():
+    ref = np.array([[0, 0, 0], [10, 0, 0], [20, 0, 0], [0, 30, 0.0]]) - [7.5, 7.5, 0]
+    X = ref.copy()[None]
+    X[0, 3] = np.nan
+    _, _, _, ok = solve_poses(ref, X)
+    assert not ok[0]
+
+
+def test_quaternions_round_trip_and_sign():
+    rng = np.random.default_rng(3)
+    R = _random_rotations(rng, 2000)
+    q = quaternions(R)
+    assert np.allclose(np.linalg.norm(q, axis=1), 1.0)
+    assert np.all(q[:, 0] >= 0)
+    assert np.allclose(quaternion_matrix(q), R, atol=1e-9)
+
+
+def test_from_points_recovers_shape_of_a_moving_body():
+    rng = np.random.default_rng(5)
+    ref = rng.uniform(-60, 60, size=(5, 3))
+    ref -= ref.mean(axis=0)
+    R = _random_rotations(rng, 50)
+    X = np.einsum("fij,kj->fki", R, ref) + rng.uniform(-500, 500, (50, 1, 3)) + rng.normal(scale=0.1, size=(50, 5, 3))
+    body = RigidBodyDef.from_points("wand", [f"w{i}" for i in range(5)], X)
+    # the shape (pairwise distances) is what a body frame can be compared on
+    d_true = np.linalg.norm(ref[:, None] - ref[None], axis=2)
+    d_got = np.linalg.norm(body.reference_mm[:, None] - body.reference_mm[None], axis=2)
+    assert np.abs(d_true - d_got).max() < 0.1
+    assert np.allclose(body.reference_mm.mean(axis=0), 0.0, atol=1e-9)
+
+
+def test_solver_by_labels():
+    ref = np.array([[50, 0, 0], [-50, 0, 0], [0, 80, 0], [0, -80, 20.0]])
+    ref -= ref.mean(axis=0)
+    body = RigidBodyDef("box", ("b1", "b2", "b3", "b4"), ref)
+    solver = RigidSolver([body])
+    X = ref + [100, 200, 300]
+    got = solver.solve(["x", "b4", "b2", "b1"], np.vstack([[0, 0, 0], X[3], X[1], X[0]]))
+    assert got.ok[0] and got.seen[0] == 3
+    assert np.allclose(got.t[0], [100, 200, 300], atol=1e-9) and np.allclose(got.R[0], np.eye(3), atol=1e-9)
+
+
+def test_model_file_round_trip_and_errors(tmp_path, default_model_dict):
+    body = RigidBodyDef("box", ("b1", "b2", "b3"), np.array([[10.0, 0, 0], [-5, 8, 0], [-5, -8, 0]]))
+    raw = dict(default_model_dict)
+    raw["rigid_bodies"] = [body.to_dict()]
+    m = model_from_dict(raw)
+    assert m.rigid_bodies[0].labels == ("b1", "b2", "b3")
+    path = tmp_path / "actor.yaml"
+    m.save(path)
+    back = load_model(path)
+    assert back.rigid_bodies[0].name == "box"
+    assert np.allclose(back.rigid_bodies[0].reference_mm, body.reference_mm)
+    bad = dict(raw)
+    bad["rigid_bodies"] = [{"name": "box", "markers": ["b1", "b2", "b3"], "reference_mm": [[0, 0, 0]]}]
+    with pytest.raises(ConfigError, match=r"rigid_bodies\[0\]\.reference_mm"):
+        model_from_dict(bad)
+    bad["rigid_bodies"] = [{"name": "box", "markers": ["b1", "b2"], "reference_mm": [[0, 0, 0], [1, 0, 0]]}]
+    with pytest.raises(ConfigError, match=r"rigid_bodies\[0\].*at least 3"):
+        model_from_dict(bad)
+    bad["rigid_bodies"] = [{"name": "box", "labels": ["b1"]}]
+    with pytest.raises(ConfigError, match=r"rigid_bodies\[0\]: unknown key"):
+        model_from_dict(bad)
+
+
+@pytest.fixture
+def default_model_dict():
+    from cagecap.synth.actor import default_actor
+
+    return default_actor().to_dict()
