@@ -17,12 +17,13 @@ from typing import Any
 
 import numpy as np
 from cagecap.core.errors import SessionError
+from cagecap.core.lifecycle import Closing
 from cagecap.core.session import CameraRecorder
 
 _DONE = object()
 
 
-class AsyncRecorder:
+class AsyncRecorder(Closing):
     def __init__(self, recorder: CameraRecorder, depth: int = 8):
         self.recorder = recorder
         self.error = ""

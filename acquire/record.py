@@ -239,9 +239,9 @@ def _wait_running(sub: zmq.Socket, decode: wire.SafeDecoder, latest: dict[str, w
     while time.monotonic() < deadline:
         _drain(sub, decode, latest, 0.1)
         _check_alive(procs, latest)
-        if all(c in latest and latest[c].state == "running" for c in cams):
+        if all(c in latest and latest[c].state == wire.WorkerState.RUNNING for c in cams):
             return
-    missing = [c for c in cams if c not in latest or latest[c].state != "running"]
+    missing = [c for c in cams if c not in latest or latest[c].state != wire.WorkerState.RUNNING]
     raise AcquisitionError(f"camera(s) {', '.join(missing)} did not start within {timeout_s:g} s")
 
 

@@ -38,6 +38,7 @@ from cagecap.acquire.trigger import EmulatedTriggerNumbering, SequenceNumbering,
 from cagecap.core import wire
 from cagecap.core.blobs import BLOB_DTYPE, empty_blobs
 from cagecap.core.errors import AcquisitionError, CagecapError
+from cagecap.core.lifecycle import Closing
 from cagecap.core.rig import CameraConfig, Rig, load_rig
 from cagecap.core.session import CameraRecorder
 
@@ -81,8 +82,12 @@ class WorkerSpec:
     freerun_epoch_ns: int | None = None    # free run: number frames by host time slot from this instant
 
 
-class CaptureWorker:
-    """One camera's loop with injected parts; ``run(stop)`` returns an exit code (0 ok, 3 error)."""
+class CaptureWorker(Closing):
+    """One camera's loop with injected parts; ``run(stop)`` returns an exit code (0 ok, 3 error).
+
+    The worker owns ``source``: ``close()`` (or leaving a ``with`` block) closes the sockets, the
+    recording and the source.  ``state`` is a :class:`wire.WorkerState`; heartbeats carry its value.
+    """
 
     def __init__(self, camera: CameraConfig, source: CameraSource, detector: DetectorLike | None, *,
                  sync_mode: str, fps: float, ctx: zmq.Context, blobs_endpoint: str | None = None,
@@ -112,7 +117,7 @@ class CaptureWorker:
         self.last_detect_error = ""
         self.frames = 0
         self.last_frame = -1
-        self.state = "starting"
+        self.state: wire.WorkerState = wire.WorkerState.STARTING
         self.error = ""
         self.seq = 0
         self.frames_q: queue.Queue[CapturedFrame] = queue.Queue(maxsize=queue_frames)
@@ -186,7 +191,7 @@ class CaptureWorker:
         if self.start_acquiring:
             self._start_acquisition()
         else:
-            self.state = "stopped"
+            self.state = wire.WorkerState.STOPPED
         cap.start()
         t_end = None if self.seconds is None else time.monotonic() + self.seconds
         next_beat = 0.0
@@ -224,8 +229,8 @@ class CaptureWorker:
                 if self.recorder.error:
                     self._recording_failed()
                 self.recorder = None
-            if self.state != "error":
-                self.state = "error" if self.error else "stopped"
+            if self.state != wire.WorkerState.ERROR:
+                self.state = wire.WorkerState.ERROR if self.error else wire.WorkerState.STOPPED
             self._heartbeat()
         return 3 if self.error else 0
 
@@ -233,7 +238,7 @@ class CaptureWorker:
         with self._source_lock:
             self.source.start()
             self._acquiring.set()
-        self.state = "running"
+        self.state = wire.WorkerState.RUNNING
 
     def _stop_acquisition(self) -> None:
         if self._acquiring.is_set():
@@ -305,7 +310,7 @@ class CaptureWorker:
             self.recorder.close()
             self.error = self.recorder.error or "recording stopped"
             self.recorder = None
-        self.state = "error"
+        self.state = wire.WorkerState.ERROR
         self._stop.set()
 
     # -- control and stats -----------------------------------------------------------------------
@@ -340,7 +345,7 @@ class CaptureWorker:
             return wire.ControlReply(rid, True, "running")
         if msg.command == "stop":
             self._stop_acquisition()
-            self.state = "stopped"
+            self.state = wire.WorkerState.STOPPED
             return wire.ControlReply(rid, True, "stopped")
         if msg.command == "shutdown":
             self._stop.set()
@@ -353,7 +358,7 @@ class CaptureWorker:
                 return wire.ControlReply(rid, False, "this worker has no detector")
             self.detector.update(msg.params)
             return wire.ControlReply(rid, True, "detector updated")
-        return wire.ControlReply(rid, True, self.state, {
+        return wire.ControlReply(rid, True, self.state.value, {
             "stats": self.stats()._fields(), "notes": self.source.notes, "device": self.source.describe(),
             "detect_failures": self.detect_failures, "last_detect_error": self.last_detect_error})
 
@@ -377,7 +382,7 @@ class CaptureWorker:
     def stats(self) -> wire.WorkerStats:
         temp = self.source.temperature_c()
         return wire.WorkerStats(
-            camera_id=self.camera.id, seq=self.seq, time_ns=time.time_ns(), state=self.state, frames=self.frames,
+            camera_id=self.camera.id, seq=self.seq, time_ns=time.time_ns(), state=self.state.value, frames=self.frames,
             frames_sent=self.frames_sent, last_frame=self.last_frame, fps=self.drops.fps(),
             drops=dict(self.drops.totals), drop_permille=self.drops.permille(), detect_ms=self.detect_ms.mean(),
             detect_ms_p99=self.detect_ms.p99(), blob_count=self.blob_count.mean(),
@@ -393,11 +398,13 @@ class CaptureWorker:
             self.pub.send_multipart(wire.encode(self.stats()), flags=zmq.NOBLOCK)  # PUB never blocks
 
     def close(self) -> None:
+        """Close the sockets, the recording (writing what is queued) and the camera source; idempotent."""
         for s in (self.push, self.pub, self.rep):
             if s is not None:
                 s.close(0)
         if self.recorder is not None:
             self.recorder.close()
+        self.source.close()  # the worker owns its source: build_worker opened it for this worker alone
 
 
 def _watch_parent(stop: threading.Event) -> None:
@@ -462,8 +469,7 @@ def run_worker(spec: WorkerSpec) -> int:
     stop = threading.Event()
     ctx = zmq.Context()
     try:
-        worker = build_worker(spec, ctx)
-        try:
+        with build_worker(spec, ctx) as worker:  # closes the sockets, the recording and the source
             for note in worker.source.notes:  # e.g. "the device has no ExposureTime node": say it at start
                 print(f"cagecap worker {spec.camera_id}: note: {note}", file=sys.stderr, flush=True)
             if spec.exit_with_parent:
@@ -472,8 +478,5 @@ def run_worker(spec: WorkerSpec) -> int:
                 for sig in (signal.SIGTERM, signal.SIGINT):  # after the camera opened: harvesters replaces SIGINT
                     signal.signal(sig, lambda *_: stop.set())
             return worker.run(stop)
-        finally:
-            worker.close()
-            worker.source.close()
     finally:
         ctx.destroy(linger=0)

@@ -20,6 +20,7 @@ from typing import Any
 import numpy as np
 from cagecap.core.blobs import BLOB_CSV_HEADER, BLOB_DTYPE, BLOB_FIELDS, empty_blobs
 from cagecap.core.errors import SessionError
+from cagecap.core.lifecycle import Closing
 from cagecap.core.rig import Rig, dump_rig, load_rig
 
 SESSION_FORMAT = "cagecap.session"
@@ -30,7 +31,7 @@ def frame_name(frame: int) -> str:
     return f"{frame:06d}.png"
 
 
-class CameraRecorder:
+class CameraRecorder(Closing):
     """Appends one camera's frames, frames.csv rows and blobs.csv rows."""
 
     def __init__(self, folder: Path, extra_columns: Sequence[str] = (), write_images: bool = True,
@@ -148,7 +149,7 @@ class SessionWriter:
 
 
 @dataclass
-class CameraTake:
+class CameraTake(Closing):
     """One camera's recorded frames: ``frames`` (N,) int64 and ``timestamps_ns`` (N,) int64, csv order."""
 
     id: str

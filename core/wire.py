@@ -24,6 +24,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
+from enum import StrEnum
 from typing import Any, ClassVar, TypeVar
 
 import msgpack
@@ -313,6 +314,15 @@ class BlobPacket(Message):
                    flags=h.integer("flags"), blobs=blobs, sent_ns=h.integer("sent_ns", 0))
 
 
+class WorkerState(StrEnum):
+    """A capture worker's state, as :class:`WorkerStats` carries it (the wire value is the string)."""
+
+    STARTING = "starting"   # built, the camera not acquiring yet
+    RUNNING = "running"     # acquiring
+    STOPPED = "stopped"     # told to stop acquiring, or ended cleanly
+    ERROR = "error"         # ended by an error; ``WorkerStats.error`` says which
+
+
 @_register("stats")
 @dataclass(frozen=True, eq=False)
 class WorkerStats(Message):
@@ -325,7 +335,7 @@ class WorkerStats(Message):
     camera_id: str
     seq: int
     time_ns: int
-    state: str                      # "starting" | "running" | "stopped" | "error"
+    state: str                      # a WorkerState value: "starting" | "running" | "stopped" | "error"
     frames: int                     # frames delivered by the camera since start
     frames_sent: int
     last_frame: int

@@ -213,7 +213,7 @@ class Aggregator:
         while True:
             with self._lock:
                 missing = [c for c in cams if (e := self.cameras.get(c)) is None or e.stats is None
-                           or e.stats.pid == not_pids.get(c) or e.stats.state != "running"]
+                           or e.stats.pid == not_pids.get(c) or e.stats.state != wire.WorkerState.RUNNING]
             if not missing or time.monotonic() >= deadline:
                 return missing
             time.sleep(0.05)

@@ -19,6 +19,7 @@ from typing import Any
 import zmq
 from cagecap.core import wire
 from cagecap.core.errors import AcquisitionError, CagecapError, ConfigError, SessionError
+from cagecap.core.lifecycle import Closing
 from cagecap.core.rig import Rig, load_rig
 from cagecap.server import recordings
 from cagecap.server.aggregate import Aggregator
@@ -55,7 +56,7 @@ class ServerConfig:
     model: str | None = None                   # actor.yaml: model-aided tracking, labels, skeleton (tracker, replays)
 
 
-class Controller:
+class Controller(Closing):
     def __init__(self, config: ServerConfig, context: zmq.Context | None = None):
         self.config = config
         self.rig: Rig = load_rig(config.rig)

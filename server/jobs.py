@@ -17,6 +17,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from cagecap.core.errors import CagecapError
+from cagecap.core.lifecycle import Closing
 from cagecap.server.supervisor import cagecap_argv
 
 _PROGRESS_RE = re.compile(r"(\d+)/(\d+)")
@@ -78,7 +79,7 @@ class Job:
         return d
 
 
-class JobRunner:
+class JobRunner(Closing):
     """Runs each replay job in its own thread and child process; ``submit_replay`` returns at once."""
 
     def __init__(self, out_root: Path, timeout_s: float = 3600.0):

@@ -190,13 +190,10 @@ def test_actor_model_goes_to_the_tracker(tmp_path, offline_config):
 
     model = tmp_path / "actor.yaml"
     model.write_text("# an actor model\n")
-    ctl = Controller(replace(offline_config, model=str(model)))
-    try:
+    with Controller(replace(offline_config, model=str(model))) as ctl:
         argv = ctl.pipeline.tracker_spec().argv
         assert argv[argv.index("--model") + 1] == str(model.resolve())
         assert "--trigger" in ctl.pipeline.worker_spec("cam0", None).argv  # software sync
-    finally:
-        ctl.close()
     from cagecap.core.errors import ConfigError
 
     with pytest.raises(ConfigError, match="no such file"):
