@@ -41,7 +41,32 @@ class CalibrationError(CagecapError):
 
 
 class MessageError(CagecapError):
-    """A wire message is malformed or of the wrong version."""
+    """A wire message is malformed or of the wrong version (receivers count and drop it).
+
+    Decoding raises one of the subclasses below where the cause is known, so that a receiver can
+    branch on the type (e.g. count a peer of another version apart from garbage), never on the text.
+    """
+
+
+class WireVersionError(MessageError):
+    """The header's wire version ``v`` is not the one this cagecap speaks (a peer of another release)."""
+
+
+class FramingError(MessageError):
+    """The multipart framing is wrong: too few or too many frames, a topic that is not ASCII or does
+    not match the header's kind, a header that is not a msgpack map, a frame that is not a buffer."""
+
+
+class UnknownKindError(MessageError):
+    """The message kind is not one this cagecap knows."""
+
+
+class FieldError(MessageError):
+    """A header field is missing, of the wrong type or has a value the message does not allow."""
+
+
+class ArrayError(MessageError):
+    """A raw array buffer disagrees with its description (dtype, shape, byte count) or its partners."""
 
 
 class DetectionError(CagecapError):

@@ -6,11 +6,13 @@ A message is a multipart ZeroMQ message::
     frame 1   header  msgpack map: {"v": WIRE_VERSION, "kind": ..., fields...}
     frame 2+  raw     array buffers (C order, little endian) or opaque bytes (JPEG)
 
-``encode(msg) -> list[bytes]`` and ``decode(frames) -> Message``; ``decode`` raises
-:class:`MessageError` for anything malformed or of another version.  A receiver should use
-:class:`SafeDecoder`, which counts and drops such messages and never raises.  Arrays travel as
-raw buffers described by ``dtype``/``shape`` in the header: a :class:`BlobPacket` carries its
-blobs as one ``BLOB_DTYPE`` buffer, never as a Python object per blob.  No pickle, ever.
+``encode(msg) -> list[bytes]`` and ``decode(frames) -> Message``; ``decode`` raises a subclass of
+:class:`MessageError` for anything malformed or of another version (``WireVersionError``,
+``FramingError``, ``UnknownKindError``, ``FieldError``, ``ArrayError``; branch on the type, never on
+the text).  A receiver should use :class:`SafeDecoder`, which counts and drops such messages and
+never raises.  Arrays travel as raw buffers described by ``dtype``/``shape`` in the header: a
+:class:`BlobPacket` carries its blobs as one ``BLOB_DTYPE`` buffer, never as a Python object per blob.
+No pickle, ever.
 
 Every message class is a frozen dataclass registered with ``@_register("kind")`` and implements
 ``_fields() -> dict`` (msgpack-able header fields), ``_buffers() -> list[bytes-like]`` and
@@ -30,7 +32,14 @@ from typing import Any, ClassVar, TypeVar
 import msgpack
 import numpy as np
 from cagecap.core.blobs import BLOB_DTYPE, empty_blobs
-from cagecap.core.errors import MessageError
+from cagecap.core.errors import (
+    ArrayError,
+    FieldError,
+    FramingError,
+    MessageError,
+    UnknownKindError,
+    WireVersionError,
+)
 
 WIRE_VERSION = 1
 
@@ -94,28 +103,28 @@ def encode(msg: Message) -> list[bytes]:
 def decode(frames: Sequence[Any]) -> Message:
     """Multipart frames (bytes, memoryview or zmq.Frame) -> Message; MessageError if malformed."""
     if not isinstance(frames, list | tuple) or len(frames) < 2:
-        raise MessageError("a message needs at least a topic and a header frame")
+        raise FramingError("a message needs at least a topic and a header frame")
     bufs = [_view(f) for f in frames]
     try:
         topic = bytes(bufs[0]).decode("ascii")
     except UnicodeDecodeError as exc:
-        raise MessageError("topic is not ASCII") from exc
+        raise FramingError("topic is not ASCII") from exc
     try:
         raw = msgpack.unpackb(bufs[1], raw=False, strict_map_key=True, max_bin_len=1 << 20,
                               max_str_len=1 << 16, max_array_len=1 << 16, max_map_len=1 << 12)
     except (ValueError, TypeError, msgpack.UnpackException) as exc:
-        raise MessageError(f"header is not valid msgpack: {exc}") from exc
+        raise FramingError(f"header is not valid msgpack: {exc}") from exc
     if not isinstance(raw, dict):
-        raise MessageError("header is not a map")
+        raise FramingError("header is not a map")
     version = raw.get("v")
     if version != WIRE_VERSION:
-        raise MessageError(f"wire version {version!r} is not supported (this cagecap speaks {WIRE_VERSION})")
+        raise WireVersionError(f"wire version {version!r} is not supported (this cagecap speaks {WIRE_VERSION})")
     kind = raw.get("kind")
     if kind != topic:
-        raise MessageError(f"topic {topic!r} does not match header kind {kind!r}")
+        raise FramingError(f"topic {topic!r} does not match header kind {kind!r}")
     cls = _KINDS.get(kind) if isinstance(kind, str) else None
     if cls is None:
-        raise MessageError(f"unknown message kind {kind!r}")
+        raise UnknownKindError(f"unknown message kind {kind!r}")
     try:
         return cls._from_wire(_Header(kind, raw), bufs[2:])
     except MessageError:
@@ -135,11 +144,12 @@ class SafeDecoder:
     def __call__(self, frames: Sequence[Any]) -> Message | None:
         try:
             return decode(frames)
+        except WireVersionError as exc:  # a peer of another release: counted apart from garbage
+            self.wrong_version += 1
+            self.last_error = str(exc)
+            return None
         except MessageError as exc:
-            if "wire version" in str(exc):
-                self.wrong_version += 1
-            else:
-                self.malformed += 1
+            self.malformed += 1
             self.last_error = str(exc)
             return None
 
@@ -154,7 +164,7 @@ def _view(f: Any) -> memoryview:
     buf = getattr(f, "buffer", None)  # zmq.Frame received with copy=False
     if buf is not None:
         return memoryview(buf)
-    raise MessageError(f"a frame of type {type(f).__name__} is not a buffer")
+    raise FramingError(f"a frame of type {type(f).__name__} is not a buffer")
 
 
 class _Header:
@@ -167,20 +177,20 @@ class _Header:
     def _get(self, key: str, default: Any) -> Any:
         if key not in self.raw:
             if default is _REQUIRED:
-                raise MessageError(f"{self.kind}: missing field {key!r}")
+                raise FieldError(f"{self.kind}: missing field {key!r}")
             return default
         return self.raw[key]
 
     def integer(self, key: str, default: Any = None) -> int:
         val = self._get(key, _REQUIRED if default is None else default)
         if isinstance(val, bool) or not isinstance(val, int):
-            raise MessageError(f"{self.kind}.{key}: expected an integer, got {type(val).__name__}")
+            raise FieldError(f"{self.kind}.{key}: expected an integer, got {type(val).__name__}")
         return val
 
     def number(self, key: str, default: Any = None) -> float:
         val = self._get(key, _REQUIRED if default is None else default)
         if isinstance(val, bool) or not isinstance(val, int | float):
-            raise MessageError(f"{self.kind}.{key}: expected a number, got {type(val).__name__}")
+            raise FieldError(f"{self.kind}.{key}: expected a number, got {type(val).__name__}")
         return float(val)
 
     def opt_number(self, key: str) -> float | None:
@@ -190,29 +200,29 @@ class _Header:
     def string(self, key: str, default: Any = None) -> str:
         val = self._get(key, _REQUIRED if default is None else default)
         if not isinstance(val, str):
-            raise MessageError(f"{self.kind}.{key}: expected a string, got {type(val).__name__}")
+            raise FieldError(f"{self.kind}.{key}: expected a string, got {type(val).__name__}")
         return val
 
     def boolean(self, key: str, default: Any = None) -> bool:
         val = self._get(key, _REQUIRED if default is None else default)
         if not isinstance(val, bool):
-            raise MessageError(f"{self.kind}.{key}: expected true/false, got {type(val).__name__}")
+            raise FieldError(f"{self.kind}.{key}: expected true/false, got {type(val).__name__}")
         return val
 
     def strings(self, key: str) -> tuple[str, ...]:
         val = self._get(key, [])
         if not isinstance(val, list) or not all(isinstance(x, str) for x in val):
-            raise MessageError(f"{self.kind}.{key}: expected a list of strings")
+            raise FieldError(f"{self.kind}.{key}: expected a list of strings")
         return tuple(val)
 
     def mapping(self, key: str, value_type: type | tuple[type, ...] | None = None) -> dict[str, Any]:
         val = self._get(key, {})
         if not isinstance(val, dict) or not all(isinstance(k, str) for k in val):
-            raise MessageError(f"{self.kind}.{key}: expected a map with string keys")
+            raise FieldError(f"{self.kind}.{key}: expected a map with string keys")
         if value_type is not None:
             for k, x in val.items():
                 if isinstance(x, bool) or not isinstance(x, value_type):
-                    raise MessageError(f"{self.kind}.{key}.{k}: expected a number, got {type(x).__name__}")
+                    raise FieldError(f"{self.kind}.{key}.{k}: expected a number, got {type(x).__name__}")
         return val
 
 
@@ -228,29 +238,29 @@ def array_meta(a: np.ndarray) -> dict[str, Any]:
 def array_from_wire(kind: str, meta: Any, buf: memoryview, expected_descr: Any = None) -> np.ndarray:
     """Raw buffer + {"dtype", "shape"} -> read-only ndarray view, checked against ``expected_descr``."""
     if not isinstance(meta, dict):
-        raise MessageError(f"{kind}: array description is not a map")
+        raise ArrayError(f"{kind}: array description is not a map")
     descr, shape = meta.get("dtype"), meta.get("shape")
     if expected_descr is not None:
         if descr != expected_descr:
-            raise MessageError(f"{kind}: array dtype {descr!r} is not the expected {expected_descr!r}")
+            raise ArrayError(f"{kind}: array dtype {descr!r} is not the expected {expected_descr!r}")
         dtype = np.dtype(BLOB_DTYPE) if expected_descr == _BLOB_DESCR else np.dtype(expected_descr)
     elif isinstance(descr, str) and descr in _SIMPLE_DTYPES:
         dtype = np.dtype(descr)
     else:
-        raise MessageError(f"{kind}: array dtype {descr!r} is not allowed on the wire")
+        raise ArrayError(f"{kind}: array dtype {descr!r} is not allowed on the wire")
     if (not isinstance(shape, list) or len(shape) > _MAX_DIMS
             or not all(isinstance(s, int) and not isinstance(s, bool) and s >= 0 for s in shape)):
-        raise MessageError(f"{kind}: bad array shape {shape!r}")
+        raise ArrayError(f"{kind}: bad array shape {shape!r}")
     n = math.prod(shape) if shape else 1
     if n * dtype.itemsize != buf.nbytes:
-        raise MessageError(f"{kind}: array buffer has {buf.nbytes} bytes, shape {shape} of {dtype} needs "
+        raise ArrayError(f"{kind}: array buffer has {buf.nbytes} bytes, shape {shape} of {dtype} needs "
                            f"{n * dtype.itemsize}")
     return np.frombuffer(buf, dtype=dtype).reshape(shape)
 
 
 def _need(kind: str, buffers: Sequence[memoryview], n: int) -> None:
     if len(buffers) != n:
-        raise MessageError(f"{kind}: expected {n} raw frame(s), got {len(buffers)}")
+        raise FramingError(f"{kind}: expected {n} raw frame(s), got {len(buffers)}")
 
 
 def _ascii_lines(kind: str, buf: memoryview, what: str, count: int, of: str) -> tuple[str, ...]:
@@ -258,10 +268,10 @@ def _ascii_lines(kind: str, buf: memoryview, what: str, count: int, of: str) -> 
     try:
         text = bytes(buf).decode("ascii")
     except UnicodeDecodeError as exc:
-        raise MessageError(f"{kind}: {what} are not ASCII") from exc
+        raise FieldError(f"{kind}: {what} are not ASCII") from exc
     names = tuple(text.split("\n")) if text else ()
     if len(names) not in (0, count):
-        raise MessageError(f"{kind}: {len(names)} {what} for {count} {of}")
+        raise FieldError(f"{kind}: {len(names)} {what} for {count} {of}")
     return names
 
 
@@ -307,7 +317,7 @@ class BlobPacket(Message):
         _need(h.kind, buffers, 1)
         blobs = array_from_wire(h.kind, h.raw.get("blobs"), buffers[0], _BLOB_DESCR)
         if blobs.ndim != 1:
-            raise MessageError(f"{h.kind}: blobs must be one-dimensional")
+            raise ArrayError(f"{h.kind}: blobs must be one-dimensional")
         return cls(camera_id=h.string("cam"), frame=h.integer("frame"), trigger=h.integer("trigger"),
                    device_timestamp_ns=h.integer("dev_ns"), host_timestamp_ns=h.integer("host_ns"),
                    exposure_us=h.number("exposure_us"), detect_us=h.number("detect_us"),
@@ -441,7 +451,7 @@ class Control(Message):
         _need(h.kind, buffers, 0)
         command = h.string("command")
         if command not in CONTROL_COMMANDS:
-            raise MessageError(f"control: unknown command {command!r}")
+            raise FieldError(f"control: unknown command {command!r}")
         return cls(command=command, request_id=h.integer("request_id", 0), camera_id=h.string("cam", ""),
                    params=h.mapping("params"))
 
@@ -492,7 +502,7 @@ class PreviewReply(Message):
         _need(h.kind, buffers, 2)
         jpeg = bytes(buffers[0])
         if jpeg[:2] != b"\xff\xd8":
-            raise MessageError("preview: payload is not a JPEG")
+            raise FieldError("preview: payload is not a JPEG")
         blobs = array_from_wire(h.kind, h.raw.get("blobs"), buffers[1], _BLOB_DESCR)
         return cls(request_id=h.integer("request_id"), camera_id=h.string("cam"), frame=h.integer("frame"),
                    width=h.integer("width"), height=h.integer("height"), jpeg=jpeg, blobs=blobs)
@@ -585,7 +595,7 @@ class Frame3D(Message):
         K = ids.shape[0] if ids.ndim == 1 else -1
         if (ids.ndim != 1 or xyz.shape != (K, 3) or res.shape != (K,) or flags.shape != (K,)
                 or cams.ndim != 2 or cams.shape[0] != K):
-            raise MessageError(f"{h.kind}: array shapes do not agree (ids {ids.shape}, xyz {xyz.shape}, "
+            raise ArrayError(f"{h.kind}: array shapes do not agree (ids {ids.shape}, xyz {xyz.shape}, "
                                f"residual {res.shape}, flags {flags.shape}, cameras {cams.shape})")
         labels = _ascii_lines(h.kind, buffers[5], "labels", K, "markers")
         return cls(frame=h.integer("frame"), seq=h.integer("seq"), exposure_ns=h.integer("exposure_ns"),
@@ -631,11 +641,11 @@ class SceneDescription(Message):
         models = h.raw.get("models", [])
         markers = h.mapping("markers")
         if not isinstance(cams, list) or not all(isinstance(c, str) for c in cams):
-            raise MessageError(f"{h.kind}.cameras: expected a list of strings")
+            raise FieldError(f"{h.kind}.cameras: expected a list of strings")
         if not isinstance(models, list) or not all(isinstance(m, dict) for m in models):
-            raise MessageError(f"{h.kind}.models: expected a list of maps")
+            raise FieldError(f"{h.kind}.models: expected a list of maps")
         if not all(isinstance(v, str) for v in markers.values()):
-            raise MessageError(f"{h.kind}.markers: expected labels (strings)")
+            raise FieldError(f"{h.kind}.markers: expected labels (strings)")
         return cls(revision=h.integer("revision"), rig=h.string("rig", ""), fps=h.number("fps"),
                    cameras=tuple(cams), markers=markers, models=tuple(models), units=h.string("units", "mm"))
 
@@ -683,9 +693,9 @@ class Pose(Message):
         parents = array_from_wire(h.kind, h.raw.get("parents"), buffers[1], "<i8")
         J = parents.shape[0] if parents.ndim == 1 else -1
         if parents.ndim != 1 or joints.shape != (J, 3):
-            raise MessageError(f"{h.kind}: array shapes do not agree (joints {joints.shape}, parents {parents.shape})")
+            raise ArrayError(f"{h.kind}: array shapes do not agree (joints {joints.shape}, parents {parents.shape})")
         if np.any((parents < -1) | (parents >= J)):
-            raise MessageError(f"{h.kind}: parent index out of range")
+            raise FieldError(f"{h.kind}: parent index out of range")
         names = _ascii_lines(h.kind, buffers[2], "names", J, "joints")
         return cls(frame=h.integer("frame"), seq=h.integer("seq"), joints=joints, parents=parents, names=names,
                    skeleton=h.string("skeleton", ""))

@@ -11,7 +11,14 @@ import pytest
 import zmq
 from cagecap.core import wire
 from cagecap.core.blobs import BLOB_DTYPE, empty_blobs, make_blobs
-from cagecap.core.errors import MessageError
+from cagecap.core.errors import (
+    ArrayError,
+    FieldError,
+    FramingError,
+    MessageError,
+    UnknownKindError,
+    WireVersionError,
+)
 
 pytestmark = pytest.mark.timeout(30)
 
@@ -120,6 +127,26 @@ MALFORMED = {
 def test_malformed_raises_message_error(name: str) -> None:
     with pytest.raises(MessageError):
         wire.decode(MALFORMED[name])
+
+
+ERROR_TYPE = {
+    "empty": FramingError, "one frame": FramingError, "header not msgpack": FramingError,
+    "header not a map": FramingError, "topic mismatch": FramingError, "topic not ascii": FramingError,
+    "unknown kind": UnknownKindError, "missing blob buffer": FramingError, "extra frame": FramingError,
+    "truncated blobs": ArrayError, "frame is a string": FieldError, "frame is a bool": FieldError,
+    "missing camera": FieldError, "wrong dtype": ArrayError, "negative shape": ArrayError,
+    "shape lies": ArrayError, "2-D blobs": ArrayError, "bad control command": FieldError,
+    "stats drops not numbers": FieldError, "preview not jpeg": FieldError,
+}
+
+
+@pytest.mark.parametrize("name", sorted(MALFORMED))
+def test_malformed_raises_a_typed_message_error(name: str) -> None:
+    """Each cause has its own MessageError subclass, so receivers branch on the type, not the text."""
+    with pytest.raises(ERROR_TYPE[name]):
+        wire.decode(MALFORMED[name])
+    with pytest.raises(WireVersionError):
+        wire.decode(_mutated_header(v=2))
 
 
 def test_wrong_version_is_rejected_and_counted_separately() -> None:
