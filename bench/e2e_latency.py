@@ -25,7 +25,7 @@ import time
 from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
-sys.path[0] = str(HERE.parent)  # not bench/: bench/track.py would shadow the track package
+sys.path[0] = str(HERE.parent)  # the repository: bench.floors
 
 import numpy as np  # noqa: E402
 import zmq  # noqa: E402
@@ -38,21 +38,10 @@ def _port() -> int:
 
 
 def _dlt_floor_ms() -> float:
-    """Median CPU time of one batched multi-view DLT of 40 points in 8 cameras (bench/track.py's floor):
-    how fast this machine is right now."""
-    from cagecap.track.triangulate import dlt
+    """bench/track.py's floor (bench.floors): how fast this machine is right now."""
+    from bench.floors import dlt_floor_ms
 
-    rng = np.random.default_rng(0)
-    P = np.concatenate([np.linalg.qr(rng.normal(size=(8, 3, 3)))[0], rng.normal(0, 1, (8, 3, 1)) * 100
-                        + np.array([0, 0, 4000.0])[None, :, None]], axis=2)
-    x = rng.normal(0, 0.2, (8, 40, 2))
-    mask = rng.random((8, 40)) < 0.6
-    ts = []
-    for _ in range(300):
-        c0 = time.thread_time()
-        dlt(P, x, mask)
-        ts.append(time.thread_time() - c0)
-    return 1e3 * float(np.median(ts))
+    return dlt_floor_ms()
 
 
 def _sender(cam: str, path: str, endpoint: str, t0_ns: int, fps: float, first: int) -> None:

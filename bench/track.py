@@ -27,16 +27,18 @@ import time
 from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
-sys.path[0] = str(HERE.parent)  # not bench/: bench/track.py would shadow the track package
+sys.path[0] = str(HERE.parent)  # the repository: bench.floors
 
 os.environ.setdefault("OMP_NUM_THREADS", "1")  # one core
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 import numpy as np  # noqa: E402
+from cagecap.core.cameras import CameraSet  # noqa: E402
 from cagecap.track.config import TrackerConfig  # noqa: E402
-from cagecap.track.reconstruct import CameraSet, FrameBlobs  # noqa: E402
+from cagecap.track.frame_blobs import FrameBlobs  # noqa: E402
 from cagecap.track.tracking import Tracker  # noqa: E402
-from cagecap.track.triangulate import dlt  # noqa: E402
+
+from bench.floors import dlt_floor as dlt  # noqa: E402
 
 
 def _testdata():

@@ -17,7 +17,7 @@ from typing import Any
 import numpy as np
 from cagecap.core.errors import ConfigError
 
-_UNDISTORT_MAX_ITER = 100
+UNDISTORT_MAX_ITER = 100  # fixed-point iterations at most (they converge in a handful for real lenses)
 _UNDISTORT_EPS = 1e-15
 
 
@@ -60,6 +60,8 @@ class CameraModel:
     rvec: np.ndarray | None = None
     tvec: np.ndarray | None = None  # mm
     image_size: tuple[int, int] | None = None  # width, height
+    # the 12 OpenCV coefficients k1 k2 p1 p2 k3 k4 k5 k6 s1 s2 s3 s4 (dist zero padded), derived
+    dist12: np.ndarray = field(init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
         K = np.asarray(self.K, dtype=np.float64).reshape(3, 3)
@@ -68,7 +70,7 @@ class CameraModel:
             raise ConfigError("dist: the tilted-sensor model (14 coefficients) is not supported")
         object.__setattr__(self, "K", K)
         object.__setattr__(self, "dist", dist)
-        object.__setattr__(self, "_d12", _dist12(dist))
+        object.__setattr__(self, "dist12", _dist12(dist))
         if self.rvec is not None:
             object.__setattr__(self, "rvec", np.asarray(self.rvec, dtype=np.float64).reshape(3))
             object.__setattr__(self, "tvec", np.asarray(self.tvec, dtype=np.float64).reshape(3))
@@ -139,7 +141,7 @@ class CameraModel:
 
     @property
     def is_distorted(self) -> bool:
-        return bool(np.any(self._d12 != 0))  # type: ignore[attr-defined]
+        return bool(np.any(self.dist12 != 0))
 
     # ------------------------------------------------------------------ mapping
     def world_to_camera(self, X: np.ndarray) -> np.ndarray:
@@ -150,7 +152,7 @@ class CameraModel:
     def distort_normalised(self, xn: np.ndarray) -> np.ndarray:
         """(N, 2) ideal normalised -> (N, 2) distorted normalised coordinates."""
         xn = np.asarray(xn, dtype=np.float64).reshape(-1, 2)
-        k1, k2, p1, p2, k3, k4, k5, k6, s1, s2, s3, s4 = self._d12  # type: ignore[attr-defined]
+        k1, k2, p1, p2, k3, k4, k5, k6, s1, s2, s3, s4 = self.dist12
         x, y = xn[:, 0], xn[:, 1]
         r2 = x * x + y * y
         r4 = r2 * r2
@@ -187,7 +189,7 @@ class CameraModel:
         x0 = (uv[:, 0] - K[0, 2] - K[0, 1] * y0) / K[0, 0]
         if not self.is_distorted:
             return np.stack([x0, y0], axis=1)
-        x, y = undistort_normalised(x0, y0, self._d12)  # type: ignore[attr-defined]
+        x, y = undistort_normalised(x0, y0, self.dist12)
         return np.stack([x, y], axis=1)
 
     def undistort_points(self, uv: np.ndarray) -> np.ndarray:
@@ -221,7 +223,7 @@ def undistort_normalised(x0: np.ndarray, y0: np.ndarray, d12: Any) -> tuple[np.n
     """
     k1, k2, p1, p2, k3, k4, k5, k6, s1, s2, s3, s4 = d12
     x, y = x0, y0
-    for _ in range(_UNDISTORT_MAX_ITER):
+    for _ in range(UNDISTORT_MAX_ITER):
         r2 = x * x + y * y
         r4 = r2 * r2
         icdist = (1 + ((k6 * r2 + k5) * r2 + k4) * r2) / (1 + ((k3 * r2 + k2) * r2 + k1) * r2)
@@ -233,6 +235,38 @@ def undistort_normalised(x0: np.ndarray, y0: np.ndarray, d12: Any) -> tuple[np.n
         if not step > _UNDISTORT_EPS:
             break
     return x, y
+
+
+def undistort_radial(x0: np.ndarray, y0: np.ndarray, k1: Any, k2: Any, k3: Any | None,
+                     eps: float = 1e-12) -> tuple[np.ndarray, np.ndarray]:
+    """(N,), (N,) distorted normalised -> (N,), (N,) ideal normalised, for lenses with radial terms only.
+
+    :func:`undistort_normalised` specialised to ``k1 k2 [k3]`` (scalars or (N,) per point): the
+    point moves along its ray, ``x = x0 s``, ``y = y0 s`` with one factor ``s`` per point, so the
+    fixed point is iterated on ``s`` (the same root, a third of the operations).  ``k3`` None: no
+    cubic term.  Stops when the factor moves the point by less than ``eps`` (normalised units;
+    the default 1e-12 is 1e-9 px at f = 1000 px), checked every third step.
+    """
+    rho0 = x0 * x0 + y0 * y0
+    l1 = np.abs(x0) + np.abs(y0)
+    sc = np.ones_like(x0)
+    for i in range(UNDISTORT_MAX_ITER):
+        R = rho0 * sc
+        R *= sc
+        poly = (k3 * R + k2) if k3 is not None else k2 * R
+        if k3 is not None:
+            poly *= R
+        poly += k1
+        poly *= R
+        poly += 1.0
+        sn = 1.0 / poly
+        check = i % 3 == 2
+        if check:
+            step = np.fmax.reduce(np.abs(sn - sc) * l1)  # NaN-ignoring, without nanmax's checks
+        sc = sn
+        if check and not step > eps:
+            break
+    return x0 * sc, y0 * sc
 
 
 def fundamental_matrix(cam_i: CameraModel, cam_j: CameraModel) -> np.ndarray:

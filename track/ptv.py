@@ -14,19 +14,11 @@ Not here: what the points are (track.tracking decides), reconstruction.
 from __future__ import annotations
 
 import numpy as np
+from cagecap.core.cameras import finite_rows
 from scipy.spatial import cKDTree
 
 MAX_CANDIDATES = 4  # candidates per track considered in a search region
 _DENSE_CANDIDATES = 4096  # up to this many track-point distances, a distance array instead of a KD tree
-
-
-def finite_rows(a: np.ndarray) -> np.ndarray:
-    """(T, D) -> (T,) bool: every coordinate finite (a sum of the few columns: cheaper than
-    ``isfinite(a).all(axis=1)``, whose reduction over a short axis costs more than the test)."""
-    s = a[:, 0].copy()
-    for k in range(1, a.shape[1]):
-        s += a[:, k]
-    return np.isfinite(s)
 
 
 def predict(hist: np.ndarray, default: np.ndarray | None = None,

@@ -29,12 +29,13 @@ import numpy as np
 import zmq
 from cagecap.core import wire
 from cagecap.core.blobs import BLOB_DTYPE
+from cagecap.core.cameras import CameraSet
 from cagecap.core.errors import CagecapError, ConfigError
 from cagecap.core.rig import Rig, load_rig
 from cagecap.track.assembly import AssembledFrame, FrameAssembler
 from cagecap.track.config import TrackerConfig
+from cagecap.track.frame_blobs import FrameBlobs
 from cagecap.track.outputs import MarkerRecording, timing_summary, write_report
-from cagecap.track.reconstruct import CameraSet, FrameBlobs
 from cagecap.track.tracking import Tracker, TrackFrame
 
 DEFAULT_BLOBS_ENDPOINT = "tcp://127.0.0.1:5555"

@@ -27,19 +27,13 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from cagecap.core.cameras import CameraSet
 from cagecap.core.wire import MARKER_NEW, MARKER_PREDICTED, MARKER_TWO_CAMERA
 from cagecap.track import ptv
 from cagecap.track.config import TrackerConfig
-from cagecap.track.reconstruct import (
-    _DENSE_MAX,
-    CameraSet,
-    FrameBlobs,
-    Points,
-    gather,
-    nearest,
-    reconstruct,
-    refine_with_normal,
-)
+from cagecap.track.correspondence import DENSE_MAX, nearest, reconstruct
+from cagecap.track.frame_blobs import FrameBlobs, Points, gather
+from cagecap.track.reconstruct import refine_with_normal
 from cagecap.track.triangulate import prior_from_normal, prior_step
 from scipy.spatial import cKDTree
 
@@ -309,7 +303,7 @@ class Tracker:
         offs = fb.offs
         pad = fb.pad_up
         N = pad.shape[1]
-        if C * T * N <= _DENSE_MAX:
+        if C * T * N <= DENSE_MAX:
             # one (C, T, N) distance array: cheaper than building and querying a KD tree
             dx = q[:, :, None, 0] - pad[:, None, :, 0]
             dy = q[:, :, None, 1] - pad[:, None, :, 1]

@@ -5,10 +5,11 @@ from __future__ import annotations
 import numpy as np
 import pytest
 from cagecap.core import validation as v
+from cagecap.core.cameras import CameraSet
 from cagecap.core.errors import ConfigError
 from cagecap.core.rig import load_rig, rig_from_dict
 from cagecap.track.config import TrackerConfig, validate_tracker
-from cagecap.track.reconstruct import CameraSet, reconstruct
+from cagecap.track.correspondence import reconstruct
 
 from .conftest import walking_take
 

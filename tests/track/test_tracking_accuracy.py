@@ -9,11 +9,12 @@ from __future__ import annotations
 import numpy as np
 import pytest
 from cagecap.core.blobs import blobs_xy
+from cagecap.core.cameras import CameraSet
 from cagecap.core.rig import load_rig
 from cagecap.core.wire import MARKER_NEW, MARKER_PREDICTED
 from cagecap.synth import SyntheticTake
 from cagecap.track.config import TrackerConfig
-from cagecap.track.reconstruct import CameraSet, FrameBlobs
+from cagecap.track.frame_blobs import FrameBlobs
 from cagecap.track.tracking import Tracker
 
 from .conftest import Take, evaluate, walking_take

@@ -1,27 +1,26 @@
-"""Triangulation against generated truth: DLT, LM, midpoint, Hartley-Sturm."""
+"""Triangulation against generated truth: the linear DLT, LM and Gauss-Newton, midpoint, Hartley-Sturm."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 from cagecap.core.geometry import CameraModel, skew
+from cagecap.track import triangulate as tri
 from cagecap.track.triangulate import (
-    dlt,
+    ProjectionConstants,
     dlt_gn_errors,
-    dlt_inhomogeneous,
-    hartley_sturm,
-    midpoint,
-    midpoint_multi,
+    dlt_linear,
     prior_from_normal,
     prior_step,
     project_normalised,
-    rays_from_normalised,
     refine_lm,
     refine_lm_errors,
     reprojection_errors,
     solve3,
-    triangulate,
 )
+from cagecap.track.two_view import hartley_sturm, midpoint, midpoint_multi, rays_from_normalised
+
+dlt = dlt_linear
 
 
 def ring(n: int, radius: float = 4500.0, height: float = 2500.0) -> list[CameraModel]:
@@ -130,7 +129,7 @@ def test_hartley_sturm_is_optimal_two_view(seed):
 
 def test_triangulate_many_cameras():
     _, P, f, X, xn, mask = setup(32, 100, 0.1, seed=4)
-    Xt = triangulate(P, f, xn, mask)
+    Xt = refine_lm(P, f, xn, mask, dlt(P, xn, mask), iterations=3)
     # 0.1 px is 0.43 mm per view; ~25 views average it down
     assert np.sqrt(np.mean(np.sum((Xt - X) ** 2, axis=1))) < 0.25
 
@@ -141,7 +140,7 @@ def test_dlt_gn_reaches_the_lm_optimum_with_its_errors_and_normal_matrix():
     mask[:, :5] = False
     mask[0, :5] = True  # seen once: NaN
     X, err, JTJ = dlt_gn_errors(P, f, xn, mask, normal=True)
-    Xo = refine_lm(P, f, xn, mask, dlt_inhomogeneous(P, xn, mask), iterations=20)
+    Xo = refine_lm(P, f, xn, mask, dlt(P, xn, mask), iterations=20)
     assert np.isnan(X[:5]).all() and np.isnan(err[:, :5]).all()
     assert np.abs(X[5:] - Xo[5:]).max() < 1e-3  # mm; the noise itself moves points by about 1 mm
     np.testing.assert_allclose(err[:, 5:], reprojection_errors(P, f, xn, mask, X)[:, 5:], atol=1e-9, equal_nan=True)
@@ -180,3 +179,21 @@ def test_lm_errors_match_reprojection_errors():
     _, P, f, _, xn, mask = setup(6, 40, 0.2, seed=6)
     X, err = refine_lm_errors(P, f, xn, mask, dlt(P, xn, mask), 3)
     np.testing.assert_allclose(err, reprojection_errors(P, f, xn, mask, X), atol=1e-9, equal_nan=True)
+
+
+def test_solve3_without_the_gufunc_matches(monkeypatch):
+    # the public np.linalg.solve path (numpy builds without the gufunc) gives the same answers
+    rng = np.random.default_rng(7)
+    B = rng.normal(size=(20, 5, 3))
+    A = B.transpose(0, 2, 1) @ B
+    b = rng.normal(size=(20, 3))
+    fast = solve3(A, b)
+    monkeypatch.setattr(tri, "_solve1", None)
+    np.testing.assert_allclose(solve3(A, b), fast, rtol=1e-12)
+
+
+def test_projection_constants_map_points_into_every_camera():
+    cams, P, _, X, _, _ = setup(5, 12, 0.0, seed=8)
+    Xc = ProjectionConstants.of(P).camera_coords(X)  # (N, C, 3)
+    for k, cam in enumerate(cams):
+        np.testing.assert_allclose(Xc[:, k], X @ cam.R.T + cam.t, atol=1e-9)

@@ -27,7 +27,7 @@ MODEL_ID_BASE = 1_000_000  # ids of model markers in published frames (tracker i
 
 class ModelStage:
     """Model-aided labelling + skeleton per frame for the tracker.  ``cams`` is the tracker's
-    track.reconstruct.CameraSet (P (C, 3, 4) normalised, f, c, models)."""
+    core.cameras.CameraSet (P (C, 3, 4) normalised, f, c, models)."""
 
     def __init__(self, model: ActorModel | str | Path, cams: Any, fps: float, unused_px: float = 2.0,
                  config: AidedConfig = AidedConfig()):
