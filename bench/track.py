@@ -9,9 +9,9 @@ the ratio to the DLT floor measured in the same run (the machine's speed varies 
 minutes on a shared host: the ratio is the stable figure).  A third case runs the synthetic
 walking actor of the accuracy tests and bench/e2e_latency.py (59 markers, body occlusion,
 merged spots, 2 static reflections per camera, doubtful blobs marked): heavier than the marker
-cloud of the two issue cases.  With ``--anipose-python`` (a venv with aniposelib, see
+cloud of the two standard cases (8 x 40, 16 x 100).  With ``--anipose-python`` (a venv with aniposelib, see
 bench/anipose_baseline.py) aniposelib's ``CameraGroup.triangulate`` of the 8 x 40 frames' true points
-(known correspondences, 0.1 px noise) is timed too: the baseline the issue names.
+(known correspondences, 0.1 px noise) is timed too: the open-source baseline.
 """
 
 from __future__ import annotations

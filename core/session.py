@@ -1,4 +1,4 @@
-"""The recorded session folder (a fixed contract, see architecture.md and docs/formats.md).
+"""The recorded session folder (a fixed contract, see docs/architecture.md and docs/formats.md).
 
 ``SessionWriter`` writes it so that a killed process leaves every frame up to the last flush
 readable: images are written to a temporary name and renamed, and a frame's row in frames.csv

@@ -7,7 +7,7 @@ and only the pixels of those cells are gathered (one fancy-index per batch) into
 windows stacked vertically with a zero margin, where labelling, morphology and the moment sums
 (np.bincount) run on a few thousand pixels.  No Python loop runs per blob.
 
-Pixel coordinates follow architecture.md: origin at the centre of the top-left pixel.
+Pixel coordinates follow docs/architecture.md: origin at the centre of the top-left pixel.
 """
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""Temporal correlation between consecutive frames of one camera (method.md §3).
+"""Temporal correlation between consecutive frames of one camera (docs/algorithms.md §3).
 
 Expect about as many blobs as in the previous frame; when there are more, drop the extras that
 are far from every blob of the previous frame (a marker moves a few px per frame; a flash or a

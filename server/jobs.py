@@ -1,7 +1,7 @@
 """Background jobs (replays of recorded sessions) run as child processes, with status by id.
 
 A replay is ``cagecap replay SESSION --out OUT`` in a subprocess, so the server's event loop and
-the live pipeline are not slowed by it.  Its outputs (architecture.md: markers.c3d, markers.csv,
+the live pipeline are not slowed by it.  Its outputs (docs/architecture.md: markers.c3d, markers.csv,
 report.json, maybe skeleton.bvh) are listed when it ends and served under /api/jobs/{id}/files.
 """
 

@@ -2,7 +2,7 @@
 
 Markers are attached to joint frames (the segment that a joint moves): each has a label, the
 joint, a local offset (mm) and an outward unit normal in that frame (for the facing test of
-method.md §8).  The body is capsules (segment p0-p1 in a joint frame, radius) plus a head
+docs/algorithms.md §8).  The body is capsules (segment p0-p1 in a joint frame, radius) plus a head
 sphere; markers sit ``marker_radius + 2 mm`` outside the surface they are stuck on.  The whole
 actor round-trips through ``actor.yaml`` (``Actor.to_dict`` / ``actor_from_dict``).
 

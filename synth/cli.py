@@ -12,7 +12,7 @@ from cagecap.synth.motions import MOTIONS
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("synth", help="render a virtual actor in a rig's cameras into a session folder (+ truth)",
                        description="Render a synthetic take: a virtual actor (skeleton + 59 markers) performing "
-                       "a motion, seen by the rig's calibrated cameras. Writes SESSION/ as architecture.md "
+                       "a motion, seen by the rig's calibrated cameras. Writes SESSION/ as docs/architecture.md "
                        "fixes it (PNG frames, frames.csv, blobs.csv) plus ground truth in SESSION/truth/.")
     p.add_argument("--rig", required=True, help="rig YAML, or a bundled rig name such as synthetic-8cam")
     p.add_argument("--motion", choices=MOTIONS, help="gym (range of motion), walk, jumps (default: the rig's "

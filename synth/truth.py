@@ -113,7 +113,7 @@ def write_truth(take: SyntheticTake, folder: str | Path, blob_noise_px: float = 
 
 def write_session(take: SyntheticTake, out_dir: str | Path, images: bool = True, blobs: bool = True, *,
                   blob_noise_px: float = 0.0, overwrite: bool = False, progress: bool = False) -> Path:
-    """Write the take as a recorded session folder (architecture.md) plus ``truth/``; returns its path.
+    """Write the take as a recorded session folder (docs/architecture.md) plus ``truth/``; returns its path.
 
     Dropped frames of a camera are absent from its frames.csv (no image, no blobs).  blobs.csv
     holds :meth:`SyntheticTake.blobs` with ``blob_noise_px``.

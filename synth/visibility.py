@@ -1,4 +1,4 @@
-"""Which markers a camera sees: in front of it, facing it (method.md §8) and not hidden by the body.
+"""Which markers a camera sees: in front of it, facing it (docs/algorithms.md §8) and not hidden by the body.
 
 All functions are vectorised over frames and markers; the body is capsules and spheres already
 placed in world coordinates for each frame.

@@ -22,7 +22,7 @@ TWO_VIEW_METHODS = ("hartley_sturm", "midpoint", "dlt_lm", "dlt")
 class TrackerConfig:
     """Reconstruction, tracking and frame-assembly settings (units in the names)."""
 
-    # reconstruction (method.md section 4)
+    # reconstruction (docs/algorithms.md §4)
     epipolar_px: float = 2.0          # max distance of a candidate to the epipolar line
     reprojection_px: float = 1.0      # max reprojection error of an observation joining a point
     outlier_ratio: float = 4.0        # an observation this many times the others' RMS error is dropped
@@ -39,7 +39,7 @@ class TrackerConfig:
     two_view: str = "dlt_lm"          # exactly two views: dlt_lm | hartley_sturm | midpoint | dlt
     lm_iterations: int = 1            # 1: one Gauss-Newton step from the DLT (at the optimum to 1e-3 mm); > 1: LM steps
     volume_margin_mm: float = 300.0   # points outside the rig volume + margin are rejected
-    # tracking (method.md section 5)
+    # tracking (docs/algorithms.md §5)
     search_2d_px: float = 4.0         # 2D fast path: search radius around the predicted blob
     search_3d_mm: float = 25.0        # 3D tracking: search radius around the predicted point
     search_scale: float = 3.0         # enlarged-region retry: radii times this factor

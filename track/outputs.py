@@ -1,4 +1,4 @@
-"""The replay/recording outputs (architecture.md, fixed): markers.csv, markers.c3d, report.json.
+"""The replay/recording outputs (docs/architecture.md, fixed): markers.csv, markers.c3d, report.json.
 
 - ``markers.csv``: header ``frame,label,x,y,z,residual,cameras``; one row per *reconstructed*
   marker per frame (predicted positions are not rows), ordered by frame then marker id; x, y, z in
@@ -6,7 +6,7 @@
   cameras = how many cameras supported it.  Streamed while tracking.
 - ``markers.c3d`` (ezc3d): one point per marker identity (labels), POINT:RATE = fps,
   POINT:UNITS = mm, float storage with POINT:SCALE = -(largest |coordinate| / 32000) so residuals
-  keep sub-0.1 mm resolution (field-notes.md), residual -1 where the marker is missing, header
+  keep sub-0.1 mm resolution (docs/dependencies.md), residual -1 where the marker is missing, header
   first frame = the session's first frame number.
 - ``report.json``: per camera frames received and dropped by cause, frame counts and pipeline timings.
 

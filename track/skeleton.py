@@ -1,4 +1,4 @@
-"""The articulated skeleton of method.md §6: a tree of joints with per-joint DOFs, vectorised FK.
+"""The articulated skeleton of docs/algorithms.md §6: a tree of joints with per-joint DOFs, vectorised FK.
 
 A joint's local matrix is ``T(offset) R_rest D_1 D_2 ...``; each rotational DOF is
 ``D = D_rot(alpha) D_init`` with ``D_rot`` a rotation about local Z and ``D_init`` the fixed axis

@@ -1,4 +1,4 @@
-"""The global per-frame tracking algorithm (method.md section 5): 2D blobs in, labelled 3D markers out.
+"""The global per-frame tracking algorithm (docs/algorithms.md §5): 2D blobs in, labelled 3D markers out.
 
 Per frame, for the tracks alive at t (all state in arrays, one row per track):
 

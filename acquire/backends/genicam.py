@@ -1,6 +1,6 @@
 """GenICam cameras through harvesters and a GenTL producer (.cti), e.g. the Viky simulator.
 
-Traps handled here (see field-notes.md): a buffer's data is a view the producer overwrites once
+Traps handled here (docs/dependencies.md): a buffer's data is a view the producer overwrites once
 the buffer is re-queued, so the image is copied inside the ``with fetch(...)`` block; ``fetch``
 always gets a timeout; ``Harvester.create`` replaces the SIGINT handler, which is restored; frame-id
 gaps are device drops (in OldestFirst mode a stall shows only that way); run one process per

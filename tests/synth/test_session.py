@@ -1,4 +1,4 @@
-"""The written session folder follows architecture.md; truth/ round-trips; output is deterministic."""
+"""The written session folder follows docs/architecture.md; truth/ round-trips; output is deterministic."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""Visibility: facing (method.md §8) and occlusion by the body (capsules, head sphere)."""
+"""Visibility: facing (docs/algorithms.md §8) and occlusion by the body (capsules, head sphere)."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""Accuracy of reconstruction + tracking against generated truth (the issue's acceptance numbers).
+"""Accuracy of reconstruction + tracking against generated truth (the tracker's accuracy bars).
 
 The synthetic cage (synth): 8 calibrated cameras, the walking actor's ~60 markers with
 body self-occlusion, merged spots, 2 static reflections per camera, blobs with 0.1 px noise.

@@ -1,4 +1,4 @@
-"""track.fitting: skeleton fitting and the actor model (method.md 7-8).
+"""track.fitting: skeleton fitting and the actor model (docs/algorithms.md §7-8).
 
 Public surface::
 

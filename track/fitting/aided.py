@@ -1,4 +1,4 @@
-"""Model-aided tracking (method.md 8): the actor model helps label, complete and correct each frame.
+"""Model-aided tracking (docs/algorithms.md §8): the actor model helps label, complete and correct each frame.
 
 :class:`ModelAidedTracker` is called once per frame by the tracker with that frame's 3D markers
 (tracker ids, positions, camera support, flags) and the 2D observations no 3D marker used

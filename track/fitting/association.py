@@ -1,4 +1,4 @@
-"""Association of rigid marker groups with the skeleton's segments (method.md 7.1).
+"""Association of rigid marker groups with the skeleton's segments (docs/algorithms.md §7.1).
 
 A segment is the rigid body a joint moves (markers on the forearm belong to the elbow's segment).
 Automatic association compares the groups with the template in its rest pose: the actor is

@@ -1,4 +1,4 @@
-"""Building the actor model from a range-of-motion (gym) take: method.md 7 end to end.
+"""Building the actor model from a range-of-motion (gym) take: docs/algorithms.md §7 end to end.
 
 1. Segmentation into rigid groups (segmentation.py) and association with the template's segments
    (association.py, correctable by a mapping file).

@@ -1,4 +1,4 @@
-"""Global skeleton fitting (method.md 7, global method): pose the skeleton to the markers.
+"""Global skeleton fitting (docs/algorithms.md §7, global method): pose the skeleton to the markers.
 
 Three solvers share one kinematic model (track.fitting.kinematics) and its analytic Jacobian:
 
@@ -163,7 +163,7 @@ def fit_all_frames(kin: Kinematics, q0: np.ndarray, obs: np.ndarray, pair_marker
                    pair_joint: np.ndarray, distance_mm: np.ndarray, prior: float = 0.5,
                    max_nfev: int = 30) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(F, P) poses, (F, M, 3) mm, pairs (K,), (K,) mm -> poses (F, P), bone lengths (J,) mm,
-    distances (K,) mm, solved together (method.md 7: all frames at once).
+    distances (K,) mm, solved together (docs/algorithms.md §7: all frames at once).
 
     Unknowns: every frame's pose, every bone's length (offset direction kept from the skeleton)
     and every pair's distance.  ``least_squares`` gets the sparse explicit Jacobian: a frame's

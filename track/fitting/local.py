@@ -1,4 +1,4 @@
-"""Local skeleton fitting: joint positions in every frame from rigid marker groups (method.md 7.2-7.3).
+"""Local skeleton fitting: joint positions in every frame from rigid marker groups (docs/algorithms.md §7.2-7.3).
 
 - End joints: the weighted mean of their segment's markers.
 - Inner joints: rotation centres.  A marker of one segment, expressed in the moving frame of the
@@ -13,7 +13,7 @@
 
 Segment frames are tracked with a weighted Kabsch fit of the group's reference shape to the visible
 markers (any three), rather than from three fixed axis markers, so a frame survives the loss of
-one marker; the reference frame itself is built as method.md describes (origin = weighted mean,
+one marker; the reference frame itself is built as docs/algorithms.md §7 describes (origin = weighted mean,
 X toward the farthest marker, Y toward the marker farthest from X, Z = X x Y).
 
 Not here: the segmentation (segmentation.py), the kinematic fit (globalfit.py).
@@ -167,7 +167,7 @@ def _fit_circle(P: np.ndarray, w: np.ndarray, mu: np.ndarray, evecs: np.ndarray)
 
 
 def reference_frame(S: np.ndarray, w: np.ndarray) -> np.ndarray:
-    """(k, 3) mm shape, (k,) weights -> (k, 3) the shape in its local frame (method.md 7.3 axes)."""
+    """(k, 3) mm shape, (k,) weights -> (k, 3) the shape in its local frame (docs/algorithms.md §7.3 axes)."""
     o = (w @ S) / w.sum()
     Q = S - o
     if len(S) < 3:

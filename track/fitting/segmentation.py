@@ -1,6 +1,6 @@
 """Segmentation of markers into rigid groups by the stability of their pairwise distances.
 
-Method (method.md section 7.1): for every marker pair, the distance over all frames in which both
+Method (docs/algorithms.md §7.1): for every marker pair, the distance over all frames in which both
 are seen; a pair is rigid when its distance spread (robust max - min) stays within a tolerance.
 Groups are formed so that *every* pair inside a group is rigid (complete-linkage clustering with
 the spread as the dissimilarity, cut at the tolerance), and each marker gets a weight from how

@@ -63,7 +63,7 @@ def test_left_camera_matches_opencv_published_calibration() -> None:
     K_ref, _ = _reference()
     # OpenCV's sample used an 11 px sub-pixel half window, which pulls left02's corners (its per-view error
     # there is 1.18 px); our window adapts to the corner spacing, so left02 fits at 0.17 px and f comes out
-    # 0.47 % lower -- inside the 0.5 % the issue allows.
+    # 0.47 % lower -- inside the 0.5 % this test allows.
     for k in (0, 1):
         assert abs(res.camera.K[k, k] / K_ref[k, k] - 1) < 0.005
     assert abs(res.camera.K[0, 2] - K_ref[0, 2]) < 3.0 and abs(res.camera.K[1, 2] - K_ref[1, 2]) < 3.0
