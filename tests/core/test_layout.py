@@ -54,3 +54,25 @@ def test_wheel_holds_only_the_cagecap_package(tmp_path: Path) -> None:
     entry = next(n for n in names if n.endswith("entry_points.txt"))
     text = zipfile.ZipFile(wheel).read(entry).decode()
     assert "cagecap = cagecap.server.cli:main" in text and "synthetic = cagecap.synth.backend:make_source" in text
+
+
+def _text_files() -> list[Path]:
+    out = []
+    for top in (*FOLDERS, "tests", "bench", "docs", ".ci"):
+        out += [p for p in (REPO / top).rglob("*") if p.is_file() and p.suffix in (".py", ".md", ".sh", ".yaml", ".js",
+                                                                                  ".html", ".toml", "")]
+    return out + [REPO / "README.md", REPO / "pyproject.toml"]
+
+
+def test_every_document_named_is_in_the_repository() -> None:
+    outside = re.compile(r"(?<![\w/-])(method|field-notes|style)\.md|\.\./shared")
+    named = re.compile(r"(?<![\w.-])docs/([\w./-]+\.md)")
+    bad = []
+    for p in _text_files():
+        if "__pycache__" in p.parts or p.name == "test_layout.py":
+            continue
+        text = p.read_text(errors="replace")
+        bad += [f"{p.relative_to(REPO)}: {m.group(0)}" for m in outside.finditer(text)]
+        bad += [f"{p.relative_to(REPO)}: docs/{m.group(1)} is missing" for m in named.finditer(text)
+                if not (REPO / "docs" / m.group(1)).is_file()]
+    assert bad == []
