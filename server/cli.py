@@ -22,6 +22,7 @@ COMMAND_MODULES = (
     "cagecap.acquire.cli",         # worker, record, trigger
     "cagecap.detect.cli",          # detect
     "cagecap.track.cli",           # tracker, replay
+    "cagecap.track.export_cli",    # export trc
     "cagecap.track.calib.cli",     # calibrate intrinsics|extrinsics|wand
     "cagecap.track.model_cli",     # model build
     "cagecap.acquire.rig_cli",     # rig check|convert

@@ -1,13 +1,16 @@
-"""The replay/recording outputs (docs/architecture.md, fixed): markers.csv, markers.c3d, report.json.
+"""The replay/recording outputs (fixed contract, docs/formats.md): markers.csv, markers.c3d,
+markers.trc, report.json.
 
 - ``markers.csv``: header ``frame,label,x,y,z,residual,cameras``; one row per *reconstructed*
   marker per frame (predicted positions are not rows), ordered by frame then marker id; x, y, z in
   mm (3 decimals), residual in mm (RMS distance of the point to its observing rays, 4 decimals),
   cameras = how many cameras supported it.  Streamed while tracking.
-- ``markers.c3d`` (ezc3d): one point per marker identity (labels), POINT:RATE = fps,
-  POINT:UNITS = mm, float storage with POINT:SCALE = -(largest |coordinate| / 32000) so residuals
-  keep sub-0.1 mm resolution (docs/dependencies.md), residual -1 where the marker is missing, header
-  first frame = the session's first frame number.
+- ``markers.c3d`` (track.c3d, written to the C3D specification): one point per marker identity,
+  POINT:RATE = fps, POINT:UNITS = mm, float storage; the 4th word of every point holds the camera
+  mask (cameras 0-6 of the rig) and the residual in steps of |POINT:SCALE|; residual -1 where the
+  marker is missing and 0 where a row is marked ``interpolated`` (bridged or predicted, not
+  measured); C3D frame = session frame + 1.
+- ``markers.trc`` (track.trc): the same markers in OpenSim's TRC format, written from markers.csv.
 - ``report.json``: per camera frames received and dropped by cause, frame counts and pipeline timings.
 
 Not here: what is tracked (track.tracking), when to write (track.service).
@@ -21,13 +24,13 @@ from typing import Any
 
 import numpy as np
 from cagecap.core.errors import SessionError
+from cagecap.track.c3d import camera_mask_bits, write_c3d
 
 CSV_HEADER = "frame,label,x,y,z,residual,cameras"
-_C3D_INT_RANGE = 32000.0
 
 
 class MarkerRecording:
-    """Streams markers.csv and keeps what markers.c3d needs; ``close()`` writes the C3D."""
+    """Streams markers.csv and keeps what markers.c3d needs; ``close()`` writes the C3D and the TRC."""
 
     def __init__(self, out_dir: str | Path, fps: float, label_prefix: str = "M",
                  first_frame: int | None = None, flush_every: int = 100):
@@ -48,6 +51,9 @@ class MarkerRecording:
         self._ids: list[np.ndarray] = []
         self._xyz: list[np.ndarray] = []
         self._res: list[np.ndarray] = []
+        self._mask: list[np.ndarray] = []
+        self._interp: list[np.ndarray] = []
+        self.write_trc = True
         self.closed = False
         self.names: dict[int, str] = {}  # id -> label overrides (model labels, track.fitting.hook)
 
@@ -56,13 +62,24 @@ class MarkerRecording:
         return [names[i] if i in names else f"{prefix}{i:04d}" for i in ids.tolist()]
 
     def add(self, frame: int, ids: np.ndarray, xyz: np.ndarray, residual_mm: np.ndarray,
-            n_cameras: np.ndarray) -> None:
-        """One frame's reconstructed markers: (K,) ids, (K, 3) mm, (K,) mm, (K,) counts."""
+            n_cameras: np.ndarray, cameras: np.ndarray | None = None,
+            interpolated: np.ndarray | None = None) -> None:
+        """One frame's markers: (K,) ids, (K, 3) mm, (K,) residual mm, (K,) camera counts.
+
+        ``cameras`` (K, C) bool: which rig cameras supported each marker (the C3D camera mask;
+        None = not known).  ``interpolated`` (K,) bool: rows whose position was not measured in this
+        frame (bridged across a gap, predicted); C3D writes them with residual 0, as the format
+        marks processed points.
+        """
         if self.first_frame is None:
             self.first_frame = int(frame)
         self.last_frame = int(frame) if self.last_frame is None else max(self.last_frame, int(frame))
         order = np.argsort(ids, kind="stable")
         ids, xyz, residual_mm, n_cameras = ids[order], xyz[order], residual_mm[order], n_cameras[order]
+        mask = (np.zeros(ids.size, np.uint8) if cameras is None
+                else camera_mask_bits(np.asarray(cameras, bool).reshape(ids.size, -1)[order]))
+        interp = (np.zeros(ids.size, bool) if interpolated is None
+                  else np.asarray(interpolated, bool).reshape(ids.size)[order])
         if ids.size:
             # rows formatted from Python floats (several times faster than from numpy scalars; the
             # same text: both format the same rounded doubles)
@@ -76,6 +93,8 @@ class MarkerRecording:
         self._ids.append(ids.astype(np.int64))
         self._xyz.append(np.asarray(xyz, np.float64))
         self._res.append(np.asarray(residual_mm, np.float64))
+        self._mask.append(mask)
+        self._interp.append(interp)
         self._n += 1
         if self._n % self.flush_every == 0:
             self._csv.flush()
@@ -85,54 +104,26 @@ class MarkerRecording:
             return
         self.closed = True
         self._csv.close()
-        write_c3d(self.out / "markers.c3d", self.fps, self.first_frame or 0,
-                  self.last_frame if self.last_frame is not None else (self.first_frame or 0) - 1,
-                  np.concatenate(self._frames) if self._frames else np.zeros(0, np.int64),
-                  np.concatenate(self._ids) if self._ids else np.zeros(0, np.int64),
-                  np.concatenate(self._xyz) if self._xyz else np.zeros((0, 3)),
-                  np.concatenate(self._res) if self._res else np.zeros(0), self.prefix, self.names)
+        first = self.first_frame or 0
+        last = self.last_frame if self.last_frame is not None else first - 1
+
+        def cat(parts: list[np.ndarray], empty: np.ndarray) -> np.ndarray:
+            return np.concatenate(parts) if parts else empty
+
+        write_c3d(self.out / "markers.c3d", self.fps, first, last,
+                  cat(self._frames, np.zeros(0, np.int64)), cat(self._ids, np.zeros(0, np.int64)),
+                  cat(self._xyz, np.zeros((0, 3))), cat(self._res, np.zeros(0)), self.prefix, self.names,
+                  masks=cat(self._mask, np.zeros(0, np.uint8)), interpolated=cat(self._interp, np.zeros(0, bool)))
+        if self.write_trc:
+            from cagecap.track.trc import trc_from_csv
+
+            trc_from_csv(self.out / "markers.csv", self.out / "markers.trc", self.fps, first, last)
 
     def __enter__(self) -> MarkerRecording:
         return self
 
     def __exit__(self, *exc: object) -> None:
         self.close()
-
-
-def write_c3d(path: str | Path, fps: float, first_frame: int, last_frame: int, frames: np.ndarray,
-              ids: np.ndarray, xyz: np.ndarray, residual_mm: np.ndarray, prefix: str = "M",
-              names: dict[int, str] | None = None) -> None:
-    """Rows (R,) frame, (R,) id, (R, 3) mm, (R,) mm -> a C3D file, one point per id (sorted)."""
-    import ezc3d
-
-    uid = np.unique(ids)
-    F = max(0, last_frame - first_frame + 1)
-    P = uid.size
-    pts = np.full((4, P, F), np.nan)
-    pts[3] = 1.0
-    res = np.full((1, P, F), -1.0)
-    if ids.size:
-        col = np.searchsorted(uid, ids)
-        fi = frames - first_frame
-        pts[:3, col, fi] = xyz.T
-        res[0, col, fi] = residual_mm
-    c = ezc3d.c3d()
-    c["parameters"]["POINT"]["RATE"]["value"] = [float(fps)]
-    c["parameters"]["POINT"]["UNITS"]["value"] = ["mm"]
-    names = names or {}
-    c["parameters"]["POINT"]["LABELS"]["value"] = [names.get(int(i), f"{prefix}{int(i):04d}") for i in uid]
-    c["parameters"]["POINT"]["DESCRIPTIONS"]["value"] = ["cagecap marker" for _ in uid]
-    big = float(np.nanmax(np.abs(xyz))) if xyz.size else 1.0
-    c["parameters"]["POINT"]["SCALE"]["value"] = [-max(big, 1.0) / _C3D_INT_RANGE]
-    c["data"]["points"] = pts
-    c["data"]["meta_points"] = {"residuals": res, "camera_masks": np.zeros((7, P, F), bool)}
-    c["header"]["points"]["first_frame"] = int(first_frame)
-    if F == 0:
-        del c["data"]["rotations"]  # ezc3d divides by the frame count when checking rotations
-    try:
-        c.write(str(path))
-    except (RuntimeError, OSError) as exc:
-        raise SessionError(f"{path}: cannot write the C3D file: {exc}") from exc
 
 
 def write_report(path: str | Path, report: dict[str, Any]) -> None:

@@ -278,7 +278,8 @@ class TrackerService:
             self._publish(fr, out, labels)
         if self.recording is not None:
             m = out.measured
-            self.recording.add(fr.frame, out.ids[m], out.X[m], out.residual_mm[m], out.n_cameras[m])
+            self.recording.add(fr.frame, out.ids[m], out.X[m], out.residual_mm[m], out.n_cameras[m],
+                               cameras=out.cameras[:, m].T)
         self.frames_done += 1
         self.markers_published += int(out.ids.size)
         if self.on_frame is not None:

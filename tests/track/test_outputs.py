@@ -1,53 +1,136 @@
-"""markers.csv and markers.c3d (read back with ezc3d), report helpers."""
+"""markers.csv and markers.c3d, read back with ezc3d and the `c3d` package; report helpers."""
 
 from __future__ import annotations
 
+import struct
+import warnings
+
+import c3d
 import ezc3d
 import numpy as np
+import pytest
+from cagecap.track.c3d import camera_mask_bits, choose_scale
 from cagecap.track.outputs import CSV_HEADER, MarkerRecording, timing_summary
 
+from tests.track.markers_truth import read_csv, record
 
-def test_csv_and_c3d_round_trip(tmp_path):
-    rng = np.random.default_rng(0)
-    first = 120
-    truth = {}
-    with MarkerRecording(tmp_path, fps=100.0, first_frame=first) as rec:
-        for f in range(first, first + 20):
-            ids = np.array([3, 1] if f % 5 else [1])  # marker 3 is missing every 5th frame
-            xyz = rng.uniform(-2000, 2000, (ids.size, 3))
-            res = rng.uniform(0.05, 0.5, ids.size)
-            rec.add(f, ids, xyz, res, np.full(ids.size, 4))
-            for i, p, r in zip(ids, xyz, res):
-                truth[(f, int(i))] = (p, r)
+# The `c3d` package says this of every file without analog channels (also of the files it writes).
+C3D_NO_ANALOG = "No analog data found in file."
+
+
+def _read_c3d_package(path):
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        with open(path, "rb") as fh:
+            reader = c3d.Reader(fh)
+            frames = [(n, p.copy()) for n, p, _ in reader.read_frames()]
+    others = [str(w.message) for w in caught if str(w.message) != C3D_NO_ANALOG]
+    return reader, frames, others
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_c3d_matches_markers_csv_in_both_readers(tmp_path, capfd, seed):
+    truth = record(tmp_path, seed)
+    rows = read_csv(tmp_path / "markers.csv")
+    labels = [f"M{i:04d}" for i in truth.ids]
+    path = tmp_path / "markers.c3d"
+
+    # header == parameters, as the specification requires
+    raw = path.read_bytes()
+    _, key, n_pts, n_an, first, last, _gap, hscale, data_start, _, hrate = struct.unpack_from("<BBHHHHHfHHf", raw)
+    assert key == 0x50 and n_pts == len(labels) and n_an == 0
+    assert first == truth.first + 1 and last == truth.last + 1
+
+    reader, frames, others = _read_c3d_package(path)
+    assert others == []
+    scale = reader.point_scale
+    assert hscale == scale < 0 and hrate == reader.point_rate == truth.fps
+    assert reader.get_uint16("POINT:DATA_START") == data_start == reader.header.data_block
+    assert [s.strip() for s in reader.point_labels] == labels
+    assert reader.get("POINT:UNITS").string_value.strip() == "mm"
+    assert reader.first_frame == truth.first + 1 and reader.last_frame == truth.last + 1
+    step = abs(scale)
+    assert len(frames) == truth.last - truth.first + 1
+    n_interp = 0
+    for n, pts in frames:
+        f = n - 1
+        for col, (i, lab) in enumerate(zip(truth.ids, labels)):
+            if (f, lab) not in rows:
+                assert pts[col, 3] == -1  # invalid: the marker is missing in this frame
+                continue
+            xyz, res, count = rows[(f, lab)]
+            _, _, cams, interp = truth.rows[(f, i)]
+            np.testing.assert_allclose(pts[col, :3], xyz, atol=1e-3 + 1e-6 * np.abs(xyz).max())
+            mask = int(pts[col, 4])
+            assert mask == int(camera_mask_bits(cams[None])[0])
+            assert bin(mask).count("1") == count  # 7 cameras: every one fits the mask
+            if interp:
+                assert pts[col, 3] == 0  # processed, not measured
+                n_interp += 1
+            elif res >= step / 2:
+                assert abs(pts[col, 3] - res) <= step / 2 + 1e-4 + 1e-6
+            else:  # a measured point has at least one step (0 would say "interpolated")
+                assert pts[col, 3] == pytest.approx(step, rel=1e-6)
+    assert n_interp > 0
+
+    # ezc3d: the same coordinates, labels, rate, first frame; missing markers NaN
+    c = ezc3d.c3d(str(path))
+    pp = c["parameters"]["POINT"]
+    assert list(pp["LABELS"]["value"]) == labels
+    assert float(pp["RATE"]["value"][0]) == truth.fps
+    assert pp["UNITS"]["value"][0] == "mm"
+    assert float(pp["SCALE"]["value"][0]) == pytest.approx(scale, rel=1e-7)
+    assert c["header"]["points"]["first_frame"] == truth.first
+    pts = c["data"]["points"]
+    assert pts.shape == (4, len(labels), truth.last - truth.first + 1)
+    for k in range(pts.shape[2]):
+        f = truth.first + k
+        for col, lab in enumerate(labels):
+            if (f, lab) in rows:
+                np.testing.assert_allclose(pts[:3, col, k], rows[(f, lab)][0], atol=1e-3 + 1e-6 * 6000)
+            else:
+                assert np.all(np.isnan(pts[:3, col, k]))
+    out, err = capfd.readouterr()
+    assert "warn" not in (out + err).lower() and "error" not in (out + err).lower()
+
+
+def test_c3d_scale_keeps_residuals_and_coordinates():
+    xyz = np.array([[5000.0, -12000.0, 3.0]])
+    assert choose_scale(xyz, np.array([0.2])) == pytest.approx(-12000.0 / 32000.0, rel=1e-6)
+    # a large residual widens the step so that it still fits the low byte
+    s = choose_scale(np.array([[10.0, 0, 0]]), np.array([50.0]))
+    assert 50.0 / abs(s) <= 255
+
+
+def test_more_than_seven_cameras_mask_the_first_seven(tmp_path):
+    cams = np.zeros((1, 10), bool)
+    cams[0, [0, 6, 7, 9]] = True
+    assert int(camera_mask_bits(cams)[0]) == 0b1000001
+    with MarkerRecording(tmp_path, fps=50.0, first_frame=3) as rec:
+        rec.add(3, np.array([1]), np.array([[1.0, 2.0, 3.0]]), np.array([0.5]), np.array([4]), cameras=cams)
+    _, frames, others = _read_c3d_package(tmp_path / "markers.c3d")
+    assert others == [] and int(frames[0][1][0, 4]) == 0b1000001
+
+
+def test_csv_rows(tmp_path):
+    truth = record(tmp_path, 11, n_frames=12)
     lines = (tmp_path / "markers.csv").read_text().splitlines()
     assert lines[0] == CSV_HEADER
-    row = lines[1].split(",")
-    assert row[0] == str(first) and row[1] == "M0001" and row[6] == "4"
-    assert len(lines) == 1 + len(truth)
-    c = ezc3d.c3d(str(tmp_path / "markers.c3d"))
-    pp = c["parameters"]["POINT"]
-    assert list(pp["LABELS"]["value"]) == ["M0001", "M0003"]
-    assert float(pp["RATE"]["value"][0]) == 100.0
-    assert pp["UNITS"]["value"][0] == "mm"
-    scale = float(pp["SCALE"]["value"][0])
-    assert -0.1 < scale < 0
-    assert c["header"]["points"]["first_frame"] == first
-    pts = c["data"]["points"]
-    res = c["data"]["meta_points"]["residuals"]
-    assert pts.shape == (4, 2, 20)
-    for (f, i), (p, r) in truth.items():
-        col = 0 if i == 1 else 1
-        np.testing.assert_allclose(pts[:3, col, f - first], p, atol=1e-2)
-        assert abs(res[0, col, f - first] - r) <= abs(scale) + 1e-6  # sub-0.1 mm residuals survive
-    missing = [f - first for f in range(first, first + 20) if f % 5 == 0]
-    assert np.all(res[0, 1, missing] < 0)
+    assert len(lines) == 1 + len(truth.rows)
+    frames = [int(line.split(",")[0]) for line in lines[1:]]
+    assert frames == sorted(frames)
 
 
-def test_empty_recording_writes_valid_files(tmp_path):
+def test_empty_recording_writes_valid_files(tmp_path, capfd):
     rec = MarkerRecording(tmp_path, fps=50.0, first_frame=0)
     rec.close()
     assert (tmp_path / "markers.csv").read_text() == CSV_HEADER + "\n"
-    assert (tmp_path / "markers.c3d").is_file()
+    reader, frames, others = _read_c3d_package(tmp_path / "markers.c3d")
+    assert frames == [] and reader.point_used == 0
+    assert [o for o in others if "No point data" not in o] == []
+    c = ezc3d.c3d(str(tmp_path / "markers.c3d"))
+    assert c["data"]["points"].shape[1] == 0
+    assert (tmp_path / "markers.trc").is_file()
 
 
 def test_timing_summary():

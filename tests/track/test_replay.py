@@ -38,6 +38,35 @@ def _score(session, out):
     return np.asarray(err)
 
 
+def _check_masks(out):
+    """markers.c3d camera masks (the `c3d` package) against markers.csv's camera counts: the mask holds
+    cameras 0-6 of this 8-camera rig, so it has the count or one less (camera 7 also saw the point)."""
+    import warnings
+
+    import c3d
+
+    counts = {}
+    for line in (out / "markers.csv").read_text().splitlines()[1:]:
+        f, lab, *_, n = line.split(",")
+        counts[(int(f), lab)] = int(n)
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message="No analog data found in file.")
+        with open(out / "markers.c3d", "rb") as fh:
+            r = c3d.Reader(fh)
+            labels = [s.strip() for s in r.point_labels]
+            seen = 0
+            for n, pts, _ in r.read_frames():
+                for col, lab in enumerate(labels):
+                    if (n - 1, lab) in counts:
+                        bits = bin(int(pts[col, 4])).count("1")
+                        assert counts[(n - 1, lab)] - 1 <= bits <= counts[(n - 1, lab)]
+                        assert pts[col, 3] > 0
+                        seen += 1
+                    else:
+                        assert pts[col, 3] == -1
+    assert seen == len(counts)
+
+
 def test_replay_from_blobs_twice_is_identical_and_complete(blob_session, tmp_path, capsys):
     out1, out2 = tmp_path / "a", tmp_path / "b"
     assert cagecap(["replay", str(blob_session), "--out", str(out1), "--blobs", "--no-progress"]) == 0
@@ -53,6 +82,8 @@ def test_replay_from_blobs_twice_is_identical_and_complete(blob_session, tmp_pat
     assert c["header"]["points"]["first_frame"] == 1000
     assert c["data"]["points"].shape[2] == N_FRAMES
     assert float(c["parameters"]["POINT"]["RATE"]["value"][0]) == 100.0
+    _check_masks(out1)
+    assert (out1 / "markers.trc").read_text().startswith("PathFileType\t4\t(X/Y/Z)\tmarkers.trc\n")
     report = json.loads((out1 / "report.json").read_text())
     assert report["frames"]["assembled"] == N_FRAMES
     for cam, r in report["cameras"].items():

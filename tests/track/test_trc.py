@@ -1,0 +1,110 @@
+"""markers.trc: read back by OpenSim's TRC reader (when the opensim package is installed) and by a
+parser written here against the TRC layout; `cagecap export trc` for an existing result."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+from cagecap.core.errors import SessionError
+from cagecap.track.trc import export_trc
+
+from tests.track.markers_truth import read_csv, record
+
+
+def parse_trc(path):
+    """The TRC layout, read strictly: 5 header lines, an empty line, then one row per frame."""
+    lines = path.read_text().split("\n")
+    first = lines[0].split("\t")
+    assert first[:3] == ["PathFileType", "4", "(X/Y/Z)"]
+    keys = lines[1].split("\t")
+    assert keys == ["DataRate", "CameraRate", "NumFrames", "NumMarkers", "Units", "OrigDataRate",
+                    "OrigDataStartFrame", "OrigNumFrames"]
+    meta = dict(zip(keys, lines[2].split("\t")))
+    M = int(meta["NumMarkers"])
+    lab = lines[3].split("\t")
+    assert lab[:2] == ["Frame#", "Time"]
+    names = lab[2::3][:M]
+    assert all(x == "" for k, x in enumerate(lab[2:2 + 3 * M]) if k % 3)
+    sub = lines[4].split("\t")
+    assert sub[:2] == ["", ""] and sub[2:2 + 3 * M] == [f"{a}{i}" for i in range(1, M + 1) for a in "XYZ"]
+    assert lines[5] == ""
+    rows = {}
+    for line in lines[6:]:
+        if not line:
+            continue
+        cells = line.split("\t")
+        assert len(cells) == 2 + 3 * M + 1 and cells[-1] == ""  # every cell ends with a tab
+        vals = np.array([np.nan if c == "" else float(c) for c in cells[2:2 + 3 * M]]).reshape(M, 3)
+        rows[int(cells[0])] = (float(cells[1]), vals)
+    return meta, names, rows
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_trc_matches_markers_csv(tmp_path, seed):
+    truth = record(tmp_path, 100 + seed, n_frames=30)
+    csv_rows = read_csv(tmp_path / "markers.csv")
+    meta, names, rows = parse_trc(tmp_path / "markers.trc")
+    F = truth.last - truth.first + 1
+    assert meta["Units"] == "mm" and float(meta["DataRate"]) == truth.fps == float(meta["CameraRate"])
+    assert int(meta["NumFrames"]) == F == len(rows) and int(meta["OrigNumFrames"]) == F
+    assert int(meta["OrigDataStartFrame"]) == truth.first + 1
+    assert sorted(names) == sorted({lab for _, lab in csv_rows})
+    for n, (t, vals) in rows.items():
+        f = n - 1
+        assert t == pytest.approx((f - truth.first) / truth.fps, abs=1e-6)
+        for m, lab in enumerate(names):
+            if (f, lab) in csv_rows:
+                np.testing.assert_allclose(vals[m], csv_rows[(f, lab)][0], atol=1e-3)
+            else:
+                assert np.all(np.isnan(vals[m]))  # a gap is left empty
+
+
+def test_opensim_reads_trc(tmp_path):
+    opensim = pytest.importorskip("opensim")
+    truth = record(tmp_path, 7, n_frames=25)
+    csv_rows = read_csv(tmp_path / "markers.csv")
+    table = opensim.TimeSeriesTableVec3(str(tmp_path / "markers.trc"))
+    labels = list(table.getColumnLabels())
+    assert table.getNumRows() == truth.last - truth.first + 1
+    assert table.getTableMetaDataAsString("Units") == "mm"
+    assert float(table.getTableMetaDataAsString("DataRate")) == truth.fps
+    times = table.getIndependentColumn()
+    n_checked = n_gaps = 0
+    for r in range(table.getNumRows()):
+        f = truth.first + r
+        assert times[r] == pytest.approx(r / truth.fps, abs=1e-9)
+        row = table.getRowAtIndex(r)
+        for c, lab in enumerate(labels):
+            v = np.array([row[c].get(0), row[c].get(1), row[c].get(2)])
+            if (f, lab) in csv_rows:
+                np.testing.assert_allclose(v, csv_rows[(f, lab)][0], atol=1e-3)
+                n_checked += 1
+            else:
+                assert np.all(np.isnan(v))
+                n_gaps += 1
+    assert n_checked == len(csv_rows) and n_gaps > 0
+
+
+def test_export_trc_cli(tmp_path):
+    record(tmp_path, 3, n_frames=15, fps=120.0)
+    (tmp_path / "markers.trc").unlink()
+    (tmp_path / "report.json").write_text(json.dumps({"fps": 120.0, "frames": {"first": None, "last": None}}))
+    res = subprocess.run([sys.executable, "-m", "cagecap.server.cli", "export", "trc", str(tmp_path)],
+                         capture_output=True, text=True, timeout=60)
+    assert res.returncode == 0, res.stderr
+    meta, names, rows = parse_trc(tmp_path / "markers.trc")
+    assert float(meta["DataRate"]) == 120.0 and len(rows) == 15
+    bad = subprocess.run([sys.executable, "-m", "cagecap.server.cli", "export", "trc", str(tmp_path / "nope")],
+                         capture_output=True, text=True, timeout=60)
+    assert bad.returncode == 2 and "no markers.csv" in bad.stderr and len(bad.stderr.strip().splitlines()) == 1
+
+
+def test_export_needs_a_rate(tmp_path):
+    record(tmp_path, 4, n_frames=5)
+    with pytest.raises(SessionError, match="frame rate"):
+        export_trc(tmp_path)
+    assert export_trc(tmp_path, fps=100.0).is_file()
