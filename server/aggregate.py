@@ -5,6 +5,9 @@ it, local or remote) and connects a second SUB to the tracker's 3D-frame PUB.  A
 every message with :class:`core.wire.SafeDecoder` (malformed ones are counted, never fatal) and
 keeps the latest state; readers take thread-safe snapshots.  This replaces prometheus
 multiprocess mode: the workers are separate processes, possibly on other hosts.
+
+Not here: sending anything to the workers (control.py) or starting processes (supervisor.py); this
+module only listens.
 """
 
 from __future__ import annotations
@@ -39,6 +42,7 @@ class Histogram:
     n: int = 0
 
     def observe(self, values_ms: np.ndarray) -> None:
+        """Count (N,) latencies in ms into the buckets; non-finite values are ignored."""
         v = np.asarray(values_ms, dtype=np.float64).reshape(-1)
         v = v[np.isfinite(v)]
         if v.size:
@@ -48,6 +52,7 @@ class Histogram:
             self.n += int(v.size)
 
     def buckets(self) -> list[tuple[str, int]]:
+        """Cumulative counts as Prometheus reads them: [(upper bound, count), ..., ("+Inf", total)]."""
         cum = np.cumsum(self.counts)
         out = [(f"{b:g}", int(c)) for b, c in zip(self.bounds, cum[:-1])]
         out.append(("+Inf", int(cum[-1])))
@@ -56,6 +61,8 @@ class Histogram:
 
 @dataclass
 class CameraEntry:
+    """What the server knows of one camera: its latest heartbeat and the tracker's late and missing counts for it."""
+
     id: str
     expected: bool                       # in the rig file
     remote: bool = False                 # its worker runs on another host
@@ -202,6 +209,7 @@ class Aggregator:
             return (None, 0, 0) if cam is None else (cam.stats, cam.late, cam.missing)
 
     def pids(self) -> dict[str, int]:
+        """camera -> pid of the worker that sent its latest heartbeat (cameras that reported)."""
         with self._lock:
             return {c: e.stats.pid for c, e in self.cameras.items() if e.stats is not None}
 
@@ -226,6 +234,7 @@ class Aggregator:
             return "unknown" if cam is None else _camera_row(cam, now)["state"]
 
     def control_endpoint(self, cam_id: str) -> str | None:
+        """The control (REP) endpoint in the camera's latest heartbeat, or None before one."""
         with self._lock:
             cam = self.cameras.get(cam_id)
             if cam is None or cam.stats is None or not cam.stats.control_endpoint:
@@ -239,15 +248,18 @@ class Aggregator:
             return self.frame3d, self.description, age, self.skeleton
 
     def counters(self) -> dict[str, int]:
+        """Messages received, malformed and wrong-version ones (dropped), and 3D frames received."""
         with self._lock:
             return {"messages": self.messages, "malformed": self.decoder.malformed,
                     "wrong_version": self.decoder.wrong_version, "frames3d": self.frames3d}
 
     def latency_snapshot(self) -> dict[str, Histogram]:
+        """A copy of the latency histograms (end_to_end, assembly, processing), ms."""
         with self._lock:
             return {k: Histogram(h.bounds, h.counts.copy(), h.total, h.n) for k, h in self.latency.items()}
 
     def close(self) -> None:
+        """Stop the receive thread and close both SUB sockets."""
         self._stop.set()
         self._thread.join(timeout=2)
         self._stats.close(0)

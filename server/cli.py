@@ -3,6 +3,9 @@
 Each job lives in the package that owns it and exposes ``register(subparsers)``, which adds its
 subcommand with a ``func(args) -> int`` default.  Errors of the CagecapError tree are printed
 as one clear message (exit 2) instead of a traceback.
+
+Not here: any subcommand's own code (see COMMAND_MODULES); each module is imported only to
+register its parser, so those imports must stay light.
 """
 
 from __future__ import annotations
@@ -37,6 +40,7 @@ def _module_exists(name: str) -> bool:
 
 
 def build_parser() -> argparse.ArgumentParser:
+    """The `cagecap` parser with the subcommands of every installed module in COMMAND_MODULES."""
     from importlib.metadata import PackageNotFoundError, version
 
     try:
@@ -54,6 +58,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    """Run `cagecap ARGV`; the exit code: 0 ok, 1 no command given, 2 a cagecap error, 130 Ctrl-C."""
     parser = build_parser()
     args = parser.parse_args(argv)
     if not getattr(args, "func", None):

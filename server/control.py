@@ -2,6 +2,9 @@
 
 A fresh REQ socket per request: REQ is a strict send/recv state machine, and after a timeout the
 only safe thing is to close it; on loopback a connect costs well under a millisecond.
+
+Not here: which worker listens where (the aggregator reads it from the heartbeats) or what a
+command does (acquire/worker.py).
 """
 
 from __future__ import annotations
@@ -21,6 +24,8 @@ class WorkerUnreachable(AcquisitionError):
 
 
 class ControlClient:
+    """Sends :class:`wire.Control` requests to workers' REP sockets; thread-safe, one REQ socket per request."""
+
     def __init__(self, context: zmq.Context | None = None, timeout_ms: int = DEFAULT_TIMEOUT_MS):
         self._ctx = context or zmq.Context.instance()
         self.timeout_ms = timeout_ms
@@ -28,6 +33,11 @@ class ControlClient:
         self._lock = threading.Lock()
 
     def request(self, endpoint: str, msg: wire.Control, timeout_ms: int | None = None) -> wire.Message:
+        """Send ``msg`` to ``endpoint`` with a fresh request id and return the decoded reply.
+
+        Raises :class:`WorkerUnreachable` when no answer comes within ``timeout_ms`` (default: the client's) and
+        MessageError for a malformed reply.
+        """
         with self._lock:
             rid = next(self._ids)
         msg = wire.Control(command=msg.command, request_id=rid, camera_id=msg.camera_id, params=msg.params)

@@ -2,8 +2,8 @@
 
 The HTTP layer (app.py) is a thin shell over :class:`Controller`; everything here is plain
 Python so that it is testable without HTTP and owns every resource through ``close()``.
-This module is control logic only: how a preview JPEG is drawn and how the scene and rig become
-JSON is in :mod:`cagecap.server.views`.
+Not here: HTTP (app.py), drawing the preview JPEG and the scene and rig JSON (views.py), building
+the processes' command lines (pipeline.py) and keeping them alive (supervisor.py).
 """
 
 from __future__ import annotations
@@ -41,6 +41,8 @@ class UnknownCamera(CagecapError):
 
 @dataclass(frozen=True)
 class ServerConfig:
+    """How `cagecap serve` runs: the rig, the folders, the HTTP bind, what to launch, timeouts and the model."""
+
     rig: str                                   # path or bundled rig name
     sessions_dir: Path = Path("sessions")
     run_dir: Path = Path(".cagecap")           # process logs, replay outputs
@@ -57,6 +59,15 @@ class ServerConfig:
 
 
 class Controller(Closing):
+    """One rig's server, everything the HTTP layer asks for.
+
+    It owns the aggregator (heartbeats and 3D frames), the supervisor (child processes), the replay jobs, the
+    control client and the session state machine. ``start()`` launches the pipeline; ``close()`` (or leaving a
+    ``with`` block) stops a running session, the jobs, the processes and the sockets. Methods are called from
+    HTTP threads: readers take snapshots, lifecycle requests go through the :class:`SessionMachine` and raise
+    TransitionError when not allowed.
+    """
+
     def __init__(self, config: ServerConfig, context: zmq.Context | None = None):
         self.config = config
         self.rig: Rig = load_rig(config.rig)
@@ -95,6 +106,7 @@ class Controller(Closing):
 
     # -- lifecycle ------------------------------------------------------------------------------
     def start(self) -> None:
+        """Launch the local workers and the tracker (unless ``launch`` is off); start polling the tracker."""
         if self.config.launch:
             self.pipeline.launch(record_to=None)
         self._poller.start()
@@ -112,6 +124,7 @@ class Controller(Closing):
                 self.aggregator.tracker_status(dict(reply.data))
 
     def close(self) -> None:
+        """Stop a running session (closing its recording), the jobs, the child processes and the sockets."""
         self._stop.set()  # also tells _relaunch not to start workers again: the supervisor stops them all
         if self._poller.is_alive():
             self._poller.join(timeout=3)
@@ -127,6 +140,9 @@ class Controller(Closing):
 
     # -- reading --------------------------------------------------------------------------------
     def status(self) -> dict:
+        """GET /api/status: state and reason, rig, current and last session, uptime, processes and their events,
+        local and remote cameras, endpoints, message counters, notes.
+        """
         m = self.machine
         sess = m.session
         return {
@@ -141,9 +157,13 @@ class Controller(Closing):
         }
 
     def process_status(self) -> list[dict]:
+        """The supervised processes: name, pid, state, restarts, uptime, last exit code, log."""
         return self.supervisor.status()
 
     def cameras(self) -> list[dict]:
+        """GET /api/cameras: the aggregator's rows plus each rig camera's resolution and detector settings (live
+        changes applied).
+        """
         rows = self.aggregator.camera_rows()
         for r in rows:
             if r["id"] in self.rig.camera_ids:
@@ -153,12 +173,14 @@ class Controller(Closing):
         return rows
 
     def scene_json(self) -> dict | None:
+        """The latest 3D frame as the dashboard's JSON (:func:`views.scene_to_json`); None before the first."""
         msg, desc, age, pose = self.aggregator.scene()
         if msg is None:
             return None
         return scene_to_json(msg, desc, age, pose)
 
     def sessions(self) -> list[dict]:
+        """GET /api/sessions: the recordings, newest first; ``in_progress`` marks the one being recorded."""
         current = self.machine.session
         rows = recordings.list_sessions(self.sessions_dir)
         for r in rows:
@@ -167,6 +189,13 @@ class Controller(Closing):
 
     # -- session lifecycle -----------------------------------------------------------------------
     def start_session(self, req: StartSession) -> dict:
+        """Start session ``req.name``; returns the status.
+
+        With ``record``, the local workers restart recording into the sessions folder and this returns once
+        every camera runs again. TransitionError: a session runs, the name is taken, or nothing local can
+        record; AcquisitionError: a camera did not start (the machine is then in ERROR and the workers run live
+        again).
+        """
         path = recordings.session_path(self.sessions_dir, req.name)
         if req.record and (not self.config.launch or not self.local_cameras):
             raise TransitionError("this server runs no local workers (--no-launch or only remote cameras), so it "
@@ -191,6 +220,9 @@ class Controller(Closing):
         return self.status()
 
     def stop_session(self) -> dict:
+        """Stop the running session; a recording's workers restart live and the answer's ``recording`` summarises
+        the take.
+        """
         info = self.machine.begin_stop()
         try:
             if info.record:
@@ -261,6 +293,7 @@ class Controller(Closing):
             return
 
         def send() -> None:
+            """Reapply the changes; a worker that does not answer gets them at its next restart."""
             try:
                 self.control.request(endpoint, wire.Control("set_detector", camera_id=cam_id, params=changes))
             except (AcquisitionError, zmq.ZMQError):
@@ -279,6 +312,9 @@ class Controller(Closing):
         return ep
 
     def set_detector(self, cam_id: str, changes: dict[str, Any]) -> dict:
+        """Validate ``changes`` (ConfigError), send them to the camera's worker and keep them for its restarts and
+        the next recording's rig.yaml; returns the camera's detector settings now.
+        """
         from cagecap.core import validation as v
         from cagecap.detect.config import validate_detector
 
@@ -297,6 +333,9 @@ class Controller(Closing):
                 "worker": reply.message}
 
     def preview(self, cam_id: str, max_width: int = 640, quality: int = 80) -> tuple[bytes, dict]:
+        """The camera's latest frame as JPEG (at most ``max_width`` px wide) with its blobs drawn, and {frame,
+        blobs}; AcquisitionError unless its worker runs.
+        """
         ep = self._endpoint(cam_id)
         state = self.aggregator.state(cam_id)
         if state != "running":  # a starting or stopping worker answers late or never: do not tie up a thread
@@ -312,6 +351,7 @@ class Controller(Closing):
 
     # -- replay ----------------------------------------------------------------------------------
     def replay(self, req: ReplayRequest) -> Job:
+        """Queue a replay of recording ``req.session`` (not while it is being recorded); returns the job."""
         path = recordings.session_path(self.sessions_dir, req.session)
         current = self.machine.session
         if current is not None and current.record and current.path == str(path):
@@ -321,6 +361,7 @@ class Controller(Closing):
         return self.jobs.submit_replay(path, blobs=req.blobs, model=self.pipeline.model)
 
     def job(self, jid: str) -> Job:
+        """The job with id ``jid`` (JobNotFound if none)."""
         return self.jobs.get(jid)
 
 

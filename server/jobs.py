@@ -3,6 +3,9 @@
 A replay is ``cagecap replay SESSION --out OUT`` in a subprocess, so the server's event loop and
 the live pipeline are not slowed by it.  Its outputs (docs/architecture.md: markers.c3d, markers.csv,
 report.json, maybe skeleton.bvh) are listed when it ends and served under /api/jobs/{id}/files.
+
+Not here: the replay itself (``cagecap replay``, track/replay.py) or the live pipeline
+(pipeline.py).
 """
 
 from __future__ import annotations
@@ -25,11 +28,15 @@ MAX_JOBS = 100
 
 
 class JobNotFound(CagecapError):
+    """No job with that id (HTTP 404)."""
+
     pass
 
 
 @dataclass
 class Job:
+    """One replay: its argv, output folder and log, and its state (queued, running, done or failed)."""
+
     id: str
     kind: str
     session: str
@@ -44,6 +51,7 @@ class Job:
 
     @property
     def log(self) -> Path:
+        """The job's log (the child's stdout and stderr), beside its output folder."""
         return self.out.parent / f"{self.out.name}.log"
 
     def progress(self) -> float | None:
@@ -61,12 +69,14 @@ class Job:
         return min(1.0, i / n) if n else None
 
     def files(self) -> list[dict]:
+        """The output files so far: name, size in bytes and download URL."""
         if not self.out.is_dir():
             return []
         return [{"name": p.name, "bytes": p.stat().st_size, "url": f"/api/jobs/{self.id}/files/{p.name}"}
                 for p in sorted(self.out.iterdir()) if p.is_file()]
 
     def to_dict(self) -> dict:
+        """The job as GET /api/jobs/{id} shows it; a finished job carries its report.json."""
         d = {"id": self.id, "kind": self.kind, "session": self.session, "state": self.state,
              "created_ns": self.created_ns, "finished_ns": self.finished_ns, "returncode": self.returncode,
              "error": self.error, "progress": self.progress(), "out": str(self.out), "files": self.files()}
@@ -90,6 +100,11 @@ class JobRunner(Closing):
         self._closed = False
 
     def submit_replay(self, session_dir: Path, *, blobs: bool = False, model: str | None = None) -> Job:
+        """Start ``cagecap replay`` of ``session_dir`` in the background and return its job at once.
+
+        ``blobs``: reuse the recorded blobs instead of detecting again; ``model``: an actor model. Beyond
+        MAX_JOBS the oldest finished jobs are forgotten.
+        """
         jid = uuid.uuid4().hex[:12]
         out = self.out_root / f"{session_dir.name}-{jid}"
         argv = cagecap_argv("replay", str(session_dir), "--out", str(out), *(("--blobs",) if blobs else ()),
@@ -108,6 +123,7 @@ class JobRunner(Closing):
         return job
 
     def get(self, jid: str) -> Job:
+        """The job ``jid`` (JobNotFound if none)."""
         with self._lock:
             job = self._jobs.get(jid)
         if job is None:
@@ -115,6 +131,7 @@ class JobRunner(Closing):
         return job
 
     def list(self) -> list[Job]:
+        """Every remembered job, oldest first."""
         with self._lock:
             return list(self._jobs.values())
 
@@ -143,6 +160,7 @@ class JobRunner(Closing):
                 job.error = f"exit code {job.returncode}: {tail.strip()}"
 
     def close(self) -> None:
+        """Refuse new jobs and end the running ones (SIGTERM, then SIGKILL after 5 s)."""
         with self._lock:
             self._closed = True
             jobs = list(self._jobs.values())

@@ -2,6 +2,8 @@
 
 A custom collector on a per-app registry (no global registry, no multiprocess mode): the numbers
 come from the workers' heartbeats and the tracker's frames that the server already receives.
+
+Not here: counting -- every number is read from the aggregator and the supervisor at scrape time.
 """
 
 from __future__ import annotations
@@ -20,10 +22,15 @@ CONTENT_TYPE = "text/plain; version=0.0.4; charset=utf-8"
 
 
 class CagecapCollector(Collector):
+    """Prometheus collector that reads the controller at each scrape (nothing is counted here)."""
+
     def __init__(self, controller: Callable[[], Controller]):
         self._controller = controller
 
     def collect(self) -> Iterator[Metric]:
+        """Every metric family: cameras, 3D markers and frames, rejected messages, latency, restarts, WebSocket
+        clients.
+        """
         ctl = self._controller()
         rows = ctl.aggregator.camera_rows()
         up = GaugeMetricFamily("cagecap_camera_up", "1 when the camera's worker reports running", labels=["camera"])
@@ -93,10 +100,12 @@ class CagecapCollector(Collector):
 
 
 def make_registry(controller: Callable[[], Controller]) -> CollectorRegistry:
+    """A registry of the app's own (not the global one) holding a :class:`CagecapCollector`."""
     reg = CollectorRegistry(auto_describe=False)
     reg.register(CagecapCollector(controller))
     return reg
 
 
 def render(registry: CollectorRegistry) -> bytes:
+    """The registry's metrics in the Prometheus text format (:data:`CONTENT_TYPE`)."""
     return generate_latest(registry)

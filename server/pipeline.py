@@ -3,6 +3,9 @@
 Endpoints: the server binds the stats SUB (workers connect their stats PUB), the tracker binds
 the blob PULL (workers connect) and its 3D-frame PUB (the server connects).  With a non-loopback
 bind the sockets listen on every interface so that workers on other hosts can connect.
+
+Not here: keeping the processes alive (supervisor.py) or deciding when to relaunch them
+(controller.py).
 """
 
 from __future__ import annotations
@@ -23,6 +26,7 @@ DEFAULT_STATUS_PORT = 5558
 
 
 def free_tcp_port(host: str = "127.0.0.1") -> int:
+    """A TCP port the kernel reported free on ``host`` a moment ago (it may be taken before it is bound)."""
     with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
         s.bind((host, 0))
         return int(s.getsockname()[1])
@@ -34,6 +38,8 @@ def _port(endpoint: str) -> int:
 
 @dataclass(frozen=True)
 class PipelineEndpoints:
+    """The ZeroMQ addresses of one pipeline, with who binds and who connects each."""
+
     blobs: str            # tracker PULL (bound by the tracker), workers connect
     frames: str           # tracker PUB of 3D frames (bound by the tracker)
     stats_bind: str       # server SUB (bound by the server)
@@ -43,18 +49,24 @@ class PipelineEndpoints:
 
     @property
     def frames_connect(self) -> str:
+        """The tracker's 3D-frame PUB as the server dials it (a wildcard bind -> 127.0.0.1)."""
         return self.frames.replace("tcp://*:", "tcp://127.0.0.1:").replace("tcp://0.0.0.0:", "tcp://127.0.0.1:")
 
     @property
     def blobs_connect(self) -> str:
+        """The tracker's blob PULL as a local worker dials it."""
         return _local(self.blobs)
 
     @property
     def trigger_connect(self) -> str:
+        """The trigger master's PUB as a local worker dials it."""
         return _local(self.trigger)
 
     @classmethod
     def from_rig(cls, rig: Rig, host: str = "127.0.0.1") -> PipelineEndpoints:
+        """Endpoints from the rig's ``network`` section (default ports otherwise); a non-loopback ``host`` binds
+        every interface.
+        """
         net = dict(rig.network)
         iface = "127.0.0.1" if is_loopback(host) else "*"
         ports = {k: _port(net[f"{k}_endpoint"]) if f"{k}_endpoint" in net else p for k, p in DEFAULT_PORTS.items()}
@@ -83,6 +95,7 @@ def _local(endpoint: str) -> str:
 
 
 def tracker_available() -> bool:
+    """True when the tracker service (cagecap.track.service) is installed."""
     try:
         return importlib.util.find_spec("cagecap.track.service") is not None
     except ModuleNotFoundError:
@@ -106,6 +119,7 @@ class Pipeline:
         self.model = model
 
     def tracker_spec(self) -> ProcessSpec:
+        """The tracker host process: the tracker loop plus its status socket."""
         argv = (sys.executable, "-m", "cagecap.server.tracker_host", "--rig", self.rig_path,
                 "--blobs", self.endpoints.blobs,
                 "--frames", self.endpoints.frames, "--status", self.endpoints.tracker_status,
@@ -114,12 +128,15 @@ class Pipeline:
 
     @property
     def software_sync(self) -> bool:
+        """True when the rig's sync mode is software (a trigger master runs)."""
         return self.rig.sync.mode == "software"
 
     def trigger_spec(self) -> ProcessSpec:
+        """The software trigger master (`cagecap trigger`)."""
         return ProcessSpec("trigger", cagecap_argv("trigger", "--rig", self.rig_path, "--bind", self.endpoints.trigger))
 
     def worker_spec(self, cam: str, record_to: Path | None) -> ProcessSpec:
+        """The capture worker of camera ``cam``; with ``record_to`` it records into that session folder."""
         argv = cagecap_argv("worker", "--rig", self.rig_path, "--cameras", cam,
                             "--connect", self.endpoints.blobs_connect, "--stats", self.endpoints.stats_connect,
                             *(("--trigger", self.endpoints.trigger_connect) if self.software_sync else ()),
@@ -129,6 +146,9 @@ class Pipeline:
         return ProcessSpec(f"worker-{cam}", argv)
 
     def launch(self, record_to: Path | None) -> None:
+        """Start the tracker (if installed and every camera is calibrated, else a note says why not), the trigger
+        master (software sync) and one worker per local camera.
+        """
         if not tracker_available():
             self.notes.append("tracker not started: track.service is not installed")
         elif not all(c.calibrated for c in self.rig.cameras):
@@ -148,5 +168,6 @@ class Pipeline:
         return {name.removeprefix("worker-"): rc for name, rc in codes.items()}
 
     def start_workers(self, record_to: Path | None) -> None:
+        """Start one worker per local camera, recording into ``record_to`` when given."""
         for cam in self.local_cameras:
             self.supervisor.start(self.worker_spec(cam, record_to))

@@ -2,6 +2,8 @@
 
 Every sub-folder with a session.json is opened with :class:`core.session.SessionReader`;
 one that does not open is still listed, with the reader's error, so the operator sees it.
+
+Not here: writing recordings (the workers do, through core.session) or replaying them (jobs.py).
 """
 
 from __future__ import annotations
@@ -69,6 +71,7 @@ def summarise(path: Path) -> dict:
 
 
 def list_sessions(root: Path) -> list[dict]:
+    """Every recording under ``root`` (sub-folders with a session.json), newest first, summarised."""
     if not root.is_dir():
         return []
     found = [p for p in root.iterdir() if p.is_dir() and (p / "session.json").is_file()]

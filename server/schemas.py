@@ -2,6 +2,8 @@
 
 Session names become folder names under the sessions directory, so they are restricted to a
 safe alphabet: no separators, no leading dot, no ``..``, at most 64 characters.
+
+Not here: response shapes (plain dicts from the controller and views.py).
 """
 
 from __future__ import annotations
@@ -35,12 +37,16 @@ SessionName = Annotated[str, AfterValidator(check_session_name),
 
 
 class StartSession(BaseModel):
+    """POST /api/session/start: the session's name and whether to record it."""
+
     model_config = ConfigDict(extra="forbid")
     name: SessionName
     record: bool = Field(False, description="write the take to the sessions folder")
 
 
 class ReplayRequest(BaseModel):
+    """POST /api/replay: which recording, and whether to reuse its recorded blobs."""
+
     model_config = ConfigDict(extra="forbid")
     session: SessionName = Field(description="a recording listed by GET /api/sessions")
     blobs: bool = Field(False, description="use the recorded blobs.csv instead of detecting again")

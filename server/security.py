@@ -9,6 +9,8 @@ Without a token (loopback), a web page from another site open in the operator's 
 still send requests to 127.0.0.1: :func:`cross_site` refuses any request whose ``Origin`` is not
 the server itself (CSRF, cross-site WebSockets), and :func:`host_allowed` refuses a loopback
 server reached under another host name (DNS rebinding).
+
+Not here: applying the rules to requests (app.py does, in one middleware and one dependency).
 """
 
 from __future__ import annotations
@@ -24,6 +26,7 @@ WS_PROTOCOL_PREFIX = "bearer."
 
 
 def is_loopback(host: str) -> bool:
+    """True for a loopback name or address (localhost, 127.0.0.0/8, ::1; brackets allowed)."""
     if host in LOOPBACK_NAMES:
         return True
     try:
@@ -33,6 +36,7 @@ def is_loopback(host: str) -> bool:
 
 
 def generate_token() -> str:
+    """A fresh random bearer token (24 random bytes, URL-safe base64)."""
     return secrets.token_urlsafe(24)
 
 
@@ -53,9 +57,13 @@ class TokenPolicy:
 
     @property
     def required(self) -> bool:
+        """True when requests must carry the token."""
         return self.token is not None
 
     def check_header(self, authorization: str | None) -> bool:
+        """True when ``Authorization`` carries the right bearer token (always, without a token); constant-time
+        compare.
+        """
         if self.token is None:
             return True
         if not authorization:

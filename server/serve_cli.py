@@ -1,4 +1,9 @@
-"""`cagecap serve` (the control server for a rig) and `cagecap demo` (the synthetic cage, live)."""
+"""`cagecap serve` (the control server for a rig) and `cagecap demo` (the synthetic cage, live).
+
+The arguments, the HTTP socket (bound before anything else so that ``--port 0`` prints the right
+URL) and uvicorn.  Not here: the server itself (controller.py owns the pipeline, app.py the HTTP
+routes).
+"""
 
 from __future__ import annotations
 
@@ -14,6 +19,7 @@ DEMO_FPS = 30.0
 
 
 def register(sub: argparse._SubParsersAction) -> None:
+    """Add the ``serve`` and ``demo`` subcommands to the `cagecap` parser."""
     p = sub.add_parser("serve", help="run the control server: supervise workers and tracker, REST API, dashboard",
                        description="Start the local capture workers and the tracker of RIG, supervise them, "
                                    "and serve the REST API (/docs), /metrics, /ws/live and the dashboard (/).")
@@ -59,6 +65,11 @@ def _demo(args: argparse.Namespace) -> int:
 
 
 def run_server(args: argparse.Namespace, demo: bool) -> int:
+    """Serve parsed ``args`` until Ctrl-C; returns the exit code (1 if uvicorn never started).
+
+    Binds the HTTP socket first (so the printed URL is right with ``--port 0``), then builds the controller.
+    ``demo``: free loopback ports for the ZeroMQ sockets and the rig at ``--fps``.
+    """
     import socket
 
     import uvicorn
@@ -102,6 +113,7 @@ def run_server(args: argparse.Namespace, demo: bool) -> int:
         url += f"#token={policy.token}"
 
     def ready(ctl: Controller) -> None:
+        """Print what runs and where: the URL (with the token), the API docs, how remote workers connect."""
         what = "demo: synthetic cage" if demo else "serving"
         print(f"cagecap {what} {ctl.rig.name!r}: {len(ctl.local_cameras)} local camera(s), "
               f"{len(ctl.remote_cameras)} remote; sessions in {ctl.sessions_dir}", flush=True)

@@ -3,6 +3,8 @@
 The machine is pure logic (no I/O, no clock of its own) so that the server can hold it under a
 lock and the tests can drive it directly.  An illegal request raises :class:`TransitionError`,
 which the HTTP layer answers with 409 and the error's reason.
+
+Not here: what a transition does to the processes (controller.py).
 """
 
 from __future__ import annotations
@@ -15,6 +17,8 @@ from cagecap.core.errors import CagecapError
 
 
 class SessionState(enum.StrEnum):
+    """The session lifecycle's states; the value is the string /api/status reports."""
+
     IDLE = "idle"            # pipeline up (cameras streaming), no session
     STARTING = "starting"    # session requested; workers (re)configuring
     LIVE = "live"            # session running, not recording
@@ -38,6 +42,8 @@ _ALLOWED: dict[str, tuple[SessionState, ...]] = {
 
 @dataclass
 class SessionInfo:
+    """One session: its name, whether it records, start and stop times (ns since the epoch), its folder."""
+
     name: str
     record: bool
     started_ns: int
@@ -66,11 +72,13 @@ class SessionMachine:
         raise TransitionError(f"cannot {request} while the session is {self.state.value}")
 
     def begin_start(self, info: SessionInfo) -> None:
+        """idle or error -> starting, with session ``info`` (TransitionError otherwise)."""
         with self._lock:
             self._check("start")
             self.state, self.session, self.reason = SessionState.STARTING, info, None
 
     def finish_start(self) -> SessionState:
+        """starting -> recording or live; returns the new state."""
         with self._lock:
             self._check("started")
             if self.session is None:
@@ -79,6 +87,7 @@ class SessionMachine:
             return self.state
 
     def begin_stop(self) -> SessionInfo:
+        """live or recording -> stopping; returns the session being stopped."""
         with self._lock:
             self._check("stop")
             if self.session is None:
@@ -87,6 +96,7 @@ class SessionMachine:
             return self.session
 
     def finish_stop(self, stopped_ns: int) -> SessionInfo | None:
+        """stopping -> idle; the session gets ``stopped_ns`` and becomes ``last_session``."""
         with self._lock:
             self._check("stopped")
             done = self.session

@@ -5,6 +5,9 @@ worker ...``).  A monitor thread polls them; one that exits while it should run 
 after a back-off (0.5 s doubling to 10 s, reset once it has run 30 s), and every crash is kept
 as an event with its exit code and the tail of its log, which /api/status reports.  Output goes
 to one log file per process (never a pipe that could fill up and block the child).
+
+Not here: what to run (pipeline.py builds the specs) or when a session needs new processes
+(controller.py).
 """
 
 from __future__ import annotations
@@ -30,6 +33,8 @@ STOP_TIMEOUT_S = 5.0
 
 @dataclass(frozen=True)
 class ProcessSpec:
+    """One supervised child: a unique name, its argv and extra environment, and whether to restart it."""
+
     name: str                      # unique, e.g. "worker-cam0" or "tracker"
     argv: tuple[str, ...]
     env: tuple[tuple[str, str], ...] = ()
@@ -43,6 +48,8 @@ def cagecap_argv(*args: str) -> tuple[str, ...]:
 
 @dataclass
 class ProcessEvent:
+    """Something that happened to a child (started, exited, restarted, gave-up), as /api/status lists it."""
+
     time_ns: int
     name: str
     kind: str                 # "started" | "exited" | "restarted" | "gave-up"
@@ -50,6 +57,7 @@ class ProcessEvent:
     log_tail: str = ""
 
     def to_dict(self) -> dict:
+        """The event as JSON: time_ns, process, event, returncode, log_tail."""
         return {"time_ns": self.time_ns, "process": self.name, "event": self.kind,
                 "returncode": self.returncode, "log_tail": self.log_tail}
 
@@ -97,6 +105,7 @@ class Supervisor:
 
     # -- public -----------------------------------------------------------------------------
     def start(self, spec: ProcessSpec) -> None:
+        """Spawn ``spec`` and supervise it (CagecapError if the name is supervised already or it cannot start)."""
         with self._lock:
             if spec.name in self._procs and self._procs[spec.name].wanted:
                 raise CagecapError(f"process {spec.name!r} is already supervised")
@@ -121,6 +130,7 @@ class Supervisor:
         return rc
 
     def stop_all(self, timeout_s: float = STOP_TIMEOUT_S) -> None:
+        """Stop every supervised process, all signalled at once."""
         with self._lock:
             names = list(self._procs)
         self.stop_many(names, timeout_s)
@@ -140,10 +150,14 @@ class Supervisor:
         return {n: self.stop(n, timeout_s, interrupted=True) for n in names}
 
     def events(self) -> list[dict]:
+        """The last 200 process events, oldest first, as JSON."""
         with self._lock:
             return [e.to_dict() for e in self._events]
 
     def status(self) -> list[dict]:
+        """One row per process: name, pid, state (running, restarting, exited), restarts, uptime, last exit code,
+        log.
+        """
         now = time.monotonic()
         with self._lock:
             out = []
@@ -156,11 +170,13 @@ class Supervisor:
             return out
 
     def pid(self, name: str) -> int | None:
+        """The process's pid while it runs, else None."""
         with self._lock:
             p = self._procs.get(name)
             return p.popen.pid if p and p.popen and p.popen.poll() is None else None
 
     def close(self) -> None:
+        """Stop every process, then the monitor thread."""
         self.stop_all()
         self._stop.set()
         self._thread.join(timeout=2)

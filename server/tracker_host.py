@@ -5,6 +5,8 @@ tracker loop as ``cagecap tracker`` and answers ``Control("status")`` on a REP s
 frame assembler's per-camera counters (packets received, late, missing, dead), which the server
 polls to show the ``late`` drop cause next to the workers' own causes.  The tracker loop itself is
 untouched; the REP thread only reads its counters.
+
+Not here: the tracker (track/service.py); this module only adds the status socket around it.
 """
 
 from __future__ import annotations
@@ -45,6 +47,9 @@ def _serve_status(svc: Any, endpoint: str, stop: threading.Event) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
+    """Run the tracker with its status socket until stopped; returns the tracker's exit code (2 on a cagecap
+    error).
+    """
     from cagecap.track.service import TrackerSpec, run_tracker
 
     p = argparse.ArgumentParser(prog="python -m cagecap.server.tracker_host")
@@ -58,6 +63,7 @@ def main(argv: list[str] | None = None) -> int:
     threads: list[threading.Thread] = []
 
     def ready(svc: Any) -> None:
+        """Start the status thread once the tracker service exists (the thread reads its counters)."""
         t = threading.Thread(target=_serve_status, args=(svc, args.status, stop), daemon=True)
         t.start()
         threads.append(t)
