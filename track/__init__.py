@@ -1,1 +1,26 @@
-"""track: 3D reconstruction, tracking, skeleton fitting, calibration and the replay outputs."""
+"""cagecap.track: 2D blobs of many cameras in, labelled 3D markers (and a skeleton) out.
+
+Importing the package loads nothing: each module is imported where it is used, so that `cagecap
+--help` and the capture workers never pay for the tracker.  The public modules, in pipeline order:
+
+- ``assembly`` -- ``FrameAssembler``: blob packets of all cameras -> one frame, in frame order;
+- ``frame_blobs`` -- ``FrameBlobs`` (one frame's blobs, undistorted once), ``Points``, ``gather``;
+- ``correspondence`` -- ``reconstruct``: which blobs of C cameras are one new marker;
+- ``triangulate`` -- multi-view triangulation: ``dlt_linear`` and its refinement;
+- ``two_view`` -- two-ray triangulation (midpoint, Hartley-Sturm);
+- ``reconstruct`` -- ``triangulate_obs``, ``refine``: 3D points from their observations;
+- ``ptv`` -- the four-frame sliding window of particle tracking velocimetry;
+- ``tracking`` -- ``Tracker``: the per-frame tracking algorithm (blobs -> labelled markers);
+- ``rigid`` -- ``RigidBodyDef``, ``RigidSolver``: 6-DoF poses of props;
+- ``skeleton`` -- ``Skeleton``, ``PoseBuilder``: the articulated skeleton and its forward kinematics;
+- ``fitting`` -- skeleton fitting and the actor model (its own docstring lists its names);
+- ``calib`` -- camera calibration: intrinsics, extrinsics, wand calibration of a cage;
+- ``config`` -- ``TrackerConfig``: the rig file's ``tracker:`` section;
+- ``outputs`` -- ``MarkerRecording``, ``write_c3d``, ``write_report``: markers.csv/.c3d, report.json;
+- ``service`` -- ``TrackerService``, ``TrackerSpec``, ``run_tracker``: the tracker process over ZeroMQ;
+- ``replay`` -- ``replay``: a recorded session through the same pipeline;
+- ``cli``, ``model_cli`` -- `cagecap tracker`, `cagecap replay`, `cagecap model build`.
+
+Not here: the cameras and their geometry (cagecap.core), the detector (cagecap.detect), the
+server (cagecap.server).  See docs/tracking.md.
+"""
