@@ -16,10 +16,12 @@ Importing the package loads nothing: each module is imported where it is used, s
 - ``fitting`` -- skeleton fitting and the actor model (its own docstring lists its names);
 - ``calib`` -- camera calibration: intrinsics, extrinsics, wand calibration of a cage;
 - ``config`` -- ``TrackerConfig``: the rig file's ``tracker:`` section;
-- ``outputs`` -- ``MarkerRecording``, ``write_c3d``, ``write_report``: markers.csv/.c3d, report.json;
+- ``outputs`` -- ``MarkerRecording``, ``write_report``: markers.csv, markers.c3d, report.json;
+- ``c3d`` -- ``write_c3d``: markers.c3d to the C3D specification;
+- ``trc`` -- ``write_trc``, ``export_trc``: markers.trc (OpenSim);
 - ``service`` -- ``TrackerService``, ``TrackerSpec``, ``run_tracker``: the tracker process over ZeroMQ;
 - ``replay`` -- ``replay``: a recorded session through the same pipeline;
-- ``cli``, ``model_cli`` -- `cagecap tracker`, `cagecap replay`, `cagecap model build`.
+- ``cli``, ``model_cli``, ``export_cli`` -- `cagecap tracker`, `replay`, `model build`, `export`.
 
 Not here: the cameras and their geometry (cagecap.core), the detector (cagecap.detect), the
 server (cagecap.server).  See docs/tracking.md.
