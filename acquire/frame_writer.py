@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import queue
 import threading
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from typing import Any
 
 import numpy as np
@@ -33,13 +33,15 @@ class AsyncRecorder(Closing):
         self._thread.start()
 
     def write(self, frame: int, timestamp_ns: int, image: np.ndarray | None, blobs: np.ndarray,
-              extra: Sequence[Any]) -> bool:
-        """Queue one frame (waits while the queue is full); False once writing has failed."""
+              extra: Sequence[Any], drop_totals: Mapping[str, int] | None = None) -> bool:
+        """Queue one frame (waits while the queue is full); False once writing has failed.
+        ``drop_totals``: the worker's drop counters by cause as this frame was taken (names the gaps)."""
         if self.error:
             return False
         while self._thread.is_alive():
             try:
-                self._q.put((frame, timestamp_ns, image, blobs, tuple(extra)), timeout=0.1)
+                self._q.put((frame, timestamp_ns, image, blobs, tuple(extra),
+                             dict(drop_totals) if drop_totals is not None else None), timeout=0.1)
                 return True
             except queue.Full:
                 continue

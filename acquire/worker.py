@@ -300,9 +300,15 @@ class CaptureWorker(Closing):
         if self.recorder is not None:
             image = storable(f.image, self.camera.pixel_format) if self.record_images and f.image.size else None
             ok = self.recorder.write(f.frame_number, f.host_timestamp_ns, image, blobs,
-                                     (f.device_timestamp_ns, f.device_frame_id, f.trigger, f.exposure_us))
+                                     (f.device_timestamp_ns, f.device_frame_id, f.trigger, f.exposure_us),
+                                     self._lost_before())
             if not ok:
                 self._recording_failed()
+
+    def _lost_before(self) -> dict[str, int]:
+        """Frames that never reached the recorder, by cause, so far (the recording names its gaps with them)."""
+        return {"device": self.numbering.device_lost, "host": self.source.host_drops,
+                "detect": self._detect_overruns, "network": self.listener.missed if self.listener else 0}
 
     def _recording_failed(self) -> None:
         """A full disk (or any write error) ends the recording; everything before it is kept."""

@@ -12,7 +12,7 @@ import errno
 import io
 import json
 import os
-from collections.abc import Iterator, Sequence
+from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -21,6 +21,15 @@ import numpy as np
 from cagecap.core.blobs import BLOB_CSV_HEADER, BLOB_DTYPE, BLOB_FIELDS, empty_blobs
 from cagecap.core.errors import SessionError
 from cagecap.core.lifecycle import Closing
+from cagecap.core.recovery import (
+    DROPS_CSV,
+    DROPS_HEADER,
+    RECORDING_CAUSES,
+    Reconciled,
+    first_column_ints,
+    read_drops,
+    reconcile_camera,
+)
 from cagecap.core.rig import Rig, dump_rig, load_rig
 
 SESSION_FORMAT = "cagecap.session"
@@ -32,10 +41,18 @@ def frame_name(frame: int) -> str:
 
 
 class CameraRecorder(Closing):
-    """Appends one camera's frames, frames.csv rows and blobs.csv rows."""
+    """Appends one camera's frames, frames.csv rows, blobs.csv rows and drops.csv rows.
+
+    Append-only: when the camera's folder already holds frames (a restarted worker), it is first
+    reconciled (core.recovery) and then appended to; no file is ever truncated.  ``resume=False``
+    starts the files afresh (SessionWriter with ``overwrite``).  A frame numbered at or below the
+    last recorded one is refused (``skipped``), so a worker whose numbering restarted never
+    overwrites a recorded image.  ``drop_totals`` given with each frame (the worker's counters by
+    cause) name the frames missing before it in ``drops.csv`` (docs/formats.md).
+    """
 
     def __init__(self, folder: Path, extra_columns: Sequence[str] = (), write_images: bool = True,
-                 write_blobs: bool = True, flush_every: int = 1):
+                 write_blobs: bool = True, flush_every: int = 1, resume: bool = True):
         self.folder = folder
         self.write_images = write_images
         self.write_blobs = write_blobs
@@ -44,46 +61,118 @@ class CameraRecorder(Closing):
         folder.mkdir(parents=True, exist_ok=True)
         if write_images:
             (folder / "frames").mkdir(exist_ok=True)
-        self._frames = open(folder / "frames.csv", "w", buffering=1 << 16)  # noqa: SIM115
-        self._frames.write(",".join(("frame", "timestamp_ns") + self.extra_columns) + "\n")
+        header = ",".join(("frame", "timestamp_ns") + self.extra_columns)
+        frames_path = folder / "frames.csv"
+        self.recovered = Reconciled()
+        self.last_frame: int | None = None
+        self._known_drops: set[int] = set()
+        self.resumed = resume and _has_rows(frames_path)
+        if self.resumed:
+            with open(frames_path, "rb") as f:
+                existing = f.readline().decode("ascii", "replace").strip()
+            if existing != header:
+                raise SessionError(f"{frames_path}: header {existing!r} is not this recorder's {header!r}; "
+                                   "cannot append to it")
+            self.recovered = reconcile_camera(folder, len(self.extra_columns))
+            listed = first_column_ints(frames_path)
+            self.last_frame = int(listed.max()) if listed.size else None
+            self._known_drops = set(read_drops(folder))
+        self._frames = _open_csv(frames_path, header, append=self.resumed)
         self._blobs = None
         if write_blobs:
-            self._blobs = open(folder / "blobs.csv", "w", buffering=1 << 16)  # noqa: SIM115
-            self._blobs.write(BLOB_CSV_HEADER + "\n")
+            self._blobs = _open_csv(folder / "blobs.csv", BLOB_CSV_HEADER,
+                                    append=resume and _has_rows(folder / "blobs.csv"))
+        self._drops = _open_csv(folder / DROPS_CSV, DROPS_HEADER, append=resume and _has_rows(folder / DROPS_CSV))
+        self._after_resume = self.resumed
+        self._seen: dict[str, int] | None = None
+        self._carry: dict[str, int] = {}
         self._pending = 0
         self.frames_written = 0
+        self.skipped = 0
         self._flush()
 
     def write(self, frame: int, timestamp_ns: int, image: np.ndarray | None = None,
-              blobs: np.ndarray | None = None, extra: Sequence[Any] = ()) -> None:
+              blobs: np.ndarray | None = None, extra: Sequence[Any] = (),
+              drop_totals: Mapping[str, int] | None = None) -> None:
+        frame = int(frame)
+        if self.last_frame is not None and frame <= self.last_frame:
+            self.skipped += 1  # never overwrite a recorded frame (the numbering restarted)
+            return
+        gap = self._gap_causes(frame, drop_totals)
         try:
             if self.write_images and image is not None:
                 _write_png(self.folder / "frames" / frame_name(frame), image)
             if self._blobs is not None and blobs is not None and blobs.size:
                 self._blobs.write(_blob_rows(frame, blobs))
-            row = [str(int(frame)), str(int(timestamp_ns))] + [_fmt(x) for x in extra]
+            if gap:  # named before the row of the frame after them: a crash never leaves them unnamed
+                self._drops.write("".join(f"{f},{c}\n" for f, c in gap))
+                self._drops.flush()
+            row = [str(frame), str(int(timestamp_ns))] + [_fmt(x) for x in extra]
             self._frames.write(",".join(row) + "\n")
         except OSError as exc:
             if exc.errno == errno.ENOSPC:
-                raise SessionError(f"{self.folder}: disk full at frame {frame}; recording stopped, "
+                raise SessionError(f"disk full on {self.folder} at frame {frame}; recording stopped, "
                                    f"{self.frames_written} frames before it are kept") from exc
             raise SessionError(f"{self.folder}: cannot write frame {frame}: {exc}") from exc
+        self.last_frame = frame
         self.frames_written += 1
         self._pending += 1
         if self._pending >= self.flush_every:
             self._flush()
 
+    def _gap_causes(self, frame: int, totals: Mapping[str, int] | None) -> list[tuple[int, str]]:
+        """(frame, cause) for the frame numbers between the last recorded frame and ``frame``."""
+        if totals is not None:
+            if self._seen is None:
+                self._seen = dict(totals)  # drops before the first recorded frame are start-up skew
+            else:
+                for k, v in totals.items():
+                    self._carry[k] = self._carry.get(k, 0) + v - self._seen.get(k, 0)
+                self._seen = dict(totals)
+        last = self.last_frame
+        if last is None or frame <= last + 1:
+            self._after_resume = False
+            return []
+        missing = [f for f in range(last + 1, frame) if f not in self._known_drops]
+        if self._after_resume:  # the worker was down (killed and restarted) for these
+            self._after_resume = False
+            return [(f, "restart") for f in missing]
+        out = []
+        for f in missing:  # the counters say why, in cause order; counted early ones wait for their gap
+            cause = next((c for c in RECORDING_CAUSES if self._carry.get(c, 0) > 0), "unaccounted")
+            if cause != "unaccounted":
+                self._carry[cause] -= 1
+            out.append((f, cause))
+        return out
+
     def _flush(self) -> None:
         if self._blobs is not None:
             self._blobs.flush()
+        self._drops.flush()
         self._frames.flush()
         self._pending = 0
 
     def close(self) -> None:
-        for f in (self._blobs, self._frames):
+        for f in (self._blobs, self._drops, self._frames):
             if f is not None and not f.closed:
                 f.flush()
                 f.close()
+
+
+def _has_rows(path: Path) -> bool:
+    """True when a csv holds more than its header line."""
+    if not path.is_file():
+        return False
+    with open(path, "rb") as f:
+        f.readline()
+        return bool(f.read(1))
+
+
+def _open_csv(path: Path, header: str, append: bool) -> Any:
+    f = open(path, "a" if append else "w", buffering=1 << 16)  # noqa: SIM115 -- closed by the recorder
+    if not append:
+        f.write(header + "\n")
+    return f
 
 
 def _fmt(x: Any) -> str:
@@ -130,7 +219,8 @@ class SessionWriter:
                 "cameras": self.cameras, "rig": "rig.yaml"}
         (self.path / "rig.yaml").write_text(dump_rig(rig))
         (self.path / "session.json").write_text(json.dumps(meta, indent=2) + "\n")
-        self.recorders = {c: CameraRecorder(self.path / c, extra_columns, write_images, write_blobs, flush_every)
+        self.recorders = {c: CameraRecorder(self.path / c, extra_columns, write_images, write_blobs, flush_every,
+                                            resume=False)
                           for c in self.cameras}
 
     def write(self, camera: str, frame: int, timestamp_ns: int, image: np.ndarray | None = None,
