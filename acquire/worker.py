@@ -124,6 +124,7 @@ class CaptureWorker(Closing):
         self._acquiring = threading.Event()
         self._source_lock = threading.Lock()  # start/stop never run while the capture thread is in read()
         self._detect_overruns = 0  # written by the capture thread only
+        self._lost_at: dict[int, dict[str, int]] = {}  # frame -> drops by cause before it (capture thread)
         self._stop = threading.Event()
         self._latest: tuple[CapturedFrame, np.ndarray] | None = None
         self._seen = {"device": 0, "host": 0, "network_trigger": 0, "detect": 0}
@@ -176,9 +177,12 @@ class CaptureWorker(Closing):
             f = self.numbering.number(f)
             if f is None:
                 continue
+            # what was lost before this frame, as it is numbered (later losses are not its gap's)
+            self._lost_at[f.frame_number] = self._lost_before()
             try:
                 self.frames_q.put_nowait(f)
             except queue.Full:
+                self._lost_at.pop(f.frame_number, None)
                 self._detect_overruns += 1
 
     # -- main thread -----------------------------------------------------------------------------
@@ -263,6 +267,7 @@ class CaptureWorker(Closing):
                 self.drops.drop("network" if cause == "network_trigger" else cause, delta, now)
 
     def _process(self, f: CapturedFrame) -> None:
+        lost = self._lost_at.pop(f.frame_number, None)
         flags = self.base_flags | self.numbering.flags | (wire.FLAG_GAP_BEFORE if f.lost_before else 0)
         t0 = time.perf_counter_ns()
         if f.image.size == 0 or self.detector is None:
@@ -301,7 +306,7 @@ class CaptureWorker(Closing):
             image = storable(f.image, self.camera.pixel_format) if self.record_images and f.image.size else None
             ok = self.recorder.write(f.frame_number, f.host_timestamp_ns, image, blobs,
                                      (f.device_timestamp_ns, f.device_frame_id, f.trigger, f.exposure_us),
-                                     self._lost_before())
+                                     lost or self._lost_before())
             if not ok:
                 self._recording_failed()
 
