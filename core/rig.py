@@ -290,7 +290,7 @@ def load_rig(path: str | Path) -> Rig:
 
 
 def dump_rig(rig: Rig) -> str:
-    return yaml.safe_dump(_plain(rig.to_dict()), sort_keys=False, default_flow_style=None, width=120)
+    return yaml.safe_dump(v.plain(rig.to_dict()), sort_keys=False, default_flow_style=None, width=120)
 
 
 def save_rig(rig: Rig, path: str | Path, header: str | None = None) -> None:
@@ -298,15 +298,3 @@ def save_rig(rig: Rig, path: str | Path, header: str | None = None) -> None:
     if header:
         text = "".join(f"# {line}\n" for line in header.splitlines()) + text
     Path(path).write_text(text)
-
-
-def _plain(obj: Any) -> Any:
-    if isinstance(obj, np.ndarray):
-        return _plain(obj.tolist())
-    if isinstance(obj, Mapping):
-        return {str(k): _plain(x) for k, x in obj.items()}
-    if isinstance(obj, list | tuple):
-        return [_plain(x) for x in obj]
-    if isinstance(obj, np.generic):
-        return obj.item()
-    return obj

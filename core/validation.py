@@ -146,3 +146,24 @@ def read_yaml(path: str | Path, what: str = "file") -> Any:
         raise ConfigError(f"not valid YAML{where}: {getattr(exc, 'problem', exc)}", str(path)) from exc
     except OSError as exc:
         raise ConfigError(f"cannot read {what}: {exc.strerror or exc}", str(path)) from exc
+
+
+def plain(obj: Any, float_digits: int | None = None, nonfinite_as_none: bool = False) -> Any:
+    """Arrays, numpy scalars, tuples and mappings -> plain lists, dicts and Python scalars (what YAML
+    and JSON writers take).  ``float_digits``: floats rounded to that many significant digits;
+    ``nonfinite_as_none``: NaN and inf become None (JSON has no NaN)."""
+    if isinstance(obj, np.ndarray):
+        return plain(obj.tolist(), float_digits, nonfinite_as_none)
+    if isinstance(obj, Mapping):
+        return {str(k): plain(x, float_digits, nonfinite_as_none) for k, x in obj.items()}
+    if isinstance(obj, list | tuple):
+        return [plain(x, float_digits, nonfinite_as_none) for x in obj]
+    if isinstance(obj, np.generic):
+        obj = obj.item()
+    if isinstance(obj, float):
+        if nonfinite_as_none and not np.isfinite(obj):
+            return None
+        if float_digits is not None:
+            return float(f"{obj:.{float_digits}g}")
+    return obj
+

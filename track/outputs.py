@@ -24,6 +24,7 @@ from typing import Any
 
 import numpy as np
 from cagecap.core.errors import SessionError
+from cagecap.core.validation import plain
 from cagecap.track.c3d import camera_mask_bits, write_c3d
 
 CSV_HEADER = "frame,label,x,y,z,residual,cameras"
@@ -127,7 +128,7 @@ class MarkerRecording:
 
 
 def write_report(path: str | Path, report: dict[str, Any]) -> None:
-    Path(path).write_text(json.dumps(_plain(report), indent=2, sort_keys=False) + "\n")
+    Path(path).write_text(json.dumps(plain(report, nonfinite_as_none=True), indent=2, sort_keys=False) + "\n")
 
 
 def timing_summary(samples_ms: np.ndarray) -> dict[str, float]:
@@ -137,15 +138,3 @@ def timing_summary(samples_ms: np.ndarray) -> dict[str, float]:
         return {"n": 0, "mean": 0.0, "p50": 0.0, "p99": 0.0, "max": 0.0}
     return {"n": int(a.size), "mean": round(float(a.mean()), 4), "p50": round(float(np.percentile(a, 50)), 4),
             "p99": round(float(np.percentile(a, 99)), 4), "max": round(float(a.max()), 4)}
-
-
-def _plain(obj: Any) -> Any:
-    if isinstance(obj, dict):
-        return {str(k): _plain(v) for k, v in obj.items()}
-    if isinstance(obj, list | tuple):
-        return [_plain(v) for v in obj]
-    if isinstance(obj, np.generic):
-        return obj.item()
-    if isinstance(obj, float) and not np.isfinite(obj):
-        return None
-    return obj

@@ -29,6 +29,7 @@ from typing import Any
 import numpy as np
 import yaml
 from cagecap.core.errors import ConfigError
+from cagecap.core.geometry import rodrigues
 from cagecap.core.validation import read_yaml
 
 DOF_KINDS = ("tx", "ty", "tz", "rx", "ry", "rz")
@@ -57,15 +58,6 @@ class Joint:
         return d
 
 
-def _rotvec_matrix(rv: np.ndarray) -> np.ndarray:
-    th = float(np.linalg.norm(rv))
-    if th < 1e-15:
-        return np.eye(3)
-    k = rv / th
-    Kx = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
-    return np.eye(3) + np.sin(th) * Kx + (1 - np.cos(th)) * (Kx @ Kx)
-
-
 def axis_rotations(axis: int, angle: np.ndarray) -> np.ndarray:
     """(F,) rad -> (F, 3, 3) rotations about the local x (0), y (1) or z (2) axis."""
     c, s = np.cos(angle), np.sin(angle)
@@ -89,7 +81,7 @@ class Skeleton:
         index = {n: i for i, n in enumerate(self.joint_names)}
         self.parents = np.array([-1 if j.parent is None else index[j.parent] for j in self.joints], dtype=np.int64)
         self.offsets = np.array([j.offset_mm for j in self.joints], dtype=np.float64).reshape(-1, 3)
-        self.rest_rotations = np.stack([_rotvec_matrix(np.radians(np.asarray(j.rest_rotvec_deg, float)))
+        self.rest_rotations = np.stack([rodrigues(np.radians(np.asarray(j.rest_rotvec_deg, float)))
                                         for j in self.joints])
         names: list[str] = []
         lower: list[float] = []

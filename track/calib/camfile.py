@@ -32,6 +32,7 @@ import numpy as np
 import yaml
 from cagecap.core.errors import CagecapError, CalibrationError
 from cagecap.core.geometry import CameraModel
+from cagecap.core.validation import plain
 
 CAMERA_FORMAT = "cagecap.camera"
 
@@ -60,24 +61,10 @@ def provenance_header(title: str, prov: dict[str, Any]) -> str:
             f"inputs: {shown}")
 
 
-def _plain(obj: Any) -> Any:
-    if isinstance(obj, np.ndarray):
-        return _plain(obj.tolist())
-    if isinstance(obj, dict):
-        return {str(k): _plain(v) for k, v in obj.items()}
-    if isinstance(obj, list | tuple):
-        return [_plain(x) for x in obj]
-    if isinstance(obj, np.generic):
-        return obj.item()
-    if isinstance(obj, float):
-        return float(f"{obj:.10g}")
-    return obj
-
-
 def write_camera_file(path: str | Path, data: dict[str, Any], header: str) -> None:
     """Write a CAM.yaml mapping (see the module docstring) with a ``#`` comment header."""
     body = {"format": CAMERA_FORMAT, "version": 1, **data}
-    text = yaml.safe_dump(_plain(body), sort_keys=False, default_flow_style=None, width=120)
+    text = yaml.safe_dump(plain(body, float_digits=10), sort_keys=False, default_flow_style=None, width=120)
     head = "".join(f"# {line}\n" for line in header.splitlines())
     try:
         Path(path).write_text(head + text)
