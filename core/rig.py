@@ -160,14 +160,16 @@ def _calibration(p: v.Problems, raw: Any, path: str, resolution: tuple[int, int]
     return CameraModel(K=K, dist=dist, rvec=rvec, tvec=tvec, image_size=resolution)
 
 
-def _camera(p: v.Problems, raw: Any, path: str) -> CameraConfig | None:
+def _camera(p: v.Problems, raw: Any, path: str, recorded: bool = False) -> CameraConfig | None:
     keys = ("id", "backend", "resolution", "pixel_format", "fps", "exposure_us", "gain_db", "source",
             "calibration", "detector", "host")
     m = v.mapping(p, raw, path, keys, required=("id", "backend", "resolution"))
     if not m:
         return None
     cid = v.string(p, m, "id", path, pattern=r"[A-Za-z0-9_-]+")
-    backend = v.string(p, m, "backend", path, choices=BACKENDS)
+    # a recorded session's rig names the backend that recorded it, maybe another program's: it is
+    # informational there (replay and calibration read the session itself), so any name passes
+    backend = v.string(p, m, "backend", path, choices=None if recorded else BACKENDS)
     res = v.array(p, m, "resolution", path, (2,), what="[width, height]")
     resolution = (640, 480)
     if res is not None:
@@ -182,8 +184,9 @@ def _camera(p: v.Problems, raw: Any, path: str) -> CameraConfig | None:
     host = v.string(p, m, "host", path, None)
     source: dict = {}
     if "source" in m:
-        source = v.mapping(p, m["source"], v.join(path, "source"), BACKEND_OPTIONS.get(backend, ()))
-    if backend == "file" and "session" not in source:
+        keys = None if recorded else BACKEND_OPTIONS.get(backend, ())
+        source = v.mapping(p, m["source"], v.join(path, "source"), keys)
+    if backend == "file" and "session" not in source and not recorded:
         p.add(v.join(path, "source.session"), "a file camera needs the recorded session folder")
     calib = None
     if m.get("calibration") is not None:
@@ -197,8 +200,13 @@ def _camera(p: v.Problems, raw: Any, path: str) -> CameraConfig | None:
                         detector=detector, host=host)
 
 
-def rig_from_dict(raw: Any, source: str | None = None) -> Rig:
-    """Validate a parsed rig mapping; raises ConfigError naming every problem."""
+def rig_from_dict(raw: Any, source: str | None = None, recorded: bool = False) -> Rig:
+    """Validate a parsed rig mapping; raises ConfigError naming every problem.
+
+    ``recorded``: the rig.yaml of a recorded session (docs/formats.md), as any program may write it:
+    the cameras' ``backend`` and ``source`` say how it was recorded and are not checked against the
+    backends of this cagecap (a ``file`` camera needs no ``source``: the session is its source).
+    """
     p = v.Problems()
     keys = ("name", "fps", "sync", "volume", "network", "tracker", "synthetic", "cameras")
     m = v.mapping(p, raw, "", keys, required=("name", "fps", "cameras"))
@@ -241,7 +249,7 @@ def rig_from_dict(raw: Any, source: str | None = None) -> Rig:
             p.add("cameras", "expected a non-empty list of cameras")
     else:
         for i, c in enumerate(cams_raw):
-            cam = _camera(p, c, f"cameras[{i}]")
+            cam = _camera(p, c, f"cameras[{i}]", recorded)
             if cam is not None:
                 cameras.append(cam)
         seen: dict[str, int] = {}
@@ -282,11 +290,12 @@ def list_bundled_rigs() -> list[str]:
     return sorted(p.stem for p in Path(rig_configs.__file__).parent.glob("*.yaml"))
 
 
-def load_rig(path: str | Path) -> Rig:
-    """Load and validate a rig YAML file (a path, or the name of a bundled rig)."""
+def load_rig(path: str | Path, recorded: bool = False) -> Rig:
+    """Load and validate a rig YAML file (a path, or the name of a bundled rig); ``recorded``: a
+    session's rig.yaml (see :func:`rig_from_dict`)."""
     path = resolve_rig_path(path)
     raw = v.read_yaml(path, "rig file")
-    return rig_from_dict(raw, str(path))
+    return rig_from_dict(raw, str(path), recorded)
 
 
 def dump_rig(rig: Rig) -> str:

@@ -364,7 +364,7 @@ class SessionReader:
         self.meta = meta
         self.fps = float(meta["fps"])
         self.camera_ids: list[str] = list(meta["cameras"])
-        self.rig = load_rig(self.path / meta.get("rig", "rig.yaml"))
+        self.rig = load_rig(self.path / meta.get("rig", "rig.yaml"), recorded=True)
         self._takes: dict[str, CameraTake] = {}
 
     def camera(self, cam_id: str) -> CameraTake:

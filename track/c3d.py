@@ -9,8 +9,9 @@ Layout (512-byte blocks, 16-bit words, little endian):
   data block; word 10 = analog samples per frame (0); words 11-12 = the frame rate, a float equal
   to POINT:RATE.
 - blocks 2.., the parameters: groups POINT (USED, SCALE, RATE, DATA_START, FRAMES, UNITS, LABELS,
-  DESCRIPTIONS, X_SCREEN, Y_SCREEN), ANALOG (USED = 0, RATE = 0), TRIAL (ACTUAL_START_FIELD /
-  ACTUAL_END_FIELD, only when a frame number does not fit 16 bits) and MANUFACTURER.
+  DESCRIPTIONS, X_SCREEN, Y_SCREEN; past 255 points LABELS2, DESCRIPTIONS2, ...), ANALOG
+  (USED = 0, RATE = 0), TRIAL (ACTUAL_START_FIELD / ACTUAL_END_FIELD, only when a frame number
+  does not fit 16 bits) and MANUFACTURER.
 - then the data: per frame, per point four float32 ``x, y, z, w``.  ``w`` holds a 16-bit integer
   as a float: its high byte is the camera mask (bit ``i`` set = rig camera ``i`` supported the
   point, cameras 0-6; the mask has room for seven), its low byte the residual in steps of
@@ -36,6 +37,7 @@ from cagecap.core.errors import SessionError
 BLOCK = 512
 PROCESSOR_INTEL = 84
 MAX_MASK_CAMERAS = 7
+MAX_DIM = 255  # a parameter's dimensions are bytes
 
 
 @dataclass(frozen=True)
@@ -127,11 +129,20 @@ def _strings(name: str, gid: int, items: list[str], desc: str = "") -> bytes:
     """A (width, count) char array; every C3D reader pads with spaces."""
     enc = [s.encode("ascii", "replace") for s in items]
     width = max([len(b) for b in enc] + [1])
-    if width > 255 or len(enc) > 255:
+    if width > MAX_DIM or len(enc) > MAX_DIM:
         raise SessionError(f"C3D {name}: {len(enc)} names of up to {width} characters do not fit "
                            "the format's 255 x 255 parameter dimensions")
     data = b"".join(b.ljust(width) for b in enc)
     return _param(name, gid, -1, (width, len(enc)), data, desc)
+
+
+def _chunked(name: str, gid: int, items: list[str], desc: str) -> list[bytes]:
+    """LABELS, LABELS2, LABELS3 ...: a parameter dimension holds at most 255 names, so more points
+    continue in numbered parameters (the first one then holds exactly 255)."""
+    if not items:
+        return [_param(name, gid, -1, (0, 0), b"", desc)]
+    return [_strings(name if k == 0 else f"{name}{k + 1}", gid, items[i:i + MAX_DIM], desc)
+            for k, i in enumerate(range(0, len(items), MAX_DIM))]
 
 
 def _parameter_section(labels: list[str], scale: float, fps: float, data_start: int, n_frames: int,
@@ -147,10 +158,8 @@ def _parameter_section(labels: list[str], scale: float, fps: float, data_start: 
         # FRAMES is an unsigned 16-bit count; longer takes say it again in TRIAL:ACTUAL_END_FIELD
         _param("FRAMES", point, 2, (), _u16(min(n_frames, 0xFFFF)), "frames in the file"),
         _chars("UNITS", point, "mm", "units of the coordinates and residuals"),
-        _strings("LABELS", point, labels or [""], "marker labels") if P else
-        _param("LABELS", point, -1, (0, 0), b"", "marker labels"),
-        _strings("DESCRIPTIONS", point, ["cagecap marker"] * P, "marker descriptions") if P else
-        _param("DESCRIPTIONS", point, -1, (0, 0), b"", "marker descriptions"),
+        *_chunked("LABELS", point, labels, "marker labels"),
+        *_chunked("DESCRIPTIONS", point, ["cagecap marker"] * P, "marker descriptions"),
         _chars("X_SCREEN", point, "+X", "screen axes: Z up"),
         _chars("Y_SCREEN", point, "+Z", "screen axes: Z up"),
         _group("ANALOG", analog, "no analog channels"),

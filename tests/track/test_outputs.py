@@ -112,6 +112,25 @@ def test_more_than_seven_cameras_mask_the_first_seven(tmp_path):
     assert others == [] and int(frames[0][1][0, 4]) == 0b1000001
 
 
+def test_more_than_255_markers_continue_in_labels2(tmp_path):
+    P, F = 600, 3
+    with MarkerRecording(tmp_path, fps=100.0, first_frame=0) as rec:
+        rng = np.random.default_rng(5)
+        X = rng.uniform(-500, 500, (F, P, 3))
+        for f in range(F):
+            rec.add(f, np.arange(1, P + 1), X[f], np.full(P, 0.3), np.full(P, 2))
+    reader, frames, others = _read_c3d_package(tmp_path / "markers.c3d")
+    assert others == [] and reader.point_used == P
+    labels = [s.strip() for k in ("LABELS", "LABELS2", "LABELS3")
+              for s in reader.get(f"POINT:{k}").string_array]
+    assert labels == [f"M{i:04d}" for i in range(1, P + 1)]
+    np.testing.assert_allclose(frames[2][1][:, :3], X[2], atol=1e-3)
+    c = ezc3d.c3d(str(tmp_path / "markers.c3d"))
+    pp = c["parameters"]["POINT"]
+    assert len(pp["LABELS"]["value"]) == 255 and len(pp["LABELS3"]["value"]) == P - 510
+    assert c["data"]["points"].shape == (4, P, F)
+
+
 def test_csv_rows(tmp_path):
     truth = record(tmp_path, 11, n_frames=12)
     lines = (tmp_path / "markers.csv").read_text().splitlines()

@@ -292,7 +292,7 @@ def _wand(args: argparse.Namespace) -> int:
              f"+- {r.wand_error_std_mm:.2f} mm" + (f"  FLAG: {r.flag}" if r.flag else "") for r in cal.reports]
     header = provenance_header("cagecap rig (wand calibration)", prov) + f"\nworld: {world}\n" + "\n".join(lines)
     save_rig(rig, args.out, header=header)
-    load_rig(args.out)
+    load_rig(args.out, recorded=True)  # it must load; its cameras keep the session's backends
     b = cal.bundle
     rms = float(np.sqrt(np.mean(np.sum(b.residuals ** 2, axis=1))))
     print(f"{args.out}: {len(cams)} cameras, {int(np.sum(~np.isnan(b.wand_X[:, 0, 0])))} wand frames, "
