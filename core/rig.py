@@ -184,8 +184,8 @@ def _camera(p: v.Problems, raw: Any, path: str, recorded: bool = False) -> Camer
     host = v.string(p, m, "host", path, None)
     source: dict = {}
     if "source" in m:
-        keys = None if recorded else BACKEND_OPTIONS.get(backend, ())
-        source = v.mapping(p, m["source"], v.join(path, "source"), keys)
+        allowed = None if recorded else BACKEND_OPTIONS.get(backend, ())
+        source = v.mapping(p, m["source"], v.join(path, "source"), allowed)
     if backend == "file" and "session" not in source and not recorded:
         p.add(v.join(path, "source.session"), "a file camera needs the recorded session folder")
     calib = None
