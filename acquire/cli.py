@@ -139,7 +139,11 @@ def _trigger(args: argparse.Namespace) -> int:
     bind = args.bind or rig.sync.trigger_endpoint
     count = args.count if args.count is not None else (int(args.seconds * fps) if args.seconds else None)
     stop = _stop_on_signals()
-    print(f"cagecap trigger: {fps:g} Hz on {bind}" + (f", {count} triggers" if count else ""), file=sys.stderr)
-    sent = run_trigger(TriggerSpec(bind, fps, count=count, start_delay_s=args.start_delay), stop)
+
+    def bound(endpoint: str) -> None:  # the bound address: with a "*" port, the one the system chose
+        print(f"cagecap trigger: {fps:g} Hz on {endpoint}" + (f", {count} triggers" if count else ""),
+              file=sys.stderr, flush=True)
+
+    sent = run_trigger(TriggerSpec(bind, fps, count=count, start_delay_s=args.start_delay), stop, on_bound=bound)
     print(f"sent {sent} triggers")
     return 0

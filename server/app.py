@@ -90,6 +90,9 @@ def create_app(make_controller: Callable[[], Controller], policy: TokenPolicy,
                                 headers={"WWW-Authenticate": "Bearer"})
 
     api = APIRouter(prefix="/api", dependencies=[Depends(require_token)])
+    # The routes below repeat one shape (decorator, one-line docstring, one Controller call) on purpose:
+    # each is the OpenAPI entry of one endpoint, and folding them into a table would hide the signatures
+    # FastAPI reads the request body and path parameters from.
 
     @api.get("/status", summary="state, rig, current session, uptime, supervised processes")
     def status() -> dict:

@@ -47,10 +47,12 @@ class PipelineEndpoints:
     trigger: str = f"tcp://127.0.0.1:{DEFAULT_TRIGGER_PORT}"  # software trigger master PUB (bound by it)
     tracker_status: str = f"tcp://127.0.0.1:{DEFAULT_STATUS_PORT}"  # tracker host REP (loopback only)
 
+    # The three *_connect properties share one shape (a bind address -> what a local client dials); they
+    # stay three named properties so that callers read them like the fields above.
     @property
     def frames_connect(self) -> str:
         """The tracker's 3D-frame PUB as the server dials it (a wildcard bind -> 127.0.0.1)."""
-        return self.frames.replace("tcp://*:", "tcp://127.0.0.1:").replace("tcp://0.0.0.0:", "tcp://127.0.0.1:")
+        return _local(self.frames)
 
     @property
     def blobs_connect(self) -> str:

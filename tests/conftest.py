@@ -1,8 +1,10 @@
-"""Shared fixtures: repository paths and free loopback ports."""
+"""Shared fixtures: repository paths, a ZeroMQ context, the bundled rig, the live tracker.
+
+No test picks a "free" port and binds it later (another process can take it in between): bind
+port 0 or use pyzmq's ``bind_to_random_port`` and read the port back."""
 
 from __future__ import annotations
 
-import socket
 import threading
 import time
 from collections.abc import Iterator
@@ -18,12 +20,6 @@ RIG_CONFIGS = REPO / "rig_configs"
 DATA = Path(__file__).resolve().parent / "data"
 
 
-def free_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
 @pytest.fixture
 def zctx() -> Iterator[Any]:
     """A ZeroMQ context that is always torn down (linger 0)."""
@@ -32,11 +28,6 @@ def zctx() -> Iterator[Any]:
     ctx = zmq.Context()
     yield ctx
     ctx.destroy(linger=0)
-
-
-@pytest.fixture
-def port() -> int:
-    return free_port()
 
 
 @pytest.fixture(scope="session")

@@ -20,6 +20,9 @@ if ! command -v chromium >/dev/null 2>&1; then
     echo "note: chromium is not installed (apt-get install chromium); the browser test will be skipped"
   fi
 fi
+if command -v chromium >/dev/null 2>&1; then
+  export CAGECAP_REQUIRE_BROWSER=1  # chromium is here: the dashboard's browser test must run, not skip
+fi
 echo "== ruff"
 .venv/bin/ruff check .
 # The static checkers read the package under its installed name (cagecap.*) from a tree of links to

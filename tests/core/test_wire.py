@@ -9,16 +9,9 @@ import msgpack
 import numpy as np
 import pytest
 import zmq
-from cagecap.core import wire
+from cagecap.core import errors, wire
 from cagecap.core.blobs import BLOB_DTYPE, empty_blobs, make_blobs
-from cagecap.core.errors import (
-    ArrayError,
-    FieldError,
-    FramingError,
-    MessageError,
-    UnknownKindError,
-    WireVersionError,
-)
+from cagecap.core.errors import MessageError
 
 pytestmark = pytest.mark.timeout(30)
 
@@ -130,13 +123,15 @@ def test_malformed_raises_message_error(name: str) -> None:
 
 
 ERROR_TYPE = {
-    "empty": FramingError, "one frame": FramingError, "header not msgpack": FramingError,
-    "header not a map": FramingError, "topic mismatch": FramingError, "topic not ascii": FramingError,
-    "unknown kind": UnknownKindError, "missing blob buffer": FramingError, "extra frame": FramingError,
-    "truncated blobs": ArrayError, "frame is a string": FieldError, "frame is a bool": FieldError,
-    "missing camera": FieldError, "wrong dtype": ArrayError, "negative shape": ArrayError,
-    "shape lies": ArrayError, "2-D blobs": ArrayError, "bad control command": FieldError,
-    "stats drops not numbers": FieldError, "preview not jpeg": FieldError,
+    "empty": errors.FramingError, "one frame": errors.FramingError,
+    "header not msgpack": errors.FramingError, "header not a map": errors.FramingError,
+    "topic mismatch": errors.FramingError, "topic not ascii": errors.FramingError,
+    "unknown kind": errors.UnknownKindError, "missing blob buffer": errors.FramingError,
+    "extra frame": errors.FramingError, "truncated blobs": errors.ArrayError,
+    "frame is a string": errors.FieldError, "frame is a bool": errors.FieldError,
+    "missing camera": errors.FieldError, "wrong dtype": errors.ArrayError, "negative shape": errors.ArrayError,
+    "shape lies": errors.ArrayError, "2-D blobs": errors.ArrayError, "bad control command": errors.FieldError,
+    "stats drops not numbers": errors.FieldError, "preview not jpeg": errors.FieldError,
 }
 
 
@@ -145,7 +140,7 @@ def test_malformed_raises_a_typed_message_error(name: str) -> None:
     """Each cause has its own MessageError subclass, so receivers branch on the type, not the text."""
     with pytest.raises(ERROR_TYPE[name]):
         wire.decode(MALFORMED[name])
-    with pytest.raises(WireVersionError):
+    with pytest.raises(errors.WireVersionError):
         wire.decode(_mutated_header(v=2))
 
 

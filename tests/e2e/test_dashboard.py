@@ -11,14 +11,12 @@ import httpx
 import pytest
 
 from tests.server.fakes import FakeTracker
-from tests.server.harness import CHROMIUM, chromium_page, running_server, wait_for
-
-pytestmark = pytest.mark.skipif(not Path(CHROMIUM).exists(),
-                                reason="Debian's chromium is not installed at /usr/bin/chromium")
+from tests.server.harness import chromium_page, require_browser, running_server, wait_for
 
 
 @pytest.fixture
 def browser_page(tmp_path: Path):
+    require_browser()  # required when chromium is installed; a skip says why and how to install it
     errors: list[str] = []
     with chromium_page(str(tmp_path / "chrome-profile"), errors) as page:
         yield page, errors

@@ -2,20 +2,22 @@
 
 from __future__ import annotations
 
+import os
+import shutil
 import signal
+import socket
 import subprocess
 import threading
 import time
 from collections.abc import Iterator
 from contextlib import contextmanager
+from pathlib import Path
 
 import httpx
 import uvicorn
 from cagecap.server.app import create_app
 from cagecap.server.controller import Controller, ServerConfig
 from cagecap.server.security import TokenPolicy
-
-from tests.conftest import free_port
 
 
 @contextmanager
@@ -28,11 +30,13 @@ def running_server(config: ServerConfig, token: str | None = None,
         holder["c"] = Controller(config)
         return holder["c"]
 
-    port = free_port()
+    # bind port 0 here and hand uvicorn the socket: the port is ours from the start (no free-port race)
+    sock = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+    sock.bind(("127.0.0.1", 0))
+    port = sock.getsockname()[1]
     app = create_app(make, TokenPolicy(token))
-    server = uvicorn.Server(uvicorn.Config(app, host="127.0.0.1", port=port, log_level="warning",
-                                           lifespan="on"))
-    thread = threading.Thread(target=server.run, name="uvicorn", daemon=True)
+    server = uvicorn.Server(uvicorn.Config(app, log_level="warning", lifespan="on"))
+    thread = threading.Thread(target=server.run, kwargs={"sockets": [sock]}, name="uvicorn", daemon=True)
     thread.start()
     deadline = time.monotonic() + timeout_s
     while not server.started:
@@ -44,6 +48,7 @@ def running_server(config: ServerConfig, token: str | None = None,
     finally:
         server.should_exit = True
         thread.join(timeout=30)
+        sock.close()
 
 
 def stop_process(proc: subprocess.Popen, timeout_s: float) -> None:
@@ -75,7 +80,25 @@ def client(base: str, token: str | None = None) -> httpx.Client:
     return httpx.Client(base_url=base, headers=headers, timeout=20.0)
 
 
-CHROMIUM = "/usr/bin/chromium"
+CHROMIUM = shutil.which("chromium") or "/usr/bin/chromium"  # Debian's package (tests/run.sh installs it as root)
+BROWSER_MISSING = None if Path(CHROMIUM).is_file() else (
+    "chromium is not installed, so the dashboard was NOT tested in a real browser: install it with "
+    "`apt-get install chromium` (tests/run.sh does when run as root), or set CAGECAP_REQUIRE_BROWSER=1 "
+    "to make its absence a failure")
+
+
+def require_browser() -> None:
+    """Skip (saying why) when chromium is missing; fail instead when CAGECAP_REQUIRE_BROWSER=1.
+
+    With chromium present nothing is skipped: a missing Playwright or a browser that does not start
+    fails the test."""
+    import pytest
+
+    if BROWSER_MISSING is None:
+        return
+    if os.environ.get("CAGECAP_REQUIRE_BROWSER") == "1":
+        pytest.fail(BROWSER_MISSING)
+    pytest.skip(BROWSER_MISSING)
 CHROME_ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
                "--disable-component-update", "--no-first-run"]
 

@@ -20,7 +20,7 @@ from cagecap.core.rig import load_rig
 from cagecap.server.controller import ServerConfig
 
 from tests.conftest import RIG_CONFIGS
-from tests.server.harness import CHROMIUM, chromium_page, client, running_server, wait_for
+from tests.server.harness import BROWSER_MISSING, chromium_page, client, running_server, wait_for
 
 CAMS = ("cam0", "cam2", "cam4", "cam6")
 DROPPY = "cam2"
@@ -80,7 +80,7 @@ def test_synthetic_session_live_record_replay(tmp_path, endpoints):
         assert all(-2500 < m[0] < 2500 and -2500 < m[1] < 2500 and -100 < m[2] < 2600 for m in scene["markers"])
 
         # the dashboard in a real browser shows the live cameras and draws the markers
-        if Path(CHROMIUM).exists():
+        if BROWSER_MISSING is None:  # the browser part is tests/e2e/test_dashboard.py's to require
             errors: list[str] = []
             with chromium_page(str(tmp_path / "chrome"), errors) as page:
                 page.goto(base + "/")  # type: ignore[attr-defined]
