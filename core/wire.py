@@ -525,6 +525,10 @@ MARKER_NEW = 1 << 2         # first frame of this marker id
 MARKER_CORRECTED = 1 << 4   # position pulled onto the actor model's sphere around its joint
 MARKER_IDENTIFIED = 1 << 5  # bound to this marker id in this frame by the actor model
 
+# Frame3D.clock: "device" = every packet's camera clock (a replay: the recorded timestamp_ns),
+# "host" = every packet's host wall clock (the camera gives no timestamp), "mixed" = some of each.
+EXPOSURE_CLOCKS = ("device", "host", "mixed")
+
 
 @_register("frame3d")
 @dataclass(frozen=True, eq=False)
@@ -537,8 +541,9 @@ class Frame3D(Message):
     (``np.packbits(..., bitorder="little")``, B = ceil(C / 8)), and ``labels``, the K labels joined by
     ``\\n`` (ASCII).  ``seq`` increases by one per published frame (PUB drops show as gaps);
     ``description`` is the ``revision`` of the :class:`SceneDescription` the labels belong to.
-    Timestamps: ``exposure_ns`` (earliest camera timestamp of the frame), ``received_ns`` (wall
-    clock when the frame was complete or its deadline passed), ``published_ns`` (wall clock at send).
+    Timestamps: ``exposure_ns`` (earliest camera timestamp of the frame, on the clock ``clock`` names:
+    ``"device"``, ``"host"`` or ``"mixed"``; see EXPOSURE_CLOCKS), ``received_ns`` (wall clock when the
+    frame was complete or its deadline passed), ``published_ns`` (wall clock at send).
     """
 
     frame: int
@@ -556,6 +561,7 @@ class Frame3D(Message):
     cameras_reported: int = 0       # cameras whose packet made it into this frame
     description: int = 0
     first_sent_ns: int = 0          # earliest BlobPacket.sent_ns of the frame (latency from the workers)
+    clock: str = ""                 # the clock of exposure_ns (EXPOSURE_CLOCKS; "" = not said)
 
     def _checked(self) -> tuple[np.ndarray, ...]:
         K = int(np.asarray(self.ids).shape[0])
@@ -576,7 +582,7 @@ class Frame3D(Message):
                 "received_ns": int(self.received_ns), "published_ns": int(self.published_ns),
                 "n_cameras": int(self.n_cameras), "cameras_reported": int(self.cameras_reported),
                 "description": int(self.description), "first_sent_ns": int(self.first_sent_ns),
-                "ids": array_meta(ids), "xyz": array_meta(xyz), "residual": array_meta(res),
+                "clock": str(self.clock), "ids": array_meta(ids), "xyz": array_meta(xyz), "residual": array_meta(res),
                 "flags": array_meta(flags), "cameras": array_meta(cams)}
 
     def _buffers(self) -> list[Any]:
@@ -602,7 +608,8 @@ class Frame3D(Message):
                    received_ns=h.integer("received_ns"), published_ns=h.integer("published_ns"),
                    ids=ids, xyz=xyz, residual=res, flags=flags, cameras=cams, labels=labels,
                    n_cameras=h.integer("n_cameras", 0), cameras_reported=h.integer("cameras_reported", 0),
-                   description=h.integer("description", 0), first_sent_ns=h.integer("first_sent_ns", 0))
+                   description=h.integer("description", 0), first_sent_ns=h.integer("first_sent_ns", 0),
+                   clock=h.string("clock", ""))
 
     def camera_mask(self) -> np.ndarray:
         """(K, C) bool: which rig cameras contributed to each marker."""

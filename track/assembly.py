@@ -47,6 +47,12 @@ class AssembledFrame:
         return min(ts) if ts else 0
 
     @property
+    def exposure_clock(self) -> str:
+        """The clock of :attr:`exposure_ns`: "device", "host" or "mixed" (wire.EXPOSURE_CLOCKS)."""
+        dev = [p.device_timestamp_ns >= 0 for p in self.packets if p is not None]
+        return "device" if dev and all(dev) else "host" if not any(dev) else "mixed"
+
+    @property
     def first_sent_ns(self) -> int:
         ts = [p.sent_ns for p in self.packets if p is not None and p.sent_ns > 0]
         return min(ts) if ts else 0

@@ -78,7 +78,7 @@ class MarkerRecording:
         order = np.argsort(ids, kind="stable")
         ids, xyz, residual_mm, n_cameras = ids[order], xyz[order], residual_mm[order], n_cameras[order]
         mask = (np.zeros(ids.size, np.uint8) if cameras is None
-                else camera_mask_bits(np.asarray(cameras, bool).reshape(ids.size, -1)[order]))
+                else camera_mask_bits(np.asarray(cameras, bool)[order]))
         interp = (np.zeros(ids.size, bool) if interpolated is None
                   else np.asarray(interpolated, bool).reshape(ids.size)[order])
         if ids.size:

@@ -36,6 +36,7 @@ from cagecap.track.assembly import AssembledFrame, FrameAssembler
 from cagecap.track.config import TrackerConfig
 from cagecap.track.frame_blobs import FrameBlobs
 from cagecap.track.outputs import MarkerRecording, timing_summary, write_report
+from cagecap.track.scene import scene_models
 from cagecap.track.tracking import Tracker, TrackFrame
 
 DEFAULT_BLOBS_ENDPOINT = "tcp://127.0.0.1:5555"
@@ -171,6 +172,9 @@ class TrackerService:
                           if spec.out else None)
         if self.recording is not None and self.pipeline.model_stage is not None:
             self.recording.names = self.pipeline.model_stage.names
+        stage = self.pipeline.model_stage
+        # SceneDescription.models: the actor's skeleton and rigid bodies (track.scene), built once
+        self.scene_models: tuple[dict[str, Any], ...] = () if stage is None else scene_models(stage.model)
         self.decoder = wire.SafeDecoder()
         self.worker_stats: dict[str, wire.WorkerStats] = {}
         self.seq = 0
@@ -300,7 +304,8 @@ class TrackerService:
             self.revision += bool(new_ids)
             desc = wire.SceneDescription(revision=self.revision, rig=self.rig.name, fps=float(self.rig.fps),
                                          cameras=tuple(self.rig.camera_ids),
-                                         markers={str(int(i)): lab for i, lab in zip(out.ids, labels)})
+                                         markers={str(int(i)): lab for i, lab in zip(out.ids, labels)},
+                                         models=self.scene_models)
             self.pub.send_multipart(wire.encode(desc), copy=False)
             self._last_description = now_wall
         cams = np.packbits(out.cameras.T, axis=1, bitorder="little") if out.ids.size else \
@@ -310,7 +315,7 @@ class TrackerService:
                            received_ns=published - (time.monotonic_ns() - fr.closed_ns), published_ns=published,
                            ids=out.ids, xyz=out.X, residual=out.residual_mm, flags=out.flags, cameras=cams,
                            labels=labels, n_cameras=self.pipeline.cams.n, cameras_reported=fr.cameras_reported,
-                           description=self.revision, first_sent_ns=fr.first_sent_ns)
+                           description=self.revision, first_sent_ns=fr.first_sent_ns, clock=fr.exposure_clock)
         self.pub.send_multipart(wire.encode(msg), copy=False)
         stage = self.pipeline.model_stage
         if stage is not None and stage.joints:  # the fitted skeleton of this frame (docs/protocol.md)

@@ -131,6 +131,16 @@ def test_more_than_255_markers_continue_in_labels2(tmp_path):
     assert c["data"]["points"].shape == (4, P, F)
 
 
+def test_a_frame_without_markers(tmp_path):
+    with MarkerRecording(tmp_path, fps=50.0, first_frame=0) as rec:
+        rec.add(0, np.zeros(0, np.int64), np.zeros((0, 3)), np.zeros(0), np.zeros(0, np.int64),
+                cameras=np.zeros((0, 8), bool), interpolated=np.zeros(0, bool))
+        rec.add(1, np.array([4]), np.array([[1.0, 2.0, 3.0]]), np.array([0.2]), np.array([2]),
+                cameras=np.eye(8, dtype=bool)[:1] | np.eye(8, dtype=bool)[1:2])
+    _, frames, others = _read_c3d_package(tmp_path / "markers.c3d")
+    assert others == [] and frames[0][1][0, 3] == -1 and int(frames[1][1][0, 4]) == 0b11
+
+
 def test_csv_rows(tmp_path):
     truth = record(tmp_path, 11, n_frames=12)
     lines = (tmp_path / "markers.csv").read_text().splitlines()

@@ -24,7 +24,7 @@ def test_tracker_publishes_the_fitted_pose(rig, tmp_path):
     spec = TrackerSpec(rig_path=str(rig_path), blobs_endpoint="tcp://127.0.0.1:*",
                        frames_endpoint="tcp://127.0.0.1:*", out=str(tmp_path / "out"), max_frames=FRAMES,
                        model=str(model), overrides={"deadline_periods": 5.0})
-    with live_tracker(spec, (b"pose", b"frame3d")) as lt:
+    with live_tracker(spec, (b"pose", b"frame3d", b"scene")) as lt:
         for f in range(FRAMES):
             for cam in take.cameras:
                 b = take.blobs(cam.index, f)
@@ -39,6 +39,12 @@ def test_tracker_publishes_the_fitted_pose(rig, tmp_path):
     poses = [m for m in got if isinstance(m, wire.Pose)]
     frames = {m.seq: m for m in got if isinstance(m, wire.Frame3D)}
     assert len(poses) >= FRAMES - 5
+    scenes = [m for m in got if isinstance(m, wire.SceneDescription)]
+    skel = [m for m in scenes[-1].models if m["kind"] == "skeleton"]
+    assert len(skel) == 1 and skel[0]["joints"] == list(take.joint_names)
+    assert skel[0]["parents"] == take.actor.skeleton.parents.tolist()
+    assert skel[0]["labels"] == list(take.actor.labels)
+    assert all(frames[s].clock == "host" for s in frames)  # the packets carried no device timestamp
     assert all(p.seq in frames and frames[p.seq].frame == p.frame for p in poses)
     last = poses[-1]
     assert last.names == tuple(take.joint_names) and np.array_equal(last.parents, take.actor.skeleton.parents)
