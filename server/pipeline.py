@@ -13,9 +13,10 @@ from __future__ import annotations
 import importlib.util
 import socket
 import sys
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
+from cagecap.core.errors import ConfigError
 from cagecap.core.rig import Rig
 from cagecap.server.security import is_loopback
 from cagecap.server.supervisor import ProcessSpec, Supervisor, cagecap_argv
@@ -87,8 +88,44 @@ class PipelineEndpoints:
                    trigger=f"tcp://127.0.0.1:{t}", tracker_status=f"tcp://127.0.0.1:{q}")
 
     def public(self) -> dict:
-        """What a remote worker needs (GET /api/status)."""
+        """What a remote worker or a client needs (GET /api/status ``endpoints``, docs/protocol.md)."""
         return {"blobs": self.blobs, "frames": self.frames, "stats": self.stats_bind, "trigger": self.trigger}
+
+    def with_ports(self, ports: dict[str, int]) -> PipelineEndpoints:
+        """These endpoints with some ports pinned (``--ports``): keys of PORT_NAMES."""
+        unknown = sorted(set(ports) - set(PORT_NAMES))
+        if unknown:
+            raise ConfigError(f"--ports: unknown name {', '.join(unknown)} (one of {', '.join(PORT_NAMES)})")
+        new = {}
+        for name, attrs in PORT_NAMES.items():
+            if name in ports:
+                for attr in attrs:
+                    new[attr] = f"{getattr(self, attr).rsplit(':', 1)[0]}:{int(ports[name])}"
+        return replace(self, **new)
+
+
+# --ports names -> the fields that carry that port (stats: the bound SUB and what local workers connect to)
+PORT_NAMES: dict[str, tuple[str, ...]] = {"blobs": ("blobs",), "frames": ("frames",),
+                                          "stats": ("stats_bind", "stats_connect"), "trigger": ("trigger",),
+                                          "status": ("tracker_status",)}
+
+
+def parse_ports(text: str) -> dict[str, int]:
+    """``"frames=5557,blobs=5555"`` -> {"frames": 5557, "blobs": 5555}; ConfigError naming the bad item."""
+    out: dict[str, int] = {}
+    for item in (t.strip() for t in text.split(",")):
+        if not item:
+            continue
+        name, _, val = item.partition("=")
+        try:
+            port = int(val)
+        except ValueError:
+            port = -1
+        if not 1 <= port <= 65535:
+            raise ConfigError(f"--ports {item!r}: expected NAME=PORT with a port 1..65535 "
+                              f"(names: {', '.join(PORT_NAMES)})")
+        out[name.strip()] = port
+    return out
 
 
 def _local(endpoint: str) -> str:

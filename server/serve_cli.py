@@ -53,6 +53,9 @@ def _common(p: argparse.ArgumentParser) -> None:
                    help="start no local workers or tracker (they are started elsewhere)")
     p.add_argument("--model", help="actor model (actor.yaml from `cagecap model build`): model-aided tracking, "
                                    "marker labels and the skeleton, live and in replays")
+    p.add_argument("--ports", default="", metavar="NAME=PORT,...",
+                   help="pin ZeroMQ ports, e.g. frames=5557,blobs=5555 (names: blobs, frames, stats, trigger, "
+                        "status; the demo otherwise takes free ports, serve the rig's network section)")
     p.add_argument("--log-level", default="warning", choices=("debug", "info", "warning", "error"))
 
 
@@ -76,7 +79,7 @@ def run_server(args: argparse.Namespace, demo: bool) -> int:
     from cagecap.core.rig import load_rig
     from cagecap.server.app import create_app
     from cagecap.server.controller import Controller, ServerConfig
-    from cagecap.server.pipeline import PipelineEndpoints
+    from cagecap.server.pipeline import PipelineEndpoints, parse_ports
     from cagecap.server.security import TokenPolicy
 
     if not 0 <= args.port <= 65535:
@@ -99,6 +102,9 @@ def run_server(args: argparse.Namespace, demo: bool) -> int:
     port = sock.getsockname()[1]
     # the demo runs on one machine: free ports for its ZeroMQ sockets, so it never clashes with a server
     endpoints = PipelineEndpoints.random() if demo else None
+    if args.ports:
+        base = endpoints or PipelineEndpoints.from_rig(rig, args.host)
+        endpoints = base.with_ports(parse_ports(args.ports))
     cfg = ServerConfig(rig=args.rig, sessions_dir=args.sessions, run_dir=args.run_dir, host=args.host,
                        port=port, launch=not args.no_launch, remote_cameras=remote, endpoints=endpoints,
                        model=args.model)
@@ -121,6 +127,9 @@ def run_server(args: argparse.Namespace, demo: bool) -> int:
             print(f"API token (send 'Authorization: Bearer <token>'): {policy.token}", flush=True)
         print(f"dashboard: {url}", flush=True)
         print(f"API docs:  {url.split('#')[0]}docs    metrics: {url.split('#')[0]}metrics", flush=True)
+        # the ZeroMQ endpoints (as GET /api/status "endpoints"): clients subscribe to "frames"
+        ep = ctl.endpoints.public()
+        print("zeromq:    " + "  ".join(f"{k}={v}" for k, v in ep.items()), flush=True)
         if ctl.remote_cameras:
             ep = ctl.endpoints.public()
             trig = f" --trigger {ep['trigger']}" if ctl.rig.sync.mode == "software" else ""
