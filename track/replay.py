@@ -18,6 +18,7 @@ import multiprocessing as mp
 import os
 import shutil
 import tempfile
+import threading
 import time
 from collections.abc import Mapping
 from dataclasses import replace
@@ -65,25 +66,58 @@ class _Backpressure:
         return bool(self._inner.finished) and time.monotonic() - self._last > self._SETTLE_S
 
 
-def _worker_main(spec: Any, use_blobs: bool) -> int:
-    """One replay worker process: the live CaptureWorker on a file source; flushes before exit."""
+def _run_worker(spec: Any, ctx: zmq.Context, use_blobs: bool, stop: threading.Event | None = None) -> int:
+    """The live CaptureWorker on a file source, never dropping a frame; flushes before it returns."""
     from cagecap.acquire.worker import build_worker, make_detector
 
+    worker = build_worker(spec, ctx, detector_factory=(lambda cam: None) if use_blobs else make_detector)
+    source = worker.source
+    worker.source = _Backpressure(source, worker.frames_q)  # type: ignore[assignment]
+    try:
+        code = worker.run(stop)
+        if worker.push is not None:
+            worker.push.close(linger=30_000)  # deliver every packet before the worker ends
+        return code
+    finally:
+        worker.close()
+        source.close()
+
+
+def _worker_main(spec: Any, use_blobs: bool) -> int:
+    """One replay worker process (images to decode and detect: a core each is worth its start-up)."""
     ctx = zmq.Context()
     try:
-        worker = build_worker(spec, ctx, detector_factory=(lambda cam: None) if use_blobs else make_detector)
-        source = worker.source
-        worker.source = _Backpressure(source, worker.frames_q)  # type: ignore[assignment]
-        try:
-            code = worker.run()
-            if worker.push is not None:
-                worker.push.close(linger=30_000)  # deliver every packet before the process ends
-            return code
-        finally:
-            worker.close()
-            source.close()
+        return _run_worker(spec, ctx, use_blobs)
     finally:
         ctx.term()
+
+
+class _ThreadWorker:
+    """A replay worker as a thread of the replaying process, for ``--blobs``: nothing to decode or
+    detect, so the seconds a spawned interpreter takes to import numpy, OpenCV and cagecap would be
+    most of the replay.  The same worker, socket and wire as a process; the interface of
+    multiprocessing.Process that replay uses."""
+
+    def __init__(self, spec: Any, ctx: zmq.Context, name: str):
+        self.exitcode: int | None = None
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._main, args=(spec, ctx), name=name, daemon=True)
+
+    def _main(self, spec: Any, ctx: zmq.Context) -> None:
+        self.exitcode = 1  # until it returns
+        self.exitcode = _run_worker(spec, ctx, True, self._stop)
+
+    def start(self) -> None:
+        self._thread.start()
+
+    def is_alive(self) -> bool:
+        return self._thread.is_alive()
+
+    def join(self, timeout: float | None = None) -> None:
+        self._thread.join(timeout)
+
+    def terminate(self) -> None:
+        self._stop.set()
 
 
 def _blobs_view(reader: SessionReader, folder: Path) -> Path:
@@ -116,10 +150,15 @@ def replay_rig(reader: SessionReader, source_session: Path) -> Rig:
 
 def replay(session: str | Path, out: str | Path, use_blobs: bool = False,
            overrides: Mapping[str, Any] | None = None, progress: bool = True,
-           model: str | None = None) -> dict[str, Any]:
-    """Replay ``session`` into ``out`` (markers.csv, markers.c3d, report.json); returns the report."""
+           model: str | None = None, workers: str = "auto") -> dict[str, Any]:
+    """Replay ``session`` into ``out`` (markers.csv, markers.c3d, report.json); returns the report.
+
+    ``workers``: ``processes`` (one spawned worker process per camera), ``threads`` (worker threads
+    in this process) or ``auto`` (threads with ``use_blobs``, where there is no per-frame work to
+    spread over cores, else processes)."""
     from cagecap.acquire.worker import WorkerSpec
 
+    t_call = time.monotonic_ns()
     reader = SessionReader(session)
     out = Path(out)
     if not use_blobs:
@@ -143,11 +182,14 @@ def replay(session: str | Path, out: str | Path, use_blobs: bool = False,
                 if bar is not None:
                     svc.on_frame = lambda _f: bar.update(1)
                 spawn = mp.get_context("spawn")
+                in_process = use_blobs if workers == "auto" else workers == "threads"
                 for cam in reader.camera_ids:
                     ws = WorkerSpec(rig_path=str(rig_path), camera_id=cam, blobs_endpoint=svc.blobs_endpoint,
                                     stats_endpoint=svc.stats_endpoint, control_bind="", send_hwm=0,
                                     heartbeat_s=0.2, queue_frames=16)
-                    p = spawn.Process(target=_worker_main, args=(ws, use_blobs), name=f"replay-{cam}", daemon=True)
+                    name = f"replay-{cam}"
+                    p: Any = (_ThreadWorker(ws, ctx, name) if in_process else
+                              spawn.Process(target=_worker_main, args=(ws, use_blobs), name=name, daemon=True))
                     p.start()
                     procs.append(p)
                 t0 = time.monotonic()
@@ -160,8 +202,11 @@ def replay(session: str | Path, out: str | Path, use_blobs: bool = False,
                 if bar is not None:
                     bar.close()
                 realtime = (svc.frames_done / float(reader.fps)) / max(span, 1e-9)
+                startup = (svc.first_packet_mono - t_call) / 1e9 if svc.first_packet_mono else None
                 svc.extra_report["replay"] = {"wall_s": round(wall, 3), "streaming_s": round(span, 3),
+                                              "startup_s": None if startup is None else round(startup, 3),
                                               "use_blobs": use_blobs,
+                                              "workers": "threads" if in_process else "processes",
                                               "realtime_factor": round(realtime, 3),
                                               "worker_exit_codes": {c: p.exitcode for c, p in
                                                                     zip(reader.camera_ids, procs)}}

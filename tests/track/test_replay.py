@@ -1,4 +1,4 @@
-"""`cagecap replay`: recorded session -> file-backend worker processes -> ZeroMQ -> tracker -> outputs."""
+"""`cagecap replay`: recorded session -> file-backend workers -> ZeroMQ -> tracker -> outputs."""
 
 from __future__ import annotations
 
@@ -68,10 +68,14 @@ def _check_masks(out):
 
 
 def test_replay_from_blobs_twice_is_identical_and_complete(blob_session, tmp_path, capsys):
+    from cagecap.track.replay import replay
+
     out1, out2 = tmp_path / "a", tmp_path / "b"
     assert cagecap(["replay", str(blob_session), "--out", str(out1), "--blobs", "--no-progress"]) == 0
-    assert cagecap(["replay", str(blob_session), "--out", str(out2), "--blobs", "--no-progress"]) == 0
     assert "real time" in capsys.readouterr().out
+    # the workers as threads (the --blobs default) and as processes: the same result, byte for byte
+    assert replay(blob_session, out2, use_blobs=True, progress=False, workers="processes")["replay"]["workers"] \
+        == "processes"
     text = _rows(out1)
     assert text == _rows(out2)  # deterministic
     assert text.startswith("frame,label,x,y,z,residual,cameras\n")
@@ -89,7 +93,8 @@ def test_replay_from_blobs_twice_is_identical_and_complete(blob_session, tmp_pat
     for cam, r in report["cameras"].items():
         assert r["frames_received"] + r["dropped"]["missing"] <= N_FRAMES, cam
         assert r["dropped"]["late"] == 0
-    assert report["replay"]["use_blobs"] is True
+    assert report["replay"]["use_blobs"] is True and report["replay"]["workers"] == "threads"
+    assert report["replay"]["startup_s"] > 0
     assert all(code == 0 for code in report["replay"]["worker_exit_codes"].values())
     assert report["timings_ms"]["reconstruct_track"]["n"] == N_FRAMES
 
