@@ -65,6 +65,14 @@ class FieldError(MessageError):
     """A header field is missing, of the wrong type or has a value the message does not allow."""
 
 
+class RangeError(FieldError):
+    """An integer field outside what the message allows (e.g. a frame number of 2^63 - 1, a negative count)."""
+
+
+class NonFiniteError(FieldError):
+    """A coordinate or timing that must be finite is NaN or infinite."""
+
+
 class ArrayError(MessageError):
     """A raw array buffer disagrees with its description (dtype, shape, byte count) or its partners."""
 

@@ -37,6 +37,8 @@ from cagecap.core.errors import (
     FieldError,
     FramingError,
     MessageError,
+    NonFiniteError,
+    RangeError,
     UnknownKindError,
     WireVersionError,
 )
@@ -53,6 +55,12 @@ FLAG_DETECT_FAILED = 1 << 2     # the detector raised on this frame; blobs is em
 FLAG_TRIGGER_EMULATED = 1 << 3  # software trigger emulated on the host (the camera has no trigger node)
 FLAG_FREE_RUN = 1 << 4          # no trigger: frame numbers come from the device/host sequence
 FLAG_REPLAY = 1 << 5            # the frame comes from a recorded session (file) or the synthetic cage
+
+# Integer ranges a receiver accepts (RangeError outside): frame numbers fit a float64 exactly and
+# leave room for arithmetic; flags are 32 bits; everything else is int64.
+INT64_MIN, INT64_MAX = -(1 << 63), (1 << 63) - 1
+FRAME_MAX = (1 << 53) - 1
+FLAGS_MAX = (1 << 32) - 1
 
 CONTROL_COMMANDS = ("configure", "start", "stop", "set_detector", "preview", "status", "shutdown")
 
@@ -133,6 +141,18 @@ def decode(frames: Sequence[Any]) -> Message:
         raise MessageError(f"{kind}: malformed ({type(exc).__name__}: {exc})") from exc
 
 
+# Why a receiver dropped a message (SafeDecoder.reasons), most specific error type first.
+_REASONS: tuple[tuple[type[MessageError], str], ...] = (
+    (WireVersionError, "wrong_version"), (FramingError, "framing"), (UnknownKindError, "unknown_kind"),
+    (RangeError, "out_of_range"), (NonFiniteError, "non_finite"), (FieldError, "field"), (ArrayError, "array"))
+REJECT_REASONS: tuple[str, ...] = tuple(r for _, r in _REASONS) + ("malformed", "unexpected_kind")
+
+
+def reject_reason(exc: MessageError) -> str:
+    """The counting bucket of a decode error (``malformed`` when no subclass says more)."""
+    return next((r for t, r in _REASONS if isinstance(exc, t)), "malformed")
+
+
 @dataclass
 class SafeDecoder:
     """Decodes for a receiver: malformed or wrong-version messages are counted and dropped (None)."""
@@ -140,18 +160,23 @@ class SafeDecoder:
     malformed: int = 0
     wrong_version: int = 0
     last_error: str = ""
+    reasons: dict[str, int] = field(default_factory=dict)  # rejections by reason (REJECT_REASONS)
 
     def __call__(self, frames: Sequence[Any]) -> Message | None:
         try:
             return decode(frames)
         except WireVersionError as exc:  # a peer of another release: counted apart from garbage
             self.wrong_version += 1
-            self.last_error = str(exc)
+            self.count(reject_reason(exc), str(exc))
             return None
         except MessageError as exc:
             self.malformed += 1
-            self.last_error = str(exc)
+            self.count(reject_reason(exc), str(exc))
             return None
+
+    def count(self, reason: str, error: str) -> None:
+        self.reasons[reason] = self.reasons.get(reason, 0) + 1
+        self.last_error = error
 
     @property
     def rejected(self) -> int:
@@ -181,17 +206,24 @@ class _Header:
             return default
         return self.raw[key]
 
-    def integer(self, key: str, default: Any = None) -> int:
+    def integer(self, key: str, default: Any = None, lo: int = INT64_MIN, hi: int = INT64_MAX) -> int:
+        """An int in ``[lo, hi]`` (int64 by default: whatever numpy, csv and C3D writers must hold)."""
         val = self._get(key, _REQUIRED if default is None else default)
         if isinstance(val, bool) or not isinstance(val, int):
             raise FieldError(f"{self.kind}.{key}: expected an integer, got {type(val).__name__}")
+        if not lo <= val <= hi:
+            raise RangeError(f"{self.kind}.{key}: {val} is outside [{lo}, {hi}]")
         return val
 
-    def number(self, key: str, default: Any = None) -> float:
+    def number(self, key: str, default: Any = None, finite: bool = False) -> float:
+        """A float; ``finite``: NaN and inf are refused (NonFiniteError); otherwise inf is refused, NaN = unknown."""
         val = self._get(key, _REQUIRED if default is None else default)
         if isinstance(val, bool) or not isinstance(val, int | float):
             raise FieldError(f"{self.kind}.{key}: expected a number, got {type(val).__name__}")
-        return float(val)
+        x = float(val)
+        if math.isinf(x) or (finite and math.isnan(x)):
+            raise NonFiniteError(f"{self.kind}.{key}: {x} is not finite")
+        return x
 
     def opt_number(self, key: str) -> float | None:
         val = self._get(key, None)
@@ -318,10 +350,16 @@ class BlobPacket(Message):
         blobs = array_from_wire(h.kind, h.raw.get("blobs"), buffers[0], _BLOB_DESCR)
         if blobs.ndim != 1:
             raise ArrayError(f"{h.kind}: blobs must be one-dimensional")
-        return cls(camera_id=h.string("cam"), frame=h.integer("frame"), trigger=h.integer("trigger"),
-                   device_timestamp_ns=h.integer("dev_ns"), host_timestamp_ns=h.integer("host_ns"),
-                   exposure_us=h.number("exposure_us"), detect_us=h.number("detect_us"),
-                   flags=h.integer("flags"), blobs=blobs, sent_ns=h.integer("sent_ns", 0))
+        if blobs.size:
+            xy = np.concatenate([blobs["x"], blobs["y"], blobs["radius"]])
+            if not np.isfinite(xy).all():  # a NaN/inf blob would poison triangulation and the output files
+                raise NonFiniteError(f"{h.kind}: {int(np.count_nonzero(~np.isfinite(xy)))} blob coordinate(s) "
+                                     "are NaN or infinite")
+        return cls(camera_id=h.string("cam"), frame=h.integer("frame", lo=0, hi=FRAME_MAX),
+                   trigger=h.integer("trigger", lo=-1, hi=FRAME_MAX),
+                   device_timestamp_ns=h.integer("dev_ns", lo=-1), host_timestamp_ns=h.integer("host_ns", lo=-1),
+                   exposure_us=h.number("exposure_us"), detect_us=h.number("detect_us", finite=True),
+                   flags=h.integer("flags", lo=0, hi=FLAGS_MAX), blobs=blobs, sent_ns=h.integer("sent_ns", 0, lo=0))
 
 
 class WorkerState(StrEnum):

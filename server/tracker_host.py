@@ -37,7 +37,10 @@ def _serve_status(svc: Any, endpoint: str, stop: threading.Event) -> None:
                 cams = {cid: dict(c.as_dict()) for cid, c in list(svc.assembler.counters.items())}
                 data = {"cameras": cams, "frames": int(svc.frames_done),
                         "complete": int(svc.assembler.frames_complete), "markers": int(svc.markers_published),
-                        "rejected": int(svc.decoder.rejected)}
+                        "rejected": int(svc.decoder.rejected), "rejected_by_reason": dict(svc.decoder.reasons),
+                        "out_of_window": int(svc.assembler.out_of_window),
+                        "pending_packets": int(svc.assembler.pending_packets),
+                        "unknown_camera": int(svc.assembler.unknown_camera)}
                 reply = wire.ControlReply(rid, True, "ok", data)
             else:
                 reply = wire.ControlReply(rid, False, "the tracker answers only 'status'")

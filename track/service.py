@@ -256,7 +256,7 @@ class TrackerService:
                 got = True
             elif msg is not None:
                 self.decoder.malformed += 1
-                self.decoder.last_error = f"unexpected {msg.KIND} message on the blobs socket"
+                self.decoder.count("unexpected_kind", f"unexpected {msg.KIND} message on the blobs socket")
 
     def _read_stats(self) -> None:
         if self.sub is None:
@@ -337,6 +337,7 @@ class TrackerService:
             dropped = {k: int(ws.drops.get(k, 0)) if ws else 0 for k in wire.DROP_CAUSES}
             dropped["late"] = c.late
             dropped["missing"] = c.missing
+            dropped["out_of_window"] = c.out_of_window
             cams[cid] = {"frames_received": c.received, "dropped": dropped, "duplicates": c.duplicate,
                          "dead": c.dead, "worker": ({"frames": ws.frames, "frames_sent": ws.frames_sent,
                                                      "detect_ms": ws.detect_ms, "state": ws.state}
@@ -353,7 +354,9 @@ class TrackerService:
                         "published_per_frame": self.markers_published / max(1, self.frames_done)},
             "cameras": cams,
             "messages_rejected": {"malformed": self.decoder.malformed, "wrong_version": self.decoder.wrong_version,
-                                  "unknown_camera": self.assembler.unknown_camera},
+                                  "unknown_camera": self.assembler.unknown_camera,
+                                  "out_of_window": self.assembler.out_of_window,
+                                  "by_reason": dict(sorted(self.decoder.reasons.items()))},
             "timings_ms": {"reconstruct_track": timing_summary(np.array(self.process_ms)),
                            "reconstruct_track_cpu": timing_summary(np.array(self.process_cpu_ms)),
                            "prepare_next_cpu": timing_summary(np.array(self.prepare_cpu_ms)),
