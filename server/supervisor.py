@@ -3,8 +3,13 @@
 Each process is described by a :class:`ProcessSpec` (an argv, usually ``python -m cagecap.server.cli
 worker ...``).  A monitor thread polls them; one that exits while it should run is restarted
 after a back-off (0.5 s doubling to 10 s, reset once it has run 30 s), and every crash is kept
-as an event with its exit code and the tail of its log, which /api/status reports.  Output goes
-to one log file per process (never a pipe that could fill up and block the child).
+as an event with its exit code and the tail of its log, which /api/status reports.  One that keeps
+crashing (``crash_loop_after`` exits in a row, each within 30 s of its start) is not restarted
+again: it shows as ``failed`` with its last error line.  Output goes to one log file per process
+(never a pipe that could fill up and block the child).
+
+Children die with the supervisor (server/orphans.py): every child is forked from one long-lived
+thread with a parent-death signal, and is told the supervisor's pid for its own watchdog.
 
 Not here: what to run (pipeline.py builds the specs) or when a session needs new processes
 (controller.py).
@@ -20,15 +25,18 @@ import threading
 import time
 from collections import deque
 from collections.abc import Callable, Sequence
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 
 from cagecap.core.errors import CagecapError
+from cagecap.server.orphans import child_preexec, supervised_env
 
 BACKOFF_FIRST_S = 0.5
 BACKOFF_MAX_S = 10.0
 STABLE_AFTER_S = 30.0
 STOP_TIMEOUT_S = 5.0
+CRASH_LOOP_AFTER = 5
 
 
 @dataclass(frozen=True)
@@ -73,6 +81,18 @@ class _Proc:
     restart_at: float | None = None
     last_returncode: int | None = None
     wanted: bool = True
+    quick_exits: int = 0      # exits in a row, each soon after its start
+    failed: bool = False      # crash loop: not restarted any more
+    last_error: str = ""
+
+
+def last_error_line(log_tail: str) -> str:
+    """The last line of a child's log that says something (not our own "--- start" marker)."""
+    for line in reversed(log_tail.splitlines()):
+        line = line.strip()
+        if line and not line.startswith("--- "):
+            return line[:300]
+    return ""
 
 
 def _tail(path: Path, n_bytes: int = 2000) -> str:
@@ -90,12 +110,16 @@ class Supervisor:
     """Context manager owning a set of child processes; ``start(spec)`` adds one."""
 
     def __init__(self, log_dir: str | Path, *, poll_s: float = 0.2,
-                 on_event: Callable[[ProcessEvent], None] | None = None, max_restarts: int = 50):
+                 on_event: Callable[[ProcessEvent], None] | None = None, max_restarts: int = 50,
+                 crash_loop_after: int = CRASH_LOOP_AFTER):
         self.log_dir = Path(log_dir)
         self.log_dir.mkdir(parents=True, exist_ok=True)
         self.poll_s = poll_s
         self.on_event = on_event
         self.max_restarts = max_restarts
+        self.crash_loop_after = crash_loop_after
+        # one thread forks every child: a parent-death signal fires when the forking *thread* ends
+        self._forker = ThreadPoolExecutor(1, thread_name_prefix="cagecap-fork")
         self._procs: dict[str, _Proc] = {}
         self._lock = threading.RLock()
         self._events: deque[ProcessEvent] = deque(maxlen=200)
@@ -163,10 +187,12 @@ class Supervisor:
             out = []
             for p in self._procs.values():
                 running = p.popen is not None and p.popen.poll() is None
-                out.append({"name": p.spec.name, "pid": p.popen.pid if p.popen else None,
-                            "state": "running" if running else ("restarting" if p.restart_at else "exited"),
+                state = ("running" if running else "failed" if p.failed
+                         else "restarting" if p.restart_at else "exited")
+                out.append({"name": p.spec.name, "pid": p.popen.pid if p.popen else None, "state": state,
                             "restarts": p.restarts, "uptime_s": round(now - p.started_mono, 3) if running else 0.0,
-                            "last_returncode": p.last_returncode, "log": str(p.log_path)})
+                            "last_returncode": p.last_returncode, "last_error": p.last_error,
+                            "log": str(p.log_path)})
             return out
 
     def pid(self, name: str) -> int | None:
@@ -180,6 +206,7 @@ class Supervisor:
         self.stop_all()
         self._stop.set()
         self._thread.join(timeout=2)
+        self._forker.shutdown(wait=True)
 
     def __enter__(self) -> Supervisor:
         return self
@@ -202,9 +229,10 @@ class Supervisor:
             log.flush()
             try:
                 # own process group: a Ctrl-C in the server's terminal does not hit the children twice
-                proc.popen = subprocess.Popen(proc.spec.argv, stdin=subprocess.DEVNULL, stdout=log,
-                                              stderr=subprocess.STDOUT, env=env, start_new_session=True)
-            except OSError as exc:
+                proc.popen = self._forker.submit(
+                    subprocess.Popen, proc.spec.argv, stdin=subprocess.DEVNULL, stdout=log, stderr=subprocess.STDOUT,
+                    env=supervised_env(env), start_new_session=True, preexec_fn=child_preexec).result()
+            except (OSError, subprocess.SubprocessError) as exc:
                 raise CagecapError(f"cannot start {proc.spec.name}: {exc}") from exc
         proc.started_mono = time.monotonic()
         proc.restart_at = None
@@ -228,13 +256,18 @@ class Supervisor:
                             proc.backoff_s = BACKOFF_FIRST_S
                         continue
                     proc.last_returncode = rc
-                    self._emit(ProcessEvent(time.time_ns(), proc.spec.name, "exited", rc, _tail(proc.log_path)))
-                    if proc.spec.restart and proc.restarts < self.max_restarts:
+                    tail = _tail(proc.log_path)
+                    proc.last_error = last_error_line(tail) or f"exit code {rc}"
+                    proc.quick_exits = proc.quick_exits + 1 if now - proc.started_mono < STABLE_AFTER_S else 1
+                    self._emit(ProcessEvent(time.time_ns(), proc.spec.name, "exited", rc, tail))
+                    looping = proc.quick_exits >= self.crash_loop_after
+                    if proc.spec.restart and proc.restarts < self.max_restarts and not looping:
                         proc.restart_at = now + proc.backoff_s
                         proc.backoff_s = min(BACKOFF_MAX_S, proc.backoff_s * 2)
                     else:
                         proc.wanted = False
-                        self._emit(ProcessEvent(time.time_ns(), proc.spec.name, "gave-up", rc))
+                        proc.failed = proc.spec.restart
+                        self._emit(ProcessEvent(time.time_ns(), proc.spec.name, "gave-up", rc, proc.last_error))
 
 
 def _signal(p: subprocess.Popen, sig: int) -> None:

@@ -53,8 +53,10 @@ def main(argv: list[str] | None = None) -> int:
     """Run the tracker with its status socket until stopped; returns the tracker's exit code (2 on a cagecap
     error).
     """
+    from cagecap.server.orphans import exit_with_supervisor
     from cagecap.track.service import TrackerSpec, run_tracker
 
+    exit_with_supervisor()  # ends when the server does
     p = argparse.ArgumentParser(prog="python -m cagecap.server.tracker_host")
     p.add_argument("--rig", required=True)
     p.add_argument("--blobs", required=True, help="PULL bind endpoint for blob packets")

@@ -72,3 +72,15 @@ def test_stop_many_interrupts_once(tmp_path):
         wait_for(lambda: all("ready" in (tmp_path / "logs" / f"p{i}.log").read_text().splitlines()
                              for i in range(3)), what="children ready")  # (the header line quotes the argv)
         assert sup.stop_many(["p0", "p1", "p2"]) == {"p0": 0, "p1": 0, "p2": 0}
+
+
+def test_crash_loop_is_failed_with_its_last_error_line(tmp_path):
+    failing = "import sys; print('loading rig', flush=True); sys.exit('error: cannot bind tcp://127.0.0.1:1: denied')"
+    with Supervisor(tmp_path / "logs", poll_s=0.05, crash_loop_after=3) as sup:
+        sup.start(ProcessSpec("looper", (sys.executable, "-c", failing)))
+        row = wait_for(lambda: (r := sup.status()[0])["state"] == "failed" and r, timeout_s=20,
+                       what="the crash loop given up")
+        assert row["restarts"] == 2 and row["last_returncode"] == 1
+        assert row["last_error"] == "error: cannot bind tcp://127.0.0.1:1: denied"
+        time.sleep(1.5)  # and it is not restarted any more
+        assert sup.status()[0]["restarts"] == 2 and sup.events()[-1]["event"] == "gave-up"
