@@ -4,9 +4,10 @@
     blobs = det.detect(frame)                           # (N,) BLOB_DTYPE, sorted by y then x
     det.update({"threshold": 80})                       # validated; ConfigError names the key
 
-Per frame: segmentation plane (segment.py) -> 4x4 max-pool pre-scan -> windows -> labelling and
-moments in the windows (measure.py) -> centre refinement -> area/roundness/aspect filters ->
-max-marker tightening -> temporal correlation.  The settings are compiled into an immutable plan
+Per frame: segmentation plane (segment.py) -> the lit pixels and their blobs (pixels.py), or for
+morphology, circle fits and dense frames a row-band pre-scan, windows and labelling in the windows
+(prescan.py, measure.py) -> centre refinement -> area/roundness/aspect filters -> max-marker
+tightening -> temporal correlation.  The settings are compiled into an immutable plan
 that ``update`` swaps in one assignment, so a control thread may update while a worker detects.
 """
 
@@ -26,7 +27,9 @@ from cagecap.detect.config import DetectorConfig
 from cagecap.detect.formats import PixelFormat, check_frame, to_gray
 from cagecap.detect.formats import pixel_format as _pixel_format
 from cagecap.detect.masks import AutomaskLearner, keep_maps, load_mask, rasterise, save_mask
-from cagecap.detect.measure import Buffers, Morphology, measure, prescan, windows
+from cagecap.detect.measure import Morphology, measure
+from cagecap.detect.pixels import pixel_blobs
+from cagecap.detect.prescan import Buffers, prescan, windows
 from cagecap.detect.segment import Segmenter
 from cagecap.detect.temporal import correlate, nearest_distance
 
@@ -246,43 +249,56 @@ class Detector:
     def _run(self, plan: _Plan, frame: np.ndarray, tighten: float) -> np.ndarray:
         cfg = plan.cfg
         prep = plan.seg.prepare(frame, tighten)
-        regions = prescan(prep.plane, prep.thr, plan.keep_cells, self._bufs)
-        if regions is None:
-            return empty_blobs()
-        h_w = (self.resolution[1], self.resolution[0])
-        parts, aspects = [], []
-        for win in windows(regions, h_w, plan.keep):
-            strength, value, offset, scale = plan.seg.score(win, prep, tighten)
-            blobs, aspect, extra = measure(win, strength, value, offset, plan.morph, cfg.centre == "circle_fit",
-                                           scale, want_aspect=bool(cfg.max_aspect),
-                                           mean_centre=cfg.centre == "mean")
-            if blobs.size:
-                if cfg.centre == "mean":
-                    blobs["x"], blobs["y"] = extra["mean_x"], extra["mean_y"]
-                elif cfg.centre == "circle_fit":
-                    ok = np.isfinite(extra["fit_x"])
-                    blobs["x"][ok], blobs["y"][ok] = extra["fit_x"][ok], extra["fit_y"][ok]
-                    blobs["radius"][ok] = extra["fit_r"][ok]
-                parts.append(blobs)
-                aspects.append(aspect)
+        parts: list[tuple[np.ndarray, np.ndarray, dict[str, np.ndarray]]] = []
+        found = None
+        if plan.morph is None and cfg.centre != "circle_fit":  # the lit-pixel path (pixels.py)
+            found = pixel_blobs(prep, plan.seg, plan.keep, self._bufs, tighten, bool(cfg.max_aspect),
+                                cfg.centre == "mean")
+        if found is not None:
+            parts.append(found)
+        else:  # the windowed path: pre-scan (prescan.py), windows, measure (measure.py)
+            regions = prescan(prep.plane, prep.thr, plan.keep_cells, self._bufs)
+            if regions is None:
+                return empty_blobs()
+            h_w = (self.resolution[1], self.resolution[0])
+            for win in windows(regions, h_w, plan.keep):
+                strength, value, offset, scale = plan.seg.score(win, prep, tighten)
+                parts.append(measure(win, strength, value, offset, plan.morph, cfg.centre == "circle_fit", scale,
+                                     want_aspect=bool(cfg.max_aspect), mean_centre=cfg.centre == "mean"))
+        parts = [p for p in parts if p[0].size]
         if not parts:
             return empty_blobs()
         if len(parts) == 1:
-            blobs = self._filter(plan, parts[0], aspects[0])
+            blobs, aspect, extra = parts[0]
         else:
-            blobs = self._filter(plan, np.concatenate(parts), np.concatenate(aspects))
+            blobs, aspect = np.concatenate([p[0] for p in parts]), np.concatenate([p[1] for p in parts])
+            extra = {k: np.concatenate([p[2][k] for p in parts]) for k in parts[0][2]}
+        if cfg.centre == "mean":
+            blobs["x"], blobs["y"] = extra["mean_x"], extra["mean_y"]
+        elif cfg.centre == "circle_fit":
+            ok = np.isfinite(extra["fit_x"])
+            blobs["x"][ok], blobs["y"][ok] = extra["fit_x"][ok], extra["fit_y"][ok]
+            blobs["radius"][ok] = extra["fit_r"][ok]
+        blobs = self._filter(plan, blobs, aspect)
         if cfg.centre == "hough" and blobs.size:
             blobs = shape.refine_hough(blobs, prep.plane, cfg, self.format.scale)
         return blobs
 
     def _filter(self, plan: _Plan, blobs: np.ndarray, aspect: np.ndarray) -> np.ndarray:
         cfg = plan.cfg
-        ok = blobs["area"] >= cfg.min_area_px
+        ok = None
+        if cfg.min_area_px > 1.0:  # every blob has at least one pixel (a Hough disc at least pi px^2)
+            ok = blobs["area"] >= cfg.min_area_px
         if cfg.max_area_px:
-            ok &= blobs["area"] <= cfg.max_area_px
+            ok = _and(ok, blobs["area"] <= cfg.max_area_px)
         if cfg.min_roundness:
-            ok &= blobs["roundness"] >= cfg.min_roundness
+            ok = _and(ok, blobs["roundness"] >= cfg.min_roundness)
         if cfg.max_aspect:
-            ok &= aspect <= cfg.max_aspect
-        blobs = blobs[ok]
+            ok = _and(ok, aspect <= cfg.max_aspect)
+        if ok is not None:
+            blobs = blobs[ok]
         return blobs[np.lexsort((blobs["x"], blobs["y"]))]
+
+
+def _and(a: np.ndarray | None, b: np.ndarray) -> np.ndarray:
+    return b if a is None else a & b

@@ -14,7 +14,7 @@ import cv2
 import numpy as np
 from cagecap.core.errors import ConfigError
 from cagecap.detect.config import AutomaskConfig, MaskShape
-from cagecap.detect.measure import CELL, pad_to_cells
+from cagecap.detect.prescan import CELL, pad_to_cells
 
 
 def rasterise(shapes: tuple[MaskShape, ...], resolution: tuple[int, int]) -> np.ndarray | None:

@@ -25,7 +25,7 @@ import numpy as np
 from cagecap.core.errors import ConfigError
 from cagecap.detect.config import DetectorConfig
 from cagecap.detect.formats import PixelFormat, demosaic_code, target_in_order, to_gray
-from cagecap.detect.measure import Buffers, Windows
+from cagecap.detect.prescan import Buffers, Windows
 
 _LUMA = np.array([0.299, 0.587, 0.114])  # R, G, B
 

@@ -1,0 +1,166 @@
+"""The lit-pixel path (detect/pixels.py): recall of small markers, sub-pixel accuracy over noise and
+pixel formats, and the same blobs as the windowed path (prescan.py + measure.py) on the same frames."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from cagecap.detect import Detector
+from cagecap.detect.measure import measure
+from cagecap.detect.pixels import pixel_blobs
+from cagecap.detect.prescan import prescan, windows
+
+W, H = 320, 256
+THRESHOLD = 50.0
+BACKGROUND = 20.0
+
+
+def _small_spots(draw, rng, n, radius, fmt, noise_dn):
+    """n Gaussian spots whose part above THRESHOLD has the given radius (px) -> (truth (n, 2), frame)."""
+    pts = draw.spread_points(rng, n, W, H, border=6, min_sep=14)
+    amp = rng.uniform(120, 220, n)
+    r = rng.uniform(*radius, n)
+    sigma = r / np.sqrt(2 * np.log(amp / (THRESHOLD - BACKGROUND)))
+    img = draw.gaussian_image(W, H, pts, sigma, amp, BACKGROUND)
+    return pts, draw.to_format(img, fmt, rng, noise_dn)
+
+
+@pytest.mark.parametrize("fmt", ["Mono8", "Mono12", "Mono16", "BGR8"])
+@pytest.mark.parametrize("seed", [11, 12, 13])
+def test_every_small_marker_found_radius_1_2_to_2_px(draw, fmt, seed):
+    rng = np.random.default_rng(seed)
+    det = Detector({"threshold": THRESHOLD}, resolution=(W, H), pixel_format=fmt)
+    errs = []
+    for _ in range(3):
+        truth, frame = _small_spots(draw, rng, 40, (1.2, 2.0), fmt, 2.0)
+        blobs = det.detect(frame)
+        idx, dist = draw.match(np.c_[blobs["x"], blobs["y"]], truth, 1.0)
+        assert (idx >= 0).all(), f"{fmt}: missed {int(np.sum(idx < 0))} of {len(truth)} small markers"
+        assert blobs.size == len(truth), f"{fmt}: {blobs.size} blobs for {len(truth)} markers"
+        assert len(set(idx.tolist())) == len(truth)
+        assert np.all(blobs["radius"] < 2.6)  # they are small: sqrt(area / pi) of the lit pixels
+        errs.append(dist)
+    rms = float(np.sqrt(np.mean(np.concatenate(errs) ** 2)))
+    assert rms <= 0.06, f"{fmt}: small-marker centre RMS {rms:.4f} px"
+
+
+def test_single_lit_pixels_are_markers(draw):
+    rng = np.random.default_rng(21)
+    truth = draw.spread_points(rng, 25, W, H, border=1, min_sep=6).round()
+    img = np.full((H, W), BACKGROUND)
+    img[truth[:, 1].astype(int), truth[:, 0].astype(int)] = 200.0
+    blobs = Detector({"threshold": THRESHOLD}, resolution=(W, H)).detect(draw.to_format(img, "Mono8"))
+    idx, dist = draw.match(np.c_[blobs["x"], blobs["y"]], truth, 0.01)
+    assert blobs.size == 25 and (idx >= 0).all() and np.all(blobs["area"] == 1)
+
+
+@pytest.mark.parametrize("fmt", ["Mono8", "Mono10", "Mono16", "RGB8"])
+@pytest.mark.parametrize("noise_dn,rms_max", [(0.0, 0.02), (1.0, 0.025), (2.0, 0.03), (4.0, 0.06)])
+def test_subpixel_centres_of_drawn_spots_over_noise_and_formats(draw, fmt, noise_dn, rms_max):
+    # spots with known sub-pixel centres, integrated per pixel; fresh positions, widths and amplitudes
+    rng = np.random.default_rng(int(noise_dn * 10) + len(fmt))
+    det = Detector({"threshold": THRESHOLD}, resolution=(W, H), pixel_format=fmt)
+    errs = []
+    for _ in range(4):
+        truth = draw.spread_points(rng, 30, W, H, border=8, min_sep=16)
+        img = draw.gaussian_image(W, H, truth, rng.uniform(0.8, 2.0, 30), rng.uniform(120, 220, 30), BACKGROUND)
+        blobs = det.detect(draw.to_format(img, fmt, rng, noise_dn))
+        idx, dist = draw.match(np.c_[blobs["x"], blobs["y"]], truth, 1.0)
+        assert (idx >= 0).all() and blobs.size == len(truth)
+        errs.append(np.c_[blobs["x"][idx] - truth[:, 0], blobs["y"][idx] - truth[:, 1]])
+    e = np.concatenate(errs)
+    rms = float(np.sqrt(np.mean(np.sum(e ** 2, axis=1))))
+    assert rms <= rms_max, f"{fmt} noise {noise_dn}: RMS {rms:.4f} px"
+    assert np.all(np.abs(e.mean(axis=0)) < max(rms_max / 2, 0.005)), f"biased: {e.mean(axis=0)}"
+
+
+def _windowed(det, frame):
+    """The blobs of the windowed path for the detector's plan (prescan -> windows -> measure), sorted."""
+    plan = det._plan
+    prep = plan.seg.prepare(frame)
+    regions = prescan(prep.plane, prep.thr, plan.keep_cells)
+    parts = []
+    if regions is not None:
+        for win in windows(regions, frame.shape[:2], plan.keep):
+            strength, value, offset, scale = plan.seg.score(win, prep)
+            parts.append(measure(win, strength, value, offset, None, False, scale, want_aspect=True)[:2])
+    blobs = np.concatenate([p[0] for p in parts]) if parts else np.zeros(0)
+    aspect = np.concatenate([p[1] for p in parts]) if parts else np.zeros(0)
+    order = np.lexsort((blobs["x"], blobs["y"])) if blobs.size else np.zeros(0, int)
+    return blobs[order], aspect[order]
+
+
+def _lit_pixel(det, frame):
+    plan = det._plan
+    prep = plan.seg.prepare(frame)
+    found = pixel_blobs(prep, plan.seg, plan.keep, det._bufs, 0.0, True, False)
+    assert found is not None
+    blobs, aspect, _ = found
+    order = np.lexsort((blobs["x"], blobs["y"]))
+    return blobs[order], aspect[order]
+
+
+def _scene(draw, rng, colour=False):
+    """Isolated spots, pairs 3-7 px apart (one group, two blobs), a bar, a disc of radius 12 and spots
+    cut by the frame border."""
+    pts = draw.spread_points(rng, 20, W, H, border=10, min_sep=25)
+    pairs = pts[:6] + rng.uniform(3.0, 7.0, (6, 1)) * np.c_[np.cos(a := rng.uniform(0, np.pi, 6)), np.sin(a)]
+    edge = np.array([[0.4, 40.3], [W - 1.2, 90.6], [150.2, 0.3], [60.7, H - 0.8]])
+    centres = np.vstack([pts, pairs, edge])
+    img = draw.gaussian_image(W, H, centres, rng.uniform(0.7, 1.6, len(centres)), rng.uniform(120, 220, len(centres)),
+                              BACKGROUND)
+    img += 180.0 * draw.disc_coverage(W, H, np.array([[rng.uniform(40, 280), rng.uniform(40, 216)]]), 12.0)
+    y0, x0 = rng.integers(20, H - 30), rng.integers(20, W - 40)
+    img[y0:y0 + 2, x0:x0 + 25] += 150.0  # a thin bar: aspect far from 1
+    if colour:
+        frame = np.zeros((H, W, 3), np.uint8)
+        frame[:] = (110, 110, 110)
+        level = np.clip(img / 255.0, 0, 1)[..., None]
+        frame = (frame * (1 - level) + np.array([20, 115, 245]) * level).astype(np.uint8)
+        return frame
+    return draw.to_format(img, "Mono8", rng, 2.0)
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_lit_pixel_path_gives_the_windowed_paths_blobs(draw, seed):
+    rng = np.random.default_rng(100 + seed)
+    masks = [] if seed % 2 else [{"rect": [int(rng.integers(0, W - 60)), int(rng.integers(0, H - 60)), 50, 40]},
+                                 {"polygon": [[10, 200], [90, 180], [60, 250]]}]
+    det = Detector({"threshold": THRESHOLD, "masks": masks}, resolution=(W, H))
+    frame = _scene(draw, rng)
+    a, asp_a = _lit_pixel(det, frame)
+    b, asp_b = _windowed(det, frame)
+    assert a.size == b.size >= 20
+    for name in a.dtype.names:
+        np.testing.assert_allclose(a[name], b[name], rtol=0, atol=1e-9, err_msg=name)
+    np.testing.assert_allclose(asp_a, asp_b)
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_lit_pixel_path_gives_the_windowed_paths_colour_blobs(draw, seed):
+    rng = np.random.default_rng(200 + seed)
+    det = Detector({"segmentation": "colour", "colour": {"target": [245, 115, 20], "tolerance": 60}},
+                   resolution=(W, H), pixel_format="BGR8")
+    frame = _scene(draw, rng, colour=True)
+    a, _ = _lit_pixel(det, frame)
+    b, _ = _windowed(det, frame)
+    assert a.size == b.size >= 10
+    for name in a.dtype.names:
+        np.testing.assert_allclose(a[name], b[name], rtol=0, atol=1e-6, err_msg=name)
+
+
+def test_dense_or_large_frames_fall_back_to_the_windowed_path_with_the_same_blobs(draw):
+    # a lit area larger than the pixel path takes (a 60 px disc) and a mostly lit frame
+    truth = np.array([[160.3, 128.6], [30.2, 30.9]])
+    img = 10.0 + 200.0 * draw.disc_coverage(W, H, truth, np.array([30.0, 3.0]))
+    det = Detector({"threshold": 60}, resolution=(W, H))
+    frame = draw.to_format(img, "Mono8")
+    plan = det._plan
+    assert pixel_blobs(plan.seg.prepare(frame), plan.seg, None, det._bufs, 0.0, False, False) is None
+    blobs = det.detect(frame)
+    idx, dist = draw.match(np.c_[blobs["x"], blobs["y"]], truth, 0.5)
+    assert blobs.size == 2 and dist.max() < 0.05
+    bright = draw.to_format(np.full((H, W), 200.0), "Mono8")
+    assert pixel_blobs(plan.seg.prepare(bright), plan.seg, None, det._bufs, 0.0, False, False) is None
+    out = det.detect(bright)
+    assert out.size == 1 and out["area"][0] == W * H
