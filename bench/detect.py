@@ -54,7 +54,7 @@ class Case:
     h: int
     fmt: str
     kind: str            # gauss | small | colour
-    bar: bool            # the ratio bar applies
+    bar: bool            # the ratio bar applies to this case
 
 
 CASES = (Case("Mono8 640x480", 640, 480, "Mono8", "gauss", False),
