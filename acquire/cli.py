@@ -19,6 +19,7 @@ from pathlib import Path
 from typing import Any
 
 from cagecap.acquire.trigger import TriggerSpec, run_trigger
+from cagecap.core.curve import KEYS_HELP, rig_keys_dir
 from cagecap.core.errors import ConfigError
 from cagecap.core.rig import SYNC_MODES, load_rig, resolve_rig_path
 
@@ -37,6 +38,7 @@ def register(sub: Any) -> None:
     w.add_argument("--seconds", type=float, help="stop after this long")
     w.add_argument("--frames", type=int, help="stop after this many frames per camera")
     w.add_argument("--record", metavar="SESSION", help="also record into this existing session folder")
+    w.add_argument("--keys", metavar="DIR", help=KEYS_HELP)
     w.set_defaults(func=_worker)
 
     r = sub.add_parser("record", help="record the rig's cameras into a session folder",
@@ -61,6 +63,7 @@ def register(sub: Any) -> None:
     g.add_argument("--count", type=int, help="number of triggers")
     g.add_argument("--seconds", type=float, help="duration")
     t.add_argument("--start-delay", type=float, default=0.5, help="seconds between bind and the first trigger")
+    t.add_argument("--keys", metavar="DIR", help=KEYS_HELP)
     t.set_defaults(func=_trigger)
 
 
@@ -101,7 +104,8 @@ def _worker(args: argparse.Namespace) -> int:
                           "or omit --record)")
     specs = [WorkerSpec(rig_path=path, camera_id=c, blobs_endpoint=blobs, stats_endpoint=stats,
                         control_bind=args.control, trigger_endpoint=args.trigger, record=record,
-                        seconds=args.seconds, max_frames=args.frames, sync_mode=args.sync) for c in cams]
+                        seconds=args.seconds, max_frames=args.frames, sync_mode=args.sync, keys=args.keys)
+             for c in cams]
     stop = _stop_on_signals()
     procs = spawn_workers(specs)
     print(f"cagecap worker: {len(procs)} camera process(es) for {', '.join(cams)} -> {blobs}", file=sys.stderr)
@@ -144,6 +148,8 @@ def _trigger(args: argparse.Namespace) -> int:
         print(f"cagecap trigger: {fps:g} Hz on {endpoint}" + (f", {count} triggers" if count else ""),
               file=sys.stderr, flush=True)
 
-    sent = run_trigger(TriggerSpec(bind, fps, count=count, start_delay_s=args.start_delay), stop, on_bound=bound)
+    keys = rig_keys_dir(rig.network, rig.source_path, args.keys)
+    sent = run_trigger(TriggerSpec(bind, fps, count=count, start_delay_s=args.start_delay, keys=keys), stop,
+                       on_bound=bound)
     print(f"sent {sent} triggers")
     return 0

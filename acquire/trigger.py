@@ -26,6 +26,7 @@ from dataclasses import dataclass, replace
 import zmq
 from cagecap.acquire.backends.base import CameraSource, CapturedFrame
 from cagecap.core import wire
+from cagecap.core.curve import CurveKeys, load_keys, require_keys
 
 
 @dataclass(frozen=True)
@@ -37,6 +38,7 @@ class TriggerSpec:
     count: int | None = None
     start_number: int = 0
     start_delay_s: float = 0.0   # after binding, before the first trigger (lets subscribers join)
+    keys: str | None = None      # CURVE key folder (cagecap keys); required for a non-loopback bind
 
 
 def run_trigger(spec: TriggerSpec, stop: threading.Event | None = None,
@@ -48,9 +50,14 @@ def run_trigger(spec: TriggerSpec, stop: threading.Event | None = None,
     sent at once (numbers never skip), so a stall shows as jitter, not as gaps.
     """
     stop = stop or threading.Event()
+    keys = load_keys(spec.keys)
+    require_keys(spec.bind, keys, "trigger")
     ctx: zmq.Context = zmq.Context.instance()
+    zap = keys.zap(ctx) if keys is not None else None
     sock = ctx.socket(zmq.PUB)
     sock.setsockopt(zmq.LINGER, 0)
+    if keys is not None:
+        keys.server_socket(sock)
     sent = 0
     try:
         sock.bind(spec.bind)
@@ -74,6 +81,8 @@ def run_trigger(spec: TriggerSpec, stop: threading.Event | None = None,
             sent += 1
     finally:
         sock.close(0)
+        if zap is not None:
+            zap.close()
     return sent
 
 
@@ -81,8 +90,10 @@ class TriggerListener:
     """A thread receiving triggers: fires the camera (native) or records arrivals (emulated)."""
 
     def __init__(self, endpoint: str, source: CameraSource, numbering: TriggeredNumbering | EmulatedTriggerNumbering,
-                 ctx: zmq.Context | None = None, armed: threading.Event | None = None):
+                 ctx: zmq.Context | None = None, armed: threading.Event | None = None,
+                 keys: CurveKeys | None = None):
         self.endpoint = endpoint
+        self.keys = keys
         self.armed = armed  # triggers while the camera is stopped are ignored (neither fired nor dropped)
         self.source = source
         self.numbering = numbering
@@ -107,6 +118,8 @@ class TriggerListener:
         sock = self.ctx.socket(zmq.SUB)
         sock.setsockopt(zmq.LINGER, 0)
         sock.setsockopt(zmq.SUBSCRIBE, wire.Trigger.KIND.encode())
+        if self.keys is not None:
+            self.keys.client_socket(sock)
         sock.connect(self.endpoint)
         self._ready.set()
         try:

@@ -37,6 +37,7 @@ from cagecap.acquire.frame_writer import AsyncRecorder
 from cagecap.acquire.trigger import EmulatedTriggerNumbering, SequenceNumbering, TriggeredNumbering, TriggerListener
 from cagecap.core import wire
 from cagecap.core.blobs import BLOB_DTYPE, empty_blobs
+from cagecap.core.curve import SERVER, CurveKeys, require_keys, rig_keys
 from cagecap.core.errors import AcquisitionError, CagecapError
 from cagecap.core.lifecycle import Closing
 from cagecap.core.rig import CameraConfig, Rig, load_rig
@@ -80,6 +81,7 @@ class WorkerSpec:
     sync_mode: str | None = None           # override the rig's sync.mode
     exit_with_parent: bool = False         # stop when the supervising process dies (even by SIGKILL)
     freerun_epoch_ns: int | None = None    # free run: number frames by host time slot from this instant
+    keys: str | None = None                # CURVE key folder (default: the rig's network.keys)
 
 
 class CaptureWorker(Closing):
@@ -95,8 +97,10 @@ class CaptureWorker(Closing):
                  trigger_endpoint: str | None = None, recorder: CameraRecorder | None = None,
                  record_images: bool = True, seconds: float | None = None, max_frames: int | None = None,
                  heartbeat_s: float = 0.5, queue_frames: int = 8, send_hwm: int = 1000,
-                 start_acquiring: bool = True, freerun_epoch_ns: int | None = None):
+                 start_acquiring: bool = True, freerun_epoch_ns: int | None = None,
+                 keys: CurveKeys | None = None):
         self.camera = camera
+        self.keys = keys
         self.source = source
         self.detector = detector
         self.fps = fps
@@ -133,16 +137,22 @@ class CaptureWorker(Closing):
         if sync_mode == "software" and not source.capabilities.numbered and trigger_endpoint:
             self.numbering = (TriggeredNumbering() if source.capabilities.software_trigger
                               else EmulatedTriggerNumbering(fps))
-            self.listener = TriggerListener(trigger_endpoint, source, self.numbering, ctx, armed=self._acquiring)
+            self.listener = TriggerListener(trigger_endpoint, source, self.numbering, ctx, armed=self._acquiring,
+                                            keys=keys)
         else:
             self.numbering = SequenceNumbering(free_run=sync_mode == "freerun", fps=fps, epoch_ns=freerun_epoch_ns)
         self.push = self._socket(zmq.PUSH, blobs_endpoint, hwm=send_hwm)
         self.pub = self._socket(zmq.PUB, stats_endpoint, hwm=100)
         self.rep: zmq.Socket | None = None
         self.control_endpoint = ""
+        self.zap = None
         if control_bind:
+            require_keys(control_bind, keys, f"worker {camera.id}: control socket")
             self.rep = ctx.socket(zmq.REP)
             self.rep.setsockopt(zmq.LINGER, 0)
+            if keys is not None:  # only the server may send commands
+                self.zap = keys.zap(ctx, only=(SERVER,))
+                keys.server_socket(self.rep)
             self.rep.bind(control_bind)
             self.control_endpoint = _advertised(self.rep.getsockopt_string(zmq.LAST_ENDPOINT))
 
@@ -152,6 +162,8 @@ class CaptureWorker(Closing):
         s = self.ctx.socket(kind)
         s.setsockopt(zmq.LINGER, 0)
         s.setsockopt(zmq.SNDHWM, hwm)
+        if self.keys is not None:
+            self.keys.client_socket(s)
         s.connect(endpoint)
         return s
 
@@ -413,6 +425,9 @@ class CaptureWorker(Closing):
         for s in (self.push, self.pub, self.rep):
             if s is not None:
                 s.close(0)
+        if self.zap is not None:
+            self.zap.close()
+            self.zap = None
         if self.recorder is not None:
             self.recorder.close()
         self.source.close()  # the worker owns its source: build_worker opened it for this worker alone
@@ -461,13 +476,18 @@ def build_worker(spec: WorkerSpec, ctx: zmq.Context, rig: Rig | None = None,
                                       write_images=spec.record.images, write_blobs=spec.record.blobs,
                                       flush_every=spec.record.flush_every)
         trig = spec.trigger_endpoint or (rig.sync.trigger_endpoint if rig.sync.mode == "software" else None)
+        keys = rig_keys(rig.network, rig.source_path, spec.keys)
+        for what, ep in (("blobs", spec.blobs_endpoint), ("stats", spec.stats_endpoint), ("trigger", trig)):
+            if ep:
+                require_keys(ep, keys, f"worker {cam.id}: {what} socket", "connect to")
         return CaptureWorker(cam, source, detector, sync_mode=rig.sync.mode, fps=float(cam.fps or rig.fps), ctx=ctx,
                              blobs_endpoint=spec.blobs_endpoint, stats_endpoint=spec.stats_endpoint,
                              control_bind=spec.control_bind, trigger_endpoint=trig, recorder=recorder,
                              record_images=spec.record.images if spec.record else False, seconds=spec.seconds,
                              max_frames=spec.max_frames, heartbeat_s=spec.heartbeat_s,
                              queue_frames=spec.queue_frames, send_hwm=spec.send_hwm,
-                             start_acquiring=spec.start_acquiring, freerun_epoch_ns=spec.freerun_epoch_ns)
+                             start_acquiring=spec.start_acquiring, freerun_epoch_ns=spec.freerun_epoch_ns,
+                             keys=keys)
     except BaseException:
         if recorder is not None:
             recorder.close()

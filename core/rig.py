@@ -133,7 +133,7 @@ class Rig:
         return d
 
 
-NETWORK_KEYS = ("blobs_endpoint", "frames_endpoint", "stats_endpoint", "control_endpoint")
+NETWORK_KEYS = ("blobs_endpoint", "frames_endpoint", "stats_endpoint", "control_endpoint", "keys")
 SYNTHETIC_KEYS = ("motion", "seed", "actor_height_mm", "marker_radius_mm", "colour_markers", "start_frame")
 
 
@@ -235,7 +235,10 @@ def rig_from_dict(raw: Any, source: str | None = None, recorded: bool = False) -
             volume = (tuple(float(x) for x in lo), tuple(float(x) for x in hi))
     network = v.mapping(p, m.get("network"), "network", NETWORK_KEYS) if "network" in m else {}
     for k, val in network.items():
-        if not isinstance(val, str) or "://" not in val:
+        if k == "keys":  # the CURVE key folder (cagecap keys), relative to the rig file
+            if not isinstance(val, str) or not val:
+                p.add("network.keys", f"expected a folder made by `cagecap keys init`, got {val!r}")
+        elif not isinstance(val, str) or "://" not in val:
             p.add(f"network.{k}", f"expected a ZeroMQ endpoint such as tcp://127.0.0.1:5555, got {val!r}")
     tracker: dict = {}
     if "tracker" in m:

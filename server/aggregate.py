@@ -12,17 +12,19 @@ module only listens.
 
 from __future__ import annotations
 
+import ipaddress
 import math
 import threading
 import time
 from collections import deque
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 import zmq
 from cagecap.core import wire
+from cagecap.core.curve import CurveKeys, endpoint_host, is_loopback_host, peer_address, require_keys, user_id
 from cagecap.core.errors import ConfigError
 
 DROP_CAUSES_ALL: tuple[str, ...] = (*wire.DROP_CAUSES, "late")
@@ -75,13 +77,34 @@ class CameraEntry:
     seq_gaps: int = 0                    # heartbeats lost on PUB
 
 
+@dataclass(frozen=True)
+class Sender:
+    """Who sent a message, from the socket (never from the message): ZAP User-Id and peer IP address."""
+
+    user: str = ""
+    address: str = ""
+
+
+@dataclass(frozen=True)
+class ControlRoute:
+    """Where the server may send a camera's control requests, and the CURVE key of that worker's REP."""
+
+    endpoint: str
+    server_key: bytes | None = None
+
+
 class Aggregator:
     """Context manager running the receive thread.  ``stats_bind`` is bound, ``frames_connect`` connected."""
 
     def __init__(self, camera_ids: Iterable[str], stats_bind: str, frames_connect: str | None = None, *,
                  remote: Iterable[str] = (), context: zmq.Context | None = None,
-                 on_new_worker: Callable[[str, str], None] | None = None):
+                 on_new_worker: Callable[[str, str], None] | None = None, keys: CurveKeys | None = None,
+                 hosts: Mapping[str, str] | None = None):
         self._ctx = context or zmq.Context.instance()
+        self.keys = keys                  # CURVE: heartbeats accepted only from the key authorised for the camera
+        self.hosts = dict(hosts or {})    # camera -> host named in the rig (an IP there must match the sender's)
+        self.routes: dict[str, ControlRoute] = {}
+        self.rejected = {"unauthorised": 0, "unknown_camera": 0, "control_endpoint": 0}
         self._lock = threading.Lock()
         remote_set = set(remote)
         self.cameras: dict[str, CameraEntry] = {c: CameraEntry(c, True, c in remote_set) for c in camera_ids}
@@ -98,14 +121,20 @@ class Aggregator:
         self._stop = threading.Event()
         self.on_new_worker = on_new_worker  # (camera, control endpoint): a worker (re)started
         self.stats_bind = stats_bind
+        require_keys(stats_bind, keys, "server: worker heartbeats socket")
+        self._zap = keys.zap(self._ctx) if keys is not None else None
         self._stats = self._ctx.socket(zmq.SUB)
         self._stats.setsockopt(zmq.LINGER, 0)
+        if keys is not None:
+            keys.server_socket(self._stats)
         self._stats.setsockopt(zmq.RCVHWM, 10000)
         self._stats.setsockopt(zmq.SUBSCRIBE, b"")
         try:
             self._stats.bind(stats_bind)
         except zmq.ZMQError as exc:
             self._stats.close(0)
+            if self._zap is not None:
+                self._zap.close()
             raise ConfigError(f"cannot listen for worker heartbeats on {stats_bind}: {exc.strerror} "
                               "(is another cagecap serve running? set network.stats_endpoint in the rig)") from exc
         self.stats_endpoint = self._stats.getsockopt_string(zmq.LAST_ENDPOINT)
@@ -115,6 +144,8 @@ class Aggregator:
             self._frames.setsockopt(zmq.LINGER, 0)
             self._frames.setsockopt(zmq.RCVHWM, 1000)
             self._frames.setsockopt(zmq.SUBSCRIBE, b"")
+            if keys is not None:  # the tracker's PUB is a CURVE server with the server's own key
+                keys.client_socket(self._frames)
             self._frames.connect(frames_connect)
         self._thread = threading.Thread(target=self._run, name="cagecap-aggregator", daemon=True)
         self._thread.start()
@@ -140,15 +171,23 @@ class Aggregator:
                         return
                     msg = self.decoder(frames)
                     if msg is not None:
-                        self.handle(msg)
+                        sender = None
+                        if sock is self._stats and self.keys is not None:
+                            sender = Sender(user_id(frames[0]), peer_address(frames[0]))
+                        self.handle(msg, sender)
 
-    def handle(self, msg: wire.Message) -> None:
-        """Apply one decoded message (public so that tests and in-process sources can feed it)."""
+    def handle(self, msg: wire.Message, sender: Sender | None = None) -> None:
+        """Apply one decoded message (public so that tests and in-process sources can feed it).
+
+        With keys, a heartbeat counts only when ``sender`` (from the socket) may speak for its camera
+        and the camera is in the rig; anything else is counted in ``rejected`` and dropped."""
         now = time.monotonic()
         with self._lock:
             self.messages += 1
             if isinstance(msg, wire.WorkerStats):
-                self._on_stats(msg, now)
+                if self.keys is not None and not self._authorised(msg, sender):
+                    return
+                self._on_stats(msg, now, sender)
             elif msg.KIND in ("frame3d", "frame", "markers3d"):
                 self._on_frame3d(msg, now)
             elif msg.KIND in ("description", "scene"):
@@ -156,7 +195,38 @@ class Aggregator:
             elif msg.KIND in ("skeleton", "pose", "skeleton3d"):  # the fitted pose, when a model is in use
                 self.skeleton = msg
 
-    def _on_stats(self, s: wire.WorkerStats, now: float) -> None:
+    def _authorised(self, s: wire.WorkerStats, sender: Sender | None) -> bool:
+        assert self.keys is not None
+        if sender is None or not self.keys.may_speak_for(sender.user, s.camera_id):
+            self.rejected["unauthorised"] += 1
+            return False
+        if s.camera_id not in self.cameras or not self.cameras[s.camera_id].expected:
+            self.rejected["unknown_camera"] += 1
+            return False
+        return True
+
+    def _route(self, s: wire.WorkerStats, sender: Sender | None) -> ControlRoute | None:
+        """The control route of a heartbeat, or None.  The server never dials an address it was told
+        over the wire: plain (loopback-only) servers dial only loopback; with keys the host is the
+        address the authenticated heartbeat came from (a name is replaced by it, another address is
+        refused), and an address the rig names for the camera must match it."""
+        ep = s.control_endpoint
+        host = endpoint_host(ep)
+        port = ep.rsplit(":", 1)[-1]
+        if not host or not port.isdigit():
+            return None
+        if self.keys is None or sender is None:
+            return ControlRoute(ep) if self.keys is None and is_loopback_host(host) else None
+        peer = sender.address
+        rig_host = self.hosts.get(s.camera_id, "")
+        if not peer or (_is_ip(rig_host) and rig_host != peer):
+            return None
+        if _is_ip(host) and host != peer:
+            return None
+        target = f"[{peer}]" if ":" in peer else peer
+        return ControlRoute(f"tcp://{target}:{port}", self.keys.peer_key(sender.user))
+
+    def _on_stats(self, s: wire.WorkerStats, now: float, sender: Sender | None = None) -> None:
         cam = self.cameras.get(s.camera_id)
         if cam is None:  # a worker the rig does not name: show it, flagged
             cam = self.cameras[s.camera_id] = CameraEntry(s.camera_id, expected=False, remote=True)
@@ -166,8 +236,13 @@ class Aggregator:
         if prev is None or s.frames != prev.frames or s.pid != prev.pid:
             cam.frames_changed_mono = now
         cam.stats, cam.received_mono = s, now
-        if (prev is None or s.pid != prev.pid) and self.on_new_worker is not None and s.control_endpoint:
-            self.on_new_worker(s.camera_id, s.control_endpoint)
+        route = self._route(s, sender) if s.control_endpoint else None
+        if route is None:  # a refused endpoint never replaces a checked one
+            self.rejected["control_endpoint"] += bool(s.control_endpoint)
+        else:
+            self.routes[s.camera_id] = route
+        if (prev is None or s.pid != prev.pid) and self.on_new_worker is not None and route is not None:
+            self.on_new_worker(s.camera_id, route.endpoint)
 
     def tracker_status(self, data: dict) -> None:
         """The tracker host's status reply: per camera {received, late, missing, dead}."""
@@ -234,12 +309,18 @@ class Aggregator:
             return "unknown" if cam is None else _camera_row(cam, now)["state"]
 
     def control_endpoint(self, cam_id: str) -> str | None:
-        """The control (REP) endpoint in the camera's latest heartbeat, or None before one."""
+        """Where to send the camera's control requests (checked, see :meth:`_route`), or None."""
         with self._lock:
-            cam = self.cameras.get(cam_id)
-            if cam is None or cam.stats is None or not cam.stats.control_endpoint:
-                return None
-            return cam.stats.control_endpoint
+            route = self.routes.get(cam_id)
+            return None if route is None else route.endpoint
+
+    def control_key(self, endpoint: str) -> bytes | None:
+        """The CURVE public key of the worker REP at ``endpoint`` (None: plain, loopback)."""
+        with self._lock:
+            for route in self.routes.values():
+                if route.endpoint == endpoint:
+                    return route.server_key
+            return None
 
     def scene(self) -> tuple[Any, Any, float, Any]:
         """(latest 3D frame message or None, scene description or None, age s, skeleton pose or None)."""
@@ -251,7 +332,9 @@ class Aggregator:
         """Messages received, malformed and wrong-version ones (dropped), and 3D frames received."""
         with self._lock:
             return {"messages": self.messages, "malformed": self.decoder.malformed,
-                    "wrong_version": self.decoder.wrong_version, "frames3d": self.frames3d}
+                    "wrong_version": self.decoder.wrong_version, "frames3d": self.frames3d,
+                    **{f"rejected_{k}": v for k, v in self.rejected.items()},
+                    "keys_denied": self._zap.denied if self._zap is not None else 0}
 
     def latency_snapshot(self) -> dict[str, Histogram]:
         """A copy of the latency histograms (end_to_end, assembly, processing), ms."""
@@ -265,12 +348,23 @@ class Aggregator:
         self._stats.close(0)
         if self._frames is not None:
             self._frames.close(0)
+        if self._zap is not None:
+            self._zap.close()
+            self._zap = None
 
     def __enter__(self) -> Aggregator:
         return self
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+
+def _is_ip(host: str) -> bool:
+    try:
+        ipaddress.ip_address(host)
+    except ValueError:
+        return False
+    return True
 
 
 def _late_permille(cam: CameraEntry, now: float) -> float:

@@ -29,6 +29,7 @@ COMMAND_MODULES = (
     "cagecap.track.calib.cli",     # calibrate intrinsics|extrinsics|wand
     "cagecap.track.model_cli",     # model build
     "cagecap.acquire.rig_cli",     # rig check|convert
+    "cagecap.core.keys_cli",       # keys init|add-worker|list
 )
 
 

@@ -1,7 +1,10 @@
 """Requests to one capture worker's control socket (REQ -> the worker's REP), with a timeout.
 
 A fresh REQ socket per request: REQ is a strict send/recv state machine, and after a timeout the
-only safe thing is to close it; on loopback a connect costs well under a millisecond.
+only safe thing is to close it; on loopback a connect costs well under a millisecond.  With CURVE
+keys, a worker's REP is a CURVE server with that worker's own key: ``key_for(endpoint)`` gives it
+(from the authenticated heartbeat that named the endpoint); an endpoint without a key is plain
+(the server's own loopback sockets, e.g. the tracker's status REP).
 
 Not here: which worker listens where (the aggregator reads it from the heartbeats) or what a
 command does (acquire/worker.py).
@@ -11,9 +14,11 @@ from __future__ import annotations
 
 import itertools
 import threading
+from collections.abc import Callable
 
 import zmq
 from cagecap.core import wire
+from cagecap.core.curve import CurveKeys
 from cagecap.core.errors import AcquisitionError
 
 DEFAULT_TIMEOUT_MS = 1500
@@ -26,8 +31,11 @@ class WorkerUnreachable(AcquisitionError):
 class ControlClient:
     """Sends :class:`wire.Control` requests to workers' REP sockets; thread-safe, one REQ socket per request."""
 
-    def __init__(self, context: zmq.Context | None = None, timeout_ms: int = DEFAULT_TIMEOUT_MS):
+    def __init__(self, context: zmq.Context | None = None, timeout_ms: int = DEFAULT_TIMEOUT_MS, *,
+                 keys: CurveKeys | None = None, key_for: Callable[[str], bytes | None] | None = None):
         self._ctx = context or zmq.Context.instance()
+        self.keys = keys
+        self.key_for = key_for
         self.timeout_ms = timeout_ms
         self._ids = itertools.count(1)
         self._lock = threading.Lock()
@@ -46,6 +54,9 @@ class ControlClient:
         t = self.timeout_ms if timeout_ms is None else timeout_ms
         sock.setsockopt(zmq.RCVTIMEO, t)
         sock.setsockopt(zmq.SNDTIMEO, t)
+        server_key = self.key_for(endpoint) if self.keys is not None and self.key_for is not None else None
+        if self.keys is not None and server_key is not None:
+            self.keys.client_socket(sock, server_key)
         try:
             sock.connect(endpoint)
             sock.send_multipart(wire.encode(msg))

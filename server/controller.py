@@ -18,6 +18,7 @@ from typing import Any
 
 import zmq
 from cagecap.core import wire
+from cagecap.core.curve import load_keys, rig_keys_dir
 from cagecap.core.errors import AcquisitionError, CagecapError, ConfigError, SessionError
 from cagecap.core.lifecycle import Closing
 from cagecap.core.rig import Rig, load_rig
@@ -56,6 +57,7 @@ class ServerConfig:
     live_hz: float = 30.0
     worker_start_timeout_s: float = 30.0
     model: str | None = None                   # actor.yaml: model-aided tracking, labels, skeleton (tracker, replays)
+    keys: str | None = None                    # CURVE key folder (default: the rig's network.keys)
 
 
 class Controller(Closing):
@@ -89,14 +91,18 @@ class Controller(Closing):
         self.remote_cameras = tuple(c for c in self.rig.camera_ids if c in remote)
         self.local_cameras = tuple(c for c in self.rig.camera_ids if c not in remote)
         self.endpoints = config.endpoints or PipelineEndpoints.from_rig(self.rig, config.host)
+        keys_dir = rig_keys_dir(self.rig.network, self.rig.source_path, config.keys)
+        self.keys = load_keys(keys_dir)
         self.aggregator = Aggregator(self.rig.camera_ids, self.endpoints.stats_bind, self.endpoints.frames_connect,
                                      remote=self.remote_cameras, context=self._ctx,
-                                     on_new_worker=self._on_new_worker)
+                                     on_new_worker=self._on_new_worker, keys=self.keys,
+                                     hosts={c.id: c.host for c in self.rig.cameras if c.host})
         self.supervisor = Supervisor(self.run_dir / "logs")
         self.jobs = JobRunner(self.run_dir / "replays")
-        self.control = ControlClient(self._ctx)
+        self.control = ControlClient(self._ctx, keys=self.keys, key_for=self.aggregator.control_key)
         self.pipeline = Pipeline(self.rig, self.endpoints, self.local_cameras, self.supervisor,
                                  worker_args=config.extra_worker_args, tracker_args=config.extra_tracker_args,
+                                 keys=keys_dir,
                                  model=str(Path(config.model).resolve()) if config.model else None)
         self._detector_overrides: dict[str, dict[str, Any]] = {}
         self._rig_info = rig_summary(self.rig)

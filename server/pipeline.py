@@ -146,8 +146,9 @@ class Pipeline:
 
     def __init__(self, rig: Rig, endpoints: PipelineEndpoints, local_cameras: tuple[str, ...],
                  supervisor: Supervisor, *, worker_args: tuple[str, ...] = (), tracker_args: tuple[str, ...] = (),
-                 model: str | None = None):
+                 model: str | None = None, keys: str | None = None):
         self.rig = rig
+        self.keys_args: tuple[str, ...] = ("--keys", str(Path(keys).resolve())) if keys else ()  # CURVE folder
         self.rig_path = str(rig.source_path)
         self.endpoints = endpoints
         self.local_cameras = local_cameras
@@ -162,7 +163,7 @@ class Pipeline:
         argv = (sys.executable, "-m", "cagecap.server.tracker_host", "--rig", self.rig_path,
                 "--blobs", self.endpoints.blobs,
                 "--frames", self.endpoints.frames, "--status", self.endpoints.tracker_status,
-                *(("--model", self.model) if self.model else ()), *self.tracker_args)
+                *(("--model", self.model) if self.model else ()), *self.keys_args, *self.tracker_args)
         return ProcessSpec("tracker", argv)
 
     @property
@@ -172,14 +173,15 @@ class Pipeline:
 
     def trigger_spec(self) -> ProcessSpec:
         """The software trigger master (`cagecap trigger`)."""
-        return ProcessSpec("trigger", cagecap_argv("trigger", "--rig", self.rig_path, "--bind", self.endpoints.trigger))
+        return ProcessSpec("trigger", cagecap_argv("trigger", "--rig", self.rig_path, "--bind", self.endpoints.trigger,
+                                                   *self.keys_args))
 
     def worker_spec(self, cam: str, record_to: Path | None) -> ProcessSpec:
         """The capture worker of camera ``cam``; with ``record_to`` it records into that session folder."""
         argv = cagecap_argv("worker", "--rig", self.rig_path, "--cameras", cam,
                             "--connect", self.endpoints.blobs_connect, "--stats", self.endpoints.stats_connect,
                             *(("--trigger", self.endpoints.trigger_connect) if self.software_sync else ()),
-                            *self.worker_args)
+                            *self.keys_args, *self.worker_args)
         if record_to is not None:
             argv = (*argv, "--record", str(record_to))
         return ProcessSpec(f"worker-{cam}", argv)

@@ -56,6 +56,10 @@ def _common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--ports", default="", metavar="NAME=PORT,...",
                    help="pin ZeroMQ ports, e.g. frames=5557,blobs=5555 (names: blobs, frames, stats, trigger, "
                         "status; the demo otherwise takes free ports, serve the rig's network section)")
+    p.add_argument("--keys", metavar="DIR", help="CURVE key folder (cagecap keys init; default: the rig's "
+                                                 "network.keys); required with a non-loopback --host")
+    p.add_argument("--max-body", type=int, default=None, metavar="BYTES",
+                   help="largest request body the API accepts (default 1 MB)")
     p.add_argument("--log-level", default="warning", choices=("debug", "info", "warning", "error"))
 
 
@@ -107,7 +111,7 @@ def run_server(args: argparse.Namespace, demo: bool) -> int:
         endpoints = base.with_ports(parse_ports(args.ports))
     cfg = ServerConfig(rig=args.rig, sessions_dir=args.sessions, run_dir=args.run_dir, host=args.host,
                        port=port, launch=not args.no_launch, remote_cameras=remote, endpoints=endpoints,
-                       model=args.model)
+                       model=args.model, keys=args.keys)
     try:
         controller = Controller(cfg)  # binds the ZeroMQ sockets: fail here with a clear message
     except BaseException:
@@ -133,8 +137,9 @@ def run_server(args: argparse.Namespace, demo: bool) -> int:
         if ctl.remote_cameras:
             ep = ctl.endpoints.public()
             trig = f" --trigger {ep['trigger']}" if ctl.rig.sync.mode == "software" else ""
+            keys = " --keys KEYS/workers/NAME" if ctl.keys is not None else ""
             print(f"remote workers: cagecap worker --rig RIG --cameras CAM --connect {ep['blobs']} "
-                  f"--stats {ep['stats']}{trig} --control 'tcp://*:0'  (with this host's address for *)",
+                  f"--stats {ep['stats']}{trig} --control 'tcp://*:0'{keys}  (with this host's address for *)",
                   flush=True)
         print("stop with Ctrl-C", flush=True)
 

@@ -40,7 +40,8 @@ def _serve_status(svc: Any, endpoint: str, stop: threading.Event) -> None:
                         "rejected": int(svc.decoder.rejected), "rejected_by_reason": dict(svc.decoder.reasons),
                         "out_of_window": int(svc.assembler.out_of_window),
                         "pending_packets": int(svc.assembler.pending_packets),
-                        "unknown_camera": int(svc.assembler.unknown_camera)}
+                        "unknown_camera": int(svc.assembler.unknown_camera), "unauthorised": int(svc.unauthorised),
+                        "keys_denied": int(svc.zap.denied) if svc.zap is not None else 0}
                 reply = wire.ControlReply(rid, True, "ok", data)
             else:
                 reply = wire.ControlReply(rid, False, "the tracker answers only 'status'")
@@ -63,6 +64,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--frames", required=True, help="PUB bind endpoint for 3D frames")
     p.add_argument("--status", required=True, help="REP bind endpoint for the server's status polls")
     p.add_argument("--model", default=None, help="actor model (actor.yaml): model-aided tracking and skeleton")
+    p.add_argument("--keys", default=None, help="CURVE key folder (the server's)")
     args = p.parse_args(argv)
     stop = threading.Event()
     threads: list[threading.Thread] = []
@@ -75,7 +77,7 @@ def main(argv: list[str] | None = None) -> int:
 
     try:
         spec = TrackerSpec(rig_path=args.rig, blobs_endpoint=args.blobs, frames_endpoint=args.frames,
-                           **({"model": args.model} if args.model else {}))
+                           keys=args.keys, **({"model": args.model} if args.model else {}))
         return run_tracker(spec, on_ready=ready)
     except CagecapError as exc:
         print(f"tracker: error: {exc}", file=sys.stderr)

@@ -7,6 +7,7 @@ import json
 from typing import Any
 
 import yaml
+from cagecap.core.curve import KEYS_HELP
 from cagecap.core.errors import ConfigError
 
 
@@ -25,7 +26,7 @@ def _tracker(args: argparse.Namespace) -> int:
 
     spec = TrackerSpec(rig_path=args.rig, blobs_endpoint=args.listen, frames_endpoint=args.publish,
                        stats_endpoint=args.stats, out=args.out, seconds=args.seconds, max_frames=args.frames,
-                       overrides=_overrides(args.set), model=args.model)
+                       overrides=_overrides(args.set), model=args.model, keys=args.keys)
 
     def ready(svc: Any) -> None:
         print(f"tracker: {len(svc.rig.cameras)} cameras, blobs on {svc.blobs_endpoint}, "
@@ -69,6 +70,7 @@ def register(sub: Any) -> None:
     p.add_argument("--set", action="append", metavar="KEY=VALUE", help="tracker setting over the rig's (repeatable)")
     p.add_argument("--model", default=None, help="actor model (actor.yaml from `cagecap model build`): "
                    "model-aided tracking, model labels, skeleton (skeleton.bvh, joints.csv with --out)")
+    p.add_argument("--keys", default=None, metavar="DIR", help=KEYS_HELP)
     p.set_defaults(func=_tracker)
 
     r = sub.add_parser("replay", help="replay a recorded session through the live pipeline",

@@ -30,6 +30,7 @@ import zmq
 from cagecap.core import wire
 from cagecap.core.blobs import BLOB_DTYPE
 from cagecap.core.cameras import CameraSet
+from cagecap.core.curve import ZapHandler, require_keys, rig_keys, user_id
 from cagecap.core.errors import CagecapError, ConfigError
 from cagecap.core.rig import Rig, load_rig
 from cagecap.track.assembly import AssembledFrame, FrameAssembler
@@ -60,6 +61,7 @@ class TrackerSpec:
     idle_exit_s: float | None = None       # stop when no packet came for this long (after the first)
     rcv_hwm: int = 10000
     model: str | None = None               # actor.yaml: model-aided tracking + skeleton (track.fitting.hook)
+    keys: str | None = None                # CURVE key folder (default: the rig's network.keys)
 
 
 class FramePipeline:
@@ -141,30 +143,31 @@ class TrackerService:
         self.assembler = FrameAssembler(self.rig.camera_ids, float(self.rig.fps), deadline,
                                         self.cfg.dead_after_frames, by_timestamp=self.rig.sync.mode == "freerun",
                                         expected=expected)
-        self.pull = ctx.socket(zmq.PULL)
-        self.pull.setsockopt(zmq.LINGER, 0)
+        # CURVE: every socket here binds, so each is a CURVE server; ZAP names each packet's sender
+        self.keys = rig_keys(net, self.rig.source_path, spec.keys)
+        self.zap: ZapHandler | None = self.keys.zap(ctx) if self.keys is not None else None
+        self.unauthorised = 0  # packets for a camera their sender's key does not speak for
+        self.pull = self._socket(zmq.PULL)
         self.pull.setsockopt(zmq.RCVHWM, spec.rcv_hwm)
         self.sockets: list[zmq.Socket] = [self.pull]
         try:
-            self.blobs_endpoint = _bind(self.pull, spec.blobs_endpoint or net.get("blobs_endpoint")
-                                        or DEFAULT_BLOBS_ENDPOINT, "blobs")
+            self.blobs_endpoint = self._bind(self.pull, spec.blobs_endpoint or net.get("blobs_endpoint")
+                                             or DEFAULT_BLOBS_ENDPOINT, "blobs")
             self.pub: zmq.Socket | None = None
             self.frames_endpoint = ""
             fe = spec.frames_endpoint if spec.frames_endpoint is not None else (net.get("frames_endpoint")
                                                                                or DEFAULT_FRAMES_ENDPOINT)
             if fe:
-                self.pub = ctx.socket(zmq.PUB)
-                self.pub.setsockopt(zmq.LINGER, 0)
+                self.pub = self._socket(zmq.PUB)
                 self.sockets.append(self.pub)
-                self.frames_endpoint = _bind(self.pub, fe, "frames")
+                self.frames_endpoint = self._bind(self.pub, fe, "frames")
             self.sub: zmq.Socket | None = None
             self.stats_endpoint = ""
             if spec.stats_endpoint:
-                self.sub = ctx.socket(zmq.SUB)
-                self.sub.setsockopt(zmq.LINGER, 0)
+                self.sub = self._socket(zmq.SUB)
                 self.sub.setsockopt(zmq.SUBSCRIBE, b"stats")
                 self.sockets.append(self.sub)
-                self.stats_endpoint = _bind(self.sub, spec.stats_endpoint, "stats")
+                self.stats_endpoint = self._bind(self.sub, spec.stats_endpoint, "stats")
         except BaseException:
             self.close()
             raise
@@ -192,6 +195,24 @@ class TrackerService:
         self.first_packet_mono = 0
         self.on_frame: Callable[[int], None] | None = None
         self.extra_report: dict[str, Any] = {}
+
+    def _socket(self, kind: int) -> zmq.Socket:
+        sock = self.ctx.socket(kind)
+        sock.setsockopt(zmq.LINGER, 0)
+        if self.keys is not None:
+            self.keys.server_socket(sock)
+        return sock
+
+    def _bind(self, sock: zmq.Socket, endpoint: str, what: str) -> str:
+        require_keys(endpoint, self.keys, f"tracker: {what} socket")
+        return _bind(sock, endpoint, what)
+
+    def _sender_may(self, frame: Any, camera: str) -> bool:
+        """With keys: whether the packet's connection (ZAP User-Id) may speak for ``camera``."""
+        if self.keys is None or self.keys.may_speak_for(user_id(frame), camera):
+            return True
+        self.unauthorised += 1
+        return False
 
     # ------------------------------------------------------------------ loop
     def run(self, stop: threading.Event | None = None, done: Callable[[], bool] | None = None) -> int:
@@ -249,6 +270,8 @@ class TrackerService:
             now = time.monotonic_ns()
             msg = self.decoder(frames)
             if isinstance(msg, wire.BlobPacket):
+                if not self._sender_may(frames[0], msg.camera_id):
+                    continue
                 self.assembler.add(msg, now)
                 if not self._last_packet_mono:
                     self.first_packet_mono = now
@@ -267,7 +290,7 @@ class TrackerService:
             except zmq.Again:
                 return
             msg = self.decoder(frames)
-            if isinstance(msg, wire.WorkerStats):
+            if isinstance(msg, wire.WorkerStats) and self._sender_may(frames[0], msg.camera_id):
                 self.worker_stats[msg.camera_id] = msg
 
     def _handle(self, fr: AssembledFrame) -> None:
@@ -356,7 +379,9 @@ class TrackerService:
             "messages_rejected": {"malformed": self.decoder.malformed, "wrong_version": self.decoder.wrong_version,
                                   "unknown_camera": self.assembler.unknown_camera,
                                   "out_of_window": self.assembler.out_of_window,
-                                  "by_reason": dict(sorted(self.decoder.reasons.items()))},
+                                  "by_reason": dict(sorted(self.decoder.reasons.items())),
+                                  "unauthorised": self.unauthorised,
+                                  "keys_denied": self.zap.denied if self.zap is not None else 0},
             "timings_ms": {"reconstruct_track": timing_summary(np.array(self.process_ms)),
                            "reconstruct_track_cpu": timing_summary(np.array(self.process_cpu_ms)),
                            "prepare_next_cpu": timing_summary(np.array(self.prepare_cpu_ms)),
@@ -378,6 +403,9 @@ class TrackerService:
         for s in self.sockets:
             s.close(linger=0)
         self.sockets = []
+        if getattr(self, "zap", None) is not None:
+            self.zap.close()  # type: ignore[union-attr]
+            self.zap = None
 
     def __enter__(self) -> TrackerService:
         return self

@@ -83,11 +83,17 @@ def test_loopback_without_token_is_open(offline_config):
 
 
 def test_serve_on_all_interfaces_generates_and_prints_a_token(tmp_path: Path):
-    """`cagecap serve --host 0.0.0.0` without --token: a token is generated, printed and enforced."""
+    """`cagecap serve --host 0.0.0.0` without --token: a token is generated, printed and enforced.
+    Without CURVE keys it refuses to start, saying how to make them."""
     env = dict(os.environ, PYTHONPATH=str(REPO))
-    proc = subprocess.Popen([sys.executable, "-m", "cagecap.server.cli", "serve", "--rig", "synthetic-8cam", "--host",
-                             "0.0.0.0", "--port", "0", "--no-launch", "--sessions", str(tmp_path / "s"),
-                             "--run-dir", str(tmp_path / "r")], cwd=tmp_path, env=env,
+    argv = [sys.executable, "-m", "cagecap.server.cli", "serve", "--rig", "synthetic-8cam", "--host",
+            "0.0.0.0", "--port", "0", "--no-launch", "--sessions", str(tmp_path / "s"),
+            "--run-dir", str(tmp_path / "r")]
+    refused = subprocess.run(argv, cwd=tmp_path, env=env, capture_output=True, text=True, timeout=60)
+    assert refused.returncode == 2 and "without CURVE keys" in refused.stderr
+    assert "cagecap keys init" in refused.stderr
+    assert subprocess.run([*argv[:3], "keys", "init", str(tmp_path / "keys")], env=env, timeout=60).returncode == 0
+    proc = subprocess.Popen([*argv, "--keys", str(tmp_path / "keys")], cwd=tmp_path, env=env,
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     try:
         lines: list[str] = []
