@@ -12,7 +12,6 @@ themselves are in security.py, the JSON shapes in views.py.
 from __future__ import annotations
 
 import asyncio
-import json
 from collections.abc import AsyncIterator, Callable
 from contextlib import asynccontextmanager
 from pathlib import Path
@@ -23,19 +22,20 @@ from cagecap.server import metrics
 from cagecap.server.control import WorkerUnreachable
 from cagecap.server.controller import Controller, UnknownCamera
 from cagecap.server.jobs import JobNotFound
+from cagecap.server.live import live_loop
 from cagecap.server.schemas import ReplayRequest, StartSession
-from cagecap.server.security import TokenPolicy, cross_site, host_allowed
+from cagecap.server.security import DOCS_PATHS, BodyLimit, Limits, TokenPolicy, cross_site, host_allowed
 from cagecap.server.state import TransitionError
-from fastapi import APIRouter, Body, Depends, FastAPI, HTTPException, Request, WebSocket, WebSocketDisconnect
+from fastapi import APIRouter, Body, Depends, FastAPI, HTTPException, Request, WebSocket
 from fastapi.responses import FileResponse, JSONResponse, Response
 from fastapi.staticfiles import StaticFiles
 
 STATIC = Path(__file__).resolve().parent / "static"
-STATS_EVERY_S = 0.25  # camera table to WebSocket clients at 4 Hz; 3D frames at live_hz
 
 
 def create_app(make_controller: Callable[[], Controller], policy: TokenPolicy,
-               on_ready: Callable[[Controller], None] | None = None, bind_host: str = "127.0.0.1") -> FastAPI:
+               on_ready: Callable[[Controller], None] | None = None, bind_host: str = "127.0.0.1",
+               limits: Limits = Limits()) -> FastAPI:
     """The FastAPI app over a controller made by ``make_controller`` in the lifespan.
 
     ``policy`` guards /api, /metrics and /ws/live; ``on_ready(controller)`` runs once the controller has started
@@ -73,11 +73,19 @@ def create_app(make_controller: Callable[[], Controller], policy: TokenPolicy,
                               "`Authorization: Bearer <token>` on every /api call, /metrics and /ws/live.")
     registry = metrics.make_registry(ctl)
 
+    # /ws/live's counters: messages dropped for slow clients, sockets closed for size or rate
+    app.state.live = {"dropped": 0, "closed_too_big": 0, "closed_too_fast": 0}
+    app.add_middleware(BodyLimit, max_bytes=limits.max_body_bytes)
+
     @app.middleware("http")
     async def same_origin(request: Request, call_next: Callable) -> Response:
-        """Refuse DNS rebinding (421) and cross-site requests (403) before any route runs."""
+        """Refuse DNS rebinding (421) and cross-site requests (403) before any route runs; the API's
+        own description (/docs, /redoc, /openapi.json) needs the token like the API."""
         if not host_allowed(bind_host, request.headers.get("host")):
             return JSONResponse({"detail": "this server answers only to a loopback host name"}, status_code=421)
+        if request.url.path in DOCS_PATHS and not policy.check_header(request.headers.get("authorization")):
+            return JSONResponse({"detail": "missing or wrong bearer token (send 'Authorization: Bearer <token>')"},
+                                status_code=401, headers={"WWW-Authenticate": "Bearer"})
         if request.url.path.startswith(("/api", "/metrics")) and cross_site(request.headers.get("origin"),
                                                                            request.headers.get("host")):
             return JSONResponse({"detail": "cross-origin requests are refused"}, status_code=403)
@@ -97,7 +105,7 @@ def create_app(make_controller: Callable[[], Controller], policy: TokenPolicy,
     @api.get("/status", summary="state, rig, current session, uptime, supervised processes")
     def status() -> dict:
         """The controller's status: state, rig, sessions, uptime, processes, endpoints, counters."""
-        return ctl().status()
+        return {**ctl().status(), "live": dict(app.state.live)}
 
     @api.get("/cameras", summary="per-camera health: state, fps, frames, drops by cause, detection, blobs")
     def cameras() -> list[dict]:
@@ -185,7 +193,7 @@ def create_app(make_controller: Callable[[], Controller], policy: TokenPolicy,
                 await _deny(ws)
                 return
         await ws.accept(subprotocol=proto)
-        await _live_loop(ws, ctl)
+        await live_loop(ws, ctl(), limits, app.state.live)
 
     @app.get("/", include_in_schema=False)
     def index() -> FileResponse:
@@ -220,31 +228,3 @@ async def _deny(ws: WebSocket, status: int = 401, reason: str = "missing or wron
         await ws.send_denial_response(JSONResponse({"detail": reason}, status_code=status))
     else:
         await ws.close(code=4000 + status, reason=reason)
-
-
-async def _live_loop(ws: WebSocket, ctl: Callable[[], Controller]) -> None:
-    """Send 3D frames at up to live_hz (only new ones) and the camera table at 4 Hz."""
-    controller = ctl()
-    controller.ws_clients += 1
-    period = 1.0 / max(1.0, controller.config.live_hz)
-    loop = asyncio.get_running_loop()
-    last_frame: int | None = None
-    next_stats = 0.0
-    try:
-        while True:
-            now = loop.time()
-            scene = controller.scene_json()
-            if scene is not None and scene["frame"] != last_frame:
-                last_frame = scene["frame"]
-                await ws.send_text(json.dumps({"type": "frame", **scene}))
-            if now >= next_stats:
-                next_stats = now + STATS_EVERY_S
-                m = controller.machine
-                await ws.send_text(json.dumps({"type": "stats", "state": m.state.value,
-                                               "session": m.session.name if m.session else None,
-                                               "cameras": controller.cameras()}))
-            await asyncio.sleep(max(0.0, period - (loop.time() - now)))
-    except (WebSocketDisconnect, RuntimeError):
-        pass  # the browser went away
-    finally:
-        controller.ws_clients -= 1

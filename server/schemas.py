@@ -1,7 +1,8 @@
 """Request bodies of the REST API, validated by pydantic (errors answer 422 naming the field).
 
-Session names become folder names under the sessions directory, so they are restricted to a
-safe alphabet: no separators, no leading dot, no ``..``, at most 64 characters.
+Types are strict (``"yes"`` is not a bool: 422).  Session names become folder names under the
+sessions directory, so they are restricted to a safe alphabet: no separators, no leading dot,
+no ``..``, at most 64 characters.
 
 Not here: response shapes (plain dicts from the controller and views.py).
 """
@@ -11,7 +12,7 @@ from __future__ import annotations
 import re
 from typing import Annotated
 
-from pydantic import AfterValidator, BaseModel, ConfigDict, Field
+from pydantic import AfterValidator, BaseModel, ConfigDict, Field, StrictBool
 
 SESSION_NAME_RE = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]{0,63}")
 
@@ -41,7 +42,7 @@ class StartSession(BaseModel):
 
     model_config = ConfigDict(extra="forbid")
     name: SessionName
-    record: bool = Field(False, description="write the take to the sessions folder")
+    record: StrictBool = Field(False, description="write the take to the sessions folder")
 
 
 class ReplayRequest(BaseModel):
@@ -49,4 +50,4 @@ class ReplayRequest(BaseModel):
 
     model_config = ConfigDict(extra="forbid")
     session: SessionName = Field(description="a recording listed by GET /api/sessions")
-    blobs: bool = Field(False, description="use the recorded blobs.csv instead of detecting again")
+    blobs: StrictBool = Field(False, description="use the recorded blobs.csv instead of detecting again")

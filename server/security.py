@@ -17,9 +17,14 @@ from __future__ import annotations
 
 import hmac
 import ipaddress
+import json
 import secrets
+from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Any
 from urllib.parse import urlsplit
+
+from starlette.exceptions import HTTPException
 
 LOOPBACK_NAMES = ("localhost", "ip6-localhost")
 WS_PROTOCOL_PREFIX = "bearer."
@@ -104,3 +109,108 @@ def cross_site(origin: str | None, host_header: str | None) -> bool:
     if origin == "null" or not host_header:
         return True  # sandboxed or file:// pages
     return urlsplit(origin).netloc.lower() != host_header.strip().lower()
+
+
+# -- limits --------------------------------------------------------------------------------------------
+DEFAULT_MAX_BODY_BYTES = 1 << 20  # 1 MiB: the largest body the API needs (detector settings) is < 1 kB
+DOCS_PATHS = ("/docs", "/docs/oauth2-redirect", "/redoc", "/openapi.json")
+
+
+@dataclass(frozen=True)
+class Limits:
+    """What one client may send: request body bytes, and on /ws/live message size, rate and backlog."""
+
+    max_body_bytes: int = DEFAULT_MAX_BODY_BYTES
+    ws_max_message_bytes: int = 4096     # the live socket expects nothing but small control messages
+    ws_max_messages_per_s: float = 20.0  # token bucket: this rate ...
+    ws_burst: int = 40                   # ... with this burst; beyond it the socket is closed (1008)
+    ws_queue: int = 8                    # messages waiting for a slow client; the oldest is dropped
+
+
+class BodyTooLarge(HTTPException):
+    """A request body exceeded the limit while it streamed in (an HTTPException, so that FastAPI's
+    body parsing passes it on as a 413 instead of wrapping it in a 400)."""
+
+    def __init__(self, max_bytes: int):
+        # Connection: close -- uvicorn then closes the socket instead of draining the rest of the body
+        super().__init__(413, f"request body larger than {max_bytes} bytes", headers={"Connection": "close"})
+
+
+class BodyLimit:
+    """ASGI middleware: a request body over ``max_bytes`` is refused (413) before it is read.
+
+    A declared ``Content-Length`` over the limit is refused at once, without reading a byte of the
+    body; a chunked (or lying) body is counted as it streams and refused at the first byte over
+    the limit.  ``refused`` counts both.
+    """
+
+    def __init__(self, app: Any, max_bytes: int = DEFAULT_MAX_BODY_BYTES):
+        self.app = app
+        self.max_bytes = int(max_bytes)
+        self.refused = 0
+
+    async def __call__(self, scope: dict, receive: Callable, send: Callable) -> None:
+        if scope["type"] != "http":
+            await self.app(scope, receive, send)
+            return
+        declared = dict(scope.get("headers") or []).get(b"content-length")
+        if declared is not None:
+            try:
+                n = int(declared)
+            except ValueError:
+                await _plain_response(send, 400, "Content-Length is not a number")
+                return
+            if n > self.max_bytes:
+                self.refused += 1
+                await _plain_response(send, 413, self._message())
+                return
+        seen = 0
+        started = False
+
+        async def counted_receive() -> dict:
+            nonlocal seen
+            msg = await receive()
+            if msg["type"] == "http.request":
+                seen += len(msg.get("body", b""))
+                if seen > self.max_bytes:
+                    self.refused += 1
+                    raise BodyTooLarge(self.max_bytes)
+            return dict(msg)
+
+        async def tracked_send(msg: dict) -> None:
+            nonlocal started
+            started = started or msg["type"] == "http.response.start"
+            await send(msg)
+
+        try:
+            await self.app(scope, counted_receive, tracked_send)
+        except BodyTooLarge:
+            if not started:
+                await _plain_response(send, 413, self._message())
+
+    def _message(self) -> str:
+        return f"request body larger than {self.max_bytes} bytes"
+
+
+async def _plain_response(send: Callable, status: int, detail: str) -> None:
+    body = json.dumps({"detail": detail}).encode()
+    await send({"type": "http.response.start", "status": status,
+                "headers": [(b"content-type", b"application/json"), (b"content-length", str(len(body)).encode()),
+                            (b"connection", b"close")]})
+    await send({"type": "http.response.body", "body": body})
+
+
+class TokenBucket:
+    """``rate`` events per second with ``burst`` in hand; ``take()`` is False once they are spent."""
+
+    def __init__(self, rate: float, burst: int, now: float):
+        self.rate, self.burst = float(rate), float(burst)
+        self.tokens, self.t = float(burst), now
+
+    def take(self, now: float) -> bool:
+        self.tokens = min(self.burst, self.tokens + (now - self.t) * self.rate)
+        self.t = now
+        if self.tokens < 1.0:
+            return False
+        self.tokens -= 1.0
+        return True

@@ -59,7 +59,7 @@ def _common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--keys", metavar="DIR", help="CURVE key folder (cagecap keys init; default: the rig's "
                                                  "network.keys); required with a non-loopback --host")
     p.add_argument("--max-body", type=int, default=None, metavar="BYTES",
-                   help="largest request body the API accepts (default 1 MB)")
+                   help="largest request body the API accepts (default 1 MiB; refused with 413 before it is read)")
     p.add_argument("--log-level", default="warning", choices=("debug", "info", "warning", "error"))
 
 
@@ -84,10 +84,13 @@ def run_server(args: argparse.Namespace, demo: bool) -> int:
     from cagecap.server.app import create_app
     from cagecap.server.controller import Controller, ServerConfig
     from cagecap.server.pipeline import PipelineEndpoints, parse_ports
-    from cagecap.server.security import TokenPolicy
+    from cagecap.server.security import Limits, TokenPolicy
 
     if not 0 <= args.port <= 65535:
         raise ConfigError(f"--port {args.port}: expected 0..65535")
+    limits = Limits(max_body_bytes=args.max_body) if args.max_body is not None else Limits()
+    if limits.max_body_bytes < 1024:
+        raise ConfigError(f"--max-body {limits.max_body_bytes}: expected at least 1024 bytes")
     rig = load_rig(args.rig)  # fail early, with the rig's own error message
     if demo and args.fps and args.fps != rig.fps:
         args.rig = str(_rig_at_rate(rig, args.fps, args.run_dir))
@@ -143,9 +146,11 @@ def run_server(args: argparse.Namespace, demo: bool) -> int:
                   flush=True)
         print("stop with Ctrl-C", flush=True)
 
-    app = create_app(lambda: controller, policy, on_ready=ready, bind_host=args.host)
+    app = create_app(lambda: controller, policy, on_ready=ready, bind_host=args.host, limits=limits)
+    # a WebSocket frame over the limit is refused by the protocol layer before it is buffered
     server = uvicorn.Server(uvicorn.Config(app, log_level=args.log_level, lifespan="on", ws="websockets-sansio"
-                                           if _has_sansio() else "auto"))
+                                           if _has_sansio() else "auto",
+                                           ws_max_size=limits.ws_max_message_bytes * 4, ws_max_queue=4))
     try:
         server.run(sockets=[sock])
     except KeyboardInterrupt:  # uvicorn re-raises the Ctrl-C it handled; stopping is the normal end
