@@ -13,11 +13,38 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import pytest
+from scipy.special import erf
 
 REPO = Path(__file__).resolve().parents[1]
 RIG_CONFIGS = REPO / "rig_configs"
 DATA = Path(__file__).resolve().parent / "data"
+RIG8 = RIG_CONFIGS / "synthetic-8cam.yaml"  # the bundled synthetic cage: 8 calibrated cameras in a ring
+
+
+def gaussian_image(w: int, h: int, centres: np.ndarray, sigma: float | np.ndarray, amp: float | np.ndarray,
+                   background: float = 20.0) -> np.ndarray:
+    """(H, W) float DN: Gaussian spots (peak amp) integrated exactly over each pixel (erf), on a flat level."""
+    img = np.full((h, w), background, dtype=np.float64)
+    n = centres.shape[0]
+    sig = np.broadcast_to(np.asarray(sigma, float), (n,))
+    am = np.broadcast_to(np.asarray(amp, float), (n,))
+    for (cx, cy), s, a in zip(centres, sig, am):
+        half = int(np.ceil(5 * s)) + 1
+        x0, y0 = max(int(round(cx)) - half, 0), max(int(round(cy)) - half, 0)
+        x1, y1 = min(int(round(cx)) + half + 1, w), min(int(round(cy)) + half + 1, h)
+        ex = erf((np.arange(x0, x1 + 1) - 0.5 - cx) / (np.sqrt(2) * s))
+        ey = erf((np.arange(y0, y1 + 1) - 0.5 - cy) / (np.sqrt(2) * s))
+        gx, gy = 0.5 * np.diff(ex), 0.5 * np.diff(ey)
+        img[y0:y1, x0:x1] += a * 2 * np.pi * s * s * gy[:, None] * gx[None, :]
+    return img
+
+
+def spot_image(x: float, y: float, w: int, h: int, sigma: float = 1.5, amp: float = 200.0) -> np.ndarray:
+    """(H, W) uint8: one Gaussian spot of peak ``amp`` DN at (x, y) px on black (:func:`gaussian_image`)."""
+    img = gaussian_image(w, h, np.array([[x, y]]), sigma, amp, background=0.0)
+    return np.clip(np.round(img), 0, 255).astype(np.uint8)
 
 
 @pytest.fixture
@@ -33,6 +60,14 @@ def zctx() -> Iterator[Any]:
 @pytest.fixture(scope="session")
 def rig_dir() -> Path:
     return RIG_CONFIGS
+
+
+@pytest.fixture(scope="session")
+def rig8() -> Any:
+    """The bundled "synthetic-8cam" rig (:data:`RIG8`), loaded once: the one fixture for it (a frozen Rig)."""
+    from cagecap.core.rig import load_rig
+
+    return load_rig(RIG8)
 
 
 @dataclass

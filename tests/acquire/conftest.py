@@ -9,15 +9,15 @@ import numpy as np
 import pytest
 from cagecap.core.rig import Rig, rig_from_dict
 
+from tests.conftest import spot_image as shared_spot_image
+
 REPO = Path(__file__).resolve().parents[2]
 W, H = 160, 120
 
 
 def spot_image(x: float, y: float, w: int = W, h: int = H, sigma: float = 1.5) -> np.ndarray:
     """(H, W) uint8 with one Gaussian spot of peak 200 DN centred at (x, y) px on a black background."""
-    yy, xx = np.mgrid[0:h, 0:w]
-    img = 200.0 * np.exp(-((xx - x) ** 2 + (yy - y) ** 2) / (2 * sigma ** 2))
-    return np.clip(np.round(img), 0, 255).astype(np.uint8)
+    return shared_spot_image(x, y, w, h, sigma)
 
 
 def truth_xy(seq: int) -> tuple[float, float]:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import socket
 import threading
 import time
 from collections.abc import Callable
@@ -116,15 +117,19 @@ def test_detection_overrun_counted_as_detect(small_rig: Rig, render: Callable[[i
 
 
 def test_network_drops_when_receiver_is_gone(small_rig: Rig, render: Callable[[int], np.ndarray],
-                                             zctx: zmq.Context, port: int) -> None:
-    """Nobody binds the endpoint: after the high-water mark every packet is a counted network drop."""
+                                             zctx: zmq.Context) -> None:
+    """Nobody accepts on the endpoint: after the high-water mark every packet is a counted network drop."""
     cam = small_rig.cameras[0]
     src = MemorySource(cam, 400.0, render, paced=True, n_frames=200)
-    worker = CaptureWorker(cam, src, None, sync_mode="freerun", fps=400.0, ctx=zctx,
-                           blobs_endpoint=f"tcp://127.0.0.1:{port}", control_bind=None, send_hwm=5, max_frames=200)
-    t0 = time.monotonic()
-    _run(worker)
-    worker.close()
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as holder:  # bound, never listening: the port is
+        holder.bind(("127.0.0.1", 0))                                 # ours and every connect is refused
+        port = holder.getsockname()[1]
+        worker = CaptureWorker(cam, src, None, sync_mode="freerun", fps=400.0, ctx=zctx,
+                               blobs_endpoint=f"tcp://127.0.0.1:{port}", control_bind=None, send_hwm=5,
+                               max_frames=200)
+        t0 = time.monotonic()
+        _run(worker)
+        worker.close()
     s = worker.stats()
     assert time.monotonic() - t0 < 10.0, "the camera loop blocked on the network"  # 0.5 s of frames
     assert s.frames == 200

@@ -6,38 +6,36 @@ import numpy as np
 import pytest
 from cagecap.core.calib_io import export_calibration, import_calibration, read_anipose, read_opencv, write_opencv
 from cagecap.core.errors import ConfigError
-from cagecap.core.rig import load_rig, rig_from_dict
+from cagecap.core.rig import rig_from_dict
 from cagecap.server.cli import main
 
 
-def test_anipose_round_trip(tmp_path) -> None:
-    rig = load_rig("synthetic-8cam")
+def test_anipose_round_trip(rig8, tmp_path) -> None:
     out = tmp_path / "calibration.toml"
-    export_calibration(rig, out)
+    export_calibration(rig8, out)
     models = read_anipose(out)
-    assert list(models) == rig.camera_ids
-    for c in rig.cameras:
+    assert list(models) == rig8.camera_ids
+    for c in rig8.cameras:
         m = models[c.id]
         np.testing.assert_allclose(m.K, c.calibration.K)
         np.testing.assert_allclose(m.dist, c.calibration.dist)
         np.testing.assert_allclose(m.center, c.calibration.center, atol=1e-9)
         assert m.image_size == (1280, 1024)
     # import into an uncalibrated copy of the rig
-    bare = rig_from_dict({**rig.to_dict(), "cameras": [{k: v for k, v in c.to_dict().items() if k != "calibration"}
-                                                       for c in rig.cameras]})
+    bare = rig_from_dict({**rig8.to_dict(), "cameras": [{k: v for k, v in c.to_dict().items() if k != "calibration"}
+                                                       for c in rig8.cameras]})
     assert not any(c.calibrated for c in bare.cameras)
     back = import_calibration(bare, out)
-    for a, b in zip(back.models(), rig.models()):
+    for a, b in zip(back.models(), rig8.models()):
         np.testing.assert_allclose(a.P, b.P, atol=1e-6)
 
 
-def test_opencv_round_trip(tmp_path) -> None:
-    rig = load_rig("synthetic-8cam")
-    paths = export_calibration(rig, tmp_path / "cv")
+def test_opencv_round_trip(rig8, tmp_path) -> None:
+    paths = export_calibration(rig8, tmp_path / "cv")
     assert [p.name for p in paths] == [f"cam{i}.yml" for i in range(8)]
     cam, size = read_opencv(paths[3])
     assert size == (1280, 1024)
-    np.testing.assert_allclose(cam.P, rig.models()[3].P, atol=1e-6)
+    np.testing.assert_allclose(cam.P, rig8.models()[3].P, atol=1e-6)
 
 
 def test_reads_opencv_published_calibration(tmp_path) -> None:
@@ -59,15 +57,14 @@ def test_reads_opencv_published_calibration(tmp_path) -> None:
     np.testing.assert_allclose(cam2.dist, cam.dist)
 
 
-def test_import_errors_are_clear(tmp_path) -> None:
-    rig = load_rig("synthetic-8cam")
+def test_import_errors_are_clear(rig8, tmp_path) -> None:
     bad = tmp_path / "x.toml"
     bad.write_text('[cam_0]\nname = "camX"\nsize = [1280, 1024]\nmatrix = [[1,0,0],[0,1,0],[0,0,1]]\n'
                    'distortions = [0,0,0,0,0]\nrotation = [0,0,0]\ntranslation = [0,0,0]\n')
     with pytest.raises(ConfigError, match="camX are not in rig"):
-        import_calibration(rig, bad)
+        import_calibration(rig8, bad)
     with pytest.raises(ConfigError, match="say which with --camera"):
-        import_calibration(rig, tmp_path / "a.yml")
+        import_calibration(rig8, tmp_path / "a.yml")
 
 
 def test_rig_check_cli(capsys) -> None:

@@ -91,15 +91,14 @@ def test_bundled_rigs_round_trip(name: str, tmp_path) -> None:
     assert yaml.safe_load(out.read_text()) == yaml.safe_load(dump_rig(rig))
 
 
-def test_synthetic_8cam_rig_sees_the_volume() -> None:
-    rig = load_rig("synthetic-8cam")
-    assert len(rig.cameras) == 8 and rig.fps == 100
-    assert all(c.resolution == (1280, 1024) and c.calibrated for c in rig.cameras)
-    lo, hi = np.array(rig.volume_mm[0]), np.array(rig.volume_mm[1])
+def test_synthetic_8cam_rig_sees_the_volume(rig8) -> None:
+    assert len(rig8.cameras) == 8 and rig8.fps == 100
+    assert all(c.resolution == (1280, 1024) and c.calibrated for c in rig8.cameras)
+    lo, hi = np.array(rig8.volume_mm[0]), np.array(rig8.volume_mm[1])
     np.testing.assert_allclose(hi - lo, [4000, 4000, 2500])
     # A person-sized column in the middle of the volume is in view of every camera.
     grid = np.stack(np.meshgrid(np.linspace(-1000, 1000, 5), np.linspace(-1000, 1000, 5),
                                 np.linspace(0, 2000, 5)), -1).reshape(-1, 3)
-    for cam in rig.models():
+    for cam in rig8.models():
         assert cam.in_image(cam.project(grid)).all()
         assert np.linalg.norm(cam.center[:2]) > 2000 + 500  # outside the volume

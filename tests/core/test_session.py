@@ -11,20 +11,14 @@ import numpy as np
 import pytest
 from cagecap.core.blobs import make_blobs
 from cagecap.core.errors import SessionError
-from cagecap.core.rig import load_rig
 from cagecap.core.session import SessionReader, SessionWriter
 
 
-def _rig():
-    return load_rig("synthetic-8cam")
-
-
-def test_write_read_round_trip(tmp_path) -> None:
-    rig = _rig()
+def test_write_read_round_trip(tmp_path, rig8) -> None:
     out = tmp_path / "s"
     rng = np.random.default_rng(0)
     imgs = {}
-    with SessionWriter(out, rig, ["cam0", "cam1"]) as w:
+    with SessionWriter(out, rig8, ["cam0", "cam1"]) as w:
         for f in (10, 11, 13):  # frame 12 dropped
             for c in ("cam0", "cam1"):
                 img = rng.integers(0, 255, (64, 80), dtype=np.uint8)
@@ -38,7 +32,7 @@ def test_write_read_round_trip(tmp_path) -> None:
     assert (out / "cam0" / "blobs.csv").read_text().startswith("frame,x,y,")
     assert sorted(p.name for p in (out / "cam1" / "frames").iterdir()) == ["000010.png", "000011.png", "000013.png"]
     s = SessionReader(out)
-    assert s.rig.camera_ids == rig.camera_ids and s.frame_range() == (10, 13)
+    assert s.rig.camera_ids == rig8.camera_ids and s.frame_range() == (10, 13)
     take = s.camera("cam1")
     assert take.frames.tolist() == [10, 11, 13]
     assert take.timestamps_ns[0] == 1_700_000_000_000_000_000 + 100_000_000  # exact int64
@@ -47,9 +41,8 @@ def test_write_read_round_trip(tmp_path) -> None:
     assert sorted(blobs) == [10, 11, 13] and all(b.size == 3 for b in blobs.values())
 
 
-def test_truncated_last_line_is_ignored(tmp_path) -> None:
-    rig = _rig()
-    with SessionWriter(tmp_path / "s", rig, ["cam0"], write_images=False) as w:
+def test_truncated_last_line_is_ignored(tmp_path, rig8) -> None:
+    with SessionWriter(tmp_path / "s", rig8, ["cam0"], write_images=False) as w:
         for f in range(5):
             w.write("cam0", f, f * 10, blobs=make_blobs([1.0], [2.0]))
     p = tmp_path / "s" / "cam0" / "frames.csv"
@@ -89,8 +82,8 @@ def test_reader_errors(tmp_path) -> None:
         SessionReader(tmp_path)
 
 
-def test_refuses_to_overwrite(tmp_path) -> None:
+def test_refuses_to_overwrite(tmp_path, rig8) -> None:
     (tmp_path / "s").mkdir()
     (tmp_path / "s" / "x").write_text("keep me")
     with pytest.raises(SessionError, match="not empty"):
-        SessionWriter(tmp_path / "s", _rig())
+        SessionWriter(tmp_path / "s", rig8)

@@ -6,7 +6,8 @@ from types import SimpleNamespace
 
 import numpy as np
 import pytest
-from scipy.special import erf
+
+from tests.conftest import gaussian_image  # noqa: F401 (the one spot builder, re-exported)
 
 # 8-bit-scale DN -> native DN per pixel format
 SCALE = {"Mono8": 1, "Mono10": 4, "Mono12": 16, "Mono16": 256}
@@ -20,24 +21,6 @@ def spread_points(rng: np.random.Generator, n: int, w: int, h: int, border: floa
         if all(np.hypot(*(p - q)) >= min_sep for q in pts):
             pts.append(p)
     return np.array(pts)
-
-
-def gaussian_image(w: int, h: int, centres: np.ndarray, sigma: float | np.ndarray, amp: float | np.ndarray,
-                   background: float = 20.0) -> np.ndarray:
-    """(H, W) float DN: Gaussian spots (peak amp) integrated exactly over each pixel (erf), on a flat level."""
-    img = np.full((h, w), background, dtype=np.float64)
-    n = centres.shape[0]
-    sig = np.broadcast_to(np.asarray(sigma, float), (n,))
-    am = np.broadcast_to(np.asarray(amp, float), (n,))
-    for (cx, cy), s, a in zip(centres, sig, am):
-        half = int(np.ceil(5 * s)) + 1
-        x0, y0 = max(int(round(cx)) - half, 0), max(int(round(cy)) - half, 0)
-        x1, y1 = min(int(round(cx)) + half + 1, w), min(int(round(cy)) + half + 1, h)
-        ex = erf((np.arange(x0, x1 + 1) - 0.5 - cx) / (np.sqrt(2) * s))
-        ey = erf((np.arange(y0, y1 + 1) - 0.5 - cy) / (np.sqrt(2) * s))
-        gx, gy = 0.5 * np.diff(ex), 0.5 * np.diff(ey)
-        img[y0:y1, x0:x1] += a * 2 * np.pi * s * s * gy[:, None] * gx[None, :]
-    return img
 
 
 def disc_coverage(w: int, h: int, centres: np.ndarray, radius: float | np.ndarray, sub: int = 8) -> np.ndarray:

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import numpy as np
-from cagecap.core.rig import load_rig
 from cagecap.detect import Detector
 from cagecap.synth.take import SyntheticTake
 
@@ -15,12 +14,11 @@ def _isolated(uv: np.ndarray, others: np.ndarray, w: int, h: int, sep: float = 1
     return inside & (d.min(axis=1) > sep)
 
 
-def test_ir_frames_of_the_synthetic_cage_with_static_reflections_automasked():
-    rig = load_rig("synthetic-8cam")
-    take = SyntheticTake(rig, motion="walk", n_frames=40, cameras=["cam0", "cam3"], static_reflections=6)
+def test_ir_frames_of_the_synthetic_cage_with_static_reflections_automasked(rig8):
+    take = SyntheticTake(rig8, motion="walk", n_frames=40, cameras=["cam0", "cam3"], static_reflections=6)
     errs, found, total = [], 0, 0
     for cam in ("cam0", "cam3"):
-        cfg = rig.camera(cam)
+        cfg = rig8.camera(cam)
         det = Detector.from_camera(cfg)
         w, h = cfg.resolution
         # empty volume: the reflections alone (no markers visible) stand in for the empty-cage frames

@@ -149,13 +149,11 @@ def test_scene_json_markers_labels_and_skeleton():
     assert empty["markers"] == [] and "joints" not in empty
 
 
-def test_recordings_listing(offline_config):
-    from cagecap.core.rig import load_rig
+def test_recordings_listing(rig8, offline_config):
     from cagecap.core.session import SessionWriter
 
     root = offline_config.sessions_dir
-    rig = load_rig("synthetic-8cam")
-    with SessionWriter(root / "take-ok", rig, ["cam0", "cam1"], write_images=False) as w:
+    with SessionWriter(root / "take-ok", rig8, ["cam0", "cam1"], write_images=False) as w:
         for f in (10, 11, 12, 14):  # frame 13 of cam0 is missing: a dropped frame
             w.write("cam0", f, 1000 * f)
         for f in (10, 11, 12, 13, 14):

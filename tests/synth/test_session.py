@@ -17,9 +17,8 @@ from cagecap.track.skeleton import load_skeleton
 
 
 @pytest.fixture(scope="module")
-def small_session(tmp_path_factory) -> tuple[Path, SyntheticTake]:
-    rig = load_rig("synthetic-8cam")
-    raw = rig.to_dict()
+def small_session(rig8, tmp_path_factory) -> tuple[Path, SyntheticTake]:
+    raw = rig8.to_dict()
     raw["cameras"] = raw["cameras"][:3]
     raw["cameras"][1]["source"]["drop_frames"] = [103, 107]
     raw["cameras"][2]["source"]["static_reflections"] = 2

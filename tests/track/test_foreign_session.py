@@ -73,12 +73,11 @@ def _markers(n_frames: int, seed: int, n: int = 12) -> np.ndarray:
 
 
 @pytest.mark.parametrize("backend", ["file", "genicam", "prime13-export"])
-def test_foreign_session_replays(tmp_path, backend):
-    rig = load_rig("synthetic-8cam")
+def test_foreign_session_replays(rig8, tmp_path, backend):
     X = _markers(60, seed={"file": 1, "genicam": 2, "prime13-export": 3}[backend])
-    uv = observe(rig.models(), X, noise_px=0.15, seed=5)
-    session = write_foreign_session(tmp_path / "take", [_camera(c, backend, True) for c in rig.cameras],
-                                    rig.fps, uv, first_frame=500, drop=0.03)
+    uv = observe(rig8.models(), X, noise_px=0.15, seed=5)
+    session = write_foreign_session(tmp_path / "take", [_camera(c, backend, True) for c in rig8.cameras],
+                                    rig8.fps, uv, first_frame=500, drop=0.03)
     out = tmp_path / "out"
     assert main(["replay", str(session), "--out", str(out), "--blobs", "--no-progress"]) == 0
     rows = np.loadtxt(out / "markers.csv", delimiter=",", skiprows=1, usecols=(0, 2, 3, 4), ndmin=2)
@@ -89,18 +88,17 @@ def test_foreign_session_replays(tmp_path, backend):
     assert report["frames"]["assembled"] == X.shape[0] and report["frames"]["first"] == 500
 
 
-def test_foreign_wand_session_calibrates(tmp_path):
-    rig = load_rig("synthetic-8cam")
+def test_foreign_wand_session_calibrates(rig8, tmp_path):
     X = wand_motion(300, seed=9)
-    uv = observe(rig.models(), X, noise_px=0.2, seed=10)
-    session = write_foreign_session(tmp_path / "dance", [_camera(c, "file", False) for c in rig.cameras],
-                                    rig.fps, uv)
+    uv = observe(rig8.models(), X, noise_px=0.2, seed=10)
+    session = write_foreign_session(tmp_path / "dance", [_camera(c, "file", False) for c in rig8.cameras],
+                                    rig8.fps, uv)
     out = tmp_path / "rig.yaml"
     assert main(["calibrate", "wand", str(session), "--wand-mm", "500", "--middle-mm", "200", "--out", str(out),
                  "--quiet"]) == 0
     got = load_rig(out, recorded=True)
-    true_c = np.array([c.calibration.center for c in rig.cameras])
+    true_c = np.array([c.calibration.center for c in rig8.cameras])
     got_c = np.array([c.calibration.center for c in got.cameras])
     R, t, _ = kabsch(got_c, true_c)
     assert np.max(np.linalg.norm(got_c @ R.T + t - true_c, axis=1)) < 3.0  # mm, after a rigid alignment
-    assert [c.backend for c in got.cameras] == ["file"] * len(rig.cameras)
+    assert [c.backend for c in got.cameras] == ["file"] * len(rig8.cameras)

@@ -7,7 +7,7 @@ import pytest
 from cagecap.core import validation as v
 from cagecap.core.cameras import CameraSet
 from cagecap.core.errors import ConfigError
-from cagecap.core.rig import load_rig, rig_from_dict
+from cagecap.core.rig import rig_from_dict
 from cagecap.track.config import TrackerConfig, validate_tracker
 from cagecap.track.correspondence import reconstruct
 
@@ -70,13 +70,13 @@ def test_empty_input_gives_empty_arrays(take):
     assert pts.X.shape == (0, 3) and pts.obs.shape == (cams.n, 0) and pts.residual.shape == (0,)
 
 
-def test_tracker_section_is_validated_with_paths():
+def test_tracker_section_is_validated_with_paths(rig8):
     p = v.Problems()
     validate_tracker(p, {"epipolar_px": -1, "bogus": 1, "triangulation": "magic", "min_cameras": 1}, "tracker")
     text = "\n".join(p.items)
     for key in ("tracker.epipolar_px", "tracker.bogus", "tracker.triangulation", "tracker.min_cameras"):
         assert key in text
-    rig = load_rig("synthetic-8cam").to_dict()
+    rig = rig8.to_dict()
     rig["tracker"] = {"max_gap_frames": "ten"}
     with pytest.raises(ConfigError, match="tracker.max_gap_frames"):
         rig_from_dict(rig)

@@ -7,7 +7,6 @@ import json
 import ezc3d
 import numpy as np
 import pytest
-from cagecap.core.rig import load_rig
 from cagecap.server.cli import main as cagecap
 from cagecap.synth import SyntheticTake, load_truth, write_session
 
@@ -15,9 +14,8 @@ N_FRAMES = 120
 
 
 @pytest.fixture(scope="module")
-def blob_session(tmp_path_factory):
-    rig = load_rig("synthetic-8cam")
-    take = SyntheticTake(rig, motion="walk", n_frames=N_FRAMES, seed=4, static_reflections=2, start_frame=1000)
+def blob_session(rig8, tmp_path_factory):
+    take = SyntheticTake(rig8, motion="walk", n_frames=N_FRAMES, seed=4, static_reflections=2, start_frame=1000)
     return write_session(take, tmp_path_factory.mktemp("sess") / "walk", images=False, blobs=True,
                          blob_noise_px=0.1)
 
@@ -99,9 +97,8 @@ def test_replay_from_blobs_twice_is_identical_and_complete(blob_session, tmp_pat
     assert report["timings_ms"]["reconstruct_track"]["n"] == N_FRAMES
 
 
-def test_replay_detects_from_rendered_images(tmp_path):
-    rig = load_rig("synthetic-8cam")
-    take = SyntheticTake(rig, motion="walk", n_frames=40, seed=6, static_reflections=2)
+def test_replay_detects_from_rendered_images(rig8, tmp_path):
+    take = SyntheticTake(rig8, motion="walk", n_frames=40, seed=6, static_reflections=2)
     session = write_session(take, tmp_path / "img", images=True, blobs=False)
     out = tmp_path / "out"
     assert cagecap(["replay", str(session), "--out", str(out), "--no-progress"]) == 0

@@ -5,7 +5,6 @@ from __future__ import annotations
 import numpy as np
 import pytest
 from cagecap.core.errors import ConfigError
-from cagecap.core.rig import load_rig
 from cagecap.synth import SyntheticTake, default_actor
 from cagecap.synth.motions import GYM_JOINT_GROUPS, MOTIONS, MotionContext, gym_schedule, motion_params
 from cagecap.track.skeleton import Joint, Skeleton, axis_rotations, default_human, load_skeleton
@@ -112,9 +111,8 @@ def test_gym_exercises_every_joint_in_two_axes() -> None:
         assert {m.lstrip("lr") if m not in ("pelvis",) else m for m in moving} <= {group, "pelvis"}, (group, moving)
 
 
-def test_take_joints_follow_skeleton() -> None:
-    rig = load_rig("synthetic-8cam")
-    take = SyntheticTake(rig, motion="jumps", n_frames=300, seed=5)
+def test_take_joints_follow_skeleton(rig8) -> None:
+    take = SyntheticTake(rig8, motion="jumps", n_frames=300, seed=5)
     sk = take.actor.skeleton
     for f in (0, 137, 299):
         np.testing.assert_allclose(take.joints(f), sk.positions(take.params(f)), atol=1e-9)

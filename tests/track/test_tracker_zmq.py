@@ -5,23 +5,13 @@ from __future__ import annotations
 import time
 
 import numpy as np
-import pytest
 from cagecap.core import wire
 from cagecap.core.blobs import make_blobs
-from cagecap.core.rig import load_rig, save_rig
 from cagecap.track.service import TrackerSpec
 
-from tests.conftest import live_tracker
+from tests.conftest import RIG8, live_tracker
 
 from .conftest import walking_take
-
-
-@pytest.fixture
-def rig_file(tmp_path):
-    rig = load_rig("synthetic-8cam")
-    path = tmp_path / "rig.yaml"
-    save_rig(rig, path)
-    return path
 
 
 def _packets(take, f, cams, t_ns, skip=()):
@@ -36,11 +26,10 @@ def _packets(take, f, cams, t_ns, skip=()):
     return out
 
 
-def test_live_tracking_over_zeromq_with_a_dead_camera(rig_file, tmp_path):
+def test_live_tracking_over_zeromq_with_a_dead_camera(rig8, tmp_path):
     take = walking_take(n_frames=80, n_markers=30, seed=2)
-    rig = load_rig(rig_file)
-    cams = rig.camera_ids
-    spec = TrackerSpec(rig_path=str(rig_file), blobs_endpoint="tcp://127.0.0.1:*",
+    cams = rig8.camera_ids
+    spec = TrackerSpec(rig_path=str(RIG8), blobs_endpoint="tcp://127.0.0.1:*",
                        frames_endpoint="tcp://127.0.0.1:*", out=str(tmp_path / "out"), max_frames=80,
                        overrides={"deadline_periods": 2.0, "dead_after_frames": 5})
     with live_tracker(spec) as lt:

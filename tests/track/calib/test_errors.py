@@ -70,13 +70,12 @@ def test_extrinsics_camera_without_board(tmp_path, capsys) -> None:
 
 
 @pytest.fixture(scope="module")
-def blind_session(tmp_path_factory):
+def blind_session(rig8, tmp_path_factory):
     """A wand dance in which cam3 never sees the wand (its blobs are only reflections)."""
-    rig = load_rig("synthetic-8cam")
-    uv = observe(rig.models(), wand_motion(80, seed=2), seed=3)
+    uv = observe(rig8.models(), wand_motion(80, seed=2), seed=3)
     uv[:, 3] = np.nan
     uv[::2, 3, 0] = [100.0, 200.0]  # one stray reflection in every other frame
-    return write_observations(tmp_path_factory.mktemp("blind") / "dance", rig, uv)
+    return write_observations(tmp_path_factory.mktemp("blind") / "dance", rig8, uv)
 
 
 def test_camera_never_sees_the_wand(blind_session, tmp_path, capsys) -> None:

@@ -17,15 +17,10 @@ N_FRAMES = 400  # the bench runs 3000 frames x 12 cameras; tests keep to a few s
 
 
 @pytest.fixture(scope="module")
-def truth():
-    return load_rig("synthetic-8cam")
-
-
-@pytest.fixture(scope="module")
-def wand_run(tmp_path_factory, truth):
+def wand_run(tmp_path_factory, rig8):
     base = tmp_path_factory.mktemp("wand")
-    session, X = write_wand_session(base / "dance", truth, n_frames=N_FRAMES, seed=0, clutter_per_frame=0.3)
-    lframe = write_lframe_session(base / "lframe", truth)
+    session, X = write_wand_session(base / "dance", rig8, n_frames=N_FRAMES, seed=0, clutter_per_frame=0.3)
+    lframe = write_lframe_session(base / "lframe", rig8)
     out = base / "rig.yaml"
     rc = main(["calibrate", "wand", str(session), "--wand-mm", "500", "--middle-mm", "200", "--out", str(out),
                "--lframe", str(lframe), "--quiet"])
@@ -48,26 +43,26 @@ def test_session_holds_intrinsics_only(wand_run) -> None:
     assert (base / "dance" / "cam0" / "blobs.csv").is_file() and not (base / "dance" / "cam0" / "frames").exists()
 
 
-def test_camera_centres_and_scale_after_rigid_alignment(wand_run, truth) -> None:
+def test_camera_centres_and_scale_after_rigid_alignment(wand_run, rig8) -> None:
     rc, out, _ = wand_run
     assert rc == 0
     rig = load_rig(out)
-    est, ref = _centres(rig), _centres(truth)
+    est, ref = _centres(rig), _centres(rig8)
     # rigid (not similarity) alignment: the recovered scale must be right by itself
     R, t, _ = kabsch(est, ref)
     err = np.linalg.norm(est @ R.T + t - ref, axis=1)
     assert err.max() < 2.0, err
-    for c_est, c_ref in zip(rig.cameras, truth.cameras):
+    for c_est, c_ref in zip(rig.cameras, rig8.cameras):
         assert _angle_deg(c_est.calibration.R @ R.T @ c_ref.calibration.R.T) < 0.05
         np.testing.assert_allclose(c_est.calibration.K, c_ref.calibration.K)  # intrinsics kept
 
 
-def test_lframe_sets_origin_and_floor(wand_run, truth) -> None:
+def test_lframe_sets_origin_and_floor(wand_run, rig8) -> None:
     rig = load_rig(wand_run[1])
     # the L-frame (0.8 m x 0.6 m, 0.2 px noise) fixes the world to about 0.05 deg, i.e. a few mm at 4-5 m
-    err = np.linalg.norm(_centres(rig) - _centres(truth), axis=1)
+    err = np.linalg.norm(_centres(rig) - _centres(rig8), axis=1)
     assert err.max() < 10.0, err
-    for c_est, c_ref in zip(rig.cameras, truth.cameras):
+    for c_est, c_ref in zip(rig.cameras, rig8.cameras):
         assert _angle_deg(c_est.calibration.R @ c_ref.calibration.R.T) < 0.15
 
 
@@ -85,8 +80,8 @@ def test_wand_length_error_and_report(wand_run, capsys) -> None:
     assert (out.parent / "rig.report.png").is_file()
 
 
-def test_default_world_without_lframe(tmp_path, truth) -> None:
-    session, _ = write_wand_session(tmp_path / "dance", truth, n_frames=150, seed=4)
+def test_default_world_without_lframe(tmp_path, rig8) -> None:
+    session, _ = write_wand_session(tmp_path / "dance", rig8, n_frames=150, seed=4)
     out = tmp_path / "rig.yaml"
     assert main(["calibrate", "wand", str(session), "--wand-mm", "500", "--middle-mm", "200", "--out", str(out),
                  "--quiet", "--no-report", "--first-camera-height-mm", "2250"]) == 0
@@ -98,18 +93,18 @@ def test_default_world_without_lframe(tmp_path, truth) -> None:
     assert np.mean(C[1::2, 2]) - np.mean(C[0::2, 2]) == pytest.approx(300.0, abs=5.0)
 
 
-def test_two_marker_wand(tmp_path, truth) -> None:
-    session, _ = write_wand_session(tmp_path / "dance", truth, n_frames=300, offsets_mm=(0.0, 600.0), seed=7)
+def test_two_marker_wand(tmp_path, rig8) -> None:
+    session, _ = write_wand_session(tmp_path / "dance", rig8, n_frames=300, offsets_mm=(0.0, 600.0), seed=7)
     out = tmp_path / "rig.yaml"
     assert main(["calibrate", "wand", str(session), "--wand-mm", "600", "--markers", "2", "--out", str(out),
                  "--quiet", "--no-report"]) == 0
-    est, ref = _centres(load_rig(out)), _centres(truth)
+    est, ref = _centres(load_rig(out)), _centres(rig8)
     R, t, _ = kabsch(est, ref)
     assert np.linalg.norm(est @ R.T + t - ref, axis=1).max() < 3.0
 
 
-def test_wand_finder_identifies_markers_among_clutter(truth) -> None:
-    cam = truth.cameras[0].calibration
+def test_wand_finder_identifies_markers_among_clutter(rig8) -> None:
+    cam = rig8.cameras[0].calibration
     X = wand_motion(200, seed=3)
     uv = observe([cam], X, noise_px=0.2, seed=4)[:, 0]            # (F, 3, 2)
     rng = np.random.default_rng(5)
@@ -149,8 +144,8 @@ def test_sparsity_pattern_covers_the_jacobian() -> None:
     assert sp.sum() == 2 * N * 9                    # and nothing else
 
 
-def test_batched_projection_matches_camera_model(truth) -> None:
-    cam: CameraModel = truth.cameras[3].calibration
+def test_batched_projection_matches_camera_model(rig8) -> None:
+    cam: CameraModel = rig8.cameras[3].calibration
     X = np.random.default_rng(1).uniform(-1000, 1000, (50, 3))
     uv = project_obs(np.broadcast_to(cam.R, (50, 3, 3)), np.broadcast_to(cam.t, (50, 3)), X, cam.K,
                      np.broadcast_to(cam.dist, (50, 5)))
@@ -158,11 +153,11 @@ def test_batched_projection_matches_camera_model(truth) -> None:
 
 
 @pytest.mark.parametrize("refine", [False, True])
-def test_analytic_jacobian_matches_finite_differences(truth, refine) -> None:
+def test_analytic_jacobian_matches_finite_differences(rig8, refine) -> None:
     from cagecap.track.calib.wand_problem import N_INTR, WandProblem, frame_basis
 
     rng = np.random.default_rng(2)
-    cams = [c.calibration for c in truth.cameras[:3]]
+    cams = [c.calibration for c in rig8.cameras[:3]]
     C, G, M = 3, 4, 3
     off = np.array([-233.3, -33.3, 266.7])
     X0 = wand_motion(G, seed=1)
@@ -195,15 +190,15 @@ def test_analytic_jacobian_matches_finite_differences(truth, refine) -> None:
     assert np.max(np.abs(J - J_fd) / scale) < 1e-5
 
 
-def test_refine_intrinsics_recovers_a_wrong_focal_length(tmp_path, truth) -> None:
+def test_refine_intrinsics_recovers_a_wrong_focal_length(tmp_path, rig8) -> None:
     from dataclasses import replace
 
     from cagecap.synth.wand import write_observations
 
     X = wand_motion(250, seed=11)
-    uv = observe(truth.models(), X, noise_px=0.2, seed=12)
+    uv = observe(rig8.models(), X, noise_px=0.2, seed=12)
     wrong = []
-    for i, c in enumerate(truth.cameras):
+    for i, c in enumerate(rig8.cameras):
         cal = c.calibration
         K = cal.K.copy()
         if i % 3 == 1:  # every third camera starts 1 % off in focal length and 4 px off in cx
@@ -211,16 +206,16 @@ def test_refine_intrinsics_recovers_a_wrong_focal_length(tmp_path, truth) -> Non
             K[1, 1] *= 1.01
             K[0, 2] += 4.0
         wrong.append(replace(c, calibration=CameraModel(K=K, dist=cal.dist, image_size=cal.image_size)))
-    session = write_observations(tmp_path / "dance", truth.with_cameras(wrong), uv)
+    session = write_observations(tmp_path / "dance", rig8.with_cameras(wrong), uv)
     out = tmp_path / "rig.yaml"
     assert main(["calibrate", "wand", str(session), "--wand-mm", "500", "--middle-mm", "200", "--out", str(out),
                  "--quiet", "--no-report", "--refine-intrinsics"]) == 0
     rig = load_rig(out)
-    for c_est, c_ref in zip(rig.cameras, truth.cameras):
+    for c_est, c_ref in zip(rig.cameras, rig8.cameras):
         K, K_ref = c_est.calibration.K, c_ref.calibration.K
         assert abs(K[0, 0] / K_ref[0, 0] - 1) < 0.002
         assert abs(K[0, 2] - K_ref[0, 2]) < 1.5 and abs(K[1, 2] - K_ref[1, 2]) < 1.5
-    est, ref = _centres(rig), _centres(truth)
+    est, ref = _centres(rig), _centres(rig8)
     R, t, _ = kabsch(est, ref)
     assert np.linalg.norm(est @ R.T + t - ref, axis=1).max() < 5.0
 
@@ -250,34 +245,34 @@ def _render_floor_board(cam: CameraModel, cols: int = 9, rows: int = 6, sq: floa
     return img
 
 
-def test_floor_board_sets_the_world(tmp_path, truth) -> None:
+def test_floor_board_sets_the_world(tmp_path, rig8) -> None:
     import cv2
 
-    session, _ = write_wand_session(tmp_path / "dance", truth, n_frames=150, seed=21)
+    session, _ = write_wand_session(tmp_path / "dance", rig8, n_frames=150, seed=21)
     argv = ["calibrate", "wand", str(session), "--wand-mm", "500", "--middle-mm", "200", "--out",
             str(tmp_path / "rig.yaml"), "--quiet", "--no-report", "--floor-board", "chessboard:9x6:120"]
     for i in (0, 3, 6):
         path = tmp_path / f"floor{i}.png"
-        cv2.imwrite(str(path), _render_floor_board(truth.cameras[i].calibration))
+        cv2.imwrite(str(path), _render_floor_board(rig8.cameras[i].calibration))
         argv += ["--floor-image", f"cam{i}={path}"]
     assert main(argv) == 0
     rig = load_rig(tmp_path / "rig.yaml")
     assert "world: floor board chessboard:9x6:120 seen by 3 camera(s)" in (tmp_path / "rig.yaml").read_text()
     # three single board views (0.01-0.03 deg, ~1 mm each) fix the world: a few mm at 4-5 m
-    err = np.linalg.norm(_centres(rig) - _centres(truth), axis=1)
+    err = np.linalg.norm(_centres(rig) - _centres(rig8), axis=1)
     assert err.max() < 10.0, err
-    for c_est, c_ref in zip(rig.cameras, truth.cameras):
+    for c_est, c_ref in zip(rig.cameras, rig8.cameras):
         assert _angle_deg(c_est.calibration.R @ c_ref.calibration.R.T) < 0.1
 
 
-def test_blobs_are_detected_when_the_session_has_only_images(tmp_path, truth) -> None:
+def test_blobs_are_detected_when_the_session_has_only_images(tmp_path, rig8) -> None:
     import cv2
     from cagecap.core.session import frame_name
     from cagecap.synth.wand import write_observations
 
     F = 40
-    uv = observe(truth.models(), wand_motion(F, seed=3), noise_px=0.0, seed=1)
-    session = write_observations(tmp_path / "dance", truth, uv)
+    uv = observe(rig8.models(), wand_motion(F, seed=3), noise_px=0.0, seed=1)
+    session = write_observations(tmp_path / "dance", rig8, uv)
     # cam0 keeps only images (Gaussian spots, sigma 1.5 px, at the projections): its blobs must be detected
     (session / "cam0" / "blobs.csv").unlink()
     (session / "cam0" / "frames").mkdir()
@@ -293,17 +288,17 @@ def test_blobs_are_detected_when_the_session_has_only_images(tmp_path, truth) ->
                  "--out", str(out), "--quiet", "--no-report"]) == 0
     rows = [ln for ln in out.read_text().splitlines() if ln.startswith("# cam0:")]
     assert float(rows[0].split("RMS ")[1].split(" px")[0]) < 0.1  # detected centroids of noise-free spots
-    est, ref = _centres(load_rig(out)), _centres(truth)
+    est, ref = _centres(load_rig(out)), _centres(rig8)
     R, t, _ = kabsch(est, ref)
     assert np.linalg.norm(est @ R.T + t - ref, axis=1).max() < 2.0
 
 
-def test_camera_that_saw_little_is_flagged(tmp_path, truth) -> None:
+def test_camera_that_saw_little_is_flagged(tmp_path, rig8) -> None:
     from cagecap.synth.wand import write_observations
 
-    uv = observe(truth.models(), wand_motion(250, seed=31), seed=32)
+    uv = observe(rig8.models(), wand_motion(250, seed=31), seed=32)
     uv[60:, 5] = np.nan  # cam5 only sees the start of the dance
-    session = write_observations(tmp_path / "dance", truth, uv)
+    session = write_observations(tmp_path / "dance", rig8, uv)
     out = tmp_path / "rig.yaml"
     assert main(["calibrate", "wand", str(session), "--wand-mm", "500", "--middle-mm", "200", "--out", str(out),
                  "--quiet", "--max-frames", "200"]) == 0
@@ -313,6 +308,6 @@ def test_camera_that_saw_little_is_flagged(tmp_path, truth) -> None:
     seen = re.search(r"FLAG: saw the whole wand in only (\d+) frames", rows["cam5"])
     assert seen and 40 <= int(seen.group(1)) <= 60  # 60 of 250 frames, thinned to 200 by --max-frames
     assert not any("FLAG" in r for k, r in rows.items() if k != "cam5")
-    est, ref = _centres(load_rig(out)), _centres(truth)
+    est, ref = _centres(load_rig(out)), _centres(rig8)
     R, t, _ = kabsch(est, ref)
     assert np.linalg.norm(est @ R.T + t - ref, axis=1).max() < 3.0

@@ -7,11 +7,9 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from cagecap.core.rig import load_rig
 from cagecap.synth import SyntheticTake
 
 HERE = Path(__file__).resolve().parent
-RIG = HERE.parents[2] / "rig_configs" / "synthetic-8cam.yaml"
 GYM_FRAMES = 1200  # 12 exercises of 1 s at 100 fps
 NOISE_MM = 0.5
 
@@ -20,13 +18,8 @@ if str(HERE) not in sys.path:  # the truth-derived tracker stand-in (sim.py) sit
 
 
 @pytest.fixture(scope="session")
-def rig():
-    return load_rig(RIG)
-
-
-@pytest.fixture(scope="session")
-def gym(rig):
-    take = SyntheticTake(rig, motion="gym", n_frames=GYM_FRAMES, seed=0, gym_exercise_s=GYM_FRAMES / 1200.0)
+def gym(rig8):
+    take = SyntheticTake(rig8, motion="gym", n_frames=GYM_FRAMES, seed=0, gym_exercise_s=GYM_FRAMES / 1200.0)
     X = take.range_arrays("markers", 0, GYM_FRAMES)
     J = take.range_arrays("joints", 0, GYM_FRAMES)
     Xn = X + np.random.default_rng(1).normal(0.0, NOISE_MM, X.shape)

@@ -31,11 +31,11 @@ def model_file(built_model, tmp_path_factory):
 
 
 @pytest.mark.parametrize("motion", ["walk", "jumps"])
-def test_model_aided_tracking_misses_fewer_and_labels_right(rig, model_file, tmp_path, motion):
+def test_model_aided_tracking_misses_fewer_and_labels_right(rig8, model_file, tmp_path, motion):
     from evaluate import score
     from offline import run_offline
 
-    sess = _session(rig, motion, tmp_path / "session")
+    sess = _session(rig8, motion, tmp_path / "session")
     truth = load_truth(sess)
     run_offline(sess, tmp_path / "plain")
     if motion == "walk":  # the real thing: `cagecap replay --model` (worker processes, ZeroMQ)

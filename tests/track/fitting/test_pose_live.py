@@ -6,19 +6,17 @@ import time
 
 import numpy as np
 from cagecap.core import wire
-from cagecap.core.rig import save_rig
 from cagecap.synth import SyntheticTake
 from cagecap.track.service import TrackerSpec
 
-from tests.conftest import live_tracker
+from tests.conftest import RIG8, live_tracker
 
 FRAMES = 60
 
 
-def test_tracker_publishes_the_fitted_pose(rig, tmp_path):
-    take = SyntheticTake(rig, motion="walk", n_frames=FRAMES, seed=3)
-    rig_path = tmp_path / "rig.yaml"
-    save_rig(rig, rig_path)
+def test_tracker_publishes_the_fitted_pose(rig8, tmp_path):
+    take = SyntheticTake(rig8, motion="walk", n_frames=FRAMES, seed=3)
+    rig_path = RIG8
     model = tmp_path / "actor.yaml"
     take.actor.save(model)              # the synthetic actor's own model (truth/actor.yaml)
     spec = TrackerSpec(rig_path=str(rig_path), blobs_endpoint="tcp://127.0.0.1:*",

@@ -9,13 +9,13 @@ from cagecap.synth import SyntheticTake, load_truth, write_session
 FRAMES = 1200  # 12 exercises of 1 s at 100 fps: fast swings, the tracker loses and swaps markers
 
 
-def test_model_build_from_a_real_replay_within_10mm(rig, tmp_path):
+def test_model_build_from_a_real_replay_within_10mm(rig8, tmp_path):
     from cagecap.server.cli import main
     from cagecap.track.fitting import load_model
     from cagecap.track.fitting.build import BuildConfig, build_model
     from cagecap.track.model_cli import load_trajectories
 
-    take = SyntheticTake(rig, motion="gym", n_frames=FRAMES, seed=0, gym_exercise_s=1.0)
+    take = SyntheticTake(rig8, motion="gym", n_frames=FRAMES, seed=0, gym_exercise_s=1.0)
     sess = write_session(take, tmp_path / "gym", images=False, blobs=True)
     out = tmp_path / "result"
     assert main(["replay", str(sess), "--out", str(out), "--blobs", "--no-progress"]) == 0
