@@ -9,7 +9,11 @@ a SUB in this process receives every Frame3D.  Printed: "frame available at the 
 worker -> published" per frame after the warm-up (the bar), the tracker's own report (all frames),
 and "due time -> received by a subscriber" (includes the senders' wake-up lateness).
 
-Run: python bench/e2e_latency.py [--frames 1000]
+With ``--curve N`` the same take runs N times plain and N times over CURVE (core.curve: the
+tracker's sockets CURVE servers with their ZAP handler, each sender a CURVE client with a worker
+key), interleaved so that the shared machine's load hits both alike; printed: medians and ratios.
+
+Run: python bench/e2e_latency.py [--frames 1000] [--curve 3]
 """
 
 from __future__ import annotations
@@ -44,8 +48,8 @@ def _dlt_floor_ms() -> float:
     return dlt_floor_ms()
 
 
-def _sender(cam: str, path: str, endpoint: str, t0_ns: int, fps: float, first: int) -> None:
-    from cagecap.core import wire
+def _sender(cam: str, path: str, endpoint: str, t0_ns: int, fps: float, first: int, keys: str | None = None) -> None:
+    from cagecap.core import curve, wire
 
     data = np.load(path)
     counts, blobs = data["counts"], data["blobs"]
@@ -53,6 +57,8 @@ def _sender(cam: str, path: str, endpoint: str, t0_ns: int, fps: float, first: i
     ctx = zmq.Context()
     push = ctx.socket(zmq.PUSH)
     push.setsockopt(zmq.LINGER, 2000)
+    if keys:
+        curve.CurveKeys.load(keys).client_socket(push)
     push.connect(endpoint)
     period = 1e9 / fps
     avails = np.zeros(counts.size, np.int64)
@@ -79,15 +85,18 @@ def main() -> int:
     ap = argparse.ArgumentParser()
     ap.add_argument("--frames", type=int, default=1000)
     ap.add_argument("--warmup", type=int, default=100)
+    ap.add_argument("--curve", type=int, default=0, metavar="N",
+                    help="compare plain and CURVE: N interleaved runs of each")
+    ap.add_argument("--fps", type=float, default=None,
+                    help="send rate (default: the rig's 100 Hz; lower it when the machine is too loaded to keep up)")
     args = ap.parse_args()
+    from cagecap.core import curve
     from cagecap.core.rig import load_rig, resolve_rig_path
     from cagecap.synth import SyntheticTake
-    from cagecap.track.service import TrackerSpec, run_tracker
 
     floor_ms = _dlt_floor_ms()
     rig_path = str(resolve_rig_path("synthetic-8cam"))
     rig = load_rig(rig_path)
-    fps = float(rig.fps)
     take = SyntheticTake(rig, motion="walk", n_frames=args.frames, seed=0, static_reflections=2)
     tmp = Path(tempfile.mkdtemp(prefix="cagecap-e2e-"))
     files = {}
@@ -95,34 +104,81 @@ def main() -> int:
         per = [take.blobs(c, int(f), noise_px=0.1) for f in take.frames]
         files[cam] = str(tmp / f"{cam}.npz")
         np.savez(files[cam], counts=np.array([b.size for b in per]), blobs=np.concatenate(per))
-    first = int(take.frames[0])
+    if not args.curve:
+        res = run_once(args, rig_path, take, files, tmp / "out", None)
+        _print(res, args, floor_ms)
+        return 0
+    keys = tmp / "keys"
+    curve.init_keys(keys)
+    curve.add_worker(keys, "bench", take.camera_ids)
+    runs: dict[str, list[dict]] = {"plain": [], "curve": []}
+    for r in range(args.curve):
+        for name in ("plain", "curve") if r % 2 == 0 else ("curve", "plain"):
+            res = run_once(args, rig_path, take, files, tmp / f"out-{name}-{r}", str(keys) if name == "curve" else None)
+            runs[name].append(res)
+            e2e = res["e2e"]
+            print(f"  round {r + 1} {name:5s}: {res['published']} frames published, frame at last worker -> published "
+                  f"p50 {np.percentile(e2e, 50):.2f} ms, p99 {np.percentile(e2e, 99):.2f} ms", flush=True)
+    med = {k: {q: float(np.median([np.percentile(x["e2e"], q) for x in v])) for q in (50, 99)} for k, v in runs.items()}
+    p, c = med["plain"], med["curve"]
+    print(f"{args.curve} interleaved rounds of {args.frames} frames at {args.fps or rig.fps:g} Hz each (medians over "
+          "rounds; the machine may be "
+          f"shared; DLT floor {floor_ms:.3f} ms before, {_dlt_floor_ms():.3f} ms after, 0.11 ms quiet):")
+    print(f"  plain: frame at the last worker -> published p50 {p[50]:.2f} ms, p99 {p[99]:.2f} ms")
+    print(f"  CURVE: frame at the last worker -> published p50 {c[50]:.2f} ms, p99 {c[99]:.2f} ms")
+    print(f"  ratio CURVE/plain: p50 x{c[50] / p[50]:.3f}, p99 x{c[99] / p[99]:.3f} (bar: within 10 %, x1.10)")
+    return 0
+
+
+def _tracker(spec: object, ready: object) -> None:
+    from cagecap.track.service import run_tracker
+
+    run_tracker(spec, on_ready=lambda svc: ready.set())  # type: ignore[arg-type, attr-defined]
+
+
+def run_once(args: argparse.Namespace, rig_path: str, take: object, files: dict[str, str], out: Path,
+             keys: str | None) -> dict:
+    """One run of the take through a fresh tracker process; with ``keys`` (a server key folder with a
+    worker ``bench``) every socket speaks CURVE."""
+    from cagecap.core import curve, wire
+    from cagecap.core.rig import load_rig
+    from cagecap.track.service import TrackerSpec
+
+    cams = list(files)
+    fps = float(args.fps or load_rig(rig_path).fps)
+    first = int(take.frames[0])  # type: ignore[attr-defined]
     blobs_ep, frames_ep = f"tcp://127.0.0.1:{_port()}", f"tcp://127.0.0.1:{_port()}"
     spawn = mp.get_context("spawn")
     spec = TrackerSpec(rig_path=rig_path, blobs_endpoint=blobs_ep, frames_endpoint=frames_ep,
-                       out=str(tmp / "out"), seconds=args.frames / fps + 30, idle_exit_s=1.5)
-    tracker = spawn.Process(target=run_tracker, args=(spec,), name="tracker")
+                       out=str(out), seconds=args.frames / fps + 30, idle_exit_s=1.5, keys=keys)
+    ready = spawn.Event()
+    tracker = spawn.Process(target=_tracker, args=(spec, ready), name="tracker")
     tracker.start()
     ctx = zmq.Context()
     sub = ctx.socket(zmq.SUB)
     sub.setsockopt(zmq.LINGER, 0)
     sub.setsockopt(zmq.SUBSCRIBE, b"frame3d")
+    if keys:  # a subscriber with the server's own key (admitted)
+        curve.CurveKeys.load(keys).client_socket(sub)
     sub.connect(frames_ep)
-    time.sleep(3.0)  # tracker start-up and the slow joiner
+    # on a loaded machine the tracker's start-up (imports) takes seconds: never time it
+    if not ready.wait(120):
+        raise SystemExit("the tracker did not start within 120 s")
+    time.sleep(1.0)  # the slow joiner
     t0 = time.time_ns() + int(4e9)  # senders start together, after their own start-up
-    senders = [spawn.Process(target=_sender, args=(cam, files[cam], blobs_ep, t0, fps, first), name=f"send-{cam}")
-               for cam in take.camera_ids]
+    worker_keys = str(Path(keys) / curve.WORKERS_DIR / "bench") if keys else None
+    senders = [spawn.Process(target=_sender, args=(cam, files[cam], blobs_ep, t0, fps, first, worker_keys),
+                             name=f"send-{cam}") for cam in cams]
     for p in senders:
         p.start()
-    from cagecap.core import wire
-
     lat: dict[int, float] = {}
     published: dict[int, int] = {}
     complete = 0
     deadline = time.time() + 4 + args.frames / fps + 20
     while time.time() < deadline and len(lat) < args.frames:
         if not sub.poll(500):
-            if all(not p.is_alive() for p in senders) and time.time_ns() > t0 + args.frames * 1e9 / fps + 2e9:
-                break
+            if all(not p.is_alive() for p in senders) and not tracker.is_alive():
+                break  # the tracker exits once idle (idle_exit_s): everything it had is published
             continue
         recv = time.time_ns()
         msg = wire.decode(sub.recv_multipart())
@@ -130,7 +186,7 @@ def main() -> int:
             k = msg.frame - first
             lat[k] = (recv - (t0 + k * 1e9 / fps)) / 1e6
             published[k] = msg.published_ns
-            complete += msg.cameras_reported == len(take.camera_ids)
+            complete += msg.cameras_reported == len(cams)
     for p in senders:
         p.join(10)
     tracker.join(60)
@@ -140,15 +196,21 @@ def main() -> int:
     ctx.term()
     keep = np.array([v for k, v in lat.items() if k >= args.warmup])
     # frame available at its last worker (the frame cannot be complete before) -> published
-    avail = np.max([np.load(files[c] + ".avail.npy") for c in take.camera_ids], axis=0)
+    avail = np.max([np.load(files[c] + ".avail.npy") for c in cams], axis=0)
     e2e = np.array([(published[k] - avail[k]) / 1e6 for k in sorted(published) if k >= args.warmup])
-    report = json.loads((tmp / "out" / "report.json").read_text()) if (tmp / "out" / "report.json").is_file() else {}
+    report = json.loads((out / "report.json").read_text()) if (out / "report.json").is_file() else {}
+    return {"e2e": e2e, "keep": keep, "published": len(lat), "complete": complete, "report": report,
+            "n_cams": len(cams)}
+
+
+def _print(res: dict, args: argparse.Namespace, floor_ms: float) -> None:
+    e2e, keep, report = res["e2e"], res["keep"], res["report"]
     t = report.get("timings_ms", {})
     host = t.get("frame_at_host_to_published", {})
     proc = t.get("reconstruct_track", {})
     cpu = t.get("reconstruct_track_cpu", {})
-    print(f"load average: {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores; {len(lat)} of {args.frames} frames "
-          f"published, {complete} with all 8 cameras")
+    print(f"load average: {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores; {res['published']} of {args.frames} "
+          f"frames published, {res['complete']} with all {res['n_cams']} cameras")
     print(f"tracker report (all frames, start-up included): frame at host -> published p50 "
           f"{host.get('p50', float('nan')):.2f} ms, p99 {host.get('p99', float('nan')):.2f} ms; reconstruct+track p50 "
           f"{proc.get('p50', float('nan')):.2f} ms, p99 {proc.get('p99', float('nan')):.2f} ms wall, "
@@ -162,7 +224,6 @@ def main() -> int:
     if keep.size:
         print(f"subscriber: due time -> received p50 {np.percentile(keep, 50):.2f} ms, "
               f"p99 {np.percentile(keep, 99):.2f} ms, max {keep.max():.2f} ms (after {args.warmup} warm-up frames)")
-    return 0
 
 
 if __name__ == "__main__":

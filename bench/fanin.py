@@ -3,7 +3,10 @@
 Each sender is its own process (like capture workers) and stamps ``sent_ns`` just before
 ``send_multipart``; the receiver decodes every packet with the real wire code and records
 receive - sent latency.  Baseline in the same run: one sender of raw bytes of the same size,
-no encode/decode.  Usage: python bench/fanin.py [--senders 8] [--fps 120] [--seconds 5] [--blobs 30]
+no encode/decode.  With ``--curve N`` the fan-in runs N times plain and N times with CURVE
+(core.curve: the receiver a CURVE server with its ZAP handler, each sender a CURVE client with a
+worker key), interleaved so that the shared machine's load hits both alike, and prints the
+ratios.  Usage: python bench/fanin.py [--senders 8] [--fps 120] [--seconds 5] [--blobs 30] [--curve 3]
 """
 
 from __future__ import annotations
@@ -11,6 +14,7 @@ from __future__ import annotations
 import argparse
 import multiprocessing as mp
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -19,15 +23,18 @@ sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != Path(__file__)
 
 import numpy as np  # noqa: E402
 import zmq  # noqa: E402
-from cagecap.core import wire  # noqa: E402
+from cagecap.core import curve, wire  # noqa: E402
 from cagecap.core.blobs import make_blobs  # noqa: E402
 
 
-def sender(endpoint: str, cam: str, fps: float, seconds: float, n_blobs: int, raw: bool) -> None:
+def sender(endpoint: str, cam: str, fps: float, seconds: float, n_blobs: int, raw: bool,
+           keys: str | None = None) -> None:
     ctx = zmq.Context()
     push = ctx.socket(zmq.PUSH)
     push.setsockopt(zmq.LINGER, 1000)
     push.setsockopt(zmq.SNDHWM, 1000)
+    if keys:
+        curve.CurveKeys.load(keys).client_socket(push)
     push.connect(endpoint)
     rng = np.random.default_rng(0)
     blobs = make_blobs(rng.uniform(0, 1280, n_blobs), rng.uniform(0, 1024, n_blobs), area=np.full(n_blobs, 12.0))
@@ -56,13 +63,20 @@ def sender(endpoint: str, cam: str, fps: float, seconds: float, n_blobs: int, ra
     ctx.term()
 
 
-def run(senders: int, fps: float, seconds: float, n_blobs: int, raw: bool) -> dict:
+def run(senders: int, fps: float, seconds: float, n_blobs: int, raw: bool, keys_dir: str | None = None) -> dict:
+    """One fan-in; with ``keys_dir`` (a server key folder with a worker ``bench``) over CURVE."""
     ctx = zmq.Context()
+    keys = curve.CurveKeys.load(keys_dir) if keys_dir else None
+    zap = keys.zap(ctx) if keys is not None else None
     pull = ctx.socket(zmq.PULL)
     pull.setsockopt(zmq.LINGER, 0)
+    if keys is not None:
+        keys.server_socket(pull)
     port = pull.bind_to_random_port("tcp://127.0.0.1")
     mpc = mp.get_context("spawn")
-    procs = [mpc.Process(target=sender, args=(f"tcp://127.0.0.1:{port}", f"cam{i}", fps, seconds, n_blobs, raw))
+    worker_keys = f"{keys_dir}/{curve.WORKERS_DIR}/bench" if keys_dir else None
+    procs = [mpc.Process(target=sender, args=(f"tcp://127.0.0.1:{port}", f"cam{i}", fps, seconds, n_blobs, raw,
+                                              worker_keys))
              for i in range(senders)]
     for p in procs:
         p.start()
@@ -70,6 +84,7 @@ def run(senders: int, fps: float, seconds: float, n_blobs: int, raw: bool) -> di
     done = 0
     dropped = 0
     decode = wire.SafeDecoder()
+    warmup = int(fps * 0.5)  # the first half second of each sender (CURVE or TCP handshakes) is not timed
     cpu0 = time.process_time()
     while done < senders and pull.poll(20000):
         frames = pull.recv_multipart(copy=False)
@@ -83,12 +98,14 @@ def run(senders: int, fps: float, seconds: float, n_blobs: int, raw: bool) -> di
             lat.append(now - int.from_bytes(bytes(frames[1].buffer), "little"))
         else:
             msg = decode(frames)
-            if isinstance(msg, wire.BlobPacket):
+            if isinstance(msg, wire.BlobPacket) and msg.frame >= warmup:  # steady state: after connecting
                 lat.append(now - msg.sent_ns)
     cpu = time.process_time() - cpu0
     for p in procs:
         p.join(10)
     pull.close(0)
+    if zap is not None:
+        zap.close()
     ctx.term()
     a = np.array(lat) / 1e6
     return {"received": a.size, "expected": int(senders * fps * seconds), "dropped": dropped,
@@ -102,7 +119,12 @@ def main() -> None:
     ap.add_argument("--fps", type=float, default=120.0)
     ap.add_argument("--seconds", type=float, default=5.0)
     ap.add_argument("--blobs", type=int, default=30)
+    ap.add_argument("--curve", type=int, default=0, metavar="N",
+                    help="compare plain and CURVE: N interleaved runs of each (--seconds each)")
     a = ap.parse_args()
+    if a.curve:
+        compare_curve(a.senders, a.fps, a.seconds, a.blobs, a.curve)
+        return
     base = run(1, a.fps, min(a.seconds, 3.0), a.blobs, raw=True)
     res = run(a.senders, a.fps, a.seconds, a.blobs, raw=False)
     print(f"baseline: 1 raw sender x {a.fps:g} Hz: p50 {base['p50_ms']:.3f} ms, p99 {base['p99_ms']:.3f} ms")
@@ -112,6 +134,31 @@ def main() -> None:
     print(f"  send->receive latency p50 {res['p50_ms']:.3f} ms, p99 {res['p99_ms']:.3f} ms, max {res['max_ms']:.2f} ms"
           f"  (x{res['p50_ms'] / base['p50_ms']:.2f} / x{res['p99_ms'] / base['p99_ms']:.2f} the baseline)")
     print(f"  receiver CPU {res['receiver_cpu_pct']:.1f} % of one core for {a.senders * a.fps:g} packets/s")
+
+
+def compare_curve(senders: int, fps: float, seconds: float, n_blobs: int, rounds: int) -> None:
+    """Plain and CURVE fan-ins interleaved (plain, curve, plain, ...): medians and their ratios."""
+    with tempfile.TemporaryDirectory() as d:
+        curve.init_keys(d)
+        curve.add_worker(d, "bench", [f"cam{i}" for i in range(senders)])
+        runs: dict[str, list[dict]] = {"plain": [], "curve": []}
+        for r in range(rounds):
+            for name in ("plain", "curve") if r % 2 == 0 else ("curve", "plain"):
+                res = run(senders, fps, seconds, n_blobs, raw=False, keys_dir=d if name == "curve" else None)
+                runs[name].append(res)
+                print(f"  round {r + 1} {name:5s}: received {res['received']}/{res['expected']}, p50 "
+                      f"{res['p50_ms']:.3f} ms, p99 {res['p99_ms']:.3f} ms, "
+                      f"receiver CPU {res['receiver_cpu_pct']:.1f} %", flush=True)
+    med = {k: {m: float(np.median([x[m] for x in v])) for m in ("p50_ms", "p99_ms", "receiver_cpu_pct", "received")}
+           for k, v in runs.items()}
+    p, c = med["plain"], med["curve"]
+    print(f"fan-in {senders} x {fps:g} Hz, {n_blobs} blobs, {rounds} interleaved rounds of {seconds:g} s each "
+          "(medians; the machine may be shared):")
+    print(f"  plain: p50 {p['p50_ms']:.3f} ms, p99 {p['p99_ms']:.3f} ms, receiver CPU {p['receiver_cpu_pct']:.1f} %")
+    print(f"  CURVE: p50 {c['p50_ms']:.3f} ms, p99 {c['p99_ms']:.3f} ms, receiver CPU {c['receiver_cpu_pct']:.1f} %")
+    print(f"  ratio CURVE/plain: p50 x{c['p50_ms'] / p['p50_ms']:.2f}, p99 x{c['p99_ms'] / p['p99_ms']:.2f}, "
+          f"receiver CPU x{c['receiver_cpu_pct'] / max(p['receiver_cpu_pct'], 1e-9):.2f}, "
+          f"received x{c['received'] / max(p['received'], 1):.3f}")
 
 
 if __name__ == "__main__":
