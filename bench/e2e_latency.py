@@ -27,6 +27,7 @@ import sys
 import tempfile
 import time
 from pathlib import Path
+from typing import Any
 
 HERE = Path(__file__).resolve().parent
 sys.path[0] = str(HERE.parent)  # the repository: bench.floors
@@ -48,7 +49,7 @@ def _dlt_floor_ms() -> float:
     return dlt_floor_ms()
 
 
-def _sender(cam: str, path: str, endpoint: str, t0_ns: int, fps: float, first: int, keys: str | None = None) -> None:
+def _sender(cam: str, path: str, endpoint: str, start: Any, fps: float, first: int, keys: str | None = None) -> None:
     from cagecap.core import curve, wire
 
     data = np.load(path)
@@ -60,6 +61,11 @@ def _sender(cam: str, path: str, endpoint: str, t0_ns: int, fps: float, first: i
     if keys:
         curve.CurveKeys.load(keys).client_socket(push)
     push.connect(endpoint)
+    # started (imports, data, connection) -> wait for the common start time, set once all are ready
+    ready, go, t0_value = start
+    ready.release()
+    go.wait()
+    t0_ns = int(t0_value.value)
     period = 1e9 / fps
     avails = np.zeros(counts.size, np.int64)
     for k in range(counts.size):
@@ -165,12 +171,17 @@ def run_once(args: argparse.Namespace, rig_path: str, take: object, files: dict[
     if not ready.wait(120):
         raise SystemExit("the tracker did not start within 120 s")
     time.sleep(1.0)  # the slow joiner
-    t0 = time.time_ns() + int(4e9)  # senders start together, after their own start-up
     worker_keys = str(Path(keys) / curve.WORKERS_DIR / "bench") if keys else None
-    senders = [spawn.Process(target=_sender, args=(cam, files[cam], blobs_ep, t0, fps, first, worker_keys),
+    start = (spawn.Semaphore(0), spawn.Event(), spawn.Value("q", 0))
+    senders = [spawn.Process(target=_sender, args=(cam, files[cam], blobs_ep, start, fps, first, worker_keys),
                              name=f"send-{cam}") for cam in cams]
     for p in senders:
         p.start()
+    for _ in senders:  # every sender up (on a loaded machine a spawn takes seconds), then a common start
+        start[0].acquire()
+    t0 = time.time_ns() + int(0.5e9)
+    start[2].value = t0
+    start[1].set()
     lat: dict[int, float] = {}
     published: dict[int, int] = {}
     complete = 0
