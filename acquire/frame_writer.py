@@ -62,6 +62,9 @@ class AsyncRecorder(Closing):
             except SessionError as exc:  # e.g. disk full: keep what was written, refuse the rest
                 self.error = str(exc)
                 return
+            except Exception as exc:  # noqa: BLE001 -- never end silently: the worker reports why
+                self.error = f"recording failed: {type(exc).__name__}: {exc}"
+                return
 
     def close(self) -> None:
         """Write everything queued, then close the files."""

@@ -17,9 +17,7 @@ Processes are spawned (not forked): harvesters and ZeroMQ contexts must not cros
 
 from __future__ import annotations
 
-import json
 import multiprocessing as mp
-import os
 import sys
 import threading
 import time
@@ -32,6 +30,7 @@ from cagecap.acquire.trigger import TriggerSpec, run_trigger
 from cagecap.acquire.worker import RecordSpec, WorkerSpec, run_worker
 from cagecap.core import wire
 from cagecap.core.errors import AcquisitionError, CagecapError, SessionError
+from cagecap.core.recovery import reserve_capture_report, write_capture_report
 from cagecap.core.rig import load_rig, save_rig
 from cagecap.core.session import SessionWriter
 
@@ -57,6 +56,7 @@ class CameraResult:
     drops: dict[str, int] = field(default_factory=dict)
     exit_code: int | None = None
     error: str = ""
+    account: dict[str, Any] = field(default_factory=dict)  # capture.json's: triggered, recorded, drops by cause
 
 
 def worker_main(spec: WorkerSpec) -> None:
@@ -106,6 +106,7 @@ def run_record(job: RecordJob, on_event: Any = None) -> dict[str, CameraResult]:
     say = on_event or (lambda msg: None)
     out = Path(job.out)
     SessionWriter(out, rig, cams, write_images=job.images, write_blobs=job.blobs, overwrite=job.overwrite).close()
+    reserve_capture_report(out, rig.sync.mode, cams, "cagecap record")
     rig_file = out / "rig.yaml"  # the workers read the rig as recorded (with any override applied)
     save_rig(rig, rig_file)
     ctx = zmq.Context()
@@ -177,11 +178,12 @@ def run_record(job: RecordJob, on_event: Any = None) -> dict[str, CameraResult]:
         r = results[c]
         r.exit_code = p.exitcode
         if c in latest:
-            r.frames, r.drops, r.error = latest[c].frames, dict(latest[c].drops), latest[c].error
+            r.frames, r.drops = latest[c].frames, dict(latest[c].drops)
+            r.error = latest[c].error or latest[c].recording_error
             if trig_thread is not None and r.frames + sum(r.drops.values()) < n_trig:
                 # triggers the worker never heard of, after its last received one: lost on the network
                 r.drops["network"] = r.drops.get("network", 0) + n_trig - r.frames - sum(r.drops.values())
-    _write_capture_report(out, rig.sync.mode, n_trig if trig_thread is not None else None, results)
+    _write_capture_report(out, rig.sync.mode, n_trig if trig_thread is not None else None, results, latest)
     failed = [r for r in results.values() if r.exit_code not in (0,) or r.error]
     if failed:
         lines = [f"{r.camera_id}: exit {r.exit_code}; {r.error or 'see its messages above'}" for r in failed]
@@ -191,20 +193,24 @@ def run_record(job: RecordJob, on_event: Any = None) -> dict[str, CameraResult]:
     return results
 
 
-def _write_capture_report(out: Path, sync_mode: str, triggers: int | None, results: dict[str, CameraResult]) -> None:
-    """SESSION/capture.json: how the take went per camera (frames, drops by cause, exit code).
+def _write_capture_report(out: Path, sync_mode: str, triggers: int | None, results: dict[str, CameraResult],
+                          latest: dict[str, wire.WorkerStats]) -> None:
+    """SESSION/capture.json (core.recovery): per camera triggered, recorded, drops by cause from the
+    session folder itself, next to what each worker said (frames, drops, exit code, error).
 
-    Not part of the fixed session format (readers ignore it); written atomically, also when a camera failed.
+    Not part of the fixed session format (readers ignore it); written also when a camera failed.
     """
-    report = {"format": "cagecap.capture", "version": 1, "sync": sync_mode, "triggers": triggers,
-              "cameras": {c: {"frames": r.frames, "drops": r.drops, "exit_code": r.exit_code, "error": r.error}
-                          for c, r in results.items()}}
-    tmp = out / "capture.json.tmp"
+    workers = {c: {"frames": r.frames, "stream_drops": r.drops, "exit_code": r.exit_code, "error": r.error}
+               for c, r in results.items()}
+    problems = {c: s.recording_error for c, s in latest.items() if s.recording_error}
     try:
-        tmp.write_text(json.dumps(report, indent=2) + "\n")
-        os.replace(tmp, out / "capture.json")
-    except OSError as exc:  # a full disk must not hide the recording's own error
+        report = write_capture_report(out, sync_mode, list(results), workers, problems, "cagecap record",
+                                      first=0 if triggers else None, last=triggers - 1 if triggers else None)
+    except (OSError, CagecapError) as exc:  # a full disk must not hide the recording's own error
         print(f"cagecap record: cannot write {out / 'capture.json'}: {exc}", file=sys.stderr)
+        return
+    for c, r in results.items():
+        r.account = dict(report["cameras"][c])
 
 
 def _bind_random(sock: zmq.Socket) -> str:

@@ -123,6 +123,7 @@ class CaptureWorker(Closing):
         self.last_frame = -1
         self.state: wire.WorkerState = wire.WorkerState.STARTING
         self.error = ""
+        self.recording_error = ""
         self.seq = 0
         self.frames_q: queue.Queue[CapturedFrame] = queue.Queue(maxsize=queue_frames)
         self._acquiring = threading.Event()
@@ -328,13 +329,15 @@ class CaptureWorker(Closing):
                 "detect": self._detect_overruns, "network": self.listener.missed if self.listener else 0}
 
     def _recording_failed(self) -> None:
-        """A full disk (or any write error) ends the recording; everything before it is kept."""
+        """A full disk (or any write error) ends the recording, not the worker: everything before it
+        is kept, blobs stream on, and the heartbeats say why (``recording_error``) -- a restart would
+        only meet the same full disk."""
         if self.recorder is not None:
             self.recorder.close()
-            self.error = self.recorder.error or "recording stopped"
+            self.recording_error = self.recorder.error or "recording stopped"
             self.recorder = None
-        self.state = wire.WorkerState.ERROR
-        self._stop.set()
+            print(f"cagecap worker {self.camera.id}: recording stopped: {self.recording_error}; "
+                  "streaming goes on", file=sys.stderr, flush=True)
 
     # -- control and stats -----------------------------------------------------------------------
     def _serve_control(self) -> None:
@@ -413,7 +416,7 @@ class CaptureWorker(Closing):
                           **({"record": self.recorder.depth} if self.recorder is not None else {})},
             temperature_c=None if temp is None or math.isnan(temp) else temp, host=socket.gethostname(),
             pid=os.getpid(), control_endpoint=self.control_endpoint, backend=self.camera.backend,
-            error=self.error, notes=tuple(self.source.notes[:8]))
+            error=self.error, notes=tuple(self.source.notes[:8]), recording_error=self.recording_error)
 
     def _heartbeat(self) -> None:
         self.seq += 1

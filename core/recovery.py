@@ -19,14 +19,22 @@ worker before the row of the next recorded frame) names it, otherwise it lies be
 first recorded frame (``startup_skew``: that camera's worker was not up yet) or after its last
 (``stop_skew``), and anything else is ``unaccounted`` (a bug; the tests require 0).  So
 ``recorded + sum(drops) == triggered`` holds by construction, and ``unaccounted`` says whether it is honest.
+
+``SESSION/capture.json``: :func:`reserve_capture_report` writes it at the start of a take as a
+placeholder (``"complete": false, "reason": "interrupted ..."``) padded to ``RESERVED_BYTES``, so
+that :func:`write_capture_report` fits the final report into space already allocated when the
+disk filled up, and a take whose recorder died stays marked interrupted.  The final report
+reconciles every camera and accounts it: triggered, recorded, drops by cause.
 """
 
 from __future__ import annotations
 
+import json
 import os
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 from cagecap.core.errors import SessionError
@@ -35,6 +43,8 @@ DROPS_CSV = "drops.csv"
 DROPS_HEADER = "frame,cause"
 RECOVERED_CSV = "recovered.csv"
 RECOVERED_HEADER = "frame,action,reason"
+CAPTURE_JSON = "capture.json"
+RESERVED_BYTES = 64 * 1024  # capture.json's placeholder: the final report fits even on a full disk
 # Recording drop causes in accounting order: the worker's own (acquire.drops), then the recording's.
 RECORDING_CAUSES: tuple[str, ...] = ("device", "host", "detect", "network", "restart", "unreadable",
                                      "disk_full", "startup_skew", "stop_skew", "unaccounted")
@@ -233,6 +243,78 @@ def account_session(path: Path, cameras: Sequence[str], first: int | None = None
     sets = {c: first_column_ints(Path(path) / c / "frames.csv") for c in cameras}
     nonempty = [s for s in sets.values() if s.size]
     lo = first if first is not None else (int(min(s.min() for s in nonempty)) if nonempty else 0)
-    hi = last if last is not None else (int(max(s.max() for s in nonempty)) if nonempty else -1)
+    hi = int(max(s.max() for s in nonempty)) if nonempty else -1
+    if last is not None and (first is not None or last > hi):  # a given end; never cut a recorded frame off
+        hi = last
     ends = ended_by or {}
     return {c: account_camera(Path(path) / c, lo, hi, ends.get(c, "stop_skew")) for c in cameras}
+
+
+def _write_in_place(path: Path, text: str) -> None:
+    """Overwrite ``path`` in its already allocated bytes (space-padded JSON) -- works on a full disk."""
+    data = text.encode()
+    with open(path, "r+b") as f:
+        size = f.seek(0, os.SEEK_END)
+        if len(data) > size:
+            raise OSError(f"{path}: report of {len(data)} bytes does not fit the {size} reserved")
+        f.seek(0)
+        f.write(data + b" " * (size - len(data)))
+        f.flush()
+        os.fsync(f.fileno())
+
+
+def reserve_capture_report(path: Path, sync: str, cameras: Sequence[str], written_by: str) -> None:
+    """The placeholder capture.json of a take that has started (see the module docstring)."""
+    report = {"format": "cagecap.capture", "version": 1, "sync": sync, "complete": False,
+              "reason": "interrupted: the take was never stopped (recorder or server killed)",
+              "cameras": {c: None for c in cameras}, "written_by": written_by}
+    text = json.dumps(report, indent=2) + "\n"
+    (path / CAPTURE_JSON).write_bytes(text.encode() + b" " * max(0, RESERVED_BYTES - len(text)))
+
+
+def write_capture_report(path: Path, sync: str, cameras: Sequence[str], workers: Mapping[str, Mapping[str, Any]],
+                         problems: Mapping[str, str], written_by: str, first: int | None = None,
+                         last: int | None = None) -> dict[str, Any]:
+    """Reconcile ``path``, account every camera and write capture.json; returns the report.
+
+    ``workers``: per camera what its recording worker(s) said (frames, stream-side drops, exit
+    code, error); ``problems``: per camera why its recording stopped early.  ``first``/``last``:
+    the take's frame range when known (a trigger master's count), else what any camera recorded.
+    """
+    reconciled = reconcile_session(path, cameras)
+    ended = {c: "disk_full" if "disk full" in msg else "stop_skew" for c, msg in problems.items()}
+    accounts = account_session(path, cameras, first, last, ended_by=ended)
+    cams: dict[str, Any] = {}
+    for c in cameras:
+        acc = accounts[c].as_dict()
+        rec = reconciled.get(c)
+        cams[c] = {**acc, "recording_error": problems.get(c, ""),
+                   "recovered": {"listed": rec.listed, "damaged": rec.damaged, "torn": rec.torn_images} if rec else {},
+                   "worker": dict(workers.get(c, {}))}
+    reason = "; ".join(f"camera {c}: {m}" for c, m in problems.items()) or None
+    report = {"format": "cagecap.capture", "version": 2, "sync": sync, "complete": reason is None,
+              "reason": reason, "triggers": (accounts[cameras[0]].triggered if cameras else 0),
+              "balanced": all(a.balanced for a in accounts.values()),
+              "unaccounted": sum(a.drops.get("unaccounted", 0) for a in accounts.values()),
+              "cameras": cams, "written_by": written_by}
+    text = json.dumps(report, indent=2) + "\n"
+    target = path / CAPTURE_JSON
+    try:
+        tmp = path / (CAPTURE_JSON + ".tmp")
+        tmp.write_text(text)
+        os.replace(tmp, target)
+    except OSError:
+        (path / (CAPTURE_JSON + ".tmp")).unlink(missing_ok=True)
+        if target.is_file():
+            _write_in_place(target, text)  # the disk is full: into the space reserved at the start
+        else:
+            raise
+    return report
+
+
+def read_capture_report(path: Path) -> dict[str, Any] | None:
+    """capture.json of a session folder, or None (absent or unreadable)."""
+    try:
+        return dict(json.loads((path / CAPTURE_JSON).read_text()))
+    except (OSError, ValueError, UnicodeDecodeError):
+        return None

@@ -109,6 +109,9 @@ class CameraRecorder(Closing):
                 self._drops.flush()
             row = [str(frame), str(int(timestamp_ns))] + [_fmt(x) for x in extra]
             self._frames.write(",".join(row) + "\n")
+            self._pending += 1
+            if self._pending >= self.flush_every:
+                self._flush()
         except OSError as exc:
             if exc.errno == errno.ENOSPC:
                 raise SessionError(f"disk full on {self.folder} at frame {frame}; recording stopped, "
@@ -116,9 +119,6 @@ class CameraRecorder(Closing):
             raise SessionError(f"{self.folder}: cannot write frame {frame}: {exc}") from exc
         self.last_frame = frame
         self.frames_written += 1
-        self._pending += 1
-        if self._pending >= self.flush_every:
-            self._flush()
 
     def _gap_causes(self, frame: int, totals: Mapping[str, int] | None) -> list[tuple[int, str]]:
         """(frame, cause) for the frame numbers between the last recorded frame and ``frame``."""
@@ -155,8 +155,14 @@ class CameraRecorder(Closing):
     def close(self) -> None:
         for f in (self._blobs, self._drops, self._frames):
             if f is not None and not f.closed:
-                f.flush()
-                f.close()
+                try:
+                    f.flush()
+                    f.close()
+                except OSError:  # disk full: what reached the disk is kept (a torn row is cut on reading)
+                    try:
+                        f.close()
+                    except OSError:
+                        pass
 
 
 def _has_rows(path: Path) -> bool:
@@ -198,8 +204,12 @@ def _write_png(path: Path, image: np.ndarray) -> None:
     if not ok:
         raise SessionError(f"{path}: PNG encoding failed for an image of shape {image.shape}")
     tmp = path.with_suffix(".png.tmp")
-    with open(tmp, "wb") as f:
-        f.write(data.tobytes())
+    try:
+        with open(tmp, "wb") as f:
+            f.write(data.tobytes())
+    except OSError:
+        tmp.unlink(missing_ok=True)  # a partial image (disk full) is never left behind
+        raise
     os.replace(tmp, path)
 
 

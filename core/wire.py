@@ -401,6 +401,7 @@ class WorkerStats(Message):
     backend: str = ""
     error: str = ""
     notes: tuple[str, ...] = ()     # settings the camera could not apply, said once per worker start
+    recording_error: str = ""       # why this worker stopped recording (e.g. disk full) while it streams on
 
     def _fields(self) -> dict[str, Any]:
         return {"cam": self.camera_id, "seq": int(self.seq), "time_ns": int(self.time_ns), "state": self.state,
@@ -413,7 +414,8 @@ class WorkerStats(Message):
                 "queues": {k: int(v) for k, v in self.queue_depths.items()},
                 "temperature_c": None if self.temperature_c is None else float(self.temperature_c),
                 "host": self.host, "pid": int(self.pid), "control": self.control_endpoint,
-                "backend": self.backend, "error": self.error, "notes": [str(n) for n in self.notes]}
+                "backend": self.backend, "error": self.error, "notes": [str(n) for n in self.notes],
+                "rec_error": self.recording_error}
 
     @classmethod
     def _from_wire(cls, h: _Header, buffers: Sequence[memoryview]) -> WorkerStats:
@@ -426,7 +428,7 @@ class WorkerStats(Message):
                    blob_count=h.number("blob_count"), queue_depths=h.mapping("queues", int),
                    temperature_c=h.opt_number("temperature_c"), host=h.string("host", ""), pid=h.integer("pid", 0),
                    control_endpoint=h.string("control", ""), backend=h.string("backend", ""),
-                   error=h.string("error", ""), notes=h.strings("notes"))
+                   error=h.string("error", ""), notes=h.strings("notes"), recording_error=h.string("rec_error", ""))
 
 
 @_register("trigger")

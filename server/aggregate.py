@@ -75,6 +75,18 @@ class CameraEntry:
     missing: int = 0                     # frames the tracker closed without this camera
     late_window: deque = field(default_factory=lambda: deque(maxlen=64))  # (mono, late, received)
     seq_gaps: int = 0                    # heartbeats lost on PUB
+    # what earlier worker / tracker processes had counted: counters are cumulative across restarts,
+    # so a Prometheus counter never goes down (a worker's counts after its last heartbeat are lost)
+    base_frames: int = 0
+    base_drops: dict[str, int] = field(default_factory=dict)
+    base_late: int = 0
+    base_missing: int = 0
+
+    def total_drops(self, s: wire.WorkerStats) -> dict[str, int]:
+        """Drops by cause since the server started (this worker's plus its predecessors')."""
+        out = {c: int(s.drops.get(c, 0)) + self.base_drops.get(c, 0) for c in wire.DROP_CAUSES}
+        out["late"] = self.late + self.base_late
+        return out
 
 
 @dataclass(frozen=True)
@@ -231,6 +243,10 @@ class Aggregator:
         if cam is None:  # a worker the rig does not name: show it, flagged
             cam = self.cameras[s.camera_id] = CameraEntry(s.camera_id, expected=False, remote=True)
         prev = cam.stats
+        if prev is not None and s.pid != prev.pid:  # a new worker process: its counters start at 0
+            cam.base_frames += prev.frames
+            for c in wire.DROP_CAUSES:
+                cam.base_drops[c] = cam.base_drops.get(c, 0) + int(prev.drops.get(c, 0))
         if prev is not None and s.pid == prev.pid and s.seq > prev.seq + 1:
             cam.seq_gaps += s.seq - prev.seq - 1
         if prev is None or s.frames != prev.frames or s.pid != prev.pid:
@@ -255,6 +271,8 @@ class Aggregator:
                     continue
                 if c.get("late", 0) < cam.late:  # the tracker restarted: its counters began again
                     cam.late_window.clear()
+                    cam.base_late += cam.late
+                    cam.base_missing += cam.missing
                 cam.late, cam.missing = int(c.get("late", 0)), int(c.get("missing", 0))
                 cam.late_window.append((now, cam.late, int(c.get("received", 0))))
 
@@ -383,8 +401,10 @@ def _camera_row(cam: CameraEntry, now: float) -> dict:
     row: dict[str, Any] = {"id": cam.id, "in_rig": cam.expected, "remote": cam.remote,
                            "tracker_missing": cam.missing}
     if s is None:
-        row.update({"state": "waiting", "fps": 0.0, "frames": 0, "last_frame": None, "last_frame_age_s": None,
-                    "dropped": {c: 0 for c in DROP_CAUSES_ALL} | {"late": cam.late},
+        row.update({"state": "waiting", "fps": 0.0, "frames": 0, "frames_total": cam.base_frames, "last_frame": None,
+                    "last_frame_age_s": None,
+                    "dropped": ({c: cam.base_drops.get(c, 0) for c in DROP_CAUSES_ALL}
+                                | {"late": cam.late + cam.base_late}),
                     "dropped_permille": {c: 0.0 for c in DROP_CAUSES_ALL}, "dropped_total": cam.late,
                     "detect_ms": None, "detect_ms_p99": None, "blob_count": None, "temperature_c": None,
                     "host": None, "pid": None, "backend": None, "queues": {}, "heartbeat_age_s": None,
@@ -396,8 +416,7 @@ def _camera_row(cam: CameraEntry, now: float) -> dict:
         state = "offline"
     elif hb_age > STALE_AFTER_S:
         state = "stale"
-    dropped = {c: int(s.drops.get(c, 0)) for c in wire.DROP_CAUSES}
-    dropped["late"] = cam.late
+    dropped = cam.total_drops(s)
     permille = {c: float(s.drop_permille.get(c, 0.0)) for c in wire.DROP_CAUSES}
     permille["late"] = _late_permille(cam, now)
     last_ns = getattr(s, "last_frame_ns", 0)
@@ -407,7 +426,8 @@ def _camera_row(cam: CameraEntry, now: float) -> dict:
     else:  # heartbeats carry no frame time: the last frame came by the heartbeat that saw the counter move
         age = now - cam.frames_changed_mono if s.frames else None
     row.update({"state": state, "fps": round(s.fps, 2) if hb_age <= STALE_AFTER_S else 0.0,
-                "frames": s.frames, "frames_sent": s.frames_sent, "last_frame": s.last_frame,
+                "frames": s.frames, "frames_total": s.frames + cam.base_frames, "frames_sent": s.frames_sent,
+                "last_frame": s.last_frame,
                 "last_frame_age_s": None if age is None else round(age, 3),
                 "dropped": dropped, "dropped_permille": {k: round(v, 2) for k, v in permille.items()},
                 "dropped_total": sum(dropped.values()),

@@ -8,8 +8,6 @@ the processes' command lines (pipeline.py) and keeping them alive (supervisor.py
 
 from __future__ import annotations
 
-import json
-import os
 import threading
 import time
 from dataclasses import dataclass
@@ -30,6 +28,7 @@ from cagecap.server.pipeline import Pipeline, PipelineEndpoints
 from cagecap.server.schemas import ReplayRequest, StartSession
 from cagecap.server.state import SessionInfo, SessionMachine, SessionState, TransitionError
 from cagecap.server.supervisor import Supervisor
+from cagecap.server.takes import TakeWatch, disk_status, write_capture_report
 from cagecap.server.views import draw_blobs, rig_summary, scene_to_json, session_dict
 
 TRACKER_POLL_S = 0.5
@@ -107,6 +106,7 @@ class Controller(Closing):
         self._detector_overrides: dict[str, dict[str, Any]] = {}
         self._rig_info = rig_summary(self.rig)
         self._late_at_start: dict[str, int] = {}
+        self.take_watch = TakeWatch()
         self._stop = threading.Event()
         self._poller = threading.Thread(target=self._poll_tracker, name="cagecap-tracker-poll", daemon=True)
 
@@ -120,6 +120,7 @@ class Controller(Closing):
     def _poll_tracker(self) -> None:
         """Ask the tracker host for its per-camera counters (late packets) twice a second."""
         while not self._stop.wait(TRACKER_POLL_S):
+            self._watch_take()
             if not self.config.launch or self.supervisor.pid("tracker") is None:
                 continue
             try:
@@ -128,6 +129,17 @@ class Controller(Closing):
                 continue  # starting or restarting; the process table shows it
             if isinstance(reply, wire.ControlReply) and reply.ok:
                 self.aggregator.tracker_status(dict(reply.data))
+
+    def _watch_take(self) -> None:
+        """While recording: a worker that stopped recording (disk full) makes the session incomplete, with
+        the worker's reason; it streams on and is not restarted into the same failure."""
+        if self.machine.state is not SessionState.RECORDING:
+            return
+        for cam in self.local_cameras:
+            s = self.aggregator.latest(cam)[0]
+            reason = self.take_watch.observe(cam, s.recording_error) if s is not None else None
+            if reason:
+                self.machine.problem(reason)
 
     def close(self) -> None:
         """Stop a running session (closing its recording), the jobs, the child processes and the sockets."""
@@ -160,6 +172,7 @@ class Controller(Closing):
             "local_cameras": list(self.local_cameras), "remote_cameras": list(self.remote_cameras),
             "endpoints": self.endpoints.public(), "messages": self.aggregator.counters(),
             "sessions_dir": str(self.sessions_dir), "notes": list(self.pipeline.notes),
+            "disk": disk_status(self.sessions_dir), "recording_problems": self.take_watch.snapshot(),
         }
 
     def process_status(self) -> list[dict]:
@@ -213,6 +226,7 @@ class Controller(Closing):
         try:
             if req.record:
                 recordings.prepare_session(path, self.rig, self.local_cameras, self._detector_overrides)
+                self.take_watch.reset()
                 self._relaunch(record_to=path)
         except Exception as exc:  # noqa: BLE001 -- any failure must leave the machine in ERROR, then re-raise
             self.machine.fail(f"start of {req.name!r} failed: {exc}")
@@ -273,24 +287,32 @@ class Controller(Closing):
         frames and drops by cause, from their last heartbeat (sent on exit), and the tracker's late
         packets during the take."""
         time.sleep(FINAL_HEARTBEAT_S)  # the exiting workers' last heartbeats are in flight
-        cams: dict[str, Any] = {}
+        self._watch_take_final()
+        workers: dict[str, Any] = {}
         for cam in self.local_cameras:
             s, late, _ = self.aggregator.latest(cam)
             mine = s is not None and s.pid == pids.get(cam)
             drops = {k: int(s.drops.get(k, 0)) for k in wire.DROP_CAUSES} if mine and s is not None else {}
             if mine:
                 drops["late"] = max(0, late - self._late_at_start.get(cam, late))
-            cams[cam] = {"frames": int(s.frames) if mine and s is not None else None, "drops": drops,
-                         "exit_code": codes.get(cam), "error": (s.error if mine and s is not None else
-                                                                "no final heartbeat from the recording worker")}
-        report = {"format": "cagecap.capture", "version": 1, "sync": self.rig.sync.mode, "triggers": None,
-                  "cameras": cams, "written_by": "cagecap serve"}
+            workers[cam] = {"frames": int(s.frames) if mine and s is not None else None, "stream_drops": drops,
+                            "exit_code": codes.get(cam), "error": (s.error if mine and s is not None else
+                                                                   "no final heartbeat from the recording worker")}
+        # the take ran until the last frame a recording worker handled (a camera whose disk filled streamed on)
+        last = max((s.last_frame for c in self.local_cameras if (s := self.aggregator.latest(c)[0]) is not None
+                    and s.pid == pids.get(c)), default=None)
         try:
-            tmp = path / "capture.json.tmp"
-            tmp.write_text(json.dumps(report, indent=2) + "\n")
-            os.replace(tmp, path / "capture.json")
-        except OSError:
-            pass  # a full disk must not hide the recording itself; the session stays readable
+            write_capture_report(path, self.rig.sync.mode, list(self.local_cameras), workers,
+                                 self.take_watch.snapshot(), "cagecap serve", last=last)
+        except (OSError, CagecapError) as exc:  # the recording itself stays readable
+            self.pipeline.notes.append(f"cannot write {path / 'capture.json'}: {exc}")
+
+    def _watch_take_final(self) -> None:
+        """The recording workers' last heartbeats (sent on exit) may carry a recording error not yet seen."""
+        for cam in self.local_cameras:
+            s = self.aggregator.latest(cam)[0]
+            if s is not None:
+                self.take_watch.observe(cam, s.recording_error)
 
     def _on_new_worker(self, cam_id: str, endpoint: str) -> None:
         """A worker (re)started, e.g. for a recording: give it the detector changes made live."""

@@ -11,6 +11,7 @@ from __future__ import annotations
 from collections.abc import Callable, Iterator
 from typing import TYPE_CHECKING
 
+from cagecap.server.takes import disk_status
 from prometheus_client import CollectorRegistry, generate_latest
 from prometheus_client.core import CounterMetricFamily, GaugeMetricFamily, HistogramMetricFamily, Metric
 from prometheus_client.registry import Collector
@@ -51,7 +52,7 @@ class CagecapCollector(Collector):
             c = r["id"]
             up.add_metric([c], 1.0 if r["state"] == "running" else 0.0)
             fps.add_metric([c], float(r["fps"]))
-            frames.add_metric([c], float(r["frames"]))
+            frames.add_metric([c], float(r.get("frames_total", r["frames"])))  # cumulative across worker restarts
             for cause, n in r["dropped"].items():
                 drops.add_metric([c, cause], float(n))
             for cause, v in r["dropped_permille"].items():
@@ -97,6 +98,13 @@ class CagecapCollector(Collector):
         ws = GaugeMetricFamily("cagecap_websocket_clients", "connected /ws/live clients")
         ws.add_metric([], float(ctl.ws_clients))
         yield ws
+        disk = disk_status(ctl.sessions_dir)
+        free = GaugeMetricFamily("cagecap_sessions_free_bytes", "free space on the sessions folder's filesystem")
+        low = GaugeMetricFamily("cagecap_sessions_disk_low", "1 when free space is below the warning level")
+        if disk["free_bytes"] is not None:
+            free.add_metric([], float(disk["free_bytes"]))
+        low.add_metric([], 1.0 if disk["warning"] else 0.0)
+        yield from (free, low)
 
 
 def make_registry(controller: Callable[[], Controller]) -> CollectorRegistry:

@@ -19,6 +19,7 @@ from cagecap.core.errors import CagecapError, SessionError
 from cagecap.core.rig import Rig, dump_rig
 from cagecap.core.session import SESSION_FORMAT, SESSION_VERSION, SessionReader
 from cagecap.server.schemas import check_session_name
+from cagecap.server.takes import read_capture_report, reserve_capture_report
 
 
 def session_path(root: Path, name: str) -> Path:
@@ -66,6 +67,13 @@ def summarise(path: Path) -> dict:
                     "duration_s": ((hi - lo + 1) / reader.fps) if lo is not None and hi is not None else 0.0})
     except CagecapError as exc:
         out.update({"ok": False, "error": str(exc)})
+    cap = read_capture_report(path)
+    if cap is not None and "complete" in cap:  # capture.json v2: the take's own account (server/takes.py)
+        out["complete"] = bool(cap["complete"])
+        out["reason"] = cap.get("reason")
+        out["balanced"] = cap.get("balanced")
+    else:
+        out["complete"] = None  # no account of the take (older or foreign session)
     out["bytes"] = _folder_bytes(path)
     return out
 
@@ -93,3 +101,4 @@ def prepare_session(path: Path, rig: Rig, cameras: Sequence[str],
     meta = {"format": SESSION_FORMAT, "version": SESSION_VERSION, "fps": float(rig.fps), "cameras": list(cameras),
             "rig": "rig.yaml"}
     (path / "session.json").write_text(json.dumps(meta, indent=2) + "\n")
+    reserve_capture_report(path, rig.sync.mode, cameras, "cagecap serve")

@@ -49,6 +49,7 @@ class SessionInfo:
     started_ns: int
     path: str | None = None
     stopped_ns: int | None = None
+    problems: list[str] = field(default_factory=list)  # e.g. "camera cam0: disk full on ... at frame N"
 
 
 @dataclass
@@ -104,6 +105,14 @@ class SessionMachine:
                 done.stopped_ns = stopped_ns
             self.state, self.session, self.last_session = SessionState.IDLE, None, done
             return done
+
+    def problem(self, reason: str) -> None:
+        """The running session lost part of its recording (e.g. a full disk): it goes on, and ``reason``
+        and the session's ``problems`` say what happened."""
+        with self._lock:
+            if self.session is not None:
+                self.session.problems.append(reason)
+            self.reason = reason if self.reason is None else self.reason
 
     def fail(self, reason: str) -> None:
         """A start or stop went wrong: drop the session, keep the reason for /api/status."""

@@ -36,7 +36,7 @@ def session_dict(s: SessionInfo | None) -> dict | None:
     if s is None:
         return None
     return {"name": s.name, "record": s.record, "started_ns": s.started_ns, "stopped_ns": s.stopped_ns,
-            "path": s.path}
+            "path": s.path, "problems": list(s.problems)}
 
 
 def draw_blobs(jpeg: bytes, blobs: np.ndarray, scale: float, quality: int = 80) -> bytes:

@@ -67,7 +67,11 @@ def test_record_viky_rig(tmp_path: Path) -> None:
     assert len(common) >= n_trig // 2
     cap = json.loads((out / "capture.json").read_text())
     assert cap["triggers"] == n_trig and cap["sync"] == "software"
-    assert {c: v["frames"] for c, v in cap["cameras"].items()} == {c: r.frames for c, r in results.items()}
+    assert {c: v["recorded"] for c, v in cap["cameras"].items()} == {c: r.frames for c, r in results.items()}
+    for c, v in cap["cameras"].items():  # the session folder's own account adds up, every drop with a cause
+        assert v["triggered"] == n_trig and v["recorded"] + sum(v["drops"].values()) == n_trig, (c, v)
+        assert v["drops"].get("unaccounted", 0) == 0 and v["worker"]["frames"] == results[c].frames
+    assert cap["complete"] and cap["balanced"]
 
 
 @pytest.mark.timeout(90)
@@ -160,14 +164,16 @@ def test_full_disk_stops_recording_and_keeps_what_was_written(tmp_path: Path, sm
     monkeypatch.setattr(session_mod, "_write_png", write_png)
     rec = CameraRecorder(out / cam.id, RECORD_COLUMNS)
     worker = CaptureWorker(cam, MemorySource(cam, 100.0, render), Detector.from_camera(cam), sync_mode="freerun",
-                           fps=100.0, ctx=zctx, control_bind=None, recorder=rec)
+                           fps=100.0, ctx=zctx, control_bind=None, recorder=rec, max_frames=60)
     result: list[int] = []
     t = threading.Thread(target=lambda: result.append(worker.run()), daemon=True)
     t.start()
     t.join(10)
     worker.close()
-    assert result == [3] and worker.stats().state == "error"
-    assert "disk full" in worker.error and "20 frames before it are kept" in worker.error
+    # the recording stopped, the worker did not: it streamed on to its 60 frames and says why in its heartbeat
+    assert result == [0] and worker.frames == 60 and worker.stats().state == "stopped"
+    err = worker.stats().recording_error
+    assert err.startswith("disk full on ") and "at frame 20" in err and "20 frames before it are kept" in err
     take = SessionReader(out).camera(cam.id)
     assert take.frames.tolist() == list(range(20))
     assert all(cv2.imread(str(out / cam.id / "frames" / f"{f:06d}.png")) is not None for f in range(20))
