@@ -86,7 +86,7 @@ def run(senders: int, fps: float, seconds: float, n_blobs: int, raw: bool, keys_
     decode = wire.SafeDecoder()
     warmup = int(fps * 0.5)  # the first half second of each sender (CURVE or TCP handshakes) is not timed
     cpu0 = time.process_time()
-    while done < senders and pull.poll(20000):
+    while done < senders and pull.poll(60000):  # a spawn takes seconds on a loaded machine
         frames = pull.recv_multipart(copy=False)
         now = time.time_ns()
         head = bytes(frames[0].buffer)
@@ -107,10 +107,10 @@ def run(senders: int, fps: float, seconds: float, n_blobs: int, raw: bool, keys_
     if zap is not None:
         zap.close()
     ctx.term()
-    a = np.array(lat) / 1e6
-    return {"received": a.size, "expected": int(senders * fps * seconds), "dropped": dropped,
+    a = np.array(lat) / 1e6 if lat else np.full(1, np.nan)
+    return {"received": len(lat), "expected": int(senders * fps * seconds), "dropped": dropped,
             "p50_ms": float(np.percentile(a, 50)), "p99_ms": float(np.percentile(a, 99)),
-            "max_ms": float(a.max()), "receiver_cpu_pct": 100 * cpu / seconds, "rejected": decode.rejected}
+            "max_ms": float(np.nanmax(a)), "receiver_cpu_pct": 100 * cpu / seconds, "rejected": decode.rejected}
 
 
 def main() -> None:
@@ -149,7 +149,7 @@ def compare_curve(senders: int, fps: float, seconds: float, n_blobs: int, rounds
                 print(f"  round {r + 1} {name:5s}: received {res['received']}/{res['expected']}, p50 "
                       f"{res['p50_ms']:.3f} ms, p99 {res['p99_ms']:.3f} ms, "
                       f"receiver CPU {res['receiver_cpu_pct']:.1f} %", flush=True)
-    med = {k: {m: float(np.median([x[m] for x in v])) for m in ("p50_ms", "p99_ms", "receiver_cpu_pct", "received")}
+    med = {k: {m: float(np.nanmedian([x[m] for x in v])) for m in ("p50_ms", "p99_ms", "receiver_cpu_pct", "received")}
            for k, v in runs.items()}
     p, c = med["plain"], med["curve"]
     print(f"fan-in {senders} x {fps:g} Hz, {n_blobs} blobs, {rounds} interleaved rounds of {seconds:g} s each "
