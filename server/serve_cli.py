@@ -61,6 +61,9 @@ def _common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--max-body", type=int, default=None, metavar="BYTES",
                    help="largest request body the API accepts (default 1 MiB; refused with 413 before it is read)")
     p.add_argument("--log-level", default="warning", choices=("debug", "info", "warning", "error"))
+    from cagecap.track.streams import add_stream_options
+
+    add_stream_options(p)
 
 
 def _serve(args: argparse.Namespace) -> int:
@@ -115,10 +118,20 @@ def run_server(args: argparse.Namespace, demo: bool) -> int:
     cfg = ServerConfig(rig=args.rig, sessions_dir=args.sessions, run_dir=args.run_dir, host=args.host,
                        port=port, launch=not args.no_launch, remote_cameras=remote, endpoints=endpoints,
                        model=args.model, keys=args.keys)
+    from cagecap.track.streams import bridge_from_args, configs_from_args, describe
+
     try:
+        configs_from_args(args, args.host)  # bad stream options fail before anything starts
         controller = Controller(cfg)  # binds the ZeroMQ sockets: fail here with a clear message
     except BaseException:
         sock.close()
+        raise
+    try:
+        # NatNet / LSL: a thread of this process subscribed to the tracker's PUB (not in the tracker)
+        bridge = bridge_from_args(args, controller.endpoints.frames_connect, args.host, controller.keys)
+    except BaseException:
+        sock.close()
+        controller.close()
         raise
     shown = "127.0.0.1" if args.host in ("0.0.0.0", "::") else args.host
     url = f"http://{'[' + shown + ']' if ':' in shown else shown}:{port}/"
@@ -137,6 +150,8 @@ def run_server(args: argparse.Namespace, demo: bool) -> int:
         # the ZeroMQ endpoints (as GET /api/status "endpoints"): clients subscribe to "frames"
         ep = ctl.endpoints.public()
         print("zeromq:    " + "  ".join(f"{k}={v}" for k, v in ep.items()), flush=True)
+        if bridge is not None:
+            print("streams:   " + describe(bridge), flush=True)
         if ctl.remote_cameras:
             ep = ctl.endpoints.public()
             trig = f" --trigger {ep['trigger']}" if ctl.rig.sync.mode == "software" else ""
@@ -155,6 +170,9 @@ def run_server(args: argparse.Namespace, demo: bool) -> int:
         server.run(sockets=[sock])
     except KeyboardInterrupt:  # uvicorn re-raises the Ctrl-C it handled; stopping is the normal end
         pass
+    finally:
+        if bridge is not None:
+            bridge.close()
     return 0 if server.started else 1
 
 

@@ -34,3 +34,17 @@ def feed(push: Any, take: SyntheticTake, n_frames: int, fps: float, on_frame: An
             on_frame(f)
         t_next += period
         time.sleep(max(0.0, t_next - time.monotonic()))
+
+
+def feed_and_collect(lt: Any, take: SyntheticTake, n_frames: int, fps: float, proc: Any,
+                     timeout_s: float = 60.0) -> tuple[str, str]:
+    """Feed ``take`` into the live tracker ``lt``, let it finish, drain its SUB and wait for the client
+    process ``proc`` (killed if it outlives ``timeout_s``); -> the client's (stdout, stderr)."""
+    try:
+        feed(lt.push, take, n_frames, fps, on_frame=lambda f: lt.drain(0))
+        lt.thread.join(30)
+        lt.drain(300)
+        return proc.communicate(timeout=timeout_s)
+    finally:
+        if proc.poll() is None:
+            proc.kill()

@@ -28,11 +28,26 @@ def _tracker(args: argparse.Namespace) -> int:
                        stats_endpoint=args.stats, out=args.out, seconds=args.seconds, max_frames=args.frames,
                        overrides=_overrides(args.set), model=args.model, keys=args.keys)
 
+    from cagecap.track.streams import bridge_from_args, configs_from_args, describe
+
+    configs_from_args(args)  # bad stream options fail before anything binds
+    bridges: list[Any] = []
+
     def ready(svc: Any) -> None:
         print(f"tracker: {len(svc.rig.cameras)} cameras, blobs on {svc.blobs_endpoint}, "
               f"3D frames on {svc.frames_endpoint or '(not published)'}", flush=True)
+        if svc.frames_endpoint:
+            # the streams subscribe to the PUB socket like any client: a thread of their own
+            bridge = bridge_from_args(args, svc.frames_endpoint, keys=getattr(svc, "keys", None))
+            if bridge is not None:
+                bridges.append(bridge)
+                print(describe(bridge), flush=True)
 
-    return run_tracker(spec, on_ready=ready)
+    try:
+        return run_tracker(spec, on_ready=ready)
+    finally:
+        for b in bridges:
+            b.close()
 
 
 def _replay(args: argparse.Namespace) -> int:
@@ -71,6 +86,9 @@ def register(sub: Any) -> None:
     p.add_argument("--model", default=None, help="actor model (actor.yaml from `cagecap model build`): "
                    "model-aided tracking, model labels, skeleton (skeleton.bvh, joints.csv with --out)")
     p.add_argument("--keys", default=None, metavar="DIR", help=KEYS_HELP)
+    from cagecap.track.streams import add_stream_options
+
+    add_stream_options(p)
     p.set_defaults(func=_tracker)
 
     r = sub.add_parser("replay", help="replay a recorded session through the live pipeline",

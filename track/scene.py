@@ -3,8 +3,8 @@
 ``scene_models(model) -> tuple[dict, ...]`` (plain msgpack-able maps, docs/protocol.md):
 
 - ``{"kind": "skeleton", "name", "joints": [J names], "parents": [J ints, -1 = root],
-  "labels": [M marker labels], "marker_joints": [M joint indices]}``, the skeleton the ``pose``
-  messages fill in;
+  "offsets_mm": [[x, y, z] * J] (each joint's rest offset from its parent), "labels": [M marker
+  labels], "marker_joints": [M joint indices]}``, the skeleton the ``pose`` messages fill in;
 - one ``{"kind": "rigid_body", "name", "labels": [K], "reference_mm": [[x, y, z] * K]}`` per rigid
   body of the model (marker positions in the body's own frame).
 
@@ -21,7 +21,9 @@ def scene_models(model: Any) -> tuple[dict[str, Any], ...]:
     sk = model.skeleton
     out: list[dict[str, Any]] = [{
         "kind": "skeleton", "name": str(sk.name), "joints": [str(n) for n in sk.joint_names],
-        "parents": [int(p) for p in sk.parents.tolist()], "labels": [str(lab) for lab in model.labels],
+        "parents": [int(p) for p in sk.parents.tolist()],
+        "offsets_mm": [[float(x) for x in row] for row in sk.offsets.tolist()],
+        "labels": [str(lab) for lab in model.labels],
         "marker_joints": [int(j) for j in model.marker_joint.tolist()]}]
     for rb in getattr(model, "rigid_bodies", ()):
         out.append({"kind": "rigid_body", "name": str(rb.name), "labels": [str(lab) for lab in rb.labels],

@@ -14,7 +14,7 @@ from cagecap.core.rig import load_rig
 from cagecap.synth import SyntheticTake
 
 from tests.conftest import REPO, live_tracker
-from tests.stream_feed import feed, tracker_spec
+from tests.stream_feed import feed_and_collect, tracker_spec
 
 CLIENT = REPO / "docs" / "examples" / "cagecap_client.py"
 N = 80
@@ -27,15 +27,8 @@ def test_reference_client_decodes_the_live_stream(tmp_path):
     with live_tracker(spec, (b"frame3d", b"scene")) as lt:
         client = subprocess.Popen([sys.executable, str(CLIENT), lt.svc.frames_endpoint, "--json", "--timeout", "5"],
                                   stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-        try:
-            time.sleep(1.0)  # the client's SUB is connected (slow joiner)
-            feed(lt.push, take, N, 50.0, on_frame=lambda f: lt.drain(0))
-            lt.thread.join(20)
-            lt.drain(300)
-            out, err = client.communicate(timeout=30)
-        finally:
-            if client.poll() is None:
-                client.kill()
+        time.sleep(1.0)  # the client's SUB is connected (slow joiner)
+        out, err = feed_and_collect(lt, take, N, 50.0, client)
     assert client.returncode == 0, err
     theirs = [json.loads(line) for line in out.splitlines()]
     ours = {m.seq: m for m in lt.got if isinstance(m, wire.Frame3D)}
