@@ -135,9 +135,10 @@ class LslOutlets:
     def push(self, fd: FrameData) -> None:
         age_s = (time.time_ns() - fd.exposure_ns) / 1e9 if fd.exposure_ns > 0 else 0.0
         ts = self._pylsl.local_clock() - max(0.0, age_s)
-        self.markers.push_sample(self.marker_sample(fd), ts)
+        # a (1, C) float32 chunk goes to liblsl as one buffer (push_sample converts channel by channel)
+        self.markers.push_chunk(self.marker_sample(fd)[None, :], ts)
         if self.bodies is not None:
-            self.bodies.push_sample(self.body_sample(fd), ts)
+            self.bodies.push_chunk(self.body_sample(fd)[None, :], ts)
         self.samples += 1
 
     def close(self) -> None:

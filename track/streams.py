@@ -112,10 +112,11 @@ class StreamBridge:
         fd = FrameData(frame=f.frame, ids=f.ids, xyz_mm=f.xyz, residual_mm=f.residual, labels=f.labels,
                        timestamp_s=f.published_ns / 1e9, exposure_ns=f.exposure_ns, received_ns=f.received_ns,
                        published_ns=f.published_ns, joints_mm=None if pose is None else np.asarray(pose.joints))
-        if self.natnet is not None:
-            self.natnet.send_frame(fd)
+        # LSL first: its transport (liblsl's TCP threads) is the slower of the two
         if self.lsl is not None:
             self.lsl.push(fd)
+        if self.natnet is not None:
+            self.natnet.send_frame(fd)
         self.frames_out += 1
         self.lag_ns.append(time.time_ns() - f.published_ns)
 

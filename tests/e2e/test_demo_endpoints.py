@@ -13,7 +13,7 @@ import httpx
 from cagecap.server.pipeline import free_tcp_port
 
 from tests.conftest import REPO
-from tests.server.harness import stop_process
+from tests.server.harness import stop_process, wait_for
 
 
 def start_demo(tmp_path, *extra: str) -> tuple[subprocess.Popen, str, dict[str, str], list[str]]:
@@ -60,3 +60,43 @@ def test_bad_ports_are_one_clear_error(tmp_path):
                          cwd=tmp_path, capture_output=True, text=True, timeout=60,
                          env=dict(os.environ, PYTHONPATH=str(REPO)))
     assert res.returncode == 2 and "--ports 'frames=x'" in res.stderr and len(res.stderr.strip().splitlines()) == 1
+
+
+def test_demo_streams_natnet_and_lsl(tmp_path):
+    import json
+    import socket
+
+    from cagecap.track.lsl_stream import loopback_config
+
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        data_port = s.getsockname()[1]
+    proc, url, eps, lines = start_demo(tmp_path, "--natnet", "--natnet-ports", f"0,{data_port}", "--natnet-group", "",
+                                       "--lsl")
+    try:
+        while not any(line.startswith("streams:") for line in lines):
+            lines.append(proc.stdout.readline() if proc.stdout else "")
+            assert lines[-1], "".join(lines)
+        line = next(x for x in lines if x.startswith("streams:"))
+        with httpx.Client(base_url=url, timeout=10) as c:  # the synthetic cage is tracking
+            wait_for(lambda: c.get("/api/scene").json()["markers"], timeout_s=90, what="3D markers")
+        cmd_port = int(re.search(r"natnet: command udp://127\.0\.0\.1:(\d+)", line).group(1))
+        nn = subprocess.Popen([sys.executable, str(REPO / "tests" / "track" / "natnet_client_proc.py"), str(cmd_port),
+                               str(data_port), "unicast", "5", "3"], stdout=subprocess.PIPE,
+                              stderr=subprocess.PIPE, text=True)
+        assert json.loads(nn.stdout.readline())["ready"]
+        out, err = nn.communicate(timeout=30)  # 3 s of the 10 Hz demo
+        lsl = subprocess.run([sys.executable, str(REPO / "tests" / "track" / "lsl_inlet_proc.py"), "synthetic-8cam",
+                              "1.0", "0", "3"], capture_output=True, text=True, timeout=90,
+                             env=dict(os.environ, LSLAPICFG=loopback_config()))
+    finally:
+        stop_process(proc, 30)
+    assert lsl.returncode == 0, lsl.stdout + lsl.stderr
+    head = json.loads(lsl.stdout.splitlines()[0])
+    assert head["heads"]["markers"]["labels"][0] == "frame"
+    samples = [json.loads(x) for x in lsl.stdout.splitlines()[1:]]
+    assert len(samples) >= 5 and all(s["kind"] == "markers" for s in samples)
+    frames = [json.loads(x) for x in out.splitlines() if '"kind": "frame"' in x]
+    numbers = [f["frame"] for f in frames]
+    assert len(numbers) >= 15 and numbers == sorted(numbers)
+    assert all(len(f["labeled"]) >= 10 for f in frames[-5:])  # the synthetic actor's markers

@@ -1,5 +1,6 @@
 """Run as a process: a pylsl inlet on cagecap's "<rig> markers" (and "rigid bodies") outlets; prints
-the channel labels and every sample as JSON lines once no sample came for a while."""
+the channel labels and every sample as JSON lines once no sample came for a while (or after MAX
+seconds).  Usage: lsl_inlet_proc.py RIG QUIET_S BODIES(0|1) [MAX_S]"""
 
 from __future__ import annotations
 
@@ -12,6 +13,7 @@ import pylsl
 
 def main() -> int:
     name, quiet_s, want_bodies = sys.argv[1], float(sys.argv[2]), sys.argv[3] == "1"
+    max_s = float(sys.argv[4]) if len(sys.argv) > 4 else float("inf")  # a live stream never goes quiet
     found = pylsl.resolve_byprop("name", f"{name} markers", 1, 15.0)
     if not found:
         print(json.dumps({"error": "no markers outlet"}), flush=True)
@@ -33,9 +35,9 @@ def main() -> int:
         inlet.open_stream(5.0)
     print(json.dumps({"ready": True, "heads": heads}), flush=True)
     samples: dict[str, list] = {k: [] for k in inlets}
-    last = time.monotonic()
+    last = t0 = time.monotonic()
     started = False
-    while True:
+    while time.monotonic() - t0 < max_s:
         got = False
         for k, inlet in inlets.items():
             chunk, stamps = inlet.pull_chunk(timeout=0.02)

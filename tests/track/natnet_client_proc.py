@@ -1,5 +1,6 @@
 """Run as a process: the `natnet` PyPI client connects to a NatNet server, asks for the model
-definitions, records frames until none came for a while, and prints them as JSON lines."""
+definitions, records frames until none came for a while (or for at most MAX seconds), and prints
+them as JSON lines.  Usage: natnet_client_proc.py CMD_PORT DATA_PORT unicast|multicast QUIET_S [MAX_S]"""
 
 from __future__ import annotations
 
@@ -16,6 +17,7 @@ def main() -> int:
     if os.environ.get("NATNET_PROC_DUMP"):
         faulthandler.dump_traceback_later(float(os.environ["NATNET_PROC_DUMP"]), exit=False)
     cmd_port, data_port, mode, quiet_s = int(sys.argv[1]), int(sys.argv[2]), sys.argv[3], float(sys.argv[4])
+    max_s = float(sys.argv[5]) if len(sys.argv) > 5 else float("inf")  # a live stream never goes quiet
     frames, descs = [], []
     client = natnet.NatNetClient(server_ip_address="127.0.0.1", local_ip_address="127.0.0.1", command_port=cmd_port,
                                  data_port=data_port, use_multicast=mode == "multicast")
@@ -25,9 +27,9 @@ def main() -> int:
     client.run_async()
     client.request_modeldef()
     print(json.dumps({"ready": True, "version": str(client.protocol_version)}), flush=True)
-    last = time.monotonic()
+    last = t0 = time.monotonic()
     n = 0
-    while time.monotonic() - last < quiet_s:
+    while time.monotonic() - last < quiet_s and time.monotonic() - t0 < max_s:
         time.sleep(0.05)
         if len(frames) != n:
             n, last = len(frames), time.monotonic()
