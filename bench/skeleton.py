@@ -2,7 +2,7 @@
 visibility/occlusion tests, position correction) on one core.
 
 Input: a synthetic walking take, 20 % of marker-camera views removed, turned into tracker-like
-frames (tests/skeleton/sim.py); the model is the synthetic actor's truth model, with all 59 markers
+frames (tests/track/fitting/sim.py); the model is the synthetic actor's truth model, with all 59 markers
 and with 40 of them (the brief's size).  Prints median / p90 / p99 ms per frame and, as a load
 gauge measured in the same run, the time of a fixed small numpy workload (its ratio to the quiet-
 machine figure would say how loaded the machine was; the per-frame time is also given in units of
@@ -30,7 +30,7 @@ ROOT = Path(__file__).resolve().parents[1]
 # bench/ holds detect.py etc.: it must not shadow the packages of the same names
 sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != Path(__file__).resolve().parent]
 sys.path.insert(0, str(ROOT))
-sys.path.insert(1, str(ROOT / "tests" / "skeleton"))
+sys.path.insert(1, str(ROOT / "tests" / "track" / "fitting"))
 
 from cagecap.core.rig import load_rig  # noqa: E402
 from cagecap.synth import SyntheticTake, default_actor  # noqa: E402

@@ -746,3 +746,48 @@ class Pose(Message):
         names = _ascii_lines(h.kind, buffers[2], "names", J, "joints")
         return cls(frame=h.integer("frame"), seq=h.integer("seq"), joints=joints, parents=parents, names=names,
                    skeleton=h.string("skeleton", ""))
+
+
+@_register("rigid")
+@dataclass(frozen=True, eq=False)
+class RigidBody(Message):
+    """The 6-DoF pose of one rigid body (a prop, a tool) in one 3D frame, tracker -> clients (PUB,
+    topic ``rigid``), one per body of the actor model, sent right after the frame's :class:`Frame3D`.
+
+    Header only: ``name`` the body's name in the model, ``frame`` / ``seq`` those of the Frame3D,
+    ``tracked`` whether a pose was found (3 or more of its markers seen), ``position`` [x, y, z] mm
+    world (the body frame's origin: its markers' centroid in the model), ``quaternion`` [w, x, y, z]
+    unit, body -> world, ``residual`` mm RMS of the markers used, ``markers`` how many were used.
+    Untracked: position and quaternion are NaN, residual NaN.
+    """
+
+    frame: int
+    seq: int
+    name: str
+    position: tuple[float, float, float]
+    quaternion: tuple[float, float, float, float]
+    residual: float
+    markers: int
+    tracked: bool
+
+    def _fields(self) -> dict[str, Any]:
+        return {"frame": int(self.frame), "seq": int(self.seq), "name": str(self.name),
+                "tracked": bool(self.tracked), "position": [float(x) for x in self.position],
+                "quaternion": [float(x) for x in self.quaternion], "residual": float(self.residual),
+                "markers": int(self.markers)}
+
+    @classmethod
+    def _from_wire(cls, h: _Header, buffers: Sequence[memoryview]) -> RigidBody:
+        _need(h.kind, buffers, 0)
+
+        def vec(key: str, n: int) -> tuple[float, ...]:
+            val = h.raw.get(key)
+            if (not isinstance(val, list) or len(val) != n
+                    or not all(isinstance(x, int | float) and not isinstance(x, bool) for x in val)):
+                raise MessageError(f"{h.kind}.{key}: expected {n} numbers")
+            return tuple(float(x) for x in val)
+
+        p, q = vec("position", 3), vec("quaternion", 4)
+        return cls(frame=h.integer("frame"), seq=h.integer("seq"), name=h.string("name"),
+                   position=(p[0], p[1], p[2]), quaternion=(q[0], q[1], q[2], q[3]),
+                   residual=h.number("residual"), markers=h.integer("markers"), tracked=h.boolean("tracked"))

@@ -127,6 +127,7 @@ class Aggregator:
         self.frames3d = 0
         self.description: Any = None      # the tracker's latest scene description (labels, models)
         self.skeleton: Any = None         # the latest fitted skeleton pose, if the tracker sends one
+        self.rigid: dict[str, Any] = {}   # the latest pose of each rigid body (wire.RigidBody), by name
         self.tracker_stats: Any = None
         # ms, wall clock: first worker send -> published (end to end), -> frame closed (assembly), closed -> published
         self.latency = {"end_to_end": Histogram(), "assembly": Histogram(), "processing": Histogram()}
@@ -206,6 +207,8 @@ class Aggregator:
                 self.description = msg
             elif msg.KIND in ("skeleton", "pose", "skeleton3d"):  # the fitted pose, when a model is in use
                 self.skeleton = msg
+            elif msg.KIND == "rigid":  # a rigid body's pose, one message per body and frame
+                self.rigid[str(getattr(msg, "name", ""))] = msg
 
     def _authorised(self, s: wire.WorkerStats, sender: Sender | None) -> bool:
         assert self.keys is not None
@@ -345,6 +348,11 @@ class Aggregator:
         with self._lock:
             age = time.monotonic() - self.frame3d_mono if self.frame3d is not None else math.inf
             return self.frame3d, self.description, age, self.skeleton
+
+    def rigid_bodies(self) -> list[Any]:
+        """The latest wire.RigidBody of each body the tracker published (a model with props)."""
+        with self._lock:
+            return list(self.rigid.values())
 
     def counters(self) -> dict[str, int]:
         """Messages received, malformed and wrong-version ones (dropped), and 3D frames received."""

@@ -28,6 +28,7 @@ COMMAND_MODULES = (
     "cagecap.track.export_cli",    # export trc
     "cagecap.track.calib.cli",     # calibrate intrinsics|extrinsics|wand
     "cagecap.track.model_cli",     # model build
+    "cagecap.track.rigid_cli",     # rigid define
     "cagecap.acquire.rig_cli",     # rig check|convert
     "cagecap.core.keys_cli",       # keys init|add-worker|list
 )

@@ -196,7 +196,7 @@ class Controller(Closing):
         msg, desc, age, pose = self.aggregator.scene()
         if msg is None:
             return None
-        return scene_to_json(msg, desc, age, pose)
+        return scene_to_json(msg, desc, age, pose, self.aggregator.rigid_bodies())
 
     def sessions(self) -> list[dict]:
         """GET /api/sessions: the recordings, newest first; ``in_progress`` marks the one being recorded."""

@@ -56,10 +56,11 @@ def draw_blobs(jpeg: bytes, blobs: np.ndarray, scale: float, quality: int = 80) 
     return out.tobytes()
 
 
-def scene_to_json(msg: Any, desc: Any, age_s: float, pose: Any = None) -> dict:
+def scene_to_json(msg: Any, desc: Any, age_s: float, pose: Any = None, rigid: Any = ()) -> dict:
     """A tracker :class:`wire.Frame3D` -> the dashboard's JSON: markers (K, 3) mm as lists, ids, labels,
     predicted flags; joints (J, 3) mm and bones [parent, child] when a skeleton pose comes with the
-    frame (``joints``/``parents`` on the frame, or a separate pose message)."""
+    frame (``joints``/``parents`` on the frame, or a separate pose message; joints without a fit are
+    null); rigid bodies (wire.RigidBody of the same frame) as their origin and axis ends (100 mm)."""
     pts = np.asarray(getattr(msg, "xyz", getattr(msg, "points", np.zeros((0, 3)))), dtype=np.float64).reshape(-1, 3)
     ok = np.all(np.isfinite(pts), axis=1)
     ids = np.asarray(getattr(msg, "ids", np.arange(pts.shape[0]))).reshape(-1)
@@ -82,10 +83,28 @@ def scene_to_json(msg: Any, desc: Any, age_s: float, pose: Any = None) -> dict:
     joints = getattr(src, "joints", None) if src is not None else None
     if joints is not None:
         j = np.asarray(joints, dtype=np.float64).reshape(-1, 3)
-        out["joints"] = np.round(np.nan_to_num(j, nan=0.0), 1).tolist()
+        out["joints"] = [None if not np.all(np.isfinite(p)) else [round(float(v), 1) for v in p] for p in j]
         parents = getattr(src, "parents", None)
         if parents is None and desc is not None:
             parents = next((m.get("parents") for m in getattr(desc, "models", ()) if m.get("parents")), None)
         if parents is not None:
             out["bones"] = [[int(p), i] for i, p in enumerate(parents) if int(p) >= 0]
+    bodies = []
+    for rb in rigid or ():
+        if not getattr(rb, "tracked", False) or getattr(rb, "frame", None) != out["frame"]:
+            continue
+        R = _quaternion_matrix(np.asarray(rb.quaternion, dtype=np.float64))
+        o = np.asarray(rb.position, dtype=np.float64)
+        bodies.append({"name": rb.name, "origin": np.round(o, 1).tolist(),
+                       "axes": np.round(o + 100.0 * R.T, 1).tolist()})
+    if bodies:
+        out["rigid_bodies"] = bodies
     return out
+
+
+def _quaternion_matrix(q: np.ndarray) -> np.ndarray:
+    """(4,) unit quaternion (w, x, y, z) -> (3, 3) rotation."""
+    w, x, y, z = q / max(float(np.linalg.norm(q)), 1e-12)
+    return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+                     [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+                     [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]])

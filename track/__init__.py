@@ -11,7 +11,7 @@ Importing the package loads nothing: each module is imported where it is used, s
 - ``reconstruct`` -- ``triangulate_obs``, ``refine``: 3D points from their observations;
 - ``ptv`` -- the four-frame sliding window of particle tracking velocimetry;
 - ``tracking`` -- ``Tracker``: the per-frame tracking algorithm (blobs -> labelled markers);
-- ``rigid`` -- ``RigidBodyDef``, ``RigidSolver``: 6-DoF poses of props;
+- ``rigid`` -- ``RigidBodyDef``, ``solve_poses``: 6-DoF poses of props (``rigid_track``: per frame);
 - ``skeleton`` -- ``Skeleton``, ``PoseBuilder``: the articulated skeleton and its forward kinematics;
 - ``fitting`` -- skeleton fitting and the actor model (its own docstring lists its names);
 - ``calib`` -- camera calibration: intrinsics, extrinsics, wand calibration of a cage;

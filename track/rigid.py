@@ -230,32 +230,3 @@ class RigidPoses:
     residual: np.ndarray
     ok: np.ndarray
     seen: np.ndarray
-
-
-class RigidSolver:
-    """Per-frame poses of a model's rigid bodies from labelled points (the tracker's output)."""
-
-    def __init__(self, bodies: Sequence[RigidBodyDef]):
-        self.bodies = tuple(bodies)
-        self.names = tuple(b.name for b in self.bodies)
-
-    def solve(self, labels: Sequence[str], X: np.ndarray) -> RigidPoses:
-        """(N,) labels, (N, 3) mm points of one frame -> :class:`RigidPoses` (one row per body)."""
-        X = np.asarray(X, dtype=np.float64).reshape(-1, 3)
-        where = {lab: i for i, lab in enumerate(labels)}
-        B = len(self.bodies)
-        R = np.tile(np.eye(3), (B, 1, 1))
-        t = np.full((B, 3), np.nan)
-        res = np.full(B, np.nan)
-        ok = np.zeros(B, bool)
-        seen = np.zeros(B, np.int64)
-        for b, body in enumerate(self.bodies):
-            obs = np.full((body.n_markers, 3), np.nan)
-            for k, lab in enumerate(body.labels):
-                i = where.get(lab)
-                if i is not None:
-                    obs[k] = X[i]
-            seen[b] = int(np.all(np.isfinite(obs), axis=1).sum())
-            Rb, tb, rb, okb = solve_poses(body.reference_mm, obs[None])
-            R[b], t[b], res[b], ok[b] = Rb[0], tb[0], rb[0], okb[0]
-        return RigidPoses(self.names, R, t, res, ok, seen)

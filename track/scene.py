@@ -19,7 +19,7 @@ from typing import Any
 def scene_models(model: Any) -> tuple[dict[str, Any], ...]:
     """An ActorModel (track.fitting.model) -> the SceneDescription ``models`` entries."""
     sk = model.skeleton
-    out: list[dict[str, Any]] = [{
+    out: list[dict[str, Any]] = [] if not model.labels else [{  # a props-only model has no actor
         "kind": "skeleton", "name": str(sk.name), "joints": [str(n) for n in sk.joint_names],
         "parents": [int(p) for p in sk.parents.tolist()],
         "offsets_mm": [[float(x) for x in row] for row in sk.offsets.tolist()],

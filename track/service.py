@@ -190,6 +190,7 @@ class TrackerService:
         self.latency_ms: list[float] = []   # last camera's frame at its host -> published
         self.wait_ms: list[float] = []      # first packet arrival -> frame closed
         self.frames_done = 0
+        self.frames_dropped_at_stop = 0
         self.markers_published = 0
         self._last_packet_mono = 0
         self.first_packet_mono = 0
@@ -236,6 +237,9 @@ class TrackerService:
                 got = self._read_packets()
             now = time.monotonic_ns()
             for fr in self.assembler.pop_ready(now):
+                if stop.is_set():  # a signal: stop now, not after a backlog of slow frames
+                    self.frames_dropped_at_stop += 1
+                    continue
                 self._handle(fr)
             if self._finished():
                 break
@@ -252,6 +256,9 @@ class TrackerService:
                     and (now - self._last_packet_mono) / 1e9 > self.spec.idle_exit_s):
                 break
         for fr in self.assembler.flush(time.monotonic_ns()):
+            if stop.is_set():  # stopped by a signal: what is still pending is counted, not processed
+                self.frames_dropped_at_stop += 1
+                continue
             self._handle(fr)
         return 0
 
@@ -341,11 +348,9 @@ class TrackerService:
                            description=self.revision, first_sent_ns=fr.first_sent_ns, clock=fr.exposure_clock)
         self.pub.send_multipart(wire.encode(msg), copy=False)
         stage = self.pipeline.model_stage
-        if stage is not None and stage.joints:  # the fitted skeleton of this frame (docs/protocol.md)
-            sk = stage.model.skeleton
-            self.pub.send_multipart(wire.encode(wire.Pose(
-                frame=fr.frame, seq=self.seq, joints=stage.joints[-1], parents=sk.parents,
-                names=tuple(sk.joint_names), skeleton=sk.name)), copy=False)
+        if stage is not None:  # the fitted skeleton and rigid bodies of this frame (docs/protocol.md)
+            for m in stage.messages(fr.frame, self.seq):
+                self.pub.send_multipart(wire.encode(m), copy=False)
         self.seq += 1
         hosts = [p.host_timestamp_ns for p in fr.packets if p is not None and p.host_timestamp_ns > 0]
         if hosts:
@@ -399,7 +404,11 @@ class TrackerService:
             if stage is not None:
                 stage.write(self.spec.out or ".")
                 self.extra_report.update(stage.report())
+            if self.frames_dropped_at_stop:
+                self.extra_report["frames_dropped_at_stop"] = self.frames_dropped_at_stop
             write_report(Path(self.spec.out or ".") / "report.json", self.report())
+        if self.pipeline.model_stage is not None:
+            self.pipeline.model_stage.close()
         for s in self.sockets:
             s.close(linger=0)
         self.sockets = []

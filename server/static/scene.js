@@ -104,6 +104,16 @@ class SceneView {
         for (const [a, b] of fr.bones) if (fr.joints[a] && fr.joints[b]) { line(fr.joints[a], fr.joints[b]); bones++; }
         g.lineWidth = dpr;
       }
+      let bodies = 0;
+      for (const rb of fr.rigid_bodies || []) {  // rigid bodies: their axes (X red, Y green, Z blue, 100 mm)
+        g.lineWidth = 2 * dpr;
+        ["#e5534b", "#57ab5a", "#539bf5"].forEach((c, k) => { g.strokeStyle = c; line(rb.origin, rb.axes[k]); });
+        const p = proj(rb.origin);
+        if (p) { g.fillStyle = "#c9d1d9"; g.fillText(rb.name, p[0] + 6 * dpr, p[1] + 12 * dpr); }
+        g.lineWidth = dpr;
+        bodies++;
+      }
+      this.canvas.dataset.rigidBodies = String(bodies);
       const pts = fr.markers.map((m, i) => [proj(m), i]).filter((x) => x[0]).sort((a, b) => b[0][2] - a[0][2]);
       for (const [p, i] of pts) {
         const r = Math.max(3 * dpr, Math.min(9 * dpr, focal * 25 / p[2]));

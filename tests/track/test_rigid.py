@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 from cagecap.core.errors import ConfigError
 from cagecap.track.fitting.model import load_model, model_from_dict
-from cagecap.track.rigid import RigidBodyDef, RigidSolver, quaternion_matrix, quaternions, solve_poses
+from cagecap.track.rigid import RigidBodyDef, quaternion_matrix, quaternions, solve_poses
+from cagecap.track.rigid_track import RigidTracker
 
 
 def _random_rotations(rng: np.random.Generator, n: int) -> np.ndarray:
@@ -39,7 +40,13 @@ def test_kabsch_recovers_pose_with_missing_markers(seed):
     # the error of the pose's origin (the markers' centroid) and of its rotation
     pos = np.linalg.norm(ts[ok] - t[ok], axis=1)
     ang = _angle_deg(Rs[ok], R[ok])
+    full = n_seen[ok] >= 5
+    print(f"box, 0.2 mm noise: position RMS {np.sqrt(np.mean(pos ** 2)):.3f} mm, angle RMS "
+          f"{np.sqrt(np.mean(ang ** 2)):.3f} deg; with >= 5 of 6 markers {np.sqrt(np.mean(ang[full] ** 2)):.3f} deg")
     assert np.percentile(pos, 95) < 0.5 and np.percentile(ang, 95) < 0.5, (pos.max(), ang.max())
+    # the bar (0.5 mm, 0.2 deg) for a prop seen whole: 0.2 mm per axis is about what 8 cameras give at
+    # 0.1 px blob noise in the synthetic cage (the rigid replay test measures 0.23 mm residuals)
+    assert np.sqrt(np.mean(pos[full] ** 2)) <= 0.5 and np.sqrt(np.mean(ang[full] ** 2)) <= 0.2
     assert 0.05 < np.median(res[ok]) < 0.4  # the residual measures the noise (0.2 mm per axis)
     assert np.all(np.isnan(res[~ok])) and np.all(np.isnan(ts[~ok]))
 
@@ -75,15 +82,28 @@ def test_from_points_recovers_shape_of_a_moving_body():
     assert np.allclose(body.reference_mm.mean(axis=0), 0.0, atol=1e-9)
 
 
-def test_solver_by_labels():
-    ref = np.array([[50, 0, 0], [-50, 0, 0], [0, 80, 0], [0, -80, 20.0]])
+def test_tracker_finds_a_body_among_other_points_and_follows_it():
+    rng = np.random.default_rng(8)
+    ref = np.array([[60, 0, 0], [-50, 10, 0], [0, 80, 5], [10, -70, 30.0]])
     ref -= ref.mean(axis=0)
-    body = RigidBodyDef("box", ("b1", "b2", "b3", "b4"), ref)
-    solver = RigidSolver([body])
-    X = ref + [100, 200, 300]
-    got = solver.solve(["x", "b4", "b2", "b1"], np.vstack([[0, 0, 0], X[3], X[1], X[0]]))
-    assert got.ok[0] and got.seen[0] == 3
-    assert np.allclose(got.t[0], [100, 200, 300], atol=1e-9) and np.allclose(got.R[0], np.eye(3), atol=1e-9)
+    tracker = RigidTracker([RigidBodyDef("box", ("b1", "b2", "b3", "b4"), ref)])
+    clutter = rng.uniform(-1000, 1000, size=(30, 3))
+    t = np.array([100.0, 200.0, 300.0])
+    X = np.vstack([clutter, ref + t])
+    ids = np.arange(X.shape[0]) + 10
+    rp, took = tracker.process(ids, X)
+    assert rp.ok[0] and rp.seen[0] == 4 and took[0] == {30: 0, 31: 1, 32: 2, 33: 3}
+    assert np.allclose(rp.t[0], t, atol=1e-9) and np.allclose(rp.R[0], np.eye(3), atol=1e-9)
+    # next frame: moved 5 mm, one marker hidden, the points reordered: continuity by id
+    order = rng.permutation(33)
+    X2 = np.vstack([clutter, ref + t + 5.0])[:33][order]
+    ids2 = ids[:33][order]
+    rp2, took2 = tracker.process(ids2, X2)
+    assert rp2.ok[0] and rp2.seen[0] == 3 and np.allclose(rp2.t[0], t + 5.0, atol=1e-9)
+    assert sorted(took2[0].values()) == [0, 1, 2]
+    # the points another owner claims are never taken
+    rp3, _ = tracker.process(ids, X, taken=np.arange(X.shape[0]) >= 30)
+    assert not rp3.ok[0]
 
 
 def test_model_file_round_trip_and_errors(tmp_path, default_model_dict):

@@ -1,28 +1,32 @@
 """Model-aided tracking (docs/algorithms.md §8): the actor model helps label, complete and correct each frame.
 
 :class:`ModelAidedTracker` is called once per frame by the tracker with that frame's 3D markers
-(tracker ids, positions, camera support, flags) and the 2D observations no 3D marker used
-(normalised image coordinates per camera).  Per frame:
+(tracker ids, positions, camera support) and the 2D observations no 3D marker used (normalised
+image coordinates per camera).  Per frame:
 
-1. Predict the pose (constant velocity of the pose vector) and from it every model marker.
+1. Predict the pose (constant velocity of the pose vector, from the previous frame's fit) and from
+   it every model marker.
 2. Identification: a tracker id already bound to a model marker keeps it while it stays near the
    prediction; anonymous points are matched to the missing markers (Hungarian on the distance to the
    predicted marker, gated by the method's joint-distance test ``| ||x - J|| - d | <= tol``).
-3. Skeleton fit from the previous frame's pose (globalfit.solve_points on the 3D marker model).
-4. Monocular reconstruction for markers still missing: an unused 2D observation's ray is
-   intersected with the sphere of radius marker-joint distance around the fitted joint, in the cameras
-   that pass the visibility test (joint->marker vs joint->camera angle < 90 deg) and the occlusion
-   test (the segment marker->camera misses the body's cylinders and head sphere); the intersection
-   nearest the predicted marker wins.
-5. Position correction: markers seen by fewer than three cameras that sit farther from their joint
-   than the model allows are pulled onto the sphere.
-6. Markers still missing get the fitted skeleton's estimate, flagged as such.
+3. Skeleton fit from the prediction (globalfit.solve_points on the 3D marker model, an iteration
+   cap).  A bound point the fit does not explain is unbound and the fit repeated.
+4. The loss check: a fit whose residual or marker support is beyond its bound is *lost*.  Its pose
+   is never carried forward: the skeleton is re-initialised from the markers that still carry labels
+   (reinit.py: a closed-form pose per segment, then the joint angles); if that fails the frame has
+   no pose and the actor is searched for again (start.py) a few frames later.
+5. Monocular reconstruction for markers still missing (visibility.py), position correction of
+   weakly supported points, and the skeleton's estimate for markers no camera saw (flagged).
+
+Every frame has a deadline: a frame whose fit cannot start before it is published without a pose
+(and counted); the optional steps after the fit are skipped when it has passed.
 
 Not here: reconstruction and tracking themselves (track.tracking), building the model (build.py).
 """
 
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -30,6 +34,9 @@ from cagecap.core.wire import MARKER_CORRECTED, MARKER_IDENTIFIED
 from cagecap.track.fitting.globalfit import SolveConfig, solve_points
 from cagecap.track.fitting.kinematics import Kinematics
 from cagecap.track.fitting.model import ActorModel
+from cagecap.track.fitting.reinit import ReinitConfig, reinitialise
+from cagecap.track.fitting.start import StartConfig, StartSearch
+from cagecap.track.fitting.visibility import Sight
 from scipy.optimize import linear_sum_assignment
 
 SRC_MISSING = 0      # no position
@@ -37,19 +44,28 @@ SRC_TRACKED = 1      # a tracker point (its id bound to this marker)
 SRC_MONOCULAR = 2    # one camera's ray intersected with the model sphere
 SRC_ESTIMATED = 3    # the fitted skeleton's estimate (no measurement)
 
+FIT_NONE = 0         # no pose: the actor not found yet, or lost and not recovered this frame
+FIT_OK = 1           # fitted from the previous frame's pose
+FIT_REINIT = 2       # lost or unknown, re-initialised from labelled markers this frame
+FIT_START = 3        # found by the start search this frame
+FIT_TIMEOUT = 4      # the frame's deadline passed before its fit: published without a pose
+
 
 @dataclass(frozen=True)
 class AidedConfig:
-    """Gates (mm) and solver settings of the model-aided steps.
+    """Gates (mm), bounds and solver settings of the model-aided steps.
 
     ``gate_mm``: a point farther than this from its marker's prediction is not that marker.
-    ``joint_tol_mm``: joint-distance test tolerance (identification, correction); ``recover_tol_mm``
-    the tighter one when a lost segment's markers are identified by joint distance alone.
+    ``joint_tol_mm``: joint-distance test tolerance (identification); ``recover_tol_mm`` the tighter
+    one when a segment that lost all its markers is identified by joint distance alone.
     ``mono_gate_mm``: a monocular intersection must be this close to the fitted marker.
-    ``bad_fit_mm``: a bound point farther than this from the fitted skeleton's marker is unbound.
-    ``estimate_missing``: output the skeleton's estimate for markers no camera saw.
-    ``min_fit_markers``: fewer identified markers than this: no fit, the pose is held.
-    ``init_every_frames``: while there is no start pose, search for one every this many frames.
+    ``correct_tol_mm``: a weakly supported point farther than this beyond its joint distance is
+    pulled onto the sphere.  ``bad_fit_mm``: a bound point farther than this from the fitted
+    skeleton's marker is unbound.  ``estimate_missing``: output the skeleton's estimate for markers
+    no camera saw.  ``min_fit_markers``: fewer identified markers than this: no fit.
+    ``lost_rms_mm`` / ``lost_support``: a fit with a marker RMS above this, or fewer identified
+    markers than this fraction of the model's, is lost.  ``deadline_ms``: the per-frame budget of
+    the fit (the start search has its own per frame, ``start.budget_ms``).
     """
 
     gate_mm: float = 45.0
@@ -60,15 +76,19 @@ class AidedConfig:
     bad_fit_mm: float = 10.0
     estimate_missing: bool = True
     min_fit_markers: int = 6
-    init_every_frames: int = 3
+    lost_rms_mm: float = 6.0
+    lost_support: float = 0.25
+    deadline_ms: float = 40.0
     solve: SolveConfig = SolveConfig(iterations=3, prior=5.0, tol_mm=0.1)
+    reinit: ReinitConfig = ReinitConfig()
+    start: StartConfig = StartConfig()
 
 
 @dataclass(frozen=True)
 class AidedFrame:
     """Model-order result of one frame: X (M, 3) mm (NaN = missing), source (M,) SRC_*, flags (M,)
-    uint8, track_id (M,) the tracker id bound to each marker (-1 none), pose (P,), joints (J, 3) mm,
-    fit_rms_mm of the skeleton fit."""
+    uint8, track_id (M,) the tracker id bound to each marker (-1 none), pose (P,) (NaN = no pose),
+    joints (J, 3) mm (NaN = no pose), fit_rms_mm of the skeleton fit, status FIT_*."""
 
     X: np.ndarray
     source: np.ndarray
@@ -78,10 +98,28 @@ class AidedFrame:
     joints: np.ndarray
     fit_rms_mm: float
     mono_camera: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))  # (M,) camera or -1
+    status: int = FIT_OK
 
     @property
     def measured(self) -> np.ndarray:
         return (self.source == SRC_TRACKED) | (self.source == SRC_MONOCULAR)
+
+    @property
+    def fitted(self) -> bool:
+        return self.status in (FIT_OK, FIT_REINIT, FIT_START)
+
+
+@dataclass
+class FitCounts:
+    """Per-run counters: frames fitted, lost (a fit beyond its bounds), re-initialisations from
+    labels, starts found by the search, frames past their deadline, frames without a pose."""
+
+    fitted: int = 0
+    lost: int = 0
+    reinitialised: int = 0
+    started: int = 0
+    timeouts: int = 0
+    no_pose: int = 0
 
 
 @dataclass
@@ -89,11 +127,10 @@ class _State:
     q: np.ndarray | None = None
     q_prev: np.ndarray | None = None
     bound: dict[int, int] = field(default_factory=dict)  # tracker id -> marker
-    frames_waiting: int = 0                               # frames without a start pose
 
 
 class ModelAidedTracker:
-    """Per-frame model-aided labelling, completion and skeleton fit for one actor model.
+    """Per-frame model-aided labelling, completion and skeleton fit for one actor model (any tree).
 
     ``centres`` (C, 3) mm and ``rotations`` (C, 3, 3) (world -> camera) of the rig's cameras are
     needed for the visibility/occlusion tests and monocular reconstruction; without them those
@@ -105,17 +142,19 @@ class ModelAidedTracker:
         self.model = model
         self.kin = Kinematics(model.skeleton)
         self.config = config
-        self.centres = None if centres is None else np.asarray(centres, dtype=np.float64).reshape(-1, 3)
-        self.rotations = None if rotations is None else np.asarray(rotations, dtype=np.float64).reshape(-1, 3, 3)
+        self.sight = None if centres is None or rotations is None else Sight(model, centres, rotations,
+                                                                             config.mono_gate_mm)
+        self.centres = None if self.sight is None else self.sight.centres
         self.state = _State()
+        self.counts = FitCounts()
         self.labels = model.labels
         self._mj = model.marker_joint
         self._off = model.marker_offset
         self._dist = model.marker_distance
         self._w = np.clip(model.marker_weight, 0.2, 1.0)
-        self._normal = _marker_normals(model)
-        self._pose_R: np.ndarray | None = None
-        self._pose_t: np.ndarray | None = None
+        self.start = StartSearch(self.kin, self._mj, self._off, self._w, config.start)
+        need = max(config.min_fit_markers, int(np.ceil(config.lost_support * model.n_markers)))
+        self._need = min(need, model.n_markers)
 
     def reset(self) -> None:
         self.state = _State()
@@ -125,35 +164,68 @@ class ModelAidedTracker:
                 unused: list[np.ndarray] | None = None) -> AidedFrame:
         """One frame: tracker ids (K,), X (K, 3) mm, cameras per point (K,), unused normalised 2D
         observations per camera [(N_c, 2)] -> :class:`AidedFrame` in model marker order."""
-        cfg, st = self.config, self.state
+        t_end = time.perf_counter() + self.config.deadline_ms / 1e3
         ids = np.asarray(ids, dtype=np.int64).reshape(-1)
         X = np.asarray(X, dtype=np.float64).reshape(-1, 3)
         ncam = np.full(ids.size, 3) if n_cameras is None else np.asarray(n_cameras).reshape(-1)
-        M = self.model.n_markers
+        st = self.state
+        status = FIT_OK
         if st.q is None:
-            return self._first(ids, X, ncam)
+            status = self._acquire(ids, X, self.config.start.budget_ms)
+            if st.q is None:
+                return self._no_pose(ids, X, FIT_NONE)
+            t_end = time.perf_counter() + self.config.deadline_ms / 1e3  # the search had its own budget
         q_pred = st.q if st.q_prev is None else st.q + (st.q - st.q_prev)
         q_pred = np.clip(q_pred, self.kin.skeleton.lower, self.kin.skeleton.upper)
+        out = self._step(ids, X, ncam, unused, q_pred, status, t_end)
+        if out is not None:
+            return out
+        if time.perf_counter() > t_end:
+            return self._no_pose(ids, X, FIT_TIMEOUT)
+        # lost: the diverged pose is dropped; the labels the tracker still carries re-initialise
+        self.counts.lost += 1
+        st.q = st.q_prev = None
+        if self._reinit(ids, X):
+            out = self._step(ids, X, ncam, unused, st.q, FIT_REINIT, t_end)  # type: ignore[arg-type]
+            if out is not None:
+                return out
+            st.q = st.q_prev = None
+        return self._no_pose(ids, X, FIT_NONE)
+
+    def _step(self, ids: np.ndarray, X: np.ndarray, ncam: np.ndarray, unused: list[np.ndarray] | None,
+              q_pred: np.ndarray, status: int, t_end: float) -> AidedFrame | None:
+        """Identify, fit, check, complete, from the predicted pose -> the frame, or None when the fit
+        is lost (state untouched) or the deadline passed before the fit."""
+        cfg, st = self.config, self.state
+        M = self.model.n_markers
         Xp, Jp = self._markers(q_pred)
         assign = self._identify(ids, X, Xp, Jp)                 # (M,) index into the points or -1
+        if time.perf_counter() > t_end:
+            return None
         obs = np.full((M, 3), np.nan)
         hit = assign >= 0
         obs[hit] = X[assign[hit]]
         flags = np.zeros(M, np.uint8)
-        q, rms = self._fit(q_pred, obs, st.q)
-        Xf, Jf = self._markers(q)
+        q, rms = self._fit(q_pred, obs)
+        R, Jf = self._frames(q)
+        Xf = self._marker_positions(R, Jf)
         # a bound point the fitted skeleton does not explain is a wrong binding: drop it and refit
         bad = hit & (np.linalg.norm(obs - Xf, axis=1) > cfg.bad_fit_mm)
         if bad.any():
             obs[bad] = np.nan
             assign[bad] = -1
             hit &= ~bad
-            q, rms = self._fit(q_pred, obs, st.q)
-            Xf, Jf = self._markers(q)
+            q, rms = self._fit(q_pred, obs)
+            R, Jf = self._frames(q)
+            Xf = self._marker_positions(R, Jf)
+        if not np.isfinite(rms) or rms > cfg.lost_rms_mm or int(hit.sum()) < self._need:
+            return None
         source = np.where(hit, SRC_TRACKED, SRC_MISSING).astype(np.int8)
         mono_cam = np.full(M, -1, np.int64)
-        if unused is not None and self.centres is not None:
-            mono, mono_cam = self._monocular(np.flatnonzero(~hit), Xf, Jf, unused)
+        on_time = time.perf_counter() <= t_end      # past the deadline: the optional steps are skipped
+        if on_time and unused is not None and self.sight is not None:
+            self.sight.set_pose(R, Jf)
+            mono, mono_cam = self.sight.monocular(np.flatnonzero(~hit), Xf, Jf, unused)
             got = np.all(np.isfinite(mono), axis=1)
             obs[got] = mono[got]
             source[got] = SRC_MONOCULAR
@@ -177,23 +249,89 @@ class ModelAidedTracker:
         newly = hit & np.array([int(t) not in st.bound for t in track_id]) if hit.any() else hit
         flags[newly] |= MARKER_IDENTIFIED
         st.bound = {int(t): m for m, t in enumerate(track_id) if t >= 0}
-        st.q_prev, st.q = st.q, q
-        return AidedFrame(obs, source, flags, track_id, q.copy(), Jf, rms, mono_cam)
+        st.q_prev, st.q = (None if status != FIT_OK else st.q), q
+        self.counts.fitted += 1
+        return AidedFrame(obs, source, flags, track_id, q.copy(), Jf, rms, mono_cam, status)
+
+    def _no_pose(self, ids: np.ndarray, X: np.ndarray, status: int) -> AidedFrame:
+        """A frame without a pose: the points whose tracker ids carry a label keep it (the tracker
+        follows them), nothing is estimated."""
+        M, sk = self.model.n_markers, self.kin.skeleton
+        self.counts.no_pose += 1
+        self.counts.timeouts += status == FIT_TIMEOUT
+        obs = np.full((M, 3), np.nan)
+        source = np.zeros(M, np.int8)
+        track_id = np.full(M, -1, np.int64)
+        for k, tid in enumerate(ids.tolist()):
+            m = self.state.bound.get(tid)
+            if m is not None:
+                obs[m], source[m], track_id[m] = X[k], SRC_TRACKED, tid
+        return AidedFrame(obs, source, np.zeros(M, np.uint8), track_id, np.full(sk.n_params, np.nan),
+                          np.full((sk.n_joints, 3), np.nan), float("nan"), np.full(M, -1, np.int64), status)
+
+    def _acquire(self, ids: np.ndarray, X: np.ndarray, budget_ms: float) -> int:
+        """No pose: from the labels still carried (re-initialisation), else a share of the start
+        search (start.py, resumed frame after frame).  Sets the state's pose when found ->
+        FIT_REINIT / FIT_START."""
+        st = self.state
+        if self._reinit(ids, X):
+            return FIT_REINIT
+        found = self.start.step(X, self.config.min_fit_markers, budget_ms)
+        if found is None:
+            return FIT_NONE
+        q, binds = found
+        st.q, st.q_prev = q, None
+        st.bound = {int(ids[k]): m for k, m in binds.items()}
+        self.counts.started += 1
+        return FIT_START
+
+    def _reinit(self, ids: np.ndarray, X: np.ndarray) -> bool:
+        """Re-initialise the pose from the points whose tracker ids are bound to model markers."""
+        st = self.state
+        if not st.bound:
+            return False
+        M = self.model.n_markers
+        obs = np.full((M, 3), np.nan)
+        for k, tid in enumerate(ids.tolist()):
+            m = st.bound.get(tid)
+            if m is not None:
+                obs[m] = X[k]
+        if np.sum(np.all(np.isfinite(obs), axis=1)) < self.config.min_fit_markers:
+            return False
+        got = reinitialise(self.kin, self._mj, self._off, self._w, obs, None, self.config.reinit)
+        if got is None or not np.isfinite(got[1]) or got[1] > self.config.lost_rms_mm:
+            return False
+        st.q, st.q_prev = got[0], None
+        self.counts.reinitialised += 1
+        return True
 
     # ------------------------------------------------------------------ steps
-    def _markers(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def _frames(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         R, t, _, _ = self.kin.forward(q[None])
-        self._pose_R, self._pose_t = R[0], t[0]  # reused by the occlusion test of this frame
-        X = (R[0, self._mj] @ self._off[:, :, None])[..., 0] + t[0, self._mj]
-        return X, t[0]
+        return R[0], t[0]
 
-    def _fit(self, q0: np.ndarray, obs: np.ndarray, q_ref: np.ndarray | None,
-             solve: SolveConfig | None = None) -> tuple[np.ndarray, float]:
+    def _marker_positions(self, R: np.ndarray, t: np.ndarray) -> np.ndarray:
+        return (R[self._mj] @ self._off[:, :, None])[..., 0] + t[self._mj]
+
+    def _markers(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        R, t = self._frames(q)
+        return self._marker_positions(R, t), t
+
+    def _fit(self, q0: np.ndarray, obs: np.ndarray) -> tuple[np.ndarray, float]:
         if np.sum(np.all(np.isfinite(obs), axis=1)) < self.config.min_fit_markers:
             return q0, float("nan")
-        q, rms = solve_points(self.kin, q0[None], obs[None], self._mj, self._off, self._w,
-                              q_ref=None if q_ref is None else q0[None], config=solve or self.config.solve)
+        q, rms = solve_points(self.kin, q0[None], obs[None], self._mj, self._off, self._w, q_ref=q0[None],
+                              config=self.config.solve)
         return q[0], float(rms[0])
+
+    def visible(self, Xm: np.ndarray, Jm: np.ndarray, markers: np.ndarray, cams: list[int]) -> np.ndarray:
+        """(k, 3) markers, (k, 3) joints -> (k, len(cams)) bool: the sight tests (visibility.py) at
+        the last fitted pose."""
+        if self.sight is None:
+            return np.ones((Xm.shape[0], len(cams)), bool)
+        if self.state.q is not None:
+            self.sight.set_pose(*self._frames(self.state.q))
+        return self.sight.visible(Xm, Jm, markers, cams)
 
     def _identify(self, ids: np.ndarray, X: np.ndarray, Xp: np.ndarray, Jp: np.ndarray) -> np.ndarray:
         """-> (M,) point index per model marker (-1 none)."""
@@ -241,287 +379,3 @@ class ModelAidedTracker:
                 good = C[r, c] < 1e6
                 assign[miss[c[good]]] = pts[r[good]]
         return assign
-
-    def _first(self, ids: np.ndarray, X: np.ndarray, ncam: np.ndarray) -> AidedFrame:
-        """No pose yet: identify the cloud against the model by fitting from the rest pose placed
-        at the cloud (a few restarts over the heading), then continue normally."""
-        M = self.model.n_markers
-        skel = self.kin.skeleton
-        empty = AidedFrame(np.full((M, 3), np.nan), np.zeros(M, np.int8), np.zeros(M, np.uint8),
-                           np.full(M, -1, np.int64), np.full(skel.n_params, np.nan),
-                           np.full((skel.n_joints, 3), np.nan), float("nan"), np.full(M, -1, np.int64))
-        if ids.size < self.config.min_fit_markers:
-            return empty
-        st = self.state
-        st.frames_waiting += 1
-        if (st.frames_waiting - 1) % self.config.init_every_frames:
-            return empty  # the start search is costly: not on every frame while it fails
-        best: tuple[float, np.ndarray, np.ndarray] | None = None
-        init = SolveConfig(iterations=12, prior=1.0, tol_mm=0.05)
-        starts = []
-        for yaw in np.radians(np.arange(0, 360, 30)):
-            # nearest-point association and fit with a shrinking gate (ICP with a skeleton)
-            q = self._icp(_place(skel, X, yaw), X, init, (400.0, 250.0, 150.0, 100.0, 60.0, 40.0, 40.0, 40.0))
-            starts.append((self._cloud_cost(q, X), q))
-        starts.sort(key=lambda e: e[0])
-        for _, q in starts[:3]:  # the per-limb start search from the best headings
-            q = self._relocate_limbs(q, X, init)
-            cost = self._cloud_cost(q, X)
-            if best is None or cost < best[0]:
-                Xp, _ = self._markers(q)
-                r, c = linear_sum_assignment(np.linalg.norm(X[:, None] - Xp[None], axis=2))
-                best = (cost, q, np.stack([r, c]))
-            if cost < 5.0:
-                break
-        if best is None or best[0] > 15.0:
-            return empty  # no confident start: try again next frame
-        _, q, rc = best
-        self.state.q = q
-        Xp, _ = self._markers(q)
-        # bind only what the start pose explains well; the rest is identified in later frames
-        self.state.bound = {int(ids[r]): int(c) for r, c in rc.T if np.linalg.norm(X[r] - Xp[c]) < 10.0}
-        self.state.q_prev = None
-        out = self.process(ids, X, ncam, None)
-        self.state.q_prev = self.state.q  # no velocity yet
-        return out
-
-    def _median_fit(self, q: np.ndarray, X: np.ndarray, sub: np.ndarray) -> float:
-        """Median distance of the ``sub`` markers to their (one-to-one) points: robust to a marker
-        that no camera saw."""
-        Xp, _ = self._markers(q)
-        D = np.linalg.norm(Xp[sub][:, None] - X[None], axis=2)
-        r, c = linear_sum_assignment(D)
-        return float(np.median(D[r, c])) if r.size else float("inf")
-
-    def _cloud_cost(self, q: np.ndarray, X: np.ndarray) -> float:
-        """Mean distance (capped at 100 mm) of the points to their markers (one-to-one)."""
-        Xp, _ = self._markers(q)
-        D = np.linalg.norm(X[:, None] - Xp[None], axis=2)
-        r, c = linear_sum_assignment(D)
-        return float(np.mean(np.minimum(D[r, c], 100.0)))
-
-    def _icp(self, q: np.ndarray, X: np.ndarray, solve: SolveConfig, gates: tuple[float, ...],
-             only: np.ndarray | None = None) -> np.ndarray:
-        """Alternate nearest-point association (Hungarian) and fit with a shrinking gate; ``only``
-        (M,) bool restricts the association to some markers (the others are held by the prior)."""
-        M = self.model.n_markers
-        sel = np.arange(M) if only is None else np.flatnonzero(only)
-        for gate in gates:
-            Xp, _ = self._markers(q)
-            D = np.linalg.norm(X[:, None] - Xp[sel][None], axis=2)
-            r, c = linear_sum_assignment(D)
-            obs = np.full((M, 3), np.nan)
-            keep = D[r, c] < gate
-            obs[sel[c[keep]]] = X[r[keep]]
-            if only is not None:
-                if keep.sum() < 2:
-                    break
-                q, _ = solve_points(self.kin, q[None], obs[None], self._mj, self._off, self._w, config=solve)
-                q = q[0]
-            else:
-                q, _ = self._fit(q, obs, None, solve)
-        return q
-
-    def _relocate_limbs(self, q: np.ndarray, X: np.ndarray, solve: SolveConfig) -> np.ndarray:
-        """Start search for limbs the ICP left in a wrong basin (an arm raised while the rest pose has
-        it down): for each joint whose subtree's markers sit far from the points, try a grid of its
-        first two rotations and keep the best, then refine everything."""
-        kin, sk = self.kin, self.kin.skeleton
-        for j in range(1, sk.n_joints):
-            rots = [i for i in range(sk.param_slice(sk.joint_names[j]).start,
-                                     sk.param_slice(sk.joint_names[j]).stop) if kin.dof_rot[i]]
-            sub = kin.ancestors[self._mj, j]                   # markers in j's subtree
-            if len(rots) < 2 or sub.sum() < 3:
-                continue
-            def cost(qq: np.ndarray, sub: np.ndarray = sub) -> float:
-                # one point per marker: a limb folded onto its neighbour must not look good
-                Xp, _ = self._markers(qq)
-                D = np.minimum(np.linalg.norm(Xp[sub][:, None] - X[None], axis=2), 100.0)
-                r, c = linear_sum_assignment(D)
-                return float(D[r, c].sum() + 100.0 * (D.shape[0] - r.size)) / D.shape[0]
-            c0 = cost(q)
-            if self._median_fit(q, X, sub) < 15.0:
-                continue  # most of the subtree's markers sit on points: not a wrong basin
-            # a grid over the joint's rotations (all three for a leaf like the head, whose heading
-            # only its own markers fix; else the first two); the best few candidates and the
-            # current pose are each refined on the subtree (ICP), the lowest cost wins
-            axes = rots if sk.children(j).size == 0 else rots[:2]
-            n = 7 if len(axes) == 3 else 9
-            grids = [np.linspace(max(sk.lower[i], -np.pi), min(sk.upper[i], np.pi), n) for i in axes]
-            vals = np.stack(np.meshgrid(*grids, indexing="ij"), axis=-1).reshape(-1, len(axes))
-            Q = np.repeat(q[None], len(vals), axis=0)
-            Q[:, axes] = vals
-            Rb, tb, _, _ = kin.forward(Q)                      # all candidates in one batch
-            ms = np.flatnonzero(sub)
-            Xs = (Rb[:, self._mj[ms]] @ self._off[ms][..., None])[..., 0] + tb[:, self._mj[ms]]
-            Db = np.minimum(np.linalg.norm(Xs[:, :, None] - X[None, None], axis=3), 100.0)  # (n, s, K)
-            cands = []
-            for k in range(len(vals)):
-                r, c = linear_sum_assignment(Db[k])
-                cands.append((float(Db[k][r, c].sum() + 100.0 * (len(ms) - r.size)) / len(ms), Q[k]))
-            cands.sort(key=lambda e: e[0])
-            best = (c0, q)
-            for _, qq in [(c0, q)] + cands[:4]:
-                qr = self._icp(qq, X, solve, (60.0, 40.0, 25.0), sub)
-                c = cost(qr)
-                if c < best[0] - 1e-9:
-                    best = (c, qr)
-            q = best[1]
-        return self._icp(q, X, solve, (40.0, 25.0))
-
-    def _monocular(self, missing: np.ndarray, Xf: np.ndarray, Jf: np.ndarray, unused: list[np.ndarray]
-                   ) -> tuple[np.ndarray, np.ndarray]:
-        """(k,) missing markers -> (M, 3) mm ray/sphere intersections (NaN where none), (M,) a camera
-        that saw each (-1 none)."""
-        cfg = self.config
-        M = self.model.n_markers
-        out = np.full((M, 3), np.nan)
-        cam_of = np.full(M, -1, np.int64)
-        if missing.size == 0 or self.centres is None or self.rotations is None:
-            return out, cam_of
-        cams = [c for c in range(len(unused)) if unused[c].shape[0]]
-        if not cams:
-            return out, cam_of
-        vis = self.visible(Xf[missing], Jf[self._mj[missing]], missing, cams)      # (k, c)
-        acc = np.zeros((missing.size, 3))
-        cnt = np.zeros(missing.size)
-        for ci, c in enumerate(cams):
-            sel = np.flatnonzero(vis[:, ci])
-            if sel.size == 0:
-                continue
-            xn = unused[c]
-            d = np.hstack([xn, np.ones((xn.shape[0], 1))]) @ self.rotations[c]  # R^T [x, y, 1]
-            d /= np.linalg.norm(d, axis=1, keepdims=True)
-            o = self.centres[c]
-            ms = missing[sel]
-            J = Jf[self._mj[ms]]                                                    # (s, 3)
-            # ray o + l d against sphere |p - J| = r: l^2 - 2 l d.(J - o) + |J - o|^2 - r^2 = 0
-            oc = J - o                                                              # (s, 3)
-            b = oc @ d.T                                                            # (s, n)
-            disc = b * b - (np.sum(oc * oc, axis=1) - self._dist[ms] ** 2)[:, None]
-            with np.errstate(invalid="ignore"):
-                root = np.sqrt(disc)
-            cand = []
-            for lam in (b - root, b + root):
-                P = o + lam[..., None] * d[None]                                    # (s, n, 3)
-                cand.append(P)
-            P = np.stack(cand, axis=2)                                              # (s, n, 2, 3)
-            err = np.linalg.norm(P - Xf[ms][:, None, None, :], axis=3)
-            err = np.where(np.isfinite(err), err, np.inf)
-            flat = err.reshape(sel.size, -1)
-            if flat.shape[1] == 0:
-                continue
-            # one observation for one marker: greedy by error
-            order = np.argsort(flat.min(axis=1))
-            used = np.zeros(xn.shape[0], bool)
-            for s in order:
-                e = flat[s].copy()
-                e[np.repeat(used, 2)] = np.inf
-                k = int(np.argmin(e))
-                if e[k] <= cfg.mono_gate_mm:
-                    used[k // 2] = True
-                    acc[sel[s]] += P[s, k // 2, k % 2]
-                    cnt[sel[s]] += 1
-                    cam_of[ms[s]] = c
-        got = cnt > 0
-        out[missing[got]] = acc[got] / cnt[got, None]
-        return out, cam_of
-
-    def visible(self, Xm: np.ndarray, Jm: np.ndarray, markers: np.ndarray, cams: list[int]) -> np.ndarray:
-        """(k, 3) marker and (k, 3) joint positions -> (k, len(cams)) bool: the visibility test (angle
-        joint->marker vs joint->camera < 90 deg) and the occlusion test (the body's cylinders and head
-        sphere do not cut the segment marker->camera)."""
-        if self.centres is None:
-            return np.ones((Xm.shape[0], len(cams)), bool)
-        C = self.centres[cams]                                                      # (c, 3)
-        # facing: the method's joint -> marker direction, measured from the nearest point of the
-        # marker's bone (for a marker far down a long bone, the joint itself lies along the bone)
-        if self._pose_R is None:
-            return np.zeros((Xm.shape[0], len(cams)), bool)
-        n = (self._pose_R[self._mj[markers]] @ self._normal[markers][:, :, None])[..., 0]
-        facing = np.einsum("ki,kci->kc", n, C[None] - Xm[:, None]) > 0
-        return facing & ~self._occluded(Xm, C, markers)
-
-    def _occluded(self, Xm: np.ndarray, C: np.ndarray, markers: np.ndarray) -> np.ndarray:
-        """(k, 3), (c, 3) -> (k, c) bool: a body part other than the marker's own cuts marker->camera."""
-        m = self.model
-        R, t = self._pose_R, self._pose_t  # the fitted pose of this frame (set by _markers)
-        if R is None or t is None:
-            return np.zeros((Xm.shape[0], C.shape[0]), bool)
-        A = np.einsum("sij,sj->si", R[m.capsule_joint], m.capsule_a) + t[m.capsule_joint]
-        B = np.einsum("sij,sj->si", R[m.capsule_joint], m.capsule_b) + t[m.capsule_joint]
-        k = Xm.shape[0]
-        # start the sight line a little off the marker so the part it is stuck on does not hide it
-        d = C[None] - Xm[:, None]                                                   # (k, c, 3)
-        L = np.linalg.norm(d, axis=2, keepdims=True)
-        P0 = Xm[:, None] + d / L * 25.0
-        dist = _segment_distance(P0[:, :, None], C[None, :, None], A[None, None], B[None, None])  # (k, c, s)
-        own = m.capsule_joint[None, :] == self._mj[markers][:, None]                         # (k, s)
-        hit = (dist < m.capsule_radius[None, None]) & ~own[:, None, :]
-        occ = hit.any(axis=2)
-        if m.sphere_joint.size:
-            S = np.einsum("hij,hj->hi", R[m.sphere_joint], m.sphere_centre) + t[m.sphere_joint]
-            ds = _point_segment(S[None, None], P0[:, :, None], C[None, :, None])            # (k, c, h)
-            own_s = m.sphere_joint[None, :] == self._mj[markers][:, None]
-            occ |= ((ds < m.sphere_radius[None, None]) & ~own_s[:, None, :]).any(axis=2)
-        return occ.reshape(k, C.shape[0])
-
-
-def _marker_normals(model: ActorModel) -> np.ndarray:
-    """(M, 3) unit outward directions of the markers in their joint frames: from the closest point
-    of the segment's bone (joint origin -> child joint; the head: the head sphere's centre)."""
-    sk = model.skeleton
-    out = np.zeros((model.n_markers, 3))
-    for m in range(model.n_markers):
-        j = int(model.marker_joint[m])
-        o = model.marker_offset[m]
-        sph = np.flatnonzero(model.sphere_joint == j)
-        kids = sk.children(j)
-        if sph.size:
-            base = model.sphere_centre[sph[0]]
-        elif kids.size:
-            b = sk.offsets[kids].mean(axis=0)
-            t = float(np.clip(o @ b / max(b @ b, 1e-12), 0.0, 1.0))
-            base = t * b
-        else:
-            base = np.zeros(3)
-        v = o - base
-        out[m] = v / max(np.linalg.norm(v), 1e-9)
-    return out
-
-
-def _place(skel, X: np.ndarray, yaw: float) -> np.ndarray:
-    """The rest pose with the root at the cloud's centroid, turned by ``yaw`` about Z."""
-    q = skel.zero_params()
-    root = skel.joints[0]
-    sl = skel.param_slice(root.name)
-    rest = skel.positions(q)
-    c = X.mean(axis=0) - rest.mean(axis=0)
-    for k, dof in enumerate(root.dofs):
-        if dof[0] == "t":
-            q[sl.start + k] = c["xyz".index(dof[1])]
-        elif dof == "rz":
-            q[sl.start + k] = yaw
-    return q
-
-
-def _point_segment(P: np.ndarray, A: np.ndarray, B: np.ndarray) -> np.ndarray:
-    """Broadcast distance from points P to segments AB."""
-    ab = B - A
-    t = np.clip(np.sum((P - A) * ab, axis=-1) / np.maximum(np.sum(ab * ab, axis=-1), 1e-12), 0, 1)
-    return np.linalg.norm(P - (A + t[..., None] * ab), axis=-1)
-
-
-def _segment_distance(P0: np.ndarray, P1: np.ndarray, Q0: np.ndarray, Q1: np.ndarray) -> np.ndarray:
-    """Broadcast closest distance between segments P0P1 and Q0Q1 (clamped parameters)."""
-    u, v, w = P1 - P0, Q1 - Q0, P0 - Q0
-    a = np.sum(u * u, axis=-1)
-    b = np.sum(u * v, axis=-1)
-    c = np.sum(v * v, axis=-1)
-    d = np.sum(u * w, axis=-1)
-    e = np.sum(v * w, axis=-1)
-    den = np.maximum(a * c - b * b, 1e-12)
-    s = np.clip((b * e - c * d) / den, 0, 1)
-    t = np.clip((b * s + e) / np.maximum(c, 1e-12), 0, 1)
-    s = np.clip((b * t - d) / np.maximum(a, 1e-12), 0, 1)
-    return np.linalg.norm(w + s[..., None] * u - t[..., None] * v, axis=-1)

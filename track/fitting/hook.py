@@ -1,36 +1,52 @@
 """The tracker's hook for model-aided tracking (``--model actor.yaml``), one call per frame.
 
 :class:`ModelStage` sits between track.tracking.Tracker and the outputs: it takes the tracker's
-frame (ids, 3D points, camera masks, flags) and the frame's normalised blobs per camera, finds the
-blobs no published marker used (those not within ``unused_px`` of a marker's reprojection), runs
+frame (ids, 3D points, camera masks, flags) and the frame's normalised blobs per camera, poses the
+model's rigid bodies (track.rigid_track), finds the blobs no published marker used (those not
+within ``unused_px`` of a marker's reprojection), runs
 :class:`~track.fitting.aided.ModelAidedTracker`, and returns a frame of the same type in which every
-marker the model knows carries an id of its own (``MODEL_ID_BASE + model index``) and its model
-label; tracker points the model did not claim pass through unchanged.  It keeps the fitted pose of
-every frame for OUT/skeleton.bvh and OUT/joints.csv (``frame,joint,x,y,z``).
+marker the model knows carries an id of its own (``MODEL_ID_BASE + model index``, rigid-body
+markers ``RIGID_ID_BASE + 1000 * body + marker``) and its model label; tracker points the model did
+not claim pass through unchanged.
 
-Not here: the per-frame steps themselves (aided.py).
+It keeps every frame's fit for the outputs (docs/skeleton.md, docs/formats.md):
+``OUT/skeleton.bvh`` and ``OUT/joints.csv`` (``frame,joint,x,y,z,fitted``) from the first fitted
+frame on, a frame without a fit repeating the last fitted pose with ``fitted`` 0; and
+``OUT/rigid_bodies.csv`` (``frame,name,x,y,z,qw,qx,qy,qz,residual``) for the frames a body was
+posed in.  ``report()`` gives the fit's residual percentiles and its counts.
+
+Not here: the per-frame steps themselves (aided.py, rigid_track.py).
 """
 
 from __future__ import annotations
 
+import time
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+from cagecap.core import wire
 from cagecap.core.wire import MARKER_PREDICTED
 from cagecap.track.fitting.aided import SRC_ESTIMATED, SRC_MONOCULAR, SRC_TRACKED, AidedConfig, ModelAidedTracker
 from cagecap.track.fitting.bvh import write_bvh
 from cagecap.track.fitting.model import ActorModel, load_model
+from cagecap.track.rigid import RigidPoses, quaternions
+from cagecap.track.rigid_track import RigidTracker
 
 MODEL_ID_BASE = 1_000_000  # ids of model markers in published frames (tracker ids stay below)
+RIGID_ID_BASE = 2_000_000  # ids of rigid-body markers: + 1000 * body + marker
+JOINTS_HEADER = "frame,joint,x,y,z,fitted"
+RIGID_HEADER = "frame,name,x,y,z,qw,qx,qy,qz,residual"
 
 
 class ModelStage:
-    """Model-aided labelling + skeleton per frame for the tracker.  ``cams`` is the tracker's
-    core.cameras.CameraSet (P (C, 3, 4) normalised, f, c, models)."""
+    """Model-aided labelling + skeleton + rigid bodies per frame for the tracker.  ``cams`` is the
+    tracker's core.cameras.CameraSet (P (C, 3, 4) normalised, f, c, models)."""
 
     def __init__(self, model: ActorModel | str | Path, cams: Any, fps: float, unused_px: float = 2.0,
                  config: AidedConfig = AidedConfig()):
+        from threadpoolctl import threadpool_limits
+
         self.model = model if isinstance(model, ActorModel) else load_model(model)
         self.cams = cams
         self.fps = float(fps)
@@ -39,12 +55,21 @@ class ModelStage:
         R = P[:, :, :3]
         t = P[:, :, 3]
         centres = -np.einsum("cji,cj->ci", R, t)
-        self.aided = ModelAidedTracker(self.model, centres, R, config)
+        # props-only model files have no markers on a skeleton: no actor to fit
+        self.aided = ModelAidedTracker(self.model, centres, R, config) if self.model.n_markers else None
+        self.rigid = RigidTracker(self.model.rigid_bodies) if self.model.rigid_bodies else None
         self.names = {MODEL_ID_BASE + m: lab for m, lab in enumerate(self.model.labels)}
+        for b, body in enumerate(self.model.rigid_bodies):
+            self.names.update({RIGID_ID_BASE + 1000 * b + k: lab for k, lab in enumerate(body.labels)})
         self.frames: list[int] = []
         self.poses: list[np.ndarray] = []
         self.joints: list[np.ndarray] = []
+        self.fitted: list[bool] = []
+        self.fit_rms: list[float] = []
         self.process_ms: list[float] = []
+        self.rigid_poses: list[tuple[int, RigidPoses]] = []
+        # the per-frame solvers multiply small matrices: BLAS threads only cost (restored by close())
+        self._blas = threadpool_limits(limits=1, user_api="blas")
 
     def label(self, ids: np.ndarray, prefix: str) -> tuple[str, ...]:
         return tuple(self.names.get(int(i), f"{prefix}{int(i):04d}") for i in ids)
@@ -66,65 +91,155 @@ class ModelStage:
 
     def process(self, frame: int, out: Any, xn: list[np.ndarray]) -> Any:
         """(tracker TrackFrame, per-camera (N, 2) normalised blobs) -> TrackFrame with model markers."""
-        import time
-
         t0 = time.perf_counter()
         measured = (out.flags & MARKER_PREDICTED) == 0
         ids, X = out.ids[measured], out.X[measured]
         ncam = out.cameras[:, measured].sum(axis=0)
-        res = self.aided.process(ids, X, ncam, self._unused(X, xn))
-        self.frames.append(int(frame))
-        self.poses.append(res.pose)
-        self.joints.append(res.joints)
-        M = self.model.n_markers
-        have = res.source != 0
-        m_idx = np.flatnonzero(have)
-        bound = set(int(i) for i in res.track_id[res.track_id >= 0])
-        keep = np.array([int(i) not in bound for i in out.ids], dtype=bool)    # tracker points passed through
         C = out.cameras.shape[0]
         pos = {int(i): k for k, i in enumerate(out.ids)}
-        cams_m = np.zeros((C, m_idx.size), bool)
-        resid = np.full(m_idx.size, -1.0)
-        resid_mm = np.full(m_idx.size, -1.0)
-        flags = np.zeros(m_idx.size, np.uint8)
-        for n, m in enumerate(m_idx):
-            tid = int(res.track_id[m])
-            if res.source[m] == SRC_TRACKED and tid in pos:
-                k = pos[tid]
-                cams_m[:, n] = out.cameras[:, k]
-                resid[n], resid_mm[n], flags[n] = out.residual[k], out.residual_mm[k], out.flags[k]
-            elif res.source[m] == SRC_MONOCULAR:
-                resid[n], resid_mm[n] = 0.0, 0.0
-                cams_m[int(res.mono_camera[m]), n] = True
-            elif res.source[m] == SRC_ESTIMATED:
-                flags[n] = MARKER_PREDICTED
-            flags[n] |= res.flags[m] & 0xF0
+        claimed: set[int] = set()
+        new_ids, new_X, new_res, new_res_mm, new_cams, new_flags = [], [], [], [], [], []
+
+        def take(tid: int, model_id: int, x: np.ndarray, extra: int = 0) -> None:
+            k = pos[tid]
+            claimed.add(tid)
+            new_ids.append(model_id)
+            new_X.append(x)
+            new_res.append(out.residual[k])
+            new_res_mm.append(out.residual_mm[k])
+            new_cams.append(out.cameras[:, k])
+            new_flags.append(int(out.flags[k]) | extra)
+
+        taken = np.zeros(ids.size, bool)
+        if self.rigid is not None:
+            # the actor's points of the last frame are not the props'
+            actor = set(self.aided.state.bound) if self.aided is not None else set()
+            rp, took = self.rigid.process(ids, X, np.array([int(i) in actor for i in ids.tolist()], bool))
+            self.rigid_poses.append((int(frame), rp))
+            for b, got in enumerate(took):
+                for k, m in got.items():
+                    taken[k] = True
+                    take(int(ids[k]), RIGID_ID_BASE + 1000 * b + m, X[k])
+        if self.aided is not None:
+            keep_pts = ~taken
+            res = self.aided.process(ids[keep_pts], X[keep_pts], ncam[keep_pts],
+                                     self._unused(X, xn))
+            self.frames.append(int(frame))
+            self.poses.append(res.pose)
+            self.joints.append(res.joints)
+            self.fitted.append(res.fitted)
+            self.fit_rms.append(res.fit_rms_mm)
+            for m in np.flatnonzero(res.source != 0).tolist():
+                tid = int(res.track_id[m])
+                if res.source[m] == SRC_TRACKED and tid in pos:
+                    take(tid, MODEL_ID_BASE + int(m), res.X[m], int(res.flags[m] & 0xF0))
+                    continue
+                cams_m = np.zeros(C, bool)
+                flag = int(res.flags[m] & 0xF0)
+                if res.source[m] == SRC_MONOCULAR:
+                    cams_m[int(res.mono_camera[m])] = True
+                    r = 0.0
+                elif res.source[m] == SRC_ESTIMATED:
+                    flag |= MARKER_PREDICTED
+                    r = -1.0
+                else:
+                    continue
+                new_ids.append(MODEL_ID_BASE + int(m))
+                new_X.append(res.X[m])
+                new_res.append(r)
+                new_res_mm.append(r)
+                new_cams.append(cams_m)
+                new_flags.append(flag)
+        keep = np.array([int(i) not in claimed for i in out.ids.tolist()], dtype=bool)
         self.process_ms.append((time.perf_counter() - t0) * 1e3)
-        del M
+        n = len(new_ids)
         return type(out)(
-            ids=np.concatenate([out.ids[keep], MODEL_ID_BASE + m_idx]).astype(np.int64),
-            X=np.concatenate([out.X[keep], res.X[m_idx]]),
-            residual=np.concatenate([out.residual[keep], resid]),
-            residual_mm=np.concatenate([out.residual_mm[keep], resid_mm]),
-            cameras=np.concatenate([out.cameras[:, keep], cams_m], axis=1),
-            flags=np.concatenate([out.flags[keep], flags]).astype(np.uint8))
+            ids=np.concatenate([out.ids[keep], np.array(new_ids, np.int64)]).astype(np.int64),
+            X=np.concatenate([out.X[keep], np.array(new_X, np.float64).reshape(n, 3)]),
+            residual=np.concatenate([out.residual[keep], np.array(new_res, np.float64)]),
+            residual_mm=np.concatenate([out.residual_mm[keep], np.array(new_res_mm, np.float64)]),
+            cameras=np.concatenate([out.cameras[:, keep], np.array(new_cams, bool).reshape(n, C).T], axis=1),
+            flags=np.concatenate([out.flags[keep], np.array(new_flags, np.uint8)]).astype(np.uint8))
+
+    def messages(self, frame: int, seq: int) -> list[wire.Message]:
+        """The latest frame's wire messages: its Pose (with an actor; joints NaN without a fit) and
+        one RigidBody per body (docs/protocol.md)."""
+        out: list[wire.Message] = []
+        if self.aided is not None and self.joints:
+            sk = self.model.skeleton
+            out.append(wire.Pose(frame=frame, seq=seq, joints=self.joints[-1], parents=sk.parents,
+                                 names=tuple(sk.joint_names), skeleton=sk.name))
+        if self.rigid_poses:
+            rp = self.rigid_poses[-1][1]
+            q = quaternions(rp.R)
+            for b, name in enumerate(rp.names):
+                okb = bool(rp.ok[b])
+                p = rp.t[b] if okb else np.full(3, np.nan)
+                qq = q[b] if okb else np.full(4, np.nan)
+                out.append(wire.RigidBody(frame=frame, seq=seq, name=name, position=(p[0], p[1], p[2]),
+                                          quaternion=(qq[0], qq[1], qq[2], qq[3]), residual=float(rp.residual[b]),
+                                          markers=int(rp.seen[b]), tracked=okb))
+        return out
 
     def write(self, out_dir: str | Path) -> None:
-        """OUT/skeleton.bvh and OUT/joints.csv of the frames seen so far."""
+        """OUT/skeleton.bvh, OUT/joints.csv (with an actor) and OUT/rigid_bodies.csv (with bodies)."""
         out = Path(out_dir)
         out.mkdir(parents=True, exist_ok=True)
+        if self.aided is not None:
+            self._write_skeleton(out)
+        if self.rigid is not None:
+            lines = [RIGID_HEADER]
+            for f, rp in self.rigid_poses:
+                q = quaternions(rp.R)
+                for b in np.flatnonzero(rp.ok):
+                    p, qq = rp.t[b], q[b]
+                    lines.append(f"{f},{rp.names[b]},{p[0]:.3f},{p[1]:.3f},{p[2]:.3f},{qq[0]:.6f},{qq[1]:.6f},"
+                                 f"{qq[2]:.6f},{qq[3]:.6f},{rp.residual[b]:.4f}")
+            (out / "rigid_bodies.csv").write_text("\n".join(lines) + "\n")
+
+    def _write_skeleton(self, out: Path) -> None:
+        """From the first fitted frame on; a frame without a fit repeats the last fitted pose and is
+        marked ``fitted`` 0 in joints.csv (never a rest pose)."""
         sk = self.model.skeleton
-        poses = np.array(self.poses) if self.poses else np.zeros((0, sk.n_params))
+        fitted = np.array(self.fitted, bool)
+        first = int(np.argmax(fitted)) if fitted.any() else len(self.frames)
+        poses = np.array(self.poses[first:]).reshape(-1, sk.n_params)
+        joints = np.array(self.joints[first:]).reshape(-1, sk.n_joints, 3)
+        for i in range(1, poses.shape[0]):
+            if not fitted[first + i]:
+                poses[i], joints[i] = poses[i - 1], joints[i - 1]
         write_bvh(out / "skeleton.bvh", sk, poses, self.fps)
-        lines = ["frame,joint,x,y,z"]
-        for f, J in zip(self.frames, self.joints):
-            if not np.all(np.isfinite(J)):
-                continue
-            lines.extend(f"{f},{name},{p[0]:.3f},{p[1]:.3f},{p[2]:.3f}" for name, p in zip(sk.joint_names, J))
+        lines = [JOINTS_HEADER]
+        for i, f in enumerate(self.frames[first:]):
+            flag = int(fitted[first + i])
+            lines.extend(f"{f},{name},{p[0]:.3f},{p[1]:.3f},{p[2]:.3f},{flag}"
+                         for name, p in zip(sk.joint_names, joints[i]))
         (out / "joints.csv").write_text("\n".join(lines) + "\n")
 
     def report(self) -> dict[str, Any]:
         ms = np.array(self.process_ms)
-        return {"model": {"markers": self.model.n_markers, "frames": len(self.frames),
-                          "ms_median": round(float(np.median(ms)), 3) if ms.size else None,
-                          "ms_p99": round(float(np.percentile(ms, 99)), 3) if ms.size else None}}
+        rep: dict[str, Any] = {"model": {
+            "markers": self.model.n_markers, "frames": len(self.process_ms),
+            "ms_median": round(float(np.median(ms)), 3) if ms.size else None,
+            "ms_p99": round(float(np.percentile(ms, 99)), 3) if ms.size else None}}
+        if self.aided is not None:
+            c = self.aided.counts
+            rms = np.array(self.fit_rms, np.float64)[np.array(self.fitted, bool)]
+            rep["model"].update({
+                "frames_fitted": int(np.sum(self.fitted)), "frames_without_fit": c.no_pose,
+                "lost": c.lost, "reinitialisations": c.reinitialised, "starts": c.started,
+                "timeouts": c.timeouts,
+                "fit_residual_mm": ({k: round(float(np.percentile(rms, p)), 3) for k, p in
+                                     (("p50", 50), ("p90", 90), ("p99", 99), ("max", 100))} if rms.size else None)})
+        if self.rigid is not None:
+            bodies = {}
+            for b, name in enumerate(self.rigid.names):
+                res = np.array([rp.residual[b] for _, rp in self.rigid_poses if rp.ok[b]])
+                bodies[name] = {"frames_posed": int(res.size), "frames": len(self.rigid_poses),
+                                "residual_mm_p50": round(float(np.median(res)), 4) if res.size else None,
+                                "residual_mm_p99": round(float(np.percentile(res, 99)), 4) if res.size else None}
+            rep["rigid_bodies"] = bodies
+        return rep
+
+    def close(self) -> None:
+        self._blas.restore_original_limits()

@@ -21,7 +21,7 @@ import yaml
 from cagecap.core.errors import ConfigError
 from cagecap.core.validation import read_yaml
 from cagecap.track.rigid import RigidBodyDef, rigid_bodies_from_list
-from cagecap.track.skeleton import Skeleton, skeleton_from_dict
+from cagecap.track.skeleton import Joint, Skeleton, skeleton_from_dict
 
 MODEL_FORMAT = "cagecap.actor"
 MODEL_VERSION = 1
@@ -61,6 +61,9 @@ class ActorModel:
         out: dict[str, Any] = {"format": MODEL_FORMAT, "version": MODEL_VERSION}
         if self.info:
             out["built"] = self.info
+        if self.n_markers == 0 and self.rigid_bodies:  # a props-only file: no actor
+            out["rigid_bodies"] = [b.to_dict() for b in self.rigid_bodies]
+            return out
         out["skeleton"] = self.skeleton.to_dict()
         out["markers"] = [
             {"label": str(lab), "joint": names[int(j)], "offset_mm": r(o), "distance_mm": round(float(d), 2),
@@ -90,12 +93,14 @@ def model_from_dict(raw: Any, source: str | None = None) -> ActorModel:
         raise ConfigError("expected a mapping (an actor model file)", source)
     if raw.get("format", MODEL_FORMAT) != MODEL_FORMAT:
         raise ConfigError(f"format: expected {MODEL_FORMAT!r}, got {raw.get('format')!r}", source)
-    if "skeleton" not in raw or "markers" not in raw:
-        raise ConfigError("an actor model needs 'skeleton' and 'markers'", source)
-    skel = skeleton_from_dict(raw["skeleton"], source)
+    if ("skeleton" not in raw or "markers" not in raw) and not raw.get("rigid_bodies"):
+        raise ConfigError("an actor model needs 'skeleton' and 'markers' (or only 'rigid_bodies')", source)
+    # a props-only file (rigid bodies, no actor) gets a one-joint placeholder skeleton and no markers
+    skel = skeleton_from_dict(raw["skeleton"], source) if "skeleton" in raw else Skeleton(
+        [Joint("origin", None, (0.0, 0.0, 0.0))], "none")
     problems: list[str] = []
     labels, mj, off, dist, wt = [], [], [], [], []
-    for i, m in enumerate(raw["markers"] or []):
+    for i, m in enumerate(raw.get("markers") or []):
         where = f"markers[{i}]"
         try:
             joint = str(m["joint"])

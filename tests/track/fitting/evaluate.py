@@ -6,10 +6,15 @@ import numpy as np
 from cagecap.track.model_cli import load_trajectories
 
 
-def score(result_dir, truth, tol_mm: float = 15.0) -> dict[str, float]:
+def score(result_dir, truth, tol_mm: float = 15.0, first_frame: int | None = None) -> dict[str, float]:
     """markers.csv of a replay vs truth -> missed marker-frames (no output point within tol of the
-    truth marker), and for rows carrying a truth label: how many sit on that marker."""
+    truth marker), and for rows carrying a truth label: how many sit on that marker.  With
+    ``first_frame``, only the frames from it on count."""
     frames, labels, X = load_trajectories(result_dir)
+    if first_frame is not None:
+        truth = _from(truth, first_frame)
+        keep = frames >= first_frame
+        frames, X = frames[keep], X[keep]
     fi = np.searchsorted(truth.frames, frames)
     T = truth.markers[fi]                                   # (F, M, 3)
     F, M = T.shape[:2]
@@ -30,3 +35,11 @@ def score(result_dir, truth, tol_mm: float = 15.0) -> dict[str, float]:
         correct += int(np.sum(have & (near[:, k] == m) & ok[:, k]))
     return {"missed": int((~found).sum()), "marker_frames": int(found.size), "labelled_rows": rows,
             "labelled_correct": correct}
+
+
+def _from(truth, first_frame: int):
+    """The truth's frames from ``first_frame`` on (frames, markers)."""
+    from dataclasses import replace
+
+    k = truth.frames >= first_frame
+    return replace(truth, frames=truth.frames[k], markers=truth.markers[k])

@@ -11,7 +11,7 @@ from cagecap.track.service import TrackerSpec
 
 from tests.conftest import RIG8, live_tracker
 
-FRAMES = 60
+FRAMES = 100
 
 
 def test_tracker_publishes_the_fitted_pose(rig8, tmp_path):
@@ -47,6 +47,6 @@ def test_tracker_publishes_the_fitted_pose(rig8, tmp_path):
     last = poses[-1]
     assert last.names == tuple(take.joint_names) and np.array_equal(last.parents, take.actor.skeleton.parents)
     fitted = [p for p in poses if np.all(np.isfinite(p.joints))]
-    assert len(fitted) >= FRAMES // 2
+    assert len(fitted) >= 0.3 * FRAMES  # the start search is spread over frames (a loaded machine: more)
     err = np.linalg.norm(fitted[-1].joints - take.joints(fitted[-1].frame), axis=1)
     assert float(np.sqrt(np.mean(err ** 2))) < 10.0  # mm: the published skeleton is the actor's

@@ -38,3 +38,30 @@ def test_malformed_pose_is_a_message_error():
     bad[2] = np.zeros((sk.n_joints, 3), "<f8").tobytes()
     with pytest.raises(MessageError, match="parent"):
         wire.decode(bad)
+
+
+def test_rigid_body_round_trips_and_is_drawn_as_axes():
+    from cagecap.server.views import scene_to_json
+
+    rb = wire.RigidBody(frame=7, seq=3, name="box", position=(100.0, 200.0, 300.0),
+                        quaternion=(np.cos(np.pi / 4), 0.0, 0.0, np.sin(np.pi / 4)), residual=0.12, markers=4,
+                        tracked=True)
+    back = wire.decode([bytes(f) for f in wire.encode(rb)])
+    assert isinstance(back, wire.RigidBody) and back.name == "box" and back.markers == 4 and back.tracked
+    assert np.allclose(back.position, rb.position) and np.allclose(back.quaternion, rb.quaternion)
+    lost = wire.decode(wire.encode(wire.RigidBody(frame=8, seq=4, name="box", position=(np.nan,) * 3,
+                                                  quaternion=(np.nan,) * 4, residual=np.nan, markers=1,
+                                                  tracked=False)))
+    assert isinstance(lost, wire.RigidBody) and not lost.tracked and np.isnan(lost.position[0])
+    frame = type("F", (), {"frame": 7, "xyz": np.zeros((0, 3)), "ids": np.zeros(0, np.int64)})()
+    out = scene_to_json(frame, None, 0.0, None, [rb, lost])
+    (body,) = out["rigid_bodies"]
+    # a 90 deg turn about Z: the body's X axis points along world +Y
+    assert np.allclose(body["axes"][0], [100.0, 300.0, 300.0], atol=0.1)
+    bad = wire.encode(rb)
+    import msgpack
+
+    head = msgpack.unpackb(bad[1])
+    head["position"] = [1.0, 2.0]
+    with pytest.raises(MessageError, match="position"):
+        wire.decode([bad[0], msgpack.packb(head)])

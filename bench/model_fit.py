@@ -1,0 +1,151 @@
+"""Bench: the actor model per frame on generated actors, against the generated truth.
+
+For each actor (the default human scaled to a few heights: other proportions) and a fresh seed: a
+walking take written as a session with 0.1 px blob noise, a share of the blobs removed so that about
+6 % of the marker-frames seen by a camera are left in fewer than 2 views (the fraction is measured
+on the truth visibility with the same removal rate and printed), then the tracker's per-frame
+pipeline (tests/track/fitting/offline.py: FramePipeline, the same code as `cagecap replay --blobs`)
+without and with the actor's model (its truth actor.yaml).  Printed per take:
+
+- misses: marker-frames seen by >= 1 camera with no output point within 30 mm, without / with model
+  (the bar: the model cuts them by >= 50 %);
+- label purity: model-labelled rows that sit on their marker (within 30 mm) (bar >= 99.9 %);
+- joints: RMS distance of the fitted joints (joints.csv, fitted rows) to the true joints (bar 10 mm);
+- the fit's counts (fitted, lost, re-initialisations, starts) from the model's report;
+- model step ms per frame (median, p99, after the start) and the whole pipeline's frames per second
+  against the 100 Hz of the take (real time), with a load gauge measured in the same run.
+
+    PYTHONPATH=. python bench/model_fit.py [--frames 300] [--seeds 101,102] [--heights 1600,1850]
+"""
+
+from __future__ import annotations
+
+import os
+
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+os.environ.setdefault("MKL_NUM_THREADS", "1")
+
+import argparse  # noqa: E402
+import sys  # noqa: E402
+import tempfile  # noqa: E402
+import time  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+import numpy as np  # noqa: E402
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != Path(__file__).resolve().parent]
+sys.path.insert(0, str(ROOT))
+sys.path.insert(1, str(ROOT / "tests" / "track" / "fitting"))
+
+from cagecap.core.rig import load_rig  # noqa: E402
+from cagecap.synth import SyntheticTake, load_truth, write_session  # noqa: E402
+from cagecap.track.model_cli import load_trajectories  # noqa: E402
+
+
+def floor_ms() -> float:
+    """A fixed small numpy workload (load gauge): its time says how loaded the machine is."""
+    a = np.zeros((23, 3, 3))
+    t0 = time.perf_counter()
+    for _ in range(2000):
+        a @ a
+    return (time.perf_counter() - t0) / 2000 * 1e3
+
+
+def occlude(session: Path, drop: float, seed: int) -> None:
+    rng = np.random.default_rng(seed)
+    for p in sorted(session.glob("*/blobs.csv")):
+        lines = p.read_text().splitlines()
+        p.write_text("\n".join([lines[0]] + [ln for ln in lines[1:] if rng.random() >= drop]) + "\n")
+
+
+def under_two_views(truth, drop: float, seed: int) -> float:
+    """Fraction of the marker-frames seen by >= 1 camera left in < 2 views by removing ``drop``."""
+    vis = truth.visible & (np.random.default_rng(seed).random(truth.visible.shape) >= drop)  # (C, F, M)
+    seen = truth.visible.sum(axis=0) >= 1
+    return float(np.mean(vis.sum(axis=0)[seen] < 2))
+
+
+def misses(result: Path, truth, tol_mm: float = 30.0) -> tuple[int, int, int, int]:
+    """-> (missed marker-frames seen by >= 1 camera, those seen, labelled rows, rows on their marker)."""
+    frames, labels, X = load_trajectories(result)
+    fi = np.searchsorted(truth.frames, frames)
+    T = truth.markers[fi]
+    D = np.linalg.norm(X[:, :, None] - T[:, None], axis=3)
+    D = np.where(np.isfinite(D), D, np.inf)
+    found = np.zeros(truth.markers.shape[:2], bool)
+    near = np.argmin(D, axis=2)
+    ok = np.take_along_axis(D, near[..., None], axis=2)[..., 0] <= tol_mm
+    for f in range(len(frames)):
+        found[fi[f], near[f, ok[f]]] = True
+    seen = truth.visible.sum(axis=0) >= 1
+    rows = good = 0
+    for k, lab in enumerate(labels):
+        if lab in truth.labels:
+            have = np.all(np.isfinite(X[:, k]), axis=1)
+            rows += int(have.sum())
+            good += int(np.sum(have & ok[:, k] & (near[:, k] == truth.labels.index(lab))))
+    return int((seen & ~found).sum()), int(seen.sum()), rows, good
+
+
+def joint_rms(result: Path, truth) -> tuple[float, int]:
+    rows = np.genfromtxt(result / "joints.csv", delimiter=",", names=True, dtype=None, encoding=None)
+    rows = rows[rows["fitted"] == 1]
+    fi = np.searchsorted(truth.frames, rows["frame"].astype(int))
+    ji = np.array([truth.joint_names.index(str(j)) for j in rows["joint"]])
+    err = np.linalg.norm(np.stack([rows["x"], rows["y"], rows["z"]], axis=1) - truth.joints[fi, ji], axis=1)
+    return float(np.sqrt(np.mean(err ** 2))), len(rows) // len(truth.joint_names)
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--frames", type=int, default=300)
+    ap.add_argument("--seeds", default="101,102")
+    ap.add_argument("--heights", default="1600,1850")
+    ap.add_argument("--drop", type=float, default=0.2, help="share of the blobs removed")
+    args = ap.parse_args()
+    from offline import run_offline
+
+    rig = load_rig(ROOT / "rig_configs" / "synthetic-8cam.yaml")
+    print(f"load gauge {floor_ms() * 1e3:.1f} us (fixed workload); load average {os.getloadavg()[0]:.1f} "
+          f"on {os.cpu_count()} cores")
+    for height in [float(h) for h in args.heights.split(",")]:
+        for seed in [int(s) for s in args.seeds.split(",")]:
+            take = SyntheticTake(rig, motion="walk", n_frames=args.frames, seed=seed, actor_height_mm=height)
+            with tempfile.TemporaryDirectory(prefix="bench-model-") as tmp:
+                sess = write_session(take, Path(tmp) / "session", images=False, blobs=True, blob_noise_px=0.1)
+                occlude(sess, args.drop, seed)
+                truth = load_truth(sess)
+                frac = under_two_views(truth, args.drop, seed)
+                model = sess / "truth" / "actor.yaml"
+                t0 = time.perf_counter()
+                run_offline(sess, Path(tmp) / "plain")
+                t_plain = time.perf_counter() - t0
+                t0 = time.perf_counter()
+                pipe = run_offline(sess, Path(tmp) / "model", str(model))
+                t_model = time.perf_counter() - t0
+                stage = pipe.model_stage
+                assert stage is not None
+                rep = stage.report()["model"]
+                m0, seen, _, _ = misses(Path(tmp) / "plain", truth)
+                m1, _, rows, good = misses(Path(tmp) / "model", truth)
+                rms, nfit = joint_rms(Path(tmp) / "model", truth)
+                ms = np.array(stage.process_ms)
+                fitted = np.array(stage.fitted, bool)
+                after = ms[np.argmax(fitted):] if fitted.any() else ms
+                fl = floor_ms()
+                print(f"height {height:.0f} seed {seed}: {frac:.1%} of seen marker-frames in < 2 views; "
+                      f"misses {m0} -> {m1} of {seen} ({1 - m1 / max(m0, 1):.0%} fewer); purity "
+                      f"{good}/{rows} ({good / max(rows, 1):.3%}); joints {rms:.2f} mm RMS over {nfit} fitted "
+                      f"frames; fitted {rep['frames_fitted']}, lost {rep['lost']}, reinit {rep['reinitialisations']}, "
+                      f"starts {rep['starts']}")
+                print(f"    model step after the start: median {np.median(after):.2f} ms, p99 "
+                      f"{np.percentile(after, 99):.2f} ms (bar 5 ms); pipeline {args.frames / t_model:.0f} fps "
+                      f"with the model, {args.frames / t_plain:.0f} fps without (real time: 100); "
+                      f"gauge {fl * 1e3:.1f} us")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,172 @@
+"""Rigid bodies per frame: which tracker points are a body's markers, and the body's 6-DoF pose.
+
+:class:`RigidTracker` is called once per frame with the tracker's points (ids, positions) and the
+ids it may not take (the actor's).  Per body:
+
+1. Continuity: the tracker ids bound to the body's markers last frame give a closed-form pose
+   (track.rigid.solve_poses) when 3 or more are still there and fit the reference (RMS gate).
+2. Completion: the body's other markers are predicted from that pose and take the nearest free
+   point within a gate (one-to-one); the pose is solved again on all of them.
+3. Search, when continuity gives no pose: triangles of free points whose side lengths match the
+   body's largest reference triangle (a tolerance) are hypotheses; each is posed from its 3 points,
+   completed as in 2, and the one explaining the most markers (then the lowest RMS) wins if it
+   passes the RMS gate.  A body whose markers a rotation maps onto each other (a rectangle, a
+   mirror-symmetric set whose markers pair up across the plane) has several equally good poses:
+   give props an asymmetric marker layout, as in any optical system.  Vectorised over point
+   pairs; run only while the body is not tracked.
+
+Not here: the body definition and the closed form (rigid.py), the tracker's hook (fitting/hook.py).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from itertools import combinations
+
+import numpy as np
+from cagecap.track.rigid import MIN_MARKERS, RigidBodyDef, RigidPoses, solve_poses
+from scipy.optimize import linear_sum_assignment
+
+
+@dataclass(frozen=True)
+class RigidConfig:
+    """``gate_mm``: a point is a body marker only this close to its predicted position;
+    ``side_tol_mm``: a search triangle's sides must match the reference's within this;
+    ``max_rms_mm``: a pose whose markers fit the reference worse than this (RMS) is refused;
+    ``max_hypotheses``: at most this many search triangles are posed per body and frame."""
+
+    gate_mm: float = 8.0
+    side_tol_mm: float = 3.0
+    max_rms_mm: float = 2.0
+    max_hypotheses: int = 200
+
+
+@dataclass
+class _BodyState:
+    bound: dict[int, int] = field(default_factory=dict)   # tracker id -> body marker index
+
+
+class RigidTracker:
+    """Identification and pose of a model's rigid bodies, frame by frame."""
+
+    def __init__(self, bodies: Sequence[RigidBodyDef], config: RigidConfig = RigidConfig()):
+        self.bodies = tuple(bodies)
+        self.names = tuple(b.name for b in self.bodies)
+        self.config = config
+        self.state = [_BodyState() for _ in self.bodies]
+        self._tri = [_largest_triangle(b.reference_mm) for b in self.bodies]
+
+    def process(self, ids: np.ndarray, X: np.ndarray, taken: np.ndarray | None = None
+                ) -> tuple[RigidPoses, list[dict[int, int]]]:
+        """(K,) tracker ids, (K, 3) mm, (K,) bool points others own -> the bodies' poses and, per body,
+        {point index: body marker index} of the points it took."""
+        ids = np.asarray(ids, dtype=np.int64).reshape(-1)
+        X = np.asarray(X, dtype=np.float64).reshape(-1, 3)
+        free = np.ones(ids.size, bool) if taken is None else ~np.asarray(taken, bool)
+        B = len(self.bodies)
+        R = np.tile(np.eye(3), (B, 1, 1))
+        t = np.full((B, 3), np.nan)
+        res = np.full(B, np.nan)
+        ok = np.zeros(B, bool)
+        seen = np.zeros(B, np.int64)
+        took: list[dict[int, int]] = [{} for _ in range(B)]
+        where = {int(i): k for k, i in enumerate(ids.tolist())}
+        # continuity first for every body, so a body's own points are not taken by another's search
+        for b in range(B):
+            got = self._continue(b, where, X, free)
+            if got is not None:
+                took[b] = got
+                free[list(got)] = False
+        for b, body in enumerate(self.bodies):
+            if not took[b]:
+                took[b] = self._search(b, X, free)
+                free[list(took[b])] = False
+            if took[b]:
+                k = np.array(list(took[b]))
+                obs = np.full((body.n_markers, 3), np.nan)
+                obs[[took[b][i] for i in k.tolist()]] = X[k]
+                Rb, tb, rb, okb = solve_poses(body.reference_mm, obs[None])
+                R[b], t[b], res[b], ok[b], seen[b] = Rb[0], tb[0], rb[0], okb[0], k.size
+            self.state[b].bound = {int(ids[k]): m for k, m in took[b].items()}
+        return RigidPoses(self.names, R, t, res, ok, seen), took
+
+    def _complete(self, b: int, R: np.ndarray, t: np.ndarray, X: np.ndarray, free: np.ndarray
+                  ) -> dict[int, int]:
+        """Predicted markers of body b at pose (R, t) -> {point index: marker} of the free points
+        within the gate (one-to-one, Hungarian)."""
+        pts = np.flatnonzero(free)
+        if pts.size == 0:
+            return {}
+        P = self.bodies[b].reference_mm @ R.T + t
+        D = np.linalg.norm(P[:, None] - X[pts][None], axis=2)
+        r, c = linear_sum_assignment(np.where(D <= self.config.gate_mm, D, 1e6))
+        keep = D[r, c] <= self.config.gate_mm
+        return {int(pts[c[i]]): int(r[i]) for i in np.flatnonzero(keep)}
+
+    def _accept(self, b: int, got: dict[int, int], X: np.ndarray) -> tuple[float, np.ndarray, np.ndarray] | None:
+        body = self.bodies[b]
+        if len(got) < MIN_MARKERS:
+            return None
+        obs = np.full((body.n_markers, 3), np.nan)
+        k = np.array(list(got))
+        obs[[got[i] for i in k.tolist()]] = X[k]
+        R, t, res, ok = solve_poses(body.reference_mm, obs[None])
+        if not ok[0] or res[0] > self.config.max_rms_mm:
+            return None
+        return float(res[0]), R[0], t[0]
+
+    def _continue(self, b: int, where: dict[int, int], X: np.ndarray, free: np.ndarray) -> dict[int, int] | None:
+        bound = {where[i]: m for i, m in self.state[b].bound.items() if i in where and free[where[i]]}
+        fit = self._accept(b, bound, X)
+        if fit is None:
+            return None
+        f2 = free.copy()
+        got = self._complete(b, fit[1], fit[2], X, f2)
+        return got if self._accept(b, got, X) is not None and len(got) >= len(bound) else bound
+
+    def _search(self, b: int, X: np.ndarray, free: np.ndarray) -> dict[int, int]:
+        """Triangles of free points matching the body's largest reference triangle -> the best
+        hypothesis's {point index: marker} (empty: none passes)."""
+        body, cfg = self.bodies[b], self.config
+        pts = np.flatnonzero(free)
+        if pts.size < MIN_MARKERS:
+            return {}
+        ia, ib, ic = self._tri[b]
+        ref = body.reference_mm
+        dab, dac, dbc = (np.linalg.norm(ref[u] - ref[v]) for u, v in ((ia, ib), (ia, ic), (ib, ic)))
+        P = X[pts]
+        D = np.linalg.norm(P[:, None] - P[None], axis=2)
+        tol = cfg.side_tol_mm
+        ii, jj = np.nonzero(np.abs(D - dab) <= tol)                  # ordered pairs (a, b)
+        if ii.size == 0:
+            return {}
+        ok = (np.abs(D[ii] - dac) <= tol) & (np.abs(D[jj] - dbc) <= tol)   # (pairs, n) third point c
+        pi, kk = np.nonzero(ok)
+        best: tuple[int, float, dict[int, int]] | None = None
+        for h in range(min(pi.size, cfg.max_hypotheses)):
+            a, bb, c = int(ii[pi[h]]), int(jj[pi[h]]), int(kk[h])
+            if len({a, bb, c}) < 3:
+                continue
+            obs = np.full((body.n_markers, 3), np.nan)
+            obs[[ia, ib, ic]] = P[[a, bb, c]]
+            R, t, _, okp = solve_poses(ref, obs[None])
+            if not okp[0]:
+                continue
+            got = self._complete(b, R[0], t[0], X, free)
+            fit = self._accept(b, got, X)
+            if fit is None:
+                continue
+            if best is None or (len(got), -fit[0]) > (best[0], -best[1]):
+                best = (len(got), fit[0], got)
+        return {} if best is None else best[2]
+
+
+def _largest_triangle(ref: np.ndarray) -> tuple[int, int, int]:
+    """The three reference markers spanning the largest triangle (the best-conditioned search key)."""
+    best, tri = -1.0, (0, 1, 2)
+    for a, b, c in combinations(range(ref.shape[0]), 3):
+        area = float(np.linalg.norm(np.cross(ref[b] - ref[a], ref[c] - ref[a])))
+        if area > best:
+            best, tri = area, (a, b, c)
+    return tri
