@@ -21,10 +21,10 @@ FRAMES = 300
 
 
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
-def test_tracker_with_model_stops_within_a_second(rig, tmp_path, sig):
-    take = SyntheticTake(rig, motion="walk", n_frames=FRAMES, seed=17)
+def test_tracker_with_model_stops_within_a_second(rig8, tmp_path, sig):
+    take = SyntheticTake(rig8, motion="walk", n_frames=FRAMES, seed=17)
     rig_path = tmp_path / "rig.yaml"
-    save_rig(rig, rig_path)
+    save_rig(rig8, rig_path)
     model = tmp_path / "actor.yaml"
     take.actor.save(model)
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}

@@ -32,9 +32,9 @@ def _truth_body(take, joint: str) -> tuple[RigidBodyDef, np.ndarray, np.ndarray]
 
 
 @pytest.fixture(scope="module")
-def head_replay(rig, tmp_path_factory):
+def head_replay(rig8, tmp_path_factory):
     tmp = tmp_path_factory.mktemp("rigid")
-    take = SyntheticTake(rig, motion="walk", n_frames=N_FRAMES, seed=41)
+    take = SyntheticTake(rig8, motion="walk", n_frames=N_FRAMES, seed=41)
     write_session(take, tmp / "session", images=False, blobs=True, blob_noise_px=0.1)
     body, R, t = _truth_body(take, "chest")
     model = tmp / "props.yaml"
