@@ -39,7 +39,7 @@ from scipy.special import erf
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from cagecap.detect import Detector  # noqa: E402
+from cagecap.detect import Detector, kernels  # noqa: E402
 
 CACHE_BYTES = 48 << 20
 BASELINE_REV = "b1f62ee"  # detector before the row-band pre-scan (4x4 max-pool + per-label bincount moments)
@@ -198,6 +198,10 @@ def main() -> int:
     ap.add_argument("--case", action="append", help="run only cases whose name contains this (repeatable)")
     args = ap.parse_args()
     cv2.setNumThreads(1)
+    t0 = time.perf_counter()
+    compiled = kernels.load()  # as a running detector has them after its first frames (loaded in the background)
+    took = time.perf_counter() - t0
+    print(f"compiled kernels (numba): {f'loaded in {took:.1f} s' if compiled else 'not available (numpy path)'}")
     old_cls = None if args.no_baseline else load_baseline(args.baseline)
     rng = np.random.default_rng(7)
     print(f"one core (cv2.setNumThreads(1)), {args.repeat} frames per case, frames cycled beyond the L3 cache; "

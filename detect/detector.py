@@ -22,7 +22,7 @@ import cv2
 import numpy as np
 from cagecap.core.blobs import empty_blobs
 from cagecap.core.errors import ConfigError, DetectionError
-from cagecap.detect import shape
+from cagecap.detect import kernels, shape
 from cagecap.detect.config import DetectorConfig
 from cagecap.detect.formats import PixelFormat, check_frame, to_gray
 from cagecap.detect.formats import pixel_format as _pixel_format
@@ -63,6 +63,7 @@ class Detector:
         self._learner: AutomaskLearner | None = None
         self._prev: np.ndarray | None = None
         self._tighten_steps = 0
+        self._frames = 0
         self._last_count_ok = True
         self.last_tighten_steps = 0  # tightening steps the last frame needed (max_markers)
         self._bufs = Buffers()
@@ -214,6 +215,9 @@ class Detector:
         plan = self._plan
         cfg = plan.cfg
         frame = check_frame(frame, self.format, self.resolution)
+        self._frames += 1
+        if self._frames == kernels.LOAD_AFTER_FRAMES:  # a long-running detector: worth compiling for
+            kernels.start()
         if cfg.segmentation == "hough":
             blobs = self._filter(plan, *shape.hough_blobs(plan.seg.prepare(frame), cfg, plan.keep,
                                                           self.format.scale))

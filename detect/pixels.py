@@ -16,11 +16,13 @@ through the windowed path (prescan.py + measure.py), which gives the same blobs.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 from typing import cast
 
 import cv2
 import numpy as np
 from cagecap.core.blobs import BLOB_DTYPE
+from cagecap.detect import kernels
 from cagecap.detect.measure import box_aspect, centroid_blobs
 from cagecap.detect.prescan import SUPER_SHIFT, Buffers, Windows, pixel_threshold, top_value
 from cagecap.detect.segment import Prepared, Segmenter
@@ -30,13 +32,24 @@ MAX_GROUP_PX = 48             # a group larger than this on a side: the windowed
 _SLOTS = np.arange(6)[:, None]
 
 
-@dataclass(frozen=True)
 class LitPixels:
-    """(P,) lit pixels in raster order: flat index into the frame, row, column (px)."""
+    """(P, 2) int32 x, y (px) of the lit pixels in raster order, as cv2.findNonZero lists them; flat indices
+    into the (H, W) frame and int columns on demand."""
 
-    flat: np.ndarray
-    y: np.ndarray
-    x: np.ndarray
+    def __init__(self, xy: np.ndarray, width: int):
+        self.xy, self.width = xy, width
+
+    @cached_property
+    def x(self) -> np.ndarray:
+        return self.xy[:, 0].astype(np.intp)
+
+    @cached_property
+    def y(self) -> np.ndarray:
+        return self.xy[:, 1].astype(np.intp)
+
+    @cached_property
+    def flat(self) -> np.ndarray:
+        return self.y * self.width + self.x
 
     def as_windows(self) -> Windows:
         """The pixels as one (1, 1, P) window, for the segmenter's window score."""
@@ -46,30 +59,30 @@ class LitPixels:
 _ZERO = np.zeros(1, dtype=np.intp)
 
 
-def lit_pixels(plane: np.ndarray, thr: float, keep: np.ndarray | None, bufs: Buffers) -> LitPixels | None:
+def lit_pixels(plane: np.ndarray, thr: float, keep: np.ndarray | None, bufs: Buffers,
+               limit: bool = True) -> LitPixels | None:
     """(H, W) uint8/uint16 plane, threshold (its DN), optional (H, W) bool keep -> the pixels > thr that
-    are kept, or None when they are more than MAX_LIT_FRACTION of the frame (then use the windowed path).
+    are kept, or (with ``limit``) None when they are more than MAX_LIT_FRACTION of the frame (then use the
+    windowed path).
     """
     h, w = plane.shape
     if thr >= top_value(plane.dtype):
-        return _EMPTY
+        return LitPixels(_NO_XY, w)
     # an 8-bit mask for every dtype (findNonZero on 16-bit is several times slower)
     mask = cv2.compare(plane, float(pixel_threshold(plane, thr)), cv2.CMP_GT,  # type: ignore[call-overload]
                        dst=bufs.get("litmask", plane.shape, np.uint8))
     pts = cv2.findNonZero(mask)
     if pts is None:
-        return _EMPTY
-    if pts.shape[0] > MAX_LIT_FRACTION * h * w:
+        return LitPixels(_NO_XY, w)
+    if limit and pts.shape[0] > MAX_LIT_FRACTION * h * w:
         return None
-    x, y = pts.reshape(-1, 2).T.astype(np.intp)
-    flat = y * w + x
+    px = LitPixels(pts.reshape(-1, 2), w)
     if keep is not None:
-        ok = keep.ravel()[flat]
-        flat, y, x = flat[ok], y[ok], x[ok]
-    return LitPixels(flat, y, x)
+        px = LitPixels(px.xy[keep.ravel()[px.flat]], w)
+    return px
 
 
-_EMPTY = LitPixels(np.zeros(0, np.intp), np.zeros(0, np.intp), np.zeros(0, np.intp))
+_NO_XY = np.zeros((0, 2), dtype=np.int32)
 
 
 @dataclass(frozen=True)
@@ -136,10 +149,12 @@ def pixel_blobs(prep: Prepared, seg: Segmenter, keep: np.ndarray | None, bufs: B
                 want_aspect: bool, mean_centre: bool) -> tuple[np.ndarray, np.ndarray, dict[str, np.ndarray]] | None:
     """Prepared frame -> ((M,) blobs in no particular order, (M,) aspect, extra mean_x/mean_y if asked), the
     same as the windowed path's measure(); None when this frame needs the windowed path."""
+    if kernels.ready():
+        return _compiled(prep, seg, keep, bufs, tighten, want_aspect, mean_centre)
     px = lit_pixels(prep.plane, prep.thr, keep, bufs)
     if px is None:
         return None
-    if px.flat.size == 0:
+    if px.xy.shape[0] == 0:
         return np.zeros(0, dtype=BLOB_DTYPE), np.zeros(0), {}
     lab = label(px, prep.plane.shape)
     if lab is None:
@@ -165,3 +180,53 @@ def pixel_blobs(prep: Prepared, seg: Segmenter, keep: np.ndarray | None, bufs: B
         extra["mean_x"] = lab.x0 + np.bincount(lab.blob, lab.lx, m) / area
         extra["mean_y"] = lab.y0 + np.bincount(lab.blob, lab.ly, m) / area
     return blobs, asp, extra
+
+
+def _compiled(prep: Prepared, seg: Segmenter, keep: np.ndarray | None, bufs: Buffers, tighten: float,
+              want_aspect: bool, mean_centre: bool) -> tuple[np.ndarray, np.ndarray, dict[str, np.ndarray]]:
+    """The compiled kernels (kernels.py): one scan of the plane for the lit pixels, then labelling and
+    moments in one pass over them (threshold segmentation: all in one call)."""
+    plane = np.ascontiguousarray(prep.plane)
+    if prep.thr >= top_value(plane.dtype):
+        return np.zeros(0, dtype=BLOB_DTYPE), np.zeros(0), {}
+    t = int(pixel_threshold(plane, prep.thr))
+    keep_arr, use_keep = (keep, True) if keep is not None else (_NO_KEEP, False)
+    state = bufs.get("k_state", (2,), np.int64)  # frame stamp, scratch capacity
+    image = bufs.get("k_image", plane.shape, np.int64)
+    if bufs.fresh("k_state"):
+        state[:] = (1 << 31, 4096)
+    if bufs.fresh("k_image") or state[0] >= (1 << 31) - 1:  # new (uninitialised) image, or stamps wrapped
+        image.fill(0)
+        state[0] = 0
+    cap = int(state[1])
+    while True:
+        xy = bufs.get("k_xy", (cap, 2), np.int32)
+        parent = bufs.get("k_parent", (cap,), np.int64)
+        out = bufs.get("k_out", (cap, kernels.N_SUMS), np.float64)
+        cols = bufs.get("k_cols", (10, cap), np.float64)
+        state[0] += 1
+        if seg.mode == "colour":
+            p = kernels.scan_lit(plane, t, keep_arr, use_keep, xy)
+            if p <= cap:
+                strength, value, offset, scale = seg.score(LitPixels(xy[:p], plane.shape[1]).as_windows(), prep,
+                                                           tighten)
+                weight = np.subtract(strength.ravel(), offset, dtype=np.float64)
+                vals = weight if value is None else value.ravel().astype(np.float64)
+                m = kernels.label_moments(xy[:p], plane, float(offset), weight, vals, image, int(state[0]), parent,
+                                          out)
+                kernels.blob_columns(out, m, float(offset), float(scale), value is None, cols)
+        else:
+            p, m = kernels.intensity_blobs(plane, t, float(prep.thr), float(seg.fmt.scale), keep_arr, use_keep, xy,
+                                           image, int(state[0]), parent, out, cols)
+        if p <= cap:
+            break
+        cap = state[1] = 1 << int(p - 1).bit_length()  # more lit pixels than ever: grow the scratch, scan again
+    blobs = np.empty(m, dtype=BLOB_DTYPE)
+    for i, name in enumerate(_BLOB_COLUMNS):
+        blobs[name] = cols[i, :m]
+    extra = {"mean_x": cols[8, :m].copy(), "mean_y": cols[9, :m].copy()} if mean_centre else {}
+    return blobs, cols[7, :m].copy() if want_aspect else np.ones(m), extra
+
+
+_BLOB_COLUMNS = ("x", "y", "area", "peak", "mean", "roundness", "radius")
+_NO_KEEP = np.ones((1, 1), dtype=bool)

@@ -60,12 +60,22 @@ class Buffers:
 
     def __init__(self) -> None:
         self._arrays: dict[str, np.ndarray] = {}
+        self._fresh: set[str] = set()
 
     def get(self, name: str, shape: tuple[int, ...], dtype: np.dtype | type) -> np.ndarray:
+        """The array of this name, shape and dtype; a new one (uninitialised) if it changed."""
         a = self._arrays.get(name)
         if a is None or a.shape != shape or a.dtype != np.dtype(dtype):
             a = self._arrays[name] = np.empty(shape, dtype=dtype)
+            self._fresh.add(name)
         return a
+
+    def fresh(self, name: str) -> bool:
+        """Whether ``get(name, ...)`` made a new array since the last call of this (then it is uninitialised)."""
+        if name in self._fresh:
+            self._fresh.discard(name)
+            return True
+        return False
 
 
 def lit_cells(plane: np.ndarray, thr: float, bufs: Buffers | None = None) -> tuple[np.ndarray, np.ndarray]:

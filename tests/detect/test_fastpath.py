@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from cagecap.detect import Detector
+from cagecap.detect import Detector, kernels
 from cagecap.detect.measure import measure
 from cagecap.detect.pixels import pixel_blobs
 from cagecap.detect.prescan import prescan, windows
@@ -13,6 +13,17 @@ from cagecap.detect.prescan import prescan, windows
 W, H = 320, 256
 THRESHOLD = 50.0
 BACKGROUND = 20.0
+
+
+@pytest.fixture(params=["compiled", "numpy"])
+def labelling(request, monkeypatch):
+    """The lit-pixel path labelling with the compiled kernel, or with OpenCV on a mosaic (no numba)."""
+    if request.param == "compiled" and not kernels.load():
+        pytest.skip("numba not importable")
+    compiled = request.param == "compiled"
+    monkeypatch.setattr(kernels, "ready", lambda: compiled)
+    monkeypatch.setattr(kernels, "start", lambda: None)
+    return request.param
 
 
 def _small_spots(draw, rng, n, radius, fmt, noise_dn):
@@ -122,7 +133,7 @@ def _scene(draw, rng, colour=False):
 
 
 @pytest.mark.parametrize("seed", range(6))
-def test_lit_pixel_path_gives_the_windowed_paths_blobs(draw, seed):
+def test_lit_pixel_path_gives_the_windowed_paths_blobs(draw, seed, labelling):
     rng = np.random.default_rng(100 + seed)
     masks = [] if seed % 2 else [{"rect": [int(rng.integers(0, W - 60)), int(rng.integers(0, H - 60)), 50, 40]},
                                  {"polygon": [[10, 200], [90, 180], [60, 250]]}]
@@ -137,7 +148,7 @@ def test_lit_pixel_path_gives_the_windowed_paths_blobs(draw, seed):
 
 
 @pytest.mark.parametrize("seed", range(3))
-def test_lit_pixel_path_gives_the_windowed_paths_colour_blobs(draw, seed):
+def test_lit_pixel_path_gives_the_windowed_paths_colour_blobs(draw, seed, labelling):
     rng = np.random.default_rng(200 + seed)
     det = Detector({"segmentation": "colour", "colour": {"target": [245, 115, 20], "tolerance": 60}},
                    resolution=(W, H), pixel_format="BGR8")
@@ -149,18 +160,58 @@ def test_lit_pixel_path_gives_the_windowed_paths_colour_blobs(draw, seed):
         np.testing.assert_allclose(a[name], b[name], rtol=0, atol=1e-6, err_msg=name)
 
 
-def test_dense_or_large_frames_fall_back_to_the_windowed_path_with_the_same_blobs(draw):
-    # a lit area larger than the pixel path takes (a 60 px disc) and a mostly lit frame
+def test_large_and_dense_lit_areas_give_the_windowed_paths_blobs(draw, labelling):
+    # a disc of radius 30 (larger than the mosaic takes) and a wholly lit frame: the compiled kernel
+    # labels them itself, the numpy labelling hands them to the windowed path; the blobs are the same
     truth = np.array([[160.3, 128.6], [30.2, 30.9]])
     img = 10.0 + 200.0 * draw.disc_coverage(W, H, truth, np.array([30.0, 3.0]))
     det = Detector({"threshold": 60}, resolution=(W, H))
     frame = draw.to_format(img, "Mono8")
     plan = det._plan
-    assert pixel_blobs(plan.seg.prepare(frame), plan.seg, None, det._bufs, 0.0, False, False) is None
+    found = pixel_blobs(plan.seg.prepare(frame), plan.seg, None, det._bufs, 0.0, True, False)
+    assert (found is None) == (labelling == "numpy")
     blobs = det.detect(frame)
     idx, dist = draw.match(np.c_[blobs["x"], blobs["y"]], truth, 0.5)
     assert blobs.size == 2 and dist.max() < 0.05
+    ref, _ = _windowed(det, frame)
+    for name in blobs.dtype.names:
+        np.testing.assert_allclose(blobs[name], ref[name], rtol=0, atol=1e-9, err_msg=name)
     bright = draw.to_format(np.full((H, W), 200.0), "Mono8")
-    assert pixel_blobs(plan.seg.prepare(bright), plan.seg, None, det._bufs, 0.0, False, False) is None
     out = det.detect(bright)
-    assert out.size == 1 and out["area"][0] == W * H
+    assert out.size == 1 and out["area"][0] == W * H and abs(out["x"][0] - (W - 1) / 2) < 1e-9
+
+
+def test_stamped_label_image_never_links_pixels_of_an_earlier_frame(draw, labelling):
+    # the compiled kernel reuses its label image without clearing it: a blob lit in one frame must not
+    # join pixels that were lit in the previous frame at a neighbouring position
+    det = Detector({"threshold": THRESHOLD}, resolution=(W, H))
+    a = np.full((H, W), 20, np.uint8)
+    b = a.copy()
+    a[50:53, 50:53] = 200   # frame 1: a 3x3 square
+    b[53:56, 50:53] = 200   # frame 2: the square just below (touching where frame 1 was)
+    b[51, 40] = 200         # and a lone pixel
+    first, second = det.detect(a), det.detect(b)
+    assert first.size == 1 and first["area"][0] == 9
+    assert second.size == 2 and sorted(second["area"].tolist()) == [1.0, 9.0]
+    assert abs(second["y"][second["area"] == 9][0] - 54.0) < 1e-12
+
+
+def test_a_long_running_detector_loads_the_kernels_in_the_background(draw, monkeypatch):
+    if not kernels.load():
+        pytest.skip("numba not importable")
+    started = []
+    monkeypatch.setattr(kernels, "start", lambda: started.append(True))
+    monkeypatch.setattr(kernels, "ready", lambda: bool(started))
+    monkeypatch.setattr(kernels, "LOAD_AFTER_FRAMES", 5)
+    rng = np.random.default_rng(31)
+    det = Detector({"threshold": THRESHOLD}, resolution=(W, H))
+    frame = _scene(draw, rng)
+    before = [det.detect(frame) for _ in range(4)]  # the numpy labelling
+    assert not started
+    after = [det.detect(frame) for _ in range(3)]   # the 5th frame starts the load; then compiled
+    assert started == [True]
+    ref, _ = _windowed(det, frame)
+    for blobs in before + after:
+        assert blobs.size == ref.size >= 20
+        np.testing.assert_allclose(blobs["x"], ref["x"], atol=1e-9)
+        np.testing.assert_allclose(blobs["y"], ref["y"], atol=1e-9)

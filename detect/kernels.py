@@ -1,0 +1,270 @@
+"""Compiled per-pixel kernels (numba) for the lit-pixel path: 8-connected labelling and moments in one pass.
+
+``label_moments`` takes the lit pixels in raster order (as cv2.findNonZero lists them) and
+labels them by union-find over their four causal neighbours (left, up-left, up, up-right): a
+neighbour is looked up in a reused (H, W) int64 image that holds, at each pixel written this
+frame, a frame stamp and the pixel's index, so the image is never cleared and a stale entry
+from an earlier frame is recognised by its stamp.  The same pass sums the moments of each blob
+relative to its first pixel.  This is exactly the 8-connectivity of a labelling of the whole
+mask, at the cost of the lit pixels only (a few microseconds for a few thousand).
+
+numba is imported only when a detector has run LOAD_AFTER_FRAMES frames, in a background thread
+(``start``): the kernels compile once (a few seconds) and are then cached on disk next to this file
+(or in numba's user cache when the folder is not writable).  Until they are ready, or when numba is missing or
+CAGECAP_DETECT_KERNELS=0, the lit-pixel path labels with OpenCV on a mosaic of boxes
+(pixels.py), which gives the same blobs.
+"""
+
+from __future__ import annotations
+
+import os
+import threading
+from typing import Any
+
+import numpy as np
+
+# per blob: w, w dx, w dy, w dx^2, w dy^2, w dx dy, count, sum dx, sum dy, min dx, min dy, max dx, max dy,
+# max value, sum value, x, y of the first pixel (dx, dy: px from that pixel)
+N_SUMS = 17
+DISABLE_ENV = "CAGECAP_DETECT_KERNELS"  # "0": never use the compiled kernels (the numpy path only)
+# Loading costs about 1 s of CPU (importing numba, reading the cache) and saves about 0.2 ms per
+# 1280x1024 frame: a detector starts it in the background once it has run this many frames, so short
+# runs (a CLI over a few frames, tests) never pay it and a capture worker has it after seconds.
+LOAD_AFTER_FRAMES = 500
+
+
+def _label_moments(xy: np.ndarray, plane: np.ndarray, offset: float, weight: np.ndarray, value: np.ndarray,
+                   stamp_image: np.ndarray, stamp: int, parent: np.ndarray, out: np.ndarray) -> int:  # pragma: no cover
+    """(P, 2) int32 x, y of the lit pixels in raster order (cv2.findNonZero), and either the (H, W) plane
+    whose pixel minus ``offset`` is the centroid weight (``weight`` empty) or (P,) float64 weights and
+    values; (H, W) int64 stamp image, frame stamp (1 .. 2^31 - 1), (P,) int64 scratch -> M blobs, with
+    out[:M] (M, N_SUMS) their sums; blobs in raster order of their first pixel."""
+    p = xy.shape[0]
+    w = stamp_image.shape[1]
+    tag = np.int64(stamp) << np.int64(32)
+    for i in range(p):
+        xi, yi = xy[i, 0], xy[i, 1]
+        parent[i] = i
+        for k in range(4):  # the causal 8-neighbours: left, up-left, up, up-right
+            if k == 0:
+                nx, ny = xi - 1, yi
+            elif k == 1:
+                nx, ny = xi - 1, yi - 1
+            elif k == 2:
+                nx, ny = xi, yi - 1
+            else:
+                nx, ny = xi + 1, yi - 1
+            if nx < 0 or ny < 0 or nx >= w:
+                continue
+            v = stamp_image[ny, nx]
+            if (v >> np.int64(32)) != stamp:
+                continue
+            # union: a root is the smallest index of its tree (the first pixel in raster order)
+            a = np.int64(i)
+            while parent[a] != a:
+                a = parent[a]
+            b = v & np.int64(0xFFFFFFFF)
+            while parent[b] != b:
+                parent[b] = parent[parent[b]]
+                b = parent[b]
+            if a < b:
+                parent[b] = a
+            elif b < a:
+                parent[a] = b
+                parent[i] = b
+        stamp_image[yi, xi] = tag | np.int64(i)
+    from_plane = weight.size == 0
+    m = 0
+    for i in range(p):
+        r = np.int64(i)
+        while parent[r] >= 0 and parent[r] != r:
+            r = parent[r]
+        if parent[r] == r:  # an unnumbered root: i itself
+            k = m
+            parent[r] = -(m + 1)  # a root holds its blob number, negated
+            o = out[k]
+            for s in range(N_SUMS):
+                o[s] = 0.0
+            o[15] = xy[i, 0]
+            o[16] = xy[i, 1]
+            o[9] = 1e18
+            o[10] = 1e18
+            o[11] = -1e18
+            o[12] = -1e18
+            o[13] = -1e300
+            m += 1
+        else:
+            k = -parent[r] - 1
+            parent[i] = r  # a flat tree for the later pixels of this blob
+        o = out[k]
+        dx = float(xy[i, 0]) - o[15]
+        dy = float(xy[i, 1]) - o[16]
+        if from_plane:
+            wt = float(plane[xy[i, 1], xy[i, 0]]) - offset
+            val = wt
+        else:
+            wt = weight[i]
+            val = value[i]
+        o[0] += wt
+        o[1] += wt * dx
+        o[2] += wt * dy
+        o[3] += wt * dx * dx
+        o[4] += wt * dy * dy
+        o[5] += wt * dx * dy
+        o[6] += 1.0
+        o[7] += dx
+        o[8] += dy
+        o[9] = min(o[9], dx)
+        o[10] = min(o[10], dy)
+        o[11] = max(o[11], dx)
+        o[12] = max(o[12], dy)
+        o[13] = max(o[13], val)
+        o[14] += val
+    return m
+
+
+def _blob_columns(out: np.ndarray, m: int, offset: float, scale: float, from_weight: bool,
+                  cols: np.ndarray) -> None:  # pragma: no cover - compiled
+    """Sums (M, N_SUMS) -> cols (10, M): x, y px, area px^2, peak, mean DN, roundness, radius px, bounding-box
+    aspect, unweighted mean x, y px (the formulas of measure.centroid_blobs, per blob)."""
+    for k in range(m):
+        o = out[k]
+        sw = o[0]
+        mx, my = o[1] / sw, o[2] / sw
+        vx = o[3] / sw - mx * mx + 1.0 / 12.0  # a pixel's own extent
+        vy = o[4] / sw - my * my + 1.0 / 12.0
+        cxy = o[5] / sw - mx * my
+        half_tr = (vx + vy) * 0.5
+        diff = np.hypot((vx - vy) * 0.5, cxy)
+        area = o[6]
+        cols[0, k] = o[15] + mx
+        cols[1, k] = o[16] + my
+        cols[2, k] = area
+        if from_weight:  # the value is the weight plus the threshold, on the 8-bit scale
+            cols[3, k] = (o[13] + offset) / scale
+            cols[4, k] = (sw / area + offset) / scale
+        else:
+            cols[3, k] = o[13]
+            cols[4, k] = o[14] / area
+        cols[5, k] = np.sqrt(max(half_tr - diff, 0.0) / (half_tr + diff))
+        cols[6, k] = np.sqrt(area / np.pi)
+        bw, bh = o[11] - o[9] + 1.0, o[12] - o[10] + 1.0
+        cols[7, k] = max(bw, bh) / min(bw, bh)
+        cols[8, k] = o[15] + o[7] / area
+        cols[9, k] = o[16] + o[8] / area
+
+
+def _scan_lit(plane: np.ndarray, t: int, keep: np.ndarray, use_keep: bool, xy: np.ndarray) -> int:  # pragma: no cover
+    """(H, W) plane (contiguous), integer threshold, (H, W) bool keep (if ``use_keep``) -> the number of kept
+    pixels > t; the first len(xy) of them go to xy (x, y px) in raster order.
+
+    One pass: the maximum of each run of SCAN_RUN pixels (a reduction the compiler vectorises, at
+    about memory speed); only runs holding a lit pixel are read again pixel by pixel.
+    """
+    w = plane.shape[1]
+    flat = plane.ravel()
+    kflat = keep.ravel()
+    total = flat.size
+    cap = xy.shape[0]
+    n = 0
+    for c0 in range(0, total, SCAN_RUN):
+        c1 = min(c0 + SCAN_RUN, total)
+        m = flat[c0]
+        for j in range(c0, c1):
+            m = max(m, flat[j])
+        if m > t:
+            for j in range(c0, c1):
+                if flat[j] > t and (not use_keep or kflat[j]):
+                    if n < cap:
+                        xy[n, 0] = j % w
+                        xy[n, 1] = j // w
+                    n += 1
+    return n
+
+
+def _intensity_blobs(plane: np.ndarray, t: int, offset: float, scale: float, keep: np.ndarray, use_keep: bool,
+                     xy: np.ndarray, stamp_image: np.ndarray, stamp: int, parent: np.ndarray, out: np.ndarray,
+                     cols: np.ndarray) -> tuple[int, int]:  # pragma: no cover - compiled
+    """Scan, label and measure in one call (threshold segmentation: the weight is the pixel minus
+    ``offset``) -> (lit pixels P, blobs M); when P > len(xy) nothing is labelled (M = 0): grow and repeat."""
+    p = _scan_lit_c(plane, t, keep, use_keep, xy)
+    if p > xy.shape[0]:
+        return p, 0
+    m = _label_moments_c(xy[:p], plane, offset, _EMPTY_F8, _EMPTY_F8, stamp_image, stamp, parent, out)
+    _blob_columns_c(out, m, offset, scale, True, cols)
+    return p, m
+
+
+SCAN_RUN = 128  # px per run of the scan: shorter runs re-read fewer pixels, longer ones loop less
+_EMPTY_F8 = np.zeros(0)
+
+scan_lit: Any = None
+label_moments: Any = None
+blob_columns: Any = None
+intensity_blobs: Any = None
+_scan_lit_c: Any = None
+_label_moments_c: Any = None
+_blob_columns_c: Any = None
+_lock = threading.Lock()
+_status = {"state": "idle"}  # idle | loading | ready | unavailable
+
+
+def ready() -> bool:
+    """Whether the compiled kernels can be called now (without compiling anything on this call)."""
+    return _status["state"] == "ready"
+
+
+def start() -> None:
+    """Load (import numba, compile or read the disk cache, run once) in a background thread; until then
+    the detector uses the numpy path, which gives the same blobs, so no frame waits for a compiler."""
+    with _lock:
+        if _status["state"] != "idle":
+            return
+        _status["state"] = "loading"
+    threading.Thread(target=load, name="cagecap-detect-kernels", daemon=True).start()
+
+
+def load() -> bool:
+    """Load the kernels in this thread (idempotent); False when numba is missing or disabled."""
+    global scan_lit, label_moments, blob_columns, intensity_blobs, _scan_lit_c, _label_moments_c, _blob_columns_c
+    if _status["state"] in ("ready", "unavailable"):
+        return _status["state"] == "ready"
+    if os.environ.get(DISABLE_ENV, "1") == "0":
+        _status["state"] = "unavailable"
+        return False
+    try:
+        import numba
+    except ImportError:  # numba is a declared dependency; without it the numpy path serves
+        _status["state"] = "unavailable"
+        return False
+    jit = numba.njit(cache=True, nogil=True)
+    _scan_lit_c = jit(_scan_lit)
+    _label_moments_c = jit(_label_moments)
+    _blob_columns_c = jit(_blob_columns)
+    fused = jit(_intensity_blobs)
+    _warm_up(_scan_lit_c, _label_moments_c, _blob_columns_c, fused)
+    scan_lit, label_moments, blob_columns, intensity_blobs = _scan_lit_c, _label_moments_c, _blob_columns_c, fused
+    _status["state"] = "ready"
+    return True
+
+
+def _warm_up(scan: Any, label: Any, columns: Any, fused: Any) -> None:
+    """One call per signature the detector uses (uint8 and uint16 planes, with and without a keep mask),
+    so that no frame pays for compiling."""
+    keep = np.ones((8, 8), dtype=bool)
+    xy = np.zeros((64, 2), dtype=np.int32)
+    image = np.zeros((8, 8), dtype=np.int64)
+    parent = np.zeros(64, dtype=np.int64)
+    out = np.zeros((64, N_SUMS))
+    cols = np.zeros((10, 64))
+    for dtype in (np.uint8, np.uint16):
+        plane = np.zeros((8, 8), dtype=dtype)
+        plane[2:4, 2:4] = 9
+        for stamp, use_keep in ((1, False), (2, True)):
+            fused(plane, 1, 1.0, 1.0, keep, use_keep, xy, image, stamp, parent, out, cols)
+    plane8 = np.zeros((8, 8), dtype=np.uint8)
+    plane8[5, 5] = 255
+    p = scan(plane8, 0, keep, False, xy)
+    weight = np.ones(p)
+    m = label(xy[:p], plane8, 0.0, weight, weight, image, 3, parent, out)
+    columns(out, m, 0.0, 1.0, False, cols)
