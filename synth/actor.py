@@ -11,7 +11,8 @@ Not here: the motions (motions.py) and cameras (render.py, take.py).
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -29,6 +30,29 @@ from cagecap.track.skeleton import (
 
 DEFAULT_MARKER_RADIUS_MM = 7.0  # 14 mm retro-reflective markers
 _BASE_MM = 2.0  # marker base between skin and sphere
+
+
+@dataclass(frozen=True, eq=False)
+class Prop:
+    """A rigid prop attached to nothing: K markers at ``offset`` (K, 3) mm in the prop's frame (origin
+    at the markers' centroid) with outward ``normal`` (K, 3); its motion is synth.props'."""
+
+    name: str
+    labels: tuple[str, ...]
+    offset: np.ndarray
+    normal: np.ndarray
+
+    def to_dict(self) -> dict:
+        return {"name": self.name, "markers": [
+            {"label": lab, "offset_mm": [round(float(x), 4) for x in o], "normal": [round(float(x), 4) for x in n]}
+            for lab, o, n in zip(self.labels, self.offset, self.normal)]}
+
+
+def prop_from_dict(raw: Any) -> Prop:
+    mk = raw["markers"]
+    return Prop(str(raw["name"]), tuple(str(m["label"]) for m in mk),
+                np.array([m["offset_mm"] for m in mk], dtype=np.float64).reshape(-1, 3),
+                np.array([m["normal"] for m in mk], dtype=np.float64).reshape(-1, 3))
 
 
 @dataclass(frozen=True, eq=False)
@@ -50,6 +74,7 @@ class Actor:
     marker_radius_mm: float = DEFAULT_MARKER_RADIUS_MM
     pelvis_height_mm: float = DEFAULT_PELVIS_HEIGHT_MM  # root height when standing straight
     height_mm: float = DEFAULT_HEIGHT_MM
+    props: tuple[Prop, ...] = ()  # rigid props in the scene, attached to nothing
 
     @property
     def n_markers(self) -> int:
@@ -81,6 +106,7 @@ class Actor:
                                                  self.capsule_radius)],
             "spheres": [{"joint": names[int(j)], "centre_mm": r(c), "radius_mm": float(rad)}
                         for j, c, rad in zip(self.sphere_joint, self.sphere_centre, self.sphere_radius)],
+            **({"props": [p.to_dict() for p in self.props]} if self.props else {}),
         }
 
     def save(self, path: str | Path) -> None:
@@ -110,6 +136,7 @@ def actor_from_dict(raw: Any, source: str | None = None) -> Actor:
             marker_radius_mm=float(raw.get("marker_radius_mm", DEFAULT_MARKER_RADIUS_MM)),
             pelvis_height_mm=float(raw.get("pelvis_height_mm", DEFAULT_PELVIS_HEIGHT_MM)),
             height_mm=float(raw.get("height_mm", DEFAULT_HEIGHT_MM)),
+            props=tuple(prop_from_dict(p) for p in raw.get("props") or []),
         )
     except (KeyError, TypeError, ValueError) as exc:
         raise ConfigError(f"not a valid actor description: {exc!r}", source) from exc
@@ -145,7 +172,8 @@ _HEAD = ("head", (20, 0, 95), 100)
 # Markers: (label, joint, t along the joint's capsule axis, outward direction); "head" markers
 # use the sphere and ignore t.  Left/right placements differ slightly (as in Plug-in-Gait's
 # asymmetric UPA/THI/TIB heights) so that a labeller can tell the sides apart.
-_MARKERS: list[tuple[str, str, float, tuple[float, float, float]]] = [
+MarkerPlacement = tuple[str, str, float, tuple[float, float, float]]
+_MARKERS: list[MarkerPlacement] = [
     ("LASI", "pelvis", 1.0, (1, 0.2, 0.4)), ("RASI", "pelvis", 0.0, (1, -0.2, 0.4)),
     ("LPSI", "pelvis", 0.8, (-1, 0.2, 0.5)), ("RPSI", "pelvis", 0.2, (-1, -0.2, 0.5)),
     ("T10", "spine", 0.5, (-1, 0, 0)), ("LWST", "spine", 1.0, (0.3, 1, 0)), ("RWST", "spine", 0.0, (0.3, -1, 0)),
@@ -177,14 +205,31 @@ for _P, _p, _s, _k in (("L", "l", 1, 0.0), ("R", "r", -1, 0.1)):
 def default_actor(height_mm: float = DEFAULT_HEIGHT_MM,
                   marker_radius_mm: float = DEFAULT_MARKER_RADIUS_MM) -> Actor:
     """The default actor (23 joints, 59 markers) scaled to ``height_mm``."""
+    return human_actor(height_mm, marker_radius_mm)
+
+
+def human_actor(height_mm: float = DEFAULT_HEIGHT_MM, marker_radius_mm: float = DEFAULT_MARKER_RADIUS_MM,
+                markers: Sequence[MarkerPlacement] | None = None, segment_scale: Mapping[str, float] | None = None,
+                girth: float = 1.0) -> Actor:
+    """A human on the default skeleton: overall ``height_mm``, each segment's length times
+    ``segment_scale[joint]`` (the segment a joint moves: its capsule and its children's offsets),
+    body radii times ``girth``; ``markers`` placements (default the Plug-in-Gait-like set)."""
     k = height_mm / DEFAULT_HEIGHT_MM
-    skel = default_human(height_mm)
+    sc = dict(segment_scale or {})
+    base = default_human(height_mm)
+    joints = []
+    for j in base.joints:
+        f = sc.get(j.parent, 1.0) if j.parent is not None else 1.0
+        o = tuple(float(x) * f for x in j.offset_mm)
+        joints.append(replace(j, offset_mm=(o[0], o[1], o[2])))
+    skel = Skeleton(joints, base.name)
     ji = skel.joint_index
-    caps = {name: (np.array(a, float) * k, np.array(b, float) * k, rad * k) for name, a, b, rad in _CAPSULES}
-    h_c, h_r = np.array(_HEAD[1], float) * k, _HEAD[2] * k
+    caps = {name: (np.array(a, float) * k * sc.get(name, 1.0), np.array(b, float) * k * sc.get(name, 1.0),
+                   rad * k * girth) for name, a, b, rad in _CAPSULES}
+    h_c, h_r = np.array(_HEAD[1], float) * k * sc.get("head", 1.0), _HEAD[2] * k * sc.get("head", 1.0)
     standoff = marker_radius_mm + _BASE_MM
     labels, mj, off, nrm = [], [], [], []
-    for label, joint, t, d in _MARKERS:
+    for label, joint, t, d in (_MARKERS if markers is None else markers):
         n = np.array(d, float)
         n /= np.linalg.norm(n)
         if joint == "head":
@@ -196,14 +241,27 @@ def default_actor(height_mm: float = DEFAULT_HEIGHT_MM,
         mj.append(ji(joint))
         off.append(p)
         nrm.append(n)
+    # standing straight: hip, knee and ankle offsets below the pelvis plus the foot below the ankle
+    leg = -sum(skel.offsets[ji(f"l{n}"), 2] for n in ("hip", "knee", "ankle"))
+    foot = (DEFAULT_PELVIS_HEIGHT_MM - 900.0) * k * sc.get("lankle", 1.0)
     return Actor(
         skeleton=skel, labels=tuple(labels), marker_joint=np.array(mj, dtype=np.int64),
-        marker_offset=np.array(off), marker_normal=np.array(nrm),
+        marker_offset=np.array(off).reshape(-1, 3), marker_normal=np.array(nrm).reshape(-1, 3),
         capsule_joint=np.array([ji(c[0]) for c in _CAPSULES], dtype=np.int64),
         capsule_a=np.array([caps[c[0]][0] for c in _CAPSULES]),
         capsule_b=np.array([caps[c[0]][1] for c in _CAPSULES]),
         capsule_radius=np.array([caps[c[0]][2] for c in _CAPSULES]),
         sphere_joint=np.array([ji(_HEAD[0])], dtype=np.int64), sphere_centre=h_c[None, :],
         sphere_radius=np.array([h_r]), marker_radius_mm=float(marker_radius_mm),
-        pelvis_height_mm=DEFAULT_PELVIS_HEIGHT_MM * k, height_mm=float(height_mm),
+        pelvis_height_mm=float(leg + foot), height_mm=float(height_mm),
     )
+
+
+def pig_markers() -> list[MarkerPlacement]:
+    """The default Plug-in-Gait-like placements: (label, joint, t along the capsule, direction)."""
+    return list(_MARKERS)
+
+
+def human_capsules() -> list[tuple[str, tuple[float, float, float], tuple[float, float, float], float]]:
+    """The default human's body capsules (joint, a, b, radius) at 1770 mm, joint frames."""
+    return list(_CAPSULES)

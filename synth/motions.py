@@ -10,6 +10,15 @@ index (random access: the take is evaluated lazily in chunks), from smooth close
   take of 24 s (2400 frames at 100 Hz) or more reaches every joint; the schedule loops after it.
 - ``walk``: walking around a circle (a loop) inside the volume at 1.2 m/s, 1.1 s gait cycle.
 - ``jumps``: jumping jacks, 0.9 s per cycle (arms 0 -> 160 deg abduction, two hops per cycle).
+- ``rom``: range of motion for any skeleton (humans, the robot arm, the quadruped of synth.bodies):
+  the root first (turns and sways in place; a robot arm's pedestal stays put), then every joint
+  that moves markers (an upper-body marker set leaves the legs still) on its own, in tree order
+  (left and right separately), through up to +-45 deg on each of its
+  rotational DOFs (within its limits: centre ``clip(0, lo + a, hi - a)``, amplitude
+  ``a = min(45, 0.4 (hi - lo))``), Lissajous curves of 1, 1.5 and 2 cycles, ramped in and out with
+  C1 windows so that velocities stay continuous.  An exercise lasts ``max(1 s, n_frames / n)`` (or
+  the take's ``gym_exercise_s``): a 30 s take (the CLI's default for rom) gives the default human
+  1.5 s per joint.
 
 Conventions: the actor faces +X at zero yaw; flexion is about the joint's y axis (negative
 brings a limb forward), abduction about x (positive moves a left limb outward, negative a
@@ -26,7 +35,7 @@ from cagecap.core.errors import ConfigError
 from cagecap.synth.actor import Actor
 from cagecap.track.skeleton import PoseBuilder
 
-MOTIONS = ("gym", "walk", "jumps")
+MOTIONS = ("gym", "walk", "jumps", "rom")
 SIDES = (("l", 1.0), ("r", -1.0))
 
 
@@ -190,7 +199,73 @@ def jumps(ctx: MotionContext, idx: np.ndarray) -> np.ndarray:
     return pose.params
 
 
-_FUNCS: dict[str, Callable[[MotionContext, np.ndarray], np.ndarray]] = {"gym": gym, "walk": walk, "jumps": jumps}
+ROM_MIN_EXERCISE_S = 1.0
+ROM_DEFAULT_S = 30.0
+_ROM_FREQS = (1.0, 1.5, 2.0)
+
+
+def rom_exercises(actor: Actor) -> list[int]:
+    """Joint indices exercised in turn by ``rom`` (the root first unless it is a fixed pedestal)."""
+    skel = actor.skeleton
+    carries = np.zeros(skel.n_joints, bool)  # a joint moves markers: on its segment or below it
+    for j in np.unique(actor.marker_joint):
+        while j >= 0:
+            carries[j] = True
+            j = skel.parents[j]
+    moving = [j for j in range(1, skel.n_joints) if carries[j] and any(d[0] == "r" for d in skel.joints[j].dofs)]
+    return moving if skel.name == "robot-arm" else [0] + moving
+
+
+def rom(ctx: MotionContext, idx: np.ndarray) -> np.ndarray:
+    F = idx.size
+    skel = ctx.actor.skeleton
+    human = skel.name == "default-human"
+    pose = _neutral(ctx.actor, F) if human else PoseBuilder.zeros(skel, F)
+    root = skel.joints[0].name
+    rng = np.random.default_rng([ctx.seed, 17])
+    yaw = 0.0 if skel.name == "robot-arm" else float(rng.uniform(-180, 180))
+    pose.set(f"{root}.tx", np.full(F, ctx.centre_xy[0]), degrees=False)
+    pose.set(f"{root}.ty", np.full(F, ctx.centre_xy[1]), degrees=False)
+    pose.set(f"{root}.tz", np.full(F, ctx.actor.pelvis_height_mm), degrees=False)
+    pose.set(f"{root}.rz", np.full(F, yaw))
+    ex_joints = rom_exercises(ctx.actor)
+    if ctx.gym_exercise_s is not None:  # the take's exercise_s option: a fixed exercise length
+        per = max(2, int(round(ctx.gym_exercise_s * ctx.fps)))
+    else:
+        per = max(int(round(ROM_MIN_EXERCISE_S * ctx.fps)), ctx.n_frames // max(len(ex_joints), 1))
+    ex = (idx // per) % len(ex_joints)
+    tau = (idx % per) / per
+    w = _window(tau)
+    phases = rng.uniform(0, 2 * np.pi, size=(len(ex_joints), 3))
+    for e, j in enumerate(ex_joints):
+        sel = ex == e
+        if not np.any(sel):
+            continue
+        joint = skel.joints[j]
+        if j == 0:  # the root turns about its heading and sways in place
+            dofs = [("rz", yaw, 60.0), ("ry", 0.0, 20.0), ("rx", 0.0, 15.0)]
+        else:
+            dofs = []
+            lims = joint.limits or (None,) * len(joint.dofs)
+            for dof, lim in zip(joint.dofs, lims):
+                if dof[0] != "r":
+                    continue
+                lo, hi = lim if lim is not None else (-90.0, 90.0)
+                a = min(45.0, 0.4 * (hi - lo))
+                dofs.append((dof, float(np.clip(0.0, lo + a, hi - a)), a))
+        for k, (dof, centre, amp) in enumerate(dofs[:3]):
+            col = skel.param_index(f"{joint.name}.{dof}")
+            cur = np.degrees(pose.params[sel, col])
+            target = centre + amp * np.sin(2 * np.pi * _ROM_FREQS[k] * tau[sel] + phases[e, k])
+            pose.params[sel, col] = np.radians(cur + w[sel] * (target - cur))
+        if j == 0:
+            pose.add(f"{root}.tx", np.where(sel, 120 * w * np.sin(2 * np.pi * tau), 0), degrees=False)
+            pose.add(f"{root}.ty", np.where(sel, 120 * w * np.sin(4 * np.pi * tau), 0), degrees=False)
+    return pose.params
+
+
+_FUNCS: dict[str, Callable[[MotionContext, np.ndarray], np.ndarray]] = {"gym": gym, "walk": walk, "jumps": jumps,
+                                                                         "rom": rom}
 
 
 def motion_params(name: str, ctx: MotionContext, idx: np.ndarray) -> np.ndarray:

@@ -22,6 +22,7 @@ from cagecap.core.geometry import CameraModel
 from cagecap.core.rig import CameraConfig, Rig
 from cagecap.detect.config import DetectorConfig
 from cagecap.synth.actor import Actor, default_actor
+from cagecap.synth.bodies import prop_pose
 from cagecap.synth.motions import MOTIONS, MotionContext, motion_params
 from cagecap.synth.render import FrameRenderer, RenderOptions, add_spots, splitmix64, unit_hash
 from cagecap.synth.visibility import facing, occluded
@@ -185,7 +186,12 @@ class SyntheticTake:
     # ------------------------------------------------------------------ names and frames
     @property
     def labels(self) -> list[str]:
-        return list(self.actor.labels)
+        """The actor's markers, then every prop's (in ``actor.props`` order)."""
+        return list(self.actor.labels) + [lab for p in self.actor.props for lab in p.labels]
+
+    @property
+    def prop_names(self) -> list[str]:
+        return [p.name for p in self.actor.props]
 
     @property
     def joint_names(self) -> list[str]:
@@ -247,11 +253,22 @@ class SyntheticTake:
         params = motion_params(self.motion, self._ctx, idx)
         G = skel.forward(params)
         Gm = G[:, a.marker_joint, :3, :3]
+        markers = skel.points(params, a.marker_joint, a.marker_offset, transforms=G)
+        normals = np.einsum("fmij,mj->fmi", Gm, a.marker_normal)
+        prop_R = np.zeros((idx.size, len(a.props), 3, 3))
+        prop_t = np.zeros((idx.size, len(a.props), 3))
+        for k, prop in enumerate(a.props):  # props move on their own (attached to nothing)
+            R, t = prop_pose(k, self.seed, idx, self._ctx.fps, self._ctx.centre_xy, self._ctx.room_radius_mm)
+            prop_R[:, k], prop_t[:, k] = R, t
+            markers = np.concatenate([markers, np.einsum("fij,kj->fki", R, prop.offset) + t[:, None]], axis=1)
+            normals = np.concatenate([normals, np.einsum("fij,kj->fki", R, prop.normal)], axis=1)
         data = {
             "params": params,
             "joints": G[..., :3, 3].copy(),
-            "markers": skel.points(params, a.marker_joint, a.marker_offset, transforms=G),
-            "normals": np.einsum("fmij,mj->fmi", Gm, a.marker_normal),
+            "markers": markers,
+            "normals": normals,
+            "prop_R": prop_R,
+            "prop_t": prop_t,
             "cap_a": skel.points(params, a.capsule_joint, a.capsule_a, transforms=G),
             "cap_b": skel.points(params, a.capsule_joint, a.capsule_b, transforms=G),
             "sph_c": skel.points(params, a.sphere_joint, a.sphere_centre, transforms=G),
@@ -273,12 +290,17 @@ class SyntheticTake:
         """-> (J, 3) mm world joint positions, in ``joint_names`` order."""
         return self._get("joints", frame).copy()
 
+    def prop_poses(self, frame: int) -> tuple[np.ndarray, np.ndarray]:
+        """-> R (K, 3, 3), t (K, 3) mm: each prop's pose (prop frame -> world) in ``prop_names`` order."""
+        return self._get("prop_R", frame).copy(), self._get("prop_t", frame).copy()
+
     def params(self, frame: int) -> np.ndarray:
         """-> (P,) the skeleton pose (rad, mm) in ``actor.skeleton.param_names`` order."""
         return self._get("params", frame).copy()
 
     def range_arrays(self, key: str, first: int, count: int) -> np.ndarray:
-        """``key`` in markers|joints|params|normals for ``count`` frames from ``first`` -> stacked (F, ...)."""
+        """``key`` (markers|joints|params|normals|prop_R|prop_t) for ``count`` frames from ``first``
+        -> stacked (F, ...)."""
         out = [self._get(key, f) for f in range(first, first + count)]
         return np.stack(out) if out else np.zeros((0,) + self._chunk(0)[key].shape[1:])
 

@@ -3,7 +3,10 @@
 Files of SESSION/truth/ (documented in docs/synthetic.md):
 ``truth.json`` (metadata), ``markers.csv`` (frame,label,x,y,z), ``joints.csv`` (frame,joint,x,y,z),
 ``pose.csv`` (frame + one column per skeleton parameter), ``<cam>.csv`` (frame,label,x,y,visible),
-``actor.yaml`` (the true skeleton, marker model and body).
+``actor.yaml`` (the true skeleton, marker model and body), ``props.csv`` (frame,name,x,y,z,qw,qx,qy,qz:
+each prop's pose, prop frame -> world, origin at its markers' centroid; only with props).
+truth.json also holds ``segments`` (marker label -> the joint whose segment carries it, or
+``prop:NAME``) and ``topology`` ([parent, child] joint pairs of the skeleton).
 """
 
 from __future__ import annotations
@@ -45,6 +48,34 @@ class Truth:
     reflections: dict[str, np.ndarray] = field(default_factory=dict)  # camera -> (K, 4) x, y, r px, peak
     actor: Actor | None = None
     meta: dict[str, Any] = field(default_factory=dict)
+    prop_names: list[str] = field(default_factory=list)                 # K
+    prop_R: np.ndarray = field(default_factory=lambda: np.zeros((0, 0, 3, 3)))  # (F, K, 3, 3) prop -> world
+    prop_t: np.ndarray = field(default_factory=lambda: np.zeros((0, 0, 3)))     # (F, K, 3) mm
+
+    @property
+    def segments(self) -> dict[str, str]:
+        """marker label -> the joint whose segment carries it (``prop:NAME`` for a prop's markers)."""
+        return dict(self.meta.get("segments", {}))
+
+
+def quaternion_wxyz(R: np.ndarray) -> np.ndarray:
+    """(..., 3, 3) rotations -> (..., 4) unit quaternions (w, x, y, z), w >= 0."""
+    from scipy.spatial.transform import Rotation
+
+    shape = R.shape[:-2]
+    q = Rotation.from_matrix(R.reshape(-1, 3, 3)).as_quat()  # x, y, z, w
+    q = np.concatenate([q[:, 3:], q[:, :3]], axis=1)
+    q *= np.where(q[:, :1] < 0, -1.0, 1.0)
+    return q.reshape(shape + (4,))
+
+
+def segment_names(actor: Actor) -> dict[str, str]:
+    """marker label -> segment (joint name, or ``prop:NAME``) of an actor and its props."""
+    names = actor.skeleton.joint_names
+    out = {lab: names[int(j)] for lab, j in zip(actor.labels, actor.marker_joint)}
+    for p in actor.props:
+        out.update({lab: f"prop:{p.name}" for lab in p.labels})
+    return out
 
 
 def _csv_rows(frames: np.ndarray, names: list[str], values: np.ndarray, fmt: str) -> str:
@@ -76,6 +107,9 @@ def truth_of(take: SyntheticTake, blob_noise_px: float = 0.0) -> Truth:
         "start_frame": take.start_frame, "n_frames": take.n_frames, "fps": take.fps,
         "cameras": take.camera_ids, "labels": take.labels, "joint_names": take.joint_names,
         "param_names": names, "marker_radius_mm": take.actor.marker_radius_mm,
+        "segments": segment_names(take.actor), "props": take.prop_names,
+        "topology": [[take.joint_names[int(p)], take.joint_names[j]]
+                     for j, p in enumerate(take.actor.skeleton.parents) if p >= 0],
         "blob_noise_px": float(blob_noise_px),
         "dropped": {k: v.tolist() for k, v in dropped.items()},
         "reflections": {c.id: np.round(take.static_reflections(c.index), 4).tolist() for c in take.cameras},
@@ -88,7 +122,9 @@ def truth_of(take: SyntheticTake, blob_noise_px: float = 0.0) -> Truth:
                  cameras=take.camera_ids, proj=proj, visible=vis, param_names=list(names),
                  params=take.range_arrays("params", take.start_frame, F),
                  dropped=dropped, reflections={c.id: take.static_reflections(c.index) for c in take.cameras},
-                 actor=take.actor, meta=meta)
+                 actor=take.actor, meta=meta, prop_names=take.prop_names,
+                 prop_R=take.range_arrays("prop_R", take.start_frame, F),
+                 prop_t=take.range_arrays("prop_t", take.start_frame, F))
 
 
 def write_truth(take: SyntheticTake, folder: str | Path, blob_noise_px: float = 0.0) -> Path:
@@ -106,6 +142,10 @@ def write_truth(take: SyntheticTake, folder: str | Path, blob_noise_px: float = 
         vals = np.concatenate([t.proj[i], t.visible[i, ..., None].astype(np.float64)], axis=2)
         text = _csv_rows(t.frames, t.labels, vals, "{:.5f}").replace(".00000\n", "\n")
         (out / f"{cam}.csv").write_text("frame,label,x,y,visible\n" + text)
+    if t.prop_names:
+        pose = np.concatenate([t.prop_t, quaternion_wxyz(t.prop_R)], axis=2)
+        (out / "props.csv").write_text("frame,name,x,y,z,qw,qx,qy,qz\n"
+                                       + _csv_rows(t.frames, t.prop_names, pose, "{:.6f}"))
     take.actor.save(out / "actor.yaml")
     (out / "truth.json").write_text(json.dumps(t.meta, indent=1) + "\n")
     return out
@@ -183,6 +223,14 @@ def load_truth(session_dir: str | Path) -> Truth:
     params = np.zeros((F, len(names)))
     if (folder / "pose.csv").is_file():
         params = np.loadtxt(folder / "pose.csv", delimiter=",", skiprows=1, ndmin=2)[:, 1:]
+    pn = list(meta.get("props", []))
+    prop_R, prop_t = np.zeros((F, len(pn), 3, 3)), np.zeros((F, len(pn), 3))
+    if pn:
+        from scipy.spatial.transform import Rotation
+
+        d = _read_named_csv(folder / "props.csv", F * len(pn), 7).reshape(F, len(pn), 7)
+        prop_t = d[..., :3]
+        prop_R = Rotation.from_quat(d[..., [4, 5, 6, 3]].reshape(-1, 4)).as_matrix().reshape(F, len(pn), 3, 3)
     actor = None
     if (folder / "actor.yaml").is_file():
         actor = actor_from_dict(yaml.safe_load((folder / "actor.yaml").read_text()), str(folder / "actor.yaml"))
@@ -191,4 +239,4 @@ def load_truth(session_dir: str | Path) -> Truth:
                  dropped={k: np.asarray(v, dtype=np.int64) for k, v in meta.get("dropped", {}).items()},
                  reflections={k: np.asarray(v, dtype=np.float64).reshape(-1, 4)
                               for k, v in meta.get("reflections", {}).items()},
-                 actor=actor, meta=meta)
+                 actor=actor, meta=meta, prop_names=pn, prop_R=prop_R, prop_t=prop_t)

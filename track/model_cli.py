@@ -1,4 +1,4 @@
-"""`cagecap model build RESULT --out actor.yaml`: the actor model from a replayed gym take.
+"""`cagecap model build RESULT --out actor.yaml`: the actor model from a replayed range-of-motion take.
 
 RESULT is a replay output folder (its markers.csv: ``frame,label,x,y,z,residual,cameras``) or a
 markers.csv file.  See docs/skeleton.md.
@@ -12,6 +12,8 @@ from pathlib import Path
 
 import numpy as np
 from cagecap.core.errors import ConfigError, TrackingError
+
+MAX_RMS_MM = 5.0  # BuildConfig.max_rms_mm
 
 
 def load_trajectories(result: str | Path) -> tuple[np.ndarray, list[str], np.ndarray]:
@@ -49,16 +51,21 @@ def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("model", help="actor model: build from a range-of-motion take",
                        description="Build the skeleton + marker model (actor.yaml) of an actor.")
     act = p.add_subparsers(dest="action", metavar="ACTION")
-    b = act.add_parser("build", help="build actor.yaml from a replayed gym take",
-                       description="Segment the markers into rigid groups, put them on the skeleton template, "
-                       "find the joints (local method), scale the skeleton and fit it (global method).")
+    b = act.add_parser("build", help="build actor.yaml from a replayed range-of-motion take",
+                       description="Segment the markers into rigid groups, learn the joints and the tree from "
+                       "consistent rotation centres, fit the skeleton and marker model; groups of 3+ markers "
+                       "attached to nothing become rigid bodies. Exit 2 with one line when the take cannot "
+                       "support a model.")
     b.add_argument("result", help="replay output folder (markers.csv) of a range-of-motion take")
     b.add_argument("--out", required=True, help="actor model file to write (actor.yaml)")
-    b.add_argument("--template", help="skeleton template YAML (default: the built-in 23-joint human)")
-    b.add_argument("--mapping", help="YAML correcting the association: markers: {LABEL: segment | {segment, label}}")
+    b.add_argument("--template", help="name the joints after a skeleton template when the learned topology "
+                   "matches it: default-human or a skeleton YAML (default: generated names root, j1, ...)")
+    b.add_argument("--force", action="store_true",
+                   help=f"write the model even when its marker fit RMS is above {MAX_RMS_MM:g} mm (with a warning)")
     b.add_argument("--tolerance-mm", type=float, default=None, help="rigid-group tolerance (default 10)")
+    b.add_argument("--joint-tolerance-mm", type=float, default=None,
+                   help="largest rotation-centre residual of a joint (default 15)")
     b.add_argument("--max-frames", type=int, default=600, help="frames used, evenly strided (default 600)")
-    b.add_argument("--all-frames", action="store_true", help="also run the all-frames fit of bone lengths")
     b.set_defaults(func=run_build)
     p.set_defaults(func=lambda args: (p.print_help(), 1)[1])
 
@@ -66,22 +73,34 @@ def register(sub: argparse._SubParsersAction) -> None:
 def run_build(args: argparse.Namespace) -> int:
     from dataclasses import replace
 
-    from cagecap.track.fitting.association import load_mapping
     from cagecap.track.fitting.build import BuildConfig, build_model
     from cagecap.track.skeleton import default_human, load_skeleton
 
     frames, labels, X = load_trajectories(args.result)
-    template = load_skeleton(args.template) if args.template else default_human()
-    mapping = load_mapping(args.mapping) if args.mapping else None
-    cfg = BuildConfig(max_frames=args.max_frames, all_frames=args.all_frames)
+    template = None
+    if args.template == "default-human":
+        template = default_human()
+    elif args.template:
+        template = load_skeleton(args.template)
+    cfg = BuildConfig(max_frames=args.max_frames)
     if args.tolerance_mm is not None:
         cfg = replace(cfg, segmentation=replace(cfg.segmentation, tolerance_mm=args.tolerance_mm))
-    res = build_model(X, labels, template, cfg, mapping, source=str(args.result))
+    if args.joint_tolerance_mm is not None:
+        cfg = replace(cfg, topology=replace(cfg.topology, joint_tol_mm=args.joint_tolerance_mm))
+    res = build_model(X, labels, template, cfg, source=str(args.result), force=args.force)
     res.model.save(args.out)
-    m = res.model
-    print(f"model: {m.n_markers} markers on {len(set(m.marker_joint.tolist()))} segments, "
-          f"{len(res.segmentation.groups)} rigid groups, scale {res.report['scale']}, "
-          f"marker fit RMS {res.report['marker_rms_mm']} mm -> {args.out}")
-    if res.report.get("left_out"):
-        print(f"not in the model (no rigid group / segment): {', '.join(res.report['left_out'])}")
+    r = res.report
+    print(f"model: {res.model.n_markers} markers on {r['segments']} segments (root {r['root']}), "
+          f"{len(res.model.rigid_bodies)} rigid bodies, marker fit RMS {r['marker_rms_mm']} mm, "
+          f"{r['seconds']} s -> {args.out}")
+    for name, j in r["joints"].items():
+        dis = "-" if j["disagreement_mm"] is None else f"{j['disagreement_mm']:.2f}"
+        print(f"  joint {name:12s} parent {j['parent']:12s} {'hinge' if j['hinge'] else 'ball ':5s} "
+              f"fit {j['fit_rms_mm']:.2f} mm, sides disagree {dis} mm, segment RMS {r['segment_rms_mm'][name]} mm")
+    for b in res.model.rigid_bodies:
+        print(f"  rigid body {b.name}: {', '.join(b.labels)}")
+    if r.get("not_placed"):
+        print(f"  not placed: {'; '.join(f'{k} ({v})' for k, v in r['not_placed'].items())}")
+    if r.get("warning"):
+        print(f"warning: {r['warning']}")
     return 0

@@ -1,28 +1,24 @@
-"""Local skeleton fitting: joint positions in every frame from rigid marker groups (docs/algorithms.md §7.2-7.3).
+"""Rotation centres from rigid marker groups: the sphere and circle fits, and group frames.
 
-- End joints: the weighted mean of their segment's markers.
-- Inner joints: rotation centres.  A marker of one segment, expressed in the moving frame of the
-  adjacent segment, stays on a sphere around the joint (a circle for a hinge).  The centre is fitted
-  minimising ``sum_k w_k (||p_k - c|| - r)^2`` with ``w_k = 1 / n_cell`` (n_cell = samples in the
-  sample's cell of a regular grid over the trajectory's bounding box, so dwelling does not dominate).
-  The joint is the weighted mean of the centres of all marker/segment pairs, weight = marker weight /
-  the centre's standard error (the method says / radius; the standard error also sees how much of
-  the sphere the trajectory covers).  For a hinge the centre is only known up to a slide along the
-  axis; the joint is put at the foot of the perpendicular from its neighbouring joints onto the
-  axis (bones perpendicular to the hinge axis, as in the skeleton templates).
+A marker of one segment, expressed in the moving frame of the adjacent segment, stays on a sphere
+around the joint (a circle for a hinge).  :func:`fit_sphere` fits the centre minimising
+``sum_k w_k (||p_k - c|| - r)^2`` with ``w_k = 1 / n_cell`` (:func:`grid_weights`: n_cell = samples
+in the sample's cell of a regular grid over the trajectory's bounding box, so dwelling does not
+dominate); a near-planar trajectory is fitted as a circle, its normal is the hinge axis.  The
+fit's standard error tells how much of the sphere the trajectory covers (topology.py weighs the
+markers' centres by it).
 
 Segment frames are tracked with a weighted Kabsch fit of the group's reference shape to the visible
 markers (any three), rather than from three fixed axis markers, so a frame survives the loss of
-one marker; the reference frame itself is built as docs/algorithms.md §7 describes (origin = weighted mean,
+one marker; the reference frame itself is built the classical way (origin = weighted mean,
 X toward the farthest marker, Y toward the marker farthest from X, Z = X x Y).
 
-Not here: the segmentation (segmentation.py), the kinematic fit (globalfit.py).
+Not here: which groups are joined (topology.py), the kinematic fit (globalfit.py).
 """
 
 from __future__ import annotations
 
-from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -30,21 +26,6 @@ _GRID_CELLS = 8          # cells along the longest side of a trajectory's boundi
 _PLANAR_RATIO = 0.06     # smallest / largest principal spread below which a trajectory is a circle
 _MIN_SAMPLES = 20
 _MIN_TRAVEL_MM = 25.0  # smallest trajectory extent (1-99 percentile range) that defines a centre
-
-
-@dataclass(frozen=True)
-class JointSpec:
-    """One joint for the local method: markers rigid with the segment above it (``parent``) and
-    below it (``child``; empty for an end joint), and its neighbouring joints (for hinges)."""
-
-    name: str
-    parent: np.ndarray
-    child: np.ndarray
-    neighbours: tuple[str, ...] = ()
-
-    @property
-    def is_end(self) -> bool:
-        return self.child.size == 0
 
 
 @dataclass(frozen=True)
@@ -59,17 +40,6 @@ class SphereFit:
     axis: np.ndarray | None
     n: int
     sigma: float = float("nan")
-
-
-@dataclass(frozen=True)
-class LocalResult:
-    """``joints`` (F, J, 3) mm (NaN where not estimable), ``names`` the J joint names,
-    ``hinge`` names of joints found to be hinges, ``fits`` per joint the rotation-centre fits."""
-
-    joints: np.ndarray
-    names: tuple[str, ...]
-    hinge: tuple[str, ...]
-    fits: dict[str, list[SphereFit]] = field(default_factory=dict)
 
 
 def grid_weights(P: np.ndarray, cells: int = _GRID_CELLS) -> np.ndarray:
@@ -167,7 +137,8 @@ def _fit_circle(P: np.ndarray, w: np.ndarray, mu: np.ndarray, evecs: np.ndarray)
 
 
 def reference_frame(S: np.ndarray, w: np.ndarray) -> np.ndarray:
-    """(k, 3) mm shape, (k,) weights -> (k, 3) the shape in its local frame (docs/algorithms.md §7.3 axes)."""
+    """(k, 3) mm shape, (k,) weights -> (k, 3) the shape in its local frame (origin = weighted
+    mean, X to the farthest marker, Y to the one farthest from X)."""
     o = (w @ S) / w.sum()
     Q = S - o
     if len(S) < 3:
@@ -228,89 +199,3 @@ def segment_frames(X: np.ndarray, idx: np.ndarray, w: np.ndarray, iterations: in
         wk = np.where(cnt >= _MIN_SAMPLES, wg, 0.0)
         R, o = kabsch(ref, G, wk)
     return R, o, ref
-
-
-def _centres(X: np.ndarray, frame: tuple[np.ndarray, np.ndarray], markers: np.ndarray, w: np.ndarray,
-             ) -> list[tuple[SphereFit, float, np.ndarray, np.ndarray, np.ndarray]]:
-    """Rotation centres of ``markers`` in a moving frame -> (fit, weight, world (F, 3), R, o)."""
-    R, o = frame
-    out = []
-    for m in markers:
-        local = np.einsum("fji,fj->fi", R, X[:, m] - o)
-        ok = np.all(np.isfinite(local), axis=1)
-        if ok.sum() < _MIN_SAMPLES:
-            continue
-        P = local[ok]
-        lo, hi = np.percentile(P, [1.0, 99.0], axis=0)
-        if np.max(hi - lo) < _MIN_TRAVEL_MM:
-            continue  # the marker hardly moves in this frame (it sits on the joint axis): no centre
-        fit = fit_sphere(P, grid_weights(P))
-        if not np.isfinite(fit.radius) or fit.radius < 1.0 or not np.isfinite(fit.sigma):
-            continue
-        world = np.einsum("fij,j->fi", R, fit.centre) + o
-        # weight: marker weight over the centre's standard error.  The method's marker weight /
-        # radius ignores how much of the sphere the trajectory covers; a short arc near the axis
-        # has a small radius but a poorly determined centre.
-        out.append((fit, float(w[m] / max(fit.sigma, 1e-3)), world, R, o))
-    return out
-
-
-def local_joints(X: np.ndarray, specs: Sequence[JointSpec], weights: np.ndarray) -> LocalResult:
-    """(F, M, 3) mm trajectories, joint specs, (M,) marker weights -> joints (F, J, 3) mm per frame."""
-    X = np.asarray(X, dtype=np.float64)
-    F = X.shape[0]
-    names = tuple(s.name for s in specs)
-    joints = np.full((F, len(specs), 3), np.nan)
-    frames: dict[bytes, tuple[np.ndarray, np.ndarray]] = {}
-
-    def frame_of(idx: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
-        if idx.size < 3:
-            return None
-        key = idx.tobytes()
-        if key not in frames:
-            R, o, _ = segment_frames(X, idx, weights)
-            frames[key] = (R, o)
-        return frames[key]
-
-    fits: dict[str, list[SphereFit]] = {}
-    axes: dict[int, tuple[np.ndarray, np.ndarray]] = {}
-    for j, s in enumerate(specs):
-        if s.is_end:
-            G = X[:, s.parent]
-            seen = np.all(np.isfinite(G), axis=2)
-            W = seen * weights[s.parent][None, :]
-            with np.errstate(invalid="ignore", divide="ignore"):
-                joints[:, j] = np.einsum("fk,fki->fi", W, np.where(seen[..., None], G, 0.0)) \
-                    / W.sum(axis=1)[:, None]
-            continue
-        est: list[tuple[SphereFit, float, np.ndarray, np.ndarray, np.ndarray]] = []
-        for frame_idx, moving in ((s.parent, s.child), (s.child, s.parent)):
-            fr = frame_of(frame_idx)
-            if fr is not None:
-                est += _centres(X, fr, moving, weights)
-        if not est:
-            continue
-        fits[s.name] = [e[0] for e in est]
-        P = np.stack([e[2] for e in est])            # (E, F, 3)
-        W = np.array([e[1] for e in est])[:, None] * np.all(np.isfinite(P), axis=2)
-        with np.errstate(invalid="ignore", divide="ignore"):
-            joints[:, j] = np.einsum("ef,efi->fi", W, np.nan_to_num(P)) / W.sum(axis=0)[:, None]
-        hinge = [e for e in est if e[0].axis is not None]
-        if len(hinge) * 2 > len(est):
-            # the axis in world per frame, from the strongest hinge estimate's moving frame
-            fit, _, _, R, o = max(hinge, key=lambda e: e[1])
-            axis = fit.axis if fit.axis is not None else np.zeros(3)
-            axes[j] = (np.einsum("fij,j->fi", R, axis), joints[:, j].copy())
-    hinges = []
-    for j, (u, a) in axes.items():
-        ts = []
-        for nb in specs[j].neighbours:
-            if nb in names:
-                t = np.einsum("fi,fi->f", u, joints[:, names.index(nb)] - a)
-                ts.append(t)
-        if ts:
-            t_all = np.concatenate(ts)
-            t_med = float(np.nanmedian(t_all)) if np.any(np.isfinite(t_all)) else 0.0
-            joints[:, j] = a + t_med * u
-            hinges.append(names[j])
-    return LocalResult(joints, names, tuple(hinges), fits)

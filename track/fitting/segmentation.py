@@ -6,7 +6,7 @@ Groups are formed so that *every* pair inside a group is rigid (complete-linkage
 the spread as the dissimilarity, cut at the tolerance), and each marker gets a weight from how
 stable its distances to the rest of its group are.
 
-Not here: which body segment a group belongs to (track.fitting.association).
+Not here: which groups are joined, and how (track.fitting.topology).
 """
 
 from __future__ import annotations

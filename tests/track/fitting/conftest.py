@@ -46,5 +46,6 @@ def built_model(gym_csv, tmp_path_factory):
     from cagecap.track.fitting import load_model
 
     path = tmp_path_factory.mktemp("model") / "actor.yaml"
-    assert main(["model", "build", str(gym_csv), "--out", str(path), "--max-frames", "400"]) == 0
+    assert main(["model", "build", str(gym_csv), "--out", str(path), "--max-frames", "400",
+                 "--template", "default-human"]) == 0
     return load_model(path)

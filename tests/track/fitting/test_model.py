@@ -1,4 +1,4 @@
-"""`cagecap model build` from a gym take against the synthetic actor's truth: joints, association,
+"""`cagecap model build` from a gym take against the synthetic actor's truth: joints, segments,
 the actor.yaml file, and the BVH export read back by bvhio."""
 
 from __future__ import annotations
@@ -20,14 +20,30 @@ def gym_fit(gym, built_model):
     idx = [take.labels.index(lab) for lab in m.labels]
     sub = slice(0, None, 2)
     kin = Kinematics(m.skeleton)
-    from cagecap.track.fitting.build import _root_init
-
-    q0 = _root_init(m.skeleton, kin, np.where(np.isfinite(J[0]), J[0], np.nan))
-    # start from the truth-free Kabsch placement of the model's own rest joints on frame 0's fit
+    q0 = _place_root(m.skeleton, J[0])
+    # start from the model's rest pose placed (Kabsch) on frame 0's joints
     poses, rms = track_points(kin, q0, Xn[sub][:, idx], m.marker_joint, m.marker_offset, m.marker_weight,
                               SolveConfig(iterations=10))
     _, joints, _, _ = kin.forward(poses)
     return joints, J[sub], poses, rms
+
+
+def _place_root(skel, targets):
+    """(J, 3) mm joints of one frame -> (P,) the rest pose with the root moved and turned onto them."""
+    from cagecap.track.fitting.build import euler_zyx
+    from cagecap.track.rigid import solve_poses
+
+    rest = skel.positions(skel.zero_params())
+    R, t, _, _ = solve_poses(rest - rest.mean(axis=0), targets[None])
+    q = skel.zero_params()
+    q[:3] = R[0] @ (-rest.mean(axis=0)) + t[0]
+    q[3:6] = euler_zyx(R)[0]
+    return q
+
+
+def _centres(skel):
+    """Joints that are rotation centres: below the root, with DOFs (the root and bone ends are not)."""
+    return np.array([j for j in range(skel.n_joints) if skel.parents[j] >= 0 and skel.joints[j].dofs])
 
 
 def test_model_build_puts_every_marker_on_its_segment(gym, built_model):
@@ -45,7 +61,8 @@ def test_model_build_puts_every_marker_on_its_segment(gym, built_model):
 
 def test_model_build_joints_within_10mm_rms(gym_fit, built_model):
     joints, truth, _, rms = gym_fit
-    err = np.linalg.norm(joints - truth, axis=2)
+    c = _centres(built_model.skeleton)
+    err = np.linalg.norm(joints[:, c] - truth[:, c], axis=2)
     total = float(np.sqrt(np.mean(err ** 2)))
     per_joint = np.sqrt(np.mean(err ** 2, axis=0))
     print(f"gym joint RMS {total:.2f} mm, worst joint {per_joint.max():.1f} mm, marker fit {np.median(rms):.2f} mm")
@@ -55,7 +72,8 @@ def test_model_build_joints_within_10mm_rms(gym_fit, built_model):
     from cagecap.track.skeleton import default_human
 
     true_len = default_human().bone_lengths()
-    sel = true_len > 0
+    sel = np.zeros(len(true_len), bool)
+    sel[c] = built_model.skeleton.parents[c] > 0  # between two rotation centres
     assert np.median(np.abs(lengths[sel] - true_len[sel])) < 3.0
 
 
@@ -72,22 +90,6 @@ def test_actor_yaml_round_trips_and_is_validated(built_model, tmp_path):
     raw["markers"][0]["joint"] = "tail"
     with pytest.raises(ConfigError, match=r"markers\[0\]\.joint"):
         model_from_dict(raw, "actor.yaml")
-
-
-def test_mapping_file_corrects_the_association(gym_csv, tmp_path):
-    from cagecap.server.cli import main
-
-    mapping = tmp_path / "map.yaml"
-    mapping.write_text("markers:\n  LKNE: lhip\n  RKNE: {segment: rhip, label: RKNEE}\n  T10: {segment: null}\n")
-    out = tmp_path / "actor.yaml"
-    assert main(["model", "build", str(gym_csv), "--out", str(out), "--mapping", str(mapping),
-                 "--max-frames", "200"]) == 0
-    m = load_model(out)
-    seg = dict(zip(m.labels, (m.skeleton.joint_names[int(j)] for j in m.marker_joint)))
-    assert seg["LKNE"] == "lhip" and seg["RKNEE"] == "rhip" and "T10" not in seg
-    bad = tmp_path / "bad.yaml"
-    bad.write_text("markers:\n  LKNE: tail\n")
-    assert main(["model", "build", str(gym_csv), "--out", str(out), "--mapping", str(bad)]) == 2
 
 
 def test_bvh_is_read_back_by_bvhio(gym_fit, built_model, tmp_path):

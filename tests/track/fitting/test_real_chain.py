@@ -14,6 +14,7 @@ def test_model_build_from_a_real_replay_within_10mm(rig8, tmp_path):
     from cagecap.track.fitting import load_model
     from cagecap.track.fitting.build import BuildConfig, build_model
     from cagecap.track.model_cli import load_trajectories
+    from cagecap.track.skeleton import default_human
 
     take = SyntheticTake(rig8, motion="gym", n_frames=FRAMES, seed=0, gym_exercise_s=1.0)
     sess = write_session(take, tmp_path / "gym", images=False, blobs=True)
@@ -22,10 +23,12 @@ def test_model_build_from_a_real_replay_within_10mm(rig8, tmp_path):
     frames, labels, X = load_trajectories(out)
     assert len(labels) > 80  # the tracker's ids: many more than the 59 markers (fragments)
 
-    res = build_model(X, labels, config=BuildConfig(max_frames=400, distance_frames=30), source=str(out))
+    res = build_model(X, labels, default_human(), BuildConfig(max_frames=400), source=str(out))
     truth = load_truth(sess)
     J = truth.joints[np.searchsorted(truth.frames, frames)][res.frames]
-    err = np.linalg.norm(res.joints - J, axis=2)
+    sk = res.model.skeleton
+    c = [j for j in range(sk.n_joints) if sk.parents[j] >= 0 and sk.joints[j].dofs]  # rotation centres
+    err = np.linalg.norm(res.joints[:, c] - J[:, [truth.joint_names.index(sk.joint_names[j]) for j in c]], axis=2)
     rms = float(np.sqrt(np.nanmean(err ** 2)))
     st = res.report["stitching"]
     print(f"real replay: {st['tracks_in']} ids -> {st['tracks_out']} trajectories, {res.model.n_markers} markers, "

@@ -1,0 +1,278 @@
+"""The body's topology learned from the data: which rigid groups are joined, and where.
+
+A joint exists between two rigid groups A and B where a rotation centre is consistent: every
+marker of B, expressed in A's moving frame over the take, lies on a sphere (a circle
+for a hinge) around the joint, and every marker of A does so in B's frame.  Each trajectory is
+fitted with ``fit_sphere`` (grid-cell weights ``w_k = 1/n_cell``).  The pair's cost is the worse of
+
+- the fits' geometric residual (weighted median over the markers), and
+- when both groups have frames, the disagreement of the two sides: per frame the world distance
+  between the centre found in A's frame and the one found in B's frame (median over frames; for
+  a hinge the part along the axis is ignored, the centre is only known up to a slide there).
+
+A pair is a candidate joint when its cost is below ``joint_tol_mm``, its centres lie within
+``max_radius_mm`` of the markers and it moved enough (``_MIN_TRAVEL_MM`` in local.py) to define a
+centre.  The tree is the minimum spanning tree over the candidates (Kruskal, cost as the weight:
+the best-supported joints); its largest connected component with two or more groups is the body,
+rooted at its most central group (least eccentricity in hops, ties: the most markers).  A group of
+one or two markers has no frame of its own: it attaches where its markers keep a constant
+distance to a joint of a framed neighbour (one-sided fits).  A group of three or more markers
+with no candidate joint is a rigid body.  Everything else is reported as not placed, with why.
+
+Not here: the segmentation (segmentation.py), naming by a template (naming.py), building the
+skeleton and marker model from the tree (build.py).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+from cagecap.core.errors import TrackingError
+from cagecap.track.fitting.local import (
+    _MIN_SAMPLES,
+    _MIN_TRAVEL_MM,
+    SphereFit,
+    fit_sphere,
+    grid_weights,
+    segment_frames,
+)
+
+
+class ModelRefused(TrackingError):
+    """The take cannot support a model; the message (one line) names what is missing."""
+
+
+@dataclass(frozen=True)
+class TopologyConfig:
+    """``joint_tol_mm``: largest cost of a joint (fit residual / two-sided disagreement);
+    ``max_radius_mm``: a rotation centre farther than this from the markers is not a joint;
+    ``min_group_frames``: a group frame needs this many frames with >= 3 markers seen;
+    ``fit_samples``: samples per sphere fit at most (evenly strided over the take)."""
+
+    joint_tol_mm: float = 15.0
+    max_radius_mm: float = 900.0
+    min_group_frames: int = 30
+    fit_samples: int = 300
+
+
+@dataclass(frozen=True)
+class Side:
+    """Rotation centres of one group's markers in another group's frame: ``centre`` (3,) in the
+    frame group's local coordinates (weighted mean of the markers' fits), ``axis`` (3,) local
+    unit hinge axis or None, ``rms`` mm, ``fits`` the per-marker fits."""
+
+    centre: np.ndarray
+    axis: np.ndarray | None
+    rms: float
+    fits: tuple[SphereFit, ...]
+    sigma: float = float("nan")   # mm, standard error of the combined centre
+
+
+@dataclass(frozen=True)
+class Candidate:
+    """A possible joint between groups ``a`` and ``b``: ``cost`` mm, ``rms`` mm fit residual,
+    ``disagreement`` mm between the two sides (NaN when one side has no frame), the sides
+    (``in_a``: b's markers in a's frame; ``in_b``: a's markers in b's frame)."""
+
+    a: int
+    b: int
+    cost: float
+    rms: float
+    disagreement: float
+    in_a: Side | None
+    in_b: Side | None
+
+    @property
+    def hinge(self) -> bool:
+        sides = [s for s in (self.in_a, self.in_b) if s is not None]
+        return bool(sides) and all(s.axis is not None for s in sides)
+
+
+@dataclass
+class Topology:
+    """``groups`` marker index arrays; ``frames[g]`` (R (F, 3, 3), o (F, 3), ref (k, 3)) for groups
+    with a frame; ``parent[g]`` the parent group in the body tree (-1: root, -2: not in the body);
+    ``root``; ``order`` body groups parents first; ``edges[(parent, child)]`` the chosen
+    candidates; ``rigid`` groups that are rigid bodies; ``unplaced`` marker index -> reason."""
+
+    groups: list[np.ndarray]
+    frames: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]]
+    parent: np.ndarray
+    root: int
+    order: list[int]
+    edges: dict[tuple[int, int], Candidate]
+    candidates: list[Candidate]
+    rigid: list[int]
+    unplaced: dict[int, str] = field(default_factory=dict)
+
+    def edge(self, a: int, b: int) -> Candidate:
+        """The joint between groups a and b (either orientation)."""
+        return self.edges[(a, b)] if (a, b) in self.edges else self.edges[(b, a)]
+
+
+def _side(X: np.ndarray, frame: tuple[np.ndarray, np.ndarray, np.ndarray], markers: np.ndarray,
+          weights: np.ndarray, max_radius: float, samples: int = 300) -> Side | None:
+    """Sphere/circle fits of ``markers`` in a moving frame -> their combined rotation centre."""
+    R, o, ref = frame
+    fits, w = [], []
+    for m in markers:
+        local = np.einsum("fji,fj->fi", R, X[:, m] - o)   # R^T (x - o)
+        ok = np.all(np.isfinite(local), axis=1)
+        if ok.sum() < _MIN_SAMPLES:
+            continue
+        P = local[ok]
+        P = P[np.linspace(0, len(P) - 1, min(len(P), samples)).round().astype(int)]
+        lo, hi = np.percentile(P, [1.0, 99.0], axis=0)
+        if np.max(hi - lo) < _MIN_TRAVEL_MM:
+            continue  # hardly moves in this frame
+        fit = fit_sphere(P, grid_weights(P))
+        if not np.isfinite(fit.radius) or not np.isfinite(fit.sigma) or fit.radius > max_radius:
+            continue
+        fits.append(fit)
+        w.append(float(weights[m]) / max(fit.sigma, 1e-3))
+    if not fits:
+        return None
+    wa = np.array(w) / np.sum(w)
+    centre = np.einsum("k,ki->i", wa, np.stack([f.centre for f in fits]))
+    rms = float(np.median([f.rms for f in fits]))
+    axes = [f.axis for f in fits if f.axis is not None]
+    axis = None
+    if len(axes) * 2 > len(fits):
+        A = np.stack(axes)
+        A = A * np.sign(A @ A[0])[:, None]
+        axis = A.mean(axis=0) / np.linalg.norm(A.mean(axis=0))
+        # circle centres slide along the axis marker by marker: put the common centre on the line
+        # through their weighted mean (the slide along the axis is fixed later, from the neighbours)
+    # the centre must lie near the frame's own markers (a joint is where segments meet)
+    if float(np.min(np.linalg.norm(ref - centre, axis=1))) > max_radius:
+        return None
+    sig = np.array([f.sigma for f in fits])
+    return Side(centre, axis, rms, tuple(fits), float(1.0 / np.sqrt(np.sum(1.0 / np.maximum(sig, 1e-3) ** 2))))
+
+
+def to_world(frame: tuple[np.ndarray, np.ndarray, np.ndarray], p_local: np.ndarray) -> np.ndarray:
+    """(3,) local point of a group frame -> (F, 3) mm world per frame (NaN where the frame is not seen)."""
+    R, o, _ = frame
+    return np.einsum("fij,j->fi", R, p_local) + o
+
+
+def _disagreement(fa: tuple, fb: tuple, sa: Side, sb: Side) -> float:
+    """Median world distance between the two sides' centres (perpendicular to a hinge axis)."""
+    d = to_world(fa, sa.centre) - to_world(fb, sb.centre)
+    if sa.axis is not None and sb.axis is not None:
+        u = np.einsum("fij,j->fi", fa[0], sa.axis)
+        d = d - np.einsum("fi,fi->f", d, u)[:, None] * u
+    n = np.linalg.norm(d, axis=1)
+    n = n[np.isfinite(n)]
+    return float(np.median(n)) if n.size >= _MIN_SAMPLES else float("nan")
+
+
+def candidate_joints(X: np.ndarray, groups: list[np.ndarray], frames: dict[int, tuple], weights: np.ndarray,
+                     config: TopologyConfig) -> list[Candidate]:
+    """Every pair of groups with at least one frame -> its joint candidate (cost inf if none)."""
+    out = []
+    G = len(groups)
+    for a in range(G):
+        for b in range(a + 1, G):
+            if a not in frames and b not in frames:
+                continue
+            sa = _side(X, frames[a], groups[b], weights, config.max_radius_mm, config.fit_samples) \
+                if a in frames else None
+            sb = _side(X, frames[b], groups[a], weights, config.max_radius_mm, config.fit_samples) \
+                if b in frames else None
+            if (a in frames and sa is None) or (b in frames and sb is None):
+                continue  # one side sees no rotation centre: no joint
+            sides = [s for s in (sa, sb) if s is not None]
+            rms = max(s.rms for s in sides)
+            dis = _disagreement(frames[a], frames[b], sa, sb) if sa is not None and sb is not None else float("nan")
+            cost = max(rms, dis) if np.isfinite(dis) else rms
+            if sa is not None and sb is not None and not np.isfinite(dis):
+                cost = float("inf")  # never seen together
+            out.append(Candidate(a, b, cost, rms, dis, sa, sb))
+    return out
+
+
+def learn_topology(X: np.ndarray, groups: list[np.ndarray], weights: np.ndarray,
+                   config: TopologyConfig = TopologyConfig()) -> Topology:
+    """(F, M, 3) mm trajectories, rigid groups (marker index arrays), (M,) weights -> the body tree."""
+    frames: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
+    for g, idx in enumerate(groups):
+        if idx.size >= 3:
+            R, o, ref = segment_frames(X, idx, weights)
+            if np.sum(np.isfinite(o[:, 0])) >= config.min_group_frames:
+                frames[g] = (R, o, ref)
+    cands = candidate_joints(X, groups, frames, weights, config)
+    good = sorted((c for c in cands if c.cost <= config.joint_tol_mm), key=lambda c: c.cost)
+    # Kruskal: the minimum spanning forest over the candidate joints
+    comp = list(range(len(groups)))
+
+    def find(i: int) -> int:
+        while comp[i] != i:
+            comp[i] = comp[comp[i]]
+            i = comp[i]
+        return i
+
+    tree: list[Candidate] = []
+    for c in good:
+        ra, rb = find(c.a), find(c.b)
+        if ra != rb:
+            comp[ra] = rb
+            tree.append(c)
+    roots = [find(g) for g in range(len(groups))]
+    sizes: dict[int, int] = {}
+    for g, r in enumerate(roots):
+        sizes[r] = sizes.get(r, 0) + int(groups[g].size)
+    multi = {r for r in set(roots) if sum(1 for x in roots if x == r) >= 2}
+    body = max(multi, key=lambda r: sizes[r]) if multi else None
+    members = [g for g in range(len(groups)) if body is not None and roots[g] == body]
+    adj: dict[int, list[int]] = {g: [] for g in members}
+    for c in tree:
+        if c.a in adj and c.b in adj:
+            adj[c.a].append(c.b)
+            adj[c.b].append(c.a)
+    parent = np.full(len(groups), -2, dtype=np.int64)
+    order: list[int] = []
+    root = -1
+    if members:
+        root = _centre(adj, groups, set(frames))
+        parent[root] = -1
+        order = [root]
+        for g in order:
+            for n in sorted(adj[g]):
+                if parent[n] == -2:
+                    parent[n] = g
+                    order.append(n)
+    by_pair = {(c.a, c.b): c for c in tree}
+    edges = {(int(parent[g]), g): by_pair.get((min(g, int(parent[g])), max(g, int(parent[g]))))
+             for g in order if parent[g] >= 0}
+    rigid = [g for g in range(len(groups)) if roots[g] not in multi and g in frames]
+    unplaced: dict[int, str] = {}
+    for g in range(len(groups)):
+        if parent[g] != -2 or g in rigid:
+            continue
+        why = ("attached to another articulated body than the main one" if roots[g] in multi else
+               f"a group of {groups[g].size} marker(s) that keeps no constant distance to any joint")
+        for m in groups[g]:
+            unplaced[int(m)] = why
+    return Topology(groups, frames, parent, root, order, {k: v for k, v in edges.items() if v is not None},
+                    cands, rigid, unplaced)
+
+
+def _centre(adj: dict[int, list[int]], groups: list[np.ndarray], framed: set[int]) -> int:
+    """The most central node of a tree: least eccentricity (hops), then one with a frame, then most
+    markers, then lowest id."""
+    best: tuple[int, int, int, int] | None = None
+    for s in adj:
+        dist = {s: 0}
+        queue = [s]
+        for g in queue:
+            for n in adj[g]:
+                if n not in dist:
+                    dist[n] = dist[g] + 1
+                    queue.append(n)
+        key = (max(dist.values()), int(s not in framed), -int(groups[s].size), s)
+        if best is None or key < best:
+            best = key
+    assert best is not None
+    return best[3]
