@@ -1,0 +1,129 @@
+"""Model building on generated actors: joint accuracy against the truth and the build's time.
+
+    .venv/bin/python bench/model_build.py [--seeds 201,202] [--replay] [--seconds 30]
+
+Per actor (random humans with every marker set, the robot arm, the quadruped; ``--seeds`` picks
+fresh ones): a ``rom`` take of ``--seconds`` (default 30 s at 100 Hz), its markers either the truth
+with 0.5 mm noise or, with ``--replay``, the tracker's output over the blobs (0.1 px noise), then
+``build_model``.  Printed: segments and joints found against the truth, joint RMS against the true
+rotation centres, marker fit RMS, rigid bodies, build seconds.  The speed bar (a 30 s ROM with 60
+markers built in <= 60 s) is judged against the floor measured in the same run: the time of a
+fixed numpy workload (batched 60x177x60 matrix products, the build's inner loop), printed with the
+ratio, so that a shared machine's load can be read off.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests" / "track" / "fitting"))
+
+
+def floor_seconds() -> float:
+    """A fixed workload: 20 batched (200, 60, 177) @ (200, 177, 60) products."""
+    rng = np.random.default_rng(0)
+    A = rng.random((200, 177, 60))
+    t0 = time.perf_counter()
+    for _ in range(20):
+        A.transpose(0, 2, 1) @ A
+    return time.perf_counter() - t0
+
+
+def run(spec: str, markers: str | None, props: tuple[str, ...], seconds: float, replay: bool, seed: int) -> dict:
+    from cagecap.core.rig import load_rig
+    from cagecap.synth import SyntheticTake, load_truth, write_session
+    from cagecap.synth.bodies import make_actor
+    from cagecap.synth.truth import segment_names
+    from cagecap.track.fitting.build import build_model
+
+    rig = load_rig("synthetic-8cam")
+    actor = make_actor(spec, markers, props)
+    n = int(round(seconds * rig.fps))
+    take = SyntheticTake(rig, motion="rom", n_frames=n, seed=seed, actor=actor)
+    if replay:
+        from offline import run_offline
+
+        from cagecap.track.model_cli import load_trajectories
+
+        with tempfile.TemporaryDirectory() as tmp:
+            sess = write_session(take, Path(tmp) / "s", images=False, blobs=True, blob_noise_px=0.1)
+            run_offline(sess, Path(tmp) / "r")
+            frames, labels, X = load_trajectories(Path(tmp) / "r")
+            truth = load_truth(sess)
+        T_all, TX = truth.joints[np.searchsorted(truth.frames, frames)], truth.markers[np.searchsorted(truth.frames,
+                                                                                                       frames)]
+    else:
+        TX = take.range_arrays("markers", 0, n)
+        T_all = take.range_arrays("joints", 0, n)
+        X = TX + np.random.default_rng(seed).normal(0, 0.5, TX.shape)
+        labels = take.labels
+    t0 = time.perf_counter()
+    res = build_model(X, labels)
+    dt = time.perf_counter() - t0
+    seg = segment_names(actor)
+    # each input label's truth marker: the nearest over its frames
+    lab_truth = {}
+    for k, lab in enumerate(labels):
+        d = np.linalg.norm(X[:, k, None] - TX, axis=2)
+        ok = np.isfinite(d).all(axis=1)
+        if ok.any():
+            lab_truth[lab] = take.labels[int(np.bincount(np.argmin(d[ok], axis=1)).argmax())]
+    m, sk = res.model, res.model.skeleton
+    seg_of = {}
+    for j in set(m.marker_joint.tolist()):
+        on = [seg[lab_truth[lab]] for lab, mj in zip(m.labels, m.marker_joint) if mj == j and lab in lab_truth]
+        seg_of[j] = max(set(on), key=on.count)
+    names = actor.skeleton.joint_names
+    par = {names[c]: names[p] for c, p in enumerate(actor.skeleton.parents) if p >= 0}
+    errs, wrong_edges = [], 0
+    for j in range(sk.n_joints):
+        p = int(sk.parents[j])
+        if p < 0 or j not in seg_of:
+            continue
+        a, b = seg_of[p], seg_of[j]
+        tj = b if par.get(b) == a else a if par.get(a) == b else None
+        if tj is None:
+            wrong_edges += 1
+            continue
+        errs.append(np.linalg.norm(res.joints[:, j] - T_all[res.frames, names.index(tj)], axis=1))
+    marked = {s for s in seg.values() if not s.startswith("prop:")}
+    E = np.concatenate(errs) if errs else np.array([np.nan])
+    return {"actor": f"{spec} {markers or ''}".strip(), "markers": len(take.labels), "segments": len(seg_of),
+            "true_segments": len(marked), "joints": len(errs), "wrong_edges": wrong_edges,
+            "joint_rms_mm": float(np.sqrt(np.nanmean(E ** 2))), "marker_rms_mm": res.report["marker_rms_mm"],
+            "rigid": len(m.rigid_bodies), "seconds": dt}
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--seeds", default="201", help="comma-separated actor seeds (default 201)")
+    ap.add_argument("--seconds", type=float, default=30.0)
+    ap.add_argument("--replay", action="store_true", help="markers from the tracker over the blobs, not the truth")
+    ap.add_argument("--only", help="run only actors whose spec contains this")
+    args = ap.parse_args()
+    f0 = floor_seconds()
+    print(f"floor (fixed numpy workload): {f0:.2f} s")
+    for seed in [int(s) for s in args.seeds.split(",")]:
+        cases = [(f"random:{seed}", "pig", ("box",)), (f"random:{seed}", "clusters", ()),
+                 (f"random:{seed}", "sparse", ()), (f"random:{seed}", "upper", ()),
+                 (f"arm:{seed}", None, ("box",)), (f"quadruped:{seed}", None, ())]
+        for spec, mk, props in cases:
+            if args.only and args.only not in spec:
+                continue
+            r = run(spec, mk, props, args.seconds, args.replay, seed)
+            print(f"{r['actor']:22s} {r['markers']:3d} markers: segments {r['segments']}/{r['true_segments']}, "
+                  f"joints {r['joints']} (wrong {r['wrong_edges']}), joint RMS {r['joint_rms_mm']:.2f} mm, "
+                  f"marker fit {r['marker_rms_mm']:.2f} mm, rigid bodies {r['rigid']}, build {r['seconds']:.1f} s "
+                  f"({r['seconds'] / f0:.0f} x floor)", flush=True)
+    print(f"floor again: {floor_seconds():.2f} s")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
