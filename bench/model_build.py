@@ -47,9 +47,8 @@ def run(spec: str, markers: str | None, props: tuple[str, ...], seconds: float, 
     n = int(round(seconds * rig.fps))
     take = SyntheticTake(rig, motion="rom", n_frames=n, seed=seed, actor=actor)
     if replay:
-        from offline import run_offline
-
         from cagecap.track.model_cli import load_trajectories
+        from offline import run_offline
 
         with tempfile.TemporaryDirectory() as tmp:
             sess = write_session(take, Path(tmp) / "s", images=False, blobs=True, blob_noise_px=0.1)

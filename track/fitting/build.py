@@ -10,7 +10,8 @@
    root's: its markers' centroid); joint frames are the groups' frames turned so that they are
    parallel to the world at the reference frame (the frame where most groups are seen): the
    skeleton's rest pose is the actor's pose there.  Hinges are slid along their axis to the foot of
-   the perpendicular from their neighbouring joints.  Every joint below the root has 3 rotations.
+   the perpendicular from their neighbouring joints.  Every joint below the root has 3 rotations
+   (hinges 1 with ``hinge_dofs``).
 6. Marker model and pose per frame: the closed-form pose from the group frames, refined by the
    per-frame least squares on all markers (globalfit.solve_points), marker offsets re-estimated
    as medians in their joint frames, ``offset_iterations`` times.
@@ -83,7 +84,10 @@ def _hinge_rest(topo: Topology, Q: dict[int, np.ndarray], g: int, p: int) -> np.
 class BuildConfig:
     """``max_frames``: frames used (evenly strided); ``min_frames``: fewer frames in the take are
     refused; ``offset_iterations``: rounds of pose fit + marker offsets on ``fit_frames`` frames,
-    then ``final_iterations`` steps on ``report_frames`` frames (residuals, joints); ``max_rms_mm``: the
+    then ``final_iterations`` steps on ``report_frames`` frames (residuals, joints); ``hinge_dofs``:
+    joints found to be hinges get one DOF about their axis (a turned joint frame) instead of three
+    (off by default: the per-frame model-aided tracker labels far fewer markers with such models,
+    measured on the synthetic walk); ``max_rms_mm``: the
     largest marker fit RMS of a model written without ``force``; ``stitching``, ``segmentation``,
     ``topology``: the settings of those steps."""
 
@@ -95,6 +99,7 @@ class BuildConfig:
     offset_iterations: int = 2
     fit_frames: int = 80
     report_frames: int = 100
+    hinge_dofs: bool = False
     final_iterations: int = 4
     max_rms_mm: float = 5.0
 
@@ -353,7 +358,7 @@ def build_model(X: np.ndarray, labels: Sequence[str], template: Skeleton | None 
                                    + [X[:, m] for m in topo.groups[g]], axis=1))
                for g in order if g not in topo.frames}
     Q = _orientations(topo, order, parent, f0, F, anchors)
-    rest = {g: _hinge_rest(topo, Q, g, parent[g]) for g in order if parent[g] >= 0}
+    rest = {g: _hinge_rest(topo, Q, g, parent[g]) if config.hinge_dofs else None for g in order if parent[g] >= 0}
     for g, Rr in rest.items():
         if Rr is not None:  # a hinge's joint frame turns its local y onto the axis
             Q[g] = Q[g] @ Rr
