@@ -186,6 +186,7 @@ class ModelAidedTracker:
         self.counts.lost += 1
         st.q = st.q_prev = None
         if self._reinit(ids, X):
+            t_end = time.perf_counter() + self.config.deadline_ms / 1e3  # the recovery's fit gets its own
             out = self._step(ids, X, ncam, unused, st.q, FIT_REINIT, t_end)  # type: ignore[arg-type]
             if out is not None:
                 return out
