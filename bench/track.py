@@ -1,4 +1,4 @@
-"""Reconstruction + tracking speed per frame on one core (issue: 8 cams x 40 markers <= 1 ms,
+"""Reconstruction + tracking speed per frame on one core (bars: 8 cams x 40 markers <= 1 ms,
 16 cams x 100 markers <= 5 ms), with a batched multi-view DLT of the same points as the floor.
 
 Run: python bench/track.py [--frames N] [--anipose-python PATH]
@@ -6,18 +6,21 @@ Prints per-frame CPU time (thread_time: what this process spent, the fair figure
 machine) and wall time, median / p99 / mean, for the tracker step alone and with the
 undistortion of the raw blobs (FrameBlobs.from_px, which the live pipeline runs first), and
 the ratio to the DLT floor measured in the same run (the machine's speed varies by 2x over
-minutes on a shared host: the ratio is the stable figure).  A third case runs the synthetic
-walking actor of the accuracy tests and bench/e2e_latency.py (59 markers, body occlusion,
-merged spots, 2 static reflections per camera, doubtful blobs marked): heavier than the marker
-cloud of the two standard cases (8 x 40, 16 x 100).  With ``--anipose-python`` (a venv with aniposelib, see
-bench/anipose_baseline.py) aniposelib's ``CameraGroup.triangulate`` of the 8 x 40 frames' true points
-(known correspondences, 0.1 px noise) is timed too: the open-source baseline.
+minutes on a shared host: the ratio is the stable figure).
+
+The data are the product's synthetic cage, as in the tracker's accuracy tests
+(cagecap.synth.evaluation): the walking actor (body occlusion, merged spots, 2 static reflections
+per camera, 0.1 px blob noise, doubtful blobs marked) wearing 40 of its markers in the synthetic-8cam
+rig, all 59 in a ring of 16 cameras (the synthetic actor wears at most 59, so the 16 x 100 bar is
+measured at 16 x 59 and says so), and all 59 in the 8-camera rig.  With ``--anipose-python`` (a venv
+with aniposelib, see bench/anipose_baseline.py) aniposelib's ``CameraGroup.triangulate`` of the
+8 x 40 frames' true points (known correspondences, 0.1 px noise) is timed too: the open-source
+baseline.
 """
 
 from __future__ import annotations
 
 import argparse
-import importlib.util
 import json
 import os
 import subprocess
@@ -34,6 +37,7 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 import numpy as np  # noqa: E402
 from cagecap.core.cameras import CameraSet  # noqa: E402
+from cagecap.synth.evaluation import TakeArrays, score_tracking, take_arrays  # noqa: E402
 from cagecap.track.config import TrackerConfig  # noqa: E402
 from cagecap.track.frame_blobs import FrameBlobs  # noqa: E402
 from cagecap.track.tracking import Tracker  # noqa: E402
@@ -41,41 +45,23 @@ from cagecap.track.tracking import Tracker  # noqa: E402
 from bench.floors import dlt_floor as dlt  # noqa: E402
 
 
-def _testdata():
-    """The tracker tests' generator (tests/track/conftest.py): a walking marker cloud in a ring cage."""
-    path = HERE.parent / "tests" / "track" / "conftest.py"
-    spec = importlib.util.spec_from_file_location("track_testdata", path)
-    mod = importlib.util.module_from_spec(spec)  # type: ignore[arg-type]
-    sys.modules["track_testdata"] = mod
-    spec.loader.exec_module(mod)  # type: ignore[union-attr]
-    return mod
-
-
-def _walking_actor(n_frames: int):
-    """The accuracy tests' synthetic walk (tests/track/test_tracking_accuracy.py: synth_take)."""
-    from cagecap.core.blobs import blobs_xy
+def _take(n_cams: int, n_markers: int | None, n_frames: int, seed: int = 1) -> TakeArrays:
+    """The synthetic actor walking (cagecap.synth), wearing ``n_markers`` of its 59 markers (None: all), in
+    the synthetic-8cam rig or a ring of ``n_cams`` cameras: the data of the tracker's accuracy tests."""
     from cagecap.core.rig import load_rig
     from cagecap.synth import SyntheticTake
+    from cagecap.synth.cage import actor_with_markers, ring_rig
 
-    rig = load_rig("synthetic-8cam")
-    st = SyntheticTake(rig, motion="walk", n_frames=n_frames, seed=0, static_reflections=2)
-    C = len(st.camera_ids)
-    X = np.stack([st.markers(f) for f in st.frames])
-    vis = np.stack([np.stack([st.visible(c, f) for c in range(C)]) for f in st.frames])
-    raw = [[st.blobs(c, f, noise_px=0.1) for c in range(C)] for f in st.frames]
-    lim = TrackerConfig().min_roundness
-    blobs = [[blobs_xy(b) for b in row] for row in raw]
-    doubt = [np.concatenate([(b["roundness"] > 0) & (b["roundness"] < lim) for b in row]) for row in raw]
-    return _testdata().Take(rig.models(), X, vis, blobs, [], rig.volume_mm, doubtful=doubt)
+    rig = load_rig("synthetic-8cam") if n_cams == 8 else ring_rig(n_cams)
+    st = SyntheticTake(rig, motion="walk", n_frames=n_frames, seed=seed, static_reflections=2)
+    if n_markers is not None and n_markers < st.actor.n_markers:
+        st = SyntheticTake(rig, motion="walk", n_frames=n_frames, seed=seed, static_reflections=2,
+                           actor=actor_with_markers(st.actor, n_markers, seed))
+    return take_arrays(st, noise_px=0.1)
 
 
 def bench(n_cams: int, n_markers: int, n_frames: int, warm: int = 20, actor: bool = False) -> dict:
-    data = _testdata()
-    if actor:
-        take = _walking_actor(n_frames + warm)
-    else:
-        take = data.walking_take(n_frames=n_frames + warm, n_markers=n_markers, n_cams=n_cams, seed=1,
-                                 use_rig=n_cams == 8)
+    take = _take(n_cams, None if actor else n_markers, n_frames + warm, seed=0 if actor else 1)
     cfg = TrackerConfig()
     cams = CameraSet.from_models(take.cams, take.volume, cfg.volume_margin_mm)
     tr = Tracker(cams, cfg)
@@ -100,7 +86,7 @@ def bench(n_cams: int, n_markers: int, n_frames: int, warm: int = 20, actor: boo
         dlt(cams.P, x, mask)
         if f >= warm:
             ts.append(time.thread_time() - c3)
-    score = data.evaluate(take, out)
+    score = score_tracking(take, out)
     ms = lambda v, q: 1e3 * float(np.percentile(v, q))  # noqa: E731
     both = np.array(cpu) + np.array(cpu_norm)
     return {"cams": cams.n, "markers": take.X.shape[1], "wall_p50": ms(wall, 50), "wall_p99": ms(wall, 99),
@@ -111,8 +97,7 @@ def bench(n_cams: int, n_markers: int, n_frames: int, warm: int = 20, actor: boo
 
 def anipose_baseline(python: str, n_frames: int = 100) -> dict:
     """aniposelib's triangulation of the 8 x 40 take's true points (bench/anipose_baseline.py in its venv)."""
-    data = _testdata()
-    take = data.walking_take(n_frames=n_frames, n_markers=40, n_cams=8, seed=1, use_rig=True)
+    take = _take(8, 40, n_frames, seed=1)
     rng = np.random.default_rng(2)
     pts = np.full((n_frames, len(take.cams), take.X.shape[1], 2), np.nan)
     for f in range(n_frames):
@@ -143,6 +128,8 @@ def main() -> int:
         r = bench(cams, markers, args.frames, actor=actor)
         what = "walking actor" if actor else "marker cloud"
         verdict = "" if bar is None else f" (bar {bar} ms: {'met' if r['cpu_p50'] <= bar else 'NOT met'} on CPU p50)"
+        if bar is not None and r["markers"] < markers:
+            verdict += f" [bar set for {markers} markers; the synthetic actor wears {r['markers']}]"
         print(f"{r['cams']:2d} cams x {r['markers']:3d} markers ({what}), tracker step per frame: CPU p50 "
               f"{r['cpu_p50']:.3f} ms, p99 {r['cpu_p99']:.3f} ms, mean {r['cpu_mean']:.3f} ms; wall p50 "
               f"{r['wall_p50']:.3f} ms, p99 {r['wall_p99']:.3f} ms{verdict}")

@@ -8,29 +8,13 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from cagecap.core.blobs import blobs_xy
 from cagecap.core.cameras import CameraSet
-from cagecap.core.rig import load_rig
 from cagecap.core.wire import MARKER_NEW, MARKER_PREDICTED
-from cagecap.synth import SyntheticTake
 from cagecap.track.config import TrackerConfig
 from cagecap.track.frame_blobs import FrameBlobs
 from cagecap.track.tracking import Tracker
 
 from .conftest import Take, evaluate, walking_take
-
-
-def synth_take(n_frames: int, seed: int = 0, noise_px: float = 0.1) -> Take:
-    rig = load_rig("synthetic-8cam")
-    st = SyntheticTake(rig, motion="walk", n_frames=n_frames, seed=seed, static_reflections=2)
-    C = len(st.camera_ids)
-    X = np.stack([st.markers(f) for f in st.frames])
-    vis = np.stack([np.stack([st.visible(c, f) for c in range(C)]) for f in st.frames])
-    raw = [[st.blobs(c, f, noise_px=noise_px) for c in range(C)] for f in st.frames]
-    blobs = [[blobs_xy(b) for b in row] for row in raw]
-    lim = TrackerConfig().min_roundness
-    doubt = [[(b["roundness"] > 0) & (b["roundness"] < lim) for b in row] for row in raw]
-    return Take(rig.models(), X, vis, blobs, [], rig.volume_mm, doubtful=doubt)
 
 
 def track(take: Take, cfg: TrackerConfig | None = None):
@@ -49,7 +33,7 @@ def track(take: Take, cfg: TrackerConfig | None = None):
 
 @pytest.fixture(scope="module")
 def walk1000() -> Take:
-    return synth_take(1000, seed=0)
+    return walking_take(1000, seed=0)
 
 
 def test_walk_1000_frames_meets_the_bars(walk1000):
@@ -103,9 +87,9 @@ def test_ghosts_from_static_reflections_do_not_become_markers():
     assert s.switches == 0
 
 
-@pytest.mark.parametrize("n_cams,n_markers", [(2, 15), (16, 60), (32, 40)])
+@pytest.mark.parametrize("n_cams,n_markers", [(2, 15), (16, 59), (32, 40)])  # 59: all the actor wears
 def test_any_number_of_cameras(n_cams, n_markers):
-    take = walking_take(n_frames=60, n_markers=n_markers, n_cams=n_cams, seed=n_cams, occlusion_rate=0.0)
+    take = walking_take(n_frames=60, n_markers=n_markers, n_cams=n_cams, seed=n_cams)
     if n_cams == 2:  # only two views exist: allow 2-camera markers, confirmed over 3 frames
         cfg = TrackerConfig(min_cameras=2)
         take.vis[:] = take.vis & take.vis.all(axis=1, keepdims=True)  # truth: what both see

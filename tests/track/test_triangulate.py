@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 from cagecap.core.geometry import CameraModel, skew
+from cagecap.synth.cage import RingLayout, ring_rig
 from cagecap.track import triangulate as tri
 from cagecap.track.triangulate import (
     ProjectionConstants,
@@ -23,14 +24,12 @@ from cagecap.track.two_view import hartley_sturm, midpoint, midpoint_multi, rays
 dlt = dlt_linear
 
 
-def ring(n: int, radius: float = 4500.0, height: float = 2500.0) -> list[CameraModel]:
-    K = np.array([[1050.0, 0, 639.5], [0, 1050.0, 511.5], [0, 0, 1]])
-    cams = []
-    for k in range(n):
-        a = 2 * np.pi * k / n
-        c = [radius * np.cos(a), radius * np.sin(a), height + 300 * (k % 2)]
-        cams.append(CameraModel.look_at(K, c, [0, 0, 1000], image_size=(1280, 1024)))
-    return cams
+# the ring cage (cagecap.synth.cage) without lens distortion: two heights, evenly spaced, aimed at 1 m
+FLAT_RING = RingLayout(radius_mm=4500.0, heights_mm=(2500.0, 2800.0), target_mm=(0.0, 0.0, 1000.0), stagger=False)
+
+
+def ring(n: int) -> list[CameraModel]:
+    return ring_rig(n, FLAT_RING, dist=(0, 0, 0, 0, 0)).models()
 
 
 def setup(n_cams: int, n_pts: int, noise_px: float, seed: int = 0):
