@@ -46,6 +46,7 @@ def rig_with_cameras(centres: Sequence[Sequence[float]], targets: Sequence[Seque
     cams = []
     for i, (c, t) in enumerate(zip(centres, targets)):
         m = CameraModel.look_at(np.asarray(K, float), c, t, dist=dist, image_size=size)
+        assert m.rvec is not None and m.tvec is not None  # look_at builds the pose from R, t
         cam: dict[str, Any] = {"id": f"c{i}", "backend": "synthetic", "resolution": list(size),
                                "calibration": {"K": [list(map(float, r)) for r in K], "dist": [float(d) for d in dist],
                                                "rvec": m.rvec.tolist(), "tvec": m.tvec.tolist()}}
@@ -73,7 +74,7 @@ def ring_rig(n_cams: int, layout: RingLayout = RING, *, dist: Sequence[float] = 
     """``n_cams`` calibrated synthetic cameras on a ring around the volume, all aimed at ``layout.target_mm``
     (any number: 2 to dozens); other keywords as :func:`rig_with_cameras`."""
     centres = ring_centres(n_cams, layout)
-    return rig_with_cameras(centres, [layout.target_mm] * n_cams, dist=dist,
+    return rig_with_cameras(centres.tolist(), [layout.target_mm] * n_cams, dist=dist,
                             **{"name": f"ring-{n_cams}cam", **kwargs})
 
 
