@@ -135,6 +135,13 @@ def model_from_dict(raw: Any, source: str | None = None) -> ActorModel:
     sph = prims("spheres", ("centre_mm", "radius_mm"))
     try:
         bodies = rigid_bodies_from_list(raw.get("rigid_bodies"))
+        if not bodies and raw.get("props"):  # a synthetic truth actor.yaml: its props are rigid bodies
+            bodies = rigid_bodies_from_list([
+                {"name": pr["name"], "markers": [m["label"] for m in pr["markers"]],
+                 "reference_mm": [m["offset_mm"] for m in pr["markers"]]} for pr in raw["props"]])
+    except (KeyError, TypeError) as exc:
+        problems.append(f"props: expected name and markers with label, offset_mm ({exc})")
+        bodies = ()
     except ConfigError as exc:
         problems.extend(exc.problems)
         bodies = ()

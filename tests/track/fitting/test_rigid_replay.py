@@ -92,3 +92,30 @@ def test_rigid_define_from_a_result_and_refusals(head_replay, tmp_path):
         other = sorted({r["label"] for r in csv.DictReader(fh) if not r["label"].startswith("H")})[:40]
     assert main(["rigid", "define", str(tmp / "out"), "--markers", ",".join(["H0"] + other[::20][:2]),
                  "--name", "x"]) == 2
+
+
+def test_generated_prop_pose_within_half_mm_and_a_fifth_degree(rig8, tmp_path):
+    """The generator's box prop (5 markers, 220 x 160 x 110 mm) next to a walking actor: the truth
+    actor.yaml (actor + prop) as the model, `cagecap replay --model`, rigid_bodies.csv vs props.csv."""
+    from cagecap.synth import load_truth
+    from cagecap.synth.bodies import make_actor
+
+    take = SyntheticTake(rig8, motion="walk", n_frames=N_FRAMES, seed=43, actor=make_actor(None, props=("box",)))
+    sess = write_session(take, tmp_path / "session", images=False, blobs=True, blob_noise_px=0.1)
+    model = sess / "truth" / "actor.yaml"
+    assert load_model(model).rigid_bodies[0].name == "box"
+    assert main(["replay", str(sess), "--out", str(tmp_path / "out"), "--blobs", "--no-progress",
+                 "--model", str(model)]) == 0
+    truth = load_truth(sess)
+    lines = (tmp_path / "out" / "rigid_bodies.csv").read_text().splitlines()
+    rows = np.array([[float(v) for v in ln.split(",")[2:]] + [int(ln.split(",")[0])] for ln in lines[1:]
+                     if ln.split(",")[1] == "box"])
+    fi = np.searchsorted(truth.frames, rows[:, -1].astype(int))
+    pos = np.linalg.norm(rows[:, :3] - truth.prop_t[fi, 0], axis=1)
+    Rq = quaternion_matrix(rows[:, 3:7])
+    ang = np.degrees(np.arccos(np.clip((np.einsum("fij,fij->f", Rq, truth.prop_R[fi, 0]) - 1) / 2, -1, 1)))
+    print(f"box: {fi.size}/{N_FRAMES} frames posed, position RMS {np.sqrt(np.mean(pos ** 2)):.3f} mm "
+          f"(p99 {np.percentile(pos, 99):.3f}), angle RMS {np.sqrt(np.mean(ang ** 2)):.3f} deg "
+          f"(p99 {np.percentile(ang, 99):.3f})")
+    assert fi.size >= 0.9 * N_FRAMES
+    assert np.sqrt(np.mean(pos ** 2)) <= 0.5 and np.sqrt(np.mean(ang ** 2)) <= 0.2
