@@ -136,12 +136,57 @@ def main() -> None:
     print(f"  receiver CPU {res['receiver_cpu_pct']:.1f} % of one core for {a.senders * a.fps:g} packets/s")
 
 
+def cpu_per_packet(n_blobs: int, keys_dir: str | None, n: int = 20000) -> float:
+    """CPU µs of this process (both ends and ZeroMQ's I/O threads) per packet PUSHed and PULLed over
+    tcp loopback, encode and decode included: a figure the machine's load hardly moves, unlike
+    latency percentiles."""
+    ctx = zmq.Context()
+    server = curve.CurveKeys.load(keys_dir) if keys_dir else None
+    zap = server.zap(ctx) if server is not None else None
+    pull, push = ctx.socket(zmq.PULL), ctx.socket(zmq.PUSH)
+    for s in (pull, push):
+        s.setsockopt(zmq.LINGER, 0)
+    if server is not None:
+        server.server_socket(pull)
+        curve.CurveKeys.load(f"{keys_dir}/{curve.WORKERS_DIR}/bench").client_socket(push)
+    port = pull.bind_to_random_port("tcp://127.0.0.1")
+    push.connect(f"tcp://127.0.0.1:{port}")
+    rng = np.random.default_rng(0)
+    blobs = make_blobs(rng.uniform(0, 1280, n_blobs), rng.uniform(0, 1024, n_blobs), area=np.full(n_blobs, 12.0))
+    decode = wire.SafeDecoder()
+
+    def one(k: int) -> None:
+        push.send_multipart(wire.encode(wire.BlobPacket("cam0", k, k, -1, 0, 500.0, 800.0, 0, blobs)), copy=False)
+        decode(pull.recv_multipart(copy=False))
+
+    for k in range(200):  # handshake and warm-up
+        one(k)
+    c0 = time.process_time()
+    for k in range(n):
+        one(k)
+    cpu = time.process_time() - c0
+    pull.close(0)
+    push.close(0)
+    if zap is not None:
+        zap.close()
+    ctx.term()
+    return 1e6 * cpu / n
+
+
 def compare_curve(senders: int, fps: float, seconds: float, n_blobs: int, rounds: int) -> None:
     """Plain and CURVE fan-ins interleaved (plain, curve, plain, ...): medians and their ratios."""
     with tempfile.TemporaryDirectory() as d:
         curve.init_keys(d)
         curve.add_worker(d, "bench", [f"cam{i}" for i in range(senders)])
         runs: dict[str, list[dict]] = {"plain": [], "curve": []}
+        cpu: dict[str, list[float]] = {"plain": [], "curve": []}
+        for r in range(rounds):
+            for name in ("plain", "curve") if r % 2 == 0 else ("curve", "plain"):
+                cpu[name].append(cpu_per_packet(n_blobs, d if name == "curve" else None))
+        cp, cc = float(np.median(cpu["plain"])), float(np.median(cpu["curve"]))
+        print(f"CPU per packet (push + pull + encode + decode, one process, {rounds} interleaved rounds, median): "
+              f"plain {cp:.1f} us, CURVE {cc:.1f} us: CURVE adds {cc - cp:.1f} us per packet "
+              f"(x{cc / cp:.2f}); per 8-camera frame {8 * (cc - cp) / 1000:.3f} ms of CPU", flush=True)
         for r in range(rounds):
             for name in ("plain", "curve") if r % 2 == 0 else ("curve", "plain"):
                 res = run(senders, fps, seconds, n_blobs, raw=False, keys_dir=d if name == "curve" else None)
