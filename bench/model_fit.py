@@ -1,7 +1,8 @@
 """Bench: the actor model per frame on generated actors, against the generated truth.
 
-For each actor (the default human scaled to a few heights: other proportions) and a fresh seed: a
-walking take written as a session with 0.1 px blob noise, a share of the blobs removed so that about
+For each generated actor (synth.bodies.make_actor: ``random:SEED`` humans with drawn proportions,
+``arm:SEED``, ``quadruped:SEED``, with ``--markers`` sets) and a fresh seed: a walking take
+(``--motion``) written as a session with 0.1 px blob noise, a share of the blobs removed so that about
 6 % of the marker-frames seen by a camera are left in fewer than 2 views (the fraction is measured
 on the truth visibility with the same removal rate and printed), then the tracker's per-frame
 pipeline (tests/track/fitting/offline.py: FramePipeline, the same code as `cagecap replay --blobs`)
@@ -15,7 +16,8 @@ without and with the actor's model (its truth actor.yaml).  Printed per take:
 - model step ms per frame (median, p99, after the start) and the whole pipeline's frames per second
   against the 100 Hz of the take (real time), with a load gauge measured in the same run.
 
-    PYTHONPATH=. python bench/model_fit.py [--frames 300] [--seeds 101,102] [--heights 1600,1850]
+    PYTHONPATH=. python bench/model_fit.py [--frames 300] [--seeds 101,102] [--actors random:7,random:8]
+        [--markers pig] [--motion walk]
 """
 
 from __future__ import annotations
@@ -102,7 +104,9 @@ def main() -> int:
     ap = argparse.ArgumentParser()
     ap.add_argument("--frames", type=int, default=300)
     ap.add_argument("--seeds", default="101,102")
-    ap.add_argument("--heights", default="1600,1850")
+    ap.add_argument("--actors", default="random:901,random:902")
+    ap.add_argument("--markers", default=None, help="marker set of the humans (pig, clusters, sparse, upper)")
+    ap.add_argument("--motion", default="walk")
     ap.add_argument("--drop", type=float, default=0.2, help="share of the blobs removed")
     args = ap.parse_args()
     from offline import run_offline
@@ -110,9 +114,12 @@ def main() -> int:
     rig = load_rig(ROOT / "rig_configs" / "synthetic-8cam.yaml")
     print(f"load gauge {floor_ms() * 1e3:.1f} us (fixed workload); load average {os.getloadavg()[0]:.1f} "
           f"on {os.cpu_count()} cores")
-    for height in [float(h) for h in args.heights.split(",")]:
+    from cagecap.synth.bodies import make_actor
+
+    for spec in args.actors.split(","):
         for seed in [int(s) for s in args.seeds.split(",")]:
-            take = SyntheticTake(rig, motion="walk", n_frames=args.frames, seed=seed, actor_height_mm=height)
+            actor = make_actor(spec, markers=args.markers)
+            take = SyntheticTake(rig, motion=args.motion, n_frames=args.frames, seed=seed, actor=actor)
             with tempfile.TemporaryDirectory(prefix="bench-model-") as tmp:
                 sess = write_session(take, Path(tmp) / "session", images=False, blobs=True, blob_noise_px=0.1)
                 occlude(sess, args.drop, seed)
@@ -135,7 +142,8 @@ def main() -> int:
                 fitted = np.array(stage.fitted, bool)
                 after = ms[np.argmax(fitted):] if fitted.any() else ms
                 fl = floor_ms()
-                print(f"height {height:.0f} seed {seed}: {frac:.1%} of seen marker-frames in < 2 views; "
+                print(f"{spec} ({actor.n_markers} markers, {actor.skeleton.n_joints} joints) seed {seed}: "
+                      f"{frac:.1%} of seen marker-frames in < 2 views; "
                       f"misses {m0} -> {m1} of {seen} ({1 - m1 / max(m0, 1):.0%} fewer); purity "
                       f"{good}/{rows} ({good / max(rows, 1):.3%}); joints {rms:.2f} mm RMS over {nfit} fitted "
                       f"frames; fitted {rep['frames_fitted']}, lost {rep['lost']}, reinit {rep['reinitialisations']}, "
