@@ -31,6 +31,7 @@ from cagecap.core.recovery import (
     reconcile_camera,
 )
 from cagecap.core.rig import Rig, dump_rig, load_rig
+from cagecap.core.validation import read_text
 
 SESSION_FORMAT = "cagecap.session"
 SESSION_VERSION = 1
@@ -334,7 +335,7 @@ class CameraTake(Closing):
 
 def _read_csv(path: Path) -> tuple[list[str], np.ndarray]:
     """A numeric csv -> (header, (N, C) float64); drops a truncated last line (killed writer)."""
-    text = path.read_text()
+    text = read_text(path, SessionError)
     lines = text.split("\n")
     if not lines or not lines[0].strip():
         raise SessionError(f"{path}: empty file (no header)")
@@ -363,7 +364,7 @@ class SessionReader:
         if not meta_path.is_file():
             raise SessionError(f"{self.path}: not a session folder (no session.json)")
         try:
-            meta = json.loads(meta_path.read_text())
+            meta = json.loads(read_text(meta_path, SessionError))
         except json.JSONDecodeError as exc:
             raise SessionError(f"{meta_path}: not valid JSON: {exc}") from exc
         if meta.get("format") != SESSION_FORMAT:

@@ -135,11 +135,23 @@ def array(p: Problems, raw: Mapping, key: str, path: str, shape: tuple[int | Non
     return a
 
 
+def read_text(path: str | Path, error: type[Exception] = ConfigError) -> str:
+    """A UTF-8 text file's content; ``error`` naming the file and the byte offset of the first byte that
+    is not UTF-8 (a binary or otherwise encoded file), or an OSError as it is."""
+    path = Path(path)
+    data = path.read_bytes()
+    try:
+        return data.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise error(f"{path}: not a UTF-8 text file (byte 0x{data[exc.start]:02x} at offset {exc.start}); "
+                    "is it the right file?") from exc
+
+
 def read_yaml(path: str | Path, what: str = "file") -> Any:
     """Parse a YAML file; ConfigError naming the file (and the line of a syntax error) otherwise."""
     path = Path(path)
     try:
-        return yaml.safe_load(path.read_text())
+        return yaml.safe_load(read_text(path))
     except yaml.YAMLError as exc:
         mark = getattr(exc, "problem_mark", None)
         where = f" at line {mark.line + 1}, column {mark.column + 1}" if mark else ""

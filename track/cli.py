@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 from typing import Any
 
 import yaml
@@ -66,6 +67,15 @@ def _replay(args: argparse.Namespace) -> int:
     if bad:
         print(f"replay: workers failed: {bad}")
         return 3
+    damaged = report.get("damaged", {})
+    if damaged:
+        n = sum(len(v) for v in damaged.values())
+        first = next(r for v in damaged.values() for r in v)
+        print(f"replay: {n} damaged frame(s) skipped (counted in report.json 'unreadable', listed in "
+              f"'damaged'); first: {first['error']}", file=sys.stderr)
+        if not args.allow_damaged:
+            print("replay: exit 4 (pass --allow-damaged to accept a damaged session)", file=sys.stderr)
+            return 4
     return 0
 
 
@@ -102,4 +112,6 @@ def register(sub: Any) -> None:
     r.add_argument("--model", default=None, help="actor model (actor.yaml): model labels, OUT/skeleton.bvh, "
                    "OUT/joints.csv")
     r.add_argument("--json", action="store_true", help="print the report")
+    r.add_argument("--allow-damaged", action="store_true",
+                   help="exit 0 although frames were skipped as unreadable (missing or corrupt images)")
     r.set_defaults(func=_replay)

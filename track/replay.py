@@ -14,6 +14,7 @@ Not here: the tracker loop (track.service), the worker (acquire.worker).
 
 from __future__ import annotations
 
+import json
 import multiprocessing as mp
 import os
 import shutil
@@ -66,8 +67,10 @@ class _Backpressure:
         return bool(self._inner.finished) and time.monotonic() - self._last > self._SETTLE_S
 
 
-def _run_worker(spec: Any, ctx: zmq.Context, use_blobs: bool, stop: threading.Event | None = None) -> int:
-    """The live CaptureWorker on a file source, never dropping a frame; flushes before it returns."""
+def _run_worker(spec: Any, ctx: zmq.Context, use_blobs: bool, stop: threading.Event | None = None,
+                damaged_path: str = "") -> int:
+    """The live CaptureWorker on a file source, never dropping a frame; flushes before it returns.
+    ``damaged_path``: where to write the frames whose image could not be read (JSON list)."""
     from cagecap.acquire.worker import build_worker, make_detector
 
     worker = build_worker(spec, ctx, detector_factory=(lambda cam: None) if use_blobs else make_detector)
@@ -77,17 +80,19 @@ def _run_worker(spec: Any, ctx: zmq.Context, use_blobs: bool, stop: threading.Ev
         code = worker.run(stop)
         if worker.push is not None:
             worker.push.close(linger=30_000)  # deliver every packet before the worker ends
+        if damaged_path:
+            Path(damaged_path).write_text(json.dumps(getattr(source, "unreadable", [])))
         return code
     finally:
         worker.close()
         source.close()
 
 
-def _worker_main(spec: Any, use_blobs: bool) -> int:
+def _worker_main(spec: Any, use_blobs: bool, damaged_path: str = "") -> int:
     """One replay worker process (images to decode and detect: a core each is worth its start-up)."""
     ctx = zmq.Context()
     try:
-        return _run_worker(spec, ctx, use_blobs)
+        return _run_worker(spec, ctx, use_blobs, damaged_path=damaged_path)
     finally:
         ctx.term()
 
@@ -98,14 +103,14 @@ class _ThreadWorker:
     most of the replay.  The same worker, socket and wire as a process; the interface of
     multiprocessing.Process that replay uses."""
 
-    def __init__(self, spec: Any, ctx: zmq.Context, name: str):
+    def __init__(self, spec: Any, ctx: zmq.Context, name: str, damaged_path: str = ""):
         self.exitcode: int | None = None
         self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._main, args=(spec, ctx), name=name, daemon=True)
+        self._thread = threading.Thread(target=self._main, args=(spec, ctx, damaged_path), name=name, daemon=True)
 
-    def _main(self, spec: Any, ctx: zmq.Context) -> None:
+    def _main(self, spec: Any, ctx: zmq.Context, damaged_path: str) -> None:
         self.exitcode = 1  # until it returns
-        self.exitcode = _run_worker(spec, ctx, True, self._stop)
+        self.exitcode = _run_worker(spec, ctx, True, self._stop, damaged_path)
 
     def start(self) -> None:
         self._thread.start()
@@ -187,9 +192,9 @@ def replay(session: str | Path, out: str | Path, use_blobs: bool = False,
                     ws = WorkerSpec(rig_path=str(rig_path), camera_id=cam, blobs_endpoint=svc.blobs_endpoint,
                                     stats_endpoint=svc.stats_endpoint, control_bind="", send_hwm=0,
                                     heartbeat_s=0.2, queue_frames=16)
-                    name = f"replay-{cam}"
-                    p: Any = (_ThreadWorker(ws, ctx, name) if in_process else
-                              spawn.Process(target=_worker_main, args=(ws, use_blobs), name=name, daemon=True))
+                    name, dpath = f"replay-{cam}", str(Path(tmp) / f"damaged-{cam}.json")
+                    p: Any = (_ThreadWorker(ws, ctx, name, dpath) if in_process else
+                              spawn.Process(target=_worker_main, args=(ws, use_blobs, dpath), name=name, daemon=True))
                     p.start()
                     procs.append(p)
                 t0 = time.monotonic()
@@ -210,6 +215,7 @@ def replay(session: str | Path, out: str | Path, use_blobs: bool = False,
                                               "realtime_factor": round(realtime, 3),
                                               "worker_exit_codes": {c: p.exitcode for c, p in
                                                                     zip(reader.camera_ids, procs)}}
+                svc.extra_report.update(_damage(reader, Path(tmp), procs))
                 report = svc.report()
         finally:
             for p in procs:
@@ -219,6 +225,21 @@ def replay(session: str | Path, out: str | Path, use_blobs: bool = False,
             ctx.destroy(linger=0)
             restore()
     return report
+
+
+def _damage(reader: SessionReader, tmp: Path, procs: list[Any]) -> dict[str, Any]:
+    """report.json ``damaged`` (per camera the frames skipped as unreadable: frame, file and error, or a
+    worker that failed) and ``unreadable`` (per camera the count, a drop cause of the replay)."""
+    damaged: dict[str, list[dict]] = {}
+    for cam, p in zip(reader.camera_ids, procs):
+        path = tmp / f"damaged-{cam}.json"
+        rows = json.loads(path.read_text()) if path.is_file() else []
+        if p.exitcode not in (0, None) and not rows:
+            rows = [{"frame": None, "error": f"replay worker exited with code {p.exitcode}"}]
+        if rows:
+            damaged[cam] = rows
+    return {"damaged": damaged,
+            "unreadable": {c: sum(r["frame"] is not None for r in damaged.get(c, [])) for c in reader.camera_ids}}
 
 
 def _interrupt_on_sigterm() -> Any:

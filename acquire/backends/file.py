@@ -15,7 +15,8 @@ from pathlib import Path
 
 import numpy as np
 from cagecap.acquire.backends.base import NAN, CameraSource, Capabilities, CapturedFrame, from_storable, stamp
-from cagecap.core.errors import ConfigError
+from cagecap.core.blobs import BLOB_DTYPE
+from cagecap.core.errors import ConfigError, SessionError
 from cagecap.core.rig import CameraConfig
 from cagecap.core.session import CameraTake, SessionReader
 
@@ -41,6 +42,8 @@ class FileSource(CameraSource):
         self._idx = 0
         self._t0_mono = 0
         self._exposure: np.ndarray | None = None
+        # frames whose image could not be read ({"frame", "error"}): sent without blobs, reported by replay
+        self.unreadable: list[dict] = []
 
     def open(self) -> None:
         reader = SessionReader(self.session_path)
@@ -97,11 +100,17 @@ class FileSource(CameraSource):
                 time.sleep(wait)
         self._idx += 1
         lost = 0 if i == 0 else max(0, frame - int(take.frames[i - 1]) - 1)
-        image = (from_storable(take.image(frame), self.config.pixel_format) if take.has_images
-                 else np.zeros((0, 0), np.uint8))
+        image = np.zeros((0, 0), np.uint8)
+        if take.has_images:
+            try:
+                image = from_storable(take.image(frame), self.config.pixel_format)
+            except SessionError as exc:  # a missing or corrupt image: this frame only, counted and named
+                self.unreadable.append({"frame": frame, "error": str(exc)})
         exposure = float(self._exposure[i]) if self._exposure is not None else NAN
         f = stamp(image, i, device_ns=int(take.timestamps_ns[i]), exposure_us=exposure, lost_before=lost,
                   frame_number=frame)
-        if self._blobs is not None:
+        if self.unreadable and self.unreadable[-1]["frame"] == frame:
+            f = replace(f, blobs=np.zeros(0, dtype=BLOB_DTYPE))  # skipped: nothing of this frame is used
+        elif self._blobs is not None:
             f = replace(f, blobs=self._blobs.get(frame))
         return f

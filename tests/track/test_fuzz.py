@@ -28,6 +28,12 @@ def _packet(cam: str, frame: int, rng: np.random.Generator) -> wire.BlobPacket:
     return wire.BlobPacket(cam, frame, frame, -1, time.time_ns(), 100.0, 50.0, 0, blobs, time.time_ns())
 
 
+def until_published(frame: int, published: set[int], drain, timeout_s: float = 15.0) -> None:  # noqa: ANN001
+    t_end = time.monotonic() + timeout_s
+    while time.monotonic() < t_end and not set(range(frame + 1)) <= published:
+        drain(100)
+
+
 def _rss_kb(pid: int) -> int:
     for line in Path(f"/proc/{pid}/status").read_text().splitlines():
         if line.startswith("VmRSS:"):
@@ -123,12 +129,10 @@ def test_fuzzing_the_tracker_pull_socket(tmp_path: Path, zctx: zmq.Context) -> N
                 push.send_multipart(msg)
             prev = pkts
             drain()
-            if f == n_valid // 5:
-                drain(200)
+            if f == n_valid // 5:  # warmed up; measured once the tracker caught up (nothing queued)
+                until_published(f - 1, published, drain)
                 rss0 = _rss_kb(proc.pid)
-        t_end = time.monotonic() + 10
-        while time.monotonic() < t_end and not set(range(n_valid - 1)) <= published:
-            drain(100)
+        until_published(n_valid - 2, published, drain)
         rss1 = _rss_kb(proc.pid)
         st = _status(zctx, status_ep)
         assert proc.poll() is None, "the tracker died"
