@@ -562,8 +562,10 @@ def kinds() -> tuple[str, ...]:
 MARKER_PREDICTED = 1 << 0   # no measurement in this frame: extrapolated across a short gap
 MARKER_TWO_CAMERA = 1 << 1  # reconstructed from exactly two cameras (less reliable depth)
 MARKER_NEW = 1 << 2         # first frame of this marker id
+MARKER_PROVISIONAL = 1 << 3  # identity not final yet: may still change within the tracker's decision lag
 MARKER_CORRECTED = 1 << 4   # position pulled onto the actor model's sphere around its joint
 MARKER_IDENTIFIED = 1 << 5  # bound to this marker id in this frame by the actor model
+MARKER_BRIDGED = 1 << 6     # interpolated across a one-frame glitch or a gap (with MARKER_PREDICTED)
 
 # Frame3D.clock: "device" = every packet's camera clock (a replay: the recorded timestamp_ns),
 # "host" = every packet's host wall clock (the camera gives no timestamp), "mixed" = some of each.

@@ -221,16 +221,7 @@ def start() -> None:
         if _status["state"] != "idle":
             return
         _status["state"] = "loading"
-    threading.Thread(target=_load_quietly, name="cagecap-detect-kernels", daemon=True).start()
-
-
-def _load_quietly() -> None:
-    """load() for the background thread: a failure (a compiler error on some platform) leaves the
-    numpy path in use for good instead of killing the thread with the state stuck at loading."""
-    try:
-        load()
-    except Exception:  # noqa: BLE001 - any failure means: no kernels; the numpy path gives the same blobs
-        _status["state"] = "unavailable"
+    threading.Thread(target=load, name="cagecap-detect-kernels", daemon=True).start()
 
 
 def load() -> bool:

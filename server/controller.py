@@ -171,18 +171,9 @@ class Controller(Closing):
             "processes": self.process_status(), "process_events": self.supervisor.events()[-50:],
             "local_cameras": list(self.local_cameras), "remote_cameras": list(self.remote_cameras),
             "endpoints": self.endpoints.public(), "messages": self.aggregator.counters(),
-            "sessions_dir": str(self.sessions_dir), "notes": list(self.pipeline.notes) + self._process_notes(),
+            "sessions_dir": str(self.sessions_dir), "notes": list(self.pipeline.notes),
             "disk": disk_status(self.sessions_dir), "recording_problems": self.take_watch.snapshot(),
         }
-
-    def _process_notes(self) -> list[str]:
-        """Start-up fails loudly: a child that crashed or gave up, named with its last error line."""
-        notes = []
-        for p in self.supervisor.status():
-            if p["state"] in ("failed", "restarting") and p["last_error"]:
-                what = "failed (not restarted again)" if p["state"] == "failed" else "crashed, restarting"
-                notes.append(f"{p['name']} {what}: exit {p['last_returncode']}: {p['last_error']}")
-        return notes
 
     def process_status(self) -> list[dict]:
         """The supervised processes: name, pid, state, restarts, uptime, last exit code, log."""

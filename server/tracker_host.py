@@ -18,25 +18,14 @@ from typing import Any
 
 import zmq
 from cagecap.core import wire
-from cagecap.core.errors import CagecapError, ConfigError
+from cagecap.core.errors import CagecapError
 
 
-def bind_status(endpoint: str) -> zmq.Socket:
-    """The status REP socket, bound before the tracker runs: a port that cannot be bound ends the
-    tracker with a clear error (exit 2) instead of a traceback in a thread while it shows as running."""
+def _serve_status(svc: Any, endpoint: str, stop: threading.Event) -> None:
     ctx: zmq.Context = zmq.Context.instance()
     rep = ctx.socket(zmq.REP)
     rep.setsockopt(zmq.LINGER, 0)
-    try:
-        rep.bind(endpoint)
-    except zmq.ZMQError as exc:
-        rep.close(0)
-        raise ConfigError(f"cannot bind the tracker's status socket to {endpoint}: {exc.strerror} "
-                          "(is another tracker running? choose --ports status=PORT)") from exc
-    return rep
-
-
-def _serve_status(svc: Any, rep: zmq.Socket, stop: threading.Event) -> None:
+    rep.bind(endpoint)
     decode = wire.SafeDecoder()
     try:
         while not stop.is_set():
@@ -82,7 +71,7 @@ def main(argv: list[str] | None = None) -> int:
 
     def ready(svc: Any) -> None:
         """Start the status thread once the tracker service exists (the thread reads its counters)."""
-        t = threading.Thread(target=_serve_status, args=(svc, bind_status(args.status), stop), daemon=True)
+        t = threading.Thread(target=_serve_status, args=(svc, args.status, stop), daemon=True)
         t.start()
         threads.append(t)
 

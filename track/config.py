@@ -47,6 +47,12 @@ class TrackerConfig:
     max_gap_frames: int = 10          # predict across gaps up to this long, then end the track
     confirm_frames: int = 3           # a tentative (2-camera) track is published after this many
     max_speed_mm_per_frame: float = 80.0  # displacements above this are not one marker
+    decision_lag_frames: int = 1      # a frame's identities are final this many frames later (0-3)
+    relink_window_s: float = 0.5      # a lost marker is re-linked by its rigid group for this long
+    glitch_mm: float = 60.0           # a new point this close to a just-lost track may be its one-frame spike
+    rigid_tolerance_mm: float = 3.0   # a re-found marker's distances to its rigid group agree this well
+    rigid_std_mm: float = 1.0         # pairs of markers whose distance varies less are one rigid group
+    rigid_min_frames: int = 10        # ... after this many frames seen together
     label_prefix: str = "M"           # generated labels: M0001, M0002, ...
     # frame assembly
     deadline_periods: float = 2.0     # a frame is closed this many frame periods after its first packet
@@ -71,7 +77,8 @@ TRACKER_KEYS = tuple(f.name for f in fields(TrackerConfig))
 
 _POSITIVE = ("two_camera_jump_mm", "two_camera_residual_px", "blob_sigma_px", "epipolar_px", "reprojection_px",
              "outlier_ratio", "outlier_floor_px", "search_2d_px", "search_3d_mm", "correlation_radius_mm",
-             "max_speed_mm_per_frame", "deadline_periods")
+             "max_speed_mm_per_frame", "deadline_periods", "relink_window_s", "glitch_mm", "rigid_tolerance_mm",
+             "rigid_std_mm")
 
 
 def _parse(p: v.Problems, raw: Mapping[str, Any], path: str) -> TrackerConfig:
@@ -88,6 +95,9 @@ def _parse(p: v.Problems, raw: Mapping[str, Any], path: str) -> TrackerConfig:
     kw["lm_iterations"] = v.number(p, m, "lm_iterations", path, d.lm_iterations, minimum=0, integer=True)
     kw["max_gap_frames"] = v.number(p, m, "max_gap_frames", path, d.max_gap_frames, minimum=0, integer=True)
     kw["confirm_frames"] = v.number(p, m, "confirm_frames", path, d.confirm_frames, minimum=1, integer=True)
+    kw["decision_lag_frames"] = v.number(p, m, "decision_lag_frames", path, d.decision_lag_frames, minimum=0,
+                                         maximum=3, integer=True)
+    kw["rigid_min_frames"] = v.number(p, m, "rigid_min_frames", path, d.rigid_min_frames, minimum=2, integer=True)
     kw["dead_after_frames"] = v.number(p, m, "dead_after_frames", path, d.dead_after_frames, minimum=1,
                                        integer=True)
     kw["two_camera"] = v.boolean(p, m, "two_camera", path, d.two_camera)

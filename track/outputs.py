@@ -1,10 +1,11 @@
 """The replay/recording outputs (fixed contract, docs/formats.md): markers.csv, markers.c3d,
 markers.trc, report.json.
 
-- ``markers.csv``: header ``frame,label,x,y,z,residual,cameras``; one row per *reconstructed*
-  marker per frame (predicted positions are not rows), ordered by frame then marker id; x, y, z in
-  mm (3 decimals), residual in mm (RMS distance of the point to its observing rays, 4 decimals),
-  cameras = how many cameras supported it.  Streamed while tracking.
+- ``markers.csv``: header ``frame,label,x,y,z,residual,cameras,flags``; one row per *reconstructed*
+  (or bridged) marker per frame (predicted positions are not rows), ordered by frame then marker id;
+  x, y, z in mm (3 decimals), residual in mm (RMS distance of the point to its observing rays, 4
+  decimals; 0 on a bridged row), cameras = how many cameras supported it, flags = the marker's
+  MARKER_* bits (core.wire; 65 = predicted + bridged: interpolated).  Streamed while tracking.
 - ``markers.c3d`` (track.c3d, written to the C3D specification): one point per marker identity,
   POINT:RATE = fps, POINT:UNITS = mm, float storage; the 4th word of every point holds the camera
   mask (cameras 0-6 of the rig) and the residual in steps of |POINT:SCALE|; residual -1 where the
@@ -27,7 +28,7 @@ from cagecap.core.errors import SessionError
 from cagecap.core.validation import plain
 from cagecap.track.c3d import camera_mask_bits, write_c3d
 
-CSV_HEADER = "frame,label,x,y,z,residual,cameras"
+CSV_HEADER = "frame,label,x,y,z,residual,cameras,flags"
 
 
 class MarkerRecording:
@@ -64,13 +65,13 @@ class MarkerRecording:
 
     def add(self, frame: int, ids: np.ndarray, xyz: np.ndarray, residual_mm: np.ndarray,
             n_cameras: np.ndarray, cameras: np.ndarray | None = None,
-            interpolated: np.ndarray | None = None) -> None:
+            interpolated: np.ndarray | None = None, flags: np.ndarray | None = None) -> None:
         """One frame's markers: (K,) ids, (K, 3) mm, (K,) residual mm, (K,) camera counts.
 
         ``cameras`` (K, C) bool: which rig cameras supported each marker (the C3D camera mask;
         None = not known).  ``interpolated`` (K,) bool: rows whose position was not measured in this
         frame (bridged across a gap, predicted); C3D writes them with residual 0, as the format
-        marks processed points.
+        marks processed points.  ``flags`` (K,) the MARKER_* bits for the csv (0 when None).
         """
         if self.first_frame is None:
             self.first_frame = int(frame)
@@ -81,15 +82,17 @@ class MarkerRecording:
                 else camera_mask_bits(np.asarray(cameras, bool)[order]))
         interp = (np.zeros(ids.size, bool) if interpolated is None
                   else np.asarray(interpolated, bool).reshape(ids.size)[order])
+        fl = np.zeros(ids.size, np.int64) if flags is None else np.asarray(flags).astype(np.int64)[order]
         if ids.size:
             # rows formatted from Python floats (several times faster than from numpy scalars; the
             # same text: both format the same rounded doubles)
             p = np.round(xyz, 3)
             rows = zip(self.label(ids), p[:, 0].tolist(), p[:, 1].tolist(), p[:, 2].tolist(),
-                       np.round(residual_mm, 4).tolist(), np.asarray(n_cameras).astype(np.int64).tolist())
+                       np.round(residual_mm, 4).tolist(), np.asarray(n_cameras).astype(np.int64).tolist(),
+                       fl.tolist())
             fr = int(frame)
-            self._csv.write("".join([f"{fr},{lab},{x:.3f},{y:.3f},{z:.3f},{r:.4f},{n}\n"
-                                     for lab, x, y, z, r, n in rows]))
+            self._csv.write("".join([f"{fr},{lab},{x:.3f},{y:.3f},{z:.3f},{r:.4f},{n},{g}\n"
+                                     for lab, x, y, z, r, n, g in rows]))
         self._frames.append(np.full(ids.size, int(frame), np.int64))
         self._ids.append(ids.astype(np.int64))
         self._xyz.append(np.asarray(xyz, np.float64))

@@ -28,7 +28,6 @@ from typing import Any
 
 import zmq
 from cagecap.core.errors import SessionError
-from cagecap.core.recovery import account_session
 from cagecap.core.rig import Rig, save_rig
 from cagecap.core.session import SessionReader
 from cagecap.track.service import TrackerService, TrackerSpec
@@ -217,9 +216,6 @@ def replay(session: str | Path, out: str | Path, use_blobs: bool = False,
                                               "worker_exit_codes": {c: p.exitcode for c, p in
                                                                     zip(reader.camera_ids, procs)}}
                 svc.extra_report.update(_damage(reader, Path(tmp), procs))
-                # the recording's own account (read only): triggered, recorded, drops by cause per camera
-                svc.extra_report["recording"] = {c: a.as_dict() for c, a in
-                                                 account_session(reader.path, reader.camera_ids).items()}
                 report = svc.report()
         finally:
             for p in procs:

@@ -20,6 +20,7 @@ import math
 import signal
 import threading
 import time
+from collections import deque
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -36,6 +37,7 @@ from cagecap.core.rig import Rig, load_rig
 from cagecap.track.assembly import AssembledFrame, FrameAssembler
 from cagecap.track.config import TrackerConfig
 from cagecap.track.frame_blobs import FrameBlobs
+from cagecap.track.identity import identity_report
 from cagecap.track.outputs import MarkerRecording, timing_summary, write_report
 from cagecap.track.scene import scene_models
 from cagecap.track.tracking import Tracker, TrackFrame
@@ -70,7 +72,7 @@ class FramePipeline:
     def __init__(self, rig: Rig, cfg: TrackerConfig, model: str | None = None):
         self.cfg = cfg
         self.cams = CameraSet.from_models(rig.models(), rig.volume_mm, cfg.volume_margin_mm)
-        self.tracker = Tracker(self.cams, cfg)
+        self.tracker = Tracker(self.cams, cfg, fps=float(rig.fps))
         self._empty_blobs = np.zeros(0, BLOB_DTYPE)
         self._labels: dict[int, str] = {}  # generated label per id (ids are never reused)
         self.model_stage = None
@@ -196,6 +198,7 @@ class TrackerService:
         self.first_packet_mono = 0
         self.on_frame: Callable[[int], None] | None = None
         self.extra_report: dict[str, Any] = {}
+        self._pending_frames: deque[int] = deque()  # frame numbers of the frames not final yet
 
     def _socket(self, kind: int) -> zmq.Socket:
         sock = self.ctx.socket(kind)
@@ -310,10 +313,16 @@ class TrackerService:
         labels = self.pipeline.labels(out.ids)
         if self.pub is not None:
             self._publish(fr, out, labels)
+        self._pending_frames.append(fr.frame)
+        finals = self.pipeline.tracker.pop_final()
         if self.recording is not None:
-            m = out.measured
-            self.recording.add(fr.frame, out.ids[m], out.X[m], out.residual_mm[m], out.n_cameras[m],
-                               cameras=out.cameras[:, m].T)
+            if self.pipeline.model_stage is not None:  # the model's frame (its labels and corrections), now
+                self._record(fr.frame, out)
+            else:  # the tracker's final frames, ``decision_lag_frames`` later
+                for final in finals:
+                    self._record(self._pending_frames.popleft(), final)
+        if self.recording is None or self.pipeline.model_stage is not None:
+            self._pending_frames.clear()
         self.frames_done += 1
         self.markers_published += int(out.ids.size)
         if self.on_frame is not None:
@@ -322,6 +331,15 @@ class TrackerService:
         c2 = time.thread_time_ns()
         self.pipeline.tracker.prepare()
         self.prepare_cpu_ms.append((time.thread_time_ns() - c2) / 1e6)
+
+    def _record(self, frame: int, out: TrackFrame) -> None:
+        """Measured and bridged markers of a frame into markers.csv / markers.c3d, with their flags."""
+        if self.recording is None:
+            return
+        bridged = (out.flags & wire.MARKER_BRIDGED) != 0
+        m = out.measured | bridged
+        self.recording.add(frame, out.ids[m], out.X[m], out.residual_mm[m], out.n_cameras[m],
+                           cameras=out.cameras[:, m].T, interpolated=bridged[m], flags=out.flags[m])
 
     def _publish(self, fr: AssembledFrame, out: TrackFrame, labels: tuple[str, ...]) -> None:
         if self.pub is None:
@@ -379,7 +397,8 @@ class TrackerService:
                        "first": self.recording.first_frame if self.recording else None,
                        "last": self.recording.last_frame if self.recording else None},
             "markers": {"ids": int(self.pipeline.tracker.next_id - 1),
-                        "published_per_frame": self.markers_published / max(1, self.frames_done)},
+                        "published_per_frame": self.markers_published / max(1, self.frames_done),
+                        **identity_report(self.pipeline.tracker, self.pipeline.labels)},
             "cameras": cams,
             "messages_rejected": {"malformed": self.decoder.malformed, "wrong_version": self.decoder.wrong_version,
                                   "unknown_camera": self.assembler.unknown_camera,
@@ -399,6 +418,9 @@ class TrackerService:
     def close(self) -> None:
         rec = getattr(self, "recording", None)
         if rec is not None and not rec.closed:
+            for final in self.pipeline.tracker.flush():  # the frames still within the decision lag
+                if self._pending_frames:
+                    self._record(self._pending_frames.popleft(), final)
             rec.close()
             stage = self.pipeline.model_stage
             if stage is not None:

@@ -24,24 +24,31 @@ Not here: frame assembly (track.assembly), the process and its sockets (track.se
 
 from __future__ import annotations
 
+from collections import Counter
 from dataclasses import dataclass
 
 import numpy as np
 from cagecap.core.cameras import CameraSet
-from cagecap.core.wire import MARKER_NEW, MARKER_PREDICTED, MARKER_TWO_CAMERA
+from cagecap.core.wire import MARKER_NEW, MARKER_PREDICTED, MARKER_PROVISIONAL, MARKER_TWO_CAMERA
 from cagecap.track import ptv
 from cagecap.track.config import TrackerConfig
-from cagecap.track.correspondence import DENSE_MAX, nearest, reconstruct
+from cagecap.track.correspondence import nearest, reconstruct
+from cagecap.track.fast_path import (
+    CAM_OFFSET_PX,
+    drop_doubtful,
+    fast_path,
+    fast_regions,
+    fresh_leftovers,
+    not_on_linked,
+)
 from cagecap.track.frame_blobs import FrameBlobs, Points, gather
+from cagecap.track.identity import DecisionLag, RigidGroups, unambiguous, vote_displacements
 from cagecap.track.reconstruct import refine_with_normal
 from cagecap.track.triangulate import prior_from_normal, prior_step
-from scipy.spatial import cKDTree
 
-_CAM_OFFSET_PX = 1.0e5   # separates cameras in one KD tree: no search region spans two cameras
 _FAST_RELINK_FRAMES = 2  # tracks missing longer than this are re-found in 3D only
-_STATIC_PX = 0.5         # an unclaimed blob this close to last frame's is the same (a static reflection)
-_AMBIGUITY_RATIO = 2.0   # a lost track takes a point only when it is this much closer than any other
-_ON_TRACK_PX = 2.0       # an unclaimed blob this close to a linked track's reprojection is a view of it
+_GLITCH_MIN_MM = 5.0     # a skipped point this far off the interpolation of its neighbours was a glitch
+_CHECK_JUMP_MM = 4.0    # a fast-path link this far off its prediction is checked against the rigid group
 
 
 @dataclass(frozen=True)
@@ -70,12 +77,27 @@ class TrackFrame:
 
 
 class Tracker:
-    """Stateful tracker over frames: ``step(xn)`` with per-camera (N_c, 2) normalised blobs."""
+    """Stateful tracker over frames: ``step(xn)`` with per-camera (N_c, 2) normalised blobs.
 
-    def __init__(self, cams: CameraSet, cfg: TrackerConfig):
+    ``step`` returns the frame at once (flagged ``MARKER_PROVISIONAL`` with a decision lag > 0);
+    :meth:`pop_final` gives the frames whose identities are final, ``decision_lag_frames`` later,
+    with glitches and short gaps bridged (:class:`~cagecap.track.identity.DecisionLag`); :meth:`flush`
+    the rest at the end.  ``fps`` converts ``relink_window_s`` to frames."""
+
+    def __init__(self, cams: CameraSet, cfg: TrackerConfig, fps: float = 100.0):
         self.cams = cams
         self.cfg = cfg
         C = cams.n
+        self.lag = DecisionLag(cfg.decision_lag_frames)
+        self.groups = RigidGroups()
+        self.relink_frames = max(cfg.max_gap_frames, int(round(cfg.relink_window_s * fps)))
+        self.last_X = np.zeros((0, 3))          # (T, 3) mm at the last measurement
+        self.need = np.zeros(0, np.int64)       # measured frames a track needs to be published
+        self.orphan = np.zeros(0, bool)         # a marker of its cluster ended: it may come back as another id
+        self.relinks: Counter[int] = Counter()  # id -> times found again after a gap
+        self.glitches: Counter[int] = Counter()  # id -> one-frame spikes stepped over
+        self.refused = 0                        # re-links refused as ambiguous (a new id instead)
+        self.births_after_start = 0             # ids started after the first frame
         self.next_id = 1
         self.ids = np.zeros(0, np.int64)
         self.hist = np.zeros((0, 3, 3))       # (T, 3, 3) mm at t-2, t-1, t (NaN unknown; predicted kept)
@@ -118,8 +140,11 @@ class Tracker:
         limit = cfg.search_3d_mm * np.where(own, 1.0, np.where(self.missing > 0, grow, cfg.search_scale))
         # after a gap of a few frames the prediction has drifted: such tracks are found again
         # only in 3D, where ambiguity between lost neighbours can be seen
-        fast = np.where((self.missing <= _FAST_RELINK_FRAMES)[:, None], pred, np.nan)
-        q, radius = self._fast_regions(fast, own)
+        # and a track seen once has no motion yet: its next point is chosen in 3D, by its neighbours' motion
+        # (with two cameras only, whose points are half ghosts, it keeps the 2D path)
+        fast = np.where(((self.missing <= _FAST_RELINK_FRAMES) & (own | self.vel_ok | (cfg.min_cameras < 3)))[:, None],
+                        pred, np.nan)
+        q, radius = fast_regions(self.cams, self.cfg, fast, own, self.hist2, self.missing)
         return (self.frames, self.n_tracks), pred, own, q, radius, limit
 
     # ------------------------------------------------------------------ the frame
@@ -140,9 +165,9 @@ class Tracker:
         _, pred, own, q, radius, limit = prep
         obs = np.full((C, T), -1, np.int64)
         if T:
-            obs = self._fast_path(fb, q, radius)
+            obs = fast_path(fb, q, radius)
             if doubtful is not None:
-                obs = _drop_doubtful(fb, obs, doubtful)
+                obs = drop_doubtful(fb, obs, doubtful)
         X, obs, res, normal = refine_with_normal(cams, cfg, fb, obs)
         support = (obs >= 0).sum(axis=0)
         jump = np.linalg.norm(X - pred, axis=1)
@@ -154,6 +179,15 @@ class Tracker:
         # a 2-camera link continues a track only near its prediction: a drifting prediction
         # would too easily meet an epipolar-consistent pair of other markers' blobs
         linked &= (support >= 3) | (cfg.two_camera & (own | (self.missing > 0)))
+        # found again after a gap, or off its prediction: its rigid group must agree
+        # (two-view points: their depth is too loose for the group, they are held near the prediction)
+        back = np.flatnonzero(linked & (support >= 3) & ((self.missing > 0) | ~(jump <= _CHECK_JUMP_MM)))
+        if back.size:
+            ref = linked & (self.missing == 0)
+            gap = self.missing[back] > 0
+            off, back = back[~gap], back[gap]
+            linked[off] = self._rigid_ok(off, X[off], X, ref)
+            linked[back] = self._gap_link_ok(back, X[back], X, ref)
         obs[:, ~linked] = -1
         # two-view points of tracks in motion: fused with the prediction (depth is their weak axis)
         two = linked & (support == 2) & own
@@ -170,15 +204,17 @@ class Tracker:
         unl = np.flatnonzero(~linked)
         near = None
         if cfg.min_cameras > 2:
-            r_near = cfg.search_3d_mm * cfg.search_scale * (1.0 + 0.25 * self.missing[unl])
-            near = (pred[unl], r_near)
+            # (tracks past the predicted gap are found by their group, from points of >= 3 cameras)
+            act = unl[self.missing[unl] <= cfg.max_gap_frames]
+            r_near = cfg.search_3d_mm * cfg.search_scale * (1.0 + 0.25 * self.missing[act])
+            near = (pred[act], r_near)
         left = fb.up_flat[:fb.n][avail]
-        left[:, 0] += fb.cam[avail] * _CAM_OFFSET_PX  # cameras apart: one nearest-point search for all
+        left[:, 0] += fb.cam[avail] * CAM_OFFSET_PX  # cameras apart: one nearest-point search for all
         # blobs that sat unclaimed and explained nothing last frame (static reflections, lone
         # views) are paired again only with fresh ones: their own pairs found nothing then
-        fresh = None if np.count_nonzero(self.missing[unl] == 0) else self._fresh_leftovers(left, avail)
+        fresh = None if np.count_nonzero(self.missing[unl] == 0) else fresh_leftovers(left, avail, self._duds)
         if fresh is not None and np.count_nonzero(fresh):
-            fresh = self._not_on_linked(fb, fresh, X[linked])
+            fresh = not_on_linked(self.cams, fb, fresh, X[linked])
         if fresh is not None and not np.count_nonzero(fresh):
             new = Points.empty(C)  # the same unexplained blobs as last frame
         else:
@@ -192,11 +228,19 @@ class Tracker:
             # the region grows with the gap (prediction error grows with it), but slowly: a lost
             # marker must not be handed a neighbour's point
             base = cfg.search_3d_mm * (1.0 + 0.25 * self.missing[unl])
+            # a track seen once moves as its neighbours' candidate displacements agree (or is ended)
+            voted = np.zeros(unl.size, bool)
+            born = np.flatnonzero(~self.vel_ok[unl] & (self.missing[unl] == 0) & (cfg.min_cameras >= 3))
+            if born.size:
+                pred = pred.copy()
+                voted[born] = self._vote(unl[born], pred, new.X, X, linked)
             # enlarged regions are for tracks whose motion is unknown: a track with a measured
             # velocity is predicted to a few mm, and a neighbour 40 mm away is not it
-            wide = base * np.where(own[unl], 1.0, cfg.search_scale)
+            wide = base * np.where(own[unl] | self.vel_ok[unl] | voted, 1.0, cfg.search_scale)
+            # lost past the predicted gap: only its rigid group finds it again (below)
+            active = unl[self.missing[unl] <= cfg.max_gap_frames]
             for radius in (base, wide):
-                todo = unl[~linked[unl]]
+                todo = active[~linked[active]]
                 free = np.flatnonzero(~taken)
                 if todo.size == 0 or free.size == 0:
                     break
@@ -216,60 +260,115 @@ class Tracker:
                 if two_v.any():
                     d2 = np.linalg.norm(new.X[free[a[two_v]]] - pred[todo[two_v]], axis=1)
                     a[np.flatnonzero(two_v)[d2 > 2.0 * cfg.two_camera_jump_mm]] = -1
-                a = self._unambiguous(a, todo, free, pred, new.X)
-                hit = a >= 0
-                tr, pt = todo[hit], free[a[hit]]
+                a = unambiguous(a, self.missing[todo], free, pred[todo], new.X)
+                hit = np.flatnonzero(a >= 0)
+                hit = hit[new.support[free[a[hit]]] >= 3]
+                if hit.size:  # a neighbour's point keeps other distances to the group than the marker
+                    a[hit[~self._rigid_ok(todo[hit], new.X[free[a[hit]]], X, linked)]] = -1
+                    hit = hit[(a[hit] >= 0) & (self.missing[todo[hit]] > 0)]
+                    a[hit[~self._gap_link_ok(todo[hit], new.X[free[a[hit]]], X, linked)]] = -1
+                got = a >= 0
+                tr, pt = todo[got], free[a[got]]
                 X[tr], obs[:, tr], res[tr] = new.X[pt], new.obs[:, pt], new.residual[pt]
                 linked[tr] = True
                 taken[pt] = True
+        glitched = self._skip_glitch(new, taken, X, obs, res, linked) if unl.size else unl
+        if unl.size and np.count_nonzero(~taken):
+            self._relink_by_group(new, taken, X, obs, res, linked)
+        # a new point near a track lost just now may be that marker's one-frame spike: held a frame
+        lost = np.flatnonzero(~linked & self.confirmed & (self.missing <= 1))
         # 4: what is still missing is predicted (or ends); new points start tracks
-        self._update(X, obs, res, linked, fb)
-        return self._births_and_output(new, taken, fb)
+        self._update(X, obs, res, linked, fb, glitched)
+        return self._births_and_output(new, taken, fb, pred[lost])
 
-    def _fresh_leftovers(self, left: np.ndarray, avail: np.ndarray) -> np.ndarray | None:
-        """(n,) bool: available blobs (``left``, their (K, 2) px with cameras apart) not within 0.5 px
-        of an unclaimed blob that explained nothing last frame (None: no such record, all fresh)."""
-        before = self._duds
-        if before is None:
-            return None
-        out = np.zeros(avail.size, bool)
-        if left.shape[0] and before.shape[0]:
-            out[avail] = nearest(left, before)[0] > _STATIC_PX
-        else:
-            out[avail] = True
-        return out
+    # ------------------------------------------------------------------ identity after glitches and gaps
+    def _vote(self, rows: np.ndarray, pred: np.ndarray, P: np.ndarray, X: np.ndarray, linked: np.ndarray) -> np.ndarray:
+        """Tracks seen once (``rows``): their next point by the vote of their neighbours' motion
+        (:func:`~cagecap.track.identity.vote_displacements`); ``pred`` set to the chosen point, NaN for
+        tracks ended as ambiguous.  -> (L,) bool prediction set from the vote."""
+        k = np.flatnonzero(linked & self.vel_ok & (self.missing == 0))
+        choice, drop = vote_displacements(self.hist[rows, 2], P, self.hist[k, 2], X[k] - self.hist[k, 2], self.cfg)
+        pred[rows[choice >= 0]] = P[choice[choice >= 0]]
+        pred[rows[drop]] = np.nan  # matches nothing; ended as an unconfirmed track
+        self.confirmed[rows[drop]] = False
+        return choice >= 0
 
-    def _not_on_linked(self, fb: FrameBlobs, fresh: np.ndarray, X_linked: np.ndarray) -> np.ndarray:
-        """(n,) fresh blobs -> those farther than ``_ON_TRACK_PX`` from every linked track's
-        reprojection in their camera.  The others are views of tracked markers the fast path did
-        not take (merged, doubtful or outlying): a point seeded by one lies on that marker's ray,
-        where a second marker would have merged with it; they are paired only with fresh blobs."""
-        idx = np.flatnonzero(fresh)
-        if X_linked.shape[0] == 0:
-            return fresh
-        uv, z = _project_px(self.cams, X_linked)  # (C, L, 2)
-        d = uv[fb.cam[idx]] - fb.up_flat[idx][:, None, :]  # (F, L, 2)
-        on = ((d[..., 0] * d[..., 0] + d[..., 1] * d[..., 1]) <= _ON_TRACK_PX ** 2).any(axis=1)
-        out = fresh.copy()
-        out[idx[on]] = False
-        return out
+    def _gap_link_ok(self, rows: np.ndarray, P: np.ndarray, X: np.ndarray, linked: np.ndarray) -> np.ndarray:
+        """(L,) tracks back from a gap, (L, 3) their points mm -> (L,) bool the link stands
+        (:meth:`~cagecap.track.identity.RigidGroups.gap_link_ok`)."""
+        lost = np.union1d(np.flatnonzero(~linked & self.confirmed & (self.missing >= 1)), rows)
+        return self.groups.gap_link_ok(self.cfg, rows, lost, P, X, linked, self.orphan[rows])
 
-    def _unambiguous(self, a: np.ndarray, todo: np.ndarray, free: np.ndarray, pred: np.ndarray,
-                     Xn: np.ndarray) -> np.ndarray:
-        """Refuse a relink after a gap when another lost track expects that point almost as well.
+    def _rigid_ok(self, rows: np.ndarray, P: np.ndarray, X: np.ndarray, linked: np.ndarray) -> np.ndarray:
+        """(L,) track rows, (L, 3) their candidate points mm -> (L,) bool: the rigid group (measured
+        in this frame, ``X`` (T, 3), ``linked`` (T,)) agrees, or cannot judge."""
+        cfg = self.cfg
+        if rows.size == 0 or not np.count_nonzero(self.groups.n[rows] >= cfg.rigid_min_frames):
+            return np.ones(rows.size, bool)  # no group learned yet
+        R = self.groups.residual(rows, P, X, linked, cfg.rigid_min_frames, cfg.rigid_std_mm)
+        r = R[np.arange(rows.size), np.arange(rows.size)]
+        return ~(r > cfg.rigid_tolerance_mm)
 
-        A fragment (a new id) is better than an identity switch."""
-        gap = np.flatnonzero((a >= 0) & (self.missing[todo] > 0))
-        if gap.size == 0 or todo.size < 2:
-            return a
-        P = Xn[free[a[gap]]]
-        D = np.linalg.norm(P[:, None, :] - pred[todo][None, :, :], axis=2)
-        mine = D[np.arange(gap.size), gap].copy()
-        D[np.arange(gap.size), gap] = np.inf
-        amb = D.min(axis=1) < _AMBIGUITY_RATIO * mine
-        out = a.copy()
-        out[gap[amb]] = -1
-        return out
+    def _skip_glitch(self, new: Points, taken: np.ndarray, X: np.ndarray, obs: np.ndarray, res: np.ndarray,
+                     linked: np.ndarray) -> np.ndarray:
+        """Tracks lost now that had taken a one-frame spike last frame (their acceleration window then
+        points off): found again on the prediction that skips last frame.  -> the rows whose last frame
+        was such a spike (history repaired; bridged in the pending frame)."""
+        h = self.hist
+        u = np.flatnonzero(~linked & self.confirmed & (self.missing == 0))
+        u = u[ptv.finite_rows(h[u, 0]) & ptv.finite_rows(h[u, 1])]
+        free = np.flatnonzero(~taken & (new.support >= 3))
+        if u.size == 0 or free.size == 0:
+            return u[:0]
+        skip = h[u, 1] + 2.0 * (h[u, 1] - h[u, 0])
+        a = ptv.match(skip, new.X[free], self.cfg.search_3d_mm)
+        hit = np.flatnonzero(a >= 0)
+        if hit.size:
+            hit = hit[self._rigid_ok(u[hit], new.X[free[a[hit]]], X, linked)]
+        tr, pt = u[hit], free[a[hit]]
+        X[tr], obs[:, tr], res[tr] = new.X[pt], new.obs[:, pt], new.residual[pt]
+        linked[tr] = True
+        taken[pt] = True
+        mid = 0.5 * (h[tr, 1] + X[tr])
+        spike = np.linalg.norm(h[tr, 2] - mid, axis=1) > _GLITCH_MIN_MM
+        tr, mid = tr[spike], mid[spike]
+        self.hist[tr, 2] = mid  # the window continues from the path, not from the spike
+        self.hist2[tr, :, 2] = np.nan
+        for i, x in zip(tr.tolist(), mid):
+            self.glitches[int(self.ids[i])] += 1
+            self.lag.bridge(int(self.ids[i]), 1, x[None])
+        return tr
+
+    def _relink_by_group(self, new: Points, taken: np.ndarray, X: np.ndarray, obs: np.ndarray, res: np.ndarray,
+                         linked: np.ndarray) -> None:
+        """Lost tracks (up to the re-link window) found again among the new points of >= 3 cameras
+        by their rigid group (:meth:`~cagecap.track.identity.RigidGroups.relink`)."""
+        lost = np.flatnonzero(~linked & self.confirmed & (self.missing >= 1) & (self.missing <= self.relink_frames))
+        free = np.flatnonzero(~taken & (new.support >= 3))
+        if lost.size == 0 or free.size == 0:
+            return
+        choice, refused = self.groups.relink(self.cfg, lost, new.X[free], X, linked, self.last_X[lost],
+                                             self.missing[lost])
+        self.refused += refused
+        ok = choice >= 0
+        tr, pt = lost[ok], free[choice[ok]]
+        X[tr], obs[:, tr], res[tr] = new.X[pt], new.obs[:, pt], new.residual[pt]
+        linked[tr] = True
+        taken[pt] = True
+
+    def pop_final(self) -> list[TrackFrame]:
+        """The frames that became final since the last call (oldest first)."""
+        return self.lag.pop()
+
+    def flush(self) -> list[TrackFrame]:
+        """At the end of a take: every frame still pending, final now."""
+        return self.lag.flush()
+
+    def identity_stats(self) -> dict[int, dict[str, int]]:
+        """id -> {relinks, bridged, glitches}, for the ids that had any."""
+        ids = set(self.relinks) | set(self.lag.bridged) | set(self.glitches)
+        return {i: {"relinks": self.relinks[i], "bridged": self.lag.bridged[i], "glitches": self.glitches[i]}
+                for i in sorted(ids)}
 
     def _with_prior(self, fb: FrameBlobs, obs: np.ndarray, X: np.ndarray, pred: np.ndarray) -> np.ndarray:
         """Two-view points: least squares with the predicted position as a prior (sigma_blob / sigma_pred)^2."""
@@ -277,58 +376,6 @@ class Tracker:
         w = (self.cfg.blob_sigma_px / self.cfg.prior_sigma_mm) ** 2
         # one Gauss-Newton step from the two-view optimum: the added term is quadratic
         return prior_step(self.cams.P, self.cams.f, x, mask, X, pred, w)
-
-    def _fast_regions(self, pred: np.ndarray, own: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(T, 3) predictions -> (C, T, 2) undistorted px where each track's blob is looked for in
-        each camera (NaN: not looked for), (T,) search radii px."""
-        cams, cfg = self.cams, self.cfg
-        C, T = cams.n, pred.shape[0]
-        proj, z = _project_px(cams, pred)  # (C, T, 2) undistorted px
-        # the track's own 2D window wins where it has two measured frames in that camera
-        p2, own2 = ptv.predict_window(self.hist2.reshape(T * C, 3, 2))
-        p2 = p2.reshape(T, C, 2).transpose(1, 0, 2)
-        own2 = own2.reshape(T, C).T & (self.missing == 0)[None, :]
-        q = np.where(own2[..., None], p2, proj)
-        q[~(z > 0)] = np.nan
-        grow = np.minimum(1.0 + 0.25 * self.missing, cfg.search_scale)
-        radius = cfg.search_2d_px * np.where(own, 1.0, np.where(self.missing > 0, grow, cfg.search_scale))
-        return q, radius
-
-    def _fast_path(self, fb: FrameBlobs, q: np.ndarray, radius: np.ndarray) -> np.ndarray:
-        """(C, T, 2) predicted px, (T,) radii (:meth:`_fast_regions`) -> (C, T) blob index per camera
-        (-1 none): one assignment, all cameras."""
-        C, T = q.shape[:2]
-        if fb.n == 0:
-            return np.full((C, T), -1, np.int64)
-        offs = fb.offs
-        pad = fb.pad_up
-        N = pad.shape[1]
-        if C * T * N <= DENSE_MAX:
-            # one (C, T, N) distance array: cheaper than building and querying a KD tree
-            dx = q[:, :, None, 0] - pad[:, None, :, 0]
-            dy = q[:, :, None, 1] - pad[:, None, :, 1]
-            d2 = dx * dx + dy * dy
-            k = np.flatnonzero(d2 <= (radius * radius)[None, :, None])
-            rows, n_i = np.divmod(k, N)  # rows = c * T + t
-            c_i = rows // T
-            cols, dist = offs[c_i] + n_i, np.sqrt(d2.reshape(-1)[k])
-            if rows.size and np.bincount(rows).max() > ptv.MAX_CANDIDATES:
-                # the nearest few per track and camera, as the KD-tree query gives them
-                order = np.lexsort((dist, rows))
-                rows, cols, dist = rows[order], cols[order], dist[order]
-                start = np.flatnonzero(np.r_[True, rows[1:] != rows[:-1]])
-                rank = np.arange(rows.size) - np.repeat(start, np.diff(np.r_[start, rows.size]))
-                keep = rank < ptv.MAX_CANDIDATES
-                rows, cols, dist = rows[keep], cols[keep], dist[keep]
-            a = ptv.match_edges(q.reshape(C * T, 2), np.zeros((fb.n, 2)), np.tile(radius, C),
-                                rows, cols, dist, exclusive=True)
-        else:
-            pts = fb.up_flat[:fb.n].copy()
-            pts[:, 0] += fb.cam * _CAM_OFFSET_PX
-            qq = (q + np.stack([np.arange(C) * _CAM_OFFSET_PX, np.zeros(C)], 1)[:, None, :]).reshape(C * T, 2)
-            a = ptv.match(qq, pts, np.tile(radius, C), tree=cKDTree(pts), exclusive=True)
-        a = a.reshape(C, T)
-        return np.where(a >= 0, a - offs[:C, None], -1)
 
     def _drop_duplicates(self, new: Points, X_linked: np.ndarray) -> Points:
         """New points closer than half the 3D search radius to a linked track are that track seen again."""
@@ -338,18 +385,25 @@ class Tracker:
         keep = d > 0.5 * self.cfg.search_3d_mm
         return Points(new.X[keep], new.obs[:, keep], new.residual[keep])
 
-    def _update(self, X: np.ndarray, obs: np.ndarray, res: np.ndarray, linked: np.ndarray, fb: FrameBlobs) -> None:
+    def _update(self, X: np.ndarray, obs: np.ndarray, res: np.ndarray, linked: np.ndarray, fb: FrameBlobs,
+                glitched: np.ndarray) -> None:
         cfg = self.cfg
         T = self.n_tracks
         if T == 0:
             self._res, self._obs, self._linked = res, obs, linked
             return
         gap = ~linked
-        newpos = np.where(linked[:, None], X, self.hist[:, 2] + self.vel)
+        refound = linked & (self.missing > 0)
+        for r in np.flatnonzero(refound).tolist():  # counted; a gap within the lag is bridged
+            self.relinks[int(self.ids[r])] += 1
+            self.lag.bridge_gap(int(self.ids[r]), int(self.missing[r]), self.last_X[r], X[r])
+        # past the predicted gap a lost track waits where it was (for its rigid group to find it)
+        coast = np.where((self.missing < cfg.max_gap_frames)[:, None], self.vel, 0.0)
+        newpos = np.where(linked[:, None], X, self.hist[:, 2] + coast)
         fresh = linked & (self.missing == 0)
         vel = np.where(fresh[:, None], X - self.hist[:, 2], self.vel)
         self.vel_ok = self.vel_ok | fresh
-        refound = linked & (self.missing > 0)
+        self.last_X = np.where(linked[:, None], X, self.last_X)
         hist = ptv.roll(self.hist, newpos)
         hist[refound, :2] = np.nan  # the window restarts after a gap (predicted positions are not data)
         self.hist = hist
@@ -359,20 +413,27 @@ class Tracker:
         self.hist2 = ptv.roll(self.hist2.reshape(T * C, 3, 2), px.reshape(T * C, 2)).reshape(T, C, 3, 2)
         self.missing = np.where(linked, 0, self.missing + 1)
         self.age = self.age + linked
-        self.confirmed = self.confirmed | (self.age >= cfg.confirm_frames)
+        self.confirmed = self.confirmed | (self.age >= self.need)
         self._res, self._obs, self._linked = res, obs, linked
+        if self.frames % 2 == 0:  # every other frame: enough to learn a group, half the cost
+            self.groups.update(X, linked & self.confirmed, 2.0)
         keep = (self.missing <= cfg.max_gap_frames) & (self.confirmed | ~gap)
+        wait = np.flatnonzero(~keep & self.confirmed & (self.missing <= self.relink_frames))
+        if wait.size:  # kept for the re-link window when a rigid group can find them again
+            keep[wait] = (self.groups.n[wait] >= cfg.rigid_min_frames).any(axis=1)
         if np.count_nonzero(keep) < keep.size:
             self._select(keep)
 
     def _select(self, keep: np.ndarray) -> None:
+        self.orphan = self.orphan[keep] | self.groups.select(keep)
+        self.last_X, self.need = self.last_X[keep], self.need[keep]
         self.ids, self.hist, self.hist2 = self.ids[keep], self.hist[keep], self.hist2[keep]
         self.vel, self.missing, self.age = self.vel[keep], self.missing[keep], self.age[keep]
         self.vel_ok = self.vel_ok[keep]
         self.confirmed = self.confirmed[keep]
         self._res, self._obs, self._linked = self._res[keep], self._obs[:, keep], self._linked[keep]
 
-    def _births_and_output(self, new: Points, taken: np.ndarray, fb: FrameBlobs) -> TrackFrame:
+    def _births_and_output(self, new: Points, taken: np.ndarray, fb: FrameBlobs, lost_pred: np.ndarray) -> TrackFrame:
         cfg = self.cfg
         free = ~taken
         sup = new.support
@@ -383,7 +444,16 @@ class Tracker:
         old = self.ids.size
         if n:
             Xb = new.X[born]
+            need = np.where(start_now[born], 1, cfg.confirm_frames)
+            if lost_pred.shape[0] and cfg.min_cameras >= 3:  # (two-camera births are tentative anyway)
+                held = nearest(Xb, lost_pred)[0] <= cfg.glitch_mm
+                need[held] = np.maximum(need[held], 2)
+            self.need = np.concatenate([self.need, need])
+            self.orphan = np.concatenate([self.orphan, np.zeros(n, bool)])
+            self.last_X = np.concatenate([self.last_X, Xb])
+            self.groups.grow(n)
             ids = np.arange(self.next_id, self.next_id + n, dtype=np.int64)
+            self.births_after_start += n if self.frames else 0
             self.next_id += n
             px = np.full((n, self.cams.n, 3, 2), np.nan)
             px[:, :, 2] = fb.up_flat[fb.index(new.obs[:, born]).T]
@@ -396,13 +466,13 @@ class Tracker:
             self.vel_ok = np.concatenate([self.vel_ok, np.zeros(n, bool)])
             self.missing = np.concatenate([self.missing, np.zeros(n, np.int64)])
             self.age = np.concatenate([self.age, np.ones(n, np.int64)])
-            conf = start_now[born] | (cfg.confirm_frames <= 1)
+            conf = need <= 1
             self.confirmed = np.concatenate([self.confirmed, conf])
             self._res = np.concatenate([self._res, new.residual[born]])
             self._obs = np.concatenate([self._obs, new.obs[:, born]], axis=1)
             self._linked = np.concatenate([self._linked, np.ones(n, bool)])
         self.frames += 1
-        show = self.confirmed
+        show = self.confirmed & (self.missing <= cfg.max_gap_frames)
         measured = self._linked
         seen = self._obs >= 0
         two = np.where(seen.sum(axis=0) == 2, MARKER_TWO_CAMERA, 0)
@@ -420,36 +490,12 @@ class Tracker:
         z = Xs @ self.cams.P[:, 2, :3].T + self.cams.P[:, 2, 3]  # (K, C) depth mm
         mm_per_px = np.where(cm, z.T / self.cams.f.mean(axis=1)[:, None], 0.0).sum(axis=0) / np.maximum(1, cm.sum(0))
         res_mm = np.where(res_px >= 0, res_px * mm_per_px, -1.0)
-        return TrackFrame(ids=ids, X=Xs, residual=res_px, residual_mm=res_mm, cameras=cm, flags=flags)
-
-
-def _drop_doubtful(fb: FrameBlobs, obs: np.ndarray, doubtful: list[np.ndarray] | np.ndarray) -> np.ndarray:
-    """(C, T) blob indices -> the same without doubtful blobs where >= 2 sound views remain.
-
-    ``doubtful``: per camera (N_c,) bool (an empty array: none of that camera's blobs), or flat (n,)."""
-    flat = np.zeros(fb.n + 1, bool)
-    sizes = fb.sizes
-    if isinstance(doubtful, np.ndarray):
-        flat[:fb.n] = doubtful
-    elif all(d.size == n for d, n in zip(doubtful, sizes)):
-        if fb.n:
-            np.concatenate(doubtful, out=flat[:fb.n])
-    else:
-        for k, d in enumerate(doubtful):
-            if d.size == sizes[k]:
-                flat[fb.offs[k]:fb.offs[k + 1]] = d
-    if not np.count_nonzero(flat):
-        return obs
-    bad = flat[fb.index(obs)]
-    sound = ((obs >= 0) & ~bad).sum(axis=0)
-    drop = bad & (sound >= 2)[None, :]
-    return np.where(drop, -1, obs)
-
-
-def _project_px(cams: CameraSet, X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(T, 3) mm -> (C, T, 2) undistorted px, (C, T) depth."""
-    Xc = cams.camera_coords(X)
-    z = Xc[..., 2]
-    with np.errstate(divide="ignore", invalid="ignore"):
-        uv = Xc[..., :2] / z[..., None] * cams.f[:, None, :] + cams.c[:, None, :]
-    return uv, z
+        out = TrackFrame(ids=ids, X=Xs, residual=res_px, residual_mm=res_mm, cameras=cm, flags=flags)
+        if self.lag.lag == 0:
+            self.lag.push(out)
+            return out
+        # the pending copy may still be revised (bridged); the one returned now says it may be
+        self.lag.push(TrackFrame(ids=ids, X=Xs.copy(), residual=res_px.copy(), residual_mm=res_mm.copy(),
+                                 cameras=cm.copy(), flags=flags.copy()))
+        return TrackFrame(ids=ids, X=Xs, residual=res_px, residual_mm=res_mm, cameras=cm,
+                          flags=flags | MARKER_PROVISIONAL)

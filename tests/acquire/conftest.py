@@ -4,7 +4,6 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 import pytest
@@ -53,18 +52,3 @@ def viky_square_centre(frame_id: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
     ids = np.asarray(frame_id, dtype=np.float64)
     return 9.5 + tri(ids + 1), 9.5 + tri(ids + 40)
-
-
-def server_sockets(ctx: Any) -> tuple[Any, int, Any, int]:
-    """What a server binds for a worker: a blobs PULL and a stats SUB on random loopback ports
-    -> (pull, pull port, sub, sub port)."""
-    import zmq
-
-    pull = ctx.socket(zmq.PULL)
-    pull.setsockopt(zmq.LINGER, 0)
-    bport = pull.bind_to_random_port("tcp://127.0.0.1")
-    sub = ctx.socket(zmq.SUB)
-    sub.setsockopt(zmq.LINGER, 0)
-    sub.setsockopt(zmq.SUBSCRIBE, b"stats")
-    sport = sub.bind_to_random_port("tcp://127.0.0.1")
-    return pull, bport, sub, sport

@@ -27,7 +27,7 @@ from cagecap.core.session import CameraRecorder, SessionReader, SessionWriter
 from cagecap.detect import Detector
 from cagecap.server.cli import main as cagecap
 
-from .conftest import REPO, server_sockets, viky_square_centre
+from .conftest import REPO, viky_square_centre
 
 VIKY = str(REPO / "rig_configs" / "viky.yaml")
 SYNTH = str(REPO / "rig_configs" / "synthetic-8cam.yaml")
@@ -103,7 +103,13 @@ def test_worker_killed_mid_recording_leaves_valid_session(tmp_path: Path, zctx: 
     """`cagecap worker --record` on Viky; SIGKILL the camera process while it writes; the session reads."""
     out = tmp_path / "killed"
     SessionWriter(out, load_rig(VIKY), ["red"]).close()
-    pull, bport, sub, sport = server_sockets(zctx)
+    pull = zctx.socket(zmq.PULL)
+    pull.setsockopt(zmq.LINGER, 0)
+    bport = pull.bind_to_random_port("tcp://127.0.0.1")
+    sub = zctx.socket(zmq.SUB)
+    sub.setsockopt(zmq.LINGER, 0)
+    sub.setsockopt(zmq.SUBSCRIBE, b"stats")
+    sport = sub.bind_to_random_port("tcp://127.0.0.1")
     proc = subprocess.Popen([sys.executable, "-m", "cagecap.server.cli", "worker", "--rig", VIKY, "--cameras", "red",
                              "--sync", "freerun", "--connect", f"tcp://127.0.0.1:{bport}",
                              "--stats", f"tcp://127.0.0.1:{sport}", "--record", str(out)], env=ENV, cwd=REPO)

@@ -21,7 +21,7 @@ from cagecap.core.session import CameraRecorder, SessionReader, SessionWriter, f
 from cagecap.server.pipeline import free_tcp_port
 from cagecap.synth.small_rig import small_synthetic_rig, write_small_synthetic_rig
 
-from .conftest import REPO, server_sockets
+from .conftest import REPO
 
 ENV = {**os.environ, "PYTHONPATH": str(REPO)}
 
@@ -116,7 +116,13 @@ def test_sigkilled_worker_restarts_and_appends(tmp_path: Path, zctx: zmq.Context
     rig_path = write_small_synthetic_rig(tmp_path / "rig.yaml", n_cameras=1, fps=40.0)
     out = tmp_path / "take"
     SessionWriter(out, small_synthetic_rig(1, fps=40.0), ["cam0"]).close()
-    pull, bport, sub, sport = server_sockets(zctx)
+    pull = zctx.socket(zmq.PULL)
+    pull.setsockopt(zmq.LINGER, 0)
+    bport = pull.bind_to_random_port("tcp://127.0.0.1")
+    sub = zctx.socket(zmq.SUB)
+    sub.setsockopt(zmq.LINGER, 0)
+    sub.setsockopt(zmq.SUBSCRIBE, b"stats")
+    sport = sub.bind_to_random_port("tcp://127.0.0.1")
     tport = free_tcp_port()
     trig = subprocess.Popen([sys.executable, "-m", "cagecap.server.cli", "trigger", "--rig", str(rig_path),
                              "--bind", f"tcp://127.0.0.1:{tport}", "--start-delay", "0"], env=ENV, cwd=REPO)

@@ -215,13 +215,3 @@ def test_a_long_running_detector_loads_the_kernels_in_the_background(draw, monke
         assert blobs.size == ref.size >= 20
         np.testing.assert_allclose(blobs["x"], ref["x"], atol=1e-9)
         np.testing.assert_allclose(blobs["y"], ref["y"], atol=1e-9)
-
-
-def test_a_failing_background_load_leaves_the_numpy_path(monkeypatch):
-    def broken() -> bool:
-        raise RuntimeError("no compiler here")
-
-    monkeypatch.setattr(kernels, "load", broken)
-    monkeypatch.setitem(kernels._status, "state", "loading")
-    kernels._load_quietly()
-    assert kernels._status["state"] == "unavailable" and not kernels.ready()

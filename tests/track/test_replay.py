@@ -76,7 +76,7 @@ def test_replay_from_blobs_twice_is_identical_and_complete(blob_session, tmp_pat
         == "processes"
     text = _rows(out1)
     assert text == _rows(out2)  # deterministic
-    assert text.startswith("frame,label,x,y,z,residual,cameras\n")
+    assert text.startswith("frame,label,x,y,z,residual,cameras,flags\n")
     err = _score(blob_session, out1)
     assert err.size > 40 * N_FRAMES * 0.9
     assert np.sqrt(np.mean(err ** 2)) < 0.6 and np.max(err) < 10

@@ -39,8 +39,6 @@ def test_damaged_images_are_counted_named_and_fail_the_replay(tmp_path: Path, ca
     assert [r["frame"] for r in dmg["cam0"]] == [4] and "000004.png" in dmg["cam0"][0]["error"]
     assert [r["frame"] for r in dmg["cam1"]] == [7] and "000007.png" in dmg["cam1"][0]["error"]
     assert report["frames"]["assembled"] == 12  # the other camera's frame and every other frame went through
-    rec = report["recording"]["cam0"]  # the session's own account travels with the replay
-    assert rec["triggered"] == 12 and rec["recorded"] == 12 and rec["balanced"]
     assert cagecap(["replay", str(out), "--out", str(tmp_path / "r2"), "--no-progress", "--allow-damaged"]) == 0
 
 

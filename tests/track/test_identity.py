@@ -1,0 +1,164 @@
+"""Identity across glitches, gaps and reappearing markers, against generated truth
+(cagecap.synth.trajectories: rigid clusters on a walking body, 0.1 px blob noise, 8 cameras).
+
+Development used seeds 0-9; the seeds here (20+) were not looked at while tuning.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from cagecap.core.cameras import CameraSet
+from cagecap.core.rig import load_rig
+from cagecap.core.wire import MARKER_BRIDGED, MARKER_PREDICTED, MARKER_PROVISIONAL
+from cagecap.synth.idscore import score, track_take
+from cagecap.synth.trajectories import BODY, Faults, identity_take
+from cagecap.track.config import TrackerConfig
+from cagecap.track.frame_blobs import FrameBlobs
+from cagecap.track.identity import RigidGroups
+from cagecap.track.tracking import Tracker
+
+RIG = load_rig("synthetic-8cam")
+GLITCHES_ONLY = Faults(gap_rate_hz=0.0, handover_rate_hz=0.0, glitch_rate_hz=1.0, occlusion_rate_hz=0.05)
+
+
+def test_generated_takes_have_what_they_claim():
+    for fps in (60, 100, 240):
+        take = identity_take(RIG, fps=fps, seconds=1.0, seed=21)
+        assert take.n_frames == fps
+        g = np.linalg.norm(take.seen - take.X, axis=2)
+        assert take.glitch.any() and np.all((g[take.glitch] >= 10) & (g[take.glitch] <= 50))
+        assert np.all(g[~take.glitch] == 0)
+        # gaps of >= 1 frame, none longer than max_gap_s (+ the hand-over's two frames back)
+        assert not (~take.present)[:2].any()
+    take = identity_take(RIG, fps=100, seconds=2.0, seed=22)
+    assert (~take.present).any() and take.handovers > 0
+    for k, seg in enumerate(BODY):
+        m = np.flatnonzero(take.segment == k)
+        d = np.linalg.norm(take.X[:, m][:, :, None] - take.X[:, m][:, None], axis=3)
+        iu = np.triu_indices(m.size, 1)
+        np.testing.assert_allclose(d[:, iu[0], iu[1]], d[:1, iu[0], iu[1]].repeat(d.shape[0], 0), atol=1e-6)  # rigid
+        if seg.name.endswith(("hand", "foot")):
+            assert 20 <= d[0][iu].min() and d[0][iu].max() <= 40
+            v = np.linalg.norm(np.diff(take.X[:, m], axis=0), axis=2).max() * take.fps
+            assert 2000 <= v <= 4200, (seg.name, v)
+
+
+@pytest.mark.parametrize("fps,seed,seconds", [(100, 23, 2.0), (240, 24, 1.0)])
+def test_single_frame_glitches_are_bridged_not_fragments(fps, seed, seconds):
+    take = identity_take(RIG, fps=fps, seconds=seconds, seed=seed, faults=GLITCHES_ONLY)
+    frames = track_take(take)
+    s = score(take, frames)
+    assert int(take.glitch.sum()) >= 30
+    # (the target is 0 and 0; not met everywhere: a spike that lands on a neighbour merges the two in
+    # every camera and can hand the track over; main's tracker gave a fragment at most spikes)
+    assert s.mislinks <= 1 and s.fragments <= 2, s
+    assert s.recall >= 0.995 and s.rms_ratio <= 1.05, s
+    # the glitch frames are bridged: interpolated (on the path, not at the spike) and flagged
+    bridged = near = 0
+    for f, m in zip(*np.nonzero(take.glitch)):
+        fr = frames[f]
+        d = np.linalg.norm(fr.X - take.X[f, m], axis=1)
+        k = int(np.argmin(d))
+        if fr.flags[k] & MARKER_BRIDGED:
+            bridged += 1
+            near += d[k] < 3.0
+            assert fr.flags[k] & MARKER_PREDICTED and fr.residual_mm[k] == 0
+    assert bridged >= 0.8 * take.glitch.sum() and near == bridged
+
+
+@pytest.mark.parametrize("fps,seed,seconds", [(60, 25, 4.0), (100, 26, 3.0), (240, 27, 1.5)])
+def test_gaps_and_reappearing_markers_keep_their_ids(fps, seed, seconds):
+    take = identity_take(RIG, fps=fps, seconds=seconds, seed=seed)
+    s = score(take, track_take(take))
+    assert take.handovers >= 1
+    # the targets are 0 mislinks and <= 1 fragment per marker-minute: not met on every take yet
+    # (main's tracker: 4-80 mislinks and 25-80 fragments per marker-minute on such takes, bench/identity.py)
+    assert s.mislinks <= 5, s
+    assert s.fragments_per_marker_minute <= 8.0, s
+    assert s.recall >= 0.995 and s.rms_ratio <= 1.05, s
+
+
+def test_decision_lag_publishes_at_once_and_finalises_later():
+    take = identity_take(RIG, fps=100, seconds=0.6, seed=28, faults=GLITCHES_ONLY)
+    for lag in (0, 1, 3):
+        cfg = TrackerConfig(decision_lag_frames=lag)
+        cams = CameraSet.from_models(take.cams, take.volume, cfg.volume_margin_mm)
+        tr = Tracker(cams, cfg, fps=take.fps)
+        now, final = [], []
+        for f in range(take.n_frames):
+            fr = tr.step(FrameBlobs.from_px(cams, take.blobs[f]))
+            now.append(fr)
+            got = tr.pop_final()
+            assert len(got) == (1 if f >= lag else 0)
+            final.extend(got)
+            if fr.ids.size:
+                assert np.all(fr.flags & MARKER_PROVISIONAL) == (lag > 0)
+        final.extend(tr.flush())
+        assert len(final) == take.n_frames
+        for a, b in zip(now, final):
+            assert np.array_equal(a.ids, b.ids)  # identities published at once stay
+            assert not np.any(b.flags & MARKER_PROVISIONAL)
+
+
+def test_gaps_within_the_lag_are_interpolated():
+    take = identity_take(RIG, fps=100, seconds=1.5, seed=29, faults=Faults(glitch_rate_hz=0.0, handover_rate_hz=0.0,
+                                                                          gap_rate_hz=1.5, gap_frames=(1, 3)))
+    frames = track_take(take, TrackerConfig(decision_lag_frames=3))
+    s = score(take, frames)
+    assert s.mislinks == 0 and s.fragments == 0, s
+    errs = []
+    for f in range(take.n_frames):
+        fr = frames[f]
+        for k in np.flatnonzero(fr.flags & MARKER_BRIDGED):
+            errs.append(np.linalg.norm(take.X[f] - fr.X[k], axis=1).min())
+    assert len(errs) >= 20 and max(errs) < 6.0  # linear across <= 3 frames of a swinging limb
+
+
+def test_rigid_groups_tell_cluster_members_apart():
+    rng = np.random.default_rng(3)
+    g = RigidGroups()
+    g.grow(4)
+    base = np.array([[0, 0, 0], [30, 0, 0], [0, 25, 0], [400, 0, 0.0]])
+    for f in range(30):  # markers 0-2 a rigid cluster moving; marker 3 moves on its own
+        X = base + np.array([5.0 * f, 0, 0]) + rng.normal(0, 0.2, (4, 3))
+        X[3, 0] += 10 * np.sin(f)
+        g.update(X, np.ones(4, bool))
+    part, mean = g.partners(np.array([0]), np.ones(4, bool), 10, 1.0)
+    assert part[0].tolist() == [False, True, True, False]
+    np.testing.assert_allclose(mean[0, 1:3], [30, 25], atol=0.3)
+    X = base + np.array([200.0, 0, 0])
+    live = np.array([False, True, True, True])
+    R = g.residual(np.array([0]), np.stack([X[0], X[0] + [0, 0, 12.0]]), X, live, 10, 1.0)
+    assert R[0, 0] < 0.5 and R[0, 1] > 2.0
+
+
+def test_recording_rows_carry_flags_and_the_report_counts_per_marker(tmp_path):
+    from cagecap.track.identity import identity_report
+    from cagecap.track.outputs import MarkerRecording
+
+    take = identity_take(RIG, fps=100, seconds=1.0, seed=30, faults=GLITCHES_ONLY)
+    cfg = TrackerConfig()
+    cams = CameraSet.from_models(take.cams, take.volume, cfg.volume_margin_mm)
+    tr = Tracker(cams, cfg, fps=take.fps)
+    with MarkerRecording(tmp_path, take.fps) as rec:
+        finals = []
+        for f in range(take.n_frames):
+            tr.step(FrameBlobs.from_px(cams, take.blobs[f]))
+            finals.extend(tr.pop_final())
+        finals.extend(tr.flush())
+        for f, fr in enumerate(finals):
+            bridged = (fr.flags & MARKER_BRIDGED) != 0
+            m = fr.measured | bridged
+            rec.add(f, fr.ids[m], fr.X[m], fr.residual_mm[m], fr.n_cameras[m], cameras=fr.cameras[:, m].T,
+                    interpolated=bridged[m], flags=fr.flags[m])
+    rows = [r.split(",") for r in (tmp_path / "markers.csv").read_text().splitlines()]
+    assert rows[0][-1] == "flags" and all(len(r) == 8 for r in rows)
+    flagged = [r for r in rows[1:] if int(r[7]) & MARKER_BRIDGED]
+    n_bridged = sum(int(np.count_nonzero(fr.flags & MARKER_BRIDGED)) for fr in finals)
+    assert n_bridged >= 5 and len(flagged) == n_bridged
+    assert all(float(r[5]) == 0.0 for r in flagged)  # residual 0: interpolated
+    rep = identity_report(tr, lambda ids: tuple(f"M{i:04d}" for i in ids.tolist()))
+    assert rep["bridged"] == n_bridged
+    assert sum(v["bridged"] for v in rep["per_marker"].values()) == n_bridged
+    assert set(rep) >= {"relinks", "glitches", "relinks_refused", "new_ids_after_start", "per_marker"}

@@ -1,0 +1,300 @@
+"""What keeps a marker's identity across glitches and gaps: the decision lag and the rigid groups.
+
+- :class:`DecisionLag`: a frame is published at once (every marker flagged ``MARKER_PROVISIONAL``
+  when the lag is > 0) and kept for ``lag`` more frames, during which the tracker may still
+  revise it: a one-frame glitch or a gap of up to ``lag`` frames that the track came back from is
+  bridged (the positions interpolated, flagged ``MARKER_PREDICTED | MARKER_BRIDGED``, residual 0).
+  Then it is final (:meth:`pop`): recordings are written from final frames.
+- :class:`RigidGroups`: per pair of tracks, the count, sum and sum of squares of their distance
+  over the frames both were measured, learned online from the take so far; pairs whose distance
+  varies by less than ``rigid_std_mm`` are one rigid group (a cluster on one segment).  A marker
+  found again after a gap must keep its distances to the group members measured in that frame.
+
+Not here: the linking itself (track.tracking).
+"""
+
+from __future__ import annotations
+
+from collections import Counter, deque
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+from cagecap.core.wire import MARKER_BRIDGED, MARKER_PREDICTED, MARKER_PROVISIONAL
+from cagecap.track.config import TrackerConfig
+
+_AMBIGUITY_RATIO = 2.0   # a lost track takes a point only when it is this much closer than any other
+_RIGID_MAX_MM = 500.0  # markers farther apart than this are not judged as one segment
+_VOTE_TOL_MM = 6.25    # new tracks' displacements agree within this ...
+_VOTE_TOL_SHARE = 0.0  # ... plus this share of their length
+_CLUSTER_MM = 100.0    # lost markers this close to one back from a gap could be the one that came back
+_CLEAR_MARGIN_MM = 1.0  # a re-link is clear when the next candidate's group error is > 2x + this
+_RELINK_MAX_MM = 1500.0  # a marker re-found by its rigid group is at most this far from where it was lost
+_MIN_PARTNERS = 1      # group members measured in the frame needed to veto a link
+_FIND_PARTNERS = 2     # ... and to find a lost marker among new points
+
+
+class DecisionLag:
+    """The last ``lag`` frames, still revisable; items are TrackFrame-like (ids, X, residual,
+    residual_mm, flags arrays)."""
+
+    def __init__(self, lag: int):
+        self.lag = int(lag)
+        self.pending: deque = deque()
+        self.final: list = []
+        self.bridged: Counter[int] = Counter()  # id -> frames bridged
+
+    def push(self, frame: object) -> None:
+        self.pending.append(frame)
+        while len(self.pending) > self.lag:
+            self.final.append(self.pending.popleft())
+
+    def pop(self) -> list:
+        out, self.final = self.final, []
+        return out
+
+    def flush(self) -> list:
+        self.final.extend(self.pending)
+        self.pending.clear()
+        return self.pop()
+
+    def bridge_gap(self, track_id: int, gap: int, before: np.ndarray, after: np.ndarray) -> None:
+        """A track found again after ``gap`` frames, (3,) mm before and after: a gap no longer than the
+        lag is bridged in the pending frames, linearly between the two measurements."""
+        if 0 < gap <= self.lag:
+            s = (np.arange(1, gap + 1) / (gap + 1.0))[:, None]
+            self.bridge(track_id, gap, (1.0 - s) * before + s * after)
+
+    def bridge(self, track_id: int, back: int, X: np.ndarray) -> int:
+        """Replace ``track_id``'s positions in the last ``back`` pending frames (oldest first, ``X``
+        (back, 3) mm) by interpolated ones; -> the number of frames changed (the others are final)."""
+        n = 0
+        frames = list(self.pending)[-back:] if back > 0 else []
+        X = X[len(X) - len(frames):]
+        for fr, x in zip(frames, X):
+            k = np.flatnonzero(fr.ids == track_id)
+            if k.size == 0:
+                continue
+            fr.X[k[0]] = x
+            fr.flags[k[0]] = (int(fr.flags[k[0]]) | MARKER_PREDICTED | MARKER_BRIDGED) & ~MARKER_PROVISIONAL & 0xFF
+            fr.residual[k[0]] = 0.0
+            fr.residual_mm[k[0]] = 0.0
+            fr.cameras[:, k[0]] = False
+            n += 1
+        self.bridged[int(track_id)] += n
+        return n
+
+
+class RigidGroups:
+    """Pairwise distance statistics of the tracks (T, T), rows in the tracker's track order."""
+
+    def __init__(self) -> None:
+        self.n = np.zeros((0, 0))
+        self.s1 = np.zeros((0, 0))
+        self.s2 = np.zeros((0, 0))
+
+    def grow(self, k: int) -> None:
+        T = self.n.shape[0] + k
+        for name in ("n", "s1", "s2"):
+            a = np.zeros((T, T))
+            old = getattr(self, name)
+            a[:old.shape[0], :old.shape[0]] = old
+            setattr(self, name, a)
+
+    def select(self, keep: np.ndarray) -> np.ndarray:
+        """Keep the tracks ``keep`` (T,) bool -> (K,) bool: the kept ones that lost a cluster neighbour
+        (a track within ``_CLUSTER_MM`` seen together a few frames) with this."""
+        gone = np.flatnonzero(~keep)
+        kept = np.flatnonzero(keep)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            mean = self.s1[np.ix_(kept, gone)] / self.n[np.ix_(kept, gone)]
+        orphaned: np.ndarray = np.asarray(((self.n[np.ix_(kept, gone)] >= 3) & (mean <= _CLUSTER_MM)).any(axis=1))
+        self.n, self.s1, self.s2 = (a[np.ix_(keep, keep)] for a in (self.n, self.s1, self.s2))
+        return orphaned
+
+    def update(self, X: np.ndarray, ok: np.ndarray, weight: float = 1.0) -> None:
+        """(T, 3) mm this frame, (T,) bool measured (and confirmed); ``weight``: the frames this sample
+        stands for (the tracker samples every other frame)."""
+        if np.count_nonzero(ok) < 2:
+            return
+        w = ok.astype(np.float64)
+        m = w[:, None] * w[None, :]
+        P = np.where(ok[:, None], X, 0.0)
+        D2 = np.zeros(m.shape)
+        for k in range(3):  # per coordinate: cheaper than a (T, T, 3) array and its reduction
+            d = P[:, k][:, None] - P[:, k][None, :]
+            D2 += d * d
+        D2 *= m
+        self.n += weight * m
+        self.s1 += weight * np.sqrt(D2)
+        self.s2 += weight * D2
+
+    def partners(self, rows: np.ndarray, linked: np.ndarray, min_frames: int, std_mm: float
+                 ) -> tuple[np.ndarray, np.ndarray]:
+        """(L,) track rows, (T,) bool measured now -> (L, T) bool rigid partners measured now,
+        (L, T) their mean distance mm."""
+        n = self.n[rows]
+        with np.errstate(invalid="ignore", divide="ignore"):
+            mean = self.s1[rows] / n
+            var = self.s2[rows] / n - mean * mean
+        part = (n >= min_frames) & (var <= std_mm * std_mm) & (mean <= _RIGID_MAX_MM) & linked[None, :]
+        part[np.arange(rows.size), rows] = False
+        return part, mean
+
+    def residual(self, rows: np.ndarray, P: np.ndarray, X: np.ndarray, linked: np.ndarray, min_frames: int,
+                 std_mm: float, min_partners: int = _MIN_PARTNERS) -> np.ndarray:
+        """(L,) track rows, (Q, 3) candidate points mm, (T, 3) this frame's positions, (T,) measured
+        -> (L, Q) RMS mm of the candidates' distance errors to each track's rigid group (NaN: fewer
+        than ``min_partners`` members measured, the group cannot judge)."""
+        part, mean = self.partners(rows, linked, min_frames, std_mm)
+        L, Q = rows.size, P.shape[0]
+        out = np.full((L, Q), np.nan)
+        has = part.sum(axis=1) >= max(1, min_partners)
+        if not has.any() or Q == 0:
+            return out
+        cols = np.flatnonzero(part[has].any(axis=0))
+        d = np.linalg.norm(P[:, None, :] - X[cols][None, :, :], axis=2)  # (Q, J)
+        e = d[None, :, :] - mean[has][:, cols][:, None, :]                # (L', Q, J)
+        w = part[has][:, cols][:, None, :]
+        out[has] = np.sqrt(np.where(w, e * e, 0.0).sum(axis=2) / w.sum(axis=2))
+        return out
+
+    def gap_link_ok(self, cfg: TrackerConfig, rows: np.ndarray, lost: np.ndarray, P: np.ndarray, X: np.ndarray,
+                    linked: np.ndarray, orphan: np.ndarray) -> np.ndarray:
+        """(L,) tracks back from a gap, (L, 3) their points mm, (A,) the lost tracks (``rows`` among them)
+        -> (L,) bool the link stands: no other lost track's rigid group fits the point about as well (or
+        better), and, where fewer than two members of the track's own group can judge, no lost marker
+        of its cluster (a neighbour within ``_CLUSTER_MM``, or one that ended: ``orphan`` (L,)) could be
+        the one that came back."""
+        if rows.size == 0:
+            return np.zeros(0, bool)
+        R = self.residual(lost, P, X, linked, cfg.rigid_min_frames, cfg.rigid_std_mm)  # (A, L)
+        me = lost[:, None] == rows[None, :]
+        known = ~np.isnan(R)
+        r_self = np.where(me & known, R, np.inf).min(axis=0)
+        r_other = np.where(me | ~known, np.inf, R).min(axis=0)
+        judged = np.isfinite(r_self)
+        ok = np.where(judged, (r_self <= cfg.rigid_tolerance_mm) & (r_other > 2.0 * r_self + _CLEAR_MARGIN_MM),
+                      r_other > cfg.rigid_tolerance_mm)
+        part, _ = self.partners(rows, linked, cfg.rigid_min_frames, cfg.rigid_std_mm)
+        weak = part.sum(axis=1) < _FIND_PARTNERS
+        ok &= ~(weak & orphan)
+        blind = np.flatnonzero(ok & weak)
+        if blind.size:
+            n = self.n[rows[blind]][:, lost]
+            with np.errstate(invalid="ignore", divide="ignore"):
+                mean = self.s1[rows[blind]][:, lost] / n
+            close = (n >= 3) & (mean <= _CLUSTER_MM) & ~me[:, blind].T
+            ok[blind] = ~close.any(axis=1)
+        return ok
+
+    def relink(self, cfg: TrackerConfig, lost: np.ndarray, P: np.ndarray, X: np.ndarray, linked: np.ndarray,
+               last_X: np.ndarray, missing: np.ndarray) -> tuple[np.ndarray, int]:
+        """(L,) lost tracks, (Q, 3) new points mm, this frame's (T, 3) positions and (T,) measured, the
+        lost tracks' (L, 3) last positions and (L,) frames missing -> (L,) index of the point each is
+        found at (-1 none), the number of re-links refused.  A track is found at a point whose distances
+        to its rigid group agree (``rigid_tolerance_mm``), near where it was lost; a point two lost
+        tracks fit about equally well (or a track two points fit) goes to none of them: a new id, not
+        a guess."""
+        L, Q = lost.size, P.shape[0]
+        out = np.full(L, -1, np.int64)
+        R = self.residual(lost, P, X, linked, cfg.rigid_min_frames, cfg.rigid_std_mm, 1)
+        gate = np.minimum(cfg.max_speed_mm_per_frame * (missing + 1.0), _RELINK_MAX_MM)
+        R[np.linalg.norm(P[None, :, :] - last_X[:, None, :], axis=2) > gate[:, None]] = np.nan
+        fits = R <= cfg.rigid_tolerance_mm
+        if not fits.any():
+            return out, 0
+        C = np.where(np.isnan(R), np.inf, R)
+        i = np.argmin(C, axis=1)
+        best = C[np.arange(L), i]
+        C2 = C.copy()
+        C2[np.arange(L), i] = np.inf
+        clear_row = C2.min(axis=1) > 2.0 * best + _CLEAR_MARGIN_MM
+        j = np.argmin(C, axis=0)
+        bestc = C[j, np.arange(Q)]
+        Cc = C.copy()
+        Cc[j, np.arange(Q)] = np.inf
+        clear_col = Cc.min(axis=0) > 2.0 * bestc + _CLEAR_MARGIN_MM
+        ok = fits[np.arange(L), i] & (j[i] == np.arange(L)) & clear_row & clear_col[i]
+        out[ok] = i[ok]
+        return out, int(np.count_nonzero(fits.any(axis=1) & ~ok))
+
+
+def vote_displacements(P0: np.ndarray, P: np.ndarray, movers: np.ndarray, moves: np.ndarray, cfg: TrackerConfig
+                       ) -> tuple[np.ndarray, np.ndarray]:
+    """Tracks seen once, at (L, 3) mm, and this frame's (Q, 3) new points; (K, 3) positions and (K, 3)
+    displacements of the tracks measured in both frames -> (L,) the point each track moved to (-1: not
+    decided), (L,) bool ended as ambiguous.
+
+    Each candidate point within the enlarged region (``search_3d_mm`` x ``search_scale``) gives a
+    displacement; it is supported by every neighbour (within ``correlation_radius_mm``: other new
+    tracks by a candidate of theirs, measured tracks by their motion) that moves the same way within
+    ``_VOTE_TOL_MM``: a cluster moves together.  The best supported candidate, when clearly so, wins;
+    with several candidates and no clear one the track is ended (a new id, not a guess)."""
+    L = P0.shape[0]
+    choice = np.full(L, -1, np.int64)
+    drop = np.zeros(L, bool)
+    if P.shape[0] == 0 or L == 0:
+        return choice, drop
+    d = np.linalg.norm(P0[:, None, :] - P[None, :, :], axis=2)
+    er, eq = np.nonzero(d <= cfg.search_3d_mm * cfg.search_scale)
+    if er.size == 0:
+        return choice, drop
+    disp = P[eq] - P0[er]
+    # a cluster turns while it moves: its markers' displacements differ by a share of their length
+    tol = _VOTE_TOL_MM + _VOTE_TOL_SHARE * np.linalg.norm(disp, axis=1)[:, None]
+    near = np.linalg.norm(P0[:, None, :] - P0[None, :, :], axis=2) <= cfg.correlation_radius_mm
+    same = (np.linalg.norm(disp[:, None, :] - disp[None, :, :], axis=2) <= tol) & near[er][:, er]
+    same &= er[:, None] != er[None, :]
+    by_row = np.zeros((er.size, L), bool)
+    a, b = np.nonzero(same)
+    by_row[a, er[b]] = True
+    support = by_row.sum(axis=1).astype(np.float64)
+    if movers.shape[0]:
+        ok = np.linalg.norm(disp[:, None, :] - moves[None, :, :], axis=2) <= tol
+        ok &= np.linalg.norm(P0[er][:, None, :] - movers[None, :, :], axis=2) <= cfg.correlation_radius_mm
+        support += ok.sum(axis=1)
+    n_cand = np.bincount(er, minlength=L)
+    order = np.lexsort((-support, er))
+    start = np.searchsorted(er[order], np.arange(L))
+    has = n_cand > 0
+    first = np.where(has, order[np.minimum(start, er.size - 1)], 0)
+    best = np.where(has, support[first], 0.0)
+    second = np.full(L, -1.0)
+    two = n_cand > 1
+    second[two] = support[order[start[two] + 1]]
+    clear = has & (best >= 1) & (best > second)
+    choice[clear] = eq[first[clear]]
+    drop = two & ~clear
+    return choice, drop
+
+
+def unambiguous(a: np.ndarray, missing: np.ndarray, free: np.ndarray, pred: np.ndarray, Xn: np.ndarray) -> np.ndarray:
+    """(U,) the point (into ``free``) each unlinked track took (-1 none), (U,) their frames missing,
+    (U, 3) predictions mm, ``Xn`` the new points -> ``a`` without the re-links after a gap that
+    another of these tracks expects almost as well (``_AMBIGUITY_RATIO``): a fragment (a new id) is
+    better than an identity switch."""
+    gap = np.flatnonzero((a >= 0) & (missing > 0))
+    if gap.size == 0 or a.size < 2:
+        return a
+    P = Xn[free[a[gap]]]
+    D = np.linalg.norm(P[:, None, :] - pred[None, :, :], axis=2)
+    mine = D[np.arange(gap.size), gap].copy()
+    D[np.arange(gap.size), gap] = np.inf
+    amb = D.min(axis=1) < _AMBIGUITY_RATIO * mine
+    out = a.copy()
+    out[gap[amb]] = -1
+    return out
+
+
+def identity_report(tracker: Any, labels: Callable[[np.ndarray], tuple[str, ...]]) -> dict[str, Any]:
+    """report.json's identity figures of a Tracker: per label the re-links (found again after a gap),
+    bridged frames (interpolated across a glitch or a gap within the decision lag) and glitches
+    stepped over; totals, and the re-links refused as ambiguous (each gave a new id: a fragment)."""
+    stats = tracker.identity_stats()
+    ids = np.array(sorted(stats), np.int64)
+    names = labels(ids) if ids.size else ()
+    per = {name: stats[int(i)] for name, i in zip(names, ids.tolist())}
+    return {"relinks": sum(v["relinks"] for v in per.values()), "bridged": sum(v["bridged"] for v in per.values()),
+            "glitches": sum(v["glitches"] for v in per.values()), "relinks_refused": int(tracker.refused),
+            "new_ids_after_start": int(tracker.births_after_start), "per_marker": per}
