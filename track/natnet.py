@@ -23,8 +23,9 @@ Units are metres (NatNet's), quaternions ``(qx, qy, qz, qw)``.  What cagecap sen
   ``model_id = 1`` (the skeleton), ``marker_id`` = its index in the model's labels + 1; any other
   marker is unlabelled: ``model_id = 0``, ``marker_id`` = tracker id modulo 65536, parameter bit
   0x10 set, and also listed in the legacy "other markers" section.  ``size`` = 0.014 m, residual m;
-- rigid bodies: the model's rigid bodies (SceneDescription.models), posed from their labelled
-  markers per frame (track.rigid.solve_poses); tracking-valid bit 0x01 only when solved;
+- rigid bodies: the model's rigid bodies (SceneDescription.models) with the tracker's poses
+  (wire.RigidBody), or posed here from their labelled markers (track.rigid.solve_poses) when the
+  tracker publishes none; tracking-valid bit 0x01 only when posed;
 - skeletons: the model's skeleton, one bone per joint (id ``1 << 16 | joint + 1``) at the joint's
   **world** position with identity orientation (cagecap publishes joint positions, not rotations).
 
@@ -173,6 +174,9 @@ class FrameData:
     received_ns: int = 0
     published_ns: int = 0
     joints_mm: np.ndarray | None = None   # (J, 3) world, NaN = not fitted
+    # the tracker's poses of the model's rigid bodies (wire.RigidBody), by name: position mm,
+    # quaternion (w, x, y, z), residual mm, tracked; None = not published (posed here from the labels)
+    bodies: Mapping[str, tuple[tuple[float, ...], tuple[float, ...], float, bool]] | None = None
 
 
 def frame_of_data(fd: FrameData, scene: Scene, version: tuple[int, int], models_changed: bool = False) -> bytes:
@@ -218,9 +222,10 @@ def frame_of_data(fd: FrameData, scene: Scene, version: tuple[int, int], models_
 
 def body_poses(fd: FrameData, bodies: Sequence[Mapping[str, Any]]
                ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """The rigid bodies posed from the frame's labelled markers -> (B, 3) mm centre, (B, 4) unit
-    quaternion (w, x, y, z), (B,) RMS residual mm, (B,) ok (enough markers seen to pose it)."""
-    from cagecap.track.rigid import quaternions, solve_poses
+    """The rigid bodies' poses -> (B, 3) mm centre of their reference markers, (B, 4) unit quaternion
+    (w, x, y, z), (B,) RMS residual mm, (B,) ok.  The tracker's poses (``fd.bodies``) when it sent
+    them, else posed here from the frame's labelled markers."""
+    from cagecap.track.rigid import quaternion_matrix, quaternions, solve_poses
 
     by_label = {lab: i for i, lab in enumerate(fd.labels)}
     B = len(bodies)
@@ -229,6 +234,15 @@ def body_poses(fd: FrameData, bodies: Sequence[Mapping[str, Any]]
     for k, b in enumerate(bodies):
         labels = list(b.get("labels", []))
         ref = np.asarray(b.get("reference_mm", []), float).reshape(-1, 3)
+        pub = fd.bodies.get(str(b.get("name"))) if fd.bodies is not None else None
+        if pub is not None:  # the tracker's own pose (continuity over frames, completion)
+            pos, quat, resid_mm, tracked = pub
+            if tracked and ref.size:
+                # its origin is that of reference_mm; the streams' bodies are centred on their markers
+                R = quaternion_matrix(np.asarray(quat, float))[0]
+                t_all[k] = np.asarray(pos, float) + R @ ref.mean(axis=0)
+                q_all[k], res_all[k], ok_all[k] = quat, resid_mm, True
+            continue
         obs = np.full((len(labels), 3), np.nan)
         for j, lab in enumerate(labels):
             if lab in by_label:

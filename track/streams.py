@@ -2,12 +2,12 @@
 
 ``StreamBridge(frames_endpoint, natnet=NatNetConfig(...), lsl=LslConfig(...))`` is a context
 manager running one thread: a ZeroMQ SUB on the tracker's ``frames`` endpoint (topics ``frame3d``,
-``scene``, ``pose``), the NatNet command socket, and for every Frame3D one NatNet frame of data and
-one LSL sample per outlet.  With an actor model the frame waits for its ``pose`` (sent right after
-it, same ``seq``) so that the skeleton rides in the same NatNet frame; the next ``frame3d`` flushes
-a frame whose pose never came.  The tracker publishes exactly as without the bridge: the bridge
-is one more subscriber (in the server process for ``serve``/``demo``, a thread of the tracker
-process for ``cagecap tracker``).
+``scene``, ``pose``, ``rigid``), the NatNet command socket, and for every Frame3D one NatNet frame
+of data and one LSL sample per outlet.  With an actor model the frame waits for its ``pose`` and
+``rigid`` messages (sent right after it, same ``seq``) so that the skeleton and the rigid bodies
+ride in the same NatNet frame; the next ``frame3d`` flushes a frame whose pose never came.  The
+tracker publishes exactly as without the bridge: the bridge is one more subscriber (in the server
+process for ``serve``/``demo``, a thread of the tracker process for ``cagecap tracker``).
 
 Not here: the packet layouts (track.natnet, track.lsl_stream).
 """
@@ -25,7 +25,7 @@ from cagecap.core.errors import ConfigError
 from cagecap.track.lsl_stream import LslConfig, LslOutlets
 from cagecap.track.natnet import VERSIONS, FrameData, NatNetConfig, NatNetServer, Scene
 
-_TOPICS = (b"frame3d", b"scene", b"pose")
+_TOPICS = (b"frame3d", b"scene", b"pose", b"rigid")
 
 
 class StreamBridge:
@@ -54,7 +54,9 @@ class StreamBridge:
         self.lag_ns: list[int] = []     # published_ns -> handed to the streams' sockets
         self.errors = 0
         self.last_error = ""
-        self._pending: wire.Frame3D | None = None
+        self._pending: wire.Frame3D | None = None   # a frame waiting for its pose and rigid bodies
+        self._pose: wire.Pose | None = None
+        self._bodies: dict[str, tuple] = {}
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name="cagecap-streams", daemon=True)
         self._thread.start()
@@ -87,17 +89,21 @@ class StreamBridge:
     def _message(self, msg: wire.Message | None) -> None:
         if isinstance(msg, wire.Frame3D):
             self.frames_in += 1
-            if self._pending is not None:
-                self._emit(self._pending, None)
-                self._pending = None
-            if self.scene.joints:
-                self._pending = msg  # its pose follows at once
-            else:
-                self._emit(msg, None)
+            self._flush()
+            self._pending = msg
+            self._pose = None
+            self._bodies = {}
+            if not (self.scene.joints or self.scene.bodies):
+                self._flush()
         elif isinstance(msg, wire.Pose):
             if self._pending is not None and self._pending.seq == msg.seq:
-                self._emit(self._pending, msg)
-                self._pending = None
+                self._pose = msg
+                self._maybe_flush()
+        elif isinstance(msg, wire.RigidBody):
+            if self._pending is not None and self._pending.seq == msg.seq:
+                self._bodies[msg.name] = (tuple(msg.position), tuple(msg.quaternion), float(msg.residual),
+                                          bool(msg.tracked))
+                self._maybe_flush()
         elif isinstance(msg, wire.SceneDescription):
             scene = Scene.from_models(msg.models)
             self.fps = msg.fps
@@ -108,10 +114,22 @@ class StreamBridge:
             if self.lsl is None and self.lsl_cfg is not None:
                 self.lsl = LslOutlets(self.lsl_cfg, scene, msg.fps, msg.rig)
 
-    def _emit(self, f: wire.Frame3D, pose: wire.Pose | None) -> None:
+    def _maybe_flush(self) -> None:
+        """The pending frame goes out once its pose and every rigid body's pose came (they follow it at once)."""
+        if (self.scene.joints and self._pose is None) or len(self._bodies) < len(self.scene.bodies):
+            return
+        self._flush()
+
+    def _flush(self) -> None:
+        if self._pending is not None:
+            self._emit(self._pending, self._pose, self._bodies or None)
+            self._pending = None
+
+    def _emit(self, f: wire.Frame3D, pose: wire.Pose | None, bodies: dict | None) -> None:
         fd = FrameData(frame=f.frame, ids=f.ids, xyz_mm=f.xyz, residual_mm=f.residual, labels=f.labels,
                        timestamp_s=f.published_ns / 1e9, exposure_ns=f.exposure_ns, received_ns=f.received_ns,
-                       published_ns=f.published_ns, joints_mm=None if pose is None else np.asarray(pose.joints))
+                       published_ns=f.published_ns, joints_mm=None if pose is None else np.asarray(pose.joints),
+                       bodies=bodies)
         # LSL first: its transport (liblsl's TCP threads) is the slower of the two
         if self.lsl is not None:
             self.lsl.push(fd)

@@ -60,7 +60,8 @@ def _run(tmp_path, n: int, fps: float, mode: str, version=(4, 1), model: bool = 
     data_port = _udp_port()
     cfg = NatNetConfig(command_port=0, data_port=data_port, version=version,
                        multicast_group="239.255.42.99" if mode == "multicast" else "")
-    with live_tracker(spec, (b"frame3d", b"pose")) as lt, StreamBridge(lt.svc.frames_endpoint, natnet=cfg) as br:
+    topics = (b"frame3d", b"pose", b"rigid")
+    with live_tracker(spec, topics) as lt, StreamBridge(lt.svc.frames_endpoint, natnet=cfg) as br:
         time.sleep(0.3)
         client = _client(br, data_port, mode, 15.0 if model else 3.0)
         out, err = feed_and_collect(lt, take, n, fps, client)
@@ -71,13 +72,14 @@ def _run(tmp_path, n: int, fps: float, mode: str, version=(4, 1), model: bool = 
     assert "Traceback" not in err, err
     ours = {m.frame: m for m in lt.got if isinstance(m, wire.Frame3D)}
     poses = {m.frame: m for m in lt.got if isinstance(m, wire.Pose)}
-    return take, msgs, ours, poses
+    rigid = {m.frame: m for m in lt.got if isinstance(m, wire.RigidBody)}
+    return take, msgs, ours, poses, rigid
 
 
 @pytest.mark.parametrize("mode", ["unicast", "multicast"])
 def test_natnet_client_gets_every_frame_at_100hz(tmp_path, mode):
     n = 300
-    _, msgs, ours, _ = _run(tmp_path, n, 100.0, mode)
+    _, msgs, ours, _, _ = _run(tmp_path, n, 100.0, mode)
     frames = [m for m in msgs if m["kind"] == "frame"]
     numbers = [m["frame"] for m in frames]
     assert len(set(numbers)) >= 0.99 * len(ours) and len(ours) >= 0.99 * n
@@ -100,7 +102,7 @@ def test_natnet_client_gets_every_frame_at_100hz(tmp_path, mode):
 @pytest.mark.parametrize("version", [(4, 1), (3, 1)])
 def test_natnet_model_definitions_skeleton_and_rigid_body(tmp_path, version):
     n = 120
-    take, msgs, ours, poses = _run(tmp_path, n, 50.0, "unicast", version=version, model=True)
+    take, msgs, ours, poses, rigid = _run(tmp_path, n, 50.0, "unicast", version=version, model=True)
     defs = [m for m in msgs if m["kind"] == "modeldef"]
     assert defs, "no model definitions"
     d = defs[-1]
@@ -117,21 +119,27 @@ def test_natnet_model_definitions_skeleton_and_rigid_body(tmp_path, version):
     frames = [m for m in msgs if m["kind"] == "frame"]
     assert len(frames) >= 0.95 * n
     labelled = posed = 0
+    model_labels = sets[skeleton.name]
     for m in frames:
         o = ours[m["frame"]]
         by_label = dict(zip(o.labels, o.xyz))
+        unique = {lab for lab in o.labels if o.labels.count(lab) == 1}
         for mid, pos, param, _ in m["labeled"]:
-            if mid >> 16 == 1:  # named by the model: marker id = model label index + 1
+            if mid >> 16 == 1:  # named by the model: marker id = the label's index in its marker set + 1
                 assert param & 0x08 and not param & 0x10
-                lab = take.labels[(mid & 0xFFFF) - 1]
-                np.testing.assert_allclose(np.array(pos) * 1000.0, by_label[lab], atol=1e-3)
-                labelled += 1
+                lab = model_labels[(mid & 0xFFFF) - 1]
+                if lab in unique:
+                    np.testing.assert_allclose(np.array(pos) * 1000.0, by_label[lab], atol=1e-3)
+                    labelled += 1
         (sid, bones_now), = m["skeletons"]
         assert sid == sk_id and len(bones_now) == len(take.joint_names)
         if m["frame"] in poses and np.all(np.isfinite(poses[m["frame"]].joints)):
             np.testing.assert_allclose(np.array([p for _, p in bones_now]) * 1000.0, poses[m["frame"]].joints,
                                        atol=1e-3)
         (rid, rpos, rrot, valid), = m["rigid_bodies"]
+        if m["frame"] in rigid and rigid[m["frame"]].tracked:  # the tracker's pose, as (qx, qy, qz, qw)
+            w, x, y, z = rigid[m["frame"]].quaternion
+            np.testing.assert_allclose(rrot, [x, y, z, w], atol=1e-6)
         if valid:
             seen = [by_label[lab] for lab in BODY if lab in by_label]
             assert np.linalg.norm(np.array(rpos) * 1000.0 - np.mean(seen, axis=0)) < 20.0  # mm: the body's centre
