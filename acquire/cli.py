@@ -89,7 +89,7 @@ def _cameras(rig: Any, arg: str | None) -> list[str]:
 
 def _worker(args: argparse.Namespace) -> int:
     from cagecap.acquire.record import spawn_workers, stop_processes
-    from cagecap.acquire.worker import RecordSpec, WorkerSpec
+    from cagecap.acquire.worker_process import RecordSpec, WorkerSpec
 
     path = _rig_path(args.rig)
     rig = load_rig(path)

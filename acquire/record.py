@@ -27,7 +27,7 @@ from typing import Any
 
 import zmq
 from cagecap.acquire.trigger import TriggerSpec, run_trigger
-from cagecap.acquire.worker import RecordSpec, WorkerSpec, run_worker
+from cagecap.acquire.worker_process import RecordSpec, WorkerSpec, run_worker
 from cagecap.core import wire
 from cagecap.core.errors import AcquisitionError, CagecapError, SessionError
 from cagecap.core.recovery import reserve_capture_report, write_capture_report

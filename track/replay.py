@@ -2,7 +2,7 @@
 
 ``replay(session, out)`` writes a rig for the replay (every camera a ``file`` source of the
 session, paced as fast as the pipeline runs, frame numbers as recorded), binds the tracker's
-sockets on free loopback ports, starts one worker process per camera (acquire.worker: the same
+sockets on free loopback ports, starts one worker process per camera (acquire.worker_process: the same
 capture loop as live, detecting again unless ``use_blobs``), and tracks until every recorded frame
 is assembled.  The frame assembler waits for exactly the cameras that recorded each frame (no
 deadline), and no socket drops (unbounded queues), so the result does not depend on timing:
@@ -71,7 +71,7 @@ def _run_worker(spec: Any, ctx: zmq.Context, use_blobs: bool, stop: threading.Ev
                 damaged_path: str = "") -> int:
     """The live CaptureWorker on a file source, never dropping a frame; flushes before it returns.
     ``damaged_path``: where to write the frames whose image could not be read (JSON list)."""
-    from cagecap.acquire.worker import build_worker, make_detector
+    from cagecap.acquire.worker_process import build_worker, make_detector
 
     worker = build_worker(spec, ctx, detector_factory=(lambda cam: None) if use_blobs else make_detector)
     source = worker.source
@@ -161,7 +161,7 @@ def replay(session: str | Path, out: str | Path, use_blobs: bool = False,
     ``workers``: ``processes`` (one spawned worker process per camera), ``threads`` (worker threads
     in this process) or ``auto`` (threads with ``use_blobs``, where there is no per-frame work to
     spread over cores, else processes)."""
-    from cagecap.acquire.worker import WorkerSpec
+    from cagecap.acquire.worker_process import WorkerSpec
 
     t_call = time.monotonic_ns()
     reader = SessionReader(session)

@@ -9,7 +9,7 @@ import cv2
 import numpy as np
 import pytest
 import zmq
-from cagecap.acquire.worker import WorkerSpec, build_worker
+from cagecap.acquire.worker_process import WorkerSpec, build_worker
 from cagecap.core import wire
 from cagecap.core.rig import load_rig
 
