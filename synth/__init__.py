@@ -11,10 +11,40 @@ Public surface::
 See docs/synthetic.md.
 """
 
-from cagecap.synth.actor import Actor, actor_from_dict, default_actor, load_actor
-from cagecap.synth.motions import MOTIONS
-from cagecap.synth.take import SyntheticTake
-from cagecap.synth.truth import Truth, load_truth, truth_of, write_session, write_truth
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:  # for the type checker; at run time each name is imported on first use
+    from cagecap.synth.actor import Actor, actor_from_dict, default_actor, load_actor
+    from cagecap.synth.motions import MOTIONS
+    from cagecap.synth.take import SyntheticTake
+    from cagecap.synth.truth import Truth, load_truth, truth_of, write_session, write_truth
 
 __all__ = ["Actor", "actor_from_dict", "default_actor", "load_actor", "MOTIONS", "SyntheticTake", "Truth",
            "load_truth", "truth_of", "write_session", "write_truth"]
+
+# Importing the package imports none of its modules (`cagecap --help` and the workers stay fast):
+# each public name is loaded from its module on first access.
+_LAZY = {
+    "Actor": "cagecap.synth.actor",
+    "actor_from_dict": "cagecap.synth.actor",
+    "default_actor": "cagecap.synth.actor",
+    "load_actor": "cagecap.synth.actor",
+    "MOTIONS": "cagecap.synth.motions",
+    "SyntheticTake": "cagecap.synth.take",
+    "Truth": "cagecap.synth.truth",
+    "load_truth": "cagecap.synth.truth",
+    "truth_of": "cagecap.synth.truth",
+    "write_session": "cagecap.synth.truth",
+    "write_truth": "cagecap.synth.truth",
+}
+
+
+def __getattr__(name: str) -> object:
+    import importlib
+
+    module = _LAZY.get(name)
+    if module is None:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    value = getattr(importlib.import_module(module), name)
+    globals()[name] = value
+    return value

@@ -10,21 +10,24 @@ The command line is ``cagecap calibrate intrinsics|extrinsics|wand`` (track.cali
 conventions are in docs/calibration.md.
 """
 
-from cagecap.track.calib.boards import Board, BoardView, parse_board
-from cagecap.track.calib.bundle import BundleOptions, BundleResult, bundle_adjust
-from cagecap.track.calib.camfile import read_camera_file, write_camera_file
-from cagecap.track.calib.extrinsics import CameraViews, ExtrinsicsResult, calibrate_extrinsics, view_key
-from cagecap.track.calib.intrinsics import IntrinsicsOptions, IntrinsicsResult, calibrate_intrinsics, detect_views
-from cagecap.track.calib.origin import default_transform, floor_board_transform, lframe_transform, transform_cameras
-from cagecap.track.calib.sources import iter_images
-from cagecap.track.calib.wand import WandFinder, WandSpec, find_wand
-from cagecap.track.calib.wand_calib import (
-    CameraReport,
-    WandCalibration,
-    WandOptions,
-    calibrate_wand,
-    load_wand_observations,
-)
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:  # for the type checker; at run time each name is imported on first use
+    from cagecap.track.calib.boards import Board, BoardView, parse_board
+    from cagecap.track.calib.bundle import BundleOptions, BundleResult, bundle_adjust
+    from cagecap.track.calib.camfile import read_camera_file, write_camera_file
+    from cagecap.track.calib.extrinsics import CameraViews, ExtrinsicsResult, calibrate_extrinsics, view_key
+    from cagecap.track.calib.intrinsics import IntrinsicsOptions, IntrinsicsResult, calibrate_intrinsics, detect_views
+    from cagecap.track.calib.origin import default_transform, floor_board_transform, lframe_transform, transform_cameras
+    from cagecap.track.calib.sources import iter_images
+    from cagecap.track.calib.wand import WandFinder, WandSpec, find_wand
+    from cagecap.track.calib.wand_calib import (
+        CameraReport,
+        WandCalibration,
+        WandOptions,
+        calibrate_wand,
+        load_wand_observations,
+    )
 
 __all__ = [
     "Board", "BoardView", "BundleOptions", "BundleResult", "CameraReport", "CameraViews", "ExtrinsicsResult",
@@ -34,3 +37,48 @@ __all__ = [
     "load_wand_observations", "parse_board", "read_camera_file", "transform_cameras", "view_key",
     "write_camera_file",
 ]
+
+# Importing the package imports none of its modules (`cagecap --help` and the workers stay fast):
+# each public name is loaded from its module on first access.
+_LAZY = {
+    "Board": "cagecap.track.calib.boards",
+    "BoardView": "cagecap.track.calib.boards",
+    "parse_board": "cagecap.track.calib.boards",
+    "BundleOptions": "cagecap.track.calib.bundle",
+    "BundleResult": "cagecap.track.calib.bundle",
+    "bundle_adjust": "cagecap.track.calib.bundle",
+    "read_camera_file": "cagecap.track.calib.camfile",
+    "write_camera_file": "cagecap.track.calib.camfile",
+    "CameraViews": "cagecap.track.calib.extrinsics",
+    "ExtrinsicsResult": "cagecap.track.calib.extrinsics",
+    "calibrate_extrinsics": "cagecap.track.calib.extrinsics",
+    "view_key": "cagecap.track.calib.extrinsics",
+    "IntrinsicsOptions": "cagecap.track.calib.intrinsics",
+    "IntrinsicsResult": "cagecap.track.calib.intrinsics",
+    "calibrate_intrinsics": "cagecap.track.calib.intrinsics",
+    "detect_views": "cagecap.track.calib.intrinsics",
+    "default_transform": "cagecap.track.calib.origin",
+    "floor_board_transform": "cagecap.track.calib.origin",
+    "lframe_transform": "cagecap.track.calib.origin",
+    "transform_cameras": "cagecap.track.calib.origin",
+    "iter_images": "cagecap.track.calib.sources",
+    "WandFinder": "cagecap.track.calib.wand",
+    "WandSpec": "cagecap.track.calib.wand",
+    "find_wand": "cagecap.track.calib.wand",
+    "CameraReport": "cagecap.track.calib.wand_calib",
+    "WandCalibration": "cagecap.track.calib.wand_calib",
+    "WandOptions": "cagecap.track.calib.wand_calib",
+    "calibrate_wand": "cagecap.track.calib.wand_calib",
+    "load_wand_observations": "cagecap.track.calib.wand_calib",
+}
+
+
+def __getattr__(name: str) -> object:
+    import importlib
+
+    module = _LAZY.get(name)
+    if module is None:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    value = getattr(importlib.import_module(module), name)
+    globals()[name] = value
+    return value

@@ -17,13 +17,9 @@ from cagecap.core.geometry import CameraModel
 from cagecap.core.rig import CameraConfig, Rig, load_rig, save_rig
 from cagecap.track.calib import report as rp
 from cagecap.track.calib.boards import parse_board
-from cagecap.track.calib.bundle import BundleOptions
 from cagecap.track.calib.camfile import provenance, provenance_header, read_camera_file, write_camera_file
-from cagecap.track.calib.extrinsics import CameraViews, calibrate_extrinsics, view_key
 from cagecap.track.calib.intrinsics import DIST_MODELS, IntrinsicsOptions, calibrate_intrinsics, detect_views
 from cagecap.track.calib.sources import expand_inputs, iter_images
-from cagecap.track.calib.wand import WandSpec
-from cagecap.track.calib.wand_calib import WandOptions, calibrate_wand, load_wand_observations
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -157,6 +153,8 @@ def _pairs(items: list[str], what: str) -> list[tuple[str, str]]:
 
 
 def _extrinsics(args: argparse.Namespace) -> int:
+    from cagecap.track.calib.extrinsics import CameraViews, calibrate_extrinsics, view_key
+
     board = parse_board(args.board)
     cam_inputs: dict[str, list[str]] = {}
     for cid, pattern in _pairs(args.camera, "--camera"):
@@ -267,6 +265,9 @@ def _points(spec: str) -> np.ndarray:
 
 
 def _wand(args: argparse.Namespace) -> int:
+    from cagecap.track.calib.bundle import BundleOptions
+    from cagecap.track.calib.wand import WandSpec
+    from cagecap.track.calib.wand_calib import WandOptions, calibrate_wand, load_wand_observations
     from cagecap.track.calib.wand_world import place_world, wand_report
 
     spec = WandSpec.from_args(args.wand_mm, args.markers, args.middle_mm)
