@@ -63,6 +63,7 @@ class CaptureWorker(Closing):
                  heartbeat_s: float = 0.5, queue_frames: int = 8, send_hwm: int = 1000,
                  start_acquiring: bool = True, freerun_epoch_ns: int | None = None,
                  keys: CurveKeys | None = None):
+        # the arguments kept as attributes: one repeated shape (duplicates lists it), plain assignments
         self.camera = camera
         self.keys = keys
         self.source = source
