@@ -126,7 +126,7 @@ def main() -> int:
     step_840 = float("nan")
     for cams, markers, bar, actor in ((8, 40, 1.0, False), (16, 100, 5.0, False), (8, 59, None, True)):
         r = bench(cams, markers, args.frames, actor=actor)
-        what = "walking actor" if actor else "marker cloud"
+        what = "walking actor, all markers" if actor else "walking actor"
         verdict = "" if bar is None else f" (bar {bar} ms: {'met' if r['cpu_p50'] <= bar else 'NOT met'} on CPU p50)"
         if bar is not None and r["markers"] < markers:
             verdict += f" [bar set for {markers} markers; the synthetic actor wears {r['markers']}]"
