@@ -160,12 +160,13 @@ class RigidGroups:
         return out
 
     def gap_link_ok(self, cfg: TrackerConfig, rows: np.ndarray, lost: np.ndarray, P: np.ndarray, X: np.ndarray,
-                    linked: np.ndarray, orphan: np.ndarray) -> np.ndarray:
+                    linked: np.ndarray, orphan: np.ndarray, missing: np.ndarray) -> np.ndarray:
         """(L,) tracks back from a gap, (L, 3) their points mm, (A,) the lost tracks (``rows`` among them)
         -> (L,) bool the link stands: no other lost track's rigid group fits the point about as well (or
-        better), and, where fewer than two members of the track's own group can judge, no lost marker
-        of its cluster (a neighbour within ``_CLUSTER_MM``, or one that ended: ``orphan`` (L,)) could be
-        the one that came back."""
+        better), and, where fewer than two members of the track's own group can judge, no marker of its
+        cluster (a neighbour within ``_CLUSTER_MM``) lost longer than it (``missing`` (T,) frames), whose
+        prediction has drifted, or one that ended (``orphan`` (L,)), could be the one that came back
+        (markers lost together, e.g. in a blackout, are told apart by their predictions)."""
         if rows.size == 0:
             return np.zeros(0, bool)
         R = self.residual(lost, P, X, linked, cfg.rigid_min_frames, cfg.rigid_std_mm)  # (A, L)
@@ -185,6 +186,7 @@ class RigidGroups:
             with np.errstate(invalid="ignore", divide="ignore"):
                 mean = self.s1[rows[blind]][:, lost] / n
             close = (n >= 3) & (mean <= _CLUSTER_MM) & ~me[:, blind].T
+            close &= missing[lost][None, :] > missing[rows[blind]][:, None]
             ok[blind] = ~close.any(axis=1)
         return ok
 

@@ -297,7 +297,7 @@ class Tracker:
         """(L,) tracks back from a gap, (L, 3) their points mm -> (L,) bool the link stands
         (:meth:`~cagecap.track.identity.RigidGroups.gap_link_ok`)."""
         lost = np.union1d(np.flatnonzero(~linked & self.confirmed & (self.missing >= 1)), rows)
-        return self.groups.gap_link_ok(self.cfg, rows, lost, P, X, linked, self.orphan[rows])
+        return self.groups.gap_link_ok(self.cfg, rows, lost, P, X, linked, self.orphan[rows], self.missing)
 
     def _rigid_ok(self, rows: np.ndarray, P: np.ndarray, X: np.ndarray, linked: np.ndarray) -> np.ndarray:
         """(L,) track rows, (L, 3) their candidate points mm -> (L,) bool: the rigid group (measured

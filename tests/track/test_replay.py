@@ -43,10 +43,12 @@ def _check_masks(out):
 
     import c3d
 
-    counts = {}
+    counts, bridged = {}, set()
     for line in (out / "markers.csv").read_text().splitlines()[1:]:
-        f, lab, *_, n = line.split(",")
+        f, lab, _x, _y, _z, _r, n, flags = line.split(",")
         counts[(int(f), lab)] = int(n)
+        if int(flags) & 64:  # MARKER_BRIDGED: interpolated, C3D residual 0
+            bridged.add((int(f), lab))
     with warnings.catch_warnings():
         warnings.filterwarnings("ignore", message="No analog data found in file.")
         with open(out / "markers.c3d", "rb") as fh:
@@ -58,7 +60,7 @@ def _check_masks(out):
                     if (n - 1, lab) in counts:
                         bits = bin(int(pts[col, 4])).count("1")
                         assert counts[(n - 1, lab)] - 1 <= bits <= counts[(n - 1, lab)]
-                        assert pts[col, 3] > 0
+                        assert pts[col, 3] == 0 if (n - 1, lab) in bridged else pts[col, 3] > 0
                         seen += 1
                     else:
                         assert pts[col, 3] == -1
