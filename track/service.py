@@ -69,7 +69,7 @@ class TrackerSpec:
 class FramePipeline:
     """Per frame: per-camera blobs (px) -> undistorted normalised -> tracked 3D markers."""
 
-    def __init__(self, rig: Rig, cfg: TrackerConfig, model: str | None = None):
+    def __init__(self, rig: Rig, cfg: TrackerConfig, model: str | None = None, realtime: bool = True):
         self.cfg = cfg
         self.cams = CameraSet.from_models(rig.models(), rig.volume_mm, cfg.volume_margin_mm)
         self.tracker = Tracker(self.cams, cfg, fps=float(rig.fps))
@@ -79,7 +79,8 @@ class FramePipeline:
         if model:
             from cagecap.track.fitting.hook import ModelStage
 
-            self.model_stage = ModelStage(model, self.cams, float(rig.fps))
+            # a replay waits for every frame: no time budgets, so that it gives the same outputs twice
+            self.model_stage = ModelStage(model, self.cams, float(rig.fps), realtime=realtime)
 
     def frame_blobs(self, packets: list[wire.BlobPacket | None]) -> tuple[FrameBlobs, np.ndarray]:
         """A frame's packets -> its :class:`FrameBlobs` (all cameras undistorted in one pass: per-camera
@@ -128,7 +129,7 @@ class TrackerService:
         self.rig = rig or load_rig(spec.rig_path)
         self.cfg = TrackerConfig.from_mapping({**dict(self.rig.tracker), **dict(spec.overrides)},
                                               self.rig.source_path)
-        self.pipeline = FramePipeline(self.rig, self.cfg, spec.model)
+        self.pipeline = FramePipeline(self.rig, self.cfg, spec.model, realtime=not spec.session)
         self.ctx = ctx
         net = self.rig.network
         expected = None

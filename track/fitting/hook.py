@@ -44,8 +44,15 @@ class ModelStage:
     tracker's core.cameras.CameraSet (P (C, 3, 4) normalised, f, c, models)."""
 
     def __init__(self, model: ActorModel | str | Path, cams: Any, fps: float, unused_px: float = 2.0,
-                 config: AidedConfig = AidedConfig()):
+                 config: AidedConfig = AidedConfig(), realtime: bool = True):
+        """``realtime`` False (a replay): no per-frame deadline and the start search runs to its end
+        on the frame it starts on, so the outputs do not depend on the machine's load."""
+        from dataclasses import replace
+
         from threadpoolctl import threadpool_limits
+
+        if not realtime:
+            config = replace(config, deadline_ms=float("inf"), start=replace(config.start, budget_ms=float("inf")))
 
         self.model = model if isinstance(model, ActorModel) else load_model(model)
         self.cams = cams

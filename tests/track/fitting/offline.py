@@ -28,7 +28,7 @@ def run_offline(session: str | Path, out: str | Path, model: str | None = None) 
     reader = SessionReader(session)
     rig = reader.rig
     cfg = TrackerConfig.from_mapping(dict(rig.tracker), rig.source_path)
-    pipe = FramePipeline(rig, cfg, model)
+    pipe = FramePipeline(rig, cfg, model, realtime=False)  # as a replay: no time budgets
     blobs = {c: reader.camera(c).blobs() for c in rig.camera_ids}
     first, last = reader.frame_range()
     with MarkerRecording(out, rig.fps, cfg.label_prefix, first) as rec:
