@@ -12,10 +12,11 @@ fitted with ``fit_sphere`` (grid-cell weights ``w_k = 1/n_cell``).  The pair's c
 
 A pair is a candidate joint when its cost is below ``joint_tol_mm``, its centres lie within
 ``max_radius_mm`` of the markers and it moved enough (``_MIN_TRAVEL_MM`` in local.py) to define a
-centre.  The tree is the minimum spanning tree over the candidates (Kruskal, cost as the weight:
-the best-supported joints); its largest connected component with two or more groups is the body,
-rooted at its most central group (least eccentricity in hops, ties: the most markers).  A group of
-one or two markers has no frame of its own: it attaches where its markers keep a constant
+centre.  The tree is the minimum spanning tree over the candidates
+(Kruskal, cost as the weight: the best-supported joints; two-sided joints before one-sided ones);
+its largest connected component with two or more groups is the body, rooted at its most
+central group (least eccentricity in hops, then a group with a frame, then the most markers).  A
+group of one or two markers has no frame of its own: it attaches where its markers keep a constant
 distance to a joint of a framed neighbour (one-sided fits).  A group of three or more markers
 with no candidate joint is a rigid body.  Everything else is reported as not placed, with why.
 
@@ -203,7 +204,11 @@ def learn_topology(X: np.ndarray, groups: list[np.ndarray], weights: np.ndarray,
             if np.sum(np.isfinite(o[:, 0])) >= config.min_group_frames:
                 frames[g] = (R, o, ref)
     cands = candidate_joints(X, groups, frames, weights, config)
-    good = sorted((c for c in cands if c.cost <= config.joint_tol_mm), key=lambda c: c.cost)
+    # two-sided joints (both groups have frames) are the stronger evidence: they go first, so a group
+    # of 1-2 markers (a short fragment fits a sphere in many frames) joins as a leaf or links
+    # framed groups that no two-sided joint links, never as a shortcut between them
+    good = sorted((c for c in cands if c.cost <= config.joint_tol_mm),
+                  key=lambda c: (c.in_a is None or c.in_b is None, c.cost))
     # Kruskal: the minimum spanning forest over the candidate joints
     comp = list(range(len(groups)))
 
