@@ -1,4 +1,4 @@
-"""The 2D fast path of the tracker (method.md section 5, step 1): each track's blob predicted in
+"""The 2D fast path of the tracker (docs/algorithms.md §5, step 1): each track's blob predicted in
 every camera and linked to the nearest blob in its search region, one assignment over all cameras;
 and which of the blobs it left are worth pairing again (static reflections, views of linked markers).
 

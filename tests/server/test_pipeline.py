@@ -124,11 +124,14 @@ def test_synthetic_session_live_record_replay(tmp_path, endpoints):
         for cam, info in rec["cameras"].items():
             assert info["frames"] >= 30 and info["images"] and info["blobs"], cam
         assert rec["cameras"][DROPPY]["missing"] > 0  # dropped frames are gaps in frames.csv
-        # SESSION/capture.json: the recording workers' own account, from their last heartbeats
+        # SESSION/capture.json: every camera's account from the session folder, balanced
         cap = json.loads((tmp_path / "sessions" / "synth-take" / "capture.json").read_text())
         assert cap["format"] == "cagecap.capture" and set(cap["cameras"]) == set(CAMS)
+        assert cap["complete"] and cap["balanced"] and cap["unaccounted"] == 0
         for cam, info in cap["cameras"].items():
-            assert info["exit_code"] == 0 and info["frames"] >= rec["cameras"][cam]["frames"] - 2, (cam, info)
+            assert info["recording_error"] == "" and info["balanced"], (cam, info)
+            assert info["recorded"] == rec["cameras"][cam]["frames"], (cam, info)
+            assert info["recorded"] + sum(info["drops"].values()) == info["triggered"], (cam, info)
         assert cap["cameras"][DROPPY]["drops"]["device"] > 0
         listed = c.get("/api/sessions").json()
         assert [s["name"] for s in listed] == ["synth-take"]

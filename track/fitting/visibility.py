@@ -1,4 +1,4 @@
-"""Sight tests of model-aided tracking (method.md 8): which cameras can see a marker, and monocular
+"""Sight tests of model-aided tracking (docs/algorithms.md §8): which cameras can see a marker, and monocular
 reconstruction of a marker from one camera's ray and the model.
 
 - Visibility: the angle between the marker's outward normal (from its bone) and the direction to the
