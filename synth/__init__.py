@@ -13,6 +13,8 @@ See docs/synthetic.md.
 
 from typing import TYPE_CHECKING
 
+from cagecap.core.lazy import lazy_exports
+
 if TYPE_CHECKING:  # for the type checker; at run time each name is imported on first use
     from cagecap.synth.actor import Actor, actor_from_dict, default_actor, load_actor
     from cagecap.synth.motions import MOTIONS
@@ -39,12 +41,4 @@ _LAZY = {
 }
 
 
-def __getattr__(name: str) -> object:
-    import importlib
-
-    module = _LAZY.get(name)
-    if module is None:
-        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-    value = getattr(importlib.import_module(module), name)
-    globals()[name] = value
-    return value
+__getattr__ = lazy_exports(__name__, _LAZY, globals())

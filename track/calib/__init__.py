@@ -12,6 +12,8 @@ conventions are in docs/calibration.md.
 
 from typing import TYPE_CHECKING
 
+from cagecap.core.lazy import lazy_exports
+
 if TYPE_CHECKING:  # for the type checker; at run time each name is imported on first use
     from cagecap.track.calib.boards import Board, BoardView, parse_board
     from cagecap.track.calib.bundle import BundleOptions, BundleResult, bundle_adjust
@@ -73,12 +75,4 @@ _LAZY = {
 }
 
 
-def __getattr__(name: str) -> object:
-    import importlib
-
-    module = _LAZY.get(name)
-    if module is None:
-        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-    value = getattr(importlib.import_module(module), name)
-    globals()[name] = value
-    return value
+__getattr__ = lazy_exports(__name__, _LAZY, globals())
