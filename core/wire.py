@@ -496,6 +496,8 @@ class Control(Message):
                    params=h.mapping("params"))
 
 
+# Every message class has the same shape (fields, _fields, _from_wire): one pattern per message kind,
+# which duplicates pairs by shape.
 @_register("reply")
 @dataclass(frozen=True, eq=False)
 class ControlReply(Message):

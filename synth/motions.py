@@ -135,6 +135,7 @@ def gym(ctx: MotionContext, idx: np.ndarray) -> np.ndarray:
     return pose.params
 
 
+# Each motion is a table of joint curves: the motions share that shape (duplicates pairs them), not their values.
 def walk(ctx: MotionContext, idx: np.ndarray) -> np.ndarray:
     F = idx.size
     pose = _neutral(ctx.actor, F)

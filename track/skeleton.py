@@ -103,6 +103,7 @@ class Skeleton:
         self._joint_index = index
 
     # ------------------------------------------------------------------ layout
+    # (one-line read-only properties: duplicates pairs their shape with other classes' properties)
     @property
     def n_joints(self) -> int:
         return len(self.joints)

@@ -51,6 +51,7 @@ FIT_START = 3        # found by the start search this frame
 FIT_TIMEOUT = 4      # the frame's deadline passed before its fit: published without a pose
 
 
+# Named, typed gates (duplicates pairs the configs of track/fitting by shape: fields with defaults, each its own setting)
 @dataclass(frozen=True)
 class AidedConfig:
     """Gates (mm), bounds and solver settings of the model-aided steps.
@@ -109,6 +110,7 @@ class AidedFrame:
         return self.status in (FIT_OK, FIT_REINIT, FIT_START)
 
 
+# Counters, one field each (the same shape as the counters of rigid_track.RigidCounts: duplicates pairs them)
 @dataclass
 class FitCounts:
     """Per-run counters: frames fitted, lost (a fit beyond its bounds), re-initialisations from
