@@ -29,7 +29,7 @@ from cagecap.track.rigid import MIN_MARKERS, RigidBodyDef, RigidPoses, solve_pos
 from scipy.optimize import linear_sum_assignment
 
 
-# Named, typed gates (duplicates pairs the configs of track/fitting by shape: fields with defaults, each its own setting)
+# Named, typed gates (duplicates pairs these configs by shape: fields with defaults, each its own setting)
 @dataclass(frozen=True)
 class RigidConfig:
     """``gate_mm``: a point is a body marker only this close to its predicted position;

@@ -51,7 +51,7 @@ FIT_START = 3        # found by the start search this frame
 FIT_TIMEOUT = 4      # the frame's deadline passed before its fit: published without a pose
 
 
-# Named, typed gates (duplicates pairs the configs of track/fitting by shape: fields with defaults, each its own setting)
+# Named, typed gates (duplicates pairs these configs by shape: fields with defaults, each its own setting)
 @dataclass(frozen=True)
 class AidedConfig:
     """Gates (mm), bounds and solver settings of the model-aided steps.

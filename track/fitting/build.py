@@ -80,7 +80,7 @@ def _hinge_rest(topo: Topology, Q: dict[int, np.ndarray], g: int, p: int) -> np.
     return np.eye(3) + np.sin(th) * K + (1 - np.cos(th)) * (K @ K)
 
 
-# Named, typed gates (duplicates pairs the configs of track/fitting by shape: fields with defaults, each its own setting)
+# Named, typed gates (duplicates pairs these configs by shape: fields with defaults, each its own setting)
 @dataclass(frozen=True)
 class BuildConfig:
     """``max_frames``: frames used (evenly strided); ``min_frames``: fewer frames in the take are

@@ -21,7 +21,7 @@ from scipy.spatial.distance import squareform
 _UNLINKABLE = 1e9  # dissimilarity of pairs that are never seen together
 
 
-# Named, typed gates (duplicates pairs the configs of track/fitting by shape: fields with defaults, each its own setting)
+# Named, typed gates (duplicates pairs these configs by shape: fields with defaults, each its own setting)
 @dataclass(frozen=True)
 class SegmentationConfig:
     """Settings of the rigid-group segmentation.

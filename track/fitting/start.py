@@ -23,7 +23,7 @@ from cagecap.track.fitting.kinematics import Kinematics
 from scipy.optimize import linear_sum_assignment
 
 
-# Named, typed gates (duplicates pairs the configs of track/fitting by shape: fields with defaults, each its own setting)
+# Named, typed gates (duplicates pairs these configs by shape: fields with defaults, each its own setting)
 @dataclass(frozen=True)
 class StartConfig:
     """Gates of the start search.

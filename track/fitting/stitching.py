@@ -31,7 +31,7 @@ from dataclasses import dataclass
 import numpy as np
 
 
-# Named, typed gates (duplicates pairs the configs of track/fitting by shape: fields with defaults, each its own setting)
+# Named, typed gates (duplicates pairs these configs by shape: fields with defaults, each its own setting)
 @dataclass(frozen=True)
 class StitchConfig:
     """Settings of :func:`clean_trajectories` (see the module docstring)."""

@@ -44,7 +44,7 @@ class ModelRefused(TrackingError):
     """The take cannot support a model; the message (one line) names what is missing."""
 
 
-# Named, typed gates (duplicates pairs the configs of track/fitting by shape: fields with defaults, each its own setting)
+# Named, typed gates (duplicates pairs these configs by shape: fields with defaults, each its own setting)
 @dataclass(frozen=True)
 class TopologyConfig:
     """``joint_tol_mm``: largest cost of a joint (fit residual / two-sided disagreement);
