@@ -255,7 +255,9 @@ def test_injected_blob_packets_never_reach_the_tracker(cage: Cage, who: str):
     finally:
         ctx.destroy(0)
     assert after["unknown_camera"] == before["unknown_camera"]  # no `ghost` packet was decoded
-    assert after["cameras"]["cam0"]["late"] == before["cameras"]["cam0"]["late"]
+    # a decoded cam0 packet numbered 10**7 would be counted out of window (the real cameras' own late
+    # frames on a loaded machine are not the attacker's: not asserted)
+    assert after["out_of_window"] == before["out_of_window"]
     assert after["rejected"] == before["rejected"]
     if who == "remote5":
         assert after["unauthorised"] >= before["unauthorised"] + 100
