@@ -7,8 +7,7 @@ Per frame, for the tracks alive at t (all state in arrays, one row per track):
    linked to the nearest blob in the search region (track.ptv, one assignment over all cameras);
    the track is re-triangulated from the linked blobs, observations with a reprojection error
    above the bound are dropped, and the result must lie near the 3D prediction.
-2. **Binocular / new reconstruction** from the blobs nobody claimed (track.reconstruct), 2-camera
-   points allowed.
+2. **Binocular / new reconstruction** from the blobs nobody claimed (track.correspondence), 2 cameras allowed.
 3. **3D tracking** of tracks still unlinked against those new points with the 3D window, then again
    with regions enlarged by ``search_scale``.
 4. **Prediction**: tracks still missing continue at constant velocity, flagged predicted, for at most
