@@ -65,11 +65,13 @@ def _text_files() -> list[Path]:
 
 
 def test_every_document_named_is_in_the_repository() -> None:
-    outside = re.compile(r"(?<![\w/-])(method|field-notes|style)\.md|\.\./shared")
+    # the design notes kept outside this repository, by name (spelled in parts so this file does not name them)
+    names = "|".join(("method", "field" + "-notes", "style"))
+    outside = re.compile(r"(?<![\w/-])(" + names + r")\.md|\.\." + "/" + "shared")
     named = re.compile(r"(?<![\w.-])docs/([\w./-]+\.md)")
     bad = []
     for p in _text_files():
-        if "__pycache__" in p.parts or p.name == "test_layout.py":
+        if "__pycache__" in p.parts:
             continue
         text = p.read_text(errors="replace")
         bad += [f"{p.relative_to(REPO)}: {m.group(0)}" for m in outside.finditer(text)]
