@@ -28,7 +28,6 @@ import subprocess
 import sys
 import tempfile
 import time
-from collections import Counter
 from pathlib import Path
 from typing import Any
 
@@ -43,7 +42,7 @@ from cagecap.core import wire  # noqa: E402
 from cagecap.core.blobs import make_blobs  # noqa: E402
 from cagecap.core.recovery import account_session, first_column_ints, reconcile_session  # noqa: E402
 from cagecap.core.session import SessionReader  # noqa: E402
-from cagecap.core.wire_fuzz import Fuzzer, expected  # noqa: E402
+from cagecap.core.wire_fuzz import Fuzzer, HostileLog, send_hostile  # noqa: E402
 from cagecap.server.orphans import alive, descendants  # noqa: E402
 from cagecap.server.pipeline import free_tcp_port  # noqa: E402
 from cagecap.synth.small_rig import write_small_synthetic_rig  # noqa: E402
@@ -209,8 +208,7 @@ def fuzz(n_messages: int, tmp: Path, seed: int, per: int = 4, n_valid: int | Non
         status()
         time.sleep(0.3)
         n_valid = n_valid or max(10, n_messages // max(1, per))
-        sent: Counter[str] = Counter()
-        known = unknown = 0
+        log = HostileLog()
         prev = [packet("cam0", 0), packet("cam1", 0)]
         rss = []
         t0 = time.monotonic()
@@ -218,16 +216,7 @@ def fuzz(n_messages: int, tmp: Path, seed: int, per: int = 4, n_valid: int | Non
             pk = [packet("cam0", f), packet("cam1", f)]
             for p in pk:
                 push.send_multipart(wire.encode(p))
-            for _ in range(per):
-                msg = fz.message(prev[int(rng.integers(0, 2))])
-                kind = expected(msg)
-                sent[kind] += 1
-                if kind == "decodes":
-                    d = wire.decode(msg)
-                    ok = isinstance(d, wire.BlobPacket) and d.camera_id in ("cam0", "cam1")
-                    known += ok
-                    unknown += not ok
-                push.send_multipart(msg)
+            send_hostile(push, fz, prev, per, ("cam0", "cam1"), log)
             prev = pk
             drain()
             if f == n_valid // 2:  # warmed up (allocator arenas at their plateau), once the tracker caught up
@@ -244,11 +233,11 @@ def fuzz(n_messages: int, tmp: Path, seed: int, per: int = 4, n_valid: int | Non
         ctx.destroy(linger=0)
     cams = st["cameras"]
     counted = sum(c["received"] + c["late"] + c["duplicate"] + c["out_of_window"] for c in cams.values())
-    return {"messages": sum(sent.values()), "valid_frames": n_valid, "wall_s": wall, "crashed": crashed,
-            "missing": sorted(set(range(n_valid - 1)) - published), "sent": dict(sent),
+    return {"messages": sum(log.sent.values()), "valid_frames": n_valid, "wall_s": wall, "crashed": crashed,
+            "missing": sorted(set(range(n_valid - 1)) - published), "sent": dict(log.sent),
             "rejected": dict(st["rejected_by_reason"]),
-            "packets_balanced": counted + st["pending_packets"] == 2 * n_valid + known,
-            "unknown_ok": st["unknown_camera"] == unknown, "rss_growth_kb": rss[-1] - rss[0],
+            "packets_balanced": counted + st["pending_packets"] == 2 * n_valid + log.decodes_known,
+            "unknown_ok": st["unknown_camera"] == log.decodes_unknown, "rss_growth_kb": rss[-1] - rss[0],
             "out_of_window": st["out_of_window"], "pending_packets": st["pending_packets"],
             "frames_published": len(published)}
 

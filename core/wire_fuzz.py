@@ -12,7 +12,10 @@ count as accepted, late, duplicate, out-of-window or unknown-camera).
 from __future__ import annotations
 
 import math
+from collections import Counter
 from collections.abc import Sequence
+from dataclasses import dataclass, field
+from typing import Any
 
 import msgpack
 import numpy as np
@@ -117,6 +120,32 @@ def expected(frames: Sequence[bytes]) -> str:
     except MessageError as exc:
         return wire.reject_reason(exc)
     return "decodes" if isinstance(msg, wire.BlobPacket) else "unexpected_kind"
+
+
+@dataclass
+class HostileLog:
+    """What :func:`send_hostile` sent: messages by expected class, and how many of those that decode
+    name a known camera (the receiver accounts for them) or an unknown one (counted as such)."""
+
+    sent: Counter[str] = field(default_factory=Counter)
+    decodes_known: int = 0
+    decodes_unknown: int = 0
+
+
+def send_hostile(push: Any, fuzzer: Fuzzer, templates: Sequence[wire.BlobPacket], n: int,
+                 cameras: Sequence[str], log: HostileLog) -> None:
+    """Send ``n`` hostile variants of packets already sent (``templates``, one drawn per message) on
+    the socket ``push``, classifying each into ``log``."""
+    for _ in range(n):
+        msg = fuzzer.message(templates[int(fuzzer.rng.integers(0, len(templates)))])
+        kind = expected(msg)
+        log.sent[kind] += 1
+        if kind == "decodes":
+            decoded = wire.decode(msg)
+            known = isinstance(decoded, wire.BlobPacket) and decoded.camera_id in cameras
+            log.decodes_known += known
+            log.decodes_unknown += not known
+        push.send_multipart(msg)
 
 
 def _with(pkt: wire.BlobPacket, **changes: object) -> wire.BlobPacket:

@@ -6,7 +6,6 @@ import os
 import subprocess
 import sys
 import time
-from collections import Counter
 from pathlib import Path
 
 import numpy as np
@@ -14,7 +13,7 @@ import pytest
 import zmq
 from cagecap.core import wire
 from cagecap.core.blobs import make_blobs
-from cagecap.core.wire_fuzz import Fuzzer, expected
+from cagecap.core.wire_fuzz import Fuzzer, HostileLog, send_hostile
 from cagecap.server.pipeline import free_tcp_port
 from cagecap.synth.small_rig import write_small_synthetic_rig
 from cagecap.track.assembly import FrameAssembler
@@ -109,24 +108,14 @@ def test_fuzzing_the_tracker_pull_socket(tmp_path: Path, zctx: zmq.Context) -> N
         _status(zctx, status_ep)  # up and bound
         time.sleep(0.3)  # slow joiner on the SUB
         n_valid, per_frame = 200, 4
-        sent: Counter[str] = Counter()
-        decodes_known = decodes_unknown = 0
+        log = HostileLog()
         rss0 = 0
         prev = [_packet("cam0", 0, rng), _packet("cam1", 0, rng)]
         for f in range(n_valid):
             pkts = [_packet("cam0", f, rng), _packet("cam1", f, rng)]
             for p in pkts:
                 push.send_multipart(wire.encode(p))
-            for _ in range(per_frame):  # hostile variants of packets already sent
-                msg = fuzz.message(prev[int(rng.integers(0, 2))])
-                kind = expected(msg)
-                sent[kind] += 1
-                if kind == "decodes":
-                    decoded = wire.decode(msg)
-                    known = isinstance(decoded, wire.BlobPacket) and decoded.camera_id in ("cam0", "cam1")
-                    decodes_known += known
-                    decodes_unknown += not known
-                push.send_multipart(msg)
+            send_hostile(push, fuzz, prev, per_frame, ("cam0", "cam1"), log)  # variants of packets already sent
             prev = pkts
             drain()
             if f == n_valid // 5:  # warmed up; measured once the tracker caught up (nothing queued)
@@ -143,10 +132,10 @@ def test_fuzzing_the_tracker_pull_socket(tmp_path: Path, zctx: zmq.Context) -> N
         sub.close(0)
     missing = sorted(set(range(n_valid - 1)) - published)
     assert not missing, f"valid frames not published (seed {seed}): {missing[:10]}"
-    rejected = {k: v for k, v in sent.items() if k != "decodes"}
+    rejected = {k: v for k, v in log.sent.items() if k != "decodes"}
     assert st["rejected_by_reason"] == rejected, f"seed {seed}"
     cams = st["cameras"]
     counted = sum(c["received"] + c["late"] + c["duplicate"] + c["out_of_window"] for c in cams.values())
-    assert counted + st["pending_packets"] == 2 * n_valid + decodes_known, f"seed {seed}: {st}"
-    assert st["unknown_camera"] == decodes_unknown
+    assert counted + st["pending_packets"] == 2 * n_valid + log.decodes_known, f"seed {seed}: {st}"
+    assert st["unknown_camera"] == log.decodes_unknown
     assert (rss1 - rss0) < 5 * 1024, f"RSS grew {rss1 - rss0} kB"
