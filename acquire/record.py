@@ -30,6 +30,7 @@ from cagecap.acquire.trigger import TriggerSpec, run_trigger
 from cagecap.acquire.worker_process import RecordSpec, WorkerSpec, run_worker
 from cagecap.core import wire
 from cagecap.core.errors import AcquisitionError, CagecapError, SessionError
+from cagecap.core.orphans import exit_with_supervisor
 from cagecap.core.recovery import reserve_capture_report, write_capture_report
 from cagecap.core.rig import load_rig, save_rig
 from cagecap.core.session import SessionWriter
@@ -61,6 +62,7 @@ class CameraResult:
 
 def worker_main(spec: WorkerSpec) -> None:
     """multiprocessing target: run_worker with the CLI's error handling (exit 2 on a user error)."""
+    exit_with_supervisor()  # under `cagecap serve`: stop with the server, not only after the worker above
     try:
         code = run_worker(spec)
     except CagecapError as exc:

@@ -40,10 +40,10 @@ sys.path.insert(0, str(REPO))
 
 from cagecap.core import wire  # noqa: E402
 from cagecap.core.blobs import make_blobs  # noqa: E402
+from cagecap.core.orphans import alive, descendants  # noqa: E402
 from cagecap.core.recovery import account_session, first_column_ints, reconcile_session  # noqa: E402
 from cagecap.core.session import SessionReader  # noqa: E402
 from cagecap.core.wire_fuzz import Fuzzer, HostileLog, send_hostile  # noqa: E402
-from cagecap.server.orphans import alive, descendants  # noqa: E402
 from cagecap.server.pipeline import free_tcp_port  # noqa: E402
 from cagecap.synth.small_rig import write_small_synthetic_rig  # noqa: E402
 

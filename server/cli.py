@@ -61,7 +61,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Run `cagecap ARGV`; the exit code: 0 ok, 1 no command given, 2 a cagecap error, 130 Ctrl-C."""
-    from cagecap.server.orphans import exit_with_supervisor
+    from cagecap.core.orphans import exit_with_supervisor
 
     exit_with_supervisor()  # a child of `cagecap serve` ends when the server does (no-op otherwise)
     parser = build_parser()

@@ -8,7 +8,7 @@ crashing (``crash_loop_after`` exits in a row, each within 30 s of its start) is
 again: it shows as ``failed`` with its last error line.  Output goes to one log file per process
 (never a pipe that could fill up and block the child).
 
-Children die with the supervisor (server/orphans.py): every child is forked from one long-lived
+Children die with the supervisor (core/orphans.py): every child is forked from one long-lived
 thread with a parent-death signal, and is told the supervisor's pid for its own watchdog.
 
 Not here: what to run (pipeline.py builds the specs) or when a session needs new processes
@@ -30,7 +30,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from cagecap.core.errors import CagecapError
-from cagecap.server.orphans import child_preexec, supervised_env
+from cagecap.core.orphans import child_preexec, supervised_env
 
 BACKOFF_FIRST_S = 0.5
 BACKOFF_MAX_S = 10.0

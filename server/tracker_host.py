@@ -54,7 +54,7 @@ def main(argv: list[str] | None = None) -> int:
     """Run the tracker with its status socket until stopped; returns the tracker's exit code (2 on a cagecap
     error).
     """
-    from cagecap.server.orphans import exit_with_supervisor
+    from cagecap.core.orphans import exit_with_supervisor
     from cagecap.track.service import TrackerSpec, run_tracker
 
     exit_with_supervisor()  # ends when the server does

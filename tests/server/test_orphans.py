@@ -14,7 +14,7 @@ import httpx
 import pytest
 import zmq
 from cagecap.core import wire
-from cagecap.server.orphans import alive, descendants
+from cagecap.core.orphans import alive, descendants
 from cagecap.server.pipeline import free_tcp_port
 from cagecap.synth.small_rig import write_small_synthetic_rig
 
@@ -35,6 +35,13 @@ def _start_demo(tmp_path: Path, rig: Path, *extra: str) -> tuple[subprocess.Pope
     return proc, url
 
 
+def _cmdline(pid: int) -> str:
+    try:
+        return Path(f"/proc/{pid}/cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")[:120]
+    except OSError:
+        return "?"
+
+
 @pytest.mark.timeout(120)
 def test_children_die_with_a_sigkilled_server(tmp_path: Path) -> None:
     rig = write_small_synthetic_rig(tmp_path / "rig.yaml", n_cameras=2, fps=20.0)
@@ -53,8 +60,9 @@ def test_children_die_with_a_sigkilled_server(tmp_path: Path) -> None:
         t0 = time.monotonic()
         while time.monotonic() - t0 < 2.0 and any(alive(k) for k in kids):
             time.sleep(0.05)
-        left = [k for k in kids if alive(k)]
-        assert not left, f"alive 2 s after the server's SIGKILL: {left}"
+        left = {k: _cmdline(k) for k in kids if alive(k)}
+        print(f"all {len(kids)} children gone {time.monotonic() - t0:.2f} s after the server's SIGKILL")
+        assert not left, f"alive {time.monotonic() - t0:.1f} s after the server's SIGKILL: {left}"
     finally:
         for k in descendants(proc.pid) if proc.poll() is None else []:
             os.kill(k, signal.SIGKILL)
