@@ -44,7 +44,7 @@ from cagecap.core.orphans import alive, descendants  # noqa: E402
 from cagecap.core.recovery import account_session, first_column_ints, reconcile_session  # noqa: E402
 from cagecap.core.session import SessionReader  # noqa: E402
 from cagecap.core.wire_fuzz import Fuzzer, HostileLog, send_hostile  # noqa: E402
-from cagecap.server.pipeline import free_tcp_port  # noqa: E402
+from cagecap.server.pipeline import free_tcp_ports  # noqa: E402
 from cagecap.synth.small_rig import write_small_synthetic_rig  # noqa: E402
 
 COUNTER = re.compile(r'^(cagecap_\w+_total)\{([^}]*)\} ([0-9.e+-]+)$', re.M)
@@ -169,7 +169,7 @@ def fuzz(n_messages: int, tmp: Path, seed: int, per: int = 4, n_valid: int | Non
     rng = np.random.default_rng(seed)
     fz = Fuzzer(seed)
     rig = write_small_synthetic_rig(tmp / "fuzz-rig.yaml", n_cameras=2, fps=50.0)
-    blobs_ep, frames_ep, status_ep = (f"tcp://127.0.0.1:{free_tcp_port()}" for _ in range(3))
+    blobs_ep, frames_ep, status_ep = (f"tcp://127.0.0.1:{p}" for p in free_tcp_ports(3))
     proc = subprocess.Popen([sys.executable, "-m", "cagecap.server.tracker_host", "--rig", str(rig), "--blobs",
                              blobs_ep, "--frames", frames_ep, "--status", status_ep],
                             env={**os.environ, "PYTHONPATH": str(REPO)}, cwd=tmp)

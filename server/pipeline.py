@@ -33,6 +33,19 @@ def free_tcp_port(host: str = "127.0.0.1") -> int:
         return int(s.getsockname()[1])
 
 
+def free_tcp_ports(n: int, host: str = "127.0.0.1") -> list[int]:
+    """``n`` distinct free TCP ports on ``host``: all held open at once, so no two are the same port
+    (each may still be taken by another process before its owner binds it)."""
+    socks = [socket.socket(socket.AF_INET, socket.SOCK_STREAM) for _ in range(n)]
+    try:
+        for s in socks:
+            s.bind((host, 0))
+        return [int(s.getsockname()[1]) for s in socks]
+    finally:
+        for s in socks:
+            s.close()
+
+
 def _port(endpoint: str) -> int:
     return int(endpoint.rsplit(":", 1)[1])
 
@@ -82,7 +95,7 @@ class PipelineEndpoints:
     @classmethod
     def random(cls) -> PipelineEndpoints:
         """Free loopback ports (tests, and the demo when the default ports are taken)."""
-        b, f, s, t, q = (free_tcp_port() for _ in range(5))
+        b, f, s, t, q = free_tcp_ports(5)
         return cls(blobs=f"tcp://127.0.0.1:{b}", frames=f"tcp://127.0.0.1:{f}",
                    stats_bind=f"tcp://127.0.0.1:{s}", stats_connect=f"tcp://127.0.0.1:{s}",
                    trigger=f"tcp://127.0.0.1:{t}", tracker_status=f"tcp://127.0.0.1:{q}")

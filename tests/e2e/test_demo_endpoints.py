@@ -10,7 +10,7 @@ import sys
 import time
 
 import httpx
-from cagecap.server.pipeline import free_tcp_port
+from cagecap.server.pipeline import free_tcp_ports
 
 from tests.conftest import REPO
 from tests.server.harness import stop_process, wait_for
@@ -39,7 +39,7 @@ def start_demo(tmp_path, *extra: str) -> tuple[subprocess.Popen, str, dict[str, 
 
 
 def test_demo_pins_prints_and_lists_its_endpoints(tmp_path):
-    frames_port, blobs_port = free_tcp_port(), free_tcp_port()
+    frames_port, blobs_port = free_tcp_ports(2)
     proc, url, eps, _ = start_demo(tmp_path, "--ports", f"frames={frames_port},blobs={blobs_port}")
     try:
         assert eps["frames"] == f"tcp://127.0.0.1:{frames_port}" and eps["blobs"] == f"tcp://127.0.0.1:{blobs_port}"

@@ -22,7 +22,7 @@ from cagecap.core import curve, wire
 from cagecap.core.blobs import make_blobs
 from cagecap.core.rig import load_rig, save_rig
 from cagecap.server.controller import Controller, ServerConfig
-from cagecap.server.pipeline import PipelineEndpoints, free_tcp_port
+from cagecap.server.pipeline import PipelineEndpoints, free_tcp_ports
 
 from tests.conftest import REPO
 from tests.server.harness import client, running_server, stop_process, wait_for
@@ -58,7 +58,7 @@ def cage(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Cage]:
     rig = replace(rig, fps=20.0, cameras=tuple(c for c in rig.cameras if c.id in CAMERAS))
     rig_path = d / "rig.yaml"
     save_rig(rig, rig_path)
-    ports = {k: free_tcp_port() for k in ("blobs", "frames", "stats", "trigger", "status")}
+    ports = dict(zip(("blobs", "frames", "stats", "trigger", "status"), free_tcp_ports(5), strict=True))
     eps = PipelineEndpoints(blobs=f"tcp://0.0.0.0:{ports['blobs']}", frames=f"tcp://0.0.0.0:{ports['frames']}",
                             stats_bind=f"tcp://0.0.0.0:{ports['stats']}",
                             stats_connect=f"tcp://127.0.0.1:{ports['stats']}",

@@ -15,7 +15,7 @@ import pytest
 import zmq
 from cagecap.core import wire
 from cagecap.core.orphans import alive, descendants
-from cagecap.server.pipeline import free_tcp_port
+from cagecap.server.pipeline import free_tcp_ports
 from cagecap.synth.small_rig import write_small_synthetic_rig
 
 from .harness import wait_for
@@ -75,7 +75,7 @@ def test_children_die_with_a_sigkilled_server(tmp_path: Path) -> None:
 def test_a_worker_started_by_hand_survives_the_server_and_reconnects(tmp_path: Path, zctx: zmq.Context) -> None:
     """A remote worker (no supervisor) keeps running when its server goes and streams to the next one."""
     rig = write_small_synthetic_rig(tmp_path / "rig.yaml", n_cameras=1, fps=20.0, sync="freerun")
-    bport, sport = free_tcp_port(), free_tcp_port()
+    bport, sport = free_tcp_ports(2)
     worker = subprocess.Popen([sys.executable, "-m", "cagecap.server.cli", "worker", "--rig", str(rig),
                                "--cameras", "cam0", "--connect", f"tcp://127.0.0.1:{bport}",
                                "--stats", f"tcp://127.0.0.1:{sport}"], env=ENV, cwd=tmp_path,

@@ -14,7 +14,7 @@ import zmq
 from cagecap.core import wire
 from cagecap.core.blobs import make_blobs
 from cagecap.core.wire_fuzz import Fuzzer, HostileLog, send_hostile
-from cagecap.server.pipeline import free_tcp_port
+from cagecap.server.pipeline import free_tcp_ports
 from cagecap.synth.small_rig import write_small_synthetic_rig
 from cagecap.track.assembly import FrameAssembler
 
@@ -84,7 +84,7 @@ def test_fuzzing_the_tracker_pull_socket(tmp_path: Path, zctx: zmq.Context) -> N
     rng = np.random.default_rng(seed)
     fuzz = Fuzzer(seed)
     rig = write_small_synthetic_rig(tmp_path / "rig.yaml", n_cameras=2, fps=50.0)
-    blobs_ep, frames_ep, status_ep = (f"tcp://127.0.0.1:{free_tcp_port()}" for _ in range(3))
+    blobs_ep, frames_ep, status_ep = (f"tcp://127.0.0.1:{p}" for p in free_tcp_ports(3))
     proc = subprocess.Popen([sys.executable, "-m", "cagecap.server.tracker_host", "--rig", str(rig),
                              "--blobs", blobs_ep, "--frames", frames_ep, "--status", status_ep],
                             env={**os.environ, "PYTHONPATH": str(REPO)}, cwd=REPO)
