@@ -1,7 +1,7 @@
 """`cagecap worker`, `cagecap record` and `cagecap trigger`: the acquisition commands.
 
     cagecap worker  --rig RIG [--cameras cam0,cam1] --connect tcp://HOST:PORT [--stats tcp://HOST:PORT]
-    cagecap record  --rig RIG --seconds S --out SESSION [--frames | --blobs-only]
+    cagecap record  --rig RIG --seconds S --out SESSION [--frames | --blobs-only] [--store video|png]
     cagecap trigger --rig RIG [--bind tcp://*:5560] [--count N | --seconds S]
 
 `worker` starts one process per camera (spawned, so a slow camera never stalls another) and
@@ -22,6 +22,7 @@ from cagecap.acquire.trigger import TriggerSpec, run_trigger
 from cagecap.core.curve import KEYS_HELP, rig_keys_dir
 from cagecap.core.errors import ConfigError
 from cagecap.core.rig import SYNC_MODES, load_rig, resolve_rig_path
+from cagecap.core.session import DEFAULT_STORE, STORES
 
 
 def register(sub: Any) -> None:
@@ -38,17 +39,23 @@ def register(sub: Any) -> None:
     w.add_argument("--seconds", type=float, help="stop after this long")
     w.add_argument("--frames", type=int, help="stop after this many frames per camera")
     w.add_argument("--record", metavar="SESSION", help="also record into this existing session folder")
+    w.add_argument("--store", choices=STORES, default=DEFAULT_STORE,
+                   help="frame store of a new camera folder: video (raw frames in video.mkv, default) or png "
+                        "(a resumed folder keeps its own)")
     w.add_argument("--keys", metavar="DIR", help=KEYS_HELP)
     w.set_defaults(func=_worker)
 
     r = sub.add_parser("record", help="record the rig's cameras into a session folder",
-                       description="Record a take: frames (PNG), blobs.csv and frames.csv per camera.")
+                       description="Record a take: frames (video.mkv or PNG), blobs.csv and frames.csv per camera.")
     r.add_argument("--rig", required=True)
     r.add_argument("--seconds", type=float, required=True)
     r.add_argument("--out", required=True, help="session folder to create")
     what = r.add_mutually_exclusive_group()
     what.add_argument("--frames", action="store_true", help="record images and blobs (default)")
     what.add_argument("--blobs-only", action="store_true", help="record blobs.csv and frames.csv, no images")
+    r.add_argument("--store", choices=STORES, default=DEFAULT_STORE,
+                   help="video: raw frames in <cam>/video.mkv (default; ~1 ms per 1.3 MP frame); png: one PNG "
+                        "per frame (small files for sparse frames, tens of ms per frame)")
     r.add_argument("--cameras", help="comma-separated camera ids (default: all)")
     r.add_argument("--sync", choices=SYNC_MODES, help="override the rig's sync.mode")
     r.add_argument("--connect", help="also stream blob packets to this endpoint (a live tracker)")
@@ -98,7 +105,7 @@ def _worker(args: argparse.Namespace) -> int:
     if not blobs:
         raise ConfigError("worker: give --connect tcp://HOST:PORT (or network.blobs_endpoint in the rig)")
     stats = args.stats or rig.network.get("stats_endpoint")
-    record = RecordSpec(args.record) if args.record else None
+    record = RecordSpec(args.record, store=args.store) if args.record else None
     if record is not None and not (Path(args.record) / "session.json").is_file():
         raise ConfigError(f"--record {args.record}: not a session folder (create it with cagecap record, "
                           "or omit --record)")
@@ -130,7 +137,8 @@ def _record(args: argparse.Namespace) -> int:
     if args.seconds <= 0:
         raise ConfigError("record: --seconds must be > 0")
     job = RecordJob(rig_path=path, out=args.out, seconds=args.seconds, cameras=cams, images=not args.blobs_only,
-                    blobs=True, blobs_endpoint=args.connect, sync_mode=args.sync, overwrite=args.overwrite)
+                    blobs=True, blobs_endpoint=args.connect, sync_mode=args.sync, overwrite=args.overwrite,
+                    store=args.store)
     t0 = time.monotonic()
     results = run_record(job, on_event=lambda m: print(f"cagecap record: {m}", file=sys.stderr))
     print(f"recorded {args.out} in {time.monotonic() - t0:.1f} s:\n{summary(results)}")

@@ -1,4 +1,4 @@
-"""A recording thread: PNG encoding (which releases the GIL) overlaps detection in the worker.
+"""A recording thread: writing frames (the store's writev or PNG encoding, both release the GIL) overlaps detection.
 
 The worker hands each frame over after sending its packet; the thread writes it with
 ``core.session.CameraRecorder`` in order (image first, then its csv rows, so a killed process

@@ -1,16 +1,18 @@
 """Recording a take: one worker process per camera writing into one session folder.
 
 ``run_record(spec)`` writes session.json and rig.yaml (core.session), starts a worker per camera
-with recording on (each writes its own ``<cam>/`` folder: frames as PNG, blobs.csv, frames.csv
+with recording on (each writes its own ``<cam>/`` folder: its frames, blobs.csv, frames.csv
 with extra columns ``device_timestamp_ns,device_frame,trigger,exposure_us``), waits until every
 worker is acquiring, then drives the take: in software sync it runs the trigger master for
 ``seconds * fps`` numbered triggers (frame number = trigger number on every camera); in hardware
 sync and free run the workers simply record for ``seconds``.  Then it shuts the workers down over
 their control sockets and reports per-camera frames and drops by cause (also in SESSION/capture.json).
 
-PNG, not video: a killed worker must leave a readable session (a video container without its
-trailer is not), and PNG level 1 encodes a 1280x1024 mono frame in a few ms, in parallel with
-detection in each worker process (see docs/cameras.md for the measured figures).
+Images go to the camera's frame store (``job.store``, core.session): raw frames appended to
+``<cam>/video.mkv`` by default (one ``writev`` per frame; a killed worker leaves every frame up to
+its last frames.csv row readable, and a restarted one appends to the same file), or one PNG per
+frame (``png``: small files for sparse frames, but tens of ms of encoding per 1.3 MP frame).  The
+write runs in a recording thread of each worker process (docs/cameras.md for measured figures).
 
 Processes are spawned (not forked): harvesters and ZeroMQ contexts must not cross a fork.
 """
@@ -33,7 +35,7 @@ from cagecap.core.errors import AcquisitionError, CagecapError, SessionError
 from cagecap.core.orphans import exit_with_supervisor
 from cagecap.core.recovery import reserve_capture_report, write_capture_report
 from cagecap.core.rig import load_rig, save_rig
-from cagecap.core.session import SessionWriter
+from cagecap.core.session import DEFAULT_STORE, SessionWriter
 
 
 @dataclass(frozen=True)
@@ -48,6 +50,7 @@ class RecordJob:
     sync_mode: str | None = None       # override the rig's sync.mode
     startup_timeout_s: float = 60.0
     overwrite: bool = False
+    store: str = DEFAULT_STORE         # frame store (core.session.STORES): video.mkv or PNGs
 
 
 @dataclass
@@ -107,7 +110,8 @@ def run_record(job: RecordJob, on_event: Any = None) -> dict[str, CameraResult]:
         rig.camera(c)
     say = on_event or (lambda msg: None)
     out = Path(job.out)
-    SessionWriter(out, rig, cams, write_images=job.images, write_blobs=job.blobs, overwrite=job.overwrite).close()
+    SessionWriter(out, rig, cams, write_images=job.images, write_blobs=job.blobs, overwrite=job.overwrite,
+                  store=job.store).close()
     reserve_capture_report(out, rig.sync.mode, cams, "cagecap record")
     rig_file = out / "rig.yaml"  # the workers read the rig as recorded (with any override applied)
     save_rig(rig, rig_file)
@@ -137,7 +141,7 @@ def run_record(job: RecordJob, on_event: Any = None) -> dict[str, CameraResult]:
         if not ready.wait(5.0):
             raise AcquisitionError("the trigger master could not bind a loopback port")
         trig_ep = bound[0]
-    record = RecordSpec(str(out), images=job.images, blobs=job.blobs)
+    record = RecordSpec(str(out), images=job.images, blobs=job.blobs, store=job.store)
     # free run: frame numbers are host time slots counted from one shared instant (shared across cameras)
     epoch = time.time_ns() if rig.sync.mode == "freerun" else None
     specs = [WorkerSpec(rig_path=str(rig_file), camera_id=c, blobs_endpoint=job.blobs_endpoint,

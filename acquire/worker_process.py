@@ -24,7 +24,7 @@ from cagecap.acquire.worker import RECORD_COLUMNS, CaptureWorker, DetectorLike
 from cagecap.core.curve import require_keys, rig_keys
 from cagecap.core.errors import AcquisitionError
 from cagecap.core.rig import CameraConfig, Rig, load_rig
-from cagecap.core.session import CameraRecorder
+from cagecap.core.session import DEFAULT_STORE, CameraRecorder
 
 
 @dataclass(frozen=True)
@@ -35,6 +35,7 @@ class RecordSpec:
     images: bool = True
     blobs: bool = True
     flush_every: int = 1
+    store: str = DEFAULT_STORE  # core.session.STORES; a resumed camera folder keeps its own
 
 
 @dataclass(frozen=True)
@@ -94,7 +95,7 @@ def build_worker(spec: WorkerSpec, ctx: zmq.Context, rig: Rig | None = None,
         if spec.record is not None:
             recorder = CameraRecorder(Path(spec.record.session) / cam.id, RECORD_COLUMNS,
                                       write_images=spec.record.images, write_blobs=spec.record.blobs,
-                                      flush_every=spec.record.flush_every)
+                                      flush_every=spec.record.flush_every, store=spec.record.store)
         trig = spec.trigger_endpoint or (rig.sync.trigger_endpoint if rig.sync.mode == "software" else None)
         keys = rig_keys(rig.network, rig.source_path, spec.keys)
         for what, ep in (("blobs", spec.blobs_endpoint), ("stats", spec.stats_endpoint), ("trigger", trig)):

@@ -41,7 +41,7 @@ sys.path.insert(0, str(REPO))
 from cagecap.core import wire  # noqa: E402
 from cagecap.core.blobs import make_blobs  # noqa: E402
 from cagecap.core.orphans import alive, descendants  # noqa: E402
-from cagecap.core.recovery import account_session, first_column_ints, reconcile_session  # noqa: E402
+from cagecap.core.recovery import account_session, first_column_ints, reconcile_session, stored_frames  # noqa: E402
 from cagecap.core.session import SessionReader  # noqa: E402
 from cagecap.core.wire_fuzz import Fuzzer, HostileLog, send_hostile  # noqa: E402
 from cagecap.server.pipeline import free_tcp_ports  # noqa: E402
@@ -145,13 +145,13 @@ def scenario(n_cams: int, fps: float, tmp: Path) -> dict[str, Any]:
     unlisted_before = {}
     for cam in cams:
         listed = set(first_column_ints(path / cam / "frames.csv").tolist())
-        unlisted_before[cam] = len({int(p.stem) for p in (path / cam / "frames").glob("*.png")} - listed)
+        unlisted_before[cam] = len(stored_frames(path / cam) - listed)
     rec = reconcile_session(path, cams)
     acc = account_session(path, cams)
     reader = SessionReader(path)
     unreadable, unlisted = {}, {}
     for take in reader.cameras():
-        on_disk = {int(p.stem) for p in (path / take.id / "frames").glob("*.png")}
+        on_disk = stored_frames(path / take.id)
         unlisted[take.id] = len(on_disk - set(take.frames.tolist()))
         bad = 0
         for f in take.frames.tolist():

@@ -8,7 +8,10 @@ A camera's recording is append-only.  A writer that was killed can leave, at the
 - ``frames/NNNNNN.png`` without its ``frames.csv`` row (killed between the image and the row):
   the image is decoded; a readable one is listed (``timestamp_ns`` from the file's mtime, extra
   columns -1/nan) and a row goes to ``recovered.csv`` saying so; an unreadable one is moved to
-  ``recovered/`` with a row saying why.
+  ``recovered/`` with a row saying why;
+- with the video store (``video.mkv``, core.video_store): a torn last frame (the file cut inside its
+  Cluster) is cut off, and frames in the video without a row are listed with the frame number and
+  ``timestamp_ns`` the video holds for them (extra columns -1), each with a ``recovered.csv`` row.
 
 :func:`reconcile_camera` does that; a resumed :class:`core.session.CameraRecorder` runs it before
 it appends, and the server runs it on sessions that were interrupted.
@@ -38,6 +41,7 @@ from typing import Any
 
 import numpy as np
 from cagecap.core.errors import SessionError
+from cagecap.core.video_store import VIDEO_NAME, scan_video
 
 DROPS_CSV = "drops.csv"
 DROPS_HEADER = "frame,cause"
@@ -103,6 +107,15 @@ def read_drops(folder: Path) -> dict[int, str]:
     return out
 
 
+def stored_frames(folder: Path) -> set[int]:
+    """Frame numbers whose image is stored in a camera folder: the PNG names in ``frames/``, or the
+    complete frames of the store's ``video.mkv`` (empty for another program's video)."""
+    if (folder / "frames").is_dir():
+        return {int(p.stem) for p in (folder / "frames").glob("*.png") if p.stem.isdigit()}
+    index = scan_video(folder / VIDEO_NAME) if (folder / VIDEO_NAME).is_file() else None
+    return set(index.frames.tolist()) if index is not None else set()
+
+
 def append_rows(path: Path, header: str, rows: Sequence[str]) -> None:
     """Append rows to a csv (header first when the file is new); flushed and fsynced."""
     if not rows:
@@ -148,6 +161,8 @@ def reconcile_camera(folder: Path, n_extra_columns: int | None = None) -> Reconc
             header = f.readline().decode("ascii", "replace").strip()
         n_extra_columns = max(0, len(header.split(",")) - 2) if header else 0
     img_dir = folder / "frames"
+    if (folder / VIDEO_NAME).is_file() and not img_dir.is_dir():
+        return _reconcile_video(folder, rec, n_extra_columns)
     if not img_dir.is_dir():
         return rec
     listed = set(first_column_ints(frames_csv).tolist())
@@ -182,6 +197,32 @@ def reconcile_camera(folder: Path, n_extra_columns: int | None = None) -> Reconc
     append_rows(frames_csv, "", [r for _, r in sorted(rows)])
     append_rows(folder / RECOVERED_CSV, RECOVERED_HEADER, notes + [f"{f},removed,torn image (.png.tmp)"
                                                                    for f in rec.torn_images])
+    return rec
+
+
+def _reconcile_video(folder: Path, rec: Reconciled, n_extra_columns: int) -> Reconciled:
+    """reconcile_camera's part for ``<cam>/video.mkv``: cut a torn last frame, list frames without rows."""
+    path = folder / VIDEO_NAME
+    index = scan_video(path)
+    if index is None:
+        return rec  # another program's video: nothing of ours to repair
+    notes = []
+    if index.size > index.end:
+        with open(path, "r+b") as f:
+            f.truncate(index.end)
+        rec.bytes_cut += index.size - index.end
+        notes.append(f"-1,cut,{index.size - index.end} bytes after the last complete frame of {VIDEO_NAME} "
+                     "(writer killed while writing a frame)")
+    listed = set(first_column_ints(folder / "frames.csv").tolist())
+    rows = []
+    for frame, ts in zip(index.frames.tolist(), index.timestamps_ns.tolist()):
+        if frame not in listed:
+            rows.append(",".join([str(frame), str(ts)] + ["-1"] * n_extra_columns))
+            rec.listed.append(frame)
+            notes.append(f"{frame},listed,frame in {VIDEO_NAME} without its frames.csv row (writer killed); "
+                         "timestamp_ns from the video and its blobs may be incomplete")
+    append_rows(folder / "frames.csv", "", rows)
+    append_rows(folder / RECOVERED_CSV, RECOVERED_HEADER, notes)
     return rec
 
 

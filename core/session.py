@@ -32,9 +32,14 @@ from cagecap.core.recovery import (
 )
 from cagecap.core.rig import Rig, dump_rig, load_rig
 from cagecap.core.validation import read_text
+from cagecap.core.video_store import VIDEO_NAME, VideoFrames, VideoStore
 
 SESSION_FORMAT = "cagecap.session"
 SESSION_VERSION = 1
+# Frame stores of a camera folder (docs/formats.md): raw frames in <cam>/video.mkv (core.video_store),
+# or one PNG per frame in <cam>/frames/ (small files for sparse frames, ~100x the CPU per frame)
+STORES: tuple[str, ...] = ("video", "png")
+DEFAULT_STORE = "video"
 
 
 def frame_name(frame: int) -> str:
@@ -50,17 +55,27 @@ class CameraRecorder(Closing):
     last recorded one is refused (``skipped``), so a worker whose numbering restarted never
     overwrites a recorded image.  ``drop_totals`` given with each frame (the worker's counters by
     cause) name the frames missing before it in ``drops.csv`` (docs/formats.md).
+
+    ``store``: where images go (``STORES``); a resumed folder keeps the store it already has.
     """
 
     def __init__(self, folder: Path, extra_columns: Sequence[str] = (), write_images: bool = True,
-                 write_blobs: bool = True, flush_every: int = 1, resume: bool = True):
+                 write_blobs: bool = True, flush_every: int = 1, resume: bool = True,
+                 store: str = DEFAULT_STORE):
+        if store not in STORES:
+            raise SessionError(f"unknown frame store {store!r} (choose one of {', '.join(STORES)})")
         self.folder = folder
         self.write_images = write_images
         self.write_blobs = write_blobs
         self.extra_columns = tuple(extra_columns)
         self.flush_every = max(1, int(flush_every))
         folder.mkdir(parents=True, exist_ok=True)
-        if write_images:
+        if resume and (folder / "frames").is_dir():
+            store = "png"  # a restarted worker continues the folder's own store
+        elif resume and (folder / VIDEO_NAME).is_file():
+            store = "video"
+        self.store = store
+        if write_images and store == "png":
             (folder / "frames").mkdir(exist_ok=True)
         header = ",".join(("frame", "timestamp_ns") + self.extra_columns)
         frames_path = folder / "frames.csv"
@@ -84,6 +99,11 @@ class CameraRecorder(Closing):
             self._blobs = _open_csv(folder / "blobs.csv", BLOB_CSV_HEADER,
                                     append=resume and _has_rows(folder / "blobs.csv"))
         self._drops = _open_csv(folder / DROPS_CSV, DROPS_HEADER, append=resume and _has_rows(folder / DROPS_CSV))
+        self._video: VideoStore | None = None
+        if write_images and store == "video":
+            if not resume:
+                (folder / VIDEO_NAME).unlink(missing_ok=True)
+            self._video = VideoStore(folder / VIDEO_NAME)  # after reconcile_camera: appends to its frames
         self._after_resume = self.resumed
         self._seen: dict[str, int] | None = None
         self._carry: dict[str, int] = {}
@@ -101,7 +121,9 @@ class CameraRecorder(Closing):
             return
         gap = self._gap_causes(frame, drop_totals)
         try:
-            if self.write_images and image is not None:
+            if self._video is not None and image is not None and image.size:
+                self._video.write(frame, timestamp_ns, image)
+            elif self.write_images and image is not None and image.size:
                 _write_png(self.folder / "frames" / frame_name(frame), image)
             if self._blobs is not None and blobs is not None and blobs.size:
                 self._blobs.write(_blob_rows(frame, blobs))
@@ -154,6 +176,8 @@ class CameraRecorder(Closing):
         self._pending = 0
 
     def close(self) -> None:
+        if self._video is not None:
+            self._video.close()
         for f in (self._blobs, self._drops, self._frames):
             if f is not None and not f.closed:
                 try:
@@ -215,11 +239,15 @@ def _write_png(path: Path, image: np.ndarray) -> None:
 
 
 class SessionWriter:
-    """Context manager writing a session folder: session.json, rig.yaml, one folder per camera."""
+    """Context manager writing a session folder: session.json, rig.yaml, one folder per camera.
+
+    ``store`` defaults to PNG here (generated sessions: synthetic frames compress, and other tools
+    read PNGs); ``cagecap record`` and recording workers pass their own (``video`` by default)."""
 
     def __init__(self, path: str | Path, rig: Rig, cameras: Sequence[str] | None = None, *,
                  write_images: bool = True, write_blobs: bool = True,
-                 extra_columns: Sequence[str] = (), flush_every: int = 1, overwrite: bool = False):
+                 extra_columns: Sequence[str] = (), flush_every: int = 1, overwrite: bool = False,
+                 store: str = "png"):
         self.path = Path(path)
         self.rig = rig
         self.cameras = list(cameras) if cameras is not None else rig.camera_ids
@@ -231,7 +259,7 @@ class SessionWriter:
         (self.path / "rig.yaml").write_text(dump_rig(rig))
         (self.path / "session.json").write_text(json.dumps(meta, indent=2) + "\n")
         self.recorders = {c: CameraRecorder(self.path / c, extra_columns, write_images, write_blobs, flush_every,
-                                            resume=False)
+                                            resume=False, store=store)
                           for c in self.cameras}
 
     def write(self, camera: str, frame: int, timestamp_ns: int, image: np.ndarray | None = None,
@@ -260,7 +288,7 @@ class CameraTake(Closing):
     columns: dict[str, np.ndarray]
 
     def __post_init__(self) -> None:
-        self._video: Any = None
+        self._video: Any = None  # VideoFrames (the store's own video.mkv) or a cv2.VideoCapture (another video)
         self._video_pos = -1
         vids = sorted(self.folder.glob("video.*"))
         self.video_path = vids[0] if vids and not (self.folder / "frames").is_dir() else None
@@ -270,10 +298,17 @@ class CameraTake(Closing):
         return self.video_path is not None or (self.folder / "frames").is_dir()
 
     def image(self, frame: int) -> np.ndarray:
-        """The frame's image as stored (8-bit mono HxW or colour HxWx3 BGR)."""
+        """The frame's image as stored (8/16-bit mono HxW or colour HxWx3 BGR)."""
         import cv2
 
         if self.video_path is not None:
+            if self._video is None and self.video_path.name == VIDEO_NAME:
+                frames = VideoFrames(self.video_path)
+                self._video = frames if frames.own else None
+                if not frames.own:
+                    frames.close()
+            if isinstance(self._video, VideoFrames):
+                return self._video.image(frame)  # by the frame number the video itself holds
             idx = int(np.searchsorted(self.frames, frame))
             if idx >= self.frames.size or self.frames[idx] != frame:
                 raise SessionError(f"{self.folder}: frame {frame} is not in frames.csv")
@@ -285,6 +320,7 @@ class CameraTake(Closing):
         return img
 
     def _video_frame(self, idx: int) -> np.ndarray:
+        """Frame ``idx`` (csv order) of another program's video, decoded by OpenCV (sequential reads are cheap)."""
         import cv2
 
         if self._video is None or idx != self._video_pos + 1:
@@ -328,9 +364,11 @@ class CameraTake(Closing):
         return out
 
     def close(self) -> None:
-        if self._video is not None:
+        if isinstance(self._video, VideoFrames):
+            self._video.close()
+        elif self._video is not None:
             self._video.release()
-            self._video = None
+        self._video = None
 
 
 def _read_csv(path: Path) -> tuple[list[str], np.ndarray]:

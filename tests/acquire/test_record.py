@@ -162,7 +162,7 @@ def test_full_disk_stops_recording_and_keeps_what_was_written(tmp_path: Path, sm
         real(path, image)
 
     monkeypatch.setattr(session_mod, "_write_png", write_png)
-    rec = CameraRecorder(out / cam.id, RECORD_COLUMNS)
+    rec = CameraRecorder(out / cam.id, RECORD_COLUMNS, store="png")
     worker = CaptureWorker(cam, MemorySource(cam, 100.0, render), Detector.from_camera(cam), sync_mode="freerun",
                            fps=100.0, ctx=zctx, control_bind=None, recorder=rec, max_frames=60)
     result: list[int] = []

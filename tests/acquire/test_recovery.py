@@ -16,9 +16,12 @@ import zmq
 from cagecap.acquire.worker import RECORD_COLUMNS
 from cagecap.core import wire
 from cagecap.core.blobs import make_blobs
-from cagecap.core.recovery import account_camera, read_drops, reconcile_camera
+from cagecap.core.recovery import account_camera, read_drops, reconcile_camera, stored_frames
+from cagecap.core.rig import load_rig
 from cagecap.core.session import CameraRecorder, SessionReader, SessionWriter, frame_name
+from cagecap.core.video_store import VIDEO_NAME, VideoStore, scan_video
 from cagecap.server.pipeline import free_tcp_port
+from cagecap.synth.backend import make_source
 from cagecap.synth.small_rig import small_synthetic_rig, write_small_synthetic_rig
 
 from .conftest import REPO
@@ -42,7 +45,7 @@ def test_resumed_recorder_reconciles_and_appends(tmp_path: Path) -> None:
     out = tmp_path / "s"
     SessionWriter(out, small_synthetic_rig(1), ["cam0"]).close()
     folder = out / "cam0"
-    rec = CameraRecorder(folder, RECORD_COLUMNS)
+    rec = CameraRecorder(folder, RECORD_COLUMNS, store="png")
     lost = {"device": 0, "host": 0, "detect": 0, "network": 0}
     frames = [f for f in range(n_first + 5) if f not in (3, 4)]
     for f in frames[:n_first]:
@@ -60,8 +63,8 @@ def test_resumed_recorder_reconciles_and_appends(tmp_path: Path) -> None:
         f.write(f"{k + 3},123")  # torn row, no newline
     before = (folder / "frames.csv").read_bytes()
 
-    rec2 = CameraRecorder(folder, RECORD_COLUMNS)  # the restarted worker
-    assert rec2.resumed and rec2.recovered.listed == [k] and rec2.recovered.damaged == [k + 2]
+    rec2 = CameraRecorder(folder, RECORD_COLUMNS, store="video")  # the restarted worker (keeps the folder's PNGs)
+    assert rec2.resumed and rec2.store == "png" and rec2.recovered.listed == [k] and rec2.recovered.damaged == [k + 2]
     assert rec2.recovered.torn_images == [k + 1]
     assert (folder / "recovered" / frame_name(k + 2)).is_file()
     after = (folder / "frames.csv").read_bytes()
@@ -89,6 +92,52 @@ def test_resumed_recorder_reconciles_and_appends(tmp_path: Path) -> None:
     assert "listed" in (folder / "recovered.csv").read_text()
 
 
+def test_resumed_video_recorder_reconciles_and_appends(tmp_path: Path) -> None:
+    """The video store after a crash: a frame in video.mkv without its row is listed (with the video's
+    own number and timestamp), a torn last frame is cut, a torn row is cut; then the same file goes on."""
+    rng = np.random.default_rng(int.from_bytes(os.urandom(4), "little"))
+    n_first = int(rng.integers(5, 25))
+    out = tmp_path / "s"
+    SessionWriter(out, small_synthetic_rig(1), ["cam0"], store="video").close()
+    folder = out / "cam0"
+    truth = {f: rng.integers(0, 256, (24, 32), dtype=np.uint8) for f in range(n_first + 40)}
+    lost = {"device": 0, "host": 0, "detect": 0, "network": 0}
+    with CameraRecorder(folder, RECORD_COLUMNS, store="video") as rec:
+        for f in range(n_first):
+            rec.write(f, 1000 + f, truth[f], _blobs(f), (-1, f, f, 100.0), dict(lost))
+    k = n_first
+    with VideoStore(folder / VIDEO_NAME) as vs:  # killed after the frame, before its row
+        vs.write(k, 777_000 + k, truth[k])
+    size = (folder / VIDEO_NAME).stat().st_size
+    with VideoStore(folder / VIDEO_NAME) as vs:  # killed inside the next frame's pixels
+        vs.write(k + 1, 888, truth[k + 1])
+    cut = int(rng.integers(1, 24 * 32 + 40))
+    os.truncate(folder / VIDEO_NAME, (folder / VIDEO_NAME).stat().st_size - cut)
+    with open(folder / "frames.csv", "a") as f:
+        f.write(f"{k + 3},123")  # torn row, no newline
+    before = (folder / "frames.csv").read_bytes()
+
+    rec2 = CameraRecorder(folder, RECORD_COLUMNS, store="png")  # the restarted worker keeps the folder's video
+    assert rec2.resumed and rec2.store == "video" and rec2.recovered.listed == [k]
+    assert (folder / VIDEO_NAME).stat().st_size == size  # cut back to the last complete frame
+    assert (folder / "frames.csv").read_bytes().startswith(before[: before.rfind(b"\n") + 1])
+    resume_at = k + int(rng.integers(3, 30))
+    rec2.write(resume_at, 5000, truth[resume_at], _blobs(resume_at), (-1, 0, resume_at, 1.0), dict(lost))
+    rec2.close()
+    take = SessionReader(out).camera("cam0")
+    assert take.frames.tolist() == [*range(n_first), k, resume_at]
+    assert take.timestamps_ns[n_first] == 777_000 + k  # the listed frame's time is the video's, exact
+    for f in take.frames.tolist():
+        assert np.array_equal(take.image(f), truth[f])
+    assert not (folder / "frames").exists() and stored_frames(folder) == set(take.frames.tolist())
+    assert all(read_drops(folder)[f] == "restart" for f in range(k + 1, resume_at))
+    acc = account_camera(folder, 0, resume_at)
+    assert acc.balanced and acc.drops["unaccounted"] == 0 and acc.drops["restart"] == resume_at - k - 1
+    notes = (folder / "recovered.csv").read_text()
+    assert "listed" in notes and "cut" in notes
+    assert scan_video(folder / VIDEO_NAME).frames.tolist() == take.frames.tolist()
+
+
 def test_reconcile_is_idempotent(tmp_path: Path) -> None:
     out = tmp_path / "s"
     SessionWriter(out, small_synthetic_rig(1), ["cam0"], extra_columns=RECORD_COLUMNS).close()
@@ -110,12 +159,20 @@ def _stats_until(sub: zmq.Socket, cond, timeout_s: float) -> wire.WorkerStats | 
     return None
 
 
+def _truth(rig_path: Path):  # noqa: ANN202 -- frame number -> the image the synthetic camera rendered for it
+    rig = load_rig(rig_path)
+    src = make_source(rig, rig.cameras[0], rig.fps)
+    take = src.take
+    return lambda n: take.render(rig.cameras[0].id, take.start_frame + (n - take.start_frame) % take.n_frames)
+
+
 @pytest.mark.timeout(120)
 def test_sigkilled_worker_restarts_and_appends(tmp_path: Path, zctx: zmq.Context) -> None:
-    """A real `cagecap worker --record` is SIGKILLed and started again (as the supervisor does)."""
+    """A real `cagecap worker --record` (video store) is SIGKILLed and started again (as the supervisor
+    does); every frame listed when it died, and after the restart, reads back bit-exact."""
     rig_path = write_small_synthetic_rig(tmp_path / "rig.yaml", n_cameras=1, fps=40.0)
     out = tmp_path / "take"
-    SessionWriter(out, small_synthetic_rig(1, fps=40.0), ["cam0"]).close()
+    SessionWriter(out, small_synthetic_rig(1, fps=40.0), ["cam0"], store="video").close()
     pull = zctx.socket(zmq.PULL)
     pull.setsockopt(zmq.LINGER, 0)
     bport = pull.bind_to_random_port("tcp://127.0.0.1")
@@ -128,15 +185,22 @@ def test_sigkilled_worker_restarts_and_appends(tmp_path: Path, zctx: zmq.Context
                              "--bind", f"tcp://127.0.0.1:{tport}", "--start-delay", "0"], env=ENV, cwd=REPO)
     argv = [sys.executable, "-m", "cagecap.server.cli", "worker", "--rig", str(rig_path), "--cameras", "cam0",
             "--trigger", f"tcp://127.0.0.1:{tport}", "--connect", f"tcp://127.0.0.1:{bport}",
-            "--stats", f"tcp://127.0.0.1:{sport}", "--record", str(out)]
+            "--stats", f"tcp://127.0.0.1:{sport}", "--record", str(out), "--store", "video"]
     procs = [subprocess.Popen(argv, env=ENV, cwd=REPO)]
     csv = out / "cam0" / "frames.csv"
+    video = out / "cam0" / VIDEO_NAME
+    truth = _truth(rig_path)
     try:
         st = _stats_until(sub, lambda s: s.state == "running" and s.frames > 30, 40)
         assert st is not None, "the first worker never recorded 30 frames"
-        rows_before = csv.read_bytes()
         os.kill(st.pid, signal.SIGKILL)
         assert procs[0].wait(15) != 0
+        rows_before = csv.read_bytes()
+        killed = SessionReader(out).camera("cam0")  # as the kill left it, before any repair
+        assert killed.frames.size > 20
+        for f in killed.frames.tolist():  # every frame up to the last row: bit-exact
+            assert np.array_equal(killed.image(f), truth(f)), f
+        killed.close()
         procs.append(subprocess.Popen(argv, env=ENV, cwd=REPO))
         st2 = _stats_until(sub, lambda s: s.pid != st.pid and s.state == "running" and s.frames > 20, 40)
         assert st2 is not None, "the restarted worker never recorded 20 frames"
@@ -153,11 +217,16 @@ def test_sigkilled_worker_restarts_and_appends(tmp_path: Path, zctx: zmq.Context
     assert rows_after.startswith(rows_before[: rows_before.rfind(b"\n") + 1])  # appended, never truncated
     take = SessionReader(out).camera("cam0")
     frames = take.frames.tolist()
-    assert frames == sorted(frames) and len(frames) == len(set(frames)) and len(frames) > 50
-    on_disk = {int(p.stem) for p in (out / "cam0" / "frames").glob("*.png")}
-    assert on_disk == set(frames)  # every image is listed
+    assert frames == sorted(frames) and len(frames) == len(set(frames)) and len(frames) > killed.frames.size + 15
+    assert not (out / "cam0" / "frames").exists() and stored_frames(out / "cam0") == set(frames)  # all listed
     for f in frames:
-        assert take.image(f).shape == (256, 320)
+        assert np.array_equal(take.image(f), truth(f)), f
+    cap = cv2.VideoCapture(str(video))  # OpenCV reads the continued video, frames in frames.csv order
+    for f in frames:
+        ok, img = cap.read()
+        assert ok and np.array_equal(img[..., 0], truth(f)), f
+    assert not cap.read()[0]
+    cap.release()
     acc = account_camera(out / "cam0", frames[0], frames[-1])
     assert acc.balanced and acc.drops["unaccounted"] == 0, acc.as_dict()
     assert acc.drops["restart"] > 0  # the frames while no worker ran are named as such

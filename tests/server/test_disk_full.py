@@ -9,6 +9,7 @@ import subprocess
 from pathlib import Path
 
 import pytest
+from cagecap.core.recovery import stored_frames
 from cagecap.core.session import SessionReader
 from cagecap.server.controller import ServerConfig
 from cagecap.server.pipeline import PipelineEndpoints
@@ -62,8 +63,7 @@ def test_disk_full_ends_the_recording_not_the_service(tmp_path: Path, small_disk
         path = small_disk / "full"
         reader = SessionReader(path)
         for take in reader.cameras():  # everything written before the disk filled: listed and readable
-            on_disk = {int(p.stem) for p in (path / take.id / "frames").glob("*.png")}
-            assert on_disk == set(take.frames.tolist()) and not list((path / take.id / "frames").glob("*.tmp"))
+            assert stored_frames(path / take.id) == set(take.frames.tolist())  # nothing torn, nothing unlisted
             for f in take.frames.tolist():
                 assert take.image(f).shape == (256, 320)
         cap = json.loads((path / "capture.json").read_text())
