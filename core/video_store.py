@@ -350,13 +350,14 @@ def _skip(parts: list[bytes | memoryview], n: int) -> list[bytes | memoryview]:
 
 
 class VideoFrames(Closing):
-    """Reads frames of a video.mkv by frame number: the store's own files directly (one ``preadv``
-    per frame into a fresh array), any other video through OpenCV in file order."""
+    """Reads frames of a video.mkv written by :class:`VideoStore` by frame number: one ``preadv`` per
+    frame into a fresh array.  The file is opened per read, so no descriptor outlives a read (a
+    deleted session frees its space at once, and a file cut later gives an error, not a crash);
+    ``own`` is False for another program's video (read it with OpenCV)."""
 
     def __init__(self, path: Path):
         self.path = path
         self.index = scan_video(path)
-        self._fd = os.open(path, os.O_RDONLY) if self.index is not None else -1
         self._pos = {int(f): i for i, f in enumerate(self.index.frames)} if self.index is not None else {}
 
     @property
@@ -373,12 +374,17 @@ class VideoFrames(Closing):
             raise SessionError(f"{self.path}: frame {frame} is not in the video")
         lay = self.index.layout
         out = np.empty(lay.shape, lay.dtype)
-        got = os.preadv(self._fd, [out.data.cast("B")], int(self.index.offsets[i]))
+        try:
+            fd = os.open(self.path, os.O_RDONLY)
+            try:
+                got = os.preadv(fd, [out.data.cast("B")], int(self.index.offsets[i]))
+            finally:
+                os.close(fd)
+        except OSError as exc:
+            raise SessionError(f"{self.path}: cannot read frame {frame}: {exc}") from exc
         if got != lay.frame_bytes:
             raise SessionError(f"{self.path}: frame {frame} is cut ({got} of {lay.frame_bytes} bytes)")
         return out
 
     def close(self) -> None:
-        if self._fd >= 0:
-            os.close(self._fd)
-            self._fd = -1
+        """Nothing stays open between reads; here for ``with``."""

@@ -5,6 +5,9 @@ port 0 or use pyzmq's ``bind_to_random_port`` and read the port back."""
 
 from __future__ import annotations
 
+import os
+import shutil
+import subprocess
 import threading
 import time
 from collections.abc import Iterator
@@ -21,6 +24,23 @@ REPO = Path(__file__).resolve().parents[1]
 RIG_CONFIGS = REPO / "rig_configs"
 DATA = Path(__file__).resolve().parent / "data"
 RIG8 = RIG_CONFIGS / "synthetic-8cam.yaml"  # the bundled synthetic cage: 8 calibrated cameras in a ring
+
+
+@contextmanager
+def mounted_tmpfs(where: Path, size: str) -> Iterator[Path]:
+    """A real small filesystem (tmpfs of ``size``, e.g. "4m") mounted at ``where`` for a disk-full test;
+    skips the test when this process cannot mount one (it needs root)."""
+    if os.geteuid() != 0 or not shutil.which("mount"):
+        pytest.skip("a small real filesystem needs root to mount a tmpfs (not root here)")
+    where.mkdir(parents=True, exist_ok=True)
+    r = subprocess.run(["mount", "-t", "tmpfs", "-o", f"size={size}", "tmpfs", str(where)], capture_output=True,
+                       text=True)
+    if r.returncode != 0:
+        pytest.skip(f"cannot mount a tmpfs here: {r.stderr.strip()}")
+    try:
+        yield where
+    finally:
+        subprocess.run(["umount", "-l", str(where)], check=False)
 
 
 def gaussian_image(w: int, h: int, centres: np.ndarray, sigma: float | np.ndarray, amp: float | np.ndarray,

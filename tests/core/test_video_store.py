@@ -5,8 +5,7 @@ from __future__ import annotations
 
 import errno
 import os
-import shutil
-import subprocess
+from collections.abc import Iterator
 from pathlib import Path
 
 import cv2
@@ -16,6 +15,8 @@ from cagecap.core.errors import SessionError
 from cagecap.core.recovery import stored_frames
 from cagecap.core.session import CameraRecorder, SessionReader, SessionWriter
 from cagecap.core.video_store import VIDEO_NAME, VideoFrames, VideoStore, scan_video
+
+from tests.conftest import mounted_tmpfs
 
 LAYOUTS = {"mono8": ((), np.uint8), "mono16": ((), np.uint16), "bgr8": ((3,), np.uint8)}
 
@@ -141,18 +142,9 @@ def test_session_reads_another_programs_video_through_opencv(tmp_path: Path, rig
 
 
 @pytest.fixture
-def tiny_disk(tmp_path: Path):  # noqa: ANN201 -- yields a 1 MB tmpfs mount point
-    if os.geteuid() != 0 or not shutil.which("mount"):
-        pytest.skip("mounting a small tmpfs needs root")
-    mnt = tmp_path / "tiny"
-    mnt.mkdir()
-    r = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=1m", "tmpfs", str(mnt)], capture_output=True, text=True)
-    if r.returncode != 0:
-        pytest.skip(f"cannot mount a tmpfs here: {r.stderr.strip()}")
-    try:
+def tiny_disk(tmp_path: Path) -> Iterator[Path]:
+    with mounted_tmpfs(tmp_path / "tiny", "1m") as mnt:
         yield mnt
-    finally:
-        subprocess.run(["umount", "-l", str(mnt)], check=False)
 
 
 def test_full_disk_stops_with_a_reason_and_keeps_every_frame(tiny_disk: Path, rig8) -> None:  # noqa: ANN001

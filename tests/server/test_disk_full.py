@@ -3,9 +3,8 @@
 from __future__ import annotations
 
 import json
-import os
 import shutil
-import subprocess
+from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
@@ -15,22 +14,15 @@ from cagecap.server.controller import ServerConfig
 from cagecap.server.pipeline import PipelineEndpoints
 from cagecap.synth.small_rig import write_small_synthetic_rig
 
+from tests.conftest import mounted_tmpfs
+
 from .harness import client, running_server, wait_for
 
 
 @pytest.fixture
-def small_disk(tmp_path: Path):  # noqa: ANN201 -- yields the mount point
-    if os.geteuid() != 0 or not shutil.which("mount"):
-        pytest.skip("a small real filesystem needs root to mount a tmpfs (not root here)")
-    mnt = tmp_path / "small"
-    mnt.mkdir()
-    r = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=4m", "tmpfs", str(mnt)], capture_output=True, text=True)
-    if r.returncode != 0:
-        pytest.skip(f"cannot mount a tmpfs here: {r.stderr.strip()}")
-    try:
+def small_disk(tmp_path: Path) -> Iterator[Path]:
+    with mounted_tmpfs(tmp_path / "small", "4m") as mnt:
         yield mnt
-    finally:
-        subprocess.run(["umount", "-l", str(mnt)], check=False)
 
 
 @pytest.mark.timeout(180)
