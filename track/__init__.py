@@ -13,6 +13,7 @@ Importing the package loads nothing: each module is imported where it is used, s
 - ``tracking`` -- ``Tracker``: the per-frame tracking algorithm (blobs -> labelled markers);
 - ``fast_path`` -- ``fast_path``, ``drop_doubtful``: each track's blob predicted and found in 2D;
 - ``identity`` -- ``DecisionLag``, ``RigidGroups``: what keeps an identity across glitches and gaps;
+- ``relink`` -- the tracker's identity decisions after glitches and gaps (3D links, votes, rigid checks, re-links);
 - ``rigid`` -- ``RigidBodyDef``, ``solve_poses``: 6-DoF poses of props;
 - ``rigid_track`` -- ``RigidTracker``: which points are a body's markers, its pose per frame;
 - ``skeleton`` -- ``Skeleton``, ``PoseBuilder``: the articulated skeleton and its forward kinematics;

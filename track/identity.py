@@ -28,7 +28,7 @@ _RIGID_MAX_MM = 500.0  # markers farther apart than this are not judged as one s
 _VOTE_TOL_MM = 6.25    # new tracks' displacements agree within this ...
 _VOTE_TOL_SHARE = 0.0  # ... plus this share of their length
 _CLUSTER_MM = 100.0    # lost markers this close to one back from a gap could be the one that came back
-_CLEAR_MARGIN_MM = 1.0  # a re-link is clear when the next candidate's group error is > 2x + this
+CLEAR_MARGIN_MM = 1.0  # a re-link is clear when the next candidate's group error is > 2x + this
 _RELINK_MAX_MM = 1500.0  # a marker re-found by its rigid group is at most this far from where it was lost
 _MIN_PARTNERS = 1      # group members measured in the frame needed to veto a link
 _FIND_PARTNERS = 2     # ... and to find a lost marker among new points
@@ -112,9 +112,12 @@ class RigidGroups:
         self.n, self.s1, self.s2 = (a[np.ix_(keep, keep)] for a in (self.n, self.s1, self.s2))
         return orphaned
 
-    def update(self, X: np.ndarray, ok: np.ndarray, weight: float = 1.0) -> None:
+    def update(self, X: np.ndarray, ok: np.ndarray, weight: float = 1.0, min_frames: int = 10,
+               clip_mm: float = 3.0) -> None:
         """(T, 3) mm this frame, (T,) bool measured (and confirmed); ``weight``: the frames this sample
-        stands for (the tracker samples every other frame)."""
+        stands for (the tracker samples every other frame).  Once a pair has ``min_frames``, a sample
+        counts at most ``clip_mm`` off its mean (a one-frame spike must not undo a learned group; a pair
+        that does not keep its distance stays off by more than that, frame after frame)."""
         if np.count_nonzero(ok) < 2:
             return
         w = ok.astype(np.float64)
@@ -124,10 +127,16 @@ class RigidGroups:
         for k in range(3):  # per coordinate: cheaper than a (T, T, 3) array and its reduction
             d = P[:, k][:, None] - P[:, k][None, :]
             D2 += d * d
-        D2 *= m
+        D = np.sqrt(D2)
+        known = self.n >= min_frames
+        if known.any():
+            with np.errstate(invalid="ignore", divide="ignore"):
+                mean = self.s1 / self.n
+            D = np.where(known, mean + np.clip(D - mean, -clip_mm, clip_mm), D)
+        D *= m
         self.n += weight * m
-        self.s1 += weight * np.sqrt(D2)
-        self.s2 += weight * D2
+        self.s1 += weight * D
+        self.s2 += weight * D * D
 
     def partners(self, rows: np.ndarray, linked: np.ndarray, min_frames: int, std_mm: float
                  ) -> tuple[np.ndarray, np.ndarray]:
@@ -140,6 +149,29 @@ class RigidGroups:
         part = (n >= min_frames) & (var <= std_mm * std_mm) & (mean <= _RIGID_MAX_MM) & linked[None, :]
         part[np.arange(rows.size), rows] = False
         return part, mean
+
+    def own_residual(self, rows: np.ndarray, P: np.ndarray, X: np.ndarray, linked: np.ndarray, min_frames: int,
+                     std_mm: float) -> np.ndarray:
+        """(L,) track rows and (L, 3) one candidate point each mm, this frame's (T, 3) positions and (T,)
+        measured -> (L,) RMS mm of each candidate's distance errors to its track's rigid group (NaN: no
+        member measured).  The diagonal of :meth:`residual`, over the learned pairs only (the per-frame
+        check of links that jumped: most tracks have no group member to judge)."""
+        out = np.full(rows.size, np.nan)
+        n = self.n[rows]
+        cand = (n >= min_frames) & linked[None, :]
+        cand[np.arange(rows.size), rows] = False
+        r, j = np.nonzero(cand)
+        if r.size == 0:
+            return out
+        nn = n[r, j]
+        mean = self.s1[rows[r], j] / nn
+        rigid = (self.s2[rows[r], j] / nn - mean * mean <= std_mm * std_mm) & (mean <= _RIGID_MAX_MM)
+        r, j, mean = r[rigid], j[rigid], mean[rigid]
+        e = np.linalg.norm(P[r] - X[j], axis=1) - mean
+        cnt = np.bincount(r, minlength=rows.size)
+        has = cnt > 0
+        out[has] = np.sqrt(np.bincount(r, e * e, rows.size)[has] / cnt[has])
+        return out
 
     def residual(self, rows: np.ndarray, P: np.ndarray, X: np.ndarray, linked: np.ndarray, min_frames: int,
                  std_mm: float, min_partners: int = _MIN_PARTNERS) -> np.ndarray:
@@ -175,7 +207,7 @@ class RigidGroups:
         r_self = np.where(me & known, R, np.inf).min(axis=0)
         r_other = np.where(me | ~known, np.inf, R).min(axis=0)
         judged = np.isfinite(r_self)
-        ok = np.where(judged, (r_self <= cfg.rigid_tolerance_mm) & (r_other > 2.0 * r_self + _CLEAR_MARGIN_MM),
+        ok = np.where(judged, (r_self <= cfg.rigid_tolerance_mm) & (r_other > 2.0 * r_self + CLEAR_MARGIN_MM),
                       r_other > cfg.rigid_tolerance_mm)
         part, _ = self.partners(rows, linked, cfg.rigid_min_frames, cfg.rigid_std_mm)
         weak = part.sum(axis=1) < _FIND_PARTNERS
@@ -189,6 +221,63 @@ class RigidGroups:
             close &= missing[lost][None, :] > missing[rows[blind]][:, None]
             ok[blind] = ~close.any(axis=1)
         return ok
+
+    def rigid_means(self, rows: np.ndarray, min_frames: int, std_mm: float) -> tuple[np.ndarray, np.ndarray]:
+        """(L,) track rows -> (L, T) bool learned rigid partners (measured now or not), (L, T) mean mm."""
+        return self.partners(rows, np.ones(self.n.shape[0], bool), min_frames, std_mm)
+
+    def identify(self, cfg: TrackerConfig, young: np.ndarray, lost: np.ndarray, allowed: np.ndarray
+                 ) -> tuple[np.ndarray, np.ndarray]:
+        """Tracks born in the take (``young`` (Y,) rows) that are a lost track (``lost`` (L,) rows) seen
+        again: a young track never seen together with the lost one whose learned distances to the
+        rigid partners both have agree within ``rigid_tolerance_mm``, clearly better than for any other
+        pairing (the same 2x + margin as a re-link), and ``allowed`` (Y, L) (born within the re-link
+        window) -> (K,) young rows, (K,) their lost rows.
+
+        A marker that came back as a new id (its re-link refused as ambiguous) is told apart once it
+        has been seen with its group for ``rigid_min_frames``: its trajectory is re-linked then, and
+        its group keeps the statistics the lost track had with markers still missing."""
+        Y, L = young.size, lost.size
+        none = np.zeros(0, np.int64)
+        if Y == 0 or L == 0:
+            return none, none
+        py, my = self.rigid_means(young, cfg.rigid_min_frames, cfg.rigid_std_mm)
+        pl, ml = self.rigid_means(lost, cfg.rigid_min_frames, cfg.rigid_std_mm)
+        cols = np.flatnonzero(py.any(axis=0) & pl.any(axis=0))
+        if cols.size == 0:
+            return none, none
+        both = py[:, None, cols] & pl[None, :, cols]                       # (Y, L, J)
+        both &= (cols[None, None, :] != young[:, None, None]) & (cols[None, None, :] != lost[None, :, None])
+        e = my[:, None, cols] - ml[None, :, cols]
+        cnt = both.sum(axis=2)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            err = np.sqrt(np.where(both, e * e, 0.0).sum(axis=2) / cnt)
+        err[(cnt == 0) | (self.n[np.ix_(young, lost)] > 0)] = np.inf  # seen together: two markers
+        C = np.where(np.isnan(err), np.inf, err)
+        i = np.argmin(C, axis=1)
+        best = C[np.arange(Y), i]
+        C2 = C.copy()
+        C2[np.arange(Y), i] = np.inf
+        j = np.argmin(C, axis=0)
+        C3 = C.copy()
+        C3[j, np.arange(L)] = np.inf
+        clear = (C2.min(axis=1) > 2.0 * best + CLEAR_MARGIN_MM) & (C3.min(axis=0)[i] > 2.0 * best + CLEAR_MARGIN_MM)
+        ok = (best <= cfg.rigid_tolerance_mm) & clear & (j[i] == np.arange(Y)) & allowed[np.arange(Y), i]
+        return young[ok], lost[i[ok]]
+
+    def inherit(self, heir: np.ndarray, lost: np.ndarray) -> None:
+        """The ``heir`` rows are the ``lost`` rows' markers: where an heir has fewer frames with a track
+        than the lost row had, it takes the lost row's statistics; the lost rows forget theirs (they end
+        without orphaning their group: they were found)."""
+        take = self.n[lost] > self.n[heir]                                 # (K, T)
+        for a in (self.n, self.s1, self.s2):
+            a[heir] = np.where(take, a[lost], a[heir])
+            a[:, heir] = a[heir].T
+            a[lost] = 0.0
+            a[:, lost] = 0.0
+        d = np.arange(self.n.shape[0])
+        for a in (self.n, self.s1, self.s2):
+            a[d, d] = 0.0
 
     def relink(self, cfg: TrackerConfig, lost: np.ndarray, P: np.ndarray, X: np.ndarray, linked: np.ndarray,
                last_X: np.ndarray, missing: np.ndarray) -> tuple[np.ndarray, int]:
@@ -211,12 +300,12 @@ class RigidGroups:
         best = C[np.arange(L), i]
         C2 = C.copy()
         C2[np.arange(L), i] = np.inf
-        clear_row = C2.min(axis=1) > 2.0 * best + _CLEAR_MARGIN_MM
+        clear_row = C2.min(axis=1) > 2.0 * best + CLEAR_MARGIN_MM
         j = np.argmin(C, axis=0)
         bestc = C[j, np.arange(Q)]
         Cc = C.copy()
         Cc[j, np.arange(Q)] = np.inf
-        clear_col = Cc.min(axis=0) > 2.0 * bestc + _CLEAR_MARGIN_MM
+        clear_col = Cc.min(axis=0) > 2.0 * bestc + CLEAR_MARGIN_MM
         ok = fits[np.arange(L), i] & (j[i] == np.arange(L)) & clear_row & clear_col[i]
         out[ok] = i[ok]
         return out, int(np.count_nonzero(fits.any(axis=1) & ~ok))

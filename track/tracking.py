@@ -29,7 +29,7 @@ from dataclasses import dataclass
 import numpy as np
 from cagecap.core.cameras import CameraSet
 from cagecap.core.wire import MARKER_NEW, MARKER_PREDICTED, MARKER_PROVISIONAL, MARKER_TWO_CAMERA
-from cagecap.track import ptv
+from cagecap.track import ptv, relink
 from cagecap.track.config import TrackerConfig
 from cagecap.track.correspondence import nearest, reconstruct
 from cagecap.track.fast_path import (
@@ -41,12 +41,11 @@ from cagecap.track.fast_path import (
     not_on_linked,
 )
 from cagecap.track.frame_blobs import FrameBlobs, Points, gather
-from cagecap.track.identity import DecisionLag, RigidGroups, unambiguous, vote_displacements
+from cagecap.track.identity import DecisionLag, RigidGroups
 from cagecap.track.reconstruct import refine_with_normal
 from cagecap.track.triangulate import prior_from_normal, prior_step
 
 _FAST_RELINK_FRAMES = 2  # tracks missing longer than this are re-found in 3D only
-_GLITCH_MIN_MM = 5.0     # a skipped point this far off the interpolation of its neighbours was a glitch
 _CHECK_JUMP_MM = 4.0    # a fast-path link this far off its prediction is checked against the rigid group
 
 
@@ -97,6 +96,8 @@ class Tracker:
         self.glitches: Counter[int] = Counter()  # id -> one-frame spikes stepped over
         self.refused = 0                        # re-links refused as ambiguous (a new id instead)
         self.births_after_start = 0             # ids started after the first frame
+        self.identified = 0                     # of those, found later to be a lost marker (its id taken)
+        self.born = np.zeros(0, np.int64)       # frame a track started
         self.next_id = 1
         self.ids = np.zeros(0, np.int64)
         self.hist = np.zeros((0, 3, 3))       # (T, 3, 3) mm at t-2, t-1, t (NaN unknown; predicted kept)
@@ -185,8 +186,10 @@ class Tracker:
             ref = linked & (self.missing == 0)
             gap = self.missing[back] > 0
             off, back = back[~gap], back[gap]
-            linked[off] = self._rigid_ok(off, X[off], X, ref)
-            linked[back] = self._gap_link_ok(back, X[back], X, ref)
+            if off.size:
+                linked[off] = relink.rigid_ok(self, off, X[off], X, ref)
+            if back.size:
+                linked[back] = relink.gap_link_ok(self, back, X[back], X, ref)
         obs[:, ~linked] = -1
         # two-view points of tracks in motion: fused with the prediction (depth is their weak axis)
         two = linked & (support == 2) & own
@@ -221,139 +224,25 @@ class Tracker:
                               near=near, fresh=fresh)
         self._duds = left if new.X.shape[0] == 0 else None
         new = self._drop_duplicates(new, X[linked])
-        # 3: 3D tracking of the unlinked tracks against the new points, then with enlarged regions
+        # 3: 3D tracking of the unlinked tracks against the new points (track.relink): the tracks with a
+        # past first, then what the glitch and group rules find, then the tracks seen once (a new id must not
+        # take the point of a marker that came back)
         taken = np.zeros(new.X.shape[0], bool)
+        young = unl[~self.vel_ok[unl] & (self.missing[unl] == 0) & (cfg.min_cameras >= 3)]
         if unl.size and new.X.shape[0]:
-            # the region grows with the gap (prediction error grows with it), but slowly: a lost
-            # marker must not be handed a neighbour's point
-            base = cfg.search_3d_mm * (1.0 + 0.25 * self.missing[unl])
-            # a track seen once moves as its neighbours' candidate displacements agree (or is ended)
-            voted = np.zeros(unl.size, bool)
-            born = np.flatnonzero(~self.vel_ok[unl] & (self.missing[unl] == 0) & (cfg.min_cameras >= 3))
-            if born.size:
-                pred = pred.copy()
-                voted[born] = self._vote(unl[born], pred, new.X, X, linked)
-            # enlarged regions are for tracks whose motion is unknown: a track with a measured
-            # velocity is predicted to a few mm, and a neighbour 40 mm away is not it
-            wide = base * np.where(own[unl] | self.vel_ok[unl] | voted, 1.0, cfg.search_scale)
-            # lost past the predicted gap: only its rigid group finds it again (below)
-            active = unl[self.missing[unl] <= cfg.max_gap_frames]
-            for radius in (base, wide):
-                todo = active[~linked[active]]
-                free = np.flatnonzero(~taken)
-                if todo.size == 0 or free.size == 0:
-                    break
-                r = radius[np.searchsorted(unl, todo)]
-                # tracks back from a gap only take points of >= 3 cameras (see the fast path)
-                a = ptv.match(pred[todo], new.X[free], r)
-                weak = (a >= 0) & (self.missing[todo] > 0)
-                weak[weak] = new.support[free[a[weak]]] < 3
-                a[weak] = -1
-                # a two-view point continues a track only as close as in the fast path
-                two_v = (a >= 0)
-                two_v[two_v] = new.support[free[a[two_v]]] < 3
-                bad_res = np.zeros_like(two_v)
-                bad_res[two_v] = new.residual[free[a[two_v]]] > cfg.two_camera_residual_px
-                a[bad_res] = -1
-                two_v &= ~bad_res
-                if two_v.any():
-                    d2 = np.linalg.norm(new.X[free[a[two_v]]] - pred[todo[two_v]], axis=1)
-                    a[np.flatnonzero(two_v)[d2 > 2.0 * cfg.two_camera_jump_mm]] = -1
-                a = unambiguous(a, self.missing[todo], free, pred[todo], new.X)
-                hit = np.flatnonzero(a >= 0)
-                hit = hit[new.support[free[a[hit]]] >= 3]
-                if hit.size:  # a neighbour's point keeps other distances to the group than the marker
-                    a[hit[~self._rigid_ok(todo[hit], new.X[free[a[hit]]], X, linked)]] = -1
-                    hit = hit[(a[hit] >= 0) & (self.missing[todo[hit]] > 0)]
-                    a[hit[~self._gap_link_ok(todo[hit], new.X[free[a[hit]]], X, linked)]] = -1
-                got = a >= 0
-                tr, pt = todo[got], free[a[got]]
-                X[tr], obs[:, tr], res[tr] = new.X[pt], new.obs[:, pt], new.residual[pt]
-                linked[tr] = True
-                taken[pt] = True
-        glitched = self._skip_glitch(new, taken, X, obs, res, linked) if unl.size else unl
+            relink.link_3d(self, np.setdiff1d(unl, young), pred, own, new, taken, X, obs, res, linked)
+        glitched = relink.skip_glitch(self, new, taken, X, obs, res, linked) if unl.size else unl
         if unl.size and np.count_nonzero(~taken):
-            self._relink_by_group(new, taken, X, obs, res, linked)
+            relink.relink_by_group(self, new, taken, X, obs, res, linked)
+        if young.size and np.count_nonzero(~taken):
+            pred = pred.copy()
+            voted = relink.vote(self, young, pred, new.X, X, linked)
+            relink.link_3d(self, young, pred, own, new, taken, X, obs, res, linked, voted)
         # a new point near a track lost just now may be that marker's one-frame spike: held a frame
         lost = np.flatnonzero(~linked & self.confirmed & (self.missing <= 1))
         # 4: what is still missing is predicted (or ends); new points start tracks
         self._update(X, obs, res, linked, fb, glitched)
         return self._births_and_output(new, taken, fb, pred[lost])
-
-    # ------------------------------------------------------------------ identity after glitches and gaps
-    def _vote(self, rows: np.ndarray, pred: np.ndarray, P: np.ndarray, X: np.ndarray, linked: np.ndarray) -> np.ndarray:
-        """Tracks seen once (``rows``): their next point by the vote of their neighbours' motion
-        (:func:`~cagecap.track.identity.vote_displacements`); ``pred`` set to the chosen point, NaN for
-        tracks ended as ambiguous.  -> (L,) bool prediction set from the vote."""
-        k = np.flatnonzero(linked & self.vel_ok & (self.missing == 0))
-        choice, drop = vote_displacements(self.hist[rows, 2], P, self.hist[k, 2], X[k] - self.hist[k, 2], self.cfg)
-        pred[rows[choice >= 0]] = P[choice[choice >= 0]]
-        pred[rows[drop]] = np.nan  # matches nothing; ended as an unconfirmed track
-        self.confirmed[rows[drop]] = False
-        return choice >= 0
-
-    def _gap_link_ok(self, rows: np.ndarray, P: np.ndarray, X: np.ndarray, linked: np.ndarray) -> np.ndarray:
-        """(L,) tracks back from a gap, (L, 3) their points mm -> (L,) bool the link stands
-        (:meth:`~cagecap.track.identity.RigidGroups.gap_link_ok`)."""
-        lost = np.union1d(np.flatnonzero(~linked & self.confirmed & (self.missing >= 1)), rows)
-        return self.groups.gap_link_ok(self.cfg, rows, lost, P, X, linked, self.orphan[rows], self.missing)
-
-    def _rigid_ok(self, rows: np.ndarray, P: np.ndarray, X: np.ndarray, linked: np.ndarray) -> np.ndarray:
-        """(L,) track rows, (L, 3) their candidate points mm -> (L,) bool: the rigid group (measured
-        in this frame, ``X`` (T, 3), ``linked`` (T,)) agrees, or cannot judge."""
-        cfg = self.cfg
-        if rows.size == 0 or not np.count_nonzero(self.groups.n[rows] >= cfg.rigid_min_frames):
-            return np.ones(rows.size, bool)  # no group learned yet
-        R = self.groups.residual(rows, P, X, linked, cfg.rigid_min_frames, cfg.rigid_std_mm)
-        r = R[np.arange(rows.size), np.arange(rows.size)]
-        return ~(r > cfg.rigid_tolerance_mm)
-
-    def _skip_glitch(self, new: Points, taken: np.ndarray, X: np.ndarray, obs: np.ndarray, res: np.ndarray,
-                     linked: np.ndarray) -> np.ndarray:
-        """Tracks lost now that had taken a one-frame spike last frame (their acceleration window then
-        points off): found again on the prediction that skips last frame.  -> the rows whose last frame
-        was such a spike (history repaired; bridged in the pending frame)."""
-        h = self.hist
-        u = np.flatnonzero(~linked & self.confirmed & (self.missing == 0))
-        u = u[ptv.finite_rows(h[u, 0]) & ptv.finite_rows(h[u, 1])]
-        free = np.flatnonzero(~taken & (new.support >= 3))
-        if u.size == 0 or free.size == 0:
-            return u[:0]
-        skip = h[u, 1] + 2.0 * (h[u, 1] - h[u, 0])
-        a = ptv.match(skip, new.X[free], self.cfg.search_3d_mm)
-        hit = np.flatnonzero(a >= 0)
-        if hit.size:
-            hit = hit[self._rigid_ok(u[hit], new.X[free[a[hit]]], X, linked)]
-        tr, pt = u[hit], free[a[hit]]
-        X[tr], obs[:, tr], res[tr] = new.X[pt], new.obs[:, pt], new.residual[pt]
-        linked[tr] = True
-        taken[pt] = True
-        mid = 0.5 * (h[tr, 1] + X[tr])
-        spike = np.linalg.norm(h[tr, 2] - mid, axis=1) > _GLITCH_MIN_MM
-        tr, mid = tr[spike], mid[spike]
-        self.hist[tr, 2] = mid  # the window continues from the path, not from the spike
-        self.hist2[tr, :, 2] = np.nan
-        for i, x in zip(tr.tolist(), mid):
-            self.glitches[int(self.ids[i])] += 1
-            self.lag.bridge(int(self.ids[i]), 1, x[None])
-        return tr
-
-    def _relink_by_group(self, new: Points, taken: np.ndarray, X: np.ndarray, obs: np.ndarray, res: np.ndarray,
-                         linked: np.ndarray) -> None:
-        """Lost tracks (up to the re-link window) found again among the new points of >= 3 cameras
-        by their rigid group (:meth:`~cagecap.track.identity.RigidGroups.relink`)."""
-        lost = np.flatnonzero(~linked & self.confirmed & (self.missing >= 1) & (self.missing <= self.relink_frames))
-        free = np.flatnonzero(~taken & (new.support >= 3))
-        if lost.size == 0 or free.size == 0:
-            return
-        choice, refused = self.groups.relink(self.cfg, lost, new.X[free], X, linked, self.last_X[lost],
-                                             self.missing[lost])
-        self.refused += refused
-        ok = choice >= 0
-        tr, pt = lost[ok], free[choice[ok]]
-        X[tr], obs[:, tr], res[tr] = new.X[pt], new.obs[:, pt], new.residual[pt]
-        linked[tr] = True
-        taken[pt] = True
 
     def pop_final(self) -> list[TrackFrame]:
         """The frames that became final since the last call (oldest first)."""
@@ -415,9 +304,13 @@ class Tracker:
         self.confirmed = self.confirmed | (self.age >= self.need)
         self._res, self._obs, self._linked = res, obs, linked
         if self.frames % 2 == 0:  # every other frame: enough to learn a group, half the cost
-            self.groups.update(X, linked & self.confirmed, 2.0)
+            # (two-view points are too loose in depth to teach a group)
+            self.groups.update(X, linked & self.confirmed & ((obs >= 0).sum(axis=0) >= 3), 2.0,
+                               cfg.rigid_min_frames, cfg.rigid_tolerance_mm)
+            relink.identify_fragments(self, linked)
         keep = (self.missing <= cfg.max_gap_frames) & (self.confirmed | ~gap)
-        wait = np.flatnonzero(~keep & self.confirmed & (self.missing <= self.relink_frames))
+        # (kept a little past the re-link window: a marker back as a new id is told by its group later)
+        wait = np.flatnonzero(~keep & self.confirmed & (self.missing <= self.relink_frames + 2 * cfg.rigid_min_frames))
         if wait.size:  # kept for the re-link window when a rigid group can find them again
             keep[wait] = (self.groups.n[wait] >= cfg.rigid_min_frames).any(axis=1)
         if np.count_nonzero(keep) < keep.size:
@@ -425,7 +318,7 @@ class Tracker:
 
     def _select(self, keep: np.ndarray) -> None:
         self.orphan = self.orphan[keep] | self.groups.select(keep)
-        self.last_X, self.need = self.last_X[keep], self.need[keep]
+        self.last_X, self.need, self.born = self.last_X[keep], self.need[keep], self.born[keep]
         self.ids, self.hist, self.hist2 = self.ids[keep], self.hist[keep], self.hist2[keep]
         self.vel, self.missing, self.age = self.vel[keep], self.missing[keep], self.age[keep]
         self.vel_ok = self.vel_ok[keep]
@@ -450,6 +343,7 @@ class Tracker:
             self.need = np.concatenate([self.need, need])
             self.orphan = np.concatenate([self.orphan, np.zeros(n, bool)])
             self.last_X = np.concatenate([self.last_X, Xb])
+            self.born = np.concatenate([self.born, np.full(n, self.frames, np.int64)])
             self.groups.grow(n)
             ids = np.arange(self.next_id, self.next_id + n, dtype=np.int64)
             self.births_after_start += n if self.frames else 0

@@ -1,0 +1,194 @@
+"""Identity decisions of the tracker after glitches and gaps (track.tracking calls these on its state):
+
+- :func:`link_3d`: unlinked tracks against the frame's new points by their predictions (stage 3);
+- :func:`vote`: a track seen once moves as its neighbours' candidate displacements agree;
+- :func:`rigid_ok` / :func:`gap_link_ok`: a link after a jump or a gap must suit the rigid group;
+- :func:`skip_glitch`: a track whose last point was a one-frame spike is found on the prediction that
+  skips it;
+- :func:`relink_by_group`: lost tracks re-found by their rigid group within the re-link window.
+
+The arrays ``X`` (T, 3) mm, ``obs`` (C, T), ``res`` (T,) px and ``linked`` (T,) are this frame's links,
+updated in place; ``new`` the frame's new points, ``taken`` (Q,) the ones already used.
+"""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING
+
+import numpy as np
+from cagecap.track import ptv
+from cagecap.track.frame_blobs import Points
+from cagecap.track.identity import CLEAR_MARGIN_MM, unambiguous, vote_displacements
+
+if TYPE_CHECKING:
+    from cagecap.track.tracking import Tracker
+
+_GLITCH_MIN_MM = 5.0     # a skipped point this far off the interpolation of its neighbours was a glitch
+
+
+def link_3d(trk: Tracker, unl: np.ndarray, pred: np.ndarray, own: np.ndarray, new: Points, taken: np.ndarray,
+            X: np.ndarray, obs: np.ndarray, res: np.ndarray, linked: np.ndarray, voted: np.ndarray | None = None
+            ) -> None:
+    """Unlinked tracks ``unl`` (U,) against the untaken new points by their predictions ``pred`` (T, 3) mm
+    (``own`` (T,) own motion known, ``voted`` (U,) prediction set by :func:`vote`), in regions that grow
+    with the gap, then enlarged for tracks whose motion is unknown."""
+    cfg = trk.cfg
+    # the region grows with the gap (prediction error grows with it), but slowly: a lost
+    # marker must not be handed a neighbour's point
+    base = cfg.search_3d_mm * (1.0 + 0.25 * trk.missing[unl])
+    # enlarged regions are for tracks whose motion is unknown: a track with a measured
+    # velocity is predicted to a few mm, and a neighbour 40 mm away is not it
+    known = own[unl] | trk.vel_ok[unl] | (False if voted is None else voted)
+    wide = base * np.where(known, 1.0, cfg.search_scale)
+    # lost past the predicted gap: only its rigid group finds it again (relink_by_group)
+    active = unl[trk.missing[unl] <= cfg.max_gap_frames]
+    for radius in (base, wide):
+        todo = active[~linked[active]]
+        free = np.flatnonzero(~taken)
+        if todo.size == 0 or free.size == 0:
+            break
+        r = radius[np.searchsorted(unl, todo)]
+        a = ptv.match(pred[todo], new.X[free], r)
+        # tracks back from a gap only take points of >= 3 cameras (see the fast path)
+        weak = (a >= 0) & (trk.missing[todo] > 0)
+        weak[weak] = new.support[free[a[weak]]] < 3
+        a[weak] = -1
+        # a two-view point continues a track only as close as in the fast path
+        two_v = (a >= 0)
+        two_v[two_v] = new.support[free[a[two_v]]] < 3
+        bad_res = np.zeros_like(two_v)
+        bad_res[two_v] = new.residual[free[a[two_v]]] > cfg.two_camera_residual_px
+        a[bad_res] = -1
+        two_v &= ~bad_res
+        if two_v.any():
+            d2 = np.linalg.norm(new.X[free[a[two_v]]] - pred[todo[two_v]], axis=1)
+            a[np.flatnonzero(two_v)[d2 > 2.0 * cfg.two_camera_jump_mm]] = -1
+        a = unambiguous(a, trk.missing[todo], free, pred[todo], new.X)
+        hit = np.flatnonzero(a >= 0)
+        hit = hit[new.support[free[a[hit]]] >= 3]
+        if hit.size:  # a neighbour's point keeps other distances to the group than the marker
+            a[hit[~rigid_ok(trk, todo[hit], new.X[free[a[hit]]], X, linked)]] = -1
+            hit = hit[(a[hit] >= 0) & (trk.missing[todo[hit]] > 0)]
+            a[hit[~gap_link_ok(trk, todo[hit], new.X[free[a[hit]]], X, linked)]] = -1
+        got = a >= 0
+        tr, pt = todo[got], free[a[got]]
+        X[tr], obs[:, tr], res[tr] = new.X[pt], new.obs[:, pt], new.residual[pt]
+        linked[tr] = True
+        taken[pt] = True
+
+
+def vote(trk: Tracker, rows: np.ndarray, pred: np.ndarray, P: np.ndarray, X: np.ndarray, linked: np.ndarray
+         ) -> np.ndarray:
+    """Tracks seen once (``rows``): their next point by the vote of their neighbours' motion
+    (:func:`~cagecap.track.identity.vote_displacements`); ``pred`` set to the chosen point, NaN for
+    tracks ended as ambiguous.  -> (L,) bool prediction set from the vote."""
+    k = np.flatnonzero(linked & trk.vel_ok & (trk.missing == 0))
+    choice, drop = vote_displacements(trk.hist[rows, 2], P, trk.hist[k, 2], X[k] - trk.hist[k, 2], trk.cfg)
+    pred[rows[choice >= 0]] = P[choice[choice >= 0]]
+    pred[rows[drop]] = np.nan  # matches nothing; ended as an unconfirmed track
+    trk.confirmed[rows[drop]] = False
+    return choice >= 0
+
+def gap_link_ok(trk: Tracker, rows: np.ndarray, P: np.ndarray, X: np.ndarray, linked: np.ndarray) -> np.ndarray:
+    """(L,) tracks back from a gap, (L, 3) their points mm -> (L,) bool the link stands
+    (:meth:`~cagecap.track.identity.RigidGroups.gap_link_ok`)."""
+    lost = np.union1d(np.flatnonzero(~linked & trk.confirmed & (trk.missing >= 1)), rows)
+    return trk.groups.gap_link_ok(trk.cfg, rows, lost, P, X, linked, trk.orphan[rows], trk.missing)
+
+def rigid_ok(trk: Tracker, rows: np.ndarray, P: np.ndarray, X: np.ndarray, linked: np.ndarray) -> np.ndarray:
+    """(L,) track rows, (L, 3) their candidate points mm -> (L,) bool: the rigid group (measured
+    in this frame, ``X`` (T, 3), ``linked`` (T,)) agrees, or cannot judge; and no marker of the group
+    that is not linked now fits the point clearly better (it is that one, e.g. back after a
+    one-frame occlusion where a neighbour's spike landed)."""
+    cfg = trk.cfg
+    if rows.size == 0:
+        return np.ones(0, bool)
+    g = trk.groups
+    r = g.own_residual(rows, P, X, linked, cfg.rigid_min_frames, cfg.rigid_std_mm)
+    ok = ~(r > cfg.rigid_tolerance_mm)
+    judged = np.flatnonzero(ok & np.isfinite(r))
+    if judged.size:
+        mates, _ = g.partners(rows[judged], ~linked, cfg.rigid_min_frames, cfg.rigid_std_mm)
+        cand = np.flatnonzero(mates.any(axis=0))
+        if cand.size:
+            ref = linked.copy()
+            ref[rows] = False  # (the points judged are no reference for each other)
+            R = g.residual(cand, P[judged], X, ref, cfg.rigid_min_frames, cfg.rigid_std_mm)  # (A, J)
+            better = mates[:, cand].T & (R <= cfg.rigid_tolerance_mm) & (R + CLEAR_MARGIN_MM < r[judged][None, :])
+            ok[judged[better.any(axis=0)]] = False
+    return ok
+
+
+def skip_glitch(trk: Tracker, new: Points, taken: np.ndarray, X: np.ndarray, obs: np.ndarray, res: np.ndarray,
+                 linked: np.ndarray) -> np.ndarray:
+    """Tracks lost now that had taken a one-frame spike last frame (their acceleration window then
+    points off): found again on the prediction that skips last frame.  -> the rows whose last frame
+    was such a spike (history repaired; bridged in the pending frame)."""
+    h = trk.hist
+    u = np.flatnonzero(~linked & trk.confirmed & (trk.missing == 0))
+    u = u[ptv.finite_rows(h[u, 0]) & ptv.finite_rows(h[u, 1])]
+    free = np.flatnonzero(~taken & (new.support >= 3))
+    if u.size == 0 or free.size == 0:
+        return u[:0]
+    skip = h[u, 1] + 2.0 * (h[u, 1] - h[u, 0])
+    a = ptv.match(skip, new.X[free], trk.cfg.search_3d_mm)
+    hit = np.flatnonzero(a >= 0)
+    if hit.size:
+        hit = hit[rigid_ok(trk, u[hit], new.X[free[a[hit]]], X, linked)]
+    tr, pt = u[hit], free[a[hit]]
+    X[tr], obs[:, tr], res[tr] = new.X[pt], new.obs[:, pt], new.residual[pt]
+    linked[tr] = True
+    taken[pt] = True
+    mid = 0.5 * (h[tr, 1] + X[tr])
+    spike = np.linalg.norm(h[tr, 2] - mid, axis=1) > _GLITCH_MIN_MM
+    tr, mid = tr[spike], mid[spike]
+    trk.hist[tr, 2] = mid  # the window continues from the path, not from the spike
+    trk.hist2[tr, :, 2] = np.nan
+    for i, x in zip(tr.tolist(), mid):
+        trk.glitches[int(trk.ids[i])] += 1
+        trk.lag.bridge(int(trk.ids[i]), 1, x[None])
+    return tr
+
+def relink_by_group(trk: Tracker, new: Points, taken: np.ndarray, X: np.ndarray, obs: np.ndarray, res: np.ndarray,
+                     linked: np.ndarray) -> None:
+    """Lost tracks (up to the re-link window) found again among the new points of >= 3 cameras
+    by their rigid group (:meth:`~cagecap.track.identity.RigidGroups.relink`)."""
+    lost = np.flatnonzero(~linked & trk.confirmed & (trk.missing >= 1) & (trk.missing <= trk.relink_frames))
+    free = np.flatnonzero(~taken & (new.support >= 3))
+    if lost.size == 0 or free.size == 0:
+        return
+    choice, refused = trk.groups.relink(trk.cfg, lost, new.X[free], X, linked, trk.last_X[lost],
+                                         trk.missing[lost])
+    trk.refused += refused
+    ok = choice >= 0
+    tr, pt = lost[ok], free[choice[ok]]
+    X[tr], obs[:, tr], res[tr] = new.X[pt], new.obs[:, pt], new.residual[pt]
+    linked[tr] = True
+    taken[pt] = True
+
+
+def identify_fragments(trk: Tracker, linked: np.ndarray) -> None:
+    """Tracks born after the start, seen ``rigid_min_frames`` with their group, that are a lost track's
+    marker by their learned distances (:meth:`~cagecap.track.identity.RigidGroups.identify`): they take
+    the lost track's id and statistics from now on (a fragment, but its trajectory goes on, and the
+    markers of its cluster still missing can be judged by it), and the lost track ends."""
+    cfg = trk.cfg
+    young = np.flatnonzero(linked & trk.confirmed & (trk.born > 0) & (trk.frames - trk.born <= 2 * trk.relink_frames)
+                           & (trk.age >= cfg.rigid_min_frames))
+    lost = np.flatnonzero(~linked & trk.confirmed & (trk.missing >= 1)) if young.size else young
+    if lost.size == 0:
+        return
+    allowed = trk.born[young][:, None] - (trk.frames - trk.missing[lost])[None, :] <= trk.relink_frames
+    heir, gone = trk.groups.identify(cfg, young, lost, allowed)
+    if heir.size == 0:
+        return
+    trk.groups.inherit(heir, gone)
+    for h, g in zip(heir.tolist(), gone.tolist()):
+        old, young_id = int(trk.ids[g]), int(trk.ids[h])
+        for counts in (trk.relinks, trk.glitches, trk.lag.bridged):
+            counts[old] += counts.pop(young_id, 0)
+        trk.relinks[old] += 1
+        trk.ids[h] = old
+    trk.identified += heir.size
+    trk.born[heir] = trk.born[gone]
+    trk.confirmed[gone] = False  # ends in this frame's selection
