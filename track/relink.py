@@ -17,6 +17,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 from cagecap.track import ptv
+from cagecap.track.correspondence import nearest
 from cagecap.track.frame_blobs import Points
 from cagecap.track.identity import CLEAR_MARGIN_MM, unambiguous, vote_displacements
 
@@ -150,21 +151,40 @@ def skip_glitch(trk: Tracker, new: Points, taken: np.ndarray, X: np.ndarray, obs
     return tr
 
 def relink_by_group(trk: Tracker, new: Points, taken: np.ndarray, X: np.ndarray, obs: np.ndarray, res: np.ndarray,
-                     linked: np.ndarray) -> None:
+                    linked: np.ndarray, pred: np.ndarray) -> None:
     """Lost tracks (up to the re-link window) found again among the new points of >= 3 cameras
-    by their rigid group (:meth:`~cagecap.track.identity.RigidGroups.relink`)."""
-    lost = np.flatnonzero(~linked & trk.confirmed & (trk.missing >= 1) & (trk.missing <= trk.relink_frames))
+    by their rigid group (:meth:`~cagecap.track.identity.RigidGroups.relink`); the tracks lost a
+    little longer (kept to tell fragments apart) compete for the points but take none.  A point within
+    ``glitch_mm`` of the prediction ``pred`` (T, 3) of a track lost in this very frame may be that
+    marker's spike: it waits a frame (the decision lag), when the spike has shown itself or not."""
+    cfg = trk.cfg
+    lost = np.flatnonzero(~linked & trk.confirmed & (trk.missing >= 1))
     free = np.flatnonzero(~taken & (new.support >= 3))
+    just = np.flatnonzero(~linked & trk.confirmed & (trk.missing == 0))
+    if just.size and free.size:
+        free = free[nearest(new.X[free], pred[just])[0] > cfg.glitch_mm]
     if lost.size == 0 or free.size == 0:
         return
-    choice, refused = trk.groups.relink(trk.cfg, lost, new.X[free], X, linked, trk.last_X[lost],
-                                         trk.missing[lost])
+    choice, refused = trk.groups.relink(cfg, lost, new.X[free], X, linked, trk.last_X[lost], trk.missing[lost])
+    ok = (choice >= 0) & (trk.missing[lost] <= trk.relink_frames)
     trk.refused += refused
-    ok = choice >= 0
     tr, pt = lost[ok], free[choice[ok]]
     X[tr], obs[:, tr], res[tr] = new.X[pt], new.obs[:, pt], new.residual[pt]
     linked[tr] = True
     taken[pt] = True
+
+
+def drop_spike_births(trk: Tracker, young: np.ndarray, linked: np.ndarray) -> np.ndarray:
+    """Tracks seen once ``young`` (Y,) -> those that go on.  A birth held because a track had just been
+    lost near it ends when that track is found again now, after that one frame: it was the track's
+    one-frame spike (left alone it would take the next spike or a neighbour's point)."""
+    held = young[~trk.confirmed[young]]
+    back = np.flatnonzero(linked & (trk.missing == 1))
+    if held.size == 0 or back.size == 0:
+        return young
+    # hist[:, 2]: where the found track was predicted in the frame of the birth
+    spike = held[nearest(trk.hist[held, 2], trk.hist[back, 2])[0] <= trk.cfg.glitch_mm]
+    return np.setdiff1d(young, spike)
 
 
 def identify_fragments(trk: Tracker, linked: np.ndarray) -> None:

@@ -231,17 +231,23 @@ class Tracker:
         young = unl[~self.vel_ok[unl] & (self.missing[unl] == 0) & (cfg.min_cameras >= 3)]
         if unl.size and new.X.shape[0]:
             relink.link_3d(self, np.setdiff1d(unl, young), pred, own, new, taken, X, obs, res, linked)
-        glitched = relink.skip_glitch(self, new, taken, X, obs, res, linked) if unl.size else unl
+        if unl.size:
+            relink.skip_glitch(self, new, taken, X, obs, res, linked)
         if unl.size and np.count_nonzero(~taken):
-            relink.relink_by_group(self, new, taken, X, obs, res, linked)
+            relink.relink_by_group(self, new, taken, X, obs, res, linked, pred)
+        if young.size:
+            young = relink.drop_spike_births(self, young, linked)
         if young.size and np.count_nonzero(~taken):
             pred = pred.copy()
             voted = relink.vote(self, young, pred, new.X, X, linked)
             relink.link_3d(self, young, pred, own, new, taken, X, obs, res, linked, voted)
         # a new point near a track lost just now may be that marker's one-frame spike: held a frame
         lost = np.flatnonzero(~linked & self.confirmed & (self.missing <= 1))
-        # 4: what is still missing is predicted (or ends); new points start tracks
-        self._update(X, obs, res, linked, fb, glitched)
+        # 4: what is still missing is predicted (or ends); new points start tracks.  The rigid groups
+        # learn from points of >= 3 views on the track's own prediction only (not a spike, not a
+        # loose two-view depth)
+        clean = linked & own & ((obs >= 0).sum(axis=0) >= 3) & (np.linalg.norm(X - pred, axis=1) <= 2 * _CHECK_JUMP_MM)
+        self._update(X, obs, res, linked, fb, clean)
         return self._births_and_output(new, taken, fb, pred[lost])
 
     def pop_final(self) -> list[TrackFrame]:
@@ -274,7 +280,7 @@ class Tracker:
         return Points(new.X[keep], new.obs[:, keep], new.residual[keep])
 
     def _update(self, X: np.ndarray, obs: np.ndarray, res: np.ndarray, linked: np.ndarray, fb: FrameBlobs,
-                glitched: np.ndarray) -> None:
+                clean: np.ndarray) -> None:
         cfg = self.cfg
         T = self.n_tracks
         if T == 0:
@@ -290,6 +296,13 @@ class Tracker:
         newpos = np.where(linked[:, None], X, self.hist[:, 2] + coast)
         fresh = linked & (self.missing == 0)
         vel = np.where(fresh[:, None], X - self.hist[:, 2], self.vel)
+        back = np.flatnonzero(refound)
+        if back.size:  # a marker found again moves on with its rigid group (its own velocity is old)
+            part, _ = self.groups.partners(back, fresh, cfg.rigid_min_frames, cfg.rigid_std_mm)
+            k = part.sum(axis=1)
+            with np.errstate(invalid="ignore"):
+                v = (part.astype(np.float64) @ np.nan_to_num(vel * fresh[:, None])) / k[:, None]
+            vel[back[k > 0]] = v[k > 0]
         self.vel_ok = self.vel_ok | fresh
         self.last_X = np.where(linked[:, None], X, self.last_X)
         hist = ptv.roll(self.hist, newpos)
@@ -304,9 +317,7 @@ class Tracker:
         self.confirmed = self.confirmed | (self.age >= self.need)
         self._res, self._obs, self._linked = res, obs, linked
         if self.frames % 2 == 0:  # every other frame: enough to learn a group, half the cost
-            # (two-view points are too loose in depth to teach a group)
-            self.groups.update(X, linked & self.confirmed & ((obs >= 0).sum(axis=0) >= 3), 2.0,
-                               cfg.rigid_min_frames, cfg.rigid_tolerance_mm)
+            self.groups.update(X, clean & self.confirmed, 2.0, cfg.rigid_min_frames, cfg.rigid_tolerance_mm)
             relink.identify_fragments(self, linked)
         keep = (self.missing <= cfg.max_gap_frames) & (self.confirmed | ~gap)
         # (kept a little past the re-link window: a marker back as a new id is told by its group later)
