@@ -182,6 +182,71 @@ def _scan_lit(plane: np.ndarray, t: int, keep: np.ndarray, use_keep: bool, xy: n
     return n
 
 
+def _scan_colour(flat: np.ndarray, w: int, lo: np.ndarray, hi: np.ndarray, other: np.ndarray, keep: np.ndarray,
+                 use_keep: bool, xy: np.ndarray) -> int:  # pragma: no cover - compiled
+    """(3 H W,) uint8 interleaved 3-channel frame, its width, per-byte patterns of one run: ``lo``/``hi``
+    (3 SCAN_RUN + 2,) the bounds of each byte's channel, ``other`` (3 SCAN_RUN,) bool True where a byte
+    does not start a pixel; (H, W) bool keep (if ``use_keep``) -> the number of kept pixels whose three
+    channels are all within their bounds; the first len(xy) go to xy (x, y px) in raster order.
+
+    Per run of SCAN_RUN pixels two loops over its bytes in their memory order (no de-interleaving), both
+    vectorised by the compiler: each byte out of its channel's range; then whether some pixel has all
+    three in range (its bytes j, j+1, j+2 where ``other[j]`` is False).  Only runs with such a pixel
+    are read again pixel by pixel.  The same pixels as cv2.inRange with the bounds these came from,
+    at about a third of its cost and without writing a mask.
+    """
+    npx = flat.size // 3
+    kflat = keep.ravel()
+    cap = xy.shape[0]
+    n = 0
+    bad = np.ones(3 * SCAN_RUN + 2, dtype=np.bool_)
+    full = npx - npx % SCAN_RUN
+    for p0 in range(0, npx, SCAN_RUN):
+        if p0 < full:
+            blk = flat[3 * p0:3 * p0 + 3 * SCAN_RUN]
+            for j in range(3 * SCAN_RUN):
+                bad[j] = (blk[j] < lo[j]) | (blk[j] > hi[j])
+            all_bad = True
+            for j in range(3 * SCAN_RUN):
+                all_bad &= bad[j] | bad[j + 1] | bad[j + 2] | other[j]
+            if all_bad:
+                continue
+        # (the listing below repeats scan_lit's: a helper call per pixel would be compiled in, but cost a
+        # separate jit global; these four lines are the whole of it)
+        for p in range(p0, min(p0 + SCAN_RUN, npx)):
+            b = 3 * p
+            if lo[0] <= flat[b] <= hi[0] and lo[1] <= flat[b + 1] <= hi[1] and lo[2] <= flat[b + 2] <= hi[2] \
+                    and (not use_keep or kflat[p]):
+                if n < cap:
+                    xy[n, 0] = p % w
+                    xy[n, 1] = p // w
+                n += 1
+    return n
+
+
+def _rgb_weights(flat: np.ndarray, w: int, xy: np.ndarray, target: np.ndarray, luma: np.ndarray, top: np.float32,
+                 ramp: np.float32, weight: np.ndarray, value: np.ndarray) -> None:  # pragma: no cover - compiled
+    """The RGB colour score (segment.RgbScore) of the (P, 2) lit pixels xy of the interleaved 3-channel
+    frame ``flat`` -> (P,) float64 centroid weight and 8-bit luma value, the segmenter's own arithmetic
+    (float32 strength, OpenCV's fixed-point luma) one pixel at a time."""
+    one = np.float32(1.0)
+    for i in range(xy.shape[0]):
+        b = 3 * (xy[i, 1] * w + xy[i, 0])
+        x0, x1, x2 = np.int64(flat[b]), np.int64(flat[b + 1]), np.int64(flat[b + 2])
+        dev = max(abs(x0 - target[0]), abs(x1 - target[1]), abs(x2 - target[2]))
+        s = (top - np.float32(dev)) * ramp
+        weight[i] = min(s, one)
+        value[i] = (x0 * luma[0] + x1 * luma[1] + x2 * luma[2] + 16384) >> 15
+
+
+def colour_patterns(lo: np.ndarray, hi: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(3,) uint8 per-channel bounds -> scan_colour's per-byte ``lo``, ``hi`` and ``other`` patterns."""
+    n = 3 * SCAN_RUN + 2
+    other = np.ones(3 * SCAN_RUN, dtype=np.bool_)
+    other[::3] = False
+    return np.resize(lo.astype(np.uint8), n), np.resize(hi.astype(np.uint8), n), other
+
+
 def _intensity_blobs(plane: np.ndarray, t: int, offset: float, scale: float, keep: np.ndarray, use_keep: bool,
                      xy: np.ndarray, stamp_image: np.ndarray, stamp: int, parent: np.ndarray, out: np.ndarray,
                      cols: np.ndarray) -> tuple[int, int]:  # pragma: no cover - compiled
@@ -199,6 +264,8 @@ SCAN_RUN = 128  # px per run of the scan: shorter runs re-read fewer pixels, lon
 _EMPTY_F8 = np.zeros(0)
 
 scan_lit: Any = None
+scan_colour: Any = None
+rgb_weights: Any = None
 label_moments: Any = None
 blob_columns: Any = None
 intensity_blobs: Any = None
@@ -226,7 +293,8 @@ def start() -> None:
 
 def load() -> bool:
     """Load the kernels in this thread (idempotent); False when numba is missing or disabled."""
-    global scan_lit, label_moments, blob_columns, intensity_blobs, _scan_lit_c, _label_moments_c, _blob_columns_c
+    global scan_lit, scan_colour, rgb_weights, label_moments, blob_columns, intensity_blobs
+    global _scan_lit_c, _label_moments_c, _blob_columns_c
     if _status["state"] in ("ready", "unavailable"):
         return _status["state"] == "ready"
     if os.environ.get(DISABLE_ENV, "1") == "0":
@@ -242,13 +310,19 @@ def load() -> bool:
     _label_moments_c = jit(_label_moments)
     _blob_columns_c = jit(_blob_columns)
     fused = jit(_intensity_blobs)
-    _warm_up(_scan_lit_c, _label_moments_c, _blob_columns_c, fused)
+    colour = jit(_scan_colour)
+    weights = jit(_rgb_weights)
+    _warm_up(_scan_lit_c, _label_moments_c, _blob_columns_c, fused, colour)
+    weights(np.zeros(3, np.uint8), 1, np.zeros((1, 2), np.int32), np.zeros(3, np.int64), np.ones(3, np.int64),
+            np.float32(1.0), np.float32(1.0), np.zeros(1), np.zeros(1))
+    rgb_weights = weights
     scan_lit, label_moments, blob_columns, intensity_blobs = _scan_lit_c, _label_moments_c, _blob_columns_c, fused
+    scan_colour = colour
     _status["state"] = "ready"
     return True
 
 
-def _warm_up(scan: Any, label: Any, columns: Any, fused: Any) -> None:
+def _warm_up(scan: Any, label: Any, columns: Any, fused: Any, colour: Any) -> None:
     """One call per signature the detector uses (uint8 and uint16 planes, with and without a keep mask),
     so that no frame pays for compiling."""
     keep = np.ones((8, 8), dtype=bool)
@@ -268,3 +342,7 @@ def _warm_up(scan: Any, label: Any, columns: Any, fused: Any) -> None:
     weight = np.ones(p)
     m = label(xy[:p], plane8, 0.0, weight, weight, image, 3, parent, out)
     columns(out, m, 0.0, 1.0, False, cols)
+    bgr = np.zeros((8, SCAN_RUN // 8 + 1, 3), dtype=np.uint8)  # a full run and a partial one
+    pats = colour_patterns(np.zeros(3, np.uint8), np.ones(3, np.uint8))
+    for use_keep in (False, True):
+        colour(bgr.reshape(-1), bgr.shape[1], *pats, np.ones(bgr.shape[:2], dtype=bool), use_keep, xy)

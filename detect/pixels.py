@@ -25,7 +25,7 @@ from cagecap.core.blobs import BLOB_DTYPE
 from cagecap.detect import kernels
 from cagecap.detect.measure import box_aspect, centroid_blobs
 from cagecap.detect.prescan import SUPER_SHIFT, Buffers, Windows, pixel_threshold, top_value
-from cagecap.detect.segment import Prepared, Segmenter
+from cagecap.detect.segment import LUMA_BGR, ColourBounds, Prepared, Segmenter
 
 MAX_LIT_FRACTION = 1.0 / 32   # more lit pixels than this: the windowed path (its pre-scan pools cells)
 MAX_GROUP_PX = 48             # a group larger than this on a side: the windowed path (batched by size)
@@ -186,13 +186,21 @@ def _compiled(prep: Prepared, seg: Segmenter, keep: np.ndarray | None, bufs: Buf
               want_aspect: bool, mean_centre: bool) -> tuple[np.ndarray, np.ndarray, dict[str, np.ndarray]]:
     """The compiled kernels (kernels.py): one scan of the plane for the lit pixels, then labelling and
     moments in one pass over them (threshold segmentation: all in one call)."""
-    plane = np.ascontiguousarray(prep.plane)
-    if prep.thr >= top_value(plane.dtype):
-        return np.zeros(0, dtype=BLOB_DTYPE), np.zeros(0), {}
-    t = int(pixel_threshold(plane, prep.thr))
+    colour_scan = None
+    if seg.mode == "colour" and prep.bounds is not None and prep.colour is not None \
+            and prep.colour.flags.c_contiguous:
+        frame = prep.colour
+        colour_scan = (frame.reshape(-1), frame.shape[1], _patterns(prep.bounds))
+        plane, hw, t = _ONE_PX, frame.shape[:2], 0  # label_moments reads no plane when given weights
+    else:
+        plane = np.ascontiguousarray(prep.plane)
+        hw = plane.shape
+        if prep.thr >= top_value(plane.dtype):
+            return np.zeros(0, dtype=BLOB_DTYPE), np.zeros(0), {}
+        t = int(pixel_threshold(plane, prep.thr))
     keep_arr, use_keep = (keep, True) if keep is not None else (_NO_KEEP, False)
     state = bufs.get("k_state", (2,), np.int64)  # frame stamp, scratch capacity
-    image = bufs.get("k_image", plane.shape, np.int64)
+    image = bufs.get("k_image", hw, np.int64)
     if bufs.fresh("k_state"):
         state[:] = (1 << 31, 4096)
     if bufs.fresh("k_image") or state[0] >= (1 << 31) - 1:  # new (uninitialised) image, or stamps wrapped
@@ -206,15 +214,27 @@ def _compiled(prep: Prepared, seg: Segmenter, keep: np.ndarray | None, bufs: Buf
         cols = bufs.get("k_cols", (10, cap), np.float64)
         state[0] += 1
         if seg.mode == "colour":
-            p = kernels.scan_lit(plane, t, keep_arr, use_keep, xy)
-            if p <= cap:
-                strength, value, offset, scale = seg.score(LitPixels(xy[:p], plane.shape[1]).as_windows(), prep,
-                                                           tighten)
+            if colour_scan is not None:  # the colour frame itself (no mask plane)
+                p = kernels.scan_colour(colour_scan[0], colour_scan[1], *colour_scan[2], keep_arr, use_keep, xy)
+            else:
+                p = kernels.scan_lit(plane, t, keep_arr, use_keep, xy)
+            if p <= cap and colour_scan is not None and luma_is_opencvs():  # the score per lit pixel, compiled
+                terms = seg.rgb_score_terms(tighten)
+                weight = bufs.get("k_weight", (cap,), np.float64)[:p]
+                vals = bufs.get("k_value", (cap,), np.float64)[:p]
+                kernels.rgb_weights(colour_scan[0], colour_scan[1], xy[:p], terms.target, terms.luma, terms.top,
+                                    terms.ramp, weight, vals)
+                offset, scale, from_weight = 0.0, 1.0, False
+            elif p <= cap:
+                strength, value, offset, scale = seg.score(LitPixels(xy[:p], hw[1]).as_windows(), prep, tighten,
+                                                           all_lit=colour_scan is not None)
                 weight = np.subtract(strength.ravel(), offset, dtype=np.float64)
                 vals = weight if value is None else value.ravel().astype(np.float64)
+                from_weight = value is None
+            if p <= cap:
                 m = kernels.label_moments(xy[:p], plane, float(offset), weight, vals, image, int(state[0]), parent,
                                           out)
-                kernels.blob_columns(out, m, float(offset), float(scale), value is None, cols)
+                kernels.blob_columns(out, m, float(offset), float(scale), from_weight, cols)
         else:
             p, m = kernels.intensity_blobs(plane, t, float(prep.thr), float(seg.fmt.scale), keep_arr, use_keep, xy,
                                            image, int(state[0]), parent, out, cols)
@@ -228,5 +248,33 @@ def _compiled(prep: Prepared, seg: Segmenter, keep: np.ndarray | None, bufs: Buf
     return blobs, cols[7, :m].copy() if want_aspect else np.ones(m), extra
 
 
+def _patterns(bounds: ColourBounds) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """kernels.scan_colour's per-byte patterns of ``bounds`` (a few per detector: one per tightening step)."""
+    key = bounds.lo.tobytes() + bounds.hi.tobytes()
+    pats = _PATTERNS.get(key)
+    if pats is None:
+        if len(_PATTERNS) > 64:
+            _PATTERNS.clear()
+        pats = _PATTERNS[key] = kernels.colour_patterns(bounds.lo, bounds.hi)
+    return pats
+
+
+_PATTERNS: dict[bytes, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
+
+def luma_is_opencvs() -> bool:
+    """Whether kernels.rgb_weights' fixed-point luma equals cv2.COLOR_BGR2GRAY here: checked once per
+    process on 2^16 random pixels and every gray level (if not, the score takes cv2's, a little slower)."""
+    if not _LUMA_CHECK:
+        rng = np.random.default_rng(0x1D)
+        px = np.concatenate([rng.integers(0, 256, (65536, 3)), np.repeat(np.arange(256), 3).reshape(-1, 3)])
+        px = px.astype(np.uint8).reshape(-1, 1, 3)
+        want = cv2.cvtColor(px, cv2.COLOR_BGR2GRAY).ravel().astype(np.int64)
+        mine = (px.reshape(-1, 3).astype(np.int64) @ np.array(LUMA_BGR, dtype=np.int64) + 16384) >> 15
+        _LUMA_CHECK.append(bool(np.array_equal(want, mine)))
+    return _LUMA_CHECK[0]
+
+
+_LUMA_CHECK: list[bool] = []
+_ONE_PX = np.zeros((1, 1), dtype=np.uint8)
 _BLOB_COLUMNS = ("x", "y", "area", "peak", "mean", "roundness", "radius")
 _NO_KEEP = np.ones((1, 1), dtype=bool)

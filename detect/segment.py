@@ -18,7 +18,9 @@ Background subtraction and chroma keying add a foreground mask ANDed into the pl
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Any
 
 import cv2
 import numpy as np
@@ -30,12 +32,63 @@ from cagecap.detect.prescan import Buffers, Windows
 _LUMA = np.array([0.299, 0.587, 0.114])  # R, G, B
 
 
-@dataclass
+@dataclass(frozen=True)
+class ColourBounds:
+    """Per-channel inclusive integer ranges, (C,) uint8 each, of the colour test: a pixel is lit when every
+    channel c has lo[c] <= value <= hi[c] -- exactly the pixels cv2.inRange marks with the float bounds
+    they come from (:func:`exact_bounds`)."""
+
+    lo: np.ndarray
+    hi: np.ndarray
+
+
 class Prepared:
-    plane: np.ndarray             # (H, W) uint8/uint16, marker pixels are plane > thr
-    thr: float
-    colour: np.ndarray | None     # (H, W, C) colour image the score reads (frame order or BGR)
-    hsv: np.ndarray | None = None
+    """A frame made ready for the blob search: ``plane`` (H, W) uint8/uint16, marker pixels are plane > thr;
+    ``colour`` (H, W, C) the colour image the score reads (frame order or BGR); ``hsv``; ``bounds`` for
+    RGB colour segmentation, whose mask plane is then made only if something asks for it (the compiled
+    lit-pixel path tests the colour frame directly and never does)."""
+
+    def __init__(self, plane: np.ndarray | None, thr: float, colour: np.ndarray | None, hsv: np.ndarray | None = None,
+                 bounds: ColourBounds | None = None, make_plane: Callable[[], np.ndarray] | None = None):
+        self._plane, self.thr, self.colour, self.hsv, self.bounds = plane, thr, colour, hsv, bounds
+        self._make_plane = make_plane
+
+    @property
+    def plane(self) -> np.ndarray:
+        if self._plane is None:
+            if self._make_plane is None:
+                raise ConfigError("a prepared frame without its plane")
+            self._plane = self._make_plane()
+        return self._plane
+
+
+# cv2.COLOR_BGR2GRAY on 8-bit pixels in fixed point: (B, G, R) weights of a sum shifted right by 15 bits
+# (found equal to OpenCV 5 on every pixel tried; detect.pixels checks it against cv2 once per process)
+LUMA_BGR = (3735, 19235, 9798)
+
+
+@dataclass(frozen=True)
+class RgbScore:
+    """RGB colour score of a pixel: strength = min((top - max_c |pixel_c - target_c|) * ramp, 1) in float32,
+    value = OpenCV's 8-bit luma ((sum luma_c pixel_c + 2^14) >> 15, :data:`LUMA_BGR`); target and luma (3,)
+    int64 in the colour image's channel order."""
+
+    target: np.ndarray
+    luma: np.ndarray
+    top: np.float32
+    ramp: np.float32
+
+
+def exact_bounds(lo: np.ndarray, hi: np.ndarray) -> ColourBounds:
+    """Float per-channel bounds -> the integer ranges cv2.inRange accepts with them on 8-bit data (found by
+    running it over every value, so the rounding is OpenCV's own); an empty range is lo 255, hi 0."""
+    ramp = np.arange(256, dtype=np.uint8).reshape(256, 1)
+    out_lo, out_hi = np.full(lo.size, 255, np.uint8), np.zeros(lo.size, np.uint8)
+    for c in range(lo.size):
+        ok = np.flatnonzero(cv2.inRange(ramp, float(lo[c]), float(hi[c])))  # type: ignore[call-overload]
+        if ok.size:
+            out_lo[c], out_hi[c] = ok[0], ok[-1]
+    return ColourBounds(out_lo, out_hi)
 
 
 def rgb_to_hue256(rgb: tuple[int, int, int]) -> float:
@@ -49,6 +102,7 @@ class Segmenter:
 
     def __init__(self, cfg: DetectorConfig, fmt: PixelFormat, background: np.ndarray | None,
                  bufs: Buffers | None = None):
+        self._exact_cache: dict[str, Any] = {}
         self.cfg, self.fmt = cfg, fmt
         self.bufs = bufs or Buffers()  # frame-sized outputs reused frame to frame (no page faults)
         self.mode = cfg.segmentation
@@ -119,13 +173,17 @@ class Segmenter:
             if colour is None:  # excluded by __init__'s format check
                 raise ConfigError("detector.segmentation: colour needs a colour frame")
             hsv = None
+            fg = self.foreground(frame, colour)
             if cfg.colour.space == "rgb":
                 lo, hi = self._bounds(self.target, max(cfg.colour.tolerance - tighten, 0.0))
-                plane = cv2.inRange(colour, lo, hi, dst=self.bufs.get("mask", colour.shape[:2], np.uint8))
+                dst = self.bufs.get("mask", colour.shape[:2], np.uint8)
+                if fg is None and self.nch == 3 and colour.dtype == np.uint8:  # the mask only on demand
+                    return Prepared(None, 0.0, colour, None, bounds=self._exact(lo, hi),
+                                    make_plane=lambda: cv2.inRange(colour, lo, hi, dst=dst))
+                plane = cv2.inRange(colour, lo, hi, dst=dst)
             else:
                 hsv = self._hsv(colour)
                 plane = self._hue_mask(hsv, max(self.hue_tol - tighten * 256.0 / 360.0, 0.0))
-            fg = self.foreground(frame, colour)
             if fg is not None:
                 plane = cv2.bitwise_and(plane, fg)
             return Prepared(plane, 0.0, colour, hsv)
@@ -141,6 +199,12 @@ class Segmenter:
         if fg is not None:
             plane = cv2.bitwise_and(plane, plane, mask=fg)
         return Prepared(plane, (cfg.threshold + tighten) * self.fmt.scale, colour)
+
+    def _exact(self, lo: np.ndarray, hi: np.ndarray) -> ColourBounds:
+        key = (lo.tobytes(), hi.tobytes())
+        if self._exact_cache.get("key") != key:  # one tolerance per tightening step: recomputed rarely
+            self._exact_cache.update(key=key, bounds=exact_bounds(lo, hi))
+        return self._exact_cache["bounds"]
 
     def _hsv(self, colour: np.ndarray) -> np.ndarray:
         if self.nch == 4:
@@ -164,16 +228,24 @@ class Segmenter:
         return mask if mask is not None else np.zeros(hsv.shape[:2], np.uint8)
 
     # -- window score ----------------------------------------------------------------------------
-    def score(self, win: Windows, prep: Prepared, tighten: float = 0.0
+    def rgb_score_terms(self, tighten: float) -> RgbScore:
+        """The constants of the RGB colour score (below), for the compiled per-pixel version of it."""
+        tgt = np.clip(np.rint(self.target[:3]), 0, 255).astype(np.int64)  # cv2.absdiff rounds the scalar
+        luma = {"bgr": LUMA_BGR, "rgb": LUMA_BGR[::-1]}.get(self.corder, (0, 0, 0))
+        return RgbScore(tgt, np.array(luma, dtype=np.int64),
+                        np.float32(max(self.cfg.colour.tolerance - tighten, 0.0) + 0.5),
+                        np.float32(1.0 / max(0.25 * self._tol_units(tighten), 1.0)))
+
+    def score(self, win: Windows, prep: Prepared, tighten: float = 0.0, all_lit: bool = False
               ) -> tuple[np.ndarray, np.ndarray | None, float, float]:
         """Windows -> (N, sh, sw) strength, value (8-bit DN; None = strength / scale), offset, scale.
 
         Marker pixels are strength > offset; the centroid weight is strength - offset.  For
         intensity the strength is the plane itself (offset = threshold, no conversion here).
+        ``all_lit``: every pixel of ``win`` is known to be lit (colour: the plane is not read).
         """
-        plane = win.gather(prep.plane)
         if self.mode != "colour":
-            return plane, None, prep.thr, self.fmt.scale
+            return win.gather(prep.plane), None, prep.thr, self.fmt.scale
         if prep.colour is None:
             raise ConfigError("detector.segmentation: colour needs a colour frame")
         n, sh, sw = win.shape
@@ -181,7 +253,7 @@ class Segmenter:
         gray_code = {"rgb": cv2.COLOR_RGB2GRAY, "bgr": cv2.COLOR_BGR2GRAY, "rgba": cv2.COLOR_RGBA2GRAY,
                      "bgra": cv2.COLOR_BGRA2GRAY}[self.corder]
         value = cv2.cvtColor(pix, gray_code).reshape(n, sh, sw)
-        inside = plane > 0
+        inside = None if all_lit else win.gather(prep.plane) > 0
         if self.cfg.colour.space == "rgb":
             tgt = tuple(float(t) for t in self.target) + ((0.0,) if self.nch == 4 else ())
             d = cv2.absdiff(pix, tgt)  # type: ignore[call-overload]  # a scalar per channel
@@ -198,7 +270,8 @@ class Segmenter:
         # sub-pixel edges, while shading inside the marker (top of a ball lighter) does not pull the centre
         ramp = np.float32(1.0 / max(0.25 * self._tol_units(tighten), 1.0))
         strength = np.minimum(strength * ramp, np.float32(1.0))
-        strength[~inside] = -1.0
+        if inside is not None:
+            strength[~inside] = -1.0
         return strength, value, 0.0, 1.0
 
     def _tol_units(self, tighten: float) -> float:

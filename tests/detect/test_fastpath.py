@@ -3,12 +3,16 @@ pixel formats, and the same blobs as the windowed path (prescan.py + measure.py)
 
 from __future__ import annotations
 
+import os
+
+import cv2
 import numpy as np
 import pytest
 from cagecap.detect import Detector, kernels
 from cagecap.detect.measure import measure
 from cagecap.detect.pixels import pixel_blobs
 from cagecap.detect.prescan import prescan, windows
+from cagecap.detect.segment import exact_bounds
 
 W, H = 320, 256
 THRESHOLD = 50.0
@@ -215,3 +219,61 @@ def test_a_long_running_detector_loads_the_kernels_in_the_background(draw, monke
         assert blobs.size == ref.size >= 20
         np.testing.assert_allclose(blobs["x"], ref["x"], atol=1e-9)
         np.testing.assert_allclose(blobs["y"], ref["y"], atol=1e-9)
+
+
+@pytest.mark.parametrize("sparse", [True, False])
+def test_colour_scan_lists_exactly_the_pixels_inrange_marks(sparse):
+    """kernels.scan_colour over the interleaved frame == cv2.inRange + findNonZero with the float bounds
+    (random sizes, so partial runs; random target and tolerance, fractional too; with and without a keep mask)."""
+    if not kernels.load():
+        pytest.skip("numba is not available")
+    rng = np.random.default_rng(int.from_bytes(os.urandom(4), "little"))
+    for _ in range(12):
+        h, w = int(rng.integers(1, 40)), int(rng.integers(1, 400))
+        target, tol = rng.uniform(0, 255, 3), float(rng.choice([0.0, rng.uniform(0, 90), 12.5]))
+        lo, hi = np.clip(target - tol, 0, 255), np.clip(target + tol, 0, 255)
+        if sparse:  # far from the target everywhere except a few pixels near it (most runs skipped)
+            frame = np.where(target < 128, 255, 0).astype(np.uint8)[None, None, :].repeat(h, 0).repeat(w, 1)
+            k = int(rng.integers(0, 6))
+            frame[rng.integers(0, h, k), rng.integers(0, w, k)] = np.clip(target + rng.uniform(-tol, tol, 3), 0, 255)
+        else:
+            frame = rng.integers(0, 256, (h, w, 3), dtype=np.uint8)
+        keep = rng.random((h, w)) > 0.3
+        bounds = exact_bounds(lo, hi)
+        xy = np.zeros((h * w + 1, 2), dtype=np.int32)
+        for use_keep in (False, True):
+            n = kernels.scan_colour(frame.reshape(-1), w, *kernels.colour_patterns(bounds.lo, bounds.hi), keep,
+                                    use_keep, xy)
+            want = cv2.inRange(frame, lo, hi) > 0
+            if use_keep:
+                want &= keep
+            ys, xs = np.nonzero(want)
+            assert n == xs.size and np.array_equal(xy[:n], np.column_stack([xs, ys])), (h, w, target, tol)
+
+
+@pytest.mark.parametrize("fmt", ["BGR8", "RGB8"])
+def test_compiled_colour_score_is_the_segmenters(fmt):
+    """kernels.rgb_weights (weight and luma of each lit pixel) == Segmenter.score, value for value, on random
+    pixels, targets and tolerances (and the fixed-point luma == cv2's on this machine)."""
+    if not kernels.load():
+        pytest.skip("numba is not available")
+    from cagecap.detect.pixels import LitPixels, luma_is_opencvs
+
+    assert luma_is_opencvs()
+    rng = np.random.default_rng(int.from_bytes(os.urandom(4), "little"))
+    for _ in range(6):
+        target = [int(v) for v in rng.integers(0, 256, 3)]
+        tol, tighten = float(rng.uniform(5, 90)), float(rng.choice([0.0, 10.0]))
+        det = Detector({"segmentation": "colour", "colour": {"target": target, "tolerance": tol}},
+                       resolution=(64, 48), pixel_format=fmt)
+        seg = det._plan.seg
+        frame = rng.integers(0, 256, (48, 64, 3), dtype=np.uint8)
+        prep = seg.prepare(frame, tighten)
+        xy = np.column_stack([rng.integers(0, 64, 500), rng.integers(0, 48, 500)]).astype(np.int32)
+        terms = seg.rgb_score_terms(tighten)
+        weight, value = np.zeros(500), np.zeros(500)
+        kernels.rgb_weights(frame.reshape(-1), 64, xy, terms.target, terms.luma, terms.top, terms.ramp, weight, value)
+        strength, want_value, offset, _ = seg.score(LitPixels(xy, 64).as_windows(), prep, tighten, all_lit=True)
+        assert offset == 0.0
+        np.testing.assert_array_equal(weight, strength.ravel().astype(np.float64))
+        np.testing.assert_array_equal(value, want_value.ravel())
