@@ -102,13 +102,13 @@ class RigidGroups:
             setattr(self, name, a)
 
     def select(self, keep: np.ndarray) -> np.ndarray:
-        """Keep the tracks ``keep`` (T,) bool -> (K,) bool: the kept ones that lost a cluster neighbour
-        (a track within ``_CLUSTER_MM`` seen together a few frames) with this."""
+        """Keep the tracks ``keep`` (T,) bool -> (K,) int: per kept one, the cluster neighbours (tracks
+        within ``_CLUSTER_MM`` seen together a few frames) it loses with this."""
         gone = np.flatnonzero(~keep)
         kept = np.flatnonzero(keep)
         with np.errstate(invalid="ignore", divide="ignore"):
             mean = self.s1[np.ix_(kept, gone)] / self.n[np.ix_(kept, gone)]
-        orphaned: np.ndarray = np.asarray(((self.n[np.ix_(kept, gone)] >= 3) & (mean <= _CLUSTER_MM)).any(axis=1))
+        orphaned: np.ndarray = ((self.n[np.ix_(kept, gone)] >= 3) & (mean <= _CLUSTER_MM)).sum(axis=1)
         self.n, self.s1, self.s2 = (a[np.ix_(keep, keep)] for a in (self.n, self.s1, self.s2))
         return orphaned
 

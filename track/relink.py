@@ -94,7 +94,14 @@ def gap_link_ok(trk: Tracker, rows: np.ndarray, P: np.ndarray, X: np.ndarray, li
     """(L,) tracks back from a gap, (L, 3) their points mm -> (L,) bool the link stands
     (:meth:`~cagecap.track.identity.RigidGroups.gap_link_ok`)."""
     lost = np.union1d(np.flatnonzero(~linked & trk.confirmed & (trk.missing >= 1)), rows)
-    return trk.groups.gap_link_ok(trk.cfg, rows, lost, P, X, linked, trk.orphan[rows], trk.missing)
+    # a cluster neighbour that ended may be back as a new id: once as many new ids are in the track's
+    # group as neighbours ended, none is missing any more
+    orphan = trk.orphan[rows] > 0
+    if orphan.any():
+        cfg = trk.cfg
+        part, _ = trk.groups.partners(rows[orphan], trk.born > 0, cfg.rigid_min_frames, cfg.rigid_std_mm)
+        orphan[orphan] = part.sum(axis=1) < trk.orphan[rows[orphan]]
+    return trk.groups.gap_link_ok(trk.cfg, rows, lost, P, X, linked, orphan, trk.missing)
 
 def rigid_ok(trk: Tracker, rows: np.ndarray, P: np.ndarray, X: np.ndarray, linked: np.ndarray) -> np.ndarray:
     """(L,) track rows, (L, 3) their candidate points mm -> (L,) bool: the rigid group (measured

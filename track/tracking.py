@@ -46,7 +46,9 @@ from cagecap.track.reconstruct import refine_with_normal
 from cagecap.track.triangulate import prior_from_normal, prior_step
 
 _FAST_RELINK_FRAMES = 2  # tracks missing longer than this are re-found in 3D only
-_CHECK_JUMP_MM = 4.0    # a fast-path link this far off its prediction is checked against the rigid group
+_CHECK_JUMP_MM = 4.0    # a fast-path link this far off its prediction is checked against the rigid group ...
+_CHECK_JUMP_SHARE = 2.0  # ... and this many times off the track's usual prediction error
+_GROUP_SAMPLE_HZ = 30.0  # rigid group statistics sampled this often
 
 
 @dataclass(frozen=True)
@@ -89,9 +91,12 @@ class Tracker:
         self.lag = DecisionLag(cfg.decision_lag_frames)
         self.groups = RigidGroups()
         self.relink_frames = max(cfg.max_gap_frames, int(round(cfg.relink_window_s * fps)))
+        # the rigid groups are sampled about 30 times a second (weighted by the frames a sample stands for)
+        self.sample_every = max(1, int(round(fps / _GROUP_SAMPLE_HZ)))
+        self.last_birth = 0                     # frame of the last birth after the start
         self.last_X = np.zeros((0, 3))          # (T, 3) mm at the last measurement
         self.need = np.zeros(0, np.int64)       # measured frames a track needs to be published
-        self.orphan = np.zeros(0, bool)         # a marker of its cluster ended: it may come back as another id
+        self.orphan = np.zeros(0, np.int64)     # markers of its cluster that ended: they may come back as other ids
         self.relinks: Counter[int] = Counter()  # id -> times found again after a gap
         self.glitches: Counter[int] = Counter()  # id -> one-frame spikes stepped over
         self.refused = 0                        # re-links refused as ambiguous (a new id instead)
@@ -105,6 +110,7 @@ class Tracker:
         self.vel = np.zeros((0, 3))           # (T, 3) mm/frame at the last measurement
         self.vel_ok = np.zeros(0, bool)       # vel was measured (not a just-born track)
         self.missing = np.zeros(0, np.int64)  # frames since the last measurement
+        self.err = np.zeros(0)                # mm the track's usual distance from its prediction (running mean)
         self.age = np.zeros(0, np.int64)      # measured frames
         self.confirmed = np.zeros(0, bool)
         self.frames = 0
@@ -181,7 +187,8 @@ class Tracker:
         linked &= (support >= 3) | (cfg.two_camera & (own | (self.missing > 0)))
         # found again after a gap, or off its prediction: its rigid group must agree
         # (two-view points: their depth is too loose for the group, they are held near the prediction)
-        back = np.flatnonzero(linked & (support >= 3) & ((self.missing > 0) | ~(jump <= _CHECK_JUMP_MM)))
+        check = np.maximum(_CHECK_JUMP_MM, _CHECK_JUMP_SHARE * self.err)  # (a fast limb is predicted less well)
+        back = np.flatnonzero(linked & (support >= 3) & ((self.missing > 0) | ~(jump <= check)))
         if back.size:
             ref = linked & (self.missing == 0)
             gap = self.missing[back] > 0
@@ -246,7 +253,9 @@ class Tracker:
         # 4: what is still missing is predicted (or ends); new points start tracks.  The rigid groups
         # learn from points of >= 3 views on the track's own prediction only (not a spike, not a
         # loose two-view depth)
-        clean = linked & own & ((obs >= 0).sum(axis=0) >= 3) & (np.linalg.norm(X - pred, axis=1) <= 2 * _CHECK_JUMP_MM)
+        jump = np.linalg.norm(X - pred, axis=1)
+        clean = linked & own & ((obs >= 0).sum(axis=0) >= 3) & (jump <= 2 * _CHECK_JUMP_MM)
+        self.err = np.where(clean, 0.9 * self.err + 0.1 * np.where(clean, jump, 0.0), self.err)
         self._update(X, obs, res, linked, fb, clean)
         return self._births_and_output(new, taken, fb, pred[lost])
 
@@ -316,9 +325,11 @@ class Tracker:
         self.age = self.age + linked
         self.confirmed = self.confirmed | (self.age >= self.need)
         self._res, self._obs, self._linked = res, obs, linked
-        if self.frames % 2 == 0:  # every other frame: enough to learn a group, half the cost
-            self.groups.update(X, clean & self.confirmed, 2.0, cfg.rigid_min_frames, cfg.rigid_tolerance_mm)
-            relink.identify_fragments(self, linked)
+        if self.frames % self.sample_every == 0:
+            self.groups.update(X, clean & self.confirmed, float(self.sample_every), cfg.rigid_min_frames,
+                               cfg.rigid_tolerance_mm)
+            if self.frames - self.last_birth <= 2 * self.relink_frames:
+                relink.identify_fragments(self, linked)
         keep = (self.missing <= cfg.max_gap_frames) & (self.confirmed | ~gap)
         # (kept a little past the re-link window: a marker back as a new id is told by its group later)
         wait = np.flatnonzero(~keep & self.confirmed & (self.missing <= self.relink_frames + 2 * cfg.rigid_min_frames))
@@ -328,10 +339,10 @@ class Tracker:
             self._select(keep)
 
     def _select(self, keep: np.ndarray) -> None:
-        self.orphan = self.orphan[keep] | self.groups.select(keep)
+        self.orphan = self.orphan[keep] + self.groups.select(keep)
         self.last_X, self.need, self.born = self.last_X[keep], self.need[keep], self.born[keep]
         self.ids, self.hist, self.hist2 = self.ids[keep], self.hist[keep], self.hist2[keep]
-        self.vel, self.missing, self.age = self.vel[keep], self.missing[keep], self.age[keep]
+        self.vel, self.missing, self.age, self.err = self.vel[keep], self.missing[keep], self.age[keep], self.err[keep]
         self.vel_ok = self.vel_ok[keep]
         self.confirmed = self.confirmed[keep]
         self._res, self._obs, self._linked = self._res[keep], self._obs[:, keep], self._linked[keep]
@@ -352,7 +363,7 @@ class Tracker:
                 held = nearest(Xb, lost_pred)[0] <= cfg.glitch_mm
                 need[held] = np.maximum(need[held], 2)
             self.need = np.concatenate([self.need, need])
-            self.orphan = np.concatenate([self.orphan, np.zeros(n, bool)])
+            self.orphan = np.concatenate([self.orphan, np.zeros(n, np.int64)])
             self.last_X = np.concatenate([self.last_X, Xb])
             self.born = np.concatenate([self.born, np.full(n, self.frames, np.int64)])
             self.groups.grow(n)
@@ -369,6 +380,8 @@ class Tracker:
             self.vel = np.concatenate([self.vel, np.zeros((n, 3))])
             self.vel_ok = np.concatenate([self.vel_ok, np.zeros(n, bool)])
             self.missing = np.concatenate([self.missing, np.zeros(n, np.int64)])
+            self.err = np.concatenate([self.err, np.zeros(n)])
+            self.last_birth = self.frames if self.frames else self.last_birth
             self.age = np.concatenate([self.age, np.ones(n, np.int64)])
             conf = need <= 1
             self.confirmed = np.concatenate([self.confirmed, conf])
