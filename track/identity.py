@@ -191,6 +191,31 @@ class RigidGroups:
         out[has] = np.sqrt(np.where(w, e * e, 0.0).sum(axis=2) / w.sum(axis=2))
         return out
 
+    def holds(self, cfg: TrackerConfig, rows: np.ndarray, X: np.ndarray, linked: np.ndarray,
+              which: np.ndarray | None = None) -> np.ndarray:
+        """(L,) track rows, this frame's (T, 3) positions mm and (T,) measured -> (L,) bool: each
+        track's rigid partners keep their learned distances among themselves now (RMS over the
+        partner pairs that are partners too, <= ``cfg.rigid_tolerance_mm``; fewer than two: True).
+
+        Partners are learned from every frame so far: markers across a joint that has not moved yet
+        look rigid, and once it moves (the next exercise of a range of motion) their group deforms.
+        A group that does not hold itself cannot judge a candidate point.  ``which`` (L,) bool: only
+        those rows are looked at (the others: True)."""
+        part, _ = self.partners(rows, linked, cfg.rigid_min_frames, cfg.rigid_std_mm)
+        out = np.ones(rows.size, bool)
+        for i in np.flatnonzero(which if which is not None else out).tolist():
+            p = np.flatnonzero(part[i])
+            if p.size < 2:
+                continue
+            pp, mean = self.partners(p, linked, cfg.rigid_min_frames, cfg.rigid_std_mm)
+            sub = np.triu(pp[:, p], 1)
+            if not sub.any():
+                continue
+            d = np.linalg.norm(X[p][:, None, :] - X[p][None, :, :], axis=2)
+            e = (d - mean[:, p])[sub]
+            out[i] = float(np.sqrt(np.mean(e * e))) <= cfg.rigid_tolerance_mm
+        return out
+
     def gap_link_ok(self, cfg: TrackerConfig, rows: np.ndarray, lost: np.ndarray, P: np.ndarray, X: np.ndarray,
                     linked: np.ndarray, orphan: np.ndarray, missing: np.ndarray) -> np.ndarray:
         """(L,) tracks back from a gap, (L, 3) their points mm, (A,) the lost tracks (``rows`` among them)

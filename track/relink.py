@@ -113,7 +113,9 @@ def rigid_ok(trk: Tracker, rows: np.ndarray, P: np.ndarray, X: np.ndarray, linke
         return np.ones(0, bool)
     g = trk.groups
     r = g.own_residual(rows, P, X, linked, cfg.rigid_min_frames, cfg.rigid_std_mm)
-    ok = ~(r > cfg.rigid_tolerance_mm)
+    off = r > cfg.rigid_tolerance_mm
+    # a group that deforms among itself (a joint between its members that starts to move) cannot judge
+    ok = ~off | ~g.holds(cfg, rows, X, linked, off)
     judged = np.flatnonzero(ok & np.isfinite(r))
     if judged.size:
         mates, _ = g.partners(rows[judged], ~linked, cfg.rigid_min_frames, cfg.rigid_std_mm)
