@@ -13,7 +13,14 @@ With ``--curve N`` the same take runs N times plain and N times over CURVE (core
 tracker's sockets CURVE servers with their ZAP handler, each sender a CURVE client with a worker
 key), interleaved so that the shared machine's load hits both alike; printed: medians and ratios.
 
-Run: python bench/e2e_latency.py [--frames 1000] [--curve 3]
+With ``--ab VARIANT --rounds N`` the take runs N times as before and N times with one change,
+interleaved, and prints medians and ratios: ``ipc`` (the blob and frame sockets over ipc://, as for
+workers on the tracker's host, against tcp:// loopback), ``kernels`` (the tracker step's compiled
+kernels, track.kernels, against the numpy path alone: the code before them).  The tracker process
+loads the kernels before it reports ready (as a live tracker has them about a second after its
+start), unless the variant runs without them.
+
+Run: python bench/e2e_latency.py [--frames 1000] [--curve 3] [--ab ipc|kernels --rounds 3]
 """
 
 from __future__ import annotations
@@ -93,6 +100,9 @@ def main() -> int:
     ap.add_argument("--warmup", type=int, default=100)
     ap.add_argument("--curve", type=int, default=0, metavar="N",
                     help="compare plain and CURVE: N interleaved runs of each")
+    ap.add_argument("--ab", choices=("ipc", "kernels"), default=None,
+                    help="compare the code as it is with one variant (ipc: ipc:// sockets; kernels: without them)")
+    ap.add_argument("--rounds", type=int, default=3, help="interleaved rounds of each side with --ab")
     ap.add_argument("--fps", type=float, default=None,
                     help="send rate (default: the rig's 100 Hz; lower it when the machine is too loaded to keep up)")
     args = ap.parse_args()
@@ -110,6 +120,8 @@ def main() -> int:
         per = [take.blobs(c, int(f), noise_px=0.1) for f in take.frames]
         files[cam] = str(tmp / f"{cam}.npz")
         np.savez(files[cam], counts=np.array([b.size for b in per]), blobs=np.concatenate(per))
+    if args.ab:
+        return _ab(args, rig_path, take, files, tmp, floor_ms)
     if not args.curve:
         res = run_once(args, rig_path, take, files, tmp / "out", None)
         _print(res, args, floor_ms)
@@ -136,16 +148,54 @@ def main() -> int:
     return 0
 
 
-def _tracker(spec: object, ready: object) -> None:
+def _ab(args: argparse.Namespace, rig_path: str, take: object, files: dict[str, str], tmp: Path,
+        floor_ms: float) -> int:
+    """``--ab``: the code as it is ("base") and one variant, interleaved rounds; medians and ratios."""
+    variant = {"ipc": {"transport": "ipc"}, "kernels": {"kernels": False}}[args.ab]
+    names = {"ipc": ("tcp://127.0.0.1", "ipc://"), "kernels": ("compiled kernels", "numpy path (before)")}[args.ab]
+    runs: dict[str, list[dict]] = {"base": [], "variant": []}
+    for r in range(args.rounds):
+        for side in ("base", "variant") if r % 2 == 0 else ("variant", "base"):
+            res = run_once(args, rig_path, take, files, tmp / f"out-{side}-{r}", None,
+                           **(variant if side == "variant" else {}))
+            runs[side].append(res)
+            e2e = res["e2e"]
+            name = names[side == "variant"]
+            cpu = res["report"].get("timings_ms", {}).get("reconstruct_track_cpu", {}).get("p50", float("nan"))
+            print(f"  round {r + 1} {name}: {res['published']} frames published, frame at last worker -> published "
+                  f"p50 {np.percentile(e2e, 50):.2f} ms, p99 {np.percentile(e2e, 99):.2f} ms; tracker CPU p50 "
+                  f"{cpu:.2f} ms", flush=True)
+    med = {k: {q: float(np.median([np.percentile(x["e2e"], q) for x in v])) for q in (50, 99)} for k, v in runs.items()}
+    after = _dlt_floor_ms()
+    print(f"{args.rounds} interleaved rounds of {args.frames} frames each (medians over rounds; load average "
+          f"{os.getloadavg()[0]:.1f} on {os.cpu_count()} cores, the machine shared; DLT floor {floor_ms:.3f} ms "
+          f"before, {after:.3f} ms after; the bars hold in a run whose floor is <= 0.12 ms):")
+    for side, name in zip(("base", "variant"), names):
+        m = med[side]
+        print(f"  {name}: frame at the last worker -> published p50 {m[50]:.2f} ms, p99 {m[99]:.2f} ms "
+              f"(bars p50 <= 1.0 ms, p99 <= 2.5 ms)")
+    b, v = med["base"], med["variant"]
+    print(f"  ratio {names[1]} / {names[0]}: p50 x{v[50] / b[50]:.3f}, p99 x{v[99] / b[99]:.3f}")
+    return 0
+
+
+def _tracker(spec: object, ready: object, kernels: bool = True) -> None:
+    if kernels:  # as a live tracker has them once its background load is done
+        from cagecap.track import kernels as k
+
+        k.load()
+    else:
+        os.environ["CAGECAP_TRACK_KERNELS"] = "0"
     from cagecap.track.service import run_tracker
 
     run_tracker(spec, on_ready=lambda svc: ready.set())  # type: ignore[arg-type, attr-defined]
 
 
 def run_once(args: argparse.Namespace, rig_path: str, take: object, files: dict[str, str], out: Path,
-             keys: str | None) -> dict:
+             keys: str | None, transport: str = "tcp", kernels: bool = True) -> dict:
     """One run of the take through a fresh tracker process; with ``keys`` (a server key folder with a
-    worker ``bench``) every socket speaks CURVE."""
+    worker ``bench``) every socket speaks CURVE; ``transport`` "ipc": ipc:// sockets in ``out``'s folder;
+    ``kernels`` False: the tracker without its compiled kernels."""
     from cagecap.core import curve, wire
     from cagecap.core.rig import load_rig
     from cagecap.track.service import TrackerSpec
@@ -153,12 +203,15 @@ def run_once(args: argparse.Namespace, rig_path: str, take: object, files: dict[
     cams = list(files)
     fps = float(args.fps or load_rig(rig_path).fps)
     first = int(take.frames[0])  # type: ignore[attr-defined]
-    blobs_ep, frames_ep = f"tcp://127.0.0.1:{_port()}", f"tcp://127.0.0.1:{_port()}"
+    if transport == "ipc":
+        blobs_ep, frames_ep = f"ipc://{out.parent}/{out.name}-blobs.ipc", f"ipc://{out.parent}/{out.name}-frames.ipc"
+    else:
+        blobs_ep, frames_ep = f"tcp://127.0.0.1:{_port()}", f"tcp://127.0.0.1:{_port()}"
     spawn = mp.get_context("spawn")
     spec = TrackerSpec(rig_path=rig_path, blobs_endpoint=blobs_ep, frames_endpoint=frames_ep,
                        out=str(out), seconds=args.frames / fps + 30, idle_exit_s=1.5, keys=keys)
     ready = spawn.Event()
-    tracker = spawn.Process(target=_tracker, args=(spec, ready), name="tracker")
+    tracker = spawn.Process(target=_tracker, args=(spec, ready, kernels), name="tracker")
     tracker.start()
     ctx = zmq.Context()
     sub = ctx.socket(zmq.SUB)

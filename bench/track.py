@@ -1,7 +1,12 @@
-"""Reconstruction + tracking speed per frame on one core (bars: 8 cams x 40 markers <= 1 ms,
-16 cams x 100 markers <= 5 ms), with a batched multi-view DLT of the same points as the floor.
+"""Reconstruction + tracking speed per frame on one core (bars: 8 cams x 40 markers with undistortion
+<= 3x the DLT floor, 16 cams x 100 markers with undistortion <= 1.5 ms), with a batched multi-view
+DLT of the same points as the floor.
 
 Run: python bench/track.py [--frames N] [--anipose-python PATH]
+
+Each case runs twice in the same run: with the compiled kernels (track.kernels, loaded before
+timing, as the live tracker has them once its background load is done) and with the numpy path
+alone (the code before the kernels), each with its own floor; both must give the same frames.
 Prints per-frame CPU time (thread_time: what this process spent, the fair figure on a shared
 machine) and wall time, median / p99 / mean, for the tracker step alone and with the
 undistortion of the raw blobs (FrameBlobs.from_px, which the live pipeline runs first), and
@@ -38,6 +43,7 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 import numpy as np  # noqa: E402
 from cagecap.core.cameras import CameraSet  # noqa: E402
 from cagecap.synth.evaluation import TakeArrays, score_tracking, take_arrays  # noqa: E402
+from cagecap.track import kernels  # noqa: E402
 from cagecap.track.config import TrackerConfig  # noqa: E402
 from cagecap.track.frame_blobs import FrameBlobs  # noqa: E402
 from cagecap.track.tracking import Tracker  # noqa: E402
@@ -60,8 +66,19 @@ def _take(n_cams: int, n_markers: int | None, n_frames: int, seed: int = 1) -> T
     return take_arrays(st, noise_px=0.1)
 
 
-def bench(n_cams: int, n_markers: int, n_frames: int, warm: int = 20, actor: bool = False) -> dict:
+def bench(n_cams: int, n_markers: int, n_frames: int, warm: int = 20, actor: bool = False,
+          compiled: bool = True) -> dict:
     take = _take(n_cams, None if actor else n_markers, n_frames + warm, seed=0 if actor else 1)
+    loaded = kernels.ready
+    if not compiled:
+        kernels.ready = lambda: False  # the numpy path alone
+    try:
+        return _bench(take, n_frames, warm)
+    finally:
+        kernels.ready = loaded
+
+
+def _bench(take: TakeArrays, n_frames: int, warm: int) -> dict:
     cfg = TrackerConfig()
     cams = CameraSet.from_models(take.cams, take.volume, cfg.volume_margin_mm)
     tr = Tracker(cams, cfg)
@@ -92,7 +109,7 @@ def bench(n_cams: int, n_markers: int, n_frames: int, warm: int = 20, actor: boo
     return {"cams": cams.n, "markers": take.X.shape[1], "wall_p50": ms(wall, 50), "wall_p99": ms(wall, 99),
             "cpu_p50": ms(cpu, 50), "cpu_p99": ms(cpu, 99), "cpu_mean": 1e3 * float(np.mean(cpu)),
             "undistort_p50": ms(cpu_norm, 50), "total_p50": ms(both, 50), "total_mean": 1e3 * float(both.mean()),
-            "dlt_floor": ms(ts, 50), "recall": score.recall, "rms_mm": score.rms_mm}
+            "dlt_floor": ms(ts, 50), "recall": score.recall, "rms_mm": score.rms_mm, "out": out}
 
 
 def anipose_baseline(python: str, n_frames: int = 100) -> dict:
@@ -123,22 +140,42 @@ def main() -> int:
                     help="python of a venv with aniposelib: time its triangulation as the baseline")
     args = ap.parse_args()
     print(f"load average: {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores (figures measured under this load)")
+    t0 = time.perf_counter()
+    have = kernels.load()
+    print(f"compiled kernels: {'loaded' if have else 'UNAVAILABLE (numpy path only)'} in "
+          f"{time.perf_counter() - t0:.2f} s (the live tracker loads them in the background)")
     step_840 = float("nan")
-    for cams, markers, bar, actor in ((8, 40, 1.0, False), (16, 100, 5.0, False), (8, 59, None, True)):
-        r = bench(cams, markers, args.frames, actor=actor)
+    # bars: 8 x 40 with undistortion <= 3x the floor; 16 x 100 with undistortion <= 1.5 ms
+    for cams, markers, bar, actor in ((8, 40, "3x", False), (16, 100, "1.5ms", False), (8, 59, None, True)):
         what = "walking actor, all markers" if actor else "walking actor"
-        verdict = "" if bar is None else f" (bar {bar} ms: {'met' if r['cpu_p50'] <= bar else 'NOT met'} on CPU p50)"
-        if bar is not None and r["markers"] < markers:
-            verdict += f" [bar set for {markers} markers; the synthetic actor wears {r['markers']}]"
-        print(f"{r['cams']:2d} cams x {r['markers']:3d} markers ({what}), tracker step per frame: CPU p50 "
-              f"{r['cpu_p50']:.3f} ms, p99 {r['cpu_p99']:.3f} ms, mean {r['cpu_mean']:.3f} ms; wall p50 "
-              f"{r['wall_p50']:.3f} ms, p99 {r['wall_p99']:.3f} ms{verdict}")
-        print(f"    with undistortion ({r['undistort_p50']:.3f} ms): CPU p50 {r['total_p50']:.3f} ms, "
-              f"mean {r['total_mean']:.3f} ms; batched DLT floor {r['dlt_floor']:.3f} ms "
-              f"(step / floor {r['cpu_p50'] / r['dlt_floor']:.1f}x); "
-              f"recall {100 * r['recall']:.2f} %, RMS {r['rms_mm']:.3f} mm")
-        if cams == 8 and not actor:
-            step_840 = r["total_p50"]
+        runs = {}
+        for compiled in ((False, True) if have else (False,)):
+            r = runs[compiled] = bench(cams, markers, args.frames, actor=actor, compiled=compiled)
+            ratio = r["total_p50"] / r["dlt_floor"]
+            verdict = ""
+            if bar == "3x":
+                verdict = f" (bar <= 3x the floor: {'met' if ratio <= 3.0 else 'NOT met'})"
+            elif bar == "1.5ms":
+                verdict = f" (bar <= 1.5 ms: {'met' if r['total_p50'] <= 1.5 else 'NOT met'})"
+                if r["markers"] < markers:
+                    verdict += f" [bar set for {markers} markers; the synthetic actor wears {r['markers']}]"
+            print(f"{r['cams']:2d} cams x {r['markers']:3d} markers ({what}), "
+                  f"{'compiled kernels' if compiled else 'numpy path (before)'}: tracker step CPU p50 "
+                  f"{r['cpu_p50']:.3f} ms, p99 {r['cpu_p99']:.3f} ms, mean {r['cpu_mean']:.3f} ms; wall p50 "
+                  f"{r['wall_p50']:.3f} ms, p99 {r['wall_p99']:.3f} ms")
+            print(f"    with undistortion ({r['undistort_p50']:.3f} ms): CPU p50 {r['total_p50']:.3f} ms, "
+                  f"mean {r['total_mean']:.3f} ms; batched DLT floor {r['dlt_floor']:.3f} ms "
+                  f"(with undistortion / floor {ratio:.1f}x){verdict}; "
+                  f"recall {100 * r['recall']:.2f} %, RMS {r['rms_mm']:.3f} mm")
+            if cams == 8 and not actor:
+                step_840 = r["total_p50"]
+        if len(runs) == 2:
+            a, b = runs[False], runs[True]
+            same = all(np.array_equal(x[0], y[0]) and np.allclose(x[1], y[1], atol=1e-6)
+                       for x, y in zip(a["out"], b["out"]))
+            print(f"    compiled / numpy path: {b['total_p50'] / a['total_p50']:.2f} (CPU p50 with undistortion; "
+                  f"ratios to their floors {b['total_p50'] / b['dlt_floor']:.1f}x vs "
+                  f"{a['total_p50'] / a['dlt_floor']:.1f}x); same frames: {'yes' if same else 'NO'}")
     if args.anipose_python:
         a = anipose_baseline(args.anipose_python)
         print(f"aniposelib CameraGroup.triangulate, the 8 x 40 take's true points (known correspondences, "

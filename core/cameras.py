@@ -17,7 +17,7 @@ from functools import cached_property
 import numpy as np
 from cagecap.core.geometry import CameraModel, fundamental_matrix, undistort_normalised, undistort_radial
 
-_NORMALISE_EPS = 1e-12  # undistortion of blobs converged (normalised units: 1e-9 px at f = 1000 px)
+NORMALISE_EPS = 1e-12  # undistortion of blobs converged (normalised units: 1e-9 px at f = 1000 px)
 
 
 def finite_rows(a: np.ndarray) -> np.ndarray:
@@ -109,7 +109,7 @@ class CameraSet:
             if radial:
                 # radial only: the factor iteration (to 1e-12, 1e-9 px: far below the blobs' noise)
                 cubic = 4 in used
-                x0, y0 = undistort_radial(x0, y0, coef[0], coef[1], coef[4] if cubic else None, _NORMALISE_EPS)
+                x0, y0 = undistort_radial(x0, y0, coef[0], coef[1], coef[4] if cubic else None, NORMALISE_EPS)
             else:
                 x0, y0 = undistort_normalised(x0, y0, tuple(coef))
         return np.stack([x0, y0], axis=1)

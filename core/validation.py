@@ -147,11 +147,16 @@ def read_text(path: str | Path, error: type[Exception] = ConfigError) -> str:
                     "is it the right file?") from exc
 
 
+# libyaml's parser (the same safe loader, in C) where PyYAML was built with it: a rig parses in about
+# 20 ms instead of 135 (a replay reads its rig once per worker)
+_YAML_LOADER = getattr(yaml, "CSafeLoader", yaml.SafeLoader)
+
+
 def read_yaml(path: str | Path, what: str = "file") -> Any:
     """Parse a YAML file; ConfigError naming the file (and the line of a syntax error) otherwise."""
     path = Path(path)
     try:
-        return yaml.safe_load(read_text(path))
+        return yaml.load(read_text(path), Loader=_YAML_LOADER)
     except yaml.YAMLError as exc:
         mark = getattr(exc, "problem_mark", None)
         where = f" at line {mark.line + 1}, column {mark.column + 1}" if mark else ""

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 from cagecap.core.cameras import CameraSet
-from cagecap.track import ptv
+from cagecap.track import kernels, ptv
 from cagecap.track.config import TrackerConfig
 from cagecap.track.correspondence import DENSE_MAX, nearest
 from cagecap.track.frame_blobs import FrameBlobs
@@ -25,6 +25,8 @@ def fast_regions(cams: CameraSet, cfg: TrackerConfig, pred: np.ndarray, own: np.
     """(T, 3) predictions, (T,) own motion known, (T, C, 3, 2) the tracks' 2D windows px, (T,) frames
     missing -> (C, T, 2) undistorted px where each track's blob is looked for in each camera (NaN:
     not looked for), (T,) search radii px."""
+    if kernels.ready():  # the same, in one compiled call
+        return kernels.fast_regions(cams, cfg, pred, own, hist2, missing)
     C, T = cams.n, pred.shape[0]
     proj, z = project_px(cams, pred)  # (C, T, 2) undistorted px
     # the track's own 2D window wins where it has two measured frames in that camera
@@ -43,6 +45,8 @@ def fast_path(fb: FrameBlobs, q: np.ndarray, radius: np.ndarray) -> np.ndarray:
     C, T = q.shape[:2]
     if fb.n == 0:
         return np.full((C, T), -1, np.int64)
+    if kernels.ready():  # the same assignment, in one compiled call
+        return kernels.fast_match(q, radius, fb.up_flat, fb.offs, fb.n, ptv.MAX_CANDIDATES)
     offs = fb.offs
     pad = fb.pad_up
     N = pad.shape[1]

@@ -13,7 +13,8 @@ from dataclasses import dataclass
 from functools import cached_property
 
 import numpy as np
-from cagecap.core.cameras import CameraSet
+from cagecap.core.cameras import NORMALISE_EPS, CameraSet
+from cagecap.track import kernels
 
 
 @dataclass(frozen=True)
@@ -68,6 +69,10 @@ class FrameBlobs:
         n = flat.shape[0]
         offs = np.zeros(len(sizes) + 1, np.int64)
         np.cumsum(sizes, out=offs[1:])
+        if kernels.ready() and len(sizes) == cams.n:  # one compiled pass (the same numbers)
+            k = kernels.frame_px(cams, flat, offs, NORMALISE_EPS)
+            if k is not None:
+                return cls(k[0], k[1], offs, k[2], k[3])
         xf = np.empty((n + 1, 2))
         if n:
             xf[:n] = cams.normalise_flat(flat, np.repeat(np.arange(len(sizes)), sizes))

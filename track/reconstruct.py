@@ -15,6 +15,7 @@ from dataclasses import dataclass
 
 import numpy as np
 from cagecap.core.cameras import CameraSet
+from cagecap.track import kernels
 from cagecap.track.config import TrackerConfig
 from cagecap.track.frame_blobs import FrameBlobs, gather
 from cagecap.track.triangulate import (
@@ -199,7 +200,11 @@ def refine_settled(cams: CameraSet, cfg: TrackerConfig, xn: list[np.ndarray] | F
 
     Up to two rounds: test every point's worst view (:func:`_outliers`), drop it where it fails and
     re-screen those points only.  Points still bad after the second round are not settled.  The
-    final pass then applies the configured methods where they differ from the screening fit."""
+    final pass then applies the configured methods where they differ from the screening fit.
+    With the default methods and the compiled kernels loaded, one compiled call does all of it
+    point by point (the rounds treat each point on its own)."""
+    if kernels.ready() and isinstance(xn, FrameBlobs) and final_is_screen(cfg) and cfg.lm_iterations == 1:
+        return Refinement(*kernels.refine_points(cams, cfg, xn.xn_flat, xn.offs, obs))
     obs = obs.copy()
     M = obs.shape[1]
     settled = np.ones(M, bool)

@@ -34,6 +34,7 @@ from cagecap.core.cameras import CameraSet
 from cagecap.core.curve import ZapHandler, require_keys, rig_keys, user_id
 from cagecap.core.errors import CagecapError, ConfigError
 from cagecap.core.rig import Rig, load_rig
+from cagecap.track import kernels
 from cagecap.track.assembly import AssembledFrame, FrameAssembler
 from cagecap.track.config import TrackerConfig
 from cagecap.track.frame_blobs import FrameBlobs
@@ -66,6 +67,9 @@ class TrackerSpec:
     keys: str | None = None                # CURVE key folder (default: the rig's network.keys)
 
 
+_KERNEL_WAIT_S = 60.0  # a replay waits this long at most for the kernels (a first compile, on a loaded machine)
+
+
 class FramePipeline:
     """Per frame: per-camera blobs (px) -> undistorted normalised -> tracked 3D markers."""
 
@@ -76,6 +80,10 @@ class FramePipeline:
         self._empty_blobs = np.zeros(0, BLOB_DTYPE)
         self._labels: dict[int, str] = {}  # generated label per id (ids are never reused)
         self.model_stage = None
+        # the step's compiled kernels load in the background (the numpy path serves meanwhile); a
+        # replay waits for them before its first frame, so that all its frames take one path
+        kernels.start()
+        self._wait_kernels = not realtime
         if model:
             from cagecap.track.fitting.hook import ModelStage
 
@@ -102,6 +110,9 @@ class FramePipeline:
         return FrameBlobs.from_px(self.cams, xy, sizes), (r > 0) & (r < self.cfg.min_roundness)
 
     def process(self, frame: AssembledFrame) -> TrackFrame:
+        if self._wait_kernels:
+            kernels.wait(_KERNEL_WAIT_S)
+            self._wait_kernels = False
         fb, doubtful = self.frame_blobs(frame.packets)
         out = self.tracker.step(fb, doubtful)
         if self.model_stage is not None:

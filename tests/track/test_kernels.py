@@ -1,0 +1,191 @@
+"""The tracker's compiled kernels (track.kernels) against their numpy twins: the same numbers to
+rounding and the same decisions, kernel by kernel on generated cases and for the whole tracker on
+generated takes (fresh seeds), plus the background load."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from cagecap.core.cameras import CameraSet
+from cagecap.core.geometry import CameraModel
+from cagecap.track import fast_path as fp
+from cagecap.track import kernels, ptv
+from cagecap.track.config import TrackerConfig
+from cagecap.track.frame_blobs import FrameBlobs
+from cagecap.track.reconstruct import refine_settled
+from cagecap.track.tracking import Tracker
+
+from .conftest import walking_take
+
+
+@pytest.fixture(scope="module")
+def loaded():
+    if not kernels.load():
+        pytest.skip("numba unavailable")
+
+
+@pytest.fixture
+def numpy_path(monkeypatch):
+    """Call ``numpy_path(fn, *args)``: ``fn`` with the kernels switched off."""
+    def run(fn, *args, **kw):
+        with monkeypatch.context() as m:
+            m.setattr(kernels, "ready", lambda: False)
+            return fn(*args, **kw)
+    return run
+
+
+def _rig(seed: int, n_cams: int, skew: bool = False, k3: bool = False, tangential: bool = False) -> CameraSet:
+    """``n_cams`` cameras on a circle 4 m around the origin looking at it, with random radial lenses."""
+    rng = np.random.default_rng(seed)
+    models = []
+    for k in range(n_cams):
+        a = 2 * np.pi * k / n_cams + rng.normal(0, 0.1)
+        c = np.array([4000 * np.cos(a), 4000 * np.sin(a), 1500 + rng.normal(0, 300)])
+        z = -c / np.linalg.norm(c)
+        x = np.cross(z, [0, 0, 1.0])
+        x /= np.linalg.norm(x)
+        R = np.stack([x, np.cross(z, x), z])
+        K = np.array([[1100 + rng.normal(0, 50), 3.0 if skew else 0.0, 640 + rng.normal(0, 5)],
+                      [0, 1100 + rng.normal(0, 50), 512 + rng.normal(0, 5)], [0, 0, 1]])
+        dist = np.array([rng.normal(-0.2, 0.05), rng.normal(0.1, 0.03), 0, 0, rng.normal(0, 0.02) if k3 else 0])
+        if tangential:
+            dist[2:4] = rng.normal(0, 1e-3, 2)
+        models.append(CameraModel.from_Rt(K, dist, R, -R @ c, image_size=(1280, 1024)))
+    return CameraSet.from_models(models, ((-1500, -1500, 0), (1500, 1500, 2000)), 100.0)
+
+
+def _frame(cams: CameraSet, rng: np.random.Generator, M: int, junk: int = 5):
+    """M points seen by random subsets of the cameras (0.2 px noise), plus ``junk`` stray blobs per
+    camera -> raw px per camera, (C, M) blob index of each point's view (-1 none), the points."""
+    X = rng.uniform((-800, -800, 200), (800, 800, 1800), (M, 3))
+    raw, obs = [], np.full((cams.n, M), -1, np.int64)
+    for c, m in enumerate(cams.models):
+        seen = np.flatnonzero(rng.random(M) < 0.7)
+        uv = m.project(X[seen]) + rng.normal(0, 0.2, (seen.size, 2))
+        stray = rng.uniform((0, 0), (1280, 1024), (junk, 2))
+        order = rng.permutation(seen.size + junk)
+        pts = np.concatenate([uv, stray])[order]
+        obs[c, seen] = np.argsort(order)[:seen.size]
+        raw.append(pts)
+    return raw, obs, X
+
+
+@pytest.mark.parametrize("seed", range(4))
+@pytest.mark.parametrize("lens", ["radial", "k3+skew", "tangential"])
+def test_undistortion_is_the_numpy_one(loaded, numpy_path, seed, lens):
+    cams = _rig(seed, 6, skew=lens == "k3+skew", k3=lens == "k3+skew", tangential=lens == "tangential")
+    raw, _, _ = _frame(cams, np.random.default_rng(100 + seed), 30)
+    raw[2] = raw[2][:0]  # a camera without blobs
+    a = FrameBlobs.from_px(cams, raw)
+    b = numpy_path(FrameBlobs.from_px, cams, raw)
+    assert np.array_equal(a.offs, b.offs) and np.array_equal(a.cam, b.cam) and np.array_equal(a.slot, b.slot)
+    assert np.isnan(a.xn_flat[-1]).all() and np.isnan(a.up_flat[-1]).all()
+    np.testing.assert_allclose(a.xn_flat[:-1], b.xn_flat[:-1], rtol=0, atol=1e-14)
+    np.testing.assert_allclose(a.up_flat[:-1], b.up_flat[:-1], rtol=0, atol=1e-9)  # px
+    # and it is the camera model's own undistortion
+    for c in range(cams.n):
+        np.testing.assert_allclose(a.xn[c], cams.normalise(c, raw[c]), rtol=0, atol=1e-11)
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_refinement_is_the_numpy_one(loaded, numpy_path, seed):
+    """Points with wrong views (swapped blobs), 2-view and 1-view points, far outliers: the same views
+    kept, the same positions, residuals, settled flags and normal matrices."""
+    rng = np.random.default_rng(seed)
+    cams = _rig(seed, 8)
+    raw, obs, X = _frame(cams, rng, 60)
+    wrong = rng.random(obs.shape) < 0.08  # some views take another blob
+    for c in range(cams.n):
+        n_c = raw[c].shape[0]
+        obs[c, wrong[c]] = rng.integers(0, n_c, int(wrong[c].sum()))
+    obs[:, :3] = -1
+    obs[:2, 0] = 0   # a two-view point
+    obs[0, 1] = 0    # a one-view point
+    fb = FrameBlobs.from_px(cams, raw)
+    cfg = TrackerConfig()
+    a = refine_settled(cams, cfg, fb, obs)
+    b = numpy_path(refine_settled, cams, cfg, fb, obs)
+    assert np.array_equal(a.obs, b.obs)
+    assert np.array_equal(a.settled, b.settled)
+    ok = np.isfinite(b.residual)
+    assert np.array_equal(np.isfinite(a.residual), ok) and ok.sum() > 40
+    assert (~a.settled).sum() + (a.obs != obs).sum() > 0  # the case has outliers to drop
+    np.testing.assert_allclose(a.X[ok], b.X[ok], rtol=0, atol=1e-7)  # mm
+    np.testing.assert_allclose(a.residual[ok], b.residual[ok], rtol=1e-9, atol=1e-9)
+    np.testing.assert_allclose(a.normal[ok], b.normal[ok], rtol=1e-9, atol=1e-9 * np.abs(b.normal[ok]).max())
+    # the result is the truth where no wrong view is left
+    good = ok & ~(wrong & (a.obs >= 0)).any(axis=0)
+    assert np.sqrt(np.mean(np.sum((a.X[good] - X[good]) ** 2, axis=1))) < 1.0
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_fast_path_is_the_numpy_one(loaded, numpy_path, seed):
+    """Search regions from the tracks' windows and projections, and the exclusive assignment with
+    close pairs (a blob nearest to two tracks), crowded regions (more than MAX_CANDIDATES blobs) and
+    empty cameras."""
+    rng = np.random.default_rng(seed)
+    cams = _rig(seed, 8)
+    raw, _, X = _frame(cams, rng, 50, junk=3)
+    T = X.shape[0]
+    pred = X + rng.normal(0, 1.5, X.shape)
+    pred[rng.random(T) < 0.1] = np.nan
+    hist2 = np.full((T, cams.n, 3, 2), np.nan)
+    for c, m in enumerate(cams.models):
+        uv = cams.to_pixels(cams.normalise(c, m.project(X))[None])[0]
+        hist2[:, c, 2] = uv + rng.normal(0, 0.5, (T, 2))
+        hist2[:, c, 1] = uv - 1.0
+        hist2[rng.random(T) < 0.5, c, 0] = uv[0] - 2.0
+        hist2[rng.random(T) < 0.3, c, 1:] = np.nan
+    missing = rng.integers(0, 3, T) * (rng.random(T) < 0.3)
+    own = rng.random(T) < 0.7
+    cfg = TrackerConfig()
+    q, r = fp.fast_regions(cams, cfg, pred, own, hist2, missing)
+    q0, r0 = numpy_path(fp.fast_regions, cams, cfg, pred, own, hist2, missing)
+    np.testing.assert_array_equal(np.isnan(q), np.isnan(q0))
+    np.testing.assert_allclose(q, q0, rtol=0, atol=1e-9)
+    np.testing.assert_array_equal(r, r0)
+    raw[3] = raw[3][:0]
+    # crowd some regions: blobs scattered around a few tracks' predictions
+    for c in (0, 1):
+        near = q[c, :6][np.isfinite(q[c, :6, 0])]
+        raw[c] = np.concatenate([raw[c], np.repeat(near, 6, axis=0) + rng.normal(0, 1.5, (near.shape[0] * 6, 2))])
+    fb = FrameBlobs.from_px(cams, raw)
+    # close pairs: two tracks predicted at nearly one blob
+    q[:, 10] = q[:, 11] + 0.3
+    q[:, 12] = q[:, 13] + 2.5
+    a = fp.fast_path(fb, q, r)
+    b = numpy_path(fp.fast_path, fb, q, r)
+    assert np.array_equal(a, b)
+    assert (a >= 0).sum() > 60 and (a[:, 10:12] < 0).any()
+    # the KD-tree branch of the numpy path (above its dense size) gives the same
+    with pytest.MonkeyPatch.context() as m:
+        m.setattr(fp, "DENSE_MAX", 0)
+        assert np.array_equal(numpy_path(fp.fast_path, fb, q, r), a)
+    assert ptv.MAX_CANDIDATES < 6
+
+
+@pytest.mark.parametrize("seed,n_cams,markers", [(21, 8, 40), (22, 8, None), (23, 12, None)])
+def test_the_tracker_gives_the_same_frames(loaded, numpy_path, seed, n_cams, markers):
+    """A walking actor (occlusion, merged spots, reflections, doubtful blobs) through the whole tracker,
+    with and without the kernels: the same ids, flags and cameras in every frame, positions to 1e-6 mm."""
+    take = walking_take(n_frames=120, n_markers=markers, n_cams=n_cams, seed=seed)
+    cfg = TrackerConfig()
+    cams = CameraSet.from_models(take.cams, take.volume, cfg.volume_margin_mm)
+
+    def run():
+        tr = Tracker(cams, cfg)
+        return [tr.step(FrameBlobs.from_px(cams, take.blobs[f]), take.doubtful[f] if take.doubtful else None)
+                for f in range(len(take.blobs))]
+
+    a, b = run(), numpy_path(run)
+    assert sum(fr.ids.size for fr in a) > 100 * 30
+    for x, y in zip(a, b):
+        assert np.array_equal(x.ids, y.ids) and np.array_equal(x.flags, y.flags)
+        assert np.array_equal(x.cameras, y.cameras)
+        np.testing.assert_allclose(x.X, y.X, rtol=0, atol=1e-6)
+
+
+def test_kernels_load_in_the_background():
+    kernels.start()  # idempotent, never blocks
+    assert kernels.wait(120) == kernels.load()
+    assert kernels.ready() or kernels._status["state"] == "unavailable"

@@ -1,0 +1,188 @@
+"""The tracker step's compiled kernels: loading them off the hot path, and calling them.
+
+The step's stages (undistortion, the 2D fast path, the refinement of points) are each a few tens
+of numpy calls on arrays of tens of rows, where the per-call overhead is most of the time; their
+compiled twins (track.jit_kernels, numba) do the same arithmetic in one call each.  Importing numba
+and reading the compiled kernels from its disk cache costs about 1 s of CPU, so nothing here
+compiles on a frame: :func:`start` loads them in a background thread (the live tracker calls it
+when it starts) and every stage keeps its numpy path, which gives the same results to rounding,
+until :func:`ready`.  A replay waits for the load once (:func:`wait`) before its first frame, so
+that every frame of a replay takes the same path and two replays give the same outputs.
+
+CAGECAP_TRACK_KERNELS=0 disables them (the numpy path only).  The kernels are cached on disk next
+to track/jit_kernels.py (or in numba's user cache when that folder is not writable).
+"""
+
+from __future__ import annotations
+
+import os
+import threading
+import weakref
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+DISABLE_ENV = "CAGECAP_TRACK_KERNELS"  # "0": never use the compiled kernels
+MAX_ITER = 100  # undistortion iterations at most (core.geometry.UNDISTORT_MAX_ITER)
+
+_jk: Any = None  # the track.jit_kernels module once loaded
+_lock = threading.Lock()
+_done = threading.Event()
+_status = {"state": "idle"}  # idle | loading | ready | unavailable
+
+
+def ready() -> bool:
+    """Whether the compiled kernels can be called now (without compiling anything on this call)."""
+    return _status["state"] == "ready"
+
+
+def start() -> None:
+    """Load the kernels in a background thread (idempotent); the numpy path serves until then."""
+    with _lock:
+        if _status["state"] != "idle":
+            return
+        _status["state"] = "loading"
+    threading.Thread(target=_load, name="cagecap-track-kernels", daemon=True).start()
+
+
+def load() -> bool:
+    """Load the kernels in this thread, or wait for a load under way -> whether they are ready."""
+    with _lock:
+        mine = _status["state"] == "idle"
+        if mine:
+            _status["state"] = "loading"
+    if mine:
+        _load()
+    return wait()
+
+
+def wait(timeout_s: float | None = None) -> bool:
+    """Wait for a load under way (none started: return at once) -> whether the kernels are ready."""
+    if _status["state"] == "loading":
+        _done.wait(timeout_s)
+    return ready()
+
+
+def _load() -> None:
+    global _jk
+    try:
+        if os.environ.get(DISABLE_ENV, "1") == "0":
+            raise ImportError("disabled")
+        from cagecap.track import jit_kernels
+    except ImportError:  # numba is a declared dependency; without it the numpy path serves
+        _status["state"] = "unavailable"
+        _done.set()
+        return
+    _warm_up(jit_kernels)
+    _jk = jit_kernels
+    _status["state"] = "ready"
+    _done.set()
+
+
+@dataclass(frozen=True, eq=False)
+class CameraArrays:
+    """A camera group's arrays as the kernels take them (contiguous float64): P (C, 3, 4), f, c (C, 2)
+    px, skew (C,), radial k1, k2, k3 (C,) and ``radial`` (False: a lens model with other terms, which
+    the undistortion kernel does not handle)."""
+
+    P: np.ndarray
+    f: np.ndarray
+    c: np.ndarray
+    skew: np.ndarray
+    k: np.ndarray  # (3, C)
+    skewed: bool
+    radial: bool
+
+
+_ARRAYS: weakref.WeakKeyDictionary[Any, CameraArrays] = weakref.WeakKeyDictionary()
+
+
+def arrays_of(cams: Any) -> CameraArrays:
+    """The :class:`CameraArrays` of a core.cameras.CameraSet, made on first use."""
+    a = _ARRAYS.get(cams)
+    if a is None:
+        C = cams.n
+        d12 = cams.d12 if cams.d12 is not None else np.zeros((C, 12))
+        used = np.flatnonzero((d12 != 0).any(axis=0))
+        skew = cams.skew if cams.skew is not None else np.zeros(C)
+        a = _ARRAYS[cams] = CameraArrays(
+            P=np.ascontiguousarray(cams.P, np.float64), f=np.ascontiguousarray(cams.f, np.float64),
+            c=np.ascontiguousarray(cams.c, np.float64), skew=np.ascontiguousarray(skew, np.float64),
+            k=np.ascontiguousarray(d12[:, [0, 1, 4]].T, np.float64), skewed=bool(np.any(skew != 0)),
+            radial=cams.d12 is not None and cams.skew is not None and bool(np.isin(used, (0, 1, 4)).all()))
+    return a
+
+
+def frame_px(cams: Any, flat: np.ndarray, offs: np.ndarray, eps: float) -> tuple[np.ndarray, ...] | None:
+    """(n, 2) raw px, (C + 1,) offsets -> (n + 1, 2) normalised, (n + 1, 2) undistorted px (NaN row at
+    n), (n,) camera, (n,) slot; None where the lens model is not radial (the numpy path)."""
+    a = arrays_of(cams)
+    if not a.radial:
+        return None
+    n = flat.shape[0]
+    xf, uf = np.empty((n + 1, 2)), np.empty((n + 1, 2))
+    cam, slot = np.empty(n, np.int64), np.empty(n, np.int64)
+    _jk.frame_px(np.ascontiguousarray(flat, np.float64), offs, a.f, a.c, a.skew, a.k[0], a.k[1], a.k[2],
+                 a.skewed, eps, MAX_ITER, xf, uf, cam, slot)
+    return xf, uf, cam, slot
+
+
+def refine_points(cams: Any, cfg: Any, xf: np.ndarray, offs: np.ndarray,
+                  obs: np.ndarray) -> tuple[np.ndarray, ...]:
+    """(n + 1, 2) normalised rows, (C + 1,) offsets, (C, M) blob indices -> X (M, 3) mm, obs (C, M)
+    without outliers, residual (M,) px, settled (M,), normal (M, 3, 3) (track.reconstruct.refine_settled
+    with the default methods)."""
+    a = arrays_of(cams)
+    C, M = obs.shape
+    X, res, settled = np.empty((M, 3)), np.empty(M), np.empty(M, bool)
+    out, normal = np.empty((C, M), np.int64), np.empty((M, 3, 3))
+    _jk.refine_points(xf, offs, np.ascontiguousarray(obs, np.int64), a.P, a.f, float(cfg.reprojection_px),
+                      float(cfg.outlier_ratio), float(cfg.outlier_floor_px), X, out, res, settled, normal)
+    return X, out, res, settled, normal
+
+
+def fast_regions(cams: Any, cfg: Any, pred: np.ndarray, own: np.ndarray, hist2: np.ndarray,
+                 missing: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """track.fast_path.fast_regions: -> (C, T, 2) px (NaN: not looked for), (T,) radii px."""
+    a = arrays_of(cams)
+    T = pred.shape[0]
+    q, radius = np.empty((cams.n, T, 2)), np.empty(T)
+    _jk.fast_regions(np.ascontiguousarray(pred, np.float64), np.ascontiguousarray(hist2, np.float64),
+                     np.ascontiguousarray(missing, np.int64), np.ascontiguousarray(own, np.bool_), a.P, a.f, a.c,
+                     float(cfg.search_2d_px), float(cfg.search_scale), q, radius)
+    return q, radius
+
+
+def fast_match(q: np.ndarray, radius: np.ndarray, up: np.ndarray, offs: np.ndarray, n_blobs: int,
+               max_candidates: int) -> np.ndarray:
+    """track.fast_path.fast_path's assignment: (C, T, 2) px, (T,) radii, (n + 1, 2) undistorted px of
+    the blobs, (C + 1,) offsets -> (C, T) blob index per camera (-1 none)."""
+    C, T = q.shape[:2]
+    obs = np.empty((C, T), np.int64)
+    _jk.fast_match(np.ascontiguousarray(q, np.float64), np.ascontiguousarray(radius, np.float64),
+                   np.ascontiguousarray(up, np.float64), offs, n_blobs, max_candidates, obs)
+    return obs
+
+
+def _warm_up(jk: Any) -> None:
+    """One call of each kernel with the argument types the tracker passes, so that no frame waits
+    for the compiler (or the disk cache)."""
+    C, T, n = 2, 2, 4
+    P = np.zeros((C, 3, 4))
+    P[:, 0, 0] = P[:, 1, 1] = P[:, 2, 2] = 1.0
+    P[:, 2, 3] = 1000.0
+    f, c = np.full((C, 2), 1000.0), np.zeros((C, 2))
+    offs = np.array([0, 2, 4], np.int64)
+    flat = np.zeros((n, 2))
+    xf, uf = np.empty((n + 1, 2)), np.empty((n + 1, 2))
+    cam, slot = np.empty(n, np.int64), np.empty(n, np.int64)
+    z = np.zeros(C)
+    jk.frame_px(flat, offs, f, c, z, z, z, z, False, 1e-12, MAX_ITER, xf, uf, cam, slot)
+    obs = np.zeros((C, T), np.int64)
+    jk.refine_points(xf, offs, obs, P, f, 1.0, 4.0, 0.3, np.empty((T, 3)), np.empty((C, T), np.int64),
+                     np.empty(T), np.empty(T, bool), np.empty((T, 3, 3)))
+    q, radius = np.empty((C, T, 2)), np.empty(T)
+    jk.fast_regions(np.zeros((T, 3)), np.zeros((T, C, 3, 2)), np.zeros(T, np.int64), np.ones(T, np.bool_),
+                    P, f, c, 4.0, 2.0, q, radius)
+    jk.fast_match(q, radius, uf, offs, n, 4, obs)
