@@ -95,6 +95,8 @@ def drop_doubtful(fb: FrameBlobs, obs: np.ndarray, doubtful: list[np.ndarray] | 
                 flat[fb.offs[k]:fb.offs[k + 1]] = d
     if not np.count_nonzero(flat):
         return obs
+    if kernels.ready():
+        return kernels.drop_doubtful(flat, obs, fb.offs)
     bad = flat[fb.index(obs)]
     sound = ((obs >= 0) & ~bad).sum(axis=0)
     drop = bad & (sound >= 2)[None, :]
@@ -118,7 +120,8 @@ def fresh_leftovers(left: np.ndarray, avail: np.ndarray, before: np.ndarray | No
         return None
     out = np.zeros(avail.size, bool)
     if left.shape[0] and before.shape[0]:
-        out[avail] = nearest(left, before)[0] > STATIC_PX
+        out[avail] = kernels.far_from(left, before, STATIC_PX) if kernels.ready() else \
+            nearest(left, before)[0] > STATIC_PX
     else:
         out[avail] = True
     return out
@@ -131,6 +134,8 @@ def not_on_linked(cams: CameraSet, fb: FrameBlobs, fresh: np.ndarray, X_linked: 
     idx = np.flatnonzero(fresh)
     if X_linked.shape[0] == 0:
         return fresh
+    if kernels.ready():
+        return kernels.on_tracks(cams, fb, fresh, X_linked, ON_TRACK_PX)
     uv, z = project_px(cams, X_linked)  # (C, L, 2)
     d = uv[fb.cam[idx]] - fb.up_flat[idx][:, None, :]  # (F, L, 2)
     on = ((d[..., 0] * d[..., 0] + d[..., 1] * d[..., 1]) <= ON_TRACK_PX ** 2).any(axis=1)

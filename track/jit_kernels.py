@@ -13,6 +13,8 @@ floating-point rounding); tests/track/test_kernels.py checks both on generated f
 - :func:`fast_regions`: the tracks' predicted blobs in every camera (track.fast_path.fast_regions).
 - :func:`fast_match`: the 2D fast path's gating and its greedy exclusive assignment
   (track.fast_path.fast_path with track.ptv.match_edges).
+- :func:`drop_doubtful`, :func:`far_from`, :func:`on_tracks`: the fast path's doubtful views and
+  the tests of leftover blobs (track.fast_path); :func:`prior_from_normal` (track.triangulate).
 """
 
 from __future__ import annotations
@@ -399,3 +401,74 @@ def fast_match(q, radius, up, offs, n_blobs, max_cand, obs):  # pragma: no cover
         for t in range(T):
             a = out[k * T + t]
             obs[k, t] = a - offs[k] if a >= 0 else -1
+
+
+# ------------------------------------------------------------------------------ leftovers and priors
+@_jit
+def drop_doubtful(bad, obs, offs, n_blobs, out):  # pragma: no cover
+    """(n,) doubtful blobs, (C, T) blob index per camera -> fills out (C, T): the same without the
+    doubtful views of tracks that keep >= 2 sound ones (track.fast_path.drop_doubtful)."""
+    C, T = obs.shape
+    for t in range(T):
+        sound = 0
+        for k in range(C):
+            o = obs[k, t]
+            if o >= 0 and not bad[offs[k] + o]:
+                sound += 1
+        for k in range(C):
+            o = obs[k, t]
+            out[k, t] = -1 if (o >= 0 and sound >= 2 and bad[offs[k] + o]) else o
+
+
+@_jit
+def far_from(q, pts, limit, out):  # pragma: no cover
+    """(K, 2) px, (B, 2) px -> fills out (K,) bool: the nearest of ``pts`` is farther than ``limit``
+    (track.fast_path.fresh_leftovers; B >= 1)."""
+    for i in range(q.shape[0]):
+        best = np.inf
+        for j in range(pts.shape[0]):
+            dx = q[i, 0] - pts[j, 0]
+            dy = q[i, 1] - pts[j, 1]
+            d = dx * dx + dy * dy
+            if d < best:
+                best = d
+        out[i] = math.sqrt(best) > limit
+
+
+@_jit
+def on_tracks(idx, cam, up, X, P, f, c, limit, fresh):  # pragma: no cover
+    """(F,) fresh blob indices, (n,) camera of each blob, (n + 1, 2) undistorted px, (L, 3) linked
+    tracks mm -> clears fresh[i] for the blobs within ``limit`` px of a track's projection in their
+    camera (track.fast_path.not_on_linked)."""
+    l2 = limit * limit
+    for a in range(idx.size):
+        i = idx[a]
+        k = cam[i]
+        for m in range(X.shape[0]):
+            z = P[k, 2, 0] * X[m, 0] + P[k, 2, 1] * X[m, 1] + P[k, 2, 2] * X[m, 2] + P[k, 2, 3]
+            x0 = P[k, 0, 0] * X[m, 0] + P[k, 0, 1] * X[m, 1] + P[k, 0, 2] * X[m, 2] + P[k, 0, 3]
+            x1 = P[k, 1, 0] * X[m, 0] + P[k, 1, 1] * X[m, 1] + P[k, 1, 2] * X[m, 2] + P[k, 1, 3]
+            du = x0 / z * f[k, 0] + c[k, 0] - up[i, 0]
+            dv = x1 / z * f[k, 1] + c[k, 1] - up[i, 1]
+            if du * du + dv * dv <= l2:
+                fresh[i] = False
+                break
+
+
+@_jit
+def prior_from_normal(JTJ, X0, prior, w, out):  # pragma: no cover
+    """(N, 3, 3) normal matrices, (N, 3) optimum mm, (N, 3) prior mm -> fills out (N, 3): the optimum
+    with the prior (track.triangulate.prior_from_normal)."""
+    A = np.empty((3, 3))
+    b = np.empty(3)
+    s = np.empty(3)
+    M = np.empty((3, 4))
+    for i in range(X0.shape[0]):
+        for r in range(3):
+            for q in range(3):
+                A[r, q] = JTJ[i, r, q]
+            A[r, r] += w
+            b[r] = w * (X0[i, r] - prior[i, r]) if math.isfinite(prior[i, r]) else 0.0
+        _solve3(A, b, s, M)
+        for r in range(3):
+            out[i, r] = X0[i, r] - s[r]

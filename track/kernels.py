@@ -5,9 +5,10 @@ of numpy calls on arrays of tens of rows, where the per-call overhead is most of
 compiled twins (track.jit_kernels, numba) do the same arithmetic in one call each.  Importing numba
 and reading the compiled kernels from its disk cache costs about 1 s of CPU, so nothing here
 compiles on a frame: :func:`start` loads them in a background thread (the live tracker calls it
-when it starts) and every stage keeps its numpy path, which gives the same results to rounding,
-until :func:`ready`.  A replay waits for the load once (:func:`wait`) before its first frame, so
-that every frame of a replay takes the same path and two replays give the same outputs.
+after LOAD_AFTER_FRAMES frames) and every stage keeps its numpy path, which gives the same results
+to rounding, until :func:`ready`.  A replay of at least LOAD_AFTER_FRAMES frames waits for the load
+once (:func:`wait`) before its first frame, so that every frame of a replay takes the same path and
+two replays give the same outputs.
 
 CAGECAP_TRACK_KERNELS=0 disables them (the numpy path only).  The kernels are cached on disk next
 to track/jit_kernels.py (or in numba's user cache when that folder is not writable).
@@ -24,6 +25,10 @@ from typing import Any
 import numpy as np
 
 DISABLE_ENV = "CAGECAP_TRACK_KERNELS"  # "0": never use the compiled kernels
+# Loading costs about 1 s of CPU (a first compile tens of seconds): the live tracker starts it once it
+# has run this many frames (5 s at 100 Hz), a replay when it has this many to do, so short runs
+# (tests, a CLI over a few frames) never pay it.
+LOAD_AFTER_FRAMES = 500
 MAX_ITER = 100  # undistortion iterations at most (core.geometry.UNDISTORT_MAX_ITER)
 
 _jk: Any = None  # the track.jit_kernels module once loaded
@@ -165,6 +170,38 @@ def fast_match(q: np.ndarray, radius: np.ndarray, up: np.ndarray, offs: np.ndarr
     return obs
 
 
+def drop_doubtful(bad: np.ndarray, obs: np.ndarray, offs: np.ndarray) -> np.ndarray:
+    """track.fast_path.drop_doubtful: (n + 1,) doubtful blobs, (C, T) -> (C, T)."""
+    out = np.empty_like(obs)
+    _jk.drop_doubtful(bad, np.ascontiguousarray(obs, np.int64), offs, bad.size, out)
+    return out
+
+
+def far_from(q: np.ndarray, pts: np.ndarray, limit: float) -> np.ndarray:
+    """(K, 2), (B, 2) px (B >= 1) -> (K,) bool: no point of ``pts`` within ``limit`` px."""
+    out = np.empty(q.shape[0], bool)
+    _jk.far_from(np.ascontiguousarray(q, np.float64), np.ascontiguousarray(pts, np.float64), float(limit), out)
+    return out
+
+
+def on_tracks(cams: Any, fb: Any, fresh: np.ndarray, X: np.ndarray, limit: float) -> np.ndarray:
+    """track.fast_path.not_on_linked: (n,) fresh blobs, (L, 3) linked tracks mm -> the fresh blobs
+    farther than ``limit`` px from every track's projection in their camera."""
+    a = arrays_of(cams)
+    out = fresh.copy()
+    _jk.on_tracks(np.flatnonzero(fresh), fb.cam, fb.up_flat, np.ascontiguousarray(X, np.float64), a.P, a.f, a.c,
+                  float(limit), out)
+    return out
+
+
+def prior_from_normal(JTJ: np.ndarray, X0: np.ndarray, prior: np.ndarray, w: float) -> np.ndarray:
+    """track.triangulate.prior_from_normal: (N, 3, 3), (N, 3), (N, 3) mm -> (N, 3) mm."""
+    out = np.empty_like(X0)
+    _jk.prior_from_normal(np.ascontiguousarray(JTJ, np.float64), np.ascontiguousarray(X0, np.float64),
+                          np.ascontiguousarray(prior, np.float64), float(w), out)
+    return out
+
+
 def _warm_up(jk: Any) -> None:
     """One call of each kernel with the argument types the tracker passes, so that no frame waits
     for the compiler (or the disk cache)."""
@@ -186,3 +223,7 @@ def _warm_up(jk: Any) -> None:
     jk.fast_regions(np.zeros((T, 3)), np.zeros((T, C, 3, 2)), np.zeros(T, np.int64), np.ones(T, np.bool_),
                     P, f, c, 4.0, 2.0, q, radius)
     jk.fast_match(q, radius, uf, offs, n, 4, obs)
+    jk.drop_doubtful(np.zeros(n + 1, bool), obs, offs, n + 1, obs.copy())
+    jk.far_from(flat, flat, 0.5, np.empty(n, bool))
+    jk.on_tracks(np.arange(n), cam, uf, np.zeros((T, 3)), P, f, c, 2.0, np.ones(n, bool))
+    jk.prior_from_normal(np.ones((T, 3, 3)), np.zeros((T, 3)), np.zeros((T, 3)), 1.0, np.empty((T, 3)))

@@ -80,10 +80,9 @@ class FramePipeline:
         self._empty_blobs = np.zeros(0, BLOB_DTYPE)
         self._labels: dict[int, str] = {}  # generated label per id (ids are never reused)
         self.model_stage = None
-        # the step's compiled kernels load in the background (the numpy path serves meanwhile); a
-        # replay waits for them before its first frame, so that all its frames take one path
-        kernels.start()
-        self._wait_kernels = not realtime
+        self.realtime = realtime
+        self._frames = 0
+        self._wait_kernels = False
         if model:
             from cagecap.track.fitting.hook import ModelStage
 
@@ -109,10 +108,21 @@ class FramePipeline:
         r = allb["roundness"]
         return FrameBlobs.from_px(self.cams, xy, sizes), (r > 0) & (r < self.cfg.min_roundness)
 
+    def plan_replay(self, n_frames: int) -> None:
+        """A replay of ``n_frames``: long enough to be worth the kernels' load, it starts the load now
+        and its first frame waits for it, so that all its frames take one path (short ones, e.g.
+        tests, take the numpy path throughout and never pay the load)."""
+        if n_frames >= kernels.LOAD_AFTER_FRAMES:
+            kernels.start()
+            self._wait_kernels = True
+
     def process(self, frame: AssembledFrame) -> TrackFrame:
         if self._wait_kernels:
             kernels.wait(_KERNEL_WAIT_S)
             self._wait_kernels = False
+        self._frames += 1
+        if self.realtime and self._frames == kernels.LOAD_AFTER_FRAMES:
+            kernels.start()  # in the background: the numpy path serves until they are ready
         fb, doubtful = self.frame_blobs(frame.packets)
         out = self.tracker.step(fb, doubtful)
         if self.model_stage is not None:
@@ -153,6 +163,7 @@ class TrackerService:
             expected = {c: set(int(f) for f in reader.camera(c).frames) for c in reader.camera_ids}
             first_frame = reader.frame_range()[0]
             self.n_expected = len(set().union(*expected.values())) if expected else 0
+            self.pipeline.plan_replay(self.n_expected)
         deadline = math.inf if spec.session else self.cfg.deadline_periods
         self.assembler = FrameAssembler(self.rig.camera_ids, float(self.rig.fps), deadline,
                                         self.cfg.dead_after_frames, by_timestamp=self.rig.sync.mode == "freerun",

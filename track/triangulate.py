@@ -24,6 +24,7 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
+from cagecap.track import kernels
 
 # The gufunc behind np.linalg.solve: for the tens of 3x3 systems of one frame, the public wrapper's
 # argument checks cost more than the solve itself (40 vs 25 us for 40 points, measured); the
@@ -363,6 +364,8 @@ def prior_from_normal(JTJ: np.ndarray, X0: np.ndarray, prior: np.ndarray, prior_
     X0)``: :func:`prior_step` without building the Jacobian again (the fit has it)."""
     if X0.shape[0] == 0:
         return X0.copy()
+    if kernels.ready():
+        return kernels.prior_from_normal(JTJ, X0, prior, prior_weight)
     A = JTJ.copy()
     A.reshape(-1, 9)[:, ::4] += prior_weight
     return X0 - solve3(A, prior_weight * np.where(np.isfinite(prior), X0 - prior, 0.0))

@@ -189,3 +189,62 @@ def test_kernels_load_in_the_background():
     kernels.start()  # idempotent, never blocks
     assert kernels.wait(120) == kernels.load()
     assert kernels.ready() or kernels._status["state"] == "unavailable"
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_leftover_tests_and_priors_are_the_numpy_ones(loaded, numpy_path, seed):
+    """Doubtful views, blobs near last frame's leftovers, blobs on a linked track's reprojection and
+    the two-view prior: the same results with and without the kernels."""
+    rng = np.random.default_rng(50 + seed)
+    cams = _rig(seed, 8)
+    raw, obs, X = _frame(cams, rng, 40)
+    fb = FrameBlobs.from_px(cams, raw)
+    doubtful = rng.random(fb.n) < 0.15
+    a = fp.drop_doubtful(fb, obs, doubtful)
+    assert np.array_equal(a, numpy_path(fp.drop_doubtful, fb, obs, doubtful)) and (a != obs).any()
+    avail = rng.random(fb.n) < 0.6
+    left = fb.up_flat[:fb.n][avail] + np.c_[fb.cam[avail] * fp.CAM_OFFSET_PX, np.zeros(avail.sum())]
+    before = np.concatenate([left[::3] + rng.normal(0, 0.3, left[::3].shape), rng.uniform(0, 1280, (5, 2))])
+    f1 = fp.fresh_leftovers(left, avail, before)
+    assert np.array_equal(f1, numpy_path(fp.fresh_leftovers, left, avail, before))
+    assert 0 < f1.sum() < avail.sum()
+    on = fp.not_on_linked(cams, fb, f1, X[:25])
+    assert np.array_equal(on, numpy_path(fp.not_on_linked, cams, fb, f1, X[:25])) and on.sum() < f1.sum()
+    from cagecap.track.triangulate import prior_from_normal
+
+    J = rng.normal(0, 1, (30, 3, 3))
+    JTJ = J @ J.transpose(0, 2, 1)
+    X0, prior = rng.normal(0, 100, (30, 3)), rng.normal(0, 100, (30, 3))
+    prior[3] = np.nan
+    np.testing.assert_allclose(prior_from_normal(JTJ, X0, prior, 0.3),
+                               numpy_path(prior_from_normal, JTJ, X0, prior, 0.3), rtol=1e-9, atol=1e-9)
+
+
+def test_the_pipeline_loads_the_kernels_after_its_first_frames_and_a_long_replay_waits(monkeypatch):
+    from cagecap.core.rig import load_rig
+    from cagecap.track.assembly import AssembledFrame
+    from cagecap.track.service import FramePipeline
+
+    from tests.conftest import RIG8
+
+    calls = []
+    monkeypatch.setattr(kernels, "LOAD_AFTER_FRAMES", 3)
+    monkeypatch.setattr(kernels, "start", lambda: calls.append("start"))
+    monkeypatch.setattr(kernels, "wait", lambda timeout_s=None: calls.append("wait") or False)
+    rig = load_rig(RIG8)
+    live = FramePipeline(rig, TrackerConfig())
+    empty = AssembledFrame(0, [None] * len(rig.camera_ids), 0)
+    for k in range(5):
+        live.process(empty)
+        assert calls == ([] if k < 2 else ["start"])
+    calls.clear()
+    short = FramePipeline(rig, TrackerConfig(), realtime=False)
+    short.plan_replay(2)
+    short.process(empty)
+    assert calls == []  # a short replay: the numpy path throughout, no load
+    long = FramePipeline(rig, TrackerConfig(), realtime=False)
+    long.plan_replay(3)
+    assert calls == ["start"]
+    long.process(empty)
+    long.process(empty)
+    assert calls == ["start", "wait"]  # once, before the first frame
