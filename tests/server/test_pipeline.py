@@ -13,6 +13,7 @@ import io
 import json
 import os
 import signal
+from collections import Counter
 from pathlib import Path
 
 import yaml
@@ -153,7 +154,19 @@ def test_synthetic_session_live_record_replay(tmp_path, endpoints):
         rows_csv = list(csv.DictReader(io.StringIO(text)))
         assert rows_csv and set(rows_csv[0]) >= {"frame", "label", "x", "y", "z", "residual", "cameras"}
         frames = {int(x["frame"]) for x in rows_csv}
-        assert len(frames) >= 20
+        # the frames that at least three cameras recorded (the tracker's min_cameras for a new marker)
+        # are the ones it must reconstruct: a loaded machine records fewer frames than it triggers
+        session = tmp_path / "sessions" / "synth-take"
+        per_cam = [{int(r["frame"]) for r in csv.DictReader(io.StringIO((session / cam / "frames.csv").read_text()))}
+                   for cam in CAMS]
+        views = {f: sum(f in s for s in per_cam) for f in set().union(*per_cam)}
+        three = {f for f, n in views.items() if n >= 3}
+        why = (f"markers in {len(frames)} frames; frames by number of views {Counter(views.values())}, "
+               f"with markers {Counter(views[f] for f in frames if f in views)}; "
+               f"report frames {report['frames']}, markers {report['markers'].get('ids')} ids, "
+               f"received {[report['cameras'][c]['frames_received'] for c in CAMS]}")
+        assert len(three) >= 10, why
+        assert len(frames & three) >= 0.8 * len(three), why
         raw = c.get(f"/api/jobs/{job['id']}/files/report.json").json()
         assert raw == json.loads(json.dumps(report))
         assert c.get(f"/api/jobs/{job['id']}/files/../../etc/passwd").status_code == 404
