@@ -250,16 +250,15 @@ def _compiled(prep: Prepared, seg: Segmenter, keep: np.ndarray | None, bufs: Buf
 
 def _patterns(bounds: ColourBounds) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """kernels.scan_colour's per-byte patterns of ``bounds`` (a few per detector: one per tightening step)."""
-    key = bounds.lo.tobytes() + bounds.hi.tobytes()
-    pats = _PATTERNS.get(key)
+    pats = _PATTERNS.get(bounds)  # by identity: the segmenter makes each level's bounds once
     if pats is None:
         if len(_PATTERNS) > 64:
             _PATTERNS.clear()
-        pats = _PATTERNS[key] = kernels.colour_patterns(bounds.lo, bounds.hi)
+        pats = _PATTERNS[bounds] = kernels.colour_patterns(bounds.lo, bounds.hi)
     return pats
 
 
-_PATTERNS: dict[bytes, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
+_PATTERNS: dict[ColourBounds, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
 
 def luma_is_opencvs() -> bool:
     """Whether kernels.rgb_weights' fixed-point luma equals cv2.COLOR_BGR2GRAY here: checked once per

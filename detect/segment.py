@@ -20,7 +20,6 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any
 
 import cv2
 import numpy as np
@@ -32,7 +31,7 @@ from cagecap.detect.prescan import Buffers, Windows
 _LUMA = np.array([0.299, 0.587, 0.114])  # R, G, B
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class ColourBounds:
     """Per-channel inclusive integer ranges, (C,) uint8 each, of the colour test: a pixel is lit when every
     channel c has lo[c] <= value <= hi[c] -- exactly the pixels cv2.inRange marks with the float bounds
@@ -102,7 +101,7 @@ class Segmenter:
 
     def __init__(self, cfg: DetectorConfig, fmt: PixelFormat, background: np.ndarray | None,
                  bufs: Buffers | None = None):
-        self._exact_cache: dict[str, Any] = {}
+        self._rgb_cache: dict[float, tuple[np.ndarray, np.ndarray, ColourBounds, RgbScore]] = {}
         self.cfg, self.fmt = cfg, fmt
         self.bufs = bufs or Buffers()  # frame-sized outputs reused frame to frame (no page faults)
         self.mode = cfg.segmentation
@@ -175,10 +174,10 @@ class Segmenter:
             hsv = None
             fg = self.foreground(frame, colour)
             if cfg.colour.space == "rgb":
-                lo, hi = self._bounds(self.target, max(cfg.colour.tolerance - tighten, 0.0))
+                lo, hi, exact, _ = self._rgb(tighten)
                 dst = self.bufs.get("mask", colour.shape[:2], np.uint8)
                 if fg is None and self.nch == 3 and colour.dtype == np.uint8:  # the mask only on demand
-                    return Prepared(None, 0.0, colour, None, bounds=self._exact(lo, hi),
+                    return Prepared(None, 0.0, colour, None, bounds=exact,
                                     make_plane=lambda: cv2.inRange(colour, lo, hi, dst=dst))
                 plane = cv2.inRange(colour, lo, hi, dst=dst)
             else:
@@ -200,11 +199,19 @@ class Segmenter:
             plane = cv2.bitwise_and(plane, plane, mask=fg)
         return Prepared(plane, (cfg.threshold + tighten) * self.fmt.scale, colour)
 
-    def _exact(self, lo: np.ndarray, hi: np.ndarray) -> ColourBounds:
-        key = (lo.tobytes(), hi.tobytes())
-        if self._exact_cache.get("key") != key:  # one tolerance per tightening step: recomputed rarely
-            self._exact_cache.update(key=key, bounds=exact_bounds(lo, hi))
-        return self._exact_cache["bounds"]
+    def _rgb(self, tighten: float) -> tuple[np.ndarray, np.ndarray, ColourBounds, RgbScore]:
+        """RGB colour constants of one tightening level (a few per detector, made once): float bounds
+        for cv2.inRange, the same as exact integer ranges, and the score's terms."""
+        got = self._rgb_cache.get(tighten)
+        if got is None:
+            lo, hi = self._bounds(self.target, max(self.cfg.colour.tolerance - tighten, 0.0))
+            tgt = np.clip(np.rint(self.target[:3]), 0, 255).astype(np.int64)  # cv2.absdiff rounds the scalar
+            luma = {"bgr": LUMA_BGR, "rgb": LUMA_BGR[::-1]}.get(self.corder, (0, 0, 0))
+            terms = RgbScore(tgt, np.array(luma, dtype=np.int64),
+                             np.float32(max(self.cfg.colour.tolerance - tighten, 0.0) + 0.5),
+                             np.float32(1.0 / max(0.25 * self._tol_units(tighten), 1.0)))
+            got = self._rgb_cache[tighten] = (lo, hi, exact_bounds(lo, hi), terms)
+        return got
 
     def _hsv(self, colour: np.ndarray) -> np.ndarray:
         if self.nch == 4:
@@ -230,11 +237,7 @@ class Segmenter:
     # -- window score ----------------------------------------------------------------------------
     def rgb_score_terms(self, tighten: float) -> RgbScore:
         """The constants of the RGB colour score (below), for the compiled per-pixel version of it."""
-        tgt = np.clip(np.rint(self.target[:3]), 0, 255).astype(np.int64)  # cv2.absdiff rounds the scalar
-        luma = {"bgr": LUMA_BGR, "rgb": LUMA_BGR[::-1]}.get(self.corder, (0, 0, 0))
-        return RgbScore(tgt, np.array(luma, dtype=np.int64),
-                        np.float32(max(self.cfg.colour.tolerance - tighten, 0.0) + 0.5),
-                        np.float32(1.0 / max(0.25 * self._tol_units(tighten), 1.0)))
+        return self._rgb(tighten)[3]
 
     def score(self, win: Windows, prep: Prepared, tighten: float = 0.0, all_lit: bool = False
               ) -> tuple[np.ndarray, np.ndarray | None, float, float]:
