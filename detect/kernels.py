@@ -2,9 +2,10 @@
 
 ``label_moments`` takes the lit pixels in raster order (as cv2.findNonZero lists them) and
 labels them by union-find over their four causal neighbours (left, up-left, up, up-right): a
-neighbour is looked up in a reused (H, W) int64 image that holds, at each pixel written this
-frame, a frame stamp and the pixel's index, so the image is never cleared and a stale entry
-from an earlier frame is recognised by its stamp.  The same pass sums the moments of each blob
+neighbour is looked up in a reused (H, W) int32 image that holds, at each pixel written this
+frame, the pixel's index + 1; the image is never cleared: an entry counts only when it names an
+earlier pixel of this frame's list at that very position (so a stale one from an earlier frame, or
+the garbage of a new image, is recognised).  The same pass sums the moments of each blob
 relative to its first pixel.  This is exactly the 8-connectivity of a labelling of the whole
 mask, at the cost of the lit pixels only (a few microseconds for a few thousand).
 
@@ -34,14 +35,13 @@ LOAD_AFTER_FRAMES = 500
 
 
 def _label_moments(xy: np.ndarray, plane: np.ndarray, offset: float, weight: np.ndarray, value: np.ndarray,
-                   stamp_image: np.ndarray, stamp: int, parent: np.ndarray, out: np.ndarray) -> int:  # pragma: no cover
+                   index_image: np.ndarray, parent: np.ndarray, out: np.ndarray) -> int:  # pragma: no cover
     """(P, 2) int32 x, y of the lit pixels in raster order (cv2.findNonZero), and either the (H, W) plane
     whose pixel minus ``offset`` is the centroid weight (``weight`` empty) or (P,) float64 weights and
-    values; (H, W) int64 stamp image, frame stamp (1 .. 2^31 - 1), (P,) int64 scratch -> M blobs, with
-    out[:M] (M, N_SUMS) their sums; blobs in raster order of their first pixel."""
+    values; (H, W) int32 index image (any content), (P,) int64 scratch -> M blobs, with out[:M]
+    (M, N_SUMS) their sums; blobs in raster order of their first pixel."""
     p = xy.shape[0]
-    w = stamp_image.shape[1]
-    tag = np.int64(stamp) << np.int64(32)
+    w = index_image.shape[1]
     for i in range(p):
         xi, yi = xy[i, 0], xy[i, 1]
         parent[i] = i
@@ -56,14 +56,13 @@ def _label_moments(xy: np.ndarray, plane: np.ndarray, offset: float, weight: np.
                 nx, ny = xi + 1, yi - 1
             if nx < 0 or ny < 0 or nx >= w:
                 continue
-            v = stamp_image[ny, nx]
-            if (v >> np.int64(32)) != stamp:
-                continue
+            b = np.int64(index_image[ny, nx]) - 1
+            if b < 0 or b >= i or xy[b, 0] != nx or xy[b, 1] != ny:
+                continue  # not a pixel of this frame listed before this one
             # union: a root is the smallest index of its tree (the first pixel in raster order)
             a = np.int64(i)
             while parent[a] != a:
                 a = parent[a]
-            b = v & np.int64(0xFFFFFFFF)
             while parent[b] != b:
                 parent[b] = parent[parent[b]]
                 b = parent[b]
@@ -72,7 +71,7 @@ def _label_moments(xy: np.ndarray, plane: np.ndarray, offset: float, weight: np.
             elif b < a:
                 parent[a] = b
                 parent[i] = b
-        stamp_image[yi, xi] = tag | np.int64(i)
+        index_image[yi, xi] = i + 1
     from_plane = weight.size == 0
     m = 0
     for i in range(p):
@@ -248,14 +247,14 @@ def colour_patterns(lo: np.ndarray, hi: np.ndarray) -> tuple[np.ndarray, np.ndar
 
 
 def _intensity_blobs(plane: np.ndarray, t: int, offset: float, scale: float, keep: np.ndarray, use_keep: bool,
-                     xy: np.ndarray, stamp_image: np.ndarray, stamp: int, parent: np.ndarray, out: np.ndarray,
+                     xy: np.ndarray, index_image: np.ndarray, parent: np.ndarray, out: np.ndarray,
                      cols: np.ndarray) -> tuple[int, int]:  # pragma: no cover - compiled
     """Scan, label and measure in one call (threshold segmentation: the weight is the pixel minus
     ``offset``) -> (lit pixels P, blobs M); when P > len(xy) nothing is labelled (M = 0): grow and repeat."""
     p = _scan_lit_c(plane, t, keep, use_keep, xy)
     if p > xy.shape[0]:
         return p, 0
-    m = _label_moments_c(xy[:p], plane, offset, _EMPTY_F8, _EMPTY_F8, stamp_image, stamp, parent, out)
+    m = _label_moments_c(xy[:p], plane, offset, _EMPTY_F8, _EMPTY_F8, index_image, parent, out)
     _blob_columns_c(out, m, offset, scale, True, cols)
     return p, m
 
@@ -327,20 +326,20 @@ def _warm_up(scan: Any, label: Any, columns: Any, fused: Any, colour: Any) -> No
     so that no frame pays for compiling."""
     keep = np.ones((8, 8), dtype=bool)
     xy = np.zeros((64, 2), dtype=np.int32)
-    image = np.zeros((8, 8), dtype=np.int64)
+    image = np.zeros((8, 8), dtype=np.int32)
     parent = np.zeros(64, dtype=np.int64)
     out = np.zeros((64, N_SUMS))
     cols = np.zeros((10, 64))
     for dtype in (np.uint8, np.uint16):
         plane = np.zeros((8, 8), dtype=dtype)
         plane[2:4, 2:4] = 9
-        for stamp, use_keep in ((1, False), (2, True)):
-            fused(plane, 1, 1.0, 1.0, keep, use_keep, xy, image, stamp, parent, out, cols)
+        for use_keep in (False, True):
+            fused(plane, 1, 1.0, 1.0, keep, use_keep, xy, image, parent, out, cols)
     plane8 = np.zeros((8, 8), dtype=np.uint8)
     plane8[5, 5] = 255
     p = scan(plane8, 0, keep, False, xy)
     weight = np.ones(p)
-    m = label(xy[:p], plane8, 0.0, weight, weight, image, 3, parent, out)
+    m = label(xy[:p], plane8, 0.0, weight, weight, image, parent, out)
     columns(out, m, 0.0, 1.0, False, cols)
     bgr = np.zeros((8, SCAN_RUN // 8 + 1, 3), dtype=np.uint8)  # a full run and a partial one
     pats = colour_patterns(np.zeros(3, np.uint8), np.ones(3, np.uint8))

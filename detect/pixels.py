@@ -199,20 +199,16 @@ def _compiled(prep: Prepared, seg: Segmenter, keep: np.ndarray | None, bufs: Buf
             return np.zeros(0, dtype=BLOB_DTYPE), np.zeros(0), {}
         t = int(pixel_threshold(plane, prep.thr))
     keep_arr, use_keep = (keep, True) if keep is not None else (_NO_KEEP, False)
-    state = bufs.get("k_state", (2,), np.int64)  # frame stamp, scratch capacity
-    image = bufs.get("k_image", hw, np.int64)
+    state = bufs.get("k_state", (1,), np.int64)  # scratch capacity
+    image = bufs.get("k_index", hw, np.int32)  # never cleared (kernels.label_moments checks each entry)
     if bufs.fresh("k_state"):
-        state[:] = (1 << 31, 4096)
-    if bufs.fresh("k_image") or state[0] >= (1 << 31) - 1:  # new (uninitialised) image, or stamps wrapped
-        image.fill(0)
-        state[0] = 0
-    cap = int(state[1])
+        state[0] = 4096
+    cap = int(state[0])
     while True:
         xy = bufs.get("k_xy", (cap, 2), np.int32)
         parent = bufs.get("k_parent", (cap,), np.int64)
         out = bufs.get("k_out", (cap, kernels.N_SUMS), np.float64)
         cols = bufs.get("k_cols", (10, cap), np.float64)
-        state[0] += 1
         if seg.mode == "colour":
             if colour_scan is not None:  # the colour frame itself (no mask plane)
                 p = kernels.scan_colour(colour_scan[0], colour_scan[1], *colour_scan[2], keep_arr, use_keep, xy)
@@ -232,15 +228,14 @@ def _compiled(prep: Prepared, seg: Segmenter, keep: np.ndarray | None, bufs: Buf
                 vals = weight if value is None else value.ravel().astype(np.float64)
                 from_weight = value is None
             if p <= cap:
-                m = kernels.label_moments(xy[:p], plane, float(offset), weight, vals, image, int(state[0]), parent,
-                                          out)
+                m = kernels.label_moments(xy[:p], plane, float(offset), weight, vals, image, parent, out)
                 kernels.blob_columns(out, m, float(offset), float(scale), from_weight, cols)
         else:
             p, m = kernels.intensity_blobs(plane, t, float(prep.thr), float(seg.fmt.scale), keep_arr, use_keep, xy,
-                                           image, int(state[0]), parent, out, cols)
+                                           image, parent, out, cols)
         if p <= cap:
             break
-        cap = state[1] = 1 << int(p - 1).bit_length()  # more lit pixels than ever: grow the scratch, scan again
+        cap = state[0] = 1 << int(p - 1).bit_length()  # more lit pixels than ever: grow the scratch, scan again
     blobs = np.empty(m, dtype=BLOB_DTYPE)
     for i, name in enumerate(_BLOB_COLUMNS):
         blobs[name] = cols[i, :m]

@@ -185,7 +185,7 @@ def test_large_and_dense_lit_areas_give_the_windowed_paths_blobs(draw, labelling
     assert out.size == 1 and out["area"][0] == W * H and abs(out["x"][0] - (W - 1) / 2) < 1e-9
 
 
-def test_stamped_label_image_never_links_pixels_of_an_earlier_frame(draw, labelling):
+def test_reused_label_image_never_links_pixels_of_an_earlier_frame(draw, labelling):
     # the compiled kernel reuses its label image without clearing it: a blob lit in one frame must not
     # join pixels that were lit in the previous frame at a neighbouring position
     det = Detector({"threshold": THRESHOLD}, resolution=(W, H))
@@ -277,3 +277,26 @@ def test_compiled_colour_score_is_the_segmenters(fmt):
         assert offset == 0.0
         np.testing.assert_array_equal(weight, strength.ravel().astype(np.float64))
         np.testing.assert_array_equal(value, want_value.ravel())
+
+
+def test_label_moments_ignore_whatever_the_index_image_holds():
+    """The reused int32 index image is never cleared: random content (a new image, earlier frames) must
+    give the same blobs as a zeroed one."""
+    if not kernels.load():
+        pytest.skip("numba is not available")
+    rng = np.random.default_rng(int.from_bytes(os.urandom(4), "little"))
+    plane = (rng.random((40, 50)) < 0.3).astype(np.uint8) * 200
+    ys, xs = np.nonzero(plane)
+    xy = np.column_stack([xs, ys]).astype(np.int32)
+    p = xy.shape[0]
+    weight = rng.uniform(0.1, 1.0, p)
+    runs = []
+    for image in (np.zeros((40, 50), np.int32), rng.integers(-5, p + 5, (40, 50)).astype(np.int32),
+                  np.arange(2000, dtype=np.int32).reshape(40, 50) % (p + 1)):
+        out = np.zeros((p, kernels.N_SUMS))
+        m = kernels.label_moments(xy, plane, 0.0, weight, weight, image, np.zeros(p, np.int64), out)
+        runs.append(out[:m].copy())
+    want = cv2.connectedComponents(plane, connectivity=8)[0] - 1
+    assert all(r.shape[0] == want for r in runs)
+    np.testing.assert_array_equal(runs[0], runs[1])
+    np.testing.assert_array_equal(runs[0], runs[2])
