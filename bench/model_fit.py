@@ -147,7 +147,7 @@ def main() -> int:
                       f"misses {m0} -> {m1} of {seen} ({1 - m1 / max(m0, 1):.0%} fewer); purity "
                       f"{good}/{rows} ({good / max(rows, 1):.3%}); joints {rms:.2f} mm RMS over {nfit} fitted "
                       f"frames; fitted {rep['frames_fitted']}, lost {rep['lost']}, reinit {rep['reinitialisations']}, "
-                      f"starts {rep['starts']}")
+                      f"starts {rep['starts']}, limb searches {rep['limb_searches']} (moved {rep['limb_relocations']})")
                 print(f"    model step after the start: median {np.median(after):.2f} ms, p99 "
                       f"{np.percentile(after, 99):.2f} ms (bar 5 ms); pipeline {args.frames / t_model:.0f} fps "
                       f"with the model, {args.frames / t_plain:.0f} fps without (real time: 100); "

@@ -31,8 +31,10 @@ from dataclasses import dataclass, field
 
 import numpy as np
 from cagecap.core.wire import MARKER_CORRECTED, MARKER_IDENTIFIED
-from cagecap.track.fitting.globalfit import SolveConfig, solve_points
+from cagecap.track.fitting.compiled import FrameSolver
+from cagecap.track.fitting.globalfit import SolveConfig
 from cagecap.track.fitting.kinematics import Kinematics
+from cagecap.track.fitting.limbs import LimbCheck, LimbConfig
 from cagecap.track.fitting.model import ActorModel
 from cagecap.track.fitting.reinit import ReinitConfig, reinitialise
 from cagecap.track.fitting.start import StartConfig, StartSearch
@@ -83,6 +85,7 @@ class AidedConfig:
     solve: SolveConfig = SolveConfig(iterations=3, prior=5.0, tol_mm=0.1)
     reinit: ReinitConfig = ReinitConfig()
     start: StartConfig = StartConfig()
+    limbs: LimbConfig = LimbConfig()
 
 
 @dataclass(frozen=True)
@@ -114,7 +117,8 @@ class AidedFrame:
 @dataclass
 class FitCounts:
     """Per-run counters: frames fitted, lost (a fit beyond its bounds), re-initialisations from
-    labels, starts found by the search, frames past their deadline, frames without a pose."""
+    labels, starts found by the search, frames past their deadline, frames without a pose, subtree
+    searches of the per-limb check and the limbs they moved to a better pose."""
 
     fitted: int = 0
     lost: int = 0
@@ -122,6 +126,8 @@ class FitCounts:
     started: int = 0
     timeouts: int = 0
     no_pose: int = 0
+    limb_searches: int = 0
+    limb_relocations: int = 0
 
 
 @dataclass
@@ -154,12 +160,18 @@ class ModelAidedTracker:
         self._off = model.marker_offset
         self._dist = model.marker_distance
         self._w = np.clip(model.marker_weight, 0.2, 1.0)
-        self.start = StartSearch(self.kin, self._mj, self._off, self._w, config.start)
+        self._solver = FrameSolver(self.kin, self._mj, self._off, self._w)
+        self.limbs = LimbCheck(self.kin, self._mj, self._off, self._dist, self._w, config.limbs)
+        self.start = StartSearch(self.kin, self._mj, self._off, self._w, config.start, self.limbs)
         need = max(config.min_fit_markers, int(np.ceil(config.lost_support * model.n_markers)))
         self._need = min(need, model.n_markers)
+        sk = model.skeleton
+        # rotations free over a whole turn are kept in [-pi, pi): their prediction must not wind up
+        self._wrap = self.kin.dof_rot & ((sk.upper - sk.lower) >= 2 * np.pi)
 
     def reset(self) -> None:
         self.state = _State()
+        self.limbs.reset()
 
     # ------------------------------------------------------------------ the frame
     def process(self, ids: np.ndarray, X: np.ndarray, n_cameras: np.ndarray | None = None,
@@ -177,7 +189,7 @@ class ModelAidedTracker:
             if st.q is None:
                 return self._no_pose(ids, X, FIT_NONE)
             t_end = time.perf_counter() + self.config.deadline_ms / 1e3  # the search had its own budget
-        q_pred = st.q if st.q_prev is None else st.q + (st.q - st.q_prev)
+        q_pred = st.q if st.q_prev is None else st.q + self._wrapped(st.q - st.q_prev)
         q_pred = np.clip(q_pred, self.kin.skeleton.lower, self.kin.skeleton.upper)
         out = self._step(ids, X, ncam, unused, q_pred, status, t_end)
         if out is not None:
@@ -201,28 +213,18 @@ class ModelAidedTracker:
         is lost (state untouched) or the deadline passed before the fit."""
         cfg, st = self.config, self.state
         M = self.model.n_markers
-        Xp, Jp = self._markers(q_pred)
-        assign = self._identify(ids, X, Xp, Jp)                 # (M,) index into the points or -1
         if time.perf_counter() > t_end:
             return None
-        obs = np.full((M, 3), np.nan)
-        hit = assign >= 0
-        obs[hit] = X[assign[hit]]
-        flags = np.zeros(M, np.uint8)
-        q, rms = self._fit(q_pred, obs)
-        R, Jf = self._frames(q)
-        Xf = self._marker_positions(R, Jf)
-        # a bound point the fitted skeleton does not explain is a wrong binding: drop it and refit
-        bad = hit & (np.linalg.norm(obs - Xf, axis=1) > cfg.bad_fit_mm)
-        if bad.any():
-            obs[bad] = np.nan
-            assign[bad] = -1
-            hit &= ~bad
-            q, rms = self._fit(q_pred, obs)
-            R, Jf = self._frames(q)
-            Xf = self._marker_positions(R, Jf)
+        fit = self._identify_fit(ids, X, q_pred, st.bound)
+        assign, hit, obs, q, rms, R, Jf, Xf = fit
         if not np.isfinite(rms) or rms > cfg.lost_rms_mm or int(hit.sum()) < self._need:
             return None
+        relocated = False
+        if time.perf_counter() <= t_end:
+            # a limb in a wrong basin (the loss gate above cannot see one): search its subtree again
+            fit, relocated = self._check_limbs(ids, X, fit, t_end)
+            assign, hit, obs, q, rms, R, Jf, Xf = fit
+        flags = np.zeros(M, np.uint8)
         source = np.where(hit, SRC_TRACKED, SRC_MISSING).astype(np.int8)
         mono_cam = np.full(M, -1, np.int64)
         on_time = time.perf_counter() <= t_end      # past the deadline: the optional steps are skipped
@@ -252,9 +254,69 @@ class ModelAidedTracker:
         newly = hit & np.array([int(t) not in st.bound for t in track_id]) if hit.any() else hit
         flags[newly] |= MARKER_IDENTIFIED
         st.bound = {int(t): m for m, t in enumerate(track_id) if t >= 0}
-        st.q_prev, st.q = (None if status != FIT_OK else st.q), q
+        q = self._wrapped(q)
+        st.q_prev, st.q = (None if status != FIT_OK or relocated else st.q), q
         self.counts.fitted += 1
         return AidedFrame(obs, source, flags, track_id, q.copy(), Jf, rms, mono_cam, status)
+
+    def _wrapped(self, q: np.ndarray) -> np.ndarray:
+        """(P,) pose or pose difference with its full-turn rotations wrapped into [-pi, pi)."""
+        out = q.copy()
+        out[self._wrap] = (out[self._wrap] + np.pi) % (2 * np.pi) - np.pi
+        return out
+
+    def _identify_fit(self, ids: np.ndarray, X: np.ndarray, q_pred: np.ndarray, bound: dict[int, int]) -> tuple:
+        """Identification from the predicted pose and the fit -> (assign (M,), hit (M,), obs (M, 3) mm,
+        pose (P,), RMS mm, joint frames R (J, 3, 3), joints (J, 3) mm, fitted markers (M, 3) mm)."""
+        M = self.model.n_markers
+        Xp, Jp = self._markers(q_pred)
+        assign = self._identify(ids, X, Xp, Jp, bound)           # (M,) index into the points or -1
+        obs = np.full((M, 3), np.nan)
+        hit = assign >= 0
+        obs[hit] = X[assign[hit]]
+        q, rms = self._fit(q_pred, obs)
+        R, Jf = self._frames(q)
+        Xf = self._marker_positions(R, Jf)
+        # a bound point the fitted skeleton does not explain is a wrong binding: drop it and refit
+        bad = hit & (np.linalg.norm(obs - Xf, axis=1) > self.config.bad_fit_mm)
+        if bad.any():
+            obs[bad] = np.nan
+            assign[bad] = -1
+            hit &= ~bad
+            q, rms = self._fit(q_pred, obs)
+            R, Jf = self._frames(q)
+            Xf = self._marker_positions(R, Jf)
+        return assign, hit, obs, q, rms, R, Jf, Xf
+
+    def _check_limbs(self, ids: np.ndarray, X: np.ndarray, fit: tuple, t_end: float) -> tuple[tuple, bool]:
+        """The per-subtree check (limbs.py): a joint whose subtree is due is searched again; a better
+        subtree pose replaces the fit (its markers re-identified from it, their old bindings dropped)
+        -> (the fit, whether a limb moved)."""
+        moved_any = False
+        assign, hit, obs, q, rms, R, Jf, Xf = fit
+        free = np.ones(ids.size, bool)
+        free[assign[hit]] = False
+        due = self.limbs.symptoms(X, free, Xf, Jf, hit)
+        for j in due.tolist():
+            sub = self.kin.ancestors[self._mj, j]
+            avail = free.copy()
+            avail[assign[hit & sub]] = True
+            self.counts.limb_searches += 1
+            got = self.limbs.search(j, q, X, avail, obs, t_end)
+            if got is None:
+                continue
+            moved, _, _, top = got
+            # the markers of the searched subtree lose their bindings: identified again from the new pose
+            sub_top = self.kin.ancestors[self._mj, top]
+            bound = {t: m for t, m in self.state.bound.items() if not sub_top[m]}
+            new = self._identify_fit(ids, X, moved, bound)
+            if np.isfinite(new[4]) and new[4] <= self.config.lost_rms_mm and new[1].sum() >= hit.sum():
+                self.counts.limb_relocations += 1
+                moved_any = True
+                assign, hit, obs, q, rms, R, Jf, Xf = fit = new
+                free = np.ones(ids.size, bool)
+                free[assign[hit]] = False
+        return fit, moved_any
 
     def _no_pose(self, ids: np.ndarray, X: np.ndarray, status: int) -> AidedFrame:
         """A frame without a pose: the points whose tracker ids carry a label keep it (the tracker
@@ -323,9 +385,7 @@ class ModelAidedTracker:
     def _fit(self, q0: np.ndarray, obs: np.ndarray) -> tuple[np.ndarray, float]:
         if np.sum(np.all(np.isfinite(obs), axis=1)) < self.config.min_fit_markers:
             return q0, float("nan")
-        q, rms = solve_points(self.kin, q0[None], obs[None], self._mj, self._off, self._w, q_ref=q0[None],
-                              config=self.config.solve)
-        return q[0], float(rms[0])
+        return self._solver.solve(q0, obs, q0, self.config.solve)   # compiled once numba is loaded
 
     def visible(self, Xm: np.ndarray, Jm: np.ndarray, markers: np.ndarray, cams: list[int]) -> np.ndarray:
         """(k, 3) markers, (k, 3) joints -> (k, len(cams)) bool: the sight tests (visibility.py) at
@@ -336,16 +396,17 @@ class ModelAidedTracker:
             self.sight.set_pose(*self._frames(self.state.q))
         return self.sight.visible(Xm, Jm, markers, cams)
 
-    def _identify(self, ids: np.ndarray, X: np.ndarray, Xp: np.ndarray, Jp: np.ndarray) -> np.ndarray:
-        """-> (M,) point index per model marker (-1 none)."""
-        cfg, st = self.config, self.state
+    def _identify(self, ids: np.ndarray, X: np.ndarray, Xp: np.ndarray, Jp: np.ndarray, bound: dict[int, int]
+                  ) -> np.ndarray:
+        """-> (M,) point index per model marker (-1 none); ``bound`` tracker id -> marker."""
+        cfg = self.config
         M, K = self.model.n_markers, ids.size
         assign = np.full(M, -1, np.int64)
         if K == 0:
             return assign
         free = np.ones(K, bool)
         for k, tid in enumerate(ids.tolist()):
-            m = st.bound.get(tid)
+            m = bound.get(tid)
             if m is not None and np.linalg.norm(X[k] - Xp[m]) <= cfg.gate_mm:
                 if assign[m] < 0 or np.linalg.norm(X[k] - Xp[m]) < np.linalg.norm(X[assign[m]] - Xp[m]):
                     if assign[m] >= 0:
@@ -369,7 +430,7 @@ class ModelAidedTracker:
         # distance to the segment's joint matches; the fit that follows verifies them
         taken = np.zeros(K, bool)
         taken[assign[assign >= 0]] = True
-        pts = np.flatnonzero(~taken & np.array([st.bound.get(t) is None for t in ids.tolist()]))
+        pts = np.flatnonzero(~taken & np.array([bound.get(t) is None for t in ids.tolist()]))
         lost_seg = np.array([not np.any(assign[self._mj == j] >= 0) for j in self._mj])
         miss = np.flatnonzero((assign < 0) & lost_seg)
         if miss.size and pts.size:

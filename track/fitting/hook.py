@@ -27,6 +27,7 @@ from typing import Any
 import numpy as np
 from cagecap.core import wire
 from cagecap.core.wire import MARKER_PREDICTED
+from cagecap.track.fitting import compiled
 from cagecap.track.fitting.aided import SRC_ESTIMATED, SRC_MONOCULAR, SRC_TRACKED, AidedConfig, ModelAidedTracker
 from cagecap.track.fitting.bvh import write_bvh
 from cagecap.track.fitting.model import ActorModel, load_model
@@ -51,6 +52,9 @@ class ModelStage:
 
         from threadpoolctl import threadpool_limits
 
+        # the compiled per-frame fit (seconds once, then numba's disk cache): a replay waits for it (its
+        # outputs must not depend on timing), the live tracker fits with numpy until it is ready
+        compiled.start() if realtime else compiled.load()
         if not realtime:
             config = replace(config, deadline_ms=float("inf"), start=replace(config.start, budget_ms=float("inf")))
 
@@ -235,7 +239,7 @@ class ModelStage:
             rep["model"].update({
                 "frames_fitted": int(np.sum(self.fitted)), "frames_without_fit": c.no_pose,
                 "lost": c.lost, "reinitialisations": c.reinitialised, "starts": c.started,
-                "timeouts": c.timeouts,
+                "timeouts": c.timeouts, "limb_searches": c.limb_searches, "limb_relocations": c.limb_relocations,
                 "fit_residual_mm": ({k: round(float(np.percentile(rms, p)), 3) for k, p in
                                      (("p50", 50), ("p90", 90), ("p99", 99), ("max", 100))} if rms.size else None)})
         if self.rigid is not None:

@@ -18,7 +18,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from cagecap.track.fitting.globalfit import SolveConfig, solve_points
+from cagecap.track.fitting.compiled import FrameSolver
+from cagecap.track.fitting.globalfit import SolveConfig
 from cagecap.track.fitting.kinematics import Kinematics
 from cagecap.track.rigid import solve_poses
 from cagecap.track.skeleton import axis_rotations
@@ -147,7 +148,7 @@ def reinitialise(kin: Kinematics, marker_joint: np.ndarray, marker_offset: np.nd
     local = np.concatenate([fr_local, marker_offset])
     targets = np.concatenate([fr_world, obs])
     w = np.concatenate([np.full(fr_joint.size, 0.25), weights])
-    qq, _ = solve_points(kin, q[None], targets[None], joint, local, w, config=config.solve)
+    qq = FrameSolver(kin, joint, local, w).solve(q, targets, q, config.solve)[0][None]
     Rf, tf, _, _ = kin.forward(qq)
     X = (Rf[0, marker_joint] @ marker_offset[:, :, None])[..., 0] + tf[0, marker_joint]
     seen = np.all(np.isfinite(obs), axis=1)

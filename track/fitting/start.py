@@ -18,8 +18,10 @@ from collections.abc import Generator
 from dataclasses import dataclass
 
 import numpy as np
-from cagecap.track.fitting.globalfit import SolveConfig, solve_points
+from cagecap.track.fitting.compiled import FrameSolver
+from cagecap.track.fitting.globalfit import SolveConfig
 from cagecap.track.fitting.kinematics import Kinematics
+from cagecap.track.fitting.limbs import LimbCheck
 from scipy.optimize import linear_sum_assignment
 
 
@@ -34,10 +36,11 @@ class StartConfig:
     the best heading's cloud cost is above this, the search gives up on this frame's points; ``cost_cap_mm``: a point's
     distance is capped at this in the cloud cost;
     ``good_mm``: a start this good ends the search; ``accept_mm``: a start worse than this is
-    refused; ``limb_ok_mm``: a limb whose markers sit within this (median) of points is left alone;
-    ``limb_gates_mm`` / ``final_gates_mm``: the ICP gates of the per-limb refinement and the last
-    refinement; ``follow_gates_mm``: those that carry a found pose over each frame that came during
-    the search; ``bind_mm``: only points this close to their marker are bound at the start;
+    refused; ``limb_ok_mm``: a limb whose markers sit within this (median) of points is left alone
+    (else searched again, limbs.py; the rest of the body held by its points within this);
+    ``final_gates_mm``: the ICP gates of the last refinement; ``follow_gates_mm``: those that carry
+    a found pose over each frame that came during the search; ``bind_mm``: only points this close to their marker
+    are bound at the start;
     ``budget_ms``: the search's share of a frame (it resumes on the next frame); ``solve`` /
     ``coarse_solve``: the fits of the ICP rounds (the coarse rounds at every heading need fewer).
     """
@@ -51,7 +54,6 @@ class StartConfig:
     good_mm: float = 5.0
     accept_mm: float = 15.0
     limb_ok_mm: float = 15.0
-    limb_gates_mm: tuple[float, ...] = (60.0, 40.0, 25.0)
     final_gates_mm: tuple[float, ...] = (40.0, 25.0)
     follow_gates_mm: tuple[float, ...] = (40.0, 25.0)
     bind_mm: float = 10.0
@@ -64,9 +66,12 @@ class StartSearch:
     """The start search for one model (its kinematics and marker model)."""
 
     def __init__(self, kin: Kinematics, marker_joint: np.ndarray, marker_offset: np.ndarray,
-                 marker_weight: np.ndarray, config: StartConfig = StartConfig()):
+                 marker_weight: np.ndarray, config: StartConfig = StartConfig(), limbs: LimbCheck | None = None):
+        """``limbs``: the per-subtree search that re-places a limb the ICP left in a wrong basin."""
         self.kin = kin
+        self.limbs = limbs
         self._mj, self._off, self._w = marker_joint, marker_offset, marker_weight
+        self._solver = FrameSolver(kin, marker_joint, marker_offset, marker_weight)
         self.config = config
         self._t_end = np.inf
         self.X = np.zeros((0, 3))
@@ -176,57 +181,34 @@ class StartSearch:
             obs[sel[c[keep]]] = X[r[keep]]
             if keep.sum() < (2 if only is not None else min_markers):
                 break
-            q = solve_points(self.kin, q[None], obs[None], self._mj, self._off, self._w,
-                             config=solve or self.config.solve)[0][0]
+            q = self._solver.solve(q, obs, q, solve or self.config.solve)[0]
             yield
         return q
 
     def _relocate_limb(self, j: int, q: np.ndarray, X: np.ndarray, min_markers: int
                        ) -> Generator[None, None, np.ndarray]:
-        """A joint whose subtree's markers sit far from the points: try a grid of its first rotations
-        (all three for a leaf, whose heading only its own markers fix), keep the best after a
-        refinement on the subtree."""
-        kin, sk, cfg = self.kin, self.kin.skeleton, self.config
-        cap = cfg.cost_cap_mm
-        sl = sk.param_slice(sk.joint_names[j])
-        rots = [i for i in range(sl.start, sl.stop) if kin.dof_rot[i]]
+        """A joint whose subtree's markers sit far from the points: its subtree searched again
+        (limbs.LimbCheck.search: a grid over its rotations carried down the subtree), the rest of the
+        body held by the points nearest its markers."""
+        kin, cfg = self.kin, self.config
         sub = kin.ancestors[self._mj, j]                   # markers in j's subtree
-        if len(rots) < 2 or sub.sum() < 3:
+        if self.limbs is None or sub.sum() < 3 or not kin.dof_rot[kin.dof_joint == j].any():
             return q
-        ms = np.flatnonzero(sub)
-
-        def cost(qq: np.ndarray) -> float:
-            # one point per marker: a limb folded onto its neighbour must not look good
-            D = np.minimum(np.linalg.norm(self._markers(qq)[ms][:, None] - X[None], axis=2), cap)
-            r, c = linear_sum_assignment(D)
-            return float(D[r, c].sum() + cap * (D.shape[0] - r.size)) / D.shape[0]
-
-        D0 = np.linalg.norm(self._markers(q)[ms][:, None] - X[None], axis=2)
-        r0, c0 = linear_sum_assignment(D0)
-        if r0.size and float(np.median(D0[r0, c0])) < cfg.limb_ok_mm:
+        Xp = self._markers(q)
+        D = np.linalg.norm(Xp[:, None] - X[None], axis=2)                                  # (M, K)
+        r, c = linear_sum_assignment(D[sub])
+        if r.size and float(np.median(D[sub][r, c])) < cfg.limb_ok_mm:
             return q  # most of the subtree's markers sit on points: not a wrong basin
-        axes = rots if sk.children(j).size == 0 else rots[:2]
-        n = 7 if len(axes) == 3 else 9
-        grids = [np.linspace(max(sk.lower[i], -np.pi), min(sk.upper[i], np.pi), n) for i in axes]
-        vals = np.stack(np.meshgrid(*grids, indexing="ij"), axis=-1).reshape(-1, len(axes))
-        Q = np.repeat(q[None], len(vals), axis=0)
-        Q[:, axes] = vals
-        Rb, tb, _, _ = kin.forward(Q)                      # all candidates in one batch
-        Xs = (Rb[:, self._mj[ms]] @ self._off[ms][..., None])[..., 0] + tb[:, self._mj[ms]]
-        Db = np.minimum(np.linalg.norm(Xs[:, :, None] - X[None, None], axis=3), cap)  # (n, s, K)
-        cands = []
-        for k in range(len(vals)):
-            r, c = linear_sum_assignment(Db[k])
-            cands.append((float(Db[k][r, c].sum() + cap * (len(ms) - r.size)) / len(ms), Q[k]))
-        cands.sort(key=lambda e: e[0])
-        best = (cost(q), q)
+        rest = np.flatnonzero(~sub)
+        r, c = linear_sum_assignment(D[rest])
+        keep = D[rest][r, c] < cfg.limb_ok_mm
+        obs = np.full((self._mj.size, 3), np.nan)
+        obs[rest[r[keep]]] = X[c[keep]]
+        avail = np.ones(X.shape[0], bool)
+        avail[c[keep]] = False
+        got = self.limbs.search(j, q, X, avail, obs, self._t_end)
         yield
-        for _, qq in [best] + cands[:4]:
-            qr = yield from self._icp_steps(qq, X, cfg.limb_gates_mm, sub, min_markers)
-            c = cost(qr)
-            if c < best[0] - 1e-9:
-                best = (c, qr)
-        return best[1]
+        return q if got is None else got[0]
 
 
 def place_rest(skel, X: np.ndarray, yaw: float) -> np.ndarray:

@@ -31,7 +31,7 @@ def model_file(built_model, tmp_path_factory):
 
 
 @pytest.mark.parametrize("motion", ["walk", "jumps"])
-def test_model_aided_tracking_misses_fewer_and_labels_right(rig8, model_file, tmp_path, motion):
+def test_model_aided_tracking_misses_fewer_and_labels_right(rig8, built_model, model_file, tmp_path, motion):
     from evaluate import score
     from offline import run_offline
 
@@ -63,19 +63,24 @@ def test_model_aided_tracking_misses_fewer_and_labels_right(rig8, model_file, tm
     assert frac >= 0.98
 
     # the skeleton: joints.csv (from the first fitted frame on) against the true joints, and a BVH
-    # with the same frames
+    # with the same frames.  The bar is on the rotation centres: joints between two segments that
+    # carry markers.  The root's origin and the end sites (template joints without markers of their
+    # own: hands, toes) are a convention of the template, not a centre the take can show: reported.
     rows = np.genfromtxt(tmp_path / "model" / "joints.csv", delimiter=",", names=True, dtype=None, encoding=None)
     jn = truth.joint_names
     fitted = rows["fitted"] == 1
-    err = []
+    sk = built_model.skeleton
+    centre = {n for j, n in enumerate(sk.joint_names) if sk.parents[j] >= 0 and np.any(built_model.marker_joint == j)}
+    err = {True: [], False: []}
     for r in rows[fitted]:
         T = truth.joints[int(r["frame"]), jn.index(str(r["joint"]))]
-        err.append(np.linalg.norm(np.array([r["x"], r["y"], r["z"]]) - T))
-    rms = float(np.sqrt(np.mean(np.square(err))))
+        err[str(r["joint"]) in centre].append(np.linalg.norm(np.array([r["x"], r["y"], r["z"]]) - T))
+    rms = float(np.sqrt(np.mean(np.square(err[True]))))
+    rms_other = float(np.sqrt(np.mean(np.square(err[False])))) if err[False] else 0.0
     first = int(rows["frame"][0]) - int(truth.frames[0])
     n_rows = len(rows) // len(jn)
-    print(f"{motion}: joint RMS {rms:.2f} mm over {int(fitted.sum()) // len(jn)} fitted frames of {n_rows}, "
-          f"found at frame {first}")
+    print(f"{motion}: joint RMS {rms:.2f} mm over {len(centre)} rotation centres in {int(fitted.sum()) // len(jn)} "
+          f"fitted frames of {n_rows}, found at frame {first}; root and end sites {rms_other:.1f} mm RMS")
     # the start search is spread over frames (100 ms of each): it found the actor at frames 57-133
     # with the machine at load 25 on 2 cores; then every frame is in the outputs
     assert first <= 200 and n_rows == N_FRAMES - first

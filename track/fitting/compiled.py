@@ -1,0 +1,342 @@
+"""The per-frame skeleton fit compiled (numba): one frame's damped Gauss-Newton on the marker model.
+
+The same solver as globalfit.solve_points for one frame (forward kinematics joint by joint, the
+analytic Jacobian ``axis x (X - pivot)`` of every rotational DOF and ``axis`` of every translation,
+the normal equations with a rotational prior toward a reference pose, Levenberg-Marquardt damping,
+limits), without numpy's per-call overhead: a few tens of microseconds per frame for a 23-joint,
+60-marker body, where the batched numpy solver spends milliseconds on a single frame.
+
+numba is imported by :func:`load` (a replay's ModelStage calls it before its first frame, so that
+its outputs do not depend on timing; the live tracker's calls :func:`start`, which loads in a
+background thread while the numpy solver serves).  Compiling takes seconds once, then the cache
+next to this file (or numba's user cache) serves.  Without numba, or with CAGECAP_FIT_KERNELS=0,
+:func:`ready` stays False and the numpy solver serves: the same results to rounding.
+
+Not here: the batched numpy solvers (globalfit.py), the DOF layout (kinematics.py).
+"""
+
+from __future__ import annotations
+
+import os
+import threading
+from typing import Any
+
+import numpy as np
+from cagecap.track.fitting.globalfit import SolveConfig, solve_points
+from cagecap.track.fitting.kinematics import Kinematics
+
+DISABLE_ENV = "CAGECAP_FIT_KERNELS"  # "0": the numpy solver only
+_lock = threading.Lock()
+_status = {"state": "idle"}  # idle | starting | ready | unavailable
+_solve: Any = None
+_batch: Any = None
+
+
+def _forward(q: np.ndarray, parents: np.ndarray, offsets: np.ndarray, rest: np.ndarray, dof_ptr: np.ndarray,
+             dof_rot: np.ndarray, dof_axis: np.ndarray, Rg: np.ndarray, tg: np.ndarray, axes: np.ndarray,
+             piv: np.ndarray) -> None:  # pragma: no cover (compiled)
+    """(P,) pose -> joint frames Rg (J, 3, 3), tg (J, 3) mm, DOF axes (P, 3) and pivots (P, 3) mm, in place."""
+    J = parents.shape[0]
+    R = np.empty((3, 3))
+    t = np.empty(3)
+    for j in range(J):
+        p = parents[j]
+        for a in range(3):
+            if p < 0:
+                t[a] = offsets[j, a]
+                for b in range(3):
+                    R[a, b] = rest[j, a, b]
+            else:
+                t[a] = (tg[p, a] + Rg[p, a, 0] * offsets[j, 0] + Rg[p, a, 1] * offsets[j, 1]
+                        + Rg[p, a, 2] * offsets[j, 2])
+                for b in range(3):
+                    R[a, b] = Rg[p, a, 0] * rest[j, 0, b] + Rg[p, a, 1] * rest[j, 1, b] + Rg[p, a, 2] * rest[j, 2, b]
+        for i in range(dof_ptr[j], dof_ptr[j + 1]):
+            ax = dof_axis[i]
+            for a in range(3):
+                axes[i, a] = R[a, ax]
+                piv[i, a] = t[a]
+            if dof_rot[i]:
+                c, s = np.cos(q[i]), np.sin(q[i])
+                u, v = (ax + 1) % 3, (ax + 2) % 3
+                for a in range(3):
+                    ru, rv = R[a, u], R[a, v]
+                    R[a, u] = ru * c + rv * s
+                    R[a, v] = rv * c - ru * s
+            else:
+                for a in range(3):
+                    t[a] += R[a, ax] * q[i]
+        for a in range(3):
+            tg[j, a] = t[a]
+            for b in range(3):
+                Rg[j, a, b] = R[a, b]
+
+
+def _markers_cost(q: np.ndarray, qr: np.ndarray, lam: np.ndarray, mj: np.ndarray, off: np.ndarray, T: np.ndarray,
+                  W: np.ndarray, parents: np.ndarray, offsets: np.ndarray, rest: np.ndarray, dof_ptr: np.ndarray,
+                  dof_rot: np.ndarray, dof_axis: np.ndarray, Rg: np.ndarray, tg: np.ndarray, axes: np.ndarray,
+                  piv: np.ndarray, X: np.ndarray) -> float:  # pragma: no cover (compiled)
+    """FK at q, the markers X (M, 3) mm in place -> the weighted cost (markers + prior)."""
+    _forward(q, parents, offsets, rest, dof_ptr, dof_rot, dof_axis, Rg, tg, axes, piv)
+    cost = 0.0
+    for m in range(mj.shape[0]):
+        j = mj[m]
+        for a in range(3):
+            X[m, a] = tg[j, a] + Rg[j, a, 0] * off[m, 0] + Rg[j, a, 1] * off[m, 1] + Rg[j, a, 2] * off[m, 2]
+            if W[m] > 0.0:
+                d = X[m, a] - T[m, a]
+                cost += W[m] * d * d
+    for i in range(q.shape[0]):
+        d = q[i] - qr[i]
+        cost += lam[i] * d * d
+    return cost
+
+
+def _solve_frame(q0: np.ndarray, T: np.ndarray, W: np.ndarray, qr: np.ndarray, lam: np.ndarray, lo: np.ndarray,
+                 hi: np.ndarray, mj: np.ndarray, off: np.ndarray, chain: np.ndarray, chain_n: np.ndarray,
+                 parents: np.ndarray, offsets: np.ndarray, rest: np.ndarray, dof_ptr: np.ndarray, dof_rot: np.ndarray,
+                 dof_axis: np.ndarray, iterations: int, tol_mm: float) -> tuple:  # pragma: no cover (compiled)
+    """One frame: (P,) start, (M, 3) mm targets, (M,) weights (0 = unseen), (P,) prior reference and
+    weights, limits, the marker model and the DOF chains of the joints (J, P) -> (pose, RMS mm)."""
+    J, P, M = parents.shape[0], q0.shape[0], mj.shape[0]
+    Rg = np.empty((J, 3, 3))
+    tg = np.empty((J, 3))
+    axes = np.empty((P, 3))
+    piv = np.empty((P, 3))
+    X = np.empty((M, 3))
+    Xn = np.empty((M, 3))
+    q = q0.copy()
+    qn = np.empty(P)
+    cost = _markers_cost(q, qr, lam, mj, off, T, W, parents, offsets, rest, dof_ptr, dof_rot, dof_axis,
+                         Rg, tg, axes, piv, X)
+    mu = 1e-3
+    H = np.empty((P, P))
+    g = np.empty(P)
+    Jm = np.empty((P, 3))
+    A = np.empty((P, P))
+    step = np.empty(P)
+    for _ in range(iterations):
+        H[:] = 0.0
+        for i in range(P):
+            g[i] = lam[i] * (q[i] - qr[i])
+            H[i, i] = lam[i]
+        for m in range(M):
+            w = W[m]
+            if w <= 0.0:
+                continue
+            j = mj[m]
+            n = chain_n[j]
+            for k in range(n):
+                i = chain[j, k]
+                if dof_rot[i]:
+                    vx, vy, vz = X[m, 0] - piv[i, 0], X[m, 1] - piv[i, 1], X[m, 2] - piv[i, 2]
+                    Jm[k, 0] = axes[i, 1] * vz - axes[i, 2] * vy
+                    Jm[k, 1] = axes[i, 2] * vx - axes[i, 0] * vz
+                    Jm[k, 2] = axes[i, 0] * vy - axes[i, 1] * vx
+                else:
+                    Jm[k, 0], Jm[k, 1], Jm[k, 2] = axes[i, 0], axes[i, 1], axes[i, 2]
+            r0, r1, r2 = X[m, 0] - T[m, 0], X[m, 1] - T[m, 1], X[m, 2] - T[m, 2]
+            for k in range(n):
+                i = chain[j, k]
+                g[i] += w * (Jm[k, 0] * r0 + Jm[k, 1] * r1 + Jm[k, 2] * r2)
+                for k2 in range(k + 1):
+                    i2 = chain[j, k2]
+                    h = w * (Jm[k, 0] * Jm[k2, 0] + Jm[k, 1] * Jm[k2, 1] + Jm[k, 2] * Jm[k2, 2])
+                    H[i, i2] += h
+                    if i2 != i:
+                        H[i2, i] += h
+        # damped normal equations, Cholesky
+        for a in range(P):
+            for b in range(P):
+                A[a, b] = H[a, b]
+            A[a, a] += mu * (H[a, a] + 1e-9)
+        ok = True
+        for a in range(P):
+            s = A[a, a]
+            for k in range(a):
+                s -= A[a, k] * A[a, k]
+            if s <= 0.0:
+                ok = False
+                break
+            A[a, a] = np.sqrt(s)
+            for b in range(a + 1, P):
+                s2 = A[b, a]
+                for k in range(a):
+                    s2 -= A[b, k] * A[a, k]
+                A[b, a] = s2 / A[a, a]
+        if not ok:
+            mu *= 10.0
+            continue
+        for a in range(P):
+            s = -g[a]
+            for k in range(a):
+                s -= A[a, k] * step[k]
+            step[a] = s / A[a, a]
+        for a in range(P - 1, -1, -1):
+            s = step[a]
+            for k in range(a + 1, P):
+                s -= A[k, a] * step[k]
+            step[a] = s / A[a, a]
+        for i in range(P):
+            qn[i] = min(max(q[i] + step[i], lo[i]), hi[i])
+        cost_n = _markers_cost(qn, qr, lam, mj, off, T, W, parents, offsets, rest, dof_ptr, dof_rot, dof_axis,
+                               Rg, tg, axes, piv, Xn)
+        if cost_n < cost:
+            moved = 0.0
+            for m in range(M):
+                for a in range(3):
+                    moved = max(moved, abs(Xn[m, a] - X[m, a]))
+                    X[m, a] = Xn[m, a]
+            q[:] = qn
+            cost = cost_n
+            mu *= 0.3
+            if moved < tol_mm:
+                break
+        else:
+            mu *= 10.0
+            # the frames of the accepted pose for the next Jacobian
+            _markers_cost(q, qr, lam, mj, off, T, W, parents, offsets, rest, dof_ptr, dof_rot, dof_axis,
+                          Rg, tg, axes, piv, X)
+    ss, n_seen = 0.0, 0
+    for m in range(M):
+        if W[m] > 0.0:
+            n_seen += 1
+            for a in range(3):
+                d = X[m, a] - T[m, a]
+                ss += d * d
+    return q, np.sqrt(ss / max(n_seen, 1))
+
+
+def _markers_batch(Q: np.ndarray, mj: np.ndarray, off: np.ndarray, parents: np.ndarray, offsets: np.ndarray,
+                   rest: np.ndarray, dof_ptr: np.ndarray, dof_rot: np.ndarray, dof_axis: np.ndarray,
+                   out: np.ndarray) -> None:  # pragma: no cover (compiled)
+    """(n, P) poses -> out (n, M, 3) mm: the markers (joint mj, local offsets off) of every pose."""
+    n, P = Q.shape
+    J = parents.shape[0]
+    Rg = np.empty((J, 3, 3))
+    tg = np.empty((J, 3))
+    axes = np.empty((P, 3))
+    piv = np.empty((P, 3))
+    for k in range(n):
+        _forward(Q[k], parents, offsets, rest, dof_ptr, dof_rot, dof_axis, Rg, tg, axes, piv)
+        for m in range(mj.shape[0]):
+            j = mj[m]
+            for a in range(3):
+                out[k, m, a] = tg[j, a] + Rg[j, a, 0] * off[m, 0] + Rg[j, a, 1] * off[m, 1] + Rg[j, a, 2] * off[m, 2]
+
+
+def ready() -> bool:
+    """Whether the compiled solver can be called now (without compiling anything on this call)."""
+    return _status["state"] == "ready"
+
+
+def start() -> None:
+    """Load in a background thread (the live tracker: no frame waits for the compiler; the numpy
+    solver serves meanwhile)."""
+    with _lock:
+        if _status["state"] != "idle":
+            return
+        _status["state"] = "starting"
+    threading.Thread(target=load, name="cagecap-fit-kernels", daemon=True).start()
+
+
+def load() -> bool:
+    """Import numba and compile (or read the disk cache) in this thread; idempotent (waits for a
+    load under way) -> whether the solver is ready."""
+    global _solve, _batch
+    with _lock:
+        if _status["state"] in ("ready", "unavailable"):
+            return _status["state"] == "ready"
+        if os.environ.get(DISABLE_ENV, "1") == "0":
+            _status["state"] = "unavailable"
+            return False
+        try:
+            import numba
+        except ImportError:  # numba is a declared dependency; without it the numpy solver serves
+            _status["state"] = "unavailable"
+            return False
+        jit = numba.njit(cache=True, nogil=True)
+        g = globals()
+        # the callees first: a compiled function calls the compiled functions its globals name
+        g["_forward"] = jit(g["_forward"])
+        g["_markers_cost"] = jit(g["_markers_cost"])
+        _solve = jit(_solve_frame)
+        _batch = jit(_markers_batch)
+        _warm_up()
+        _status["state"] = "ready"
+        return True
+
+
+def _warm_up() -> None:
+    """One call (a two-joint chain) so that no frame pays for compiling."""
+    from cagecap.track.skeleton import Joint, Skeleton
+
+    sk = Skeleton([Joint("a", None, (0.0, 0.0, 0.0), ("tx", "ty", "tz", "rz")),
+                   Joint("b", "a", (0.0, 0.0, 100.0), ("rx",))])
+    kin = Kinematics(sk)
+    solver = FrameSolver(kin, np.array([0, 1, 1]), np.array([[10.0, 0, 0], [0, 10.0, 0], [0, 0, 10.0]]), np.ones(3))
+    solver.markers(sk.zero_params(2), np.array([True, False, True]))
+    solver.solve(sk.zero_params(), np.array([[10.0, 0, 0], [0, 10.0, 100.0], [np.nan, np.nan, np.nan]]),
+                 sk.zero_params(), SolveConfig(iterations=2))
+
+
+class FrameSolver:
+    """The single-frame fit for one kinematics and marker model: compiled once :func:`load` has run,
+    else globalfit.solve_points (the same solver in numpy)."""
+
+    def __init__(self, kin: Kinematics, marker_joint: np.ndarray, marker_offset: np.ndarray, weights: np.ndarray):
+        sk = kin.skeleton
+        self.kin = kin
+        self.parents = np.ascontiguousarray(kin.parents, dtype=np.int64)
+        self.offsets = np.ascontiguousarray(kin.offsets, dtype=np.float64)
+        self.rest = np.ascontiguousarray(kin.rest, dtype=np.float64)
+        J, P = kin.n_joints, kin.n_params
+        ptr = np.zeros(J + 1, np.int64)
+        for j, joint in enumerate(sk.joints):
+            sl = sk.param_slice(joint.name)
+            if sl.start != ptr[j]:
+                raise ValueError("the pose's parameters are not laid out joint by joint")
+            ptr[j + 1] = sl.stop
+        self.dof_ptr = ptr
+        self.dof_rot = np.ascontiguousarray(kin.dof_rot, dtype=np.bool_)
+        self.dof_axis = np.ascontiguousarray(kin.dof_axis, dtype=np.int64)
+        chain = np.zeros((J, P), np.int64)
+        chain_n = np.zeros(J, np.int64)
+        for j in range(J):
+            ds = np.flatnonzero(kin.frame_dofs[j])
+            chain[j, :ds.size] = ds
+            chain_n[j] = ds.size
+        self.chain, self.chain_n = chain, chain_n
+        self.mj = np.ascontiguousarray(marker_joint, dtype=np.int64)
+        self.off = np.ascontiguousarray(marker_offset, dtype=np.float64)
+        self.w = np.asarray(weights, dtype=np.float64)
+        self.lo = np.ascontiguousarray(sk.lower, dtype=np.float64)
+        self.hi = np.ascontiguousarray(sk.upper, dtype=np.float64)
+
+    def markers(self, Q: np.ndarray, which: np.ndarray) -> np.ndarray:
+        """(n, P) poses, (M,) bool markers -> (n, m, 3) mm those markers in every pose."""
+        Q = np.ascontiguousarray(Q, dtype=np.float64)
+        if not ready():
+            R, t, _, _ = self.kin.forward(Q)
+            mj = self.mj[which]
+            return (R[:, mj] @ self.off[which][:, :, None])[..., 0] + t[:, mj]
+        out = np.empty((Q.shape[0], int(np.sum(which)), 3))
+        _batch(Q, self.mj[which], np.ascontiguousarray(self.off[which]), self.parents, self.offsets, self.rest,
+               self.dof_ptr, self.dof_rot, self.dof_axis, out)
+        return out
+
+    def solve(self, q0: np.ndarray, targets: np.ndarray, q_ref: np.ndarray, config: SolveConfig
+              ) -> tuple[np.ndarray, float]:
+        """(P,) start, (M, 3) mm targets (NaN = missing), (P,) prior reference -> (pose (P,), RMS mm)."""
+        if not ready():
+            qq, e = solve_points(self.kin, np.asarray(q0)[None], np.asarray(targets)[None], self.mj, self.off, self.w,
+                                 q_ref=np.asarray(q_ref)[None], config=config)
+            return qq[0], float(e[0])
+        seen = np.all(np.isfinite(targets), axis=1)
+        T = np.where(seen[:, None], targets, 0.0)
+        W = np.where(seen, self.w, 0.0)
+        lam = np.where(self.dof_rot, config.prior ** 2, 1e-6)
+        q, rms = _solve(np.asarray(q0, np.float64), T, W, np.asarray(q_ref, np.float64), lam, self.lo, self.hi,
+                        self.mj, self.off, self.chain, self.chain_n, self.parents, self.offsets, self.rest,
+                        self.dof_ptr, self.dof_rot, self.dof_axis, int(config.iterations), float(config.tol_mm))
+        return q, float(rms)

@@ -1,0 +1,227 @@
+"""A limb in a wrong basin: the per-subtree check of model-aided tracking and its local search.
+
+The whole-body loss gate (aided.py: marker RMS and support) does not see one limb fitted in a wrong
+basin (a forearm twisted by half a turn, an arm folded onto the body): the rest of the body holds
+the residual down, the limb's markers go unidentified (or swap labels) and its joints are wrong for
+as long as the take lasts.  The symptom is local and cheap to test every frame: a model marker that
+got no point while an unclaimed point passes the method's joint-distance test for it
+(``| ||x - J_j|| - d_mj | <= tol``: the point sits where that marker can be, around its joint, but
+far from where the fitted limb puts it).  A joint whose markers show it for ``frames`` frames in a
+row has its subtree searched again: a grid over the joint's rotations (and those of its
+``levels`` nearest ancestors, each searched on its own), the rest of the body held by its
+identified markers; the best candidates are refined by a short ICP on the subtree, and the result
+is taken only if it explains more of the subtree's markers (one-to-one within ``match_mm``) than
+the current pose.  Works for any joint tree.
+
+Not here: the per-frame flow (aided.py), the start search without any pose (start.py).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import numpy as np
+from cagecap.track.fitting.compiled import FrameSolver
+from cagecap.track.fitting.globalfit import SolveConfig
+from cagecap.track.fitting.kinematics import Kinematics
+from scipy.optimize import linear_sum_assignment
+
+
+# Named, typed gates (duplicates pairs these configs by shape: fields with defaults, each its own setting)
+@dataclass(frozen=True)
+class LimbConfig:
+    """Gates of the per-subtree check.
+
+    ``tol_mm``: joint-distance tolerance for an unclaimed point to be a missing marker's;
+    ``far_mm``: the point must be at least this far from the fitted marker (nearer, the plain
+    identification would have had it); ``frames``: consecutive frames with the symptom before the
+    subtree is searched; ``levels``: ancestors of the marker's joint searched too (a twist often
+    sits one joint up); ``grid``: grid points per rotation (``grid3`` for joints with 3 rotations);
+    ``candidates``: best grid poses refined; ``passes``: descents of the subtree per candidate;
+    ``cap_mm``: a marker's distance to its nearest point is capped at this in the grid cost; ``gates_mm``: the
+    refinement's ICP gates; ``match_mm``: a
+    marker is explained by a point this close (one-to-one); ``solve``: the refinement's fit.
+    """
+
+    tol_mm: float = 8.0
+    far_mm: float = 30.0
+    frames: int = 1
+    levels: int = 1
+    grid: int = 9
+    grid3: int = 7
+    candidates: int = 4
+    passes: int = 2
+    cap_mm: float = 60.0
+    gates_mm: tuple[float, ...] = (80.0, 40.0, 20.0)
+    match_mm: float = 10.0
+    solve: SolveConfig = SolveConfig(iterations=6, prior=1.0, tol_mm=0.1)
+
+
+class LimbCheck:
+    """Per-joint symptom counters and the subtree search for one model."""
+
+    def __init__(self, kin: Kinematics, marker_joint: np.ndarray, marker_offset: np.ndarray,
+                 marker_distance: np.ndarray, marker_weight: np.ndarray, config: LimbConfig = LimbConfig()):
+        self.kin = kin
+        self._mj, self._off, self._dist, self._w = marker_joint, marker_offset, marker_distance, marker_weight
+        self.config = config
+        self._solver = FrameSolver(kin, marker_joint, marker_offset, marker_weight)
+        self.count = np.zeros(kin.n_joints, np.int64)
+        sk = kin.skeleton
+        self._rots = [[i for i in range(sk.param_slice(n).start, sk.param_slice(n).stop) if kin.dof_rot[i]]
+                      for n in sk.joint_names]
+        self._grids = [self._grid(j) for j in range(kin.n_joints)]
+        self._spacing = [self._grid_step(j) for j in range(kin.n_joints)]
+
+    def reset(self) -> None:
+        self.count[:] = 0
+
+    def _grid(self, j: int) -> np.ndarray:
+        """(n, r) rotation values of joint j's grid (its rotations, within their limits)."""
+        rots = self._rots[j]
+        if not rots:
+            return np.zeros((0, 0))
+        sk = self.kin.skeleton
+        n = self.config.grid3 if len(rots) >= 3 else self.config.grid
+        axes = [np.linspace(max(sk.lower[i], -np.pi), min(sk.upper[i], np.pi), n, endpoint=sk.upper[i] < np.pi)
+                for i in rots]
+        return np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, len(rots))
+
+    def _grid_step(self, j: int) -> np.ndarray:
+        """(r,) rad: the spacing of joint j's grid per rotation."""
+        sk, n = self.kin.skeleton, self.config.grid3 if len(self._rots[j]) >= 3 else self.config.grid
+        lo = np.maximum(sk.lower[self._rots[j]], -np.pi)
+        hi = np.minimum(sk.upper[self._rots[j]], np.pi)
+        return np.where(hi - lo >= 2 * np.pi - 1e-9, (hi - lo) / n, (hi - lo) / max(n - 1, 1))
+
+    def symptoms(self, X: np.ndarray, free: np.ndarray, Xf: np.ndarray, Jf: np.ndarray, hit: np.ndarray) -> np.ndarray:
+        """(K, 3) mm points, (K,) bool unclaimed, (M, 3) fitted markers, (J, 3) fitted joints, (M,) bool
+        identified -> the joints whose subtrees are due for a search (their counters are updated)."""
+        cfg = self.config
+        sick = np.zeros(self.kin.n_joints, bool)
+        miss = np.flatnonzero(~hit)
+        pts = X[free]
+        if miss.size and pts.shape[0]:
+            dj = np.linalg.norm(pts[:, None] - Jf[self._mj[miss]][None], axis=2)           # (k, m)
+            dm = np.linalg.norm(pts[:, None] - Xf[miss][None], axis=2)
+            ok = (np.abs(dj - self._dist[miss][None]) <= cfg.tol_mm) & (dm >= cfg.far_mm)
+            sick[self._mj[miss[ok.any(axis=0)]]] = True
+        self.count = np.where(sick, self.count + 1, 0)
+        return np.flatnonzero(self.count >= cfg.frames)
+
+    def search(self, j: int, q: np.ndarray, X: np.ndarray, avail: np.ndarray, obs: np.ndarray,
+               t_end: float = np.inf) -> tuple[np.ndarray, int, int, int] | None:
+        """Search joint j's subtree again: (P,) pose, (K, 3) mm points, (K,) bool points the subtree
+        may take (unclaimed or its own), (M, 3) mm identified points (NaN = none; the subtree's are
+        ignored), a deadline (perf_counter s: the search stops there with what it has) -> (better pose,
+        subtree markers explained before, after, the joint searched), or None if no ancestor
+        within ``levels`` gives a pose that explains more of them."""
+        self.count[j] = 0
+        kin, cfg = self.kin, self.config
+        cand = X[avail]
+        if cand.shape[0] == 0:
+            return None
+        best: tuple[np.ndarray, int, int, int] | None = None
+        a, level = j, 0
+        while a > 0 and level <= cfg.levels and time.perf_counter() < t_end:
+            if self._rots[a]:
+                sub = kin.ancestors[self._mj, a]
+                before = self._explained(q, sub, cand)[0]
+                got = self._search_joint(a, q, cand, obs, sub, t_end)
+                if got is not None and got[1] > before and (best is None or got[1] - before > best[2] - best[1]):
+                    best = (got[0], before, got[1], a)
+            a, level = int(kin.parents[a]), level + 1
+        return best
+
+    def _explained(self, q: np.ndarray, sub: np.ndarray, cand: np.ndarray) -> tuple[int, float]:
+        """Subtree markers with a point within ``match_mm`` (one-to-one) and their mean distance."""
+        Xs = self._solver.markers(q[None], sub)[0]
+        D = np.linalg.norm(Xs[:, None] - cand[None], axis=2)
+        r, c = linear_sum_assignment(D)
+        d = D[r, c]
+        ok = d <= self.config.match_mm
+        return int(ok.sum()), float(d[ok].mean()) if ok.any() else np.inf
+
+    def _cost_markers(self, c: int) -> np.ndarray:
+        """(M,) bool: the markers that judge joint c's grid: its own segment's when it has two or more
+        (the limb below may still be folded wrong), else its subtree's."""
+        own = self._mj == c
+        return own if own.sum() >= 2 else self.kin.ancestors[self._mj, c]
+
+    def _grid_cost(self, Q: np.ndarray, sub: np.ndarray, cand: np.ndarray) -> np.ndarray:
+        """(n, P) poses -> (n,) mean distance (capped) of the ``sub`` markers to their nearest points."""
+        Xs = self._solver.markers(Q, sub)                                                  # (n, s, 3)
+        D = np.minimum(np.linalg.norm(Xs[:, :, None] - cand[None, None], axis=3), self.config.cap_mm)
+        return D.min(axis=2).mean(axis=1)
+
+    def _on_grid(self, Q: np.ndarray, c: int, sub: np.ndarray, cand: np.ndarray, top: int | None) -> np.ndarray:
+        """(k, P) poses -> joint c's rotations set from its grid (its current angles among them), then
+        from a finer grid (half the spacing, 3 per axis) around the best: the ``top`` best overall
+        (None: the best per pose) -> (k', P)."""
+        rots = self._rots[c]
+        for grid in (np.vstack([self._grids[c], Q[:1, rots]]), None):
+            if grid is None:  # the finer grid around each pose kept
+                h = self._spacing[c] / 2
+                grid = np.stack(np.meshgrid(*[np.array([-x, 0.0, x]) for x in h], indexing="ij"),
+                                axis=-1).reshape(-1, len(rots))
+                k, n = Q.shape[0], grid.shape[0]
+                Qc = np.repeat(Q, n, axis=0)
+                Qc[:, rots] += np.tile(grid, (k, 1))
+            else:
+                k, n = Q.shape[0], grid.shape[0]
+                Qc = np.repeat(Q, n, axis=0)
+                Qc[:, rots] = np.tile(grid, (k, 1))
+            cost = self._grid_cost(Qc, sub, cand)
+            if top is not None and grid.shape[0] > 27:
+                Q = Qc[np.argsort(cost)[:top]]
+            else:
+                Q = Qc.reshape(k, n, -1)[np.arange(k), np.argmin(cost.reshape(k, n), axis=1)]
+        return Q
+
+    def _search_joint(self, a: int, q: np.ndarray, cand: np.ndarray, obs: np.ndarray, sub: np.ndarray,
+                      t_end: float) -> tuple[np.ndarray, int] | None:
+        """Grid over joint a's rotations (judged by its segment's markers), the best few each carried
+        down the subtree in tree order: every joint gets its own grid (its current angles among them,
+        judged by its segment's markers) and a short ICP on the segments placed so far, the rest of
+        the body held by its identified markers; a last ICP on the whole subtree -> (pose, markers
+        explained)."""
+        cfg, kin = self.config, self.kin
+        held = np.where(sub[:, None], np.nan, obs)            # the rest of the body holds its place
+        below = [c for c in np.flatnonzero(kin.ancestors[:, a]).tolist()                   # tree order
+                 if c != a and self._rots[c] and kin.ancestors[self._mj, c].any()]
+        out: tuple[np.ndarray, int, float] | None = None
+        for qq in self._on_grid(q[None], a, self._cost_markers(a), cand, cfg.candidates):
+            done = self._cost_markers(a).copy()
+            qq = self._icp(qq, cand, held, done, cfg.gates_mm)
+            for _ in range(cfg.passes):  # a joint below is placed better once those above it are right
+                for c in below:
+                    qq = self._on_grid(qq[None], c, self._cost_markers(c), cand, None)[0]
+                    done |= self._cost_markers(c)
+                    qq = self._icp(qq, cand, held, done, cfg.gates_mm)
+                qq = self._icp(qq, cand, held, sub, cfg.gates_mm[-1:])
+                n_ok, d = self._explained(qq, sub, cand)
+                if out is None or (n_ok, -d) > (out[1], -out[2]):
+                    out = (qq, n_ok, d)
+                if n_ok == min(int(sub.sum()), cand.shape[0]) or time.perf_counter() > t_end:
+                    break
+            if time.perf_counter() > t_end:
+                break
+        return None if out is None else (out[0], out[1])
+
+    def _icp(self, q: np.ndarray, cand: np.ndarray, held: np.ndarray, which: np.ndarray,
+             gates: tuple[float, ...]) -> np.ndarray:
+        """Nearest-point association (one-to-one) of the ``which`` markers with a shrinking gate and a
+        fit per round, the markers ``held`` (M, 3) mm holding the rest -> (P,) pose."""
+        ms = np.flatnonzero(which)
+        for gate in gates:
+            Xp = self._solver.markers(q[None], which)[0]
+            D = np.linalg.norm(Xp[:, None] - cand[None], axis=2)
+            r, c = linear_sum_assignment(D)
+            keep = D[r, c] < gate
+            if not keep.any():
+                break
+            o = held.copy()
+            o[ms[r[keep]]] = cand[c[keep]]
+            q = self._solver.solve(q, o, q, self.config.solve)[0]
+        return q
