@@ -6,12 +6,14 @@ For each generated actor (synth.bodies.make_actor: ``random:SEED`` humans with d
 6 % of the marker-frames seen by a camera are left in fewer than 2 views (the fraction is measured
 on the truth visibility with the same removal rate and printed), then the tracker's per-frame
 pipeline (tests/track/fitting/offline.py: FramePipeline, the same code as `cagecap replay --blobs`)
-without and with the actor's model (its truth actor.yaml).  Printed per take:
+without and with the actor's model (its truth actor.yaml, or with ``--model learned`` one that
+`cagecap model build` learned from a range-of-motion take of the same actor, truth markers + 0.5 mm).  Printed per take:
 
 - misses: marker-frames seen by >= 1 camera with no output point within 30 mm, without / with model
   (the bar: the model cuts them by >= 50 %);
 - label purity: model-labelled rows that sit on their marker (within 30 mm) (bar >= 99.9 %);
-- joints: RMS distance of the fitted joints (joints.csv, fitted rows) to the true joints (bar 10 mm);
+- joints: RMS distance of the fitted joints (joints.csv, fitted rows) to the true joints (bar 10 mm;
+  a learned model: its rotation centres, the joints between two segments that carry markers);
 - the fit's counts (fitted, lost, re-initialisations, starts) from the model's report;
 - model step ms per frame (median, p99, after the start) and the whole pipeline's frames per second
   against the 100 Hz of the take (real time), with a load gauge measured in the same run.
@@ -100,6 +102,41 @@ def joint_rms(result: Path, truth) -> tuple[float, int]:
     return float(np.sqrt(np.mean(err ** 2))), len(rows) // len(truth.joint_names)
 
 
+def learned_model(rig, actor, seed: int, folder: Path, template: str | None) -> Path:
+    """`cagecap model build` (the learned topology, ``--template`` for humans) on a range-of-motion
+    take of the same actor: its truth markers with 0.5 mm noise (as a replay's markers.csv) ->
+    the model file."""
+    from cagecap.server.cli import main as cli
+
+    n = 100 * (len(actor.skeleton.joints) + 1)  # about 1 s per exercised joint
+    take = SyntheticTake(rig, motion="rom", n_frames=n, seed=seed + 7919, actor=actor)
+    X = take.range_arrays("markers", 0, n)
+    X = X + np.random.default_rng(seed).normal(0.0, 0.5, X.shape)
+    folder.mkdir(parents=True, exist_ok=True)
+    lines = ["frame,label,x,y,z,residual,cameras"]
+    for f in range(n):
+        lines.extend(f"{f},{lab},{p[0]:.3f},{p[1]:.3f},{p[2]:.3f},0.5000,4" for lab, p in zip(take.labels, X[f]))
+    (folder / "markers.csv").write_text("\n".join(lines) + "\n")
+    out = folder / "actor.yaml"
+    args = ["model", "build", str(folder), "--out", str(out), "--max-frames", "400"]
+    if cli(args + (["--template", template] if template else [])) != 0:
+        raise SystemExit(f"model build refused the range-of-motion take of {actor.skeleton.name}")
+    return out
+
+
+def centre_rms(result: Path, truth, model) -> float:
+    """RMS over the rotation centres only: joints between two segments that carry markers (a
+    learned model's root origin and template end sites are conventions, not centres)."""
+    sk = model.skeleton
+    centre = {n for j, n in enumerate(sk.joint_names) if sk.parents[j] >= 0 and np.any(model.marker_joint == j)}
+    rows = np.genfromtxt(result / "joints.csv", delimiter=",", names=True, dtype=None, encoding=None)
+    rows = rows[(rows["fitted"] == 1) & np.isin(rows["joint"].astype(str), list(centre))]
+    fi = np.searchsorted(truth.frames, rows["frame"].astype(int))
+    ji = np.array([truth.joint_names.index(str(j)) for j in rows["joint"]])
+    err = np.linalg.norm(np.stack([rows["x"], rows["y"], rows["z"]], axis=1) - truth.joints[fi, ji], axis=1)
+    return float(np.sqrt(np.mean(err ** 2)))
+
+
 def main() -> int:
     ap = argparse.ArgumentParser()
     ap.add_argument("--frames", type=int, default=300)
@@ -108,6 +145,8 @@ def main() -> int:
     ap.add_argument("--markers", default=None, help="marker set of the humans (pig, clusters, sparse, upper)")
     ap.add_argument("--motion", default="walk")
     ap.add_argument("--drop", type=float, default=0.2, help="share of the blobs removed")
+    ap.add_argument("--model", choices=("truth", "learned"), default="truth",
+                    help="the actor's truth actor.yaml, or a model built from a range-of-motion take")
     args = ap.parse_args()
     from offline import run_offline
 
@@ -126,6 +165,9 @@ def main() -> int:
                 truth = load_truth(sess)
                 frac = under_two_views(truth, args.drop, seed)
                 model = sess / "truth" / "actor.yaml"
+                if args.model == "learned":
+                    human = actor.skeleton.name == "default-human"
+                    model = learned_model(rig, actor, seed, Path(tmp) / "build", "default-human" if human else None)
                 t0 = time.perf_counter()
                 run_offline(sess, Path(tmp) / "plain")
                 t_plain = time.perf_counter() - t0
@@ -137,7 +179,10 @@ def main() -> int:
                 rep = stage.report()["model"]
                 m0, seen, _, _ = misses(Path(tmp) / "plain", truth)
                 m1, _, rows, good = misses(Path(tmp) / "model", truth)
-                rms, nfit = joint_rms(Path(tmp) / "model", truth)
+                if args.model == "learned":
+                    rms, nfit = centre_rms(Path(tmp) / "model", truth, stage.model), int(np.sum(stage.fitted))
+                else:
+                    rms, nfit = joint_rms(Path(tmp) / "model", truth)
                 ms = np.array(stage.process_ms)
                 fitted = np.array(stage.fitted, bool)
                 after = ms[np.argmax(fitted):] if fitted.any() else ms

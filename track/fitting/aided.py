@@ -251,9 +251,10 @@ class ModelAidedTracker:
             obs[est] = Xf[est]
             source[est] = SRC_ESTIMATED
         track_id = np.where(hit, ids[np.maximum(assign, 0)], -1)
-        newly = hit & np.array([int(t) not in st.bound for t in track_id]) if hit.any() else hit
+        newly = hit & (self._bound_markers(track_id, st.bound) < 0)
         flags[newly] |= MARKER_IDENTIFIED
-        st.bound = {int(t): m for m, t in enumerate(track_id) if t >= 0}
+        got_id = np.flatnonzero(track_id >= 0)
+        st.bound = dict(zip(track_id[got_id].tolist(), got_id.tolist()))
         q = self._wrapped(q)
         st.q_prev, st.q = (None if status != FIT_OK or relocated else st.q), q
         self.counts.fitted += 1
@@ -327,10 +328,9 @@ class ModelAidedTracker:
         obs = np.full((M, 3), np.nan)
         source = np.zeros(M, np.int8)
         track_id = np.full(M, -1, np.int64)
-        for k, tid in enumerate(ids.tolist()):
-            m = self.state.bound.get(tid)
-            if m is not None:
-                obs[m], source[m], track_id[m] = X[k], SRC_TRACKED, tid
+        bm = self._bound_markers(ids, self.state.bound)
+        k = np.flatnonzero(bm >= 0)
+        obs[bm[k]], source[bm[k]], track_id[bm[k]] = X[k], SRC_TRACKED, ids[k]
         return AidedFrame(obs, source, np.zeros(M, np.uint8), track_id, np.full(sk.n_params, np.nan),
                           np.full((sk.n_joints, 3), np.nan), float("nan"), np.full(M, -1, np.int64), status)
 
@@ -357,10 +357,8 @@ class ModelAidedTracker:
             return False
         M = self.model.n_markers
         obs = np.full((M, 3), np.nan)
-        for k, tid in enumerate(ids.tolist()):
-            m = st.bound.get(tid)
-            if m is not None:
-                obs[m] = X[k]
+        bm = self._bound_markers(ids, st.bound)
+        obs[bm[bm >= 0]] = X[bm >= 0]
         if np.sum(np.all(np.isfinite(obs), axis=1)) < self.config.min_fit_markers:
             return False
         got = reinitialise(self.kin, self._mj, self._off, self._w, obs, None, self.config.reinit)
@@ -372,8 +370,7 @@ class ModelAidedTracker:
 
     # ------------------------------------------------------------------ steps
     def _frames(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        R, t, _, _ = self.kin.forward(q[None])
-        return R[0], t[0]
+        return self._solver.frames(q)
 
     def _marker_positions(self, R: np.ndarray, t: np.ndarray) -> np.ndarray:
         return (R[self._mj] @ self._off[:, :, None])[..., 0] + t[self._mj]
@@ -396,6 +393,21 @@ class ModelAidedTracker:
             self.sight.set_pose(*self._frames(self.state.q))
         return self.sight.visible(Xm, Jm, markers, cams)
 
+    @staticmethod
+    def _bound_markers(ids: np.ndarray, bound: dict[int, int]) -> np.ndarray:
+        """(K,) tracker ids -> (K,) the model marker each is bound to (-1 none)."""
+        out = np.full(ids.size, -1, np.int64)
+        if not bound or ids.size == 0:
+            return out
+        keys = np.fromiter(bound.keys(), np.int64, len(bound))
+        vals = np.fromiter(bound.values(), np.int64, len(bound))
+        order = np.argsort(keys)
+        keys, vals = keys[order], vals[order]
+        pos = np.minimum(np.searchsorted(keys, ids), keys.size - 1)
+        hit = keys[pos] == ids
+        out[hit] = vals[pos[hit]]
+        return out
+
     def _identify(self, ids: np.ndarray, X: np.ndarray, Xp: np.ndarray, Jp: np.ndarray, bound: dict[int, int]
                   ) -> np.ndarray:
         """-> (M,) point index per model marker (-1 none); ``bound`` tracker id -> marker."""
@@ -405,14 +417,17 @@ class ModelAidedTracker:
         if K == 0:
             return assign
         free = np.ones(K, bool)
-        for k, tid in enumerate(ids.tolist()):
-            m = bound.get(tid)
-            if m is not None and np.linalg.norm(X[k] - Xp[m]) <= cfg.gate_mm:
-                if assign[m] < 0 or np.linalg.norm(X[k] - Xp[m]) < np.linalg.norm(X[assign[m]] - Xp[m]):
-                    if assign[m] >= 0:
-                        free[assign[m]] = True
-                    assign[m] = k
-                    free[k] = False
+        # a bound id keeps its marker while near the prediction (the nearest of its ids, if several)
+        bm = self._bound_markers(ids, bound)
+        near = np.flatnonzero(bm >= 0)
+        if near.size:
+            d = np.linalg.norm(X[near] - Xp[bm[near]], axis=1)
+            near, d = near[d <= cfg.gate_mm], d[d <= cfg.gate_mm]
+            near = near[np.argsort(d, kind="stable")]
+            _, first = np.unique(bm[near], return_index=True)
+            keep = near[first]
+            assign[bm[keep]] = keep
+            free[keep] = False
         miss = np.flatnonzero(assign < 0)
         pts = np.flatnonzero(free)
         if miss.size and pts.size:
@@ -430,9 +445,10 @@ class ModelAidedTracker:
         # distance to the segment's joint matches; the fit that follows verifies them
         taken = np.zeros(K, bool)
         taken[assign[assign >= 0]] = True
-        pts = np.flatnonzero(~taken & np.array([bound.get(t) is None for t in ids.tolist()]))
-        lost_seg = np.array([not np.any(assign[self._mj == j] >= 0) for j in self._mj])
-        miss = np.flatnonzero((assign < 0) & lost_seg)
+        pts = np.flatnonzero(~taken & (bm < 0))
+        seg_has = np.zeros(self.kin.n_joints, bool)
+        seg_has[self._mj[assign >= 0]] = True
+        miss = np.flatnonzero((assign < 0) & ~seg_has[self._mj])
         if miss.size and pts.size:
             dj = np.linalg.norm(X[pts][:, None] - Jp[self._mj[miss]][None], axis=2)
             err = np.abs(dj - self._dist[miss][None])

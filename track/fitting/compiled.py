@@ -6,11 +6,11 @@ the normal equations with a rotational prior toward a reference pose, Levenberg-
 limits), without numpy's per-call overhead: a few tens of microseconds per frame for a 23-joint,
 60-marker body, where the batched numpy solver spends milliseconds on a single frame.
 
-numba is imported by :func:`load` (a replay's ModelStage calls it before its first frame, so that
-its outputs do not depend on timing; the live tracker's calls :func:`start`, which loads in a
-background thread while the numpy solver serves).  Compiling takes seconds once, then the cache
-next to this file (or numba's user cache) serves.  Without numba, or with CAGECAP_FIT_KERNELS=0,
-:func:`ready` stays False and the numpy solver serves: the same results to rounding.
+numba is imported by :func:`load`, which ModelStage calls before its first frame (a replay's outputs
+must not depend on when the compiler finished, and a compiler running beside the live tracker would
+hold the interpreter for seconds: a signal could not stop it within a second).  Compiling takes
+seconds once, then the cache next to this file (or numba's user cache) serves.  Without numba, or
+with CAGECAP_FIT_KERNELS=0, :func:`ready` stays False and the numpy solver serves: the same results to rounding.
 
 Not here: the batched numpy solvers (globalfit.py), the DOF layout (kinematics.py).
 """
@@ -27,7 +27,7 @@ from cagecap.track.fitting.kinematics import Kinematics
 
 DISABLE_ENV = "CAGECAP_FIT_KERNELS"  # "0": the numpy solver only
 _lock = threading.Lock()
-_status = {"state": "idle"}  # idle | starting | ready | unavailable
+_status = {"state": "idle"}  # idle | ready | unavailable
 _solve: Any = None
 _batch: Any = None
 
@@ -230,19 +230,9 @@ def ready() -> bool:
     return _status["state"] == "ready"
 
 
-def start() -> None:
-    """Load in a background thread (the live tracker: no frame waits for the compiler; the numpy
-    solver serves meanwhile)."""
-    with _lock:
-        if _status["state"] != "idle":
-            return
-        _status["state"] = "starting"
-    threading.Thread(target=load, name="cagecap-fit-kernels", daemon=True).start()
-
-
 def load() -> bool:
-    """Import numba and compile (or read the disk cache) in this thread; idempotent (waits for a
-    load under way) -> whether the solver is ready."""
+    """Import numba and compile (or read the disk cache); idempotent (waits for a load under way in
+    another thread) -> whether the solver is ready."""
     global _solve, _batch
     with _lock:
         if _status["state"] in ("ready", "unavailable"):
@@ -312,6 +302,17 @@ class FrameSolver:
         self.w = np.asarray(weights, dtype=np.float64)
         self.lo = np.ascontiguousarray(sk.lower, dtype=np.float64)
         self.hi = np.ascontiguousarray(sk.upper, dtype=np.float64)
+
+    def frames(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(P,) pose -> joint frames R (J, 3, 3), t (J, 3) mm."""
+        if not ready():
+            R, t, _, _ = self.kin.forward(np.asarray(q)[None])
+            return R[0], t[0]
+        J, P = self.parents.size, self.dof_rot.size
+        R, t = np.empty((J, 3, 3)), np.empty((J, 3))
+        _forward(np.ascontiguousarray(q, dtype=np.float64), self.parents, self.offsets, self.rest, self.dof_ptr,
+                 self.dof_rot, self.dof_axis, R, t, np.empty((P, 3)), np.empty((P, 3)))
+        return R, t
 
     def markers(self, Q: np.ndarray, which: np.ndarray) -> np.ndarray:
         """(n, P) poses, (M,) bool markers -> (n, m, 3) mm those markers in every pose."""

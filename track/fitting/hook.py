@@ -52,9 +52,9 @@ class ModelStage:
 
         from threadpoolctl import threadpool_limits
 
-        # the compiled per-frame fit (seconds once, then numba's disk cache): a replay waits for it (its
-        # outputs must not depend on timing), the live tracker fits with numpy until it is ready
-        compiled.start() if realtime else compiled.load()
+        # the compiled per-frame fit, before the first frame (compiling takes seconds once, then numba's
+        # disk cache serves in about half a second)
+        compiled.load()
         if not realtime:
             config = replace(config, deadline_ms=float("inf"), start=replace(config.start, budget_ms=float("inf")))
 
@@ -86,19 +86,20 @@ class ModelStage:
         return tuple(self.names.get(int(i), f"{prefix}{int(i):04d}") for i in ids)
 
     def _unused(self, X: np.ndarray, xn: list[np.ndarray]) -> list[np.ndarray]:
-        """Blobs farther than ``unused_px`` from every measured marker's reprojection, per camera."""
-        out = []
-        P, f = self.cams.P, self.cams.f
-        for k, x in enumerate(xn):
-            if x.shape[0] == 0 or X.shape[0] == 0:
-                out.append(x)
-                continue
-            Xc = X @ P[k, :, :3].T + P[k, :, 3]
-            with np.errstate(divide="ignore", invalid="ignore"):
-                proj = Xc[:, :2] / Xc[:, 2:3]
-            d = np.linalg.norm((x[:, None, :] - proj[None]) * f[k], axis=2)      # px
-            out.append(x[~np.any(d < self.unused_px, axis=1)])
-        return out
+        """Blobs farther than ``unused_px`` from every measured marker's reprojection, per camera
+        (all cameras' blobs against all markers at once)."""
+        n = np.array([x.shape[0] for x in xn])
+        if X.shape[0] == 0 or n.sum() == 0:
+            return list(xn)
+        P, f = np.asarray(self.cams.P), np.asarray(self.cams.f, dtype=np.float64)              # f (C, 2) px
+        Xc = np.einsum("cij,kj->cki", P[:, :, :3], X) + P[:, None, :, 3]                   # (C, K, 3)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            proj = Xc[..., :2] / Xc[..., 2:3]                                               # (C, K, 2)
+        cam = np.repeat(np.arange(len(xn)), n)
+        blobs = np.concatenate([x.reshape(-1, 2) for x in xn])
+        d2 = np.sum(((blobs[:, None, :] - proj[cam]) * f[cam][:, None, :]) ** 2, axis=2)  # (B, K) px^2
+        keep = ~np.any(d2 < self.unused_px ** 2, axis=1)
+        return [blobs[cam == k][keep[cam == k]] for k in range(len(xn))]
 
     def process(self, frame: int, out: Any, xn: list[np.ndarray]) -> Any:
         """(tracker TrackFrame, per-camera (N, 2) normalised blobs) -> TrackFrame with model markers."""

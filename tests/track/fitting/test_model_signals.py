@@ -18,11 +18,13 @@ from cagecap.core.rig import save_rig
 from cagecap.synth import SyntheticTake
 
 FRAMES = 300
+SENT = 600  # frames sent (the take twice): more than the tracker fits before the signal
 
 
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
 def test_tracker_with_model_stops_within_a_second(rig8, tmp_path, sig):
     take = SyntheticTake(rig8, motion="walk", n_frames=FRAMES, seed=17)
+    blobs = [[take.blobs(cam.index, f) for cam in take.cameras] for f in range(FRAMES)]
     rig_path = tmp_path / "rig.yaml"
     save_rig(rig8, rig_path)
     model = tmp_path / "actor.yaml"
@@ -42,11 +44,11 @@ def test_tracker_with_model_stops_within_a_second(rig8, tmp_path, sig):
         assert m, line
         push.connect(m.group(1))
         # every frame at once: far more than the tracker can fit before the signal
-        for f in range(FRAMES):
+        for f in range(SENT):
             for cam in take.cameras:
                 push.send_multipart(wire.encode(wire.BlobPacket(
                     camera_id=cam.id, frame=f, trigger=f, device_timestamp_ns=-1, host_timestamp_ns=time.time_ns(),
-                    exposure_us=float("nan"), detect_us=0.0, flags=0, blobs=take.blobs(cam.index, f),
+                    exposure_us=float("nan"), detect_us=0.0, flags=0, blobs=blobs[f % FRAMES][cam.index],
                     sent_ns=time.time_ns())))
         time.sleep(1.5)
         assert proc.poll() is None, proc.stdout.read()
@@ -68,5 +70,5 @@ def test_tracker_with_model_stops_within_a_second(rig8, tmp_path, sig):
           f"{report.get('frames_dropped_at_stop', 0)} pending frames dropped")
     assert proc.returncode == 0
     assert stop_s <= 1.0
-    assert 0 < done < FRAMES  # it was working through a backlog
+    assert 0 < done < SENT  # it was working through a backlog
     assert (tmp_path / "out" / "joints.csv").is_file()
