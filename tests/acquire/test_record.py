@@ -112,7 +112,8 @@ def test_worker_killed_mid_recording_leaves_valid_session(tmp_path: Path, zctx: 
     sport = sub.bind_to_random_port("tcp://127.0.0.1")
     proc = subprocess.Popen([sys.executable, "-m", "cagecap.server.cli", "worker", "--rig", VIKY, "--cameras", "red",
                              "--sync", "freerun", "--connect", f"tcp://127.0.0.1:{bport}",
-                             "--stats", f"tcp://127.0.0.1:{sport}", "--record", str(out)], env=ENV, cwd=REPO)
+                             "--stats", f"tcp://127.0.0.1:{sport}", "--record", str(out), "--store", "png"],
+                            env=ENV, cwd=REPO)
     try:
         pid = None
         t_end = time.monotonic() + 40

@@ -168,3 +168,60 @@ def test_full_disk_stops_with_a_reason_and_keeps_every_frame(tiny_disk: Path, ri
         assert np.array_equal(take.image(f), truth[f])
     index = scan_video(out / "cam0" / VIDEO_NAME)
     assert index is not None and index.end == index.size  # no torn frame left behind
+
+
+_WRITER = """
+import sys, numpy as np
+from pathlib import Path
+from cagecap.core.session import CameraRecorder
+folder, seed, start = Path(sys.argv[1]), int(sys.argv[2]), int(sys.argv[3])
+with CameraRecorder(folder, ("exposure_us",), store="video") as rec:
+    for f in range(start, start + 100000):
+        img = np.random.default_rng([seed, f]).integers(0, 256, (96, 128, 3), dtype=np.uint8)
+        rec.write(f, 10**18 + f, img, None, (100.0,))
+        if f == start + 20:
+            print("going", flush=True)
+"""
+
+
+def _truth(seed: int, f: int) -> np.ndarray:
+    return np.random.default_rng([seed, f]).integers(0, 256, (96, 128, 3), dtype=np.uint8)
+
+
+def test_sigkilled_colour_recorder_keeps_every_row_and_appends(tmp_path: Path, rig8) -> None:  # noqa: ANN001
+    """A real process recording BGR frames into video.mkv is SIGKILLed at a random moment (twice, the second
+    time after it resumed the same folder): every frame in frames.csv reads back bit-exact, in order,
+    through our reader and through OpenCV, and the resumed recording appended to the same file."""
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    seed = _seed()
+    rng = np.random.default_rng(seed)
+    out = tmp_path / "s"
+    SessionWriter(out, rig8, ["cam0"], store="video", extra_columns=("exposure_us",)).close()
+    folder = out / "cam0"
+    starts = [0]
+    for run in range(2):
+        with subprocess.Popen([sys.executable, "-c", _WRITER, str(folder), str(seed), str(starts[-1])],
+                              stdout=subprocess.PIPE, text=True) as proc:
+            try:
+                assert proc.stdout is not None and proc.stdout.readline().strip() == "going"
+                time.sleep(float(rng.uniform(0.0, 0.3)))
+                proc.send_signal(signal.SIGKILL)
+                assert proc.wait(10) == -signal.SIGKILL
+            finally:
+                if proc.poll() is None:
+                    proc.kill()
+        take = SessionReader(out).camera("cam0")
+        frames = take.frames.tolist()
+        assert frames == sorted(frames) and len(frames) > 20 * (run + 1)
+        for f in frames:
+            assert np.array_equal(take.image(f), _truth(seed, f)), (run, f)
+        starts.append(frames[-1] + 5)  # the next run starts a little later, as a restarted worker would
+    decoded = _opencv_frames(folder / VIDEO_NAME, "bgr8")
+    listed = SessionReader(out).camera("cam0").frames.tolist()
+    assert len(decoded) >= len(listed)  # a frame without its row may follow (listed on the next resume)
+    assert all(np.array_equal(d, _truth(seed, f)) for d, f in zip(decoded, listed))
+    assert any(f >= starts[1] for f in listed)  # the second run's frames are in the same video
