@@ -259,12 +259,31 @@ def _intensity_blobs(plane: np.ndarray, t: int, offset: float, scale: float, kee
     return p, m
 
 
+def _rgb_blobs(flat: np.ndarray, w: int, lo: np.ndarray, hi: np.ndarray, other: np.ndarray, keep: np.ndarray,
+               use_keep: bool, target: np.ndarray, luma: np.ndarray, top: np.float32, ramp: np.float32,
+               xy: np.ndarray, weight: np.ndarray, value: np.ndarray, index_image: np.ndarray, parent: np.ndarray,
+               out: np.ndarray, cols: np.ndarray) -> tuple[int, int]:  # pragma: no cover - compiled
+    """RGB colour segmentation in one call: scan_colour, rgb_weights, label and measure -> (P, M) as
+    intensity_blobs (P > len(xy): nothing labelled, grow and repeat)."""
+    p = _scan_colour_c(flat, w, lo, hi, other, keep, use_keep, xy)
+    if p > xy.shape[0]:
+        return p, 0
+    _rgb_weights_c(flat, w, xy[:p], target, luma, top, ramp, weight[:p], value[:p])
+    m = _label_moments_c(xy[:p], _ONE_PX, 0.0, weight[:p], value[:p], index_image, parent, out)
+    _blob_columns_c(out, m, 0.0, 1.0, False, cols)
+    return p, m
+
+
+_ONE_PX = np.zeros((1, 1), dtype=np.uint8)  # label_moments reads no plane when it is given weights
 SCAN_RUN = 128  # px per run of the scan: shorter runs re-read fewer pixels, longer ones loop less
 _EMPTY_F8 = np.zeros(0)
 
 scan_lit: Any = None
 scan_colour: Any = None
 rgb_weights: Any = None
+rgb_blobs: Any = None
+_scan_colour_c: Any = None
+_rgb_weights_c: Any = None
 label_moments: Any = None
 blob_columns: Any = None
 intensity_blobs: Any = None
@@ -292,8 +311,8 @@ def start() -> None:
 
 def load() -> bool:
     """Load the kernels in this thread (idempotent); False when numba is missing or disabled."""
-    global scan_lit, scan_colour, rgb_weights, label_moments, blob_columns, intensity_blobs
-    global _scan_lit_c, _label_moments_c, _blob_columns_c
+    global scan_lit, scan_colour, rgb_weights, rgb_blobs, label_moments, blob_columns, intensity_blobs
+    global _scan_lit_c, _label_moments_c, _blob_columns_c, _scan_colour_c, _rgb_weights_c
     if _status["state"] in ("ready", "unavailable"):
         return _status["state"] == "ready"
     if os.environ.get(DISABLE_ENV, "1") == "0":
@@ -309,12 +328,20 @@ def load() -> bool:
     _label_moments_c = jit(_label_moments)
     _blob_columns_c = jit(_blob_columns)
     fused = jit(_intensity_blobs)
-    colour = jit(_scan_colour)
-    weights = jit(_rgb_weights)
+    colour = _scan_colour_c = jit(_scan_colour)
+    weights = _rgb_weights_c = jit(_rgb_weights)
+    colour_fused = jit(_rgb_blobs)
     _warm_up(_scan_lit_c, _label_moments_c, _blob_columns_c, fused, colour)
     weights(np.zeros(3, np.uint8), 1, np.zeros((1, 2), np.int32), np.zeros(3, np.int64), np.ones(3, np.int64),
             np.float32(1.0), np.float32(1.0), np.zeros(1), np.zeros(1))
-    rgb_weights = weights
+    bgr = np.zeros((4, 5, 3), np.uint8)
+    pats = colour_patterns(np.zeros(3, np.uint8), np.ones(3, np.uint8))
+    for use_keep in (False, True):
+        colour_fused(bgr.reshape(-1), 5, *pats, np.ones((4, 5), dtype=bool), use_keep, np.zeros(3, np.int64),
+                     np.ones(3, np.int64), np.float32(1.0), np.float32(1.0), np.zeros((64, 2), np.int32),
+                     np.zeros(64), np.zeros(64), np.zeros((4, 5), np.int32), np.zeros(64, np.int64),
+                     np.zeros((64, N_SUMS)), np.zeros((10, 64)))
+    rgb_weights, rgb_blobs = weights, colour_fused
     scan_lit, label_moments, blob_columns, intensity_blobs = _scan_lit_c, _label_moments_c, _blob_columns_c, fused
     scan_colour = colour
     _status["state"] = "ready"

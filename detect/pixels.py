@@ -209,19 +209,17 @@ def _compiled(prep: Prepared, seg: Segmenter, keep: np.ndarray | None, bufs: Buf
         parent = bufs.get("k_parent", (cap,), np.int64)
         out = bufs.get("k_out", (cap, kernels.N_SUMS), np.float64)
         cols = bufs.get("k_cols", (10, cap), np.float64)
-        if seg.mode == "colour":
+        if colour_scan is not None and luma_is_opencvs():  # RGB: the colour frame itself, all in one call
+            terms = seg.rgb_score_terms(tighten)
+            p, m = kernels.rgb_blobs(colour_scan[0], colour_scan[1], *colour_scan[2], keep_arr, use_keep, terms.target,
+                                     terms.luma, terms.top, terms.ramp, xy, bufs.get("k_weight", (cap,), np.float64),
+                                     bufs.get("k_value", (cap,), np.float64), image, parent, out, cols)
+        elif seg.mode == "colour":
             if colour_scan is not None:  # the colour frame itself (no mask plane)
                 p = kernels.scan_colour(colour_scan[0], colour_scan[1], *colour_scan[2], keep_arr, use_keep, xy)
             else:
                 p = kernels.scan_lit(plane, t, keep_arr, use_keep, xy)
-            if p <= cap and colour_scan is not None and luma_is_opencvs():  # the score per lit pixel, compiled
-                terms = seg.rgb_score_terms(tighten)
-                weight = bufs.get("k_weight", (cap,), np.float64)[:p]
-                vals = bufs.get("k_value", (cap,), np.float64)[:p]
-                kernels.rgb_weights(colour_scan[0], colour_scan[1], xy[:p], terms.target, terms.luma, terms.top,
-                                    terms.ramp, weight, vals)
-                offset, scale, from_weight = 0.0, 1.0, False
-            elif p <= cap:
+            if p <= cap:
                 strength, value, offset, scale = seg.score(LitPixels(xy[:p], hw[1]).as_windows(), prep, tighten,
                                                            all_lit=colour_scan is not None)
                 weight = np.subtract(strength.ravel(), offset, dtype=np.float64)
