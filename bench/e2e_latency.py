@@ -163,8 +163,9 @@ def _ab(args: argparse.Namespace, rig_path: str, take: object, files: dict[str, 
             name = names[side == "variant"]
             cpu = res["report"].get("timings_ms", {}).get("reconstruct_track_cpu", {}).get("p50", float("nan"))
             print(f"  round {r + 1} {name}: {res['published']} frames published, frame at last worker -> published "
-                  f"p50 {np.percentile(e2e, 50):.2f} ms, p99 {np.percentile(e2e, 99):.2f} ms; tracker CPU p50 "
-                  f"{cpu:.2f} ms", flush=True)
+                  f"p50 {np.percentile(e2e, 50):.2f} ms, p99 {np.percentile(e2e, 99):.2f} ms (of which frame closed -> "
+                  f"published p50 {np.percentile(res['tracker_part'], 50):.2f} ms); tracker CPU p50 {cpu:.2f} ms",
+                  flush=True)
     med = {k: {q: float(np.median([np.percentile(x["e2e"], q) for x in v])) for q in (50, 99)} for k, v in runs.items()}
     after = _dlt_floor_ms()
     print(f"{args.rounds} interleaved rounds of {args.frames} frames each (medians over rounds; load average "
@@ -237,6 +238,7 @@ def run_once(args: argparse.Namespace, rig_path: str, take: object, files: dict[
     start[1].set()
     lat: dict[int, float] = {}
     published: dict[int, int] = {}
+    closed: dict[int, int] = {}
     complete = 0
     deadline = time.time() + 4 + args.frames / fps + 20
     while time.time() < deadline and len(lat) < args.frames:
@@ -250,6 +252,7 @@ def run_once(args: argparse.Namespace, rig_path: str, take: object, files: dict[
             k = msg.frame - first
             lat[k] = (recv - (t0 + k * 1e9 / fps)) / 1e6
             published[k] = msg.published_ns
+            closed[k] = msg.received_ns  # the frame closed (its last packet in), wall clock
             complete += msg.cameras_reported == len(cams)
     for p in senders:
         p.join(10)
@@ -262,9 +265,12 @@ def run_once(args: argparse.Namespace, rig_path: str, take: object, files: dict[
     # frame available at its last worker (the frame cannot be complete before) -> published
     avail = np.max([np.load(files[c] + ".avail.npy") for c in cams], axis=0)
     e2e = np.array([(published[k] - avail[k]) / 1e6 for k in sorted(published) if k >= args.warmup])
+    # the part from the frame's closing (its last packet received and decoded) to publishing
+    tracker_part = np.array([(published[k] - closed[k]) / 1e6 for k in sorted(published)
+                             if k >= args.warmup])
     report = json.loads((out / "report.json").read_text()) if (out / "report.json").is_file() else {}
-    return {"e2e": e2e, "keep": keep, "published": len(lat), "complete": complete, "report": report,
-            "n_cams": len(cams)}
+    return {"e2e": e2e, "tracker_part": tracker_part, "keep": keep, "published": len(lat), "complete": complete,
+            "report": report, "n_cams": len(cams)}
 
 
 def _print(res: dict, args: argparse.Namespace, floor_ms: float) -> None:
@@ -284,7 +290,8 @@ def _print(res: dict, args: argparse.Namespace, floor_ms: float) -> None:
     if e2e.size:
         print(f"frame available at the last worker -> 3D frame published: p50 {np.percentile(e2e, 50):.2f} ms, "
               f"p99 {np.percentile(e2e, 99):.2f} ms, max {e2e.max():.2f} ms over {e2e.size} frames after "
-              f"{args.warmup} warm-up frames (bars 3 / 10 ms)")
+              f"{args.warmup} warm-up frames (bars p50 <= 1.0 ms, p99 <= 2.5 ms in a run whose floor is <= 0.12 ms); "
+              f"of which frame closed -> published p50 {np.percentile(res['tracker_part'], 50):.2f} ms")
     if keep.size:
         print(f"subscriber: due time -> received p50 {np.percentile(keep, 50):.2f} ms, "
               f"p99 {np.percentile(keep, 99):.2f} ms, max {keep.max():.2f} ms (after {args.warmup} warm-up frames)")

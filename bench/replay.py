@@ -6,13 +6,18 @@ Prints, per worker mode (threads, the --blobs default, and processes, as before)
 - the streaming real-time factor (recorded seconds per second of streaming);
 and the DLT floor (bench.floors) before and after, since the machine's speed drifts.
 
-    python bench/replay.py [--frames 200] [--repeats 3]
+    python bench/replay.py [--frames 200] [--repeats 3] [--against DIR]
+
+``--against DIR``: DIR holds a ``cagecap`` package of another revision (e.g. ``git archive REV`` unpacked
+and its top-level folders linked as DIR/cagecap/core, ...); the --blobs replay with worker threads then
+runs with this code and with that one, interleaved, instead of threads against processes.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import subprocess
 import sys
 import tempfile
@@ -34,13 +39,14 @@ def _take(folder: Path, frames: int) -> Path:
     return write_session(take, folder / "take", images=False, blobs=True, blob_noise_px=0.1)
 
 
-def _run(session: Path, out: Path, workers: str) -> dict:
+def _run(session: Path, out: Path, workers: str, pythonpath: str | None = None) -> dict:
     code = ("import sys, json; from cagecap.track.replay import replay; "
             f"r = replay(sys.argv[1], sys.argv[2], use_blobs=True, progress=False, workers={workers!r}); "
             "print(json.dumps(r['replay']))")
     t0 = time.monotonic()
+    env = {**os.environ, "PYTHONPATH": pythonpath} if pythonpath else None
     res = subprocess.run([sys.executable, "-c", code, str(session), str(out)], check=True, capture_output=True,
-                         text=True)
+                         text=True, env=env, cwd=pythonpath or None)
     wall = time.monotonic() - t0
     rep = json.loads(res.stdout.strip().splitlines()[-1])
     rep["command_s"] = wall
@@ -51,10 +57,13 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--frames", type=int, default=200)
     ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--against", default=None, help="a folder with another revision's cagecap package")
     a = ap.parse_args()
     floor0 = dlt_floor_ms()
     with tempfile.TemporaryDirectory(prefix="cagecap-bench-replay-") as tmp:
         session = _take(Path(tmp), a.frames)
+        if a.against:
+            return _against(a, session, Path(tmp), floor0)
         rows: dict[str, list[dict]] = {"threads": [], "processes": []}
         for r in range(a.repeats):  # interleaved: both modes see the same machine
             for mode in rows:
@@ -71,6 +80,26 @@ def main() -> None:
         best[mode] = min(rep["startup_s"] for rep in reps)
     print(f"best start-up: threads {best['threads']:.2f} s, processes {best['processes']:.2f} s "
           f"(ratio {best['processes'] / max(best['threads'], 1e-9):.1f}x); bar: start-up <= 1 s")
+
+
+def _against(a: argparse.Namespace, session: Path, tmp: Path, floor0: float) -> None:
+    """This code and another revision's, --blobs with worker threads, interleaved repeats."""
+    rows: dict[str, list[dict]] = {"this code": [], "other revision": []}
+    for r in range(a.repeats):
+        for name in rows if r % 2 == 0 else list(rows)[::-1]:
+            rows[name].append(_run(session, tmp / f"out-{r}-{name[:4]}", "threads",
+                                   a.against if name == "other revision" else None))
+    print(f"replay --blobs (worker threads), {a.frames} frames at 100 Hz, 8 cameras; DLT floor {floor0:.3f} -> "
+          f"{dlt_floor_ms():.3f} ms (0.11 ms = a quiet machine); load average {os.getloadavg()[0]:.1f} "
+          f"on {os.cpu_count()} cores, the machine shared; other revision: {a.against}")
+    print(f"{'code':<15} {'command s':>10} {'startup s':>10} {'streaming s':>12} {'x real time':>12}")
+    for name, reps in rows.items():
+        for rep in reps:
+            print(f"{name:<15} {rep['command_s']:>10.2f} {rep['startup_s']:>10.2f} {rep['streaming_s']:>12.2f} "
+                  f"{rep['realtime_factor']:>12.2f}")
+    med = {k: sorted(r["realtime_factor"] for r in v)[len(v) // 2] for k, v in rows.items()}
+    print(f"median x real time: this code {med['this code']:.2f}, other revision {med['other revision']:.2f} "
+          "(bar: >= 10x real time at 100 Hz, 8 cameras; start-up <= 1 s)")
 
 
 if __name__ == "__main__":
