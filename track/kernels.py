@@ -11,15 +11,20 @@ once (:func:`wait`) before its first frame, so that every frame of a replay take
 two replays give the same outputs.
 
 CAGECAP_TRACK_KERNELS=0 disables them (the numpy path only).  The kernels are cached on disk next
-to track/jit_kernels.py (or in numba's user cache when that folder is not writable).
+to track/jit_kernels.py (or in numba's user cache when that folder is not writable); when that cache
+is missing (a new install), a child process compiles them first, so that the compiler never holds
+the tracker's GIL.
 """
 
 from __future__ import annotations
 
 import os
+import subprocess
+import sys
 import threading
 import weakref
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -69,11 +74,31 @@ def wait(timeout_s: float | None = None) -> bool:
     return ready()
 
 
+def _cached() -> bool:
+    """Whether numba's disk cache next to track/jit_kernels.py holds the kernels (index files)."""
+    here = Path(__file__).resolve().parent / "__pycache__"
+    return here.is_dir() and any(here.glob("jit_kernels.*.nbi"))
+
+
+def _compile_in_child() -> None:
+    """Compile the kernels into numba's disk cache in a child process: compiling holds the GIL for
+    seconds (tens on a loaded machine), which a background thread of the tracker would take from
+    its frames; reading the cache afterwards takes about half a second.  A failure here only means
+    the thread compiles itself."""
+    code = "from cagecap.track import jit_kernels, kernels; kernels._warm_up(jit_kernels)"
+    try:
+        subprocess.run([sys.executable, "-c", code], check=False, timeout=600, capture_output=True)
+    except (OSError, subprocess.SubprocessError):
+        pass
+
+
 def _load() -> None:
     global _jk
     try:
         if os.environ.get(DISABLE_ENV, "1") == "0":
             raise ImportError("disabled")
+        if not _cached():
+            _compile_in_child()
         from cagecap.track import jit_kernels
     except ImportError:  # numba is a declared dependency; without it the numpy path serves
         _status["state"] = "unavailable"

@@ -4,6 +4,9 @@ generated takes (fresh seeds), plus the background load."""
 
 from __future__ import annotations
 
+import os
+from pathlib import Path
+
 import numpy as np
 import pytest
 from cagecap.core.cameras import CameraSet
@@ -189,6 +192,8 @@ def test_kernels_load_in_the_background():
     kernels.start()  # idempotent, never blocks
     assert kernels.wait(120) == kernels.load()
     assert kernels.ready() or kernels._status["state"] == "unavailable"
+    if kernels.ready():  # (a missing cache is compiled by a child process first: the GIL stays free)
+        assert kernels._cached() or not os.access(Path(kernels.__file__).parent, os.W_OK)
 
 
 @pytest.mark.parametrize("seed", range(4))
