@@ -82,21 +82,24 @@ def _bench(take: TakeArrays, n_frames: int, warm: int) -> dict:
     cfg = TrackerConfig()
     cams = CameraSet.from_models(take.cams, take.volume, cfg.volume_margin_mm)
     tr = Tracker(cams, cfg)
-    wall, cpu, cpu_norm, out, ts = [], [], [], [], []
+    wall, cpu, cpu_norm, out, ts, prep = [], [], [], [], [], []
     # floor: one batched multi-view DLT of a frame's true points with their visibility, timed
     # after every frame (interleaved: the machine's speed drifts, the ratio stays honest)
     x = np.stack([cams.normalise(c, cams.models[c].project(take.X[warm])) for c in range(cams.n)])
     mask = take.vis[warm]
     for f in range(n_frames + warm):
-        c0 = time.thread_time()
+        tp, cp = time.perf_counter(), time.thread_time()
+        tr.prepare()  # as the live tracker does after publishing (timed apart, counted in the step)
+        t0, c0 = time.perf_counter(), time.thread_time()
         fb = FrameBlobs.from_px(cams, take.blobs[f])
-        t0, c1 = time.perf_counter(), time.thread_time()
+        t0b, c1 = time.perf_counter(), time.thread_time()
         fr = tr.step(fb, take.doubtful[f] if take.doubtful else None)
         t1, c2 = time.perf_counter(), time.thread_time()
         if f >= warm:
-            wall.append(t1 - t0)
-            cpu.append(c2 - c1)
+            wall.append(t1 - t0b + (t0 - tp))
+            cpu.append(c2 - c1 + (c0 - cp))
             cpu_norm.append(c1 - c0)
+            prep.append(c0 - cp)
         m = fr.measured
         out.append((fr.ids[m], fr.X[m]))
         c3 = time.thread_time()
@@ -108,7 +111,8 @@ def _bench(take: TakeArrays, n_frames: int, warm: int) -> dict:
     both = np.array(cpu) + np.array(cpu_norm)
     return {"cams": cams.n, "markers": take.X.shape[1], "wall_p50": ms(wall, 50), "wall_p99": ms(wall, 99),
             "cpu_p50": ms(cpu, 50), "cpu_p99": ms(cpu, 99), "cpu_mean": 1e3 * float(np.mean(cpu)),
-            "undistort_p50": ms(cpu_norm, 50), "total_p50": ms(both, 50), "total_mean": 1e3 * float(both.mean()),
+            "undistort_p50": ms(cpu_norm, 50), "prepare_p50": ms(prep, 50), "total_p50": ms(both, 50),
+            "total_mean": 1e3 * float(both.mean()),
             "dlt_floor": ms(ts, 50), "recall": score.recall, "rms_mm": score.rms_mm, "out": out}
 
 
@@ -163,6 +167,8 @@ def main() -> int:
                   f"{'compiled kernels' if compiled else 'numpy path (before)'}: tracker step CPU p50 "
                   f"{r['cpu_p50']:.3f} ms, p99 {r['cpu_p99']:.3f} ms, mean {r['cpu_mean']:.3f} ms; wall p50 "
                   f"{r['wall_p50']:.3f} ms, p99 {r['wall_p99']:.3f} ms")
+            print(f"    of which prepare (predictions and search regions, which the live tracker computes after "
+                  f"publishing, off the latency path) {r['prepare_p50']:.3f} ms")
             print(f"    with undistortion ({r['undistort_p50']:.3f} ms): CPU p50 {r['total_p50']:.3f} ms, "
                   f"mean {r['total_mean']:.3f} ms; batched DLT floor {r['dlt_floor']:.3f} ms "
                   f"(with undistortion / floor {ratio:.1f}x){verdict}; "
