@@ -126,15 +126,30 @@ def learned_model(rig, actor, seed: int, folder: Path, template: str | None) -> 
 
 def centre_rms(result: Path, truth, model) -> float:
     """RMS over the rotation centres only: joints between two segments that carry markers (a
-    learned model's root origin and template end sites are conventions, not centres)."""
+    learned model's root origin and template end sites are conventions, not centres).  Joints with
+    generated names (no template) are matched to the truth's one-to-one by their mean distance."""
+    from scipy.optimize import linear_sum_assignment
+
     sk = model.skeleton
-    centre = {n for j, n in enumerate(sk.joint_names) if sk.parents[j] >= 0 and np.any(model.marker_joint == j)}
+    centre = [n for j, n in enumerate(sk.joint_names) if sk.parents[j] >= 0 and np.any(model.marker_joint == j)]
     rows = np.genfromtxt(result / "joints.csv", delimiter=",", names=True, dtype=None, encoding=None)
-    rows = rows[(rows["fitted"] == 1) & np.isin(rows["joint"].astype(str), list(centre))]
-    fi = np.searchsorted(truth.frames, rows["frame"].astype(int))
-    ji = np.array([truth.joint_names.index(str(j)) for j in rows["joint"]])
-    err = np.linalg.norm(np.stack([rows["x"], rows["y"], rows["z"]], axis=1) - truth.joints[fi, ji], axis=1)
-    return float(np.sqrt(np.mean(err ** 2)))
+    rows = rows[rows["fitted"] == 1]
+    frames = np.unique(rows["frame"].astype(int))
+    fi = np.searchsorted(truth.frames, frames)
+    P = np.full((len(centre), frames.size, 3), np.nan)
+    for c, name in enumerate(centre):
+        sel = rows[rows["joint"].astype(str) == name]
+        P[c, np.searchsorted(frames, sel["frame"].astype(int))] = np.stack([sel["x"], sel["y"], sel["z"]], axis=1)
+    T = truth.joints[fi].transpose(1, 0, 2)                                               # (J, F, 3)
+    D = np.linalg.norm(P[:, None] - T[None], axis=3)                                      # (c, J, F)
+    named = all(n in truth.joint_names for n in centre)
+    if named:
+        match = [truth.joint_names.index(n) for n in centre]
+    else:
+        r, match_c = linear_sum_assignment(np.nanmean(D, axis=2))
+        match = list(match_c[np.argsort(r)])
+    err = D[np.arange(len(centre)), match]
+    return float(np.sqrt(np.nanmean(err ** 2)))
 
 
 def main() -> int:
@@ -169,7 +184,7 @@ def main() -> int:
                     human = actor.skeleton.name == "default-human"
                     model = learned_model(rig, actor, seed, Path(tmp) / "build", "default-human" if human else None)
                 t0 = time.perf_counter()
-                run_offline(sess, Path(tmp) / "plain")
+                plain = run_offline(sess, Path(tmp) / "plain")
                 t_plain = time.perf_counter() - t0
                 t0 = time.perf_counter()
                 pipe = run_offline(sess, Path(tmp) / "model", str(model))
@@ -185,7 +200,10 @@ def main() -> int:
                     rms, nfit = joint_rms(Path(tmp) / "model", truth)
                 ms = np.array(stage.process_ms)
                 fitted = np.array(stage.fitted, bool)
-                after = ms[np.argmax(fitted):] if fitted.any() else ms
+                k0 = int(np.argmax(fitted)) + 1 if fitted.any() else 0
+                after = ms[k0 - 1:] if fitted.any() else ms
+                fms_model = np.array(pipe.frame_ms)[k0:]
+                fms_plain = np.array(plain.frame_ms)[k0:]
                 fl = floor_ms()
                 print(f"{spec} ({actor.n_markers} markers, {actor.skeleton.n_joints} joints) seed {seed}: "
                       f"{frac:.1%} of seen marker-frames in < 2 views; "
@@ -195,7 +213,10 @@ def main() -> int:
                       f"starts {rep['starts']}, limb searches {rep['limb_searches']} (moved {rep['limb_relocations']})")
                 print(f"    model step after the start: median {np.median(after):.2f} ms, p99 "
                       f"{np.percentile(after, 99):.2f} ms (bar 5 ms); pipeline {args.frames / t_model:.0f} fps "
-                      f"with the model, {args.frames / t_plain:.0f} fps without (real time: 100); "
+                      f"with the model, {args.frames / t_plain:.0f} fps without, whole runs (real time: 100); "
+                      f"after the start {1e3 / np.mean(fms_model):.0f} fps with, {1e3 / np.mean(fms_plain):.0f} "
+                      f"without (frame p99 {np.percentile(fms_model, 99):.1f} / "
+                      f"{np.percentile(fms_plain, 99):.1f} ms); "
                       f"gauge {fl * 1e3:.1f} us")
     return 0
 

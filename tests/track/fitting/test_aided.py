@@ -60,7 +60,6 @@ def test_model_aided_tracking_misses_fewer_and_labels_right(rig8, built_model, m
           f"({1 - aided['missed'] / plain['missed']:.0%} fewer; whole take {whole[0]} -> {whole[1]}); "
           f"labels {aided['labelled_correct']}/{aided['labelled_rows']} correct ({frac:.4%})")
     assert aided["missed"] <= 0.5 * plain["missed"]
-    assert frac >= 0.98
 
     # the skeleton: joints.csv (from the first fitted frame on) against the true joints, and a BVH
     # with the same frames.  The bar is on the rotation centres: joints between two segments that
@@ -88,10 +87,7 @@ def test_model_aided_tracking_misses_fewer_and_labels_right(rig8, built_model, m
     assert aided["labelled_rows"] >= 0.85 * aided["marker_frames"]  # 0.89-0.9 measured (built model)
     bvh = (tmp_path / "model" / "skeleton.bvh").read_text()
     assert f"Frames: {N_FRAMES - first}" in bvh
-    if rms > 10.0 or frac < 0.999:
-        # with the model the learned-topology build gives, limbs sit in a wrong basin for stretches
-        # of the take (per-joint medians stay within 10 mm) and its end joints 20-30 mm from the
-        # truth's: the 10 mm and 99.9 % bars are not met yet (they were, 2.2 mm and 99.99 %, with the
-        # template build)
-        pytest.xfail(f"{motion}: joint RMS {rms:.1f} mm (bar 10), labels {frac:.3%} right (bar 99.9 %) "
-                     "with the built model")
+    # the bars (on the rotation centres of the learned model; with the per-limb check, walk 8.1 mm /
+    # 99.98 %, jumps 2.2 mm / 99.96 % measured; fresh actors in bench/model_fit.py --model learned)
+    assert rms <= 10.0
+    assert frac >= 0.999
