@@ -95,7 +95,8 @@ def build_worker(spec: WorkerSpec, ctx: zmq.Context, rig: Rig | None = None,
         if spec.record is not None:
             recorder = CameraRecorder(Path(spec.record.session) / cam.id, RECORD_COLUMNS,
                                       write_images=spec.record.images, write_blobs=spec.record.blobs,
-                                      flush_every=spec.record.flush_every, store=spec.record.store)
+                                      flush_every=spec.record.flush_every, store=spec.record.store,
+                                      fps=float(cam.fps or rig.fps))
         trig = spec.trigger_endpoint or (rig.sync.trigger_endpoint if rig.sync.mode == "software" else None)
         keys = rig_keys(rig.network, rig.source_path, spec.keys)
         for what, ep in (("blobs", spec.blobs_endpoint), ("stats", spec.stats_endpoint), ("trigger", trig)):

@@ -207,7 +207,7 @@ def _reconcile_video(folder: Path, rec: Reconciled, n_extra_columns: int) -> Rec
     if index is None:
         return rec  # another program's video: nothing of ours to repair
     notes = []
-    if index.size > index.end:
+    if index.size > index.end and not index.trailer:  # (a trailer is the index a clean close wrote: kept)
         with open(path, "r+b") as f:
             f.truncate(index.end)
         rec.bytes_cut += index.size - index.end

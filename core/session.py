@@ -32,7 +32,7 @@ from cagecap.core.recovery import (
 )
 from cagecap.core.rig import Rig, dump_rig, load_rig
 from cagecap.core.validation import read_text
-from cagecap.core.video_store import VIDEO_NAME, VideoFrames, VideoStore
+from cagecap.core.video_store import DEFAULT_FPS, VIDEO_NAME, VideoFrames, VideoStore
 
 SESSION_FORMAT = "cagecap.session"
 SESSION_VERSION = 1
@@ -61,7 +61,7 @@ class CameraRecorder(Closing):
 
     def __init__(self, folder: Path, extra_columns: Sequence[str] = (), write_images: bool = True,
                  write_blobs: bool = True, flush_every: int = 1, resume: bool = True,
-                 store: str = DEFAULT_STORE):
+                 store: str = DEFAULT_STORE, fps: float | None = None):
         if store not in STORES:
             raise SessionError(f"unknown frame store {store!r} (choose one of {', '.join(STORES)})")
         self.folder = folder
@@ -103,7 +103,8 @@ class CameraRecorder(Closing):
         if write_images and store == "video":
             if not resume:
                 (folder / VIDEO_NAME).unlink(missing_ok=True)
-            self._video = VideoStore(folder / VIDEO_NAME)  # after reconcile_camera: appends to its frames
+            # after reconcile_camera: appends to its frames; fps sets the video's nominal frame period
+            self._video = VideoStore(folder / VIDEO_NAME, fps or DEFAULT_FPS)
         self._after_resume = self.resumed
         self._seen: dict[str, int] | None = None
         self._carry: dict[str, int] = {}
@@ -259,7 +260,7 @@ class SessionWriter:
         (self.path / "rig.yaml").write_text(dump_rig(rig))
         (self.path / "session.json").write_text(json.dumps(meta, indent=2) + "\n")
         self.recorders = {c: CameraRecorder(self.path / c, extra_columns, write_images, write_blobs, flush_every,
-                                            resume=False, store=store)
+                                            resume=False, store=store, fps=rig.fps)
                           for c in self.cameras}
 
     def write(self, camera: str, frame: int, timestamp_ns: int, image: np.ndarray | None = None,

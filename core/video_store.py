@@ -13,11 +13,13 @@ Layout (element ids in hex; every size is an 8-byte EBML vint so a header can be
       Info 1549A966 {TimestampScale 2AD7B1 = 1000 (us), MuxingApp, WritingApp "cagecap"}
       Tracks 1654AE6B {TrackEntry AE {TrackNumber 1, TrackType 1 (video), CodecID "V_UNCOMPRESSED",
                        Video E0 {PixelWidth, PixelHeight, ColourSpace: "Y800" | "Y1\\0\\x10" | "BGR\\x18"}}}
-      Cluster 1F43B675 {Timestamp E7 (us since the first frame),
+      Cluster 1F43B675 {Timestamp E7 (us: the frame's index in the file x 1e6 / fps),
                         Void EC {"cgcp", frame int64 LE, timestamp_ns int64 LE},
                         SimpleBlock A3 {track 0x81, 0 (int16), flags 0x80 (key), the pixels}}
       Cluster ... one per frame, in frames.csv order
     }
+    Cues 1C53BB6B (written at close: one CuePoint per Cluster; Info's Duration and a SeekHead in the
+                   Void reserved after Tracks are patched then, so OpenCV counts frames and seeks)
 
 The Void element (which readers skip) carries the frame number and host timestamp, so a frame
 whose frames.csv row was lost with a killed process is recovered with its exact number and time.
@@ -43,10 +45,13 @@ from cagecap.core.errors import SessionError
 from cagecap.core.lifecycle import Closing
 
 VIDEO_NAME = "video.mkv"
+DEFAULT_FPS = 100.0  # the Matroska frame period when the camera's rate is not given
 _EBML, _SEGMENT, _INFO, _TRACKS, _CLUSTER = 0x1A45DFA3, 0x18538067, 0x1549A966, 0x1654AE6B, 0x1F43B675
 _TRACK_ENTRY, _VIDEO, _CODEC_ID = 0xAE, 0xE0, 0x86
 _WIDTH, _HEIGHT, _COLOUR_SPACE = 0xB0, 0xBA, 0x2EB524
 _TIMESTAMP, _VOID, _SIMPLE_BLOCK = 0xE7, 0xEC, 0xA3
+_SEEK_HEAD, _CUES, _DURATION = 0x114D9B74, 0x1C53BB6B, 0x4489
+_RESERVED = 64  # bytes after Tracks: a Void, overwritten with a SeekHead to the Cues when a file is closed
 _META_TAG = b"cgcp"
 _META = struct.Struct("<4sqq")  # tag, frame, timestamp_ns
 _BLOCK_HEAD = b"\x81\x00\x00\x80"  # track 1, relative timestamp 0, keyframe
@@ -111,16 +116,37 @@ def _uint(eid: int, value: int, width: int = 8) -> bytes:
     return _el(eid, value.to_bytes(width, "big"))
 
 
-def file_header(layout: PixelLayout) -> bytes:
-    """EBML header, the open Segment, Info and Tracks of a video of ``layout``."""
+def file_header(layout: PixelLayout, period_us: int = 10_000) -> bytes:
+    """EBML header, the open Segment, Info and Tracks of a video of ``layout`` at one frame per ``period_us``."""
     ebml = _el(_EBML, _uint(0x4286, 1, 1) + _uint(0x42F7, 1, 1) + _uint(0x42F2, 4, 1) + _uint(0x42F3, 8, 1)
                + _el(0x4282, b"matroska") + _uint(0x4287, 4, 1) + _uint(0x4285, 2, 1))
-    info = _el(_INFO, _uint(0x2AD7B1, 1000, 4) + _el(0x4D80, b"cagecap") + _el(0x5741, b"cagecap"))
+    # Duration 0 = unknown until close writes it (OpenCV counts frames and seeks from it)
+    info = _el(_INFO, _uint(0x2AD7B1, 1000, 4) + _el(_DURATION, struct.pack(">d", 0.0)) + _el(0x4D80, b"cagecap")
+               + _el(0x5741, b"cagecap"))
     video = _el(_VIDEO, _uint(_WIDTH, layout.width, 4) + _uint(_HEIGHT, layout.height, 4)
                 + _el(_COLOUR_SPACE, layout.colour_space))
     entry = _el(_TRACK_ENTRY, _uint(0xD7, 1, 1) + _uint(0x73C5, 1, 8) + _uint(0x83, 1, 1) + _uint(0x9C, 0, 1)
-                + _el(_CODEC_ID, b"V_UNCOMPRESSED") + video)
-    return ebml + _SEGMENT.to_bytes(4, "big") + _UNKNOWN_SIZE + info + _el(_TRACKS, entry)
+                + _uint(0x23E383, 1000 * period_us) + _el(_CODEC_ID, b"V_UNCOMPRESSED") + video)  # DefaultDuration ns
+    return ebml + _SEGMENT.to_bytes(4, "big") + _UNKNOWN_SIZE + info + _el(_TRACKS, entry) + _void(_RESERVED)
+
+
+def _void(total: int) -> bytes:
+    """A Void element of ``total`` bytes (at least 9)."""
+    return _el(_VOID, bytes(total - 9))
+
+
+def _seek_head(cues_at: int) -> bytes:
+    """The reserved bytes pointing at the Cues ``cues_at`` bytes into the Segment's data."""
+    seek = _el(0x4DBB, _el(0x53AB, _CUES.to_bytes(4, "big")) + _uint(0x53AC, cues_at))
+    head = _el(_SEEK_HEAD, seek)
+    return head + _void(_RESERVED - len(head))
+
+
+def _cues(index: VideoIndex) -> bytes:
+    """Cues: one CuePoint per frame (its Cluster's time and position), so players and OpenCV can seek."""
+    points = [_el(0xBB, _uint(0xB3, int(t)) + _el(0xB7, _uint(0xF7, 1, 1) + _uint(0xF1, int(c) - index.segment)))
+              for t, c in zip(index.times_us.tolist(), index.clusters.tolist())]
+    return _el(_CUES, b"".join(points))
 
 
 def cluster_head(time_us: int, frame: int, timestamp_ns: int, nbytes: int) -> bytes:
@@ -163,16 +189,25 @@ def _children(buf: bytes, start: int, end: int) -> dict[int, tuple[int, int]]:
 @dataclass(frozen=True)
 class VideoIndex:
     """The complete frames of a video.mkv: ``frames``, ``timestamps_ns``, ``offsets`` (N,) int64
-    (byte offset of each frame's pixels), ``end`` (bytes up to the last complete Cluster),
-    ``size`` (the file's size: ``size > end`` when a torn Cluster or other bytes follow)."""
+    (byte offset of each frame's pixels), ``clusters`` and ``times_us`` (N,) int64 (each Cluster's
+    offset and Matroska time), ``end`` (bytes up to the last complete Cluster), ``size`` (the file's
+    size: ``size > end`` when a torn Cluster or the Cues of a closed file follow: ``trailer``),
+    ``segment`` (where the Segment's data starts), ``reserved`` (where the SeekHead space is),
+    ``duration_at`` (where Info's Duration float is, or -1)."""
 
     layout: PixelLayout
     frames: np.ndarray
     timestamps_ns: np.ndarray
     offsets: np.ndarray
+    clusters: np.ndarray
+    times_us: np.ndarray
     end: int
     size: int
     first_time_ns: int
+    segment: int
+    reserved: int
+    trailer: bool
+    duration_at: int
 
 
 def scan_video(path: Path) -> VideoIndex | None:
@@ -185,25 +220,35 @@ def scan_video(path: Path) -> VideoIndex | None:
         parsed = _parse_header(head)
         if parsed is None:
             return None
-        layout, pos = parsed
-        frames, stamps, offsets = [], [], []
+        layout, pos, segment, reserved, duration_at = parsed
+        cols: list[list[int]] = [[], [], [], [], []]  # frame, timestamp_ns, pixels at, Cluster at, time us
         while pos < size:
             f.seek(pos)
             cl = _parse_cluster(f.read(_MAX_HEAD), layout)
             if cl is None or pos + cl[0] > size:
-                break  # a torn Cluster: the end of the complete frames
-            total, frame, ts, data = cl
-            frames.append(frame)
-            stamps.append(ts)
-            offsets.append(pos + data)
+                break  # a torn Cluster, or the Cues of a closed file: the end of the complete frames
+            total, frame, ts, data, t_us = cl
+            for col, v in zip(cols, (frame, ts, pos + data, pos, t_us)):
+                col.append(v)
             pos += total
-    ts_arr = np.asarray(stamps, np.int64)
-    return VideoIndex(layout, np.asarray(frames, np.int64), ts_arr, np.asarray(offsets, np.int64), pos, size,
-                      int(ts_arr[0]) if ts_arr.size else 0)
+        trailer = False
+        if pos < size:
+            f.seek(pos)
+            tail = f.read(16)
+            try:
+                eid, p = _read_vint(tail, 0, True)
+                esize, p = _read_vint(tail, p, False)
+                trailer = eid == _CUES and pos + p + esize == size
+            except ValueError:
+                pass
+    arr = [np.asarray(c, np.int64) for c in cols]
+    return VideoIndex(layout, arr[0], arr[1], arr[2], arr[3], arr[4], pos, size,
+                      int(arr[1][0]) if arr[1].size else 0, segment, reserved, trailer, duration_at)
 
 
-def _parse_header(head: bytes) -> tuple[PixelLayout, int] | None:
-    """(layout, position of the first Cluster) of a video this module wrote; None for any other file."""
+def _parse_header(head: bytes) -> tuple[PixelLayout, int, int, int, int] | None:
+    """(layout, position of the first Cluster, of the Segment's data, of the reserved SeekHead space or -1,
+    of Info's Duration float or -1) of a video this module wrote; None for any other file."""
     try:
         eid, p = _read_vint(head, 0, True)
         size, p = _read_vint(head, p, False)
@@ -213,37 +258,48 @@ def _parse_header(head: bytes) -> tuple[PixelLayout, int] | None:
         size, pos = _read_vint(head, p, False)
         if eid != _SEGMENT:
             return None
-        tracks = None
-        while tracks is None:
-            eid, p = _read_vint(head, pos, True)
-            size, p = _read_vint(head, p, False)
-            if eid == _CLUSTER or size < 0 or p + size > len(head):
-                return None
+        segment, tracks, reserved, info = pos, None, -1, None
+        while pos < len(head):
+            try:
+                eid, p = _read_vint(head, pos, True)
+                size, p = _read_vint(head, p, False)
+            except ValueError:  # the file ends inside this element's id or size: no frame after it
+                break
+            if eid == _CLUSTER or size < 0 or p + size > len(head) or (tracks is not None and eid not in
+                                                                       (_VOID, _SEEK_HEAD)):
+                break
             if eid == _TRACKS:
                 tracks = (p, p + size)
+            elif eid == _INFO:
+                info = (p, p + size)
+            elif tracks is not None:
+                reserved = pos if reserved < 0 else reserved
             pos = p + size
+        if tracks is None:
+            return None
         track = _children(head, *_children(head, *tracks)[_TRACK_ENTRY])
         video = _children(head, *track[_VIDEO])
         w = int.from_bytes(head[slice(*video[_WIDTH])], "big")
         h = int.from_bytes(head[slice(*video[_HEIGHT])], "big")
         layout = PixelLayout.from_colour_space(w, h, head[slice(*video[_COLOUR_SPACE])])
         codec = head[slice(*track[_CODEC_ID])]
+        dur = _children(head, *info).get(_DURATION) if info is not None else None
     except (KeyError, ValueError):
         return None
     if codec != b"V_UNCOMPRESSED" or layout is None:
         return None
-    return layout, pos
+    return layout, pos, segment, reserved, dur[0] if dur is not None and dur[1] - dur[0] == 8 else -1
 
 
-def _parse_cluster(chunk: bytes, layout: PixelLayout) -> tuple[int, int, int, int] | None:
+def _parse_cluster(chunk: bytes, layout: PixelLayout) -> tuple[int, int, int, int, int] | None:
     """The start of one frame's Cluster -> (its total bytes, frame, timestamp_ns, offset of the pixels
-    from the Cluster's start); None when it is not a complete Cluster head of this layout."""
+    from the Cluster's start, its time in us); None when it is not a complete Cluster head of this layout."""
     try:
         eid, p = _read_vint(chunk, 0, True)
         size, body = _read_vint(chunk, p, False)
         if eid != _CLUSTER or size < 0:
             return None
-        meta = None
+        meta, t_us = None, 0
         pos = body
         while True:
             eid, p = _read_vint(chunk, pos, True)
@@ -254,6 +310,8 @@ def _parse_cluster(chunk: bytes, layout: PixelLayout) -> tuple[int, int, int, in
                 return None
             if eid == _VOID and esize == _META.size:
                 meta = _META.unpack(chunk[p:p + esize])
+            elif eid == _TIMESTAMP:
+                t_us = int.from_bytes(chunk[p:p + esize], "big")
             pos = p + esize
     except ValueError:
         return None
@@ -261,23 +319,28 @@ def _parse_cluster(chunk: bytes, layout: PixelLayout) -> tuple[int, int, int, in
     if meta is None or meta[0] != _META_TAG or esize != len(_BLOCK_HEAD) + layout.frame_bytes \
             or body + size != data + layout.frame_bytes:
         return None
-    return body + size, int(meta[1]), int(meta[2]), data
+    return body + size, int(meta[1]), int(meta[2]), data, t_us
 
 
 class VideoStore(Closing):
     """Appends frames to one camera's video.mkv (creates it, or continues a resumed one).
 
     ``write(frame, timestamp_ns, image)`` returns once the frame is in the kernel (survives kill -9).
-    A resumed file is first cut to its last complete Cluster; every later frame must have the same
-    layout as the file's.  The file is opened on the first frame (its layout comes from the image).
+    A resumed file is first cut to its last complete Cluster (its SeekHead voided first, so it never
+    points past the end); every later frame must have the same layout as the file's.  The file is
+    opened on the first frame (its layout comes from the image).  ``close`` appends the Cues (an index
+    for players and OpenCV's seeking) and only then points the SeekHead at them; a file without
+    them (killed, or a full disk at close) reads the same, frame after frame.
     """
 
-    def __init__(self, path: Path):
+    def __init__(self, path: Path, fps: float = DEFAULT_FPS):
         self.path = path
         self.layout: PixelLayout | None = None
         self._fd = -1
-        self._first_ns: int | None = None
-        self._last_us = -1
+        # Matroska time: the frame's index in the file x one period (uniform, so a player's or OpenCV's
+        # frame index is the index in frames.csv; the capture times are frames.csv's and each Void's)
+        self._period_us = max(1, int(round(1e6 / fps))) if fps > 0 else int(1e6 / DEFAULT_FPS)
+        self._next_us = 0
         self.frames_written = 0
         self.resumed_frames = 0
         index = None
@@ -287,14 +350,22 @@ class VideoStore(Closing):
                 os.truncate(path, 0)  # killed while writing the header: no frame was in it
             elif index is None:
                 raise SessionError(f"{path}: not a video this recorder wrote; cannot append to it")
+            elif not index.frames.size:  # a header (maybe cut) and no complete frame: start the file afresh
+                os.truncate(path, 0)
+                index = None
         if index is not None:
+            if index.reserved >= 0:
+                _patch(path, index.reserved, _void(_RESERVED))  # no SeekHead to Cues about to be cut
+            if index.duration_at >= 0:
+                _patch(path, index.duration_at, struct.pack(">d", 0.0))  # unknown again while it grows
             if index.size > index.end:
-                os.truncate(path, index.end)  # a torn last Cluster: its frame has no row (a crash drop)
+                os.truncate(path, index.end)  # the Cues of a closed file, or a torn last Cluster (a crash drop)
             self.layout = index.layout
             self.resumed_frames = int(index.frames.size)
             if index.frames.size:
-                self._first_ns = index.first_time_ns
-                self._last_us = max(0, int(index.timestamps_ns[-1] - index.first_time_ns) // 1000)
+                steps = np.diff(index.times_us)
+                self._period_us = int(steps[-1]) if steps.size else self._period_us  # the file's own
+                self._next_us = int(index.times_us[-1]) + self._period_us
             self._fd = os.open(path, os.O_WRONLY | os.O_APPEND)
 
     def write(self, frame: int, timestamp_ns: int, image: np.ndarray) -> None:
@@ -307,17 +378,13 @@ class VideoStore(Closing):
                                f"{self.layout.dtype} {self.layout.shape}")
         if self._fd < 0:
             self._fd = os.open(self.path, os.O_WRONLY | os.O_CREAT | os.O_APPEND, 0o644)
-            self._write_all([file_header(layout)], 0)
-        if self._first_ns is None:
-            self._first_ns = int(timestamp_ns)
-        # Matroska time: microseconds since the first frame, kept increasing (players need order; the
-        # session's own clock is frames.csv)
-        t_us = max(self._last_us + 1, (int(timestamp_ns) - self._first_ns) // 1000)
+            self._write_all([file_header(layout, self._period_us)], 0)
+        t_us = self._next_us
         pixels = np.ascontiguousarray(image, dtype=layout.dtype)
         start = os.lseek(self._fd, 0, os.SEEK_END)
         self._write_all([cluster_head(t_us, int(frame), int(timestamp_ns), layout.frame_bytes),
                          pixels.data.cast("B")], start)
-        self._last_us = t_us
+        self._next_us = t_us + self._period_us
         self.frames_written += 1
 
     def _write_all(self, parts: list[bytes | memoryview], start: int) -> None:
@@ -332,9 +399,28 @@ class VideoStore(Closing):
             raise
 
     def close(self) -> None:
-        if self._fd >= 0:
+        """Append the Cues and point the SeekHead at them (skipped on a full disk), then close."""
+        if self._fd < 0:
+            return
+        try:
+            index = scan_video(self.path)
+            if index is not None and index.frames.size and index.size == index.end and index.reserved >= 0:
+                self._write_all([_cues(index)], index.end)
+                _patch(self.path, index.reserved, _seek_head(index.end - index.segment))
+                if index.duration_at >= 0:
+                    _patch(self.path, index.duration_at, struct.pack(">d", float(index.times_us[-1] + self._period_us)))
+        except OSError:  # e.g. the disk is full: the video stays valid without an index
+            pass
+        finally:
             os.close(self._fd)
             self._fd = -1
+
+
+def _patch(path: Path, at: int, data: bytes) -> None:
+    """Overwrite ``len(data)`` bytes at ``at`` in place (not through the O_APPEND descriptor)."""
+    with open(path, "r+b") as f:
+        f.seek(at)
+        f.write(data)
 
 
 def _skip(parts: list[bytes | memoryview], n: int) -> list[bytes | memoryview]:

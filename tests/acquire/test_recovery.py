@@ -108,11 +108,11 @@ def test_resumed_video_recorder_reconciles_and_appends(tmp_path: Path) -> None:
     k = n_first
     with VideoStore(folder / VIDEO_NAME) as vs:  # killed after the frame, before its row
         vs.write(k, 777_000 + k, truth[k])
-    size = (folder / VIDEO_NAME).stat().st_size
     with VideoStore(folder / VIDEO_NAME) as vs:  # killed inside the next frame's pixels
         vs.write(k + 1, 888, truth[k + 1])
-    cut = int(rng.integers(1, 24 * 32 + 40))
-    os.truncate(folder / VIDEO_NAME, (folder / VIDEO_NAME).stat().st_size - cut)
+    index = scan_video(folder / VIDEO_NAME)
+    size = int(index.clusters[-1])  # where frame k's Cluster ends
+    os.truncate(folder / VIDEO_NAME, int(index.offsets[-1]) + int(rng.integers(0, 24 * 32)))
     with open(folder / "frames.csv", "a") as f:
         f.write(f"{k + 3},123")  # torn row, no newline
     before = (folder / "frames.csv").read_bytes()

@@ -62,7 +62,7 @@ def test_round_trip_bit_exact_ours_and_opencv(tmp_path: Path, kind: str) -> None
         path = tmp_path / f"{seed}.mkv"
         _write(path, nums, imgs)
         index = scan_video(path)
-        assert index is not None and index.frames.tolist() == nums and index.end == index.size
+        assert index is not None and index.frames.tolist() == nums and index.trailer  # the Cues of the close
         assert index.timestamps_ns.tolist() == [10**18 + 1000 * f for f in nums]
         with VideoFrames(path) as r:
             assert all(np.array_equal(r.image(f), img) for f, img in zip(nums, imgs)), seed
@@ -70,6 +70,13 @@ def test_round_trip_bit_exact_ours_and_opencv(tmp_path: Path, kind: str) -> None
                 r.image(nums[-1] + 1)
         decoded = _opencv_frames(path, kind)
         assert len(decoded) == len(imgs) and all(np.array_equal(d, i) for d, i in zip(decoded, imgs)), seed
+        cap = cv2.VideoCapture(str(path), cv2.CAP_FFMPEG, [cv2.CAP_PROP_CONVERT_RGB, 0])
+        assert cap.get(cv2.CAP_PROP_FRAME_COUNT) == len(imgs)  # Duration and Cues written at close: OpenCV seeks
+        for k in rng.permutation(len(imgs))[:4].tolist():
+            cap.set(cv2.CAP_PROP_POS_FRAMES, k)
+            ok, img = cap.read()
+            assert ok and np.array_equal(img.reshape(imgs[k].shape), imgs[k]), (seed, k)
+        cap.release()
 
 
 @pytest.mark.parametrize("kind", sorted(LAYOUTS))
@@ -84,7 +91,9 @@ def test_cut_anywhere_keeps_the_complete_frames_and_appends(tmp_path: Path, kind
     assert index is not None
     ends = [int(o) + imgs[0].nbytes for o in index.offsets.tolist()]  # where each frame's Cluster ends
     data = full.read_bytes()
-    cuts = sorted({int(c) for c in rng.integers(1, len(data), 25)} | {ends[2], ends[2] - 1, ends[2] + 1, 60})
+    first = int(index.clusters[0])  # around the end of the header and the first Cluster's id and size
+    cuts = sorted({int(c) for c in rng.integers(1, len(data), 25)} | {ends[2], ends[2] - 1, ends[2] + 1, 60}
+                  | set(range(first - 70, first + 14, 3)) | {index.end, index.end + 5, len(data) - 1})
     for cut in cuts:
         path = tmp_path / f"cut{cut}.mkv"
         path.write_bytes(data[:cut])
@@ -167,7 +176,7 @@ def test_full_disk_stops_with_a_reason_and_keeps_every_frame(tiny_disk: Path, ri
     for f in range(failed):
         assert np.array_equal(take.image(f), truth[f])
     index = scan_video(out / "cam0" / VIDEO_NAME)
-    assert index is not None and index.end == index.size  # no torn frame left behind
+    assert index is not None and (index.end == index.size or index.trailer)  # no torn frame left behind
 
 
 _WRITER = """
