@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import numpy as np
 from cagecap.core.cameras import CameraSet
+from cagecap.track import kernels
 from cagecap.track.config import TrackerConfig
 from cagecap.track.frame_blobs import FrameBlobs, Points, gather
 from cagecap.track.reconstruct import final_is_screen, refine, refine_settled
@@ -41,12 +42,16 @@ def _pair_candidates(cams: CameraSet, fb: FrameBlobs, avail: np.ndarray, eps_px:
     empty = np.zeros(0, np.int64)
     if N < 2:
         return empty, empty, empty, empty
+    fr = None if fresh is None else fresh[sel]
+    if fr is not None and int(fr.sum()) * N > _BIG_N * _BIG_N:
+        fr = None  # the full search (a superset)
+    if kernels.ready():  # the same pairs in the same order, one compiled call
+        return kernels.epipolar_pairs(cams, fb, sel, eps_px, fr)
     h = fb.uph[sel]
     # every blob's epipolar line in every camera, once (N, C, 3): x_b^T F[ca, cb] x_a = 0
     fwd = (cams.F[cam_ids] @ h[:, None, :, None])[..., 0]  # line of blob a in image j
     bwd = (h[:, None, None, :] @ cams.F[:, cam_ids].transpose(1, 0, 2, 3))[..., 0, :]  # of blob b in image i
-    fr = None if fresh is None else fresh[sel]
-    if fr is not None and int(fr.sum()) * N <= _BIG_N * _BIG_N:  # else the full search (a superset)
+    if fr is not None:
         return _fresh_pairs(cam_ids, blob_ids, h, fwd, bwd, fr, eps_px)
     chunks = [np.arange(N)] if N <= _BIG_N else [np.flatnonzero(cam_ids == k) for k in range(cams.n)]
     out = []

@@ -24,7 +24,7 @@ import math
 import numba
 import numpy as np
 
-_jit = numba.njit(cache=True, nogil=True)
+_jit = numba.njit(cache=True, nogil=True, error_model="numpy")  # x / 0 -> inf or NaN, as numpy
 
 _DLT_SCALE_MM = 1000.0   # as track.triangulate
 _MIN_DEPTH_MM = 1e-9     # as track.triangulate
@@ -472,3 +472,45 @@ def prior_from_normal(JTJ, X0, prior, w, out):  # pragma: no cover
         _solve3(A, b, s, M)
         for r in range(3):
             out[i, r] = X0[i, r] - s[r]
+
+
+# ------------------------------------------------------------------------------ new-marker search
+@_jit
+def epipolar_pairs(sel, cam, slot, up, F, eps, fresh, use_fresh, out):  # pragma: no cover
+    """(N,) available blob indices (flat, camera order), (n,) camera and slot of each blob, (n + 1, 2)
+    undistorted px, (C, C, 3, 3) fundamental matrices -> fills out (E, 4) cam_a, blob_a, cam_b, blob_b
+    of the pairs within ``eps`` px of each other's epipolar line (both ways), cam_a < cam_b, in the
+    order of track.correspondence's full search; with ``use_fresh`` only pairs with a fresh blob
+    ((N,) bool).  -> E."""
+    N = sel.size
+    C = F.shape[0]
+    fwd = np.empty((N, C, 3))  # line of blob a in image j: F[c_a, j] h_a
+    bwd = np.empty((N, C, 3))  # line of blob b in image i: h_b^T F[i, c_b]
+    for a in range(N):
+        i = sel[a]
+        h0, h1 = up[i, 0], up[i, 1]
+        ca = cam[i]
+        for j in range(C):
+            for r in range(3):
+                fwd[a, j, r] = F[ca, j, r, 0] * h0 + F[ca, j, r, 1] * h1 + F[ca, j, r, 2]
+                bwd[a, j, r] = h0 * F[j, ca, 0, r] + h1 * F[j, ca, 1, r] + F[j, ca, 2, r]
+    E = 0
+    for a in range(N):
+        ca = cam[sel[a]]
+        for b in range(N):
+            ib = sel[b]
+            cb = cam[ib]
+            if not ca < cb or (use_fresh and not (fresh[a] or fresh[b])):
+                continue
+            ln = fwd[a, cb]
+            num = abs(ln[0] * up[ib, 0] + ln[1] * up[ib, 1] + ln[2])
+            d_ab = num / math.hypot(ln[0], ln[1])
+            bk = bwd[b, ca]
+            d_ba = num / math.hypot(bk[0], bk[1])
+            if max(d_ab, d_ba) <= eps:
+                out[E, 0] = ca
+                out[E, 1] = slot[sel[a]]
+                out[E, 2] = cb
+                out[E, 3] = slot[ib]
+                E += 1
+    return E

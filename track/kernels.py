@@ -227,6 +227,18 @@ def prior_from_normal(JTJ: np.ndarray, X0: np.ndarray, prior: np.ndarray, w: flo
     return out
 
 
+def epipolar_pairs(cams: Any, fb: Any, sel: np.ndarray, eps_px: float,
+                   fresh: np.ndarray | None) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """track.correspondence._pair_candidates: (N,) available blob indices (flat), (N,) fresh or None
+    (every pair) -> (E,) cam_a, blob_a, cam_b, blob_b."""
+    N = sel.size
+    out = np.empty((N * (N - 1) // 2, 4), np.int64)
+    use = fresh is not None
+    E = _jk.epipolar_pairs(sel, fb.cam, fb.slot, fb.up_flat, np.ascontiguousarray(cams.F, np.float64),
+                           float(eps_px), fresh if use else np.zeros(N, bool), use, out)
+    return out[:E, 0].copy(), out[:E, 1].copy(), out[:E, 2].copy(), out[:E, 3].copy()
+
+
 def _warm_up(jk: Any) -> None:
     """One call of each kernel with the argument types the tracker passes, so that no frame waits
     for the compiler (or the disk cache)."""
@@ -252,3 +264,5 @@ def _warm_up(jk: Any) -> None:
     jk.far_from(flat, flat, 0.5, np.empty(n, bool))
     jk.on_tracks(np.arange(n), cam, uf, np.zeros((T, 3)), P, f, c, 2.0, np.ones(n, bool))
     jk.prior_from_normal(np.ones((T, 3, 3)), np.zeros((T, 3)), np.zeros((T, 3)), 1.0, np.empty((T, 3)))
+    jk.epipolar_pairs(np.arange(n), cam, slot, uf, np.zeros((C, C, 3, 3)), 1.0, np.ones(n, bool), True,
+                      np.empty((n * n, 4), np.int64))

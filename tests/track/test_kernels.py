@@ -253,3 +253,25 @@ def test_the_pipeline_loads_the_kernels_after_its_first_frames_and_a_long_replay
     long.process(empty)
     long.process(empty)
     assert calls == ["start", "wait"]  # once, before the first frame
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_epipolar_pairs_are_the_numpy_ones(loaded, numpy_path, seed):
+    """The new-marker search's candidate pairs: the same pairs in the same order, all blobs or only
+    pairs with a fresh one; and the points reconstructed from them."""
+    from cagecap.track import correspondence as co
+
+    rng = np.random.default_rng(70 + seed)
+    cams = _rig(seed, 8)
+    raw, _, X = _frame(cams, rng, 40)
+    fb = FrameBlobs.from_px(cams, raw)
+    cfg = TrackerConfig()
+    avail = rng.random(fb.n) < 0.8
+    for fresh in (None, rng.random(fb.n) < 0.2):
+        a = co._pair_candidates(cams, fb, avail, cfg.epipolar_px, fresh)
+        b = numpy_path(co._pair_candidates, cams, fb, avail, cfg.epipolar_px, fresh)
+        assert all(np.array_equal(x, y) for x, y in zip(a, b)) and a[0].size > 40
+    p = co.reconstruct(cams, cfg, fb, avail)
+    q = numpy_path(co.reconstruct, cams, cfg, fb, avail)
+    assert np.array_equal(p.obs, q.obs) and p.X.shape[0] > 15
+    np.testing.assert_allclose(p.X, q.X, rtol=0, atol=1e-7)
