@@ -10,16 +10,18 @@ Layout (element ids in hex; every size is an 8-byte EBML vint so a header can be
 
     EBML 1A45DFA3 {DocType "matroska"}
     Segment 18538067 (unknown size) {
-      Info 1549A966 {TimestampScale 2AD7B1 = 1000 (us), MuxingApp, WritingApp "cagecap"}
-      Tracks 1654AE6B {TrackEntry AE {TrackNumber 1, TrackType 1 (video), CodecID "V_UNCOMPRESSED",
+      Info 1549A966 {TimestampScale 2AD7B1 = 1000 (us), Duration 4489 (0 until closed), MuxingApp, WritingApp}
+      Tracks 1654AE6B {TrackEntry AE {TrackNumber 1, TrackType 1 (video), DefaultDuration (the frame period),
+                       CodecID "V_UNCOMPRESSED",
                        Video E0 {PixelWidth, PixelHeight, ColourSpace: "Y800" | "Y1\\0\\x10" | "BGR\\x18"}}}
+      Void EC (64 bytes reserved: the SeekHead 114D9B74 to the Cues once closed)
       Cluster 1F43B675 {Timestamp E7 (us: the frame's index in the file x 1e6 / fps),
                         Void EC {"cgcp", frame int64 LE, timestamp_ns int64 LE},
                         SimpleBlock A3 {track 0x81, 0 (int16), flags 0x80 (key), the pixels}}
       Cluster ... one per frame, in frames.csv order
+      Cues 1C53BB6B (written at close: one CuePoint per Cluster; Info's Duration and a SeekHead in the
+                     Void reserved after Tracks are patched then, so OpenCV counts frames and seeks)
     }
-    Cues 1C53BB6B (written at close: one CuePoint per Cluster; Info's Duration and a SeekHead in the
-                   Void reserved after Tracks are patched then, so OpenCV counts frames and seeks)
 
 The Void element (which readers skip) carries the frame number and host timestamp, so a frame
 whose frames.csv row was lost with a killed process is recovered with its exact number and time.
@@ -30,7 +32,7 @@ Crash safety: each frame is handed to the kernel with one ``os.writev`` (no user
 its frames.csv row; after ``kill -9`` the page cache holds every frame whose row exists.  A write
 that fails (a full disk) is cut back with ``ftruncate``, so no torn Cluster is left behind.
 :func:`scan_video` finds the complete Clusters; :class:`VideoStore` resumed on an existing file cuts
-a torn last Cluster first.
+a torn last Cluster (or the Cues of a clean close) first.
 """
 
 from __future__ import annotations
