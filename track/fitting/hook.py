@@ -20,6 +20,7 @@ Not here: the per-frame steps themselves (aided.py, rigid_track.py).
 
 from __future__ import annotations
 
+import gc
 import time
 from pathlib import Path
 from typing import Any
@@ -55,6 +56,10 @@ class ModelStage:
         # the compiled per-frame fit, before the first frame (compiling takes seconds once, then numba's
         # disk cache serves in about half a second)
         compiled.load()
+        # what the imports left (numba's and the tracker's: about 140 000 objects) is frozen out of the
+        # cyclic collector: a full collection scanning it took 165 ms in the middle of a frame
+        gc.collect()
+        gc.freeze()
         if not realtime:
             config = replace(config, deadline_ms=float("inf"), start=replace(config.start, budget_ms=float("inf")))
 
