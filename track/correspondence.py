@@ -180,6 +180,8 @@ def _join(cams: CameraSet, fb: FrameBlobs, avail: np.ndarray, X: np.ndarray, obs
           radius_px: float) -> np.ndarray:
     """(M, 3) points, (C, M) observations -> the same with, where a camera has none, the nearest
     available blob ((n,) bool) within ``radius_px`` of the point's projection."""
+    if kernels.ready():  # the same search, one compiled call
+        return kernels.join_views(cams, fb, avail, X, obs, radius_px)
     proj_n = cams.camera_coords(X)
     z = proj_n[..., 2]
     with np.errstate(divide="ignore", invalid="ignore"):

@@ -514,3 +514,35 @@ def epipolar_pairs(sel, cam, slot, up, F, eps, fresh, use_fresh, out):  # pragma
                 out[E, 3] = slot[ib]
                 E += 1
     return E
+
+
+@_jit
+def join_views(X, obs, avail, up, offs, P, f, c, radius, out):  # pragma: no cover
+    """(M, 3) points mm, (C, M) observations, (n,) available blobs -> fills out (C, M): where a camera
+    has none and the point is in front of it, the nearest available blob within ``radius`` px of the
+    point's projection (track.correspondence._join)."""
+    C, M = obs.shape
+    for k in range(C):
+        for m in range(M):
+            o = obs[k, m]
+            out[k, m] = o
+            if o >= 0:
+                continue
+            z = P[k, 2, 0] * X[m, 0] + P[k, 2, 1] * X[m, 1] + P[k, 2, 2] * X[m, 2] + P[k, 2, 3]
+            if not z > 0:
+                continue
+            x0 = P[k, 0, 0] * X[m, 0] + P[k, 0, 1] * X[m, 1] + P[k, 0, 2] * X[m, 2] + P[k, 0, 3]
+            x1 = P[k, 1, 0] * X[m, 0] + P[k, 1, 1] * X[m, 1] + P[k, 1, 2] * X[m, 2] + P[k, 1, 3]
+            u = x0 / z * f[k, 0] + c[k, 0]
+            v = x1 / z * f[k, 1] + c[k, 1]
+            best, arg = np.inf, -1
+            for j in range(offs[k + 1] - offs[k]):
+                i = offs[k] + j
+                if not avail[i]:
+                    continue
+                du, dv = u - up[i, 0], v - up[i, 1]
+                d = math.sqrt(du * du + dv * dv)
+                if d < best:
+                    best, arg = d, j
+            if arg >= 0 and best <= radius:
+                out[k, m] = arg

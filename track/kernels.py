@@ -239,6 +239,16 @@ def epipolar_pairs(cams: Any, fb: Any, sel: np.ndarray, eps_px: float,
     return out[:E, 0].copy(), out[:E, 1].copy(), out[:E, 2].copy(), out[:E, 3].copy()
 
 
+def join_views(cams: Any, fb: Any, avail: np.ndarray, X: np.ndarray, obs: np.ndarray,
+               radius_px: float) -> np.ndarray:
+    """track.correspondence._join: (M, 3) mm, (C, M) -> (C, M) with the nearest available blobs joined."""
+    a = arrays_of(cams)
+    out = np.empty_like(obs)
+    _jk.join_views(np.ascontiguousarray(X, np.float64), np.ascontiguousarray(obs, np.int64),
+                   np.ascontiguousarray(avail, np.bool_), fb.up_flat, fb.offs, a.P, a.f, a.c, float(radius_px), out)
+    return out
+
+
 def _warm_up(jk: Any) -> None:
     """One call of each kernel with the argument types the tracker passes, so that no frame waits
     for the compiler (or the disk cache)."""
@@ -266,3 +276,4 @@ def _warm_up(jk: Any) -> None:
     jk.prior_from_normal(np.ones((T, 3, 3)), np.zeros((T, 3)), np.zeros((T, 3)), 1.0, np.empty((T, 3)))
     jk.epipolar_pairs(np.arange(n), cam, slot, uf, np.zeros((C, C, 3, 3)), 1.0, np.ones(n, bool), True,
                       np.empty((n * n, 4), np.int64))
+    jk.join_views(np.zeros((T, 3)), obs, np.ones(n, np.bool_), uf, offs, P, f, c, 1.0, obs.copy())

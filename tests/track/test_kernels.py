@@ -271,6 +271,12 @@ def test_epipolar_pairs_are_the_numpy_ones(loaded, numpy_path, seed):
         a = co._pair_candidates(cams, fb, avail, cfg.epipolar_px, fresh)
         b = numpy_path(co._pair_candidates, cams, fb, avail, cfg.epipolar_px, fresh)
         assert all(np.array_equal(x, y) for x, y in zip(a, b)) and a[0].size > 40
+    seeds = rng.uniform((-800, -800, 200), (800, 800, 1800), (30, 3))
+    seeds[:10] = X[:10] + rng.normal(0, 0.3, (10, 3))
+    obs0 = np.full((cams.n, 30), -1, np.int64)
+    obs0[0, :5] = 0
+    j = co._join(cams, fb, avail, seeds, obs0, 1.5)
+    assert np.array_equal(j, numpy_path(co._join, cams, fb, avail, seeds, obs0, 1.5)) and (j >= 0).sum() > 20
     p = co.reconstruct(cams, cfg, fb, avail)
     q = numpy_path(co.reconstruct, cams, cfg, fb, avail)
     assert np.array_equal(p.obs, q.obs) and p.X.shape[0] > 15
