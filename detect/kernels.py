@@ -18,11 +18,10 @@ CAGECAP_DETECT_KERNELS=0, the lit-pixel path labels with OpenCV on a mosaic of b
 
 from __future__ import annotations
 
-import os
-import threading
 from typing import Any
 
 import numpy as np
+from cagecap.core.jit import KernelLoader
 
 # per blob: w, w dx, w dy, w dx^2, w dy^2, w dx dy, count, sum dx, sum dy, min dx, min dy, max dx, max dy,
 # max value, sum value, x, y of the first pixel (dx, dy: px from that pixel)
@@ -290,39 +289,12 @@ intensity_blobs: Any = None
 _scan_lit_c: Any = None
 _label_moments_c: Any = None
 _blob_columns_c: Any = None
-_lock = threading.Lock()
-_status = {"state": "idle"}  # idle | loading | ready | unavailable
 
 
-def ready() -> bool:
-    """Whether the compiled kernels can be called now (without compiling anything on this call)."""
-    return _status["state"] == "ready"
-
-
-def start() -> None:
-    """Load (import numba, compile or read the disk cache, run once) in a background thread; until then
-    the detector uses the numpy path, which gives the same blobs, so no frame waits for a compiler."""
-    with _lock:
-        if _status["state"] != "idle":
-            return
-        _status["state"] = "loading"
-    threading.Thread(target=load, name="cagecap-detect-kernels", daemon=True).start()
-
-
-def load() -> bool:
-    """Load the kernels in this thread (idempotent); False when numba is missing or disabled."""
+def _build(numba: Any) -> None:
+    """Compile the kernels (or read the disk cache), run each signature once, install them."""
     global scan_lit, scan_colour, rgb_weights, rgb_blobs, label_moments, blob_columns, intensity_blobs
     global _scan_lit_c, _label_moments_c, _blob_columns_c, _scan_colour_c, _rgb_weights_c
-    if _status["state"] in ("ready", "unavailable"):
-        return _status["state"] == "ready"
-    if os.environ.get(DISABLE_ENV, "1") == "0":
-        _status["state"] = "unavailable"
-        return False
-    try:
-        import numba
-    except ImportError:  # numba is a declared dependency; without it the numpy path serves
-        _status["state"] = "unavailable"
-        return False
     jit = numba.njit(cache=True, nogil=True)
     _scan_lit_c = jit(_scan_lit)
     _label_moments_c = jit(_label_moments)
@@ -344,8 +316,12 @@ def load() -> bool:
     rgb_weights, rgb_blobs = weights, colour_fused
     scan_lit, label_moments, blob_columns, intensity_blobs = _scan_lit_c, _label_moments_c, _blob_columns_c, fused
     scan_colour = colour
-    _status["state"] = "ready"
-    return True
+
+
+# start(): in a background thread -- until then the detector uses the numpy path, which gives the
+# same blobs, so no frame waits for a compiler; load(): in this thread (idempotent)
+LOADER = KernelLoader("detect", DISABLE_ENV, _build)
+ready, start, load = LOADER.ready, LOADER.start, LOADER.load
 
 
 def _warm_up(scan: Any, label: Any, columns: Any, fused: Any, colour: Any) -> None:

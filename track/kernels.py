@@ -18,16 +18,15 @@ the tracker's GIL.
 
 from __future__ import annotations
 
-import os
 import subprocess
 import sys
-import threading
 import weakref
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+from cagecap.core.jit import KernelLoader
 
 DISABLE_ENV = "CAGECAP_TRACK_KERNELS"  # "0": never use the compiled kernels
 # Loading costs about 1 s of CPU (a first compile tens of seconds): the live tracker starts it once it
@@ -37,41 +36,6 @@ LOAD_AFTER_FRAMES = 500
 MAX_ITER = 100  # undistortion iterations at most (core.geometry.UNDISTORT_MAX_ITER)
 
 _jk: Any = None  # the track.jit_kernels module once loaded
-_lock = threading.Lock()
-_done = threading.Event()
-_status = {"state": "idle"}  # idle | loading | ready | unavailable
-
-
-def ready() -> bool:
-    """Whether the compiled kernels can be called now (without compiling anything on this call)."""
-    return _status["state"] == "ready"
-
-
-def start() -> None:
-    """Load the kernels in a background thread (idempotent); the numpy path serves until then."""
-    with _lock:
-        if _status["state"] != "idle":
-            return
-        _status["state"] = "loading"
-    threading.Thread(target=_load, name="cagecap-track-kernels", daemon=True).start()
-
-
-def load() -> bool:
-    """Load the kernels in this thread, or wait for a load under way -> whether they are ready."""
-    with _lock:
-        mine = _status["state"] == "idle"
-        if mine:
-            _status["state"] = "loading"
-    if mine:
-        _load()
-    return wait()
-
-
-def wait(timeout_s: float | None = None) -> bool:
-    """Wait for a load under way (none started: return at once) -> whether the kernels are ready."""
-    if _status["state"] == "loading":
-        _done.wait(timeout_s)
-    return ready()
 
 
 def _cached() -> bool:
@@ -92,22 +56,21 @@ def _compile_in_child() -> None:
         pass
 
 
-def _load() -> None:
+def _build(numba: Any) -> None:
+    """Compile (a missing cache: in a child process first) or read the cache, run once, install."""
     global _jk
-    try:
-        if os.environ.get(DISABLE_ENV, "1") == "0":
-            raise ImportError("disabled")
-        if not _cached():
-            _compile_in_child()
-        from cagecap.track import jit_kernels
-    except ImportError:  # numba is a declared dependency; without it the numpy path serves
-        _status["state"] = "unavailable"
-        _done.set()
-        return
+    if not _cached():
+        _compile_in_child()
+    from cagecap.track import jit_kernels
+
     _warm_up(jit_kernels)
     _jk = jit_kernels
-    _status["state"] = "ready"
-    _done.set()
+
+
+# start(): in a background thread (the numpy path serves until ready()); load(): in this thread, or
+# wait for the load under way; wait(timeout_s): for a load under way only
+LOADER = KernelLoader("track", DISABLE_ENV, _build)
+ready, start, load, wait = LOADER.ready, LOADER.start, LOADER.load, LOADER.wait
 
 
 @dataclass(frozen=True, eq=False)

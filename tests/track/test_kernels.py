@@ -191,7 +191,7 @@ def test_the_tracker_gives_the_same_frames(loaded, numpy_path, seed, n_cams, mar
 def test_kernels_load_in_the_background():
     kernels.start()  # idempotent, never blocks
     assert kernels.wait(120) == kernels.load()
-    assert kernels.ready() or kernels._status["state"] == "unavailable"
+    assert kernels.ready() or kernels.LOADER.state == "unavailable"
     if kernels.ready():  # (a missing cache is compiled by a child process first: the GIL stays free)
         assert kernels._cached() or not os.access(Path(kernels.__file__).parent, os.W_OK)
 
