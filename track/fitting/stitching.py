@@ -39,15 +39,15 @@ class StitchConfig:
     max_accel_mm: float = 80.0
     max_gap_jump_mm: float = 0.0
     min_piece_frames: int = 20
-    window: int = 10
-    tol_mm: float = 3.0
-    rigid_std_mm: float = 1.5
-    near: int = 8
-    min_support: int = 2
-    max_speed_mm: float = 160.0  # per frame: position gate between the end of a and the start of b
-    passes: int = 3
+    window: int = 20             # frames of a still window (stitch_by_levels)
+    tol_mm: float = 3.0          # the same distance level
+    rigid_std_mm: float = 1.0    # still: distance standard deviation over the window
+    near: int = 8                # nearest partners compared (and in cut_at_switches)
+    min_support: int = 3         # common trajectories at the same distance to join two pieces
+    passes: int = 4
+    max_gap_frames: int = 30     # a segment lost at once: its new pieces start this close in time ...
+    max_speed_mm: float = 40.0   # ... and in space (mm per frame of the gap, + 20 mm)
     switch_step_mm: float = 0.0  # > 0: also cut at switches without a jump (cut_at_switches; see docs)
-    gap_cost_mm: float = 5.0     # per missing frame, in the ranking of equally good matches
 
 
 @dataclass(frozen=True)
@@ -167,104 +167,149 @@ def cut_at_switches(X: np.ndarray, window: int = 5, step_mm: float = 4.0, rigid_
     return np.stack(cols, axis=1), np.array(src, np.int64)
 
 
-def _window_stats(X: np.ndarray, seen: np.ndarray, frames: np.ndarray, k: int, window: int
-                  ) -> tuple[np.ndarray, np.ndarray]:
-    """Distances of trajectory k to all trajectories over ``frames`` -> median (M,), std (M,) mm;
-    NaN where a neighbour is seen in fewer than half the window."""
-    d = np.linalg.norm(X[frames] - X[frames, k][:, None], axis=2)   # (W, M)
-    n = np.sum(seen[frames], axis=0)
-    with np.errstate(invalid="ignore"), warnings.catch_warnings():
-        warnings.simplefilter("ignore", RuntimeWarning)  # neighbours never seen in the window
-        med = np.nanmedian(np.where(seen[frames], d, np.nan), axis=0) if frames.size else np.full(X.shape[1], np.nan)
-        sd = np.nanstd(np.where(seen[frames], d, np.nan), axis=0) if frames.size else np.full(X.shape[1], np.nan)
-    bad = n < max(2, window // 2)
-    med[bad] = np.nan
-    sd[bad] = np.nan
-    med[k] = np.nan
-    return med, sd
-
-
-def stitch_rigid(X: np.ndarray, config: StitchConfig = StitchConfig()) -> tuple[np.ndarray, list[list[int]]]:
-    """(F, K, 3) mm pieces (no two of one marker overlap in time) -> (F, K', 3) trajectories and,
-    per output trajectory, the input pieces it joins (in time order).  One pass."""
+def still_levels(X: np.ndarray, window: int = 30, rigid_std_mm: float = 1.0, merge_mm: float = 1.5
+                 ) -> dict[int, dict[int, np.ndarray]]:
+    """(F, K, 3) mm trajectories -> ``levels[k][r]``: the distances (mm, sorted, one per cluster of
+    values within ``merge_mm``) at which trajectory k kept still relative to r, over windows of
+    ``window`` frames (every half window) where both are seen throughout and their distance
+    varies by at most ``rigid_std_mm`` (standard deviation)."""
     F, K, _ = X.shape
     seen = np.all(np.isfinite(X), axis=2)
-    cnt = seen.sum(axis=0)
-    first = np.where(cnt > 0, np.argmax(seen, axis=0), F)
-    last = np.where(cnt > 0, F - 1 - np.argmax(seen[::-1], axis=0), -1)
-    W = config.window
-    d_end = np.full((K, K), np.nan)
-    s_end = np.full((K, K), np.nan)
-    d_start = np.full((K, K), np.nan)
-    s_start = np.full((K, K), np.nan)
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN columns: neighbours not seen
-        for k in range(K):
-            f = np.flatnonzero(seen[:, k])
-            if f.size == 0:
+    rows = []
+    for w0 in range(0, F - window + 1, max(1, window // 2)):
+        s = np.flatnonzero(seen[w0:w0 + window].all(axis=0))
+        if s.size < 2:
+            continue
+        P = X[w0:w0 + window, s]
+        D = np.linalg.norm(P[:, :, None] - P[:, None], axis=3)            # (W, S, S)
+        mu, sd = D.mean(axis=0), D.std(axis=0)
+        i, j = np.nonzero((sd <= rigid_std_mm) & ~np.eye(s.size, dtype=bool))
+        rows.append(np.stack([s[i], s[j], mu[i, j]], axis=1))
+    out: dict[int, dict[int, np.ndarray]] = {}
+    if not rows:
+        return out
+    L = np.concatenate(rows)
+    L = L[np.lexsort((L[:, 2], L[:, 1], L[:, 0]))]
+    key = L[:, 0].astype(np.int64) * K + L[:, 1].astype(np.int64)
+    starts = np.flatnonzero(np.r_[True, key[1:] != key[:-1]])
+    for a, b in zip(starts, np.r_[starts[1:], key.size]):
+        v = L[a:b, 2]
+        lv = np.array([c.mean() for c in np.split(v, np.flatnonzero(np.diff(v) > merge_mm) + 1)])
+        out.setdefault(int(L[a, 0]), {})[int(L[a, 1])] = lv
+    return out
+
+
+def _adjacent(X: np.ndarray, seen: np.ndarray, p: int, q: int, max_gap: int, speed_mm: float) -> bool:
+    """Piece q starts (or ends) within ``max_gap`` frames of where p was seen last before it (or first
+    after it), no farther than ``speed_mm`` per frame of the gap + 20 mm."""
+    fq = np.flatnonzero(seen[:, q])
+    fp = np.flatnonzero(seen[:, p])
+    for f_q, side in ((fq[0], -1), (fq[-1], 1)):
+        i = np.searchsorted(fp, f_q)
+        j = i - 1 if side < 0 else i
+        if 0 <= j < fp.size:
+            gap = abs(int(fp[j]) - int(f_q))
+            if gap <= max_gap and np.linalg.norm(X[fp[j], p] - X[f_q, q]) <= speed_mm * gap + 20.0:
+                return True
+    return False
+
+
+def _mapped(lv: dict[int, dict[int, np.ndarray]], over: np.ndarray, p: int, q: int, tol: float
+            ) -> tuple[dict[int, int], int]:
+    """q's still partners -> p's partners at the same distance level (the same trajectory, or one
+    never seen with it: the same marker lost at the same time), and the number of common partners
+    at another level."""
+    rp, rq = lv[p], lv[q]
+    used: set[int] = set()
+    out: dict[int, int] = {}
+    dis = 0
+    for r, lq in rq.items():
+        if r in rp:
+            if np.min(np.abs(rp[r][:, None] - lq[None, :])) <= tol:
+                out[r] = r
+                used.add(r)
+            else:
+                dis += 1
+            continue
+        best, bd = -1, tol
+        for r2, lp in rp.items():
+            if r2 in used or r2 in rq or over[r, r2]:
                 continue
-            d_end[k], s_end[k] = _window_stats(X, seen, f[-W:], k, W)
-            d_start[k], s_start[k] = _window_stats(X, seen, f[:W], k, W)
-    cand: list[tuple[float, float, float, int, int]] = []
-    rigid_end = s_end < config.rigid_std_mm
-    rigid_start = s_start < config.rigid_std_mm
-    for a in range(K):
-        if cnt[a] == 0:
-            continue
-        later = np.flatnonzero((first > last[a]) & (cnt > 0))
-        if later.size == 0:
-            continue
-        pa = X[last[a], a]
-        for b in later.tolist():
-            gap = first[b] - last[a]
-            if np.linalg.norm(X[first[b], b] - pa) > config.max_speed_mm * gap + 20.0:
+            d = float(np.min(np.abs(lp[:, None] - lq[None, :])))
+            if d <= bd:
+                best, bd = r2, d
+        if best >= 0:
+            out[r] = best
+            used.add(best)
+    return out, dis
+
+
+def stitch_by_levels(X: np.ndarray, config: StitchConfig = StitchConfig()) -> tuple[np.ndarray, list[list[int]]]:
+    """(F, K, 3) mm pieces -> (F, K', 3) trajectories and, per output trajectory, the input pieces it
+    joins.  Two pieces that are never seen at the same time are one marker when
+
+    - they kept still at the same distance (within ``tol_mm``) to at least ``min_support`` common
+      trajectories, and at another distance to at most a quarter as many (:func:`still_levels`; a
+      different marker keeps other distances to its neighbours; a joint held at another angle gives
+      a few disagreements), or
+    - one starts where the other was lost (``_adjacent``) and their still partners map onto each
+      other at the same levels, at least two of them, each mapped pair itself such a candidate: a
+      whole segment lost and found again at once under new ids, moving (so that nothing else keeps
+      still relative to it), keeps the shape of its markers.
+
+    Best supported first; a join must not make a marker seen twice in one frame.  One pass."""
+    F, K, _ = X.shape
+    seen = np.all(np.isfinite(X), axis=2)
+    lv = still_levels(X, config.window, config.rigid_std_mm)
+    over = (seen.T.astype(np.int32) @ seen.astype(np.int32)) > 0
+    direct: list[tuple[int, int, int]] = []
+    shape: dict[tuple[int, int], tuple[int, dict[int, int]]] = {}
+    ks = sorted(lv)
+    for i, p in enumerate(ks):
+        rp = lv[p]
+        for q in ks[i + 1:]:
+            if over[p, q]:
                 continue
-            ok = rigid_end[a] & rigid_start[b]
-            ok[[a, b]] = False
-            c = np.flatnonzero(ok)
-            c = c[np.argsort(d_end[a, c])[:config.near]]
-            diff = np.abs(d_end[a, c] - d_start[b, c])
-            match = int(np.sum(diff < config.tol_mm))
-            # partners: a whole segment lost and found again at once; a's mates that ended before
-            # b started must reappear as b's mates at the same distances
-            pa_ = np.flatnonzero(rigid_end[a] & (last < first[b]))
-            pa_ = pa_[pa_ != a]
-            qb = np.flatnonzero(rigid_start[b] & (first > last[a]))
-            qb = qb[qb != b]
-            n_p = 0
-            if pa_.size and qb.size:
-                pa_ = pa_[np.argsort(d_end[a, pa_])[:config.near]]
-                dp = np.abs(d_end[a, pa_][:, None] - d_start[b, qb][None, :]).min(axis=1)
-                match += int(np.sum(dp < config.tol_mm))
-                n_p = pa_.size
-                diff = np.r_[diff, dp]
-            n = c.size + n_p
-            if match >= config.min_support and match * 2 >= n:
-                # ties (left and right segments moving as mirror images keep equal shapes): the
-                # nearer restart, a short gap first
-                jump = float(np.linalg.norm(X[first[b], b] - pa))
-                cand.append((-round(match / n, 2), jump + config.gap_cost_mm * gap, float(np.median(diff)), a, b))
-    cand.sort()
-    nxt: dict[int, int] = {}
-    prv: dict[int, int] = {}
-    for _, _, _, a, b in cand:
-        if a in nxt or b in prv:
-            continue
-        # no cycles are possible (b starts after a ends); the chain a..b must not overlap b
-        nxt[a], prv[b] = b, a
-    out, chains = [], []
-    for a in range(K):
-        if a in prv:
-            continue
-        chain = [a]
-        while chain[-1] in nxt:
-            chain.append(nxt[chain[-1]])
-        traj = X[:, a].copy()
-        for k in chain[1:]:
-            traj = np.where(seen[:, k, None], X[:, k], traj)
-        out.append(traj)
-        chains.append(chain)
-    return (np.stack(out, axis=1) if out else np.zeros((F, 0, 3))), chains
+            rq = lv[q]
+            # the nearest common partners: most likely on the same segment, whatever the posture
+            common = sorted(rp.keys() & rq.keys(), key=lambda r: float(rp[r][0]))[:config.near]
+            agree = sum(1 for r in common if np.min(np.abs(rp[r][:, None] - rq[r][None, :])) <= config.tol_mm)
+            dis = len(common) - agree
+            if agree >= config.min_support and 2 * dis <= agree:
+                direct.append((dis - agree, p, q))
+            elif _adjacent(X, seen, p, q, config.max_gap_frames, config.max_speed_mm):
+                m, dis = _mapped(lv, over, p, q, config.tol_mm)
+                if len(m) >= 2 and 2 * dis <= len(m):
+                    shape[(p, q)] = (len(m), m)
+    # a shape match stands when the partners it maps are shape (or direct) matches themselves
+    pairs = {(p, q) for _, p, q in direct} | set(shape)
+    mapped: list[tuple[int, int, int]] = []
+    for (p, q), (n, m) in shape.items():
+        ok = sum(1 for rq, rp in m.items() if rq == rp or (min(rp, rq), max(rp, rq)) in pairs)
+        if ok >= 2:
+            mapped.append((-ok, p, q))
+    cand = sorted(direct) + sorted(mapped)
+    comp = list(range(K))
+    cover = seen.copy()
+
+    def find(i: int) -> int:
+        while comp[i] != i:
+            comp[i] = comp[comp[i]]
+            i = comp[i]
+        return i
+
+    for _, p, q in cand:
+        a, b = find(p), find(q)
+        if a != b and not np.any(cover[:, a] & cover[:, b]):
+            comp[b] = a
+            cover[:, a] |= cover[:, b]
+    roots = sorted({find(k) for k in range(K)})
+    chains = [[k for k in range(K) if find(k) == r] for r in roots]
+    out = np.full((F, len(chains), 3), np.nan)
+    for i, ch in enumerate(chains):
+        for k in ch:
+            out[seen[:, k], i] = X[seen[:, k], k]
+    return out, chains
 
 
 def clean_trajectories(X: np.ndarray, labels: list[str], config: StitchConfig = StitchConfig()
@@ -285,7 +330,7 @@ def clean_trajectories(X: np.ndarray, labels: list[str], config: StitchConfig = 
     members: list[list[int]] = [[k] for k in range(P.shape[1])]
     joins = 0
     for _ in range(config.passes):
-        P2, chains = stitch_rigid(P, config)
+        P2, chains = stitch_by_levels(P, config)
         if len(chains) == P.shape[1]:
             break
         joins += P.shape[1] - len(chains)

@@ -153,6 +153,17 @@ def _side(X: np.ndarray, frame: tuple[np.ndarray, np.ndarray, np.ndarray], marke
     return Side(centre, axis, rms, tuple(fits), float(1.0 / np.sqrt(np.sum(1.0 / np.maximum(sig, 1e-3) ** 2))))
 
 
+def _moves(X: np.ndarray, frame: tuple[np.ndarray, np.ndarray, np.ndarray], markers: np.ndarray) -> bool:
+    """Some of ``markers`` move by at least ``_MIN_TRAVEL_MM`` in the moving frame over the take."""
+    R, o, _ = frame
+    for m in markers:
+        local = np.einsum("fji,fj->fi", R, X[:, m] - o)
+        P = local[np.all(np.isfinite(local), axis=1)]
+        if len(P) >= _MIN_SAMPLES and np.max(np.subtract(*np.percentile(P, [99.0, 1.0], axis=0))) >= _MIN_TRAVEL_MM:
+            return True
+    return False
+
+
 def to_world(frame: tuple[np.ndarray, np.ndarray, np.ndarray], p_local: np.ndarray) -> np.ndarray:
     """(3,) local point of a group frame -> (F, 3) mm world per frame (NaN where the frame is not seen)."""
     R, o, _ = frame
@@ -183,8 +194,14 @@ def candidate_joints(X: np.ndarray, groups: list[np.ndarray], frames: dict[int, 
                 if a in frames else None
             sb = _side(X, frames[b], groups[a], weights, config.max_radius_mm, config.fit_samples) \
                 if b in frames else None
-            if (a in frames and sa is None) or (b in frames and sb is None):
-                continue  # one side sees no rotation centre: no joint
+            # a side whose fits fail sees no rotation centre: no joint; a side that saw no motion (its
+            # frame missing while the joint moved: a marker of the group lost in the fast part) is no
+            # evidence either way, the other side decides (one-sided, after the two-sided joints)
+            if (a in frames and sa is None and _moves(X, frames[a], groups[b])) or \
+                    (b in frames and sb is None and _moves(X, frames[b], groups[a])):
+                continue
+            if sa is None and sb is None:
+                continue
             sides = [s for s in (sa, sb) if s is not None]
             rms = max(s.rms for s in sides)
             dis = _disagreement(frames[a], frames[b], sa, sb) if sa is not None and sb is not None else float("nan")
