@@ -305,6 +305,31 @@ def _marker_stats(kin: Kinematics, poses: np.ndarray, X: np.ndarray, mj: np.ndar
     return out
 
 
+def _solve(kin: Kinematics, poses: np.ndarray, X: np.ndarray, mj: np.ndarray, offsets: np.ndarray, w: np.ndarray,
+           sc: SolveConfig, rounds: int = 2) -> tuple[np.ndarray, np.ndarray]:
+    """(F, P) start poses, (F, M, 3) mm markers -> solved (F, P), (F,) RMS mm.  A frame that stays far
+    off the rest (its closed-form start was poor: a segment's frame missing there, carried from
+    another frame) starts again from the pose of the nearest frame that fitted, kept if better."""
+    poses, rms = solve_points(kin, poses, X, mj, offsets, w, config=sc)
+    for _ in range(rounds):
+        ok = np.isfinite(rms)
+        if not ok.any():
+            break
+        bad = np.flatnonzero(ok & (rms > max(3.0 * float(np.median(rms[ok])), 2.0)))
+        good = np.flatnonzero(ok & (rms <= max(3.0 * float(np.median(rms[ok])), 2.0)))
+        if bad.size == 0 or good.size == 0:
+            break
+        near = good[np.clip(np.searchsorted(good, bad), 0, good.size - 1)]
+        prev = good[np.clip(np.searchsorted(good, bad) - 1, 0, good.size - 1)]
+        near = np.where(np.abs(prev - bad) < np.abs(near - bad), prev, near)
+        long = SolveConfig(iterations=4 * sc.iterations, prior=sc.prior)
+        for start in (poses[bad], poses[near]):  # more steps from where it is, or from a neighbour
+            q2, r2 = solve_points(kin, start, X[bad], mj, offsets, w, config=long)
+            better = r2 < rms[bad]
+            poses[bad[better]], rms[bad[better]] = q2[better], r2[better]
+    return poses, rms
+
+
 def _refuse_without_body(seg: Segmentation, topo: Topology, n_markers: int) -> None:
     grouped = [g for g in topo.groups if g.size]
     if len(grouped) == 1 and grouped[0].size == n_markers:
@@ -390,13 +415,12 @@ def build_model(X: np.ndarray, labels: Sequence[str], template: Skeleton | None 
     sub = np.unique(np.linspace(0, F - 1, min(F, config.fit_frames)).round().astype(int))
     sc = SolveConfig(iterations=8, prior=0.5)
     for _ in range(config.offset_iterations):
-        poses[sub], _ = solve_points(kin, poses[sub], Xu[sub], mj, offsets, w, config=sc)
+        poses[sub], _ = _solve(kin, poses[sub], Xu[sub], mj, offsets, w, sc)
         offsets = _marker_stats(kin, poses[sub], Xu[sub], mj)
     # the model's residuals and joints on evenly spread frames (every frame would cost minutes)
     fin = np.unique(np.linspace(0, F - 1, min(F, config.report_frames)).round().astype(int))
     frames, poses, Xu = frames[fin], poses[fin], Xu[fin]
-    poses, rms = solve_points(kin, poses, Xu, mj, offsets, w,
-                              config=SolveConfig(iterations=config.final_iterations, prior=0.5))
+    poses, rms = _solve(kin, poses, Xu, mj, offsets, w, SolveConfig(iterations=config.final_iterations, prior=0.5))
     R, t, _, _ = kin.forward(poses)
     pred = np.einsum("fmij,mj->fmi", R[:, mj], offsets) + t[:, mj]
     err = np.linalg.norm(pred - Xu, axis=2)

@@ -10,22 +10,23 @@ groups of the segmentation.  Here:
    5 m/s on a 2.5 Hz swing changes its velocity by < 8 mm per frame at 100 Hz), or after a gap it
    reappears farther than ``max_gap_jump_mm`` per missing frame from where it was.
 2. **Drop** pieces seen in fewer than ``min_piece_frames`` frames: too short to place.
-3. **Stitch** pieces into markers by rigid-body consistency: piece ``b`` continues piece ``a``
-   when ``b`` starts after ``a`` ends and ``b``'s distances to the other trajectories at its start
-   match ``a``'s distances to the same trajectories at its end (medians over ``window`` frames,
-   only neighbours that are rigid with the piece in both windows, the ``near`` nearest ones),
-   within ``tol_mm``.  A different marker, even a close one, has different distances to its
-   segment mates; neighbours on other segments that moved during the gap simply do not match, so
-   the test counts matches among the nearest rigid neighbours (at least ``min_support`` and at
-   least half of them).  Best matches first; a piece has one predecessor and one successor.
-   Repeated ``passes`` times (stitched trajectories are better neighbours).
+3. **Stitch** pieces into markers by rigid-group consistency (:func:`stitch_by_levels`): over
+   windows of ``window`` frames, the distances at which two trajectories keep still (the *levels*
+   of the pair) are collected.  Two pieces never seen together are one marker when they kept still
+   at the same levels to their nearest common partners (``min_support`` of the ``near`` nearest
+   agree within ``tol_mm``, at most half as many disagree: a joint held at another angle), however
+   far apart in time (a marker seen only in parts of the take); or, when a whole segment is lost
+   and found again at once under new ids while it moves (nothing else keeps still relative to it
+   then), when one starts where the other was lost and their partners map onto each other at the
+   same levels, the mapped partners being such candidates themselves (the segment keeps its
+   shape).  Best supported first; a join never makes a marker seen twice in one frame.  Repeated
+   ``passes`` times (stitched trajectories share more windows).
 
 Not here: rigid groups (segmentation.py).
 """
 
 from __future__ import annotations
 
-import warnings
 from dataclasses import dataclass
 
 import numpy as np
@@ -284,7 +285,7 @@ def stitch_by_levels(X: np.ndarray, config: StitchConfig = StitchConfig()) -> tu
     # a shape match stands when the partners it maps are shape (or direct) matches themselves
     pairs = {(p, q) for _, p, q in direct} | set(shape)
     mapped: list[tuple[int, int, int]] = []
-    for (p, q), (n, m) in shape.items():
+    for (p, q), (_, m) in shape.items():
         ok = sum(1 for rq, rp in m.items() if rq == rp or (min(rp, rq), max(rp, rq)) in pairs)
         if ok >= 2:
             mapped.append((-ok, p, q))

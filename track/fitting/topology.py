@@ -222,11 +222,11 @@ def learn_topology(X: np.ndarray, groups: list[np.ndarray], weights: np.ndarray,
             if np.sum(np.isfinite(o[:, 0])) >= config.min_group_frames:
                 frames[g] = (R, o, ref)
     cands = candidate_joints(X, groups, frames, weights, config)
-    # two-sided joints (both groups have frames) are the stronger evidence: they go first, so a group
+    # joints between groups that both have frames are the stronger evidence: they go first, so a group
     # of 1-2 markers (a short fragment fits a sphere in many frames) joins as a leaf or links
-    # framed groups that no two-sided joint links, never as a shortcut between them
+    # framed groups that no such joint links, never as a shortcut between them
     good = sorted((c for c in cands if c.cost <= config.joint_tol_mm),
-                  key=lambda c: (c.in_a is None or c.in_b is None, c.cost))
+                  key=lambda c: (c.a not in frames or c.b not in frames, c.cost))
     # Kruskal: the minimum spanning forest over the candidate joints
     comp = list(range(len(groups)))
 

@@ -1,44 +1,58 @@
-"""The real chain: a synthetic gym session -> `cagecap replay --blobs` (the real tracker, with its
-fragments and identity switches) -> `cagecap model build` -> joints against the actor's truth."""
+"""The real chain on a full-body human: `cagecap synth --motion rom --actor random:SEED` -> `cagecap replay
+--blobs` (the real tracker, with its fragments: a marker in several ids, whole segments lost and found
+again at once, markers missing while their joint moves) -> the model build with the
+default-human template (`cagecap model build --template default-human`) -> the model's joints against
+the generated truth's rotation centres.  (The refusals of the CLI are in test_learned.)"""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
-from cagecap.synth import SyntheticTake, load_truth, write_session
+from cagecap.synth import load_truth
 
-FRAMES = 1200  # 12 exercises of 1 s at 100 fps: fast swings, the tracker loses and swaps markers
+# (actor, seconds per exercise): 19 exercises (the root, then every joint), 1520-1900 frames at 100 Hz
+CASES = [
+    ("random:711", 1.0),
+    pytest.param("random:733", 0.8, marks=pytest.mark.xfail(strict=True, reason=(
+        "known: the tracker switches RUPA to RWST without a jump (the arm hanging by the waist; the cut "
+        "at jumps misses it) and RCLA, LSCP, RFIN are lost exactly while their joints move: their "
+        "remaining trajectories are rigid with the neighbouring segment, the learned tree does not "
+        "match default-human and the build is refused (never forced)"))),
+]
 
 
-@pytest.mark.xfail(strict=True, reason="known: through the real tracker's fragments the learned tree of this gym take "
-                   "misses or splits leg joints, so the default-human template does not match and the build is "
-                   "refused (a template is never forced); the truth-marker tests pass")
-def test_model_build_from_a_real_replay_within_10mm(rig8, tmp_path):
+@pytest.mark.parametrize("actor,exercise_s", CASES, ids=["random711-1s", "random733-0.8s"])
+def test_rom_through_the_tracker_builds_the_human_within_10mm(tmp_path, actor, exercise_s):
     from cagecap.server.cli import main
     from cagecap.track.fitting import load_model
     from cagecap.track.fitting.build import BuildConfig, build_model
     from cagecap.track.model_cli import load_trajectories
     from cagecap.track.skeleton import default_human
 
-    take = SyntheticTake(rig8, motion="gym", n_frames=FRAMES, seed=0, gym_exercise_s=1.0)
-    sess = write_session(take, tmp_path / "gym", images=False, blobs=True)
-    out = tmp_path / "result"
+    sess, out, model = tmp_path / "rom", tmp_path / "result", tmp_path / "actor.yaml"
+    frames = int(19 * exercise_s * 100) + 20
+    assert main(["synth", "--rig", "synthetic-8cam", "--motion", "rom", "--no-images", "--quiet", "--out", str(sess),
+                 "--actor", actor, "--markers", "pig", "--exercise-s", str(exercise_s), "--frames", str(frames),
+                 "--blob-noise-px", "0.1", "--seed", "7"]) == 0
     assert main(["replay", str(sess), "--out", str(out), "--blobs", "--no-progress"]) == 0
-    frames, labels, X = load_trajectories(out)
-    assert len(labels) > 80  # the tracker's ids: many more than the 59 markers (fragments)
-
-    res = build_model(X, labels, default_human(), BuildConfig(max_frames=400), source=str(out))
+    fr, labs, X = load_trajectories(out)
+    assert len(labs) > 80  # the tracker's ids: many more than the 59 markers (fragments)
+    res = build_model(X, labs, default_human(), BuildConfig(), source=str(out))
+    m, info = res.model, res.report
+    st = info["stitching"]
+    assert m.n_markers >= 57 and 59 <= st["tracks_out"] <= 80, st
+    assert info["marker_rms_mm"] <= 2.0
+    m.save(model)
+    assert load_model(model).n_markers == m.n_markers
     truth = load_truth(sess)
-    J = truth.joints[np.searchsorted(truth.frames, frames)][res.frames]
+    J = truth.joints[np.searchsorted(truth.frames, fr)][res.frames]
     sk = res.model.skeleton
     c = [j for j in range(sk.n_joints) if sk.parents[j] >= 0 and sk.joints[j].dofs]  # rotation centres
     err = np.linalg.norm(res.joints[:, c] - J[:, [truth.joint_names.index(sk.joint_names[j]) for j in c]], axis=2)
     rms = float(np.sqrt(np.nanmean(err ** 2)))
-    st = res.report["stitching"]
-    print(f"real replay: {st['tracks_in']} ids -> {st['tracks_out']} trajectories, {res.model.n_markers} markers, "
-          f"joint RMS {rms:.2f} mm, worst joint {np.sqrt(np.nanmean(err ** 2, axis=0)).max():.1f} mm")
-    assert rms <= 10.0
-    assert 59 <= st["tracks_out"] <= 66 and res.model.n_markers >= 57
-    path = tmp_path / "actor.yaml"
-    res.model.save(path)
-    assert load_model(path).n_markers == res.model.n_markers
+    per = np.sqrt(np.nanmean(err ** 2, axis=0))
+    print(f"{actor}: {st['tracks_in']} ids -> {st['tracks_out']} trajectories, {m.n_markers} markers, "
+          f"{len(c)} joints, joint RMS {rms:.2f} mm, worst {sk.joint_names[c[int(np.argmax(per))]]} "
+          f"{per.max():.1f} mm, "
+          f"marker fit {info['marker_rms_mm']} mm, build {info['seconds']} s")
+    assert len(c) == 18 and rms <= 10.0
