@@ -106,6 +106,8 @@ def main() -> int:
     ap.add_argument("--replay", action="store_true", help="markers from the tracker over the blobs, not the truth")
     ap.add_argument("--only", help="run only actors whose spec contains this")
     args = ap.parse_args()
+    from cagecap.track.fitting.topology import ModelRefused
+
     f0 = floor_seconds()
     print(f"floor (fixed numpy workload): {f0:.2f} s")
     for seed in [int(s) for s in args.seeds.split(",")]:
@@ -115,7 +117,11 @@ def main() -> int:
         for spec, mk, props in cases:
             if args.only and args.only not in spec:
                 continue
-            r = run(spec, mk, props, args.seconds, args.replay, seed)
+            try:
+                r = run(spec, mk, props, args.seconds, args.replay, seed)
+            except ModelRefused as exc:  # a refusal is a result: say it and go on
+                print(f"{spec} {mk or ''}: refused: {exc}", flush=True)
+                continue
             print(f"{r['actor']:22s} {r['markers']:3d} markers: segments {r['segments']}/{r['true_segments']}, "
                   f"joints {r['joints']} (wrong {r['wrong_edges']}), joint RMS {r['joint_rms_mm']:.2f} mm, "
                   f"marker fit {r['marker_rms_mm']:.2f} mm, rigid bodies {r['rigid']}, build {r['seconds']:.1f} s "
