@@ -64,5 +64,5 @@ def _breaks_in_view(seed: int, frames: int) -> tuple[int, int, int]:
 def test_markers_in_view_keep_their_ids_when_a_joint_starts_to_move(seed):
     breaks, M, ids = _breaks_in_view(seed, 320)
     print(f"random:{seed}: {M} markers, {ids} ids, {breaks} new ids in view of >= 3 cameras")
-    # measured: 144 new ids (218 ids) before deforming groups stopped vetoing links, 63 (128 ids) after
-    assert breaks <= 80
+    # measured: 47 new ids (120 ids) when a deforming group still vetoes links, 5 (72 ids) when it cannot judge
+    assert breaks <= 20
