@@ -20,7 +20,7 @@ kernels, track.kernels, against the numpy path alone: the code before them).  Th
 loads the kernels before it reports ready (as a live tracker has them about a second after its
 start), unless the variant runs without them.
 
-Run: python bench/e2e_latency.py [--frames 1000] [--curve 3] [--ab ipc|kernels --rounds 3]
+Run: python bench/e2e_latency.py [--frames 1000] [--curve 3] [--ab ipc|kernels --rounds 3] [--rig RIG]
 """
 
 from __future__ import annotations
@@ -105,13 +105,15 @@ def main() -> int:
     ap.add_argument("--rounds", type=int, default=3, help="interleaved rounds of each side with --ab")
     ap.add_argument("--fps", type=float, default=None,
                     help="send rate (default: the rig's 100 Hz; lower it when the machine is too loaded to keep up)")
+    ap.add_argument("--rig", default="synthetic-8cam",
+                    help="rig file or bundled rig name (e.g. a copy of synthetic-8cam with other tracker settings)")
     args = ap.parse_args()
     from cagecap.core import curve
     from cagecap.core.rig import load_rig, resolve_rig_path
     from cagecap.synth import SyntheticTake
 
     floor_ms = _dlt_floor_ms()
-    rig_path = str(resolve_rig_path("synthetic-8cam"))
+    rig_path = str(resolve_rig_path(args.rig))
     rig = load_rig(rig_path)
     take = SyntheticTake(rig, motion="walk", n_frames=args.frames, seed=0, static_reflections=2)
     tmp = Path(tempfile.mkdtemp(prefix="cagecap-e2e-"))

@@ -5,7 +5,8 @@ returns the *final* frames (after the decision lag); ``score(take, frames)`` cou
 
 - **mislinks**: a label that moves from one true marker to another (each move counts);
 - **fragments**: a true marker that gets a new label (labels per marker - 1, summed), also per
-  marker-minute;
+  marker-minute; ``long_gap_fragments`` of them came right after a gap in every camera longer than the
+  re-link window (``window_s``), where a new label is what the tracker promises;
 - **recall**: of the (frame, marker) samples present, not glitched and seen by >= 2 cameras, the
   share a reported marker matched (within ``match_mm``);
 - **RMS** (mm) of the matched measured markers against the truth, and the **floor**: the RMS of
@@ -41,6 +42,7 @@ class IdentityScore:
     floor_mm: float
     ghosts_per_frame: float
     n_ids: int
+    long_gap_fragments: int = 0
 
     @property
     def fragments_per_marker_minute(self) -> float:
@@ -86,15 +88,26 @@ def noise_floor(take: IdentityTake, cfg: TrackerConfig | None = None) -> float:
     return float(np.sqrt(np.mean(e * e))) if e.size else float("nan")
 
 
+def _after_long_gap(present: np.ndarray, f: int, window: int) -> bool:
+    """(F,) bool a marker present -> whether it was absent for more than ``window`` frames in a row just
+    before frame ``f`` (within a few frames: a new label may take hold a frame or two after the return)."""
+    run = longest = 0
+    for p in present[max(0, f - window - 8):f]:
+        run = 0 if p else run + 1
+        longest = max(longest, run)
+    return longest > window
+
+
 def score(take: IdentityTake, frames: list[TrackFrame], match_mm: float = 12.0,
-          floor_mm: float | None = None) -> IdentityScore:
+          floor_mm: float | None = None, window_s: float = 0.5) -> IdentityScore:
     """Final frames (one per take frame) -> :class:`IdentityScore`."""
     if len(frames) != take.n_frames:
         raise ValueError(f"{len(frames)} frames for a take of {take.n_frames}")
     seen2 = (take.vis.sum(axis=1) >= 2) & take.present & ~take.glitch  # (F, M)
     owner: dict[int, int] = {}
     labels: list[set[int]] = [set() for _ in range(take.n_markers)]
-    mislinks = found = ghosts = 0
+    mislinks = found = ghosts = long_gap = 0
+    window = int(round(window_s * take.fps))
     errs: list[np.ndarray] = []
     for f, fr in enumerate(frames):
         use = ((fr.flags & MARKER_PREDICTED) == 0) | ((fr.flags & MARKER_BRIDGED) != 0)
@@ -118,6 +131,8 @@ def score(take: IdentityTake, frames: list[TrackFrame], match_mm: float = 12.0,
             if prev is not None and prev != mk:
                 mislinks += 1
             owner[i] = mk
+            if labels[mk] and i not in labels[mk]:
+                long_gap += _after_long_gap(take.present[:, mk], f, window)
             labels[mk].add(i)
     e = np.concatenate(errs) if errs else np.zeros(0)
     fragments = sum(max(0, len(s) - 1) for s in labels)
@@ -126,4 +141,4 @@ def score(take: IdentityTake, frames: list[TrackFrame], match_mm: float = 12.0,
         mislinks=mislinks, fragments=fragments, marker_minutes=minutes,
         recall=found / max(1, int(seen2.sum())), rms_mm=float(np.sqrt(np.mean(e * e))) if e.size else float("inf"),
         floor_mm=noise_floor(take) if floor_mm is None else floor_mm,
-        ghosts_per_frame=ghosts / max(1, len(frames)), n_ids=len(owner))
+        ghosts_per_frame=ghosts / max(1, len(frames)), n_ids=len(owner), long_gap_fragments=long_gap)

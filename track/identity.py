@@ -121,18 +121,15 @@ class RigidGroups:
         if np.count_nonzero(ok) < 2:
             return
         w = ok.astype(np.float64)
-        m = w[:, None] * w[None, :]
+        m = np.outer(w, w)
         P = np.where(ok[:, None], X, 0.0)
-        D2 = np.zeros(m.shape)
-        for k in range(3):  # per coordinate: cheaper than a (T, T, 3) array and its reduction
-            d = P[:, k][:, None] - P[:, k][None, :]
-            D2 += d * d
-        D = np.sqrt(D2)
-        known = self.n >= min_frames
-        if known.any():
-            with np.errstate(invalid="ignore", divide="ignore"):
-                mean = self.s1 / self.n
-            D = np.where(known, mean + np.clip(D - mean, -clip_mm, clip_mm), D)
+        sq = np.einsum("ij,ij->i", P, P)
+        # |a|^2 + |b|^2 - 2 a.b: one product instead of three differences (mm coordinates: the
+        # cancellation costs < 1e-6 mm)
+        D = np.sqrt(np.maximum(sq[:, None] + sq[None, :] - 2.0 * (P @ P.T), 0.0))
+        # (fmin/fmax pass the NaN means of pairs not yet learned: those samples count as they are)
+        mean = np.divide(self.s1, self.n, out=np.full_like(self.s1, np.nan), where=self.n >= min_frames)
+        D = np.fmin(np.fmax(D, mean - clip_mm), mean + clip_mm)
         D *= m
         self.n += weight * m
         self.s1 += weight * D

@@ -116,7 +116,8 @@ def rigid_ok(trk: Tracker, rows: np.ndarray, P: np.ndarray, X: np.ndarray, linke
     off = r > cfg.rigid_tolerance_mm
     # a group that deforms among itself (a joint between its members that starts to move) cannot judge
     ok = ~off | ~g.holds(cfg, rows, X, linked, off)
-    judged = np.flatnonzero(ok & np.isfinite(r))
+    # (a point the group fits within the margin cannot be fitted clearly better by another)
+    judged = np.flatnonzero(ok & (r > CLEAR_MARGIN_MM))
     if judged.size:
         mates, _ = g.partners(rows[judged], ~linked, cfg.rigid_min_frames, cfg.rigid_std_mm)
         cand = np.flatnonzero(mates.any(axis=0))
