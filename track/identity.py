@@ -244,63 +244,6 @@ class RigidGroups:
             ok[blind] = ~close.any(axis=1)
         return ok
 
-    def rigid_means(self, rows: np.ndarray, min_frames: int, std_mm: float) -> tuple[np.ndarray, np.ndarray]:
-        """(L,) track rows -> (L, T) bool learned rigid partners (measured now or not), (L, T) mean mm."""
-        return self.partners(rows, np.ones(self.n.shape[0], bool), min_frames, std_mm)
-
-    def identify(self, cfg: TrackerConfig, young: np.ndarray, lost: np.ndarray, allowed: np.ndarray
-                 ) -> tuple[np.ndarray, np.ndarray]:
-        """Tracks born in the take (``young`` (Y,) rows) that are a lost track (``lost`` (L,) rows) seen
-        again: a young track never seen together with the lost one whose learned distances to the
-        rigid partners both have agree within ``rigid_tolerance_mm``, clearly better than for any other
-        pairing (the same 2x + margin as a re-link), and ``allowed`` (Y, L) (born within the re-link
-        window) -> (K,) young rows, (K,) their lost rows.
-
-        A marker that came back as a new id (its re-link refused as ambiguous) is told apart once it
-        has been seen with its group for ``rigid_min_frames``: its trajectory is re-linked then, and
-        its group keeps the statistics the lost track had with markers still missing."""
-        Y, L = young.size, lost.size
-        none = np.zeros(0, np.int64)
-        if Y == 0 or L == 0:
-            return none, none
-        py, my = self.rigid_means(young, cfg.rigid_min_frames, cfg.rigid_std_mm)
-        pl, ml = self.rigid_means(lost, cfg.rigid_min_frames, cfg.rigid_std_mm)
-        cols = np.flatnonzero(py.any(axis=0) & pl.any(axis=0))
-        if cols.size == 0:
-            return none, none
-        both = py[:, None, cols] & pl[None, :, cols]                       # (Y, L, J)
-        both &= (cols[None, None, :] != young[:, None, None]) & (cols[None, None, :] != lost[None, :, None])
-        e = my[:, None, cols] - ml[None, :, cols]
-        cnt = both.sum(axis=2)
-        with np.errstate(invalid="ignore", divide="ignore"):
-            err = np.sqrt(np.where(both, e * e, 0.0).sum(axis=2) / cnt)
-        err[(cnt == 0) | (self.n[np.ix_(young, lost)] > 0)] = np.inf  # seen together: two markers
-        C = np.where(np.isnan(err), np.inf, err)
-        i = np.argmin(C, axis=1)
-        best = C[np.arange(Y), i]
-        C2 = C.copy()
-        C2[np.arange(Y), i] = np.inf
-        j = np.argmin(C, axis=0)
-        C3 = C.copy()
-        C3[j, np.arange(L)] = np.inf
-        clear = (C2.min(axis=1) > 2.0 * best + CLEAR_MARGIN_MM) & (C3.min(axis=0)[i] > 2.0 * best + CLEAR_MARGIN_MM)
-        ok = (best <= cfg.rigid_tolerance_mm) & clear & (j[i] == np.arange(Y)) & allowed[np.arange(Y), i]
-        return young[ok], lost[i[ok]]
-
-    def inherit(self, heir: np.ndarray, lost: np.ndarray) -> None:
-        """The ``heir`` rows are the ``lost`` rows' markers: where an heir has fewer frames with a track
-        than the lost row had, it takes the lost row's statistics; the lost rows forget theirs (they end
-        without orphaning their group: they were found)."""
-        take = self.n[lost] > self.n[heir]                                 # (K, T)
-        for a in (self.n, self.s1, self.s2):
-            a[heir] = np.where(take, a[lost], a[heir])
-            a[:, heir] = a[heir].T
-            a[lost] = 0.0
-            a[:, lost] = 0.0
-        d = np.arange(self.n.shape[0])
-        for a in (self.n, self.s1, self.s2):
-            a[d, d] = 0.0
-
     def relink(self, cfg: TrackerConfig, lost: np.ndarray, P: np.ndarray, X: np.ndarray, linked: np.ndarray,
                last_X: np.ndarray, missing: np.ndarray) -> tuple[np.ndarray, int]:
         """(L,) lost tracks, (Q, 3) new points mm, this frame's (T, 3) positions and (T,) measured, the

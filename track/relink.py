@@ -195,30 +195,3 @@ def drop_spike_births(trk: Tracker, young: np.ndarray, linked: np.ndarray) -> np
     # hist[:, 2]: where the found track was predicted in the frame of the birth
     spike = held[nearest(trk.hist[held, 2], trk.hist[back, 2])[0] <= trk.cfg.glitch_mm]
     return np.setdiff1d(young, spike)
-
-
-def identify_fragments(trk: Tracker, linked: np.ndarray) -> None:
-    """Tracks born after the start, seen ``rigid_min_frames`` with their group, that are a lost track's
-    marker by their learned distances (:meth:`~cagecap.track.identity.RigidGroups.identify`): they take
-    the lost track's id and statistics from now on (a fragment, but its trajectory goes on, and the
-    markers of its cluster still missing can be judged by it), and the lost track ends."""
-    cfg = trk.cfg
-    young = np.flatnonzero(linked & trk.confirmed & (trk.born > 0) & (trk.frames - trk.born <= 2 * trk.relink_frames)
-                           & (trk.age >= cfg.rigid_min_frames))
-    lost = np.flatnonzero(~linked & trk.confirmed & (trk.missing >= 1)) if young.size else young
-    if lost.size == 0:
-        return
-    allowed = trk.born[young][:, None] - (trk.frames - trk.missing[lost])[None, :] <= trk.relink_frames
-    heir, gone = trk.groups.identify(cfg, young, lost, allowed)
-    if heir.size == 0:
-        return
-    trk.groups.inherit(heir, gone)
-    for h, g in zip(heir.tolist(), gone.tolist()):
-        old, young_id = int(trk.ids[g]), int(trk.ids[h])
-        for counts in (trk.relinks, trk.glitches, trk.lag.bridged):
-            counts[old] += counts.pop(young_id, 0)
-        trk.relinks[old] += 1
-        trk.ids[h] = old
-    trk.identified += heir.size
-    trk.born[heir] = trk.born[gone]
-    trk.confirmed[gone] = False  # ends in this frame's selection

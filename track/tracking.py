@@ -93,7 +93,6 @@ class Tracker:
         self.relink_frames = max(cfg.max_gap_frames, int(round(cfg.relink_window_s * fps)))
         # the rigid groups are sampled about 30 times a second (weighted by the frames a sample stands for)
         self.sample_every = max(1, int(round(fps / _GROUP_SAMPLE_HZ)))
-        self.last_birth = 0                     # frame of the last birth after the start
         self.last_X = np.zeros((0, 3))          # (T, 3) mm at the last measurement
         self.need = np.zeros(0, np.int64)       # measured frames a track needs to be published
         self.orphan = np.zeros(0, np.int64)     # markers of its cluster that ended: they may come back as other ids
@@ -101,7 +100,6 @@ class Tracker:
         self.glitches: Counter[int] = Counter()  # id -> one-frame spikes stepped over
         self.refused = 0                        # re-links refused as ambiguous (a new id instead)
         self.births_after_start = 0             # ids started after the first frame
-        self.identified = 0                     # of those, found later to be a lost marker (its id taken)
         self.born = np.zeros(0, np.int64)       # frame a track started
         self.next_id = 1
         self.ids = np.zeros(0, np.int64)
@@ -328,11 +326,8 @@ class Tracker:
         if self.frames % self.sample_every == 0:
             self.groups.update(X, clean & self.confirmed, float(self.sample_every), cfg.rigid_min_frames,
                                cfg.rigid_tolerance_mm)
-            if self.frames - self.last_birth <= 2 * self.relink_frames:
-                relink.identify_fragments(self, linked)
         keep = (self.missing <= cfg.max_gap_frames) & (self.confirmed | ~gap)
-        # (kept a little past the re-link window: a marker back as a new id is told by its group later)
-        wait = np.flatnonzero(~keep & self.confirmed & (self.missing <= self.relink_frames + 2 * cfg.rigid_min_frames))
+        wait = np.flatnonzero(~keep & self.confirmed & (self.missing <= self.relink_frames))
         if wait.size:  # kept for the re-link window when a rigid group can find them again
             keep[wait] = (self.groups.n[wait] >= cfg.rigid_min_frames).any(axis=1)
         if np.count_nonzero(keep) < keep.size:
@@ -381,7 +376,6 @@ class Tracker:
             self.vel_ok = np.concatenate([self.vel_ok, np.zeros(n, bool)])
             self.missing = np.concatenate([self.missing, np.zeros(n, np.int64)])
             self.err = np.concatenate([self.err, np.zeros(n)])
-            self.last_birth = self.frames if self.frames else self.last_birth
             self.age = np.concatenate([self.age, np.ones(n, np.int64)])
             conf = need <= 1
             self.confirmed = np.concatenate([self.confirmed, conf])

@@ -50,9 +50,8 @@ def test_single_frame_glitches_are_bridged_not_fragments(fps, seed, seconds):
     frames = track_take(take)
     s = score(take, frames)
     assert int(take.glitch.sum()) >= 30
-    # (the target is 0 and 0; not met everywhere: a spike that lands on a neighbour merges the two in
-    # every camera and can hand the track over; main's tracker gave a fragment at most spikes)
-    assert s.mislinks <= 1 and s.fragments <= 2, s
+    # (the pre-issue tracker gave a fragment at most spikes)
+    assert s.mislinks == 0 and s.fragments <= 1, s
     assert s.recall >= 0.995 and s.rms_ratio <= 1.05, s
     # the glitch frames are bridged: interpolated (on the path, not at the spike) and flagged
     bridged = near = 0
@@ -67,15 +66,17 @@ def test_single_frame_glitches_are_bridged_not_fragments(fps, seed, seconds):
     assert bridged >= 0.8 * take.glitch.sum() and near == bridged
 
 
-@pytest.mark.parametrize("fps,seed,seconds", [(60, 25, 4.0), (100, 26, 3.0), (240, 27, 1.5)])
-def test_gaps_and_reappearing_markers_keep_their_ids(fps, seed, seconds):
+@pytest.mark.parametrize("fps,seed,seconds,max_mislinks,max_fpm", [(60, 25, 4.0, 1, 6.0), (100, 26, 3.0, 0, 2.5),
+                                                                     (240, 27, 1.5, 0, 1.0)])
+def test_gaps_and_reappearing_markers_keep_their_ids(fps, seed, seconds, max_mislinks, max_fpm):
     take = identity_take(RIG, fps=fps, seconds=seconds, seed=seed)
     s = score(take, track_take(take))
     assert take.handovers >= 1
-    # the targets are 0 mislinks and <= 1 fragment per marker-minute: not met on every take yet
-    # (main's tracker: 4-80 mislinks and 25-80 fragments per marker-minute on such takes, bench/identity.py)
-    assert s.mislinks <= 5, s
-    assert s.fragments_per_marker_minute <= 8.0, s
+    # the targets are 0 mislinks and <= 1 fragment per marker-minute: met at 100 and 240 Hz here, not at
+    # 60 Hz (a hand-over in a 3-marker cluster whose other members are new ids without statistics; the
+    # pre-issue tracker: 4-80 mislinks and 25-80 fragments per marker-minute on such takes, bench/identity.py)
+    assert s.mislinks <= max_mislinks, s
+    assert s.fragments_per_marker_minute <= max_fpm, s
     assert s.recall >= 0.995 and s.rms_ratio <= 1.05, s
 
 
@@ -131,6 +132,26 @@ def test_rigid_groups_tell_cluster_members_apart():
     live = np.array([False, True, True, True])
     R = g.residual(np.array([0]), np.stack([X[0], X[0] + [0, 0, 12.0]]), X, live, 10, 1.0)
     assert R[0, 0] < 0.5 and R[0, 1] > 2.0
+
+
+def test_group_statistics_survive_a_spike():
+    base = np.array([[0, 0, 0], [30, 0, 0], [0, 25, 0], [400, 0, 0.0]])
+    for clip, rigid in ((3.0, [True, False, True, False]), (1e9, [False, False, False, False])):
+        rng = np.random.default_rng(31)
+        g = RigidGroups()
+        g.grow(4)
+        for f in range(20):  # 0-2 a rigid cluster; 3 unrelated
+            X = base + [4.0 * f, 0, 0] + rng.normal(0, 0.2, (4, 3))
+            X[3, 0] += 15 * np.sin(f)
+            g.update(X, np.ones(4, bool), 1.0, 10, clip)
+            if f == 15:  # one 30 mm spike of marker 1: counted at most 3 mm off the learned mean
+                g.update(X + [[0, 0, 0], [0, 30, 0], [0, 0, 0], [0, 0, 0]], np.ones(4, bool), 1.0, 10, clip)
+        part, _ = g.partners(np.array([1]), np.ones(4, bool), 10, 1.0)
+        assert part[0].tolist() == rigid, clip  # (unclipped, the one spike would undo the group)
+    # the diagonal of residual(), for one candidate per track
+    P = base[[1, 2]] + [[0, 2.0, 0], [0, 0, 0]]
+    np.testing.assert_allclose(g.own_residual(np.array([1, 2]), P, base, np.ones(4, bool), 10, 1.0),
+                               np.diag(g.residual(np.array([1, 2]), P, base, np.ones(4, bool), 10, 1.0)))
 
 
 def test_recording_rows_carry_flags_and_the_report_counts_per_marker(tmp_path):
