@@ -10,24 +10,44 @@ under way), for a replay that wants one path for all its frames, and for tests.
 
 A module's kernels are *unavailable* (the numpy path for good) when numba cannot be imported, or
 when the module's switch (e.g. ``CAGECAP_TRACK_KERNELS=0``) is set in the environment.
+
+**A first compile happens in a child process.**  numba writes the compiled kernels to its disk cache
+(``__pycache__`` next to the source, or its user cache when that folder is read-only); reading it
+takes about half a second.  When the cache is missing (a new install), compiling takes tens of
+seconds and holds the interpreter lock for up to hundreds of milliseconds at a time: a tracker
+compiling in its own process could not answer SIGTERM in time nor keep its frame rate.  So a loader
+that names its cached source compiles in a child process first (``python -c`` importing the module
+and loading it there) and then only reads the cache; while it waits, its own process runs freely.
 """
 
 from __future__ import annotations
 
+import importlib
 import os
+import subprocess
+import sys
 import threading
 from collections.abc import Callable
+from pathlib import Path
 from typing import Any
+
+IN_CHILD_ENV = "CAGECAP_JIT_IN_CHILD"  # set in the child that compiles: compile there, no grandchild
+CHILD_TIMEOUT_S = 600.0
 
 
 class KernelLoader:
     """Loads one module's kernels once: ``build(numba)`` compiles them, runs each once (so no frame
     compiles a signature) and installs them; states idle -> loading -> ready | unavailable."""
 
-    def __init__(self, name: str, disable_env: str, build: Callable[[Any], None]) -> None:
+    def __init__(self, name: str, disable_env: str, build: Callable[[Any], None], module: str | None = None,
+                 cached_source: Path | None = None) -> None:
+        """``module``: the importable name whose ``LOADER`` this is, and ``cached_source``: the file
+        whose jitted functions numba caches; with both, a missing cache is compiled in a child first."""
         self.name = name
         self.disable_env = disable_env  # "0" in the environment: never load
         self._build = build
+        self.module = module
+        self.cached_source = cached_source
         self._lock = threading.Lock()
         self._done = threading.Event()
         self.state = "idle"
@@ -60,10 +80,31 @@ class KernelLoader:
             self.state = "loading"
             return True
 
+    def cached(self) -> bool:
+        """Whether numba's cache beside ``cached_source`` holds an index of its kernels (True when the
+        loader names no source: nothing to compile elsewhere)."""
+        if self.cached_source is None or self.module is None:
+            return True
+        here = self.cached_source.parent / "__pycache__"
+        return here.is_dir() and any(here.glob(f"{self.cached_source.stem}.*.nbi"))
+
+    def _compile_in_child(self) -> None:
+        """Compile into numba's cache in a child process (see the module docstring); a failure here
+        only means that this process compiles itself."""
+        code = f"import importlib; importlib.import_module({self.module!r}).LOADER.load()"
+        try:
+            subprocess.run([sys.executable, "-c", code], check=False, timeout=CHILD_TIMEOUT_S, capture_output=True,
+                           env={**os.environ, IN_CHILD_ENV: "1"})
+        except (OSError, subprocess.SubprocessError):
+            pass
+
     def _run(self) -> None:
         try:
             if os.environ.get(self.disable_env, "1") == "0":
                 raise ImportError(f"{self.disable_env}=0")
+            importlib.import_module("numba")  # no numba: the numpy path (ImportError below)
+            if not os.environ.get(IN_CHILD_ENV) and not self.cached():
+                self._compile_in_child()
             import numba
 
             self._build(numba)

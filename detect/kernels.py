@@ -18,6 +18,7 @@ CAGECAP_DETECT_KERNELS=0, the lit-pixel path labels with OpenCV on a mosaic of b
 
 from __future__ import annotations
 
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -320,7 +321,7 @@ def _build(numba: Any) -> None:
 
 # start(): in a background thread -- until then the detector uses the numpy path, which gives the
 # same blobs, so no frame waits for a compiler; load(): in this thread (idempotent)
-LOADER = KernelLoader("detect", DISABLE_ENV, _build)
+LOADER = KernelLoader("detect", DISABLE_ENV, _build, module=__name__, cached_source=Path(__file__).resolve())
 ready, start, load = LOADER.ready, LOADER.start, LOADER.load
 
 

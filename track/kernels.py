@@ -18,8 +18,6 @@ the tracker's GIL.
 
 from __future__ import annotations
 
-import subprocess
-import sys
 import weakref
 from dataclasses import dataclass
 from pathlib import Path
@@ -38,29 +36,9 @@ MAX_ITER = 100  # undistortion iterations at most (core.geometry.UNDISTORT_MAX_I
 _jk: Any = None  # the track.jit_kernels module once loaded
 
 
-def _cached() -> bool:
-    """Whether numba's disk cache next to track/jit_kernels.py holds the kernels (index files)."""
-    here = Path(__file__).resolve().parent / "__pycache__"
-    return here.is_dir() and any(here.glob("jit_kernels.*.nbi"))
-
-
-def _compile_in_child() -> None:
-    """Compile the kernels into numba's disk cache in a child process: compiling holds the GIL for
-    seconds (tens on a loaded machine), which a background thread of the tracker would take from
-    its frames; reading the cache afterwards takes about half a second.  A failure here only means
-    the thread compiles itself."""
-    code = "from cagecap.track import jit_kernels, kernels; kernels._warm_up(jit_kernels)"
-    try:
-        subprocess.run([sys.executable, "-c", code], check=False, timeout=600, capture_output=True)
-    except (OSError, subprocess.SubprocessError):
-        pass
-
-
 def _build(numba: Any) -> None:
-    """Compile (a missing cache: in a child process first) or read the cache, run once, install."""
+    """Compile or read the cache (a missing cache is compiled in a child process first), run once, install."""
     global _jk
-    if not _cached():
-        _compile_in_child()
     from cagecap.track import jit_kernels
 
     _warm_up(jit_kernels)
@@ -69,7 +47,8 @@ def _build(numba: Any) -> None:
 
 # start(): in a background thread (the numpy path serves until ready()); load(): in this thread, or
 # wait for the load under way; wait(timeout_s): for a load under way only
-LOADER = KernelLoader("track", DISABLE_ENV, _build)
+LOADER = KernelLoader("track", DISABLE_ENV, _build, module=__name__,
+                      cached_source=Path(__file__).resolve().parent / "jit_kernels.py")
 ready, start, load, wait = LOADER.ready, LOADER.start, LOADER.load, LOADER.wait
 
 

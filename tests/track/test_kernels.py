@@ -193,7 +193,7 @@ def test_kernels_load_in_the_background():
     assert kernels.wait(120) == kernels.load()
     assert kernels.ready() or kernels.LOADER.state == "unavailable"
     if kernels.ready():  # (a missing cache is compiled by a child process first: the GIL stays free)
-        assert kernels._cached() or not os.access(Path(kernels.__file__).parent, os.W_OK)
+        assert kernels.LOADER.cached() or not os.access(Path(kernels.__file__).parent, os.W_OK)
 
 
 @pytest.mark.parametrize("seed", range(4))

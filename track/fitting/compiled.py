@@ -17,17 +17,15 @@ Not here: the batched numpy solvers (globalfit.py), the DOF layout (kinematics.p
 
 from __future__ import annotations
 
-import os
-import threading
+from pathlib import Path
 from typing import Any
 
 import numpy as np
+from cagecap.core.jit import KernelLoader
 from cagecap.track.fitting.globalfit import SolveConfig, solve_points
 from cagecap.track.fitting.kinematics import Kinematics
 
 DISABLE_ENV = "CAGECAP_FIT_KERNELS"  # "0": the numpy solver only
-_lock = threading.Lock()
-_status = {"state": "idle"}  # idle | ready | unavailable
 _solve: Any = None
 _batch: Any = None
 
@@ -225,36 +223,24 @@ def _markers_batch(Q: np.ndarray, mj: np.ndarray, off: np.ndarray, parents: np.n
                 out[k, m, a] = tg[j, a] + Rg[j, a, 0] * off[m, 0] + Rg[j, a, 1] * off[m, 1] + Rg[j, a, 2] * off[m, 2]
 
 
-def ready() -> bool:
-    """Whether the compiled solver can be called now (without compiling anything on this call)."""
-    return _status["state"] == "ready"
-
-
-def load() -> bool:
-    """Import numba and compile (or read the disk cache); idempotent (waits for a load under way in
-    another thread) -> whether the solver is ready."""
+def _build(numba: Any) -> None:
+    """Compile the solver (or read numba's disk cache), run it once, install it."""
     global _solve, _batch
-    with _lock:
-        if _status["state"] in ("ready", "unavailable"):
-            return _status["state"] == "ready"
-        if os.environ.get(DISABLE_ENV, "1") == "0":
-            _status["state"] = "unavailable"
-            return False
-        try:
-            import numba
-        except ImportError:  # numba is a declared dependency; without it the numpy solver serves
-            _status["state"] = "unavailable"
-            return False
-        jit = numba.njit(cache=True, nogil=True)
-        g = globals()
-        # the callees first: a compiled function calls the compiled functions its globals name
-        g["_forward"] = jit(g["_forward"])
-        g["_markers_cost"] = jit(g["_markers_cost"])
-        _solve = jit(_solve_frame)
-        _batch = jit(_markers_batch)
-        _warm_up()
-        _status["state"] = "ready"
-        return True
+    jit = numba.njit(cache=True, nogil=True)
+    g = globals()
+    # the callees first: a compiled function calls the compiled functions its globals name
+    g["_forward"] = jit(g["_forward"])
+    g["_markers_cost"] = jit(g["_markers_cost"])
+    _solve = jit(_solve_frame)
+    _batch = jit(_markers_batch)
+    _warm_up()
+
+
+# start(): in a background thread (the numpy solver serves until then); load(): in this thread,
+# idempotent (waits for a load under way) -> whether the solver is ready; ready(): whether it can be
+# called now, without compiling anything on that call.  A missing cache is compiled in a child process.
+LOADER = KernelLoader("fit", DISABLE_ENV, _build, module=__name__, cached_source=Path(__file__).resolve())
+ready, start, load = LOADER.ready, LOADER.start, LOADER.load
 
 
 def _warm_up() -> None:
@@ -265,9 +251,12 @@ def _warm_up() -> None:
                    Joint("b", "a", (0.0, 0.0, 100.0), ("rx",))])
     kin = Kinematics(sk)
     solver = FrameSolver(kin, np.array([0, 1, 1]), np.array([[10.0, 0, 0], [0, 10.0, 0], [0, 0, 10.0]]), np.ones(3))
-    solver.markers(sk.zero_params(2), np.array([True, False, True]))
-    solver.solve(sk.zero_params(), np.array([[10.0, 0, 0], [0, 10.0, 100.0], [np.nan, np.nan, np.nan]]),
-                 sk.zero_params(), SolveConfig(iterations=2))
+    # the compiled calls themselves (ready() is still False while loading: the public methods would
+    # take the numpy path and the first frame would compile)
+    solver._frames_compiled(sk.zero_params())
+    solver._markers_compiled(sk.zero_params(2), np.array([True, False, True]))
+    solver._solve_compiled(sk.zero_params(), np.array([[10.0, 0, 0], [0, 10.0, 100.0], [np.nan, np.nan, np.nan]]),
+                           sk.zero_params(), SolveConfig(iterations=2))
 
 
 class FrameSolver:
@@ -277,9 +266,9 @@ class FrameSolver:
     def __init__(self, kin: Kinematics, marker_joint: np.ndarray, marker_offset: np.ndarray, weights: np.ndarray):
         sk = kin.skeleton
         self.kin = kin
-        self.parents = np.ascontiguousarray(kin.parents, dtype=np.int64)
-        self.offsets = np.ascontiguousarray(kin.offsets, dtype=np.float64)
-        self.rest = np.ascontiguousarray(kin.rest, dtype=np.float64)
+        self.parents = np.require(kin.parents, np.int64, ("C", "W"))
+        self.offsets = np.require(kin.offsets, np.float64, ("C", "W"))
+        self.rest = np.require(kin.rest, np.float64, ("C", "W"))
         J, P = kin.n_joints, kin.n_params
         ptr = np.zeros(J + 1, np.int64)
         for j, joint in enumerate(sk.joints):
@@ -288,8 +277,8 @@ class FrameSolver:
                 raise ValueError("the pose's parameters are not laid out joint by joint")
             ptr[j + 1] = sl.stop
         self.dof_ptr = ptr
-        self.dof_rot = np.ascontiguousarray(kin.dof_rot, dtype=np.bool_)
-        self.dof_axis = np.ascontiguousarray(kin.dof_axis, dtype=np.int64)
+        self.dof_rot = np.require(kin.dof_rot, np.bool_, ("C", "W"))
+        self.dof_axis = np.require(kin.dof_axis, np.int64, ("C", "W"))
         chain = np.zeros((J, P), np.int64)
         chain_n = np.zeros(J, np.int64)
         for j in range(J):
@@ -297,33 +286,40 @@ class FrameSolver:
             chain[j, :ds.size] = ds
             chain_n[j] = ds.size
         self.chain, self.chain_n = chain, chain_n
-        self.mj = np.ascontiguousarray(marker_joint, dtype=np.int64)
-        self.off = np.ascontiguousarray(marker_offset, dtype=np.float64)
+        self.mj = np.require(marker_joint, np.int64, ("C", "W"))
+        self.off = np.require(marker_offset, np.float64, ("C", "W"))
         self.w = np.asarray(weights, dtype=np.float64)
-        self.lo = np.ascontiguousarray(sk.lower, dtype=np.float64)
-        self.hi = np.ascontiguousarray(sk.upper, dtype=np.float64)
+        self.lo = np.require(sk.lower, np.float64, ("C", "W"))
+        self.hi = np.require(sk.upper, np.float64, ("C", "W"))
 
     def frames(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(P,) pose -> joint frames R (J, 3, 3), t (J, 3) mm."""
         if not ready():
             R, t, _, _ = self.kin.forward(np.asarray(q)[None])
             return R[0], t[0]
+        return self._frames_compiled(q)
+
+    def _frames_compiled(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         J, P = self.parents.size, self.dof_rot.size
         R, t = np.empty((J, 3, 3)), np.empty((J, 3))
-        _forward(np.ascontiguousarray(q, dtype=np.float64), self.parents, self.offsets, self.rest, self.dof_ptr,
+        _forward(np.require(q, np.float64, ("C", "W")), self.parents, self.offsets, self.rest, self.dof_ptr,
                  self.dof_rot, self.dof_axis, R, t, np.empty((P, 3)), np.empty((P, 3)))
         return R, t
 
     def markers(self, Q: np.ndarray, which: np.ndarray) -> np.ndarray:
         """(n, P) poses, (M,) bool markers -> (n, m, 3) mm those markers in every pose."""
-        Q = np.ascontiguousarray(Q, dtype=np.float64)
+        Q = np.require(Q, np.float64, ("C", "W"))
         if not ready():
             R, t, _, _ = self.kin.forward(Q)
             mj = self.mj[which]
             return (R[:, mj] @ self.off[which][:, :, None])[..., 0] + t[:, mj]
+        return self._markers_compiled(Q, which)
+
+    def _markers_compiled(self, Q: np.ndarray, which: np.ndarray) -> np.ndarray:
         out = np.empty((Q.shape[0], int(np.sum(which)), 3))
-        _batch(Q, self.mj[which], np.ascontiguousarray(self.off[which]), self.parents, self.offsets, self.rest,
-               self.dof_ptr, self.dof_rot, self.dof_axis, out)
+        off = np.require(self.off[which], np.float64, ("C", "W"))
+        _batch(Q, self.mj[which], off, self.parents, self.offsets, self.rest, self.dof_ptr, self.dof_rot,
+               self.dof_axis, out)
         return out
 
     def solve(self, q0: np.ndarray, targets: np.ndarray, q_ref: np.ndarray, config: SolveConfig
@@ -333,11 +329,16 @@ class FrameSolver:
             qq, e = solve_points(self.kin, np.asarray(q0)[None], np.asarray(targets)[None], self.mj, self.off, self.w,
                                  q_ref=np.asarray(q_ref)[None], config=config)
             return qq[0], float(e[0])
+        return self._solve_compiled(q0, targets, q_ref, config)
+
+    def _solve_compiled(self, q0: np.ndarray, targets: np.ndarray, q_ref: np.ndarray, config: SolveConfig
+                        ) -> tuple[np.ndarray, float]:
         seen = np.all(np.isfinite(targets), axis=1)
         T = np.where(seen[:, None], targets, 0.0)
         W = np.where(seen, self.w, 0.0)
         lam = np.where(self.dof_rot, config.prior ** 2, 1e-6)
-        q, rms = _solve(np.asarray(q0, np.float64), T, W, np.asarray(q_ref, np.float64), lam, self.lo, self.hi,
-                        self.mj, self.off, self.chain, self.chain_n, self.parents, self.offsets, self.rest,
-                        self.dof_ptr, self.dof_rot, self.dof_axis, int(config.iterations), float(config.tol_mm))
+        q0, q_ref = np.require(q0, np.float64, ("C", "W")), np.require(q_ref, np.float64, ("C", "W"))
+        q, rms = _solve(q0, T, W, q_ref, lam, self.lo, self.hi, self.mj, self.off, self.chain, self.chain_n,
+                        self.parents, self.offsets, self.rest, self.dof_ptr, self.dof_rot, self.dof_axis,
+                        int(config.iterations), float(config.tol_mm))
         return q, float(rms)

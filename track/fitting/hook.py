@@ -53,9 +53,14 @@ class ModelStage:
 
         from threadpoolctl import threadpool_limits
 
-        # the compiled per-frame fit, before the first frame (compiling takes seconds once, then numba's
-        # disk cache serves in about half a second)
-        compiled.load()
+        # the compiled per-frame fit (numba's disk cache serves in about half a second; a missing cache is
+        # compiled in a child process first): a replay waits for it, so that every frame takes one path;
+        # live, it loads in the background and the numpy solver (the same results) serves until then, so
+        # that the tracker answers SIGINT/SIGTERM at once even on a new install
+        if realtime:
+            compiled.start()
+        else:
+            compiled.load()
         # what the imports left (numba's and the tracker's: about 140 000 objects) is frozen out of the
         # cyclic collector: a full collection scanning it took 165 ms in the middle of a frame
         gc.collect()
