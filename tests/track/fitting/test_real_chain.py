@@ -13,11 +13,7 @@ from cagecap.synth import load_truth
 # (actor, seconds per exercise): 19 exercises (the root, then every joint), 1520-1900 frames at 100 Hz
 CASES = [
     ("random:711", 1.0),
-    pytest.param("random:733", 0.8, marks=pytest.mark.xfail(strict=True, reason=(
-        "known: the tracker switches RUPA to RWST without a jump (the arm hanging by the waist; the cut "
-        "at jumps misses it) and RCLA, LSCP, RFIN are lost exactly while their joints move: their "
-        "remaining trajectories are rigid with the neighbouring segment, the learned tree does not "
-        "match default-human and the build is refused (never forced)"))),
+    ("random:733", 0.8),  # faster exercises: markers lost while their joint moves, a switch without a jump
 ]
 
 
