@@ -22,8 +22,10 @@ and loading it there) and then only reads the cache; while it waits, its own pro
 
 from __future__ import annotations
 
+import fcntl
 import importlib
 import os
+import signal
 import subprocess
 import sys
 import threading
@@ -31,8 +33,14 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+from cagecap.core.orphans import set_parent_death_signal
+
 IN_CHILD_ENV = "CAGECAP_JIT_IN_CHILD"  # set in the child that compiles: compile there, no grandchild
 CHILD_TIMEOUT_S = 600.0
+
+
+def _die_with_parent() -> None:
+    set_parent_death_signal(signal.SIGKILL)
 
 
 class KernelLoader:
@@ -90,13 +98,30 @@ class KernelLoader:
 
     def _compile_in_child(self) -> None:
         """Compile into numba's cache in a child process (see the module docstring); a failure here
-        only means that this process compiles itself."""
-        code = f"import importlib; importlib.import_module({self.module!r}).LOADER.load()"
+        only means that this process compiles itself.  One process at a time compiles a module (a
+        lock file beside the cache: eight camera workers starting on a new install compile once, the
+        others wait and then read the cache), and the child dies with this process (SIGKILL as its
+        parent-death signal: a stopped worker leaves no compiler behind)."""
+        assert self.cached_source is not None
+        lock_path = self.cached_source.parent / "__pycache__" / f"{self.cached_source.stem}.compile.lock"
         try:
+            lock_path.parent.mkdir(exist_ok=True)
+            lock = open(lock_path, "a+b")
+        except OSError:  # a read-only install: numba compiles into its user cache, unlocked
+            lock = None
+        try:
+            if lock is not None:
+                fcntl.flock(lock, fcntl.LOCK_EX)
+                if self.cached():  # another process compiled it while we waited
+                    return
+            code = f"import importlib; importlib.import_module({self.module!r}).LOADER.load()"
             subprocess.run([sys.executable, "-c", code], check=False, timeout=CHILD_TIMEOUT_S, capture_output=True,
-                           env={**os.environ, IN_CHILD_ENV: "1"})
+                           env={**os.environ, IN_CHILD_ENV: "1"}, preexec_fn=_die_with_parent)
         except (OSError, subprocess.SubprocessError):
             pass
+        finally:
+            if lock is not None:
+                lock.close()  # releases the lock
 
     def _run(self) -> None:
         try:
