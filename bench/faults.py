@@ -43,7 +43,7 @@ from cagecap.core.blobs import make_blobs  # noqa: E402
 from cagecap.core.orphans import alive, descendants  # noqa: E402
 from cagecap.core.recovery import account_session, first_column_ints, reconcile_session, stored_frames  # noqa: E402
 from cagecap.core.session import SessionReader  # noqa: E402
-from cagecap.core.wire_fuzz import Fuzzer, HostileLog, send_hostile  # noqa: E402
+from cagecap.core.wire_fuzz import Fuzzer, HostileLog, PublishedFrames, send_hostile  # noqa: E402
 from cagecap.server.pipeline import free_tcp_ports  # noqa: E402
 from cagecap.synth.small_rig import write_small_synthetic_rig  # noqa: E402
 
@@ -195,14 +195,7 @@ def fuzz(n_messages: int, tmp: Path, seed: int, per: int = 4, n_valid: int | Non
     def packet(cam: str, f: int) -> wire.BlobPacket:
         return wire.BlobPacket(cam, f, f, -1, time.time_ns(), 100.0, 50.0, 0, fixed[cam], time.time_ns())
 
-    published: set[int] = set()
-
-    def drain(ms: int = 0) -> None:
-        while sub.poll(ms):
-            m = wire.decode(sub.recv_multipart())
-            if isinstance(m, wire.Frame3D):
-                published.add(m.frame)
-            ms = 0
+    published = PublishedFrames(sub)
 
     try:
         status()
@@ -218,12 +211,12 @@ def fuzz(n_messages: int, tmp: Path, seed: int, per: int = 4, n_valid: int | Non
                 push.send_multipart(wire.encode(p))
             send_hostile(push, fz, prev, per, ("cam0", "cam1"), log)
             prev = pk
-            drain()
+            published.drain()
             if f == n_valid // 2:  # warmed up (allocator arenas at their plateau), once the tracker caught up
-                until_published(f - 1, published, drain)
+                published.wait_for(f - 1)
                 rss.append(_rss_kb(proc.pid))
         wall = time.monotonic() - t0
-        until_published(n_valid - 2, published, drain)
+        published.wait_for(n_valid - 2)
         rss.append(_rss_kb(proc.pid))
         st = status()
         crashed = proc.poll() is not None
@@ -234,18 +227,12 @@ def fuzz(n_messages: int, tmp: Path, seed: int, per: int = 4, n_valid: int | Non
     cams = st["cameras"]
     counted = sum(c["received"] + c["late"] + c["duplicate"] + c["out_of_window"] for c in cams.values())
     return {"messages": sum(log.sent.values()), "valid_frames": n_valid, "wall_s": wall, "crashed": crashed,
-            "missing": sorted(set(range(n_valid - 1)) - published), "sent": dict(log.sent),
+            "missing": sorted(set(range(n_valid - 1)) - published.frames), "sent": dict(log.sent),
             "rejected": dict(st["rejected_by_reason"]),
             "packets_balanced": counted + st["pending_packets"] == 2 * n_valid + log.decodes_known,
             "unknown_ok": st["unknown_camera"] == log.decodes_unknown, "rss_growth_kb": rss[-1] - rss[0],
             "out_of_window": st["out_of_window"], "pending_packets": st["pending_packets"],
-            "frames_published": len(published)}
-
-
-def until_published(frame: int, published: set[int], drain: Any, timeout_s: float = 15.0) -> None:
-    t_end = time.monotonic() + timeout_s
-    while time.monotonic() < t_end and not set(range(frame + 1)) <= published:
-        drain(100)
+            "frames_published": len(published.frames)}
 
 
 def _rss_kb(pid: int) -> int:

@@ -12,6 +12,7 @@ count as accepted, late, duplicate, out-of-window or unknown-camera).
 from __future__ import annotations
 
 import math
+import time
 from collections import Counter
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -130,6 +131,29 @@ class HostileLog:
     sent: Counter[str] = field(default_factory=Counter)
     decodes_known: int = 0
     decodes_unknown: int = 0
+
+
+class PublishedFrames:
+    """The frame numbers of the Frame3D messages received on ``sub`` (a SUB socket subscribed to
+    ``frame3d``): the fuzz checks that every valid frame is still published."""
+
+    def __init__(self, sub: Any) -> None:
+        self.sub = sub
+        self.frames: set[int] = set()
+
+    def drain(self, wait_ms: int = 0) -> None:
+        """Read what has arrived (waiting up to ``wait_ms`` for the first message)."""
+        while self.sub.poll(wait_ms):
+            msg = wire.decode(self.sub.recv_multipart())
+            if isinstance(msg, wire.Frame3D):
+                self.frames.add(msg.frame)
+            wait_ms = 0
+
+    def wait_for(self, frame: int, timeout_s: float = 15.0) -> None:
+        """Drain until frames 0..``frame`` have all been published, or ``timeout_s`` has passed."""
+        t_end = time.monotonic() + timeout_s
+        while time.monotonic() < t_end and not set(range(frame + 1)) <= self.frames:
+            self.drain(100)
 
 
 def send_hostile(push: Any, fuzzer: Fuzzer, templates: Sequence[wire.BlobPacket], n: int,

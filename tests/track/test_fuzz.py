@@ -13,7 +13,7 @@ import pytest
 import zmq
 from cagecap.core import wire
 from cagecap.core.blobs import make_blobs
-from cagecap.core.wire_fuzz import Fuzzer, HostileLog, send_hostile
+from cagecap.core.wire_fuzz import Fuzzer, HostileLog, PublishedFrames, send_hostile
 from cagecap.server.pipeline import free_tcp_ports
 from cagecap.synth.small_rig import write_small_synthetic_rig
 from cagecap.track.assembly import FrameAssembler
@@ -25,12 +25,6 @@ def _packet(cam: str, frame: int, rng: np.random.Generator) -> wire.BlobPacket:
     n = int(rng.integers(1, 6))
     blobs = make_blobs(rng.uniform(0, 320, n), rng.uniform(0, 256, n), radius=np.full(n, 1.5))
     return wire.BlobPacket(cam, frame, frame, -1, time.time_ns(), 100.0, 50.0, 0, blobs, time.time_ns())
-
-
-def until_published(frame: int, published: set[int], drain, timeout_s: float = 15.0) -> None:  # noqa: ANN001
-    t_end = time.monotonic() + timeout_s
-    while time.monotonic() < t_end and not set(range(frame + 1)) <= published:
-        drain(100)
 
 
 def _rss_kb(pid: int) -> int:
@@ -95,14 +89,7 @@ def test_fuzzing_the_tracker_pull_socket(tmp_path: Path, zctx: zmq.Context) -> N
     sub.setsockopt(zmq.LINGER, 0)
     sub.setsockopt(zmq.SUBSCRIBE, b"frame3d")
     sub.connect(frames_ep)
-    published: set[int] = set()
-
-    def drain(wait_ms: int = 0) -> None:
-        while sub.poll(wait_ms):
-            msg = wire.decode(sub.recv_multipart())
-            if isinstance(msg, wire.Frame3D):
-                published.add(msg.frame)
-            wait_ms = 0
+    published = PublishedFrames(sub)
 
     try:
         _status(zctx, status_ep)  # up and bound
@@ -117,11 +104,11 @@ def test_fuzzing_the_tracker_pull_socket(tmp_path: Path, zctx: zmq.Context) -> N
                 push.send_multipart(wire.encode(p))
             send_hostile(push, fuzz, prev, per_frame, ("cam0", "cam1"), log)  # variants of packets already sent
             prev = pkts
-            drain()
+            published.drain()
             if f == n_valid // 5:  # warmed up; measured once the tracker caught up (nothing queued)
-                until_published(f - 1, published, drain)
+                published.wait_for(f - 1)
                 rss0 = _rss_kb(proc.pid)
-        until_published(n_valid - 2, published, drain)
+        published.wait_for(n_valid - 2)
         rss1 = _rss_kb(proc.pid)
         st = _status(zctx, status_ep)
         assert proc.poll() is None, "the tracker died"
@@ -130,7 +117,7 @@ def test_fuzzing_the_tracker_pull_socket(tmp_path: Path, zctx: zmq.Context) -> N
         proc.wait(10)
         push.close(0)
         sub.close(0)
-    missing = sorted(set(range(n_valid - 1)) - published)
+    missing = sorted(set(range(n_valid - 1)) - published.frames)
     assert not missing, f"valid frames not published (seed {seed}): {missing[:10]}"
     rejected = {k: v for k, v in log.sent.items() if k != "decodes"}
     assert st["rejected_by_reason"] == rejected, f"seed {seed}"
