@@ -1,13 +1,10 @@
 """Compiled per-pixel kernels (numba) for the lit-pixel path: 8-connected labelling and moments in one pass.
 
-``label_moments`` takes the lit pixels in raster order (as cv2.findNonZero lists them) and
-labels them by union-find over their four causal neighbours (left, up-left, up, up-right): a
-neighbour is looked up in a reused (H, W) int32 image that holds, at each pixel written this
-frame, the pixel's index + 1; the image is never cleared: an entry counts only when it names an
-earlier pixel of this frame's list at that very position (so a stale one from an earlier frame, or
-the garbage of a new image, is recognised).  The same pass sums the moments of each blob
-relative to its first pixel.  This is exactly the 8-connectivity of a labelling of the whole
-mask, at the cost of the lit pixels only (a few microseconds for a few thousand).
+``label_moments`` takes the lit pixels in raster order (as cv2.findNonZero lists them), splits them
+into runs (a row's consecutive lit pixels) and joins each run to the runs of the row above that it
+touches, by union-find.  The same call sums the moments of each blob relative to its first pixel.
+This is exactly the 8-connectivity of a labelling of the whole mask, at the cost of the lit pixels
+only (about 6 ns a pixel), and needs no image of the frame's size.
 
 numba is imported only when a detector has run LOAD_AFTER_FRAMES frames, in a background thread
 (``start``): the kernels compile once (a few seconds) and are then cached on disk next to this file
@@ -35,34 +32,51 @@ LOAD_AFTER_FRAMES = 500
 
 
 def _label_moments(xy: np.ndarray, plane: np.ndarray, offset: float, weight: np.ndarray, value: np.ndarray,
-                   index_image: np.ndarray, parent: np.ndarray, out: np.ndarray) -> int:  # pragma: no cover
+                   parent: np.ndarray, out: np.ndarray) -> int:  # pragma: no cover - compiled
     """(P, 2) int32 x, y of the lit pixels in raster order (cv2.findNonZero), and either the (H, W) plane
     whose pixel minus ``offset`` is the centroid weight (``weight`` empty) or (P,) float64 weights and
-    values; (H, W) int32 index image (any content), (P,) int64 scratch -> M blobs, with out[:M]
-    (M, N_SUMS) their sums; blobs in raster order of their first pixel."""
+    values; (P,) int64 scratch -> M blobs, with out[:M] (M, N_SUMS) their sums; blobs in raster order of
+    their first pixel.
+
+    Labelled by runs (a row's consecutive lit pixels): a run joins every run of the row above that
+    overlaps it or touches it diagonally (x range widened by one), by union-find whose root is the
+    tree's first run.  A blob's first run holds its first pixel in raster order, so numbering roots in
+    run order gives the blobs in that order, and the pixels are summed in their own order (the sums
+    equal a pixel-by-pixel labelling's bit for bit).  About 5x cheaper than joining pixel by pixel:
+    a marker has a few runs per row and each is looked at once.
+    """
     p = xy.shape[0]
-    w = index_image.shape[1]
+    rs = np.empty(p + 1, np.int64)  # first pixel of each run; rs[runs] = P
+    nr = 0
     for i in range(p):
-        xi, yi = xy[i, 0], xy[i, 1]
-        parent[i] = i
-        for k in range(4):  # the causal 8-neighbours: left, up-left, up, up-right
-            if k == 0:
-                nx, ny = xi - 1, yi
-            elif k == 1:
-                nx, ny = xi - 1, yi - 1
-            elif k == 2:
-                nx, ny = xi, yi - 1
+        if i == 0 or xy[i, 1] != xy[i - 1, 1] or xy[i, 0] != xy[i - 1, 0] + 1:
+            rs[nr] = i
+            nr += 1
+    rs[nr] = p
+    prev0 = 0
+    prev1 = 0  # the runs of the row above: [prev0, prev1)
+    row0 = 0  # the first run of this row
+    j = 0  # the first run above that can still touch this row's next run
+    for r in range(nr):
+        y = xy[rs[r], 1]
+        if r == 0 or y != xy[rs[r - 1], 1]:  # a new row
+            if r > 0 and xy[rs[r - 1], 1] == y - 1:
+                prev0, prev1 = row0, r
             else:
-                nx, ny = xi + 1, yi - 1
-            if nx < 0 or ny < 0 or nx >= w:
-                continue
-            b = np.int64(index_image[ny, nx]) - 1
-            if b < 0 or b >= i or xy[b, 0] != nx or xy[b, 1] != ny:
-                continue  # not a pixel of this frame listed before this one
-            # union: a root is the smallest index of its tree (the first pixel in raster order)
-            a = np.int64(i)
+                prev0, prev1 = r, r
+            row0 = r
+            j = prev0
+        parent[r] = r
+        x0 = xy[rs[r], 0]
+        x1 = x0 + (rs[r + 1] - rs[r]) - 1
+        while j < prev1 and xy[rs[j + 1] - 1, 0] < x0 - 1:
+            j += 1
+        k = j
+        while k < prev1 and xy[rs[k], 0] <= x1 + 1:  # (j stays: the next run may touch run k - 1 too)
+            a = np.int64(r)
             while parent[a] != a:
                 a = parent[a]
+            b = np.int64(k)
             while parent[b] != b:
                 parent[b] = parent[parent[b]]
                 b = parent[b]
@@ -70,55 +84,56 @@ def _label_moments(xy: np.ndarray, plane: np.ndarray, offset: float, weight: np.
                 parent[b] = a
             elif b < a:
                 parent[a] = b
-                parent[i] = b
-        index_image[yi, xi] = i + 1
+            k += 1
+    blob = np.empty(nr, np.int64)
     from_plane = weight.size == 0
     m = 0
-    for i in range(p):
-        r = np.int64(i)
-        while parent[r] >= 0 and parent[r] != r:
-            r = parent[r]
-        if parent[r] == r:  # an unnumbered root: i itself
+    for r in range(nr):
+        root = np.int64(r)
+        while parent[root] != root:
+            root = parent[root]
+        parent[r] = root  # flat: the later runs of this tree find it in one step
+        i0 = rs[r]
+        if root == r:
             k = m
-            parent[r] = -(m + 1)  # a root holds its blob number, negated
-            o = out[k]
             for s in range(N_SUMS):
-                o[s] = 0.0
-            o[15] = xy[i, 0]
-            o[16] = xy[i, 1]
-            o[9] = 1e18
-            o[10] = 1e18
-            o[11] = -1e18
-            o[12] = -1e18
-            o[13] = -1e300
+                out[k, s] = 0.0
+            out[k, 15] = xy[i0, 0]
+            out[k, 16] = xy[i0, 1]
+            out[k, 9] = 1e18
+            out[k, 10] = 1e18
+            out[k, 11] = -1e18
+            out[k, 12] = -1e18
+            out[k, 13] = -1e300
             m += 1
         else:
-            k = -parent[r] - 1
-            parent[i] = r  # a flat tree for the later pixels of this blob
-        o = out[k]
-        dx = float(xy[i, 0]) - o[15]
-        dy = float(xy[i, 1]) - o[16]
-        if from_plane:
-            wt = float(plane[xy[i, 1], xy[i, 0]]) - offset
-            val = wt
-        else:
-            wt = weight[i]
-            val = value[i]
-        o[0] += wt
-        o[1] += wt * dx
-        o[2] += wt * dy
-        o[3] += wt * dx * dx
-        o[4] += wt * dy * dy
-        o[5] += wt * dx * dy
-        o[6] += 1.0
-        o[7] += dx
-        o[8] += dy
-        o[9] = min(o[9], dx)
-        o[10] = min(o[10], dy)
-        o[11] = max(o[11], dx)
-        o[12] = max(o[12], dy)
-        o[13] = max(o[13], val)
-        o[14] += val
+            k = blob[root]
+        blob[r] = k
+        fx = out[k, 15]
+        dy = float(xy[i0, 1]) - out[k, 16]
+        for i in range(i0, rs[r + 1]):
+            dx = float(xy[i, 0]) - fx
+            if from_plane:
+                wt = float(plane[xy[i, 1], xy[i, 0]]) - offset
+                val = wt
+            else:
+                wt = weight[i]
+                val = value[i]
+            out[k, 0] += wt
+            out[k, 1] += wt * dx
+            out[k, 2] += wt * dy
+            out[k, 3] += wt * dx * dx
+            out[k, 4] += wt * dy * dy
+            out[k, 5] += wt * dx * dy
+            out[k, 6] += 1.0
+            out[k, 7] += dx
+            out[k, 8] += dy
+            out[k, 13] = max(out[k, 13], val)
+            out[k, 14] += val
+        out[k, 9] = min(out[k, 9], float(xy[i0, 0]) - fx)
+        out[k, 10] = min(out[k, 10], dy)
+        out[k, 11] = max(out[k, 11], float(xy[rs[r + 1] - 1, 0]) - fx)
+        out[k, 12] = max(out[k, 12], dy)
     return m
 
 
@@ -247,21 +262,21 @@ def colour_patterns(lo: np.ndarray, hi: np.ndarray) -> tuple[np.ndarray, np.ndar
 
 
 def _intensity_blobs(plane: np.ndarray, t: int, offset: float, scale: float, keep: np.ndarray, use_keep: bool,
-                     xy: np.ndarray, index_image: np.ndarray, parent: np.ndarray, out: np.ndarray,
+                     xy: np.ndarray, parent: np.ndarray, out: np.ndarray,
                      cols: np.ndarray) -> tuple[int, int]:  # pragma: no cover - compiled
     """Scan, label and measure in one call (threshold segmentation: the weight is the pixel minus
     ``offset``) -> (lit pixels P, blobs M); when P > len(xy) nothing is labelled (M = 0): grow and repeat."""
     p = _scan_lit_c(plane, t, keep, use_keep, xy)
     if p > xy.shape[0]:
         return p, 0
-    m = _label_moments_c(xy[:p], plane, offset, _EMPTY_F8, _EMPTY_F8, index_image, parent, out)
+    m = _label_moments_c(xy[:p], plane, offset, _EMPTY_F8, _EMPTY_F8, parent, out)
     _blob_columns_c(out, m, offset, scale, True, cols)
     return p, m
 
 
 def _rgb_blobs(flat: np.ndarray, w: int, lo: np.ndarray, hi: np.ndarray, other: np.ndarray, keep: np.ndarray,
                use_keep: bool, target: np.ndarray, luma: np.ndarray, top: np.float32, ramp: np.float32,
-               xy: np.ndarray, weight: np.ndarray, value: np.ndarray, index_image: np.ndarray, parent: np.ndarray,
+               xy: np.ndarray, weight: np.ndarray, value: np.ndarray, parent: np.ndarray,
                out: np.ndarray, cols: np.ndarray) -> tuple[int, int]:  # pragma: no cover - compiled
     """RGB colour segmentation in one call: scan_colour, rgb_weights, label and measure -> (P, M) as
     intensity_blobs (P > len(xy): nothing labelled, grow and repeat)."""
@@ -269,7 +284,7 @@ def _rgb_blobs(flat: np.ndarray, w: int, lo: np.ndarray, hi: np.ndarray, other: 
     if p > xy.shape[0]:
         return p, 0
     _rgb_weights_c(flat, w, xy[:p], target, luma, top, ramp, weight[:p], value[:p])
-    m = _label_moments_c(xy[:p], _ONE_PX, 0.0, weight[:p], value[:p], index_image, parent, out)
+    m = _label_moments_c(xy[:p], _ONE_PX, 0.0, weight[:p], value[:p], parent, out)
     _blob_columns_c(out, m, 0.0, 1.0, False, cols)
     return p, m
 
@@ -312,7 +327,7 @@ def _build(numba: Any) -> None:
     for use_keep in (False, True):
         colour_fused(bgr.reshape(-1), 5, *pats, np.ones((4, 5), dtype=bool), use_keep, np.zeros(3, np.int64),
                      np.ones(3, np.int64), np.float32(1.0), np.float32(1.0), np.zeros((64, 2), np.int32),
-                     np.zeros(64), np.zeros(64), np.zeros((4, 5), np.int32), np.zeros(64, np.int64),
+                     np.zeros(64), np.zeros(64), np.zeros(64, np.int64),
                      np.zeros((64, N_SUMS)), np.zeros((10, 64)))
     rgb_weights, rgb_blobs = weights, colour_fused
     scan_lit, label_moments, blob_columns, intensity_blobs = _scan_lit_c, _label_moments_c, _blob_columns_c, fused
@@ -330,7 +345,6 @@ def _warm_up(scan: Any, label: Any, columns: Any, fused: Any, colour: Any) -> No
     so that no frame pays for compiling."""
     keep = np.ones((8, 8), dtype=bool)
     xy = np.zeros((64, 2), dtype=np.int32)
-    image = np.zeros((8, 8), dtype=np.int32)
     parent = np.zeros(64, dtype=np.int64)
     out = np.zeros((64, N_SUMS))
     cols = np.zeros((10, 64))
@@ -338,12 +352,12 @@ def _warm_up(scan: Any, label: Any, columns: Any, fused: Any, colour: Any) -> No
         plane = np.zeros((8, 8), dtype=dtype)
         plane[2:4, 2:4] = 9
         for use_keep in (False, True):
-            fused(plane, 1, 1.0, 1.0, keep, use_keep, xy, image, parent, out, cols)
+            fused(plane, 1, 1.0, 1.0, keep, use_keep, xy, parent, out, cols)
     plane8 = np.zeros((8, 8), dtype=np.uint8)
     plane8[5, 5] = 255
     p = scan(plane8, 0, keep, False, xy)
     weight = np.ones(p)
-    m = label(xy[:p], plane8, 0.0, weight, weight, image, parent, out)
+    m = label(xy[:p], plane8, 0.0, weight, weight, parent, out)
     columns(out, m, 0.0, 1.0, False, cols)
     bgr = np.zeros((8, SCAN_RUN // 8 + 1, 3), dtype=np.uint8)  # a full run and a partial one
     pats = colour_patterns(np.zeros(3, np.uint8), np.ones(3, np.uint8))

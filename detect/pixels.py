@@ -200,7 +200,6 @@ def _compiled(prep: Prepared, seg: Segmenter, keep: np.ndarray | None, bufs: Buf
         t = int(pixel_threshold(plane, prep.thr))
     keep_arr, use_keep = (keep, True) if keep is not None else (_NO_KEEP, False)
     state = bufs.get("k_state", (1,), np.int64)  # scratch capacity
-    image = bufs.get("k_index", hw, np.int32)  # never cleared (kernels.label_moments checks each entry)
     if bufs.fresh("k_state"):
         state[0] = 4096
     cap = int(state[0])
@@ -213,7 +212,7 @@ def _compiled(prep: Prepared, seg: Segmenter, keep: np.ndarray | None, bufs: Buf
             terms = seg.rgb_score_terms(tighten)
             p, m = kernels.rgb_blobs(colour_scan[0], colour_scan[1], *colour_scan[2], keep_arr, use_keep, terms.target,
                                      terms.luma, terms.top, terms.ramp, xy, bufs.get("k_weight", (cap,), np.float64),
-                                     bufs.get("k_value", (cap,), np.float64), image, parent, out, cols)
+                                     bufs.get("k_value", (cap,), np.float64), parent, out, cols)
         elif seg.mode == "colour":
             if colour_scan is not None:  # the colour frame itself (no mask plane)
                 p = kernels.scan_colour(colour_scan[0], colour_scan[1], *colour_scan[2], keep_arr, use_keep, xy)
@@ -226,11 +225,11 @@ def _compiled(prep: Prepared, seg: Segmenter, keep: np.ndarray | None, bufs: Buf
                 vals = weight if value is None else value.ravel().astype(np.float64)
                 from_weight = value is None
             if p <= cap:
-                m = kernels.label_moments(xy[:p], plane, float(offset), weight, vals, image, parent, out)
+                m = kernels.label_moments(xy[:p], plane, float(offset), weight, vals, parent, out)
                 kernels.blob_columns(out, m, float(offset), float(scale), from_weight, cols)
         else:
             p, m = kernels.intensity_blobs(plane, t, float(prep.thr), float(seg.fmt.scale), keep_arr, use_keep, xy,
-                                           image, parent, out, cols)
+                                           parent, out, cols)
         if p <= cap:
             break
         cap = state[0] = 1 << int(p - 1).bit_length()  # more lit pixels than ever: grow the scratch, scan again

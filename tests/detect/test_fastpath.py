@@ -186,8 +186,8 @@ def test_large_and_dense_lit_areas_give_the_windowed_paths_blobs(draw, labelling
 
 
 def test_reused_label_image_never_links_pixels_of_an_earlier_frame(draw, labelling):
-    # the compiled kernel reuses its label image without clearing it: a blob lit in one frame must not
-    # join pixels that were lit in the previous frame at a neighbouring position
+    # the detectors reuse their scratch buffers between frames: a blob lit in one frame must not join
+    # pixels that were lit in the previous frame at a neighbouring position
     det = Detector({"threshold": THRESHOLD}, resolution=(W, H))
     a = np.full((H, W), 20, np.uint8)
     b = a.copy()
@@ -279,24 +279,33 @@ def test_compiled_colour_score_is_the_segmenters(fmt):
         np.testing.assert_array_equal(value, want_value.ravel())
 
 
-def test_label_moments_ignore_whatever_the_index_image_holds():
-    """The reused int32 index image is never cleared: random content (a new image, earlier frames) must
-    give the same blobs as a zeroed one."""
+@pytest.mark.parametrize("density", [0.05, 0.3, 0.6, 0.9])
+def test_run_labelling_is_opencvs_8_connectivity(density):
+    """label_moments joins runs, not pixels: on random masks (every shape of touching runs: diagonal
+    steps, U shapes that merge late, one-pixel rows) it gives OpenCV's 8-connected components, in raster
+    order of their first pixel, with each blob's sums taken over exactly its pixels."""
     if not kernels.load():
         pytest.skip("numba is not available")
     rng = np.random.default_rng(int.from_bytes(os.urandom(4), "little"))
-    plane = (rng.random((40, 50)) < 0.3).astype(np.uint8) * 200
-    ys, xs = np.nonzero(plane)
-    xy = np.column_stack([xs, ys]).astype(np.int32)
-    p = xy.shape[0]
-    weight = rng.uniform(0.1, 1.0, p)
-    runs = []
-    for image in (np.zeros((40, 50), np.int32), rng.integers(-5, p + 5, (40, 50)).astype(np.int32),
-                  np.arange(2000, dtype=np.int32).reshape(40, 50) % (p + 1)):
-        out = np.zeros((p, kernels.N_SUMS))
-        m = kernels.label_moments(xy, plane, 0.0, weight, weight, image, np.zeros(p, np.int64), out)
-        runs.append(out[:m].copy())
-    want = cv2.connectedComponents(plane, connectivity=8)[0] - 1
-    assert all(r.shape[0] == want for r in runs)
-    np.testing.assert_array_equal(runs[0], runs[1])
-    np.testing.assert_array_equal(runs[0], runs[2])
+    for _ in range(5):
+        h, w = int(rng.integers(1, 60)), int(rng.integers(1, 70))
+        plane = (rng.random((h, w)) < density).astype(np.uint8) * 200
+        ys, xs = np.nonzero(plane)
+        xy = np.column_stack([xs, ys]).astype(np.int32)
+        p = xy.shape[0]
+        weight = rng.uniform(0.1, 1.0, p)
+        out = np.zeros((max(p, 1), kernels.N_SUMS))
+        m = kernels.label_moments(xy, plane, 0.0, weight, weight, np.zeros(max(p, 1), np.int64), out)
+        n, labels = cv2.connectedComponents(plane, connectivity=8)
+        assert m == n - 1
+        lab = labels[ys, xs]  # raster order: the first pixel of each label in the order its blob is numbered
+        first = np.unique(lab, return_index=True)[1]
+        order = lab[np.sort(first)]
+        for k, label in enumerate(order):
+            mine = lab == label
+            assert out[k, 6] == mine.sum()
+            assert out[k, 15] == xs[mine][0] and out[k, 16] == ys[mine][0]
+            np.testing.assert_allclose(out[k, 0], weight[mine].sum(), rtol=1e-12)
+            np.testing.assert_allclose(out[k, 1], (weight[mine] * (xs[mine] - xs[mine][0])).sum(), rtol=1e-12,
+                                       atol=1e-9)
+            assert out[k, 11] - out[k, 9] == np.ptp(xs[mine]) and out[k, 12] - out[k, 10] == np.ptp(ys[mine])
