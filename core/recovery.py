@@ -11,7 +11,9 @@ A camera's recording is append-only.  A writer that was killed can leave, at the
   ``recovered/`` with a row saying why;
 - with the video store (``video.mkv``, core.video_store): a torn last frame (the file cut inside its
   Cluster) is cut off, and frames in the video without a row are listed with the frame number and
-  ``timestamp_ns`` the video holds for them (extra columns -1), each with a ``recovered.csv`` row.
+  ``timestamp_ns`` the video holds for them (extra columns -1), each with a ``recovered.csv`` row;
+  then the index (Cues, Duration, SeekHead) that a clean close writes is added, so OpenCV and players
+  count its frames and seek in it (not when a resumed recorder is about to append: it closes it later).
 
 :func:`reconcile_camera` does that; a resumed :class:`core.session.CameraRecorder` runs it before
 it appends, and the server runs it on sessions that were interrupted.
@@ -41,7 +43,7 @@ from typing import Any
 
 import numpy as np
 from cagecap.core.errors import SessionError
-from cagecap.core.video_store import VIDEO_NAME, scan_video
+from cagecap.core.video_store import VIDEO_NAME, finish_index, scan_video
 
 DROPS_CSV = "drops.csv"
 DROPS_HEADER = "frame,cause"
@@ -143,10 +145,11 @@ class Reconciled:
         return bool(self.listed or self.damaged or self.torn_images or self.bytes_cut)
 
 
-def reconcile_camera(folder: Path, n_extra_columns: int | None = None) -> Reconciled:
+def reconcile_camera(folder: Path, n_extra_columns: int | None = None, *, index_video: bool = True) -> Reconciled:
     """Make ``folder`` (one camera of a session) consistent after a crash; see the module docstring.
 
     ``n_extra_columns``: columns after ``frame,timestamp_ns`` (read from the header when None).
+    ``index_video``: give a video a killed writer left its Cues (False for a recorder about to append).
     """
     import cv2
 
@@ -162,7 +165,7 @@ def reconcile_camera(folder: Path, n_extra_columns: int | None = None) -> Reconc
         n_extra_columns = max(0, len(header.split(",")) - 2) if header else 0
     img_dir = folder / "frames"
     if (folder / VIDEO_NAME).is_file() and not img_dir.is_dir():
-        return _reconcile_video(folder, rec, n_extra_columns)
+        return _reconcile_video(folder, rec, n_extra_columns, index_video)
     if not img_dir.is_dir():
         return rec
     listed = set(first_column_ints(frames_csv).tolist())
@@ -200,8 +203,9 @@ def reconcile_camera(folder: Path, n_extra_columns: int | None = None) -> Reconc
     return rec
 
 
-def _reconcile_video(folder: Path, rec: Reconciled, n_extra_columns: int) -> Reconciled:
-    """reconcile_camera's part for ``<cam>/video.mkv``: cut a torn last frame, list frames without rows."""
+def _reconcile_video(folder: Path, rec: Reconciled, n_extra_columns: int, index_video: bool) -> Reconciled:
+    """reconcile_camera's part for ``<cam>/video.mkv``: cut a torn last frame, list frames without rows,
+    then write the index (Cues) a clean close would have written."""
     path = folder / VIDEO_NAME
     index = scan_video(path)
     if index is None:
@@ -222,6 +226,8 @@ def _reconcile_video(folder: Path, rec: Reconciled, n_extra_columns: int) -> Rec
             notes.append(f"{frame},listed,frame in {VIDEO_NAME} without its frames.csv row (writer killed); "
                          "timestamp_ns from the video and its blobs may be incomplete")
     append_rows(folder / "frames.csv", "", rows)
+    if index_video and not index.trailer and finish_index(path):  # no Cues (a killed writer): add them
+        notes.append(f"-1,indexed,Cues written for the {index.frames.size} complete frames of {VIDEO_NAME}")
     append_rows(folder / RECOVERED_CSV, RECOVERED_HEADER, notes)
     return rec
 

@@ -89,7 +89,7 @@ class CameraRecorder(Closing):
             if existing != header:
                 raise SessionError(f"{frames_path}: header {existing!r} is not this recorder's {header!r}; "
                                    "cannot append to it")
-            self.recovered = reconcile_camera(folder, len(self.extra_columns))
+            self.recovered = reconcile_camera(folder, len(self.extra_columns), index_video=False)
             listed = first_column_ints(frames_path)
             self.last_frame = int(listed.max()) if listed.size else None
             self._known_drops = set(read_drops(folder))

@@ -19,8 +19,9 @@ Layout (element ids in hex; every size is an 8-byte EBML vint so a header can be
                         Void EC {"cgcp", frame int64 LE, timestamp_ns int64 LE},
                         SimpleBlock A3 {track 0x81, 0 (int16), flags 0x80 (key), the pixels}}
       Cluster ... one per frame, in frames.csv order
-      Cues 1C53BB6B (written at close: one CuePoint per Cluster; Info's Duration and a SeekHead in the
-                     Void reserved after Tracks are patched then, so OpenCV counts frames and seeks)
+      Cues 1C53BB6B (written at close, or by recovery after a crash: one CuePoint per Cluster; Info's
+                     Duration and a SeekHead in the Void reserved after Tracks are patched then, so
+                     OpenCV counts frames and seeks)
     }
 
 The Void element (which readers skip) carries the frame number and host timestamp, so a frame
@@ -405,17 +406,43 @@ class VideoStore(Closing):
         if self._fd < 0:
             return
         try:
-            index = scan_video(self.path)
-            if index is not None and index.frames.size and index.size == index.end and index.reserved >= 0:
-                self._write_all([_cues(index)], index.end)
-                _patch(self.path, index.reserved, _seek_head(index.end - index.segment))
-                if index.duration_at >= 0:
-                    _patch(self.path, index.duration_at, struct.pack(">d", float(index.times_us[-1] + self._period_us)))
-        except OSError:  # e.g. the disk is full: the video stays valid without an index
-            pass
+            finish_index(self.path, self._period_us)
         finally:
             os.close(self._fd)
             self._fd = -1
+
+
+def finish_index(path: Path, period_us: int | None = None) -> bool:
+    """Append the Cues to a file of complete frames that has none (a clean close, or a file a killed
+    writer left, once recovery cut its torn tail), point the reserved SeekHead at them and set Info's
+    Duration, so players and OpenCV can seek in it and count its frames -> True when it was written.
+
+    Only for a file nobody is writing to.  ``period_us``: the frame period (default: the file's own
+    last step).  A full disk leaves the file as it was (valid, frame after frame, without an index)."""
+    index = scan_video(path)
+    if index is None or not index.frames.size or index.size != index.end or index.reserved < 0:
+        return False
+    if period_us is None:
+        steps = np.diff(index.times_us)
+        period_us = int(steps[-1]) if steps.size else int(1e6 / DEFAULT_FPS)
+    fd = os.open(path, os.O_WRONLY | os.O_APPEND)
+    try:
+        cues = _cues(index)
+        try:
+            done = 0
+            while done < len(cues):
+                done += os.write(fd, cues[done:])
+        except OSError:
+            os.ftruncate(fd, index.end)  # no torn Cues: the file stays as it was
+            return False
+        _patch(path, index.reserved, _seek_head(index.end - index.segment))
+        if index.duration_at >= 0:
+            _patch(path, index.duration_at, struct.pack(">d", float(index.times_us[-1] + period_us)))
+    except OSError:  # e.g. the disk is full: the video stays valid without an index
+        return False
+    finally:
+        os.close(fd)
+    return True
 
 
 def _patch(path: Path, at: int, data: bytes) -> None:

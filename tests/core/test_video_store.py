@@ -12,7 +12,7 @@ import cv2
 import numpy as np
 import pytest
 from cagecap.core.errors import SessionError
-from cagecap.core.recovery import stored_frames
+from cagecap.core.recovery import reconcile_camera, stored_frames
 from cagecap.core.session import CameraRecorder, SessionReader, SessionWriter
 from cagecap.core.video_store import VIDEO_NAME, VideoFrames, VideoStore, scan_video
 
@@ -234,3 +234,25 @@ def test_sigkilled_colour_recorder_keeps_every_row_and_appends(tmp_path: Path, r
     assert len(decoded) >= len(listed)  # a frame without its row may follow (listed on the next resume)
     assert all(np.array_equal(d, _truth(seed, f)) for d, f in zip(decoded, listed))
     assert any(f >= starts[1] for f in listed)  # the second run's frames are in the same video
+    # recovery (as the server's end of take runs it) lists a frame the kill left without a row and
+    # writes the index a clean close would have: OpenCV counts the frames and seeks in the file
+    assert not scan_video(folder / VIDEO_NAME).trailer
+    rec = reconcile_camera(folder)
+    listed = SessionReader(out).camera("cam0").frames.tolist()
+    assert len(listed) == len(decoded) and rec.listed == listed[len(listed) - len(rec.listed):]
+    index = scan_video(folder / VIDEO_NAME)
+    assert index.trailer and index.frames.tolist() == listed
+    assert "indexed" in (folder / "recovered.csv").read_text()
+    cap = cv2.VideoCapture(str(folder / VIDEO_NAME), cv2.CAP_FFMPEG, [cv2.CAP_PROP_CONVERT_RGB, 0])
+    try:
+        assert cap.get(cv2.CAP_PROP_FRAME_COUNT) == len(listed)
+        for k in rng.permutation(len(listed))[:4].tolist():
+            cap.set(cv2.CAP_PROP_POS_FRAMES, k)
+            ok, img = cap.read()
+            assert ok and np.array_equal(img, _truth(seed, listed[k])), (seed, k)
+    finally:
+        cap.release()
+    assert reconcile_camera(folder).listed == [] and scan_video(folder / VIDEO_NAME).trailer  # idempotent
+    with VideoStore(folder / VIDEO_NAME) as vs:  # a later resume still appends (the index is cut, then rewritten)
+        vs.write(listed[-1] + 1, 1, _truth(seed, listed[-1] + 1))
+    assert scan_video(folder / VIDEO_NAME).frames.tolist() == [*listed, listed[-1] + 1]
