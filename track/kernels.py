@@ -34,15 +34,17 @@ LOAD_AFTER_FRAMES = 500
 MAX_ITER = 100  # undistortion iterations at most (core.geometry.UNDISTORT_MAX_ITER)
 
 _jk: Any = None  # the track.jit_kernels module once loaded
+_js: Any = None  # the track.jit_state module (the tracker's bookkeeping) once loaded
 
 
 def _build(numba: Any) -> None:
     """Compile or read the cache (a missing cache is compiled in a child process first), run once, install."""
-    global _jk
-    from cagecap.track import jit_kernels
+    global _jk, _js
+    from cagecap.track import jit_kernels, jit_state
 
     _warm_up(jit_kernels)
-    _jk = jit_kernels
+    _warm_up_state(jit_state)
+    _jk, _js = jit_kernels, jit_state
 
 
 # start(): in a background thread (the numpy path serves until ready()); load(): in this thread, or
@@ -219,3 +221,26 @@ def _warm_up(jk: Any) -> None:
     jk.epipolar_pairs(np.arange(n), cam, slot, uf, np.zeros((C, C, 3, 3)), 1.0, np.ones(n, bool), True,
                       np.empty((n * n, 4), np.int64))
     jk.join_views(np.zeros((T, 3)), obs, np.ones(n, np.bool_), uf, offs, P, f, c, 1.0, obs.copy())
+
+
+# ------------------------------------------------------------------------------ the tracker's bookkeeping
+def state() -> Any:
+    """The track.jit_state kernels (call only when :func:`ready`): Tracker calls them on its own arrays."""
+    return _js
+
+
+def _warm_up_state(js: Any) -> None:
+    """track.jit_state's kernels once, with the argument types the tracker passes."""
+    C, T, n = 2, 2, 4
+    hist, hist2 = np.zeros((T, 3, 3)), np.zeros((T, C, 3, 2))
+    i, b, x = np.zeros(T, np.int64), np.ones(T, np.bool_), np.zeros(T)
+    v3 = np.zeros((T, 3))
+    obs, offs, up = np.zeros((C, T), np.int64), np.array([0, 2, 4], np.int64), np.zeros((n + 1, 2))
+    js.predict(hist, i, v3, b, 300.0, 25.0, 2.0, 2, False, np.empty((T, 3)), np.empty(T, np.bool_), np.empty(T),
+               np.empty((T, 3)))
+    js.link_gates(v3, obs, x, v3, x, i, b, x, np.zeros(3), np.ones(3), True, 6.0, 1.0, True, 4.0, 2.0,
+                  np.empty(T, np.bool_), np.empty(T, np.int64), np.empty(T, np.bool_))
+    js.advance(hist, hist2, v3.copy(), b.copy(), v3.copy(), i.copy(), i.copy(), b.copy(), i, x.copy(), b, v3, obs,
+               up, offs, n, v3, b, 10, 8.0, np.empty(T, np.bool_), np.empty(T, np.bool_))
+    js.frame_out(b, hist, x, obs, b, np.zeros((C, 4)), np.ones(C), T, 2, 1, 4, np.empty((T, 3)), np.empty(T),
+                 np.empty(T), np.empty((C, T), np.bool_), np.empty(T, np.uint8), np.empty(T, np.int64))

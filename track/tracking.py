@@ -29,7 +29,7 @@ from dataclasses import dataclass
 import numpy as np
 from cagecap.core.cameras import CameraSet
 from cagecap.core.wire import MARKER_NEW, MARKER_PREDICTED, MARKER_PROVISIONAL, MARKER_TWO_CAMERA
-from cagecap.track import ptv, relink
+from cagecap.track import kernels, ptv, relink
 from cagecap.track.config import TrackerConfig
 from cagecap.track.correspondence import nearest, reconstruct
 from cagecap.track.fast_path import (
@@ -114,6 +114,7 @@ class Tracker:
         self.frames = 0
         self._prep: tuple | None = None  # prepare()'s result for the next step
         self._duds: np.ndarray | None = None  # last frame's unclaimed blobs (cameras apart), if they explained nothing
+        self._depth: tuple[np.ndarray, np.ndarray] | None = None  # the cameras' depth rows (_depth_rows)
 
     @property
     def n_tracks(self) -> int:
@@ -139,15 +140,22 @@ class Tracker:
         """(key, (T, 3) predicted mm, (T,) own motion known, (C, T, 2) predicted undistorted px of the
         2D fast path (NaN: not looked for), (T,) its px radii, (T,) 3D link gates mm)."""
         cfg = self.cfg
-        pred, own = self._predict()
-        grow = 1.0 + 0.25 * self.missing  # prediction error grows with the gap
-        limit = cfg.search_3d_mm * np.where(own, 1.0, np.where(self.missing > 0, grow, cfg.search_scale))
-        # after a gap of a few frames the prediction has drifted: such tracks are found again
-        # only in 3D, where ambiguity between lost neighbours can be seen
-        # and a track seen once has no motion yet: its next point is chosen in 3D, by its neighbours' motion
-        # (with two cameras only, whose points are half ghosts, it keeps the 2D path)
-        fast = np.where(((self.missing <= _FAST_RELINK_FRAMES) & (own | self.vel_ok | (cfg.min_cameras < 3)))[:, None],
-                        pred, np.nan)
+        T = self.n_tracks
+        if kernels.ready():  # the same, in one compiled call (track.jit_state.predict)
+            pred, own, limit, fast = np.empty((T, 3)), np.empty(T, bool), np.empty(T), np.empty((T, 3))
+            kernels.state().predict(self.hist, self.missing, self.vel, self.vel_ok, float(cfg.correlation_radius_mm),
+                                    float(cfg.search_3d_mm), float(cfg.search_scale), _FAST_RELINK_FRAMES,
+                                    cfg.min_cameras < 3, pred, own, limit, fast)
+        else:
+            pred, own = self._predict()
+            grow = 1.0 + 0.25 * self.missing  # prediction error grows with the gap
+            limit = cfg.search_3d_mm * np.where(own, 1.0, np.where(self.missing > 0, grow, cfg.search_scale))
+            # after a gap of a few frames the prediction has drifted: such tracks are found again only in 3D,
+            # where ambiguity between lost neighbours can be seen; and a track seen once has no motion yet: its
+            # next point is chosen in 3D, by its neighbours' motion (with two cameras only, whose points are
+            # half ghosts, it keeps the 2D path)
+            fast = np.where(((self.missing <= _FAST_RELINK_FRAMES) & (own | self.vel_ok | (cfg.min_cameras < 3))
+                             )[:, None], pred, np.nan)
         q, radius = fast_regions(self.cams, self.cfg, fast, own, self.hist2, self.missing)
         return (self.frames, self.n_tracks), pred, own, q, radius, limit
 
@@ -173,20 +181,23 @@ class Tracker:
             if doubtful is not None:
                 obs = drop_doubtful(fb, obs, doubtful)
         X, obs, res, normal = refine_with_normal(cams, cfg, fb, obs)
-        support = (obs >= 0).sum(axis=0)
-        jump = np.linalg.norm(X - pred, axis=1)
-        # (comparisons with NaN are False and raise no warning)
-        linked = (support >= 2) & (jump <= limit) & cams.in_volume(X)
-        # two views fix depth poorly and have no redundancy against a wrong blob: hold them
-        # closer to the prediction
-        linked &= (support >= 3) | ((jump <= cfg.two_camera_jump_mm) & (res <= cfg.two_camera_residual_px))
-        # a 2-camera link continues a track only near its prediction: a drifting prediction
-        # would too easily meet an epipolar-consistent pair of other markers' blobs
-        linked &= (support >= 3) | (cfg.two_camera & (own | (self.missing > 0)))
-        # found again after a gap, or off its prediction: its rigid group must agree
-        # (two-view points: their depth is too loose for the group, they are held near the prediction)
-        check = np.maximum(_CHECK_JUMP_MM, _CHECK_JUMP_SHARE * self.err)  # (a fast limb is predicted less well)
-        back = np.flatnonzero(linked & (support >= 3) & ((self.missing > 0) | ~(jump <= check)))
+        if kernels.ready():  # the same gates, in one compiled call (track.jit_state.link_gates)
+            linked, support, back = self._gates_compiled(X, obs, res, pred, limit, own)
+        else:
+            support = (obs >= 0).sum(axis=0)
+            jump = np.linalg.norm(X - pred, axis=1)
+            # (comparisons with NaN are False and raise no warning)
+            linked = (support >= 2) & (jump <= limit) & cams.in_volume(X)
+            # two views fix depth poorly and have no redundancy against a wrong blob: hold them
+            # closer to the prediction
+            linked &= (support >= 3) | ((jump <= cfg.two_camera_jump_mm) & (res <= cfg.two_camera_residual_px))
+            # a 2-camera link continues a track only near its prediction: a drifting prediction
+            # would too easily meet an epipolar-consistent pair of other markers' blobs
+            linked &= (support >= 3) | (cfg.two_camera & (own | (self.missing > 0)))
+            # found again after a gap, or off its prediction: its rigid group must agree
+            # (two-view points: their depth is too loose for the group, they are held near the prediction)
+            check = np.maximum(_CHECK_JUMP_MM, _CHECK_JUMP_SHARE * self.err)  # (a fast limb is predicted less well)
+            back = np.flatnonzero(linked & (support >= 3) & ((self.missing > 0) | ~(jump <= check)))
         if back.size:
             ref = linked & (self.missing == 0)
             gap = self.missing[back] > 0
@@ -248,13 +259,8 @@ class Tracker:
             relink.link_3d(self, young, pred, own, new, taken, X, obs, res, linked, voted)
         # a new point near a track lost just now may be that marker's one-frame spike: held a frame
         lost = np.flatnonzero(~linked & self.confirmed & (self.missing <= 1))
-        # 4: what is still missing is predicted (or ends); new points start tracks.  The rigid groups
-        # learn from points of >= 3 views on the track's own prediction only (not a spike, not a
-        # loose two-view depth)
-        jump = np.linalg.norm(X - pred, axis=1)
-        clean = linked & own & ((obs >= 0).sum(axis=0) >= 3) & (jump <= 2 * _CHECK_JUMP_MM)
-        self.err = np.where(clean, 0.9 * self.err + 0.1 * np.where(clean, jump, 0.0), self.err)
-        self._update(X, obs, res, linked, fb, clean)
+        # 4: what is still missing is predicted (or ends); new points start tracks
+        self._update(X, obs, res, linked, fb, pred, own)
         return self._births_and_output(new, taken, fb, pred[lost])
 
     def pop_final(self) -> list[TrackFrame]:
@@ -286,30 +292,91 @@ class Tracker:
         keep = d > 0.5 * self.cfg.search_3d_mm
         return Points(new.X[keep], new.obs[:, keep], new.residual[keep])
 
+    def _gates_compiled(self, X: np.ndarray, obs: np.ndarray, res: np.ndarray, pred: np.ndarray, limit: np.ndarray,
+                        own: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Step 1's gates (track.jit_state.link_gates) -> (T,) linked, (T,) views, the rows to check."""
+        cfg, T = self.cfg, self.n_tracks
+        vol = self.cams.volume
+        lo, hi = (np.zeros(3), np.zeros(3)) if vol is None else (np.asarray(vol[0], float), np.asarray(vol[1], float))
+        linked, support, check = np.empty(T, bool), np.empty(T, np.int64), np.empty(T, bool)
+        kernels.state().link_gates(X, np.ascontiguousarray(obs), res, pred, limit, self.missing, own, self.err, lo, hi,
+                                   vol is not None, float(cfg.two_camera_jump_mm), float(cfg.two_camera_residual_px),
+                                   bool(cfg.two_camera), _CHECK_JUMP_MM, _CHECK_JUMP_SHARE, linked, support, check)
+        return linked, support, np.flatnonzero(check)
+
     def _update(self, X: np.ndarray, obs: np.ndarray, res: np.ndarray, linked: np.ndarray, fb: FrameBlobs,
-                clean: np.ndarray) -> None:
+                pred: np.ndarray, own: np.ndarray) -> None:
+        """The state one frame on; the rigid groups learn from points of >= 3 views on the track's own
+        prediction only (not a spike, not a loose two-view depth)."""
         cfg = self.cfg
         T = self.n_tracks
         if T == 0:
             self._res, self._obs, self._linked = res, obs, linked
             return
-        gap = ~linked
         refound = linked & (self.missing > 0)
-        for r in np.flatnonzero(refound).tolist():  # counted; a gap within the lag is bridged
+        back = np.flatnonzero(refound)
+        for r in back.tolist():  # counted; a gap within the lag is bridged
             self.relinks[int(self.ids[r])] += 1
             self.lag.bridge_gap(int(self.ids[r]), int(self.missing[r]), self.last_X[r], X[r])
+        if kernels.ready():  # the same, in one compiled call (track.jit_state.advance)
+            keep = self._advance_compiled(X, obs, linked, fb, pred, own, back)
+        else:
+            keep = self._advance(X, obs, linked, fb, pred, own, back, refound)
+        self._res, self._obs, self._linked = res, obs, linked
+        if np.count_nonzero(keep) < keep.size:
+            wait = np.flatnonzero(~keep & self.confirmed & (self.missing <= self.relink_frames))
+            if wait.size:  # kept for the re-link window when a rigid group can find them again
+                keep[wait] = (self.groups.n[wait] >= cfg.rigid_min_frames).any(axis=1)
+            if np.count_nonzero(keep) < keep.size:
+                self._select(keep)
+
+    def _advance_compiled(self, X: np.ndarray, obs: np.ndarray, linked: np.ndarray, fb: FrameBlobs, pred: np.ndarray,
+                          own: np.ndarray, back: np.ndarray) -> np.ndarray:
+        """:meth:`_advance` by track.jit_state.advance -> (T,) keep."""
+        cfg, T = self.cfg, self.n_tracks
+        fresh = linked & (self.missing == 0) if back.size else None
+        clean, keep = np.empty(T, bool), np.empty(T, bool)
+        kernels.state().advance(self.hist, self.hist2, self.vel, self.vel_ok, self.last_X, self.missing, self.age,
+                                self.confirmed, self.need, self.err, linked, X, np.ascontiguousarray(obs), fb.up_flat,
+                                fb.offs, fb.n, pred, own, cfg.max_gap_frames, 2 * _CHECK_JUMP_MM, clean, keep)
+        if fresh is not None:
+            self._group_velocity(back, fresh, self.vel)
+        self._learn(X, clean)
+        return keep
+
+    def _group_velocity(self, back: np.ndarray, fresh: np.ndarray, vel: np.ndarray) -> None:
+        """A marker found again (``back``) moves on with its rigid group (its own velocity is old): ``vel``
+        (T, 3) of those rows set to the mean of their partners measured in both frames (``fresh``)."""
+        cfg = self.cfg
+        part, _ = self.groups.partners(back, fresh, cfg.rigid_min_frames, cfg.rigid_std_mm)
+        k = part.sum(axis=1)
+        with np.errstate(invalid="ignore"):
+            v = (part.astype(np.float64) @ np.nan_to_num(vel * fresh[:, None])) / k[:, None]
+        vel[back[k > 0]] = v[k > 0]
+
+    def _learn(self, X: np.ndarray, clean: np.ndarray) -> None:
+        """The rigid groups sampled (every ``sample_every`` frames) from the clean, confirmed points."""
+        if self.frames % self.sample_every == 0:
+            cfg = self.cfg
+            self.groups.update(X, clean & self.confirmed, float(self.sample_every), cfg.rigid_min_frames,
+                               cfg.rigid_tolerance_mm)
+
+    def _advance(self, X: np.ndarray, obs: np.ndarray, linked: np.ndarray, fb: FrameBlobs, pred: np.ndarray,
+                 own: np.ndarray, back: np.ndarray, refound: np.ndarray) -> np.ndarray:
+        """The state's arrays one frame on (see track.jit_state.advance) -> (T,) keep."""
+        cfg = self.cfg
+        T = self.n_tracks
+        gap = ~linked
+        jump = np.linalg.norm(X - pred, axis=1)
+        clean = linked & own & ((obs >= 0).sum(axis=0) >= 3) & (jump <= 2 * _CHECK_JUMP_MM)
+        self.err = np.where(clean, 0.9 * self.err + 0.1 * np.where(clean, jump, 0.0), self.err)
         # past the predicted gap a lost track waits where it was (for its rigid group to find it)
         coast = np.where((self.missing < cfg.max_gap_frames)[:, None], self.vel, 0.0)
         newpos = np.where(linked[:, None], X, self.hist[:, 2] + coast)
         fresh = linked & (self.missing == 0)
         vel = np.where(fresh[:, None], X - self.hist[:, 2], self.vel)
-        back = np.flatnonzero(refound)
-        if back.size:  # a marker found again moves on with its rigid group (its own velocity is old)
-            part, _ = self.groups.partners(back, fresh, cfg.rigid_min_frames, cfg.rigid_std_mm)
-            k = part.sum(axis=1)
-            with np.errstate(invalid="ignore"):
-                v = (part.astype(np.float64) @ np.nan_to_num(vel * fresh[:, None])) / k[:, None]
-            vel[back[k > 0]] = v[k > 0]
+        if back.size:
+            self._group_velocity(back, fresh, vel)
         self.vel_ok = self.vel_ok | fresh
         self.last_X = np.where(linked[:, None], X, self.last_X)
         hist = ptv.roll(self.hist, newpos)
@@ -322,16 +389,8 @@ class Tracker:
         self.missing = np.where(linked, 0, self.missing + 1)
         self.age = self.age + linked
         self.confirmed = self.confirmed | (self.age >= self.need)
-        self._res, self._obs, self._linked = res, obs, linked
-        if self.frames % self.sample_every == 0:
-            self.groups.update(X, clean & self.confirmed, float(self.sample_every), cfg.rigid_min_frames,
-                               cfg.rigid_tolerance_mm)
-        keep = (self.missing <= cfg.max_gap_frames) & (self.confirmed | ~gap)
-        wait = np.flatnonzero(~keep & self.confirmed & (self.missing <= self.relink_frames))
-        if wait.size:  # kept for the re-link window when a rigid group can find them again
-            keep[wait] = (self.groups.n[wait] >= cfg.rigid_min_frames).any(axis=1)
-        if np.count_nonzero(keep) < keep.size:
-            self._select(keep)
+        self._learn(X, clean)
+        return (self.missing <= cfg.max_gap_frames) & (self.confirmed | ~gap)
 
     def _select(self, keep: np.ndarray) -> None:
         self.orphan = self.orphan[keep] + self.groups.select(keep)
@@ -384,6 +443,38 @@ class Tracker:
             self._linked = np.concatenate([self._linked, np.ones(n, bool)])
         self.frames += 1
         show = self.confirmed & (self.missing <= cfg.max_gap_frames)
+        out = self._output_compiled(show, old) if kernels.ready() else self._output(show, old)
+        if self.lag.lag == 0:
+            self.lag.push(out)
+            return out
+        # the pending copy may still be revised (bridged); the one returned now says it may be
+        self.lag.push(TrackFrame(ids=out.ids, X=out.X.copy(), residual=out.residual.copy(),
+                                 residual_mm=out.residual_mm.copy(), cameras=out.cameras.copy(),
+                                 flags=out.flags.copy()))
+        return TrackFrame(ids=out.ids, X=out.X, residual=out.residual, residual_mm=out.residual_mm,
+                          cameras=out.cameras, flags=out.flags | MARKER_PROVISIONAL)
+
+    def _output_compiled(self, show: np.ndarray, old: int) -> TrackFrame:
+        """:meth:`_output` by track.jit_state.frame_out."""
+        T, C = self.n_tracks, self.cams.n
+        X, res, res_mm = np.empty((T, 3)), np.empty(T), np.empty(T)
+        cm, flags, rows = np.empty((C, T), bool), np.empty(T, np.uint8), np.empty(T, np.int64)
+        depth, f_mean = self._depth_rows()
+        K = kernels.state().frame_out(show, self.hist, self._res, np.ascontiguousarray(self._obs), self._linked, depth,
+                                      f_mean, old, MARKER_TWO_CAMERA, MARKER_PREDICTED, MARKER_NEW, X, res, res_mm,
+                                      cm, flags, rows)
+        return TrackFrame(ids=self.ids[rows[:K]], X=X[:K], residual=res[:K], residual_mm=res_mm[:K], cameras=cm[:, :K],
+                          flags=flags[:K])
+
+    def _depth_rows(self) -> tuple[np.ndarray, np.ndarray]:
+        """(C, 4) the projection matrices' depth rows, (C,) mean focal lengths px (made once)."""
+        if self._depth is None:
+            self._depth = (np.ascontiguousarray(self.cams.P[:, 2, :], np.float64),
+                           np.ascontiguousarray(self.cams.f.mean(axis=1), np.float64))
+        return self._depth
+
+    def _output(self, show: np.ndarray, old: int) -> TrackFrame:
+        """The frame's published markers: the tracks with ``show`` (``old``: the first new track's row)."""
         measured = self._linked
         seen = self._obs >= 0
         two = np.where(seen.sum(axis=0) == 2, MARKER_TWO_CAMERA, 0)
@@ -401,12 +492,4 @@ class Tracker:
         z = Xs @ self.cams.P[:, 2, :3].T + self.cams.P[:, 2, 3]  # (K, C) depth mm
         mm_per_px = np.where(cm, z.T / self.cams.f.mean(axis=1)[:, None], 0.0).sum(axis=0) / np.maximum(1, cm.sum(0))
         res_mm = np.where(res_px >= 0, res_px * mm_per_px, -1.0)
-        out = TrackFrame(ids=ids, X=Xs, residual=res_px, residual_mm=res_mm, cameras=cm, flags=flags)
-        if self.lag.lag == 0:
-            self.lag.push(out)
-            return out
-        # the pending copy may still be revised (bridged); the one returned now says it may be
-        self.lag.push(TrackFrame(ids=ids, X=Xs.copy(), residual=res_px.copy(), residual_mm=res_mm.copy(),
-                                 cameras=cm.copy(), flags=flags.copy()))
-        return TrackFrame(ids=ids, X=Xs, residual=res_px, residual_mm=res_mm, cameras=cm,
-                          flags=flags | MARKER_PROVISIONAL)
+        return TrackFrame(ids=ids, X=Xs, residual=res_px, residual_mm=res_mm, cameras=cm, flags=flags)
