@@ -342,14 +342,23 @@ class CameraTake(Closing):
     def blobs(self) -> dict[int, np.ndarray]:
         """frame -> BLOB_DTYPE array (every frame of frames.csv has an entry, maybe empty)."""
         out = {int(f): empty_blobs() for f in self.frames}
+        fr, arr = self.blob_rows()
+        if fr.size == 0:
+            return out
+        cuts = np.flatnonzero(np.diff(fr)) + 1
+        for chunk_f, chunk in zip(np.split(fr, cuts), np.split(arr, cuts)):
+            out[int(chunk_f[0])] = chunk
+        return out
+
+    def blob_rows(self) -> tuple[np.ndarray, np.ndarray]:
+        """blobs.csv as arrays: (R,) int64 frame numbers, ascending, and their (R,) BLOB_DTYPE rows
+        (file order within a frame)."""
         path = self.folder / "blobs.csv"
         if not path.is_file():
             raise SessionError(f"{path}: no blobs.csv for camera {self.id}")
         header, data = _read_csv(path)
         if "frame" not in header or "x" not in header or "y" not in header:
             raise SessionError(f"{path}: header must start with frame,x,y (got {','.join(header)})")
-        if data.shape[0] == 0:
-            return out
         fr = data[:, header.index("frame")].astype(np.int64)
         arr = np.zeros(data.shape[0], dtype=BLOB_DTYPE)
         for name in BLOB_FIELDS:
@@ -358,11 +367,7 @@ class CameraTake(Closing):
         if "radius" not in header and "area" in header:
             arr["radius"] = np.sqrt(arr["area"] / np.pi)
         order = np.argsort(fr, kind="stable")
-        fr, arr = fr[order], arr[order]
-        cuts = np.flatnonzero(np.diff(fr)) + 1
-        for chunk_f, chunk in zip(np.split(fr, cuts), np.split(arr, cuts)):
-            out[int(chunk_f[0])] = chunk
-        return out
+        return fr[order], arr[order]
 
     def close(self) -> None:
         if isinstance(self._video, VideoFrames):

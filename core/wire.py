@@ -241,6 +241,36 @@ class _Header:
             raise FieldError(f"{self.kind}.{key}: expected true/false, got {type(val).__name__}")
         return val
 
+    def _list(self, key: str, n: int) -> list:
+        val = self._get(key, _REQUIRED)
+        if not isinstance(val, list) or len(val) != n:
+            raise FieldError(f"{self.kind}.{key}: expected a list of {n} values (one per camera)")
+        return val
+
+    def integers(self, key: str, n: int, lo: int = INT64_MIN, hi: int = INT64_MAX) -> tuple[int, ...]:
+        """A required list of ``n`` ints, each in ``[lo, hi]`` (as :meth:`integer`; checked by C-level
+        builtins: a set decodes per frame)."""
+        val = self._list(key, n)
+        if not set(map(type, val)) <= _INT_TYPES:  # bool is not int here
+            bad = next(x for x in val if type(x) not in _INT_TYPES)
+            raise FieldError(f"{self.kind}.{key}: expected integers, got {type(bad).__name__}")
+        if val and (min(val) < lo or max(val) > hi):
+            bad = next(x for x in val if not lo <= x <= hi)
+            raise RangeError(f"{self.kind}.{key}: {bad} is outside [{lo}, {hi}]")
+        return tuple(val)
+
+    def numbers(self, key: str, n: int, finite: bool = False) -> tuple[float, ...]:
+        """A required list of ``n`` floats (as :meth:`number`: inf refused, NaN too when ``finite``)."""
+        val = self._list(key, n)
+        if not set(map(type, val)) <= _NUMBER_TYPES:
+            bad = next(x for x in val if type(x) not in _NUMBER_TYPES)
+            raise FieldError(f"{self.kind}.{key}: expected numbers, got {type(bad).__name__}")
+        out = tuple(map(float, val))
+        if any(map(math.isinf, out)) or (finite and any(map(math.isnan, out))):
+            bad = next(x for x in out if math.isinf(x) or math.isnan(x))
+            raise NonFiniteError(f"{self.kind}.{key}: {bad} is not finite")
+        return out
+
     def strings(self, key: str) -> tuple[str, ...]:
         val = self._get(key, [])
         if not isinstance(val, list) or not all(isinstance(x, str) for x in val):
@@ -259,6 +289,8 @@ class _Header:
 
 
 _REQUIRED = object()
+_INT_TYPES = frozenset({int})
+_NUMBER_TYPES = frozenset({int, float})
 
 
 def array_meta(a: np.ndarray) -> dict[str, Any]:
@@ -350,16 +382,119 @@ class BlobPacket(Message):
         blobs = array_from_wire(h.kind, h.raw.get("blobs"), buffers[0], _BLOB_DESCR)
         if blobs.ndim != 1:
             raise ArrayError(f"{h.kind}: blobs must be one-dimensional")
-        if blobs.size:
-            xy = np.concatenate([blobs["x"], blobs["y"], blobs["radius"]])
-            if not np.isfinite(xy).all():  # a NaN/inf blob would poison triangulation and the output files
-                raise NonFiniteError(f"{h.kind}: {int(np.count_nonzero(~np.isfinite(xy)))} blob coordinate(s) "
-                                     "are NaN or infinite")
+        _finite_blobs(h.kind, blobs)
         return cls(camera_id=h.string("cam"), frame=h.integer("frame", lo=0, hi=FRAME_MAX),
                    trigger=h.integer("trigger", lo=-1, hi=FRAME_MAX),
                    device_timestamp_ns=h.integer("dev_ns", lo=-1), host_timestamp_ns=h.integer("host_ns", lo=-1),
                    exposure_us=h.number("exposure_us"), detect_us=h.number("detect_us", finite=True),
                    flags=h.integer("flags", lo=0, hi=FLAGS_MAX), blobs=blobs, sent_ns=h.integer("sent_ns", 0, lo=0))
+
+
+@_register("blobset")
+@dataclass(frozen=True, eq=False)
+class BlobSet(Message):
+    """Several cameras' blob packets in one message: one packet per host when a worker process serves
+    several cameras (and the --blobs replay feeder), so the tracker receives and decodes one message
+    per frame and host instead of one per camera.
+
+    Per camera ``k`` of ``camera_ids`` (C >= 1, each named once): ``frames[k]``, ``triggers[k]``,
+    ``device_timestamps_ns[k]``, ``host_timestamps_ns[k]``, ``exposure_us[k]``, ``detect_us[k]``,
+    ``flags[k]`` as in :class:`BlobPacket`, and ``counts[k]`` blobs; ``blobs`` is the (sum counts,)
+    BLOB_DTYPE px of all cameras, camera after camera, as one raw buffer.  ``sent_ns`` wall clock
+    when handed to ZeroMQ (0 = not stamped).  The same ranges as a BlobPacket's fields; one bad
+    field rejects the whole set.  :meth:`packets` splits it into per-camera BlobPackets (views).
+    """
+
+    camera_ids: tuple[str, ...]
+    frames: tuple[int, ...]
+    triggers: tuple[int, ...]
+    device_timestamps_ns: tuple[int, ...]
+    host_timestamps_ns: tuple[int, ...]
+    exposure_us: tuple[float, ...]
+    detect_us: tuple[float, ...]
+    flags: tuple[int, ...]
+    counts: tuple[int, ...]
+    blobs: np.ndarray = field(default_factory=empty_blobs)
+    sent_ns: int = 0
+
+    @classmethod
+    def of(cls, packets: Sequence[BlobPacket], sent_ns: int = 0) -> BlobSet:
+        """Per-camera packets (of one frame, one host) -> one set; their blobs copied into one buffer."""
+        blobs = (np.concatenate([np.ascontiguousarray(p.blobs).view(np.uint8) for p in packets]).view(BLOB_DTYPE)
+                 if packets else empty_blobs())
+        return cls(camera_ids=tuple(p.camera_id for p in packets), frames=tuple(p.frame for p in packets),
+                   triggers=tuple(p.trigger for p in packets),
+                   device_timestamps_ns=tuple(p.device_timestamp_ns for p in packets),
+                   host_timestamps_ns=tuple(p.host_timestamp_ns for p in packets),
+                   exposure_us=tuple(p.exposure_us for p in packets), detect_us=tuple(p.detect_us for p in packets),
+                   flags=tuple(p.flags for p in packets), counts=tuple(p.blobs.size for p in packets),
+                   blobs=blobs, sent_ns=sent_ns)
+
+    def packets(self) -> list[BlobPacket]:
+        """The per-camera BlobPackets (their blobs are views of this set's buffer)."""
+        out = []
+        at = 0
+        for k, cam in enumerate(self.camera_ids):
+            n = self.counts[k]
+            out.append(BlobPacket(cam, self.frames[k], self.triggers[k], self.device_timestamps_ns[k],
+                                  self.host_timestamps_ns[k], self.exposure_us[k], self.detect_us[k], self.flags[k],
+                                  self.blobs[at:at + n], self.sent_ns))
+            at += n
+        return out
+
+    def _fields(self) -> dict[str, Any]:
+        C = len(self.camera_ids)
+        cols = (self.frames, self.triggers, self.device_timestamps_ns, self.host_timestamps_ns, self.exposure_us,
+                self.detect_us, self.flags, self.counts)
+        if self.blobs.dtype != BLOB_DTYPE or self.blobs.ndim != 1:
+            raise MessageError(f"BlobSet.blobs must be a (N,) BLOB_DTYPE array, got {self.blobs.dtype}")
+        if any(len(c) != C for c in cols) or sum(self.counts) != self.blobs.size:
+            raise MessageError(f"BlobSet: per-camera fields of {C} cameras and {self.blobs.size} blobs disagree")
+        return {"cams": list(self.camera_ids), "frame": [int(x) for x in self.frames],
+                "trigger": [int(x) for x in self.triggers], "dev_ns": [int(x) for x in self.device_timestamps_ns],
+                "host_ns": [int(x) for x in self.host_timestamps_ns],
+                "exposure_us": [float(x) for x in self.exposure_us], "detect_us": [float(x) for x in self.detect_us],
+                "flags": [int(x) for x in self.flags], "counts": [int(x) for x in self.counts],
+                "sent_ns": int(self.sent_ns), "blobs": array_meta(self.blobs)}
+
+    def _buffers(self) -> list[Any]:
+        return [np.ascontiguousarray(self.blobs).data]
+
+    @classmethod
+    def _from_wire(cls, h: _Header, buffers: Sequence[memoryview]) -> BlobSet:
+        _need(h.kind, buffers, 1)
+        cams = h.strings("cams")
+        C = len(cams)
+        if C == 0 or len(set(cams)) != C:
+            raise FieldError(f"{h.kind}.cams: expected one or more distinct camera ids, got {list(cams)!r}")
+        counts = h.integers("counts", C, lo=0)
+        blobs = array_from_wire(h.kind, h.raw.get("blobs"), buffers[0], _BLOB_DESCR)
+        if blobs.ndim != 1 or blobs.size != sum(counts):
+            raise ArrayError(f"{h.kind}: {blobs.shape} blobs for counts summing to {sum(counts)}")
+        _finite_blobs(h.kind, blobs)
+        return cls(camera_ids=cams, frames=h.integers("frame", C, lo=0, hi=FRAME_MAX),
+                   triggers=h.integers("trigger", C, lo=-1, hi=FRAME_MAX),
+                   device_timestamps_ns=h.integers("dev_ns", C, lo=-1),
+                   host_timestamps_ns=h.integers("host_ns", C, lo=-1),
+                   exposure_us=h.numbers("exposure_us", C), detect_us=h.numbers("detect_us", C, finite=True),
+                   flags=h.integers("flags", C, lo=0, hi=FLAGS_MAX), counts=counts, blobs=blobs,
+                   sent_ns=h.integer("sent_ns", 0, lo=0))
+
+
+def _finite_blobs(kind: str, blobs: np.ndarray) -> None:
+    """NonFiniteError when a blob's x, y or radius is NaN or infinite."""
+    if blobs.size:
+        xy = np.concatenate([blobs["x"], blobs["y"], blobs["radius"]])
+        if not np.isfinite(xy).all():  # a NaN/inf blob would poison triangulation and the output files
+            raise NonFiniteError(f"{kind}: {int(np.count_nonzero(~np.isfinite(xy)))} blob coordinate(s) "
+                                 "are NaN or infinite")
+
+
+def blob_packets(msg: Message | None) -> Sequence[BlobPacket]:
+    """The camera packets a message carries: a BlobPacket itself, a BlobSet's, else none."""
+    if isinstance(msg, BlobPacket):
+        return (msg,)
+    return msg.packets() if isinstance(msg, BlobSet) else ()
 
 
 class WorkerState(StrEnum):

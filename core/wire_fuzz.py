@@ -1,6 +1,7 @@
 """Random and mutated wire messages, for fuzzing a receiver (tests and bench/faults.py).
 
-:class:`Fuzzer` turns a valid :class:`core.wire.BlobPacket` into a hostile message: random bytes,
+:class:`Fuzzer` turns a valid :class:`core.wire.BlobPacket` or :class:`core.wire.BlobSet` (several
+cameras' packets in one message; a bad element of its per-camera lists) into a hostile message: random bytes,
 a byte flipped in any frame, frames cut, dropped or added, a header field set to an extreme
 value (frame numbers of 10^12, 2^63 - 1 or 2^64 - 1, negative counts, NaN/inf timings), NaN or
 inf blob coordinates, another wire version, an unknown kind or camera.  ``expected(frames)``
@@ -16,13 +17,14 @@ import time
 from collections import Counter
 from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, TypeVar
 
 import msgpack
 import numpy as np
 from cagecap.core import wire
 from cagecap.core.errors import MessageError
 
+M = TypeVar("M", wire.BlobPacket, wire.BlobSet)
 _EXTREME_INTS = (10**12, 2**63 - 1, 2**64 - 1, -(2**63), -5, 2**53)
 _EXTREME_FLOATS = (math.nan, math.inf, -math.inf)
 
@@ -42,11 +44,14 @@ class Fuzzer:
 
     def random_header(self) -> list[bytes]:
         """A msgpack map of random fields under a valid version and kind."""
+        kind = "blobs" if self.rng.random() < 0.5 else "blobset"
         keys = ["cam", "frame", "trigger", "dev_ns", "host_ns", "exposure_us", "detect_us", "flags", "blobs", "x"]
-        head: dict = {"v": wire.WIRE_VERSION, "kind": "blobs"}
+        if kind == "blobset":
+            keys += ["cams", "counts"]
+        head: dict = {"v": wire.WIRE_VERSION, "kind": kind}
         for k in self.rng.choice(keys, size=int(self.rng.integers(0, len(keys))), replace=False):
             head[str(k)] = self._random_value()
-        return [b"blobs", msgpack.packb(head, use_bin_type=True), self.rng.bytes(int(self.rng.integers(0, 48)))]
+        return [kind.encode(), msgpack.packb(head, use_bin_type=True), self.rng.bytes(int(self.rng.integers(0, 48)))]
 
     def _random_value(self) -> object:
         pick = int(self.rng.integers(0, 6))
@@ -62,8 +67,8 @@ class Fuzzer:
             return {"dtype": "<f8", "shape": [int(self.rng.integers(0, 4))]}
         return int(self.rng.integers(-10, 10))
 
-    def mutate(self, pkt: wire.BlobPacket) -> list[bytes]:
-        """One mutation of ``pkt``'s encoding."""
+    def mutate(self, pkt: wire.BlobPacket | wire.BlobSet) -> list[bytes]:
+        """One mutation of ``pkt``'s encoding (a BlobSet's per-camera lists: one element)."""
         frames = [bytes(f) for f in wire.encode(pkt)]
         pick = int(self.rng.integers(0, 8))
         if pick == 0:  # flip bytes anywhere
@@ -85,8 +90,12 @@ class Fuzzer:
             head = msgpack.unpackb(frames[1], raw=False)
             key = str(self.rng.choice(["frame", "trigger", "dev_ns", "host_ns", "flags", "sent_ns",
                                        "detect_us", "exposure_us"]))
-            head[key] = (float(self.rng.choice(_EXTREME_FLOATS)) if key.endswith("_us")
-                         else int(self.rng.choice(np.array(_EXTREME_INTS, dtype=object))))
+            value = (float(self.rng.choice(_EXTREME_FLOATS)) if key.endswith("_us")
+                     else int(self.rng.choice(np.array(_EXTREME_INTS, dtype=object))))
+            if isinstance(head.get(key), list) and head[key]:
+                head[key][int(self.rng.integers(0, len(head[key])))] = value
+            else:
+                head[key] = value
             frames[1] = msgpack.packb(head, use_bin_type=True)
         elif pick == 5 and pkt.blobs.size:  # NaN / inf coordinates
             arr = pkt.blobs.copy()
@@ -101,10 +110,16 @@ class Fuzzer:
                 head["kind"] = frames[0].decode() + "x"
             frames[1] = msgpack.packb(head, use_bin_type=True)
         else:  # a camera nobody has
-            frames = [bytes(f) for f in wire.encode(_with(pkt, camera_id="nocam" + str(int(self.rng.integers(99)))))]
+            other = "nocam" + str(int(self.rng.integers(99)))
+            if isinstance(pkt, wire.BlobSet):
+                ids = list(pkt.camera_ids)
+                ids[int(self.rng.integers(0, len(ids)))] = other
+                frames = [bytes(f) for f in wire.encode(_with(pkt, camera_ids=tuple(ids)))]
+            else:
+                frames = [bytes(f) for f in wire.encode(_with(pkt, camera_id=other))]
         return frames
 
-    def message(self, pkt: wire.BlobPacket) -> list[bytes]:
+    def message(self, pkt: wire.BlobPacket | wire.BlobSet) -> list[bytes]:
         """A random, random-header or mutated message (1 : 1 : 3)."""
         r = self.rng.random()
         if r < 0.2:
@@ -120,7 +135,7 @@ def expected(frames: Sequence[bytes]) -> str:
         msg = wire.decode(list(frames))
     except MessageError as exc:
         return wire.reject_reason(exc)
-    return "decodes" if isinstance(msg, wire.BlobPacket) else "unexpected_kind"
+    return "decodes" if wire.blob_packets(msg) else "unexpected_kind"
 
 
 @dataclass
@@ -156,7 +171,7 @@ class PublishedFrames:
             self.drain(100)
 
 
-def send_hostile(push: Any, fuzzer: Fuzzer, templates: Sequence[wire.BlobPacket], n: int,
+def send_hostile(push: Any, fuzzer: Fuzzer, templates: Sequence[wire.BlobPacket | wire.BlobSet], n: int,
                  cameras: Sequence[str], log: HostileLog) -> None:
     """Send ``n`` hostile variants of packets already sent (``templates``, one drawn per message) on
     the socket ``push``, classifying each into ``log``."""
@@ -164,15 +179,15 @@ def send_hostile(push: Any, fuzzer: Fuzzer, templates: Sequence[wire.BlobPacket]
         msg = fuzzer.message(templates[int(fuzzer.rng.integers(0, len(templates)))])
         kind = expected(msg)
         log.sent[kind] += 1
-        if kind == "decodes":
-            decoded = wire.decode(msg)
-            known = isinstance(decoded, wire.BlobPacket) and decoded.camera_id in cameras
-            log.decodes_known += known
-            log.decodes_unknown += not known
+        if kind == "decodes":  # every camera packet of it is accounted for, camera by camera
+            for p in wire.blob_packets(wire.decode(msg)):
+                known = p.camera_id in cameras
+                log.decodes_known += known
+                log.decodes_unknown += not known
         push.send_multipart(msg)
 
 
-def _with(pkt: wire.BlobPacket, **changes: object) -> wire.BlobPacket:
+def _with(pkt: M, **changes: object) -> M:
     from dataclasses import replace
 
     return replace(pkt, **changes)  # type: ignore[arg-type]

@@ -27,10 +27,13 @@ from pathlib import Path
 from typing import Any
 
 import zmq
-from cagecap.core.errors import SessionError
+from cagecap.core.errors import ConfigError, SessionError
 from cagecap.core.rig import Rig, save_rig
 from cagecap.core.session import SessionReader
+from cagecap.track.feeder import BlobFeeder
 from cagecap.track.service import TrackerService, TrackerSpec
+
+WORKER_MODES = ("auto", "feeder", "threads", "processes")
 
 
 class _Backpressure:
@@ -159,8 +162,9 @@ def replay(session: str | Path, out: str | Path, use_blobs: bool = False,
     """Replay ``session`` into ``out`` (markers.csv, markers.c3d, report.json); returns the report.
 
     ``workers``: ``processes`` (one spawned worker process per camera), ``threads`` (worker threads
-    in this process) or ``auto`` (threads with ``use_blobs``, where there is no per-frame work to
-    spread over cores, else processes)."""
+    in this process), ``feeder`` (``use_blobs`` only: one thread sends every camera's recorded blobs,
+    one BlobSet per frame, track.feeder) or ``auto`` (the feeder with ``use_blobs``, where there is no
+    per-frame work to spread over cores, else processes).  Every mode gives the same outputs."""
     from cagecap.acquire.worker_process import WorkerSpec
 
     t_call = time.monotonic_ns()
@@ -187,8 +191,17 @@ def replay(session: str | Path, out: str | Path, use_blobs: bool = False,
                 if bar is not None:
                     svc.on_frame = lambda _f: bar.update(1)
                 spawn = mp.get_context("spawn")
-                in_process = use_blobs if workers == "auto" else workers == "threads"
-                for cam in reader.camera_ids:
+                mode = ("feeder" if use_blobs else "processes") if workers == "auto" else workers
+                if mode not in WORKER_MODES or (mode == "feeder" and not use_blobs):
+                    raise ConfigError(f"replay workers: expected one of {', '.join(WORKER_MODES)} "
+                                      f"(feeder with --blobs only), got {workers!r}")
+                in_process = mode == "threads"
+                feeder = BlobFeeder(reader, reader.camera_ids, ctx, svc.blobs_endpoint) if mode == "feeder" else None
+                if feeder is not None:
+                    svc.on_frame = _chain(svc.on_frame, feeder.consumed)
+                    feeder.start()
+                    procs = [feeder] * len(reader.camera_ids)  # every camera's "worker" is the feeder
+                for cam in ([] if feeder is not None else reader.camera_ids):
                     ws = WorkerSpec(rig_path=str(rig_path), camera_id=cam, blobs_endpoint=svc.blobs_endpoint,
                                     stats_endpoint=svc.stats_endpoint, control_bind="", send_hwm=0,
                                     heartbeat_s=0.2, queue_frames=16)
@@ -200,6 +213,9 @@ def replay(session: str | Path, out: str | Path, use_blobs: bool = False,
                 t0 = time.monotonic()
                 svc.run(done=lambda: all(not p.is_alive() for p in procs))
                 wall = time.monotonic() - t0
+                if feeder is not None:  # in this process: its per-camera counters instead of heartbeats
+                    feeder.join(10)
+                    svc.worker_stats.update(feeder.stats())
                 # throughput from the first packet on (worker start-up is not replay speed)
                 span = (time.monotonic_ns() - svc.first_packet_mono) / 1e9 if svc.first_packet_mono else wall
                 for p in procs:
@@ -211,7 +227,7 @@ def replay(session: str | Path, out: str | Path, use_blobs: bool = False,
                 svc.extra_report["replay"] = {"wall_s": round(wall, 3), "streaming_s": round(span, 3),
                                               "startup_s": None if startup is None else round(startup, 3),
                                               "use_blobs": use_blobs,
-                                              "workers": "threads" if in_process else "processes",
+                                              "workers": mode,
                                               "realtime_factor": round(realtime, 3),
                                               "worker_exit_codes": {c: p.exitcode for c, p in
                                                                     zip(reader.camera_ids, procs)}}
@@ -235,11 +251,19 @@ def _damage(reader: SessionReader, tmp: Path, procs: list[Any]) -> dict[str, Any
         path = tmp / f"damaged-{cam}.json"
         rows = json.loads(path.read_text()) if path.is_file() else []
         if p.exitcode not in (0, None) and not rows:
-            rows = [{"frame": None, "error": f"replay worker exited with code {p.exitcode}"}]
+            why = f": {p.error}" if getattr(p, "error", "") else ""
+            rows = [{"frame": None, "error": f"replay worker exited with code {p.exitcode}{why}"}]
         if rows:
             damaged[cam] = rows
     return {"damaged": damaged,
             "unreadable": {c: sum(r["frame"] is not None for r in damaged.get(c, [])) for c in reader.camera_ids}}
+
+
+def _chain(first: Any, then: Any) -> Any:
+    """A per-frame callback calling ``first`` (when there is one) and then ``then``."""
+    if first is None:
+        return lambda _f: then()
+    return lambda f: (first(f), then())
 
 
 def _interrupt_on_sigterm() -> Any:

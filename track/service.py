@@ -302,15 +302,14 @@ class TrackerService:
                 return got
             now = time.monotonic_ns()
             msg = self.decoder(frames)
-            if isinstance(msg, wire.BlobPacket):
-                if not self._sender_may(frames[0], msg.camera_id):
-                    continue
-                self.assembler.add(msg, now)
-                if not self._last_packet_mono:
-                    self.first_packet_mono = now
-                self._last_packet_mono = now
-                got = True
-            elif msg is not None:
+            pkts = wire.blob_packets(msg)  # a BlobPacket, or a BlobSet's cameras (one packet per host)
+            for p in pkts:
+                if self._sender_may(frames[0], p.camera_id):
+                    self.assembler.add(p, now)
+                    self.first_packet_mono = self.first_packet_mono or now
+                    self._last_packet_mono = now
+                    got = True
+            if not pkts and msg is not None:
                 self.decoder.malformed += 1
                 self.decoder.count("unexpected_kind", f"unexpected {msg.KIND} message on the blobs socket")
 

@@ -73,7 +73,10 @@ def test_one_far_packet_never_moves_the_frame_clock() -> None:
 
 
 @pytest.mark.timeout(120)
-def test_fuzzing_the_tracker_pull_socket(tmp_path: Path, zctx: zmq.Context) -> None:
+@pytest.mark.parametrize("as_sets", [False, True], ids=["packets", "sets"])
+def test_fuzzing_the_tracker_pull_socket(tmp_path: Path, zctx: zmq.Context, as_sets: bool) -> None:
+    """Valid frames (one packet per camera, or one BlobSet of both cameras) between hostile variants
+    of what was sent before: every valid frame is published, every rejection counted by reason."""
     seed = int.from_bytes(os.urandom(4), "little")
     rng = np.random.default_rng(seed)
     fuzz = Fuzzer(seed)
@@ -97,9 +100,11 @@ def test_fuzzing_the_tracker_pull_socket(tmp_path: Path, zctx: zmq.Context) -> N
         n_valid, per_frame = 200, 4
         log = HostileLog()
         rss0 = 0
-        prev = [_packet("cam0", 0, rng), _packet("cam1", 0, rng)]
+        prev: list[wire.BlobPacket] | list[wire.BlobSet] = [_packet("cam0", 0, rng), _packet("cam1", 0, rng)]
         for f in range(n_valid):
-            pkts = [_packet("cam0", f, rng), _packet("cam1", f, rng)]
+            pkts: list[wire.BlobPacket] | list[wire.BlobSet] = [_packet("cam0", f, rng), _packet("cam1", f, rng)]
+            if as_sets:
+                pkts = [wire.BlobSet.of(pkts, sent_ns=time.time_ns())]  # type: ignore[arg-type]
             for p in pkts:
                 push.send_multipart(wire.encode(p))
             send_hostile(push, fuzz, prev, per_frame, ("cam0", "cam1"), log)  # variants of packets already sent

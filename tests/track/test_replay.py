@@ -73,7 +73,7 @@ def test_replay_from_blobs_twice_is_identical_and_complete(blob_session, tmp_pat
     out1, out2 = tmp_path / "a", tmp_path / "b"
     assert cagecap(["replay", str(blob_session), "--out", str(out1), "--blobs", "--no-progress"]) == 0
     assert "real time" in capsys.readouterr().out
-    # the workers as threads (the --blobs default) and as processes: the same result, byte for byte
+    # the feeder (the --blobs default) and worker processes: the same result, byte for byte
     assert replay(blob_session, out2, use_blobs=True, progress=False, workers="processes")["replay"]["workers"] \
         == "processes"
     text = _rows(out1)
@@ -93,7 +93,7 @@ def test_replay_from_blobs_twice_is_identical_and_complete(blob_session, tmp_pat
     for cam, r in report["cameras"].items():
         assert r["frames_received"] + r["dropped"]["missing"] <= N_FRAMES, cam
         assert r["dropped"]["late"] == 0
-    assert report["replay"]["use_blobs"] is True and report["replay"]["workers"] == "threads"
+    assert report["replay"]["use_blobs"] is True and report["replay"]["workers"] == "feeder"
     assert report["replay"]["startup_s"] > 0
     assert all(code == 0 for code in report["replay"]["worker_exit_codes"].values())
     assert report["timings_ms"]["reconstruct_track"]["n"] == N_FRAMES
@@ -115,3 +115,67 @@ def test_replay_errors_are_clear(tmp_path, blob_session, capsys):
     # a blobs-only session cannot be detected again
     assert cagecap(["replay", str(blob_session), "--out", str(tmp_path / "o")]) == 2
     assert "--blobs" in capsys.readouterr().err
+
+
+def _drop_frames(session, rng, p_drop=0.08):
+    """Remove random frames of every camera from its frames.csv and blobs.csv (device drops as
+    recorded); camera 0 also loses a run of 12 frames.  -> per camera the frames lost between rows."""
+    lost = {}
+    for k, cam_dir in enumerate(sorted(p for p in session.iterdir() if (p / "frames.csv").is_file())):
+        rows = (cam_dir / "frames.csv").read_text().splitlines()
+        frames = [int(r.split(",")[0]) for r in rows[1:]]
+        gone = {f for f in frames if rng.random() < p_drop}
+        if k == 0:
+            gone |= set(frames[40:52])
+        keep = [r for r, f in zip(rows[1:], frames) if f not in gone]
+        (cam_dir / "frames.csv").write_text("\n".join([rows[0], *keep]) + "\n")
+        blob_rows = (cam_dir / "blobs.csv").read_text().splitlines()
+        kept_blobs = [r for r in blob_rows[1:] if int(r.split(",")[0]) not in gone]
+        (cam_dir / "blobs.csv").write_text("\n".join([blob_rows[0], *kept_blobs]) + "\n")
+        left = [f for f in frames if f not in gone]
+        lost[cam_dir.name] = sum(b - a - 1 for a, b in zip(left, left[1:]))
+    return lost
+
+
+def test_replay_feeder_gives_the_workers_outputs_byte_for_byte(rig8, tmp_path):
+    """The --blobs feeder (one BlobSet per frame, the default) against today's worker threads (one
+    packet per camera) on a take with device drops: the same markers.csv and markers.c3d, byte for
+    byte; the feeder's per-camera counts are the recorded gaps."""
+    import os
+
+    from cagecap.track.replay import replay
+
+    seed = int.from_bytes(os.urandom(4), "little")
+    take = SyntheticTake(rig8, motion="walk", n_frames=90, seed=seed % 1000, static_reflections=2, start_frame=500)
+    session = write_session(take, tmp_path / "take", images=False, blobs=True, blob_noise_px=0.1)
+    lost = _drop_frames(session, np.random.default_rng(seed))
+    reports = {mode: replay(session, tmp_path / mode, use_blobs=True, progress=False, workers=mode)
+               for mode in ("feeder", "threads")}
+    a, b = tmp_path / "feeder", tmp_path / "threads"
+    assert _rows(a) == _rows(b), f"seed {seed}"
+    assert (a / "markers.c3d").read_bytes() == (b / "markers.c3d").read_bytes(), f"seed {seed}"
+    fr, tr = reports["feeder"], reports["threads"]
+    assert fr["replay"]["workers"] == "feeder" and tr["replay"]["workers"] == "threads"
+    assert fr["frames"] == tr["frames"] and fr["frames"]["assembled"] == 90
+    for cam, r in fr["cameras"].items():
+        assert r["frames_received"] == tr["cameras"][cam]["frames_received"], (seed, cam)
+        assert r["dropped"]["device"] == lost[cam], (seed, cam)
+        assert r["worker"]["frames_sent"] == r["frames_received"] and r["worker"]["state"] == "stopped"
+    assert all(code == 0 for code in fr["replay"]["worker_exit_codes"].values())
+
+
+def test_replay_feeder_failure_is_reported(blob_session, tmp_path):
+    """A blobs.csv the feeder cannot read: the replay ends, the cameras' worker exit code and the error
+    in report.json; the CLI says the workers failed (exit 3)."""
+    import shutil
+
+    from cagecap.track.replay import replay
+
+    broken = tmp_path / "broken"
+    shutil.copytree(blob_session, broken)
+    (broken / "cam3" / "blobs.csv").write_text("frame,x,y\n1000,abc,2\n")
+    report = replay(broken, tmp_path / "out", use_blobs=True, progress=False)
+    assert report["replay"]["workers"] == "feeder"
+    assert set(report["replay"]["worker_exit_codes"].values()) == {3}
+    assert "blobs.csv" in report["damaged"]["cam3"][0]["error"]
+    assert cagecap(["replay", str(broken), "--out", str(tmp_path / "o2"), "--blobs", "--no-progress"]) == 3

@@ -66,3 +66,45 @@ def test_live_tracking_over_zeromq_with_a_dead_camera(rig8, tmp_path):
     assert cam7["dead"] and cam7["dropped"]["missing"] >= 55
     assert report["cameras"]["cam0"]["frames_received"] == 80
     assert (tmp_path / "out" / "markers.csv").is_file() and (tmp_path / "out" / "report.json").is_file()
+
+
+def test_one_packet_per_host_dead_camera_and_drops_per_camera_inside_a_set(rig8, tmp_path):
+    """Two hosts of four cameras, each sending one BlobSet per frame; cam7 dies (its host goes on
+    without it); a set carrying a late packet, a duplicate and an unknown camera is counted camera by
+    camera while its other cameras' packets are used."""
+    take = walking_take(n_frames=80, n_markers=30, seed=5)
+    cams = rig8.camera_ids
+    hosts = (cams[:4], cams[4:])
+    spec = TrackerSpec(rig_path=str(RIG8), blobs_endpoint="tcp://127.0.0.1:*",
+                       frames_endpoint="tcp://127.0.0.1:*", out=str(tmp_path / "out"), max_frames=80,
+                       overrides={"deadline_periods": 2.0, "dead_after_frames": 5})
+    with live_tracker(spec) as lt:
+        for f in range(80):
+            pkts = {p.camera_id: p for p in _packets(take, f, cams, time.time_ns(), skip=("cam7",) if f > 20 else ())}
+            for host in hosts:
+                here = [pkts[c] for c in host if c in pkts]
+                if f == 40 and host is hosts[1]:  # cam5's packet of frame 10 again (late), and a stranger
+                    here[1] = _packets(take, 10, cams, time.time_ns())[5]
+                    stranger = _packets(take, f, cams, time.time_ns())[0]
+                    here.append(wire.BlobPacket(**{**{k: getattr(stranger, k) for k in stranger.__dataclass_fields__},
+                                                   "camera_id": "cam99"}))
+                lt.push.send_multipart(wire.encode(wire.BlobSet.of(here, sent_ns=time.time_ns())))
+                if f == 30 and host is hosts[0]:  # cam1 of frame 30 again in a set of its own: the frame waits
+                    lt.push.send_multipart(wire.encode(wire.BlobSet.of([pkts["cam1"]])))  # for host 2 still
+            time.sleep(0.01)
+            lt.drain(0)
+        lt.thread.join(10)
+        lt.drain(200)
+        report = lt.svc.report()
+    frames = [m for m in lt.got if isinstance(m, wire.Frame3D)]
+    assert len(frames) >= 75
+    last = frames[-1]
+    d = np.linalg.norm(last.xyz[:, None] - take.X[last.frame][None], axis=2)
+    assert np.all(d.min(axis=1) < 2.0) and last.xyz.shape[0] >= 0.9 * np.sum(take.vis[last.frame].sum(axis=0) >= 3)
+    assert not last.camera_mask()[:, 7].any()
+    cam = report["cameras"]
+    assert cam["cam7"]["dead"] and cam["cam7"]["dropped"]["missing"] >= 55
+    assert cam["cam5"]["dropped"]["late"] == 1 and cam["cam5"]["frames_received"] == 79  # frame 40's came late
+    assert cam["cam1"]["duplicates"] == 1 and cam["cam1"]["frames_received"] == 80
+    assert cam["cam4"]["frames_received"] == 80 and cam["cam6"]["frames_received"] == 80
+    assert report["messages_rejected"]["unknown_camera"] == 1 and report["messages_rejected"]["malformed"] == 0
