@@ -15,7 +15,8 @@ without and with the actor's model (its truth actor.yaml, or with ``--model lear
 - joints: RMS distance of the fitted joints (joints.csv, fitted rows) to the true joints (bar 10 mm;
   a learned model: its rotation centres, the joints between two segments that carry markers);
 - the fit's counts (fitted, lost, re-initialisations, starts) from the model's report;
-- model step ms per frame (median, p99, after the start) and the whole pipeline's frames per second
+- model step ms per frame (median, p99, after the start, and after the start's settling frames,
+  where a limb search may take a whole frame's deadline) and the whole pipeline's frames per second
   against the 100 Hz of the take (real time), with a load gauge measured in the same run.
 
     PYTHONPATH=. python bench/model_fit.py [--frames 300] [--seeds 101,102] [--actors random:7,random:8]
@@ -105,7 +106,8 @@ def joint_rms(result: Path, truth) -> tuple[float, int]:
 def learned_model(rig, actor, seed: int, folder: Path, template: str | None) -> Path:
     """`cagecap model build` (the learned topology, ``--template`` for humans) on a range-of-motion
     take of the same actor: its truth markers with 0.5 mm noise (as a replay's markers.csv) ->
-    the model file."""
+    the model file.  A build the template refuses (a marker set whose learned tree is not the
+    template's: upper body, sparse) is built again without it (generated joint names)."""
     from cagecap.server.cli import main as cli
 
     n = 100 * (len(actor.skeleton.joints) + 1)  # about 1 s per exercised joint
@@ -119,8 +121,62 @@ def learned_model(rig, actor, seed: int, folder: Path, template: str | None) -> 
     (folder / "markers.csv").write_text("\n".join(lines) + "\n")
     out = folder / "actor.yaml"
     args = ["model", "build", str(folder), "--out", str(out), "--max-frames", "400"]
-    if cli(args + (["--template", template] if template else [])) != 0:
+    if template and cli(args + ["--template", template]) == 0:
+        return out
+    if template:
+        print(f"    (built again without --template {template})")
+    if cli(args) != 0:
         raise SystemExit(f"model build refused the range-of-motion take of {actor.skeleton.name}")
+    return out
+
+
+def drop_for(truth_visible: np.ndarray, target: float, seed: int) -> float:
+    """The share of blobs to remove so that ``target`` of the seen marker-frames are left in < 2
+    views (bisection on :func:`under_two_views`'s estimate)."""
+    class _T:
+        visible = truth_visible
+    lo, hi = 0.0, 0.8
+    for _ in range(14):
+        mid = (lo + hi) / 2
+        lo, hi = (mid, hi) if under_two_views(_T, mid, seed) < target else (lo, mid)
+    return (lo + hi) / 2
+
+
+def prop_errors(result: Path, truth, model) -> list[str]:
+    """Per rigid body of the model: position / angle error of rigid_bodies.csv against the truth
+    props.csv (the body's reference frame aligned once to the prop's by its markers: Kabsch of the
+    model's reference_mm on the prop's true offsets) -> printable lines."""
+    from cagecap.track.rigid import quaternion_matrix
+
+    out = []
+    path = result / "rigid_bodies.csv"
+    rows_all = np.genfromtxt(path, delimiter=",", names=True, dtype=None, encoding=None) if path.exists() else None
+    for body in model.rigid_bodies:
+        k = next((i for i, p in enumerate(truth.actor.props) if set(body.labels) <= set(p.labels)), None)
+        if k is None:
+            out.append(f"rigid body {body.name}: no truth prop carries its markers")
+            continue
+        prop = truth.actor.props[k]
+        off = prop.offset[[prop.labels.index(lab) for lab in body.labels]]          # (n, 3) prop frame
+        ref = np.asarray(body.reference_mm, float)                                   # (n, 3) body frame
+        a, b = off - off.mean(0), ref - ref.mean(0)
+        U, _, Vt = np.linalg.svd(b.T @ a)
+        R0 = U @ np.diag([1, 1, np.sign(np.linalg.det(U @ Vt))]) @ Vt                # prop -> body frame
+        t0 = ref.mean(0) - R0 @ off.mean(0)
+        rows = rows_all[rows_all["name"].astype(str) == body.name] if rows_all is not None else []
+        if len(rows) == 0:
+            out.append(f"rigid body {body.name}: never posed")
+            continue
+        fi = np.searchsorted(truth.frames, rows["frame"].astype(int))
+        Re = quaternion_matrix(np.stack([rows["qw"], rows["qx"], rows["qy"], rows["qz"]], axis=1))
+        te = np.stack([rows["x"], rows["y"], rows["z"]], axis=1)
+        Rt, tt = Re @ R0, (Re @ t0[:, None])[..., 0] + te                             # prop frame -> world
+        pos = np.linalg.norm(tt - truth.prop_t[fi, k], axis=1)
+        cos = (np.einsum("fij,fij->f", Rt, truth.prop_R[fi, k]) - 1) / 2
+        ang = np.degrees(np.arccos(np.clip(cos, -1, 1)))
+        out.append(f"rigid body {body.name}: {fi.size}/{truth.frames.size} frames posed, position RMS "
+                   f"{np.sqrt(np.mean(pos ** 2)):.3f} mm (p99 {np.percentile(pos, 99):.3f}; bar 0.5), angle RMS "
+                   f"{np.sqrt(np.mean(ang ** 2)):.3f} deg (p99 {np.percentile(ang, 99):.3f}; bar 0.2)")
     return out
 
 
@@ -159,7 +215,11 @@ def main() -> int:
     ap.add_argument("--actors", default="random:901,random:902")
     ap.add_argument("--markers", default=None, help="marker set of the humans (pig, clusters, sparse, upper)")
     ap.add_argument("--motion", default="walk")
-    ap.add_argument("--drop", type=float, default=0.2, help="share of the blobs removed")
+    ap.add_argument("--drop", type=float, default=None,
+                    help="share of the blobs removed (default: chosen so that --under2 of the marker-frames "
+                         "are left in < 2 views)")
+    ap.add_argument("--under2", type=float, default=0.06, help="target share in < 2 views (default 0.06)")
+    ap.add_argument("--props", default="", help="props beside the actor (box)")
     ap.add_argument("--model", choices=("truth", "learned"), default="truth",
                     help="the actor's truth actor.yaml, or a model built from a range-of-motion take")
     args = ap.parse_args()
@@ -172,13 +232,14 @@ def main() -> int:
 
     for spec in args.actors.split(","):
         for seed in [int(s) for s in args.seeds.split(",")]:
-            actor = make_actor(spec, markers=args.markers)
+            actor = make_actor(spec, markers=args.markers, props=[p for p in args.props.split(",") if p])
             take = SyntheticTake(rig, motion=args.motion, n_frames=args.frames, seed=seed, actor=actor)
             with tempfile.TemporaryDirectory(prefix="bench-model-") as tmp:
                 sess = write_session(take, Path(tmp) / "session", images=False, blobs=True, blob_noise_px=0.1)
-                occlude(sess, args.drop, seed)
                 truth = load_truth(sess)
-                frac = under_two_views(truth, args.drop, seed)
+                drop = args.drop if args.drop is not None else drop_for(truth.visible, args.under2, seed)
+                occlude(sess, drop, seed)
+                frac = under_two_views(truth, drop, seed)
                 model = sess / "truth" / "actor.yaml"
                 if args.model == "learned":
                     human = actor.skeleton.name == "default-human"
@@ -202,22 +263,29 @@ def main() -> int:
                 fitted = np.array(stage.fitted, bool)
                 k0 = int(np.argmax(fitted)) + 1 if fitted.any() else 0
                 after = ms[k0 - 1:] if fitted.any() else ms
+                settle = stage.aided.config.limbs.settle_frames if stage.aided is not None else 0
+                settled = after[settle:] if after.size > settle else after
                 fms_model = np.array(pipe.frame_ms)[k0:]
                 fms_plain = np.array(plain.frame_ms)[k0:]
                 fl = floor_ms()
-                print(f"{spec} ({actor.n_markers} markers, {actor.skeleton.n_joints} joints) seed {seed}: "
-                      f"{frac:.1%} of seen marker-frames in < 2 views; "
+                print(f"{spec} {args.markers or ''} ({actor.n_markers} markers, {actor.skeleton.n_joints} joints) "
+                      f"seed {seed}: {drop:.0%} of the blobs removed: {frac:.1%} of seen marker-frames in < 2 views; "
                       f"misses {m0} -> {m1} of {seen} ({1 - m1 / max(m0, 1):.0%} fewer); purity "
                       f"{good}/{rows} ({good / max(rows, 1):.3%}); joints {rms:.2f} mm RMS over {nfit} fitted "
                       f"frames; fitted {rep['frames_fitted']}, lost {rep['lost']}, reinit {rep['reinitialisations']}, "
                       f"starts {rep['starts']}, limb searches {rep['limb_searches']} (moved {rep['limb_relocations']})")
                 print(f"    model step after the start: median {np.median(after):.2f} ms, p99 "
-                      f"{np.percentile(after, 99):.2f} ms (bar 5 ms); pipeline {args.frames / t_model:.0f} fps "
+                      f"{np.percentile(after, 99):.2f} ms; after its {settle} settling frames: median "
+                      f"{np.median(settled):.2f} ms, p99 {np.percentile(settled, 99):.2f} ms (bar 5 ms); "
+                      f"pipeline {args.frames / t_model:.0f} fps "
                       f"with the model, {args.frames / t_plain:.0f} fps without, whole runs (real time: 100); "
                       f"after the start {1e3 / np.mean(fms_model):.0f} fps with, {1e3 / np.mean(fms_plain):.0f} "
                       f"without (frame p99 {np.percentile(fms_model, 99):.1f} / "
                       f"{np.percentile(fms_plain, 99):.1f} ms); "
                       f"gauge {fl * 1e3:.1f} us")
+                print(f"    frames without a fit {rep['frames_without_fit']}, timeouts {rep['timeouts']}")
+                for line in prop_errors(Path(tmp) / "model", truth, stage.model):
+                    print("    " + line)
     return 0
 
 

@@ -135,6 +135,7 @@ class _State:
     q: np.ndarray | None = None
     q_prev: np.ndarray | None = None
     bound: dict[int, int] = field(default_factory=dict)  # tracker id -> marker
+    since_start: int = 1 << 30                           # frames fitted since the start search found the actor
 
 
 class ModelAidedTracker:
@@ -196,9 +197,11 @@ class ModelAidedTracker:
             return out
         if time.perf_counter() > t_end:
             return self._no_pose(ids, X, FIT_TIMEOUT)
-        # lost: the diverged pose is dropped; the labels the tracker still carries re-initialise
+        # lost: the diverged pose is dropped (and a limb search started from it); the labels the
+        # tracker still carries re-initialise
         self.counts.lost += 1
         st.q = st.q_prev = None
+        self.limbs.drop()
         if self._reinit(ids, X):
             t_end = time.perf_counter() + self.config.deadline_ms / 1e3  # the recovery's fit gets its own
             out = self._step(ids, X, ncam, unused, st.q, FIT_REINIT, t_end)  # type: ignore[arg-type]
@@ -257,7 +260,14 @@ class ModelAidedTracker:
         st.bound = dict(zip(track_id[got_id].tolist(), got_id.tolist()))
         q = self._wrapped(q)
         st.q_prev, st.q = (None if status != FIT_OK or relocated else st.q), q
+        if st.q_prev is not None:
+            # a DOF no identified marker below it holds has no velocity: it keeps its angle, where the
+            # constant-velocity prediction would swing an unseen limb on and on
+            seen = self.kin.ancestors[self._mj[hit]].any(axis=0)                           # (J,)
+            still = ~seen[self.kin.dof_joint]
+            st.q_prev = np.where(still, q, st.q_prev)
         self.counts.fitted += 1
+        st.since_start += 1
         return AidedFrame(obs, source, flags, track_id, q.copy(), Jf, rms, mono_cam, status)
 
     def _wrapped(self, q: np.ndarray) -> np.ndarray:
@@ -290,34 +300,60 @@ class ModelAidedTracker:
         return assign, hit, obs, q, rms, R, Jf, Xf
 
     def _check_limbs(self, ids: np.ndarray, X: np.ndarray, fit: tuple, t_end: float) -> tuple[tuple, bool]:
-        """The per-subtree check (limbs.py): a joint whose subtree is due is searched again; a better
-        subtree pose replaces the fit (its markers re-identified from it, their old bindings dropped)
-        -> (the fit, whether a limb moved)."""
+        """The per-subtree check (limbs.py): a joint whose subtree is due starts a search of it on
+        this frame's points, spread over the next frames (``limbs.units`` units of work per frame
+        in all, at most until the deadline; while the start settles, ``limbs.settle_units``), one
+        search at a time.  When it ends with a better subtree pose, the subtree's angles are put
+        into this frame's fit and its markers re-identified from it (their old bindings dropped);
+        taken if that identifies more markers (or as many, closer) -> (the fit, whether a limb moved)."""
+        lc, kin = self.config.limbs, self.kin
         moved_any = False
-        assign, hit, obs, q, rms, R, Jf, Xf = fit
+        hit, Xf, Jf = fit[1], fit[7], fit[6]
         free = np.ones(ids.size, bool)
-        free[assign[hit]] = False
-        due = self.limbs.symptoms(X, free, Xf, Jf, hit)
-        for j in due.tolist():
-            sub = self.kin.ancestors[self._mj, j]
-            avail = free.copy()
-            avail[assign[hit & sub]] = True
-            self.counts.limb_searches += 1
-            got = self.limbs.search(j, q, X, avail, obs, t_end)
-            if got is None:
-                continue
-            moved, _, _, top = got
-            # the markers of the searched subtree lose their bindings: identified again from the new pose
-            sub_top = self.kin.ancestors[self._mj, top]
-            bound = {t: m for t, m in self.state.bound.items() if not sub_top[m]}
-            new = self._identify_fit(ids, X, moved, bound)
-            if np.isfinite(new[4]) and new[4] <= self.config.lost_rms_mm and new[1].sum() >= hit.sum():
-                self.counts.limb_relocations += 1
-                moved_any = True
-                assign, hit, obs, q, rms, R, Jf, Xf = fit = new
+        free[fit[0][hit]] = False
+        due = self.limbs.symptoms(X, free, Xf, Jf, hit).tolist()
+        budget = lc.settle_units if self.state.since_start < lc.settle_frames else lc.units
+        while budget > 0 and time.perf_counter() <= t_end:
+            if self.limbs.pending is None:
+                if not due:
+                    break
+                j = int(due.pop(0))
+                assign, hit = fit[0], fit[1]
                 free = np.ones(ids.size, bool)
                 free[assign[hit]] = False
+                avail = free.copy()
+                avail[assign[hit & kin.ancestors[self._mj, j]]] = True
+                self.counts.limb_searches += 1
+                self.limbs.begin(j, fit[3], X, avail, fit[2])
+            ended, got, used = self.limbs.advance(t_end, budget)
+            budget -= used
+            if not ended or got is None:
+                continue
+            new = self._relocated(ids, X, fit, got)
+            if new is not None:
+                fit, moved_any = new, True
+                top = got[3]
+                due = [d for d in due if not kin.ancestors[d, top]]   # that subtree was just searched
         return fit, moved_any
+
+    def _relocated(self, ids: np.ndarray, X: np.ndarray, fit: tuple, got: tuple) -> tuple | None:
+        """A subtree search's result (its pose, found on the frame it started on) put into this
+        frame's fit: the subtree's angles (relative to its parent: they carry over the frames the
+        search took), its markers identified again -> the new fit, or None if it is no better."""
+        assign, hit, obs, q, rms, R, Jf, Xf = fit
+        found, _, _, top = got
+        dofs = self.kin.ancestors[self.kin.dof_joint, top]
+        moved = q.copy()
+        moved[dofs] = found[dofs]
+        sub_top = self.kin.ancestors[self._mj, top]
+        bound = {t: m for t, m in self.state.bound.items() if not sub_top[m]}
+        new = self._identify_fit(ids, X, moved, bound)
+        n_new, n_old = int(new[1].sum()), int(hit.sum())
+        if np.isfinite(new[4]) and new[4] <= self.config.lost_rms_mm and (
+                n_new > n_old or (n_new == n_old and new[4] < rms)):
+            self.counts.limb_relocations += 1
+            return new
+        return None
 
     def _no_pose(self, ids: np.ndarray, X: np.ndarray, status: int) -> AidedFrame:
         """A frame without a pose: the points whose tracker ids carry a label keep it (the tracker
@@ -348,6 +384,7 @@ class ModelAidedTracker:
         st.q, st.q_prev = q, None
         st.bound = {int(ids[k]): m for k, m in binds.items()}
         self.counts.started += 1
+        st.since_start = 0
         return FIT_START
 
     def _reinit(self, ids: np.ndarray, X: np.ndarray) -> bool:

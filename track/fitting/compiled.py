@@ -28,6 +28,7 @@ from cagecap.track.fitting.kinematics import Kinematics
 DISABLE_ENV = "CAGECAP_FIT_KERNELS"  # "0": the numpy solver only
 _solve: Any = None
 _batch: Any = None
+_nearest: Any = None
 
 
 def _forward(q: np.ndarray, parents: np.ndarray, offsets: np.ndarray, rest: np.ndarray, dof_ptr: np.ndarray,
@@ -223,9 +224,39 @@ def _markers_batch(Q: np.ndarray, mj: np.ndarray, off: np.ndarray, parents: np.n
                 out[k, m, a] = tg[j, a] + Rg[j, a, 0] * off[m, 0] + Rg[j, a, 1] * off[m, 1] + Rg[j, a, 2] * off[m, 2]
 
 
+def _nearest_cost(Q: np.ndarray, mj: np.ndarray, off: np.ndarray, C: np.ndarray, cap: float, parents: np.ndarray,
+                  offsets: np.ndarray, rest: np.ndarray, dof_ptr: np.ndarray, dof_rot: np.ndarray,
+                  dof_axis: np.ndarray, out: np.ndarray) -> None:  # pragma: no cover (compiled)
+    """(n, P) poses, the markers (joint mj, offsets off), (K, 3) mm points -> out (n,): the mean over
+    the markers of each one's distance to its nearest point, capped at ``cap`` mm."""
+    n, P = Q.shape
+    J, M, K = parents.shape[0], mj.shape[0], C.shape[0]
+    Rg = np.empty((J, 3, 3))
+    tg = np.empty((J, 3))
+    axes = np.empty((P, 3))
+    piv = np.empty((P, 3))
+    x = np.empty(3)
+    cap2 = cap * cap
+    for k in range(n):
+        _forward(Q[k], parents, offsets, rest, dof_ptr, dof_rot, dof_axis, Rg, tg, axes, piv)
+        total = 0.0
+        for m in range(M):
+            j = mj[m]
+            for a in range(3):
+                x[a] = tg[j, a] + Rg[j, a, 0] * off[m, 0] + Rg[j, a, 1] * off[m, 1] + Rg[j, a, 2] * off[m, 2]
+            best = cap2
+            for c in range(K):
+                d0, d1, d2 = C[c, 0] - x[0], C[c, 1] - x[1], C[c, 2] - x[2]
+                d = d0 * d0 + d1 * d1 + d2 * d2
+                if d < best:
+                    best = d
+            total += np.sqrt(best)
+        out[k] = total / max(M, 1)
+
+
 def _build(numba: Any) -> None:
     """Compile the solver (or read numba's disk cache), run it once, install it."""
-    global _solve, _batch
+    global _solve, _batch, _nearest
     jit = numba.njit(cache=True, nogil=True)
     g = globals()
     # the callees first: a compiled function calls the compiled functions its globals name
@@ -233,6 +264,7 @@ def _build(numba: Any) -> None:
     g["_markers_cost"] = jit(g["_markers_cost"])
     _solve = jit(_solve_frame)
     _batch = jit(_markers_batch)
+    _nearest = jit(_nearest_cost)
     _warm_up()
 
 
@@ -255,6 +287,7 @@ def _warm_up() -> None:
     # take the numpy path and the first frame would compile)
     solver._frames_compiled(sk.zero_params())
     solver._markers_compiled(sk.zero_params(2), np.array([True, False, True]))
+    solver._nearest_compiled(sk.zero_params(2), np.array([True, False, True]), np.zeros((2, 3)), 60.0)
     solver._solve_compiled(sk.zero_params(), np.array([[10.0, 0, 0], [0, 10.0, 100.0], [np.nan, np.nan, np.nan]]),
                            sk.zero_params(), SolveConfig(iterations=2))
 
@@ -320,6 +353,23 @@ class FrameSolver:
         off = np.require(self.off[which], np.float64, ("C", "W"))
         _batch(Q, self.mj[which], off, self.parents, self.offsets, self.rest, self.dof_ptr, self.dof_rot,
                self.dof_axis, out)
+        return out
+
+    def nearest_cost(self, Q: np.ndarray, which: np.ndarray, points: np.ndarray, cap_mm: float) -> np.ndarray:
+        """(n, P) poses, (M,) bool markers, (K, 3) mm points -> (n,) the mean distance (capped at
+        ``cap_mm``) of those markers to their nearest points in every pose (the grid searches' cost)."""
+        if not ready():
+            Xs = self.markers(Q, which)                                                    # (n, m, 3)
+            D = np.minimum(np.linalg.norm(Xs[:, :, None] - points[None, None], axis=3), cap_mm)
+            return D.min(axis=2).mean(axis=1) if points.shape[0] else np.full(Q.shape[0], cap_mm)
+        return self._nearest_compiled(Q, which, points, cap_mm)
+
+    def _nearest_compiled(self, Q: np.ndarray, which: np.ndarray, points: np.ndarray, cap_mm: float) -> np.ndarray:
+        out = np.empty(Q.shape[0])
+        off = np.require(self.off[which], np.float64, ("C", "W"))
+        _nearest(np.require(Q, np.float64, ("C", "W")), self.mj[which], off,
+                 np.require(points, np.float64, ("C", "W")), float(cap_mm), self.parents, self.offsets, self.rest,
+                 self.dof_ptr, self.dof_rot, self.dof_axis, out)
         return out
 
     def solve(self, q0: np.ndarray, targets: np.ndarray, q_ref: np.ndarray, config: SolveConfig

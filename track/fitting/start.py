@@ -206,8 +206,7 @@ class StartSearch:
         obs[rest[r[keep]]] = X[c[keep]]
         avail = np.ones(X.shape[0], bool)
         avail[c[keep]] = False
-        got = self.limbs.search(j, q, X, avail, obs, self._t_end)
-        yield
+        got = yield from self.limbs.search_steps(j, q, X, avail, obs)
         return q if got is None else got[0]
 
 

@@ -1,6 +1,7 @@
 """The per-subtree check of the per-frame fit (limbs.py) on random trees: a limb put in a wrong basin
 while the rest of the body fits (the whole-body loss gate cannot see it) is searched again and put
-right within a few frames, against generated truth."""
+right within a few frames (the search is spread over frames: ``units`` units of work per frame),
+against generated truth."""
 
 from __future__ import annotations
 
@@ -45,8 +46,8 @@ def test_a_limb_in_a_wrong_basin_is_searched_again_and_put_right(seed):
         err.append(float(np.sqrt(np.mean(np.sum((res.joints - J) ** 2, axis=1)))))
         wrong.append(int(np.sum(sub & (res.track_id != ids))))
     print(f"seed {seed}: joint j{j} ({int(sub.sum())} markers below), joint RMS before {max(err[:10]):.2f} mm, "
-          f"at the flip {err[10]:.1f} mm, from 3 frames on {max(err[13:]):.2f} mm; counts {aided.counts}")
+          f"at the flip {err[10]:.1f} mm, from 6 frames on {max(err[16:]):.2f} mm; counts {aided.counts}")
     assert max(err[:10]) < 2.0
     assert aided.counts.lost == 0                # the whole-body gate did not see it ...
     assert aided.counts.limb_relocations >= 1    # ... the per-limb check did
-    assert max(err[13:]) < 2.0 and max(wrong[13:]) == 0
+    assert max(err[16:]) < 2.0 and max(wrong[16:]) == 0
