@@ -1,11 +1,12 @@
 """`cagecap worker`, `cagecap record` and `cagecap trigger`: the acquisition commands.
 
-    cagecap worker  --rig RIG [--cameras cam0,cam1] --connect tcp://HOST:PORT [--stats tcp://HOST:PORT]
+    cagecap worker  --rig RIG [--cameras cam0,cam1] [--one-process] --connect tcp://HOST:PORT [--stats tcp://HOST:PORT]
     cagecap record  --rig RIG --seconds S --out SESSION [--frames | --blobs-only] [--store video|png]
     cagecap trigger --rig RIG [--bind tcp://*:5560] [--count N | --seconds S]
 
-`worker` starts one process per camera (spawned, so a slow camera never stalls another) and
-supervises them until Ctrl-C/SIGTERM; see docs/cameras.md and docs/protocol.md.
+`worker` starts one process per camera (spawned, so a slow camera never stalls another), or with
+``--one-process`` one process for all its cameras that sends each frame as one BlobSet (one packet
+per host), and supervises them until Ctrl-C/SIGTERM; see docs/cameras.md and docs/protocol.md.
 """
 
 from __future__ import annotations
@@ -43,6 +44,9 @@ def register(sub: Any) -> None:
                    help="frame store of a new camera folder: video (raw frames in video.mkv, default) or png "
                         "(a resumed folder keeps its own)")
     w.add_argument("--keys", metavar="DIR", help=KEYS_HELP)
+    w.add_argument("--one-process", action="store_true",
+                   help="serve every camera from one process and send each frame as one BlobSet (one packet per "
+                        "host: the tracker wakes once per frame and host, not per camera)")
     w.set_defaults(func=_worker)
 
     r = sub.add_parser("record", help="record the rig's cameras into a session folder",
@@ -95,7 +99,7 @@ def _cameras(rig: Any, arg: str | None) -> list[str]:
 
 
 def _worker(args: argparse.Namespace) -> int:
-    from cagecap.acquire.record import spawn_workers, stop_processes
+    from cagecap.acquire.record import spawn_host, spawn_workers, stop_processes
     from cagecap.acquire.worker_process import RecordSpec, WorkerSpec
 
     path = _rig_path(args.rig)
@@ -114,8 +118,9 @@ def _worker(args: argparse.Namespace) -> int:
                         seconds=args.seconds, max_frames=args.frames, sync_mode=args.sync, keys=args.keys)
              for c in cams]
     stop = _stop_on_signals()
-    procs = spawn_workers(specs)
-    print(f"cagecap worker: {len(procs)} camera process(es) for {', '.join(cams)} -> {blobs}", file=sys.stderr)
+    procs = [spawn_host(specs)] if args.one_process else spawn_workers(specs)
+    print(f"cagecap worker: {len(procs)} process(es) for {', '.join(cams)} -> {blobs}"
+          f"{' (one BlobSet per frame)' if args.one_process else ''}", file=sys.stderr)
     try:
         while not stop.is_set() and any(p.is_alive() for p in procs):
             stop.wait(0.2)

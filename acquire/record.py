@@ -29,7 +29,7 @@ from typing import Any
 
 import zmq
 from cagecap.acquire.trigger import TriggerSpec, run_trigger
-from cagecap.acquire.worker_process import RecordSpec, WorkerSpec, run_worker
+from cagecap.acquire.worker_process import RecordSpec, WorkerSpec, run_host, run_worker
 from cagecap.core import wire
 from cagecap.core.errors import AcquisitionError, CagecapError, SessionError
 from cagecap.core.orphans import exit_with_supervisor
@@ -72,6 +72,25 @@ def worker_main(spec: WorkerSpec) -> None:
         print(f"cagecap worker {spec.camera_id}: error: {exc}", file=sys.stderr, flush=True)
         code = 2
     sys.exit(code)
+
+
+def host_main(specs: list[WorkerSpec]) -> None:
+    """multiprocessing target of a worker process serving several cameras (run_host), as worker_main."""
+    exit_with_supervisor()
+    try:
+        code = run_host(specs)
+    except CagecapError as exc:
+        print(f"cagecap worker {','.join(s.camera_id for s in specs)}: error: {exc}", file=sys.stderr, flush=True)
+        code = 2
+    sys.exit(code)
+
+
+def spawn_host(specs: list[WorkerSpec]) -> Any:
+    """One spawned process serving every camera of ``specs`` (one BlobSet per frame; daemonic)."""
+    p = mp.get_context("spawn").Process(target=host_main, args=([replace(s, exit_with_parent=True) for s in specs],),
+                                        name="cagecap-worker-host", daemon=True)
+    p.start()
+    return p
 
 
 def spawn_workers(specs: list[WorkerSpec]) -> list[Any]:

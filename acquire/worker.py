@@ -31,6 +31,7 @@ import zmq
 from cagecap.acquire.backends.base import CameraSource, CapturedFrame, storable
 from cagecap.acquire.drops import DropCounter, Window
 from cagecap.acquire.frame_writer import AsyncRecorder
+from cagecap.acquire.host_sender import HostSender
 from cagecap.acquire.trigger import EmulatedTriggerNumbering, SequenceNumbering, TriggeredNumbering, TriggerListener
 from cagecap.core import wire
 from cagecap.core.blobs import BLOB_DTYPE, empty_blobs
@@ -62,7 +63,7 @@ class CaptureWorker(Closing):
                  record_images: bool = True, seconds: float | None = None, max_frames: int | None = None,
                  heartbeat_s: float = 0.5, queue_frames: int = 8, send_hwm: int = 1000,
                  start_acquiring: bool = True, freerun_epoch_ns: int | None = None,
-                 keys: CurveKeys | None = None):
+                 keys: CurveKeys | None = None, sender: HostSender | None = None):
         # the arguments kept as attributes: one repeated shape (duplicates lists it), plain assignments
         self.camera = camera
         self.keys = keys
@@ -97,7 +98,7 @@ class CaptureWorker(Closing):
         self._lost_at: dict[int, dict[str, int]] = {}  # frame -> drops by cause before it (capture thread)
         self._stop = threading.Event()
         self._latest: tuple[CapturedFrame, np.ndarray] | None = None
-        self._seen = {"device": 0, "host": 0, "network_trigger": 0, "detect": 0}
+        self._seen = {"device": 0, "host": 0, "network_trigger": 0, "detect": 0, "network_send": 0}
         self.numbering: SequenceNumbering | TriggeredNumbering | EmulatedTriggerNumbering
         self.listener: TriggerListener | None = None
         if sync_mode == "software" and not source.capabilities.numbered and trigger_endpoint:
@@ -107,7 +108,9 @@ class CaptureWorker(Closing):
                                             keys=keys)
         else:
             self.numbering = SequenceNumbering(free_run=sync_mode == "freerun", fps=fps, epoch_ns=freerun_epoch_ns)
-        self.push = self._socket(zmq.PUSH, blobs_endpoint, hwm=send_hwm)
+        # sender: the process's HostSender (one BlobSet per frame for all its cameras) instead of a PUSH
+        self.sender = sender
+        self.push = None if sender is not None else self._socket(zmq.PUSH, blobs_endpoint, hwm=send_hwm)
         self.pub = self._socket(zmq.PUB, stats_endpoint, hwm=100)
         self.rep: zmq.Socket | None = None
         self.control_endpoint = ""
@@ -205,6 +208,8 @@ class CaptureWorker(Closing):
             while not self.frames_q.empty() and (self.max_frames is None or self.frames < self.max_frames):
                 self._process(self.frames_q.get_nowait())  # frames already captured are still sent
             self.numbering.flush()
+            if self.sender is not None:
+                self.sender.retire(self.camera.id)  # the host's other cameras no longer wait for this one
             self._account()
             if self.recorder is not None:
                 self.recorder.close()  # writes what is queued
@@ -238,11 +243,14 @@ class CaptureWorker(Closing):
         now = time.monotonic_ns()
         for cause, value in (("device", self.numbering.device_lost), ("host", self.source.host_drops),
                              ("detect", self._detect_overruns),
-                             ("network_trigger", self.listener.missed if self.listener else 0)):
+                             ("network_trigger", self.listener.missed if self.listener else 0),
+                             ("network_send", self.sender.dropped[self.camera.id] if self.sender else 0)):
             delta = value - self._seen[cause]
             if delta > 0:
                 self._seen[cause] = value
-                self.drops.drop("network" if cause == "network_trigger" else cause, delta, now)
+                self.drops.drop("network" if cause.startswith("network") else cause, delta, now)
+        if self.sender is not None:
+            self.frames_sent = self.sender.sent[self.camera.id]
 
     def _process(self, f: CapturedFrame) -> None:
         lost = self._lost_at.pop(f.frame_number, None)
@@ -270,7 +278,10 @@ class CaptureWorker(Closing):
         self.blob_count.add(blobs.size)
         self._account()
         self._latest = (f, blobs)
-        if self.push is not None:
+        if self.sender is not None:  # the host's one set per frame (acquire.host_sender)
+            self.sender.submit(wire.BlobPacket(self.camera.id, f.frame_number, f.trigger, f.device_timestamp_ns,
+                                               f.host_timestamp_ns, f.exposure_us, detect_us, flags, blobs))
+        elif self.push is not None:
             pkt = wire.BlobPacket(camera_id=self.camera.id, frame=f.frame_number, trigger=f.trigger,
                                   device_timestamp_ns=f.device_timestamp_ns, host_timestamp_ns=f.host_timestamp_ns,
                                   exposure_us=f.exposure_us, detect_us=detect_us, flags=flags, blobs=blobs,

@@ -14,12 +14,13 @@ import os
 import signal
 import sys
 import threading
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, replace
 from pathlib import Path
 
 import zmq
 from cagecap.acquire.backends import open_source
+from cagecap.acquire.host_sender import HostSender
 from cagecap.acquire.worker import RECORD_COLUMNS, CaptureWorker, DetectorLike
 from cagecap.core.curve import require_keys, rig_keys
 from cagecap.core.errors import AcquisitionError
@@ -82,7 +83,10 @@ def make_detector(camera: CameraConfig) -> DetectorLike:
 
 
 def build_worker(spec: WorkerSpec, ctx: zmq.Context, rig: Rig | None = None,
-                 detector_factory: Callable[[CameraConfig], DetectorLike | None] = make_detector) -> CaptureWorker:
+                 detector_factory: Callable[[CameraConfig], DetectorLike | None] = make_detector,
+                 sender: HostSender | None = None) -> CaptureWorker:
+    """The spec's camera loop; with ``sender`` (a process serving several cameras) its packets go
+    through that HostSender, one BlobSet per frame for all of them, instead of its own PUSH socket."""
     rig = rig or load_rig(spec.rig_path)
     if spec.sync_mode and spec.sync_mode != rig.sync.mode:
         rig = replace(rig, sync=replace(rig.sync, mode=spec.sync_mode))
@@ -109,7 +113,7 @@ def build_worker(spec: WorkerSpec, ctx: zmq.Context, rig: Rig | None = None,
                              max_frames=spec.max_frames, heartbeat_s=spec.heartbeat_s,
                              queue_frames=spec.queue_frames, send_hwm=spec.send_hwm,
                              start_acquiring=spec.start_acquiring, freerun_epoch_ns=spec.freerun_epoch_ns,
-                             keys=keys)
+                             keys=keys, sender=sender)
     except BaseException:
         if recorder is not None:
             recorder.close()
@@ -133,3 +137,53 @@ def run_worker(spec: WorkerSpec) -> int:
             return worker.run(stop)
     finally:
         ctx.destroy(linger=0)
+
+
+def run_host(specs: Sequence[WorkerSpec]) -> int:
+    """Process entry point of a worker process serving several cameras (``cagecap worker --one-process``):
+    one camera loop (thread) per spec, one HostSender, so each frame leaves the host as one BlobSet.
+    A camera whose loop ends (an error) is retired and the others go on; returns the worst exit code."""
+    stop = threading.Event()
+    ctx = zmq.Context()
+    first = specs[0]
+    rig = load_rig(first.rig_path)
+    endpoint = first.blobs_endpoint
+    if not endpoint:
+        raise AcquisitionError("worker --one-process: a blobs endpoint is needed")
+    keys = rig_keys(rig.network, rig.source_path, first.keys)
+    require_keys(endpoint, keys, "worker host: blobs socket", "connect to")
+    codes: dict[str, int] = {}
+    try:
+        with HostSender(ctx, endpoint, [s.camera_id for s in specs], float(rig.fps), send_hwm=first.send_hwm,
+                        keys=keys) as sender:
+            workers: list[CaptureWorker] = []
+            try:
+                for s in specs:
+                    workers.append(build_worker(replace(s, blobs_endpoint=None), ctx, rig, sender=sender))
+            except BaseException:
+                for w in workers:
+                    w.close()
+                raise
+            if first.exit_with_parent:
+                _watch_parent(stop)
+            if threading.current_thread() is threading.main_thread():
+                for sig in (signal.SIGTERM, signal.SIGINT):
+                    signal.signal(sig, lambda *_: stop.set())
+
+            def loop(w: CaptureWorker) -> None:
+                codes[w.camera.id] = 3  # until it returns
+                try:
+                    codes[w.camera.id] = w.run(stop)
+                finally:
+                    sender.retire(w.camera.id)
+                    w.close()
+
+            threads = [threading.Thread(target=loop, args=(w,), name=f"camera-{w.camera.id}") for w in workers]
+            for t in threads:
+                t.start()
+            for t in threads:
+                t.join()
+            sender.close(linger_ms=2000)  # deliver what the cameras sent
+    finally:
+        ctx.destroy(linger=0)
+    return max(codes.values(), default=0)

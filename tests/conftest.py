@@ -132,6 +132,8 @@ def live_tracker(spec: Any, topics: tuple[bytes, ...] = (b"",)) -> Iterator[Live
             try:
                 yield LiveTracker(svc, push, sub, th)
             finally:
+                stop.set()  # the loop ends before its sockets close under it
+                th.join(10)
                 sub.close()
                 push.close()
     finally:

@@ -4,10 +4,13 @@
 session, paced as fast as the pipeline runs, frame numbers as recorded), binds the tracker's
 sockets on free loopback ports, starts one worker process per camera (acquire.worker_process: the same
 capture loop as live, detecting again unless ``use_blobs``), and tracks until every recorded frame
-is assembled.  The frame assembler waits for exactly the cameras that recorded each frame (no
-deadline), and no socket drops (unbounded queues), so the result does not depend on timing:
-replaying twice gives identical markers.csv.  With ``use_blobs`` the workers read a blobs-only
-view of the session (frames.csv + blobs.csv, no images), so nothing is decoded or detected.
+is assembled (into the output files: a replay publishes nothing).  The frame assembler waits for
+exactly the cameras that recorded each frame (no deadline), and no socket drops (unbounded queues),
+so the result does not depend on timing:
+replaying twice gives identical markers.csv.  With ``use_blobs`` nothing is decoded or detected:
+by default one feeder thread (track.feeder) sends every camera's recorded blobs, one BlobSet per
+frame, into the same socket; worker threads or processes reading a blobs-only view of the session
+(frames.csv + blobs.csv, no images) give the same outputs.
 
 Not here: the tracker loop (track.service), the worker (acquire.worker).
 """
@@ -179,7 +182,8 @@ def replay(session: str | Path, out: str | Path, use_blobs: bool = False,
         source = _blobs_view(reader, Path(tmp) / "session") if use_blobs else reader.path
         rig_path = Path(tmp) / "replay-rig.yaml"
         save_rig(replay_rig(reader, source), rig_path, header="written by cagecap replay")
-        spec = TrackerSpec(rig_path=str(rig_path), blobs_endpoint="tcp://127.0.0.1:*", frames_endpoint="tcp://127.0.0.1:*",
+        # no PUB: its random port is told to no one, so every frame published would be work for nobody
+        spec = TrackerSpec(rig_path=str(rig_path), blobs_endpoint="tcp://127.0.0.1:*", frames_endpoint="",
                            stats_endpoint="tcp://127.0.0.1:*", out=str(out), overrides=dict(overrides or {}),
                            session=str(reader.path), rcv_hwm=0, model=model)
         ctx = zmq.Context()
