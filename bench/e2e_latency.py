@@ -20,7 +20,11 @@ kernels, track.kernels, against the numpy path alone: the code before them).  Th
 loads the kernels before it reports ready (as a live tracker has them about a second after its
 start), unless the variant runs without them.
 
-Run: python bench/e2e_latency.py [--frames 1000] [--curve 3] [--ab ipc|kernels --rounds 3] [--rig RIG]
+``hosts`` (the 8 cameras sent by ``--hosts`` processes, default 2, each sending one BlobSet per frame
+for its cameras, as ``cagecap worker --one-process`` does, against 8 processes of one camera each).
+
+Run: python bench/e2e_latency.py [--frames 1000] [--curve 3] [--ab ipc|kernels|hosts [--hosts N] --rounds 3]
+[--rig RIG]
 """
 
 from __future__ import annotations
@@ -94,14 +98,53 @@ def _sender(cam: str, path: str, endpoint: str, start: Any, fps: float, first: i
     ctx.term()
 
 
+def _host_sender(cams: list[str], paths: list[str], endpoint: str, start: Any, fps: float, first: int) -> None:
+    """One process serving several cameras: at each due time one BlobSet of all its cameras' packets
+    (what ``cagecap worker --one-process`` sends: one packet per host)."""
+    from cagecap.core import wire
+
+    data = [np.load(p) for p in paths]
+    counts = [d["counts"] for d in data]
+    blobs = [d["blobs"] for d in data]
+    offs = [np.concatenate([[0], np.cumsum(c)]) for c in counts]
+    ctx = zmq.Context()
+    push = ctx.socket(zmq.PUSH)
+    push.setsockopt(zmq.LINGER, 2000)
+    push.connect(endpoint)
+    ready, go, t0_value = start
+    ready.release()
+    go.wait()
+    t0_ns = int(t0_value.value)
+    period = 1e9 / fps
+    n = counts[0].size
+    avails = np.zeros(n, np.int64)
+    for k in range(n):
+        due = t0_ns + int(k * period)
+        now = time.time_ns()
+        if now < due:
+            time.sleep((due - now) / 1e9)
+        avail = time.time_ns()
+        avails[k] = avail
+        pkts = [wire.BlobPacket(camera_id=cam, frame=first + k, trigger=first + k, device_timestamp_ns=-1,
+                                host_timestamp_ns=avail, exposure_us=float("nan"), detect_us=0.0, flags=0,
+                                blobs=blobs[c][offs[c][k]:offs[c][k + 1]]) for c, cam in enumerate(cams)]
+        push.send_multipart(wire.encode(wire.BlobSet.of(pkts, sent_ns=time.time_ns())), copy=False)
+    for p in paths:
+        np.save(p + ".avail.npy", avails)
+    push.close()
+    ctx.term()
+
+
 def main() -> int:
     ap = argparse.ArgumentParser()
     ap.add_argument("--frames", type=int, default=1000)
     ap.add_argument("--warmup", type=int, default=100)
     ap.add_argument("--curve", type=int, default=0, metavar="N",
                     help="compare plain and CURVE: N interleaved runs of each")
-    ap.add_argument("--ab", choices=("ipc", "kernels"), default=None,
-                    help="compare the code as it is with one variant (ipc: ipc:// sockets; kernels: without them)")
+    ap.add_argument("--ab", choices=("ipc", "kernels", "hosts"), default=None,
+                    help="compare the code as it is with one variant (ipc: ipc:// sockets; kernels: without them; "
+                         "hosts: the cameras sent by --hosts processes, one BlobSet per frame each)")
+    ap.add_argument("--hosts", type=int, default=2, help="sender processes with --ab hosts (cameras split evenly)")
     ap.add_argument("--rounds", type=int, default=3, help="interleaved rounds of each side with --ab")
     ap.add_argument("--fps", type=float, default=None,
                     help="send rate (default: the rig's 100 Hz; lower it when the machine is too loaded to keep up)")
@@ -153,8 +196,9 @@ def main() -> int:
 def _ab(args: argparse.Namespace, rig_path: str, take: object, files: dict[str, str], tmp: Path,
         floor_ms: float) -> int:
     """``--ab``: the code as it is ("base") and one variant, interleaved rounds; medians and ratios."""
-    variant = {"ipc": {"transport": "ipc"}, "kernels": {"kernels": False}}[args.ab]
-    names = {"ipc": ("tcp://127.0.0.1", "ipc://"), "kernels": ("compiled kernels", "numpy path (before)")}[args.ab]
+    variant = {"ipc": {"transport": "ipc"}, "kernels": {"kernels": False}, "hosts": {"hosts": args.hosts}}[args.ab]
+    names = {"ipc": ("tcp://127.0.0.1", "ipc://"), "kernels": ("compiled kernels", "numpy path (before)"),
+             "hosts": ("8 senders, a packet per camera", f"{args.hosts} sender(s), a BlobSet per frame")}[args.ab]
     runs: dict[str, list[dict]] = {"base": [], "variant": []}
     for r in range(args.rounds):
         for side in ("base", "variant") if r % 2 == 0 else ("variant", "base"):
@@ -195,10 +239,11 @@ def _tracker(spec: object, ready: object, kernels: bool = True) -> None:
 
 
 def run_once(args: argparse.Namespace, rig_path: str, take: object, files: dict[str, str], out: Path,
-             keys: str | None, transport: str = "tcp", kernels: bool = True) -> dict:
+             keys: str | None, transport: str = "tcp", kernels: bool = True, hosts: int = 0) -> dict:
     """One run of the take through a fresh tracker process; with ``keys`` (a server key folder with a
     worker ``bench``) every socket speaks CURVE; ``transport`` "ipc": ipc:// sockets in ``out``'s folder;
-    ``kernels`` False: the tracker without its compiled kernels."""
+    ``kernels`` False: the tracker without its compiled kernels; ``hosts`` N > 0: N sender processes,
+    each sending one BlobSet per frame for its share of the cameras (else one process per camera)."""
     from cagecap.core import curve, wire
     from cagecap.core.rig import load_rig
     from cagecap.track.service import TrackerSpec
@@ -229,8 +274,13 @@ def run_once(args: argparse.Namespace, rig_path: str, take: object, files: dict[
     time.sleep(1.0)  # the slow joiner
     worker_keys = str(Path(keys) / curve.WORKERS_DIR / "bench") if keys else None
     start = (spawn.Semaphore(0), spawn.Event(), spawn.Value("q", 0))
-    senders = [spawn.Process(target=_sender, args=(cam, files[cam], blobs_ep, start, fps, first, worker_keys),
-                             name=f"send-{cam}") for cam in cams]
+    if hosts:
+        groups = [cams[h::hosts] for h in range(hosts)]
+        senders = [spawn.Process(target=_host_sender, args=(g, [files[c] for c in g], blobs_ep, start, fps, first),
+                                 name=f"host-{h}") for h, g in enumerate(groups)]
+    else:
+        senders = [spawn.Process(target=_sender, args=(cam, files[cam], blobs_ep, start, fps, first, worker_keys),
+                                 name=f"send-{cam}") for cam in cams]
     for p in senders:
         p.start()
     for _ in senders:  # every sender up (on a loaded machine a spawn takes seconds), then a common start

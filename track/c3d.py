@@ -58,9 +58,10 @@ def camera_mask_bits(cameras: np.ndarray) -> np.ndarray:
     cams = np.asarray(cameras, bool)
     if cams.ndim != 2:
         raise ValueError(f"cameras must be (K, C) bool, got shape {cams.shape}")
-    n = min(cams.shape[1], MAX_MASK_CAMERAS)
-    weights = (1 << np.arange(n)).astype(np.int64)
-    return (cams[:, :n].astype(np.int64) @ weights).astype(np.uint8)
+    if cams.shape[1] == 0:
+        return np.zeros(cams.shape[0], np.uint8)
+    # bit i = camera i: the first byte of the little-endian packing of cameras 0-6 (one call a frame)
+    return np.packbits(cams[:, :MAX_MASK_CAMERAS], axis=1, bitorder="little")[:, 0]
 
 
 def choose_scale(xyz: np.ndarray, residual_mm: np.ndarray, limits: C3DLimits = LIMITS) -> float:

@@ -35,16 +35,20 @@ MAX_ITER = 100  # undistortion iterations at most (core.geometry.UNDISTORT_MAX_I
 
 _jk: Any = None  # the track.jit_kernels module once loaded
 _js: Any = None  # the track.jit_state module (the tracker's bookkeeping) once loaded
+_jr: Any = None  # the track.jit_rows module (markers.csv rows, track.outputs) once loaded
 
 
 def _build(numba: Any) -> None:
     """Compile or read the cache (a missing cache is compiled in a child process first), run once, install."""
-    global _jk, _js
-    from cagecap.track import jit_kernels, jit_state
+    global _jk, _js, _jr
+    from cagecap.track import jit_kernels, jit_rows, jit_state
 
     _warm_up(jit_kernels)
     _warm_up_state(jit_state)
-    _jk, _js = jit_kernels, jit_state
+    z = np.zeros(1, np.int64)
+    jit_rows.csv_rows(0, np.zeros(1, np.uint8), np.array([0, 1], np.int64), np.zeros((1, 3)), np.zeros(1), z, z,
+                      np.empty(200, np.uint8))
+    _jk, _js, _jr = jit_kernels, jit_state, jit_rows
 
 
 # start(): in a background thread (the numpy path serves until ready()); load(): in this thread, or
@@ -224,6 +228,11 @@ def _warm_up(jk: Any) -> None:
 
 
 # ------------------------------------------------------------------------------ the tracker's bookkeeping
+def rows() -> Any:
+    """The track.jit_rows kernels (call only when :func:`ready`): markers.csv rows (track.outputs)."""
+    return _jr
+
+
 def state() -> Any:
     """The track.jit_state kernels (call only when :func:`ready`): Tracker calls them on its own arrays."""
     return _js

@@ -26,6 +26,7 @@ from typing import Any
 import numpy as np
 from cagecap.core.errors import SessionError
 from cagecap.core.validation import plain
+from cagecap.track import kernels
 from cagecap.track.c3d import camera_mask_bits, write_c3d
 
 CSV_HEADER = "frame,label,x,y,z,residual,cameras,flags"
@@ -49,7 +50,7 @@ class MarkerRecording:
         except OSError as exc:
             raise SessionError(f"{self.out}: cannot write markers.csv: {exc.strerror}") from exc
         self._csv.write(CSV_HEADER + "\n")
-        self._frames: list[np.ndarray] = []
+        self._frames: list[tuple[int, int]] = []  # (frame, rows) per add
         self._ids: list[np.ndarray] = []
         self._xyz: list[np.ndarray] = []
         self._res: list[np.ndarray] = []
@@ -58,10 +59,23 @@ class MarkerRecording:
         self.write_trc = True
         self.closed = False
         self.names: dict[int, str] = {}  # id -> label overrides (model labels, track.fitting.hook)
+        self._labels: dict[int, str] = {}  # id -> its label, made once (ids are never reused)
+        self._labels_of = (id(self.names), 0)
 
     def label(self, ids: np.ndarray) -> list[str]:
-        names, prefix = self.names, self.prefix
-        return [names[i] if i in names else f"{prefix}{i:04d}" for i in ids.tolist()]
+        """(K,) ids -> their labels (``names`` first, else the prefix and the id), each made once."""
+        names, cache = self.names, self._labels
+        if self._labels_of != (id(names), len(names)):  # names replaced (a model's labels): made again
+            cache.clear()
+            self._labels_of = (id(names), len(names))
+        keys = ids.tolist()
+        try:
+            return [cache[i] for i in keys]
+        except KeyError:
+            for i in keys:
+                if i not in cache:
+                    cache[i] = names[i] if i in names else f"{self.prefix}{i:04d}"
+            return [cache[i] for i in keys]
 
     def add(self, frame: int, ids: np.ndarray, xyz: np.ndarray, residual_mm: np.ndarray,
             n_cameras: np.ndarray, cameras: np.ndarray | None = None,
@@ -84,16 +98,9 @@ class MarkerRecording:
                   else np.asarray(interpolated, bool).reshape(ids.size)[order])
         fl = np.zeros(ids.size, np.int64) if flags is None else np.asarray(flags).astype(np.int64)[order]
         if ids.size:
-            # rows formatted from Python floats (several times faster than from numpy scalars; the
-            # same text: both format the same rounded doubles)
-            p = np.round(xyz, 3)
-            rows = zip(self.label(ids), p[:, 0].tolist(), p[:, 1].tolist(), p[:, 2].tolist(),
-                       np.round(residual_mm, 4).tolist(), np.asarray(n_cameras).astype(np.int64).tolist(),
-                       fl.tolist())
-            fr = int(frame)
-            self._csv.write("".join([f"{fr},{lab},{x:.3f},{y:.3f},{z:.3f},{r:.4f},{n},{g}\n"
-                                     for lab, x, y, z, r, n, g in rows]))
-        self._frames.append(np.full(ids.size, int(frame), np.int64))
+            self._csv.write(csv_rows(int(frame), self.label(ids), np.asarray(xyz, np.float64),
+                                     np.asarray(residual_mm, np.float64), np.asarray(n_cameras).astype(np.int64), fl))
+        self._frames.append((int(frame), ids.size))  # repeated into rows at close
         self._ids.append(ids.astype(np.int64))
         self._xyz.append(np.asarray(xyz, np.float64))
         self._res.append(np.asarray(residual_mm, np.float64))
@@ -114,20 +121,47 @@ class MarkerRecording:
         def cat(parts: list[np.ndarray], empty: np.ndarray) -> np.ndarray:
             return np.concatenate(parts) if parts else empty
 
+        fr = np.array(self._frames, np.int64).reshape(-1, 2)
         write_c3d(self.out / "markers.c3d", self.fps, first, last,
-                  cat(self._frames, np.zeros(0, np.int64)), cat(self._ids, np.zeros(0, np.int64)),
+                  np.repeat(fr[:, 0], fr[:, 1]), cat(self._ids, np.zeros(0, np.int64)),
                   cat(self._xyz, np.zeros((0, 3))), cat(self._res, np.zeros(0)), self.prefix, self.names,
                   masks=cat(self._mask, np.zeros(0, np.uint8)), interpolated=cat(self._interp, np.zeros(0, bool)))
-        if self.write_trc:
-            from cagecap.track.trc import trc_from_csv
+        if self.write_trc:  # markers.csv's rows, from memory: the rounded doubles its text reads back as
+            from cagecap.track.trc import write_trc
 
-            trc_from_csv(self.out / "markers.csv", self.out / "markers.trc", self.fps, first, last)
+            ids = cat(self._ids, np.zeros(0, np.int64))
+            write_trc(self.out / "markers.trc", self.fps, first, last, np.repeat(fr[:, 0], fr[:, 1]), self.label(ids),
+                      np.round(cat(self._xyz, np.zeros((0, 3))), 3))
 
     def __enter__(self) -> MarkerRecording:
         return self
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+
+def csv_rows(frame: int, labels: list[str], xyz: np.ndarray, residual_mm: np.ndarray, n_cameras: np.ndarray,
+             flags: np.ndarray) -> str:
+    """One frame's markers.csv rows: K labels, (K, 3) mm, (K,) mm, (K,) int64 counts and flags -> text.
+
+    x, y, z to 3 decimals and the residual to 4, as Python formats the numpy-rounded doubles; written
+    by the compiled kernel (track.jit_rows: one call instead of a microsecond per value) once the
+    tracker's kernels are loaded, the same text either way."""
+    if kernels.ready():
+        text = "".join(labels)
+        lab = np.frombuffer(text.encode("ascii", "replace"), np.uint8)
+        if lab.size == len(text):  # ASCII labels (any other: the Python path)
+            off = np.zeros(len(labels) + 1, np.int64)
+            np.cumsum(np.fromiter(map(len, labels), np.int64, len(labels)), out=off[1:])
+            out = np.empty(len(labels) * 140 + lab.size, np.uint8)
+            n = kernels.rows().csv_rows(frame, lab, off, xyz, residual_mm, n_cameras, flags, out)
+            if n >= 0:
+                return out[:n].tobytes().decode("ascii")
+    # from Python floats (several times faster than from numpy scalars; the same text)
+    p = np.round(xyz, 3)
+    rows = zip(labels, p[:, 0].tolist(), p[:, 1].tolist(), p[:, 2].tolist(), np.round(residual_mm, 4).tolist(),
+               n_cameras.tolist(), flags.tolist())
+    return "".join([f"{frame},{lab},{x:.3f},{y:.3f},{z:.3f},{r:.4f},{n},{g}\n" for lab, x, y, z, r, n, g in rows])
 
 
 def write_report(path: str | Path, report: dict[str, Any]) -> None:

@@ -1,4 +1,4 @@
-"""markers.trc: the markers in OpenSim's TRC format (tab-separated text), written from markers.csv.
+"""markers.trc: the markers in OpenSim's TRC format (tab-separated text), written from markers.csv's rows.
 
 Layout (every line tab-separated)::
 
@@ -85,12 +85,15 @@ def write_trc(path: str | Path, fps: float, first_frame: int, last_frame: int, f
              "\t\t" + "".join(f"{a}{i + 1}\t" for i in range(M) for a in "XYZ"),
              ""]
     fmt = f"{{:.{TRC_DECIMALS}f}}"
+    full = f"%.{TRC_DECIMALS}f\t" * (3 * M)  # a row with every marker: one formatting call
     times = np.arange(F) / float(fps)
+    seen = np.isfinite(table.reshape(F, 3 * M)).all(axis=1)
     body = []
     for k in range(F):
-        vals = table[k].reshape(-1)
-        cells = ["" if not np.isfinite(v) else fmt.format(v) for v in vals.tolist()]
-        body.append("".join(c + "\t" for c in [str(first_c3d + k), f"{times[k]:.6f}", *cells]))
+        vals = table[k].reshape(-1).tolist()
+        cells = (full % tuple(vals) if seen[k] else
+                 "".join(["\t" if v != v or v in (np.inf, -np.inf) else fmt.format(v) + "\t" for v in vals]))
+        body.append(f"{first_c3d + k}\t{times[k]:.6f}\t{cells}")
     try:
         path.write_text("\n".join(lines + body) + "\n")
     except OSError as exc:

@@ -166,3 +166,36 @@ def test_timing_summary():
     s = timing_summary(np.arange(101, dtype=float))
     assert s["p50"] == 50 and s["max"] == 100 and s["n"] == 101
     assert timing_summary(np.zeros(0))["n"] == 0
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_compiled_csv_rows_are_pythons_text(monkeypatch, seed):
+    """markers.csv rows from track.jit_rows against the Python formatting, value for value: random
+    positions and residuals with exact halves, -0.0004 (prints -0.000), large values, long labels."""
+    from cagecap.track import kernels
+    from cagecap.track.outputs import csv_rows
+
+    if not kernels.load():
+        pytest.skip("numba unavailable")
+    rng = np.random.default_rng(seed)
+    for _ in range(30):
+        K = int(rng.integers(1, 80))
+        xyz = rng.normal(0, 10 ** rng.uniform(-3, 6), (K, 3))
+        halves = rng.random((K, 3)) < 0.2  # ties at the 4th decimal: x.xxx5
+        xyz[halves] = (rng.integers(-99999, 99999, int(halves.sum())) + 0.5) / 1000
+        xyz[0, 0], xyz[-1, 2] = -0.0004, -1234.5675
+        if rng.random() < 0.2:  # beyond what the kernel writes (or not finite): Python's text all the same
+            xyz[-1, 1] = float(rng.choice([3e14, np.inf, np.nan]))
+        res = np.abs(rng.normal(0, 10 ** rng.uniform(-4, 2), K))
+        res[0] = 0.00005
+        n = rng.integers(0, 17, K).astype(np.int64)
+        fl = rng.integers(0, 128, K).astype(np.int64)
+        labels = [f"M{i:04d}" if rng.random() < 0.7 else "LeftShoulder_" + "x" * int(rng.integers(0, 40))
+                  for i in rng.integers(0, 20000, K)]
+        frame = int(rng.integers(0, 2**40))
+        compiled = csv_rows(frame, labels, xyz, res, n, fl)
+        monkeypatch.setattr(kernels, "ready", lambda: False)
+        python = csv_rows(frame, labels, xyz, res, n, fl)
+        monkeypatch.undo()
+        assert compiled == python, seed
+        assert python.count("\n") == K and "-0.000," in python

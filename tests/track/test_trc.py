@@ -63,6 +63,18 @@ def test_trc_matches_markers_csv(tmp_path, seed):
                 assert np.all(np.isnan(vals[m]))  # a gap is left empty
 
 
+@pytest.mark.parametrize("seed", range(3))
+def test_trc_from_memory_is_the_one_from_markers_csv(tmp_path, seed):
+    """A recording writes markers.trc from the rows it holds; byte for byte what `cagecap export trc`
+    makes from its markers.csv (the same rounded doubles), gaps and missing frames included."""
+    from cagecap.track.trc import trc_from_csv
+
+    truth = record(tmp_path, 200 + seed, n_frames=40)
+    trc_from_csv(tmp_path / "markers.csv", tmp_path / "again.trc", truth.fps, truth.first, truth.last)
+    a, b = (tmp_path / "markers.trc").read_text(), (tmp_path / "again.trc").read_text()
+    assert a.replace("markers.trc", "again.trc", 1) == b and "\t\t\t" in a  # a gap: empty cells
+
+
 def test_opensim_reads_trc(tmp_path):
     opensim = pytest.importorskip("opensim")
     truth = record(tmp_path, 7, n_frames=25)
