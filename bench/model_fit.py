@@ -13,7 +13,9 @@ without and with the actor's model (its truth actor.yaml, or with ``--model lear
   (the bar: the model cuts them by >= 50 %);
 - label purity: model-labelled rows that sit on their marker (within 30 mm) (bar >= 99.9 %);
 - joints: RMS distance of the fitted joints (joints.csv, fitted rows) to the true joints (bar 10 mm;
-  a learned model: its rotation centres, the joints between two segments that carry markers);
+  a learned model: its rotation centres, the joints between two segments that carry markers,
+  matched to the true centres by position; by name too when it has the truth's names; true
+  centres it did not find and extra learned joints are listed);
 - the fit's counts (fitted, lost, re-initialisations, starts) from the model's report;
 - model step ms per frame (median, p99, after the start, and after the start's settling frames,
   where a limb search may take a whole frame's deadline) and the whole pipeline's frames per second
@@ -180,14 +182,22 @@ def prop_errors(result: Path, truth, model) -> list[str]:
     return out
 
 
-def centre_rms(result: Path, truth, model) -> float:
-    """RMS over the rotation centres only: joints between two segments that carry markers (a
-    learned model's root origin and template end sites are conventions, not centres).  Joints with
-    generated names (no template) are matched to the truth's one-to-one by their mean distance."""
+def centres(result: Path, truth, model) -> dict:
+    """The rotation centres of a learned model against the truth's: the learned joints between two
+    segments that carry markers (its root origin and template end sites are conventions, not
+    centres), and the true joints between two segments that carry markers.  -> ``named``: RMS by
+    joint name (None when the model's names are generated, or a name is not the truth's);
+    ``matched``: RMS with the learned centres matched to the true ones one-to-one by their mean
+    distance (a learned centre may stay unmatched at 30 mm: an extra joint); ``missing``: true
+    centres with no learned centre within 10 mm (mean); ``extra``: learned centres matched to none,
+    with their nearest true centre and its mean distance."""
     from scipy.optimize import linear_sum_assignment
 
     sk = model.skeleton
     centre = [n for j, n in enumerate(sk.joint_names) if sk.parents[j] >= 0 and np.any(model.marker_joint == j)]
+    tsk, tmj = truth.actor.skeleton, truth.actor.marker_joint
+    has = np.bincount(tmj, minlength=tsk.n_joints) > 0
+    tc = [j for j in range(tsk.n_joints) if tsk.parents[j] >= 0 and has[j] and has[tsk.parents[j]]]
     rows = np.genfromtxt(result / "joints.csv", delimiter=",", names=True, dtype=None, encoding=None)
     rows = rows[rows["fitted"] == 1]
     frames = np.unique(rows["frame"].astype(int))
@@ -198,14 +208,21 @@ def centre_rms(result: Path, truth, model) -> float:
         P[c, np.searchsorted(frames, sel["frame"].astype(int))] = np.stack([sel["x"], sel["y"], sel["z"]], axis=1)
     T = truth.joints[fi].transpose(1, 0, 2)                                               # (J, F, 3)
     D = np.linalg.norm(P[:, None] - T[None], axis=3)                                      # (c, J, F)
-    named = all(n in truth.joint_names for n in centre)
-    if named:
-        match = [truth.joint_names.index(n) for n in centre]
-    else:
-        r, match_c = linear_sum_assignment(np.nanmean(D, axis=2))
-        match = list(match_c[np.argsort(r)])
-    err = D[np.arange(len(centre)), match]
-    return float(np.sqrt(np.nanmean(err ** 2)))
+    out: dict = {"named": None}
+    if all(n in truth.joint_names for n in centre):
+        err = D[np.arange(len(centre)), [truth.joint_names.index(n) for n in centre]]
+        out["named"] = float(np.sqrt(np.nanmean(err ** 2)))
+    mean = np.nanmean(D[:, tc], axis=2)                                                   # (c, t)
+    cost = np.hstack([mean, np.full((len(centre), len(centre)), 30.0)])    # a column per "extra"
+    r, c = linear_sum_assignment(cost)
+    pairs = [(i, k) for i, k in zip(r, c) if k < len(tc)]
+    err = np.concatenate([D[i, tc[k]] for i, k in pairs]) if pairs else np.zeros(0)
+    out["matched"] = float(np.sqrt(np.nanmean(err ** 2))) if err.size else float("nan")
+    got = {tc[k] for i, k in pairs if mean[i, k] <= 10.0}
+    out["missing"] = [tsk.joint_names[j] for j in tc if j not in got]
+    out["extra"] = [f"{centre[i]} ({tsk.joint_names[tc[int(np.argmin(mean[i]))]]} {mean[i].min():.0f} mm)"
+                    for i in set(range(len(centre))) - {i for i, _ in pairs}]
+    return out
 
 
 def main() -> int:
@@ -255,8 +272,14 @@ def main() -> int:
                 rep = stage.report()["model"]
                 m0, seen, _, _ = misses(Path(tmp) / "plain", truth)
                 m1, _, rows, good = misses(Path(tmp) / "model", truth)
+                centre_note = ""
                 if args.model == "learned":
-                    rms, nfit = centre_rms(Path(tmp) / "model", truth, stage.model), int(np.sum(stage.fitted))
+                    cen = centres(Path(tmp) / "model", truth, stage.model)
+                    rms, nfit = cen["matched"], int(np.sum(stage.fitted))
+                    centre_note = (f"    centres: matched {cen['matched']:.2f} mm RMS, by name "
+                                   + ("-" if cen["named"] is None else f"{cen['named']:.2f} mm")
+                                   + f"; true centres not found {cen['missing'] or 'none'}; "
+                                   f"extra learned joints {cen['extra'] or 'none'}")
                 else:
                     rms, nfit = joint_rms(Path(tmp) / "model", truth)
                 ms = np.array(stage.process_ms)
@@ -273,7 +296,9 @@ def main() -> int:
                       f"misses {m0} -> {m1} of {seen} ({1 - m1 / max(m0, 1):.0%} fewer); purity "
                       f"{good}/{rows} ({good / max(rows, 1):.3%}); joints {rms:.2f} mm RMS over {nfit} fitted "
                       f"frames; fitted {rep['frames_fitted']}, lost {rep['lost']}, reinit {rep['reinitialisations']}, "
-                      f"starts {rep['starts']}, limb searches {rep['limb_searches']} (moved {rep['limb_relocations']})")
+                      f"starts {rep['starts']}, limb searches {rep['limb_searches']} "
+                      f"(moved {rep['limb_relocations']}), "
+                      f"label swaps {rep['label_swaps']}")
                 print(f"    model step after the start: median {np.median(after):.2f} ms, p99 "
                       f"{np.percentile(after, 99):.2f} ms; after its {settle} settling frames: median "
                       f"{np.median(settled):.2f} ms, p99 {np.percentile(settled, 99):.2f} ms (bar 5 ms); "
@@ -284,6 +309,8 @@ def main() -> int:
                       f"{np.percentile(fms_plain, 99):.1f} ms); "
                       f"gauge {fl * 1e3:.1f} us")
                 print(f"    frames without a fit {rep['frames_without_fit']}, timeouts {rep['timeouts']}")
+                if centre_note:
+                    print(centre_note)
                 for line in prop_errors(Path(tmp) / "model", truth, stage.model):
                     print("    " + line)
     return 0

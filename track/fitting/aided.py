@@ -35,22 +35,25 @@ from cagecap.track.fitting.compiled import FrameSolver
 from cagecap.track.fitting.globalfit import SolveConfig
 from cagecap.track.fitting.kinematics import Kinematics
 from cagecap.track.fitting.limbs import LimbCheck, LimbConfig
+from cagecap.track.fitting.mirror import MirrorCheck, MirrorConfig
 from cagecap.track.fitting.model import ActorModel
 from cagecap.track.fitting.reinit import ReinitConfig, reinitialise
+from cagecap.track.fitting.results import (
+    FIT_NONE,
+    FIT_OK,
+    FIT_REINIT,
+    FIT_START,
+    FIT_TIMEOUT,
+    SRC_ESTIMATED,
+    SRC_MISSING,
+    SRC_MONOCULAR,
+    SRC_TRACKED,
+    AidedFrame,
+    FitCounts,
+)
 from cagecap.track.fitting.start import StartConfig, StartSearch
 from cagecap.track.fitting.visibility import Sight
 from scipy.optimize import linear_sum_assignment
-
-SRC_MISSING = 0      # no position
-SRC_TRACKED = 1      # a tracker point (its id bound to this marker)
-SRC_MONOCULAR = 2    # one camera's ray intersected with the model sphere
-SRC_ESTIMATED = 3    # the fitted skeleton's estimate (no measurement)
-
-FIT_NONE = 0         # no pose: the actor not found yet, or lost and not recovered this frame
-FIT_OK = 1           # fitted from the previous frame's pose
-FIT_REINIT = 2       # lost or unknown, re-initialised from labelled markers this frame
-FIT_START = 3        # found by the start search this frame
-FIT_TIMEOUT = 4      # the frame's deadline passed before its fit: published without a pose
 
 
 # Named, typed gates (duplicates pairs these configs by shape: fields with defaults, each its own setting)
@@ -86,48 +89,7 @@ class AidedConfig:
     reinit: ReinitConfig = ReinitConfig()
     start: StartConfig = StartConfig()
     limbs: LimbConfig = LimbConfig()
-
-
-@dataclass(frozen=True)
-class AidedFrame:
-    """Model-order result of one frame: X (M, 3) mm (NaN = missing), source (M,) SRC_*, flags (M,)
-    uint8, track_id (M,) the tracker id bound to each marker (-1 none), pose (P,) (NaN = no pose),
-    joints (J, 3) mm (NaN = no pose), fit_rms_mm of the skeleton fit, status FIT_*."""
-
-    X: np.ndarray
-    source: np.ndarray
-    flags: np.ndarray
-    track_id: np.ndarray
-    pose: np.ndarray
-    joints: np.ndarray
-    fit_rms_mm: float
-    mono_camera: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))  # (M,) camera or -1
-    status: int = FIT_OK
-
-    @property
-    def measured(self) -> np.ndarray:
-        return (self.source == SRC_TRACKED) | (self.source == SRC_MONOCULAR)
-
-    @property
-    def fitted(self) -> bool:
-        return self.status in (FIT_OK, FIT_REINIT, FIT_START)
-
-
-# Counters, one field each (the same shape as the counters of rigid_track.RigidCounts: duplicates pairs them)
-@dataclass
-class FitCounts:
-    """Per-run counters: frames fitted, lost (a fit beyond its bounds), re-initialisations from
-    labels, starts found by the search, frames past their deadline, frames without a pose, subtree
-    searches of the per-limb check and the limbs they moved to a better pose."""
-
-    fitted: int = 0
-    lost: int = 0
-    reinitialised: int = 0
-    started: int = 0
-    timeouts: int = 0
-    no_pose: int = 0
-    limb_searches: int = 0
-    limb_relocations: int = 0
+    mirror: MirrorConfig = MirrorConfig()
 
 
 @dataclass
@@ -163,6 +125,7 @@ class ModelAidedTracker:
         self._w = np.clip(model.marker_weight, 0.2, 1.0)
         self._solver = FrameSolver(self.kin, self._mj, self._off, self._w)
         self.limbs = LimbCheck(self.kin, self._mj, self._off, self._dist, self._w, config.limbs)
+        self.mirror = MirrorCheck(self.kin, self._mj, self._off, config.mirror)
         self.start = StartSearch(self.kin, self._mj, self._off, self._w, config.start, self.limbs)
         need = max(config.min_fit_markers, int(np.ceil(config.lost_support * model.n_markers)))
         self._need = min(need, model.n_markers)
@@ -226,6 +189,9 @@ class ModelAidedTracker:
         if time.perf_counter() <= t_end:
             # a limb in a wrong basin (the loss gate above cannot see one): search its subtree again
             fit, relocated = self._check_limbs(ids, X, fit, t_end)
+            fit, n_swaps = self.mirror.check(X, fit, self._solver)   # mirror labels on a segment
+            self.counts.label_swaps += n_swaps
+            relocated |= n_swaps > 0
             assign, hit, obs, q, rms, R, Jf, Xf = fit
         flags = np.zeros(M, np.uint8)
         source = np.where(hit, SRC_TRACKED, SRC_MISSING).astype(np.int8)

@@ -251,6 +251,7 @@ class ModelStage:
                 "frames_fitted": int(np.sum(self.fitted)), "frames_without_fit": c.no_pose,
                 "lost": c.lost, "reinitialisations": c.reinitialised, "starts": c.started,
                 "timeouts": c.timeouts, "limb_searches": c.limb_searches, "limb_relocations": c.limb_relocations,
+                "label_swaps": c.label_swaps,
                 "fit_residual_mm": ({k: round(float(np.percentile(rms, p)), 3) for k, p in
                                      (("p50", 50), ("p90", 90), ("p99", 99), ("max", 100))} if rms.size else None)})
         if self.rigid is not None:
