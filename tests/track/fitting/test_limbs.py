@@ -7,9 +7,8 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from cagecap.track.fitting.aided import ModelAidedTracker
 from cagecap.track.fitting.kinematics import Kinematics
-from test_reinit import _markers, _pose, _random_model
+from test_reinit import _following, _markers, _pose, _random_model
 
 
 @pytest.mark.parametrize("seed", [51, 52, 53])
@@ -25,10 +24,7 @@ def test_a_limb_in_a_wrong_basin_is_searched_again_and_put_right(seed):
     q = _pose(rng, m.skeleton)
     step = rng.normal(scale=0.005, size=q.size)
     step[:3] = 3.0
-    aided = ModelAidedTracker(m)
-    ids = np.arange(m.n_markers) + 100
-    aided.state.q = q.copy()
-    aided.state.bound = {int(t): k for k, t in enumerate(ids)}
+    aided, ids = _following(m, q)
     err, wrong = [], []
     for f in range(30):
         qt = np.clip(q + f * step, m.skeleton.lower, m.skeleton.upper)

@@ -7,13 +7,12 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from cagecap.track.fitting.aided import ModelAidedTracker
 from cagecap.track.fitting.kinematics import Kinematics
 from cagecap.track.fitting.mirror import MirrorCheck, permutations
 from cagecap.track.fitting.model import ActorModel
 from cagecap.track.fitting.reinit import tait_bryan
 from cagecap.track.skeleton import Joint, Skeleton
-from test_reinit import _markers, _pose, _random_model
+from test_reinit import _following, _markers, _pose, _random_model
 
 
 def _with_mirror_segment(m: ActorModel, rng: np.random.Generator) -> tuple[ActorModel, int, int, int]:
@@ -66,10 +65,7 @@ def test_mirror_labels_swapped_on_a_segment_are_put_right(seed):
     q = _pose(rng, m.skeleton)
     step = rng.normal(scale=0.004, size=q.size)
     step[:3] = 3.0
-    aided = ModelAidedTracker(m)
-    ids = np.arange(m.n_markers) + 100
-    aided.state.q = q.copy()
-    aided.state.bound = {int(t): k for k, t in enumerate(ids)}
+    aided, ids = _following(m, q)
     err, wrong, swaps_before = [], [], 0
     for f in range(24):
         qt = np.clip(q + f * step, m.skeleton.lower, m.skeleton.upper)
@@ -99,10 +95,7 @@ def test_no_check_fires_on_sound_frames_of_random_trees():
         m = _random_model(rng, 9)
         kin = Kinematics(m.skeleton)
         q = _pose(rng, m.skeleton)
-        aided = ModelAidedTracker(m)
-        ids = np.arange(m.n_markers) + 100
-        aided.state.q = q.copy()
-        aided.state.bound = {int(t): k for k, t in enumerate(ids)}
+        aided, ids = _following(m, q)
         for f in range(30):
             X, _ = _markers(kin, m, np.clip(q + f * 0.01, m.skeleton.lower, m.skeleton.upper))
             X = X + rng.normal(scale=0.5, size=X.shape)

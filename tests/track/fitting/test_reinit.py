@@ -49,6 +49,15 @@ def _markers(kin: Kinematics, m: ActorModel, q: np.ndarray) -> tuple[np.ndarray,
     return (R[0, m.marker_joint] @ m.marker_offset[:, :, None])[..., 0] + t[0, m.marker_joint], t[0]
 
 
+def _following(m: ActorModel, q: np.ndarray) -> tuple[ModelAidedTracker, np.ndarray]:
+    """A tracker already following pose q, every marker's tracker id (100 + index) bound to it."""
+    aided = ModelAidedTracker(m)
+    ids = np.arange(m.n_markers) + 100
+    aided.state.q = q.copy()
+    aided.state.bound = {int(t): k for k, t in enumerate(ids)}
+    return aided, ids
+
+
 def test_tait_bryan_inverts_every_axis_order():
     rng = np.random.default_rng(2)
     for axes in ([0, 1, 2], [2, 1, 0], [1, 0, 2], [2, 0, 1], [0, 2, 1], [1, 2, 0]):
