@@ -20,18 +20,19 @@ from collections.abc import Callable
 from typing import Any
 
 import numpy as np
-from cagecap.core.wire import MARKER_BRIDGED, MARKER_PREDICTED, MARKER_PROVISIONAL
+from cagecap.core.wire import MARKER_BRIDGED, MARKER_PREDICTED, MARKER_PROVISIONAL, MARKER_TWO_CAMERA
 from cagecap.track.config import TrackerConfig
 
 _AMBIGUITY_RATIO = 2.0   # a lost track takes a point only when it is this much closer than any other
 _RIGID_MAX_MM = 500.0  # markers farther apart than this are not judged as one segment
+_LEVER_MM = 100.0      # a pair's distance error is judged per this much of its length (see _lever)
 _VOTE_TOL_MM = 6.25    # new tracks' displacements agree within this ...
 _VOTE_TOL_SHARE = 0.0  # ... plus this share of their length
 _CLUSTER_MM = 100.0    # lost markers this close to one back from a gap could be the one that came back
 CLEAR_MARGIN_MM = 1.0  # a re-link is clear when the next candidate's group error is > 2x + this
 _RELINK_MAX_MM = 1500.0  # a marker re-found by its rigid group is at most this far from where it was lost
 _MIN_PARTNERS = 1      # group members measured in the frame needed to veto a link
-_FIND_PARTNERS = 2     # ... and to find a lost marker among new points
+FIND_PARTNERS = 2     # ... and to find a lost marker among new points
 
 
 class DecisionLag:
@@ -43,6 +44,7 @@ class DecisionLag:
         self.pending: deque = deque()
         self.final: list = []
         self.bridged: Counter[int] = Counter()  # id -> frames bridged
+        self.retracted = 0  # guessed points made predictions (retract)
 
     def push(self, frame: object) -> None:
         self.pending.append(frame)
@@ -83,6 +85,21 @@ class DecisionLag:
             n += 1
         self.bridged[int(track_id)] += n
         return n
+
+    def retract(self, track_ids: np.ndarray) -> int:
+        """The tracks' points in the last pending frame were guesses (a point off the prediction that no
+        rigid group could judge, after which the track found nothing): they become predictions (not
+        measured, residual -1) -> the number of markers changed."""
+        if not self.pending or track_ids.size == 0:
+            return 0
+        fr = self.pending[-1]
+        k = np.flatnonzero(np.isin(fr.ids, track_ids))
+        fr.flags[k] = (fr.flags[k] | MARKER_PREDICTED) & (0xFF & ~MARKER_TWO_CAMERA)
+        fr.residual[k] = -1.0
+        fr.residual_mm[k] = -1.0
+        fr.cameras[:, k] = False
+        self.retracted += int(k.size)
+        return int(k.size)
 
 
 class RigidGroups:
@@ -164,7 +181,7 @@ class RigidGroups:
         mean = self.s1[rows[r], j] / nn
         rigid = (self.s2[rows[r], j] / nn - mean * mean <= std_mm * std_mm) & (mean <= _RIGID_MAX_MM)
         r, j, mean = r[rigid], j[rigid], mean[rigid]
-        e = np.linalg.norm(P[r] - X[j], axis=1) - mean
+        e = (np.linalg.norm(P[r] - X[j], axis=1) - mean) / _lever(mean)
         cnt = np.bincount(r, minlength=rows.size)
         has = cnt > 0
         out[has] = np.sqrt(np.bincount(r, e * e, rows.size)[has] / cnt[has])
@@ -183,7 +200,8 @@ class RigidGroups:
             return out
         cols = np.flatnonzero(part[has].any(axis=0))
         d = np.linalg.norm(P[:, None, :] - X[cols][None, :, :], axis=2)  # (Q, J)
-        e = d[None, :, :] - mean[has][:, cols][:, None, :]                # (L', Q, J)
+        m = mean[has][:, cols][:, None, :]
+        e = (d[None, :, :] - m) / _lever(m)                                 # (L', Q, J)
         w = part[has][:, cols][:, None, :]
         out[has] = np.sqrt(np.where(w, e * e, 0.0).sum(axis=2) / w.sum(axis=2))
         return out
@@ -214,13 +232,16 @@ class RigidGroups:
         return out
 
     def gap_link_ok(self, cfg: TrackerConfig, rows: np.ndarray, lost: np.ndarray, P: np.ndarray, X: np.ndarray,
-                    linked: np.ndarray, orphan: np.ndarray, missing: np.ndarray) -> np.ndarray:
+                    linked: np.ndarray, orphan: np.ndarray, missing: np.ndarray, pred: np.ndarray) -> np.ndarray:
         """(L,) tracks back from a gap, (L, 3) their points mm, (A,) the lost tracks (``rows`` among them)
         -> (L,) bool the link stands: no other lost track's rigid group fits the point about as well (or
         better), and, where fewer than two members of the track's own group can judge, no marker of its
-        cluster (a neighbour within ``_CLUSTER_MM``) lost longer than it (``missing`` (T,) frames), whose
-        prediction has drifted, or one that ended (``orphan`` (L,)), could be the one that came back
-        (markers lost together, e.g. in a blackout, are told apart by their predictions)."""
+        cluster (a neighbour within ``_CLUSTER_MM``) lost longer than it (``missing`` (T,) frames) could be
+        the one that came back, nor one that ended (``orphan`` (L,)).  Such a neighbour is told apart by
+        the predictions ``pred`` (T, 3) mm while it has one (lost for at most ``max_gap_frames``): it
+        could not be the one when the point is ``_AMBIGUITY_RATIO`` times farther from its prediction
+        than from the track's own (markers lost together, e.g. in a blackout, or a one-frame glitch
+        while a cluster neighbour is away)."""
         if rows.size == 0:
             return np.zeros(0, bool)
         R = self.residual(lost, P, X, linked, cfg.rigid_min_frames, cfg.rigid_std_mm)  # (A, L)
@@ -232,7 +253,7 @@ class RigidGroups:
         ok = np.where(judged, (r_self <= cfg.rigid_tolerance_mm) & (r_other > 2.0 * r_self + CLEAR_MARGIN_MM),
                       r_other > cfg.rigid_tolerance_mm)
         part, _ = self.partners(rows, linked, cfg.rigid_min_frames, cfg.rigid_std_mm)
-        weak = part.sum(axis=1) < _FIND_PARTNERS
+        weak = part.sum(axis=1) < FIND_PARTNERS
         ok &= ~(weak & orphan)
         blind = np.flatnonzero(ok & weak)
         if blind.size:
@@ -241,7 +262,11 @@ class RigidGroups:
                 mean = self.s1[rows[blind]][:, lost] / n
             close = (n >= 3) & (mean <= _CLUSTER_MM) & ~me[:, blind].T
             close &= missing[lost][None, :] > missing[rows[blind]][:, None]
-            ok[blind] = ~close.any(axis=1)
+            d_own = np.linalg.norm(P[blind] - pred[rows[blind]], axis=1)
+            d_other = np.linalg.norm(P[blind][:, None, :] - pred[lost][None, :, :], axis=2)
+            apart = (missing[lost] <= cfg.max_gap_frames)[None, :] & (d_other > _AMBIGUITY_RATIO * d_own[:, None]
+                                                                      + CLEAR_MARGIN_MM)
+            ok[blind] = ~(close & ~apart).any(axis=1)
         return ok
 
     def relink(self, cfg: TrackerConfig, lost: np.ndarray, P: np.ndarray, X: np.ndarray, linked: np.ndarray,
@@ -274,6 +299,16 @@ class RigidGroups:
         ok = fits[np.arange(L), i] & (j[i] == np.arange(L)) & clear_row & clear_col[i]
         out[ok] = i[ok]
         return out, int(np.count_nonzero(fits.any(axis=1) & ~ok))
+
+
+def _lever(mean: np.ndarray) -> np.ndarray:
+    """Pair distances mm -> the share of a distance error each pair is judged by: 1 up to ``_LEVER_MM``,
+    then in proportion.  A joint's small rotation between two segments changes their markers'
+    distance in proportion to the lever arm: markers far apart look rigid over the first second of a
+    take (or of an exercise) and then drift by a few mm, which must not outvote the near partners that
+    tell a marker from its cluster neighbour."""
+    with np.errstate(invalid="ignore"):
+        return np.maximum(1.0, mean / _LEVER_MM)
 
 
 def vote_displacements(P0: np.ndarray, P: np.ndarray, movers: np.ndarray, moves: np.ndarray, cfg: TrackerConfig

@@ -117,14 +117,15 @@ def link_gates(X, obs, res, pred, limit, missing, own, err, lo, hi, has_volume, 
 
 @_jit
 def advance(hist, hist2, vel, vel_ok, last_X, missing, age, confirmed, need, err, linked, X, obs, up, offs,
-            n_blobs, pred, own, max_gap, clean_mm, clean, keep):  # pragma: no cover
+            n_blobs, pred, own, max_gap, clean_mm, check_mm, check_share, clean, off, keep):  # pragma: no cover
     """The state one frame on, in place: (T, 3, 3) and (T, C, 3, 2) windows rolled (linked tracks at
     their point ``X`` (T, 3) mm and blobs ``obs`` (C, T) of the undistorted px rows ``up`` (n + 1, 2),
     the others at their coasting prediction; a window restarts after a gap), velocities, last measured
     positions, gap counters, measured frames, confirmation, and the running prediction error of the
     clean points.  Fills (T,) ``clean``: linked on its own prediction ``pred`` (T, 3) within
-    ``clean_mm`` with >= 3 views (what the rigid groups learn from) and (T,) ``keep``: published or
-    waiting still (the tracks past the predicted gap go, unless the caller keeps them for a re-link)."""
+    ``clean_mm`` with >= 3 views (what the rigid groups learn from), (T,) ``off``: linked farther from
+    its prediction than max(``check_mm``, ``check_share`` x its usual error) and (T,) ``keep``: published
+    or waiting still (the tracks past the predicted gap go, unless the caller keeps them for a re-link)."""
     C, T = obs.shape
     for t in range(T):
         m = missing[t]
@@ -138,6 +139,7 @@ def advance(hist, hist2, vel, vel_ok, last_X, missing, age, confirmed, need, err
         jump = math.sqrt(dx * dx + dy * dy + dz * dz)
         cl = lk and own[t] and s >= 3 and jump <= clean_mm
         clean[t] = cl
+        off[t] = lk and not (jump <= max(check_mm, check_share * err[t]))
         if cl:
             err[t] = 0.9 * err[t] + 0.1 * jump
         for d in range(3):

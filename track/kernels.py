@@ -250,6 +250,7 @@ def _warm_up_state(js: Any) -> None:
     js.link_gates(v3, obs, x, v3, x, i, b, x, np.zeros(3), np.ones(3), True, 6.0, 1.0, True, 4.0, 2.0,
                   np.empty(T, np.bool_), np.empty(T, np.int64), np.empty(T, np.bool_))
     js.advance(hist, hist2, v3.copy(), b.copy(), v3.copy(), i.copy(), i.copy(), b.copy(), i, x.copy(), b, v3, obs,
-               up, offs, n, v3, b, 10, 8.0, np.empty(T, np.bool_), np.empty(T, np.bool_))
+               up, offs, n, v3, b, 10, 8.0, 4.0, 2.0, np.empty(T, np.bool_), np.empty(T, np.bool_),
+               np.empty(T, np.bool_))
     js.frame_out(b, hist, x, obs, b, np.zeros((C, 4)), np.ones(C), T, 2, 1, 4, np.empty((T, 3)), np.empty(T),
                  np.empty(T), np.empty((C, T), np.bool_), np.empty(T, np.uint8), np.empty(T, np.int64))

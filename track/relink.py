@@ -19,12 +19,15 @@ import numpy as np
 from cagecap.track import ptv
 from cagecap.track.correspondence import nearest
 from cagecap.track.frame_blobs import Points
-from cagecap.track.identity import CLEAR_MARGIN_MM, unambiguous, vote_displacements
+from cagecap.track.identity import CLEAR_MARGIN_MM, FIND_PARTNERS, unambiguous, vote_displacements
 
 if TYPE_CHECKING:
     from cagecap.track.tracking import Tracker
 
 _GLITCH_MIN_MM = 5.0     # a skipped point this far off the interpolation of its neighbours was a glitch
+_GAP_MOTION_MM = 8.0     # a track back from a short gap: at most this far off its prediction per frame ...
+_ERR_SHARE = 2.0         # ... or this many times its usual prediction error, if larger
+_MOTION_FRAMES = 2       # ... for gaps up to this long, also when its rigid group finds it
 
 
 def link_3d(trk: Tracker, unl: np.ndarray, pred: np.ndarray, own: np.ndarray, new: Points, taken: np.ndarray,
@@ -70,7 +73,7 @@ def link_3d(trk: Tracker, unl: np.ndarray, pred: np.ndarray, own: np.ndarray, ne
         if hit.size:  # a neighbour's point keeps other distances to the group than the marker
             a[hit[~rigid_ok(trk, todo[hit], new.X[free[a[hit]]], X, linked)]] = -1
             hit = hit[(a[hit] >= 0) & (trk.missing[todo[hit]] > 0)]
-            a[hit[~gap_link_ok(trk, todo[hit], new.X[free[a[hit]]], X, linked)]] = -1
+            a[hit[~gap_link_ok(trk, todo[hit], new.X[free[a[hit]]], X, linked, pred)]] = -1
         got = a >= 0
         tr, pt = todo[got], free[a[got]]
         X[tr], obs[:, tr], res[tr] = new.X[pt], new.obs[:, pt], new.residual[pt]
@@ -90,10 +93,13 @@ def vote(trk: Tracker, rows: np.ndarray, pred: np.ndarray, P: np.ndarray, X: np.
     trk.confirmed[rows[drop]] = False
     return choice >= 0
 
-def gap_link_ok(trk: Tracker, rows: np.ndarray, P: np.ndarray, X: np.ndarray, linked: np.ndarray) -> np.ndarray:
-    """(L,) tracks back from a gap, (L, 3) their points mm -> (L,) bool the link stands
-    (:meth:`~cagecap.track.identity.RigidGroups.gap_link_ok`)."""
-    lost = np.union1d(np.flatnonzero(~linked & trk.confirmed & (trk.missing >= 1)), rows)
+def gap_link_ok(trk: Tracker, rows: np.ndarray, P: np.ndarray, X: np.ndarray, linked: np.ndarray, pred: np.ndarray
+                ) -> np.ndarray:
+    """(L,) tracks back from a gap, (L, 3) their points mm, (T, 3) this frame's predictions -> (L,) bool
+    the link stands (:meth:`~cagecap.track.identity.RigidGroups.gap_link_ok`)."""
+    # (the tracks kept past the re-link window compete only among the new points: relink_by_group)
+    lost = np.union1d(np.flatnonzero(~linked & trk.confirmed & (trk.missing >= 1)
+                                     & (trk.missing <= trk.relink_frames)), rows)
     # a cluster neighbour that ended may be back as a new id: once as many new ids are in the track's
     # group as neighbours ended, none is missing any more
     orphan = trk.orphan[rows] > 0
@@ -101,7 +107,20 @@ def gap_link_ok(trk: Tracker, rows: np.ndarray, P: np.ndarray, X: np.ndarray, li
         cfg = trk.cfg
         part, _ = trk.groups.partners(rows[orphan], trk.born > 0, cfg.rigid_min_frames, cfg.rigid_std_mm)
         orphan[orphan] = part.sum(axis=1) < trk.orphan[rows[orphan]]
-    return trk.groups.gap_link_ok(trk.cfg, rows, lost, P, X, linked, orphan, trk.missing)
+    ok: np.ndarray = trk.groups.gap_link_ok(trk.cfg, rows, lost, P, X, linked, orphan, trk.missing, pred)
+    return ok & moves_ok(trk, rows, P, pred)
+
+
+def moves_ok(trk: Tracker, rows: np.ndarray, P: np.ndarray, pred: np.ndarray) -> np.ndarray:
+    """(L,) tracks lost for a few frames, (L, 3) candidate points, (T, 3) predictions mm -> (L,) bool the
+    point is where the track's motion can have taken it: within max(``_GAP_MOTION_MM``, twice its usual
+    prediction error) per frame since its last measurement.  Distances alone place a point only on a
+    sphere or circle around one or two partners, where a cluster neighbour coming back may sit by
+    chance; the prediction of a short gap still tells them apart.  (Tracks lost longer than
+    ``max_gap_frames`` have no prediction: True.)"""
+    m = trk.missing[rows]
+    gate = np.maximum(_GAP_MOTION_MM, _ERR_SHARE * trk.err[rows]) * (m + 1)
+    return (m > trk.cfg.max_gap_frames) | (np.linalg.norm(P - pred[rows], axis=1) <= gate)
 
 def rigid_ok(trk: Tracker, rows: np.ndarray, P: np.ndarray, X: np.ndarray, linked: np.ndarray) -> np.ndarray:
     """(L,) track rows, (L, 3) their candidate points mm -> (L,) bool: the rigid group (measured
@@ -116,8 +135,12 @@ def rigid_ok(trk: Tracker, rows: np.ndarray, P: np.ndarray, X: np.ndarray, linke
     off = r > cfg.rigid_tolerance_mm
     # a group that deforms among itself (a joint between its members that starts to move) cannot judge
     ok = ~off | ~g.holds(cfg, rows, X, linked, off)
-    # (a point the group fits within the margin cannot be fitted clearly better by another)
-    judged = np.flatnonzero(ok & (r > CLEAR_MARGIN_MM))
+    # a point the group fits within the margin cannot be fitted clearly better by another; but one
+    # partner alone fixes only a sphere around it, on which a cluster neighbour may sit as well: then
+    # the point must fit clearly better than every unlinked member of the group (a new id, not a guess)
+    part, _ = g.partners(rows, linked, cfg.rigid_min_frames, cfg.rigid_std_mm)
+    weak = part.sum(axis=1) < FIND_PARTNERS
+    judged = np.flatnonzero(ok & ((r > CLEAR_MARGIN_MM) | (weak & (r >= 0))))
     if judged.size:
         mates, _ = g.partners(rows[judged], ~linked, cfg.rigid_min_frames, cfg.rigid_std_mm)
         cand = np.flatnonzero(mates.any(axis=0))
@@ -125,7 +148,9 @@ def rigid_ok(trk: Tracker, rows: np.ndarray, P: np.ndarray, X: np.ndarray, linke
             ref = linked.copy()
             ref[rows] = False  # (the points judged are no reference for each other)
             R = g.residual(cand, P[judged], X, ref, cfg.rigid_min_frames, cfg.rigid_std_mm)  # (A, J)
-            better = mates[:, cand].T & (R <= cfg.rigid_tolerance_mm) & (R + CLEAR_MARGIN_MM < r[judged][None, :])
+            rj = r[judged][None, :]
+            rival = np.where(weak[judged][None, :], R <= 2.0 * rj + CLEAR_MARGIN_MM, R + CLEAR_MARGIN_MM < rj)
+            better = mates[:, cand].T & (R <= cfg.rigid_tolerance_mm) & rival
             ok[judged[better.any(axis=0)]] = False
     return ok
 
@@ -177,6 +202,11 @@ def relink_by_group(trk: Tracker, new: Points, taken: np.ndarray, X: np.ndarray,
         return
     choice, refused = trk.groups.relink(cfg, lost, new.X[free], X, linked, trk.last_X[lost], trk.missing[lost])
     ok = (choice >= 0) & (trk.missing[lost] <= trk.relink_frames)
+    # the distances may fit a neighbour's point by chance; after a gap of a frame or two the prediction
+    # still tells them apart (later it has drifted too far)
+    short = np.flatnonzero(ok & (trk.missing[lost] <= _MOTION_FRAMES))
+    if short.size:
+        ok[short] = moves_ok(trk, lost[short], new.X[free[choice[short]]], pred)
     trk.refused += refused
     tr, pt = lost[ok], free[choice[ok]]
     X[tr], obs[:, tr], res[tr] = new.X[pt], new.obs[:, pt], new.residual[pt]

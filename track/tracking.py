@@ -29,7 +29,7 @@ from dataclasses import dataclass
 import numpy as np
 from cagecap.core.cameras import CameraSet
 from cagecap.core.wire import MARKER_NEW, MARKER_PREDICTED, MARKER_PROVISIONAL, MARKER_TWO_CAMERA
-from cagecap.track import kernels, ptv, relink
+from cagecap.track import compiled_state, kernels, ptv, relink
 from cagecap.track.config import TrackerConfig
 from cagecap.track.correspondence import nearest, reconstruct
 from cagecap.track.fast_path import (
@@ -49,6 +49,7 @@ _FAST_RELINK_FRAMES = 2  # tracks missing longer than this are re-found in 3D on
 _CHECK_JUMP_MM = 4.0    # a fast-path link this far off its prediction is checked against the rigid group ...
 _CHECK_JUMP_SHARE = 2.0  # ... and this many times off the track's usual prediction error
 _GROUP_SAMPLE_HZ = 30.0  # rigid group statistics sampled this often
+_COMPETE_WINDOWS = 2     # a lost track competes for re-links (without taking any) this many re-link windows
 
 
 @dataclass(frozen=True)
@@ -109,6 +110,7 @@ class Tracker:
         self.vel_ok = np.zeros(0, bool)       # vel was measured (not a just-born track)
         self.missing = np.zeros(0, np.int64)  # frames since the last measurement
         self.err = np.zeros(0)                # mm the track's usual distance from its prediction (running mean)
+        self.off = np.zeros(0, bool)          # its last link was off its prediction (by more than the check)
         self.age = np.zeros(0, np.int64)      # measured frames
         self.confirmed = np.zeros(0, bool)
         self.frames = 0
@@ -140,12 +142,8 @@ class Tracker:
         """(key, (T, 3) predicted mm, (T,) own motion known, (C, T, 2) predicted undistorted px of the
         2D fast path (NaN: not looked for), (T,) its px radii, (T,) 3D link gates mm)."""
         cfg = self.cfg
-        T = self.n_tracks
         if kernels.ready():  # the same, in one compiled call (track.jit_state.predict)
-            pred, own, limit, fast = np.empty((T, 3)), np.empty(T, bool), np.empty(T), np.empty((T, 3))
-            kernels.state().predict(self.hist, self.missing, self.vel, self.vel_ok, float(cfg.correlation_radius_mm),
-                                    float(cfg.search_3d_mm), float(cfg.search_scale), _FAST_RELINK_FRAMES,
-                                    cfg.min_cameras < 3, pred, own, limit, fast)
+            pred, own, limit, fast = compiled_state.predict(self, _FAST_RELINK_FRAMES)
         else:
             pred, own = self._predict()
             grow = 1.0 + 0.25 * self.missing  # prediction error grows with the gap
@@ -182,7 +180,8 @@ class Tracker:
                 obs = drop_doubtful(fb, obs, doubtful)
         X, obs, res, normal = refine_with_normal(cams, cfg, fb, obs)
         if kernels.ready():  # the same gates, in one compiled call (track.jit_state.link_gates)
-            linked, support, back = self._gates_compiled(X, obs, res, pred, limit, own)
+            linked, support, back = compiled_state.gates(self, X, obs, res, pred, limit, own, _CHECK_JUMP_MM,
+                                                         _CHECK_JUMP_SHARE)
         else:
             support = (obs >= 0).sum(axis=0)
             jump = np.linalg.norm(X - pred, axis=1)
@@ -205,7 +204,7 @@ class Tracker:
             if off.size:
                 linked[off] = relink.rigid_ok(self, off, X[off], X, ref)
             if back.size:
-                linked[back] = relink.gap_link_ok(self, back, X[back], X, ref)
+                linked[back] = relink.gap_link_ok(self, back, X[back], X, ref, pred)
         obs[:, ~linked] = -1
         # two-view points of tracks in motion: fused with the prediction (depth is their weak axis)
         two = linked & (support == 2) & own
@@ -292,18 +291,6 @@ class Tracker:
         keep = d > 0.5 * self.cfg.search_3d_mm
         return Points(new.X[keep], new.obs[:, keep], new.residual[keep])
 
-    def _gates_compiled(self, X: np.ndarray, obs: np.ndarray, res: np.ndarray, pred: np.ndarray, limit: np.ndarray,
-                        own: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Step 1's gates (track.jit_state.link_gates) -> (T,) linked, (T,) views, the rows to check."""
-        cfg, T = self.cfg, self.n_tracks
-        vol = self.cams.volume
-        lo, hi = (np.zeros(3), np.zeros(3)) if vol is None else (np.asarray(vol[0], float), np.asarray(vol[1], float))
-        linked, support, check = np.empty(T, bool), np.empty(T, np.int64), np.empty(T, bool)
-        kernels.state().link_gates(X, np.ascontiguousarray(obs), res, pred, limit, self.missing, own, self.err, lo, hi,
-                                   vol is not None, float(cfg.two_camera_jump_mm), float(cfg.two_camera_residual_px),
-                                   bool(cfg.two_camera), _CHECK_JUMP_MM, _CHECK_JUMP_SHARE, linked, support, check)
-        return linked, support, np.flatnonzero(check)
-
     def _update(self, X: np.ndarray, obs: np.ndarray, res: np.ndarray, linked: np.ndarray, fb: FrameBlobs,
                 pred: np.ndarray, own: np.ndarray) -> None:
         """The state one frame on; the rigid groups learn from points of >= 3 views on the track's own
@@ -318,14 +305,20 @@ class Tracker:
         for r in back.tolist():  # counted; a gap within the lag is bridged
             self.relinks[int(self.ids[r])] += 1
             self.lag.bridge_gap(int(self.ids[r]), int(self.missing[r]), self.last_X[r], X[r])
+        if self.lag.lag:  # a point off the prediction after which the track found nothing was a guess
+            guess = np.flatnonzero(self.off & ~linked & (self.missing == 0))
+            if guess.size:
+                self.lag.retract(self.ids[guess])
         if kernels.ready():  # the same, in one compiled call (track.jit_state.advance)
             keep = self._advance_compiled(X, obs, linked, fb, pred, own, back)
         else:
             keep = self._advance(X, obs, linked, fb, pred, own, back, refound)
         self._res, self._obs, self._linked = res, obs, linked
         if np.count_nonzero(keep) < keep.size:
-            wait = np.flatnonzero(~keep & self.confirmed & (self.missing <= self.relink_frames))
-            if wait.size:  # kept for the re-link window when a rigid group can find them again
+            # kept for the re-link window when a rigid group can find them again, and as long again as
+            # competitors only: a marker back after a longer gap must not take a neighbour's id
+            wait = np.flatnonzero(~keep & self.confirmed & (self.missing <= _COMPETE_WINDOWS * self.relink_frames))
+            if wait.size:
                 keep[wait] = (self.groups.n[wait] >= cfg.rigid_min_frames).any(axis=1)
             if np.count_nonzero(keep) < keep.size:
                 self._select(keep)
@@ -333,12 +326,9 @@ class Tracker:
     def _advance_compiled(self, X: np.ndarray, obs: np.ndarray, linked: np.ndarray, fb: FrameBlobs, pred: np.ndarray,
                           own: np.ndarray, back: np.ndarray) -> np.ndarray:
         """:meth:`_advance` by track.jit_state.advance -> (T,) keep."""
-        cfg, T = self.cfg, self.n_tracks
         fresh = linked & (self.missing == 0) if back.size else None
-        clean, keep = np.empty(T, bool), np.empty(T, bool)
-        kernels.state().advance(self.hist, self.hist2, self.vel, self.vel_ok, self.last_X, self.missing, self.age,
-                                self.confirmed, self.need, self.err, linked, X, np.ascontiguousarray(obs), fb.up_flat,
-                                fb.offs, fb.n, pred, own, cfg.max_gap_frames, 2 * _CHECK_JUMP_MM, clean, keep)
+        clean, keep = compiled_state.advance(self, X, obs, linked, fb, pred, own, 2 * _CHECK_JUMP_MM, _CHECK_JUMP_MM,
+                                             _CHECK_JUMP_SHARE)
         if fresh is not None:
             self._group_velocity(back, fresh, self.vel)
         self._learn(X, clean)
@@ -369,6 +359,7 @@ class Tracker:
         gap = ~linked
         jump = np.linalg.norm(X - pred, axis=1)
         clean = linked & own & ((obs >= 0).sum(axis=0) >= 3) & (jump <= 2 * _CHECK_JUMP_MM)
+        self.off = linked & ~(jump <= np.maximum(_CHECK_JUMP_MM, _CHECK_JUMP_SHARE * self.err))
         self.err = np.where(clean, 0.9 * self.err + 0.1 * np.where(clean, jump, 0.0), self.err)
         # past the predicted gap a lost track waits where it was (for its rigid group to find it)
         coast = np.where((self.missing < cfg.max_gap_frames)[:, None], self.vel, 0.0)
@@ -397,6 +388,7 @@ class Tracker:
         self.last_X, self.need, self.born = self.last_X[keep], self.need[keep], self.born[keep]
         self.ids, self.hist, self.hist2 = self.ids[keep], self.hist[keep], self.hist2[keep]
         self.vel, self.missing, self.age, self.err = self.vel[keep], self.missing[keep], self.age[keep], self.err[keep]
+        self.off = self.off[keep]
         self.vel_ok = self.vel_ok[keep]
         self.confirmed = self.confirmed[keep]
         self._res, self._obs, self._linked = self._res[keep], self._obs[:, keep], self._linked[keep]
@@ -435,6 +427,7 @@ class Tracker:
             self.vel_ok = np.concatenate([self.vel_ok, np.zeros(n, bool)])
             self.missing = np.concatenate([self.missing, np.zeros(n, np.int64)])
             self.err = np.concatenate([self.err, np.zeros(n)])
+            self.off = np.concatenate([self.off, np.zeros(n, bool)])
             self.age = np.concatenate([self.age, np.ones(n, np.int64)])
             conf = need <= 1
             self.confirmed = np.concatenate([self.confirmed, conf])
@@ -443,7 +436,10 @@ class Tracker:
             self._linked = np.concatenate([self._linked, np.ones(n, bool)])
         self.frames += 1
         show = self.confirmed & (self.missing <= cfg.max_gap_frames)
-        out = self._output_compiled(show, old) if kernels.ready() else self._output(show, old)
+        if kernels.ready():  # the same, in one compiled call (track.jit_state.frame_out)
+            out = TrackFrame(*compiled_state.output(self, show, old, *self._depth_rows()))
+        else:
+            out = self._output(show, old)
         if self.lag.lag == 0:
             self.lag.push(out)
             return out
@@ -453,18 +449,6 @@ class Tracker:
                                  flags=out.flags.copy()))
         return TrackFrame(ids=out.ids, X=out.X, residual=out.residual, residual_mm=out.residual_mm,
                           cameras=out.cameras, flags=out.flags | MARKER_PROVISIONAL)
-
-    def _output_compiled(self, show: np.ndarray, old: int) -> TrackFrame:
-        """:meth:`_output` by track.jit_state.frame_out."""
-        T, C = self.n_tracks, self.cams.n
-        X, res, res_mm = np.empty((T, 3)), np.empty(T), np.empty(T)
-        cm, flags, rows = np.empty((C, T), bool), np.empty(T, np.uint8), np.empty(T, np.int64)
-        depth, f_mean = self._depth_rows()
-        K = kernels.state().frame_out(show, self.hist, self._res, np.ascontiguousarray(self._obs), self._linked, depth,
-                                      f_mean, old, MARKER_TWO_CAMERA, MARKER_PREDICTED, MARKER_NEW, X, res, res_mm,
-                                      cm, flags, rows)
-        return TrackFrame(ids=self.ids[rows[:K]], X=X[:K], residual=res[:K], residual_mm=res_mm[:K], cameras=cm[:, :K],
-                          flags=flags[:K])
 
     def _depth_rows(self) -> tuple[np.ndarray, np.ndarray]:
         """(C, 4) the projection matrices' depth rows, (C,) mean focal lengths px (made once)."""
