@@ -1,8 +1,10 @@
 """Replay start-up and speed: `cagecap replay --blobs` of a synthetic 8-camera take.
 
-Prints, per worker mode (threads, the --blobs default, and processes, as before), in the same run:
+Prints, per worker mode (the feeder, the --blobs default: one thread sending one BlobSet per frame;
+worker threads; worker processes), in the same run:
 - the command's wall time from launch to exit (interpreter start and imports included);
-- ``startup_s``: from the replay call to the first blob packet at the tracker;
+- ``startup_s``: from the replay call to the first blob packet at the tracker, and ``first_frame_s`` to
+  the first frame tracked (a take of >= 500 frames waits for the tracker's compiled kernels);
 - the streaming real-time factor (recorded seconds per second of streaming);
 and the DLT floor (bench.floors) before and after, since the machine's speed drifts.
 
@@ -10,7 +12,8 @@ and the DLT floor (bench.floors) before and after, since the machine's speed dri
 
 ``--against DIR``: DIR holds a ``cagecap`` package of another revision (e.g. ``git archive REV`` unpacked
 and its top-level folders linked as DIR/cagecap/core, ...); the --blobs replay with worker threads then
-runs with this code and with that one, interleaved, instead of threads against processes.
+runs with this code (the feeder) and with that one (worker threads), interleaved, instead of the modes
+against each other, and their markers.csv are compared byte for byte.
 """
 
 from __future__ import annotations
@@ -64,42 +67,49 @@ def main() -> None:
         session = _take(Path(tmp), a.frames)
         if a.against:
             return _against(a, session, Path(tmp), floor0)
-        rows: dict[str, list[dict]] = {"threads": [], "processes": []}
-        for r in range(a.repeats):  # interleaved: both modes see the same machine
+        rows: dict[str, list[dict]] = {"feeder": [], "threads": [], "processes": []}
+        for r in range(a.repeats):  # interleaved: every mode sees the same machine
             for mode in rows:
                 rows[mode].append(_run(session, Path(tmp) / f"out-{mode}-{r}", mode))
+        same = len({(Path(tmp) / f"out-{m}-0" / "markers.csv").read_bytes() for m in rows}) == 1
     floor1 = dlt_floor_ms()
     print(f"replay --blobs, {a.frames} frames at 100 Hz, 8 cameras; DLT floor {floor0:.3f} -> {floor1:.3f} ms "
-          f"(0.11 ms = a quiet machine)")
-    print(f"{'workers':<10} {'command s':>10} {'startup s':>10} {'streaming s':>12} {'x real time':>12}")
-    best = {}
-    for mode, reps in rows.items():
+          f"(0.11 ms = a quiet machine); load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores")
+    _table(rows)
+    best = {mode: min(rep["startup_s"] for rep in reps) for mode, reps in rows.items()}
+    print("best start-up: " + ", ".join(f"{m} {v:.2f} s" for m, v in best.items()) + "; bar: start-up <= 1 s; "
+          f"markers.csv byte-identical across the modes: {same}")
+
+
+def _table(rows: dict[str, list[dict]]) -> None:
+    print(f"{'code':<15} {'command s':>10} {'startup s':>10} {'1st frame s':>12} {'streaming s':>12} "
+          f"{'x real time':>12}")
+    for name, reps in rows.items():
         for rep in reps:
-            print(f"{mode:<10} {rep['command_s']:>10.2f} {rep['startup_s']:>10.2f} {rep['streaming_s']:>12.2f} "
+            ff = rep.get("first_frame_s")
+            print(f"{name:<15} {rep['command_s']:>10.2f} {rep['startup_s']:>10.2f} "
+                  f"{'-' if ff is None else f'{ff:.2f}':>12} {rep['streaming_s']:>12.2f} "
                   f"{rep['realtime_factor']:>12.2f}")
-        best[mode] = min(rep["startup_s"] for rep in reps)
-    print(f"best start-up: threads {best['threads']:.2f} s, processes {best['processes']:.2f} s "
-          f"(ratio {best['processes'] / max(best['threads'], 1e-9):.1f}x); bar: start-up <= 1 s")
 
 
 def _against(a: argparse.Namespace, session: Path, tmp: Path, floor0: float) -> None:
-    """This code and another revision's, --blobs with worker threads, interleaved repeats."""
+    """This code (the --blobs default) and another revision's (worker threads), interleaved repeats."""
     rows: dict[str, list[dict]] = {"this code": [], "other revision": []}
     for r in range(a.repeats):
         for name in rows if r % 2 == 0 else list(rows)[::-1]:
-            rows[name].append(_run(session, tmp / f"out-{r}-{name[:4]}", "threads",
-                                   a.against if name == "other revision" else None))
-    print(f"replay --blobs (worker threads), {a.frames} frames at 100 Hz, 8 cameras; DLT floor {floor0:.3f} -> "
+            other = name == "other revision"
+            rows[name].append(_run(session, tmp / f"out-{r}-{name[:4]}", "threads" if other else "auto",
+                                   a.against if other else None))
+    text = {n: [(tmp / f"out-{r}-{n[:4]}" / "markers.csv").read_bytes() for r in range(a.repeats)] for n in rows}
+    same = text["this code"] == text["other revision"]
+    print(f"replay --blobs, {a.frames} frames at 100 Hz, 8 cameras; DLT floor {floor0:.3f} -> "
           f"{dlt_floor_ms():.3f} ms (0.11 ms = a quiet machine); load average {os.getloadavg()[0]:.1f} "
           f"on {os.cpu_count()} cores, the machine shared; other revision: {a.against}")
-    print(f"{'code':<15} {'command s':>10} {'startup s':>10} {'streaming s':>12} {'x real time':>12}")
-    for name, reps in rows.items():
-        for rep in reps:
-            print(f"{name:<15} {rep['command_s']:>10.2f} {rep['startup_s']:>10.2f} {rep['streaming_s']:>12.2f} "
-                  f"{rep['realtime_factor']:>12.2f}")
+    _table(rows)
     med = {k: sorted(r["realtime_factor"] for r in v)[len(v) // 2] for k, v in rows.items()}
     print(f"median x real time: this code {med['this code']:.2f}, other revision {med['other revision']:.2f} "
-          "(bar: >= 10x real time at 100 Hz, 8 cameras; start-up <= 1 s)")
+          f"(x{med['this code'] / med['other revision']:.2f}; bar: >= 10x real time at 100 Hz, 8 cameras; start-up "
+          f"<= 1 s); markers.csv byte-identical to the other revision's: {same}")
 
 
 if __name__ == "__main__":

@@ -1,8 +1,9 @@
-"""The --blobs replay feeder: every camera of a recorded session from one thread, one BlobSet per frame.
+"""The --blobs replay feeder: every camera of a recorded session from one process, one BlobSet per frame.
 
 A ``cagecap replay --blobs`` has nothing to decode or detect, so eight capture workers (threads
 reading, queueing, accounting, encoding and sending a packet each per frame, all under the
-replaying process's one GIL) cost more than the tracker itself.  :class:`BlobFeeder` reads each
+replaying process's one GIL) cost more than the tracker itself.  :class:`BlobFeeder` (one spawned
+process, so its parsing and sending run on the other core, beside the tracker) reads each
 camera's frames.csv + blobs.csv once, and for every recorded frame number (in order) sends one
 :class:`~cagecap.core.wire.BlobSet` holding the packets of exactly the cameras that recorded it,
 through a real ZeroMQ PUSH socket into the tracker's PULL: the wire, the decoder and the frame
@@ -12,28 +13,32 @@ assembly are the live ones.  Each camera's packet is what its file-backend worke
 outputs are the same byte for byte.
 
 Flow control: at most ``window`` frames are in flight (sent and not yet handled by the tracker;
-:meth:`BlobFeeder.consumed` is called per handled frame), so a long take is never all in memory
-and nothing is ever dropped.  Per camera it keeps what a worker's heartbeat would say
-(:meth:`BlobFeeder.stats`: frames, frames sent, device drops = the recorded gaps).
+:meth:`BlobFeeder.consumed` counts the handled frames in shared memory), so a long take is never all
+in memory and nothing is ever dropped.  Per camera it reports what a worker's heartbeat would say
+(:meth:`BlobFeeder.stats`: frames, frames sent, device drops = the recorded gaps, an error).
 
 Not here: the tracker (track.service), the replay around it (track.replay).
 """
 
 from __future__ import annotations
 
+import json
 import math
-import os
+import signal
 import socket
-import threading
+import sys
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
 
 import numpy as np
 import zmq
 from cagecap.core import wire
 from cagecap.core.blobs import BLOB_DTYPE
 from cagecap.core.errors import CagecapError, SessionError
+from cagecap.core.orphans import set_parent_death_signal
 from cagecap.core.session import SessionReader
 
 FEEDER_EXIT_OK, FEEDER_EXIT_ERROR = 0, 3  # the exit codes of a replay worker
@@ -89,110 +94,135 @@ def plan(reader: SessionReader, camera_ids: Sequence[str]) -> FeederPlan:
 
 
 class BlobFeeder:
-    """One thread sending a session's frames as BlobSets to ``endpoint``; the interface of a replay
-    worker that replay uses (``start``, ``is_alive``, ``join``, ``terminate``, ``exitcode``).
-
-    ``consumed()`` must be called once per frame the tracker handled (it opens the window).
+    """The feeder as a spawned process (the interface of a replay worker that replay uses: ``start``,
+    ``is_alive``, ``join``, ``terminate``, ``exitcode``).  It imports, parses the session and sends on
+    the other core while the tracker's process sets itself up and loads its kernels; ``connect(endpoint)``
+    tells it where the tracker's PULL is, once bound.  ``consumed()`` must be called once per frame
+    the tracker handled (it opens the window); ``stats()`` after it ended.
     """
 
-    def __init__(self, reader: SessionReader, camera_ids: Sequence[str], ctx: zmq.Context, endpoint: str,
-                 window: int = 256):
-        self.reader = reader
+    def __init__(self, session: str | Path, camera_ids: Sequence[str], result_path: str | Path, window: int = 256):
+        import multiprocessing as mp
+
+        spawn = mp.get_context("spawn")
         self.camera_ids = tuple(camera_ids)
-        self.exitcode: int | None = None
-        self.error = ""
-        self.sent = [0] * len(self.camera_ids)
-        self.plan: FeederPlan | None = None
-        self._ctx, self._endpoint = ctx, endpoint
         self.window = max(2, window)
-        self._done = 0  # frames the tracker handled (written by its thread only)
-        self._frames_sent = 0
-        self._room = threading.Event()  # set by the tracker when half the window is free again
-        self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._main, name="replay-feeder", daemon=True)
-
-    def consumed(self) -> None:
-        """One frame handled.  The feeder is woken once per half window, not per frame: waking a
-        thread costs the tracker's thread a GIL hand-over each time."""
-        self._done += 1
-        if self._frames_sent - self._done <= self.window // 2 and not self._room.is_set():
-            self._room.set()
-
-    def _wait_for_room(self) -> bool:
-        """Block while ``window`` frames are in flight; False when told to stop."""
-        while self._frames_sent - self._done >= self.window:
-            self._room.clear()
-            if self._frames_sent - self._done < self.window:  # handled meanwhile
-                break
-            self._room.wait(0.2)
-            if self._stop.is_set():
-                return False
-        return not self._stop.is_set()
+        self.result_path = Path(result_path)
+        self._done = spawn.Value("q", 0, lock=False)  # frames handled: written by the tracker only
+        self._stop = spawn.Event()
+        self._endpoint, send = spawn.Pipe(duplex=False)
+        self._send_endpoint = send
+        self._proc = spawn.Process(target=_feeder_main, name="replay-feeder", daemon=True,
+                                   args=(str(session), self.camera_ids, self._endpoint, self.window, self._done,
+                                         self._stop, str(self.result_path)))
+        self._result: dict | None = None
 
     def start(self) -> None:
-        self._thread.start()
+        self._proc.start()
+
+    def connect(self, endpoint: str) -> None:
+        self._send_endpoint.send(endpoint)
+
+    def consumed(self) -> None:
+        self._done.value += 1
 
     def is_alive(self) -> bool:
-        return self._thread.is_alive()
+        return self._proc.is_alive()
 
     def join(self, timeout: float | None = None) -> None:
-        self._thread.join(timeout)
+        self._proc.join(timeout)
 
     def terminate(self) -> None:
         self._stop.set()
+        self._send_endpoint.send("")  # a feeder still waiting for the endpoint ends too
 
-    def _main(self) -> None:
-        self.exitcode = FEEDER_EXIT_ERROR  # until it returns
-        push = self._ctx.socket(zmq.PUSH)
-        push.setsockopt(zmq.LINGER, 30_000)  # deliver every set before the socket goes
-        push.setsockopt(zmq.SNDHWM, 0)  # the window bounds what is queued; never drop
-        try:
-            push.connect(self._endpoint)
-            self.plan = plan(self.reader, self.camera_ids)
-            self._send_all(push)
-            self.exitcode = FEEDER_EXIT_OK
-        except CagecapError as exc:
-            self.error = str(exc)
-        finally:
-            push.close()
+    @property
+    def exitcode(self) -> int | None:
+        return self._proc.exitcode
 
-    def _send_all(self, push: zmq.Socket) -> None:
-        p = self.plan
-        assert p is not None
-        ids, ts, expo, flags, blobs, offs = p.camera_ids, p.timestamps_ns, p.exposure_us, p.flags, p.blobs, p.offsets
-        u8 = [b.view(np.uint8) for b in blobs]
-        isz = BLOB_DTYPE.itemsize
-        for f, ks, rs in zip(p.frames.tolist(), p.cams, p.rows):
-            if not self._wait_for_room():
-                return
-            n = [offs[k][i + 1] - offs[k][i] for k, i in zip(ks, rs)]
-            data = (u8[ks[0]][offs[ks[0]][rs[0]] * isz: offs[ks[0]][rs[0] + 1] * isz] if len(ks) == 1 else
-                    np.concatenate([u8[k][offs[k][i] * isz: offs[k][i + 1] * isz] for k, i in zip(ks, rs)]))
-            now = time.time_ns()
-            msg = wire.BlobSet(camera_ids=tuple(ids[k] for k in ks), frames=(f,) * len(ks), triggers=(-1,) * len(ks),
-                               device_timestamps_ns=tuple(ts[k][i] for k, i in zip(ks, rs)),
-                               host_timestamps_ns=(now,) * len(ks),
-                               exposure_us=tuple(expo[k][i] for k, i in zip(ks, rs)), detect_us=(0.0,) * len(ks),
-                               flags=tuple(flags[k][i] for k, i in zip(ks, rs)), counts=tuple(n),
-                               blobs=data.view(BLOB_DTYPE), sent_ns=now)
-            push.send_multipart(wire.encode(msg), copy=False)
-            self._frames_sent += 1
-            for k in ks:
-                self.sent[k] += 1
+    @property
+    def result(self) -> dict:
+        """What the feeder wrote when it ended: per camera the packets sent, the recorded gaps, an error."""
+        if self._result is None:
+            try:
+                self._result = json.loads(self.result_path.read_text())
+            except (OSError, ValueError):
+                return {"sent": [0] * len(self.camera_ids), "device_lost": [0] * len(self.camera_ids),
+                        "last_frame": -1, "error": ""}
+        return self._result
+
+    @property
+    def error(self) -> str:
+        return str(self.result.get("error", ""))
 
     def stats(self) -> dict[str, wire.WorkerStats]:
         """Per camera what its worker's last heartbeat would say (the replay report's ``worker`` and
         device drops)."""
-        p = self.plan
-        host, pid, now = socket.gethostname(), os.getpid(), time.time_ns()
+        r = self.result
+        host, now = socket.gethostname(), time.time_ns()
+        state = wire.WorkerState.ERROR if r["error"] or self.exitcode else wire.WorkerState.STOPPED
         out = {}
         for k, cam in enumerate(self.camera_ids):
-            lost = p.device_lost[k] if p is not None else 0
-            state = wire.WorkerState.ERROR if self.error else wire.WorkerState.STOPPED
             out[cam] = wire.WorkerStats(
-                camera_id=cam, seq=1, time_ns=now, state=state.value, frames=self.sent[k], frames_sent=self.sent[k],
-                last_frame=int(p.frames[-1]) if p is not None and p.frames.size else -1, fps=0.0,
-                drops={"device": lost, "host": 0, "detect": 0, "network": 0}, drop_permille={}, detect_ms=0.0,
-                detect_ms_p99=0.0, blob_count=0.0, queue_depths={}, host=host, pid=pid, backend="file",
-                error=self.error)
+                camera_id=cam, seq=1, time_ns=now, state=state.value, frames=r["sent"][k], frames_sent=r["sent"][k],
+                last_frame=r["last_frame"], fps=0.0,
+                drops={"device": r["device_lost"][k], "host": 0, "detect": 0, "network": 0}, drop_permille={},
+                detect_ms=0.0, detect_ms_p99=0.0, blob_count=0.0, queue_depths={}, host=host,
+                pid=self._proc.pid or 0, backend="file", error=r["error"])
         return out
+
+
+def _feeder_main(session: str, camera_ids: tuple[str, ...], endpoint_pipe: Any, window: int, done: Any,
+                 stop: Any, result_path: str) -> None:
+    """The feeder process: parse, wait for the tracker's endpoint, send every frame; writes its result."""
+    set_parent_death_signal(signal.SIGKILL)  # a replay killed by SIGKILL leaves no feeder behind
+    sent = [0] * len(camera_ids)
+    result: dict[str, Any] = {"sent": sent, "device_lost": [0] * len(camera_ids), "last_frame": -1, "error": ""}
+    code = FEEDER_EXIT_ERROR
+    ctx = zmq.Context()
+    try:
+        p = plan(SessionReader(session), camera_ids)
+        result.update(device_lost=list(p.device_lost), last_frame=int(p.frames[-1]) if p.frames.size else -1)
+        endpoint = endpoint_pipe.recv()
+        if endpoint:
+            push = ctx.socket(zmq.PUSH)
+            push.setsockopt(zmq.LINGER, 30_000)  # deliver every set before the process ends
+            push.setsockopt(zmq.SNDHWM, 0)  # the window bounds what is queued; never drop
+            push.connect(endpoint)
+            try:
+                _send_all(p, push, window, done, stop, sent)
+            finally:
+                push.close()
+            code = FEEDER_EXIT_OK
+    except CagecapError as exc:
+        result["error"] = str(exc)
+    finally:
+        Path(result_path).write_text(json.dumps(result))
+        ctx.term()
+    sys.exit(code)
+
+
+def _send_all(p: FeederPlan, push: zmq.Socket, window: int, done: Any, stop: Any, sent: list[int]) -> None:
+    """Every frame of the plan as a BlobSet, at most ``window`` ahead of ``done.value``."""
+    ids, ts, expo, flags, blobs, offs = p.camera_ids, p.timestamps_ns, p.exposure_us, p.flags, p.blobs, p.offsets
+    u8 = [b.view(np.uint8) for b in blobs]
+    isz = BLOB_DTYPE.itemsize
+    for j, (f, ks, rs) in enumerate(zip(p.frames.tolist(), p.cams, p.rows)):
+        if j - done.value >= window:  # full: wait until half the window is free (a poll every 2 ms)
+            while j - done.value > window // 2:
+                if stop.is_set():
+                    return
+                time.sleep(0.002)
+        n = [offs[k][i + 1] - offs[k][i] for k, i in zip(ks, rs)]
+        data = (u8[ks[0]][offs[ks[0]][rs[0]] * isz: offs[ks[0]][rs[0] + 1] * isz] if len(ks) == 1 else
+                np.concatenate([u8[k][offs[k][i] * isz: offs[k][i + 1] * isz] for k, i in zip(ks, rs)]))
+        now = time.time_ns()
+        msg = wire.BlobSet(camera_ids=tuple(ids[k] for k in ks), frames=(f,) * len(ks), triggers=(-1,) * len(ks),
+                           device_timestamps_ns=tuple(ts[k][i] for k, i in zip(ks, rs)),
+                           host_timestamps_ns=(now,) * len(ks),
+                           exposure_us=tuple(expo[k][i] for k, i in zip(ks, rs)), detect_us=(0.0,) * len(ks),
+                           flags=tuple(flags[k][i] for k, i in zip(ks, rs)), counts=tuple(n),
+                           blobs=data.view(BLOB_DTYPE), sent_ns=now)
+        push.send_multipart(wire.encode(msg), copy=False)
+        for k in ks:
+            sent[k] += 1

@@ -177,9 +177,17 @@ def replay(session: str | Path, out: str | Path, use_blobs: bool = False,
         for cam in reader.camera_ids:
             if not reader.camera(cam).has_images:
                 raise SessionError(f"{reader.path / cam}: no images recorded; use --blobs to replay the blobs")
+    mode = ("feeder" if use_blobs else "processes") if workers == "auto" else workers
+    if mode not in WORKER_MODES or (mode == "feeder" and not use_blobs):
+        raise ConfigError(f"replay workers: expected one of {', '.join(WORKER_MODES)} "
+                          f"(feeder with --blobs only), got {workers!r}")
     out.mkdir(parents=True, exist_ok=True)
     with tempfile.TemporaryDirectory(prefix="cagecap-replay-") as tmp:
-        source = _blobs_view(reader, Path(tmp) / "session") if use_blobs else reader.path
+        feeder = None
+        if mode == "feeder":  # first: it imports and parses on the other core while this process sets up
+            feeder = BlobFeeder(reader.path, reader.camera_ids, Path(tmp) / "feeder.json")
+            feeder.start()
+        source = _blobs_view(reader, Path(tmp) / "session") if use_blobs and mode != "feeder" else reader.path
         rig_path = Path(tmp) / "replay-rig.yaml"
         save_rig(replay_rig(reader, source), rig_path, header="written by cagecap replay")
         # no PUB: its random port is told to no one, so every frame published would be work for nobody
@@ -187,7 +195,7 @@ def replay(session: str | Path, out: str | Path, use_blobs: bool = False,
                            stats_endpoint="tcp://127.0.0.1:*", out=str(out), overrides=dict(overrides or {}),
                            session=str(reader.path), rcv_hwm=0, model=model)
         ctx = zmq.Context()
-        procs: list[Any] = []
+        procs: list[Any] = [] if feeder is None else [feeder] * len(reader.camera_ids)  # every camera's worker
         restore = _interrupt_on_sigterm()
         try:
             with TrackerService(spec, ctx) as svc:
@@ -195,16 +203,13 @@ def replay(session: str | Path, out: str | Path, use_blobs: bool = False,
                 if bar is not None:
                     svc.on_frame = lambda _f: bar.update(1)
                 spawn = mp.get_context("spawn")
-                mode = ("feeder" if use_blobs else "processes") if workers == "auto" else workers
-                if mode not in WORKER_MODES or (mode == "feeder" and not use_blobs):
-                    raise ConfigError(f"replay workers: expected one of {', '.join(WORKER_MODES)} "
-                                      f"(feeder with --blobs only), got {workers!r}")
                 in_process = mode == "threads"
-                feeder = BlobFeeder(reader, reader.camera_ids, ctx, svc.blobs_endpoint) if mode == "feeder" else None
+                first_frame: list[int] = []  # monotonic ns of the first frame tracked
+                svc.on_frame = _chain(svc.on_frame, lambda: None if first_frame else
+                                      first_frame.append(time.monotonic_ns()))
                 if feeder is not None:
                     svc.on_frame = _chain(svc.on_frame, feeder.consumed)
-                    feeder.start()
-                    procs = [feeder] * len(reader.camera_ids)  # every camera's "worker" is the feeder
+                    feeder.connect(svc.blobs_endpoint)
                 for cam in ([] if feeder is not None else reader.camera_ids):
                     ws = WorkerSpec(rig_path=str(rig_path), camera_id=cam, blobs_endpoint=svc.blobs_endpoint,
                                     stats_endpoint=svc.stats_endpoint, control_bind="", send_hwm=0,
@@ -217,7 +222,7 @@ def replay(session: str | Path, out: str | Path, use_blobs: bool = False,
                 t0 = time.monotonic()
                 svc.run(done=lambda: all(not p.is_alive() for p in procs))
                 wall = time.monotonic() - t0
-                if feeder is not None:  # in this process: its per-camera counters instead of heartbeats
+                if feeder is not None:  # its per-camera counts (its result file) instead of heartbeats
                     feeder.join(10)
                     svc.worker_stats.update(feeder.stats())
                 # throughput from the first packet on (worker start-up is not replay speed)
@@ -230,6 +235,9 @@ def replay(session: str | Path, out: str | Path, use_blobs: bool = False,
                 startup = (svc.first_packet_mono - t_call) / 1e9 if svc.first_packet_mono else None
                 svc.extra_report["replay"] = {"wall_s": round(wall, 3), "streaming_s": round(span, 3),
                                               "startup_s": None if startup is None else round(startup, 3),
+                                              # the first frame may wait for the tracker's kernels (>= 500 frames)
+                                              "first_frame_s": (round((first_frame[0] - t_call) / 1e9, 3)
+                                                                if first_frame else None),
                                               "use_blobs": use_blobs,
                                               "workers": mode,
                                               "realtime_factor": round(realtime, 3),

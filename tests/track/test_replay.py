@@ -179,3 +179,61 @@ def test_replay_feeder_failure_is_reported(blob_session, tmp_path):
     assert set(report["replay"]["worker_exit_codes"].values()) == {3}
     assert "blobs.csv" in report["damaged"]["cam3"][0]["error"]
     assert cagecap(["replay", str(broken), "--out", str(tmp_path / "o2"), "--blobs", "--no-progress"]) == 3
+
+
+def _children(pid):
+    """(pid, cmdline) of the live processes whose parent is ``pid``."""
+    from pathlib import Path
+
+    out = []
+    for d in Path("/proc").iterdir():
+        if not d.name.isdigit():
+            continue
+        try:
+            ppid = int(next(ln for ln in (d / "status").read_text().splitlines() if ln.startswith("PPid:")).split()[1])
+            if ppid == pid:
+                out.append((int(d.name), (d / "cmdline").read_bytes().replace(b"\0", b" ").decode()))
+        except (OSError, StopIteration, ValueError):
+            continue
+    return out
+
+
+def test_replay_killed_leaves_no_feeder_behind(rig8, tmp_path):
+    """SIGKILL of a --blobs replay mid-take: its feeder process dies with it (no orphan left sending)."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+    from pathlib import Path
+
+    take = SyntheticTake(rig8, motion="walk", n_frames=400, seed=8)
+    session = write_session(take, tmp_path / "take", images=False, blobs=True, blob_noise_px=0.1)
+    repo = Path(__file__).resolve().parents[2]
+    proc = subprocess.Popen([sys.executable, "-m", "cagecap.server.cli", "replay", str(session), "--out",
+                             str(tmp_path / "out"), "--blobs", "--no-progress"], cwd=repo,
+                            env={**os.environ, "PYTHONPATH": str(repo)}, stdout=subprocess.DEVNULL,
+                            stderr=subprocess.DEVNULL)
+    try:
+        t_end = time.monotonic() + 60
+        feeders = []
+        while not feeders and time.monotonic() < t_end and proc.poll() is None:
+            feeders = [p for p, cmd in _children(proc.pid) if "spawn_main" in cmd]
+            time.sleep(0.02)
+        assert feeders, "no feeder process seen"
+        csv = tmp_path / "out" / "markers.csv"
+        while time.monotonic() < t_end and proc.poll() is None and not (csv.is_file() and csv.stat().st_size):
+            time.sleep(0.01)  # frames are being tracked: the feeder is sending
+        assert proc.poll() is None, "the replay ended before it could be killed"
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.wait(10)
+        t_end = time.monotonic() + 10
+        while time.monotonic() < t_end and any(Path(f"/proc/{p}").exists() for p in feeders):
+            time.sleep(0.05)
+        alive = [p for p in feeders if Path(f"/proc/{p}").exists()
+                 and "Z" not in (Path(f"/proc/{p}/stat").read_text().split()[2:3] or ["Z"])]
+        assert not alive, f"feeder {alive} outlived the replay"
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait(5)
