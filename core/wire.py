@@ -484,10 +484,11 @@ class BlobSet(Message):
 def _finite_blobs(kind: str, blobs: np.ndarray) -> None:
     """NonFiniteError when a blob's x, y or radius is NaN or infinite."""
     if blobs.size:
-        xy = np.concatenate([blobs["x"], blobs["y"], blobs["radius"]])
-        if not np.isfinite(xy).all():  # a NaN/inf blob would poison triangulation and the output files
-            raise NonFiniteError(f"{kind}: {int(np.count_nonzero(~np.isfinite(xy)))} blob coordinate(s) "
-                                 "are NaN or infinite")
+        # each field on its own: concatenating would cast the float32 radius, and a signalling NaN in it
+        # raises "invalid value" on the cast (a warning per hostile message, an error under -W error)
+        bad = sum(int(np.count_nonzero(~np.isfinite(blobs[f]))) for f in ("x", "y", "radius"))
+        if bad:  # a NaN/inf blob would poison triangulation and the output files
+            raise NonFiniteError(f"{kind}: {bad} blob coordinate(s) are NaN or infinite")
 
 
 def blob_packets(msg: Message | None) -> Sequence[BlobPacket]:

@@ -188,3 +188,19 @@ def test_receiver_counts_bad_messages_and_keeps_going(zctx: zmq.Context) -> None
     finally:
         push.close(0)
         pull.close(0)
+
+
+def test_a_signalling_nan_radius_is_counted_as_non_finite_without_a_warning() -> None:
+    """A hostile packet whose float32 radius is a signalling NaN (a bit pattern a fuzzer or a stranger can
+    send): the decoder counts it as non-finite and raises no floating-point warning on the way."""
+    import warnings
+
+    blobs = np.zeros(3, dtype=wire.BLOB_DTYPE)
+    blobs["x"], blobs["y"] = [1.0, 2.0, 3.0], [4.0, 5.0, 6.0]
+    radius = blobs["radius"].view(np.uint32)
+    radius[1] = 0x7F800001  # signalling NaN
+    dec = wire.SafeDecoder()
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        assert dec(wire.encode(_packet(blobs=blobs))) is None
+    assert dec.malformed == 1 and dec.reasons == {"non_finite": 1}, dec.reasons
