@@ -29,6 +29,8 @@ DISABLE_ENV = "CAGECAP_FIT_KERNELS"  # "0": the numpy solver only
 _solve: Any = None
 _batch: Any = None
 _nearest: Any = None
+_far: Any = None
+_mono: Any = None
 
 
 def _forward(q: np.ndarray, parents: np.ndarray, offsets: np.ndarray, rest: np.ndarray, dof_ptr: np.ndarray,
@@ -254,9 +256,94 @@ def _nearest_cost(Q: np.ndarray, mj: np.ndarray, off: np.ndarray, C: np.ndarray,
         out[k] = total / max(M, 1)
 
 
+def _far_blobs(proj: np.ndarray, f: np.ndarray, blobs: np.ndarray, cam: np.ndarray, r2: float,
+               keep: np.ndarray) -> None:  # pragma: no cover (compiled)
+    """(C, K, 2) normalised projections, (C, 2) px focal lengths, (B, 2) normalised
+    blobs of cameras cam (B,) -> keep (B,) in place: no projection within sqrt(r2) px."""
+    K = proj.shape[1]
+    for i in range(blobs.shape[0]):
+        c = cam[i]
+        keep[i] = True
+        for k in range(K):
+            dx = (proj[c, k, 0] - blobs[i, 0]) * f[c, 0]
+            dy = (proj[c, k, 1] - blobs[i, 1]) * f[c, 1]
+            if dx * dx + dy * dy < r2:
+                keep[i] = False
+                break
+
+
+def far_blobs(proj: np.ndarray, f: np.ndarray, blobs: np.ndarray, cam: np.ndarray, r_px: float) -> np.ndarray:
+    """(C, K, 2) normalised projections of K points, (C, 2) px focal lengths,
+    (B, 2) normalised blobs of cameras ``cam`` (B,) -> (B,) bool: the blobs farther than ``r_px``
+    from every projection in their camera (compiled once :func:`load` has run)."""
+    if not ready():
+        d2 = np.sum(((blobs[:, None, :] - proj[cam]) * f[cam][:, None, :]) ** 2, axis=2)  # (B, K) px^2
+        return ~np.any(d2 < r_px ** 2, axis=1)
+    keep = np.empty(blobs.shape[0], np.bool_)
+    _far(np.require(proj, np.float64, ("C", "W")), np.require(f, np.float64, ("C", "W")),
+         np.require(blobs, np.float64, ("C", "W")), np.require(cam, np.int64, ("C", "W")), float(r_px) ** 2, keep)
+    return keep
+
+
+def _mono_camera(o: np.ndarray, d: np.ndarray, J: np.ndarray, r: np.ndarray, Xt: np.ndarray, gate: float,
+                 P: np.ndarray, E: np.ndarray, cam: np.ndarray) -> None:  # pragma: no cover (compiled)
+    """One camera at o (3,) mm, its rays d (n, 3) (unit), s markers' spheres (centre J (s, 3) mm,
+    radius r (s,) mm) and fitted positions Xt (s, 3) mm -> P (s, 3) mm: each marker's intersection
+    (one observation per marker, greedy by error, at most ``gate`` mm from Xt), E (s,) its error
+    (inf: none), in place; cam (n,) bool rays taken."""
+    s_n, n = J.shape[0], d.shape[0]
+    best = np.full(s_n, np.inf)
+    err = np.full((s_n, 2 * n), np.inf)
+    pts = np.empty((s_n, 2 * n, 3))
+    for s in range(s_n):
+        oc0, oc1, oc2 = J[s, 0] - o[0], J[s, 1] - o[1], J[s, 2] - o[2]
+        cc = oc0 * oc0 + oc1 * oc1 + oc2 * oc2 - r[s] * r[s]
+        for k in range(n):
+            b = oc0 * d[k, 0] + oc1 * d[k, 1] + oc2 * d[k, 2]
+            disc = b * b - cc
+            if disc < 0:
+                continue
+            root = np.sqrt(disc)
+            for h in range(2):
+                lam = b - root if h == 0 else b + root
+                e2 = 0.0
+                for a in range(3):
+                    v = o[a] + lam * d[k, a]
+                    pts[s, 2 * k + h, a] = v
+                    e2 += (v - Xt[s, a]) ** 2
+                e = np.sqrt(e2)
+                err[s, 2 * k + h] = e
+                if e < best[s]:
+                    best[s] = e
+    order = np.argsort(best)
+    for s in order:
+        E[s] = np.inf
+        kb, eb = -1, np.inf
+        for k in range(2 * n):
+            if not cam[k // 2] and err[s, k] < eb:
+                kb, eb = k, err[s, k]
+        if kb >= 0 and eb <= gate:
+            cam[kb // 2] = True
+            E[s] = eb
+            for a in range(3):
+                P[s, a] = pts[s, kb, a]
+
+
+def mono_camera(o: np.ndarray, d: np.ndarray, J: np.ndarray, r: np.ndarray, Xt: np.ndarray, gate: float
+                ) -> tuple[np.ndarray, np.ndarray] | None:
+    """:func:`_mono_camera` compiled -> (P (s, 3) mm, E (s,) mm), or None before :func:`load`."""
+    if not ready():
+        return None
+    P = np.full((J.shape[0], 3), np.nan)
+    E = np.full(J.shape[0], np.inf)
+    c = lambda a: np.require(a, np.float64, ("C", "W"))  # noqa: E731
+    _mono(c(o), c(d), c(J), c(r), c(Xt), float(gate), P, E, np.zeros(d.shape[0], np.bool_))
+    return P, E
+
+
 def _build(numba: Any) -> None:
     """Compile the solver (or read numba's disk cache), run it once, install it."""
-    global _solve, _batch, _nearest
+    global _solve, _batch, _nearest, _far, _mono
     jit = numba.njit(cache=True, nogil=True)
     g = globals()
     # the callees first: a compiled function calls the compiled functions its globals name
@@ -265,6 +352,8 @@ def _build(numba: Any) -> None:
     _solve = jit(_solve_frame)
     _batch = jit(_markers_batch)
     _nearest = jit(_nearest_cost)
+    _far = jit(_far_blobs)
+    _mono = jit(_mono_camera)
     _warm_up()
 
 
@@ -288,6 +377,10 @@ def _warm_up() -> None:
     solver._frames_compiled(sk.zero_params())
     solver._markers_compiled(sk.zero_params(2), np.array([True, False, True]))
     solver._nearest_compiled(sk.zero_params(2), np.array([True, False, True]), np.zeros((2, 3)), 60.0)
+    keep = np.empty(1, np.bool_)
+    _far(np.zeros((1, 2, 2)), np.ones((1, 2)), np.zeros((1, 2)), np.zeros(1, np.int64), 4.0, keep)
+    _mono(np.zeros(3), np.array([[0.0, 0, 1]]), np.array([[0.0, 0, 100]]), np.array([10.0]), np.zeros((1, 3)), 20.0,
+          np.zeros((1, 3)), np.zeros(1), np.zeros(1, np.bool_))
     solver._solve_compiled(sk.zero_params(), np.array([[10.0, 0, 0], [0, 10.0, 100.0], [np.nan, np.nan, np.nan]]),
                            sk.zero_params(), SolveConfig(iterations=2))
 

@@ -107,8 +107,7 @@ class ModelStage:
             proj = Xc[..., :2] / Xc[..., 2:3]                                               # (C, K, 2)
         cam = np.repeat(np.arange(len(xn)), n)
         blobs = np.concatenate([x.reshape(-1, 2) for x in xn])
-        d2 = np.sum(((blobs[:, None, :] - proj[cam]) * f[cam][:, None, :]) ** 2, axis=2)  # (B, K) px^2
-        keep = ~np.any(d2 < self.unused_px ** 2, axis=1)
+        keep = compiled.far_blobs(proj, f, blobs, cam, self.unused_px)
         return [blobs[cam == k][keep[cam == k]] for k in range(len(xn))]
 
     def process(self, frame: int, out: Any, xn: list[np.ndarray]) -> Any:

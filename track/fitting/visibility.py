@@ -14,6 +14,7 @@ Not here: the per-frame flow (aided.py).
 from __future__ import annotations
 
 import numpy as np
+from cagecap.track.fitting import compiled
 from cagecap.track.fitting.model import ActorModel
 
 
@@ -62,6 +63,13 @@ class Sight:
             o = self.centres[c]
             ms = missing[sel]
             J = Jf[self._mj[ms]]                                                    # (s, 3)
+            fast = compiled.mono_camera(o, d, J, self._dist[ms], Xf[ms], self.mono_gate_mm)
+            if fast is not None:  # the same intersections and greedy choice, compiled
+                hit = np.isfinite(fast[1])
+                acc[sel[hit]] += fast[0][hit]
+                cnt[sel[hit]] += 1
+                cam_of[ms[hit]] = c
+                continue
             # ray o + l d against sphere |p - J| = r: l^2 - 2 l d.(J - o) + |J - o|^2 - r^2 = 0
             oc = J - o                                                              # (s, 3)
             b = oc @ d.T                                                            # (s, n)
