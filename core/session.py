@@ -350,22 +350,19 @@ class CameraTake(Closing):
             out[int(chunk_f[0])] = chunk
         return out
 
-    def blob_rows(self) -> tuple[np.ndarray, np.ndarray]:
-        """blobs.csv as arrays: (R,) int64 frame numbers, ascending, and their (R,) BLOB_DTYPE rows
-        (file order within a frame)."""
+    def blobs_path(self) -> Path:
+        """This camera's blobs.csv; SessionError when it has none."""
         path = self.folder / "blobs.csv"
         if not path.is_file():
             raise SessionError(f"{path}: no blobs.csv for camera {self.id}")
+        return path
+
+    def blob_rows(self) -> tuple[np.ndarray, np.ndarray]:
+        """blobs.csv as arrays: (R,) int64 frame numbers, ascending, and their (R,) BLOB_DTYPE rows
+        (file order within a frame)."""
+        path = self.blobs_path()
         header, data = _read_csv(path)
-        if "frame" not in header or "x" not in header or "y" not in header:
-            raise SessionError(f"{path}: header must start with frame,x,y (got {','.join(header)})")
-        fr = data[:, header.index("frame")].astype(np.int64)
-        arr = np.zeros(data.shape[0], dtype=BLOB_DTYPE)
-        for name in BLOB_FIELDS:
-            if name in header:
-                arr[name] = data[:, header.index(name)]
-        if "radius" not in header and "area" in header:
-            arr["radius"] = np.sqrt(arr["area"] / np.pi)
+        fr, arr = blob_array(path, header, data)
         order = np.argsort(fr, kind="stable")
         return fr[order], arr[order]
 
@@ -379,6 +376,12 @@ class CameraTake(Closing):
 
 def _read_csv(path: Path) -> tuple[list[str], np.ndarray]:
     """A numeric csv -> (header, (N, C) float64); drops a truncated last line (killed writer)."""
+    header, body = csv_lines(path)
+    return header, parse_csv_lines(path, header, body)
+
+
+def csv_lines(path: Path) -> tuple[list[str], list[str]]:
+    """A csv -> (header fields, its non-empty rows as text); a truncated last line (killed writer) dropped."""
     text = read_text(path, SessionError)
     lines = text.split("\n")
     if not lines or not lines[0].strip():
@@ -387,16 +390,34 @@ def _read_csv(path: Path) -> tuple[list[str], np.ndarray]:
     body = lines[1:]
     if body and not text.endswith("\n"):
         body = body[:-1]  # the last row was being written when the process died
-    body = [ln for ln in body if ln.strip()]
+    return header, [ln for ln in body if ln.strip()]
+
+
+def parse_csv_lines(path: Path, header: list[str], body: list[str]) -> np.ndarray:
+    """Rows of :func:`csv_lines` (all or some) -> (N, C) float64; SessionError naming ``path``."""
     if not body:
-        return header, np.zeros((0, len(header)))
+        return np.zeros((0, len(header)))
     try:
         data = np.loadtxt(body, delimiter=",", ndmin=2, dtype=np.float64)
     except ValueError as exc:
         raise SessionError(f"{path}: malformed row ({exc})") from exc
     if data.shape[1] != len(header):
         raise SessionError(f"{path}: rows have {data.shape[1]} columns, header has {len(header)}")
-    return header, data
+    return data
+
+
+def blob_array(path: Path, header: list[str], data: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """blobs.csv rows (header, (N, C) float64) -> (N,) int64 frames and their (N,) BLOB_DTYPE, in row order."""
+    if "frame" not in header or "x" not in header or "y" not in header:
+        raise SessionError(f"{path}: header must start with frame,x,y (got {','.join(header)})")
+    fr = data[:, header.index("frame")].astype(np.int64)
+    arr = np.zeros(data.shape[0], dtype=BLOB_DTYPE)
+    for name in BLOB_FIELDS:
+        if name in header:
+            arr[name] = data[:, header.index(name)]
+    if "radius" not in header and "area" in header:
+        arr["radius"] = np.sqrt(arr["area"] / np.pi)
+    return fr, arr
 
 
 class SessionReader:

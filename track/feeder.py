@@ -28,8 +28,9 @@ import signal
 import socket
 import sys
 import time
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
+from itertools import chain
 from pathlib import Path
 from typing import Any
 
@@ -39,7 +40,7 @@ from cagecap.core import wire
 from cagecap.core.blobs import BLOB_DTYPE
 from cagecap.core.errors import CagecapError, SessionError
 from cagecap.core.orphans import set_parent_death_signal
-from cagecap.core.session import SessionReader
+from cagecap.core.session import SessionReader, blob_array, csv_lines, parse_csv_lines
 
 FEEDER_EXIT_OK, FEEDER_EXIT_ERROR = 0, 3  # the exit codes of a replay worker
 
@@ -62,35 +63,94 @@ class FeederPlan:
     flags: tuple[list[int], ...]
     blobs: tuple[np.ndarray, ...]
     offsets: tuple[list[int], ...]
-    device_lost: tuple[int, ...]
 
 
-def plan(reader: SessionReader, camera_ids: Sequence[str]) -> FeederPlan:
-    """The session's cameras -> the frames to send (blobs.csv parsed once per camera)."""
-    ts, expo, flags, blobs, offs, lost, index = [], [], [], [], [], [], []
-    for cam in camera_ids:
-        take = reader.camera(cam)
-        fr = take.frames
-        rows_fr, rows_all = take.blob_rows()  # ascending frame numbers; rows of frames not in frames.csv unused
-        lo, hi = np.searchsorted(rows_fr, fr, "left"), np.searchsorted(rows_fr, fr, "right")
-        if fr.size and not (np.all(np.diff(fr) > 0) and np.all(lo[1:] >= hi[:-1])):
-            raise SessionError(f"{take.folder / 'frames.csv'}: frame numbers are not increasing")
-        keep = np.concatenate([np.arange(a, b) for a, b in zip(lo.tolist(), hi.tolist())]) if fr.size else lo
-        blobs.append(np.ascontiguousarray(rows_all[keep.astype(np.int64)]))
-        offs.append(np.concatenate([[0], np.cumsum(hi - lo)]).tolist())
-        gap = np.zeros(fr.size, np.int64)
-        gap[1:] = np.maximum(0, np.diff(fr) - 1)  # frames missing before a row: the worker's lost_before
-        flags.append(np.where(gap > 0, wire.FLAG_REPLAY | wire.FLAG_GAP_BEFORE, wire.FLAG_REPLAY).tolist())
-        lost.append(int(gap.sum()))
-        ts.append(take.timestamps_ns.tolist())
-        ex = take.columns.get("exposure_us")
-        expo.append([math.nan] * fr.size if ex is None else np.asarray(ex, np.float64).tolist())
+@dataclass(frozen=True)
+class _Take:
+    """One camera prepared for chunks: its frames.csv rows and its blobs.csv lines with their frames."""
+
+    frames: np.ndarray          # (R,) increasing frame numbers of frames.csv
+    timestamps_ns: list[int]
+    exposure_us: list[float]
+    flags: list[int]
+    path: Path
+    header: list[str]
+    lines: list[str]            # blobs.csv rows as text, in ascending frame order (``line_frames``)
+    line_frames: np.ndarray
+    parsed: tuple[np.ndarray, np.ndarray] | None  # a file not in frame order: parsed whole and sorted
+
+
+def _prepare(reader: SessionReader, cam: str) -> tuple[_Take, int]:
+    """A camera's take for chunked parsing, and the frames its frames.csv lacks between rows."""
+    take = reader.camera(cam)
+    fr = take.frames
+    if fr.size > 1 and not np.all(np.diff(fr) > 0):
+        raise SessionError(f"{take.folder / 'frames.csv'}: frame numbers are not increasing")
+    gap = np.zeros(fr.size, np.int64)
+    gap[1:] = np.maximum(0, np.diff(fr) - 1)  # frames missing before a row: the worker's lost_before
+    flags = np.where(gap > 0, wire.FLAG_REPLAY | wire.FLAG_GAP_BEFORE, wire.FLAG_REPLAY).tolist()
+    ex = take.columns.get("exposure_us")
+    expo = [math.nan] * fr.size if ex is None else np.asarray(ex, np.float64).tolist()
+    path = take.blobs_path()
+    header, lines = csv_lines(path)
+    parsed = None
+    try:  # the frame field of every line only: a file in frame order is parsed chunk by chunk
+        fi = header.index("frame")
+        lf = np.array([ln.split(",", fi + 1)[fi] for ln in lines], np.float64).astype(np.int64)
+        ordered = bool(lf.size < 2 or np.all(np.diff(lf) >= 0))
+    except (ValueError, IndexError):
+        ordered, lf = False, np.zeros(0, np.int64)
+    if not ordered:  # parsed whole now (a malformed file raises here, naming its row)
+        rf, arr = blob_array(path, header, parse_csv_lines(path, header, lines))
+        order = np.argsort(rf, kind="stable")
+        parsed = (rf[order], arr[order])
+    return _Take(fr, take.timestamps_ns.tolist(), expo, flags, path, header, lines, lf, parsed), int(gap.sum())
+
+
+def plan_chunks(reader: SessionReader, camera_ids: Sequence[str], first: int = 32,
+                per_chunk: int = 256) -> tuple[tuple[int, ...], np.ndarray, Iterator[FeederPlan]]:
+    """The session's cameras -> (per camera the recorded gaps, every frame number, the plans of
+    successive chunks of frames: ``first`` frames, then ``per_chunk`` at a time).  Each chunk's blobs.csv
+    lines are parsed when it is planned, so the first frames go out before the files are all read."""
+    prepared = [_prepare(reader, cam) for cam in camera_ids]
+    takes = [t for t, _ in prepared]
+    frames = np.unique(np.concatenate([t.frames for t in takes])) if takes else np.zeros(0, np.int64)
+    cuts = [0, *range(min(first, frames.size), frames.size, per_chunk), frames.size] if frames.size else [0]
+
+    def chunks() -> Iterator[FeederPlan]:
+        for a, b in zip(cuts, cuts[1:]):
+            if b > a:
+                yield _chunk(tuple(camera_ids), takes, frames[a:b])
+
+    return tuple(lost for _, lost in prepared), frames, chunks()
+
+
+def _chunk(camera_ids: tuple[str, ...], takes: list[_Take], frames: np.ndarray) -> FeederPlan:
+    """The plan of ``frames`` (consecutive frame numbers of the take, ascending)."""
+    lo, hi = int(frames[0]), int(frames[-1]) + 1
+    ts, expo, flags, blobs, offs, index = [], [], [], [], [], []
+    for t in takes:
+        r0, r1 = np.searchsorted(t.frames, [lo, hi])
+        if t.parsed is not None:
+            rf, arr = t.parsed
+            l0, l1 = np.searchsorted(rf, [lo, hi])
+            rf, arr = rf[l0:l1], arr[l0:l1]
+        else:
+            l0, l1 = np.searchsorted(t.line_frames, [lo, hi])
+            rf, arr = blob_array(t.path, t.header, parse_csv_lines(t.path, t.header, t.lines[l0:l1]))
+        fr = t.frames[r0:r1]
+        a, b = np.searchsorted(rf, fr, "left"), np.searchsorted(rf, fr, "right")
+        keep = np.concatenate([np.arange(x, y) for x, y in zip(a.tolist(), b.tolist())]) if fr.size else a
+        blobs.append(np.ascontiguousarray(arr[keep.astype(np.int64)]))  # rows of frames not in frames.csv: unused
+        offs.append(np.concatenate([[0], np.cumsum(b - a)]).tolist())
+        ts.append(t.timestamps_ns[r0:r1])
+        expo.append(t.exposure_us[r0:r1])
+        flags.append(t.flags[r0:r1])
         index.append({int(f): i for i, f in enumerate(fr.tolist())})
-    frames = np.array(sorted(set().union(*index)) if index else [], np.int64)
     cams = tuple(tuple(k for k in range(len(index)) if f in index[k]) for f in frames.tolist())
     rows = tuple(tuple(index[k][f] for k in ks) for f, ks in zip(frames.tolist(), cams))
-    return FeederPlan(tuple(camera_ids), frames, cams, rows, tuple(ts), tuple(expo), tuple(flags), tuple(blobs),
-                      tuple(offs), tuple(lost))
+    return FeederPlan(camera_ids, frames, cams, rows, tuple(ts), tuple(expo), tuple(flags), tuple(blobs),
+                      tuple(offs))
 
 
 class BlobFeeder:
@@ -101,10 +161,16 @@ class BlobFeeder:
     the tracker handled (it opens the window); ``stats()`` after it ended.
     """
 
-    def __init__(self, session: str | Path, camera_ids: Sequence[str], result_path: str | Path, window: int = 256):
+    def __init__(self, reader: SessionReader, camera_ids: Sequence[str], result_path: str | Path,
+                 window: int = 256):
         import multiprocessing as mp
+        import threading
 
-        spawn = mp.get_context("spawn")
+        # forked while this process has one thread (replay starts the feeder before anything else: no
+        # lock can be held by a thread the child lacks), so the child has the modules and ``reader``
+        # already and sends within milliseconds; spawned (imports, the session read again) otherwise
+        forked = threading.active_count() == 1
+        spawn: Any = mp.get_context("fork" if forked else "spawn")
         self.camera_ids = tuple(camera_ids)
         self.window = max(2, window)
         self.result_path = Path(result_path)
@@ -113,8 +179,8 @@ class BlobFeeder:
         self._endpoint, send = spawn.Pipe(duplex=False)
         self._send_endpoint = send
         self._proc = spawn.Process(target=_feeder_main, name="replay-feeder", daemon=True,
-                                   args=(str(session), self.camera_ids, self._endpoint, self.window, self._done,
-                                         self._stop, str(self.result_path)))
+                                   args=(reader if forked else str(reader.path), self.camera_ids, self._endpoint,
+                                         self.window, self._done, self._stop, str(self.result_path)))
         self._result: dict | None = None
 
     def start(self) -> None:
@@ -172,8 +238,8 @@ class BlobFeeder:
         return out
 
 
-def _feeder_main(session: str, camera_ids: tuple[str, ...], endpoint_pipe: Any, window: int, done: Any,
-                 stop: Any, result_path: str) -> None:
+def _feeder_main(session: SessionReader | str, camera_ids: tuple[str, ...], endpoint_pipe: Any, window: int,
+                 done: Any, stop: Any, result_path: str) -> None:
     """The feeder process: parse, wait for the tracker's endpoint, send every frame; writes its result."""
     set_parent_death_signal(signal.SIGKILL)  # a replay killed by SIGKILL leaves no feeder behind
     sent = [0] * len(camera_ids)
@@ -181,8 +247,10 @@ def _feeder_main(session: str, camera_ids: tuple[str, ...], endpoint_pipe: Any, 
     code = FEEDER_EXIT_ERROR
     ctx = zmq.Context()
     try:
-        p = plan(SessionReader(session), camera_ids)
-        result.update(device_lost=list(p.device_lost), last_frame=int(p.frames[-1]) if p.frames.size else -1)
+        reader = session if isinstance(session, SessionReader) else SessionReader(session)
+        lost, frames, chunks = plan_chunks(reader, camera_ids)
+        result.update(device_lost=list(lost), last_frame=int(frames[-1]) if frames.size else -1)
+        first = next(chunks, None)  # parsed before the tracker's endpoint is known
         endpoint = endpoint_pipe.recv()
         if endpoint:
             push = ctx.socket(zmq.PUSH)
@@ -190,7 +258,11 @@ def _feeder_main(session: str, camera_ids: tuple[str, ...], endpoint_pipe: Any, 
             push.setsockopt(zmq.SNDHWM, 0)  # the window bounds what is queued; never drop
             push.connect(endpoint)
             try:
-                _send_all(p, push, window, done, stop, sent)
+                j = 0
+                for p in chain([] if first is None else [first], chunks):  # the next chunk parsed as needed
+                    if stop.is_set():
+                        break
+                    j = _send_all(p, push, window, done, stop, sent, j)
             finally:
                 push.close()
             code = FEEDER_EXIT_OK
@@ -202,16 +274,17 @@ def _feeder_main(session: str, camera_ids: tuple[str, ...], endpoint_pipe: Any, 
     sys.exit(code)
 
 
-def _send_all(p: FeederPlan, push: zmq.Socket, window: int, done: Any, stop: Any, sent: list[int]) -> None:
-    """Every frame of the plan as a BlobSet, at most ``window`` ahead of ``done.value``."""
+def _send_all(p: FeederPlan, push: zmq.Socket, window: int, done: Any, stop: Any, sent: list[int], j: int) -> int:
+    """Every frame of the plan as a BlobSet, at most ``window`` ahead of ``done.value`` (``j`` frames
+    were sent before); returns the frames sent in all."""
     ids, ts, expo, flags, blobs, offs = p.camera_ids, p.timestamps_ns, p.exposure_us, p.flags, p.blobs, p.offsets
     u8 = [b.view(np.uint8) for b in blobs]
     isz = BLOB_DTYPE.itemsize
-    for j, (f, ks, rs) in enumerate(zip(p.frames.tolist(), p.cams, p.rows)):
+    for f, ks, rs in zip(p.frames.tolist(), p.cams, p.rows):
         if j - done.value >= window:  # full: wait until half the window is free (a poll every 2 ms)
             while j - done.value > window // 2:
                 if stop.is_set():
-                    return
+                    return j
                 time.sleep(0.002)
         n = [offs[k][i + 1] - offs[k][i] for k, i in zip(ks, rs)]
         data = (u8[ks[0]][offs[ks[0]][rs[0]] * isz: offs[ks[0]][rs[0] + 1] * isz] if len(ks) == 1 else
@@ -224,5 +297,7 @@ def _send_all(p: FeederPlan, push: zmq.Socket, window: int, done: Any, stop: Any
                            flags=tuple(flags[k][i] for k, i in zip(ks, rs)), counts=tuple(n),
                            blobs=data.view(BLOB_DTYPE), sent_ns=now)
         push.send_multipart(wire.encode(msg), copy=False)
+        j += 1
         for k in ks:
             sent[k] += 1
+    return j

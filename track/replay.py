@@ -185,7 +185,7 @@ def replay(session: str | Path, out: str | Path, use_blobs: bool = False,
     with tempfile.TemporaryDirectory(prefix="cagecap-replay-") as tmp:
         feeder = None
         if mode == "feeder":  # first: it imports and parses on the other core while this process sets up
-            feeder = BlobFeeder(reader.path, reader.camera_ids, Path(tmp) / "feeder.json")
+            feeder = BlobFeeder(reader, reader.camera_ids, Path(tmp) / "feeder.json")
             feeder.start()
         source = _blobs_view(reader, Path(tmp) / "session") if use_blobs and mode != "feeder" else reader.path
         rig_path = Path(tmp) / "replay-rig.yaml"

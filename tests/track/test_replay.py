@@ -218,7 +218,7 @@ def test_replay_killed_leaves_no_feeder_behind(rig8, tmp_path):
         t_end = time.monotonic() + 60
         feeders = []
         while not feeders and time.monotonic() < t_end and proc.poll() is None:
-            feeders = [p for p, cmd in _children(proc.pid) if "spawn_main" in cmd]
+            feeders = [p for p, cmd in _children(proc.pid) if "resource_tracker" not in cmd]  # forked or spawned
             time.sleep(0.02)
         assert feeders, "no feeder process seen"
         csv = tmp_path / "out" / "markers.csv"
@@ -237,3 +237,46 @@ def test_replay_killed_leaves_no_feeder_behind(rig8, tmp_path):
         if proc.poll() is None:
             proc.kill()
             proc.wait(5)
+
+
+def _sets(plans):
+    """Per frame and camera of feeder plans: (frame, camera, timestamp, exposure, flags, blob bytes)."""
+    out = []
+    for p in plans:
+        for f, ks, rs in zip(p.frames.tolist(), p.cams, p.rows):
+            for k, i in zip(ks, rs):
+                b = p.blobs[k][p.offsets[k][i]:p.offsets[k][i + 1]]
+                out.append((f, p.camera_ids[k], p.timestamps_ns[k][i], p.exposure_us[k][i], p.flags[k][i],
+                            b.tobytes()))
+    return out
+
+
+def test_feeder_chunks_are_the_whole_take(rig8, tmp_path):
+    """The feeder parses blobs.csv chunk by chunk (its first frames go out before the files are read):
+    small chunks give what one chunk gives, also for a blobs.csv not in frame order; the packets are
+    the recorded blobs of exactly the cameras that recorded each frame."""
+    import os
+    import random
+
+    from cagecap.core.session import SessionReader
+    from cagecap.track.feeder import plan_chunks
+
+    seed = int.from_bytes(os.urandom(4), "little")
+    take = SyntheticTake(rig8, motion="walk", n_frames=50, seed=seed % 997, start_frame=20)
+    session = write_session(take, tmp_path / "take", images=False, blobs=True, blob_noise_px=0.1)
+    lost = _drop_frames(session, np.random.default_rng(seed))
+    shuffled = session / "cam3" / "blobs.csv"  # rows in any order: parsed whole, sorted stably by frame
+    head, *rows = shuffled.read_text().splitlines()
+    random.Random(seed).shuffle(rows)
+    shuffled.write_text("\n".join([head, *rows]) + "\n")
+    reader = SessionReader(session)
+    gaps, frames, chunks = plan_chunks(reader, reader.camera_ids, first=3, per_chunk=7)
+    small = list(chunks)
+    _, _, whole = plan_chunks(reader, reader.camera_ids, first=10**6)
+    assert len(small) == 1 + -(-(frames.size - 3) // 7) and dict(zip(reader.camera_ids, gaps)) == lost
+    got = _sets(small)
+    assert got == _sets(list(whole)), seed
+    for cam in reader.camera_ids:  # every recorded frame of every camera, with exactly its recorded blobs
+        per = reader.camera(cam).blobs()
+        mine = {f: b for f, c, _t, _e, _g, b in got if c == cam}
+        assert sorted(mine) == sorted(per) and all(mine[f] == per[f].tobytes() for f in per), (seed, cam)
