@@ -23,6 +23,7 @@ import multiprocessing as mp
 import sys
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
@@ -65,22 +66,20 @@ class CameraResult:
 
 def worker_main(spec: WorkerSpec) -> None:
     """multiprocessing target: run_worker with the CLI's error handling (exit 2 on a user error)."""
-    exit_with_supervisor()  # under `cagecap serve`: stop with the server, not only after the worker above
-    try:
-        code = run_worker(spec)
-    except CagecapError as exc:
-        print(f"cagecap worker {spec.camera_id}: error: {exc}", file=sys.stderr, flush=True)
-        code = 2
-    sys.exit(code)
+    _exit_with(lambda: run_worker(spec), spec.camera_id)
 
 
 def host_main(specs: list[WorkerSpec]) -> None:
     """multiprocessing target of a worker process serving several cameras (run_host), as worker_main."""
-    exit_with_supervisor()
+    _exit_with(lambda: run_host(specs), ",".join(s.camera_id for s in specs))
+
+
+def _exit_with(run: Callable[[], int], cameras: str) -> None:
+    exit_with_supervisor()  # under `cagecap serve`: stop with the server, not only after the worker above
     try:
-        code = run_host(specs)
+        code = run()
     except CagecapError as exc:
-        print(f"cagecap worker {','.join(s.camera_id for s in specs)}: error: {exc}", file=sys.stderr, flush=True)
+        print(f"cagecap worker {cameras}: error: {exc}", file=sys.stderr, flush=True)
         code = 2
     sys.exit(code)
 

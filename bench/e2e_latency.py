@@ -60,12 +60,15 @@ def _dlt_floor_ms() -> float:
     return dlt_floor_ms()
 
 
-def _sender(cam: str, path: str, endpoint: str, start: Any, fps: float, first: int, keys: str | None = None) -> None:
+def _sender(cams: list[str], paths: list[str], endpoint: str, start: Any, fps: float, first: int,
+            keys: str | None = None, as_set: bool = False) -> None:
+    """One sender process for ``cams``: at each due time their packets, one BlobPacket each, or with
+    ``as_set`` one BlobSet of them all (what ``cagecap worker --one-process`` sends: one per host)."""
     from cagecap.core import curve, wire
 
-    data = np.load(path)
-    counts, blobs = data["counts"], data["blobs"]
-    offs = np.concatenate([[0], np.cumsum(counts)])
+    data = [np.load(p) for p in paths]
+    blobs = [d["blobs"] for d in data]
+    offs = [np.concatenate([[0], np.cumsum(d["counts"])]) for d in data]
     ctx = zmq.Context()
     push = ctx.socket(zmq.PUSH)
     push.setsockopt(zmq.LINGER, 2000)
@@ -78,8 +81,9 @@ def _sender(cam: str, path: str, endpoint: str, start: Any, fps: float, first: i
     go.wait()
     t0_ns = int(t0_value.value)
     period = 1e9 / fps
-    avails = np.zeros(counts.size, np.int64)
-    for k in range(counts.size):
+    n = offs[0].size - 1
+    avails = np.zeros(n, np.int64)
+    for k in range(n):
         due = t0_ns + int(k * period)
         # one sleep until the frame is due, as a worker blocks on its camera (a polling loop of
         # short sleeps would add 8 processes' wake-ups to the tracker's 2 cores); the latency
@@ -89,46 +93,12 @@ def _sender(cam: str, path: str, endpoint: str, start: Any, fps: float, first: i
             time.sleep((due - now) / 1e9)
         avail = time.time_ns()
         avails[k] = avail
-        pkt = wire.BlobPacket(camera_id=cam, frame=first + k, trigger=first + k, device_timestamp_ns=-1,
-                              host_timestamp_ns=avail, exposure_us=float("nan"), detect_us=0.0, flags=0,
-                              blobs=blobs[offs[k]:offs[k + 1]], sent_ns=time.time_ns())
-        push.send_multipart(wire.encode(pkt), copy=False)
-    np.save(path + ".avail.npy", avails)
-    push.close()
-    ctx.term()
-
-
-def _host_sender(cams: list[str], paths: list[str], endpoint: str, start: Any, fps: float, first: int) -> None:
-    """One process serving several cameras: at each due time one BlobSet of all its cameras' packets
-    (what ``cagecap worker --one-process`` sends: one packet per host)."""
-    from cagecap.core import wire
-
-    data = [np.load(p) for p in paths]
-    counts = [d["counts"] for d in data]
-    blobs = [d["blobs"] for d in data]
-    offs = [np.concatenate([[0], np.cumsum(c)]) for c in counts]
-    ctx = zmq.Context()
-    push = ctx.socket(zmq.PUSH)
-    push.setsockopt(zmq.LINGER, 2000)
-    push.connect(endpoint)
-    ready, go, t0_value = start
-    ready.release()
-    go.wait()
-    t0_ns = int(t0_value.value)
-    period = 1e9 / fps
-    n = counts[0].size
-    avails = np.zeros(n, np.int64)
-    for k in range(n):
-        due = t0_ns + int(k * period)
-        now = time.time_ns()
-        if now < due:
-            time.sleep((due - now) / 1e9)
-        avail = time.time_ns()
-        avails[k] = avail
         pkts = [wire.BlobPacket(camera_id=cam, frame=first + k, trigger=first + k, device_timestamp_ns=-1,
                                 host_timestamp_ns=avail, exposure_us=float("nan"), detect_us=0.0, flags=0,
-                                blobs=blobs[c][offs[c][k]:offs[c][k + 1]]) for c, cam in enumerate(cams)]
-        push.send_multipart(wire.encode(wire.BlobSet.of(pkts, sent_ns=time.time_ns())), copy=False)
+                                blobs=blobs[c][offs[c][k]:offs[c][k + 1]], sent_ns=time.time_ns())
+                for c, cam in enumerate(cams)]
+        for msg in [wire.BlobSet.of(pkts, sent_ns=time.time_ns())] if as_set else pkts:
+            push.send_multipart(wire.encode(msg), copy=False)
     for p in paths:
         np.save(p + ".avail.npy", avails)
     push.close()
@@ -274,13 +244,10 @@ def run_once(args: argparse.Namespace, rig_path: str, take: object, files: dict[
     time.sleep(1.0)  # the slow joiner
     worker_keys = str(Path(keys) / curve.WORKERS_DIR / "bench") if keys else None
     start = (spawn.Semaphore(0), spawn.Event(), spawn.Value("q", 0))
-    if hosts:
-        groups = [cams[h::hosts] for h in range(hosts)]
-        senders = [spawn.Process(target=_host_sender, args=(g, [files[c] for c in g], blobs_ep, start, fps, first),
-                                 name=f"host-{h}") for h, g in enumerate(groups)]
-    else:
-        senders = [spawn.Process(target=_sender, args=(cam, files[cam], blobs_ep, start, fps, first, worker_keys),
-                                 name=f"send-{cam}") for cam in cams]
+    groups = [cams[h::hosts] for h in range(hosts)] if hosts else [[c] for c in cams]
+    senders = [spawn.Process(target=_sender, args=(g, [files[c] for c in g], blobs_ep, start, fps, first,
+                                                   worker_keys, bool(hosts)), name=f"send-{h}")
+               for h, g in enumerate(groups)]
     for p in senders:
         p.start()
     for _ in senders:  # every sender up (on a loaded machine a spawn takes seconds), then a common start
