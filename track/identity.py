@@ -33,6 +33,7 @@ CLEAR_MARGIN_MM = 1.0  # a re-link is clear when the next candidate's group erro
 _RELINK_MAX_MM = 1500.0  # a marker re-found by its rigid group is at most this far from where it was lost
 _MIN_PARTNERS = 1      # group members measured in the frame needed to veto a link
 FIND_PARTNERS = 2     # ... and to find a lost marker among new points
+EARLY_FRAMES = 2       # frames seen together from which a track lost before any group was learned is found
 
 
 class DecisionLag:
@@ -280,6 +281,11 @@ class RigidGroups:
         L, Q = lost.size, P.shape[0]
         out = np.full(L, -1, np.int64)
         R = self.residual(lost, P, X, linked, cfg.rigid_min_frames, cfg.rigid_std_mm, 1)
+        # a track lost in the take's first frames has no learned group yet: it is found by the distances
+        # of those frames, to two partners at least (one fixes only a sphere)
+        early = ~(self.n[lost] >= cfg.rigid_min_frames).any(axis=1)
+        if early.any():
+            R[early] = self.residual(lost[early], P, X, linked, EARLY_FRAMES, cfg.rigid_std_mm, FIND_PARTNERS)
         gate = np.minimum(cfg.max_speed_mm_per_frame * (missing + 1.0), _RELINK_MAX_MM)
         R[np.linalg.norm(P[None, :, :] - last_X[:, None, :], axis=2) > gate[:, None]] = np.nan
         fits = R <= cfg.rigid_tolerance_mm

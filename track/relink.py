@@ -108,7 +108,24 @@ def gap_link_ok(trk: Tracker, rows: np.ndarray, P: np.ndarray, X: np.ndarray, li
         part, _ = trk.groups.partners(rows[orphan], trk.born > 0, cfg.rigid_min_frames, cfg.rigid_std_mm)
         orphan[orphan] = part.sum(axis=1) < trk.orphan[rows[orphan]]
     ok: np.ndarray = trk.groups.gap_link_ok(trk.cfg, rows, lost, P, X, linked, orphan, trk.missing, pred)
-    return ok & moves_ok(trk, rows, P, pred)
+    ok &= moves_ok(trk, rows, P, pred)
+    # with no rigid partner measured, only the prediction speaks for the link: after a gap past the 2D
+    # fast path's few frames it has drifted too far to tell the marker from another one lost longer that
+    # can have come back there (a new id, not a guess; markers lost together are told apart by their
+    # predictions, as in a blackout)
+    far = np.flatnonzero(ok & (trk.missing[rows] > _MOTION_FRAMES))
+    if far.size:
+        cfg = trk.cfg
+        part, _ = trk.groups.partners(rows[far], linked, cfg.rigid_min_frames, cfg.rigid_std_mm)
+        far = far[~part.any(axis=1)]
+        other = np.flatnonzero(~linked & trk.confirmed & (trk.missing > 0))
+        if far.size and other.size:
+            m = trk.missing[other]
+            reach = np.linalg.norm(P[far][:, None, :] - trk.last_X[other][None, :, :], axis=2) \
+                <= (cfg.max_speed_mm_per_frame * (m + 1.0))[None, :]
+            longer = m[None, :] > trk.missing[rows[far]][:, None]
+            ok[far[(reach & longer).any(axis=1)]] = False
+    return ok
 
 
 def moves_ok(trk: Tracker, rows: np.ndarray, P: np.ndarray, pred: np.ndarray) -> np.ndarray:
@@ -157,11 +174,12 @@ def rigid_ok(trk: Tracker, rows: np.ndarray, P: np.ndarray, X: np.ndarray, linke
 
 def skip_glitch(trk: Tracker, new: Points, taken: np.ndarray, X: np.ndarray, obs: np.ndarray, res: np.ndarray,
                  linked: np.ndarray) -> np.ndarray:
-    """Tracks lost now that had taken a one-frame spike last frame (their acceleration window then
-    points off): found again on the prediction that skips last frame.  -> the rows whose last frame
-    was such a spike (history repaired; bridged in the pending frame)."""
+    """Tracks lost now that had taken a one-frame spike last frame (a point off their prediction, after
+    which their acceleration window points off): found again on the prediction that skips last frame.
+    -> the rows whose last frame was such a spike (history repaired; bridged in the pending frame)."""
     h = trk.hist
-    u = np.flatnonzero(~linked & trk.confirmed & (trk.missing == 0))
+    # (a last point on the track's own prediction was no spike: the track has simply lost its marker now)
+    u = np.flatnonzero(~linked & trk.confirmed & (trk.missing == 0) & trk.off)
     u = u[ptv.finite_rows(h[u, 0]) & ptv.finite_rows(h[u, 1])]
     free = np.flatnonzero(~taken & (new.support >= 3))
     if u.size == 0 or free.size == 0:

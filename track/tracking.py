@@ -41,7 +41,7 @@ from cagecap.track.fast_path import (
     not_on_linked,
 )
 from cagecap.track.frame_blobs import FrameBlobs, Points, gather
-from cagecap.track.identity import DecisionLag, RigidGroups
+from cagecap.track.identity import EARLY_FRAMES, DecisionLag, RigidGroups
 from cagecap.track.reconstruct import refine_with_normal
 from cagecap.track.triangulate import prior_from_normal, prior_step
 
@@ -295,7 +295,6 @@ class Tracker:
                 pred: np.ndarray, own: np.ndarray) -> None:
         """The state one frame on; the rigid groups learn from points of >= 3 views on the track's own
         prediction only (not a spike, not a loose two-view depth)."""
-        cfg = self.cfg
         T = self.n_tracks
         if T == 0:
             self._res, self._obs, self._linked = res, obs, linked
@@ -318,8 +317,8 @@ class Tracker:
             # kept for the re-link window when a rigid group can find them again, and as long again as
             # competitors only: a marker back after a longer gap must not take a neighbour's id
             wait = np.flatnonzero(~keep & self.confirmed & (self.missing <= _COMPETE_WINDOWS * self.relink_frames))
-            if wait.size:
-                keep[wait] = (self.groups.n[wait] >= cfg.rigid_min_frames).any(axis=1)
+            if wait.size:  # (a track lost before it learned a group: by the distances of its first frames)
+                keep[wait] = (self.groups.n[wait] >= EARLY_FRAMES).any(axis=1)
             if np.count_nonzero(keep) < keep.size:
                 self._select(keep)
 

@@ -66,15 +66,16 @@ def test_single_frame_glitches_are_bridged_not_fragments(fps, seed, seconds):
     assert bridged >= 0.8 * take.glitch.sum() and near == bridged
 
 
-@pytest.mark.parametrize("fps,seed,seconds,max_mislinks,max_fpm", [(60, 25, 4.0, 1, 6.0), (100, 26, 3.0, 0, 2.5),
+@pytest.mark.parametrize("fps,seed,seconds,max_mislinks,max_fpm", [(60, 25, 4.0, 0, 6.0), (100, 26, 3.0, 0, 2.5),
                                                                      (240, 27, 1.5, 0, 1.0)])
 def test_gaps_and_reappearing_markers_keep_their_ids(fps, seed, seconds, max_mislinks, max_fpm):
     take = identity_take(RIG, fps=fps, seconds=seconds, seed=seed)
     s = score(take, track_take(take))
     assert take.handovers >= 1
-    # the targets are 0 mislinks and <= 1 fragment per marker-minute: met at 100 and 240 Hz here, not at
-    # 60 Hz (a hand-over in a 3-marker cluster whose other members are new ids without statistics; the
-    # pre-issue tracker: 4-80 mislinks and 25-80 fragments per marker-minute on such takes, bench/identity.py)
+    # the targets are 0 mislinks and <= 1 fragment per marker-minute: met at 240 Hz here; at 60 and 100 Hz
+    # the fragments are markers back while their cluster's other members are away or new ids without
+    # statistics (nothing to judge them by), and gaps longer than the re-link window; the pre-issue
+    # tracker: 4-80 mislinks and 25-80 fragments per marker-minute on such takes, bench/identity.py)
     assert s.mislinks <= max_mislinks, s
     assert s.fragments_per_marker_minute <= max_fpm, s
     assert s.recall >= 0.995 and s.rms_ratio <= 1.05, s
@@ -183,3 +184,44 @@ def test_recording_rows_carry_flags_and_the_report_counts_per_marker(tmp_path):
     assert rep["bridged"] == n_bridged
     assert sum(v["bridged"] for v in rep["per_marker"].values()) == n_bridged
     assert set(rep) >= {"relinks", "glitches", "relinks_refused", "new_ids_after_start", "per_marker"}
+
+
+def test_a_point_the_next_frame_disowns_is_retracted():
+    """A marker vanishes as its neighbour 20 mm away spikes 10 mm from its predicted path: its track takes
+    the spike (nothing else is there), then finds nothing.  With a decision lag that point was a guess:
+    the final frame holds it as a prediction, not as the marker, and the neighbour keeps its id."""
+    models = RIG.models()
+    fps, F, k = 60.0, 24, 15
+    t = np.arange(F)[:, None]
+    A = np.array([0.0, 0.0, 1000.0]) + t * np.array([30.0, 0.0, 0.0])
+    B = A + np.array([0.0, 20.0, 0.0])
+    seen_b = B.copy()
+    step = A[k] - A[k - 1]
+    seen_b[k] = A[k - 1] + step + np.array([0.0, 0.0, 10.0])  # B's spike, 10 mm off A's path
+    blobs = []
+    for f in range(F):
+        pts = [seen_b[f]] if f >= k else [A[f], seen_b[f]]
+        blobs.append([m.project(np.array(pts)) for m in models])
+    for lag in (0, 1):
+        cfg = TrackerConfig(decision_lag_frames=lag)
+        cams = CameraSet.from_models(models, RIG.volume_mm, cfg.volume_margin_mm)
+        tr = Tracker(cams, cfg, fps=fps)
+        final = []
+        for f in range(F):
+            tr.step(FrameBlobs.from_px(cams, blobs[f]))
+            final.extend(tr.pop_final())
+        final.extend(tr.flush())
+        ida, idb = (int(final[k - 1].ids[np.argmin(np.linalg.norm(final[k - 1].X - p, axis=1))])
+                    for p in (A[k - 1], B[k - 1]))
+        fr = final[k]
+        a = np.flatnonzero(fr.ids == ida)
+        assert a.size == 1 and np.linalg.norm(fr.X[a[0]] - seen_b[k]) < 1.0  # A's track took B's spike
+        measured = not fr.flags[a[0]] & MARKER_PREDICTED
+        assert measured == (lag == 0), fr.flags[a[0]]  # a guess, retracted once the lag lets it be
+        assert tr.lag.retracted == (1 if lag else 0)
+        # B keeps its id across its spike; A's id never labels B afterwards
+        for f in range(k + 1, F):
+            fr = final[f]
+            b = np.flatnonzero(fr.ids == idb)
+            assert b.size == 1 and np.linalg.norm(fr.X[b[0]] - B[f]) < 1.0
+            assert not np.any((fr.ids == ida) & ((fr.flags & MARKER_PREDICTED) == 0))
