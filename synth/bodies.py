@@ -87,6 +87,8 @@ def human_markers(marker_set: str) -> list[MarkerPlacement]:
             d0 /= np.linalg.norm(d0)
             # four plate markers: spread along the segment and around it, no symmetry
             for k, (t, ang) in enumerate(((0.35, -0.35), (0.7, -0.25), (0.45, 0.3), (0.8, 0.42))):
+                if joint.endswith("ankle"):  # on the forefoot: near the ankle the shank hides them
+                    t = 0.45 + 0.55 * t
                 d = _rotate_about(d0, u, ang * s)
                 out.append((f"{joint.upper()}{k + 1}", joint, t, (float(d[0]), float(d[1]), float(d[2]))))
         return out
@@ -108,9 +110,12 @@ def random_human(seed: int, marker_set: str = "pig", marker_radius_mm: float = D
 
 # --------------------------------------------------------------------------- non-human bodies
 def _tree_actor(joints: list[Joint], lengths: dict[str, np.ndarray], radius: dict[str, float], root_height: float,
-                rng: np.random.Generator, name: str, marker_radius_mm: float) -> Actor:
+                rng: np.random.Generator, name: str, marker_radius_mm: float,
+                face: dict[str, tuple[float, float, float]] | None = None) -> Actor:
     """A skeleton whose every segment is a capsule (origin -> ``lengths[name]``, joint frame) with 3
-    markers on it at different heights and around it."""
+    markers on it at different heights and around it.  ``face[name]``: the direction (joint frame)
+    the segment's markers face, spread +-70 deg about the capsule's axis around it, as a lab puts
+    them where the cameras see them (not under a trunk or between legs); else random around."""
     skel = Skeleton(joints, name)
     labels, mj, off, nrm = [], [], [], []
     ca, cb, cr, cj = [], [], [], []
@@ -121,9 +126,14 @@ def _tree_actor(joints: list[Joint], lengths: dict[str, np.ndarray], radius: dic
         u = b / L
         d0 = np.cross(u, (0.0, 0.0, 1.0) if abs(u[2]) < 0.9 else (1.0, 0.0, 0.0))
         d0 /= np.linalg.norm(d0)
-        start = rng.uniform(0, 2 * np.pi)
+        start, spread = rng.uniform(0, 2 * np.pi), 2.1
+        pref = np.asarray(face[joint.name], float) if face and joint.name in face else None
+        if pref is not None and np.linalg.norm(pref - (pref @ u) * u) > 1e-6:
+            d0 = pref - (pref @ u) * u
+            d0 /= np.linalg.norm(d0)
+            start, spread = -np.radians(70.0), np.radians(70.0)
         for k, t in enumerate((0.3, 0.55, 0.85)):
-            d = _rotate_about(d0, u, start + k * 2.1 + rng.uniform(-0.3, 0.3))
+            d = _rotate_about(d0, u, start + k * spread + rng.uniform(-0.3, 0.3))
             labels.append(f"{joint.name.upper()}{k + 1}")
             mj.append(j)
             off.append(t * b + (radius[joint.name] + standoff) * d)
@@ -177,6 +187,8 @@ def quadruped(seed: int, marker_radius_mm: float = DEFAULT_MARKER_RADIUS_MM) -> 
     lengths = {"trunk": np.array([trunk / 2, 0.0, 0.0]), "neck": np.array([160.0, 0.0, 200.0]),
                "head": np.array([200.0, 0.0, -40.0]), "tail": np.array([-300.0, 0.0, -60.0])}
     radius = {"trunk": 140.0, "neck": 60.0, "head": 60.0, "tail": 30.0}
+    # markers face up on the trunk, neck, head and tail, outward on the legs
+    face: dict[str, tuple[float, float, float]] = {k: (0.0, 0.0, 1.0) for k in radius}
     for fb, x in (("f", trunk / 2 - 60), ("h", -trunk / 2 + 60)):
         for side, y in (("l", 110.0), ("r", -110.0)):
             up, lo = f"{fb}{side}upper", f"{fb}{side}lower"
@@ -185,8 +197,10 @@ def quadruped(seed: int, marker_radius_mm: float = DEFAULT_MARKER_RADIUS_MM) -> 
             lengths[up] = np.array([0.0, 0.0, -upper])
             lengths[lo] = np.array([0.0, 0.0, -lower])
             radius[up], radius[lo] = 50.0, 35.0
+            face[up] = face[lo] = (0.0, 1.0 if side == "l" else -1.0, 0.0)
     # the root (trunk capsule) spans the back half too: one capsule from the middle forward is enough
-    return _tree_actor(joints, lengths, radius, 80.0 + upper + lower + 40.0, rng, "quadruped", marker_radius_mm)
+    return _tree_actor(joints, lengths, radius, 80.0 + upper + lower + 40.0, rng, "quadruped", marker_radius_mm,
+                       face)
 
 
 # --------------------------------------------------------------------------- props

@@ -432,7 +432,8 @@ def build_model(X: np.ndarray, labels: Sequence[str], template: Skeleton | None 
         "source": source, "frames": int(F), "stride": int(stride), "markers": int(used.size),
         "segments": len(order), "root": naming.names[0], "template": naming.template,
         "marker_rms_mm": round(marker_rms, 3), "stitching": stitched.as_dict(),
-        "rigid_bodies": [b.name for b in rigid], "not_placed": {labels[m]: why for m, why in topo.unplaced.items()},
+        "rigid_bodies": [b.name for b in rigid],
+        "not_placed": {labels[m]: why for m, why in {**seg.unplaced, **topo.unplaced}.items()},
         **report, "seconds": round(time.perf_counter() - t0, 2)}
     if marker_rms > config.max_rms_mm:
         if not force:

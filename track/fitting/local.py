@@ -26,6 +26,8 @@ _GRID_CELLS = 8          # cells along the longest side of a trajectory's boundi
 _PLANAR_RATIO = 0.06     # smallest / largest principal spread below which a trajectory is a circle
 _MIN_SAMPLES = 20
 _MIN_TRAVEL_MM = 25.0  # smallest trajectory extent (1-99 percentile range) that defines a centre
+_HINGE_RATIO = 4.0     # a common centre this much less certain along one direction than across ...
+_HINGE_MIN_SD_MM = 5.0  # ... and by more than this (standard error): a hinge
 
 
 @dataclass(frozen=True)
@@ -92,6 +94,63 @@ def fit_sphere(P: np.ndarray, w: np.ndarray | None = None, iterations: int = 10)
     rms = float(np.sqrt(wn @ (e * e)))
     J = np.hstack([-v / np.maximum(dist, 1e-12)[:, None], -np.ones((n, 1))])
     return SphereFit(c + mu, abs(r), rms, None, n, _centre_sigma(J, wn, rms, 3))
+
+
+def fit_common_centre(paths: list[np.ndarray], weights: list[np.ndarray], marker_w: np.ndarray,
+                      starts: list[np.ndarray], iterations: int = 12
+                      ) -> tuple[np.ndarray, np.ndarray, float, np.ndarray]:
+    """One rotation centre shared by several markers: (N_m, 3) mm paths in a moving frame, (N_m,)
+    sample weights each, (M,) marker weights, candidate starts (3,) -> centre (3,), (M,) per-marker
+    RMS mm at it (each with its own radius), standard error mm of the centre, its (3, 3) mm^2
+    covariance (a hinge leaves the centre free along its axis: one large eigenvalue).
+
+    Minimises ``sum_m marker_w[m] * sum_k w_mk (||p_mk - c|| - r_m)^2`` (sample weights
+    normalised per marker) over c, each r_m at its optimum (the weighted mean distance), by
+    Gauss-Newton on c from every start (the lowest cost wins).  A marker whose path covers a small
+    cap fits a small sphere of its own as well as the true one (its own centre can be 100 mm off);
+    the centre all markers share is fixed by those that cover more."""
+    P = np.concatenate(paths)
+    mk = np.concatenate([np.full(len(q), i) for i, q in enumerate(paths)])
+    w = np.concatenate([marker_w[i] * wi / max(float(wi.sum()), 1e-12) for i, wi in enumerate(weights)])
+    M = len(paths)
+    sw = np.bincount(mk, w, M)
+
+    def residual(c: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        v = P - c
+        d = np.linalg.norm(v, axis=1)
+        r = np.bincount(mk, w * d, M) / np.maximum(sw, 1e-12)
+        u = v / np.maximum(d, 1e-12)[:, None]
+        ubar = np.stack([np.bincount(mk, w * u[:, k], M) for k in range(3)], axis=1) / np.maximum(sw, 1e-12)[:, None]
+        return d - r[mk], ubar[mk] - u      # e, de/dc
+
+    best: tuple[float, np.ndarray] | None = None
+    for c0 in starts:
+        c = np.asarray(c0, dtype=np.float64).copy()
+        if not np.all(np.isfinite(c)):
+            continue
+        for _ in range(iterations):
+            e, J = residual(c)
+            sq = np.sqrt(w)
+            step = np.linalg.lstsq(J * sq[:, None], -e * sq, rcond=None)[0]
+            c = c + step
+            if np.linalg.norm(step) < 1e-4:
+                break
+        e, _ = residual(c)
+        cost = float(w @ (e * e))
+        if best is None or cost < best[0]:
+            best = (cost, c)
+    if best is None:
+        return np.full(3, np.nan), np.full(M, np.nan), float("nan"), np.full((3, 3), np.nan)
+    c = best[1]
+    e, J = residual(c)
+    rms_m = np.sqrt(np.bincount(mk, w * e * e, M) / np.maximum(sw, 1e-12))
+    wn = w / w.sum()
+    rms = float(np.sqrt(wn @ (e * e)))
+    try:
+        cov = np.linalg.inv((J * wn[:, None]).T @ J) * max(rms, 1e-3) ** 2 * float(np.sum(wn * wn))
+    except np.linalg.LinAlgError:
+        cov = np.full((3, 3), np.inf)
+    return c, rms_m, _centre_sigma(J, wn, rms, 3), cov
 
 
 def _centre_sigma(J: np.ndarray, wn: np.ndarray, rms: float, k: int) -> float:

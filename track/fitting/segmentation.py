@@ -11,7 +11,7 @@ Not here: which groups are joined, and how (track.fitting.topology).
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 from cagecap.core.errors import TrackingError
@@ -34,6 +34,11 @@ class SegmentationConfig:
     ``max_frames``: frames are subsampled evenly to at most this many (speed, memory).
     ``weight_floor_mm``: noise floor added to the spreads in the weights, so a perfectly rigid pair
     does not get an infinite weight.
+    ``core_fraction``: markers seen in at least this fraction of the frames form the groups; the
+    others (seen in part of the take) join the one group they are rigid with.  A part seen only
+    while two groups kept still relative to each other is rigid with both: it joins the one whose
+    markers are nearer (median distance at most ``nearer_ratio`` times the other's), else it is
+    not placed.
     """
 
     tolerance_mm: float = 10.0
@@ -42,19 +47,23 @@ class SegmentationConfig:
     min_frames: int = 30
     max_frames: int = 3000
     weight_floor_mm: float = 0.5
+    core_fraction: float = 0.5
+    nearer_ratio: float = 0.6
 
 
 @dataclass(frozen=True)
 class Segmentation:
     """Result: ``groups`` (marker index arrays, largest first), ``group_of`` (M,) int (-1 = none),
     ``weights`` (M,) in (0, 1] (0 for ungrouped markers), ``mean_mm`` (M, M) mean pair distances,
-    ``spread_mm`` (M, M) robust distance spreads (inf where never seen together)."""
+    ``spread_mm`` (M, M) robust distance spreads (inf where never seen together), ``unplaced``
+    markers seen in part of the take that cannot be told to one group (why)."""
 
     groups: tuple[np.ndarray, ...]
     group_of: np.ndarray
     weights: np.ndarray
     mean_mm: np.ndarray
     spread_mm: np.ndarray
+    unplaced: dict[int, str] = field(default_factory=dict)   # marker -> why it is in no group
 
 
 def pair_statistics(X: np.ndarray, trim_percent: float = 1.0, min_common_frames: int = 30,
@@ -91,15 +100,16 @@ def pair_statistics(X: np.ndarray, trim_percent: float = 1.0, min_common_frames:
     return mean, spread, std
 
 
-def _reassign(groups: list[np.ndarray], spread: np.ndarray, tol: float) -> list[np.ndarray]:
-    """Move each marker to the group it is most rigid with (smallest worst-pair spread).
+def _reassign(groups: list[np.ndarray], spread: np.ndarray, tol: float, movable: np.ndarray) -> list[np.ndarray]:
+    """Move each ``movable`` marker to the group it is most rigid with (smallest worst-pair spread).
 
     A marker on a joint axis (an ankle marker on the malleolus) is nearly rigid with both adjacent
     segments; complete linkage may put it in either, this puts it where its spreads are smallest.
+    (Markers seen in part of the take are not moved: small spreads are no evidence for them.)
     """
     S = np.where(np.isfinite(spread), spread, np.inf)
     member = {int(m): k for k, g in enumerate(groups) for m in g}
-    for m in list(member):
+    for m in [int(i) for i in movable if int(i) in member]:
         worst = []
         for k, g in enumerate(groups):
             mates = [int(i) for i in g if int(i) != m and member.get(int(i)) == k]
@@ -124,18 +134,18 @@ def segment_markers(X: np.ndarray, config: SegmentationConfig = SegmentationConf
     mean, spread, std = pair_statistics(X, config.trim_percent, config.min_common_frames)
     group_of = np.full(M, -1, dtype=np.int64)
     weights = np.zeros(M)
-    groups: list[np.ndarray] = []
-    if usable.size == 1:
-        groups = [usable]
-    elif usable.size > 1:
-        S = spread[np.ix_(usable, usable)].copy()
-        S[~np.isfinite(S)] = _UNLINKABLE
-        S = np.maximum(S, S.T)
-        np.fill_diagonal(S, 0.0)
-        Z = linkage(squareform(S, checks=False), method="complete")
-        cluster = fcluster(Z, t=config.tolerance_mm, criterion="distance")
-        groups = [usable[cluster == c] for c in np.unique(cluster)]
-    groups = _reassign(groups, spread, config.tolerance_mm)
+    # the groups from the markers seen most of the take; a part of a take is rigid with everything
+    # that did not move then, and would join whatever group complete linkage meets first
+    core = usable[seen[usable] >= config.core_fraction * X.shape[0]]
+    if core.size < 2:
+        core = usable
+    groups = _complete_linkage(core, spread, config.tolerance_mm)
+    unplaced: dict[int, str] = {}
+    rest = np.setdiff1d(usable, core)
+    if rest.size:
+        groups, left, unplaced = _attach(groups, rest, X, spread, config)
+        groups += _complete_linkage(left, spread, config.tolerance_mm)
+    groups = _reassign(groups, spread, config.tolerance_mm, core)
     groups.sort(key=lambda g: (-g.size, int(g[0])))
     for k, g in enumerate(groups):
         group_of[g] = k
@@ -146,7 +156,51 @@ def segment_markers(X: np.ndarray, config: SegmentationConfig = SegmentationConf
         s = sub.sum(axis=1) / (g.size - 1)  # each marker's mean distance std to its group mates
         w = (s.min() + config.weight_floor_mm) / (s + config.weight_floor_mm)
         weights[g] = w
-    return Segmentation(tuple(groups), group_of, weights, mean, spread)
+    return Segmentation(tuple(groups), group_of, weights, mean, spread, unplaced)
+
+
+def _complete_linkage(idx: np.ndarray, spread: np.ndarray, tol: float) -> list[np.ndarray]:
+    """Marker indices -> groups in which every pair's spread is <= tol (complete linkage)."""
+    if idx.size <= 1:
+        return [idx] if idx.size else []
+    S = spread[np.ix_(idx, idx)].copy()
+    S[~np.isfinite(S)] = _UNLINKABLE
+    S = np.maximum(S, S.T)
+    np.fill_diagonal(S, 0.0)
+    cluster = fcluster(linkage(squareform(S, checks=False), method="complete"), t=tol, criterion="distance")
+    return [idx[cluster == c] for c in np.unique(cluster)]
+
+
+def _attach(groups: list[np.ndarray], rest: np.ndarray, X: np.ndarray, spread: np.ndarray,
+            config: SegmentationConfig) -> tuple[list[np.ndarray], np.ndarray, dict[int, str]]:
+    """Markers seen in part of the take -> the groups with each joined to the one group it is rigid
+    with (every member seen with it within the tolerance, at least two members, or the only one),
+    the markers rigid with none (grouped among themselves by the caller), and those rigid with
+    several groups and nearer to none of them by ``nearer_ratio`` (not placed, with why)."""
+    tol = config.tolerance_mm
+    add: list[list[int]] = [[] for _ in groups]
+    left: list[int] = []
+    unplaced: dict[int, str] = {}
+    for m in rest.tolist():
+        cands = []
+        for k, g in enumerate(groups):
+            sp = spread[m, g]
+            with_m = np.isfinite(sp)
+            if with_m.sum() < min(2, g.size) or np.any(sp[with_m] > tol):
+                continue
+            d = np.linalg.norm(X[:, g[with_m]] - X[:, m][:, None], axis=2)
+            cands.append((float(np.nanmin(np.nanmedian(d, axis=0))), k))
+        if not cands:
+            left.append(m)
+            continue
+        cands.sort()
+        if len(cands) == 1 or cands[0][0] <= config.nearer_ratio * cands[1][0]:
+            add[cands[0][1]].append(m)
+            continue
+        unplaced[m] = (f"seen only in part of the take, while the {len(cands)} groups it is rigid with kept still "
+                       "relative to each other: it cannot be told to one")
+    out = [np.sort(np.r_[g, np.array(a, dtype=np.int64)]) for g, a in zip(groups, add)]
+    return out, np.array(left, dtype=np.int64), unplaced
 
 
 def stitch_fragments(X: np.ndarray, labels: list[str], max_gap_frames: int = 20, max_jump_mm: float = 30.0,

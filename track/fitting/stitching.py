@@ -39,6 +39,8 @@ class StitchConfig:
 
     max_accel_mm: float = 80.0
     max_gap_jump_mm: float = 0.0
+    gap_keep_frames: int = 5     # a gap this short is not cut when the marker reappears where predicted ...
+    gap_tol_mm: float = 15.0     # ... within this (+ 4 mm * gap^2)
     min_piece_frames: int = 20
     window: int = 20             # frames of a still window (stitch_by_levels)
     tol_mm: float = 3.0          # the same distance level
@@ -48,7 +50,7 @@ class StitchConfig:
     passes: int = 4
     max_gap_frames: int = 30     # a segment lost at once: its new pieces start this close in time ...
     max_speed_mm: float = 40.0   # ... and in space (mm per frame of the gap, + 20 mm)
-    switch_step_mm: float = 0.0  # > 0: also cut at switches without a jump (cut_at_switches; see docs)
+    switch_step_mm: float = 4.0  # > 0: also cut at switches without a jump (cut_at_switches; see docs)
 
 
 @dataclass(frozen=True)
@@ -65,11 +67,15 @@ class StitchReport:
                 "tracks_out": self.tracks_out, "cuts": self.cuts, "joins": self.joins}
 
 
-def cut_at_jumps(X: np.ndarray, max_accel_mm: float = 25.0, max_gap_jump_mm: float = 40.0
-                 ) -> tuple[np.ndarray, np.ndarray]:
+def cut_at_jumps(X: np.ndarray, max_accel_mm: float = 25.0, max_gap_jump_mm: float = 40.0,
+                 gap_keep_frames: int = 0, gap_tol_mm: float = 15.0) -> tuple[np.ndarray, np.ndarray]:
     """(F, M, 3) mm trajectories -> (F, K, 3) pieces and (K,) source trajectory index: every
     trajectory cut where it departs from its constant-velocity prediction by > ``max_accel_mm``
-    (consecutive frames) or reappears after a gap of g frames > ``g * max_gap_jump_mm`` away."""
+    (consecutive frames) or reappears after a gap of g frames > ``g * max_gap_jump_mm`` away.
+    A gap of at most ``gap_keep_frames`` frames is kept (not cut) when the marker reappears within
+    ``gap_tol_mm`` + 4 mm * g^2 (a 8 mm/frame^2 acceleration) of its constant-velocity
+    prediction: the tracker's own re-link across a short occlusion, which cutting would turn into
+    pieces too short to keep."""
     F, M, _ = X.shape
     seen = np.all(np.isfinite(X), axis=2)
     cols: list[np.ndarray] = []
@@ -84,6 +90,12 @@ def cut_at_jumps(X: np.ndarray, max_accel_mm: float = 25.0, max_gap_jump_mm: flo
             gap = np.diff(f)
             step = np.linalg.norm(np.diff(p, axis=0), axis=1)
             cut[1:] = (gap > 1) & (step > gap * max_gap_jump_mm)
+            if gap_keep_frames > 0 and f.size > 2:
+                v = np.zeros((f.size - 1, 3))  # velocity before each step, where the two frames before are seen
+                v[1:] = np.where((gap[:-1] == 1)[:, None], p[1:-1] - p[:-2], 0.0)
+                err = np.linalg.norm(p[1:] - (p[:-1] + v * gap[:, None]), axis=1)
+                short = (gap > 1) & (gap <= gap_keep_frames) & (err <= gap_tol_mm + 4.0 * gap.astype(float) ** 2)
+                cut[1:] &= ~short
             if f.size > 2:  # second difference where three consecutive frames are seen
                 consec = (gap[1:] == 1) & (gap[:-1] == 1)
                 acc = np.linalg.norm(p[2:] - 2 * p[1:-1] + p[:-2], axis=1)
@@ -133,16 +145,27 @@ def cut_at_switches(X: np.ndarray, window: int = 5, step_mm: float = 4.0, rigid_
         f_k = np.flatnonzero(seen[:, k])
         cut_frames: list[int] = []
         if f_k.size >= 2 * w:
-            D = np.linalg.norm(X - X[:, k][:, None], axis=2)          # (F, M)
-            ok = seen & seen[:, k][:, None]
-            ok[:, k] = False
+            # only the piece's own span and the trajectories seen with it there (speed: K^2 F otherwise)
+            a0, a1 = int(f_k[0]), int(f_k[-1]) + 1
+            both = seen[a0:a1] & seen[a0:a1, k][:, None]
+            both[:, k] = False
+            part = np.flatnonzero(both.sum(axis=0) >= 2 * w)
+            if part.size > 3 * near:  # the nearest (mean over every 5th frame): the rigid neighbours
+                sub = slice(0, a1 - a0, 5)
+                Ds = np.linalg.norm(X[a0:a1:5, part] - X[a0:a1:5, k][:, None], axis=2)
+                bp = both[sub, part] & np.isfinite(Ds)
+                mean_d = np.where(bp, Ds, 0.0).sum(axis=0) / np.maximum(bp.sum(axis=0), 1)
+                part = part[np.argsort(np.where(bp.any(axis=0), mean_d, np.inf))[:3 * near]]
+            D = np.linalg.norm(X[a0:a1, part] - X[a0:a1, k][:, None], axis=2)     # (span, P)
+            ok = both[:, part]
             mb, sb, nb = _rolling(D, ok, w)                            # window before f
             ma, sa, na = _rolling(D[::-1], ok[::-1], w)                # reversed: window after (incl. f)
             ma, sa, na = ma[::-1], sa[::-1], na[::-1]
             # after-window of f is [f, f + w): the reversed rolling window ends at f exclusive -> shift
-            ma = np.vstack([ma[1:], np.full((1, M), np.nan)])
-            sa = np.vstack([sa[1:], np.full((1, M), np.nan)])
-            na = np.vstack([na[1:], np.zeros((1, M))])
+            P_ = part.size
+            ma = np.vstack([ma[1:], np.full((1, P_), np.nan)])
+            sa = np.vstack([sa[1:], np.full((1, P_), np.nan)])
+            na = np.vstack([na[1:], np.zeros((1, P_))])
             rigid = (nb >= w) & (na >= w) & (sb < rigid_std_mm) & (sa < rigid_std_mm)
             step = np.where(rigid, np.abs(ma - mb), np.nan)
             dist = np.where(rigid, mb, np.inf)
@@ -151,11 +174,11 @@ def cut_at_switches(X: np.ndarray, window: int = 5, step_mm: float = 4.0, rigid_
             valid = np.isfinite(st)
             big = np.sum(valid & (st > step_mm), axis=1)
             nv = valid.sum(axis=1)
-            hit = (big >= min_support) & (2 * big >= nv) & seen[:, k]
+            hit = (big >= min_support) & (2 * big >= nv) & seen[a0:a1, k]
             score = np.where(hit, big, 0)
             for f in np.flatnonzero(hit):  # one cut per run of detections: the strongest frame
-                if score[f] >= score[max(f - w, 0):f + w].max() and not (cut_frames and f - cut_frames[-1] < w):
-                    cut_frames.append(int(f))
+                if score[f] >= score[max(f - w, 0):f + w].max() and not (cut_frames and f + a0 - cut_frames[-1] < w):
+                    cut_frames.append(int(f) + a0)
         bounds = [f_k[0] if f_k.size else 0, *cut_frames, F]
         for a, b in zip(bounds[:-1], bounds[1:]):
             col = np.full((F, 3), np.nan)
@@ -320,7 +343,7 @@ def clean_trajectories(X: np.ndarray, labels: list[str], config: StitchConfig = 
     most frames), and the counts of what was done."""
     X = np.asarray(X, dtype=np.float64)
     F, M, _ = X.shape
-    P, src = cut_at_jumps(X, config.max_accel_mm, config.max_gap_jump_mm)
+    P, src = cut_at_jumps(X, config.max_accel_mm, config.max_gap_jump_mm, config.gap_keep_frames, config.gap_tol_mm)
     if config.switch_step_mm > 0:
         P, src2 = cut_at_switches(P, config.window // 2, config.switch_step_mm, near=config.near)
         src = src[src2]

@@ -31,9 +31,12 @@ from dataclasses import dataclass, field
 import numpy as np
 from cagecap.core.errors import TrackingError
 from cagecap.track.fitting.local import (
+    _HINGE_MIN_SD_MM,
+    _HINGE_RATIO,
     _MIN_SAMPLES,
     _MIN_TRAVEL_MM,
     SphereFit,
+    fit_common_centre,
     fit_sphere,
     grid_weights,
     segment_frames,
@@ -49,13 +52,15 @@ class ModelRefused(TrackingError):
 class TopologyConfig:
     """``joint_tol_mm``: largest cost of a joint (fit residual / two-sided disagreement);
     ``max_radius_mm``: a rotation centre farther than this from the markers is not a joint;
-    ``min_group_frames``: a group frame needs this many frames with >= 3 markers seen;
+    ``min_group_frames``: a group frame needs this many frames with >= 3 markers seen, and
+    ``frame_fraction`` of the frames where >= 2 of its markers are seen;
     ``fit_samples``: samples per sphere fit at most (evenly strided over the take)."""
 
     joint_tol_mm: float = 15.0
     max_radius_mm: float = 900.0
     min_group_frames: int = 30
     fit_samples: int = 300
+    frame_fraction: float = 0.5
 
 
 @dataclass(frozen=True)
@@ -117,7 +122,7 @@ def _side(X: np.ndarray, frame: tuple[np.ndarray, np.ndarray, np.ndarray], marke
           weights: np.ndarray, max_radius: float, samples: int = 300) -> Side | None:
     """Sphere/circle fits of ``markers`` in a moving frame -> their combined rotation centre."""
     R, o, ref = frame
-    fits, w = [], []
+    fits, w, paths, pw, mw = [], [], [], [], []
     for m in markers:
         local = np.einsum("fji,fj->fi", R, X[:, m] - o)   # R^T (x - o)
         ok = np.all(np.isfinite(local), axis=1)
@@ -128,11 +133,15 @@ def _side(X: np.ndarray, frame: tuple[np.ndarray, np.ndarray, np.ndarray], marke
         lo, hi = np.percentile(P, [1.0, 99.0], axis=0)
         if np.max(hi - lo) < _MIN_TRAVEL_MM:
             continue  # hardly moves in this frame
-        fit = fit_sphere(P, grid_weights(P))
+        gw = grid_weights(P)
+        fit = fit_sphere(P, gw)
         if not np.isfinite(fit.radius) or not np.isfinite(fit.sigma) or fit.radius > max_radius:
             continue
         fits.append(fit)
         w.append(float(weights[m]) / max(fit.sigma, 1e-3))
+        paths.append(P)
+        pw.append(gw)
+        mw.append(float(weights[m]))
     if not fits:
         return None
     wa = np.array(w) / np.sum(w)
@@ -140,17 +149,33 @@ def _side(X: np.ndarray, frame: tuple[np.ndarray, np.ndarray, np.ndarray], marke
     rms = float(np.median([f.rms for f in fits]))
     axes = [f.axis for f in fits if f.axis is not None]
     axis = None
+    sigma = float("nan")
     if len(axes) * 2 > len(fits):
         A = np.stack(axes)
         A = A * np.sign(A @ A[0])[:, None]
         axis = A.mean(axis=0) / np.linalg.norm(A.mean(axis=0))
         # circle centres slide along the axis marker by marker: put the common centre on the line
         # through their weighted mean (the slide along the axis is fixed later, from the neighbours)
+    elif len(fits) >= 2:
+        # a ball joint: one centre for all the markers (each its own radius), from every marker's own
+        # centre and their weighted mean; its residuals judge the pair
+        best_own = fits[int(np.argmin([f.sigma for f in fits]))].centre  # the best determined marker's own centre
+        c, rms_m, sigma, cov = fit_common_centre(paths, pw, np.array(mw), [centre, best_own])
+        if np.all(np.isfinite(c)):
+            centre, rms = c, float(np.median(rms_m))
+            # every marker on a circle about one axis (each too short an arc to look planar on its own):
+            # the common centre slides along the axis; it is a hinge
+            ev, V = np.linalg.eigh(cov) if np.all(np.isfinite(cov)) else (np.zeros(3), np.eye(3))
+            sd = np.sqrt(np.maximum(ev, 0.0))
+            if sd[2] > _HINGE_RATIO * max(sd[1], 1e-6) and sd[2] > _HINGE_MIN_SD_MM:
+                axis = V[:, 2]
     # the centre must lie near the frame's own markers (a joint is where segments meet)
     if float(np.min(np.linalg.norm(ref - centre, axis=1))) > max_radius:
         return None
-    sig = np.array([f.sigma for f in fits])
-    return Side(centre, axis, rms, tuple(fits), float(1.0 / np.sqrt(np.sum(1.0 / np.maximum(sig, 1e-3) ** 2))))
+    if not np.isfinite(sigma):
+        sig = np.array([f.sigma for f in fits])
+        sigma = float(1.0 / np.sqrt(np.sum(1.0 / np.maximum(sig, 1e-3) ** 2)))
+    return Side(centre, axis, rms, tuple(fits), sigma)
 
 
 def _moves(X: np.ndarray, frame: tuple[np.ndarray, np.ndarray, np.ndarray], markers: np.ndarray) -> bool:
@@ -205,7 +230,11 @@ def candidate_joints(X: np.ndarray, groups: list[np.ndarray], frames: dict[int, 
             sides = [s for s in (sa, sb) if s is not None]
             rms = max(s.rms for s in sides)
             dis = _disagreement(frames[a], frames[b], sa, sb) if sa is not None and sb is not None else float("nan")
-            cost = max(rms, dis) if np.isfinite(dis) else rms
+            # the disagreement beyond what the two centres' standard errors allow (a side that saw a short
+            # arc knows its centre to 10 mm, and is no evidence against the other side's 1 mm)
+            excess = float(np.sqrt(max(dis ** 2 - 4.0 * (sa.sigma ** 2 + sb.sigma ** 2), 0.0))) \
+                if sa is not None and sb is not None and np.isfinite(dis) else float("nan")
+            cost = max(rms, excess) if np.isfinite(excess) else rms
             if sa is not None and sb is not None and not np.isfinite(dis):
                 cost = float("inf")  # never seen together
             out.append(Candidate(a, b, cost, rms, dis, sa, sb))
@@ -219,7 +248,11 @@ def learn_topology(X: np.ndarray, groups: list[np.ndarray], weights: np.ndarray,
     for g, idx in enumerate(groups):
         if idx.size >= 3:
             R, o, ref = segment_frames(X, idx, weights)
-            if np.sum(np.isfinite(o[:, 0])) >= config.min_group_frames:
+            n_frame = int(np.sum(np.isfinite(o[:, 0])))
+            # a frame seen in a small part of the group's frames (its third marker seen only there) would
+            # stand for the whole take: such a group is placed as one of 1-2 markers is
+            n_seen = int(np.sum(np.isfinite(X[:, idx, 0]).sum(axis=1) >= 2))
+            if n_frame >= config.min_group_frames and n_frame >= config.frame_fraction * n_seen:
                 frames[g] = (R, o, ref)
     cands = candidate_joints(X, groups, frames, weights, config)
     # joints between groups that both have frames are the stronger evidence: they go first, so a group

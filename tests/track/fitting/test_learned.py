@@ -18,9 +18,7 @@ from cagecap.synth import load_truth
 # the tracker; its long links swing fast, its 5 exercises get more time.
 CASES = [
     ("random:101", "pig", ["box"], "default-human", 1.0, "truth"),
-    pytest.param("random:102", "clusters", [], None, 1.0, "truth", marks=pytest.mark.xfail(
-        strict=True, reason="known: this actor's neck cluster is joined to the left clavicle, not the chest "
-        "(the spurious joint's rotation-centre cost beats the true one's)")),
+    ("random:102", "clusters", [], None, 1.0, "truth"),  # its neck once joined a clavicle (averaged centres)
     ("random:103", "sparse", [], None, 1.0, "truth"),
     ("random:104", "upper", [], None, 1.0, "truth"),
     ("arm:105", None, ["box"], None, 1.6, "tracker"),
