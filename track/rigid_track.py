@@ -3,12 +3,14 @@
 :class:`RigidTracker` is called once per frame with the tracker's points (ids, positions) and the
 ids it may not take (the actor's).  Per body:
 
-1. Continuity: the tracker ids bound to the body's markers last frame give a closed-form pose
-   (track.rigid.solve_poses) when 3 or more are still there and fit the reference (RMS gate).
+1. Continuity: the tracker ids bound to the body's markers (when it last had a pose) give a
+   closed-form pose (track.rigid.solve_poses) when 3 or more are there and fit the reference
+   (RMS gate).
 2. Completion: the body's other markers are predicted from that pose and take the nearest free
    point within a gate (one-to-one); the pose is solved again on all of them.
-3. Search, when continuity gives no pose: triangles of free points whose side lengths match the
-   body's largest reference triangle (a tolerance) are hypotheses; each is posed from its 3 points,
+3. Search, when continuity gives no pose: triangles of free points whose side lengths match one
+   of the body's reference triangles (a tolerance; the largest first, so that a hidden marker
+   leaves the others to key on) are hypotheses; each is posed from its 3 points,
    completed as in 2, and the one explaining the most markers (then the lowest RMS) wins if it
    passes the RMS gate.  A body whose markers a rotation maps onto each other (a rectangle, a
    mirror-symmetric set whose markers pair up across the plane) has several equally good poses:
@@ -35,12 +37,14 @@ class RigidConfig:
     """``gate_mm``: a point is a body marker only this close to its predicted position;
     ``side_tol_mm``: a search triangle's sides must match the reference's within this;
     ``max_rms_mm``: a pose whose markers fit the reference worse than this (RMS) is refused;
-    ``max_hypotheses``: at most this many search triangles are posed per body and frame."""
+    ``max_hypotheses``: at most this many search triangles are posed per body and frame;
+    ``max_triangles``: reference triangles tried as search keys (largest first)."""
 
     gate_mm: float = 8.0
     side_tol_mm: float = 3.0
     max_rms_mm: float = 2.0
     max_hypotheses: int = 200
+    max_triangles: int = 20
 
 
 @dataclass
@@ -56,7 +60,7 @@ class RigidTracker:
         self.names = tuple(b.name for b in self.bodies)
         self.config = config
         self.state = [_BodyState() for _ in self.bodies]
-        self._tri = [_largest_triangle(b.reference_mm) for b in self.bodies]
+        self._tris = [_triangles(b.reference_mm, config.max_triangles) for b in self.bodies]
 
     def process(self, ids: np.ndarray, X: np.ndarray, taken: np.ndarray | None = None
                 ) -> tuple[RigidPoses, list[dict[int, int]]]:
@@ -89,7 +93,8 @@ class RigidTracker:
                 obs[[took[b][i] for i in k.tolist()]] = X[k]
                 Rb, tb, rb, okb = solve_poses(body.reference_mm, obs[None])
                 R[b], t[b], res[b], ok[b], seen[b] = Rb[0], tb[0], rb[0], okb[0], k.size
-            self.state[b].bound = {int(ids[k]): m for k, m in took[b].items()}
+            if took[b]:  # unposed, the ids stay bound: a marker hidden for a while comes back under its id
+                self.state[b].bound = {int(ids[k]): m for k, m in took[b].items()}
         return RigidPoses(self.names, R, t, res, ok, seen), took
 
     def _complete(self, b: int, R: np.ndarray, t: np.ndarray, X: np.ndarray, free: np.ndarray
@@ -127,28 +132,48 @@ class RigidTracker:
         return got if self._accept(b, got, X) is not None and len(got) >= len(bound) else bound
 
     def _search(self, b: int, X: np.ndarray, free: np.ndarray) -> dict[int, int]:
-        """Triangles of free points matching the body's largest reference triangle -> the best
-        hypothesis's {point index: marker} (empty: none passes)."""
+        """Triangles of free points matching one of the body's reference triangles (the largest
+        first: a hidden marker leaves the others) -> the best hypothesis's {point index: marker}
+        (empty: none passes)."""
         body, cfg = self.bodies[b], self.config
         pts = np.flatnonzero(free)
         if pts.size < MIN_MARKERS:
             return {}
-        ia, ib, ic = self._tri[b]
-        ref = body.reference_mm
-        dab, dac, dbc = (np.linalg.norm(ref[u] - ref[v]) for u, v in ((ia, ib), (ia, ic), (ib, ic)))
         P = X[pts]
         D = np.linalg.norm(P[:, None] - P[None], axis=2)
-        tol = cfg.side_tol_mm
+        best: tuple[int, float, dict[int, int]] | None = None
+        n_hyp = 0
+        for tri in self._tris[b]:
+            got = self._search_triangle(b, tri, P, D, X, free, cfg.max_hypotheses - n_hyp)
+            if got is None:
+                continue
+            n_hyp += got[0]
+            if got[1] is not None and (best is None or (len(got[1][2]), -got[1][1]) > (best[0], -best[1])):
+                best = (len(got[1][2]), got[1][1], got[1][2])
+            if (best is not None and best[0] == body.n_markers) or n_hyp >= cfg.max_hypotheses:
+                break  # every marker explained, or the frame's hypotheses spent
+        return {} if best is None else best[2]
+
+    def _search_triangle(self, b: int, tri: tuple[int, int, int], P: np.ndarray, D: np.ndarray, X: np.ndarray,
+                         free: np.ndarray, budget: int) -> tuple[int, tuple[int, float, dict[int, int]] | None] | None:
+        """Point triangles (P (n, 3) mm free points, D (n, n) their distances) whose sides match the
+        reference triangle ``tri`` -> (hypotheses posed, the best (markers, RMS, {point: marker}))."""
+        body, tol = self.bodies[b], self.config.side_tol_mm
+        ia, ib, ic = tri
+        ref = body.reference_mm
+        dab, dac, dbc = (np.linalg.norm(ref[u] - ref[v]) for u, v in ((ia, ib), (ia, ic), (ib, ic)))
         ii, jj = np.nonzero(np.abs(D - dab) <= tol)                  # ordered pairs (a, b)
         if ii.size == 0:
-            return {}
+            return None
         ok = (np.abs(D[ii] - dac) <= tol) & (np.abs(D[jj] - dbc) <= tol)   # (pairs, n) third point c
         pi, kk = np.nonzero(ok)
         best: tuple[int, float, dict[int, int]] | None = None
-        for h in range(min(pi.size, cfg.max_hypotheses)):
+        n = 0
+        for h in range(min(pi.size, max(budget, 0))):
             a, bb, c = int(ii[pi[h]]), int(jj[pi[h]]), int(kk[h])
             if len({a, bb, c}) < 3:
                 continue
+            n += 1
             obs = np.full((body.n_markers, 3), np.nan)
             obs[[ia, ib, ic]] = P[[a, bb, c]]
             R, t, _, okp = solve_poses(ref, obs[None])
@@ -160,14 +185,13 @@ class RigidTracker:
                 continue
             if best is None or (len(got), -fit[0]) > (best[0], -best[1]):
                 best = (len(got), fit[0], got)
-        return {} if best is None else best[2]
+        return n, best
 
 
-def _largest_triangle(ref: np.ndarray) -> tuple[int, int, int]:
-    """The three reference markers spanning the largest triangle (the best-conditioned search key)."""
-    best, tri = -1.0, (0, 1, 2)
-    for a, b, c in combinations(range(ref.shape[0]), 3):
-        area = float(np.linalg.norm(np.cross(ref[b] - ref[a], ref[c] - ref[a])))
-        if area > best:
-            best, tri = area, (a, b, c)
-    return tri
+def _triangles(ref: np.ndarray, at_most: int) -> list[tuple[int, int, int]]:
+    """The reference's marker triples by the area they span, largest first (the best-conditioned
+    search keys), at most ``at_most``; nearly collinear ones (area under 1 % of the largest) left out."""
+    tri = list(combinations(range(ref.shape[0]), 3))
+    area = np.array([np.linalg.norm(np.cross(ref[b] - ref[a], ref[c] - ref[a])) for a, b, c in tri])
+    order = np.argsort(-area, kind="stable")
+    return [tri[i] for i in order[:at_most] if area[i] >= 0.01 * area[order[0]]]
