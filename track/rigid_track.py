@@ -12,10 +12,11 @@ ids it may not take (the actor's).  Per body:
    of the body's reference triangles (a tolerance; the largest first, so that a hidden marker
    leaves the others to key on) are hypotheses; each is posed from its 3 points,
    completed as in 2, and the one explaining the most markers (then the lowest RMS) wins if it
-   passes the RMS gate.  A body whose markers a rotation maps onto each other (a rectangle, a
-   mirror-symmetric set whose markers pair up across the plane) has several equally good poses:
-   give props an asymmetric marker layout, as in any optical system.  Vectorised over point
-   pairs; run only while the body is not tracked.
+   passes the RMS gate and explains 4 or more (3 matching points fit a triangle exactly, right or
+   wrong: 3 keep a body, they do not find it).  A body whose markers a rotation maps onto each
+   other (a rectangle, a mirror-symmetric set whose markers pair up across the plane) has several
+   equally good poses: give props an asymmetric marker layout, as in any optical system.
+   Vectorised over point pairs; run only while the body is not tracked.
 
 Not here: the body definition and the closed form (rigid.py), the tracker's hook (fitting/hook.py).
 """
@@ -38,13 +39,17 @@ class RigidConfig:
     ``side_tol_mm``: a search triangle's sides must match the reference's within this;
     ``max_rms_mm``: a pose whose markers fit the reference worse than this (RMS) is refused;
     ``max_hypotheses``: at most this many search triangles are posed per body and frame;
-    ``max_triangles``: reference triangles tried as search keys (largest first)."""
+    ``max_triangles``: reference triangles tried as search keys (largest first);
+    ``acquire_markers``: a search hypothesis must explain this many markers (or all of a smaller
+    body): any 3 points whose sides match a reference triangle fit it exactly, right or not, so 3
+    only keep a body tracked (its ids known), they never find it."""
 
     gate_mm: float = 8.0
     side_tol_mm: float = 3.0
     max_rms_mm: float = 2.0
     max_hypotheses: int = 200
     max_triangles: int = 20
+    acquire_markers: int = 4
 
 
 @dataclass
@@ -143,12 +148,14 @@ class RigidTracker:
         D = np.linalg.norm(P[:, None] - P[None], axis=2)
         best: tuple[int, float, dict[int, int]] | None = None
         n_hyp = 0
+        need = min(cfg.acquire_markers, body.n_markers)
         for tri in self._tris[b]:
             got = self._search_triangle(b, tri, P, D, X, free, cfg.max_hypotheses - n_hyp)
             if got is None:
                 continue
             n_hyp += got[0]
-            if got[1] is not None and (best is None or (len(got[1][2]), -got[1][1]) > (best[0], -best[1])):
+            if got[1] is not None and len(got[1][2]) >= need and (
+                    best is None or (len(got[1][2]), -got[1][1]) > (best[0], -best[1])):
                 best = (len(got[1][2]), got[1][1], got[1][2])
             if (best is not None and best[0] == body.n_markers) or n_hyp >= cfg.max_hypotheses:
                 break  # every marker explained, or the frame's hypotheses spent

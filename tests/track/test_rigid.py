@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from itertools import combinations
+
 import numpy as np
 import pytest
 from cagecap.core.errors import ConfigError
@@ -134,3 +136,35 @@ def default_model_dict():
     from cagecap.synth.actor import default_actor
 
     return default_actor().to_dict()
+
+
+def test_search_keys_on_any_triangle_and_needs_four_markers_to_find_a_body():
+    """A 5-marker body whose largest triangle has a marker hidden is still found from the other
+    four; three matching points alone never find it (they fit a triangle exactly, right or wrong),
+    yet keep it once it is tracked; unposed, its ids stay bound and it resumes when they return."""
+    rng = np.random.default_rng(9)
+    ref = np.array([[100, 70, 60], [-100, 70, 60], [-100, -70, 60], [40, -70, 60], [117, 0, 15.0]])
+    ref -= ref.mean(axis=0)
+    body = RigidBodyDef("box", tuple(f"b{k}" for k in range(5)), ref)
+    tracker = RigidTracker([body])
+    tris = list(combinations(range(5), 3))
+    area = [np.linalg.norm(np.cross(ref[b] - ref[a], ref[c] - ref[a])) for a, b, c in tris]
+    hidden = tris[int(np.argmax(area))][0]                  # a marker of the largest triangle
+    R = _random_rotations(rng, 1)[0]
+    t = np.array([-900.0, -700.0, 1100.0])
+    clutter = rng.uniform(-1000, 1000, size=(25, 3))
+    pts = ref @ R.T + t
+    keep = [k for k in range(5) if k != hidden]
+    ids = np.arange(25 + 4) + 10
+    rp, took = tracker.process(ids, np.vstack([clutter, pts[keep]]))
+    assert rp.ok[0] and rp.seen[0] == 4 and sorted(took[0].values()) == keep
+    assert _angle_deg(rp.R[:1], R[None])[0] < 1e-4 and np.allclose(rp.t[0], t, atol=1e-6)
+    # two of them hidden too: 2 points, no pose, the ids stay bound; back: continuity by id
+    rp, _ = tracker.process(ids[:27], np.vstack([clutter, pts[keep[:2]]]))
+    assert not rp.ok[0] and tracker.state[0].bound
+    rp, took = tracker.process(ids, np.vstack([clutter, pts[keep]]))
+    assert rp.ok[0] and rp.seen[0] == 4
+    # a fresh tracker, only 3 of the body's points: not found (3 points fit any matching triangle)
+    fresh = RigidTracker([body])
+    rp, _ = fresh.process(ids[:28], np.vstack([clutter, pts[keep[:3]]]))
+    assert not rp.ok[0]
