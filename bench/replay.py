@@ -6,6 +6,8 @@ worker threads; worker processes), in the same run:
 - ``startup_s``: from the replay call to the first blob packet at the tracker, and ``first_frame_s`` to
   the first frame tracked (a take of >= 500 frames waits for the tracker's compiled kernels);
 - the streaming real-time factor (recorded seconds per second of streaming);
+- the CPU seconds of the command and its children (on a shared machine the wall-clock figures depend on
+  how many threads compete for the cores; the CPU does not);
 and the DLT floor (bench.floors) before and after, since the machine's speed drifts.
 
     python bench/replay.py [--frames 200] [--repeats 3] [--against DIR]
@@ -21,6 +23,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import resource
 import subprocess
 import sys
 import tempfile
@@ -47,12 +50,16 @@ def _run(session: Path, out: Path, workers: str, pythonpath: str | None = None) 
             f"r = replay(sys.argv[1], sys.argv[2], use_blobs=True, progress=False, workers={workers!r}); "
             "print(json.dumps(r['replay']))")
     t0 = time.monotonic()
+    c0 = resource.getrusage(resource.RUSAGE_CHILDREN)
     env = {**os.environ, "PYTHONPATH": pythonpath} if pythonpath else None
     res = subprocess.run([sys.executable, "-c", code, str(session), str(out)], check=True, capture_output=True,
                          text=True, env=env, cwd=pythonpath or None)
     wall = time.monotonic() - t0
+    c1 = resource.getrusage(resource.RUSAGE_CHILDREN)
     rep = json.loads(res.stdout.strip().splitlines()[-1])
     rep["command_s"] = wall
+    # CPU of the command and its children (the feeder, worker processes): what a busy machine cannot hide
+    rep["cpu_s"] = (c1.ru_utime - c0.ru_utime) + (c1.ru_stime - c0.ru_stime)
     return rep
 
 
@@ -82,14 +89,16 @@ def main() -> None:
 
 
 def _table(rows: dict[str, list[dict]]) -> None:
-    print(f"{'code':<15} {'command s':>10} {'startup s':>10} {'1st frame s':>12} {'streaming s':>12} "
+    print(f"{'code':<15} {'command s':>10} {'CPU s':>7} {'startup s':>10} {'1st frame s':>12} {'streaming s':>12} "
           f"{'x real time':>12}")
     for name, reps in rows.items():
         for rep in reps:
             ff = rep.get("first_frame_s")
-            print(f"{name:<15} {rep['command_s']:>10.2f} {rep['startup_s']:>10.2f} "
+            print(f"{name:<15} {rep['command_s']:>10.2f} {rep['cpu_s']:>7.2f} {rep['startup_s']:>10.2f} "
                   f"{'-' if ff is None else f'{ff:.2f}':>12} {rep['streaming_s']:>12.2f} "
                   f"{rep['realtime_factor']:>12.2f}")
+    cpu = {k: sorted(r["cpu_s"] for r in v)[len(v) // 2] for k, v in rows.items()}
+    print("median CPU of the command: " + ", ".join(f"{k} {v:.2f} s" for k, v in cpu.items()))
 
 
 def _against(a: argparse.Namespace, session: Path, tmp: Path, floor0: float) -> None:
