@@ -324,7 +324,7 @@ def vote_displacements(P0: np.ndarray, P: np.ndarray, movers: np.ndarray, moves:
     decided), (L,) bool ended as ambiguous.
 
     Each candidate point within the enlarged region (``search_3d_mm`` x ``search_scale``) gives a
-    displacement; it is supported by every neighbour (within ``correlation_radius_mm``: other new
+    displacement; it is supported by every neighbour of its cluster (within ``_CLUSTER_MM``: other new
     tracks by a candidate of theirs, measured tracks by their motion) that moves the same way within
     ``_VOTE_TOL_MM``: a cluster moves together.  The best supported candidate, when clearly so, wins;
     with several candidates and no clear one the track is ended (a new id, not a guess)."""
@@ -340,7 +340,9 @@ def vote_displacements(P0: np.ndarray, P: np.ndarray, movers: np.ndarray, moves:
     disp = P[eq] - P0[er]
     # a cluster turns while it moves: its markers' displacements differ by a share of their length
     tol = _VOTE_TOL_MM + _VOTE_TOL_SHARE * np.linalg.norm(disp, axis=1)[:, None]
-    near = np.linalg.norm(P0[:, None, :] - P0[None, :, :], axis=2) <= cfg.correlation_radius_mm
+    # (the voters are the track's cluster: a limb further away may move the other way, e.g. the other foot)
+    reach = min(cfg.correlation_radius_mm, _CLUSTER_MM)
+    near = np.linalg.norm(P0[:, None, :] - P0[None, :, :], axis=2) <= reach
     same = (np.linalg.norm(disp[:, None, :] - disp[None, :, :], axis=2) <= tol) & near[er][:, er]
     same &= er[:, None] != er[None, :]
     by_row = np.zeros((er.size, L), bool)
@@ -349,7 +351,7 @@ def vote_displacements(P0: np.ndarray, P: np.ndarray, movers: np.ndarray, moves:
     support = by_row.sum(axis=1).astype(np.float64)
     if movers.shape[0]:
         ok = np.linalg.norm(disp[:, None, :] - moves[None, :, :], axis=2) <= tol
-        ok &= np.linalg.norm(P0[er][:, None, :] - movers[None, :, :], axis=2) <= cfg.correlation_radius_mm
+        ok &= np.linalg.norm(P0[er][:, None, :] - movers[None, :, :], axis=2) <= reach
         support += ok.sum(axis=1)
     n_cand = np.bincount(er, minlength=L)
     order = np.lexsort((-support, er))
