@@ -16,8 +16,9 @@ minutes on a shared host: the ratio is the stable figure).
 The data are the product's synthetic cage, as in the tracker's accuracy tests
 (cagecap.synth.evaluation): the walking actor (body occlusion, merged spots, 2 static reflections
 per camera, 0.1 px blob noise, doubtful blobs marked) wearing 40 of its markers in the synthetic-8cam
-rig, all 59 in a ring of 16 cameras (the synthetic actor wears at most 59, so the 16 x 100 bar is
-measured at 16 x 59 and says so), and all 59 in the 8-camera rig.  With ``--anipose-python`` (a venv
+rig; 100 markers in a ring of 16 cameras (the synthetic actor wears at most 59, so a second actor
+wearing 41 of its markers walks the same circle half a lap away: synth.evaluation.merge_takes, each
+actor occluding only itself); and all 59 in the 8-camera rig.  With ``--anipose-python`` (a venv
 with aniposelib, see bench/anipose_baseline.py) aniposelib's ``CameraGroup.triangulate`` of the
 8 x 40 frames' true points (known correspondences, 0.1 px noise) is timed too: the open-source
 baseline.
@@ -42,7 +43,7 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 import numpy as np  # noqa: E402
 from cagecap.core.cameras import CameraSet  # noqa: E402
-from cagecap.synth.evaluation import TakeArrays, score_tracking, take_arrays  # noqa: E402
+from cagecap.synth.evaluation import TakeArrays, merge_takes, score_tracking, take_arrays  # noqa: E402
 from cagecap.track import kernels  # noqa: E402
 from cagecap.track.config import TrackerConfig  # noqa: E402
 from cagecap.track.frame_blobs import FrameBlobs  # noqa: E402
@@ -53,17 +54,40 @@ from bench.floors import dlt_floor as dlt  # noqa: E402
 
 def _take(n_cams: int, n_markers: int | None, n_frames: int, seed: int = 1) -> TakeArrays:
     """The synthetic actor walking (cagecap.synth), wearing ``n_markers`` of its 59 markers (None: all), in
-    the synthetic-8cam rig or a ring of ``n_cams`` cameras: the data of the tracker's accuracy tests."""
+    the synthetic-8cam rig or a ring of ``n_cams`` cameras: the data of the tracker's accuracy tests.
+    More markers than the actor wears: a second actor wearing the rest walks the same circle, the first
+    seed after ``seed`` whose path keeps >= 1 m from the first actor's (``_crowd_seed``)."""
     from cagecap.core.rig import load_rig
     from cagecap.synth import SyntheticTake
     from cagecap.synth.cage import actor_with_markers, ring_rig
 
     rig = load_rig("synthetic-8cam") if n_cams == 8 else ring_rig(n_cams)
     st = SyntheticTake(rig, motion="walk", n_frames=n_frames, seed=seed, static_reflections=2)
-    if n_markers is not None and n_markers < st.actor.n_markers:
+    full = st.actor.n_markers
+    if n_markers is not None and n_markers < full:
         st = SyntheticTake(rig, motion="walk", n_frames=n_frames, seed=seed, static_reflections=2,
                            actor=actor_with_markers(st.actor, n_markers, seed))
-    return take_arrays(st, noise_px=0.1)
+    arrays = take_arrays(st, noise_px=0.1)
+    if n_markers is None or n_markers <= full:
+        return arrays
+    other = _crowd_seed(rig, n_frames, seed, arrays.X)
+    second = SyntheticTake(rig, motion="walk", n_frames=n_frames, seed=other, static_reflections=0)
+    second = SyntheticTake(rig, motion="walk", n_frames=n_frames, seed=other, static_reflections=0,
+                           actor=actor_with_markers(second.actor, n_markers - full, other))
+    return merge_takes(arrays, take_arrays(second, noise_px=0.1))
+
+
+def _crowd_seed(rig: object, n_frames: int, seed: int, X: np.ndarray) -> int:
+    """The first seed after ``seed`` whose walker stays >= 1 m (pelvis-level markers) from ``X`` (F, M, 3)."""
+    from cagecap.synth import SyntheticTake
+
+    centre = np.nanmean(X, axis=1)[:, :2]
+    for other in range(seed + 1, seed + 200):
+        walker = SyntheticTake(rig, motion="walk", n_frames=n_frames, seed=other, static_reflections=0)  # type: ignore[arg-type]
+        path = np.stack([walker.markers(f) for f in walker.frames]).mean(axis=1)[:, :2]
+        if np.linalg.norm(path - centre, axis=1).min() >= 1000.0:
+            return other
+    raise RuntimeError("no second walker keeps 1 m away")
 
 
 def bench(n_cams: int, n_markers: int, n_frames: int, warm: int = 20, actor: bool = False,
@@ -151,7 +175,7 @@ def main() -> int:
     step_840 = float("nan")
     # bars: 8 x 40 with undistortion <= 3x the floor; 16 x 100 with undistortion <= 1.5 ms
     for cams, markers, bar, actor in ((8, 40, "3x", False), (16, 100, "1.5ms", False), (8, 59, None, True)):
-        what = "walking actor, all markers" if actor else "walking actor"
+        what = "walking actor, all markers" if actor else ("two walking actors" if markers > 59 else "walking actor")
         runs = {}
         for compiled in ((False, True) if have else (False,)):
             r = runs[compiled] = bench(cams, markers, args.frames, actor=actor, compiled=compiled)
@@ -161,8 +185,6 @@ def main() -> int:
                 verdict = f" (bar <= 3x the floor: {'met' if ratio <= 3.0 else 'NOT met'})"
             elif bar == "1.5ms":
                 verdict = f" (bar <= 1.5 ms: {'met' if r['total_p50'] <= 1.5 else 'NOT met'})"
-                if r["markers"] < markers:
-                    verdict += f" [bar set for {markers} markers; the synthetic actor wears {r['markers']}]"
             print(f"{r['cams']:2d} cams x {r['markers']:3d} markers ({what}), "
                   f"{'compiled kernels' if compiled else 'numpy path (before)'}: tracker step CPU p50 "
                   f"{r['cpu_p50']:.3f} ms, p99 {r['cpu_p99']:.3f} ms, mean {r['cpu_mean']:.3f} ms; wall p50 "

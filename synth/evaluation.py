@@ -70,6 +70,24 @@ def take_arrays(take: SyntheticTake, noise_px: float = 0.1) -> TakeArrays:
                       (2000.0, 2000.0, 2500.0)), fps=take.fps, doubtful=doubt)
 
 
+def merge_takes(a: TakeArrays, b: TakeArrays) -> TakeArrays:
+    """Two takes of the same cameras and frames as one scene: b's markers follow a's (ids M_a.. of the
+    truth), each camera's blobs are a's then b's.  Each actor occludes only itself (the takes were
+    rendered apart): a scene of more markers than one actor wears, for speed and crowd tests."""
+    if len(a.cams) != len(b.cams) or a.X.shape[0] != b.X.shape[0]:
+        raise ValueError(f"merge_takes: {len(a.cams)} vs {len(b.cams)} cameras, {a.X.shape[0]} vs "
+                         f"{b.X.shape[0]} frames")
+    m = a.X.shape[1]
+    blobs = [[np.concatenate([p, q]) for p, q in zip(ra, rb)] for ra, rb in zip(a.blobs, b.blobs)]
+    truth = [[np.concatenate([p, np.where(q >= 0, q + m, q)]) for p, q in zip(ra, rb)]
+             for ra, rb in zip(a.truth_id, b.truth_id)]
+    doubt = None
+    if a.doubtful is not None and b.doubtful is not None:
+        doubt = [[np.concatenate([p, q]) for p, q in zip(ra, rb)] for ra, rb in zip(a.doubtful, b.doubtful)]
+    return TakeArrays(a.cams, np.concatenate([a.X, b.X], axis=1), np.concatenate([a.vis, b.vis], axis=2), blobs,
+                      truth, a.volume, fps=a.fps, doubtful=doubt)
+
+
 def blob_owner(xy: np.ndarray, uv: np.ndarray, visible: np.ndarray, reflections: np.ndarray) -> np.ndarray:
     """(N, 2) blob px, (M, 2) marker projections px, (M,) visible, (R, 2) reflections px -> (N,) the
     visible marker nearest each blob, or -1 when a reflection is nearer."""
