@@ -49,7 +49,9 @@ def test_host_sender_one_set_per_frame_waits_a_little_and_retires(zctx: zmq.Cont
     port = pull.bind_to_random_port("tcp://127.0.0.1")
     cams = ("a", "b", "c")
     skipped = {int(f) for f in rng.choice(np.arange(5, 40), 6, replace=False)}  # frames camera c loses
-    with HostSender(zctx, f"tcp://127.0.0.1:{port}", cams, fps=100.0) as sender:
+    # 5 periods of wait (not the default half period): a loaded test machine may delay a camera thread by
+    # more than 5 ms, and the exact sets below are the subject here, not the latency
+    with HostSender(zctx, f"tcp://127.0.0.1:{port}", cams, fps=100.0, wait_periods=5.0) as sender:
         time.sleep(0.2)
         t0 = time.monotonic() + 0.05
 
