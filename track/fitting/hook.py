@@ -41,6 +41,20 @@ JOINTS_HEADER = "frame,joint,x,y,z,fitted"
 RIGID_HEADER = "frame,name,x,y,z,qw,qx,qy,qz,residual"
 
 
+class _Index:
+    """Tracker ids (K,) -> their positions: ``at(ids)`` -> (indices (n,), found (n,) bool)."""
+
+    def __init__(self, ids: np.ndarray):
+        self._order = np.argsort(ids, kind="stable")
+        self._sorted = ids[self._order]
+
+    def __call__(self, query: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        if self._sorted.size == 0:
+            return np.zeros(query.size, np.int64), np.zeros(query.size, bool)
+        p = np.minimum(np.searchsorted(self._sorted, query), self._sorted.size - 1)
+        return self._order[p], self._sorted[p] == query
+
+
 class ModelStage:
     """Model-aided labelling + skeleton + rigid bodies per frame for the tracker.  ``cams`` is the
     tracker's core.cameras.CameraSet (P (C, 3, 4) normalised, f, c, models)."""
@@ -117,19 +131,16 @@ class ModelStage:
         ids, X = out.ids[measured], out.X[measured]
         ncam = out.cameras[:, measured].sum(axis=0)
         C = out.cameras.shape[0]
-        pos = {int(i): k for k, i in enumerate(out.ids)}
-        claimed: set[int] = set()
-        new_ids, new_X, new_res, new_res_mm, new_cams, new_flags = [], [], [], [], [], []
+        at = _Index(out.ids)
+        claimed = np.zeros(out.ids.size, bool)
+        # the new rows, in blocks: (model ids, X (n, 3), residual px, residual mm, cameras (n, C), flags)
+        blocks: list[tuple[np.ndarray, ...]] = []
 
-        def take(tid: int, model_id: int, x: np.ndarray, extra: int = 0) -> None:
-            k = pos[tid]
-            claimed.add(tid)
-            new_ids.append(model_id)
-            new_X.append(x)
-            new_res.append(out.residual[k])
-            new_res_mm.append(out.residual_mm[k])
-            new_cams.append(out.cameras[:, k])
-            new_flags.append(int(out.flags[k]) | extra)
+        def taken_rows(k: np.ndarray, model_ids: np.ndarray, x: np.ndarray, extra: np.ndarray | int) -> tuple:
+            """Tracker points (indices k into ``out``) relabelled as model markers."""
+            claimed[k] = True
+            return (model_ids, x, out.residual[k], out.residual_mm[k], out.cameras[:, k].T,
+                    out.flags[k].astype(np.int64) | extra)
 
         taken = np.zeros(ids.size, bool)
         if self.rigid is not None:
@@ -138,9 +149,11 @@ class ModelStage:
             rp, took = self.rigid.process(ids, X, np.array([int(i) in actor for i in ids.tolist()], bool))
             self.rigid_poses.append((int(frame), rp))
             for b, got in enumerate(took):
-                for k, m in got.items():
-                    taken[k] = True
-                    take(int(ids[k]), RIGID_ID_BASE + 1000 * b + m, X[k])
+                if got:
+                    ks = np.fromiter(got.keys(), np.int64, len(got))
+                    ms = np.fromiter(got.values(), np.int64, len(got))
+                    taken[ks] = True
+                    blocks.append(taken_rows(at(ids[ks])[0], RIGID_ID_BASE + 1000 * b + ms, X[ks], 0))
         if self.aided is not None:
             keep_pts = ~taken
             res = self.aided.process(ids[keep_pts], X[keep_pts], ncam[keep_pts],
@@ -150,37 +163,36 @@ class ModelStage:
             self.joints.append(res.joints)
             self.fitted.append(res.fitted)
             self.fit_rms.append(res.fit_rms_mm)
-            for m in np.flatnonzero(res.source != 0).tolist():
-                tid = int(res.track_id[m])
-                if res.source[m] == SRC_TRACKED and tid in pos:
-                    take(tid, MODEL_ID_BASE + int(m), res.X[m], int(res.flags[m] & 0xF0))
-                    continue
-                cams_m = np.zeros(C, bool)
-                flag = int(res.flags[m] & 0xF0)
-                if res.source[m] == SRC_MONOCULAR:
-                    cams_m[int(res.mono_camera[m])] = True
-                    r = 0.0
-                elif res.source[m] == SRC_ESTIMATED:
-                    flag |= MARKER_PREDICTED
-                    r = -1.0
-                else:
-                    continue
-                new_ids.append(MODEL_ID_BASE + int(m))
-                new_X.append(res.X[m])
-                new_res.append(r)
-                new_res_mm.append(r)
-                new_cams.append(cams_m)
-                new_flags.append(flag)
-        keep = np.array([int(i) not in claimed for i in out.ids.tolist()], dtype=bool)
+            m = np.flatnonzero(res.source != 0)
+            k, found = at(res.track_id[m])
+            src = res.source[m]
+            trk, mono, est = (src == SRC_TRACKED) & found, src == SRC_MONOCULAR, src == SRC_ESTIMATED
+            m, k, trk, mono, est = (v[trk | mono | est] for v in (m, k, trk, mono, est))
+            extra = res.flags[m].astype(np.int64) & 0xF0
+            cams = np.zeros((m.size, C), bool)
+            cams[np.flatnonzero(mono), res.mono_camera[m[mono]]] = True
+            r = np.where(mono, 0.0, -1.0)
+            rows = [MODEL_ID_BASE + m, res.X[m], r.copy(), r, cams, extra | np.where(est, MARKER_PREDICTED, 0)]
+            if trk.any():  # tracker points the model labelled keep their measurements
+                tracked = taken_rows(k[trk], MODEL_ID_BASE + m[trk], res.X[m[trk]], extra[trk])
+                for col, v in zip(rows, tracked):
+                    col[trk] = v
+            blocks.append(tuple(rows))
+        keep = ~claimed
         self.process_ms.append((time.perf_counter() - t0) * 1e3)
-        n = len(new_ids)
+        cols = [np.concatenate([blk[i] for blk in blocks]) if blocks else None for i in range(6)]
+        n = 0 if cols[0] is None else cols[0].size
+        empty = (np.zeros(0, np.int64), np.zeros((0, 3)), np.zeros(0), np.zeros(0), np.zeros((0, C), bool),
+                 np.zeros(0, np.int64))
+        new_ids, new_X, new_res, new_res_mm, new_cams, new_flags = (c if c is not None else e
+                                                                    for c, e in zip(cols, empty))
         return type(out)(
-            ids=np.concatenate([out.ids[keep], np.array(new_ids, np.int64)]).astype(np.int64),
-            X=np.concatenate([out.X[keep], np.array(new_X, np.float64).reshape(n, 3)]),
-            residual=np.concatenate([out.residual[keep], np.array(new_res, np.float64)]),
-            residual_mm=np.concatenate([out.residual_mm[keep], np.array(new_res_mm, np.float64)]),
-            cameras=np.concatenate([out.cameras[:, keep], np.array(new_cams, bool).reshape(n, C).T], axis=1),
-            flags=np.concatenate([out.flags[keep], np.array(new_flags, np.uint8)]).astype(np.uint8))
+            ids=np.concatenate([out.ids[keep], new_ids.astype(np.int64)]).astype(np.int64),
+            X=np.concatenate([out.X[keep], new_X.reshape(n, 3)]),
+            residual=np.concatenate([out.residual[keep], new_res.astype(np.float64)]),
+            residual_mm=np.concatenate([out.residual_mm[keep], new_res_mm.astype(np.float64)]),
+            cameras=np.concatenate([out.cameras[:, keep], new_cams.reshape(n, C).T], axis=1),
+            flags=np.concatenate([out.flags[keep], new_flags.astype(np.uint8)]).astype(np.uint8))
 
     def messages(self, frame: int, seq: int) -> list[wire.Message]:
         """The latest frame's wire messages: its Pose (with an actor; joints NaN without a fit) and

@@ -48,7 +48,9 @@ class LimbConfig:
     the frame's deadline stops it earlier); ``settle_frames``: for this many frames after the start
     search found the actor (the end of finding it: a limb whose points were not yet reconstructed on
     the start frame is put right here) a search gets ``settle_units`` per frame, within the frame's
-    deadline; ``max_share``: a joint whose subtree carries more than
+    deadline; ``min_explained``: a searched pose must explain at least this many of the subtree's
+    markers (all of a smaller subtree) to replace the fit (a limb without its points on a frame
+    took another limb's point and swung 850 mm off); ``max_share``: a joint whose subtree carries more than
     this share of the markers is not searched (that is the body: the whole-body loss gate's).
     """
 
@@ -66,6 +68,7 @@ class LimbConfig:
     solve: SolveConfig = SolveConfig(iterations=6, prior=1.0, tol_mm=0.1)
     units: int = 3
     settle_frames: int = 20
+    min_explained: int = 3
     settle_units: int = 100_000
     max_share: float = 0.5
 
@@ -168,7 +171,9 @@ class LimbCheck:
                 sub = kin.ancestors[self._mj, a]
                 before = self._explained(q, sub, cand)[0]
                 got = yield from self._search_joint(a, q, cand, obs, sub)
-                if got is not None and got[1] > before and (best is None or got[1] - before > best[2] - best[1]):
+                enough = min(cfg.min_explained, int(sub.sum()))  # one point is no evidence for a limb
+                if got is not None and got[1] > before and got[1] >= enough and (
+                        best is None or got[1] - before > best[2] - best[1]):
                     best = (got[0], before, got[1], a)
                 if best is not None:
                     break  # the joint's own search explains more: no ancestor to try
