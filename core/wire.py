@@ -431,14 +431,20 @@ class BlobSet(Message):
                    blobs=blobs, sent_ns=sent_ns)
 
     def packets(self) -> list[BlobPacket]:
-        """The per-camera BlobPackets (their blobs are views of this set's buffer)."""
+        """The per-camera BlobPackets (their blobs are views of this set's buffer).  Their fields were
+        checked when the set was decoded (or built), so each packet's frozen ``__dict__`` is filled at
+        once: a frozen dataclass's ``__init__`` (one guarded setattr per field) costs 3x more, and a
+        tracker splits a set per frame and host."""
         out = []
         at = 0
-        for k, cam in enumerate(self.camera_ids):
-            n = self.counts[k]
-            out.append(BlobPacket(cam, self.frames[k], self.triggers[k], self.device_timestamps_ns[k],
-                                  self.host_timestamps_ns[k], self.exposure_us[k], self.detect_us[k], self.flags[k],
-                                  self.blobs[at:at + n], self.sent_ns))
+        new, sent = object.__new__, self.sent_ns
+        for cam, f, t, d, h, e, u, g, n in zip(self.camera_ids, self.frames, self.triggers, self.device_timestamps_ns,
+                                                self.host_timestamps_ns, self.exposure_us, self.detect_us, self.flags,
+                                                self.counts):
+            p = new(BlobPacket)
+            p.__dict__.update(camera_id=cam, frame=f, trigger=t, device_timestamp_ns=d, host_timestamp_ns=h,
+                              exposure_us=e, detect_us=u, flags=g, blobs=self.blobs[at:at + n], sent_ns=sent)
+            out.append(p)
             at += n
         return out
 
