@@ -271,9 +271,10 @@ class RigidGroups:
         return ok
 
     def relink(self, cfg: TrackerConfig, lost: np.ndarray, P: np.ndarray, X: np.ndarray, linked: np.ndarray,
-               last_X: np.ndarray, missing: np.ndarray) -> tuple[np.ndarray, int]:
+               last_X: np.ndarray, missing: np.ndarray, first: np.ndarray) -> tuple[np.ndarray, int]:
         """(L,) lost tracks, (Q, 3) new points mm, this frame's (T, 3) positions and (T,) measured, the
-        lost tracks' (L, 3) last positions and (L,) frames missing -> (L,) index of the point each is
+        lost tracks' (L, 3) last positions, (L,) frames missing and (L,) started in the take's first
+        ``rigid_min_frames`` -> (L,) index of the point each is
         found at (-1 none), the number of re-links refused.  A track is found at a point whose distances
         to its rigid group agree (``rigid_tolerance_mm``), near where it was lost; a point two lost
         tracks fit about equally well (or a track two points fit) goes to none of them: a new id, not
@@ -282,8 +283,9 @@ class RigidGroups:
         out = np.full(L, -1, np.int64)
         R = self.residual(lost, P, X, linked, cfg.rigid_min_frames, cfg.rigid_std_mm, 1)
         # a track lost in the take's first frames has no learned group yet: it is found by the distances
-        # of those frames, to two partners at least (one fixes only a sphere)
-        early = ~(self.n[lost] >= cfg.rigid_min_frames).any(axis=1)
+        # of those frames, to two partners at least (one fixes only a sphere); a track that started later
+        # and was lost before it learned a group is a new id again (its partners may be new ids too)
+        early = first & ~(self.n[lost] >= cfg.rigid_min_frames).any(axis=1)
         if early.any():
             R[early] = self.residual(lost[early], P, X, linked, EARLY_FRAMES, cfg.rigid_std_mm, FIND_PARTNERS)
         gate = np.minimum(cfg.max_speed_mm_per_frame * (missing + 1.0), _RELINK_MAX_MM)

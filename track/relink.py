@@ -27,6 +27,8 @@ if TYPE_CHECKING:
 _GLITCH_MIN_MM = 5.0     # a skipped point this far off the interpolation of its neighbours was a glitch
 _GAP_MOTION_MM = 8.0     # a track back from a short gap: at most this far off its prediction per frame ...
 _ERR_SHARE = 2.0         # ... or this many times its usual prediction error, if larger
+_GAP_BASE_MM = 4.0       # ... and at most this (or that error) plus what this acceleration can add in the gap:
+_MAX_ACCEL_MM_S2 = 30000.0  # a hand's or foot's swing (3 g)
 _MOTION_FRAMES = 2       # ... for gaps up to this long, also when its rigid group finds it
 
 
@@ -131,12 +133,17 @@ def gap_link_ok(trk: Tracker, rows: np.ndarray, P: np.ndarray, X: np.ndarray, li
 def moves_ok(trk: Tracker, rows: np.ndarray, P: np.ndarray, pred: np.ndarray) -> np.ndarray:
     """(L,) tracks lost for a few frames, (L, 3) candidate points, (T, 3) predictions mm -> (L,) bool the
     point is where the track's motion can have taken it: within max(``_GAP_MOTION_MM``, twice its usual
-    prediction error) per frame since its last measurement.  Distances alone place a point only on a
+    prediction error) per frame since its last measurement, and (at high frame rates, where a frame is
+    short) within what ``_MAX_ACCEL_MM_S2`` can have moved it off a constant-velocity path in that time
+    plus max(``_GAP_BASE_MM``, twice that error).  Distances alone place a point only on a
     sphere or circle around one or two partners, where a cluster neighbour coming back may sit by
     chance; the prediction of a short gap still tells them apart.  (Tracks lost longer than
     ``max_gap_frames`` have no prediction: True.)"""
     m = trk.missing[rows]
-    gate = np.maximum(_GAP_MOTION_MM, _ERR_SHARE * trk.err[rows]) * (m + 1)
+    err = _ERR_SHARE * trk.err[rows]
+    t = (m + 1.0) / trk.fps
+    gate = np.minimum(np.maximum(_GAP_MOTION_MM, err) * (m + 1), np.maximum(_GAP_BASE_MM, err)
+                      + 0.5 * _MAX_ACCEL_MM_S2 * t * t)
     return (m > trk.cfg.max_gap_frames) | (np.linalg.norm(P - pred[rows], axis=1) <= gate)
 
 def rigid_ok(trk: Tracker, rows: np.ndarray, P: np.ndarray, X: np.ndarray, linked: np.ndarray) -> np.ndarray:
@@ -218,7 +225,8 @@ def relink_by_group(trk: Tracker, new: Points, taken: np.ndarray, X: np.ndarray,
         free = free[nearest(new.X[free], pred[just])[0] > cfg.glitch_mm]
     if lost.size == 0 or free.size == 0:
         return
-    choice, refused = trk.groups.relink(cfg, lost, new.X[free], X, linked, trk.last_X[lost], trk.missing[lost])
+    choice, refused = trk.groups.relink(cfg, lost, new.X[free], X, linked, trk.last_X[lost], trk.missing[lost],
+                                        trk.born[lost] < cfg.rigid_min_frames)
     ok = (choice >= 0) & (trk.missing[lost] <= trk.relink_frames)
     # the distances may fit a neighbour's point by chance; after a gap of a frame or two the prediction
     # still tells them apart (later it has drifted too far)

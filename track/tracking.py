@@ -91,6 +91,7 @@ class Tracker:
         C = cams.n
         self.lag = DecisionLag(cfg.decision_lag_frames)
         self.groups = RigidGroups()
+        self.fps = float(fps)
         self.relink_frames = max(cfg.max_gap_frames, int(round(cfg.relink_window_s * fps)))
         # the rigid groups are sampled about 30 times a second (weighted by the frames a sample stands for)
         self.sample_every = max(1, int(round(fps / _GROUP_SAMPLE_HZ)))
@@ -295,6 +296,7 @@ class Tracker:
                 pred: np.ndarray, own: np.ndarray) -> None:
         """The state one frame on; the rigid groups learn from points of >= 3 views on the track's own
         prediction only (not a spike, not a loose two-view depth)."""
+        cfg = self.cfg
         T = self.n_tracks
         if T == 0:
             self._res, self._obs, self._linked = res, obs, linked
@@ -317,8 +319,9 @@ class Tracker:
             # kept for the re-link window when a rigid group can find them again, and as long again as
             # competitors only: a marker back after a longer gap must not take a neighbour's id
             wait = np.flatnonzero(~keep & self.confirmed & (self.missing <= _COMPETE_WINDOWS * self.relink_frames))
-            if wait.size:  # (a track lost before it learned a group: by the distances of its first frames)
-                keep[wait] = (self.groups.n[wait] >= EARLY_FRAMES).any(axis=1)
+            if wait.size:  # (a track of the take's first frames lost before it learned a group: by their distances)
+                need = np.where(self.born[wait] < cfg.rigid_min_frames, EARLY_FRAMES, cfg.rigid_min_frames)
+                keep[wait] = (self.groups.n[wait] >= need[:, None]).any(axis=1)
             if np.count_nonzero(keep) < keep.size:
                 self._select(keep)
 
