@@ -13,23 +13,27 @@ when the module's switch (e.g. ``CAGECAP_TRACK_KERNELS=0``) is set in the enviro
 
 **A first compile happens in a child process.**  numba writes the compiled kernels to its disk cache
 (``__pycache__`` next to the source, or its user cache when that folder is read-only); reading it
-takes about half a second.  When the cache is missing (a new install), compiling takes tens of
+takes about half a second.  When the cache is missing or stale (a new install, an upgrade, an
+edited source: numba stamps its cache with the source file's SHA-256), compiling takes tens of
 seconds and holds the interpreter lock for up to hundreds of milliseconds at a time: a tracker
 compiling in its own process could not answer SIGTERM in time nor keep its frame rate.  So a loader
-that names its cached source compiles in a child process first (``python -c`` importing the module
-and loading it there) and then only reads the cache; while it waits, its own process runs freely.
+that names its cached sources (every file its build compiles) compiles in a child process first
+(``python -c`` importing the module and loading it there) and then only reads the cache; while it
+waits, its own process runs freely.
 """
 
 from __future__ import annotations
 
 import fcntl
+import hashlib
 import importlib
 import os
+import pickle
 import signal
 import subprocess
 import sys
 import threading
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -48,14 +52,15 @@ class KernelLoader:
     compiles a signature) and installs them; states idle -> loading -> ready | unavailable."""
 
     def __init__(self, name: str, disable_env: str, build: Callable[[Any], None], module: str | None = None,
-                 cached_source: Path | None = None) -> None:
-        """``module``: the importable name whose ``LOADER`` this is, and ``cached_source``: the file
-        whose jitted functions numba caches; with both, a missing cache is compiled in a child first."""
+                 cached_sources: Sequence[Path] = ()) -> None:
+        """``module``: the importable name whose ``LOADER`` this is, and ``cached_sources``: every file
+        whose jitted functions ``build`` compiles (numba caches each beside it); with both, a missing or
+        stale cache is compiled in a child first."""
         self.name = name
         self.disable_env = disable_env  # "0" in the environment: never load
         self._build = build
         self.module = module
-        self.cached_source = cached_source
+        self.cached_sources = tuple(Path(p) for p in cached_sources)
         self._lock = threading.Lock()
         self._done = threading.Event()
         self.state = "idle"
@@ -89,12 +94,12 @@ class KernelLoader:
             return True
 
     def cached(self) -> bool:
-        """Whether numba's cache beside ``cached_source`` holds an index of its kernels (True when the
-        loader names no source: nothing to compile elsewhere)."""
-        if self.cached_source is None or self.module is None:
+        """Whether numba's cache holds this source's kernels, compiled from the source as it is now, for
+        every file of ``cached_sources`` (True when the loader names none: nothing to compile elsewhere).
+        A stale cache (an edited or upgraded source) would be compiled again in this process."""
+        if not self.cached_sources or self.module is None:
             return True
-        here = self.cached_source.parent / "__pycache__"
-        return here.is_dir() and any(here.glob(f"{self.cached_source.stem}.*.nbi"))
+        return all(_fresh_cache(src) for src in self.cached_sources)
 
     def _compile_in_child(self) -> None:
         """Compile into numba's cache in a child process (see the module docstring); a failure here
@@ -102,8 +107,8 @@ class KernelLoader:
         lock file beside the cache: eight camera workers starting on a new install compile once, the
         others wait and then read the cache), and the child dies with this process (SIGKILL as its
         parent-death signal: a stopped worker leaves no compiler behind)."""
-        assert self.cached_source is not None
-        lock_path = self.cached_source.parent / "__pycache__" / f"{self.cached_source.stem}.compile.lock"
+        first = self.cached_sources[0]
+        lock_path = first.parent / "__pycache__" / f"{first.stem}.compile.lock"
         try:
             lock_path.parent.mkdir(exist_ok=True)
             lock = open(lock_path, "a+b")
@@ -142,3 +147,29 @@ class KernelLoader:
             self.state = "ready"
         finally:
             self._done.set()
+
+
+def _fresh_cache(source: Path) -> bool:
+    """Whether numba's cache beside ``source`` has an index written for the source as it is now.
+
+    numba stamps each function's index (``__pycache__/<stem>.<function>-<line>.pyXY.nbi``: its version,
+    then the pickled (stamp, overloads)) with the SHA-256 of the whole source file, and throws an index
+    with another stamp away.  One build compiles all of a file's functions, so one index with the
+    current stamp means the file was compiled as it is; indexes of functions that moved or were removed
+    stay behind with old stamps and are ignored."""
+    here = source.parent / "__pycache__"
+    if not here.is_dir():
+        return False
+    try:
+        stamp = hashlib.sha256(source.read_bytes()).digest()
+        import numba
+
+        for index in here.glob(f"{source.stem}.*.nbi"):
+            with open(index, "rb") as f:
+                if pickle.load(f) != numba.__version__:  # (numba's own cache files, read as numba reads them)
+                    continue
+                if pickle.loads(f.read())[0] == stamp:
+                    return True
+    except Exception:  # unreadable or foreign: not a cache numba would use either
+        return False
+    return False

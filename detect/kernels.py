@@ -336,7 +336,7 @@ def _build(numba: Any) -> None:
 
 # start(): in a background thread -- until then the detector uses the numpy path, which gives the
 # same blobs, so no frame waits for a compiler; load(): in this thread (idempotent)
-LOADER = KernelLoader("detect", DISABLE_ENV, _build, module=__name__, cached_source=Path(__file__).resolve())
+LOADER = KernelLoader("detect", DISABLE_ENV, _build, module=__name__, cached_sources=[Path(__file__).resolve()])
 ready, start, load = LOADER.ready, LOADER.start, LOADER.load
 
 

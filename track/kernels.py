@@ -54,7 +54,8 @@ def _build(numba: Any) -> None:
 # start(): in a background thread (the numpy path serves until ready()); load(): in this thread, or
 # wait for the load under way; wait(timeout_s): for a load under way only
 LOADER = KernelLoader("track", DISABLE_ENV, _build, module=__name__,
-                      cached_source=Path(__file__).resolve().parent / "jit_kernels.py")
+                      cached_sources=[Path(__file__).resolve().parent / f"{m}.py"
+                                      for m in ("jit_kernels", "jit_state", "jit_rows")])
 ready, start, load, wait = LOADER.ready, LOADER.start, LOADER.load, LOADER.wait
 
 

@@ -360,7 +360,7 @@ def _build(numba: Any) -> None:
 # start(): in a background thread (the numpy solver serves until then); load(): in this thread,
 # idempotent (waits for a load under way) -> whether the solver is ready; ready(): whether it can be
 # called now, without compiling anything on that call.  A missing cache is compiled in a child process.
-LOADER = KernelLoader("fit", DISABLE_ENV, _build, module=__name__, cached_source=Path(__file__).resolve())
+LOADER = KernelLoader("fit", DISABLE_ENV, _build, module=__name__, cached_sources=[Path(__file__).resolve()])
 ready, start, load = LOADER.ready, LOADER.start, LOADER.load
 
 
