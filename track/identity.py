@@ -166,12 +166,15 @@ class RigidGroups:
         return part, mean
 
     def own_residual(self, rows: np.ndarray, P: np.ndarray, X: np.ndarray, linked: np.ndarray, min_frames: int,
-                     std_mm: float) -> np.ndarray:
+                     std_mm: float, counts: np.ndarray | None = None) -> np.ndarray:
         """(L,) track rows and (L, 3) one candidate point each mm, this frame's (T, 3) positions and (T,)
         measured -> (L,) RMS mm of each candidate's distance errors to its track's rigid group (NaN: no
         member measured).  The diagonal of :meth:`residual`, over the learned pairs only (the per-frame
-        check of links that jumped: most tracks have no group member to judge)."""
+        check of links that jumped: most tracks have no group member to judge).  ``counts`` (L,) int,
+        if given, is filled with the number of members measured (the partners of :meth:`partners`)."""
         out = np.full(rows.size, np.nan)
+        if counts is not None:
+            counts[:] = 0
         n = self.n[rows]
         cand = (n >= min_frames) & linked[None, :]
         cand[np.arange(rows.size), rows] = False
@@ -184,6 +187,8 @@ class RigidGroups:
         r, j, mean = r[rigid], j[rigid], mean[rigid]
         e = (np.linalg.norm(P[r] - X[j], axis=1) - mean) / _lever(mean)
         cnt = np.bincount(r, minlength=rows.size)
+        if counts is not None:
+            counts[:] = cnt
         has = cnt > 0
         out[has] = np.sqrt(np.bincount(r, e * e, rows.size)[has] / cnt[has])
         return out

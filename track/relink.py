@@ -155,15 +155,15 @@ def rigid_ok(trk: Tracker, rows: np.ndarray, P: np.ndarray, X: np.ndarray, linke
     if rows.size == 0:
         return np.ones(0, bool)
     g = trk.groups
-    r = g.own_residual(rows, P, X, linked, cfg.rigid_min_frames, cfg.rigid_std_mm)
+    n_part = np.zeros(rows.size, np.int64)
+    r = g.own_residual(rows, P, X, linked, cfg.rigid_min_frames, cfg.rigid_std_mm, n_part)
     off = r > cfg.rigid_tolerance_mm
     # a group that deforms among itself (a joint between its members that starts to move) cannot judge
     ok = ~off | ~g.holds(cfg, rows, X, linked, off)
     # a point the group fits within the margin cannot be fitted clearly better by another; but one
     # partner alone fixes only a sphere around it, on which a cluster neighbour may sit as well: then
     # the point must fit clearly better than every unlinked member of the group (a new id, not a guess)
-    part, _ = g.partners(rows, linked, cfg.rigid_min_frames, cfg.rigid_std_mm)
-    weak = part.sum(axis=1) < FIND_PARTNERS
+    weak = n_part < FIND_PARTNERS
     judged = np.flatnonzero(ok & ((r > CLEAR_MARGIN_MM) | (weak & (r >= 0))))
     if judged.size:
         mates, _ = g.partners(rows[judged], ~linked, cfg.rigid_min_frames, cfg.rigid_std_mm)
