@@ -27,7 +27,7 @@ _PLANAR_RATIO = 0.06     # smallest / largest principal spread below which a tra
 _MIN_SAMPLES = 20
 _MIN_TRAVEL_MM = 25.0  # smallest trajectory extent (1-99 percentile range) that defines a centre
 _HINGE_RATIO = 4.0     # a common centre this much less certain along one direction than across ...
-_HINGE_MIN_SD_MM = 5.0  # ... and by more than this (standard error): a hinge
+_HINGE_MIN_SD_MM = 2.0  # ... and by more than this (standard error): a hinge
 
 
 @dataclass(frozen=True)

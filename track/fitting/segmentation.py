@@ -153,7 +153,12 @@ def segment_markers(X: np.ndarray, config: SegmentationConfig = SegmentationConf
             weights[g] = 1.0
             continue
         sub = std[np.ix_(g, g)]
-        s = sub.sum(axis=1) / (g.size - 1)  # each marker's mean distance std to its group mates
+        fin = np.isfinite(sub)
+        np.fill_diagonal(fin, False)
+        # each marker's mean distance std to the group mates it was seen with (a marker seen in part of
+        # the take may never be seen with some); one seen with none gets the group's worst
+        s = np.where(fin, sub, 0.0).sum(axis=1) / np.maximum(fin.sum(axis=1), 1)
+        s = np.where(fin.any(axis=1), s, np.max(s[fin.any(axis=1)]) if fin.any() else 0.0)
         w = (s.min() + config.weight_floor_mm) / (s + config.weight_floor_mm)
         weights[g] = w
     return Segmentation(tuple(groups), group_of, weights, mean, spread, unplaced)

@@ -179,12 +179,13 @@ def _side(X: np.ndarray, frame: tuple[np.ndarray, np.ndarray, np.ndarray], marke
 
 
 def _moves(X: np.ndarray, frame: tuple[np.ndarray, np.ndarray, np.ndarray], markers: np.ndarray) -> bool:
-    """Some of ``markers`` move by at least ``_MIN_TRAVEL_MM`` in the moving frame over the take."""
+    """Some of ``markers`` move by at least twice ``_MIN_TRAVEL_MM`` in the moving frame over the take:
+    clearly more than a fit needs (a side near the limit, whose fits were skipped, is no evidence)."""
     R, o, _ = frame
     for m in markers:
         local = np.einsum("fji,fj->fi", R, X[:, m] - o)
         P = local[np.all(np.isfinite(local), axis=1)]
-        if len(P) >= _MIN_SAMPLES and np.max(np.subtract(*np.percentile(P, [99.0, 1.0], axis=0))) >= _MIN_TRAVEL_MM:
+        if len(P) >= _MIN_SAMPLES and np.max(np.subtract(*np.percentile(P, [99.0, 1.0], axis=0))) >= 2 * _MIN_TRAVEL_MM:
             return True
     return False
 

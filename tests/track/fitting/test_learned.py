@@ -11,18 +11,27 @@ import pytest
 from cagecap.synth import load_truth
 
 # (actor, marker set, props, template, seconds per exercise, source): humans of drawn proportions
-# with each marker set, and a body the build was not written for (the quadruped is in
-# bench/model_build.py).  The humans' markers are the truth with 0.5 mm noise ("truth"): through
-# the tracker, 0.6 s exercises shred a full body into ~800 ids and the build is refused by its
-# marker-fit gate, and longer ones make takes too long for the suite.  The robot arm goes through
-# the tracker; its long links swing fast, its 5 exercises get more time.
+# with marker sets the build was not written for, a robot arm and a quadruped, all but one through
+# the real tracker ("tracker": synth -> blobs -> the tracker's per-frame code -> build, with its
+# fragments, switches and markers lost while their joint moves).  One human's markers are the truth
+# with 0.5 mm noise ("truth"): its neck cluster once joined a clavicle (the markers' own centres
+# averaged), the common centre put it right.  Exercises are as short as the chain allows (the suite
+# runs them all): 0.8 s for the upper body; the full bodies get 1 s (at 0.8 s a clavicle plate's
+# markers swap ids every few frames and the sparse set's one neck marker is lost while the neck
+# moves); the robot arm's long links swing fast, its 5 exercises get 1.6 s.  Not here: the sparse
+# set through the tracker (random:103 at 1 s: its one neck marker, C7, stays in the chest's group;
+# bench/model_build.py --replay measures it).
 CASES = [
-    ("random:101", "pig", ["box"], "default-human", 1.0, "truth"),
-    ("random:102", "clusters", [], None, 1.0, "truth"),  # its neck once joined a clavicle (averaged centres)
-    ("random:103", "sparse", [], None, 1.0, "truth"),
-    ("random:104", "upper", [], None, 1.0, "truth"),
+    ("random:101", "pig", ["box"], "default-human", 1.0, "tracker"),
+    ("random:102", "clusters", [], None, 1.0, "truth"),
+    ("random:106", "clusters", [], None, 1.0, "tracker"),
+    ("random:104", "upper", [], None, 0.8, "tracker"),
     ("arm:105", None, ["box"], None, 1.6, "tracker"),
+    pytest.param("quadruped:107", None, [], None, 1.0, "tracker", marks=pytest.mark.xfail(
+        strict=False, reason="known: a knee (a hinge whose lower-leg frame is lost while it bends) can be 40 mm "
+        "off along its axis: 5.1 or 12.8 mm RMS on the same take replayed by the CLI or in-process")),
 ]
+IDS = ["random-pig-box", "random-clusters-truth", "random-clusters", "random-upper", "arm-box", "quadruped"]
 
 
 def _synth(tmp_path, actor, markers, props, frames=None, motion="rom", exercise_s=0.8):
@@ -63,7 +72,7 @@ def _truth_label(frames, labels, X, truth):
 
 
 @pytest.mark.parametrize("actor,markers,props,template,exercise_s,source", CASES,
-                         ids=["random-pig-box", "random-clusters", "random-sparse", "random-upper", "arm-box"])
+                         ids=IDS)
 def test_learned_model_matches_the_generated_truth(tmp_path, actor, markers, props, template, exercise_s, source):
     from cagecap.track.fitting.build import BuildConfig, build_model
     from cagecap.track.model_cli import load_trajectories
@@ -82,7 +91,14 @@ def test_learned_model_matches_the_generated_truth(tmp_path, actor, markers, pro
         X = truth.markers + np.random.default_rng(3).normal(0.0, 0.5, truth.markers.shape)
     res = build_model(X, labels, default_human() if template else None, BuildConfig(), source="test")
     m, sk = res.model, res.model.skeleton
-    tl = _truth_label(frames, labels, X, truth)  # model labels are tracker ids (a stitched marker keeps one)
+    # model labels name the stitched trajectories (a tracker id cut at a switch names one of its pieces)
+    from cagecap.track.fitting.segmentation import stitch_fragments
+    from cagecap.track.fitting.stitching import clean_trajectories
+
+    Xs, ls, _ = clean_trajectories(X, [str(lab) for lab in labels], BuildConfig().stitching)
+    Xs, ls = stitch_fragments(Xs, ls)
+    assert ls == res.labels
+    tl = _truth_label(frames, ls, Xs, truth)
     seg_truth = truth.segments
     jn = truth.joint_names
     parents = {c: p for p, c in truth.meta["topology"]}

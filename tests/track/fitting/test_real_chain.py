@@ -10,14 +10,15 @@ import numpy as np
 import pytest
 from cagecap.synth import load_truth
 
-# (actor, seconds per exercise): 19 exercises (the root, then every joint), 1520-1900 frames at 100 Hz
+# (actor, seconds per exercise): 19 exercises (the root, then every joint), 1540 frames at 100 Hz; fast
+# exercises: markers lost while their joint moves, a switch without a jump (1 s exercises of other
+# actors and marker sets through the tracker: test_learned)
 CASES = [
-    ("random:711", 1.0),
-    ("random:733", 0.8),  # faster exercises: markers lost while their joint moves, a switch without a jump
+    ("random:733", 0.8),
 ]
 
 
-@pytest.mark.parametrize("actor,exercise_s", CASES, ids=["random711-1s", "random733-0.8s"])
+@pytest.mark.parametrize("actor,exercise_s", CASES, ids=["random733-0.8s"])
 def test_rom_through_the_tracker_builds_the_human_within_10mm(tmp_path, actor, exercise_s):
     from cagecap.server.cli import main
     from cagecap.track.fitting import load_model
