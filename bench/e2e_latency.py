@@ -23,8 +23,16 @@ start), unless the variant runs without them.
 ``hosts`` (the 8 cameras sent by ``--hosts`` processes, default 2, each sending one BlobSet per frame
 for its cameras, as ``cagecap worker --one-process`` does, against 8 processes of one camera each).
 
+``--against DIR`` runs the same A/B with the tracker process of another revision (DIR holds its
+``cagecap`` package, as for bench/replay.py): the code before a change, in the same run.
+
+``--phases`` times the tracker's parts in its process (receive, zmq recv, decode, assembly, frame
+building, step, publish, record, the next frame's prediction: calls, thread CPU and wall per frame,
+by wrapping them) and each frame's latency segments (the last camera's frame -> sent -> its packet
+received -> frame closed -> handled), printed after each run.
+
 Run: python bench/e2e_latency.py [--frames 1000] [--curve 3] [--ab ipc|kernels|hosts [--hosts N] --rounds 3]
-[--rig RIG]
+[--against DIR] [--phases] [--rig RIG]
 """
 
 from __future__ import annotations
@@ -114,10 +122,14 @@ def main() -> int:
     ap.add_argument("--ab", choices=("ipc", "kernels", "hosts"), default=None,
                     help="compare the code as it is with one variant (ipc: ipc:// sockets; kernels: without them; "
                          "hosts: the cameras sent by --hosts processes, one BlobSet per frame each)")
+    ap.add_argument("--against", default=None, metavar="DIR",
+                    help="compare with another revision's tracker: DIR holds its cagecap package (as bench/replay.py)")
     ap.add_argument("--hosts", type=int, default=2, help="sender processes with --ab hosts (cameras split evenly)")
     ap.add_argument("--rounds", type=int, default=3, help="interleaved rounds of each side with --ab")
     ap.add_argument("--fps", type=float, default=None,
                     help="send rate (default: the rig's 100 Hz; lower it when the machine is too loaded to keep up)")
+    ap.add_argument("--phases", action="store_true",
+                    help="time the tracker's parts (receive, decode, assembly, step, publish, record) per frame")
     ap.add_argument("--rig", default="synthetic-8cam",
                     help="rig file or bundled rig name (e.g. a copy of synthetic-8cam with other tracker settings)")
     args = ap.parse_args()
@@ -135,11 +147,14 @@ def main() -> int:
         per = [take.blobs(c, int(f), noise_px=0.1) for f in take.frames]
         files[cam] = str(tmp / f"{cam}.npz")
         np.savez(files[cam], counts=np.array([b.size for b in per]), blobs=np.concatenate(per))
+    if args.against:
+        args.ab = "against"
     if args.ab:
         return _ab(args, rig_path, take, files, tmp, floor_ms)
     if not args.curve:
         res = run_once(args, rig_path, take, files, tmp / "out", None)
         _print(res, args, floor_ms)
+        _print_phases(res)
         return 0
     keys = tmp / "keys"
     curve.init_keys(keys)
@@ -166,9 +181,11 @@ def main() -> int:
 def _ab(args: argparse.Namespace, rig_path: str, take: object, files: dict[str, str], tmp: Path,
         floor_ms: float) -> int:
     """``--ab``: the code as it is ("base") and one variant, interleaved rounds; medians and ratios."""
-    variant = {"ipc": {"transport": "ipc"}, "kernels": {"kernels": False}, "hosts": {"hosts": args.hosts}}[args.ab]
+    variant = {"ipc": {"transport": "ipc"}, "kernels": {"kernels": False}, "hosts": {"hosts": args.hosts},
+               "against": {"against": args.against}}[args.ab]
     names = {"ipc": ("tcp://127.0.0.1", "ipc://"), "kernels": ("compiled kernels", "numpy path (before)"),
-             "hosts": ("8 senders, a packet per camera", f"{args.hosts} sender(s), a BlobSet per frame")}[args.ab]
+             "hosts": ("8 senders, a packet per camera", f"{args.hosts} sender(s), a BlobSet per frame"),
+             "against": ("this code", f"the tracker of {args.against}")}[args.ab]
     runs: dict[str, list[dict]] = {"base": [], "variant": []}
     for r in range(args.rounds):
         for side in ("base", "variant") if r % 2 == 0 else ("variant", "base"):
@@ -182,6 +199,7 @@ def _ab(args: argparse.Namespace, rig_path: str, take: object, files: dict[str, 
                   f"p50 {np.percentile(e2e, 50):.2f} ms, p99 {np.percentile(e2e, 99):.2f} ms (of which frame closed -> "
                   f"published p50 {np.percentile(res['tracker_part'], 50):.2f} ms); tracker CPU p50 {cpu:.2f} ms",
                   flush=True)
+            _print_phases(res)
     med = {k: {q: float(np.median([np.percentile(x["e2e"], q) for x in v])) for q in (50, 99)} for k, v in runs.items()}
     after = _dlt_floor_ms()
     print(f"{args.rounds} interleaved rounds of {args.frames} frames each (medians over rounds; load average "
@@ -196,7 +214,21 @@ def _ab(args: argparse.Namespace, rig_path: str, take: object, files: dict[str, 
     return 0
 
 
-def _tracker(spec: object, ready: object, kernels: bool = True) -> None:
+def _tracker(fields: dict, ready: object, kernels: bool = True, against: str | None = None) -> None:
+    """The tracker process: ``fields`` of a TrackerSpec (built here, after ``against``, another revision's
+    package folder, is first on the path: nothing of cagecap is imported before)."""
+    if against:
+        sys.path.insert(0, against)
+    from cagecap.track.service import TrackerSpec
+
+    spec = TrackerSpec(**fields)
+    prof = os.environ.get("CAGECAP_BENCH_PYSPY")
+    if prof:  # sample the tracker process (py-spy, collapsed stacks), idle time left out
+        import subprocess
+
+        subprocess.Popen([os.environ.get("CAGECAP_PYSPY", "py-spy"), "record", "-p", str(os.getpid()), "-r", "1000",
+                          "-f", "raw", "-o", prof, "--nonblocking"], stdout=subprocess.DEVNULL,
+                         stderr=subprocess.DEVNULL)
     if kernels:  # as a live tracker has them once its background load is done
         from cagecap.track import kernels as k
 
@@ -205,15 +237,115 @@ def _tracker(spec: object, ready: object, kernels: bool = True) -> None:
         os.environ["CAGECAP_TRACK_KERNELS"] = "0"
     from cagecap.track.service import run_tracker
 
+    phases = os.environ.get("CAGECAP_BENCH_PHASES")
+    dump = _instrument() if phases else None
     run_tracker(spec, on_ready=lambda svc: ready.set())  # type: ignore[arg-type, attr-defined]
+    if dump is not None and phases:
+        Path(phases).write_text(json.dumps(dump()))
+
+
+# the tracker's parts timed by --phases: (owner, attribute, label); inclusive times, nested
+_PHASES = (("cagecap.track.service:TrackerService", "_read_packets", "receive: all"),
+           ("zmq:Socket", "recv_multipart", "receive: zmq recv"),
+           ("cagecap.core.wire:SafeDecoder", "__call__", "receive: decode"),
+           ("cagecap.track.assembly:FrameAssembler", "add", "receive: assembler.add"),
+           ("zmq:Poller", "poll", "poll (idle)"),
+           ("cagecap.track.assembly:FrameAssembler", "pop_ready", "assembly: pop_ready"),
+           ("cagecap.track.service:TrackerService", "_handle", "frame: all"),
+           ("cagecap.track.service:FramePipeline", "frame_blobs", "frame: frame_blobs"),
+           ("cagecap.track.tracking:Tracker", "step", "frame: step"),
+           ("cagecap.track.service:FramePipeline", "labels", "frame: labels"),
+           ("cagecap.track.service:TrackerService", "_publish", "frame: publish"),
+           ("cagecap.core.wire", "encode", "publish: encode"),
+           ("zmq:Socket", "send_multipart", "publish: zmq send"),
+           ("cagecap.track.tracking:Tracker", "pop_final", "frame: pop_final"),
+           ("cagecap.track.service:TrackerService", "_record", "frame: record"),
+           ("cagecap.track.tracking:Tracker", "prepare", "frame: prepare next"))
+
+
+def _instrument() -> Any:
+    """Wrap the tracker's parts (:data:`_PHASES`) with CPU / wall counters; returns a function giving
+    ``{label: [calls, cpu_ns, wall_ns]}`` (thread CPU of the calling thread)."""
+    import functools
+    import importlib
+
+    acc: dict[str, list[int]] = {}
+    for owner, attr, label in _PHASES:
+        mod, _, cls = owner.partition(":")
+        obj: Any = importlib.import_module(mod)
+        if cls:
+            obj = getattr(obj, cls)
+        fn = getattr(obj, attr)
+        slot = acc.setdefault(label, [0, 0, 0])
+
+        def wrap(fn: Any, slot: list[int] = slot) -> Any:
+            @functools.wraps(fn)
+            def timed(*a: Any, **k: Any) -> Any:
+                c0, t0 = time.thread_time_ns(), time.perf_counter_ns()
+                try:
+                    return fn(*a, **k)
+                finally:
+                    slot[0] += 1
+                    slot[1] += time.thread_time_ns() - c0
+                    slot[2] += time.perf_counter_ns() - t0
+            return timed
+
+        if label == "frame: all":  # and each frame's times, for the segments of its latency
+            fn = _segments(fn, acc)
+        elif label == "receive: assembler.add":
+            fn = _arrivals(fn, acc)
+        setattr(obj, attr, wrap(fn))
+        if not cls:  # a module function: also where it was imported by name
+            for m in list(sys.modules.values()):
+                if getattr(m, attr, None) is fn and getattr(m, "__name__", "").startswith("cagecap"):
+                    setattr(m, attr, getattr(obj, attr))
+    return lambda: acc
+
+
+def _arrivals(fn: Any, acc: dict) -> Any:
+    """FrameAssembler.add, noting per frame the arrival (monotonic ns, taken after its recv) of the packet
+    sent last and of the packet sent first, with their send stamps."""
+    seen: dict[int, list[int]] = acc.setdefault("arrivals", {})
+
+    def add(self: Any, p: Any, now_ns: int) -> Any:
+        r = seen.get(p.frame)
+        if r is None:
+            seen[p.frame] = [p.sent_ns, now_ns, p.sent_ns, now_ns]
+        elif p.sent_ns >= r[0]:
+            r[0], r[1] = p.sent_ns, now_ns
+        elif p.sent_ns < r[2]:
+            r[2], r[3] = p.sent_ns, now_ns
+        return fn(self, p, now_ns)
+    return add
+
+
+def _segments(fn: Any, acc: dict) -> Any:
+    """TrackerService._handle, noting per frame (wall ns): the last camera's host stamp and send stamp,
+    its last packet's arrival, the frame's closing, the start and end of its handling."""
+    rows: list[list[int]] = acc.setdefault("segments", [])
+    seen: dict[int, list[int]] = acc.setdefault("arrivals", {})
+
+    def handle(self: Any, fr: Any) -> Any:
+        off = time.time_ns() - time.monotonic_ns()
+        t0 = time.time_ns()
+        r = fn(self, fr)
+        pk = [p for p in fr.packets if p is not None]
+        a = seen.pop(fr.frame, None)
+        if pk and a is not None:
+            rows.append([fr.frame, max(p.host_timestamp_ns for p in pk), a[0], a[1] + off, fr.closed_ns + off, t0,
+                         time.time_ns(), a[3] + off - a[2]])
+        return r
+    return handle
 
 
 def run_once(args: argparse.Namespace, rig_path: str, take: object, files: dict[str, str], out: Path,
-             keys: str | None, transport: str = "tcp", kernels: bool = True, hosts: int = 0) -> dict:
+             keys: str | None, transport: str = "tcp", kernels: bool = True, hosts: int = 0,
+             against: str | None = None) -> dict:
     """One run of the take through a fresh tracker process; with ``keys`` (a server key folder with a
     worker ``bench``) every socket speaks CURVE; ``transport`` "ipc": ipc:// sockets in ``out``'s folder;
     ``kernels`` False: the tracker without its compiled kernels; ``hosts`` N > 0: N sender processes,
-    each sending one BlobSet per frame for its share of the cameras (else one process per camera)."""
+    each sending one BlobSet per frame for its share of the cameras (else one process per camera);
+    ``against``: the tracker of another revision (its cagecap package's folder)."""
     from cagecap.core import curve, wire
     from cagecap.core.rig import load_rig
     from cagecap.track.service import TrackerSpec
@@ -229,8 +361,13 @@ def run_once(args: argparse.Namespace, rig_path: str, take: object, files: dict[
     spec = TrackerSpec(rig_path=rig_path, blobs_endpoint=blobs_ep, frames_endpoint=frames_ep,
                        out=str(out), seconds=args.frames / fps + 30, idle_exit_s=1.5, keys=keys)
     ready = spawn.Event()
-    tracker = spawn.Process(target=_tracker, args=(spec, ready, kernels), name="tracker")
+    phases = out.parent / f"{out.name}-phases.json"
+    if getattr(args, "phases", False):
+        os.environ["CAGECAP_BENCH_PHASES"] = str(phases)
+    fields = {f: getattr(spec, f) for f in spec.__dataclass_fields__}
+    tracker = spawn.Process(target=_tracker, args=(fields, ready, kernels, against), name="tracker")
     tracker.start()
+    os.environ.pop("CAGECAP_BENCH_PHASES", None)
     ctx = zmq.Context()
     sub = ctx.socket(zmq.SUB)
     sub.setsockopt(zmq.LINGER, 0)
@@ -289,7 +426,29 @@ def run_once(args: argparse.Namespace, rig_path: str, take: object, files: dict[
                              if k >= args.warmup])
     report = json.loads((out / "report.json").read_text()) if (out / "report.json").is_file() else {}
     return {"e2e": e2e, "tracker_part": tracker_part, "keep": keep, "published": len(lat), "complete": complete,
-            "report": report, "n_cams": len(cams)}
+            "report": report, "n_cams": len(cams),
+            "phases": json.loads(phases.read_text()) if phases.is_file() else {}}
+
+
+def _print_phases(res: dict) -> None:
+    """The tracker's parts per frame (means over the run: calls, thread CPU and wall per frame)."""
+    ph, n = res.get("phases") or {}, max(1, res["published"])
+    if not ph:
+        return
+    seg = np.array(ph.pop("segments", []), dtype=np.int64)
+    ph.pop("arrivals", None)
+    print(f"the tracker's parts, per frame published ({n} frames; inclusive, nested; instrumented: each timed "
+          "call adds about 1 us):")
+    if seg.size:
+        seg = seg[seg[:, 0] >= seg[0, 0] + 100]  # after the warm-up
+        names = ("last camera's frame -> sent", "sent -> its packet received", "received -> frame closed",
+                 "closed -> handled", "handling (step, publish, record)")
+        parts = "; ".join(f"{nm} {np.percentile((seg[:, i + 2] - seg[:, i + 1]) / 1e6, 50):.3f}"
+                          for i, nm in enumerate(names))
+        parts += f" (the packet sent first: sent -> received {np.percentile(seg[:, 7] / 1e6, 50):.3f})"
+        print(f"  per frame, p50 ms: {parts}")
+    for label, (calls, cpu, wall) in ph.items():
+        print(f"  {label:24s} {calls / n:6.2f} calls  CPU {cpu / n / 1e3:8.1f} us  wall {wall / n / 1e3:8.1f} us")
 
 
 def _print(res: dict, args: argparse.Namespace, floor_ms: float) -> None:

@@ -46,6 +46,9 @@ from cagecap.track.tracking import Tracker, TrackFrame
 DEFAULT_BLOBS_ENDPOINT = "tcp://127.0.0.1:5555"
 DEFAULT_FRAMES_ENDPOINT = "tcp://127.0.0.1:5557"
 _DESCRIPTION_EVERY_NS = 1_000_000_000
+# the thread-CPU timings of the report are taken on every 4th frame: reading a thread's CPU clock is a
+# system call (about 5 us on a VM, against 0.5 us for the wall clock), four per frame otherwise
+_CPU_EVERY = 4
 
 
 @dataclass(frozen=True)
@@ -295,9 +298,12 @@ class TrackerService:
 
     def _read_packets(self) -> bool:
         got = False
+        # without keys the frames are copied into bytes: a zmq.Frame per part (zero-copy) costs more than
+        # copying a packet of a few kB; with keys each packet's zmq.Frame carries its sender's User-Id
+        copy = self.keys is None
         while True:
             try:
-                frames = self.pull.recv_multipart(zmq.NOBLOCK, copy=False)
+                frames = self.pull.recv_multipart(zmq.NOBLOCK, copy=copy)
             except zmq.Again:
                 return got
             now = time.monotonic_ns()
@@ -326,11 +332,14 @@ class TrackerService:
                 self.worker_stats[msg.camera_id] = msg
 
     def _handle(self, fr: AssembledFrame) -> None:
-        t0, c0 = time.perf_counter_ns(), time.thread_time_ns()
+        cpu = self.frames_done % _CPU_EVERY == 0
+        c0 = time.thread_time_ns() if cpu else 0
+        t0 = time.perf_counter_ns()
         out = self.pipeline.process(fr)
-        t1, c1 = time.perf_counter_ns(), time.thread_time_ns()
+        t1 = time.perf_counter_ns()
+        if cpu:
+            self.process_cpu_ms.append((time.thread_time_ns() - c0) / 1e6)
         self.process_ms.append((t1 - t0) / 1e6)
-        self.process_cpu_ms.append((c1 - c0) / 1e6)
         self.wait_ms.append((fr.closed_ns - fr.first_arrival_ns) / 1e6)
         labels = self.pipeline.labels(out.ids)
         if self.pub is not None:
@@ -350,9 +359,10 @@ class TrackerService:
         if self.on_frame is not None:
             self.on_frame(fr.frame)
         # the next frame's predictions and search regions now, while its packets are on their way
-        c2 = time.thread_time_ns()
+        c2 = time.thread_time_ns() if cpu else 0
         self.pipeline.tracker.prepare()
-        self.prepare_cpu_ms.append((time.thread_time_ns() - c2) / 1e6)
+        if cpu:
+            self.prepare_cpu_ms.append((time.thread_time_ns() - c2) / 1e6)
 
     def _record(self, frame: int, out: TrackFrame) -> None:
         """Measured and bridged markers of a frame into markers.csv / markers.c3d, with their flags."""
