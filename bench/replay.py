@@ -5,7 +5,9 @@ worker threads; worker processes), in the same run:
 - the command's wall time from launch to exit (interpreter start and imports included);
 - ``startup_s``: from the replay call to the first blob packet at the tracker, and ``first_frame_s`` to
   the first frame tracked (a take of >= 500 frames waits for the tracker's compiled kernels);
-- the streaming real-time factor (recorded seconds per second of streaming);
+- the streaming real-time factor (recorded seconds per second of streaming, from the first packet), and
+  the same from the first frame tracked on (``tracking_s``: the pipeline's pace once the kernels are
+  loaded; their load is in ``first_frame_s``, the start-up before the first frame);
 - the CPU seconds of the command and its children (on a shared machine the wall-clock figures depend on
   how many threads compete for the cores; the CPU does not);
 and the DLT floor (bench.floors) before and after, since the machine's speed drifts.
@@ -51,7 +53,11 @@ def _run(session: Path, out: Path, workers: str, pythonpath: str | None = None) 
             "print(json.dumps(r['replay']))")
     t0 = time.monotonic()
     c0 = resource.getrusage(resource.RUSAGE_CHILDREN)
-    env = {**os.environ, "PYTHONPATH": pythonpath} if pythonpath else None
+    # bytecode caches written, as on a user's machine (an environment that forbids them recompiles every
+    # module at each start: seconds of start-up that no user sees)
+    env = {k: v for k, v in os.environ.items() if k != "PYTHONDONTWRITEBYTECODE"}
+    if pythonpath:
+        env["PYTHONPATH"] = pythonpath
     res = subprocess.run([sys.executable, "-c", code, str(session), str(out)], check=True, capture_output=True,
                          text=True, env=env, cwd=pythonpath or None)
     wall = time.monotonic() - t0
@@ -84,19 +90,24 @@ def main() -> None:
           f"(0.11 ms = a quiet machine); load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores")
     _table(rows)
     best = {mode: min(rep["startup_s"] for rep in reps) for mode, reps in rows.items()}
-    print("best start-up: " + ", ".join(f"{m} {v:.2f} s" for m, v in best.items()) + "; bar: start-up <= 1 s; "
-          f"markers.csv byte-identical across the modes: {same}")
+    first = {mode: min(rep.get("first_frame_s") or float("nan") for rep in reps) for mode, reps in rows.items()}
+    print("best start-up to the first packet: " + ", ".join(f"{m} {v:.2f} s" for m, v in best.items())
+          + "; to the first frame tracked: " + ", ".join(f"{m} {v:.2f} s" for m, v in first.items())
+          + f"; bars: start-up <= 1 s, >= 10x real time; markers.csv byte-identical across the modes: {same}")
 
 
 def _table(rows: dict[str, list[dict]]) -> None:
     print(f"{'code':<15} {'command s':>10} {'CPU s':>7} {'startup s':>10} {'1st frame s':>12} {'streaming s':>12} "
-          f"{'x real time':>12}")
+          f"{'x real time':>12} {'tracking s':>11} {'x real time':>12}")
+    print(f"{'':<15} {'':>10} {'':>7} {'(1st packet)':>10} {'':>12} {'(1st packet on)':>12} {'':>12} "
+          f"{'(1st frame on)':>11}")
     for name, reps in rows.items():
         for rep in reps:
-            ff = rep.get("first_frame_s")
+            ff, tr, tf = rep.get("first_frame_s"), rep.get("tracking_s"), rep.get("tracking_realtime_factor")
             print(f"{name:<15} {rep['command_s']:>10.2f} {rep['cpu_s']:>7.2f} {rep['startup_s']:>10.2f} "
                   f"{'-' if ff is None else f'{ff:.2f}':>12} {rep['streaming_s']:>12.2f} "
-                  f"{rep['realtime_factor']:>12.2f}")
+                  f"{rep['realtime_factor']:>12.2f} {'-' if tr is None else f'{tr:.2f}':>11} "
+                  f"{'-' if tf is None else f'{tf:.2f}':>12}")
     cpu = {k: sorted(r["cpu_s"] for r in v)[len(v) // 2] for k, v in rows.items()}
     print("median CPU of the command: " + ", ".join(f"{k} {v:.2f} s" for k, v in cpu.items()))
 

@@ -100,3 +100,45 @@ def csv_rows(frame: int, lab: np.ndarray, lab_off: np.ndarray, xyz: np.ndarray, 
         out[pos] = _NL
         pos += 1
     return pos
+
+
+@njit(cache=True, nogil=True)
+def select_rows(ids: np.ndarray, xyz: np.ndarray, res: np.ndarray, cameras: np.ndarray, flags: np.ndarray,
+                predicted: int, bridged: int, mask_cameras: int) -> tuple:
+    """A tracker frame's rows: the K markers that are measured or bridged (flag ``predicted`` unset, or
+    ``bridged`` set), ordered by id -> (ids int64, xyz (R, 3), residual (R,), camera counts int64, C3D
+    camera mask uint8 (bit c = camera c < ``mask_cameras``), interpolated = bridged (bool), flags int64).
+
+    ``ids`` (K,) int64, ``xyz`` (K, 3) mm, ``res`` (K,) mm, ``cameras`` (C, K) bool, ``flags`` (K,) uint8:
+    what track.outputs.MarkerRecording.add is given from a frame, in one call instead of about 30."""
+    K = ids.shape[0]
+    keep = np.empty(K, np.int64)
+    n = 0
+    for k in range(K):
+        if (flags[k] & predicted) == 0 or (flags[k] & bridged) != 0:
+            keep[n] = k
+            n += 1
+    keep = keep[:n]
+    for j in range(1, n):  # the tracker's ids come in order: sorted only when they do not
+        if ids[keep[j]] < ids[keep[j - 1]]:
+            keep = keep[np.argsort(ids[keep], kind="mergesort")]
+            break
+    C = cameras.shape[0]
+    o_ids, o_xyz, o_res = np.empty(n, np.int64), np.empty((n, 3)), np.empty(n)
+    o_ncam, o_mask = np.empty(n, np.int64), np.empty(n, np.uint8)
+    o_interp, o_flags = np.empty(n, np.bool_), np.empty(n, np.int64)
+    for j in range(n):
+        k = keep[j]
+        o_ids[j] = ids[k]
+        o_xyz[j, 0], o_xyz[j, 1], o_xyz[j, 2] = xyz[k, 0], xyz[k, 1], xyz[k, 2]
+        o_res[j] = res[k]
+        cnt, bits = 0, 0
+        for c in range(C):
+            if cameras[c, k]:
+                cnt += 1
+                if c < mask_cameras:
+                    bits |= 1 << c
+        o_ncam[j], o_mask[j] = cnt, bits
+        o_interp[j] = (flags[k] & bridged) != 0
+        o_flags[j] = flags[k]
+    return o_ids, o_xyz, o_res, o_ncam, o_mask, o_interp, o_flags

@@ -26,8 +26,9 @@ from typing import Any
 import numpy as np
 from cagecap.core.errors import SessionError
 from cagecap.core.validation import plain
+from cagecap.core.wire import MARKER_BRIDGED, MARKER_PREDICTED
 from cagecap.track import kernels
-from cagecap.track.c3d import camera_mask_bits, write_c3d
+from cagecap.track.c3d import MAX_MASK_CAMERAS, camera_mask_bits, write_c3d
 
 CSV_HEADER = "frame,label,x,y,z,residual,cameras,flags"
 
@@ -77,6 +78,24 @@ class MarkerRecording:
                     cache[i] = names[i] if i in names else f"{self.prefix}{i:04d}"
             return [cache[i] for i in keys]
 
+    def add_frame(self, frame: int, ids: np.ndarray, xyz: np.ndarray, residual_mm: np.ndarray,
+                  cameras: np.ndarray, flags: np.ndarray) -> None:
+        """A tracker frame of K markers: its measured and bridged ones are rows (predicted ones are not;
+        bridged ones are marked interpolated).  (K,) ids, (K, 3) mm, (K,) residual mm, (C, K) bool
+        contributing cameras, (K,) MARKER_* flags.  Once the tracker's kernels are loaded the selection,
+        the order by id, the camera counts and masks are one compiled call (track.jit_rows)."""
+        if kernels.ready():
+            rows = kernels.rows().select_rows(
+                np.ascontiguousarray(ids, np.int64), np.ascontiguousarray(xyz, np.float64),
+                np.ascontiguousarray(residual_mm, np.float64), np.ascontiguousarray(cameras, np.bool_),
+                np.ascontiguousarray(flags, np.uint8), MARKER_PREDICTED, MARKER_BRIDGED, MAX_MASK_CAMERAS)
+            self._append(int(frame), *rows)
+            return
+        bridged = (flags & MARKER_BRIDGED) != 0
+        m = ((flags & MARKER_PREDICTED) == 0) | bridged
+        self.add(frame, ids[m], xyz[m], residual_mm[m], cameras.sum(axis=0)[m], cameras=cameras[:, m].T,
+                 interpolated=bridged[m], flags=flags[m])
+
     def add(self, frame: int, ids: np.ndarray, xyz: np.ndarray, residual_mm: np.ndarray,
             n_cameras: np.ndarray, cameras: np.ndarray | None = None,
             interpolated: np.ndarray | None = None, flags: np.ndarray | None = None) -> None:
@@ -87,9 +106,6 @@ class MarkerRecording:
         frame (bridged across a gap, predicted); C3D writes them with residual 0, as the format
         marks processed points.  ``flags`` (K,) the MARKER_* bits for the csv (0 when None).
         """
-        if self.first_frame is None:
-            self.first_frame = int(frame)
-        self.last_frame = int(frame) if self.last_frame is None else max(self.last_frame, int(frame))
         order = np.argsort(ids, kind="stable")
         ids, xyz, residual_mm, n_cameras = ids[order], xyz[order], residual_mm[order], n_cameras[order]
         mask = (np.zeros(ids.size, np.uint8) if cameras is None
@@ -97,13 +113,22 @@ class MarkerRecording:
         interp = (np.zeros(ids.size, bool) if interpolated is None
                   else np.asarray(interpolated, bool).reshape(ids.size)[order])
         fl = np.zeros(ids.size, np.int64) if flags is None else np.asarray(flags).astype(np.int64)[order]
+        self._append(int(frame), ids.astype(np.int64), np.asarray(xyz, np.float64),
+                     np.asarray(residual_mm, np.float64), np.asarray(n_cameras).astype(np.int64), mask, interp, fl)
+
+    def _append(self, frame: int, ids: np.ndarray, xyz: np.ndarray, residual_mm: np.ndarray, n_cameras: np.ndarray,
+                mask: np.ndarray, interp: np.ndarray, flags: np.ndarray) -> None:
+        """One frame's rows in id order: (R,) int64 ids, (R, 3) float64 mm, (R,) float64 mm, (R,) int64 counts,
+        (R,) uint8 C3D camera masks, (R,) bool interpolated, (R,) int64 flags."""
+        if self.first_frame is None:
+            self.first_frame = frame
+        self.last_frame = frame if self.last_frame is None else max(self.last_frame, frame)
         if ids.size:
-            self._csv.write(csv_rows(int(frame), self.label(ids), np.asarray(xyz, np.float64),
-                                     np.asarray(residual_mm, np.float64), np.asarray(n_cameras).astype(np.int64), fl))
-        self._frames.append((int(frame), ids.size))  # repeated into rows at close
-        self._ids.append(ids.astype(np.int64))
-        self._xyz.append(np.asarray(xyz, np.float64))
-        self._res.append(np.asarray(residual_mm, np.float64))
+            self._csv.write(csv_rows(frame, self.label(ids), xyz, residual_mm, n_cameras, flags))
+        self._frames.append((frame, ids.size))  # repeated into rows at close
+        self._ids.append(ids)
+        self._xyz.append(xyz)
+        self._res.append(residual_mm)
         self._mask.append(mask)
         self._interp.append(interp)
         self._n += 1

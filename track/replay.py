@@ -226,12 +226,16 @@ def replay(session: str | Path, out: str | Path, use_blobs: bool = False,
                     feeder.join(10)
                     svc.worker_stats.update(feeder.stats())
                 # throughput from the first packet on (worker start-up is not replay speed)
-                span = (time.monotonic_ns() - svc.first_packet_mono) / 1e9 if svc.first_packet_mono else wall
+                end_ns = time.monotonic_ns()
+                span = (end_ns - svc.first_packet_mono) / 1e9 if svc.first_packet_mono else wall
                 for p in procs:
                     p.join(10)
                 if bar is not None:
                     bar.close()
                 realtime = (svc.frames_done / float(reader.fps)) / max(span, 1e-9)
+                # from the first frame tracked on (the kernels' load, which a long take waits for before
+                # it, is start-up: first_frame_s): the pipeline's own pace
+                tracking = (end_ns - first_frame[0]) / 1e9 if first_frame else None
                 startup = (svc.first_packet_mono - t_call) / 1e9 if svc.first_packet_mono else None
                 svc.extra_report["replay"] = {"wall_s": round(wall, 3), "streaming_s": round(span, 3),
                                               "startup_s": None if startup is None else round(startup, 3),
@@ -241,6 +245,10 @@ def replay(session: str | Path, out: str | Path, use_blobs: bool = False,
                                               "use_blobs": use_blobs,
                                               "workers": mode,
                                               "realtime_factor": round(realtime, 3),
+                                              "tracking_s": None if tracking is None else round(tracking, 3),
+                                              "tracking_realtime_factor": (
+                                                  None if not tracking or svc.frames_done < 2 else
+                                                  round((svc.frames_done - 1) / float(reader.fps) / tracking, 3)),
                                               "worker_exit_codes": {c: p.exitcode for c, p in
                                                                     zip(reader.camera_ids, procs)}}
                 svc.extra_report.update(_damage(reader, Path(tmp), procs))

@@ -366,12 +366,8 @@ class TrackerService:
 
     def _record(self, frame: int, out: TrackFrame) -> None:
         """Measured and bridged markers of a frame into markers.csv / markers.c3d, with their flags."""
-        if self.recording is None:
-            return
-        bridged = (out.flags & wire.MARKER_BRIDGED) != 0
-        m = out.measured | bridged
-        self.recording.add(frame, out.ids[m], out.X[m], out.residual_mm[m], out.n_cameras[m],
-                           cameras=out.cameras[:, m].T, interpolated=bridged[m], flags=out.flags[m])
+        if self.recording is not None:
+            self.recording.add_frame(frame, out.ids, out.X, out.residual_mm, out.cameras, out.flags)
 
     def _publish(self, fr: AssembledFrame, out: TrackFrame, labels: tuple[str, ...]) -> None:
         if self.pub is None:

@@ -199,3 +199,38 @@ def test_compiled_csv_rows_are_pythons_text(monkeypatch, seed):
         monkeypatch.undo()
         assert compiled == python, seed
         assert python.count("\n") == K and "-0.000," in python
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_compiled_frame_selection_writes_the_same_files(tmp_path, monkeypatch, seed):
+    """MarkerRecording.add_frame with the compiled selection (track.jit_rows.select_rows) against the
+    numpy path: random frames of measured, predicted and bridged markers, ids out of order, 9 cameras
+    (the C3D mask keeps 0-6), empty frames -> byte-identical markers.csv, markers.c3d and markers.trc."""
+    from cagecap.core.wire import MARKER_BRIDGED, MARKER_PREDICTED
+    from cagecap.track import kernels
+
+    if not kernels.load():
+        pytest.skip("numba unavailable")
+    rng = np.random.default_rng(seed)
+    frames = []
+    for f in range(40):
+        K = int(rng.integers(0, 30))
+        ids = rng.permutation(np.arange(1, 200))[:K].astype(np.int64)
+        if rng.random() < 0.7:
+            ids.sort()
+        flags = rng.choice(np.array([0, MARKER_PREDICTED, MARKER_PREDICTED | MARKER_BRIDGED, 2], np.uint8), K)
+        frames.append((100 + f, ids, rng.normal(0, 500, (K, 3)), np.abs(rng.normal(0, 0.5, K)),
+                       rng.random((9, K)) < 0.5, flags))
+    texts = []
+    for compiled in (True, False):
+        if not compiled:
+            monkeypatch.setattr(kernels, "ready", lambda: False)
+        out = tmp_path / str(compiled)
+        with MarkerRecording(out, 100.0) as rec:
+            for frame in frames:
+                rec.add_frame(*frame)
+        texts.append([(out / n).read_bytes() for n in ("markers.csv", "markers.c3d", "markers.trc")])
+    assert texts[0] == texts[1]
+    rows = texts[0][0].decode().splitlines()[1:]
+    kept = sum(int((((fl & MARKER_PREDICTED) == 0) | ((fl & MARKER_BRIDGED) != 0)).sum()) for *_, fl in frames)
+    assert len(rows) == kept > 0
