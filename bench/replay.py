@@ -16,8 +16,9 @@ and the DLT floor (bench.floors) before and after, since the machine's speed dri
 
 ``--against DIR``: DIR holds a ``cagecap`` package of another revision (e.g. ``git archive REV`` unpacked
 and its top-level folders linked as DIR/cagecap/core, ...); the --blobs replay with worker threads then
-runs with this code (the feeder) and with that one (worker threads), interleaved, instead of the modes
-against each other, and their markers.csv are compared byte for byte.
+runs with this code (the feeder) and with that one (``--other-workers``: its default, or worker threads
+for a revision before the feeder), interleaved, instead of the modes against each other, and their
+markers.csv are compared byte for byte.
 """
 
 from __future__ import annotations
@@ -74,6 +75,9 @@ def main() -> None:
     ap.add_argument("--frames", type=int, default=200)
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--against", default=None, help="a folder with another revision's cagecap package")
+    ap.add_argument("--other-workers", default="auto",
+                    help="the other revision's replay workers (auto: its --blobs default; threads for a revision "
+                         "before the feeder)")
     a = ap.parse_args()
     floor0 = dlt_floor_ms()
     with tempfile.TemporaryDirectory(prefix="cagecap-bench-replay-") as tmp:
@@ -113,12 +117,12 @@ def _table(rows: dict[str, list[dict]]) -> None:
 
 
 def _against(a: argparse.Namespace, session: Path, tmp: Path, floor0: float) -> None:
-    """This code (the --blobs default) and another revision's (worker threads), interleaved repeats."""
+    """This code (the --blobs default) and another revision's (``--other-workers``), interleaved repeats."""
     rows: dict[str, list[dict]] = {"this code": [], "other revision": []}
     for r in range(a.repeats):
         for name in rows if r % 2 == 0 else list(rows)[::-1]:
             other = name == "other revision"
-            rows[name].append(_run(session, tmp / f"out-{r}-{name[:4]}", "threads" if other else "auto",
+            rows[name].append(_run(session, tmp / f"out-{r}-{name[:4]}", a.other_workers if other else "auto",
                                    a.against if other else None))
     text = {n: [(tmp / f"out-{r}-{n[:4]}" / "markers.csv").read_bytes() for r in range(a.repeats)] for n in rows}
     same = text["this code"] == text["other revision"]

@@ -20,9 +20,9 @@ from cagecap.core.cameras import CameraSet
 from cagecap.track import kernels
 from cagecap.track.config import TrackerConfig
 from cagecap.track.frame_blobs import FrameBlobs, Points, gather
+from cagecap.track.ptv import kdtree
 from cagecap.track.reconstruct import final_is_screen, refine, refine_settled
 from cagecap.track.triangulate import constants_of, dlt_linear
-from scipy.spatial import cKDTree
 
 _BIG_N = 400  # above this many blobs, candidate pairs are built per primary camera (memory)
 DENSE_MAX = 200_000  # up to this many query-point distances a brute-force array beats KD trees
@@ -210,7 +210,7 @@ def _join(cams: CameraSet, fb: FrameBlobs, avail: np.ndarray, X: np.ndarray, obs
         ids = np.flatnonzero(avail[lo:hi])
         if ids.size == 0 or not todo[k].any():
             continue
-        d, i = cKDTree(fb.up_flat[lo:hi][ids]).query(uv[k, todo[k]], k=1, distance_upper_bound=radius_px)
+        d, i = kdtree(fb.up_flat[lo:hi][ids]).query(uv[k, todo[k]], k=1, distance_upper_bound=radius_px)
         hit = np.isfinite(d)
         t_idx = np.flatnonzero(todo[k])[hit]
         obs[k, t_idx] = ids[i[hit]]
@@ -222,7 +222,7 @@ def nearest(q: np.ndarray, pts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
     A brute-force distance array for small sets (a KD tree's build costs more than the search)."""
     if q.shape[0] * pts.shape[0] > DENSE_MAX:
-        d, i = cKDTree(pts).query(q, k=1)
+        d, i = kdtree(pts).query(q, k=1)
         return d, i
     diff = q[:, None, :] - pts[None, :, :]
     d2 = (diff * diff).sum(axis=2)

@@ -13,7 +13,6 @@ from cagecap.track import kernels, ptv
 from cagecap.track.config import TrackerConfig
 from cagecap.track.correspondence import DENSE_MAX, nearest
 from cagecap.track.frame_blobs import FrameBlobs
-from scipy.spatial import cKDTree
 
 CAM_OFFSET_PX = 1.0e5  # separates cameras in one KD tree: no search region spans two cameras
 STATIC_PX = 0.5         # an unclaimed blob this close to last frame's is the same (a static reflection)
@@ -73,7 +72,7 @@ def fast_path(fb: FrameBlobs, q: np.ndarray, radius: np.ndarray) -> np.ndarray:
         pts = fb.up_flat[:fb.n].copy()
         pts[:, 0] += fb.cam * CAM_OFFSET_PX
         qq = (q + np.stack([np.arange(C) * CAM_OFFSET_PX, np.zeros(C)], 1)[:, None, :]).reshape(C * T, 2)
-        a = ptv.match(qq, pts, np.tile(radius, C), tree=cKDTree(pts), exclusive=True)
+        a = ptv.match(qq, pts, np.tile(radius, C), tree=ptv.kdtree(pts), exclusive=True)
     a = a.reshape(C, T)
     return np.where(a >= 0, a - offs[:C, None], -1)
 

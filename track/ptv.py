@@ -13,9 +13,22 @@ Not here: what the points are (track.tracking decides), reconstruction.
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING, Any
+
 import numpy as np
 from cagecap.core.cameras import finite_rows
-from scipy.spatial import cKDTree
+
+if TYPE_CHECKING:
+    from scipy.spatial import cKDTree
+
+
+def kdtree(points: np.ndarray) -> Any:
+    """A scipy ``cKDTree`` of (N, D) points.  scipy.spatial is imported on the first tree (0.2-0.6 s here):
+    with its compiled kernels the tracker builds one only for crowded frames, so a replay's start-up never
+    pays it; a live tracker imports it when it starts (track.service.FramePipeline)."""
+    from scipy.spatial import cKDTree
+
+    return cKDTree(points)
 
 MAX_CANDIDATES = 4  # candidates per track considered in a search region
 _DENSE_CANDIDATES = 4096  # up to this many track-point distances, a distance array instead of a KD tree
@@ -127,7 +140,7 @@ def candidates(pred: np.ndarray, points: np.ndarray, radius: float | np.ndarray,
         tr = np.broadcast_to(np.arange(T)[:, None], (T, k))
         return tr[good], idx[good], dist[good]
     if tree is None:
-        tree = cKDTree(points)
+        tree = kdtree(points)
     rmax = float(np.max(radius))
     q = np.where(ok[:, None], pred, 0.0)
     dist, idx = tree.query(q, k=k, distance_upper_bound=rmax)
@@ -168,7 +181,7 @@ def match_edges(pred: np.ndarray, points: np.ndarray, radius: float | np.ndarray
         c = points[pt]
         p2 = c + (c - last[tr]) + (c - pred[tr])
         r = np.broadcast_to(np.asarray(radius, dtype=np.float64), (T,))[tr]
-        counts = cKDTree(next_points).query_ball_point(p2, r, return_length=True)
+        counts = kdtree(next_points).query_ball_point(p2, r, return_length=True)
         n_per_track = np.bincount(tr, minlength=T)
         ambiguous = n_per_track[tr] > 1
         # unique continuation first; within each class the smoothest acceleration

@@ -23,6 +23,7 @@ import time
 from collections import deque
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
+from importlib import import_module
 from pathlib import Path
 from typing import Any
 
@@ -86,6 +87,8 @@ class FramePipeline:
         self.realtime = realtime
         self._frames = 0
         self._wait_kernels = False
+        if realtime:  # what a crowded frame may need (track.ptv.kdtree) now, not as a stall mid-take
+            import_module("scipy.spatial")
         if model:
             from cagecap.track.fitting.hook import ModelStage
 
