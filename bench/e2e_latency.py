@@ -128,6 +128,9 @@ def main() -> int:
     ap.add_argument("--rounds", type=int, default=3, help="interleaved rounds of each side with --ab")
     ap.add_argument("--fps", type=float, default=None,
                     help="send rate (default: the rig's 100 Hz; lower it when the machine is too loaded to keep up)")
+    ap.add_argument("--cold", type=int, default=0, metavar="N",
+                    help="the tracker's frame (undistortion + step) in this process, N interleaved rounds of frames "
+                         "back to back and of frames a period apart (as the live tracker waits for its packets)")
     ap.add_argument("--phases", action="store_true",
                     help="time the tracker's parts (receive, decode, assembly, step, publish, record) per frame")
     ap.add_argument("--rig", default="synthetic-8cam",
@@ -147,6 +150,8 @@ def main() -> int:
         per = [take.blobs(c, int(f), noise_px=0.1) for f in take.frames]
         files[cam] = str(tmp / f"{cam}.npz")
         np.savez(files[cam], counts=np.array([b.size for b in per]), blobs=np.concatenate(per))
+    if args.cold:
+        return _cold(args, rig_path, take, floor_ms)
     if args.against:
         args.ab = "against"
     if args.ab:
@@ -211,6 +216,64 @@ def _ab(args: argparse.Namespace, rig_path: str, take: object, files: dict[str, 
               f"(bars p50 <= 1.0 ms, p99 <= 2.5 ms)")
     b, v = med["base"], med["variant"]
     print(f"  ratio {names[1]} / {names[0]}: p50 x{v[50] / b[50]:.3f}, p99 x{v[99] / b[99]:.3f}")
+    return 0
+
+
+def _cold(args: argparse.Namespace, rig_path: str, take: Any, floor_ms: float) -> int:
+    """``--cold``: the live tracker's per-frame work (track.pipeline.FramePipeline.process: the frame's
+    blobs, undistortion, the step; then, off the clock, the final frames and the next prediction, as
+    the service does) on this take in this process, frames back to back ("warm") against frames one
+    period apart ("idle", a sleep before each, as the tracker process sleeps in its poll between frames
+    while the workers and everything else on the machine run) and frames a period apart with the tracker
+    readied 1.5 ms before each ("ready": its predictions and the first stage run once on the last frame,
+    as track.service does live), interleaved; thread CPU per frame."""
+    from types import SimpleNamespace
+
+    from cagecap.core.rig import load_rig
+    from cagecap.track import kernels
+    from cagecap.track.assembly import AssembledFrame
+    from cagecap.track.config import TrackerConfig
+    from cagecap.track.service import FramePipeline
+
+    kernels.load()
+    rig = load_rig(rig_path)
+    cfg = TrackerConfig.from_mapping(dict(rig.tracker), rig.source_path)
+    frames = [AssembledFrame(int(f), [SimpleNamespace(blobs=take.blobs(c, int(f), noise_px=0.1))  # type: ignore[misc]
+                                      for c in range(len(take.camera_ids))], 0) for f in take.frames]
+    period = 1.0 / float(args.fps or rig.fps)
+    res: dict[str, list[float]] = {"warm": [], "idle": [], "ready": []}
+    ahead = min(1.5e-3, period / 2)
+    for r in range(args.cold):
+        for mode in list(res) if r % 2 == 0 else list(res)[::-1]:
+            pipe = FramePipeline(rig, cfg, realtime=False)
+            cpu = []
+            for k, fr in enumerate(frames):
+                if mode == "idle":
+                    time.sleep(period)
+                elif mode == "ready":
+                    time.sleep(period - ahead)
+                    pipe.tracker.prepare()
+                    if k:
+                        pipe.frame_blobs(frames[k - 1].packets)
+                    time.sleep(ahead)
+                c0 = time.thread_time_ns()
+                pipe.process(fr)
+                c1 = time.thread_time_ns()
+                pipe.tracker.pop_final()
+                if mode != "ready":
+                    pipe.tracker.prepare()
+                if k >= args.warmup:
+                    cpu.append((c1 - c0) / 1e6)
+            res[mode].append(float(np.median(cpu)))
+            print(f"  round {r + 1} {mode}: frame (undistortion + step) CPU p50 {res[mode][-1]:.3f} ms", flush=True)
+    after = _dlt_floor_ms()
+    w, i, y = (float(np.median(res[m])) for m in ("warm", "idle", "ready"))
+    print(f"{args.cold} interleaved rounds of {len(frames)} frames, {len(take.camera_ids)} cameras (medians over "
+          f"rounds; load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores; DLT floor {floor_ms:.3f} ms "
+          f"before, {after:.3f} ms after):")
+    print(f"  frames back to back: CPU p50 {w:.3f} ms ({w / floor_ms:.1f}x the floor); a period apart: {i:.3f} ms "
+          f"({i / floor_ms:.1f}x), x{i / w:.2f} (the caches the idle period lets other processes take); a period "
+          f"apart, readied 1.5 ms ahead: {y:.3f} ms ({y / floor_ms:.1f}x), x{y / i:.2f} of idle")
     return 0
 
 

@@ -108,6 +108,9 @@ def _table(rows: dict[str, list[dict]]) -> None:
     for name, reps in rows.items():
         for rep in reps:
             ff, tr, tf = rep.get("first_frame_s"), rep.get("tracking_s"), rep.get("tracking_realtime_factor")
+            if tr is None and ff is not None:  # a revision before these fields: the same from its stamps
+                tr = rep["streaming_s"] - (ff - rep["startup_s"])
+                tf = rep["realtime_factor"] * rep["streaming_s"] / tr if tr > 0 else None
             print(f"{name:<15} {rep['command_s']:>10.2f} {rep['cpu_s']:>7.2f} {rep['startup_s']:>10.2f} "
                   f"{'-' if ff is None else f'{ff:.2f}':>12} {rep['streaming_s']:>12.2f} "
                   f"{rep['realtime_factor']:>12.2f} {'-' if tr is None else f'{tr:.2f}':>11} "

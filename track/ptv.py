@@ -25,7 +25,7 @@ if TYPE_CHECKING:
 def kdtree(points: np.ndarray) -> Any:
     """A scipy ``cKDTree`` of (N, D) points.  scipy.spatial is imported on the first tree (0.2-0.6 s here):
     with its compiled kernels the tracker builds one only for crowded frames, so a replay's start-up never
-    pays it; a live tracker imports it when it starts (track.service.FramePipeline)."""
+    pays it; a live tracker imports it when it starts (track.pipeline.FramePipeline)."""
     from scipy.spatial import cKDTree
 
     return cKDTree(points)

@@ -3,7 +3,7 @@
 ``run_tracker(spec)`` is the process entry point (``cagecap tracker`` and replay use it);
 :class:`TrackerService` is the same loop with its parts reachable for tests.  The loop polls the
 PULL socket until the oldest pending frame's deadline, feeds packets to the
-:class:`~track.assembly.FrameAssembler`, runs each closed frame through the :class:`FramePipeline`
+:class:`~track.assembly.FrameAssembler`, runs each closed frame through the :class:`~track.pipeline.FramePipeline`
 (undistort -> track.tracking), publishes a ``Frame3D`` (and a ``SceneDescription`` when the set
 of markers changes, and every second for late joiners), and optionally records markers.csv /
 markers.c3d / report.json.  Worker heartbeats (``WorkerStats``) are read when a stats endpoint is
@@ -23,26 +23,22 @@ import time
 from collections import deque
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
-from importlib import import_module
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import zmq
 from cagecap.core import wire
-from cagecap.core.blobs import BLOB_DTYPE
-from cagecap.core.cameras import CameraSet
 from cagecap.core.curve import ZapHandler, require_keys, rig_keys, user_id
 from cagecap.core.errors import CagecapError, ConfigError
 from cagecap.core.rig import Rig, load_rig
-from cagecap.track import kernels
 from cagecap.track.assembly import AssembledFrame, FrameAssembler
 from cagecap.track.config import TrackerConfig
-from cagecap.track.frame_blobs import FrameBlobs
 from cagecap.track.identity import identity_report
 from cagecap.track.outputs import MarkerRecording, timing_summary, write_report
+from cagecap.track.pipeline import FramePipeline
 from cagecap.track.scene import scene_models
-from cagecap.track.tracking import Tracker, TrackFrame
+from cagecap.track.tracking import TrackFrame
 
 DEFAULT_BLOBS_ENDPOINT = "tcp://127.0.0.1:5555"
 DEFAULT_FRAMES_ENDPOINT = "tcp://127.0.0.1:5557"
@@ -50,6 +46,12 @@ _DESCRIPTION_EVERY_NS = 1_000_000_000
 # the thread-CPU timings of the report are taken on every 4th frame: reading a thread's CPU clock is a
 # system call (about 5 us on a VM, against 0.5 us for the wall clock), four per frame otherwise
 _CPU_EVERY = 4
+# live: the tracker readies itself for the next frame (its predictions, and the first stage run once on
+# the last frame's packets to bring its code and data back into the caches) this long before the next
+# frame's first packet is due, not right after publishing: while it slept in its poll for a period the
+# other processes took the caches, and a frame run cold cost 1.5-1.7x a frame run warm (bench/e2e_latency.py
+# --cold)
+_READY_AHEAD_NS = 1_500_000
 
 
 @dataclass(frozen=True)
@@ -69,83 +71,6 @@ class TrackerSpec:
     rcv_hwm: int = 10000
     model: str | None = None               # actor.yaml: model-aided tracking + skeleton (track.fitting.hook)
     keys: str | None = None                # CURVE key folder (default: the rig's network.keys)
-
-
-_KERNEL_WAIT_S = 60.0  # a replay waits this long at most for the kernels (a first compile, on a loaded machine)
-
-
-class FramePipeline:
-    """Per frame: per-camera blobs (px) -> undistorted normalised -> tracked 3D markers."""
-
-    def __init__(self, rig: Rig, cfg: TrackerConfig, model: str | None = None, realtime: bool = True):
-        self.cfg = cfg
-        self.cams = CameraSet.from_models(rig.models(), rig.volume_mm, cfg.volume_margin_mm)
-        self.tracker = Tracker(self.cams, cfg, fps=float(rig.fps))
-        self._empty_blobs = np.zeros(0, BLOB_DTYPE)
-        self._labels: dict[int, str] = {}  # generated label per id (ids are never reused)
-        self.model_stage = None
-        self.realtime = realtime
-        self._frames = 0
-        self._wait_kernels = False
-        if realtime:  # what a crowded frame may need (track.ptv.kdtree) now, not as a stall mid-take
-            import_module("scipy.spatial")
-        if model:
-            from cagecap.track.fitting.hook import ModelStage
-
-            # a replay waits for every frame: no time budgets, so that it gives the same outputs twice
-            self.model_stage = ModelStage(model, self.cams, float(rig.fps), realtime=realtime)
-
-    def frame_blobs(self, packets: list[wire.BlobPacket | None]) -> tuple[FrameBlobs, np.ndarray]:
-        """A frame's packets -> its :class:`FrameBlobs` (all cameras undistorted in one pass: per-camera
-        calls cost about 0.25 ms each) and the flat (n,) "doubtful" mask (elongated blobs, roundness
-        known and below the bound: maybe two merged markers)."""
-        blobs = [self._empty_blobs if p is None else p.blobs for p in packets]
-        sizes = [b.size for b in blobs]
-        if not sum(sizes):
-            allb = self._empty_blobs
-        elif all(b.dtype == BLOB_DTYPE for b in blobs):
-            # concatenated as bytes: numpy's field-by-field promotion of structured dtypes costs more
-            allb = np.concatenate([np.ascontiguousarray(b).view(np.uint8) for b in blobs]).view(BLOB_DTYPE)
-        else:  # blobs from elsewhere than the wire (which enforces BLOB_DTYPE): by field
-            allb = np.concatenate([b[["x", "y", "roundness"]] for b in blobs])
-        xy = np.empty((allb.size, 2))
-        xy[:, 0] = allb["x"]
-        xy[:, 1] = allb["y"]
-        r = allb["roundness"]
-        return FrameBlobs.from_px(self.cams, xy, sizes), (r > 0) & (r < self.cfg.min_roundness)
-
-    def plan_replay(self, n_frames: int) -> None:
-        """A replay of ``n_frames``: long enough to be worth the kernels' load, it starts the load now
-        and its first frame waits for it, so that all its frames take one path (short ones, e.g.
-        tests, take the numpy path throughout and never pay the load)."""
-        if n_frames >= kernels.LOAD_AFTER_FRAMES:
-            kernels.start()
-            self._wait_kernels = True
-
-    def process(self, frame: AssembledFrame) -> TrackFrame:
-        if self._wait_kernels:
-            kernels.wait(_KERNEL_WAIT_S)
-            self._wait_kernels = False
-        self._frames += 1
-        if self.realtime and self._frames == kernels.LOAD_AFTER_FRAMES:
-            kernels.start()  # in the background: the numpy path serves until they are ready
-        fb, doubtful = self.frame_blobs(frame.packets)
-        out = self.tracker.step(fb, doubtful)
-        if self.model_stage is not None:
-            out = self.model_stage.process(frame.frame, out, fb.xn)
-        return out
-
-    def labels(self, ids: np.ndarray) -> tuple[str, ...]:
-        if self.model_stage is not None:
-            return self.model_stage.label(ids, self.cfg.label_prefix)
-        cache = self._labels
-        try:
-            return tuple([cache[i] for i in ids.tolist()])
-        except KeyError:
-            for i in ids.tolist():
-                if i not in cache:
-                    cache[i] = f"{self.cfg.label_prefix}{i:04d}"
-            return tuple([cache[i] for i in ids.tolist()])
 
 
 class TrackerService:
@@ -228,6 +153,10 @@ class TrackerService:
         self.on_frame: Callable[[int], None] | None = None
         self.extra_report: dict[str, Any] = {}
         self._pending_frames: deque[int] = deque()  # frame numbers of the frames not final yet
+        # live: ready for the next frame shortly before it is due (replay: at once, frames come back to back)
+        self.ready_ahead = self.pipeline.realtime
+        self._ready_at: float = math.inf  # monotonic ns: when to ready the tracker for the next frame
+        self._last_packets: list[wire.BlobPacket | None] | None = None
 
     def _socket(self, kind: int) -> zmq.Socket:
         sock = self.ctx.socket(kind)
@@ -259,7 +188,7 @@ class TrackerService:
         quiet_since: int | None = None
         while not stop.is_set():
             now = time.monotonic_ns()
-            dl = self.assembler.next_deadline_ns()
+            dl = min(self.assembler.next_deadline_ns(), self._ready_at)
             timeout_ms = 50 if not math.isfinite(dl) else max(0, min(50, int(math.ceil((dl - now) / 1e6))))
             events = dict(poller.poll(timeout_ms))
             if self.sub is not None and self.sub in events:
@@ -268,6 +197,8 @@ class TrackerService:
             if self.pull in events:
                 got = self._read_packets()
             now = time.monotonic_ns()
+            if now >= self._ready_at or (self._ready_at < math.inf and self.assembler.pending):
+                self._get_ready(warm=not self.assembler.pending)  # the next frame's first packets: no warm-up
             for fr in self.assembler.pop_ready(now):
                 if stop.is_set():  # a signal: stop now, not after a backlog of slow frames
                     self.frames_dropped_at_stop += 1
@@ -361,9 +292,22 @@ class TrackerService:
         self.markers_published += int(out.ids.size)
         if self.on_frame is not None:
             self.on_frame(fr.frame)
-        # the next frame's predictions and search regions now, while its packets are on their way
+        if self.ready_ahead:  # shortly before the next frame is due (run)
+            self._ready_at = fr.first_arrival_ns + self.assembler.period_ns - min(_READY_AHEAD_NS,
+                                                                               self.assembler.period_ns // 2)
+            self._last_packets = fr.packets
+        else:
+            self._get_ready(warm=False)
+
+    def _get_ready(self, warm: bool) -> None:
+        """The next frame's predictions and search regions (off the latency path: before its packets are
+        all in); with ``warm`` the frame's first stage once on the last frame's packets (result unused)."""
+        self._ready_at = math.inf
+        cpu = self.frames_done % _CPU_EVERY == 0
         c2 = time.thread_time_ns() if cpu else 0
         self.pipeline.tracker.prepare()
+        if warm and self._last_packets is not None:
+            self.pipeline.frame_blobs(self._last_packets)
         if cpu:
             self.prepare_cpu_ms.append((time.thread_time_ns() - c2) / 1e6)
 

@@ -108,3 +108,31 @@ def test_one_packet_per_host_dead_camera_and_drops_per_camera_inside_a_set(rig8,
     assert cam["cam1"]["duplicates"] == 1 and cam["cam1"]["frames_received"] == 80
     assert cam["cam4"]["frames_received"] == 80 and cam["cam6"]["frames_received"] == 80
     assert report["messages_rejected"]["unknown_camera"] == 1 and report["messages_rejected"]["malformed"] == 0
+
+
+def test_live_tracker_readies_for_the_next_frame_before_it_is_due(rig8, tmp_path):
+    """Live, the tracker readies itself (predictions, the first stage warmed on the last frame's packets)
+    shortly before the next frame is due instead of right after publishing; the tracking is the same
+    either way: markers.csv byte-identical to a run that readies at once."""
+    take = walking_take(n_frames=60, n_markers=30, seed=7)
+    cams = rig8.camera_ids
+    texts, warm_ups = [], []
+    for ahead in (True, False):
+        out = tmp_path / f"out-{ahead}"
+        spec = TrackerSpec(rig_path=str(RIG8), blobs_endpoint="tcp://127.0.0.1:*", frames_endpoint="tcp://127.0.0.1:*",
+                           out=str(out), max_frames=60, overrides={"deadline_periods": 50.0})
+        with live_tracker(spec) as lt:
+            lt.svc.ready_ahead = ahead
+            built: list[int] = []
+            fb = lt.svc.pipeline.frame_blobs
+            lt.svc.pipeline.frame_blobs = lambda packets, fb=fb, built=built: built.append(1) or fb(packets)  # type: ignore
+            for f in range(60):
+                for p in _packets(take, f, cams, time.time_ns()):
+                    lt.push.send_multipart(wire.encode(p))
+                time.sleep(0.01)
+            lt.thread.join(10)
+            assert not lt.thread.is_alive()
+        texts.append((out / "markers.csv").read_bytes())
+        warm_ups.append(len(built) - 60)  # frame_blobs beyond one per frame: the warm-ups
+    assert texts[0] == texts[1] and texts[0].count(b"\n") > 60 * 20
+    assert warm_ups[1] == 0 and warm_ups[0] >= 15  # most frames readied ahead (a loaded machine may miss some)
