@@ -1,6 +1,6 @@
 """Model building on generated actors: joint accuracy against the truth and the build's time.
 
-    .venv/bin/python bench/model_build.py [--seeds 201,202] [--replay] [--seconds 30]
+    .venv/bin/python bench/model_build.py [--seeds 201,202] [--replay] [--seconds 30] [--cache DIR]
 
 Per actor (random humans with every marker set, the robot arm, the quadruped; ``--seeds`` picks
 fresh ones): a ``rom`` take of ``--seconds`` (default 30 s at 100 Hz), its markers either the truth
@@ -9,7 +9,9 @@ with 0.5 mm noise or, with ``--replay``, the tracker's output over the blobs (0.
 rotation centres, marker fit RMS, rigid bodies, build seconds.  The speed bar (a 30 s ROM with 60
 markers built in <= 60 s) is judged against the floor measured in the same run: the time of a
 fixed numpy workload (batched 60x177x60 matrix products, the build's inner loop), printed with the
-ratio, so that a shared machine's load can be read off.
+ratio, so that a shared machine's load can be read off.  ``--cache DIR`` keeps each replay's tracker
+output (and the truth it is scored against) in DIR and reuses it: the build measured again on the
+same tracker output without running the tracker.
 """
 
 from __future__ import annotations
@@ -35,7 +37,8 @@ def floor_seconds() -> float:
     return time.perf_counter() - t0
 
 
-def run(spec: str, markers: str | None, props: tuple[str, ...], seconds: float, replay: bool, seed: int) -> dict:
+def run(spec: str, markers: str | None, props: tuple[str, ...], seconds: float, replay: bool, seed: int,
+        cache: Path | None = None) -> dict:
     from cagecap.core.rig import load_rig
     from cagecap.synth import SyntheticTake, load_truth, write_session
     from cagecap.synth.bodies import make_actor
@@ -46,7 +49,12 @@ def run(spec: str, markers: str | None, props: tuple[str, ...], seconds: float, 
     actor = make_actor(spec, markers, props)
     n = int(round(seconds * rig.fps))
     take = SyntheticTake(rig, motion="rom", n_frames=n, seed=seed, actor=actor)
-    if replay:
+    hit = cache / f"{spec.replace(':', '_')}_{markers or 'own'}_{'_'.join(props) or 'none'}_{seconds:g}s.npz" \
+        if cache is not None else None
+    if replay and hit is not None and hit.exists():
+        z = np.load(hit)
+        frames, X, T_all, TX, labels = z["frames"], z["X"], z["T_all"], z["TX"], [str(s) for s in z["labels"]]
+    elif replay:
         from cagecap.track.model_cli import load_trajectories
         from offline import run_offline
 
@@ -57,6 +65,9 @@ def run(spec: str, markers: str | None, props: tuple[str, ...], seconds: float, 
             truth = load_truth(sess)
         T_all, TX = truth.joints[np.searchsorted(truth.frames, frames)], truth.markers[np.searchsorted(truth.frames,
                                                                                                        frames)]
+        if hit is not None:
+            hit.parent.mkdir(parents=True, exist_ok=True)
+            np.savez_compressed(hit, frames=frames, X=X, T_all=T_all, TX=TX, labels=np.array(labels))
     else:
         TX = take.range_arrays("markers", 0, n)
         T_all = take.range_arrays("joints", 0, n)
@@ -95,6 +106,8 @@ def run(spec: str, markers: str | None, props: tuple[str, ...], seconds: float, 
     E = np.concatenate(errs) if errs else np.array([np.nan])
     return {"actor": f"{spec} {markers or ''}".strip(), "markers": len(take.labels), "segments": len(seg_of),
             "true_segments": len(marked), "joints": len(errs), "wrong_edges": wrong_edges,
+            "true_joints": len(marked) - 1,
+            "not_placed": len(res.report.get("not_placed", {})),
             "joint_rms_mm": float(np.sqrt(np.nanmean(E ** 2))), "marker_rms_mm": res.report["marker_rms_mm"],
             "rigid": len(m.rigid_bodies), "seconds": dt}
 
@@ -105,6 +118,8 @@ def main() -> int:
     ap.add_argument("--seconds", type=float, default=30.0)
     ap.add_argument("--replay", action="store_true", help="markers from the tracker over the blobs, not the truth")
     ap.add_argument("--only", help="run only actors whose spec contains this")
+    ap.add_argument("--markers", help="run only this marker set (pig, clusters, sparse, upper, own)")
+    ap.add_argument("--cache", type=Path, help="keep / reuse the tracker outputs of --replay in this folder")
     args = ap.parse_args()
     from cagecap.track.fitting.topology import ModelRefused
 
@@ -115,17 +130,18 @@ def main() -> int:
                  (f"random:{seed}", "sparse", ()), (f"random:{seed}", "upper", ()),
                  (f"arm:{seed}", None, ("box",)), (f"quadruped:{seed}", None, ())]
         for spec, mk, props in cases:
-            if args.only and args.only not in spec:
+            if (args.only and args.only not in spec) or (args.markers and args.markers != (mk or "own")):
                 continue
             try:
-                r = run(spec, mk, props, args.seconds, args.replay, seed)
+                r = run(spec, mk, props, args.seconds, args.replay, seed, args.cache)
             except ModelRefused as exc:  # a refusal is a result: say it and go on
                 print(f"{spec} {mk or ''}: refused: {exc}", flush=True)
                 continue
             print(f"{r['actor']:22s} {r['markers']:3d} markers: segments {r['segments']}/{r['true_segments']}, "
-                  f"joints {r['joints']} (wrong {r['wrong_edges']}), joint RMS {r['joint_rms_mm']:.2f} mm, "
-                  f"marker fit {r['marker_rms_mm']:.2f} mm, rigid bodies {r['rigid']}, build {r['seconds']:.1f} s "
-                  f"({r['seconds'] / f0:.0f} x floor)", flush=True)
+                  f"joints {r['joints']}/{r['true_joints']} (wrong {r['wrong_edges']}), "
+                  f"joint RMS {r['joint_rms_mm']:.2f} mm, marker fit {r['marker_rms_mm']:.2f} mm, "
+                  f"rigid bodies {r['rigid']}, not placed {r['not_placed']}, "
+                  f"build {r['seconds']:.1f} s ({r['seconds'] / f0:.0f} x floor)", flush=True)
     print(f"floor again: {floor_seconds():.2f} s")
     return 0
 

@@ -208,12 +208,12 @@ def _attach(groups: list[np.ndarray], rest: np.ndarray, X: np.ndarray, spread: n
     return out, np.array(left, dtype=np.int64), unplaced
 
 
-def stitch_fragments(X: np.ndarray, labels: list[str], max_gap_frames: int = 20, max_jump_mm: float = 30.0,
-                     ) -> tuple[np.ndarray, list[str]]:
+def fragment_chains(X: np.ndarray, max_gap_frames: int = 20, max_jump_mm: float = 30.0) -> list[list[int]]:
     """(F, M, 3) mm trajectories whose markers may have been lost and found again under new labels
-    -> (F, M', 3), M' labels: a trajectory that starts within ``max_gap_frames`` after another one
-    ended, near where that one was heading, continues it (greedy, nearest first).  The label of
-    the first fragment is kept.  Never merges trajectories that overlap in time."""
+    -> chains of trajectory indices, each one marker in time order (every index in one chain): a
+    trajectory that starts within ``max_gap_frames`` after another one ended, within
+    ``max_jump_mm`` of where that one was heading (constant velocity), continues it (greedy,
+    nearest first).  Never chains trajectories that overlap in time."""
     F, M, _ = X.shape
     seen = np.all(np.isfinite(X), axis=2)
     has = seen.any(axis=0)
@@ -235,15 +235,28 @@ def stitch_fragments(X: np.ndarray, labels: list[str], max_gap_frames: int = 20,
     for _, a, b in cand:
         if a not in nxt and b not in prv:
             nxt[a], prv[b] = b, a
-    keep, out = [], []
+    chains = []
     for a in range(M):
         if a in prv:
             continue
-        traj = X[:, a].copy()
-        k = a
-        while k in nxt:
-            k = nxt[k]
+        chain = [a]
+        while chain[-1] in nxt:
+            chain.append(nxt[chain[-1]])
+        chains.append(chain)
+    return chains
+
+
+def stitch_fragments(X: np.ndarray, labels: list[str], max_gap_frames: int = 20, max_jump_mm: float = 30.0,
+                     ) -> tuple[np.ndarray, list[str]]:
+    """(F, M, 3) mm trajectories, M labels -> (F, M', 3), M' labels: the :func:`fragment_chains`
+    joined, each with the label of its first fragment."""
+    F = X.shape[0]
+    seen = np.all(np.isfinite(X), axis=2)
+    keep, out = [], []
+    for chain in fragment_chains(X, max_gap_frames, max_jump_mm):
+        traj = X[:, chain[0]].copy()
+        for k in chain[1:]:
             traj = np.where(seen[:, k, None], X[:, k], traj)
-        keep.append(labels[a])
+        keep.append(labels[chain[0]])
         out.append(traj)
     return (np.stack(out, axis=1) if out else np.zeros((F, 0, 3))), keep

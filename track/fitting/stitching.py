@@ -8,7 +8,8 @@ groups of the segmentation.  Here:
 1. **Cut** every trajectory where it jumps: the position departs from the constant-velocity
    prediction by more than ``max_accel_mm`` (an identity switch shows as a step; a real marker at
    5 m/s on a 2.5 Hz swing changes its velocity by < 8 mm per frame at 100 Hz), or after a gap it
-   reappears farther than ``max_gap_jump_mm`` per missing frame from where it was.
+   reappears farther than ``max_gap_jump_mm`` per missing frame from where it was; and where it
+   switches to another marker without a jump (switches.py: its rigid partners tell).
 2. **Drop** pieces seen in fewer than ``min_piece_frames`` frames: too short to place.
 3. **Stitch** pieces into markers by rigid-group consistency (:func:`stitch_by_levels`): over
    windows of ``window`` frames, the distances at which two trajectories keep still (the *levels*
@@ -30,6 +31,11 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from cagecap.track.fitting.segmentation import fragment_chains
+from cagecap.track.fitting.switches import SwitchConfig, cut_at_switches
+
+__all__ = ["StitchConfig", "StitchReport", "clean_trajectories", "cut_at_jumps", "cut_at_switches", "still_levels",
+           "stitch_by_levels"]
 
 
 # Named, typed gates (duplicates pairs these configs by shape: fields with defaults, each its own setting)
@@ -45,12 +51,13 @@ class StitchConfig:
     window: int = 20             # frames of a still window (stitch_by_levels)
     tol_mm: float = 3.0          # the same distance level
     rigid_std_mm: float = 1.0    # still: distance standard deviation over the window
-    near: int = 8                # nearest partners compared (and in cut_at_switches)
+    near: int = 8                # nearest common partners compared
     min_support: int = 3         # common trajectories at the same distance to join two pieces
     passes: int = 4
     max_gap_frames: int = 30     # a segment lost at once: its new pieces start this close in time ...
     max_speed_mm: float = 40.0   # ... and in space (mm per frame of the gap, + 20 mm)
-    switch_step_mm: float = 4.0  # > 0: also cut at switches without a jump (cut_at_switches; see docs)
+    max_overlap_frames: int = 2  # pieces seen together in at most this many frames can still be joined
+    switches: SwitchConfig | None = SwitchConfig()  # also cut at switches without a jump (None: not)
 
 
 @dataclass(frozen=True)
@@ -109,83 +116,6 @@ def cut_at_jumps(X: np.ndarray, max_accel_mm: float = 25.0, max_gap_jump_mm: flo
             col[f[a:b]] = p[a:b]
             cols.append(col)
             src.append(m)
-    if not cols:
-        return np.zeros((F, 0, 3)), np.zeros(0, np.int64)
-    return np.stack(cols, axis=1), np.array(src, np.int64)
-
-
-def _rolling(v: np.ndarray, ok: np.ndarray, w: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(F, M) values, (F, M) seen -> mean, std, count over the window [f - w, f) of every frame f."""
-    F = v.shape[0]
-    z = np.where(ok, v, 0.0)
-    c1 = np.vstack([np.zeros((1,) + v.shape[1:]), np.cumsum(z, axis=0)])
-    c2 = np.vstack([np.zeros((1,) + v.shape[1:]), np.cumsum(z * z, axis=0)])
-    cn = np.vstack([np.zeros((1,) + v.shape[1:]), np.cumsum(ok, axis=0)])
-    hi = np.arange(F)
-    lo = np.maximum(hi - w, 0)
-    n = cn[hi] - cn[lo]
-    with np.errstate(invalid="ignore", divide="ignore"):
-        mean = (c1[hi] - c1[lo]) / n
-        var = (c2[hi] - c2[lo]) / n - mean ** 2
-    return mean, np.sqrt(np.maximum(var, 0.0)), n
-
-
-def cut_at_switches(X: np.ndarray, window: int = 5, step_mm: float = 4.0, rigid_std_mm: float = 1.0,
-                    near: int = 8, min_support: int = 2) -> tuple[np.ndarray, np.ndarray]:
-    """(F, M, 3) mm -> (F, K, 3) pieces, (K,) source index: every trajectory cut where it switches to
-    another marker without a jump (two markers passing close): its mean distances to neighbours
-    that are rigid with it over the ``window`` frames before and the ``window`` frames after
-    change by > ``step_mm`` (at least ``min_support`` and half of the ``near`` nearest of them)."""
-    F, M, _ = X.shape
-    seen = np.all(np.isfinite(X), axis=2)
-    w = window
-    cols: list[np.ndarray] = []
-    src: list[int] = []
-    for k in range(M):
-        f_k = np.flatnonzero(seen[:, k])
-        cut_frames: list[int] = []
-        if f_k.size >= 2 * w:
-            # only the piece's own span and the trajectories seen with it there (speed: K^2 F otherwise)
-            a0, a1 = int(f_k[0]), int(f_k[-1]) + 1
-            both = seen[a0:a1] & seen[a0:a1, k][:, None]
-            both[:, k] = False
-            part = np.flatnonzero(both.sum(axis=0) >= 2 * w)
-            if part.size > 3 * near:  # the nearest (mean over every 5th frame): the rigid neighbours
-                sub = slice(0, a1 - a0, 5)
-                Ds = np.linalg.norm(X[a0:a1:5, part] - X[a0:a1:5, k][:, None], axis=2)
-                bp = both[sub, part] & np.isfinite(Ds)
-                mean_d = np.where(bp, Ds, 0.0).sum(axis=0) / np.maximum(bp.sum(axis=0), 1)
-                part = part[np.argsort(np.where(bp.any(axis=0), mean_d, np.inf))[:3 * near]]
-            D = np.linalg.norm(X[a0:a1, part] - X[a0:a1, k][:, None], axis=2)     # (span, P)
-            ok = both[:, part]
-            mb, sb, nb = _rolling(D, ok, w)                            # window before f
-            ma, sa, na = _rolling(D[::-1], ok[::-1], w)                # reversed: window after (incl. f)
-            ma, sa, na = ma[::-1], sa[::-1], na[::-1]
-            # after-window of f is [f, f + w): the reversed rolling window ends at f exclusive -> shift
-            P_ = part.size
-            ma = np.vstack([ma[1:], np.full((1, P_), np.nan)])
-            sa = np.vstack([sa[1:], np.full((1, P_), np.nan)])
-            na = np.vstack([na[1:], np.zeros((1, P_))])
-            rigid = (nb >= w) & (na >= w) & (sb < rigid_std_mm) & (sa < rigid_std_mm)
-            step = np.where(rigid, np.abs(ma - mb), np.nan)
-            dist = np.where(rigid, mb, np.inf)
-            order = np.argsort(dist, axis=1)[:, :near]
-            st = np.take_along_axis(step, order, axis=1)
-            valid = np.isfinite(st)
-            big = np.sum(valid & (st > step_mm), axis=1)
-            nv = valid.sum(axis=1)
-            hit = (big >= min_support) & (2 * big >= nv) & seen[a0:a1, k]
-            score = np.where(hit, big, 0)
-            for f in np.flatnonzero(hit):  # one cut per run of detections: the strongest frame
-                if score[f] >= score[max(f - w, 0):f + w].max() and not (cut_frames and f + a0 - cut_frames[-1] < w):
-                    cut_frames.append(int(f) + a0)
-        bounds = [f_k[0] if f_k.size else 0, *cut_frames, F]
-        for a, b in zip(bounds[:-1], bounds[1:]):
-            col = np.full((F, 3), np.nan)
-            col[a:b] = X[a:b, k]
-            if np.isfinite(col[:, 0]).any():
-                cols.append(col)
-                src.append(k)
     if not cols:
         return np.zeros((F, 0, 3)), np.zeros(0, np.int64)
     return np.stack(cols, axis=1), np.array(src, np.int64)
@@ -285,7 +215,9 @@ def stitch_by_levels(X: np.ndarray, config: StitchConfig = StitchConfig()) -> tu
     F, K, _ = X.shape
     seen = np.all(np.isfinite(X), axis=2)
     lv = still_levels(X, config.window, config.rigid_std_mm)
-    over = (seen.T.astype(np.int32) @ seen.astype(np.int32)) > 0
+    # pieces seen together in a few frames may still be one marker: a switch's last frames can go
+    # to both halves (the frames seen twice are dropped when they are joined)
+    over = (seen.T.astype(np.int32) @ seen.astype(np.int32)) > config.max_overlap_frames
     direct: list[tuple[int, int, int]] = []
     shape: dict[tuple[int, int], tuple[int, dict[int, int]]] = {}
     ks = sorted(lv)
@@ -324,16 +256,25 @@ def stitch_by_levels(X: np.ndarray, config: StitchConfig = StitchConfig()) -> tu
 
     for _, p, q in cand:
         a, b = find(p), find(q)
-        if a != b and not np.any(cover[:, a] & cover[:, b]):
+        if a != b and np.sum(cover[:, a] & cover[:, b]) <= config.max_overlap_frames:
             comp[b] = a
             cover[:, a] |= cover[:, b]
     roots = sorted({find(k) for k in range(K)})
     chains = [[k for k in range(K) if find(k) == r] for r in roots]
-    out = np.full((F, len(chains), 3), np.nan)
+    return _merged(X, chains), chains
+
+
+def _merged(X: np.ndarray, chains: list[list[int]]) -> np.ndarray:
+    """(F, K, 3) mm pieces, chains of pieces -> (F, len(chains), 3) one trajectory each (a frame seen
+    in two pieces of a chain is dropped: which one is the marker there is not known)."""
+    seen = np.all(np.isfinite(X), axis=2)
+    out = np.full((X.shape[0], len(chains), 3), np.nan)
     for i, ch in enumerate(chains):
         for k in ch:
             out[seen[:, k], i] = X[seen[:, k], k]
-    return out, chains
+        if len(ch) > 1:
+            out[seen[:, ch].sum(axis=1) > 1, i] = np.nan
+    return out
 
 
 def clean_trajectories(X: np.ndarray, labels: list[str], config: StitchConfig = StitchConfig()
@@ -344,8 +285,8 @@ def clean_trajectories(X: np.ndarray, labels: list[str], config: StitchConfig = 
     X = np.asarray(X, dtype=np.float64)
     F, M, _ = X.shape
     P, src = cut_at_jumps(X, config.max_accel_mm, config.max_gap_jump_mm, config.gap_keep_frames, config.gap_tol_mm)
-    if config.switch_step_mm > 0:
-        P, src2 = cut_at_switches(P, config.window // 2, config.switch_step_mm, near=config.near)
+    if config.switches is not None:
+        P, src2 = cut_at_switches(P, config.switches)
         src = src[src2]
     n_pieces = P.shape[1]
     n = np.sum(np.all(np.isfinite(P), axis=2), axis=0)
@@ -355,6 +296,11 @@ def clean_trajectories(X: np.ndarray, labels: list[str], config: StitchConfig = 
     joins = 0
     for _ in range(config.passes):
         P2, chains = stitch_by_levels(P, config)
+        # fragments that continue each other in time and space (a marker lost for a few frames): their
+        # union keeps still with more partners, which the next pass's levels need
+        more = fragment_chains(P2)
+        chains = [[k for c in ch for k in chains[c]] for ch in more]
+        P2 = _merged(P2, more)
         if len(chains) == P.shape[1]:
             break
         joins += P.shape[1] - len(chains)
