@@ -192,7 +192,12 @@ def quadruped(seed: int, marker_radius_mm: float = DEFAULT_MARKER_RADIUS_MM) -> 
     for fb, x in (("f", trunk / 2 - 60), ("h", -trunk / 2 + 60)):
         for side, y in (("l", 110.0), ("r", -110.0)):
             up, lo = f"{fb}{side}upper", f"{fb}{side}lower"
-            joints += [Joint(up, "trunk", (x, y, -80), ball, limits=lb),
+            # a leg swings less toward the other legs than away from them (+ry swings a foot back, +rx
+            # to the left): +-45 deg both ways let a front foot reach the hind leg, and the two front
+            # (hind) legs pass through each other, their markers within 3 mm (a body no lab has)
+            swing = (-45.0, 30.0) if fb == "f" else (-30.0, 45.0)
+            spread = (-10.0, 40.0) if side == "l" else (-40.0, 10.0)
+            joints += [Joint(up, "trunk", (x, y, -80), ball, limits=(swing, spread, (-45.0, 45.0))),
                        Joint(lo, up, (0, 0, -upper), ("ry",), limits=((-10.0, 90.0),))]
             lengths[up] = np.array([0.0, 0.0, -upper])
             lengths[lo] = np.array([0.0, 0.0, -lower])

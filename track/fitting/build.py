@@ -88,7 +88,8 @@ class BuildConfig:
     then ``final_iterations`` steps on ``report_frames`` frames (residuals, joints); ``hinge_dofs``:
     joints found to be hinges get one DOF about their axis (a turned joint frame) instead of three
     (off by default: the per-frame model-aided tracker labels far fewer markers with such models,
-    measured on the synthetic walk); ``max_rms_mm``: the
+    measured on the synthetic walk); ``naming_frames``: frames spread over the take on which a
+    template's rest pose is compared with the learned body (naming.py); ``max_rms_mm``: the
     largest marker fit RMS of a model written without ``force``; ``stitching``, ``segmentation``,
     ``topology``: the settings of those steps."""
 
@@ -103,6 +104,7 @@ class BuildConfig:
     hinge_dofs: bool = False
     final_iterations: int = 4
     max_rms_mm: float = 5.0
+    naming_frames: int = 40
 
 
 @dataclass
@@ -166,8 +168,11 @@ def _local_median(frame: tuple[np.ndarray, np.ndarray, np.ndarray], P: np.ndarra
 # ------------------------------------------------------------------ joint centres per frame
 def joint_trajectories(X: np.ndarray, topo: Topology) -> dict[tuple[int, int], np.ndarray]:
     """Every joint of the body tree, keyed (a, b) with a < b -> (F, 3) mm world position per frame:
-    the mean of the two sides' rotation centres; a hinge slid along its axis to the foot of the
-    perpendicular from the joints next to it (median over frames)."""
+    the mean of the two sides' rotation centres.  A hinge's centre is undetermined along its axis by
+    the motion; it is put at the foot of the perpendicular from the joints next to it that are not
+    hinges (median over frames: a hip or ankle is in the knee's plane of flexion, as a shoulder or
+    wrist is in the elbow's); a hinge next to placed hinges only, from those, once they are placed;
+    one with no neighbour at all, at the point of its axis closest to both groups' markers."""
     pos: dict[tuple[int, int], np.ndarray] = {}
     hinge: dict[tuple[int, int], tuple[int, np.ndarray, np.ndarray]] = {}
     for (p, g), c in topo.edges.items():
@@ -180,16 +185,23 @@ def joint_trajectories(X: np.ndarray, topo: Topology) -> dict[tuple[int, int], n
             assert side is not None and side.axis is not None
             hinge[key] = (fg, _local_median(topo.frames[fg], pos[key]), side.axis)
     out = dict(pos)
-    for key, (fg, a, u) in hinge.items():
-        R, o, _ = topo.frames[fg]
-        ts = []
-        for k, nb in pos.items():
-            if k != key and set(k) & set(key):
-                t = (np.einsum("fji,fj->fi", R, nb - o) - a) @ u
-                ts.append(t[np.isfinite(t)])
-        t_all = np.concatenate(ts) if ts else np.zeros(0)
-        if t_all.size:
-            out[key] = to_world(topo.frames[fg], a + float(np.median(t_all)) * u)
+    placed = {k for k in pos if k not in hinge}
+    todo = dict(hinge)
+    while todo:
+        ready = {key: [k for k in placed if set(k) & set(key)] for key in todo}
+        now = {key: nbs for key, nbs in ready.items() if nbs} or {key: [] for key in todo}
+        for key, nbs in now.items():
+            fg, a, u = todo.pop(key)
+            R, o, _ = topo.frames[fg]
+            if nbs:
+                t = np.concatenate([(np.einsum("fji,fj->fi", R, out[k] - o) - a) @ u for k in nbs])
+            else:   # the markers' closest approach to the axis
+                t = np.concatenate([(np.einsum("fji,fj->fi", R, X[:, m] - o) - a) @ u
+                                    for g in key for m in topo.groups[g]])
+            t = t[np.isfinite(t)]
+            if t.size:
+                out[key] = to_world(topo.frames[fg], a + float(np.median(t)) * u)
+            placed.add(key)
     return out
 
 
@@ -370,8 +382,10 @@ def build_model(X: np.ndarray, labels: Sequence[str], template: Skeleton | None 
     if template is None:
         naming = generated_names(topo)
     else:
-        cent = {g: _nanmean(X[f0, topo.groups[g]], axis=0) for g in topo.order}
-        geo = Geometry({k: v[f0] for k, v in edge_pos.items()}, {g: v[f0] for g, v in origin.items()}, cent)
+        # the reference frame and frames spread over the take (naming goes by the median over them)
+        fs = np.r_[f0, np.linspace(0, F - 1, config.naming_frames).round().astype(int)]
+        cent = {g: _nanmean(X[fs][:, topo.groups[g]], axis=1) for g in topo.order}
+        geo = Geometry({k: v[fs] for k, v in edge_pos.items()}, {g: v[fs] for g, v in origin.items()}, cent)
         naming = match_template(topo, template, geo)
     order, parent = naming.order, naming.parent
 

@@ -99,10 +99,11 @@ def fit_sphere(P: np.ndarray, w: np.ndarray | None = None, iterations: int = 10)
 def fit_common_centre(paths: list[np.ndarray], weights: list[np.ndarray], marker_w: np.ndarray,
                       starts: list[np.ndarray], iterations: int = 12
                       ) -> tuple[np.ndarray, np.ndarray, float, np.ndarray]:
-    """One rotation centre shared by several markers: (N_m, 3) mm paths in a moving frame, (N_m,)
-    sample weights each, (M,) marker weights, candidate starts (3,) -> centre (3,), (M,) per-marker
-    RMS mm at it (each with its own radius), standard error mm of the centre, its (3, 3) mm^2
-    covariance (a hinge leaves the centre free along its axis: one large eigenvalue).
+    """One rotation centre shared by several markers: (N_m, D) mm paths in a moving frame (D = 3, or 2
+    for paths projected onto a hinge's plane), (N_m,) sample weights each, (M,) marker weights,
+    candidate starts (D,) -> centre (D,), (M,) per-marker RMS mm at it (each with its own radius),
+    standard error mm of the centre, its (D, D) mm^2 covariance (a hinge leaves a 3-D centre free
+    along its axis: one large eigenvalue).
 
     Minimises ``sum_m marker_w[m] * sum_k w_mk (||p_mk - c|| - r_m)^2`` (sample weights
     normalised per marker) over c, each r_m at its optimum (the weighted mean distance), by
@@ -112,7 +113,7 @@ def fit_common_centre(paths: list[np.ndarray], weights: list[np.ndarray], marker
     P = np.concatenate(paths)
     mk = np.concatenate([np.full(len(q), i) for i, q in enumerate(paths)])
     w = np.concatenate([marker_w[i] * wi / max(float(wi.sum()), 1e-12) for i, wi in enumerate(weights)])
-    M = len(paths)
+    M, D = len(paths), P.shape[1]
     sw = np.bincount(mk, w, M)
 
     def residual(c: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -120,7 +121,7 @@ def fit_common_centre(paths: list[np.ndarray], weights: list[np.ndarray], marker
         d = np.linalg.norm(v, axis=1)
         r = np.bincount(mk, w * d, M) / np.maximum(sw, 1e-12)
         u = v / np.maximum(d, 1e-12)[:, None]
-        ubar = np.stack([np.bincount(mk, w * u[:, k], M) for k in range(3)], axis=1) / np.maximum(sw, 1e-12)[:, None]
+        ubar = np.stack([np.bincount(mk, w * u[:, k], M) for k in range(D)], axis=1) / np.maximum(sw, 1e-12)[:, None]
         return d - r[mk], ubar[mk] - u      # e, de/dc
 
     best: tuple[float, np.ndarray] | None = None
@@ -140,7 +141,7 @@ def fit_common_centre(paths: list[np.ndarray], weights: list[np.ndarray], marker
         if best is None or cost < best[0]:
             best = (cost, c)
     if best is None:
-        return np.full(3, np.nan), np.full(M, np.nan), float("nan"), np.full((3, 3), np.nan)
+        return np.full(D, np.nan), np.full(M, np.nan), float("nan"), np.full((D, D), np.nan)
     c = best[1]
     e, J = residual(c)
     rms_m = np.sqrt(np.bincount(mk, w * e * e, M) / np.maximum(sw, 1e-12))
@@ -149,8 +150,51 @@ def fit_common_centre(paths: list[np.ndarray], weights: list[np.ndarray], marker
     try:
         cov = np.linalg.inv((J * wn[:, None]).T @ J) * max(rms, 1e-3) ** 2 * float(np.sum(wn * wn))
     except np.linalg.LinAlgError:
-        cov = np.full((3, 3), np.inf)
-    return c, rms_m, _centre_sigma(J, wn, rms, 3), cov
+        cov = np.full((D, D), np.inf)
+    return c, rms_m, _centre_sigma(J, wn, rms, D), cov
+
+
+@dataclass(frozen=True)
+class RelativeRotation:
+    """How group B turns in group A's frame over a take: ``axis_a`` (3,) unit principal rotation axis
+    in A's local coordinates, ``axis_b`` (3,) the same axis in B's, ``spread`` (3,) rad standard
+    deviations of the rotation vectors (about their mean rotation) along the principal directions,
+    ascending, ``n`` frames where both are seen.  A hinge turns about one axis fixed in both
+    segments: its rotation vectors spread along one direction only (``ratio`` small)."""
+
+    axis_a: np.ndarray
+    axis_b: np.ndarray
+    spread: np.ndarray
+    n: int
+
+    @property
+    def ratio(self) -> float:
+        """Second spread over the first: near 0 for a hinge, of order 1 for 2 or 3 rotations."""
+        return float(self.spread[1] / max(self.spread[2], 1e-12))
+
+
+def relative_rotation(Ra: np.ndarray, Rb: np.ndarray) -> RelativeRotation | None:
+    """(F, 3, 3) world <- A and world <- B frames (NaN where unseen) -> B's rotation in A's frame,
+    its principal axis and spread (None with fewer than ``_MIN_SAMPLES`` frames of both).
+
+    The relative rotations ``L_f = Ra_f^T Rb_f`` of a hinge are ``Rot(u_a, theta_f) L_0``: turned
+    back by their mean (chordal L2), each is a rotation about u_a by theta_f - mean, whose rotation
+    vector lies along u_a.  The axis is the principal direction of those vectors (every frame of
+    both groups' markers at once: far better determined than one marker's circle normal, which
+    carries the noise of a thin segment's frame about its long axis at the marker's lever)."""
+    from scipy.spatial.transform import Rotation
+
+    ok = np.all(np.isfinite(Ra.reshape(len(Ra), -1)), axis=1) & np.all(np.isfinite(Rb.reshape(len(Rb), -1)), axis=1)
+    if int(ok.sum()) < _MIN_SAMPLES:
+        return None
+    L = np.einsum("fji,fjk->fik", Ra[ok], Rb[ok])
+    rot = Rotation.from_matrix(L)
+    mean = rot.mean()
+    rv = (rot * mean.inv()).as_rotvec()
+    ev, V = np.linalg.eigh(rv.T @ rv / len(rv))
+    u_a = V[:, 2]
+    u_b = mean.as_matrix().T @ u_a
+    return RelativeRotation(u_a, u_b / np.linalg.norm(u_b), np.sqrt(np.maximum(ev, 0.0)), int(ok.sum()))
 
 
 def _centre_sigma(J: np.ndarray, wn: np.ndarray, rms: float, k: int) -> float:
@@ -165,17 +209,31 @@ def _centre_sigma(J: np.ndarray, wn: np.ndarray, rms: float, k: int) -> float:
     return float(np.sqrt(max(np.trace(cov[:k, :k]), 1e-12)))
 
 
+def circle_2d(q: np.ndarray, w: np.ndarray) -> tuple[np.ndarray, float]:
+    """(N, 2) mm points in a plane, (N,) weights -> the algebraic (Kasa) circle: centre (2,), radius mm."""
+    sw = np.sqrt(w)
+    A = np.hstack([2.0 * q, np.ones((len(q), 1))]) * sw[:, None]
+    b = np.sum(q * q, axis=1) * sw
+    sol = np.linalg.lstsq(A, b, rcond=None)[0]
+    c = sol[:2]
+    return c, float(np.sqrt(max(sol[2] + c @ c, 1e-12)))
+
+
+def plane_basis(u: np.ndarray) -> np.ndarray:
+    """(3,) unit axis -> (3, 2) an orthonormal basis of the plane perpendicular to it."""
+    e = np.eye(3)[int(np.argmin(np.abs(u)))]
+    a = np.cross(u, e)
+    a /= np.linalg.norm(a)
+    return np.stack([a, np.cross(u, a)], axis=1)
+
+
 def _fit_circle(P: np.ndarray, w: np.ndarray, mu: np.ndarray, evecs: np.ndarray) -> SphereFit:
     """Weighted circle fit in the best plane (algebraic Kasa fit, then Gauss-Newton)."""
     axis = evecs[:, 0]
     U = evecs[:, 1:]
     q = (P - mu) @ U
     sw = np.sqrt(w)
-    A = np.hstack([2.0 * q, np.ones((len(q), 1))]) * sw[:, None]
-    b = np.sum(q * q, axis=1) * sw
-    sol = np.linalg.lstsq(A, b, rcond=None)[0]
-    c = sol[:2]
-    r = float(np.sqrt(max(sol[2] + c @ c, 1e-12)))
+    c, r = circle_2d(q, w)
     for _ in range(10):
         v = q - c
         dist = np.linalg.norm(v, axis=1)

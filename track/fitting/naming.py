@@ -91,21 +91,27 @@ def _maps(al: dict, l_node: int, l_par: int | None, at: dict, t_node: int, t_par
             yield m
 
 
-def _similarity(A: np.ndarray, B: np.ndarray) -> tuple[float, np.ndarray, float]:
-    """Points (N, 3) A -> B: RMS residual of the best rotation + scale + translation, R, scale."""
-    ok = np.all(np.isfinite(A), axis=1) & np.all(np.isfinite(B), axis=1)
-    A, B = A[ok], B[ok]
-    if len(A) < 3:
-        return float("inf"), np.eye(3), 1.0
-    ma, mb = A.mean(axis=0), B.mean(axis=0)
-    A0, B0 = A - ma, B - mb
-    U, S, Vt = np.linalg.svd(A0.T @ B0)
-    d = np.sign(np.linalg.det(Vt.T @ U.T))
-    D = np.diag([1.0, 1.0, d])
-    R = Vt.T @ D @ U.T
-    s = float(np.trace(np.diag(S) @ D) / max(np.sum(A0 * A0), 1e-12))
-    res = B0 - s * A0 @ R.T
-    return float(np.sqrt(np.mean(np.sum(res * res, axis=1)))), R, s
+def _similarity(A: np.ndarray, B: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Points (N, 3) A -> (K, N, 3) B (K frames, NaN = unseen): per frame the RMS residual of the best
+    rotation + scale + translation (inf with fewer than 3 points seen), R (K, 3, 3) and scale (K,)."""
+    w = np.all(np.isfinite(B), axis=2).astype(np.float64)            # (K, N)
+    n = w.sum(axis=1)
+    Bz = np.where(w[..., None] > 0, B, 0.0)
+    wn = w / np.maximum(n, 1.0)[:, None]
+    ma = wn @ A                                                       # (K, 3)
+    mb = np.einsum("kn,kni->ki", wn, Bz)
+    A0 = A[None] - ma[:, None]
+    B0 = Bz - mb[:, None]
+    H = np.einsum("kn,kni,knj->kij", w, A0, B0)
+    U, S, Vt = np.linalg.svd(H)
+    d = np.sign(np.linalg.det(np.einsum("kji,klj->kil", Vt, U)))       # det(V U^T)
+    D = np.ones((len(B), 3))
+    D[:, 2] = d
+    R = np.einsum("kji,kj,klj->kil", Vt, D, U)                        # V diag(d) U^T
+    s = np.sum(S * D, axis=1) / np.maximum(np.einsum("kn,kni,kni->k", w, A0, A0), 1e-12)
+    res = B0 - s[:, None, None] * np.einsum("kij,knj->kni", R, A0)
+    rms = np.sqrt(np.einsum("kn,kni,kni->k", w, res, res) / np.maximum(n, 1.0))
+    return np.where(n >= 3, rms, np.inf), R, s
 
 
 @dataclass(frozen=True)
@@ -144,8 +150,9 @@ def _template_tree(t: Skeleton, merged: tuple[int, ...] = ()) -> _Tree:
 
 @dataclass(frozen=True)
 class Geometry:
-    """The learned body at the reference frame: ``edge[(a, b)]`` (a < b) joint positions,
-    ``origin[g]`` each group frame's origin, ``centroid[g]`` its markers' centroid (mm)."""
+    """The learned body on K frames of the take, the reference frame first: ``edge[(a, b)]`` (a < b)
+    (K, 3) joint positions, ``origin[g]`` (K, 3) each group frame's origin, ``centroid[g]`` (K, 3)
+    its markers' centroid (mm, NaN where unseen)."""
 
     edge: dict[tuple[int, int], np.ndarray]
     origin: dict[int, np.ndarray]
@@ -155,22 +162,43 @@ class Geometry:
         return self.origin[g] if parent < 0 else self.edge[(min(g, parent), max(g, parent))]
 
 
-def _score(tree: _Tree, m: dict[int, int], geo: Geometry) -> tuple[float, np.ndarray, float]:
+def _score(tree: _Tree, m: dict[int, int], geo: Geometry) -> tuple[tuple[bool, float], np.ndarray, float]:
+    """An assignment (learned group -> template joint) -> the median over the geometry's frames of the
+    similarity residual to the template's rest pose, and the reference frame's rotation and scale.
+
+    One frame's pose can be far from the rest pose (an arm raised, the trunk bent) and the trunk's
+    joints are nearly symmetric front to back: on one frame the left/right swapped assignment turned
+    half a turn about the vertical can fit better (random:6101 sparse named every left segment
+    right): the residual is dominated by the pose, the same for both.  What tells them apart is what
+    is not symmetric front to back (the template's feet reach forward from the ankles): an assignment
+    whose fitted turn puts those points behind is mirrored, and ranks after every one that is not;
+    among those, the median residual over the frames (most are near a neutral stance) decides."""
     inv = {j: g for g, j in m.items()}
     A, B = [], []
     for g, j in m.items():
         A += [tree.joint_pos[j], tree.middle[j]]
         B += [geo.joint(g, inv[tree.up[j]] if tree.up[j] >= 0 else -1), geo.centroid[g]]
-    return _similarity(np.array(A), np.array(B))
+    At, Bl = np.array(A), np.stack(B, axis=1)
+    rms, R, k = _similarity(At, Bl)
+    ok = np.isfinite(rms)
+    if not ok.any():
+        return (True, float("inf")), R[0], float(k[0])
+    # front-back agreement: each segment's reach from its joint (template: middle - joint; learned:
+    # markers' centroid - joint) along the template's forward axis x, the learned one turned into it
+    reach_t = (At[1::2] - At[0::2])[:, 0]
+    reach_l = np.einsum("kij,kni->knj", R, Bl[:, 1::2] - Bl[:, 0::2])[..., 0]
+    fwd = np.nansum(reach_t[None] * reach_l, axis=1)
+    return (bool(np.median(fwd[ok]) < 0.0), float(np.median(rms[ok]))), R[0], float(k[0])
 
 
 def _best(topo: Topology, tree: _Tree, root_t: int, geo: Geometry
-          ) -> tuple[float, dict[int, int] | None, np.ndarray, float]:
+          ) -> tuple[tuple[bool, float], dict[int, int] | None, np.ndarray, float]:
     al = _adjacency(topo)
     cl: dict = {}
     ct: dict = {}
     target = _canon(tree.adj, root_t, None, ct)
-    best: tuple[float, dict[int, int] | None, np.ndarray, float] = (float("inf"), None, np.eye(3), 1.0)
+    best: tuple[tuple[bool, float], dict[int, int] | None, np.ndarray, float] = ((True, float("inf")), None,
+                                                                                np.eye(3), 1.0)
     if len(al) != len(tree.nodes):
         return best
     for r in al:
@@ -214,7 +242,7 @@ def _mismatch(topo: Topology, template: Skeleton, tree: _Tree, geo: Geometry) ->
     n_l, n_t = len(topo.order), len(tree.nodes)
     names = template.joint_names
     if 0 < n_t - n_l <= MAX_MISSING:
-        best: tuple[float, tuple[int, ...]] | None = None
+        best: tuple[tuple[bool, float], tuple[int, ...]] | None = None
         for merged in itertools.combinations([j for j in tree.nodes if j != 0], n_t - n_l):
             s, m, _, _ = _best(topo, _template_tree(template, merged), 0, geo)
             if m is not None and (best is None or s < best[0]):

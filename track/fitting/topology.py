@@ -36,9 +36,12 @@ from cagecap.track.fitting.local import (
     _MIN_SAMPLES,
     _MIN_TRAVEL_MM,
     SphereFit,
+    circle_2d,
     fit_common_centre,
     fit_sphere,
     grid_weights,
+    plane_basis,
+    relative_rotation,
     segment_frames,
 )
 
@@ -54,13 +57,20 @@ class TopologyConfig:
     ``max_radius_mm``: a rotation centre farther than this from the markers is not a joint;
     ``min_group_frames``: a group frame needs this many frames with >= 3 markers seen, and
     ``frame_fraction`` of the frames where >= 2 of its markers are seen;
-    ``fit_samples``: samples per sphere fit at most (evenly strided over the take)."""
+    ``fit_samples``: samples per sphere fit at most (evenly strided over the take);
+    ``hinge_ratio``: two framed groups are joined by a hinge when the rotation vectors of one in the
+    other's frame spread less than this fraction along their second direction than their first
+    (measured 0.04-0.19 on generated hinges, 0.45-1 on 2- and 3-rotation joints); ``min_cover``:
+    a one-sided joint whose frame is seen in fewer than this fraction of the frames where the other
+    group's markers are seen is taken only after those that cover more."""
 
     joint_tol_mm: float = 15.0
     max_radius_mm: float = 900.0
     min_group_frames: int = 30
     fit_samples: int = 300
     frame_fraction: float = 0.5
+    hinge_ratio: float = 0.3
+    min_cover: float = 0.8
 
 
 @dataclass(frozen=True)
@@ -80,7 +90,9 @@ class Side:
 class Candidate:
     """A possible joint between groups ``a`` and ``b``: ``cost`` mm, ``rms`` mm fit residual,
     ``disagreement`` mm between the two sides (NaN when one side has no frame), the sides
-    (``in_a``: b's markers in a's frame; ``in_b``: a's markers in b's frame)."""
+    (``in_a``: b's markers in a's frame; ``in_b``: a's markers in b's frame); ``cover``: for a
+    one-sided candidate, the fraction of the frames where the frameless group's markers are seen
+    in which the other group's frame is seen too (1 for two sides)."""
 
     a: int
     b: int
@@ -89,6 +101,7 @@ class Candidate:
     disagreement: float
     in_a: Side | None
     in_b: Side | None
+    cover: float = 1.0
 
     @property
     def hinge(self) -> bool:
@@ -118,11 +131,12 @@ class Topology:
         return self.edges[(a, b)] if (a, b) in self.edges else self.edges[(b, a)]
 
 
-def _side(X: np.ndarray, frame: tuple[np.ndarray, np.ndarray, np.ndarray], markers: np.ndarray,
-          weights: np.ndarray, max_radius: float, samples: int = 300) -> Side | None:
-    """Sphere/circle fits of ``markers`` in a moving frame -> their combined rotation centre."""
-    R, o, ref = frame
-    fits, w, paths, pw, mw = [], [], [], [], []
+def _paths(X: np.ndarray, frame: tuple[np.ndarray, np.ndarray, np.ndarray], markers: np.ndarray,
+           samples: int) -> list[tuple[int, np.ndarray]]:
+    """``markers``' trajectories in a moving frame -> (marker, (N, 3) mm local path) for those seen in
+    ``_MIN_SAMPLES`` frames that travel ``_MIN_TRAVEL_MM`` there (at most ``samples`` samples, strided)."""
+    R, o, _ = frame
+    out = []
     for m in markers:
         local = np.einsum("fji,fj->fi", R, X[:, m] - o)   # R^T (x - o)
         ok = np.all(np.isfinite(local), axis=1)
@@ -131,8 +145,18 @@ def _side(X: np.ndarray, frame: tuple[np.ndarray, np.ndarray, np.ndarray], marke
         P = local[ok]
         P = P[np.linspace(0, len(P) - 1, min(len(P), samples)).round().astype(int)]
         lo, hi = np.percentile(P, [1.0, 99.0], axis=0)
-        if np.max(hi - lo) < _MIN_TRAVEL_MM:
-            continue  # hardly moves in this frame
+        if np.max(hi - lo) >= _MIN_TRAVEL_MM:   # else it hardly moves in this frame
+            out.append((int(m), P))
+    return out
+
+
+def _side(X: np.ndarray, frame: tuple[np.ndarray, np.ndarray, np.ndarray], markers: np.ndarray,
+          weights: np.ndarray, max_radius: float, samples: int = 300, ball: bool = False) -> Side | None:
+    """Sphere/circle fits of ``markers`` in a moving frame -> their combined rotation centre.
+    ``ball``: the joint is known to turn about more than one axis (no hinge from these fits)."""
+    ref = frame[2]
+    fits, w, paths, pw, mw = [], [], [], [], []
+    for m, P in _paths(X, frame, markers, samples):
         gw = grid_weights(P)
         fit = fit_sphere(P, gw)
         if not np.isfinite(fit.radius) or not np.isfinite(fit.sigma) or fit.radius > max_radius:
@@ -150,7 +174,7 @@ def _side(X: np.ndarray, frame: tuple[np.ndarray, np.ndarray, np.ndarray], marke
     axes = [f.axis for f in fits if f.axis is not None]
     axis = None
     sigma = float("nan")
-    if len(axes) * 2 > len(fits):
+    if len(axes) * 2 > len(fits) and not ball:
         A = np.stack(axes)
         A = A * np.sign(A @ A[0])[:, None]
         axis = A.mean(axis=0) / np.linalg.norm(A.mean(axis=0))
@@ -167,7 +191,7 @@ def _side(X: np.ndarray, frame: tuple[np.ndarray, np.ndarray, np.ndarray], marke
             # the common centre slides along the axis; it is a hinge
             ev, V = np.linalg.eigh(cov) if np.all(np.isfinite(cov)) else (np.zeros(3), np.eye(3))
             sd = np.sqrt(np.maximum(ev, 0.0))
-            if sd[2] > _HINGE_RATIO * max(sd[1], 1e-6) and sd[2] > _HINGE_MIN_SD_MM:
+            if sd[2] > _HINGE_RATIO * max(sd[1], 1e-6) and sd[2] > _HINGE_MIN_SD_MM and not ball:
                 axis = V[:, 2]
     # the centre must lie near the frame's own markers (a joint is where segments meet)
     if float(np.min(np.linalg.norm(ref - centre, axis=1))) > max_radius:
@@ -175,6 +199,42 @@ def _side(X: np.ndarray, frame: tuple[np.ndarray, np.ndarray, np.ndarray], marke
     if not np.isfinite(sigma):
         sig = np.array([f.sigma for f in fits])
         sigma = float(1.0 / np.sqrt(np.sum(1.0 / np.maximum(sig, 1e-3) ** 2)))
+    return Side(centre, axis, rms, tuple(fits), sigma)
+
+
+def _hinge_side(X: np.ndarray, frame: tuple[np.ndarray, np.ndarray, np.ndarray], markers: np.ndarray,
+                weights: np.ndarray, axis: np.ndarray, max_radius: float, samples: int = 300) -> Side | None:
+    """``markers`` turning about a known hinge ``axis`` (3,) of the frame -> the axis' point: one centre
+    in the plane perpendicular to the axis shared by every marker's circle (each its own radius);
+    along the axis the centre is put at the markers' mean height (undetermined by the motion: the
+    build slides it to its neighbours).  The residual counts the markers' height changes too."""
+    ref = frame[2]
+    U = plane_basis(axis)
+    fits, paths, pw, mw, heights = [], [], [], [], []
+    for m, P in _paths(X, frame, markers, samples):
+        q, h = P @ U, P @ axis
+        gw = grid_weights(P)
+        c2, r = circle_2d(q, gw)
+        if not np.isfinite(r) or r > max_radius:
+            continue
+        paths.append(q)
+        pw.append(gw)
+        mw.append(float(weights[m]))
+        heights.append(h)
+        fits.append(SphereFit(U @ c2 + axis * float(np.average(h, weights=gw)), r, float("nan"), axis, len(P)))
+    if not fits:
+        return None
+    starts = [np.mean([U.T @ f.centre for f in fits], axis=0)] + [U.T @ f.centre for f in fits]
+    c2, rms_m, sigma, _ = fit_common_centre(paths, pw, np.array(mw), starts)
+    if not np.all(np.isfinite(c2)):
+        return None
+    hw = np.array(mw) / np.sum(mw)
+    h_mean = float(sum(k * float(np.average(h, weights=g)) for k, h, g in zip(hw, heights, pw)))
+    centre = U @ c2 + axis * h_mean
+    tilt = np.array([np.sqrt(np.average((h - np.average(h, weights=g)) ** 2, weights=g)) for h, g in zip(heights, pw)])
+    rms = float(np.median(np.sqrt(rms_m ** 2 + tilt ** 2)))
+    if float(np.min(np.linalg.norm(ref - centre, axis=1))) > max_radius:
+        return None
     return Side(centre, axis, rms, tuple(fits), sigma)
 
 
@@ -216,10 +276,17 @@ def candidate_joints(X: np.ndarray, groups: list[np.ndarray], frames: dict[int, 
         for b in range(a + 1, G):
             if a not in frames and b not in frames:
                 continue
-            sa = _side(X, frames[a], groups[b], weights, config.max_radius_mm, config.fit_samples) \
-                if a in frames else None
-            sb = _side(X, frames[b], groups[a], weights, config.max_radius_mm, config.fit_samples) \
-                if b in frames else None
+            # two frames: how b turns in a's frame tells a hinge (one axis, fixed in both) from a ball
+            rel = relative_rotation(frames[a][0], frames[b][0]) if a in frames and b in frames else None
+            if rel is not None and rel.ratio < config.hinge_ratio:
+                sa = _hinge_side(X, frames[a], groups[b], weights, rel.axis_a, config.max_radius_mm, config.fit_samples)
+                sb = _hinge_side(X, frames[b], groups[a], weights, rel.axis_b, config.max_radius_mm, config.fit_samples)
+            else:
+                ball = rel is not None
+                sa = _side(X, frames[a], groups[b], weights, config.max_radius_mm, config.fit_samples, ball) \
+                    if a in frames else None
+                sb = _side(X, frames[b], groups[a], weights, config.max_radius_mm, config.fit_samples, ball) \
+                    if b in frames else None
             # a side whose fits fail sees no rotation centre: no joint; a side that saw no motion (its
             # frame missing while the joint moved: a marker of the group lost in the fast part) is no
             # evidence either way, the other side decides (one-sided, after the two-sided joints)
@@ -238,7 +305,12 @@ def candidate_joints(X: np.ndarray, groups: list[np.ndarray], frames: dict[int, 
             cost = max(rms, excess) if np.isfinite(excess) else rms
             if sa is not None and sb is not None and not np.isfinite(dis):
                 cost = float("inf")  # never seen together
-            out.append(Candidate(a, b, cost, rms, dis, sa, sb))
+            cover = 1.0
+            if (a in frames) != (b in frames):
+                f, g = (a, b) if a in frames else (b, a)
+                seen = np.isfinite(X[:, groups[g], 0]).any(axis=1)
+                cover = float(np.sum(seen & np.isfinite(frames[f][1][:, 0])) / max(int(seen.sum()), 1))
+            out.append(Candidate(a, b, cost, rms, dis, sa, sb, cover))
     return out
 
 
@@ -259,8 +331,12 @@ def learn_topology(X: np.ndarray, groups: list[np.ndarray], weights: np.ndarray,
     # joints between groups that both have frames are the stronger evidence: they go first, so a group
     # of 1-2 markers (a short fragment fits a sphere in many frames) joins as a leaf or links
     # framed groups that no such joint links, never as a shortcut between them
+    # A one-sided fit explains the markers only where the frame is seen: a frame lost while the joints
+    # between them moved (a marker of it unseen in those exercises) fits a sphere about a joint farther
+    # up, as well as the true neighbour's frame does (random:6101 sparse: a foot on the spine, 880 mm
+    # radius, 0.3 mm): frames that see the markers in fewer than ``min_cover`` of their frames go last
     good = sorted((c for c in cands if c.cost <= config.joint_tol_mm),
-                  key=lambda c: (c.a not in frames or c.b not in frames, c.cost))
+                  key=lambda c: (c.a not in frames or c.b not in frames, c.cover < config.min_cover, c.cost))
     # Kruskal: the minimum spanning forest over the candidate joints
     comp = list(range(len(groups)))
 
