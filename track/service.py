@@ -52,6 +52,10 @@ _CPU_EVERY = 4
 # other processes took the caches, and a frame run cold cost 1.5-1.7x a frame run warm (bench/e2e_latency.py
 # --cold)
 _READY_AHEAD_NS = 1_500_000
+# the next frame's first packet is expected a period after this one's, or earlier as the frames before
+# said: the earliest phase seen, let slip by this much a frame (arrivals jitter by milliseconds on a
+# busy host; a clock that drifts later is followed at 2 ms a second at 100 Hz)
+_PHASE_SLIP_NS = 20_000
 
 
 @dataclass(frozen=True)
@@ -157,6 +161,7 @@ class TrackerService:
         self.ready_ahead = self.pipeline.realtime
         self._ready_at: float = math.inf  # monotonic ns: when to ready the tracker for the next frame
         self._last_packets: list[wire.BlobPacket | None] | None = None
+        self._next_first_ns = math.inf  # when the next frame's first packet is expected (monotonic ns)
 
     def _socket(self, kind: int) -> zmq.Socket:
         sock = self.ctx.socket(kind)
@@ -293,8 +298,11 @@ class TrackerService:
         if self.on_frame is not None:
             self.on_frame(fr.frame)
         if self.ready_ahead:  # shortly before the next frame is due (run)
-            self._ready_at = fr.first_arrival_ns + self.assembler.period_ns - min(_READY_AHEAD_NS,
-                                                                               self.assembler.period_ns // 2)
+            period = self.assembler.period_ns
+            first, expected = fr.first_arrival_ns, self._next_first_ns + _PHASE_SLIP_NS
+            # a frame off by a period or more (a pause, frames lost, the start) sets the phase anew
+            self._next_first_ns = (min(first, expected) if abs(first - expected) < period else first) + period
+            self._ready_at = self._next_first_ns - min(_READY_AHEAD_NS, period // 2)
             self._last_packets = fr.packets
         else:
             self._get_ready(warm=False)
