@@ -238,7 +238,8 @@ class RigidGroups:
         return out
 
     def gap_link_ok(self, cfg: TrackerConfig, rows: np.ndarray, lost: np.ndarray, P: np.ndarray, X: np.ndarray,
-                    linked: np.ndarray, orphan: np.ndarray, missing: np.ndarray, pred: np.ndarray) -> np.ndarray:
+                    linked: np.ndarray, orphan: np.ndarray, missing: np.ndarray, pred: np.ndarray,
+                    reach: np.ndarray | None = None) -> np.ndarray:
         """(L,) tracks back from a gap, (L, 3) their points mm, (A,) the lost tracks (``rows`` among them)
         -> (L,) bool the link stands: no other lost track's rigid group fits the point about as well (or
         better), and, where fewer than two members of the track's own group can judge, no marker of its
@@ -247,11 +248,14 @@ class RigidGroups:
         the predictions ``pred`` (T, 3) mm while it has one (lost for at most ``max_gap_frames``): it
         could not be the one when the point is ``_AMBIGUITY_RATIO`` times farther from its prediction
         than from the track's own (markers lost together, e.g. in a blackout, or a one-frame glitch
-        while a cluster neighbour is away)."""
+        while a cluster neighbour is away).  ``reach`` (A, L) bool: the lost track's motion can have
+        taken it to the point; one that cannot is no rival."""
         if rows.size == 0:
             return np.zeros(0, bool)
         R = self.residual(lost, P, X, linked, cfg.rigid_min_frames, cfg.rigid_std_mm)  # (A, L)
         me = lost[:, None] == rows[None, :]
+        if reach is not None:
+            R = np.where(me | reach, R, np.nan)
         known = ~np.isnan(R)
         r_self = np.where(me & known, R, np.inf).min(axis=0)
         r_other = np.where(me | ~known, np.inf, R).min(axis=0)
@@ -272,18 +276,23 @@ class RigidGroups:
             d_other = np.linalg.norm(P[blind][:, None, :] - pred[lost][None, :, :], axis=2)
             apart = (missing[lost] <= cfg.max_gap_frames)[None, :] & (d_other > _AMBIGUITY_RATIO * d_own[:, None]
                                                                       + CLEAR_MARGIN_MM)
+            if reach is not None:
+                apart |= ~reach[:, blind].T
             ok[blind] = ~(close & ~apart).any(axis=1)
         return ok
 
     def relink(self, cfg: TrackerConfig, lost: np.ndarray, P: np.ndarray, X: np.ndarray, linked: np.ndarray,
-               last_X: np.ndarray, missing: np.ndarray, first: np.ndarray) -> tuple[np.ndarray, int]:
+               last_X: np.ndarray, missing: np.ndarray, first: np.ndarray, reach: np.ndarray | None = None
+               ) -> tuple[np.ndarray, int]:
         """(L,) lost tracks, (Q, 3) new points mm, this frame's (T, 3) positions and (T,) measured, the
         lost tracks' (L, 3) last positions, (L,) frames missing and (L,) started in the take's first
         ``rigid_min_frames`` -> (L,) index of the point each is
         found at (-1 none), the number of re-links refused.  A track is found at a point whose distances
         to its rigid group agree (``rigid_tolerance_mm``), near where it was lost; a point two lost
         tracks fit about equally well (or a track two points fit) goes to none of them: a new id, not
-        a guess."""
+        a guess.  ``reach`` (L, Q) bool: the lost track's motion can have taken it to the point; one that
+        cannot is neither found there nor a rival for it (a neighbour lost a frame ago, where a marker of
+        its cluster comes back)."""
         L, Q = lost.size, P.shape[0]
         out = np.full(L, -1, np.int64)
         R = self.residual(lost, P, X, linked, cfg.rigid_min_frames, cfg.rigid_std_mm, 1)
@@ -295,6 +304,8 @@ class RigidGroups:
             R[early] = self.residual(lost[early], P, X, linked, EARLY_FRAMES, cfg.rigid_std_mm, FIND_PARTNERS)
         gate = np.minimum(cfg.max_speed_mm_per_frame * (missing + 1.0), _RELINK_MAX_MM)
         R[np.linalg.norm(P[None, :, :] - last_X[:, None, :], axis=2) > gate[:, None]] = np.nan
+        if reach is not None:
+            R[~reach] = np.nan
         fits = R <= cfg.rigid_tolerance_mm
         if not fits.any():
             return out, 0

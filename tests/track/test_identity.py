@@ -155,6 +155,27 @@ def test_group_statistics_survive_a_spike():
                                np.diag(g.residual(np.array([1, 2]), P, base, np.ones(4, bool), 10, 1.0)))
 
 
+def test_a_lost_track_that_cannot_have_moved_there_is_no_rival():
+    # markers 0 and 3 mirror each other across the plane of their partners 1 and 2: their distances to
+    # the partners are the same, so the group alone cannot tell which of the two lost ones is back
+    base = np.array([[0, 0, 10.0], [30, 0, 0], [0, 25, 0], [0, 0, -10.0]])
+    rng = np.random.default_rng(32)
+    g = RigidGroups()
+    g.grow(4)
+    for f in range(30):
+        g.update(base + [5.0 * f, 0, 0] + rng.normal(0, 0.1, (4, 3)), np.ones(4, bool))
+    cfg = TrackerConfig()
+    X = base + [200.0, 0, 0]
+    live = np.array([False, True, True, False])
+    lost, P = np.array([0, 3]), X[[0]]
+    args = (cfg, lost, P, X, live, X[lost], np.array([3, 3]), np.zeros(2, bool))
+    choice, refused = g.relink(*args)
+    assert choice.tolist() == [-1, -1] and refused == 2
+    # marker 3's motion cannot have taken it to the point: marker 0 is found there
+    choice, _ = g.relink(*args, reach=np.array([[True], [False]]))
+    assert choice.tolist() == [0, -1]
+
+
 def test_recording_rows_carry_flags_and_the_report_counts_per_marker(tmp_path):
     from cagecap.track.identity import identity_report
     from cagecap.track.outputs import MarkerRecording
