@@ -30,6 +30,7 @@ _ERR_SHARE = 2.0         # ... or this many times its usual prediction error, if
 _GAP_BASE_MM = 4.0       # ... and at most this (or that error) plus what this acceleration can add in the gap:
 _MAX_ACCEL_MM_S2 = 30000.0  # a hand's or foot's swing (3 g)
 _MOTION_FRAMES = 2       # ... for gaps up to this long, also when its rigid group finds it
+_APART = 0.5            # two markers are never closer than this share of search_3d_mm (Tracker._drop_duplicates)
 FIX_PARTNERS = 3         # partners whose distances fix a point in space (see fixed)
 
 
@@ -175,10 +176,16 @@ def can_be(trk: Tracker, rows: np.ndarray, P: np.ndarray, pred: np.ndarray) -> n
     """(L,) lost tracks, (Q, 3) points mm, (T, 3) predictions -> (L, Q) bool the track's motion can have
     taken it to the point (:func:`reach_mm`; a track lost past ``max_gap_frames``, or one whose velocity
     was never measured, has no prediction to go by: True).  A lost track that cannot be at a point is
-    no rival for it."""
+    no rival for it; nor is any other lost track where one track's motion pins its marker so close to
+    the point (its distance from the prediction plus its reach) that no other marker can be there: two
+    markers are never closer than half ``search_3d_mm`` (the tracker takes a new point that close to a
+    measured marker for that marker).  Two tracks pinned at one point leave it as it was (ambiguous)."""
     d = np.linalg.norm(P[None, :, :] - pred[rows][:, None, :], axis=2)
-    blind = (trk.missing[rows] > trk.cfg.max_gap_frames) | ~trk.vel_ok[rows]
-    return blind[:, None] | ~(d > reach_mm(trk, rows)[:, None])
+    reach = reach_mm(trk, rows)[:, None]
+    blind = ((trk.missing[rows] > trk.cfg.max_gap_frames) | ~trk.vel_ok[rows])[:, None]
+    pin = ~blind & (d + reach <= _APART * trk.cfg.search_3d_mm)
+    one = pin.sum(axis=0) == 1
+    return (blind | ~(d > reach)) & ~(one[None, :] & ~pin)
 
 
 def rigid_ok(trk: Tracker, rows: np.ndarray, P: np.ndarray, X: np.ndarray, linked: np.ndarray) -> np.ndarray:

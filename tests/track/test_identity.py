@@ -176,6 +176,24 @@ def test_a_lost_track_that_cannot_have_moved_there_is_no_rival():
     assert choice.tolist() == [0, -1]
 
 
+def test_reach_and_a_pinned_point():
+    from types import SimpleNamespace
+
+    from cagecap.track.relink import can_be
+    # at 240 Hz, lost a frame: within 4 mm + 3 g over 2 frames (1 mm) of the prediction
+    trk = SimpleNamespace(missing=np.array([1, 40, 1]), vel_ok=np.ones(3, bool), err=np.zeros(3), fps=240.0,
+                          cfg=TrackerConfig())
+    pred = np.array([[0, 0, 0], [500, 0, 0], [100, 0, 0.0]])
+    rows = np.arange(3)
+    # 30 mm off track 0's prediction: beyond its reach; track 1 (lost past the predicted gap) may be there
+    assert can_be(trk, rows, np.array([[30, 0, 0.0]]), pred)[:, 0].tolist() == [False, True, False]
+    # 1 mm off it: track 0's marker is within 6 mm of the point, no other marker can be there
+    assert can_be(trk, rows, np.array([[1, 0, 0.0]]), pred)[:, 0].tolist() == [True, False, False]
+    # two tracks pinned at one point: neither excludes the other, nor the one lost longer
+    pred[2] = [2, 0, 0]
+    assert can_be(trk, rows, np.array([[1, 0, 0.0]]), pred)[:, 0].tolist() == [True, True, True]
+
+
 def test_recording_rows_carry_flags_and_the_report_counts_per_marker(tmp_path):
     from cagecap.track.identity import identity_report
     from cagecap.track.outputs import MarkerRecording
