@@ -18,7 +18,7 @@ Not here: which groups are joined (topology.py), the kinematic fit (globalfit.py
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -159,18 +159,29 @@ class RelativeRotation:
     """How group B turns in group A's frame over a take: ``axis_a`` (3,) unit principal rotation axis
     in A's local coordinates, ``axis_b`` (3,) the same axis in B's, ``spread`` (3,) rad standard
     deviations of the rotation vectors (about their mean rotation) along the principal directions,
-    ascending, ``n`` frames where both are seen.  A hinge turns about one axis fixed in both
+    ascending, ``n`` frames where both are seen, ``mean`` (3, 3) their mean (A <- B), ``noise`` (3,)
+    rad the frames' noise along the principal directions.  A hinge turns about one axis fixed in both
     segments: its rotation vectors spread along one direction only (``ratio`` small)."""
 
     axis_a: np.ndarray
     axis_b: np.ndarray
     spread: np.ndarray
     n: int
+    mean: np.ndarray    # (3, 3) the mean rotation (A <- B)
+    noise: np.ndarray = field(default_factory=lambda: np.full(3, np.nan))   # (3,) rad, the frames' noise along them
+
+    @property
+    def excess(self) -> np.ndarray:
+        """(3,) rad the spreads beyond the frames' noise: sqrt(spread^2 - noise^2), 0 where below it."""
+        n = np.nan_to_num(self.noise, nan=0.0)
+        return np.sqrt(np.maximum(self.spread ** 2 - n ** 2, 0.0))
 
     @property
     def ratio(self) -> float:
-        """Second spread over the first: near 0 for a hinge, of order 1 for 2 or 3 rotations."""
-        return float(self.spread[1] / max(self.spread[2], 1e-12))
+        """Second spread over the first, both beyond the noise: near 0 for a hinge, of order 1 for 2 or
+        3 rotations."""
+        e = self.excess
+        return float(e[1] / max(e[2], 1e-12))
 
 
 def relative_rotation(Ra: np.ndarray, Rb: np.ndarray) -> RelativeRotation | None:
@@ -194,7 +205,16 @@ def relative_rotation(Ra: np.ndarray, Rb: np.ndarray) -> RelativeRotation | None
     ev, V = np.linalg.eigh(rv.T @ rv / len(rv))
     u_a = V[:, 2]
     u_b = mean.as_matrix().T @ u_a
-    return RelativeRotation(u_a, u_b / np.linalg.norm(u_b), np.sqrt(np.maximum(ev, 0.0)), int(ok.sum()))
+    # the frames' noise along each principal direction: second differences of consecutive frames (the
+    # motion's own change over two frames at 100 Hz is far below it), sd / sqrt(6)
+    idx = np.flatnonzero(ok)
+    run = np.flatnonzero((idx[2:] - idx[:-2]) == 2)
+    noise = np.full(3, np.nan)
+    if run.size >= _MIN_SAMPLES:
+        d2 = (rv[run + 2] - 2.0 * rv[run + 1] + rv[run]) @ V
+        noise = np.sqrt(np.mean(d2 ** 2, axis=0) / 6.0)
+    return RelativeRotation(u_a, u_b / np.linalg.norm(u_b), np.sqrt(np.maximum(ev, 0.0)), int(ok.sum()),
+                            mean.as_matrix(), noise)
 
 
 def _centre_sigma(J: np.ndarray, wn: np.ndarray, rms: float, k: int) -> float:

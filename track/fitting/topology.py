@@ -60,9 +60,11 @@ class TopologyConfig:
     ``fit_samples``: samples per sphere fit at most (evenly strided over the take);
     ``hinge_ratio``: two framed groups are joined by a hinge when the rotation vectors of one in the
     other's frame spread less than this fraction along their second direction than their first
-    (measured 0.04-0.19 on generated hinges, 0.45-1 on 2- and 3-rotation joints); ``min_cover``:
+    (measured 0.04-0.19 on generated hinges, 0.45-1 on 2- and 3-rotation joints), judged only when
+    that first spread is ``min_turn_rad`` or more (else the markers' own fits decide); ``min_cover``:
     a one-sided joint whose frame is seen in fewer than this fraction of the frames where the other
-    group's markers are seen is taken only after those that cover more."""
+    group's markers are seen is taken only after those that cover more; ``weak_side``: of two sides
+    whose centres' standard errors differ by more than this factor, the weaker one is dropped."""
 
     joint_tol_mm: float = 15.0
     max_radius_mm: float = 900.0
@@ -70,7 +72,10 @@ class TopologyConfig:
     fit_samples: int = 300
     frame_fraction: float = 0.5
     hinge_ratio: float = 0.3
+    min_turn_rad: float = 0.05
+    min_turn_noise: float = 1.5
     min_cover: float = 0.8
+    weak_side: float = 5.0
 
 
 @dataclass(frozen=True)
@@ -175,12 +180,12 @@ def _side(X: np.ndarray, frame: tuple[np.ndarray, np.ndarray, np.ndarray], marke
     axis = None
     sigma = float("nan")
     if len(axes) * 2 > len(fits) and not ball:
-        A = np.stack(axes)
-        A = A * np.sign(A @ A[0])[:, None]
-        axis = A.mean(axis=0) / np.linalg.norm(A.mean(axis=0))
-        # circle centres slide along the axis marker by marker: put the common centre on the line
-        # through their weighted mean (the slide along the axis is fixed later, from the neighbours)
-    elif len(fits) >= 2:
+        # circles about one axis: the normal shared by every marker's plane (their spreads pooled, so
+        # the longest arcs weigh most), then one centre in the plane across it
+        S = sum(k * np.cov(q.T, aweights=g) for k, q, g in zip(mw, paths, pw))
+        axis = np.linalg.eigh(S)[1][:, 0]
+        return _hinge_side(X, frame, markers, weights, axis, max_radius, samples)
+    if len(fits) >= 2:
         # a ball joint: one centre for all the markers (each its own radius), from every marker's own
         # centre and their weighted mean; its residuals judge the pair
         best_own = fits[int(np.argmin([f.sigma for f in fits]))].centre  # the best determined marker's own centre
@@ -278,15 +283,39 @@ def candidate_joints(X: np.ndarray, groups: list[np.ndarray], frames: dict[int, 
                 continue
             # two frames: how b turns in a's frame tells a hinge (one axis, fixed in both) from a ball
             rel = relative_rotation(frames[a][0], frames[b][0]) if a in frames and b in frames else None
-            if rel is not None and rel.ratio < config.hinge_ratio:
+            turns = rel is not None and rel.excess[2] >= config.min_turn_rad and \
+                rel.excess[2] >= config.min_turn_noise * float(np.nanmax(np.append(rel.noise, 0.0)))
+            if rel is not None and turns and rel.ratio < config.hinge_ratio:
                 sa = _hinge_side(X, frames[a], groups[b], weights, rel.axis_a, config.max_radius_mm, config.fit_samples)
                 sb = _hinge_side(X, frames[b], groups[a], weights, rel.axis_b, config.max_radius_mm, config.fit_samples)
             else:
-                ball = rel is not None
-                sa = _side(X, frames[a], groups[b], weights, config.max_radius_mm, config.fit_samples, ball) \
+                # a joint that hardly turns while both frames are seen (one lost while it bent): the
+                # markers' own fits decide
+                sa = _side(X, frames[a], groups[b], weights, config.max_radius_mm, config.fit_samples, turns) \
                     if a in frames else None
-                sb = _side(X, frames[b], groups[a], weights, config.max_radius_mm, config.fit_samples, ball) \
+                sb = _side(X, frames[b], groups[a], weights, config.max_radius_mm, config.fit_samples, turns) \
                     if b in frames else None
+                if rel is not None and sa is not None and sb is not None and \
+                        (sa.axis is not None) != (sb.axis is not None):
+                    # one side's circles against the other's sphere: an axis from a side whose centre is far
+                    # less certain (a marker or two barely moving there) is no evidence, that side goes
+                    weak_a = sa.sigma > config.weak_side * max(sb.sigma, 0.1)
+                    weak_b = sb.sigma > config.weak_side * max(sa.sigma, 0.1)
+                    if weak_a and sa.axis is not None:
+                        sa = None
+                    elif weak_b and sb.axis is not None:
+                        sb = None
+                if rel is not None and sa is not None and sb is not None and \
+                        (sa.axis is not None or sb.axis is not None):
+                    # a hinge by its circles: one axis for both sides, the better determined side's,
+                    # turned into the other frame by the mean relative rotation
+                    if sb.axis is None or (sa.axis is not None and sa.sigma <= sb.sigma):
+                        assert sa.axis is not None
+                        u_a, u_b = sa.axis, rel.mean.T @ sa.axis
+                    else:
+                        u_a, u_b = rel.mean @ sb.axis, sb.axis
+                    sa = _hinge_side(X, frames[a], groups[b], weights, u_a, config.max_radius_mm, config.fit_samples)
+                    sb = _hinge_side(X, frames[b], groups[a], weights, u_b, config.max_radius_mm, config.fit_samples)
             # a side whose fits fail sees no rotation centre: no joint; a side that saw no motion (its
             # frame missing while the joint moved: a marker of the group lost in the fast part) is no
             # evidence either way, the other side decides (one-sided, after the two-sided joints)
@@ -295,6 +324,16 @@ def candidate_joints(X: np.ndarray, groups: list[np.ndarray], frames: dict[int, 
                 continue
             if sa is None and sb is None:
                 continue
+            if sa is not None and sb is not None and sa.axis is not None and sb.axis is not None and \
+                    max(sa.sigma, sb.sigma) > config.weak_side * max(min(sa.sigma, sb.sigma), 0.1):
+                # a hinge's side that saw a short arc because its frame was lost while the joint bent
+                # is no evidence against the other, nor a better centre: the well determined side
+                # stands alone, if its frame is seen at least as often (a frame seen in part of the
+                # take fits a sphere about a joint farther up: random:6101 sparse, a shank on the spine)
+                strong_a = sa.sigma < sb.sigma
+                seen_a, seen_b = (int(np.isfinite(frames[g][1][:, 0]).sum()) for g in (a, b))
+                if (seen_a >= seen_b) if strong_a else (seen_b >= seen_a):
+                    sa, sb = (sa, None) if strong_a else (None, sb)
             sides = [s for s in (sa, sb) if s is not None]
             rms = max(s.rms for s in sides)
             dis = _disagreement(frames[a], frames[b], sa, sb) if sa is not None and sb is not None else float("nan")
