@@ -6,12 +6,14 @@ Per actor (random humans with every marker set, the robot arm, the quadruped; ``
 fresh ones): a ``rom`` take of ``--seconds`` (default 30 s at 100 Hz), its markers either the truth
 with 0.5 mm noise or, with ``--replay``, the tracker's output over the blobs (0.1 px noise), then
 ``build_model``.  Printed: segments and joints found against the truth, joint RMS against the true
-rotation centres, marker fit RMS, rigid bodies, build seconds.  The speed bar (a 30 s ROM with 60
-markers built in <= 60 s) is judged against the floor measured in the same run: the time of a
-fixed numpy workload (batched 60x177x60 matrix products, the build's inner loop), printed with the
-ratio, so that a shared machine's load can be read off.  ``--cache DIR`` keeps each replay's tracker
-output (and the truth it is scored against) in DIR and reuses it: the build measured again on the
-same tracker output without running the tracker.
+rotation centres (over the frames where one of the joint's two segments has a marker seen in the
+input: where neither is, a whole limb lost, no data places it; over all frames in brackets, with the
+number of joint-frames left out), joints over 10 mm RMS, marker fit RMS, rigid bodies, build
+seconds.  The speed bar (a 30 s ROM with 60 markers built in <= 60 s) is judged against the floor
+measured in the same run: the time of a fixed numpy workload (batched 60x177x60 matrix products, the
+build's inner loop), printed with the ratio, so that a shared machine's load can be read off.
+``--cache DIR`` keeps each replay's tracker output (and the truth it is scored against) in DIR and
+reuses it: the build measured again on the same tracker output without running the tracker.
 """
 
 from __future__ import annotations
@@ -91,7 +93,15 @@ def run(spec: str, markers: str | None, props: tuple[str, ...], seconds: float, 
         seg_of[j] = max(set(on), key=on.count)
     names = actor.skeleton.joint_names
     par = {names[c]: names[p] for c, p in enumerate(actor.skeleton.parents) if p >= 0}
-    errs, wrong_edges = [], 0
+    # frames where a true segment has a marker seen in the tracker's output: a joint neither of whose
+    # segments is seen in a frame (a whole arm lost) is placed by no data there, and is scored apart
+    seen_seg: dict[str, np.ndarray] = {}
+    for k, lab in enumerate(labels):
+        if lab in lab_truth:
+            s = seg[lab_truth[lab]]
+            seen_seg[s] = seen_seg.get(s, np.zeros(len(X), bool)) | np.isfinite(X[:, k, 0])
+    none = np.zeros(len(X), bool)
+    errs, all_errs, wrong_edges, per = [], [], 0, {}
     for j in range(sk.n_joints):
         p = int(sk.parents[j])
         if p < 0 or j not in seg_of:
@@ -101,15 +111,21 @@ def run(spec: str, markers: str | None, props: tuple[str, ...], seconds: float, 
         if tj is None:
             wrong_edges += 1
             continue
-        errs.append(np.linalg.norm(res.joints[:, j] - T_all[res.frames, names.index(tj)], axis=1))
+        e = np.linalg.norm(res.joints[:, j] - T_all[res.frames, names.index(tj)], axis=1)
+        all_errs.append(e)
+        errs.append(e[(seen_seg.get(a, none) | seen_seg.get(b, none))[res.frames]])
+        per[tj] = float(np.sqrt(np.nanmean(errs[-1] ** 2))) if errs[-1].size else float("nan")
     marked = {s for s in seg.values() if not s.startswith("prop:")}
     E = np.concatenate(errs) if errs else np.array([np.nan])
+    E_all = np.concatenate(all_errs) if all_errs else np.array([np.nan])
     return {"actor": f"{spec} {markers or ''}".strip(), "markers": len(take.labels), "segments": len(seg_of),
             "true_segments": len(marked), "joints": len(errs), "wrong_edges": wrong_edges,
             "true_joints": len(marked) - 1,
             "not_placed": len(res.report.get("not_placed", {})),
             "joint_rms_mm": float(np.sqrt(np.nanmean(E ** 2))), "marker_rms_mm": res.report["marker_rms_mm"],
-            "rigid": len(m.rigid_bodies), "seconds": dt}
+            "joint_rms_all_mm": float(np.sqrt(np.nanmean(E_all ** 2))), "unseen": int(E_all.size - E.size),
+            "rigid": len(m.rigid_bodies), "seconds": dt,
+            "worst": ", ".join(f"{k} {v:.1f}" for k, v in sorted(per.items(), key=lambda kv: -kv[1])[:3] if v > 10.0)}
 
 
 def main() -> int:
@@ -139,9 +155,13 @@ def main() -> int:
                 continue
             print(f"{r['actor']:22s} {r['markers']:3d} markers: segments {r['segments']}/{r['true_segments']}, "
                   f"joints {r['joints']}/{r['true_joints']} (wrong {r['wrong_edges']}), "
-                  f"joint RMS {r['joint_rms_mm']:.2f} mm, marker fit {r['marker_rms_mm']:.2f} mm, "
+                  f"joint RMS {r['joint_rms_mm']:.2f} mm"
+                  + (f" (all frames {r['joint_rms_all_mm']:.2f}: {r['unseen']} joint-frames unseen)"
+                     if r["unseen"] else "")
+                  + f", marker fit {r['marker_rms_mm']:.2f} mm, "
                   f"rigid bodies {r['rigid']}, not placed {r['not_placed']}, "
-                  f"build {r['seconds']:.1f} s ({r['seconds'] / f0:.0f} x floor)", flush=True)
+                  f"build {r['seconds']:.1f} s ({r['seconds'] / f0:.0f} x floor)"
+                  + (f"; > 10 mm: {r['worst']}" if r["worst"] else ""), flush=True)
     print(f"floor again: {floor_seconds():.2f} s")
     return 0
 
