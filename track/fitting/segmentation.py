@@ -39,6 +39,8 @@ class SegmentationConfig:
     while two groups kept still relative to each other is rigid with both: it joins the one whose
     markers are nearer (median distance at most ``nearer_ratio`` times the other's), else it is
     not placed.
+    ``singleton_slack``: a marker left alone by complete linkage joins a group whose members it is
+    rigid with by the median spread when no spread is above this times the tolerance.
     """
 
     tolerance_mm: float = 10.0
@@ -49,6 +51,7 @@ class SegmentationConfig:
     weight_floor_mm: float = 0.5
     core_fraction: float = 0.5
     nearer_ratio: float = 0.6
+    singleton_slack: float = 1.5
 
 
 @dataclass(frozen=True)
@@ -100,23 +103,37 @@ def pair_statistics(X: np.ndarray, trim_percent: float = 1.0, min_common_frames:
     return mean, spread, std
 
 
-def _reassign(groups: list[np.ndarray], spread: np.ndarray, tol: float, movable: np.ndarray) -> list[np.ndarray]:
-    """Move each ``movable`` marker to the group it is most rigid with (smallest worst-pair spread).
+def _reassign(groups: list[np.ndarray], spread: np.ndarray, tol: float, movable: np.ndarray, X: np.ndarray,
+              nearer_ratio: float) -> list[np.ndarray]:
+    """Move each ``movable`` marker to the group it is rigid with (worst-pair spread within the
+    tolerance, at least 2 mates seen with it) when its own group is not.
 
     A marker on a joint axis (an ankle marker on the malleolus) is nearly rigid with both adjacent
-    segments; complete linkage may put it in either, this puts it where its spreads are smallest.
-    (Markers seen in part of the take are not moved: small spreads are no evidence for them.)
+    segments; complete linkage may put it in either.  A marker rigid with several groups (one lost
+    whenever its own segment moved relative to the other: a lower leg's marker hidden while the
+    knee bends) goes to the one whose markers are nearer by ``nearer_ratio``, if one is: its
+    spreads tell nothing there.  (Markers seen in part of the take are not moved: small spreads are
+    no evidence for them.)
     """
     S = np.where(np.isfinite(spread), spread, np.inf)
     member = {int(m): k for k, g in enumerate(groups) for m in g}
     for m in [int(i) for i in movable if int(i) in member]:
-        worst = []
+        worst, near = np.full(len(groups), np.inf), np.full(len(groups), np.inf)
         for k, g in enumerate(groups):
-            mates = [int(i) for i in g if int(i) != m and member.get(int(i)) == k]
-            worst.append(max(S[m, mates]) if mates else np.inf)
-        k_best = int(np.argmin(worst))
-        if worst[k_best] <= tol and k_best != member[m] and worst[k_best] < worst[member[m]]:
-            member[m] = k_best
+            mates = [int(i) for i in g if int(i) != m and member.get(int(i)) == k and np.isfinite(S[m, int(i)])]
+            if len(mates) < 2:
+                continue
+            worst[k] = max(S[m, mates])
+            if worst[k] <= tol:
+                d = np.linalg.norm(X[:, mates] - X[:, m][:, None], axis=2)
+                near[k] = float(np.nanmin(np.nanmedian(d, axis=0)))
+        rigid = np.flatnonzero(worst <= tol)
+        if rigid.size >= 2:
+            order = rigid[np.argsort(near[rigid])]
+            if near[order[0]] <= nearer_ratio * near[order[1]]:
+                member[m] = int(order[0])   # rigid with several: the decisively nearer
+        elif rigid.size == 1 and worst[member[m]] > tol:
+            member[m] = int(rigid[0])
     out = [np.array(sorted(m for m, k in member.items() if k == kk), dtype=np.int64) for kk in range(len(groups))]
     return [g for g in out if g.size]
 
@@ -140,12 +157,20 @@ def segment_markers(X: np.ndarray, config: SegmentationConfig = SegmentationConf
     if core.size < 2:
         core = usable
     groups = _complete_linkage(core, spread, config.tolerance_mm)
+    # a marker rigid with several groups (lost whenever its own segment moved relative to them)
+    # binds them wherever linkage put it: the groups are formed without it, then it joins one
+    amb = np.array([m for m in core.tolist() if len(_rigid_with(m, groups, spread, config.tolerance_mm)) >= 2],
+                   dtype=np.int64)
+    if amb.size:
+        groups = _place_ambiguous(_complete_linkage(np.setdiff1d(core, amb), spread, config.tolerance_mm), amb, X,
+                                  spread, config)
     unplaced: dict[int, str] = {}
     rest = np.setdiff1d(usable, core)
     if rest.size:
         groups, left, unplaced = _attach(groups, rest, X, spread, config)
         groups += _complete_linkage(left, spread, config.tolerance_mm)
-    groups = _reassign(groups, spread, config.tolerance_mm, core)
+    groups = _absorb_singletons(_reassign(groups, spread, config.tolerance_mm, core, X, config.nearer_ratio), X,
+                                spread, config)
     groups.sort(key=lambda g: (-g.size, int(g[0])))
     for k, g in enumerate(groups):
         group_of[g] = k
@@ -244,6 +269,74 @@ def fragment_chains(X: np.ndarray, max_gap_frames: int = 20, max_jump_mm: float 
             chain.append(nxt[chain[-1]])
         chains.append(chain)
     return chains
+
+
+def _rigid_with(m: int, groups: list[np.ndarray], spread: np.ndarray, tol: float) -> list[int]:
+    """The groups (indices) marker m is rigid with: every other member seen with it within ``tol``,
+    at least two of them (or the group's only one)."""
+    out = []
+    for k, g in enumerate(groups):
+        sp = spread[m, g[g != m]]
+        fin = np.isfinite(sp)
+        if sp.size and fin.sum() >= min(2, sp.size) and np.all(sp[fin] <= tol):
+            out.append(k)
+    return out
+
+
+def _place_ambiguous(groups: list[np.ndarray], amb: np.ndarray, X: np.ndarray, spread: np.ndarray,
+                     config: SegmentationConfig) -> list[np.ndarray]:
+    """Markers seen most of the take but rigid with several groups -> each into the group whose
+    markers are nearer by ``nearer_ratio`` among those it is rigid with, else the one with the
+    smallest worst spread, else (rigid with none now) a group of its own."""
+    add: list[list[int]] = [[] for _ in groups]
+    own = []
+    for m in amb.tolist():
+        ks = _rigid_with(m, groups, spread, config.tolerance_mm)
+        if not ks:
+            own.append(np.array([m], dtype=np.int64))
+            continue
+        near = sorted((float(np.nanmin(np.nanmedian(np.linalg.norm(X[:, groups[k]] - X[:, m][:, None], axis=2),
+                                                    axis=0))), k) for k in ks)
+        if len(near) == 1 or near[0][0] <= config.nearer_ratio * near[1][0]:
+            add[near[0][1]].append(m)
+        else:
+            worst = [float(np.max(np.where(np.isfinite(spread[m, groups[k]]), spread[m, groups[k]], 0.0))) for k in ks]
+            add[ks[int(np.argmin(worst))]].append(m)
+    return [np.sort(np.r_[g, np.array(a, dtype=np.int64)]) for g, a in zip(groups, add)] + own
+
+
+def _absorb_singletons(groups: list[np.ndarray], X: np.ndarray, spread: np.ndarray, config: SegmentationConfig
+                       ) -> list[np.ndarray]:
+    """A group of one marker that is rigid with a group by the median of its spreads to the members
+    (<= the tolerance, >= 2 members seen with it, none above ``singleton_slack`` x the tolerance)
+    joins it, the nearer by ``nearer_ratio`` if several: complete linkage leaves a marker alone when
+    one pair's spread is just above the tolerance (4 markers 33 mm apart on a plate, reconstructed
+    +-5 mm where their blobs touch).  A segment of its own moves relative to every other group in
+    some exercise: to some member its spread is far above the tolerance (a C7 marker near the neck's
+    rotation centre, 4-6 mm to two chest markers, 18 mm to the third)."""
+    single = [g for g in groups if g.size == 1]
+    if not single or len(single) == len(groups):
+        return groups
+    multi = [g for g in groups if g.size > 1]
+    add: list[list[int]] = [[] for _ in multi]
+    keep = []
+    for g in single:
+        m = int(g[0])
+        cands = []
+        for k, h in enumerate(multi):
+            sp = spread[m, h]
+            fin = np.isfinite(sp)
+            if (fin.sum() < 2 or np.median(sp[fin]) > config.tolerance_mm
+                    or np.max(sp[fin]) > config.singleton_slack * config.tolerance_mm):
+                continue
+            d = np.linalg.norm(X[:, h[fin]] - X[:, m][:, None], axis=2)
+            cands.append((float(np.nanmin(np.nanmedian(d, axis=0))), k))
+        cands.sort()
+        if cands and (len(cands) == 1 or cands[0][0] <= config.nearer_ratio * cands[1][0]):
+            add[cands[0][1]].append(m)
+        else:
+            keep.append(g)
+    return [np.sort(np.r_[h, np.array(a, dtype=np.int64)]) for h, a in zip(multi, add)] + keep
 
 
 def stitch_fragments(X: np.ndarray, labels: list[str], max_gap_frames: int = 20, max_jump_mm: float = 30.0,

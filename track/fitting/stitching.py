@@ -126,19 +126,40 @@ def still_levels(X: np.ndarray, window: int = 30, rigid_std_mm: float = 1.0, mer
     """(F, K, 3) mm trajectories -> ``levels[k][r]``: the distances (mm, sorted, one per cluster of
     values within ``merge_mm``) at which trajectory k kept still relative to r, over windows of
     ``window`` frames (every half window) where both are seen throughout and their distance
-    varies by at most ``rigid_std_mm`` (standard deviation)."""
+    varies by at most ``rigid_std_mm`` (standard deviation).  A piece that no such window covers
+    (20-30 frames, not aligned with them: a marker found again for a moment while its segment
+    moves) gets windows of its own, at its start and its end."""
     F, K, _ = X.shape
     seen = np.all(np.isfinite(X), axis=2)
     rows = []
-    for w0 in range(0, F - window + 1, max(1, window // 2)):
+    covered = np.zeros(K, bool)
+
+    def add(w0: int, only: np.ndarray | None = None) -> None:
         s = np.flatnonzero(seen[w0:w0 + window].all(axis=0))
         if s.size < 2:
-            continue
+            return
         P = X[w0:w0 + window, s]
-        D = np.linalg.norm(P[:, :, None] - P[:, None], axis=3)            # (W, S, S)
+        if only is None:
+            D = np.linalg.norm(P[:, :, None] - P[:, None], axis=3)        # (W, S, S)
+            mu, sd = D.mean(axis=0), D.std(axis=0)
+            i, j = np.nonzero((sd <= rigid_std_mm) & ~np.eye(s.size, dtype=bool))
+            rows.append(np.stack([s[i], s[j], mu[i, j]], axis=1))
+            covered[s] = True
+            return
+        q = np.flatnonzero(np.isin(s, only))
+        D = np.linalg.norm(P[:, q, None] - P[:, None], axis=3)            # (W, Q, S)
         mu, sd = D.mean(axis=0), D.std(axis=0)
-        i, j = np.nonzero((sd <= rigid_std_mm) & ~np.eye(s.size, dtype=bool))
-        rows.append(np.stack([s[i], s[j], mu[i, j]], axis=1))
+        i, j = np.nonzero((sd <= rigid_std_mm) & (s[q][:, None] != s[None, :]))
+        rows.append(np.stack([s[q][i], s[j], mu[i, j]], axis=1))
+        rows.append(np.stack([s[j], s[q][i], mu[i, j]], axis=1))
+
+    for w0 in range(0, F - window + 1, max(1, window // 2)):
+        add(w0)
+    for k in np.flatnonzero(~covered & (seen.sum(axis=0) >= window)).tolist():
+        f = np.flatnonzero(seen[:, k])
+        for w0 in {int(f[0]), int(f[-1]) - window + 1}:
+            if 0 <= w0 <= F - window and seen[w0:w0 + window, k].all():
+                add(w0, np.array([k]))
     out: dict[int, dict[int, np.ndarray]] = {}
     if not rows:
         return out

@@ -5,7 +5,7 @@ clavicle moves, a wrist and a hand marker at a flexed wrist) can swap ids in the
 step in either path: nothing in the trajectory itself shows the switch.  Its rigid partners do.
 Per trajectory, over windows of ``window`` frames before and after every frame, its distance to
 each of its nearest partners is *rigid* (standard deviation < ``rigid_std_mm``) or *loose* (>
-``loose_std_mm``).  Two signatures mark a switch:
+``loose_std_mm``).  These signatures mark a switch:
 
 - **a step**: partners rigid on both sides change their mean distance by > ``step_mm`` (the two
   markers are on one segment, or on segments that kept still relative to each other then);
@@ -20,6 +20,12 @@ each of its nearest partners is *rigid* (standard deviation < ``rigid_std_mm``) 
   nothing start being rigid; where one joint stops as the next one starts (an exercise
   changing), the marker's own segment mates see the same change at the same frame: a partner
   that stays rigid across the change and changes too vetoes it.
+- **a partner change over the whole piece**: the same test between everything before a frame and
+  everything after it (each side ``verify_frames`` frames or more; again on both sides of each one
+  found).  A switch while the two markers' segments kept still relative to each other (a wrist
+  and a hand marker, the wrist not flexing then) changes nothing over 50 frames; over the whole
+  piece the marker before is rigid with its own segment's mates and loose with the other's, and
+  the marker after the other way round.  The frame: the middle of those with the best score.
 
 The trajectory is cut there; the frames around it are split again where the piece turns from one
 marker's partner distances to the other's (a ping-pong's frames go to their own side, frames too
@@ -44,7 +50,8 @@ class SwitchConfig:
     ``min_change`` partners that stop or start being rigid, at least one of each, and at least
     half of the partners rigid on each side taking part.  Partners nearer than ``close_mm`` are
     left out of it: the marker the trajectory swaps with keeps the same distance to it across a
-    swap (and no marker set puts two markers of one segment that close)."""
+    swap (and no marker set puts two markers of one segment that close).  ``whole_span``: also
+    test each piece's partner change between everything before a frame and everything after it."""
 
     window: int = 10
     step_mm: float = 4.0
@@ -57,6 +64,7 @@ class SwitchConfig:
     close_mm: float = 20.0
     verify_frames: int = 50
     partner_change: bool = True
+    whole_span: bool = True
 
 
 def _rolling(v: np.ndarray, ok: np.ndarray, w: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -178,6 +186,41 @@ def _verified(D: np.ndarray, ok: np.ndarray, runs: list[tuple[int, int]], cfg: S
     return out
 
 
+def _whole_span(D: np.ndarray, ok: np.ndarray, on: np.ndarray, lo: int, hi: int, cfg: SwitchConfig,
+                out: list[tuple[int, np.ndarray]]) -> None:
+    """The partner change between everything before a frame and everything after it, over the
+    piece's frames [lo, hi) (recursively on both sides of each one found): (frame, partners that
+    stay rigid) into ``out``.  A switch while the two markers' segments kept still relative to each
+    other (a wrist and a hand marker, the wrist not flexing then) shows no change over windows of
+    50 frames: over the whole piece the marker before is rigid with its own segment's mates and the
+    marker after with its own's.  Each side needs ``verify_frames`` frames of the piece."""
+    L = cfg.verify_frames
+    d, o = np.where(ok[lo:hi], D[lo:hi], 0.0), ok[lo:hi]
+    if on[lo:hi].sum() < 2 * L:
+        return
+    c1, c2, cn = (np.vstack([np.zeros((1, d.shape[1])), np.cumsum(a, axis=0)]) for a in (d, d * d, o.astype(float)))
+    non = np.r_[0, np.cumsum(on[lo:hi])]
+
+    def stats(s1: np.ndarray, s2: np.ndarray, n: np.ndarray, span: np.ndarray) -> tuple[np.ndarray, ...]:
+        with np.errstate(invalid="ignore", divide="ignore"):
+            m = s1 / n
+            sd = np.sqrt(np.maximum(s2 / n - m * m, 0.0))
+        return m, sd, (n >= cfg.window) & (n >= 0.8 * span[:, None])
+
+    c = np.arange(d.shape[0] + 1)
+    mb, sb, fb = stats(c1, c2, cn, non[c])
+    ma, sa, fa = stats(c1[-1] - c1, c2[-1] - c2, cn[-1] - cn, non[-1] - non[c])
+    score, kept = _change_score(mb, sb, fb, ma, sa, fa, cfg)
+    score = np.where((non[c] >= L) & (non[-1] - non[c] >= L), score, 0)
+    if not np.any(score > 0):
+        return
+    best = np.flatnonzero(score == score.max())
+    f = int(best[len(best) // 2])           # the middle of the best (a split inside a still stretch)
+    out.append((lo + f, np.flatnonzero(kept[f])))
+    _whole_span(D, ok, on, lo, lo + f, cfg, out)
+    _whole_span(D, ok, on, lo + f, hi, cfg, out)
+
+
 def _runs(score: np.ndarray, w: int) -> list[tuple[int, int]]:
     """(S,) scores -> the runs of hits (hits closer than ``w`` are one run): (first, last) frames."""
     hits = np.flatnonzero(score > 0)
@@ -278,6 +321,13 @@ def cut_at_switches(X: np.ndarray, config: SwitchConfig = SwitchConfig()) -> tup
             found = _verified(D, ok, _runs(np.where(on, score, 0), w), config)
             changes[k] = [((r0 + a0, r1 + a0), part[kp]) for (r0, r1), kp in found
                           if all(abs((r0 + r1 + 1) // 2 + a0 - s) >= w for s in steps[k])]
+            if config.whole_span:
+                spans: list[tuple[int, np.ndarray]] = []
+                _whole_span(D, ok, on, 0, D.shape[0], config, spans)
+                near_cut = steps[k] + [(r0 + r1 + 1) // 2 for (r0, r1), _ in changes[k]]
+                changes[k] += [((f + a0, f + a0), part[kp]) for f, kp in spans
+                               if all(abs(f + a0 - s) >= w for s in near_cut)]
+                changes[k].sort(key=lambda v: v[0][0])
     # a partner that stays rigid across a change and changes too: a segment's joint stopped as another started
     frames_of = {k: np.array([(r0 + r1 + 1) // 2 for (r0, r1), _ in v]) for k, v in changes.items()}
     cols: list[np.ndarray] = []

@@ -22,19 +22,23 @@ def _limb_markers(rng: np.random.Generator, z0: float, z1: float) -> np.ndarray:
     return np.stack([r * np.cos(az), r * np.sin(az), z], axis=1)
 
 
-def _take(seed: int, pass_mm: float, onset: int = 60) -> tuple[np.ndarray, int, int, int]:
+def _take(seed: int, pass_mm: float, onset: int = 60, parent: np.ndarray | None = None,
+          child: np.ndarray | None = None, still: tuple[int, int] | None = None) -> tuple[np.ndarray, int, int, int]:
     """-> (F, 8, 3) mm truth markers (0-3 on the parent segment, 4-7 on the child), the frame where
     parent marker a and child marker b pass ``pass_mm`` apart, a, b.  The parent moves and turns
     smoothly in the room; the child is still relative to it until ``onset``, then its joint swings
     +-50 deg about a drawn axis (1.5 cycles), and the markers are drawn so that a and b pass close at
-    the swing's fastest point after the onset."""
+    the swing's fastest point after the onset.  ``parent``, ``child``: (4, 3) mm the segments' markers (b is moved).
+    ``still`` = (s0, s1): instead, the joint swings from the start but keeps still over frames
+    [s0, s1) (ramps of 20 frames), and a and b are ``pass_mm`` apart there (the frame returned is
+    its middle)."""
     rng = np.random.default_rng(seed)
     t = np.arange(F) / 100.0
     root_R = Rotation.from_rotvec(np.stack([0.3 * np.sin(1.1 * t + 1), 0.2 * np.sin(0.7 * t), 0.5 * t], axis=1))
     root_p = np.stack([400 * np.sin(0.5 * t), 300 * np.cos(0.4 * t), 1000 + 50 * np.sin(t)], axis=1)
     joint = np.array([0.0, 0.0, -250.0])                       # in the parent's frame
-    parent_off = _limb_markers(rng, -220.0, -60.0)
-    child_off = _limb_markers(rng, -250.0, -60.0)   # relative to the joint
+    parent_off = _limb_markers(rng, -220.0, -60.0) if parent is None else parent
+    child_off = _limb_markers(rng, -250.0, -60.0) if child is None else child.copy()   # relative to the joint
     a, b = int(rng.integers(4)), 4 + int(rng.integers(4))
     while True:  # a off the joint's axis by >= 60 mm: on the axis it would keep still relative to both segments
         axis = rng.normal(size=3)
@@ -48,6 +52,13 @@ def _take(seed: int, pass_mm: float, onset: int = 60) -> tuple[np.ndarray, int, 
     # the fastest frame of the swing after the ramp: a zero crossing of the angle
     zc = onset + 30 + np.flatnonzero(np.diff(np.sign(ang[onset + 30:])) != 0)
     f0 = int(zc[rng.integers(len(zc))]) + 1
+    if still is not None:
+        fr = np.arange(F)
+        gap = np.maximum(still[0] - fr, fr - (still[1] - 1)).clip(0, None) / 20.0
+        env = np.clip(gap, 0.0, 1.0)
+        ang = np.radians(50.0) * env * env * (3 - 2 * env) * np.sin(2 * np.pi * 1.5 * fr / F + 0.5)
+        child_R = Rotation.from_rotvec(ang[:, None] * axis)
+        f0 = (still[0] + still[1]) // 2
     # b in the child's frame: where a is at f0, plus pass_mm in a direction across the joint's motion
     a_in_parent = parent_off[a]
     a_in_child = child_R[f0].inv().apply(a_in_parent - joint)
@@ -141,3 +152,38 @@ def test_the_build_puts_both_swapped_markers_back_on_their_segments(seed):
     parent_seg = {seg[lab] for lab in ls if truth[lab] < 4}
     child_seg = {seg[lab] for lab in ls if truth[lab] >= 4}
     assert len(parent_seg) == 1 and len(child_seg) == 1 and parent_seg != child_seg, seg
+
+
+@pytest.mark.parametrize("seed", [71, 72, 73, 74])
+def test_a_switch_while_the_joint_keeps_still_is_cut(seed):
+    """a and b 4 mm apart while the joint keeps still (frames 120-180), the ids swap at 150: no step
+    (no partner's distance changes by more than the 4 mm) and no partner changes within 50 frames.
+    Over the whole piece the id is rigid with a's segment before and with b's after: it is cut in
+    the still stretch, and each piece carries one marker outside it."""
+    from cagecap.track.fitting.switches import cut_at_switches
+
+    X, f0, a, b = _take(seed, pass_mm=4.0, still=(120, 180))
+    assert abs(np.linalg.norm(X[f0, a] - X[f0, b]) - 4.0) < 0.1
+    Y = _swapped(X, f0, a, b, pingpong=True, seed=seed)
+    P, src = cut_at_switches(Y)
+    for k, m0, m1 in ((a, a, b), (b, b, a)):
+        pieces = sorted((np.flatnonzero(np.isfinite(P[:, i, 0])) for i in np.flatnonzero(src == k)), key=lambda p: p[0])
+        assert len(pieces) == 2, [(p[0], p[-1]) for p in pieces]
+        assert 120 <= int(pieces[0][-1]) + 1 <= 180, pieces[0][-1]
+        for piece, m in zip(pieces, (m0, m1)):
+            out = piece[(piece < 120) | (piece >= 180)]
+            carried = np.argmin(np.linalg.norm(Y[out, k, None] - X[out], axis=2), axis=1)
+            assert np.all(carried == m), (k, m, np.unique(carried))
+    assert sorted(src.tolist()) == sorted(list(range(8)) + [a, b])
+
+
+@pytest.mark.parametrize("seed", [81, 82, 83])
+def test_no_cut_where_a_joint_keeps_still_for_a_while(seed):
+    """The same take without the swap: every partner rigid with a marker over the whole piece on one
+    side of the still stretch is rigid on the other side too (its own segment): no cut."""
+    from cagecap.track.fitting.switches import cut_at_switches
+
+    X, _, _, _ = _take(seed, pass_mm=4.0, still=(120, 180))
+    Y = X + np.random.default_rng(seed).normal(0.0, 0.3, X.shape)
+    P, src = cut_at_switches(Y)
+    assert sorted(src.tolist()) == list(range(8))

@@ -1,0 +1,74 @@
+"""Segmentation and stitching details on generated two-segment takes (the take of test_switches):
+a noisy member of a small plate is not left alone, a real one-marker segment is, and a marker
+found again for a moment while its segment moves is stitched back."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from test_switches import F, _take
+
+
+def _with_orbiter(X: np.ndarray) -> np.ndarray:
+    """(F, 8, 3) -> (F, 9, 3): a ninth marker circling 60 mm around a point of the child segment
+    (a one-marker segment of its own: it moves relative to both groups)."""
+    t = np.arange(F) / 100.0
+    c = X[:, 4:8].mean(axis=1)
+    circle = 60.0 * np.stack([np.cos(2 * np.pi * 0.8 * t), np.sin(2 * np.pi * 0.8 * t), 0.3 * np.sin(t)], axis=1)
+    return np.concatenate([X, (c + circle)[:, None]], axis=1)
+
+
+@pytest.mark.parametrize("seed", [41, 42, 43])
+def test_a_noisy_plate_marker_joins_its_group_and_a_lone_segment_stays_alone(seed):
+    from cagecap.track.fitting.segmentation import segment_markers
+
+    plate = np.array([[50.0, 0.0, -100.0], [-50.0, 0.0, -100.0], [0.0, 50.0, -160.0], [0.0, -50.0, -160.0]])
+    X, _, _, _ = _take(seed, pass_mm=30.0, parent=plate)
+    rng = np.random.default_rng(seed)
+    Y = _with_orbiter(X) + rng.normal(0.0, 0.3, (F, 9, 3))
+    # marker 0 reconstructed 13 mm off towards marker 1 in 4 % of the frames (their blobs touching):
+    # its spread to marker 1 is above the 10 mm tolerance, to the other two (7 mm) it is not
+    bad = rng.choice(F, size=12, replace=False)
+    u = (Y[bad, 1] - Y[bad, 0]) / np.linalg.norm(Y[bad, 1] - Y[bad, 0], axis=1)[:, None]
+    Y[bad, 0] += 13.0 * u
+    seg = segment_markers(Y)
+    groups = sorted(tuple(int(i) for i in g) for g in seg.groups)
+    assert seg.spread_mm[0, 1] > 10.0 and np.median(seg.spread_mm[0, 1:4]) <= 10.0
+    assert groups == [(0, 1, 2, 3), (4, 5, 6, 7), (8,)], groups
+
+
+@pytest.mark.parametrize("seed", [61, 62, 63])
+def test_a_marker_lost_whenever_its_segment_moves_goes_to_its_own_segment(seed):
+    """Child marker 5 is seen only while the joint keeps still (57 % of the take): it is rigid with
+    both segments, and must neither bind them into one group nor go to the parent."""
+    from cagecap.track.fitting.segmentation import segment_markers
+
+    child = np.array([[50.0, 0.0, -80.0], [0.0, 50.0, -240.0], [-50.0, 0.0, -180.0], [0.0, -50.0, -120.0]])
+    X, _, _, b = _take(seed, pass_mm=30.0, onset=170, child=child)
+    Y = X + np.random.default_rng(seed).normal(0.0, 0.3, X.shape)
+    lost = 5 if b != 5 else 6
+    Y[170:, lost] = np.nan
+    seg = segment_markers(Y)
+    groups = sorted(tuple(int(i) for i in g) for g in seg.groups)
+    assert groups == [(0, 1, 2, 3), (4, 5, 6, 7)], groups
+
+
+@pytest.mark.parametrize("seed", [51, 52])
+def test_a_short_piece_seen_while_its_segment_moves_is_stitched_back(seed):
+    """A child marker lost while the joint swings except for 21 frames (under a new id, covering none
+    of the stitcher's level windows: 20 frames every 10) is joined back to its own trajectory."""
+    from cagecap.track.fitting.stitching import clean_trajectories
+
+    X, f0, _, _ = _take(seed, pass_mm=30.0)
+    Y = X + np.random.default_rng(seed).normal(0.0, 0.3, X.shape)
+    short = np.full((F, 1, 3), np.nan)
+    a = f0 + 7
+    assert not any(a <= w0 and w0 + 20 <= a + 21 for w0 in range(0, F, 10))
+    short[a:a + 21, 0] = Y[a:a + 21, 5]
+    Y[f0 - 40:, 5] = np.nan                     # marker 5 lost from 40 frames before f0 ...
+    Y = np.concatenate([Y, short], axis=1)      # ... but for 21 frames under a new id
+    Y[f0 + 60:, 5] = X[f0 + 60:, 5]             # and found again 60 frames after
+    Xs, labels, rep = clean_trajectories(Y, [f"id{i}" for i in range(9)])
+    assert Xs.shape[1] == 8 and rep.joins >= 1, rep
+    k = labels.index("id5")
+    assert np.isfinite(Xs[a:a + 21, k, 0]).all()
