@@ -30,8 +30,6 @@ _ERR_SHARE = 2.0         # ... or this many times its usual prediction error, if
 _GAP_BASE_MM = 4.0       # ... and at most this (or that error) plus what this acceleration can add in the gap:
 _MAX_ACCEL_MM_S2 = 30000.0  # a hand's or foot's swing (3 g)
 _MOTION_FRAMES = 2       # ... for gaps up to this long, also when its rigid group finds it
-_APART = 0.5            # two markers are never closer than this share of search_3d_mm (Tracker._drop_duplicates)
-FIX_PARTNERS = 3         # partners whose distances fix a point in space (see fixed)
 
 
 def link_3d(trk: Tracker, unl: np.ndarray, pred: np.ndarray, own: np.ndarray, new: Points, taken: np.ndarray,
@@ -111,9 +109,8 @@ def gap_link_ok(trk: Tracker, rows: np.ndarray, P: np.ndarray, X: np.ndarray, li
         cfg = trk.cfg
         part, _ = trk.groups.partners(rows[orphan], trk.born > 0, cfg.rigid_min_frames, cfg.rigid_std_mm)
         orphan[orphan] = part.sum(axis=1) < trk.orphan[rows[orphan]]
-    reach = can_be(trk, lost, P, pred)
-    ok: np.ndarray = trk.groups.gap_link_ok(trk.cfg, rows, lost, P, X, linked, orphan, trk.missing, pred, reach)
-    ok &= moves_ok(trk, rows, P, pred, fixed(trk, rows, P, X, linked))
+    ok: np.ndarray = trk.groups.gap_link_ok(trk.cfg, rows, lost, P, X, linked, orphan, trk.missing, pred)
+    ok &= moves_ok(trk, rows, P, pred)
     # with no rigid partner measured, only the prediction speaks for the link: after a gap past the 2D
     # fast path's few frames it has drifted too far to tell the marker from another one lost longer that
     # can have come back there (a new id, not a guess; markers lost together are told apart by their
@@ -133,60 +130,21 @@ def gap_link_ok(trk: Tracker, rows: np.ndarray, P: np.ndarray, X: np.ndarray, li
     return ok
 
 
-def moves_ok(trk: Tracker, rows: np.ndarray, P: np.ndarray, pred: np.ndarray, strong: np.ndarray | None = None
-             ) -> np.ndarray:
+def moves_ok(trk: Tracker, rows: np.ndarray, P: np.ndarray, pred: np.ndarray) -> np.ndarray:
     """(L,) tracks lost for a few frames, (L, 3) candidate points, (T, 3) predictions mm -> (L,) bool the
     point is where the track's motion can have taken it: within max(``_GAP_MOTION_MM``, twice its usual
     prediction error) per frame since its last measurement, and (at high frame rates, where a frame is
     short) within what ``_MAX_ACCEL_MM_S2`` can have moved it off a constant-velocity path in that time
     plus max(``_GAP_BASE_MM``, twice that error).  Distances alone place a point only on a
     sphere or circle around one or two partners, where a cluster neighbour coming back may sit by
-    chance; the prediction of a short gap still tells them apart.  ``strong`` (L,) bool: rows whose point
-    >= 3 rigid partners place; for them the looser of the two bounds.  (Tracks lost longer than
+    chance; the prediction of a short gap still tells them apart.  (Tracks lost longer than
     ``max_gap_frames`` have no prediction: True.)"""
     m = trk.missing[rows]
     err = _ERR_SHARE * trk.err[rows]
-    per_frame = np.maximum(_GAP_MOTION_MM, err) * (m + 1)
-    accel = reach_mm(trk, rows)
-    # a point at the distances of >= 3 partners is fixed (but for a mirror image): only the physical bound
-    gate = np.minimum(per_frame, accel) if strong is None else np.where(strong, np.maximum(per_frame, accel),
-                                                                         np.minimum(per_frame, accel))
+    t = (m + 1.0) / trk.fps
+    gate = np.minimum(np.maximum(_GAP_MOTION_MM, err) * (m + 1), np.maximum(_GAP_BASE_MM, err)
+                      + 0.5 * _MAX_ACCEL_MM_S2 * t * t)
     return (m > trk.cfg.max_gap_frames) | (np.linalg.norm(P - pred[rows], axis=1) <= gate)
-
-
-def fixed(trk: Tracker, rows: np.ndarray, P: np.ndarray, X: np.ndarray, linked: np.ndarray) -> np.ndarray:
-    """(L,) tracks, (L, 3) candidate points mm -> (L,) bool the point is fixed by the rigid group: at the
-    distances of >= ``FIX_PARTNERS`` partners measured now, within ``CLEAR_MARGIN_MM`` RMS (a point of
-    another marker of the cluster keeps other distances; within the 3 mm tolerance it may fit by chance)."""
-    cfg = trk.cfg
-    n_part = np.zeros(rows.size, np.int64)
-    r = trk.groups.own_residual(rows, P, X, linked, cfg.rigid_min_frames, cfg.rigid_std_mm, n_part)
-    return (n_part >= FIX_PARTNERS) & (r <= CLEAR_MARGIN_MM)
-
-
-def reach_mm(trk: Tracker, rows: np.ndarray) -> np.ndarray:
-    """(L,) lost tracks -> (L,) mm how far off its constant-velocity prediction each can be now:
-    max(``_GAP_BASE_MM``, twice its usual prediction error) plus what ``_MAX_ACCEL_MM_S2`` adds over
-    the frames since its last measurement."""
-    t = (trk.missing[rows] + 1.0) / trk.fps
-    return np.maximum(_GAP_BASE_MM, _ERR_SHARE * trk.err[rows]) + 0.5 * _MAX_ACCEL_MM_S2 * t * t
-
-
-def can_be(trk: Tracker, rows: np.ndarray, P: np.ndarray, pred: np.ndarray) -> np.ndarray:
-    """(L,) lost tracks, (Q, 3) points mm, (T, 3) predictions -> (L, Q) bool the track's motion can have
-    taken it to the point (:func:`reach_mm`; a track lost past ``max_gap_frames``, or one whose velocity
-    was never measured, has no prediction to go by: True).  A lost track that cannot be at a point is
-    no rival for it; nor is any other lost track where one track's motion pins its marker so close to
-    the point (its distance from the prediction plus its reach) that no other marker can be there: two
-    markers are never closer than half ``search_3d_mm`` (the tracker takes a new point that close to a
-    measured marker for that marker).  Two tracks pinned at one point leave it as it was (ambiguous)."""
-    d = np.linalg.norm(P[None, :, :] - pred[rows][:, None, :], axis=2)
-    reach = reach_mm(trk, rows)[:, None]
-    blind = ((trk.missing[rows] > trk.cfg.max_gap_frames) | ~trk.vel_ok[rows])[:, None]
-    pin = ~blind & (d + reach <= _APART * trk.cfg.search_3d_mm)
-    one = pin.sum(axis=0) == 1
-    return (blind | ~(d > reach)) & ~(one[None, :] & ~pin)
-
 
 def rigid_ok(trk: Tracker, rows: np.ndarray, P: np.ndarray, X: np.ndarray, linked: np.ndarray) -> np.ndarray:
     """(L,) track rows, (L, 3) their candidate points mm -> (L,) bool: the rigid group (measured
@@ -268,14 +226,13 @@ def relink_by_group(trk: Tracker, new: Points, taken: np.ndarray, X: np.ndarray,
     if lost.size == 0 or free.size == 0:
         return
     choice, refused = trk.groups.relink(cfg, lost, new.X[free], X, linked, trk.last_X[lost], trk.missing[lost],
-                                        trk.born[lost] < cfg.rigid_min_frames, can_be(trk, lost, new.X[free], pred))
+                                        trk.born[lost] < cfg.rigid_min_frames)
     ok = (choice >= 0) & (trk.missing[lost] <= trk.relink_frames)
     # the distances may fit a neighbour's point by chance; after a gap of a frame or two the prediction
     # still tells them apart (later it has drifted too far)
     short = np.flatnonzero(ok & (trk.missing[lost] <= _MOTION_FRAMES))
     if short.size:
-        P = new.X[free[choice[short]]]
-        ok[short] = moves_ok(trk, lost[short], P, pred, fixed(trk, lost[short], P, X, linked))
+        ok[short] = moves_ok(trk, lost[short], new.X[free[choice[short]]], pred)
     trk.refused += refused
     tr, pt = lost[ok], free[choice[ok]]
     X[tr], obs[:, tr], res[tr] = new.X[pt], new.obs[:, pt], new.residual[pt]
