@@ -168,18 +168,29 @@ def _local_median(frame: tuple[np.ndarray, np.ndarray, np.ndarray], P: np.ndarra
 # ------------------------------------------------------------------ joint centres per frame
 def joint_trajectories(X: np.ndarray, topo: Topology) -> dict[tuple[int, int], np.ndarray]:
     """Every joint of the body tree, keyed (a, b) with a < b -> (F, 3) mm world position per frame:
-    the mean of the two sides' rotation centres.  A hinge's centre is undetermined along its axis by
-    the motion; it is put at the foot of the perpendicular from the joints next to it that are not
-    hinges (median over frames: a hip or ankle is in the knee's plane of flexion, as a shoulder or
-    wrist is in the elbow's); a hinge next to placed hinges only, from those, once they are placed;
-    one with no neighbour at all, at the point of its axis closest to both groups' markers."""
+    the mean of the two sides' rotation centres, each weighted by 1 / its standard error^2.  A
+    hinge's centre is undetermined along its axis by the motion; it is put at the foot of the
+    perpendicular from the joints next to it that are not hinges (median over frames: a hip or ankle
+    is in the knee's plane of flexion, as a shoulder or wrist is in the elbow's); a hinge next to
+    placed hinges only, from those, once they are placed; one with no neighbour at all, at the point
+    of its axis closest to both groups' markers."""
     pos: dict[tuple[int, int], np.ndarray] = {}
     hinge: dict[tuple[int, int], tuple[int, np.ndarray, np.ndarray]] = {}
     for (p, g), c in topo.edges.items():
         key = (min(p, g), max(p, g))
-        est = [to_world(topo.frames[fg], side.centre) for fg, side in ((c.a, c.in_a), (c.b, c.in_b))
-               if side is not None]
-        pos[key] = _nanmean(np.stack(est), axis=0) if len(est) > 1 else est[0]
+        sides = [(fg, side) for fg, side in ((c.a, c.in_a), (c.b, c.in_b)) if side is not None]
+        est = [to_world(topo.frames[fg], side.centre) for fg, side in sides]
+        if len(est) > 1:
+            # each side weighted by its centre's certainty (a side that saw a small cap, a clavicle's
+            # shrug, knows its centre to 10-30 mm; the other to 1-3)
+            w = np.array([1.0 / max(side.sigma, 0.1) ** 2 if np.isfinite(side.sigma) else 1.0 for _, side in sides])
+            E = np.stack(est)
+            ok = np.isfinite(E[..., 0])
+            W = ok * w[:, None]
+            pos[key] = np.einsum("sf,sfi->fi", W, np.nan_to_num(E)) / np.where(W.sum(axis=0) > 0, W.sum(axis=0),
+                                                                               np.nan)[:, None]
+        else:
+            pos[key] = est[0]
         if c.hinge:
             fg, side = (c.a, c.in_a) if c.in_a is not None else (c.b, c.in_b)
             assert side is not None and side.axis is not None
