@@ -212,6 +212,53 @@ class RigidGroups:
         out[has] = np.sqrt(np.where(w, e * e, 0.0).sum(axis=2) / w.sum(axis=2))
         return out
 
+    def stand_ins(self, rows: np.ndarray, P: np.ndarray, X: np.ndarray, linked: np.ndarray, min_frames: int,
+                  std_mm: float) -> np.ndarray:
+        """(L,) lost tracks none of whose rigid partners is measured, (Q, 3) candidate points mm -> (L, Q)
+        RMS mm of the triangle (candidate, a, b) against (track, j1, j2), NaN where none fits within
+        ``CLEAR_MARGIN_MM``.  j1, j2 are two of the track's partners, rigid with each other, lost too;
+        a, b are measured tracks never seen with the track nor with j1 / j2 respectively (new ids, born
+        while they were lost): the partners back under new ids.  A cluster whose other markers came back
+        as new ids would otherwise leave the track nothing to be judged by (and its marker a new id too,
+        the cascade of a cluster's returns)."""
+        out = np.full((rows.size, P.shape[0]), np.nan)
+        T = self.n.shape[0]
+        if T == 0 or P.shape[0] == 0:
+            return out
+        n = self.n
+        with np.errstate(invalid="ignore", divide="ignore"):
+            mean = self.s1 / n
+            rigid = (n >= min_frames) & (self.s2 / n - mean * mean <= std_mm * std_mm) & (mean <= _RIGID_MAX_MM)
+        meas = np.flatnonzero(linked)
+        for i, t in enumerate(rows.tolist()):
+            J = np.flatnonzero(rigid[t] & ~linked)
+            J = J[J != t]
+            cand = meas[n[t, meas] == 0]
+            if J.size < 2 or cand.size < 2:
+                continue
+            best = np.full(P.shape[0], np.inf)
+            for u in range(J.size):
+                for v in range(u + 1, J.size):
+                    j1, j2 = int(J[u]), int(J[v])
+                    if not rigid[j1, j2]:
+                        continue
+                    A, B = cand[n[j1, cand] == 0], cand[n[j2, cand] == 0]
+                    if A.size == 0 or B.size == 0:
+                        continue
+                    e12 = (np.linalg.norm(X[A][:, None, :] - X[B][None, :, :], axis=2) - mean[j1, j2]) / _lever(
+                        mean[j1, j2])
+                    a, b = np.nonzero((np.abs(e12) <= CLEAR_MARGIN_MM) & (A[:, None] != B[None, :]))
+                    if a.size == 0:
+                        continue
+                    d1 = np.linalg.norm(P[None, :, :] - X[A[a]][:, None, :], axis=2)
+                    d2 = np.linalg.norm(P[None, :, :] - X[B[b]][:, None, :], axis=2)
+                    e1 = (d1 - mean[t, j1]) / _lever(mean[t, j1])
+                    e2 = (d2 - mean[t, j2]) / _lever(mean[t, j2])
+                    r = np.sqrt((e1 * e1 + e2 * e2 + e12[a, b][:, None] ** 2) / 3.0)  # (pairs, Q)
+                    best = np.minimum(best, r.min(axis=0))
+            out[i] = np.where(best <= CLEAR_MARGIN_MM, best, np.nan)
+        return out
+
     def holds(self, cfg: TrackerConfig, rows: np.ndarray, X: np.ndarray, linked: np.ndarray,
               which: np.ndarray | None = None) -> np.ndarray:
         """(L,) track rows, this frame's (T, 3) positions mm and (T,) measured -> (L,) bool: each
@@ -293,6 +340,9 @@ class RigidGroups:
         early = first & ~(self.n[lost] >= cfg.rigid_min_frames).any(axis=1)
         if early.any():
             R[early] = self.residual(lost[early], P, X, linked, EARLY_FRAMES, cfg.rigid_std_mm, FIND_PARTNERS)
+        blind = np.flatnonzero(~np.isfinite(R).any(axis=1))
+        if blind.size:
+            R[blind] = self.stand_ins(lost[blind], P, X, linked, cfg.rigid_min_frames, cfg.rigid_std_mm)
         gate = np.minimum(cfg.max_speed_mm_per_frame * (missing + 1.0), _RELINK_MAX_MM)
         R[np.linalg.norm(P[None, :, :] - last_X[:, None, :], axis=2) > gate[:, None]] = np.nan
         fits = R <= cfg.rigid_tolerance_mm

@@ -155,6 +155,35 @@ def test_group_statistics_survive_a_spike():
                                np.diag(g.residual(np.array([1, 2]), P, base, np.ones(4, bool), 10, 1.0)))
 
 
+def test_a_cluster_back_under_new_ids_finds_its_last_marker():
+    # markers 0-2 a cluster; then 1 and 2 come back as new ids 3 and 4 (never seen with 0, 1 or 2)
+    tri = np.array([[0, 0, 0], [33, 0, 0], [0, 24, 5.0]])
+    rng = np.random.default_rng(33)
+    g = RigidGroups()
+    g.grow(5)
+    seen = np.array([True, True, True, False, False])
+    for f in range(30):
+        X = np.zeros((5, 3))
+        X[:3] = tri + [4.0 * f, 0, 0] + rng.normal(0, 0.1, (3, 3))
+        g.update(X, seen)
+    later = np.array([False, False, False, True, True])
+    for f in range(15):
+        X = np.zeros((5, 3))
+        X[3:] = tri[1:] + [300.0 + 4 * f, 50, 0] + rng.normal(0, 0.1, (2, 3))
+        g.update(X, later)
+    cfg = TrackerConfig()
+    X = np.zeros((5, 3))
+    X[3:] = tri[1:] + [400.0, 50, 0]
+    P = np.stack([tri[0] + [400.0, 50, 0], tri[0] + [394.0, 44, 0]])
+    R = g.residual(np.array([0]), P, X, later, 10, 1.0)
+    assert np.isnan(R).all()  # no partner of marker 0 is measured
+    S = g.stand_ins(np.array([0]), P, X, later, 10, 1.0)
+    assert S[0, 0] < 0.5 and np.isnan(S[0, 1])
+    # markers 1 and 2, lost too, do not fit the point by their triangles: 0 is found at it
+    choice, _ = g.relink(cfg, np.arange(3), P, X, later, tri, np.full(3, 20), np.zeros(3, bool))
+    assert choice.tolist() == [0, -1, -1]
+
+
 def test_recording_rows_carry_flags_and_the_report_counts_per_marker(tmp_path):
     from cagecap.track.identity import identity_report
     from cagecap.track.outputs import MarkerRecording
