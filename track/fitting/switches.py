@@ -25,7 +25,10 @@ each of its nearest partners is *rigid* (standard deviation < ``rigid_std_mm``) 
   found).  A switch while the two markers' segments kept still relative to each other (a wrist
   and a hand marker, the wrist not flexing then) changes nothing over 50 frames; over the whole
   piece the marker before is rigid with its own segment's mates and loose with the other's, and
-  the marker after the other way round.  The frame: the middle of those with the best score.
+  the marker after the other way round.  The frame: the middle of those with the best score, among
+  the frames within ``window`` of another trajectory passing within ``close_mm`` (a tracker
+  confuses two markers only there; a lone marker's partners can swap roles as one exercise ends
+  and the next begins).
 
 The trajectory is cut there; the frames around it are split again where the piece turns from one
 marker's partner distances to the other's (a ping-pong's frames go to their own side, frames too
@@ -211,7 +214,13 @@ def _whole_span(D: np.ndarray, ok: np.ndarray, on: np.ndarray, lo: int, hi: int,
     mb, sb, fb = stats(c1, c2, cn, non[c])
     ma, sa, fa = stats(c1[-1] - c1, c2[-1] - c2, cn[-1] - cn, non[-1] - non[c])
     score, kept = _change_score(mb, sb, fb, ma, sa, fa, cfg)
-    score = np.where((non[c] >= L) & (non[-1] - non[c] >= L), score, 0)
+    # only where another trajectory passes within close_mm (within a window): a tracker confuses
+    # two markers only where they are that close (a lone marker's partners can swap roles as one
+    # exercise ends and the next begins: C7 rigid with the head, then with the chest)
+    close = np.nanmin(np.where(o, D[lo:hi], np.inf), axis=1, initial=np.inf) <= cfg.close_mm
+    w = cfg.window
+    near = np.convolve(np.r_[close, False].astype(float), np.ones(2 * w + 1), mode="same") > 0
+    score = np.where((non[c] >= L) & (non[-1] - non[c] >= L) & near, score, 0)
     if not np.any(score > 0):
         return
     best = np.flatnonzero(score == score.max())
