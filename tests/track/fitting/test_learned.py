@@ -30,9 +30,9 @@ CASES = [
         "early-distance restriction, the 3 g gap gate), so the build is marginal here, not one rule wrong")),
     ("random:104", "upper", [], None, 0.8, "tracker"),
     ("arm:105", None, ["box"], None, 1.6, "tracker"),
-    pytest.param("quadruped:107", None, [], None, 1.0, "tracker", marks=pytest.mark.xfail(
-        strict=False, reason="known: a knee (a hinge whose lower-leg frame is lost while it bends) can be 40 mm "
-        "off along its axis: 5.1 or 12.8 mm RMS on the same take replayed by the CLI or in-process")),
+    # quadruped:107's knee (a hinge whose lower-leg frame is lost while it bends) was 5-40 mm off along its
+    # axis until the hinge test on the frames' relative rotation and the pooled circles: 1.0 mm since
+    ("quadruped:107", None, [], None, 1.0, "tracker"),
 ]
 IDS = ["random-pig-box", "random-clusters-truth", "random-clusters", "random-upper", "arm-box", "quadruped"]
 
