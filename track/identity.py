@@ -226,9 +226,7 @@ class RigidGroups:
         if T == 0 or P.shape[0] == 0:
             return out
         n = self.n
-        with np.errstate(invalid="ignore", divide="ignore"):
-            mean = self.s1 / n
-            rigid = (n >= min_frames) & (self.s2 / n - mean * mean <= std_mm * std_mm) & (mean <= _RIGID_MAX_MM)
+        rigid, mean = self.partners(np.arange(T), np.ones(T, bool), min_frames, std_mm)  # every pair, measured or not
         meas = np.flatnonzero(linked)
         for i, t in enumerate(rows.tolist()):
             J = np.flatnonzero(rigid[t] & ~linked)
