@@ -112,13 +112,15 @@ def decode(frames: Sequence[Any]) -> Message:
     """Multipart frames (bytes, memoryview or zmq.Frame) -> Message; MessageError if malformed."""
     if not isinstance(frames, list | tuple) or len(frames) < 2:
         raise FramingError("a message needs at least a topic and a header frame")
-    bufs = [_view(f) for f in frames]
+    # bytes (what a receiver without keys gets) are used as they are: a view each costs more than the rest
+    topic_b, head_b = (f if type(f) is bytes else _view(f) for f in frames[:2])
+    bufs = [memoryview(f) if type(f) is bytes else _view(f) for f in frames[2:]]
     try:
-        topic = bytes(bufs[0]).decode("ascii")
+        topic = (topic_b if type(topic_b) is bytes else bytes(topic_b)).decode("ascii")
     except UnicodeDecodeError as exc:
         raise FramingError("topic is not ASCII") from exc
     try:
-        raw = msgpack.unpackb(bufs[1], raw=False, strict_map_key=True, max_bin_len=1 << 20,
+        raw = msgpack.unpackb(head_b, raw=False, strict_map_key=True, max_bin_len=1 << 20,
                               max_str_len=1 << 16, max_array_len=1 << 16, max_map_len=1 << 12)
     except (ValueError, TypeError, msgpack.UnpackException) as exc:
         raise FramingError(f"header is not valid msgpack: {exc}") from exc
@@ -134,7 +136,7 @@ def decode(frames: Sequence[Any]) -> Message:
     if cls is None:
         raise UnknownKindError(f"unknown message kind {kind!r}")
     try:
-        return cls._from_wire(_Header(kind, raw), bufs[2:])
+        return cls._from_wire(_Header(kind, raw), bufs)
     except MessageError:
         raise
     except (KeyError, TypeError, ValueError, OverflowError) as exc:  # defensive: never leak a crash
@@ -379,6 +381,9 @@ class BlobPacket(Message):
     @classmethod
     def _from_wire(cls, h: _Header, buffers: Sequence[memoryview]) -> BlobPacket:
         _need(h.kind, buffers, 1)
+        fast = _fast_packet(h.raw, buffers[0])
+        if fast is not None:
+            return fast
         blobs = array_from_wire(h.kind, h.raw.get("blobs"), buffers[0], _BLOB_DESCR)
         if blobs.ndim != 1:
             raise ArrayError(f"{h.kind}: blobs must be one-dimensional")
@@ -469,6 +474,9 @@ class BlobSet(Message):
     @classmethod
     def _from_wire(cls, h: _Header, buffers: Sequence[memoryview]) -> BlobSet:
         _need(h.kind, buffers, 1)
+        fast = _fast_set(h.raw, buffers[0])
+        if fast is not None:
+            return fast
         cams = h.strings("cams")
         C = len(cams)
         if C == 0 or len(set(cams)) != C:
@@ -487,8 +495,96 @@ class BlobSet(Message):
                    sent_ns=h.integer("sent_ns", 0, lo=0))
 
 
+def _fast_packet(raw: dict, buf: memoryview) -> BlobPacket | None:
+    """A well-formed BlobPacket header and buffer -> the packet, checked in one pass of C-level tests
+    (types by identity, ranges by chained comparisons, the blobs' finiteness by their exponent bits);
+    None for anything else, which the checked getters then reject with their precise error (or accept:
+    an int exposure, a missing sent_ns).  It accepts exactly what they accept, no more: a tracker
+    decodes a packet per camera and frame, and a dozen getter calls cost more than the rest."""
+    g: Callable[[str], Any] = raw.get
+    cam, frame, trig, dev, host, exp, det, flags, sent, meta = (
+        g("cam"), g("frame"), g("trigger"), g("dev_ns"), g("host_ns"), g("exposure_us"), g("detect_us"),
+        g("flags"), g("sent_ns"), g("blobs"))
+    if not (type(cam) is str and type(frame) is int and type(trig) is int and type(dev) is int
+            and type(host) is int and type(exp) is float and type(det) is float and type(flags) is int
+            and type(sent) is int and type(meta) is dict and 0 <= frame <= FRAME_MAX and -1 <= trig <= FRAME_MAX
+            and -1 <= dev <= INT64_MAX and -1 <= host <= INT64_MAX and 0 <= flags <= FLAGS_MAX
+            and 0 <= sent <= INT64_MAX and exp != _INF and exp != -_INF and det - det == 0.0):
+        return None
+    shape = meta.get("shape")
+    if (len(meta) != 2 or type(shape) is not list or len(shape) != 1 or type(shape[0]) is not int
+            or shape[0] * _BLOB_SIZE != buf.nbytes or meta.get("dtype") != _BLOB_DESCR):
+        return None
+    blobs = np.frombuffer(buf, BLOB_DTYPE)
+    if blobs.size and _maybe_non_finite(blobs):
+        return None
+    p = _new(BlobPacket)
+    p.__dict__.update(camera_id=cam, frame=frame, trigger=trig, device_timestamp_ns=dev, host_timestamp_ns=host,
+                      exposure_us=exp, detect_us=det, flags=flags, blobs=blobs, sent_ns=sent)
+    return p
+
+
+def _fast_set(raw: dict, buf: memoryview) -> BlobSet | None:
+    """A well-formed BlobSet header and buffer -> the set, as :func:`_fast_packet`: each column's
+    types by one set of types, its range by min and max; None for anything else (the checked getters
+    then decide, with their precise error)."""
+    g: Callable[[str], Any] = raw.get
+    cams, frames, trig, dev, host, exp, det, flags, counts, sent, meta = (
+        g("cams"), g("frame"), g("trigger"), g("dev_ns"), g("host_ns"), g("exposure_us"), g("detect_us"),
+        g("flags"), g("counts"), g("sent_ns"), g("blobs"))
+    if type(cams) is not list or type(meta) is not dict or type(sent) is not int or not 0 <= sent <= INT64_MAX:
+        return None
+    C = len(cams)
+    cols = (frames, trig, dev, host, flags, counts)
+    if (not C or not all(type(c) is list and len(c) == C for c in (*cols, exp, det))
+            or set(map(type, cams)) != _STR or set(map(type, frames + trig + dev + host + flags + counts)) != _INT
+            or set(map(type, exp + det)) != _FLOAT or len(set(cams)) != C):
+        return None
+    if not (0 <= min(frames) and max(frames) <= FRAME_MAX and -1 <= min(trig) and max(trig) <= FRAME_MAX
+            and -1 <= min(dev) and max(dev) <= INT64_MAX and -1 <= min(host) and max(host) <= INT64_MAX
+            and 0 <= min(flags) and max(flags) <= FLAGS_MAX and 0 <= min(counts) and max(counts) <= INT64_MAX
+            and _INF not in exp and -_INF not in exp and all(map(math.isfinite, det))):
+        return None
+    shape = meta.get("shape")
+    n = sum(counts)
+    if (len(meta) != 2 or type(shape) is not list or len(shape) != 1 or type(shape[0]) is not int or shape[0] != n
+            or n * _BLOB_SIZE != buf.nbytes
+            or meta.get("dtype") != _BLOB_DESCR):
+        return None
+    blobs = np.frombuffer(buf, BLOB_DTYPE)
+    if n and _maybe_non_finite(blobs):
+        return None
+    s = _new(BlobSet)
+    s.__dict__.update(camera_ids=tuple(cams), frames=tuple(frames), triggers=tuple(trig),
+                      device_timestamps_ns=tuple(dev), host_timestamps_ns=tuple(host), exposure_us=tuple(exp),
+                      detect_us=tuple(det), flags=tuple(flags), counts=tuple(counts), blobs=blobs, sent_ns=sent)
+    return s
+
+
+_STR, _INT, _FLOAT = {str}, {int}, {float}
+_INF = math.inf
+_BLOB_SIZE = BLOB_DTYPE.itemsize
+_new = object.__new__
+# the 16-bit words of a BLOB_DTYPE record that hold the exponents of x, y (<f8) and radius (<f4), and a
+# table of the words whose float32 exponent bits are all ones: a NaN or infinite radius, and every NaN or
+# infinite x and y (with the x and y beyond 2^1016 px too: those take the exact path, which accepts them)
+_BLOB_WORDS = BLOB_DTYPE.itemsize // 2
+_OFFSET = {name: int(f[1]) for name, f in (BLOB_DTYPE.fields or {}).items()}
+_EXP_WORD = np.array([(_OFFSET["x"] + 6) // 2, (_OFFSET["y"] + 6) // 2, (_OFFSET["radius"] + 2) // 2])
+_EXP_ALL_ONES = (np.arange(1 << 16) & 0x7F80) == 0x7F80
+_U2 = np.dtype("<u2")
+
+
+def _maybe_non_finite(blobs: np.ndarray) -> int:
+    """How many of contiguous blobs' x, y, radius may be NaN or infinite (by their bits: no float
+    operation, so a signalling NaN raises nothing); 0: none is."""
+    return int(np.count_nonzero(_EXP_ALL_ONES.take(blobs.view(_U2).reshape(-1, _BLOB_WORDS).take(_EXP_WORD, axis=1))))
+
+
 def _finite_blobs(kind: str, blobs: np.ndarray) -> None:
     """NonFiniteError when a blob's x, y or radius is NaN or infinite."""
+    if blobs.size and blobs.flags.c_contiguous and not _maybe_non_finite(blobs):
+        return
     if blobs.size:
         # each field on its own: concatenating would cast the float32 radius, and a signalling NaN in it
         # raises "invalid value" on the cast (a warning per hostile message, an error under -W error)

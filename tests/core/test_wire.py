@@ -204,3 +204,77 @@ def test_a_signalling_nan_radius_is_counted_as_non_finite_without_a_warning() ->
         warnings.simplefilter("error")
         assert dec(wire.encode(_packet(blobs=blobs))) is None
     assert dec.malformed == 1 and dec.reasons == {"non_finite": 1}, dec.reasons
+
+
+_ODD_VALUES = (None, True, False, 0, -1, -2, 1, 2**32 - 1, 2**32, 2**53 - 1, 2**53, 2**63 - 1, 2**63, 2**64 - 1,
+               -(2**63), 0.0, -0.0, 1.5, math.nan, math.inf, -math.inf, 1e308, "", "cam3", b"x", [], [1], {})
+
+
+def _decode_checked(frames: list[bytes], monkeypatch: pytest.MonkeyPatch) -> object:
+    """The packet (as its fields) or the rejection reason, by the checked getters alone."""
+    with monkeypatch.context() as m:
+        m.setattr(wire, "_fast_packet", lambda raw, buf: None)
+        return _outcome(frames)
+
+
+def _outcome(frames: list[bytes]) -> object:
+    try:
+        p = wire.decode(frames)
+    except MessageError as exc:
+        return wire.reject_reason(exc)
+    assert isinstance(p, wire.BlobPacket)
+    d = dict(p.__dict__)
+    blobs = d.pop("blobs")
+    return {k: (type(v), "nan" if isinstance(v, float) and math.isnan(v) else v) for k, v in d.items()}, \
+        blobs.dtype, blobs.tobytes()
+
+
+def test_fast_packet_decode_accepts_and_rejects_exactly_as_the_checked_getters(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    """Generated headers (every field replaced by odd values, dropped, extra keys, wrong shapes and
+    dtypes) and blobs (NaN, inf, signalling NaN, huge x): the fast path gives the same packet or the
+    same rejection reason as the checked path, case by case."""
+    clean = [bytes(f) for f in wire.encode(_packet(5))]
+    assert wire._fast_packet(msgpack.unpackb(clean[1]), memoryview(clean[2])) is not None  # the fast path serves
+    rng = np.random.default_rng(1818)
+    keys = ("cam", "frame", "trigger", "dev_ns", "host_ns", "exposure_us", "detect_us", "flags", "sent_ns", "blobs")
+    accepted = rejected = 0
+    for case in range(3000):
+        p = _packet(int(rng.integers(0, 8)))
+        head = msgpack.unpackb(wire.encode(p)[1])
+        buf = bytearray(p.blobs.tobytes())
+        for _ in range(int(rng.integers(0, 3))):
+            k = keys[int(rng.integers(len(keys)))]
+            r = rng.random()
+            if r < 0.15:
+                head.pop(k, None)
+            elif k == "blobs" and r < 0.6 and isinstance(head.get("blobs"), dict):
+                meta = dict(head["blobs"])
+                choice = int(rng.integers(5))
+                if choice == 0:
+                    meta["shape"] = [meta["shape"][0] + int(rng.integers(-1, 2))]
+                elif choice == 1:
+                    meta["shape"] = [meta["shape"][0], 1]
+                elif choice == 2:
+                    meta["dtype"] = "<f8"
+                elif choice == 3:
+                    meta["extra"] = 1
+                else:
+                    meta["shape"] = [True] if meta["shape"] == [1] else meta["shape"]
+                head["blobs"] = meta
+            else:
+                head[k] = _ODD_VALUES[int(rng.integers(len(_ODD_VALUES)))]
+        if buf and rng.random() < 0.3:  # a non-finite or huge coordinate
+            b = np.frombuffer(buf, BLOB_DTYPE).copy()
+            field = ("x", "y", "radius", "area")[int(rng.integers(4))]
+            v = (math.nan, math.inf, -math.inf, 1e306 if field in ("x", "y") else 3e38)[int(rng.integers(4))]
+            b[field][int(rng.integers(b.size))] = v
+            buf = bytearray(b.tobytes())
+            if field == "radius" and rng.random() < 0.3:  # a signalling NaN radius
+                buf[32:36] = np.array([0x7F800001], "<u4").tobytes()
+        frames = [b"blobs", msgpack.packb(head, use_bin_type=True), bytes(buf)]
+        fast = _outcome(frames)
+        assert fast == _decode_checked(frames, monkeypatch), (case, head)
+        accepted += not isinstance(fast, str)
+        rejected += isinstance(fast, str)
+    assert accepted > 300 and rejected > 300  # both sides of the tests were exercised

@@ -148,3 +148,67 @@ def test_fuzzed_sets_are_classified_as_the_decoder_counts_them() -> None:
         else:
             assert out is None and dec.reasons[kind] == before.get(kind, 0) + 1, (seed, kind)
     assert kinds.get("decodes", 0) > 100 and kinds.get("out_of_range", 0) > 20 and kinds.get("framing", 0) > 20, kinds
+
+
+def _outcome(frames: list[bytes]) -> object:
+    """The decoded set (its fields, NaN as a word, the blobs as bytes) or the rejection reason."""
+    try:
+        s = wire.decode(frames)
+    except wire.MessageError as exc:
+        return wire.reject_reason(exc)
+    d = dict(s.__dict__)
+    blobs = d.pop("blobs")
+    return ({k: (type(v), tuple((type(x), "nan" if isinstance(x, float) and math.isnan(x) else x) for x in v)
+                 if isinstance(v, tuple) else v) for k, v in d.items()}, blobs.dtype, blobs.tobytes())
+
+
+_ODD = (None, True, 0, -1, -2, 2**32, 2**53, 2**63 - 1, 2**63, 2**64 - 1, -(2**63), 0.0, 1.5, math.nan, math.inf,
+        -math.inf, 1e308, "", "cam0", [], {})
+
+
+def test_fast_set_decode_accepts_and_rejects_exactly_as_the_checked_getters(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Generated sets with one or two per-camera values (or whole columns, the shape, the dtype, a camera
+    id) replaced by odd values, non-finite or huge blobs, and the wire fuzzer's messages: the fast
+    path gives the same set or the same rejection reason as the checked getters, case by case."""
+    rng = np.random.default_rng(1819)
+    fuzz = Fuzzer(1819)
+    cols = ("cams", "frame", "trigger", "dev_ns", "host_ns", "exposure_us", "detect_us", "flags", "counts")
+    accepted = rejected = 0
+    good = [bytes(f) for f in wire.encode(wire.BlobSet.of(_packets(rng, 3)))]
+    assert wire._fast_set(msgpack.unpackb(good[1]), memoryview(good[2])) is not None  # the fast path serves
+    for case in range(3000):
+        st = wire.BlobSet.of(_packets(rng, int(rng.integers(1, 9))), sent_ns=int(rng.integers(0, 2**40)))
+        if case % 4 == 3:
+            frames = fuzz.message(st)
+        else:
+            frames = [bytes(f) for f in wire.encode(st)]
+            head = msgpack.unpackb(frames[1])
+            for _ in range(int(rng.integers(0, 3))):
+                r, odd = rng.random(), _ODD[int(rng.integers(len(_ODD)))]
+                if r < 0.6:
+                    col = head.get(cols[int(rng.integers(len(cols)))])
+                    if isinstance(col, list) and col:
+                        col[int(rng.integers(len(col)))] = odd
+                elif r < 0.75:
+                    head[cols[int(rng.integers(len(cols)))]] = odd
+                elif r < 0.85:
+                    head.pop(("sent_ns", "counts", "cams")[int(rng.integers(3))], None)
+                elif isinstance(head.get("blobs"), dict):
+                    meta = dict(head["blobs"])
+                    meta[("shape", "dtype", "extra")[int(rng.integers(3))]] = (
+                        [True] if meta["shape"] == [1] and rng.random() < 0.5 else odd)
+                    head["blobs"] = meta
+            frames[1] = msgpack.packb(head, use_bin_type=True)
+            if st.blobs.size and rng.random() < 0.3:
+                b = st.blobs.copy()
+                field = ("x", "y", "radius", "area")[int(rng.integers(4))]
+                b[field][int(rng.integers(b.size))] = (math.nan, math.inf, 1e306 if field in "xy" else 3e38)[
+                    int(rng.integers(3))]
+                frames[2] = b.tobytes()
+        fast = _outcome(frames)
+        with monkeypatch.context() as m:
+            m.setattr(wire, "_fast_set", lambda raw, buf: None)
+            assert fast == _outcome(frames), (case, frames[1])
+        accepted += not isinstance(fast, str)
+        rejected += isinstance(fast, str)
+    assert accepted > 300 and rejected > 300, (accepted, rejected)
