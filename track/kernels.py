@@ -46,7 +46,8 @@ def _build(numba: Any) -> None:
     _warm_up(jit_kernels)
     _warm_up_state(jit_state)
     z = np.zeros(1, np.int64)
-    jit_rows.csv_rows(0, np.zeros(1, np.uint8), np.array([0, 1], np.int64), np.zeros((1, 3)), np.zeros(1), z, z,
+    # the labels as track.outputs passes them: a read-only view of their bytes (another type to numba)
+    jit_rows.csv_rows(0, np.frombuffer(b"a", np.uint8), np.array([0, 1], np.int64), np.zeros((1, 3)), np.zeros(1), z, z,
                       np.empty(200, np.uint8))
     jit_rows.select_rows(z, np.zeros((1, 3)), np.zeros(1), np.zeros((2, 1), np.bool_), np.zeros(1, np.uint8), 1, 64, 7)
     _jk, _js, _jr = jit_kernels, jit_state, jit_rows
@@ -193,7 +194,7 @@ def join_views(cams: Any, fb: Any, avail: np.ndarray, X: np.ndarray, obs: np.nda
                radius_px: float) -> np.ndarray:
     """track.correspondence._join: (M, 3) mm, (C, M) -> (C, M) with the nearest available blobs joined."""
     a = arrays_of(cams)
-    out = np.empty_like(obs)
+    out = np.empty(obs.shape, np.int64)  # C order always: the signature warmed up (obs may come in F order)
     _jk.join_views(np.ascontiguousarray(X, np.float64), np.ascontiguousarray(obs, np.int64),
                    np.ascontiguousarray(avail, np.bool_), fb.up_flat, fb.offs, a.P, a.f, a.c, float(radius_px), out)
     return out

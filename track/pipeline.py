@@ -9,7 +9,9 @@ Not here: sockets, assembly, outputs (track.service), the tracking itself (track
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from importlib import import_module
+from typing import Any
 
 import numpy as np
 from cagecap.core import wire
@@ -22,6 +24,11 @@ from cagecap.track.config import TrackerConfig
 from cagecap.track.frame_blobs import FrameBlobs
 from cagecap.track.tracking import Tracker, TrackFrame
 
+_FIELDS: Mapping[str, Any] = BLOB_DTYPE.fields or {}
+# a BLOB_DTYPE record seen as its (x, y) pair and its roundness only (the rest of its 36 bytes skipped)
+_XY_ROUNDNESS = np.dtype({"names": ["xy", "roundness"], "formats": [("<f8", (2,)), "<f4"],
+                          "offsets": [_FIELDS["x"][1], _FIELDS["roundness"][1]], "itemsize": BLOB_DTYPE.itemsize})
+assert _FIELDS["y"][1] == _FIELDS["x"][1] + 8 and _FIELDS["x"][0] == _FIELDS["y"][0] == np.dtype("<f8")
 _KERNEL_WAIT_S = 60.0  # a replay waits this long at most for the kernels (a first compile, on a loaded machine)
 
 
@@ -53,16 +60,19 @@ class FramePipeline:
         blobs = [self._empty_blobs if p is None else p.blobs for p in packets]
         sizes = [b.size for b in blobs]
         if not sum(sizes):
-            allb = self._empty_blobs
-        elif all(b.dtype == BLOB_DTYPE for b in blobs):
-            # concatenated as bytes: numpy's field-by-field promotion of structured dtypes costs more
-            allb = np.concatenate([np.ascontiguousarray(b).view(np.uint8) for b in blobs]).view(BLOB_DTYPE)
-        else:  # blobs from elsewhere than the wire (which enforces BLOB_DTYPE): by field
+            xy, r = np.zeros((0, 2)), np.zeros(0, np.float32)
+        elif all(b.dtype == BLOB_DTYPE and b.flags.c_contiguous for b in blobs):  # what the wire gives
+            # the packets' buffers joined as bytes (one copy, no array call per camera), then x, y and
+            # roundness read through one dtype that names only them (numpy's promotion of structured
+            # dtypes, field by field, costs more)
+            rec = np.frombuffer(b"".join([b.data for b in blobs]), _XY_ROUNDNESS)
+            xy, r = np.ascontiguousarray(rec["xy"]), rec["roundness"]
+        else:  # blobs from elsewhere than the wire: by field
             allb = np.concatenate([b[["x", "y", "roundness"]] for b in blobs])
-        xy = np.empty((allb.size, 2))
-        xy[:, 0] = allb["x"]
-        xy[:, 1] = allb["y"]
-        r = allb["roundness"]
+            xy = np.empty((allb.size, 2))
+            xy[:, 0] = allb["x"]
+            xy[:, 1] = allb["y"]
+            r = allb["roundness"]
         return FrameBlobs.from_px(self.cams, xy, sizes), (r > 0) & (r < self.cfg.min_roundness)
 
     def plan_replay(self, n_frames: int) -> None:
@@ -97,3 +107,4 @@ class FramePipeline:
                 if i not in cache:
                     cache[i] = f"{self.cfg.label_prefix}{i:04d}"
             return tuple([cache[i] for i in ids.tolist()])
+

@@ -281,3 +281,36 @@ def test_epipolar_pairs_are_the_numpy_ones(loaded, numpy_path, seed):
     q = numpy_path(co.reconstruct, cams, cfg, fb, avail)
     assert np.array_equal(p.obs, q.obs) and p.X.shape[0] > 15
     np.testing.assert_allclose(p.X, q.X, rtol=0, atol=1e-7)
+
+
+@pytest.mark.parametrize("seed", [181, 182, 183])
+def test_frame_blobs_of_wire_packets_are_those_of_the_blob_fields(seed):
+    """The pipeline's frame building from decoded packets (their buffers joined, x, y and roundness
+    read through one dtype) gives the numbers of the field-by-field path, with absent cameras, empty
+    packets and a whole empty frame."""
+    from cagecap.core import wire
+    from cagecap.core.blobs import make_blobs
+    from cagecap.core.rig import load_rig
+    from cagecap.track.service import FramePipeline
+
+    from tests.conftest import RIG8
+
+    rng = np.random.default_rng(seed)
+    rig = load_rig(RIG8)
+    pipe = FramePipeline(rig, TrackerConfig())
+    for case in range(20):
+        packets: list[wire.BlobPacket | None] = []
+        for cam in rig.camera_ids:
+            n = int(rng.integers(0, 12)) if case else 0
+            b = make_blobs(rng.uniform(0, 1280, n), rng.uniform(0, 1024, n), area=rng.uniform(1, 30, n),
+                           roundness=np.where(rng.random(n) < 0.3, 0.0, rng.uniform(0, 1, n)))
+            p = wire.BlobPacket(cam, case, case, -1, 1, 1.0, 1.0, 0, b)
+            packets.append(None if rng.random() < 0.2 else wire.decode([bytes(f) for f in wire.encode(p)]))
+        fb, doubtful = pipe.frame_blobs(packets)
+        # the same blobs as other arrays (a field subset: not the wire's dtype) take the by-field path
+        other = [None if p is None else type(p)(**{**p.__dict__, "blobs": p.blobs[["x", "y", "roundness"]]})
+                 for p in packets]
+        fb2, doubtful2 = pipe.frame_blobs(other)
+        assert np.array_equal(fb.xn_flat, fb2.xn_flat, equal_nan=True) and np.array_equal(fb.offs, fb2.offs)
+        assert np.array_equal(fb.up_flat, fb2.up_flat, equal_nan=True) and np.array_equal(doubtful, doubtful2)
+        assert fb.n == sum(0 if p is None else p.blobs.size for p in packets)
