@@ -140,11 +140,18 @@ def moves_ok(trk: Tracker, rows: np.ndarray, P: np.ndarray, pred: np.ndarray) ->
     chance; the prediction of a short gap still tells them apart.  (Tracks lost longer than
     ``max_gap_frames`` have no prediction: True.)"""
     m = trk.missing[rows]
+    return (m > trk.cfg.max_gap_frames) | (np.linalg.norm(P - pred[rows], axis=1) <= motion_gate(trk, rows))
+
+
+def motion_gate(trk: Tracker, rows: np.ndarray) -> np.ndarray:
+    """(L,) tracks lost for a few frames -> (L,) mm how far off its prediction the marker can be (see
+    :func:`moves_ok`)."""
+    m = trk.missing[rows]
     err = _ERR_SHARE * trk.err[rows]
     t = (m + 1.0) / trk.fps
-    gate = np.minimum(np.maximum(_GAP_MOTION_MM, err) * (m + 1), np.maximum(_GAP_BASE_MM, err)
-                      + 0.5 * _MAX_ACCEL_MM_S2 * t * t)
-    return (m > trk.cfg.max_gap_frames) | (np.linalg.norm(P - pred[rows], axis=1) <= gate)
+    gate: np.ndarray = np.minimum(np.maximum(_GAP_MOTION_MM, err) * (m + 1), np.maximum(_GAP_BASE_MM, err)
+                                  + 0.5 * _MAX_ACCEL_MM_S2 * t * t)
+    return gate
 
 def rigid_ok(trk: Tracker, rows: np.ndarray, P: np.ndarray, X: np.ndarray, linked: np.ndarray) -> np.ndarray:
     """(L,) track rows, (L, 3) their candidate points mm -> (L,) bool: the rigid group (measured
@@ -220,13 +227,22 @@ def relink_by_group(trk: Tracker, new: Points, taken: np.ndarray, X: np.ndarray,
     cfg = trk.cfg
     lost = np.flatnonzero(~linked & trk.confirmed & (trk.missing >= 1))
     free = np.flatnonzero(~taken & (new.support >= 3))
-    just = np.flatnonzero(~linked & trk.confirmed & (trk.missing == 0))
+    # (tracks seen once take their second point after this: they are not lost)
+    just = np.flatnonzero(~linked & trk.confirmed & (trk.missing == 0) & trk.vel_ok)
     if just.size and free.size:
         free = free[nearest(new.X[free], pred[just])[0] > cfg.glitch_mm]
     if lost.size == 0 or free.size == 0:
         return
+    # a track lost a frame or two that its motion cannot have taken to a point is no rival for it (it could
+    # not take the point itself: the motion test below)
+    rival = None
+    short = np.flatnonzero(trk.missing[lost] <= _MOTION_FRAMES)
+    if short.size:
+        rival = np.ones((lost.size, free.size), bool)
+        d = np.linalg.norm(new.X[free][None, :, :] - pred[lost[short]][:, None, :], axis=2)
+        rival[short] = d <= motion_gate(trk, lost[short])[:, None]
     choice, refused = trk.groups.relink(cfg, lost, new.X[free], X, linked, trk.last_X[lost], trk.missing[lost],
-                                        trk.born[lost] < cfg.rigid_min_frames)
+                                        trk.born[lost] < cfg.rigid_min_frames, rival)
     ok = (choice >= 0) & (trk.missing[lost] <= trk.relink_frames)
     # the distances may fit a neighbour's point by chance; after a gap of a frame or two the prediction
     # still tells them apart (later it has drifted too far)
