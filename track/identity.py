@@ -363,6 +363,8 @@ class RigidGroups:
         clear_col = Cc.min(axis=0) > 2.0 * bestc + CLEAR_MARGIN_MM
         ok = fits[np.arange(L), i] & (j[i] == np.arange(L)) & clear_row & clear_col[i]
         out[ok] = i[ok]
+        if rival is not None:
+            fits &= rival  # (a track that cannot be at the point was not refused it)
         return out, int(np.count_nonzero(fits.any(axis=1) & ~ok))
 
 
