@@ -25,6 +25,7 @@ waits, its own process runs freely.
 from __future__ import annotations
 
 import fcntl
+import gc
 import hashlib
 import importlib
 import os
@@ -129,6 +130,12 @@ class KernelLoader:
                 lock.close()  # releases the lock
 
     def _run(self) -> None:
+        # numba's import and the kernels' load make about 86 000 objects that live as long as the process
+        # (its registries, types, the loaded kernels): the collector is off meanwhile (a replay of 1000
+        # frames ran two full collections of 55-70 ms each in the middle of the load) and they are frozen
+        # after it, so that no later collection walks them again
+        collecting = gc.isenabled()
+        gc.disable()
         try:
             if os.environ.get(self.disable_env, "1") == "0":
                 raise ImportError(f"{self.disable_env}=0")
@@ -138,6 +145,7 @@ class KernelLoader:
             import numba
 
             self._build(numba)
+            gc.freeze()
         except ImportError:  # numba is a declared dependency; without it the numpy path serves
             self.state = "unavailable"
         except Exception:
@@ -146,6 +154,8 @@ class KernelLoader:
         else:
             self.state = "ready"
         finally:
+            if collecting:
+                gc.enable()
             self._done.set()
 
 

@@ -27,6 +27,7 @@ import math
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from enum import StrEnum
+from functools import cached_property
 from typing import Any, ClassVar, TypeVar
 
 import msgpack
@@ -858,8 +859,13 @@ class Frame3D(Message):
             raise MessageError(f"frame3d: {len(self.labels)} labels for {K} markers")
         return ids, xyz, res, flags, cams
 
+    @cached_property
+    def _arrays(self) -> tuple[np.ndarray, ...]:
+        """The checked arrays, made once per message (an encode asks twice: fields, buffers)."""
+        return self._checked()
+
     def _fields(self) -> dict[str, Any]:
-        ids, xyz, res, flags, cams = self._checked()
+        ids, xyz, res, flags, cams = self._arrays
         return {"frame": int(self.frame), "seq": int(self.seq), "exposure_ns": int(self.exposure_ns),
                 "received_ns": int(self.received_ns), "published_ns": int(self.published_ns),
                 "n_cameras": int(self.n_cameras), "cameras_reported": int(self.cameras_reported),
@@ -868,7 +874,7 @@ class Frame3D(Message):
                 "flags": array_meta(flags), "cameras": array_meta(cams)}
 
     def _buffers(self) -> list[Any]:
-        ids, xyz, res, flags, cams = self._checked()
+        ids, xyz, res, flags, cams = self._arrays
         text = "\n".join(self.labels).encode("ascii")
         return [ids.data, xyz.data, res.data, flags.data, cams.data, text]
 

@@ -280,9 +280,8 @@ class TrackerService:
             self.process_cpu_ms.append((time.thread_time_ns() - c0) / 1e6)
         self.process_ms.append((t1 - t0) / 1e6)
         self.wait_ms.append((fr.closed_ns - fr.first_arrival_ns) / 1e6)
-        labels = self.pipeline.labels(out.ids)
-        if self.pub is not None:
-            self._publish(fr, out, labels)
+        if self.pub is not None:  # (a replay publishes nothing: no labels to make)
+            self._publish(fr, out, self.pipeline.labels(out.ids))
         self._pending_frames.append(fr.frame)
         finals = self.pipeline.tracker.pop_final()
         if self.recording is not None:
