@@ -2,7 +2,7 @@
 <= 3x the DLT floor, 16 cams x 100 markers with undistortion <= 1.5 ms), with a batched multi-view
 DLT of the same points as the floor.
 
-Run: python bench/track.py [--frames N] [--anipose-python PATH]
+Run: python bench/track.py [--frames N] [--anipose-python PATH] [--baseline DIR [--rounds N]]
 
 Each case runs twice in the same run: with the compiled kernels (track.kernels, loaded before
 timing, as the live tracker has them once its background load is done) and with the numpy path
@@ -22,6 +22,12 @@ actor occluding only itself); and all 59 in the 8-camera rig.  With ``--anipose-
 with aniposelib, see bench/anipose_baseline.py) aniposelib's ``CameraGroup.triangulate`` of the
 8 x 40 frames' true points (known correspondences, 0.1 px noise) is timed too: the open-source
 baseline.
+
+``--baseline DIR`` (DIR holds another revision's ``cagecap`` package and its bench/, e.g. ``git archive
+main`` unpacked, its top-level folders linked as DIR/cagecap/core, ...): instead, each case runs with
+the compiled kernels in a fresh process of this code and of that revision, ``--rounds`` times
+interleaved, and prints each run's CPU p50 with undistortion next to its own floor, the medians, their
+ratios to the floors, and whether the two revisions gave the same frames (ids and positions).
 """
 
 from __future__ import annotations
@@ -161,12 +167,69 @@ def anipose_baseline(python: str, n_frames: int = 100) -> dict:
     return dict(json.loads(run.stdout.strip().splitlines()[-1]))
 
 
+_CASES = ((8, 40, "3x", False), (16, 100, "1.5ms", False), (8, 59, None, True))
+
+
+def _bench_in(rev: str, cams: int, markers: int, frames: int, actor: bool, out_path: str) -> dict:
+    """One case with the compiled kernels in a fresh process of the revision in folder ``rev`` (its own
+    bench.track and cagecap); its frames saved to ``out_path`` (.npz: ids and positions, frame after frame)."""
+    code = ("import sys, json; sys.path.insert(0, sys.argv[1]); import numpy as np; "
+            "from bench.track import bench; from cagecap.track import kernels; kernels.load(); "
+            "r = bench(int(sys.argv[2]), int(sys.argv[3]), int(sys.argv[4]), actor=sys.argv[5] == '1'); "
+            "out = r.pop('out'); np.savez(sys.argv[6], *[a for o in out for a in o]); print(json.dumps(r))")
+    env = {**os.environ, "PYTHONPATH": rev}
+    run = subprocess.run([sys.executable, "-c", code, rev, str(cams), str(markers), str(frames), str(int(actor)),
+                          out_path], capture_output=True, text=True, env=env, cwd=rev, check=False)
+    if run.returncode != 0:
+        raise RuntimeError(f"bench of {rev} failed: {run.stderr.strip().splitlines()[-3:]}")
+    return dict(json.loads(run.stdout.strip().splitlines()[-1]))
+
+
+def _same_frames(a: str, b: str) -> bool:
+    with np.load(a) as x, np.load(b) as y:
+        return len(x.files) == len(y.files) and all(
+            x[k].shape == y[k].shape and np.allclose(x[k], y[k], atol=1e-6, equal_nan=True) for k in x.files)
+
+
+def against(baseline: str, frames: int, rounds: int) -> int:
+    """Every case: this code and ``baseline``, each in fresh processes, ``rounds`` times interleaved."""
+    here = str(HERE.parent)
+    print(f"this code ({here}) against {baseline}, {rounds} interleaved rounds per case, compiled kernels")
+    with tempfile.TemporaryDirectory(prefix="cagecap-bench-track-") as tmp:
+        for cams, markers, _, actor in _CASES:
+            runs: dict[str, list[dict]] = {"this code": [], "baseline": []}
+            for r in range(rounds):
+                for name in (("this code", "baseline") if r % 2 == 0 else ("baseline", "this code")):
+                    rev = here if name == "this code" else baseline
+                    out = os.path.join(tmp, f"{name[:4]}-{cams}-{markers}-{r}.npz")
+                    res = _bench_in(rev, cams, markers, frames, actor, out)
+                    runs[name].append(res)
+                    print(f"  {cams:2d} x {markers:3d} round {r + 1} {name:9s}: CPU p50 with undistortion "
+                          f"{res['total_p50']:.3f} ms, floor {res['dlt_floor']:.3f} ms "
+                          f"({res['total_p50'] / res['dlt_floor']:.2f}x); step alone {res['cpu_p50']:.3f} ms")
+            med = {k: (float(np.median([x["total_p50"] for x in v])),
+                       float(np.median([x["total_p50"] / x["dlt_floor"] for x in v]))) for k, v in runs.items()}
+            same = all(_same_frames(os.path.join(tmp, f"this-{cams}-{markers}-{r}.npz"),
+                                    os.path.join(tmp, f"base-{cams}-{markers}-{r}.npz")) for r in range(rounds))
+            print(f"{cams:2d} cams x {markers:3d} markers: this code {med['this code'][0]:.3f} ms "
+                  f"({med['this code'][1]:.2f}x its floor), baseline {med['baseline'][0]:.3f} ms "
+                  f"({med['baseline'][1]:.2f}x); ratio this / baseline {med['this code'][0] / med['baseline'][0]:.3f} "
+                  f"(medians); same frames: {'yes' if same else 'NO'}")
+    return 0
+
+
 def main() -> int:
     ap = argparse.ArgumentParser()
     ap.add_argument("--frames", type=int, default=300)
     ap.add_argument("--anipose-python", default=os.environ.get("CAGECAP_ANIPOSE_PYTHON"),
                     help="python of a venv with aniposelib: time its triangulation as the baseline")
+    ap.add_argument("--baseline", default=None, metavar="DIR",
+                    help="another revision's folder (with cagecap/ and bench/): both timed, interleaved")
+    ap.add_argument("--rounds", type=int, default=3, help="interleaved rounds per case with --baseline")
     args = ap.parse_args()
+    if args.baseline:
+        print(f"load average: {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores")
+        return against(args.baseline, args.frames, args.rounds)
     print(f"load average: {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores (figures measured under this load)")
     t0 = time.perf_counter()
     have = kernels.load()
@@ -174,7 +237,7 @@ def main() -> int:
           f"{time.perf_counter() - t0:.2f} s (the live tracker loads them in the background)")
     step_840 = float("nan")
     # bars: 8 x 40 with undistortion <= 3x the floor; 16 x 100 with undistortion <= 1.5 ms
-    for cams, markers, bar, actor in ((8, 40, "3x", False), (16, 100, "1.5ms", False), (8, 59, None, True)):
+    for cams, markers, bar, actor in _CASES:
         what = "walking actor, all markers" if actor else ("two walking actors" if markers > 59 else "walking actor")
         runs = {}
         for compiled in ((False, True) if have else (False,)):
