@@ -383,6 +383,10 @@ def build_model(X: np.ndarray, labels: Sequence[str], template: Skeleton | None 
     X = X[frames]
     F, M, _ = X.shape
     seg = segment_markers(X, config.segmentation)
+    if seg.dropped:   # frames where a lone marker's id carried another marker (an identity switch left in)
+        X = X.copy()
+        for m, f in seg.dropped.items():
+            X[f, m] = np.nan
     topo = learn_topology(X, list(seg.groups), seg.weights, config.topology)
     if len(topo.order) < 2:
         _refuse_without_body(seg, topo, M)

@@ -67,6 +67,7 @@ class Segmentation:
     mean_mm: np.ndarray
     spread_mm: np.ndarray
     unplaced: dict[int, str] = field(default_factory=dict)   # marker -> why it is in no group
+    dropped: dict[int, np.ndarray] = field(default_factory=dict)   # marker -> frames it carried another marker
 
 
 def pair_statistics(X: np.ndarray, trim_percent: float = 1.0, min_common_frames: int = 30,
@@ -138,14 +139,22 @@ def _reassign(groups: list[np.ndarray], spread: np.ndarray, tol: float, movable:
     return [g for g in out if g.size]
 
 
-def segment_markers(X: np.ndarray, config: SegmentationConfig = SegmentationConfig()) -> Segmentation:
-    """(F, M, 3) mm marker trajectories (NaN = missing) -> rigid groups and marker weights."""
+def segment_markers(X: np.ndarray, config: SegmentationConfig = SegmentationConfig(),
+                    repair: bool = True) -> Segmentation:
+    """(F, M, 3) mm marker trajectories (NaN = missing) -> rigid groups and marker weights.
+
+    A marker left alone that keeps its levels to a group's members but in a few frames, where it sits
+    at another marker's levels to that one's group (an identity switch left in: the tracker followed
+    the other marker there), has those frames dropped (``Segmentation.dropped``, frames of X) and the
+    groups are formed again (``repair``)."""
     X = np.asarray(X, dtype=np.float64)
     if X.ndim != 3 or X.shape[2] != 3:
         raise TrackingError(f"segment_markers: expected (F, M, 3) trajectories, got shape {X.shape}")
     F, M, _ = X.shape
+    sub = np.arange(F)
     if F > config.max_frames:
-        X = X[np.linspace(0, F - 1, config.max_frames).round().astype(int)]
+        sub = np.linspace(0, F - 1, config.max_frames).round().astype(int)
+        X = X[sub]
     seen = np.sum(np.all(np.isfinite(X), axis=2), axis=0)
     usable = np.flatnonzero(seen >= config.min_frames)
     mean, spread, std = pair_statistics(X, config.trim_percent, config.min_common_frames)
@@ -171,6 +180,16 @@ def segment_markers(X: np.ndarray, config: SegmentationConfig = SegmentationConf
         groups += _complete_linkage(left, spread, config.tolerance_mm)
     groups = _absorb_singletons(_reassign(groups, spread, config.tolerance_mm, core, X, config.nearer_ratio), X,
                                 spread, config)
+    if repair:
+        drop = {int(g[0]): f for g in groups if g.size == 1
+                for f in [_carried(int(g[0]), groups, X, spread, mean, config)] if f is not None}
+        if drop:
+            X = X.copy()
+            for m, f in drop.items():
+                X[f, m] = np.nan
+            res = segment_markers(X, config, repair=False)
+            return Segmentation(res.groups, res.group_of, res.weights, res.mean_mm, res.spread_mm, res.unplaced,
+                                {m: sub[f] for m, f in drop.items()})
     groups.sort(key=lambda g: (-g.size, int(g[0])))
     for k, g in enumerate(groups):
         group_of[g] = k
@@ -187,6 +206,62 @@ def segment_markers(X: np.ndarray, config: SegmentationConfig = SegmentationConf
         w = (s.min() + config.weight_floor_mm) / (s + config.weight_floor_mm)
         weights[g] = w
     return Segmentation(tuple(groups), group_of, weights, mean, spread, unplaced)
+
+
+def _carried(m: int, groups: list[np.ndarray], X: np.ndarray, spread: np.ndarray, mean: np.ndarray,
+             config: SegmentationConfig, share: float = 0.1, match_mm: float = 3.0) -> np.ndarray | None:
+    """A lone marker m -> the frames where it carried another marker, else None: its distances to >= 2
+    members of a group keep their levels (within half the tolerance, every spread within the
+    tolerance without those frames) but in at most ``share`` of the frames, in at least half of
+    which m sits at the levels of a marker k of another group to k's mates (median within
+    ``match_mm``).  random:6102 upper: LWRB's id carried LHNB for 68 of 1861 frames (the hand marker
+    passing the wrist's), its spreads to the forearm's markers 9.6 and 13.7 mm; it stayed a group of
+    its own and its joint hung off the upper arm 61 mm from the elbow.  A one-marker segment moving in
+    its own exercise is at no other marker's levels then."""
+    tol = config.tolerance_mm
+    seen = np.isfinite(X[:, m, 0])
+    for h in groups:
+        mates = h[(h != m) & np.isfinite(spread[m, h])]
+        if mates.size < 2:
+            continue
+        d = np.linalg.norm(X[:, mates] - X[:, m][:, None], axis=2)
+        dev = np.abs(d - np.nanmedian(d, axis=0))
+        with_mates = seen & np.isfinite(d).any(axis=1)
+        off = with_mates & (np.nanmax(np.where(np.isfinite(dev), dev, 0.0), axis=1) > 0.5 * tol)
+        n_off = int(off.sum())
+        if n_off == 0 or n_off > share * int(with_mates.sum()):
+            continue
+        keep = d[~off]
+        lo, hi = np.nanpercentile(keep, [config.trim_percent, 100.0 - config.trim_percent], axis=0)
+        if np.any(hi - lo > tol):
+            continue
+        fo, fn = np.flatnonzero(off), np.flatnonzero(with_mates & ~off)
+        for g2 in groups:
+            if g2.size < 3 or np.array_equal(g2, h):
+                continue
+            for k in g2.tolist():
+                others = g2[g2 != k]
+                lv = mean[k, others]
+                if not np.all(np.isfinite(lv)):
+                    continue
+                # at k's levels in the off frames, and not in the others (there m is a marker of its own;
+                # at k's levels throughout it is k's marker under a second id, h moving in those frames)
+                if _at_levels(X, m, fo, others, lv, match_mm) >= 0.5 and \
+                        _at_levels(X, m, fn, others, lv, match_mm) <= 0.2:
+                    return fo
+    return None
+
+
+def _at_levels(X: np.ndarray, m: int, frames: np.ndarray, others: np.ndarray, levels: np.ndarray,
+               match_mm: float) -> float:
+    """The share of ``frames`` (where any of ``others`` is seen) in which marker m's distances to
+    ``others`` are at ``levels`` (median deviation within ``match_mm``)."""
+    e = np.abs(np.linalg.norm(X[frames][:, others] - X[frames, m][:, None], axis=2) - levels)
+    ok = np.isfinite(e).any(axis=1)
+    if not ok.any():
+        return 0.0
+    err = np.nanmedian(e[ok], axis=1)
+    return float(np.mean(err <= match_mm))
 
 
 def _complete_linkage(idx: np.ndarray, spread: np.ndarray, tol: float) -> list[np.ndarray]:

@@ -64,7 +64,9 @@ class TopologyConfig:
     that first spread is ``min_turn_rad`` or more (else the markers' own fits decide); ``min_cover``:
     a one-sided joint whose frame is seen in fewer than this fraction of the frames where the other
     group's markers are seen is taken only after those that cover more; ``weak_side``: of two sides
-    whose centres' standard errors differ by more than this factor, the weaker one is dropped."""
+    whose centres' standard errors differ by more than this factor, the weaker one is dropped;
+    ``link_tol_mm``: largest sphere rms of the two fits that put a marker of a body group as a
+    one-marker segment between it and a free group (``_chain_sides``)."""
 
     joint_tol_mm: float = 15.0
     max_radius_mm: float = 900.0
@@ -76,6 +78,7 @@ class TopologyConfig:
     min_turn_noise: float = 1.5
     min_cover: float = 0.8
     weak_side: float = 5.0
+    link_tol_mm: float = 5.0
 
 
 @dataclass(frozen=True)
@@ -295,6 +298,17 @@ def candidate_joints(X: np.ndarray, groups: list[np.ndarray], frames: dict[int, 
                     if a in frames else None
                 sb = _side(X, frames[b], groups[a], weights, config.max_radius_mm, config.fit_samples, turns) \
                     if b in frames else None
+                if rel is not None and not turns and sa is not None and sb is not None and \
+                        sa.axis is None and sb.axis is None:
+                    # a pair that hardly turns (a clavicle's shrug on the chest, 0.04 rad): a side that saw a
+                    # cap far too small for a centre (its sphere's standard error > 5x the other's) is no
+                    # evidence against the other side (random:6001 clusters: lclavicle's frame put the chest
+                    # joint 100 mm off at sigma 13 mm, the chest's frame saw it at 0.6 mm rms, sigma 1.2: the
+                    # clavicle then hung off the neck)
+                    if sa.sigma > config.weak_side * max(sb.sigma, 0.1):
+                        sa = None
+                    elif sb.sigma > config.weak_side * max(sa.sigma, 0.1):
+                        sb = None
                 if rel is not None and sa is not None and sb is not None and \
                         (sa.axis is not None) != (sb.axis is not None):
                     # one side's circles against the other's sphere: an axis from a side whose centre is far
@@ -353,9 +367,77 @@ def candidate_joints(X: np.ndarray, groups: list[np.ndarray], frames: dict[int, 
     return out
 
 
+def _chain_sides(X: np.ndarray, frames: dict[int, tuple], weights: np.ndarray, g: int, h: int, m: int,
+                 config: TopologyConfig) -> tuple[Side, Side] | None:
+    """Marker ``m`` as a one-marker segment between framed groups ``g`` and ``h`` -> (its side in h's
+    frame: m on a sphere about the joint with h; the side in g's frame: that joint, carried by m's
+    segment, on a sphere about the joint with g, m at a constant distance from it too), or None.
+    A marker near the joint with g (the sparse set's C7 near the neck's rotation centre) hardly moves
+    in g's frame, too little for a centre of its own; the joint it carries moves a bone's length."""
+    s_h = _side(X, frames[h], np.array([m]), weights, config.max_radius_mm, config.fit_samples, True)
+    if s_h is None or s_h.rms > config.link_tol_mm:
+        return None
+    c = to_world(frames[h], s_h.centre)
+    X2 = np.concatenate([X, c[:, None]], axis=1)
+    s_g = _side(X2, frames[g], np.array([X.shape[1]]), np.append(weights, weights[m]), config.max_radius_mm,
+                config.fit_samples, True)
+    if s_g is None or s_g.rms > config.link_tol_mm:
+        return None
+    R, o, _ = frames[g]
+    d = np.linalg.norm(np.einsum("fji,fj->fi", R, X[:, m] - o) - s_g.centre, axis=1)
+    d = d[np.isfinite(d)]
+    if d.size < _MIN_SAMPLES or float(np.subtract(*np.percentile(d, [99.0, 1.0]))) > 2.0 * config.link_tol_mm:
+        return None
+    return s_h, s_g
+
+
+def _chain_candidate(X: np.ndarray, groups: list[np.ndarray], frames: dict[int, tuple], g: int, lone: int,
+                     side: Side) -> Candidate:
+    """The one-sided joint between framed group g and the one-marker group ``lone`` from a chain side."""
+    seen = np.isfinite(X[:, groups[lone], 0]).any(axis=1)
+    cover = float(np.sum(seen & np.isfinite(frames[g][1][:, 0])) / max(int(seen.sum()), 1))
+    a, b = min(g, lone), max(g, lone)
+    return Candidate(a, b, side.rms, side.rms, float("nan"), side if a == g else None, side if b == g else None, cover)
+
+
 def learn_topology(X: np.ndarray, groups: list[np.ndarray], weights: np.ndarray,
                    config: TopologyConfig = TopologyConfig()) -> Topology:
-    """(F, M, 3) mm trajectories, rigid groups (marker index arrays), (M,) weights -> the body tree."""
+    """(F, M, 3) mm trajectories, rigid groups (marker index arrays), (M,) weights -> the body tree.
+
+    A framed group left out of the body (a rigid body) may hang off it through a one-marker segment
+    whose marker is so near its joint with the body that the segmentation put it in the body's group
+    (the sparse set's neck: C7 rigid with the chest by its spreads, the head then with a rotation
+    centre in no frame).  Such a marker (of a framed group that keeps >= 3) keeps a constant distance
+    to a point of the free group's frame, and that point turns about one of the body group's
+    (``_chain_sides``): it is taken out as its own segment, kept so when the free group then joins
+    the body.  A prop has no such marker."""
+    topo = _learn(X, groups, weights, config)
+    for _ in range(4):
+        free = [h for h in topo.frames if topo.parent[h] == -2]
+        if not free:
+            break
+        best: tuple[float, int, int, int, Side] | None = None
+        for h in free:
+            body = [g for g in topo.frames if g != h]
+            for g in body:
+                for m in groups[g].tolist() if groups[g].size >= 4 else []:
+                    sides = _chain_sides(X, topo.frames, weights, g, h, m, config)
+                    if sides is not None and (best is None or max(sides[0].rms, sides[1].rms) < best[0]):
+                        best = (max(sides[0].rms, sides[1].rms), h, g, m, sides[1])
+        if best is None:
+            break
+        _, h, g, m, _ = best
+        new = [k[k != m] if i == g else k for i, k in enumerate(groups)] + [np.array([m], dtype=np.int64)]
+        trial = _learn(X, new, weights, config)
+        if trial.parent[h] == -2 or len(trial.order) <= len(topo.order):
+            break
+        topo, groups = trial, new
+    return topo
+
+
+def _learn(X: np.ndarray, groups: list[np.ndarray], weights: np.ndarray, config: TopologyConfig) -> Topology:
+    """The body tree of ``learn_topology``.  A one-marker group with a joint to framed group h gets a
+    joint to a framed group g not joined to h nor to it by ``_chain_sides`` (one-sided, in g's frame)."""
     frames: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
     for g, idx in enumerate(groups):
         if idx.size >= 3:
@@ -367,6 +449,17 @@ def learn_topology(X: np.ndarray, groups: list[np.ndarray], weights: np.ndarray,
             if n_frame >= config.min_group_frames and n_frame >= config.frame_fraction * n_seen:
                 frames[g] = (R, o, ref)
     cands = candidate_joints(X, groups, frames, weights, config)
+    # a one-marker segment between two framed groups that no joint joins: its joint with the one its
+    # marker hardly moves in (too near the joint for a centre of its own) by the chain through the other
+    ok = {(c.a, c.b) for c in cands if c.cost <= config.joint_tol_mm}
+    for lone in (k for k in range(len(groups)) if groups[k].size == 1):
+        for h in (h for h in frames if (min(h, lone), max(h, lone)) in ok):
+            for g in (g for g in frames if g != h and (min(g, h), max(g, h)) not in ok
+                      and (min(g, lone), max(g, lone)) not in ok):
+                sides = _chain_sides(X, frames, weights, g, h, int(groups[lone][0]), config)
+                if sides is not None and all(c.cost > sides[1].rms for c in cands if {c.a, c.b} == {g, lone}):
+                    cands = [c for c in cands if {c.a, c.b} != {g, lone}] + \
+                        [_chain_candidate(X, groups, frames, g, lone, sides[1])]
     # joints between groups that both have frames are the stronger evidence: they go first, so a group
     # of 1-2 markers (a short fragment fits a sphere in many frames) joins as a leaf or links
     # framed groups that no such joint links, never as a shortcut between them

@@ -72,3 +72,23 @@ def test_a_short_piece_seen_while_its_segment_moves_is_stitched_back(seed):
     assert Xs.shape[1] == 8 and rep.joins >= 1, rep
     k = labels.index("id5")
     assert np.isfinite(Xs[a:a + 21, k, 0]).all()
+
+
+@pytest.mark.parametrize("seed", [71, 72, 73, 74, 75, 76, 77, 78])
+def test_a_lone_id_that_carried_another_marker_for_a_while_joins_its_group(seed):
+    """Child marker b's id follows parent marker a for 20 frames (7 %) while the joint swings (an identity
+    switch left in; a's own id unseen then): b's spreads to its mates are far above the tolerance and it
+    would be a group of its own or bind the groups (5 of these 8 cases without the repair).  The frames
+    where it sits at a's levels to a's mates are dropped and b joins the child; the orbiter (a one-marker
+    segment of its own) stays alone."""
+    from cagecap.track.fitting.segmentation import segment_markers
+
+    X, f0, a, b = _take(seed, pass_mm=8.0)
+    Y = _with_orbiter(X) + np.random.default_rng(seed).normal(0.0, 0.3, (F, 9, 3))
+    run = np.arange(f0, f0 + 20)
+    Y[run, b] = Y[run, a]
+    Y[run, a] = np.nan
+    seg = segment_markers(Y)
+    groups = sorted(tuple(int(i) for i in g) for g in seg.groups)
+    assert groups == [(0, 1, 2, 3), (4, 5, 6, 7), (8,)], groups
+    assert set(seg.dropped) <= {b} and all(np.isin(f, run).all() for f in seg.dropped.values())

@@ -150,3 +150,69 @@ def test_hinge_whose_frame_is_lost_while_it_bends_is_found(seed):
     perp = np.linalg.norm(d - np.einsum("fi,fi->f", d, u)[:, None] * u, axis=1)
     print(f"seed {seed}: off the axis {np.sqrt(np.mean(perp ** 2)):.2f} mm")
     assert np.sqrt(np.mean(perp ** 2)) <= 5.0
+
+
+def _neck_chain(seed: int) -> tuple[Skeleton, np.ndarray, np.ndarray]:
+    """A chest (3 markers), a neck carrying one marker 15-30 mm from its base joint (as the sparse set's
+    C7 sits at the neck's rotation centre) and a head (4 markers), drawn lengths -> skeleton, marker
+    joints (M,), offsets (M, 3) mm."""
+    rng = np.random.default_rng([seed, 79])
+    neck = float(rng.uniform(80, 140))
+    sk = Skeleton([Joint("chest", None, (0, 0, 0), ROOT),
+                   Joint("neck", "chest", (0.0, 0.0, float(rng.uniform(180, 240))), BALL,
+                         limits=((-50.0, 50.0),) * 3),
+                   Joint("head", "neck", (0.0, 0.0, neck), BALL, limits=((-50.0, 50.0),) * 3)], "neck")
+    off = [(120.0, 60.0, 50.0), (-110.0, 70.0, 120.0), (20.0, -90.0, 150.0)]
+    a = rng.uniform(0, 2 * np.pi)
+    r = float(rng.uniform(15, 30))
+    off.append((r * np.cos(a) * 0.6, -r * 0.8, r * np.sin(a) * 0.6))   # C7: near the neck's base
+    for k in range(4):
+        t = k * np.pi / 2 + rng.uniform(-0.3, 0.3)
+        off.append((90 * np.cos(t), 90 * np.sin(t), 60.0 + 30.0 * (k % 2)))
+    return sk, np.array([0, 0, 0, 1, 2, 2, 2, 2]), np.array(off)
+
+
+def _neck_exercise(sk: Skeleton, seed: int, per: int = 200) -> np.ndarray:
+    """The chest turns and sways, then the neck, then the head, each ``per`` frames -> (F, P)."""
+    rng = np.random.default_rng([seed, 80])
+    q = sk.zero_params(3 * per)
+    t = np.arange(per) / per
+    w = np.sin(np.pi * t) ** 2
+    q[:, sk.param_index("chest.tz")] = 1200.0
+    for j, (name, amp) in enumerate((("chest", (60, 20, 15)), ("neck", (40, 40, 40)), ("head", (40, 40, 40)))):
+        for k, ax in enumerate(("rz", "ry", "rx")):
+            q[j * per:(j + 1) * per, sk.param_index(f"{name}.{ax}")] = \
+                np.radians(amp[k]) * w * np.sin(2 * np.pi * (k + 1) * t + rng.uniform(0, 6))
+    return q
+
+
+@pytest.mark.parametrize("seed", [1, 2, 3, 4, 5, 6])
+def test_one_marker_segment_near_its_joint_links_a_free_group(seed):
+    """The neck's one marker taken into the chest's group (its spreads to the chest within the tolerance,
+    as the segmentation makes it when it sits near the neck's rotation centre): the head has no rotation
+    centre in the chest's frame and would be left a free rigid body.  The marker is taken out as its
+    own segment, the neck and head joints found; a box moving on its own (a prop) stays a rigid body."""
+    from cagecap.synth.bodies import prop_pose
+    from cagecap.track.fitting.build import joint_trajectories
+    from cagecap.track.fitting.topology import learn_topology
+
+    sk, mj, off = _neck_chain(seed)
+    q = _neck_exercise(sk, seed)
+    X = sk.points(q, mj, off)
+    R, t = prop_pose(0, seed, np.arange(len(q)), 100.0, (0.0, 0.0), 3000.0)
+    box = np.array([[110.0, 80.0, 55.0], [-110.0, 80.0, 55.0], [-110.0, -80.0, 55.0], [60.0, -80.0, -55.0]])
+    X = np.concatenate([X, np.einsum("fij,kj->fki", R, box) + t[:, None]], axis=1)
+    X = X + np.random.default_rng(seed).normal(0.0, 0.5, X.shape)
+    groups = [np.array([0, 1, 2, 3]), np.arange(4, 8), np.arange(8, 12)]
+    topo = learn_topology(X, groups, np.ones(X.shape[1]))
+    g = {int(k[0]) if k.size == 1 else int(k.min()): i for i, k in enumerate(topo.groups)}
+    chest, neck, head, prop = g[0], g[3], g[4], g[8]
+    assert [int(m) for m in topo.groups[neck]] == [3]
+    assert topo.parent[head] == neck and {int(topo.parent[neck]), int(topo.parent[chest])} & {chest, neck}
+    assert topo.rigid == [prop]
+    pos = joint_trajectories(X, topo)
+    G = sk.forward(q)
+    e_neck = np.linalg.norm(pos[(min(chest, neck), max(chest, neck))] - G[:, 1, :3, 3], axis=1)
+    e_head = np.linalg.norm(pos[(min(neck, head), max(neck, head))] - G[:, 2, :3, 3], axis=1)
+    print(f"seed {seed}: neck {np.sqrt(np.mean(e_neck ** 2)):.2f} mm, head {np.sqrt(np.mean(e_head ** 2)):.2f} mm")
+    assert np.sqrt(np.mean(e_neck ** 2)) <= 5.0 and np.sqrt(np.mean(e_head ** 2)) <= 5.0
