@@ -84,16 +84,20 @@ def write_trc(path: str | Path, fps: float, first_frame: int, last_frame: int, f
              "Frame#\tTime\t" + "".join(f"{n}\t\t\t" for n in names),
              "\t\t" + "".join(f"{a}{i + 1}\t" for i in range(M) for a in "XYZ"),
              ""]
-    fmt = f"{{:.{TRC_DECIMALS}f}}"
-    full = f"%.{TRC_DECIMALS}f\t" * (3 * M)  # a row with every marker: one formatting call
+    # each row by one formatting call: its template has "%.5f\t" for a present value and "\t" for a
+    # missing one, made once per pattern of missing values (consecutive frames mostly share theirs)
+    cell = f"%.{TRC_DECIMALS}f\t"
     times = np.arange(F) / float(fps)
-    seen = np.isfinite(table.reshape(F, 3 * M)).all(axis=1)
+    flat = table.reshape(F, 3 * M)
+    ok = np.isfinite(flat)
+    templates: dict[bytes, str] = {}
     body = []
     for k in range(F):
-        vals = table[k].reshape(-1).tolist()
-        cells = (full % tuple(vals) if seen[k] else
-                 "".join(["\t" if v != v or v in (np.inf, -np.inf) else fmt.format(v) + "\t" for v in vals]))
-        body.append(f"{first_c3d + k}\t{times[k]:.6f}\t{cells}")
+        key = ok[k].tobytes()
+        tpl = templates.get(key)
+        if tpl is None:
+            tpl = templates[key] = "".join([cell if v else "\t" for v in ok[k].tolist()])
+        body.append(f"{first_c3d + k}\t{times[k]:.6f}\t" + tpl % tuple(flat[k][ok[k]].tolist()))
     try:
         path.write_text("\n".join(lines + body) + "\n")
     except OSError as exc:

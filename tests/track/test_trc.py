@@ -10,7 +10,7 @@ import sys
 import numpy as np
 import pytest
 from cagecap.core.errors import SessionError
-from cagecap.track.trc import export_trc
+from cagecap.track.trc import export_trc, write_trc
 
 from tests.track.markers_truth import read_csv, record
 
@@ -120,3 +120,39 @@ def test_export_needs_a_rate(tmp_path):
     with pytest.raises(SessionError, match="frame rate"):
         export_trc(tmp_path)
     assert export_trc(tmp_path, fps=100.0).is_file()
+
+
+def _trc_rows_by_value(table: np.ndarray) -> list[str]:
+    """The marker cells of each row, value by value (the formatting write_trc must reproduce)."""
+    out = []
+    for row in table.reshape(table.shape[0], -1).tolist():
+        out.append("".join(["\t" if v != v or v in (np.inf, -np.inf) else f"{v:.5f}\t" for v in row]))
+    return out
+
+
+@pytest.mark.parametrize("seed", [1801, 1802, 1803])
+def test_trc_cells_are_those_formatted_value_by_value(tmp_path, seed):
+    """Generated rows with missing markers in changing patterns, -0.0, large and tiny values: each row
+    of markers.trc has the cells of a value-by-value formatting (and the frame and time columns)."""
+    rng = np.random.default_rng(seed)
+    F, M = 60, 7
+    labels_all = [f"M{i:04d}" for i in range(M)]
+    frames, labels, xyz = [], [], []
+    for f in range(F):
+        for m in range(M):
+            if rng.random() < 0.6:
+                frames.append(100 + f)
+                labels.append(labels_all[m])
+                v = np.round(rng.choice([rng.uniform(-3000, 3000), -0.0, 0.0, 1e-4, -4e-4, 123456.789]), 3)
+                xyz.append([v, np.round(rng.uniform(-1, 1), 3), np.round(rng.uniform(-5000, 5000), 3)])
+    path = tmp_path / "m.trc"
+    write_trc(path, 100.0, 100, 100 + F - 1, np.array(frames), labels, np.array(xyz))
+    body = path.read_text().split("\n")[6:-1]
+    names = list(dict.fromkeys(labels))
+    table = np.full((F, len(names), 3), np.nan)
+    for fr, lab, p in zip(frames, labels, xyz):
+        table[fr - 100, names.index(lab)] = p
+    want = _trc_rows_by_value(table)
+    assert len(body) == F
+    for k, line in enumerate(body):
+        assert line == f"{101 + k}\t{k / 100.0:.6f}\t{want[k]}", k
