@@ -7,7 +7,9 @@ value: ``v = rint(x * 10^d)`` is what ``np.round`` computes before dividing by 1
 close to ``v / 10^d`` prints as ``v``'s digits, and the sign is the rounded value's (so ``-0.000``
 stays ``-0.000``).  Loaded with the tracker's other kernels (track.kernels).
 
-Not here: which rows (track.outputs.MarkerRecording).
+markers.trc's cells (:func:`trc_cells`) are written the same way, 5 decimals.
+
+Not here: which rows (track.outputs.MarkerRecording), the TRC's layout (track.trc).
 """
 
 from __future__ import annotations
@@ -17,7 +19,7 @@ import math
 import numpy as np
 from numba import njit
 
-_COMMA, _NL, _MINUS, _DOT, _ZERO = 44, 10, 45, 46, 48
+_COMMA, _NL, _MINUS, _DOT, _ZERO, _TAB = 44, 10, 45, 46, 48, 9
 
 
 @njit(cache=True, nogil=True)
@@ -142,3 +144,24 @@ def select_rows(ids: np.ndarray, xyz: np.ndarray, res: np.ndarray, cameras: np.n
         o_interp[j] = (flags[k] & bridged) != 0
         o_flags[j] = flags[k]
     return o_ids, o_xyz, o_res, o_ncam, o_mask, o_interp, o_flags
+
+
+@njit(cache=True, nogil=True)
+def trc_cells(table: np.ndarray, out: np.ndarray, ends: np.ndarray) -> int:
+    """The marker cells of markers.trc's rows: (F, N) mm -> per row, for each value ``x`` the text of
+    ``np.round(x, 5)`` with 5 decimals and a tab, a lone tab where ``x`` is NaN or infinite; into ``out``
+    (uint8, 21 bytes a value), row k ending at ``ends[k]``; returns the bytes written, or -1 when a value
+    is 10^12 mm or more (the caller formats in Python)."""
+    pos = 0
+    for k in range(table.shape[0]):
+        for j in range(table.shape[1]):
+            x = table[k, j]
+            if math.isfinite(x):
+                v, neg, ok = _rounded(x, 100000.0, 1e17)
+                if not ok:
+                    return -1
+                pos = _fixed(out, pos, v, neg, 5, 100000)
+            out[pos] = _TAB
+            pos += 1
+        ends[k] = pos
+    return pos

@@ -49,6 +49,7 @@ def _build(numba: Any) -> None:
     # the labels as track.outputs passes them: a read-only view of their bytes (another type to numba)
     jit_rows.csv_rows(0, np.frombuffer(b"a", np.uint8), np.array([0, 1], np.int64), np.zeros((1, 3)), np.zeros(1), z, z,
                       np.empty(200, np.uint8))
+    jit_rows.trc_cells(np.zeros((1, 3)), np.empty(63, np.uint8), np.empty(1, np.int64))
     jit_rows.select_rows(z, np.zeros((1, 3)), np.zeros(1), np.zeros((2, 1), np.bool_), np.zeros(1, np.uint8), 1, 64, 7)
     _jk, _js, _jr = jit_kernels, jit_state, jit_rows
 

@@ -27,6 +27,7 @@ from pathlib import Path
 
 import numpy as np
 from cagecap.core.errors import SessionError
+from cagecap.track import kernels
 
 TRC_DECIMALS = 5
 
@@ -90,9 +91,14 @@ def write_trc(path: str | Path, fps: float, first_frame: int, last_frame: int, f
     times = np.arange(F) / float(fps)
     flat = table.reshape(F, 3 * M)
     ok = np.isfinite(flat)
-    templates: dict[bytes, str] = {}
+    cells = _compiled_cells(flat, ok)
     body = []
-    for k in range(F):
+    if cells is not None:
+        text, ends = cells
+        for k, (a, b) in enumerate(zip([0, *ends[:-1]], ends)):
+            body.append(f"{first_c3d + k}\t{times[k]:.6f}\t{text[a:b]}")
+    templates: dict[bytes, str] = {}
+    for k in range(F if cells is None else 0):
         key = ok[k].tobytes()
         tpl = templates.get(key)
         if tpl is None:
@@ -102,6 +108,21 @@ def write_trc(path: str | Path, fps: float, first_frame: int, last_frame: int, f
         path.write_text("\n".join(lines + body) + "\n")
     except OSError as exc:
         raise SessionError(f"{path}: cannot write: {exc.strerror}") from exc
+
+
+def _compiled_cells(flat: np.ndarray, ok: np.ndarray) -> tuple[str, list[int]] | None:
+    """The rows' marker cells by the compiled formatter (track.jit_rows.trc_cells) -> (text, each row's
+    end in it), when the tracker's kernels are loaded and every value is its own rounding to 5 decimals
+    (markers.csv's 3-decimal values are): then its digits are those "%.5f" prints.  None: Python formats."""
+    if not kernels.ready() or not flat.size:
+        return None
+    vals = flat[ok]
+    if not np.array_equal(np.round(vals, TRC_DECIMALS), vals):
+        return None
+    out = np.empty(flat.size * 21, np.uint8)
+    ends = np.empty(flat.shape[0], np.int64)
+    n = kernels.rows().trc_cells(np.ascontiguousarray(flat, np.float64), out, ends)
+    return None if n < 0 else (out[:n].tobytes().decode("ascii"), ends.tolist())
 
 
 def trc_from_csv(csv_path: str | Path, trc_path: str | Path, fps: float, first_frame: int | None = None,

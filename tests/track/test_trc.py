@@ -156,3 +156,49 @@ def test_trc_cells_are_those_formatted_value_by_value(tmp_path, seed):
     assert len(body) == F
     for k, line in enumerate(body):
         assert line == f"{101 + k}\t{k / 100.0:.6f}\t{want[k]}", k
+
+
+@pytest.mark.parametrize("seed", [1811, 1812, 1813, 1814])
+def test_trc_by_the_compiled_cells_is_the_python_one(tmp_path, seed, monkeypatch):
+    """markers.trc written with the tracker's kernels loaded (the compiled cells) and without (Python's
+    formatting): the same bytes, for 3-decimal values with gaps, -0.0, halves at the last digit and
+    large values, and for values that are not their own 5-decimal rounding or too large (which the
+    compiled path hands back to Python)."""
+    from cagecap.track import kernels
+
+    if not kernels.load():
+        pytest.skip("numba kernels unavailable")
+    rng = np.random.default_rng(seed)
+    F, M = 80, 9
+    frames, labels, xyz = [], [], []
+    for f in range(F):
+        for m in range(M):
+            if rng.random() < 0.7:
+                frames.append(f)
+                labels.append(f"M{m:04d}")
+                xyz.append(rng.choice([rng.uniform(-3000, 3000), -0.0, -0.0004, 0.0005, 1e11 + 0.5, 2.5e-3], 3))
+    xyz_a = np.round(np.array(xyz), 3)
+    if seed % 2:  # odd seeds: the 3-decimal values of markers.csv, which the compiled path must take
+        cases = [xyz_a]
+    else:  # even: one value off the 5-decimal grid, one of 10^12 mm: Python's formatting throughout
+        off, big = xyz_a.copy(), xyz_a.copy()
+        off[3, 1] += 1e-7
+        big[5, 2] = 2e12
+        cases = [off, big]
+    for k, vals in enumerate(cases):
+        fast, slow = tmp_path / f"fast{k}.trc", tmp_path / f"slow{k}.trc"
+        write_trc(fast, 100.0, 0, F - 1, np.array(frames), labels, vals)
+        with monkeypatch.context() as mp:
+            mp.setattr(kernels, "ready", lambda: False)
+            write_trc(slow, 100.0, 0, F - 1, np.array(frames), labels, vals)
+        assert fast.read_text().replace("fast", "") == slow.read_text().replace("slow", ""), k
+
+
+def test_trc_compiled_cells_serve_markers_csv_values():
+    from cagecap.track import kernels, trc
+
+    if not kernels.load():
+        pytest.skip("numba kernels unavailable")
+    flat = np.round(np.random.default_rng(5).uniform(-2000, 2000, (4, 6)), 3)
+    flat[1, 2] = np.nan
+    assert trc._compiled_cells(flat, np.isfinite(flat)) is not None
