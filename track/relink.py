@@ -143,10 +143,10 @@ def moves_ok(trk: Tracker, rows: np.ndarray, P: np.ndarray, pred: np.ndarray) ->
     return (m > trk.cfg.max_gap_frames) | (np.linalg.norm(P - pred[rows], axis=1) <= motion_gate(trk, rows))
 
 
-def motion_gate(trk: Tracker, rows: np.ndarray) -> np.ndarray:
-    """(L,) tracks lost for a few frames -> (L,) mm how far off its prediction the marker can be (see
-    :func:`moves_ok`)."""
-    m = trk.missing[rows]
+def motion_gate(trk: Tracker, rows: np.ndarray, missing: np.ndarray | None = None) -> np.ndarray:
+    """(L,) tracks lost for a few frames (``missing`` (L,) frames, default their own) -> (L,) mm how far off
+    its prediction the marker can be (see :func:`moves_ok`)."""
+    m = trk.missing[rows] if missing is None else missing
     err = _ERR_SHARE * trk.err[rows]
     t = (m + 1.0) / trk.fps
     gate: np.ndarray = np.minimum(np.maximum(_GAP_MOTION_MM, err) * (m + 1), np.maximum(_GAP_BASE_MM, err)
@@ -201,6 +201,11 @@ def skip_glitch(trk: Tracker, new: Points, taken: np.ndarray, X: np.ndarray, obs
     skip = h[u, 1] + 2.0 * (h[u, 1] - h[u, 0])
     a = ptv.match(skip, new.X[free], trk.cfg.search_3d_mm)
     hit = np.flatnonzero(a >= 0)
+    # the skipping prediction spans two frames: the point must be where the track's motion can have taken
+    # it in them (as after a one-frame gap), not a cluster neighbour's in the search region
+    if hit.size:
+        d = np.linalg.norm(new.X[free[a[hit]]] - skip[hit], axis=1)
+        hit = hit[d <= motion_gate(trk, u[hit], np.ones(hit.size))]
     if hit.size:
         hit = hit[rigid_ok(trk, u[hit], new.X[free[a[hit]]], X, linked)]
     tr, pt = u[hit], free[a[hit]]
@@ -227,22 +232,13 @@ def relink_by_group(trk: Tracker, new: Points, taken: np.ndarray, X: np.ndarray,
     cfg = trk.cfg
     lost = np.flatnonzero(~linked & trk.confirmed & (trk.missing >= 1))
     free = np.flatnonzero(~taken & (new.support >= 3))
-    # (tracks seen once take their second point after this: they are not lost)
-    just = np.flatnonzero(~linked & trk.confirmed & (trk.missing == 0) & trk.vel_ok)
+    just = np.flatnonzero(~linked & trk.confirmed & (trk.missing == 0))
     if just.size and free.size:
         free = free[nearest(new.X[free], pred[just])[0] > cfg.glitch_mm]
     if lost.size == 0 or free.size == 0:
         return
-    # a track lost a frame or two that its motion cannot have taken to a point is no rival for it (it could
-    # not take the point itself: the motion test below)
-    rival = None
-    short = np.flatnonzero(trk.missing[lost] <= _MOTION_FRAMES)
-    if short.size:
-        rival = np.ones((lost.size, free.size), bool)
-        d = np.linalg.norm(new.X[free][None, :, :] - pred[lost[short]][:, None, :], axis=2)
-        rival[short] = d <= motion_gate(trk, lost[short])[:, None]
     choice, refused = trk.groups.relink(cfg, lost, new.X[free], X, linked, trk.last_X[lost], trk.missing[lost],
-                                        trk.born[lost] < cfg.rigid_min_frames, rival)
+                                        trk.born[lost] < cfg.rigid_min_frames)
     ok = (choice >= 0) & (trk.missing[lost] <= trk.relink_frames)
     # the distances may fit a neighbour's point by chance; after a gap of a frame or two the prediction
     # still tells them apart (later it has drifted too far)

@@ -256,24 +256,25 @@ def test_a_point_the_next_frame_disowns_is_retracted():
             assert not np.any((fr.ids == ida) & ((fr.flags & MARKER_PREDICTED) == 0))
 
 
-def test_a_rival_whose_motion_cannot_reach_the_point_does_not_block_a_relink():
-    # markers 0 and 3 both 30 mm from marker 1: with only 1 measured, a point 30 mm from it fits both
-    quad = np.array([[30, 0, 0], [0, 0, 0], [0, 0, 45], [0, 30, 0.0]])
-    rng = np.random.default_rng(35)
+
+def test_a_track_lost_in_the_first_frames_is_judged_by_its_cluster_only():
+    # markers 0-2 a cluster, 3 on another segment 400 mm away; 0 is lost after one sample of its distances
+    tri = np.array([[0, 0, 0], [22, 0, 0], [0, 21, 4.0], [400, 0, 0]])
     g = RigidGroups()
     g.grow(4)
-    for f in range(30):
-        g.update(quad + [4.0 * f, 0, 0] + rng.normal(0, 0.1, (4, 3)), np.ones(4, bool))
+    g.update(tri, np.ones(4, bool), 3.0)
+    rng = np.random.default_rng(37)
+    seen = np.array([False, True, True, True])
+    for f in range(30):  # the body walks on: marker 3's segment swings away from the cluster
+        X = tri + [4.0 * f, 0, 0] + rng.normal(0, 0.1, (4, 3))
+        X[3] += [2.0 * f, 0, 0]
+        g.update(X, seen)
+    X = tri + [120.0, 0, 0]
+    X[3] += [60.0, 0, 0]
+    P = X[[0]] + [0.3, 0, 0]
     cfg = TrackerConfig()
-    live = np.array([False, True, False, False])
-    X = quad + [200.0, 0, 0]
-    P = X[[0]] + [0, 0.5, 0]
-    args = (cfg, np.array([0, 3]), P, X, live, X[[0, 3]], np.array([20, 1]), np.zeros(2, bool))
-    choice, refused = g.relink(*args)
-    assert choice.tolist() == [-1, -1] and refused == 2  # ambiguous: a new id
-    # track 3, lost a frame, cannot have moved there: no rival; 0 is found (its own row is unchanged)
-    choice, refused = g.relink(*args, np.array([[True], [False]]))
-    assert choice.tolist() == [0, -1] and refused == 0
-    # and the other way round: 0 cannot be there, 3 is found
-    choice, _ = g.relink(*args, np.array([[False], [True]]))
-    assert choice.tolist() == [-1, 0]
+    # one sample to marker 3, 60 mm off now, would misjudge it (no fit, and no rival for a neighbour)
+    R = g.residual(np.array([0]), P, X, seen, 2, 1.0, 2)
+    assert R[0, 0] > cfg.rigid_tolerance_mm
+    choice, _ = g.relink(cfg, np.array([0]), P, X, seen, tri[[0]], np.array([30]), np.array([True]))
+    assert choice.tolist() == [0]
