@@ -275,6 +275,91 @@ def _disagreement(fa: tuple, fb: tuple, sa: Side, sb: Side) -> float:
     return float(np.median(n)) if n.size >= _MIN_SAMPLES else float("nan")
 
 
+def _pair_candidate(X: np.ndarray, groups: list[np.ndarray], frames: dict[int, tuple], weights: np.ndarray,
+                    config: TopologyConfig, a: int, b: int, by_rotation: bool = True) -> Candidate | None:
+    """The joint candidate of groups a < b (at least one with a frame), or None.  ``by_rotation``: a
+    pair whose relative rotation lies along one axis is fitted as a hinge about it."""
+    # two frames: how b turns in a's frame tells a hinge (one axis, fixed in both) from a ball
+    rel = relative_rotation(frames[a][0], frames[b][0]) if a in frames and b in frames else None
+    turns = rel is not None and rel.excess[2] >= config.min_turn_rad and \
+        rel.excess[2] >= config.min_turn_noise * float(np.nanmax(np.append(rel.noise, 0.0)))
+    if rel is not None and turns and rel.ratio < config.hinge_ratio and by_rotation:
+        sa = _hinge_side(X, frames[a], groups[b], weights, rel.axis_a, config.max_radius_mm, config.fit_samples)
+        sb = _hinge_side(X, frames[b], groups[a], weights, rel.axis_b, config.max_radius_mm, config.fit_samples)
+    else:
+        # a joint that hardly turns while both frames are seen (one lost while it bent): the
+        # markers' own fits decide
+        sa = _side(X, frames[a], groups[b], weights, config.max_radius_mm, config.fit_samples, turns) \
+            if a in frames else None
+        sb = _side(X, frames[b], groups[a], weights, config.max_radius_mm, config.fit_samples, turns) \
+            if b in frames else None
+        if rel is not None and not turns and sa is not None and sb is not None and \
+                sa.axis is None and sb.axis is None:
+            # a pair that hardly turns (a clavicle's shrug on the chest, 0.04 rad): a side that saw a
+            # cap far too small for a centre (its sphere's standard error > 5x the other's) is no
+            # evidence against the other side (random:6001 clusters: lclavicle's frame put the chest
+            # joint 100 mm off at sigma 13 mm, the chest's frame saw it at 0.6 mm rms, sigma 1.2: the
+            # clavicle then hung off the neck)
+            if sa.sigma > config.weak_side * max(sb.sigma, 0.1):
+                sa = None
+            elif sb.sigma > config.weak_side * max(sa.sigma, 0.1):
+                sb = None
+        if rel is not None and sa is not None and sb is not None and \
+                (sa.axis is not None) != (sb.axis is not None):
+            # one side's circles against the other's sphere: an axis from a side whose centre is far
+            # less certain (a marker or two barely moving there) is no evidence, that side goes
+            weak_a = sa.sigma > config.weak_side * max(sb.sigma, 0.1)
+            weak_b = sb.sigma > config.weak_side * max(sa.sigma, 0.1)
+            if weak_a and sa.axis is not None:
+                sa = None
+            elif weak_b and sb.axis is not None:
+                sb = None
+        if rel is not None and sa is not None and sb is not None and \
+                (sa.axis is not None or sb.axis is not None):
+            # a hinge by its circles: one axis for both sides, the better determined side's,
+            # turned into the other frame by the mean relative rotation
+            if sb.axis is None or (sa.axis is not None and sa.sigma <= sb.sigma):
+                assert sa.axis is not None
+                u_a, u_b = sa.axis, rel.mean.T @ sa.axis
+            else:
+                u_a, u_b = rel.mean @ sb.axis, sb.axis
+            sa = _hinge_side(X, frames[a], groups[b], weights, u_a, config.max_radius_mm, config.fit_samples)
+            sb = _hinge_side(X, frames[b], groups[a], weights, u_b, config.max_radius_mm, config.fit_samples)
+    # a side whose fits fail sees no rotation centre: no joint; a side that saw no motion (its
+    # frame missing while the joint moved: a marker of the group lost in the fast part) is no
+    # evidence either way, the other side decides (one-sided, after the two-sided joints)
+    if (a in frames and sa is None and _moves(X, frames[a], groups[b])) or \
+            (b in frames and sb is None and _moves(X, frames[b], groups[a])):
+        return None
+    if sa is None and sb is None:
+        return None
+    if sa is not None and sb is not None and sa.axis is not None and sb.axis is not None and \
+            max(sa.sigma, sb.sigma) > config.weak_side * max(min(sa.sigma, sb.sigma), 0.1):
+        # a hinge's side that saw a short arc because its frame was lost while the joint bent
+        # is no evidence against the other, nor a better centre: the well determined side
+        # stands alone, if its frame is seen at least as often (a frame seen in part of the
+        # take fits a sphere about a joint farther up: random:6101 sparse, a shank on the spine)
+        strong_a = sa.sigma < sb.sigma
+        seen_a, seen_b = (int(np.isfinite(frames[g][1][:, 0]).sum()) for g in (a, b))
+        if (seen_a >= seen_b) if strong_a else (seen_b >= seen_a):
+            sa, sb = (sa, None) if strong_a else (None, sb)
+    sides = [s for s in (sa, sb) if s is not None]
+    rms = max(s.rms for s in sides)
+    dis = _disagreement(frames[a], frames[b], sa, sb) if sa is not None and sb is not None else float("nan")
+    # the disagreement beyond what the two centres' standard errors allow (a side that saw a short
+    # arc knows its centre to 10 mm, and is no evidence against the other side's 1 mm)
+    excess = float(np.sqrt(max(dis ** 2 - 4.0 * (sa.sigma ** 2 + sb.sigma ** 2), 0.0))) \
+        if sa is not None and sb is not None and np.isfinite(dis) else float("nan")
+    cost = max(rms, excess) if np.isfinite(excess) else rms
+    if sa is not None and sb is not None and not np.isfinite(dis):
+        cost = float("inf")  # never seen together
+    cover = 1.0
+    if (a in frames) != (b in frames):
+        f, g = (a, b) if a in frames else (b, a)
+        seen = np.isfinite(X[:, groups[g], 0]).any(axis=1)
+        cover = float(np.sum(seen & np.isfinite(frames[f][1][:, 0])) / max(int(seen.sum()), 1))
+    return Candidate(a, b, cost, rms, dis, sa, sb, cover)
+
 def candidate_joints(X: np.ndarray, groups: list[np.ndarray], frames: dict[int, tuple], weights: np.ndarray,
                      config: TopologyConfig) -> list[Candidate]:
     """Every pair of groups with at least one frame -> its joint candidate (cost inf if none)."""
@@ -284,86 +369,14 @@ def candidate_joints(X: np.ndarray, groups: list[np.ndarray], frames: dict[int, 
         for b in range(a + 1, G):
             if a not in frames and b not in frames:
                 continue
-            # two frames: how b turns in a's frame tells a hinge (one axis, fixed in both) from a ball
-            rel = relative_rotation(frames[a][0], frames[b][0]) if a in frames and b in frames else None
-            turns = rel is not None and rel.excess[2] >= config.min_turn_rad and \
-                rel.excess[2] >= config.min_turn_noise * float(np.nanmax(np.append(rel.noise, 0.0)))
-            if rel is not None and turns and rel.ratio < config.hinge_ratio:
-                sa = _hinge_side(X, frames[a], groups[b], weights, rel.axis_a, config.max_radius_mm, config.fit_samples)
-                sb = _hinge_side(X, frames[b], groups[a], weights, rel.axis_b, config.max_radius_mm, config.fit_samples)
-            else:
-                # a joint that hardly turns while both frames are seen (one lost while it bent): the
-                # markers' own fits decide
-                sa = _side(X, frames[a], groups[b], weights, config.max_radius_mm, config.fit_samples, turns) \
-                    if a in frames else None
-                sb = _side(X, frames[b], groups[a], weights, config.max_radius_mm, config.fit_samples, turns) \
-                    if b in frames else None
-                if rel is not None and not turns and sa is not None and sb is not None and \
-                        sa.axis is None and sb.axis is None:
-                    # a pair that hardly turns (a clavicle's shrug on the chest, 0.04 rad): a side that saw a
-                    # cap far too small for a centre (its sphere's standard error > 5x the other's) is no
-                    # evidence against the other side (random:6001 clusters: lclavicle's frame put the chest
-                    # joint 100 mm off at sigma 13 mm, the chest's frame saw it at 0.6 mm rms, sigma 1.2: the
-                    # clavicle then hung off the neck)
-                    if sa.sigma > config.weak_side * max(sb.sigma, 0.1):
-                        sa = None
-                    elif sb.sigma > config.weak_side * max(sa.sigma, 0.1):
-                        sb = None
-                if rel is not None and sa is not None and sb is not None and \
-                        (sa.axis is not None) != (sb.axis is not None):
-                    # one side's circles against the other's sphere: an axis from a side whose centre is far
-                    # less certain (a marker or two barely moving there) is no evidence, that side goes
-                    weak_a = sa.sigma > config.weak_side * max(sb.sigma, 0.1)
-                    weak_b = sb.sigma > config.weak_side * max(sa.sigma, 0.1)
-                    if weak_a and sa.axis is not None:
-                        sa = None
-                    elif weak_b and sb.axis is not None:
-                        sb = None
-                if rel is not None and sa is not None and sb is not None and \
-                        (sa.axis is not None or sb.axis is not None):
-                    # a hinge by its circles: one axis for both sides, the better determined side's,
-                    # turned into the other frame by the mean relative rotation
-                    if sb.axis is None or (sa.axis is not None and sa.sigma <= sb.sigma):
-                        assert sa.axis is not None
-                        u_a, u_b = sa.axis, rel.mean.T @ sa.axis
-                    else:
-                        u_a, u_b = rel.mean @ sb.axis, sb.axis
-                    sa = _hinge_side(X, frames[a], groups[b], weights, u_a, config.max_radius_mm, config.fit_samples)
-                    sb = _hinge_side(X, frames[b], groups[a], weights, u_b, config.max_radius_mm, config.fit_samples)
-            # a side whose fits fail sees no rotation centre: no joint; a side that saw no motion (its
-            # frame missing while the joint moved: a marker of the group lost in the fast part) is no
-            # evidence either way, the other side decides (one-sided, after the two-sided joints)
-            if (a in frames and sa is None and _moves(X, frames[a], groups[b])) or \
-                    (b in frames and sb is None and _moves(X, frames[b], groups[a])):
-                continue
-            if sa is None and sb is None:
-                continue
-            if sa is not None and sb is not None and sa.axis is not None and sb.axis is not None and \
-                    max(sa.sigma, sb.sigma) > config.weak_side * max(min(sa.sigma, sb.sigma), 0.1):
-                # a hinge's side that saw a short arc because its frame was lost while the joint bent
-                # is no evidence against the other, nor a better centre: the well determined side
-                # stands alone, if its frame is seen at least as often (a frame seen in part of the
-                # take fits a sphere about a joint farther up: random:6101 sparse, a shank on the spine)
-                strong_a = sa.sigma < sb.sigma
-                seen_a, seen_b = (int(np.isfinite(frames[g][1][:, 0]).sum()) for g in (a, b))
-                if (seen_a >= seen_b) if strong_a else (seen_b >= seen_a):
-                    sa, sb = (sa, None) if strong_a else (None, sb)
-            sides = [s for s in (sa, sb) if s is not None]
-            rms = max(s.rms for s in sides)
-            dis = _disagreement(frames[a], frames[b], sa, sb) if sa is not None and sb is not None else float("nan")
-            # the disagreement beyond what the two centres' standard errors allow (a side that saw a short
-            # arc knows its centre to 10 mm, and is no evidence against the other side's 1 mm)
-            excess = float(np.sqrt(max(dis ** 2 - 4.0 * (sa.sigma ** 2 + sb.sigma ** 2), 0.0))) \
-                if sa is not None and sb is not None and np.isfinite(dis) else float("nan")
-            cost = max(rms, excess) if np.isfinite(excess) else rms
-            if sa is not None and sb is not None and not np.isfinite(dis):
-                cost = float("inf")  # never seen together
-            cover = 1.0
-            if (a in frames) != (b in frames):
-                f, g = (a, b) if a in frames else (b, a)
-                seen = np.isfinite(X[:, groups[g], 0]).any(axis=1)
-                cover = float(np.sum(seen & np.isfinite(frames[f][1][:, 0])) / max(int(seen.sum()), 1))
-            out.append(Candidate(a, b, cost, rms, dis, sa, sb, cover))
+            c = _pair_candidate(X, groups, frames, weights, config, a, b)
+            if c is not None and c.cost > config.joint_tol_mm and c.hinge:
+                # a hinge by the relative rotation that fits no hinge (a clavicle's small shrug, mostly
+                # about one axis): the markers' spheres decide
+                c2 = _pair_candidate(X, groups, frames, weights, config, a, b, by_rotation=False)
+                c = c2 if c2 is not None and c2.cost < c.cost else c
+            if c is not None:
+                out.append(c)
     return out
 
 
