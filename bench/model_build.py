@@ -5,7 +5,9 @@
 Per actor (random humans with every marker set, the robot arm, the quadruped; ``--seeds`` picks
 fresh ones): a ``rom`` take of ``--seconds`` (default 30 s at 100 Hz), its markers either the truth
 with 0.5 mm noise or, with ``--replay``, the tracker's output over the blobs (0.1 px noise), then
-``build_model``.  Printed: segments and joints found against the truth, joint RMS against the true
+``build_model``.  Printed: segments and joints found against the truth (a learned marker's truth is
+that of its stitched trajectory, the build's stitching run again here: the tracker id it keeps, its
+first piece's, may have carried another marker for part of the take), joint RMS against the true
 rotation centres (over the frames where one of the joint's two segments has a marker seen in the
 input: where neither is, a whole limb lost, no data places it; over all frames in brackets, with the
 number of joint-frames left out), joints over 10 mm RMS, marker fit RMS, rigid bodies, build
@@ -86,10 +88,24 @@ def run(spec: str, markers: str | None, props: tuple[str, ...], seconds: float, 
         ok = np.isfinite(d).all(axis=1)
         if ok.any():
             lab_truth[lab] = take.labels[int(np.bincount(np.argmin(d[ok], axis=1)).argmax())]
+    # the model's markers are stitched trajectories, each under its first piece's id (an id that carried
+    # another marker for part of the take names the wrong one): their truth from the stitched paths
+    from cagecap.track.fitting.build import BuildConfig
+    from cagecap.track.fitting.segmentation import stitch_fragments
+    from cagecap.track.fitting.stitching import clean_trajectories
+
+    Xs, ls, _ = clean_trajectories(np.asarray(X, dtype=np.float64), list(labels), BuildConfig().stitching)
+    Xs, ls = stitch_fragments(Xs, ls)
+    model_truth = {}
+    for k, lab in enumerate(ls):
+        d = np.linalg.norm(Xs[:, k, None] - TX, axis=2)
+        ok = np.isfinite(d).all(axis=1)
+        if ok.any():
+            model_truth[lab] = take.labels[int(np.bincount(np.argmin(d[ok], axis=1)).argmax())]
     m, sk = res.model, res.model.skeleton
     seg_of = {}
     for j in set(m.marker_joint.tolist()):
-        on = [seg[lab_truth[lab]] for lab, mj in zip(m.labels, m.marker_joint) if mj == j and lab in lab_truth]
+        on = [seg[model_truth[lab]] for lab, mj in zip(m.labels, m.marker_joint) if mj == j and lab in model_truth]
         seg_of[j] = max(set(on), key=on.count)
     names = actor.skeleton.joint_names
     par = {names[c]: names[p] for c, p in enumerate(actor.skeleton.parents) if p >= 0}
