@@ -321,14 +321,17 @@ class RigidGroups:
         return ok
 
     def relink(self, cfg: TrackerConfig, lost: np.ndarray, P: np.ndarray, X: np.ndarray, linked: np.ndarray,
-               last_X: np.ndarray, missing: np.ndarray, first: np.ndarray) -> tuple[np.ndarray, int]:
+               last_X: np.ndarray, missing: np.ndarray, first: np.ndarray, rival: np.ndarray | None = None
+               ) -> tuple[np.ndarray, int]:
         """(L,) lost tracks, (Q, 3) new points mm, this frame's (T, 3) positions and (T,) measured, the
         lost tracks' (L, 3) last positions, (L,) frames missing and (L,) started in the take's first
         ``rigid_min_frames`` -> (L,) index of the point each is
         found at (-1 none), the number of re-links refused.  A track is found at a point whose distances
         to its rigid group agree (``rigid_tolerance_mm``), near where it was lost; a point two lost
         tracks fit about equally well (or a track two points fit) goes to none of them: a new id, not
-        a guess."""
+        a guess.  ``rival`` (L, Q) bool, if given: False where the track cannot be at the point (its
+        motion); there it takes no part in the choice of the point's track (its own row's clarity still
+        counts every point)."""
         L, Q = lost.size, P.shape[0]
         out = np.full(L, -1, np.int64)
         R = self.residual(lost, P, X, linked, cfg.rigid_min_frames, cfg.rigid_std_mm, 1)
@@ -355,13 +358,16 @@ class RigidGroups:
         C2 = C.copy()
         C2[np.arange(L), i] = np.inf
         clear_row = C2.min(axis=1) > 2.0 * best + CLEAR_MARGIN_MM
-        j = np.argmin(C, axis=0)
-        bestc = C[j, np.arange(Q)]
-        Cc = C.copy()
+        Cr = C if rival is None else np.where(rival, C, np.inf)
+        j = np.argmin(Cr, axis=0)
+        bestc = Cr[j, np.arange(Q)]
+        Cc = Cr.copy()
         Cc[j, np.arange(Q)] = np.inf
         clear_col = Cc.min(axis=0) > 2.0 * bestc + CLEAR_MARGIN_MM
         ok = fits[np.arange(L), i] & (j[i] == np.arange(L)) & clear_row & clear_col[i]
         out[ok] = i[ok]
+        if rival is not None:
+            fits &= rival  # (a track that cannot be at the point was not refused it)
         return out, int(np.count_nonzero(fits.any(axis=1) & ~ok))
 
 

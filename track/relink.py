@@ -29,6 +29,7 @@ _GAP_MOTION_MM = 8.0     # a track back from a short gap: at most this far off i
 _ERR_SHARE = 2.0         # ... or this many times its usual prediction error, if larger
 _GAP_BASE_MM = 4.0       # ... and at most this (or that error) plus what this acceleration can add in the gap:
 _MAX_ACCEL_MM_S2 = 30000.0  # a hand's or foot's swing (3 g)
+_RIVAL_GATES = 3.0       # a short-gap rival this many motion gates off a point is no rival for it
 _MOTION_FRAMES = 2       # ... for gaps up to this long, also when its rigid group finds it
 
 
@@ -237,8 +238,17 @@ def relink_by_group(trk: Tracker, new: Points, taken: np.ndarray, X: np.ndarray,
         free = free[nearest(new.X[free], pred[just])[0] > cfg.glitch_mm]
     if lost.size == 0 or free.size == 0:
         return
+    # a track lost a frame or two that its motion cannot have taken to a point by far is no rival for it
+    # (at once off by its gate it cannot take the point itself, the test below; a rival is struck only
+    # at several gates: a range of motion moves hands past the gate itself, and then the neighbour took it)
+    rival = None
+    short = np.flatnonzero(trk.missing[lost] <= _MOTION_FRAMES)
+    if short.size:
+        rival = np.ones((lost.size, free.size), bool)
+        d = np.linalg.norm(new.X[free][None, :, :] - pred[lost[short]][:, None, :], axis=2)
+        rival[short] = d <= _RIVAL_GATES * motion_gate(trk, lost[short])[:, None]
     choice, refused = trk.groups.relink(cfg, lost, new.X[free], X, linked, trk.last_X[lost], trk.missing[lost],
-                                        trk.born[lost] < cfg.rigid_min_frames)
+                                        trk.born[lost] < cfg.rigid_min_frames, rival)
     ok = (choice >= 0) & (trk.missing[lost] <= trk.relink_frames)
     # the distances may fit a neighbour's point by chance; after a gap of a frame or two the prediction
     # still tells them apart (later it has drifted too far)

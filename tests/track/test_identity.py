@@ -278,3 +278,26 @@ def test_a_track_lost_in_the_first_frames_is_judged_by_its_cluster_only():
     assert R[0, 0] > cfg.rigid_tolerance_mm
     choice, _ = g.relink(cfg, np.array([0]), P, X, seen, tri[[0]], np.array([30]), np.array([True]))
     assert choice.tolist() == [0]
+
+
+def test_a_rival_whose_motion_cannot_reach_the_point_does_not_block_a_relink():
+    # markers 0 and 3 both 30 mm from marker 1: with only 1 measured, a point 30 mm from it fits both
+    quad = np.array([[30, 0, 0], [0, 0, 0], [0, 0, 45], [0, 30, 0.0]])
+    rng = np.random.default_rng(35)
+    g = RigidGroups()
+    g.grow(4)
+    for f in range(30):
+        g.update(quad + [4.0 * f, 0, 0] + rng.normal(0, 0.1, (4, 3)), np.ones(4, bool))
+    cfg = TrackerConfig()
+    live = np.array([False, True, False, False])
+    X = quad + [200.0, 0, 0]
+    P = X[[0]] + [0, 0.5, 0]
+    args = (cfg, np.array([0, 3]), P, X, live, X[[0, 3]], np.array([20, 1]), np.zeros(2, bool))
+    choice, refused = g.relink(*args)
+    assert choice.tolist() == [-1, -1] and refused == 2  # ambiguous: a new id
+    # track 3, lost a frame, cannot have moved there: no rival; 0 is found
+    choice, refused = g.relink(*args, np.array([[True], [False]]))
+    assert choice.tolist() == [0, -1] and refused == 0
+    # and the other way round
+    choice, _ = g.relink(*args, np.array([[False], [True]]))
+    assert choice.tolist() == [-1, 0]
