@@ -153,15 +153,15 @@ class RigidGroups:
         self.s1 += weight * D
         self.s2 += weight * D * D
 
-    def partners(self, rows: np.ndarray, linked: np.ndarray, min_frames: int, std_mm: float,
-                 max_mm: float = _RIGID_MAX_MM) -> tuple[np.ndarray, np.ndarray]:
+    def partners(self, rows: np.ndarray, linked: np.ndarray, min_frames: int, std_mm: float
+                 ) -> tuple[np.ndarray, np.ndarray]:
         """(L,) track rows, (T,) bool measured now -> (L, T) bool rigid partners measured now,
         (L, T) their mean distance mm."""
         n = self.n[rows]
         with np.errstate(invalid="ignore", divide="ignore"):
             mean = self.s1[rows] / n
             var = self.s2[rows] / n - mean * mean
-        part = (n >= min_frames) & (var <= std_mm * std_mm) & (mean <= max_mm) & linked[None, :]
+        part = (n >= min_frames) & (var <= std_mm * std_mm) & (mean <= _RIGID_MAX_MM) & linked[None, :]
         part[np.arange(rows.size), rows] = False
         return part, mean
 
@@ -194,11 +194,11 @@ class RigidGroups:
         return out
 
     def residual(self, rows: np.ndarray, P: np.ndarray, X: np.ndarray, linked: np.ndarray, min_frames: int,
-                 std_mm: float, min_partners: int = _MIN_PARTNERS, max_mm: float = _RIGID_MAX_MM) -> np.ndarray:
+                 std_mm: float, min_partners: int = _MIN_PARTNERS) -> np.ndarray:
         """(L,) track rows, (Q, 3) candidate points mm, (T, 3) this frame's positions, (T,) measured
         -> (L, Q) RMS mm of the candidates' distance errors to each track's rigid group (NaN: fewer
         than ``min_partners`` members measured, the group cannot judge)."""
-        part, mean = self.partners(rows, linked, min_frames, std_mm, max_mm)
+        part, mean = self.partners(rows, linked, min_frames, std_mm)
         L, Q = rows.size, P.shape[0]
         out = np.full((L, Q), np.nan)
         has = part.sum(axis=1) >= max(1, min_partners)
@@ -321,29 +321,23 @@ class RigidGroups:
         return ok
 
     def relink(self, cfg: TrackerConfig, lost: np.ndarray, P: np.ndarray, X: np.ndarray, linked: np.ndarray,
-               last_X: np.ndarray, missing: np.ndarray, first: np.ndarray, rival: np.ndarray | None = None
-               ) -> tuple[np.ndarray, int]:
+               last_X: np.ndarray, missing: np.ndarray, first: np.ndarray) -> tuple[np.ndarray, int]:
         """(L,) lost tracks, (Q, 3) new points mm, this frame's (T, 3) positions and (T,) measured, the
         lost tracks' (L, 3) last positions, (L,) frames missing and (L,) started in the take's first
         ``rigid_min_frames`` -> (L,) index of the point each is
         found at (-1 none), the number of re-links refused.  A track is found at a point whose distances
         to its rigid group agree (``rigid_tolerance_mm``), near where it was lost; a point two lost
         tracks fit about equally well (or a track two points fit) goes to none of them: a new id, not
-        a guess.  ``rival`` (L, Q) bool, if given: False where the track cannot be at the point (its
-        motion); there it takes no part in the choice of the point's track (its own row's clarity still
-        counts every point)."""
+        a guess."""
         L, Q = lost.size, P.shape[0]
         out = np.full(L, -1, np.int64)
         R = self.residual(lost, P, X, linked, cfg.rigid_min_frames, cfg.rigid_std_mm, 1)
         # a track lost in the take's first frames has no learned group yet: it is found by the distances
         # of those frames, to two partners at least (one fixes only a sphere); a track that started later
-        # and was lost before it learned a group is a new id again (its partners may be new ids too).  A
-        # distance seen in a few frames is rigid evidence only within a cluster: markers farther apart, on
-        # other segments, have moved apart since (and would misjudge the track, which then is no rival)
+        # and was lost before it learned a group is a new id again (its partners may be new ids too)
         early = first & ~(self.n[lost] >= cfg.rigid_min_frames).any(axis=1)
         if early.any():
-            R[early] = self.residual(lost[early], P, X, linked, EARLY_FRAMES, cfg.rigid_std_mm, FIND_PARTNERS,
-                                     _CLUSTER_MM)
+            R[early] = self.residual(lost[early], P, X, linked, EARLY_FRAMES, cfg.rigid_std_mm, FIND_PARTNERS)
         blind = np.flatnonzero(~np.isfinite(R).any(axis=1))
         if blind.size:
             R[blind] = self.stand_ins(lost[blind], P, X, linked, cfg.rigid_min_frames, cfg.rigid_std_mm)
@@ -358,16 +352,13 @@ class RigidGroups:
         C2 = C.copy()
         C2[np.arange(L), i] = np.inf
         clear_row = C2.min(axis=1) > 2.0 * best + CLEAR_MARGIN_MM
-        Cr = C if rival is None else np.where(rival, C, np.inf)
-        j = np.argmin(Cr, axis=0)
-        bestc = Cr[j, np.arange(Q)]
-        Cc = Cr.copy()
+        j = np.argmin(C, axis=0)
+        bestc = C[j, np.arange(Q)]
+        Cc = C.copy()
         Cc[j, np.arange(Q)] = np.inf
         clear_col = Cc.min(axis=0) > 2.0 * bestc + CLEAR_MARGIN_MM
         ok = fits[np.arange(L), i] & (j[i] == np.arange(L)) & clear_row & clear_col[i]
         out[ok] = i[ok]
-        if rival is not None:
-            fits &= rival  # (a track that cannot be at the point was not refused it)
         return out, int(np.count_nonzero(fits.any(axis=1) & ~ok))
 
 

@@ -29,7 +29,6 @@ _GAP_MOTION_MM = 8.0     # a track back from a short gap: at most this far off i
 _ERR_SHARE = 2.0         # ... or this many times its usual prediction error, if larger
 _GAP_BASE_MM = 4.0       # ... and at most this (or that error) plus what this acceleration can add in the gap:
 _MAX_ACCEL_MM_S2 = 30000.0  # a hand's or foot's swing (3 g)
-_RIVAL_GATES = 3.0       # a short-gap rival this many motion gates off a point is no rival for it
 _MOTION_FRAMES = 2       # ... for gaps up to this long, also when its rigid group finds it
 
 
@@ -141,18 +140,11 @@ def moves_ok(trk: Tracker, rows: np.ndarray, P: np.ndarray, pred: np.ndarray) ->
     chance; the prediction of a short gap still tells them apart.  (Tracks lost longer than
     ``max_gap_frames`` have no prediction: True.)"""
     m = trk.missing[rows]
-    return (m > trk.cfg.max_gap_frames) | (np.linalg.norm(P - pred[rows], axis=1) <= motion_gate(trk, rows))
-
-
-def motion_gate(trk: Tracker, rows: np.ndarray, missing: np.ndarray | None = None) -> np.ndarray:
-    """(L,) tracks lost for a few frames (``missing`` (L,) frames, default their own) -> (L,) mm how far off
-    its prediction the marker can be (see :func:`moves_ok`)."""
-    m = trk.missing[rows] if missing is None else missing
     err = _ERR_SHARE * trk.err[rows]
     t = (m + 1.0) / trk.fps
-    gate: np.ndarray = np.minimum(np.maximum(_GAP_MOTION_MM, err) * (m + 1), np.maximum(_GAP_BASE_MM, err)
-                                  + 0.5 * _MAX_ACCEL_MM_S2 * t * t)
-    return gate
+    gate = np.minimum(np.maximum(_GAP_MOTION_MM, err) * (m + 1), np.maximum(_GAP_BASE_MM, err)
+                      + 0.5 * _MAX_ACCEL_MM_S2 * t * t)
+    return (m > trk.cfg.max_gap_frames) | (np.linalg.norm(P - pred[rows], axis=1) <= gate)
 
 def rigid_ok(trk: Tracker, rows: np.ndarray, P: np.ndarray, X: np.ndarray, linked: np.ndarray) -> np.ndarray:
     """(L,) track rows, (L, 3) their candidate points mm -> (L,) bool: the rigid group (measured
@@ -202,11 +194,6 @@ def skip_glitch(trk: Tracker, new: Points, taken: np.ndarray, X: np.ndarray, obs
     skip = h[u, 1] + 2.0 * (h[u, 1] - h[u, 0])
     a = ptv.match(skip, new.X[free], trk.cfg.search_3d_mm)
     hit = np.flatnonzero(a >= 0)
-    # the skipping prediction spans two frames: the point must be where the track's motion can have taken
-    # it in them (as after a one-frame gap), not a cluster neighbour's in the search region
-    if hit.size:
-        d = np.linalg.norm(new.X[free[a[hit]]] - skip[hit], axis=1)
-        hit = hit[d <= motion_gate(trk, u[hit], np.ones(hit.size))]
     if hit.size:
         hit = hit[rigid_ok(trk, u[hit], new.X[free[a[hit]]], X, linked)]
     tr, pt = u[hit], free[a[hit]]
@@ -238,17 +225,8 @@ def relink_by_group(trk: Tracker, new: Points, taken: np.ndarray, X: np.ndarray,
         free = free[nearest(new.X[free], pred[just])[0] > cfg.glitch_mm]
     if lost.size == 0 or free.size == 0:
         return
-    # a track lost a frame or two that its motion cannot have taken to a point by far is no rival for it
-    # (at once off by its gate it cannot take the point itself, the test below; a rival is struck only
-    # at several gates: a range of motion moves hands past the gate itself, and then the neighbour took it)
-    rival = None
-    short = np.flatnonzero(trk.missing[lost] <= _MOTION_FRAMES)
-    if short.size:
-        rival = np.ones((lost.size, free.size), bool)
-        d = np.linalg.norm(new.X[free][None, :, :] - pred[lost[short]][:, None, :], axis=2)
-        rival[short] = d <= _RIVAL_GATES * motion_gate(trk, lost[short])[:, None]
     choice, refused = trk.groups.relink(cfg, lost, new.X[free], X, linked, trk.last_X[lost], trk.missing[lost],
-                                        trk.born[lost] < cfg.rigid_min_frames, rival)
+                                        trk.born[lost] < cfg.rigid_min_frames)
     ok = (choice >= 0) & (trk.missing[lost] <= trk.relink_frames)
     # the distances may fit a neighbour's point by chance; after a gap of a frame or two the prediction
     # still tells them apart (later it has drifted too far)
