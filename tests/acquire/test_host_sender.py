@@ -138,13 +138,18 @@ def test_one_process_hosts_into_the_tracker_and_a_host_killed(tmp_path: Path) ->
             lt.svc.decoder = Counting()
             go.set()
             while lt.svc.frames_done < 60 and time.monotonic() < t_end:
-                lt.drain(100)
+                lt.drain(0)
+                time.sleep(0.02)
             full = lt.svc.frames_done
             os.killpg(hosts[1].pid, signal.SIGKILL)  # host 2 and everything it started
             hosts[1].wait(10)
             while lt.svc.frames_done < full + 80 and time.monotonic() < t_end:
-                lt.drain(100)
-            lt.drain(200)
+                lt.drain(0)
+                time.sleep(0.02)
+            t_last = time.monotonic() + 0.3  # what is still on its way (bounded: host 1 keeps publishing)
+            while time.monotonic() < t_last:
+                lt.drain(0)
+                time.sleep(0.02)
             report = lt.svc.report()
         finally:
             stop_trig.set()
