@@ -82,12 +82,17 @@ def run(spec: str, markers: str | None, props: tuple[str, ...], seconds: float, 
     dt = time.perf_counter() - t0
     seg = segment_names(actor)
     # each input label's truth marker: the nearest over its frames
-    lab_truth = {}
-    for k, lab in enumerate(labels):
-        d = np.linalg.norm(X[:, k, None] - TX, axis=2)
-        ok = np.isfinite(d).all(axis=1)
-        if ok.any():
-            lab_truth[lab] = take.labels[int(np.bincount(np.argmin(d[ok], axis=1)).argmax())]
+    def truth_names(X: np.ndarray, labels: list) -> dict:
+        """Each trajectory's truth marker: the nearest over the frames it is seen in."""
+        names = {}
+        for k, lab in enumerate(labels):
+            d = np.linalg.norm(X[:, k, None] - TX, axis=2)
+            ok = np.isfinite(d).all(axis=1)
+            if ok.any():
+                names[lab] = take.labels[int(np.bincount(np.argmin(d[ok], axis=1)).argmax())]
+        return names
+
+    lab_truth = truth_names(X, labels)
     # the model's markers are stitched trajectories, each under its first piece's id (an id that carried
     # another marker for part of the take names the wrong one): their truth from the stitched paths
     from cagecap.track.fitting.build import BuildConfig
@@ -96,12 +101,7 @@ def run(spec: str, markers: str | None, props: tuple[str, ...], seconds: float, 
 
     Xs, ls, _ = clean_trajectories(np.asarray(X, dtype=np.float64), list(labels), BuildConfig().stitching)
     Xs, ls = stitch_fragments(Xs, ls)
-    model_truth = {}
-    for k, lab in enumerate(ls):
-        d = np.linalg.norm(Xs[:, k, None] - TX, axis=2)
-        ok = np.isfinite(d).all(axis=1)
-        if ok.any():
-            model_truth[lab] = take.labels[int(np.bincount(np.argmin(d[ok], axis=1)).argmax())]
+    model_truth = truth_names(Xs, ls)
     m, sk = res.model, res.model.skeleton
     seg_of = {}
     for j in set(m.marker_joint.tolist()):
