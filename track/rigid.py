@@ -176,6 +176,59 @@ def solve_poses(reference: np.ndarray, observed: np.ndarray, min_markers: int = 
     return R, t, resid, ok
 
 
+def ray_information(X: np.ndarray, cams: np.ndarray, P: np.ndarray, f: np.ndarray) -> np.ndarray:
+    """(K, 3) mm triangulated points, (K, C) bool the cameras that measured each, P (C, 3, 4)
+    normalised cameras, f (C, 2) px focal lengths -> (K, 3, 3) each point's information matrix
+    (inverse covariance, up to the blob noise's scale): ``sum_c J_c^T diag(f_c^2) J_c`` over its
+    cameras, J_c the Jacobian of its normalised projection.  A point seen by 2 cameras is known
+    well across their rays and poorly along them; one seen by 5, well in every direction."""
+    X = np.asarray(X, dtype=np.float64).reshape(-1, 3)
+    m = np.asarray(cams, bool).reshape(X.shape[0], -1)
+    Rc = P[:, :, :3]                                                           # (C, 3, 3)
+    Xc = np.einsum("cij,kj->kci", Rc, X) + P[None, :, :, 3]                    # (K, C, 3)
+    z = np.where(m, Xc[..., 2], 1.0)
+    uv = Xc[..., :2] / z[..., None]
+    # d(uv)/dX = [[1, 0, -u], [0, 1, -v]] R_c / z, each row scaled by the focal length (px)
+    A = np.zeros(uv.shape[:2] + (2, 3))
+    A[..., 0, 0] = A[..., 1, 1] = 1.0
+    A[..., 0, 2], A[..., 1, 2] = -uv[..., 0], -uv[..., 1]
+    J = np.einsum("kcab,cbj->kcaj", A, Rc) * (f[None, :, :, None] / z[..., None, None])
+    J = np.where(m[..., None, None], J, 0.0)
+    return np.einsum("kcai,kcaj->kij", J, J)
+
+
+def refine_pose(reference: np.ndarray, observed: np.ndarray, info: np.ndarray, R: np.ndarray, t: np.ndarray,
+                iterations: int = 3) -> tuple[np.ndarray, np.ndarray]:
+    """The pose that fits the observed points by their information matrices: minimises
+    ``sum_k e_k^T W_k e_k``, ``e_k = R r_k + t - x_k``, by Gauss-Newton from (R, t) (the closed
+    form), the rotation updated about the body's origin.  (K, 3) reference, (K, 3) observed
+    (NaN = missing), (K, 3, 3) W -> R (3, 3), t (3,); the start pose back when the normal
+    equations are singular (too few informative points)."""
+    seen = np.all(np.isfinite(observed), axis=1)
+    r, x, W = reference[seen], observed[seen], info[seen]
+    R0, t0 = R, t
+    for _ in range(iterations):
+        q = r @ R.T                                                            # (n, 3) turned offsets
+        e = q + t - x
+        # J_k = [-[q_k]x, I]: d e / d (omega, dt)
+        Jw = np.zeros((q.shape[0], 3, 3))
+        Jw[:, 0, 1], Jw[:, 0, 2], Jw[:, 1, 2] = q[:, 2], -q[:, 1], q[:, 0]
+        Jw[:, 1, 0], Jw[:, 2, 0], Jw[:, 2, 1] = -q[:, 2], q[:, 1], -q[:, 0]
+        J = np.concatenate([Jw, np.broadcast_to(np.eye(3), Jw.shape)], axis=2)  # (n, 3, 6)
+        WJ = W @ J
+        H = np.einsum("kai,kaj->ij", J, WJ)
+        g = np.einsum("kai,ka->i", WJ, e)
+        if np.linalg.cond(H) > 1e12:
+            return R0, t0
+        dx = -np.linalg.solve(H, g)
+        w = dx[:3]
+        th = float(np.linalg.norm(w))
+        K = np.array([[0.0, -w[2], w[1]], [w[2], 0.0, -w[0]], [-w[1], w[0], 0.0]]) / max(th, 1e-300)
+        R = (np.eye(3) + np.sin(th) * K + (1 - np.cos(th)) * (K @ K)) @ R
+        t = t + dx[3:]
+    return R, t
+
+
 def quaternions(R: np.ndarray) -> np.ndarray:
     """(F, 3, 3) rotations -> (F, 4) unit quaternions (w, x, y, z), w >= 0 (Shepperd's method)."""
     R = np.asarray(R, dtype=np.float64).reshape(-1, 3, 3)

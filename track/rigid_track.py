@@ -17,6 +17,8 @@ ids it may not take (the actor's).  Per body:
    other (a rectangle, a mirror-symmetric set whose markers pair up across the plane) has several
    equally good poses: give props an asymmetric marker layout, as in any optical system.
    Vectorised over point pairs; run only while the body is not tracked.
+4. The pose of the points taken, refined by each point's ray geometry when the rig's cameras and
+   the points' camera masks are given (track.rigid.refine_pose, ray_information).
 
 Not here: the body definition and the closed form (rigid.py), the tracker's hook (fitting/hook.py).
 """
@@ -28,7 +30,7 @@ from dataclasses import dataclass, field
 from itertools import combinations
 
 import numpy as np
-from cagecap.track.rigid import MIN_MARKERS, RigidBodyDef, RigidPoses, solve_poses
+from cagecap.track.rigid import MIN_MARKERS, RigidBodyDef, RigidPoses, ray_information, refine_pose, solve_poses
 from scipy.optimize import linear_sum_assignment
 
 
@@ -60,17 +62,26 @@ class _BodyState:
 class RigidTracker:
     """Identification and pose of a model's rigid bodies, frame by frame."""
 
-    def __init__(self, bodies: Sequence[RigidBodyDef], config: RigidConfig = RigidConfig()):
+    def __init__(self, bodies: Sequence[RigidBodyDef], config: RigidConfig = RigidConfig(),
+                 cameras: tuple[np.ndarray, np.ndarray] | None = None):
+        """``cameras``: (P (C, 3, 4) normalised, f (C, 2) px) of the rig; with them, and the points'
+        camera masks given to :meth:`process`, a pose is weighted by each point's ray geometry."""
         self.bodies = tuple(bodies)
+        self.cameras = None if cameras is None else (np.asarray(cameras[0], np.float64),
+                                                     np.asarray(cameras[1], np.float64).reshape(-1, 2))
         self.names = tuple(b.name for b in self.bodies)
         self.config = config
         self.state = [_BodyState() for _ in self.bodies]
         self._tris = [_triangles(b.reference_mm, config.max_triangles) for b in self.bodies]
 
-    def process(self, ids: np.ndarray, X: np.ndarray, taken: np.ndarray | None = None
-                ) -> tuple[RigidPoses, list[dict[int, int]]]:
-        """(K,) tracker ids, (K, 3) mm, (K,) bool points others own -> the bodies' poses and, per body,
-        {point index: body marker index} of the points it took."""
+    def process(self, ids: np.ndarray, X: np.ndarray, taken: np.ndarray | None = None,
+                cams: np.ndarray | None = None) -> tuple[RigidPoses, list[dict[int, int]]]:
+        """(K,) tracker ids, (K, 3) mm, (K,) bool points others own, (K, C) bool the cameras that
+        measured each point -> the bodies' poses and, per body, {point index: body marker index} of
+        the points it took.  With ``cams`` (and the rig's cameras) the closed-form pose is refined
+        by each point's information matrix (track.rigid.ray_information): a point triangulated from
+        2 cameras is poorly known along their rays, and the equal weights of the closed form let
+        that error into the angle."""
         ids = np.asarray(ids, dtype=np.int64).reshape(-1)
         X = np.asarray(X, dtype=np.float64).reshape(-1, 3)
         free = np.ones(ids.size, bool) if taken is None else ~np.asarray(taken, bool)
@@ -98,6 +109,13 @@ class RigidTracker:
                 obs[[took[b][i] for i in k.tolist()]] = X[k]
                 Rb, tb, rb, okb = solve_poses(body.reference_mm, obs[None])
                 R[b], t[b], res[b], ok[b], seen[b] = Rb[0], tb[0], rb[0], okb[0], k.size
+                if okb[0] and cams is not None and self.cameras is not None:
+                    info = np.zeros((body.n_markers, 3, 3))
+                    info[[took[b][i] for i in k.tolist()]] = ray_information(X[k], cams[k], *self.cameras)
+                    R[b], t[b] = refine_pose(body.reference_mm, obs, info, Rb[0], tb[0])
+                    used = np.all(np.isfinite(obs), axis=1)
+                    pred = body.reference_mm[used] @ R[b].T + t[b]
+                    res[b] = float(np.sqrt(np.mean(np.sum((pred - obs[used]) ** 2, axis=1))))
             if took[b]:  # unposed, the ids stay bound: a marker hidden for a while comes back under its id
                 self.state[b].bound = {int(ids[k]): m for k, m in took[b].items()}
         return RigidPoses(self.names, R, t, res, ok, seen), took

@@ -168,3 +168,81 @@ def test_search_keys_on_any_triangle_and_needs_four_markers_to_find_a_body():
     fresh = RigidTracker([body])
     rp, _ = fresh.process(ids[:28], np.vstack([clutter, pts[keep[:3]]]))
     assert not rp.ok[0]
+
+
+def _ring_cameras(n: int = 8, radius: float = 3500.0, f_px: float = 1200.0) -> tuple[np.ndarray, np.ndarray]:
+    """n normalised cameras [R | t] on a ring at 2.4 m, looking at (0, 0, 1000) mm."""
+    P = np.zeros((n, 3, 4))
+    for c in range(n):
+        a = 2 * np.pi * c / n
+        centre = np.array([radius * np.cos(a), radius * np.sin(a), 2400.0])
+        z = np.array([0.0, 0.0, 1000.0]) - centre
+        z /= np.linalg.norm(z)
+        x = np.cross(z, [0.0, 0.0, 1.0])
+        x /= np.linalg.norm(x)
+        R = np.stack([x, np.cross(z, x), z])
+        P[c, :, :3], P[c, :, 3] = R, -R @ centre
+    return P, np.full((n, 2), f_px)
+
+
+def _triangulate(P: np.ndarray, uv: np.ndarray) -> np.ndarray:
+    """(V, 3, 4) cameras, (V, 2) normalised blobs -> the point of least reprojection error (DLT,
+    then Gauss-Newton)."""
+    A = np.concatenate([uv[:, :1] * P[:, 2] - P[:, 0], uv[:, 1:] * P[:, 2] - P[:, 1]])
+    X = np.linalg.svd(A)[2][-1]
+    X = X[:3] / X[3]
+    for _ in range(5):
+        Xc = P[:, :, :3] @ X + P[:, :, 3]
+        e = (Xc[:, :2] / Xc[:, 2:] - uv).reshape(-1)
+        J = ((P[:, :2, :3] - (Xc[:, :2] / Xc[:, 2:])[..., None] * P[:, 2:3, :3]) / Xc[:, 2, None, None]).reshape(-1, 3)
+        X = X - np.linalg.lstsq(J, e, rcond=None)[0]
+    return X
+
+
+def test_pose_weighted_by_ray_geometry_is_more_precise_than_equal_weights():
+    """Markers triangulated from 2-5 of 8 cameras at 0.1 px: a point seen by 2 cameras is poorly
+    known along their rays, so the closed form's equal weights let that into the angle; the pose
+    refined by each point's information matrix (ray_information) is closer to the truth, and
+    exact data gives the exact pose either way."""
+    from cagecap.track.rigid import ray_information
+
+    P, f = _ring_cameras()
+    ref = np.array([[100, 70, 64], [-100, 70, 64], [-100, -70, 64], [40, -70, 64], [119, 0, 10.0]])
+    ref -= ref.mean(axis=0)
+    body = RigidBodyDef("box", tuple(f"b{k}" for k in range(5)), ref)
+    rng = np.random.default_rng(31)
+    ang = {"equal": [], "rays": []}
+    pos = {"equal": [], "rays": []}
+    for trial in range(300):
+        rv = rng.normal(0, 0.8, 3)
+        th = np.linalg.norm(rv)
+        K = np.cross(np.eye(3), rv / th)
+        R = np.eye(3) + np.sin(th) * K + (1 - np.cos(th)) * K @ K
+        t = np.array([*rng.uniform(-600, 600, 2), rng.uniform(900, 1400)])
+        Xt = ref @ R.T + t
+        cams = np.zeros((5, 8), bool)
+        for k in range(5):
+            cams[k, rng.choice(8, size=rng.integers(2, 6), replace=False)] = True
+        noise = 0.0 if trial == 0 else 0.1
+        X = np.empty((5, 3))
+        for k in range(5):
+            v = np.flatnonzero(cams[k])
+            Xc = P[v, :, :3] @ Xt[k] + P[v, :, 3]
+            uv = Xc[:, :2] / Xc[:, 2:] + rng.normal(0, noise, (v.size, 2)) / f[v]
+            X[k] = _triangulate(P[v], uv)
+        for key, tracker in (("equal", RigidTracker([body])), ("rays", RigidTracker([body], cameras=(P, f)))):
+            rp, _ = tracker.process(np.arange(5), X, cams=cams)
+            assert rp.ok[0] and rp.seen[0] == 5
+            a = np.degrees(np.arccos(np.clip((np.trace(rp.R[0].T @ R) - 1) / 2, -1, 1)))
+            if trial == 0:
+                assert a < 1e-6 and np.allclose(rp.t[0], t, atol=1e-6)
+                continue
+            ang[key].append(a)
+            pos[key].append(np.linalg.norm(rp.t[0] - t))
+        W = ray_information(X, cams, P, f)
+        assert np.all(np.linalg.eigvalsh(W) > 0)
+    rms = {k: float(np.sqrt(np.mean(np.square(v)))) for k, v in ang.items()}
+    prms = {k: float(np.sqrt(np.mean(np.square(v)))) for k, v in pos.items()}
+    print(f"angle RMS equal weights {rms['equal']:.4f} deg, by rays {rms['rays']:.4f}; position "
+          f"{prms['equal']:.4f} -> {prms['rays']:.4f} mm")
+    assert rms["rays"] < 0.9 * rms["equal"] and prms["rays"] < prms["equal"]

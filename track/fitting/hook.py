@@ -92,7 +92,8 @@ class ModelStage:
         centres = -np.einsum("cji,cj->ci", R, t)
         # props-only model files have no markers on a skeleton: no actor to fit
         self.aided = ModelAidedTracker(self.model, centres, R, config) if self.model.n_markers else None
-        self.rigid = RigidTracker(self.model.rigid_bodies) if self.model.rigid_bodies else None
+        self.rigid = (RigidTracker(self.model.rigid_bodies, cameras=(P, np.asarray(cams.f, dtype=np.float64)))
+                      if self.model.rigid_bodies else None)
         self.names = {MODEL_ID_BASE + m: lab for m, lab in enumerate(self.model.labels)}
         for b, body in enumerate(self.model.rigid_bodies):
             self.names.update({RIGID_ID_BASE + 1000 * b + k: lab for k, lab in enumerate(body.labels)})
@@ -146,7 +147,8 @@ class ModelStage:
         if self.rigid is not None:
             # the actor's points of the last frame are not the props'
             actor = set(self.aided.state.bound) if self.aided is not None else set()
-            rp, took = self.rigid.process(ids, X, np.array([int(i) in actor for i in ids.tolist()], bool))
+            rp, took = self.rigid.process(ids, X, np.array([int(i) in actor for i in ids.tolist()], bool),
+                                          out.cameras[:, measured].T)
             self.rigid_poses.append((int(frame), rp))
             for b, got in enumerate(took):
                 if got:
