@@ -94,11 +94,12 @@ class RigidTracker:
         took: list[dict[int, int]] = [{} for _ in range(B)]
         where = {int(i): k for k, i in enumerate(ids.tolist())}
         # continuity first for every body, so a body's own points are not taken by another's search
+        solved: list[tuple | None] = [None] * B   # continuity's pose of the points it took
         for b in range(B):
-            got = self._continue(b, where, X, free)
-            if got is not None:
-                took[b] = got
-                free[list(got)] = False
+            cont = self._continue(b, where, X, free)
+            if cont is not None:
+                took[b], solved[b] = cont
+                free[list(took[b])] = False
         for b, body in enumerate(self.bodies):
             if not took[b]:
                 took[b] = self._search(b, X, free)
@@ -107,12 +108,18 @@ class RigidTracker:
                 k = np.array(list(took[b]))
                 obs = np.full((body.n_markers, 3), np.nan)
                 obs[[took[b][i] for i in k.tolist()]] = X[k]
-                Rb, tb, rb, okb = solve_poses(body.reference_mm, obs[None])
-                R[b], t[b], res[b], ok[b], seen[b] = Rb[0], tb[0], rb[0], okb[0], k.size
-                if okb[0] and cams is not None and self.cameras is not None:
+                fit = solved[b]
+                if fit is None:
+                    Rb, tb, rb, okb = solve_poses(body.reference_mm, obs[None])
+                    fit = (float(rb[0]), Rb[0], tb[0]) if okb[0] else None
+                if fit is not None:
+                    res[b], R[b], t[b] = fit
+                    ok[b] = True
+                seen[b] = k.size
+                if fit is not None and cams is not None and self.cameras is not None:
                     info = np.zeros((body.n_markers, 3, 3))
                     info[[took[b][i] for i in k.tolist()]] = ray_information(X[k], cams[k], *self.cameras)
-                    R[b], t[b] = refine_pose(body.reference_mm, obs, info, Rb[0], tb[0])
+                    R[b], t[b] = refine_pose(body.reference_mm, obs, info, R[b], t[b])
                     used = np.all(np.isfinite(obs), axis=1)
                     pred = body.reference_mm[used] @ R[b].T + t[b]
                     res[b] = float(np.sqrt(np.mean(np.sum((pred - obs[used]) ** 2, axis=1))))
@@ -145,72 +152,94 @@ class RigidTracker:
             return None
         return float(res[0]), R[0], t[0]
 
-    def _continue(self, b: int, where: dict[int, int], X: np.ndarray, free: np.ndarray) -> dict[int, int] | None:
+    def _continue(self, b: int, where: dict[int, int], X: np.ndarray, free: np.ndarray
+                  ) -> tuple[dict[int, int], tuple[float, np.ndarray, np.ndarray]] | None:
+        """The bound ids' points, completed -> ({point index: marker}, their pose (RMS, R, t)), or
+        None when they give no pose within the gate."""
         bound = {where[i]: m for i, m in self.state[b].bound.items() if i in where and free[where[i]]}
         fit = self._accept(b, bound, X)
         if fit is None:
             return None
-        f2 = free.copy()
-        got = self._complete(b, fit[1], fit[2], X, f2)
-        return got if self._accept(b, got, X) is not None and len(got) >= len(bound) else bound
+        got = self._complete(b, fit[1], fit[2], X, free)
+        if len(got) < len(bound) or got == bound:   # the same points: the same pose
+            return bound, fit
+        fit2 = self._accept(b, got, X)
+        return (got, fit2) if fit2 is not None else (bound, fit)
 
     def _search(self, b: int, X: np.ndarray, free: np.ndarray) -> dict[int, int]:
         """Triangles of free points matching one of the body's reference triangles (the largest
         first: a hidden marker leaves the others) -> the best hypothesis's {point index: marker}
-        (empty: none passes)."""
+        (empty: none passes).  Every hypothesis of the frame is posed, completed and scored at once
+        (array code); the one chosen is the one the triangles taken in turn would choose (the first
+        with the most markers, then the lowest RMS; no further triangle once one explains every
+        marker; at most ``max_hypotheses`` point triangles)."""
         body, cfg = self.bodies[b], self.config
         pts = np.flatnonzero(free)
         if pts.size < MIN_MARKERS:
             return {}
         P = X[pts]
         D = np.linalg.norm(P[:, None] - P[None], axis=2)
-        best: tuple[int, float, dict[int, int]] | None = None
+        ref, tol = body.reference_mm, cfg.side_tol_mm
+        K = body.n_markers
+        need = min(cfg.acquire_markers, K)
+        # the hypotheses in the order the triangles would pose them, with their triangle's rank
+        hyp: list[np.ndarray] = []
         n_hyp = 0
-        need = min(cfg.acquire_markers, body.n_markers)
-        for tri in self._tris[b]:
-            got = self._search_triangle(b, tri, P, D, X, free, cfg.max_hypotheses - n_hyp)
-            if got is None:
+        for r, (ia, ib, ic) in enumerate(self._tris[b]):
+            if n_hyp >= cfg.max_hypotheses:
+                break
+            dab, dac, dbc = (np.linalg.norm(ref[u] - ref[v]) for u, v in ((ia, ib), (ia, ic), (ib, ic)))
+            ii, jj = np.nonzero(np.abs(D - dab) <= tol)                  # ordered pairs (a, b)
+            if ii.size == 0:
                 continue
-            n_hyp += got[0]
-            if got[1] is not None and len(got[1][2]) >= need and (
-                    best is None or (len(got[1][2]), -got[1][1]) > (best[0], -best[1])):
-                best = (len(got[1][2]), got[1][1], got[1][2])
-            if (best is not None and best[0] == body.n_markers) or n_hyp >= cfg.max_hypotheses:
-                break  # every marker explained, or the frame's hypotheses spent
-        return {} if best is None else best[2]
-
-    def _search_triangle(self, b: int, tri: tuple[int, int, int], P: np.ndarray, D: np.ndarray, X: np.ndarray,
-                         free: np.ndarray, budget: int) -> tuple[int, tuple[int, float, dict[int, int]] | None] | None:
-        """Point triangles (P (n, 3) mm free points, D (n, n) their distances) whose sides match the
-        reference triangle ``tri`` -> (hypotheses posed, the best (markers, RMS, {point: marker}))."""
-        body, tol = self.bodies[b], self.config.side_tol_mm
-        ia, ib, ic = tri
-        ref = body.reference_mm
-        dab, dac, dbc = (np.linalg.norm(ref[u] - ref[v]) for u, v in ((ia, ib), (ia, ic), (ib, ic)))
-        ii, jj = np.nonzero(np.abs(D - dab) <= tol)                  # ordered pairs (a, b)
-        if ii.size == 0:
-            return None
-        ok = (np.abs(D[ii] - dac) <= tol) & (np.abs(D[jj] - dbc) <= tol)   # (pairs, n) third point c
-        pi, kk = np.nonzero(ok)
-        best: tuple[int, float, dict[int, int]] | None = None
-        n = 0
-        for h in range(min(pi.size, max(budget, 0))):
-            a, bb, c = int(ii[pi[h]]), int(jj[pi[h]]), int(kk[h])
-            if len({a, bb, c}) < 3:
-                continue
-            n += 1
-            obs = np.full((body.n_markers, 3), np.nan)
-            obs[[ia, ib, ic]] = P[[a, bb, c]]
-            R, t, _, okp = solve_poses(ref, obs[None])
-            if not okp[0]:
-                continue
-            got = self._complete(b, R[0], t[0], X, free)
-            fit = self._accept(b, got, X)
-            if fit is None:
-                continue
-            if best is None or (len(got), -fit[0]) > (best[0], -best[1]):
-                best = (len(got), fit[0], got)
-        return n, best
+            ok = (np.abs(D[ii] - dac) <= tol) & (np.abs(D[jj] - dbc) <= tol)   # (pairs, n) third point c
+            pi, kk = np.nonzero(ok)
+            m = min(pi.size, cfg.max_hypotheses - n_hyp)
+            a, bb, c = ii[pi[:m]], jj[pi[:m]], kk[:m]
+            distinct = (a != bb) & (a != c) & (bb != c)
+            n_hyp += int(distinct.sum())
+            if distinct.any():
+                hyp.append(np.stack([np.full(int(distinct.sum()), r), a[distinct], bb[distinct], c[distinct]], axis=1))
+        if not hyp:
+            return {}
+        H = np.concatenate(hyp)                                                # (h, 4): rank, a, b, c
+        tris = np.array(self._tris[b])[H[:, 0]]                                # (h, 3) markers
+        h = H.shape[0]
+        obs = np.full((h, K, 3), np.nan)
+        rows = np.arange(h)[:, None]
+        obs[rows, tris] = P[H[:, 1:]]
+        R, t, _, okp = solve_poses(ref, obs)
+        # completion: every hypothesis's predicted markers against the free points, within the gate
+        pred = np.einsum("hij,kj->hki", R, ref) + t[:, None]                   # (h, K, 3)
+        Dp = np.linalg.norm(pred[:, :, None] - P[None, None], axis=3)          # (h, K, n)
+        inside = (Dp <= cfg.gate_mm) & okp[:, None, None]
+        near = np.argmin(np.where(inside, Dp, np.inf), axis=2)                 # (h, K)
+        has = inside.any(axis=2)
+        # one-to-one: a hypothesis whose gates leave a point to two markers or a marker two points
+        # is assigned as _complete does (Hungarian); the others take their one point each
+        clash = (inside.sum(axis=2) > 1).any(axis=1) | (inside.sum(axis=1) > 1).any(axis=1)
+        got = np.where(has, near, -1)                                          # (h, K) point or -1
+        for q in np.flatnonzero(clash):
+            rr, cc = linear_sum_assignment(np.where(inside[q], Dp[q], 1e6))
+            g = np.full(K, -1)
+            keep = inside[q][rr, cc]
+            g[rr[keep]] = cc[keep]
+            got[q] = g
+        cnt = (got >= 0).sum(axis=1)
+        obs2 = np.where((got >= 0)[..., None], P[np.maximum(got, 0)], np.nan)
+        _, _, res2, ok2 = solve_poses(ref, obs2)
+        good = okp & (cnt >= MIN_MARKERS) & ok2 & (res2 <= cfg.max_rms_mm) & (cnt >= need)
+        if not good.any():
+            return {}
+        # the triangles in turn: stop after the first triangle whose best explains every marker
+        full = good & (cnt == K)
+        if full.any():
+            last = H[np.argmax(full), 0]
+            good &= H[:, 0] <= last
+        score = np.where(good, cnt, -1)
+        top = np.flatnonzero(score == score.max())
+        best = int(top[np.argmin(res2[top])])  # the first of the lowest
+        return {int(pts[got[best, k]]): int(k) for k in range(K) if got[best, k] >= 0}
 
 
 def _triangles(ref: np.ndarray, at_most: int) -> list[tuple[int, int, int]]:

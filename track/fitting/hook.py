@@ -147,7 +147,7 @@ class ModelStage:
         if self.rigid is not None:
             # the actor's points of the last frame are not the props'
             actor = set(self.aided.state.bound) if self.aided is not None else set()
-            rp, took = self.rigid.process(ids, X, np.array([int(i) in actor for i in ids.tolist()], bool),
+            rp, took = self.rigid.process(ids, X, np.isin(ids, np.fromiter(actor, np.int64, len(actor))),
                                           out.cameras[:, measured].T)
             self.rigid_poses.append((int(frame), rp))
             for b, got in enumerate(took):
