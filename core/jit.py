@@ -24,6 +24,7 @@ waits, its own process runs freely.
 
 from __future__ import annotations
 
+import contextlib
 import fcntl
 import gc
 import hashlib
@@ -34,7 +35,7 @@ import signal
 import subprocess
 import sys
 import threading
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -144,7 +145,8 @@ class KernelLoader:
                 self._compile_in_child()
             import numba
 
-            self._build(numba)
+            with _blas_without_linalg():
+                self._build(numba)
             gc.freeze()
         except ImportError:  # numba is a declared dependency; without it the numpy path serves
             self.state = "unavailable"
@@ -157,6 +159,51 @@ class KernelLoader:
             if collecting:
                 gc.enable()
             self._done.set()
+
+
+_CYTHON_BLAS = "scipy.linalg.cython_blas"
+
+
+@contextlib.contextmanager
+def _blas_without_linalg() -> Iterator[None]:
+    """numba's first compile or cache read imports its array registries, and one of them checks that a
+    BLAS is there (``numba.np.arraymath._check_blas``: ``import scipy.linalg.cython_blas``), which runs
+    the whole of scipy.linalg's package import (0.33-0.52 s of CPU here, a third of the tracker kernels'
+    load; they call no BLAS).  Meanwhile that extension module is put in ``sys.modules`` alone (loaded
+    from its file, as the package would load it), so the check finds the same module and the same answer
+    without the package.  Afterwards the entry is taken out again when scipy.linalg is still not
+    imported: a later ``import scipy.linalg.cython_blas`` (a BLAS-using kernel's compile, the fitting
+    code) then imports the package as usual and gets the same module back (an extension module is
+    initialised once per process).  Anything unexpected: nothing is put there, and numba imports the
+    package itself, as before."""
+    mod = None
+    if _CYTHON_BLAS not in sys.modules and "scipy.linalg" not in sys.modules:
+        try:
+            import importlib.machinery
+            import importlib.util
+
+            import scipy  # (numpy's import, which numba has made already)
+
+            folder = Path(scipy.__path__[0]) / "linalg"
+            for suffix in importlib.machinery.EXTENSION_SUFFIXES:
+                path = folder / f"cython_blas{suffix}"
+                if path.is_file():
+                    loader = importlib.machinery.ExtensionFileLoader(_CYTHON_BLAS, str(path))
+                    spec = importlib.util.spec_from_file_location(_CYTHON_BLAS, path, loader=loader)
+                    if spec is not None:
+                        mod = importlib.util.module_from_spec(spec)
+                        sys.modules[_CYTHON_BLAS] = mod
+                        loader.exec_module(mod)
+                    break
+        except Exception:  # not there, another layout: numba's own import decides
+            if mod is not None and sys.modules.get(_CYTHON_BLAS) is mod:
+                del sys.modules[_CYTHON_BLAS]
+            mod = None
+    try:
+        yield
+    finally:
+        if mod is not None and sys.modules.get(_CYTHON_BLAS) is mod and "scipy.linalg" not in sys.modules:
+            del sys.modules[_CYTHON_BLAS]
 
 
 def _fresh_cache(source: Path) -> bool:

@@ -67,3 +67,36 @@ def test_a_missing_or_stale_cache_is_compiled_in_a_child(tmp_path: Path, monkeyp
     second = builders()[len(first):]
     assert [child for _, child in second] == [True, False] and second[1][0] == os.getpid()
     assert again.cached()
+
+
+_BLAS_PROBE = '''
+import sys
+from cagecap.track import kernels
+assert "scipy.linalg" not in sys.modules
+assert kernels.load()
+import numba.np.arraymath
+seen = ("scipy.linalg" in sys.modules, "scipy.linalg.cython_blas" in sys.modules, numba.np.arraymath._HAVE_BLAS)
+import numpy as np
+import scipy.linalg.cython_blas
+blas = scipy.linalg.cython_blas  # the package's attribute, as after a plain import
+assert "dgemm" in blas.__pyx_capi__
+dot = numba.njit(lambda a, b: np.dot(a, b))  # a BLAS-using kernel compiled afterwards
+a = np.arange(9.0).reshape(3, 3)
+assert np.array_equal(dot(a, a), a @ a) and np.allclose(scipy.linalg.solve(a + np.eye(3) * 9, a[0]),
+                                                        np.linalg.solve(a + np.eye(3) * 9, a[0]))
+print(seen)
+'''
+
+
+def test_the_kernels_load_finds_blas_without_scipy_linalg() -> None:
+    """numba's BLAS check at its registries' import finds scipy.linalg.cython_blas loaded alone (the load
+    does not import the scipy.linalg package, a third of its CPU), with the same answer; afterwards the
+    package imports as usual and a BLAS-using kernel compiles and runs."""
+    pytest.importorskip("numba")
+    import subprocess
+    import sys
+
+    env = {k: v for k, v in os.environ.items() if k != "CAGECAP_TRACK_KERNELS"}
+    out = subprocess.run([sys.executable, "-c", _BLAS_PROBE], capture_output=True, text=True, timeout=600, env=env)
+    assert out.returncode == 0, out.stderr[-3000:]
+    assert out.stdout.split("\n")[-2] == "(False, False, True)"
