@@ -108,8 +108,9 @@ class MirrorCheck:
         for j in self.due(fit[1], fit[2], fit[7]):
             assign, hit, obs, q, rms, R, Jf, Xf = fit
             ms = np.flatnonzero((self._mj == j) & hit)
+            seg = float(np.sqrt(np.mean(np.sum((obs[ms] - Xf[ms]) ** 2, axis=1))))
             best: tuple | None = None
-            for perm in self._plausible(ms, obs):
+            for perm in self._plausible(ms, obs, self.config.gain * seg):
                 if n_fits >= self.config.max_fits:
                     break
                 n_fits += 1
@@ -127,13 +128,15 @@ class MirrorCheck:
                 fit, n_swaps = best, n_swaps + 1
         return fit, n_swaps
 
-    def _plausible(self, ms: np.ndarray, obs: np.ndarray) -> np.ndarray:
+    def _plausible(self, ms: np.ndarray, obs: np.ndarray, need: float = np.inf) -> np.ndarray:
         """The permutations of segment markers ``ms`` worth a fit: with 3 or more, those whose
         permuted offsets fit the points rigidly (closed form) within ``shape_mm`` of the current
         labelling's fit (the segment's own shape tells most permutations apart); two markers keep
-        their swap (their distance is all their shape)."""
+        their swap (their distance is all their shape).  Only those whose rigid fit's RMS is below
+        ``need`` (mm): the whole body's fit places the segment's markers rigidly too, so its segment
+        residual is never below that, and a permutation above it cannot win (_better)."""
         perms = self._perms[ms.size]
-        if ms.size < 3:
+        if ms.size < 2:
             return perms
         pts = obs[ms] - obs[ms].mean(axis=0)
         src = self._off[ms][np.vstack([np.arange(ms.size), perms])]                       # (k+1, n, 3)
@@ -143,7 +146,10 @@ class MirrorCheck:
         # the rigid fit's residual from the singular values (no rotation needed)
         ss = np.sum(src ** 2, axis=(1, 2)) + np.sum(pts ** 2) - 2 * (S[:, 0] + S[:, 1] + d * S[:, 2])
         rms = np.sqrt(np.maximum(ss, 0.0) / ms.size)
-        return perms[rms[1:] <= rms[0] + self.config.shape_mm]
+        keep = rms[1:] < need + 1e-9
+        if ms.size >= 3:
+            keep &= rms[1:] <= rms[0] + self.config.shape_mm
+        return perms[keep]
 
     def _turned(self, q: np.ndarray, R: np.ndarray, Jf: np.ndarray, j: int, off: np.ndarray, pts: np.ndarray
                 ) -> np.ndarray:
