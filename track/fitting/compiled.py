@@ -73,6 +73,46 @@ def _forward(q: np.ndarray, parents: np.ndarray, offsets: np.ndarray, rest: np.n
                 Rg[j, a, b] = R[a, b]
 
 
+def _forward_some(q: np.ndarray, parents: np.ndarray, offsets: np.ndarray, rest: np.ndarray, dof_ptr: np.ndarray,
+                  dof_rot: np.ndarray, dof_axis: np.ndarray, need: np.ndarray, Rg: np.ndarray, tg: np.ndarray
+                  ) -> None:  # pragma: no cover (compiled)
+    """_forward's joint frames Rg (J, 3, 3), tg (J, 3) mm for the joints ``need`` (J,) only (with
+    their ancestors: joints come in tree order), the same arithmetic; the others are left as they are."""
+    J = parents.shape[0]
+    R = np.empty((3, 3))
+    t = np.empty(3)
+    for j in range(J):
+        if not need[j]:
+            continue
+        p = parents[j]
+        for a in range(3):
+            if p < 0:
+                t[a] = offsets[j, a]
+                for b in range(3):
+                    R[a, b] = rest[j, a, b]
+            else:
+                t[a] = (tg[p, a] + Rg[p, a, 0] * offsets[j, 0] + Rg[p, a, 1] * offsets[j, 1]
+                        + Rg[p, a, 2] * offsets[j, 2])
+                for b in range(3):
+                    R[a, b] = Rg[p, a, 0] * rest[j, 0, b] + Rg[p, a, 1] * rest[j, 1, b] + Rg[p, a, 2] * rest[j, 2, b]
+        for i in range(dof_ptr[j], dof_ptr[j + 1]):
+            ax = dof_axis[i]
+            if dof_rot[i]:
+                c, s = np.cos(q[i]), np.sin(q[i])
+                u, v = (ax + 1) % 3, (ax + 2) % 3
+                for a in range(3):
+                    ru, rv = R[a, u], R[a, v]
+                    R[a, u] = ru * c + rv * s
+                    R[a, v] = rv * c - ru * s
+            else:
+                for a in range(3):
+                    t[a] += R[a, ax] * q[i]
+        for a in range(3):
+            tg[j, a] = t[a]
+            for b in range(3):
+                Rg[j, a, b] = R[a, b]
+
+
 def _markers_cost(q: np.ndarray, qr: np.ndarray, lam: np.ndarray, mj: np.ndarray, off: np.ndarray, T: np.ndarray,
                   W: np.ndarray, parents: np.ndarray, offsets: np.ndarray, rest: np.ndarray, dof_ptr: np.ndarray,
                   dof_rot: np.ndarray, dof_axis: np.ndarray, Rg: np.ndarray, tg: np.ndarray, axes: np.ndarray,
@@ -228,19 +268,19 @@ def _markers_batch(Q: np.ndarray, mj: np.ndarray, off: np.ndarray, parents: np.n
 
 def _nearest_cost(Q: np.ndarray, mj: np.ndarray, off: np.ndarray, C: np.ndarray, cap: float, parents: np.ndarray,
                   offsets: np.ndarray, rest: np.ndarray, dof_ptr: np.ndarray, dof_rot: np.ndarray,
-                  dof_axis: np.ndarray, out: np.ndarray) -> None:  # pragma: no cover (compiled)
+                  dof_axis: np.ndarray, need: np.ndarray, out: np.ndarray) -> None:  # pragma: no cover (compiled)
     """(n, P) poses, the markers (joint mj, offsets off), (K, 3) mm points -> out (n,): the mean over
-    the markers of each one's distance to its nearest point, capped at ``cap`` mm."""
-    n, P = Q.shape
+    the markers of each one's distance to its nearest point, capped at ``cap`` mm.  Only the joints
+    ``need`` (J,) (the markers' joints and their ancestors) are posed: a limb's grid does not pose
+    the rest of the body for every point of the grid."""
+    n = Q.shape[0]
     J, M, K = parents.shape[0], mj.shape[0], C.shape[0]
-    Rg = np.empty((J, 3, 3))
-    tg = np.empty((J, 3))
-    axes = np.empty((P, 3))
-    piv = np.empty((P, 3))
+    Rg = np.zeros((J, 3, 3))
+    tg = np.zeros((J, 3))
     x = np.empty(3)
     cap2 = cap * cap
     for k in range(n):
-        _forward(Q[k], parents, offsets, rest, dof_ptr, dof_rot, dof_axis, Rg, tg, axes, piv)
+        _forward_some(Q[k], parents, offsets, rest, dof_ptr, dof_rot, dof_axis, need, Rg, tg)
         total = 0.0
         for m in range(M):
             j = mj[m]
@@ -348,6 +388,7 @@ def _build(numba: Any) -> None:
     g = globals()
     # the callees first: a compiled function calls the compiled functions its globals name
     g["_forward"] = jit(g["_forward"])
+    g["_forward_some"] = jit(g["_forward_some"])
     g["_markers_cost"] = jit(g["_markers_cost"])
     _solve = jit(_solve_frame)
     _batch = jit(_markers_batch)
@@ -460,9 +501,12 @@ class FrameSolver:
     def _nearest_compiled(self, Q: np.ndarray, which: np.ndarray, points: np.ndarray, cap_mm: float) -> np.ndarray:
         out = np.empty(Q.shape[0])
         off = np.require(self.off[which], np.float64, ("C", "W"))
-        _nearest(np.require(Q, np.float64, ("C", "W")), self.mj[which], off,
+        mj = self.mj[which]
+        need = np.require(self.kin.ancestors[mj].any(axis=0), np.bool_, ("C", "W"))
+        need[mj] = True
+        _nearest(np.require(Q, np.float64, ("C", "W")), mj, off,
                  np.require(points, np.float64, ("C", "W")), float(cap_mm), self.parents, self.offsets, self.rest,
-                 self.dof_ptr, self.dof_rot, self.dof_axis, out)
+                 self.dof_ptr, self.dof_rot, self.dof_axis, need, out)
         return out
 
     def solve(self, q0: np.ndarray, targets: np.ndarray, q_ref: np.ndarray, config: SolveConfig

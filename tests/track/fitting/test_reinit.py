@@ -125,3 +125,30 @@ def test_tracker_never_carries_a_diverged_pose_and_recovers_from_labels():
     assert statuses[20] == FIT_REINIT and all(s in (FIT_OK, FIT_TIMEOUT) for s in statuses[21:])
     assert aided.counts.lost == 1 and aided.counts.reinitialised == 1
     assert max(err) < 3.0
+
+
+def test_compiled_nearest_cost_poses_only_the_markers_chains_and_matches_numpy():
+    """The grid searches' cost (compiled.FrameSolver.nearest_cost) poses only the chosen markers'
+    joints and their ancestors: on random trees, subsets of markers (one subtree, a few scattered
+    ones) and poses, the compiled cost equals the numpy path's (every joint posed)."""
+    from cagecap.track.fitting import compiled
+    from cagecap.track.fitting.compiled import FrameSolver
+
+    assert compiled.load()
+    rng = np.random.default_rng(77)
+    for _ in range(12):
+        m = _random_model(rng, int(rng.integers(4, 14)))
+        kin = Kinematics(m.skeleton)
+        solver = FrameSolver(kin, m.marker_joint, m.marker_offset, np.ones(m.n_markers))
+        Q = np.stack([_pose(rng, m.skeleton) for _ in range(int(rng.integers(1, 40)))])
+        j = int(rng.integers(0, kin.n_joints))
+        for which in (kin.ancestors[m.marker_joint, j], rng.random(m.n_markers) < 0.3):
+            if not which.any():
+                continue
+            X, _ = _markers(kin, m, Q[0])
+            pts = np.vstack([X[rng.random(m.n_markers) < 0.7] + rng.normal(0, 5.0, (1, 3)),
+                             rng.uniform(-1500, 1500, (10, 3))])
+            got = solver._nearest_compiled(Q, which, pts, 40.0)
+            D = np.minimum(np.linalg.norm(
+                np.stack([_markers(kin, m, q)[0][which] for q in Q])[:, :, None] - pts[None, None], axis=3), 40.0)
+            assert np.allclose(got, D.min(axis=2).mean(axis=1), rtol=0, atol=1e-9)
