@@ -2,7 +2,7 @@
 <= 3x the DLT floor, 16 cams x 100 markers with undistortion <= 1.5 ms), with a batched multi-view
 DLT of the same points as the floor.
 
-Run: python bench/track.py [--frames N] [--anipose-python PATH] [--baseline DIR [--rounds N]]
+Run: python bench/track.py [--frames N] [--anipose-python PATH] [--baseline DIR [--rounds N]] [--search-twins]
 
 Each case runs twice in the same run: with the compiled kernels (track.kernels, loaded before
 timing, as the live tracker has them once its background load is done) and with the numpy path
@@ -23,11 +23,17 @@ with aniposelib, see bench/anipose_baseline.py) aniposelib's ``CameraGroup.trian
 8 x 40 frames' true points (known correspondences, 0.1 px noise) is timed too: the open-source
 baseline.
 
-``--baseline DIR`` (DIR holds another revision's ``cagecap`` package and its bench/, e.g. ``git archive
+``--baseline DIR`` (DIR holds another revision's ``cagecap`` package, e.g. ``git archive
 main`` unpacked, its top-level folders linked as DIR/cagecap/core, ...): instead, each case runs with
-the compiled kernels in a fresh process of this code and of that revision, ``--rounds`` times
-interleaved, and prints each run's CPU p50 with undistortion next to its own floor, the medians, their
-ratios to the floors, and whether the two revisions gave the same frames (ids and positions).
+the compiled kernels in a fresh process of this code and of that revision (this bench's measuring code,
+that revision's package), ``--rounds`` times interleaved, and prints each run's CPU p50 with undistortion
+next to its own floor, the step's p99 and mean, its p50 over the frames that ran the new-marker search
+(track.correspondence.reconstruct: the slow frames), the medians, their ratios to the floors, and
+whether the two revisions gave the same frames (ids and positions).
+
+``--search-twins``: the new-marker search's seed and selection kernels against their numpy twins, in
+one process (the other kernels loaded in both), interleaved trackers over the same frames: the CPU of
+the frames that ran the search and of all frames, and whether the frames are the same.
 """
 
 from __future__ import annotations
@@ -117,7 +123,41 @@ def _bench(take: TakeArrays, n_frames: int, warm: int) -> dict:
     # after every frame (interleaved: the machine's speed drifts, the ratio stays honest)
     x = np.stack([cams.normalise(c, cams.models[c].project(take.X[warm])) for c in range(cams.n)])
     mask = take.vis[warm]
+    # which frames ran the new-marker search (track.correspondence.reconstruct, in 15-30 % of them):
+    # the slow frames, the step's tail
+    from cagecap.track import tracking as tracking_module
+
+    searches = [0]
+    search = tracking_module.reconstruct
+
+    def counted(*a: object, **k: object) -> object:
+        searches[0] += 1
+        return search(*a, **k)  # type: ignore[arg-type]
+
+    tracking_module.reconstruct = counted  # type: ignore[assignment]
+    searched = []
+    try:
+        _frames(tr, cams, take, n_frames, warm, x, mask, searches, searched, wall, cpu, cpu_norm, prep, out, ts)
+    finally:
+        tracking_module.reconstruct = search
+    score = score_tracking(take, out)
+    ms = lambda v, q: 1e3 * float(np.percentile(v, q))  # noqa: E731
+    both = np.array(cpu) + np.array(cpu_norm)
+    hit = np.array(searched, bool)
+    with_search = np.array(cpu)[hit] if hit.any() else np.array([np.nan])
+    return {"cams": cams.n, "markers": take.X.shape[1], "wall_p50": ms(wall, 50), "wall_p99": ms(wall, 99),
+            "cpu_p50": ms(cpu, 50), "cpu_p99": ms(cpu, 99), "cpu_mean": 1e3 * float(np.mean(cpu)),
+            "undistort_p50": ms(cpu_norm, 50), "prepare_p50": ms(prep, 50), "total_p50": ms(both, 50),
+            "total_mean": 1e3 * float(both.mean()), "search_share": float(hit.mean()),
+            "search_p50": ms(with_search, 50), "search_mean": 1e3 * float(np.mean(with_search)),
+            "dlt_floor": ms(ts, 50), "recall": score.recall, "rms_mm": score.rms_mm, "out": out}
+
+
+def _frames(tr: Tracker, cams: CameraSet, take: TakeArrays, n_frames: int, warm: int, x: np.ndarray,
+            mask: np.ndarray, searches: list[int], searched: list[bool], wall: list[float], cpu: list[float],
+            cpu_norm: list[float], prep: list[float], out: list, ts: list[float]) -> None:
     for f in range(n_frames + warm):
+        before = searches[0]
         tp, cp = time.perf_counter(), time.thread_time()
         tr.prepare()  # as the live tracker does after publishing (timed apart, counted in the step)
         t0, c0 = time.perf_counter(), time.thread_time()
@@ -136,14 +176,7 @@ def _bench(take: TakeArrays, n_frames: int, warm: int) -> dict:
         dlt(cams.P, x, mask)
         if f >= warm:
             ts.append(time.thread_time() - c3)
-    score = score_tracking(take, out)
-    ms = lambda v, q: 1e3 * float(np.percentile(v, q))  # noqa: E731
-    both = np.array(cpu) + np.array(cpu_norm)
-    return {"cams": cams.n, "markers": take.X.shape[1], "wall_p50": ms(wall, 50), "wall_p99": ms(wall, 99),
-            "cpu_p50": ms(cpu, 50), "cpu_p99": ms(cpu, 99), "cpu_mean": 1e3 * float(np.mean(cpu)),
-            "undistort_p50": ms(cpu_norm, 50), "prepare_p50": ms(prep, 50), "total_p50": ms(both, 50),
-            "total_mean": 1e3 * float(both.mean()),
-            "dlt_floor": ms(ts, 50), "recall": score.recall, "rms_mm": score.rms_mm, "out": out}
+            searched.append(searches[0] != before)
 
 
 def anipose_baseline(python: str, n_frames: int = 100) -> dict:
@@ -170,16 +203,17 @@ def anipose_baseline(python: str, n_frames: int = 100) -> dict:
 _CASES = ((8, 40, "3x", False), (16, 100, "1.5ms", False), (8, 59, None, True))
 
 
-def _bench_in(rev: str, cams: int, markers: int, frames: int, actor: bool, out_path: str) -> dict:
-    """One case with the compiled kernels in a fresh process of the revision in folder ``rev`` (its own
-    bench.track and cagecap); its frames saved to ``out_path`` (.npz: ids and positions, frame after frame)."""
+def _bench_in(rev: str | None, cams: int, markers: int, frames: int, actor: bool, out_path: str) -> dict:
+    """One case with the compiled kernels in a fresh process of this bench (the same measuring code for
+    both) and the ``cagecap`` of the revision in folder ``rev`` (None: this code); its frames saved to
+    ``out_path`` (.npz: ids and positions, frame after frame)."""
     code = ("import sys, json; sys.path.insert(0, sys.argv[1]); import numpy as np; "
             "from bench.track import bench; from cagecap.track import kernels; kernels.load(); "
             "r = bench(int(sys.argv[2]), int(sys.argv[3]), int(sys.argv[4]), actor=sys.argv[5] == '1'); "
             "out = r.pop('out'); np.savez(sys.argv[6], *[a for o in out for a in o]); print(json.dumps(r))")
-    env = {**os.environ, "PYTHONPATH": rev}
-    run = subprocess.run([sys.executable, "-c", code, rev, str(cams), str(markers), str(frames), str(int(actor)),
-                          out_path], capture_output=True, text=True, env=env, cwd=rev, check=False)
+    env = {**os.environ, "PYTHONPATH": rev} if rev else dict(os.environ)
+    run = subprocess.run([sys.executable, "-c", code, str(HERE.parent), str(cams), str(markers), str(frames),
+                          str(int(actor)), out_path], capture_output=True, text=True, env=env, cwd=rev, check=False)
     if run.returncode != 0:
         raise RuntimeError(f"bench of {rev} failed: {run.stderr.strip().splitlines()[-3:]}")
     return dict(json.loads(run.stdout.strip().splitlines()[-1]))
@@ -200,21 +234,116 @@ def against(baseline: str, frames: int, rounds: int) -> int:
             runs: dict[str, list[dict]] = {"this code": [], "baseline": []}
             for r in range(rounds):
                 for name in (("this code", "baseline") if r % 2 == 0 else ("baseline", "this code")):
-                    rev = here if name == "this code" else baseline
+                    rev = None if name == "this code" else baseline
                     out = os.path.join(tmp, f"{name[:4]}-{cams}-{markers}-{r}.npz")
                     res = _bench_in(rev, cams, markers, frames, actor, out)
                     runs[name].append(res)
                     print(f"  {cams:2d} x {markers:3d} round {r + 1} {name:9s}: CPU p50 with undistortion "
                           f"{res['total_p50']:.3f} ms, floor {res['dlt_floor']:.3f} ms "
-                          f"({res['total_p50'] / res['dlt_floor']:.2f}x); step alone {res['cpu_p50']:.3f} ms")
+                          f"({res['total_p50'] / res['dlt_floor']:.2f}x); step alone {res['cpu_p50']:.3f} ms, "
+                          f"p99 {res['cpu_p99']:.3f} ms, mean {res['cpu_mean']:.3f} ms; frames with the new-marker "
+                          f"search ({100 * res['search_share']:.0f} %) p50 {res['search_p50']:.3f} ms "
+                          f"({res['search_p50'] / res['dlt_floor']:.2f}x), mean {res['search_mean']:.3f} ms")
             med = {k: (float(np.median([x["total_p50"] for x in v])),
                        float(np.median([x["total_p50"] / x["dlt_floor"] for x in v]))) for k, v in runs.items()}
+            srch = {k: float(np.median([x["search_p50"] / x["dlt_floor"] for x in v])) for k, v in runs.items()}
+            mean = {k: float(np.median([x["cpu_mean"] / x["dlt_floor"] for x in v])) for k, v in runs.items()}
             same = all(_same_frames(os.path.join(tmp, f"this-{cams}-{markers}-{r}.npz"),
                                     os.path.join(tmp, f"base-{cams}-{markers}-{r}.npz")) for r in range(rounds))
             print(f"{cams:2d} cams x {markers:3d} markers: this code {med['this code'][0]:.3f} ms "
                   f"({med['this code'][1]:.2f}x its floor), baseline {med['baseline'][0]:.3f} ms "
                   f"({med['baseline'][1]:.2f}x); ratio this / baseline {med['this code'][0] / med['baseline'][0]:.3f} "
-                  f"(medians); same frames: {'yes' if same else 'NO'}")
+                  f"(medians); the step's mean {mean['this code']:.2f}x its floor against {mean['baseline']:.2f}x, "
+                  f"on the frames with the new-marker search p50 {srch['this code']:.2f}x against "
+                  f"{srch['baseline']:.2f}x; same frames: {'yes' if same else 'NO'}")
+    return 0
+
+
+def search_twins(frames: int, rounds: int) -> int:
+    """The new-marker search's seed and selection kernels (kernels.seed_points, select_points) against
+    their numpy twins (gather + dlt_linear, correspondence._select's array code) in one process, the
+    other kernels loaded in both, ``rounds`` interleaved trackers per case over the same frames: the CPU
+    of the frames that ran the search, of all frames, and whether the frames are the same."""
+    from cagecap.track import correspondence as co
+    from cagecap.track import tracking as tracking_module
+    from cagecap.track.frame_blobs import gather
+    from cagecap.track.triangulate import constants_of, dlt_linear
+
+    if not kernels.load():
+        print("compiled kernels unavailable")
+        return 1
+    seeds, select = kernels.seed_points, co._select
+
+    def numpy_seeds(cams: CameraSet, fb: FrameBlobs, ca: np.ndarray, ba: np.ndarray, cb: np.ndarray,
+                    bb: np.ndarray) -> np.ndarray:
+        E = ca.size
+        obs = np.full((cams.n, E), -1, np.int64)
+        obs[ca, np.arange(E)] = ba
+        obs[cb, np.arange(E)] = bb
+        x, mask = gather(fb, obs)
+        return dlt_linear(cams.P, x, mask, constants_of(cams))
+
+    def numpy_select(obs: np.ndarray, res: np.ndarray, offs: np.ndarray, min_support: int) -> np.ndarray:
+        ready = kernels.ready
+        kernels.ready = lambda: False
+        try:
+            return select(obs, res, offs, min_support)
+        finally:
+            kernels.ready = ready
+
+    searches = [0]
+    search = tracking_module.reconstruct
+
+    def counted(*a: object, **k: object) -> object:
+        searches[0] += 1
+        return search(*a, **k)  # type: ignore[arg-type]
+
+    tracking_module.reconstruct = counted  # type: ignore[assignment]
+    warm = 20
+    try:
+        for n_cams, markers, _, actor in _CASES:
+            take = _take(n_cams, None if actor else markers, frames + warm, seed=0 if actor else 1)
+            cfg = TrackerConfig()
+            cams = CameraSet.from_models(take.cams, take.volume, cfg.volume_margin_mm)
+            fbs = [FrameBlobs.from_px(cams, take.blobs[f]) for f in range(frames + warm)]
+            stats: dict[str, list[tuple[float, ...]]] = {"kernels": [], "numpy twins": []}
+            outs: dict[str, list] = {}
+            for r in range(rounds):
+                for mode in (("kernels", "numpy twins") if r % 2 == 0 else ("numpy twins", "kernels")):
+                    pair = (seeds, select) if mode == "kernels" else (numpy_seeds, numpy_select)
+                    kernels.seed_points, co._select = pair  # type: ignore[assignment]
+                    tr = Tracker(cams, cfg)
+                    cpu, hit, out = [], [], []
+                    for f in range(frames + warm):
+                        before = searches[0]
+                        tr.prepare()
+                        c0 = time.thread_time()
+                        fr = tr.step(fbs[f], take.doubtful[f] if take.doubtful else None)
+                        c1 = time.thread_time()
+                        out.append((fr.ids[fr.measured], fr.X[fr.measured]))
+                        if f >= warm:
+                            cpu.append(c1 - c0)
+                            hit.append(searches[0] != before)
+                    outs[mode] = out
+                    c, h = 1e3 * np.array(cpu), np.array(hit, bool)
+                    stats[mode].append((float(np.mean(c[h])), float(np.median(c[h])), float(np.mean(c)),
+                                        float(np.percentile(c, 99)), float(h.mean())))
+            kernels.seed_points, co._select = seeds, select  # type: ignore[assignment]
+            same = all(np.array_equal(a[0], b[0]) and np.allclose(a[1], b[1], atol=1e-6)
+                       for a, b in zip(outs["kernels"], outs["numpy twins"]))
+            med = {k: np.median(np.array(v), axis=0) for k, v in stats.items()}
+            print(f"{n_cams:2d} cams x {take.X.shape[1]:3d} markers, {rounds} rounds, the search in "
+                  f"{100 * med['kernels'][4]:.0f} % of the frames; step CPU (medians of the rounds): frames with the "
+                  f"search mean {med['kernels'][0]:.3f} ms against {med['numpy twins'][0]:.3f} ms "
+                  f"(x{med['kernels'][0] / med['numpy twins'][0]:.2f}; per round "
+                  f"{min(v[0] for v in stats['kernels']):.3f}-{max(v[0] for v in stats['kernels']):.3f} against "
+                  f"{min(v[0] for v in stats['numpy twins']):.3f}-{max(v[0] for v in stats['numpy twins']):.3f}), "
+                  f"p50 {med['kernels'][1]:.3f} against {med['numpy twins'][1]:.3f}; all frames mean "
+                  f"{med['kernels'][2]:.3f} against {med['numpy twins'][2]:.3f} ms, p99 {med['kernels'][3]:.3f} "
+                  f"against {med['numpy twins'][3]:.3f} ms; same frames: {'yes' if same else 'NO'}")
+    finally:
+        tracking_module.reconstruct = search
+        kernels.seed_points, co._select = seeds, select  # type: ignore[assignment]
     return 0
 
 
@@ -224,9 +353,14 @@ def main() -> int:
     ap.add_argument("--anipose-python", default=os.environ.get("CAGECAP_ANIPOSE_PYTHON"),
                     help="python of a venv with aniposelib: time its triangulation as the baseline")
     ap.add_argument("--baseline", default=None, metavar="DIR",
-                    help="another revision's folder (with cagecap/ and bench/): both timed, interleaved")
+                    help="another revision's folder (with cagecap/): both timed, interleaved")
     ap.add_argument("--rounds", type=int, default=3, help="interleaved rounds per case with --baseline")
+    ap.add_argument("--search-twins", action="store_true",
+                    help="the new-marker search's seed and selection kernels against their numpy twins, one process")
     args = ap.parse_args()
+    if args.search_twins:
+        print(f"load average: {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores")
+        return search_twins(args.frames, max(args.rounds, 2))
     if args.baseline:
         print(f"load average: {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores")
         return against(args.baseline, args.frames, args.rounds)

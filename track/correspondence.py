@@ -130,8 +130,11 @@ def reconstruct(cams: CameraSet, cfg: TrackerConfig, xn: list[np.ndarray] | Fram
     obs = np.full((C, E), -1, np.int64)
     obs[ca, np.arange(E)] = ba
     obs[cb, np.arange(E)] = bb
-    x, mask = gather(fb, obs)
-    X = dlt_linear(cams.P, x, mask, constants_of(cams))
+    if kernels.ready():  # the same linear DLT of each pair's two views, one compiled call
+        X = kernels.seed_points(cams, fb, ca, ba, cb, bb)
+    else:
+        x, mask = gather(fb, obs)
+        X = dlt_linear(cams.P, x, mask, constants_of(cams))
     keep = cams.in_volume(X)
     obs, X = obs[:, keep], X[keep]
     if X.shape[0] == 0:
@@ -240,6 +243,8 @@ def dense_distances(q: np.ndarray, pad: np.ndarray) -> np.ndarray:
 def _select(obs: np.ndarray, res: np.ndarray, offsets: np.ndarray, min_support: int) -> np.ndarray:
     """(C, K) observations, (K,) residuals, (C + 1,) flat blob offsets per camera -> indices of
     points that share no blob (greedy by quality)."""
+    if kernels.ready():  # the same rounds and tie rules, one compiled call
+        return kernels.select_points(obs, res, offsets, min_support)
     C, K = obs.shape
     gid = np.where(obs >= 0, obs + offsets[:C, None], -1)  # global blob id per observation
     support = (gid >= 0).sum(axis=0)

@@ -546,3 +546,143 @@ def join_views(X, obs, avail, up, offs, P, f, c, radius, out):  # pragma: no cov
                     best, arg = d, j
             if arg >= 0 and best <= radius:
                 out[k, m] = arg
+
+
+# ------------------------------------------------------------------------------ the new-marker search's selection
+@_jit
+def select_points(obs, res, offs, min_support, out):  # pragma: no cover
+    """track.correspondence._select: (C, K) blob per camera and point (-1 none; the blobs the winners
+    take are removed from the points still in the running, in place), (K,) residuals, (C + 1,) flat
+    blob offsets -> fills out (K,) with the points chosen, round after round, each round in index
+    order; returns their number.  The same rules: score = cameras * 1000 - min(residual, 999); a
+    point wins a round when no other point still in the running scores higher on any of its blobs;
+    among winners sharing a blob only the first (lowest index) keeps it, and a winner that is not the
+    first on every one of its blobs waits; the rest lose the blobs taken and drop out below
+    ``min_support`` cameras.  NaN residuals order as numpy's maximum and comparisons do."""
+    C, K = obs.shape
+    nb = offs[C] + 1
+    gid = np.empty((C, K), np.int64)
+    support = np.zeros(K, np.int64)
+    for c in range(C):
+        for k in range(K):
+            o = obs[c, k]
+            if o >= 0:
+                gid[c, k] = o + offs[c]
+                support[k] += 1
+            else:
+                gid[c, k] = -1
+    score = np.empty(K)
+    alive = np.empty(K, np.bool_)
+    for k in range(K):
+        r = res[k]
+        score[k] = support[k] * 1000.0 - (r if (r < 999.0 or r != r) else 999.0)
+        alive[k] = support[k] >= min_support
+    used = np.zeros(nb, np.bool_)
+    best = np.full(nb, -np.inf)
+    first = np.full(nb, -1, np.int64)
+    win = np.empty(K, np.int64)
+    n_out = 0
+    while True:
+        n_alive = 0
+        for k in range(K):
+            if alive[k]:
+                n_alive += 1
+                s = score[k]
+                for c in range(C):
+                    g = gid[c, k]
+                    if g >= 0 and (s != s or s > best[g]):
+                        best[g] = s
+        if n_alive == 0:
+            break
+        nw = 0
+        for k in range(K):
+            if alive[k]:
+                ok = True
+                s = score[k]
+                for c in range(C):
+                    g = gid[c, k]
+                    if g >= 0 and s < best[g]:
+                        ok = False
+                        break
+                if ok:
+                    win[nw] = k
+                    nw += 1
+        for i in range(nw):
+            k = win[i]
+            for c in range(C):
+                g = gid[c, k]
+                if g >= 0 and first[g] < 0:
+                    first[g] = i
+        start = n_out
+        for i in range(nw):
+            k = win[i]
+            lose = False
+            for c in range(C):
+                g = gid[c, k]
+                if g >= 0 and first[g] != i:
+                    lose = True
+                    break
+            if not lose:
+                out[n_out] = k
+                n_out += 1
+        for k in range(K):  # the round's scratch back to its start
+            if alive[k]:
+                for c in range(C):
+                    g = gid[c, k]
+                    if g >= 0:
+                        best[g] = -np.inf
+                        first[g] = -1
+        if n_out == start:
+            break
+        for i in range(start, n_out):
+            k = out[i]
+            alive[k] = False
+            for c in range(C):
+                g = gid[c, k]
+                if g >= 0:
+                    used[g] = True
+        for k in range(K):
+            if alive[k]:
+                n = 0
+                for c in range(C):
+                    g = gid[c, k]
+                    if g >= 0:
+                        if used[g]:
+                            gid[c, k] = -1
+                            obs[c, k] = -1
+                        else:
+                            n += 1
+                support[k] = n
+                r = res[k]
+                score[k] = n * 1000.0 - (r if (r < 999.0 or r != r) else 999.0)
+                alive[k] = n >= min_support
+    return n_out
+
+
+# ------------------------------------------------------------------------------ the new-marker search's seeds
+@_jit
+def seed_points(ca, ba, cb, bb, xf, offs, P, X):  # pragma: no cover
+    """track.correspondence.reconstruct's two-view seeds: (E,) camera and blob of each pair's two views,
+    (n + 1, 2) normalised rows, (C + 1,) offsets -> fills X (E, 3) mm with each pair's linear DLT
+    (track.triangulate.dlt_linear; NaN where singular), its normal matrix as _fit builds it."""
+    E = ca.size
+    A, v, b, M = np.empty((4, 4)), np.empty(4), np.empty(3), np.empty((3, 4))
+    for e in range(E):
+        A[:] = 0.0
+        for side in range(2):
+            k = ca[e] if side == 0 else cb[e]
+            i = offs[k] + (ba[e] if side == 0 else bb[e])
+            for r in range(2):
+                for j in range(4):
+                    p3, pk = P[k, 2, j], P[k, r, j]
+                    if j == 3:
+                        p3, pk = p3 / _DLT_SCALE_MM, pk / _DLT_SCALE_MM
+                    v[j] = xf[i, r] * p3 - pk
+                for p in range(4):
+                    for q in range(4):
+                        A[p, q] += v[p] * v[q]
+        for p in range(3):
+            b[p] = -A[p, 3]
+        _solve3(A, b, X[e], M)
+        for p in range(3):
+            X[e, p] *= _DLT_SCALE_MM

@@ -201,6 +201,28 @@ def join_views(cams: Any, fb: Any, avail: np.ndarray, X: np.ndarray, obs: np.nda
     return out
 
 
+def seed_points(cams: Any, fb: Any, ca: np.ndarray, ba: np.ndarray, cb: np.ndarray, bb: np.ndarray) -> np.ndarray:
+    """track.correspondence.reconstruct's two-view seeds: (E,) cameras and blobs of the pairs -> (E, 3) mm,
+    each pair's linear DLT (track.triangulate.dlt_linear of the two views)."""
+    a = arrays_of(cams)
+    X = np.empty((ca.size, 3))
+    _jk.seed_points(np.ascontiguousarray(ca, np.int64), np.ascontiguousarray(ba, np.int64),
+                    np.ascontiguousarray(cb, np.int64), np.ascontiguousarray(bb, np.int64), fb.xn_flat, fb.offs, a.P, X)
+    return X
+
+
+def select_points(obs: np.ndarray, res: np.ndarray, offs: np.ndarray, min_support: int) -> np.ndarray:
+    """track.correspondence._select: (C, K) observations (the blobs the winners take are removed from the
+    others in place, as there), (K,) residuals, (C + 1,) offsets -> the indices of the points chosen."""
+    o = obs if obs.dtype == np.int64 and obs.flags.c_contiguous and obs.flags.writeable else np.array(obs, np.int64)
+    out = np.empty(obs.shape[1], np.int64)
+    n = _jk.select_points(o, np.ascontiguousarray(res, np.float64), np.ascontiguousarray(offs, np.int64),
+                          int(min_support), out)
+    if o is not obs:
+        obs[...] = o
+    return out[:n]
+
+
 def _warm_up(jk: Any) -> None:
     """One call of each kernel with the argument types the tracker passes, so that no frame waits
     for the compiler (or the disk cache)."""
@@ -229,6 +251,9 @@ def _warm_up(jk: Any) -> None:
     jk.epipolar_pairs(np.arange(n), cam, slot, uf, np.zeros((C, C, 3, 3)), 1.0, np.ones(n, bool), True,
                       np.empty((n * n, 4), np.int64))
     jk.join_views(np.zeros((T, 3)), obs, np.ones(n, np.bool_), uf, offs, P, f, c, 1.0, obs.copy())
+    jk.select_points(obs.copy(), np.zeros(T), offs, 2, np.empty(T, np.int64))
+    e = np.zeros(1, np.int64)
+    jk.seed_points(e, e, e + 1, e, xf, offs, P, np.empty((1, 3)))
 
 
 # ------------------------------------------------------------------------------ the tracker's bookkeeping

@@ -314,3 +314,63 @@ def test_frame_blobs_of_wire_packets_are_those_of_the_blob_fields(seed):
         assert np.array_equal(fb.xn_flat, fb2.xn_flat, equal_nan=True) and np.array_equal(fb.offs, fb2.offs)
         assert np.array_equal(fb.up_flat, fb2.up_flat, equal_nan=True) and np.array_equal(doubtful, doubtful2)
         assert fb.n == sum(0 if p is None else p.blobs.size for p in packets)
+
+
+@pytest.mark.parametrize("seed", range(1800, 1806))
+def test_selection_of_new_points_is_the_numpy_one(loaded, numpy_path, seed):
+    """The new-marker search's greedy blob-exclusive selection (correspondence._select): the same points
+    in the same order and the same blobs taken away from the others (in place), on generated candidate
+    sets crowded on few blobs, with exact score ties (residuals on a coarse grid, equal supports), NaN
+    and huge residuals, missing views and min_support 2 or 3."""
+    from cagecap.track import correspondence as co
+
+    rng = np.random.default_rng(seed)
+    rounds = 0
+    for _ in range(150):
+        C = int(rng.integers(2, 9))
+        per_cam = rng.integers(0, 7, C)
+        offs = np.concatenate([[0], np.cumsum(per_cam)]).astype(np.int64)
+        K = int(rng.integers(0, 40))
+        obs = np.full((C, K), -1, np.int64)
+        for c in range(C):
+            if per_cam[c]:
+                seen = rng.random(K) < rng.uniform(0.2, 1.0)
+                obs[c, seen] = rng.integers(0, per_cam[c], int(seen.sum()))
+        res = rng.choice([0.0, 0.25, 0.5, 1.0], K) if rng.random() < 0.5 else rng.exponential(1.0, K)
+        res[rng.random(K) < 0.05] = np.nan
+        res[rng.random(K) < 0.05] = 5000.0
+        ms = int(rng.integers(2, 4))
+        a_obs, b_obs = obs.copy(), obs.copy()
+        a = co._select(a_obs, res, offs, ms)
+        with np.errstate(invalid="ignore"):  # numpy's maximum on a NaN score says so
+            b = numpy_path(co._select, b_obs, res, offs, ms)
+        assert np.array_equal(a, b) and a.dtype == b.dtype
+        assert np.array_equal(a_obs, b_obs)
+        rounds += int(a.size > 1 and not np.array_equal(obs, b_obs))
+    assert rounds > 30  # cases where blobs were taken from points still in the running
+
+
+@pytest.mark.parametrize("seed", range(1810, 1814))
+def test_two_view_seeds_are_the_numpy_ones(loaded, seed):
+    """The new-marker search's seeds: each candidate pair's linear DLT (kernels.seed_points) against
+    track.triangulate.dlt_linear of the same two views, to rounding, on generated frames (true pairs and
+    wrong pairs, near and far points, skewed lenses)."""
+    from cagecap.track import correspondence as co
+    from cagecap.track.frame_blobs import gather
+    from cagecap.track.triangulate import constants_of, dlt_linear
+
+    rng = np.random.default_rng(seed)
+    cams = _rig(seed, 8, skew=seed % 2 == 1)
+    raw, _, _ = _frame(cams, rng, 40)
+    fb = FrameBlobs.from_px(cams, raw)
+    ca, ba, cb, bb = co._pair_candidates(cams, fb, np.ones(fb.n, bool), 50.0)
+    E = ca.size
+    assert E > 200
+    obs = np.full((cams.n, E), -1, np.int64)
+    obs[ca, np.arange(E)] = ba
+    obs[cb, np.arange(E)] = bb
+    x, mask = gather(fb, obs)
+    want = dlt_linear(cams.P, x, mask, constants_of(cams))
+    got = kernels.seed_points(cams, fb, ca, ba, cb, bb)
+    assert np.isfinite(want).all()
+    np.testing.assert_allclose(got, want, rtol=1e-9, atol=1e-9)
