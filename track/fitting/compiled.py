@@ -31,6 +31,7 @@ _batch: Any = None
 _nearest: Any = None
 _far: Any = None
 _mono: Any = None
+_mono_all_k: Any = None
 
 
 def _forward(q: np.ndarray, parents: np.ndarray, offsets: np.ndarray, rest: np.ndarray, dof_ptr: np.ndarray,
@@ -369,6 +370,69 @@ def _mono_camera(o: np.ndarray, d: np.ndarray, J: np.ndarray, r: np.ndarray, Xt:
                 P[s, a] = pts[s, kb, a]
 
 
+def _mono_all(o: np.ndarray, Rc: np.ndarray, blobs: np.ndarray, ptr: np.ndarray, vis: np.ndarray, J: np.ndarray,
+              r: np.ndarray, Xt: np.ndarray, gate: float, acc: np.ndarray, cnt: np.ndarray,
+              cam_of: np.ndarray) -> None:  # pragma: no cover (compiled)
+    """Every camera's :func:`_mono_camera` in one call: cameras c at o (C, 3) mm, world <- camera
+    rotations Rc (C, 3, 3) (the rows of R_c), their normalised blobs blobs[ptr[c]:ptr[c + 1]] (N, 2),
+    vis (k, C) whether marker i may be seen by camera c, its sphere (J (k, 3) mm, r (k,) mm) and fitted
+    position Xt (k, 3) mm -> acc (k, 3) the sum of its intersections, cnt (k,) their number, cam_of
+    (k,) the last camera that gave one (as the per-camera loop), in place."""
+    C, k = o.shape[0], J.shape[0]
+    for c in range(C):
+        n = ptr[c + 1] - ptr[c]
+        if n == 0:
+            continue
+        m = 0
+        for i in range(k):
+            if vis[i, c]:
+                m += 1
+        if m == 0:
+            continue
+        sel = np.empty(m, np.int64)
+        m = 0
+        for i in range(k):
+            if vis[i, c]:
+                sel[m] = i
+                m += 1
+        d = np.empty((n, 3))
+        for q in range(n):
+            x, y = blobs[ptr[c] + q, 0], blobs[ptr[c] + q, 1]
+            nn = 0.0
+            for a in range(3):
+                v = x * Rc[c, 0, a] + y * Rc[c, 1, a] + Rc[c, 2, a]
+                d[q, a] = v
+                nn += v * v
+            nn = np.sqrt(nn)
+            for a in range(3):
+                d[q, a] /= nn
+        Js, rs, Xs = J[sel], r[sel], Xt[sel]
+        P = np.full((m, 3), np.nan)
+        E = np.full(m, np.inf)
+        _mono_camera(o[c], d, Js, rs, Xs, gate, P, E, np.zeros(n, np.bool_))
+        for q in range(m):
+            if np.isfinite(E[q]):
+                i = sel[q]
+                for a in range(3):
+                    acc[i, a] += P[q, a]
+                cnt[i] += 1
+                cam_of[i] = c
+
+
+def mono_all(o: np.ndarray, Rc: np.ndarray, blobs: np.ndarray, ptr: np.ndarray, vis: np.ndarray, J: np.ndarray,
+             r: np.ndarray, Xt: np.ndarray, gate: float) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+    """:func:`_mono_all` compiled -> (acc (k, 3) mm, cnt (k,), cam_of (k,) index into the cameras
+    given, -1 none), or None before :func:`load`."""
+    if not ready():
+        return None
+    k = J.shape[0]
+    acc, cnt, cam_of = np.zeros((k, 3)), np.zeros(k), np.full(k, -1, np.int64)
+    c = lambda a: np.require(a, np.float64, ("C", "W"))  # noqa: E731
+    _mono_all_k(c(o), c(Rc), c(blobs), np.require(ptr, np.int64, ("C", "W")), np.require(vis, np.bool_, ("C", "W")),
+                c(J), c(r), c(Xt), float(gate), acc, cnt, cam_of)
+    return acc, cnt, cam_of
+
+
 def mono_camera(o: np.ndarray, d: np.ndarray, J: np.ndarray, r: np.ndarray, Xt: np.ndarray, gate: float
                 ) -> tuple[np.ndarray, np.ndarray] | None:
     """:func:`_mono_camera` compiled -> (P (s, 3) mm, E (s,) mm), or None before :func:`load`."""
@@ -383,7 +447,7 @@ def mono_camera(o: np.ndarray, d: np.ndarray, J: np.ndarray, r: np.ndarray, Xt: 
 
 def _build(numba: Any) -> None:
     """Compile the solver (or read numba's disk cache), run it once, install it."""
-    global _solve, _batch, _nearest, _far, _mono
+    global _solve, _batch, _nearest, _far, _mono, _mono_all_k
     jit = numba.njit(cache=True, nogil=True)
     g = globals()
     # the callees first: a compiled function calls the compiled functions its globals name
@@ -394,7 +458,9 @@ def _build(numba: Any) -> None:
     _batch = jit(_markers_batch)
     _nearest = jit(_nearest_cost)
     _far = jit(_far_blobs)
-    _mono = jit(_mono_camera)
+    g["_mono_camera"] = jit(g["_mono_camera"])
+    _mono = g["_mono_camera"]
+    _mono_all_k = jit(_mono_all)
     _warm_up()
 
 
@@ -422,6 +488,9 @@ def _warm_up() -> None:
     _far(np.zeros((1, 2, 2)), np.ones((1, 2)), np.zeros((1, 2)), np.zeros(1, np.int64), 4.0, keep)
     _mono(np.zeros(3), np.array([[0.0, 0, 1]]), np.array([[0.0, 0, 100]]), np.array([10.0]), np.zeros((1, 3)), 20.0,
           np.zeros((1, 3)), np.zeros(1), np.zeros(1, np.bool_))
+    _mono_all_k(np.zeros((1, 3)), np.eye(3)[None], np.zeros((1, 2)), np.array([0, 1], np.int64),
+                np.ones((1, 1), np.bool_), np.array([[0.0, 0, 100]]), np.array([10.0]), np.zeros((1, 3)), 20.0,
+                np.zeros((1, 3)), np.zeros(1), np.zeros(1, np.int64))
     solver._solve_compiled(sk.zero_params(), np.array([[10.0, 0, 0], [0, 10.0, 100.0], [np.nan, np.nan, np.nan]]),
                            sk.zero_params(), SolveConfig(iterations=2))
 

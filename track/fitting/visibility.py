@@ -51,6 +51,16 @@ class Sight:
         if not cams:
             return out, cam_of
         vis = self.visible(Xf[missing], Jf[self._mj[missing]], missing, cams)      # (k, c)
+        ca = np.array(cams, np.int64)
+        allc = compiled.mono_all(self.centres[ca], self.rotations[ca], np.concatenate([unused[c] for c in cams]),
+                                 np.concatenate([[0], np.cumsum([unused[c].shape[0] for c in cams])]), vis,
+                                 Jf[self._mj[missing]], self._dist[missing], Xf[missing], self.mono_gate_mm)
+        if allc is not None:  # every camera's intersections in one compiled call
+            acc, cnt, which = allc
+            got = cnt > 0
+            out[missing[got]] = acc[got] / cnt[got, None]
+            cam_of[missing[got]] = ca[which[got]]
+            return out, cam_of
         acc = np.zeros((missing.size, 3))
         cnt = np.zeros(missing.size)
         for ci, c in enumerate(cams):

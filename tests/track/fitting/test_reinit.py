@@ -152,3 +152,54 @@ def test_compiled_nearest_cost_poses_only_the_markers_chains_and_matches_numpy()
             D = np.minimum(np.linalg.norm(
                 np.stack([_markers(kin, m, q)[0][which] for q in Q])[:, :, None] - pts[None, None], axis=3), 40.0)
             assert np.allclose(got, D.min(axis=2).mean(axis=1), rtol=0, atol=1e-9)
+
+
+def test_monocular_step_in_one_compiled_call_matches_the_per_camera_paths(monkeypatch):
+    """Sight.monocular's one call over every camera (compiled.mono_all) gives the intersections and
+    cameras of the per-camera compiled loop and of the numpy path: random trees, 8 ring cameras, the
+    missing markers' blobs among clutter."""
+    from cagecap.track.fitting import compiled
+    from cagecap.track.fitting.visibility import Sight
+
+    assert compiled.load()
+    rng = np.random.default_rng(5)
+    C = 8
+    ang = 2 * np.pi * np.arange(C) / C
+    centres = np.stack([3500 * np.cos(ang), 3500 * np.sin(ang), np.full(C, 2000.0)], axis=1)
+    rots = []
+    for c in range(C):
+        z = -centres[c] / np.linalg.norm(centres[c])
+        x = np.cross(z, [0.0, 0.0, 1.0])
+        x /= np.linalg.norm(x)
+        rots.append(np.stack([x, np.cross(z, x), z]))
+    R = np.array(rots)
+    found = 0
+    for _ in range(10):
+        m = _random_model(rng, int(rng.integers(4, 12)))
+        kin = Kinematics(m.skeleton)
+        q = _pose(rng, m.skeleton)
+        q[:3] = rng.uniform(-300, 300, 3)
+        X, _ = _markers(kin, m, q)
+        Rj, tj, _, _ = kin.forward(q[None])
+        sight = Sight(m, centres, R, 20.0)
+        sight.set_pose(Rj[0], tj[0])
+        missing = np.flatnonzero(rng.random(m.n_markers) < 0.5)
+        unused = []
+        for c in range(C):
+            seen = X[rng.random(m.n_markers) < 0.6]
+            Xc = (seen - centres[c]) @ R[c].T
+            xn = Xc[:, :2] / Xc[:, 2:] + rng.normal(0, 1e-4, (seen.shape[0], 2))
+            unused.append(np.vstack([xn, rng.uniform(-0.5, 0.5, (int(rng.integers(0, 6)), 2))]))
+        Xf = X + rng.normal(0, 2.0, X.shape)
+        one = sight.monocular(missing, Xf, tj[0], unused)
+        with monkeypatch.context() as mp:
+            mp.setattr(compiled, "mono_all", lambda *a, **k: None)
+            per_camera = sight.monocular(missing, Xf, tj[0], unused)
+            mp.setattr(compiled, "mono_camera", lambda *a, **k: None)
+            numpy_path = sight.monocular(missing, Xf, tj[0], unused)
+        for other in (per_camera, numpy_path):
+            assert np.array_equal(np.isnan(one[0]), np.isnan(other[0]))
+            assert np.allclose(one[0], other[0], rtol=0, atol=1e-9, equal_nan=True)
+            assert np.array_equal(one[1], other[1])
+        found += int(np.sum(one[1] >= 0))
+    assert found > 20
