@@ -168,14 +168,16 @@ _CYTHON_BLAS = "scipy.linalg.cython_blas"
 def _blas_without_linalg() -> Iterator[None]:
     """numba's first compile or cache read imports its array registries, and one of them checks that a
     BLAS is there (``numba.np.arraymath._check_blas``: ``import scipy.linalg.cython_blas``), which runs
-    the whole of scipy.linalg's package import (0.33-0.52 s of CPU here, a third of the tracker kernels'
-    load; they call no BLAS).  Meanwhile that extension module is put in ``sys.modules`` alone (loaded
-    from its file, as the package would load it), so the check finds the same module and the same answer
+    the whole of scipy.linalg's package import (0.33 s under cProfile, a third of the tracker kernels'
+    load; measured without the profiler the load's CPU falls 0.60 -> 0.46 s; they call no BLAS).
+    Meanwhile that extension module is put in ``sys.modules`` alone (loaded from its file, as the
+    package would load it), so the check finds the same module and the same answer
     without the package.  Afterwards the entry is taken out again when scipy.linalg is still not
     imported: a later ``import scipy.linalg.cython_blas`` (a BLAS-using kernel's compile, the fitting
     code) then imports the package as usual and gets the same module back (an extension module is
-    initialised once per process).  Anything unexpected: nothing is put there, and numba imports the
-    package itself, as before."""
+    initialised once per process); when another thread imported the package meanwhile, the module is
+    left in place and made the package's attribute, as its import would.  Anything unexpected: nothing
+    is put there, and numba imports the package itself, as before."""
     mod = None
     if _CYTHON_BLAS not in sys.modules and "scipy.linalg" not in sys.modules:
         try:
@@ -202,8 +204,12 @@ def _blas_without_linalg() -> Iterator[None]:
     try:
         yield
     finally:
-        if mod is not None and sys.modules.get(_CYTHON_BLAS) is mod and "scipy.linalg" not in sys.modules:
-            del sys.modules[_CYTHON_BLAS]
+        if mod is not None and sys.modules.get(_CYTHON_BLAS) is mod:
+            package = sys.modules.get("scipy.linalg")
+            if package is None:
+                del sys.modules[_CYTHON_BLAS]
+            elif not hasattr(package, "cython_blas"):  # imported meanwhile (another thread): as an import would
+                package.cython_blas = mod  # type: ignore[attr-defined]
 
 
 def _fresh_cache(source: Path) -> bool:

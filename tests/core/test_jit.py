@@ -100,3 +100,25 @@ def test_the_kernels_load_finds_blas_without_scipy_linalg() -> None:
     out = subprocess.run([sys.executable, "-c", _BLAS_PROBE], capture_output=True, text=True, timeout=600, env=env)
     assert out.returncode == 0, out.stderr[-3000:]
     assert out.stdout.split("\n")[-2] == "(False, False, True)"
+
+
+_BLAS_MEANWHILE = '''
+import sys
+from cagecap.core.jit import _blas_without_linalg
+with _blas_without_linalg():
+    blas = sys.modules["scipy.linalg.cython_blas"]
+    import scipy.linalg  # another thread's import while a loader builds
+import scipy.linalg.cython_blas
+assert scipy.linalg.cython_blas is blas and sys.modules["scipy.linalg.cython_blas"] is blas
+print("ok")
+'''
+
+
+def test_scipy_linalg_imported_during_a_build_gets_the_same_blas_module() -> None:
+    """scipy.linalg imported while the loader's cython_blas entry is in place: the entry stays, and the
+    package has it as its attribute, as a plain import would give."""
+    import subprocess
+    import sys
+
+    out = subprocess.run([sys.executable, "-c", _BLAS_MEANWHILE], capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0 and out.stdout.strip() == "ok", out.stderr[-3000:]
