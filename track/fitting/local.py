@@ -291,12 +291,14 @@ def reference_frame(S: np.ndarray, w: np.ndarray) -> np.ndarray:
 
 def kabsch(ref: np.ndarray, X: np.ndarray, w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(k, 3) local shape, (F, k, 3) mm observations (NaN = missing), (k,) weights ->
-    R (F, 3, 3), o (F, 3) with ``X ~ R @ ref + o``; NaN for frames with fewer than 3 markers seen."""
+    R (F, 3, 3), o (F, 3) with ``X ~ R @ ref + o``; NaN for frames with fewer than 3 markers of weight
+    > 0 seen (a marker of weight 0, its reference not known yet, does not fix the rotation: 2 weighted
+    markers leave it free about their line)."""
     seen = np.all(np.isfinite(X), axis=2)
     W = seen * w[None, :]
     Xc = np.where(seen[..., None], X, 0.0)
     sw = W.sum(axis=1)
-    ok = (seen.sum(axis=1) >= 3) & (sw > 0)
+    ok = (np.sum(W > 0, axis=1) >= 3) & (sw > 0)
     sw = np.where(ok, sw, 1.0)
     mx = np.einsum("fk,fki->fi", W, Xc) / sw[:, None]
     mr = (W @ ref) / sw[:, None]
