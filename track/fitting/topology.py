@@ -110,6 +110,7 @@ class Candidate:
     in_a: Side | None
     in_b: Side | None
     cover: float = 1.0
+    fixed: bool = False   # one side's centre, verified as a fixed point of the other frame (``_fixed_candidate``)
 
     @property
     def hinge(self) -> bool:
@@ -276,9 +277,11 @@ def _disagreement(fa: tuple, fb: tuple, sa: Side, sb: Side) -> float:
 
 
 def _pair_candidate(X: np.ndarray, groups: list[np.ndarray], frames: dict[int, tuple], weights: np.ndarray,
-                    config: TopologyConfig, a: int, b: int, by_rotation: bool = True) -> Candidate | None:
+                    config: TopologyConfig, a: int, b: int, by_rotation: bool = True,
+                    tried: list[tuple[Side | None, Side | None]] | None = None) -> Candidate | None:
     """The joint candidate of groups a < b (at least one with a frame), or None.  ``by_rotation``: a
-    pair whose relative rotation lies along one axis is fitted as a hinge about it."""
+    pair whose relative rotation lies along one axis is fitted as a hinge about it.  ``tried``: the
+    sides fitted (in a's frame, in b's frame) are appended to it, a candidate made or not."""
     # two frames: how b turns in a's frame tells a hinge (one axis, fixed in both) from a ball
     rel = relative_rotation(frames[a][0], frames[b][0]) if a in frames and b in frames else None
     turns = rel is not None and rel.excess[2] >= config.min_turn_rad and \
@@ -293,6 +296,8 @@ def _pair_candidate(X: np.ndarray, groups: list[np.ndarray], frames: dict[int, t
             if a in frames else None
         sb = _side(X, frames[b], groups[a], weights, config.max_radius_mm, config.fit_samples, turns) \
             if b in frames else None
+        if tried is not None:
+            tried.append((sa, sb))
         if rel is not None and not turns and sa is not None and sb is not None and \
                 sa.axis is None and sb.axis is None:
             # a pair that hardly turns (a clavicle's shrug on the chest, 0.04 rad): a side that saw a
@@ -325,6 +330,8 @@ def _pair_candidate(X: np.ndarray, groups: list[np.ndarray], frames: dict[int, t
                 u_a, u_b = rel.mean @ sb.axis, sb.axis
             sa = _hinge_side(X, frames[a], groups[b], weights, u_a, config.max_radius_mm, config.fit_samples)
             sb = _hinge_side(X, frames[b], groups[a], weights, u_b, config.max_radius_mm, config.fit_samples)
+    if tried is not None:
+        tried.append((sa, sb))
     # a side whose fits fail sees no rotation centre: no joint; a side that saw no motion (its
     # frame missing while the joint moved: a marker of the group lost in the fast part) is no
     # evidence either way, the other side decides (one-sided, after the two-sided joints)
@@ -369,15 +376,55 @@ def candidate_joints(X: np.ndarray, groups: list[np.ndarray], frames: dict[int, 
         for b in range(a + 1, G):
             if a not in frames and b not in frames:
                 continue
-            c = _pair_candidate(X, groups, frames, weights, config, a, b)
+            tried: list[tuple[Side | None, Side | None]] = []
+            c = _pair_candidate(X, groups, frames, weights, config, a, b, tried=tried)
             if c is not None and c.cost > config.joint_tol_mm and c.hinge:
                 # a hinge by the relative rotation that fits no hinge (a clavicle's small shrug, mostly
                 # about one axis): the markers' spheres decide
-                c2 = _pair_candidate(X, groups, frames, weights, config, a, b, by_rotation=False)
+                c2 = _pair_candidate(X, groups, frames, weights, config, a, b, by_rotation=False, tried=tried)
                 c = c2 if c2 is not None and c2.cost < c.cost else c
+            if (c is None or c.cost > config.joint_tol_mm) and a in frames and b in frames:
+                c = _fixed_candidate(X, groups, frames, config, a, b, tried) or c
             if c is not None:
                 out.append(c)
     return out
+
+
+def _fixed_candidate(X: np.ndarray, groups: list[np.ndarray], frames: dict[int, tuple], config: TopologyConfig,
+                     a: int, b: int, tried: list[tuple[Side | None, Side | None]]) -> Candidate | None:
+    """Framed groups a < b whose two sides disagree (or one fits nothing): one side's centre alone,
+    when it is a fixed point of the other group's frame -> a one-sided candidate (``fixed``), or None.
+
+    A joint is a point fixed in both frames.  The other side's own fits need its markers to cover a
+    cap (random:7021 upper: the forearm's markers in the hand's frame, a short arc about one axis,
+    fitted a circle whose centre is 124 mm from the wrist along that axis; random:7034 clusters: the
+    ankle cluster's markers in the shank's frame, a 60-120 mm arc, their common centre 16 mm off);
+    the well-fitted side's centre, carried into the other frame per frame, is tested directly: its
+    rms about its mean there <= ``link_tol_mm``, the side's own rms too, and the pair turning beyond
+    the frames' noise (else any point stays put).  A prop moving on its own fits no sphere in a body
+    group's frame, nor a body group's markers one in the prop's."""
+    rel = relative_rotation(frames[a][0], frames[b][0])
+    if rel is None or rel.excess[2] < config.min_turn_rad or \
+            rel.excess[2] < config.min_turn_noise * float(np.nanmax(np.append(rel.noise, 0.0))):
+        return None
+    best: tuple[float, Side, int] | None = None
+    for pair in tried:
+        for s, f, g in ((pair[0], a, b), (pair[1], b, a)):
+            if s is None or s.rms > config.link_tol_mm or (best is not None and s.rms >= best[0]):
+                continue
+            R, o, _ = frames[g]
+            q = np.einsum("fji,fj->fi", R, to_world(frames[f], s.centre) - o)   # in g's frame
+            q = q[np.all(np.isfinite(q), axis=1)]
+            if len(q) < _MIN_SAMPLES:
+                continue
+            spread = float(np.sqrt(np.mean(np.sum((q - np.median(q, axis=0)) ** 2, axis=1))))
+            cost = max(s.rms, spread)
+            if cost <= config.link_tol_mm and (best is None or cost < best[0]):
+                best = (cost, s, f)
+    if best is None:
+        return None
+    cost, s, f = best
+    return Candidate(a, b, cost, s.rms, float("nan"), s if f == a else None, s if f == b else None, 1.0, True)
 
 
 def _chain_sides(X: np.ndarray, frames: dict[int, tuple], weights: np.ndarray, g: int, h: int, m: int,
@@ -481,7 +528,7 @@ def _learn(X: np.ndarray, groups: list[np.ndarray], weights: np.ndarray, config:
     # up, as well as the true neighbour's frame does (random:6101 sparse: a foot on the spine, 880 mm
     # radius, 0.3 mm): frames that see the markers in fewer than ``min_cover`` of their frames go last
     good = sorted((c for c in cands if c.cost <= config.joint_tol_mm),
-                  key=lambda c: (c.a not in frames or c.b not in frames, c.cover < config.min_cover, c.cost))
+                  key=lambda c: (c.fixed, c.a not in frames or c.b not in frames, c.cover < config.min_cover, c.cost))
     # Kruskal: the minimum spanning forest over the candidate joints
     comp = list(range(len(groups)))
 
