@@ -216,3 +216,82 @@ def test_one_marker_segment_near_its_joint_links_a_free_group(seed):
     e_head = np.linalg.norm(pos[(min(neck, head), max(neck, head))] - G[:, 2, :3, 3], axis=1)
     print(f"seed {seed}: neck {np.sqrt(np.mean(e_neck ** 2)):.2f} mm, head {np.sqrt(np.mean(e_head ** 2)):.2f} mm")
     assert np.sqrt(np.mean(e_neck ** 2)) <= 5.0 and np.sqrt(np.mean(e_head ** 2)) <= 5.0
+
+
+
+
+def _wrist_chain(seed: int) -> tuple[Skeleton, np.ndarray, np.ndarray]:
+    """A forearm (the root) and a hand on a ball joint whose first axis runs along the forearm, tilted by
+    a drawn 15-30 deg: two forearm markers 35-50 mm up that axis, 5-12 mm off it, one 120-200 mm up the
+    bone; 3 hand markers 50-110 mm beyond the joint -> skeleton, marker joints (M,), offsets (M, 3) mm
+    in the joints' frames."""
+    from scipy.spatial.transform import Rotation
+
+    rng = np.random.default_rng([seed, 81])
+    tilt = np.radians(float(rng.uniform(15, 30)))
+    wrist = float(rng.uniform(230, 290))
+    Rr = Rotation.from_rotvec([-(np.pi / 2 - tilt), 0.0, 0.0]).as_matrix()   # its y: the first axis
+    sk = Skeleton([Joint("forearm", None, (0, 0, 0), ROOT),
+                   Joint("hand", "forearm", (0.0, 0.0, -wrist), BALL,
+                         rest_rotvec_deg=(-float(np.degrees(np.pi / 2 - tilt)), 0.0, 0.0),
+                         limits=((-60.0, 60.0),) * 3)], "wrist")
+    joint, u = np.array([0.0, 0.0, -wrist]), Rr[:, 1]
+    n1 = np.cross(u, [1.0, 0.0, 0.0])
+    n1 /= np.linalg.norm(n1)
+    n2 = np.cross(u, n1)
+    off = []
+    a0 = rng.uniform(0, 2 * np.pi)
+    for a, r in ((a0, rng.uniform(5, 12)), (a0 + rng.uniform(2.0, 4.0), rng.uniform(5, 12))):
+        off.append(joint - rng.uniform(35, 50) * u + r * (np.cos(a) * n1 + np.sin(a) * n2))
+    a = rng.uniform(0, 2 * np.pi)
+    off.append(np.array([35.0 * np.cos(a), 35.0 * np.sin(a), -wrist + float(rng.uniform(120, 200))]))
+    for a, d in ((a0 + 0.3, 50.0), (a0 + 2.2, 80.0), (a0 + 4.0, 110.0)):   # along the bone beyond the wrist
+        off.append(Rr.T @ np.array([25.0 * np.cos(a), 25.0 * np.sin(a), -d]))
+    return sk, np.array([0, 0, 0, 1, 1, 1]), np.array(off)
+
+
+def _wrist_exercise(sk: Skeleton, seed: int, per: int = 200) -> np.ndarray:
+    """The forearm turns and sways, then the hand +-45 deg about the joint's first axis, then +-55 deg
+    about each of the other two, each ``per`` frames -> (F, P)."""
+    rng = np.random.default_rng([seed, 82])
+    q = sk.zero_params(4 * per)
+    t = np.arange(per) / per
+    w = np.sin(np.pi * t) ** 2
+    q[:, sk.param_index("forearm.tz")] = 1200.0
+    for k, ax in enumerate(("rz", "ry", "rx")):
+        q[:per, sk.param_index(f"forearm.{ax}")] = np.radians((60, 20, 15)[k]) * w * np.sin(2 * np.pi * (k + 1) * t
+                                                                                             + rng.uniform(0, 6))
+    for k, (ax, amp) in enumerate((("ry", 45.0), ("rx", 55.0), ("rz", 55.0))):
+        q[(k + 1) * per:(k + 2) * per, sk.param_index(f"hand.{ax}")] = np.radians(amp) * w * np.sin(2 * np.pi * t
+                                                                                                    + rng.uniform(0, 6))
+    return q
+
+
+@pytest.mark.parametrize("seed", [1, 2, 3, 4, 5, 6, 7, 8])
+def test_joint_whose_child_frame_sees_one_short_arc_is_found(seed):
+    """The hand's first marker unseen while the hand turns about its joint's second and third axes (as a
+    hand marker hides in a deep bend): the hand's frame sees the forearm turn only through +-15 deg about
+    one oblique axis, where the forearm's far marker draws a planar arc (a circle whose centre lies
+    along the axis, far from the wrist) and the near ones too little to fit.  The forearm's frame sees
+    the hand's markers on spheres about the wrist.  The wrist is that centre, verified as a fixed
+    point of the hand's frame; a box moving on its own (a prop) stays a rigid body."""
+    from cagecap.synth.bodies import prop_pose
+    from cagecap.track.fitting.build import joint_trajectories
+    from cagecap.track.fitting.topology import learn_topology
+
+    sk, mj, off = _wrist_chain(seed)
+    q = _wrist_exercise(sk, seed)
+    X = sk.points(q, mj, off)
+    per = len(q) // 4
+    X[2 * per:, 3] = np.nan
+    R, t = prop_pose(0, seed, np.arange(len(q)), 100.0, (0.0, 0.0), 3000.0)
+    box = np.array([[110.0, 80.0, 55.0], [-110.0, 80.0, 55.0], [-110.0, -80.0, 55.0], [60.0, -80.0, -55.0]])
+    X = np.concatenate([X, np.einsum("fij,kj->fki", R, box) + t[:, None]], axis=1)
+    X = X + np.random.default_rng(seed).normal(0.0, 0.5, X.shape)
+    groups = [np.arange(0, 3), np.arange(3, 6), np.arange(6, 10)]
+    topo = learn_topology(X, groups, np.ones(X.shape[1]))
+    assert sorted((min(k), max(k)) for k in topo.edges) == [(0, 1)]
+    assert topo.rigid == [2]
+    e = np.linalg.norm(joint_trajectories(X, topo)[(0, 1)] - sk.forward(q)[:, 1, :3, 3], axis=1)
+    print(f"seed {seed}: wrist {np.sqrt(np.nanmean(e ** 2)):.2f} mm, fixed point {topo.edge(0, 1).fixed}")
+    assert np.sqrt(np.nanmean(e ** 2)) <= 6.0
