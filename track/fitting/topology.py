@@ -14,6 +14,8 @@ A pair is a candidate joint when its cost is below ``joint_tol_mm``, its centres
 ``max_radius_mm`` of the markers and it moved enough (``_MIN_TRAVEL_MM`` in local.py) to define a
 centre.  The tree is the minimum spanning tree over the candidates
 (Kruskal, cost as the weight: the best-supported joints; two-sided joints before one-sided ones);
+a pair of framed groups whose sides disagree is still a joint when one side's centre is a fixed
+point of the other frame (``_fixed_candidate``; such joints come last in the tree's order);
 its largest connected component with two or more groups is the body, rooted at its most
 central group (least eccentricity in hops, then a group with a frame, then the most markers).  A
 group of one or two markers has no frame of its own: it attaches where its markers keep a constant
@@ -66,7 +68,8 @@ class TopologyConfig:
     group's markers are seen is taken only after those that cover more; ``weak_side``: of two sides
     whose centres' standard errors differ by more than this factor, the weaker one is dropped;
     ``link_tol_mm``: largest sphere rms of the two fits that put a marker of a body group as a
-    one-marker segment between it and a free group (``_chain_sides``)."""
+    one-marker segment between it and a free group (``_chain_sides``), and of a side whose centre
+    is a fixed point of the other frame, and that point's rms there (``_fixed_candidate``)."""
 
     joint_tol_mm: float = 15.0
     max_radius_mm: float = 900.0
