@@ -214,7 +214,9 @@ def seed_points(cams: Any, fb: Any, ca: np.ndarray, ba: np.ndarray, cb: np.ndarr
 def select_points(obs: np.ndarray, res: np.ndarray, offs: np.ndarray, min_support: int) -> np.ndarray:
     """track.correspondence._select: (C, K) observations (the blobs the winners take are removed from the
     others in place, as there), (K,) residuals, (C + 1,) offsets -> the indices of the points chosen."""
-    o = obs if obs.dtype == np.int64 and obs.flags.c_contiguous and obs.flags.writeable else np.array(obs, np.int64)
+    # C order always (the signature warmed up): the search's obs come in F order after its column selections
+    o = obs if obs.dtype == np.int64 and obs.flags.c_contiguous and obs.flags.writeable else np.ascontiguousarray(
+        obs, np.int64)
     out = np.empty(obs.shape[1], np.int64)
     n = _jk.select_points(o, np.ascontiguousarray(res, np.float64), np.ascontiguousarray(offs, np.int64),
                           int(min_support), out)

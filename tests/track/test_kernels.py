@@ -180,7 +180,16 @@ def test_the_tracker_gives_the_same_frames(loaded, numpy_path, seed, n_cams, mar
         return [tr.step(FrameBlobs.from_px(cams, take.blobs[f]), take.doubtful[f] if take.doubtful else None)
                 for f in range(len(take.blobs))]
 
-    a, b = run(), numpy_path(run)
+    from cagecap.track import jit_kernels, jit_rows, jit_state
+
+    def signatures():
+        return {(m.__name__, n): len(f.signatures) for m in (jit_kernels, jit_state, jit_rows)
+                for n, f in vars(m).items() if hasattr(f, "signatures")}
+
+    warm = signatures()
+    a = run()
+    assert signatures() == warm  # every call has the argument types warmed up: no frame compiles or reads a cache
+    b = numpy_path(run)
     assert sum(fr.ids.size for fr in a) > 100 * 30
     for x, y in zip(a, b):
         assert np.array_equal(x.ids, y.ids) and np.array_equal(x.flags, y.flags)
