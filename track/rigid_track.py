@@ -25,9 +25,10 @@ Not here: the body definition and the closed form (rigid.py), the tracker's hook
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from itertools import combinations
+from typing import Any
 
 import numpy as np
 from cagecap.track.rigid import MIN_MARKERS, RigidBodyDef, RigidPoses, ray_information, refine_pose, solve_poses
@@ -63,10 +64,14 @@ class RigidTracker:
     """Identification and pose of a model's rigid bodies, frame by frame."""
 
     def __init__(self, bodies: Sequence[RigidBodyDef], config: RigidConfig = RigidConfig(),
-                 cameras: tuple[np.ndarray, np.ndarray] | None = None):
+                 cameras: tuple[np.ndarray, np.ndarray] | None = None, kernel: Callable[..., Any] | None = None):
         """``cameras``: (P (C, 3, 4) normalised, f (C, 2) px) of the rig; with them, and the points'
-        camera masks given to :meth:`process`, a pose is weighted by each point's ray geometry."""
+        camera masks given to :meth:`process`, a pose is weighted by each point's ray geometry.
+        ``kernel``: a compiled twin of the one-frame pose (track.fitting.compiled.rigid_pose: the
+        closed form, then the refinement by rays; None while it is not loaded), the same numbers to
+        rounding in one call."""
         self.bodies = tuple(bodies)
+        self.kernel = kernel
         self.cameras = None if cameras is None else (np.asarray(cameras[0], np.float64),
                                                      np.asarray(cameras[1], np.float64).reshape(-1, 2))
         self.names = tuple(b.name for b in self.bodies)
@@ -109,16 +114,27 @@ class RigidTracker:
                 obs = np.full((body.n_markers, 3), np.nan)
                 obs[[took[b][i] for i in k.tolist()]] = X[k]
                 fit = solved[b]
-                if fit is None:
-                    Rb, tb, rb, okb = solve_poses(body.reference_mm, obs[None])
-                    fit = (float(rb[0]), Rb[0], tb[0]) if okb[0] else None
+                seen[b] = k.size
+                cm, cameras = (None, None) if cams is None else (np.asarray(cams, bool), self.cameras)
+                rays = cm is not None and cameras is not None
+                if cm is not None and cameras is not None and self.kernel is not None:
+                    mask = np.zeros((body.n_markers, cm.shape[1]), bool)
+                    mask[[took[b][i] for i in k.tolist()]] = cm[k]
+                    fast = self.kernel(body.reference_mm, obs, mask, cameras)
+                    if fast is not None:
+                        R[b], t[b], res[b], ok[b] = fast
+                        rays = False              # done: the closed form and its refinement in one call
+                        fit = None
+                    elif fit is None:
+                        fit = self._pose(body, obs)
+                elif fit is None:
+                    fit = self._pose(body, obs)
                 if fit is not None:
                     res[b], R[b], t[b] = fit
                     ok[b] = True
-                seen[b] = k.size
-                if fit is not None and cams is not None and self.cameras is not None:
+                if fit is not None and rays and cm is not None and cameras is not None:
                     info = np.zeros((body.n_markers, 3, 3))
-                    info[[took[b][i] for i in k.tolist()]] = ray_information(X[k], cams[k], *self.cameras)
+                    info[[took[b][i] for i in k.tolist()]] = ray_information(X[k], cm[k], *cameras)
                     R[b], t[b] = refine_pose(body.reference_mm, obs, info, R[b], t[b])
                     used = np.all(np.isfinite(obs), axis=1)
                     pred = body.reference_mm[used] @ R[b].T + t[b]
@@ -126,6 +142,11 @@ class RigidTracker:
             if took[b]:  # unposed, the ids stay bound: a marker hidden for a while comes back under its id
                 self.state[b].bound = {int(ids[k]): m for k, m in took[b].items()}
         return RigidPoses(self.names, R, t, res, ok, seen), took
+
+    @staticmethod
+    def _pose(body: RigidBodyDef, obs: np.ndarray) -> tuple[float, np.ndarray, np.ndarray] | None:
+        Rb, tb, rb, okb = solve_poses(body.reference_mm, obs[None])
+        return (float(rb[0]), Rb[0], tb[0]) if okb[0] else None
 
     def _complete(self, b: int, R: np.ndarray, t: np.ndarray, X: np.ndarray, free: np.ndarray
                   ) -> dict[int, int]:
@@ -147,6 +168,11 @@ class RigidTracker:
         obs = np.full((body.n_markers, 3), np.nan)
         k = np.array(list(got))
         obs[[got[i] for i in k.tolist()]] = X[k]
+        fast = None if self.kernel is None else self.kernel(body.reference_mm, obs)
+        if fast is not None:
+            if not fast[3] or fast[2] > self.config.max_rms_mm:
+                return None
+            return float(fast[2]), fast[0], fast[1]
         R, t, res, ok = solve_poses(body.reference_mm, obs[None])
         if not ok[0] or res[0] > self.config.max_rms_mm:
             return None

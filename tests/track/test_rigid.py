@@ -204,8 +204,10 @@ def test_pose_weighted_by_ray_geometry_is_more_precise_than_equal_weights():
     known along their rays, so the closed form's equal weights let that into the angle; the pose
     refined by each point's information matrix (ray_information) is closer to the truth, and
     exact data gives the exact pose either way."""
+    from cagecap.track.fitting import compiled
     from cagecap.track.rigid import ray_information
 
+    assert compiled.load()
     P, f = _ring_cameras()
     ref = np.array([[100, 70, 64], [-100, 70, 64], [-100, -70, 64], [40, -70, 64], [119, 0, 10.0]])
     ref -= ref.mean(axis=0)
@@ -232,6 +234,12 @@ def test_pose_weighted_by_ray_geometry_is_more_precise_than_equal_weights():
             X[k] = _triangulate(P[v], uv)
         for key, tracker in (("equal", RigidTracker([body])), ("rays", RigidTracker([body], cameras=(P, f)))):
             rp, _ = tracker.process(np.arange(5), X, cams=cams)
+            if key == "rays":  # the compiled twin (closed form + refinement in one call): the same pose
+                fast, _ = RigidTracker([body], cameras=(P, f), kernel=compiled.rigid_pose).process(
+                    np.arange(5), X, cams=cams)
+                assert fast.ok[0] and np.allclose(fast.R[0], rp.R[0], rtol=0, atol=1e-10)
+                assert np.allclose(fast.t[0], rp.t[0], rtol=0, atol=1e-8)
+                assert abs(fast.residual[0] - rp.residual[0]) < 1e-8
             assert rp.ok[0] and rp.seen[0] == 5
             a = np.degrees(np.arccos(np.clip((np.trace(rp.R[0].T @ R) - 1) / 2, -1, 1)))
             if trial == 0:

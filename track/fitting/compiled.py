@@ -32,6 +32,7 @@ _nearest: Any = None
 _far: Any = None
 _mono: Any = None
 _mono_all_k: Any = None
+_rigid_k: Any = None
 
 
 def _forward(q: np.ndarray, parents: np.ndarray, offsets: np.ndarray, rest: np.ndarray, dof_ptr: np.ndarray,
@@ -445,9 +446,182 @@ def mono_camera(o: np.ndarray, d: np.ndarray, J: np.ndarray, r: np.ndarray, Xt: 
     return P, E
 
 
+def _rigid_pose(ref: np.ndarray, obs: np.ndarray, cams: np.ndarray, P: np.ndarray, f: np.ndarray, rays: bool,
+                iterations: int, min_markers: int, R: np.ndarray, t: np.ndarray) -> float:  # pragma: no cover
+    """track.rigid.solve_poses for one frame (Kabsch of ref (K, 3) onto obs (K, 3), NaN = missing),
+    then with ``rays`` track.rigid.refine_pose on track.rigid.ray_information of each seen point's
+    cameras (cams (K, C) bool, P (C, 3, 4) normalised, f (C, 2) px) -> R (3, 3), t (3,) in place and
+    the RMS residual of the seen markers at that pose (NaN: no pose, R = I, t = NaN)."""
+    K, C = ref.shape[0], P.shape[0]
+    seen = np.zeros(K, np.bool_)
+    n = 0
+    cx = np.zeros(3)
+    cr = np.zeros(3)
+    for k in range(K):
+        if np.isfinite(obs[k, 0]) and np.isfinite(obs[k, 1]) and np.isfinite(obs[k, 2]):
+            seen[k] = True
+            n += 1
+            for a in range(3):
+                cx[a] += obs[k, a]
+                cr[a] += ref[k, a]
+    for a in range(3):
+        for b in range(3):
+            R[a, b] = 1.0 if a == b else 0.0
+        t[a] = np.nan
+    if n < max(min_markers, 1):
+        return np.nan
+    for a in range(3):
+        cx[a] /= n
+        cr[a] /= n
+    H = np.zeros((3, 3))
+    A = np.zeros((n, 3))
+    i = 0
+    for k in range(K):
+        if seen[k]:
+            for a in range(3):
+                A[i, a] = ref[k, a] - cr[a]
+            for a in range(3):
+                for b in range(3):
+                    H[a, b] += A[i, a] * (obs[k, b] - cx[b])
+            i += 1
+    Sr = np.linalg.svd(A)[1]
+    if n < 2 or not Sr[1] > 1e-3 * max(Sr[0], 1e-12):
+        return np.nan
+    U, S, Vt = np.linalg.svd(H)
+    d = np.sign(np.linalg.det(U @ Vt))
+    if d == 0:
+        d = 1.0
+    for a in range(3):
+        for b in range(3):
+            R[a, b] = Vt[0, a] * U[b, 0] + Vt[1, a] * U[b, 1] + d * Vt[2, a] * U[b, 2]
+    for a in range(3):
+        t[a] = cx[a] - (R[a, 0] * cr[0] + R[a, 1] * cr[1] + R[a, 2] * cr[2])
+    if rays:
+        W = np.zeros((K, 3, 3))
+        for k in range(K):
+            if not seen[k]:
+                continue
+            for c in range(C):
+                if not cams[k, c]:
+                    continue
+                Xc = np.empty(3)
+                for a in range(3):
+                    Xc[a] = P[c, a, 0] * obs[k, 0] + P[c, a, 1] * obs[k, 1] + P[c, a, 2] * obs[k, 2] + P[c, a, 3]
+                z = Xc[2]
+                uv0, uv1 = Xc[0] / z, Xc[1] / z
+                for row in range(2):
+                    u = uv0 if row == 0 else uv1
+                    sc = f[c, row] / z
+                    Jr = np.empty(3)
+                    for j in range(3):
+                        Jr[j] = (P[c, row, j] - u * P[c, 2, j]) * sc
+                    for a in range(3):
+                        for b in range(3):
+                            W[k, a, b] += Jr[a] * Jr[b]
+        R0 = R.copy()
+        t0 = t.copy()
+        for _ in range(iterations):
+            Hn = np.zeros((6, 6))
+            g = np.zeros(6)
+            for k in range(K):
+                if not seen[k]:
+                    continue
+                q = np.empty(3)
+                e = np.empty(3)
+                for a in range(3):
+                    q[a] = R[a, 0] * ref[k, 0] + R[a, 1] * ref[k, 1] + R[a, 2] * ref[k, 2]
+                    e[a] = q[a] + t[a] - obs[k, a]
+                Jk = np.zeros((3, 6))
+                Jk[0, 1], Jk[0, 2], Jk[1, 2] = q[2], -q[1], q[0]
+                Jk[1, 0], Jk[2, 0], Jk[2, 1] = -q[2], q[1], -q[0]
+                Jk[0, 3] = Jk[1, 4] = Jk[2, 5] = 1.0
+                WJ = W[k] @ Jk
+                for a in range(6):
+                    for b in range(3):
+                        g[a] += WJ[b, a] * e[b]
+                    for c2 in range(6):
+                        for b in range(3):
+                            Hn[a, c2] += Jk[b, a] * WJ[b, c2]
+            # Gaussian elimination with partial pivoting (6 x 6)
+            M = np.empty((6, 7))
+            for a in range(6):
+                for b in range(6):
+                    M[a, b] = Hn[a, b]
+                M[a, 6] = -g[a]
+            scale = 0.0
+            for a in range(6):
+                scale = max(scale, abs(Hn[a, a]))
+            singular = scale == 0.0
+            for col in range(6):
+                piv = col
+                for a in range(col + 1, 6):
+                    if abs(M[a, col]) > abs(M[piv, col]):
+                        piv = a
+                if abs(M[piv, col]) <= 1e-12 * scale:
+                    singular = True
+                    break
+                if piv != col:
+                    for b in range(7):
+                        M[col, b], M[piv, b] = M[piv, b], M[col, b]
+                for a in range(col + 1, 6):
+                    fac = M[a, col] / M[col, col]
+                    for b in range(col, 7):
+                        M[a, b] -= fac * M[col, b]
+            dx = np.zeros(6)
+            if not singular:
+                for a in range(5, -1, -1):
+                    acc = M[a, 6]
+                    for b in range(a + 1, 6):
+                        acc -= M[a, b] * dx[b]
+                    dx[a] = acc / M[a, a]
+            ww = dx[0] * dx[0] + dx[1] * dx[1] + dx[2] * dx[2]
+            tt = dx[3] * dx[3] + dx[4] * dx[4] + dx[5] * dx[5]
+            if singular or not (np.isfinite(ww) and np.isfinite(tt) and ww <= 0.01 and tt <= 100.0):
+                for a in range(3):
+                    t[a] = t0[a]
+                    for b in range(3):
+                        R[a, b] = R0[a, b]
+                break
+            th = np.sqrt(ww)
+            Kx = np.zeros((3, 3))
+            if th > 0:
+                Kx[0, 1], Kx[0, 2], Kx[1, 2] = -dx[2] / th, dx[1] / th, -dx[0] / th
+                Kx[1, 0], Kx[2, 0], Kx[2, 1] = dx[2] / th, -dx[1] / th, dx[0] / th
+            dR = np.eye(3) + np.sin(th) * Kx + (1 - np.cos(th)) * (Kx @ Kx)
+            Rn = dR @ R
+            for a in range(3):
+                t[a] += dx[3 + a]
+                for b in range(3):
+                    R[a, b] = Rn[a, b]
+    ss = 0.0
+    for k in range(K):
+        if seen[k]:
+            for a in range(3):
+                v = R[a, 0] * ref[k, 0] + R[a, 1] * ref[k, 1] + R[a, 2] * ref[k, 2] + t[a] - obs[k, a]
+                ss += v * v
+    return np.sqrt(ss / n)
+
+
+def rigid_pose(ref: np.ndarray, obs: np.ndarray, cams: np.ndarray | None = None, cameras: tuple | None = None,
+               iterations: int = 2, min_markers: int = 3) -> tuple[np.ndarray, np.ndarray, float, bool] | None:
+    """:func:`_rigid_pose` compiled -> (R, t, residual mm, ok), or None before :func:`load`."""
+    if not ready():
+        return None
+    R, t = np.empty((3, 3)), np.empty(3)
+    rays = cams is not None and cameras is not None
+    K = ref.shape[0]
+    Pc = cameras[0] if rays else np.zeros((1, 3, 4))  # type: ignore[index]
+    fc = cameras[1] if rays else np.ones((1, 2))      # type: ignore[index]
+    m = np.require(cams if rays else np.zeros((K, 1), np.bool_), np.bool_, ("C", "W"))
+    res = _rigid_k(np.require(ref, np.float64, ("C", "W")), np.require(obs, np.float64, ("C", "W")), m,
+                   np.require(Pc, np.float64, ("C", "W")), np.require(fc, np.float64, ("C", "W")), bool(rays),
+                   int(iterations), int(min_markers), R, t)
+    return R, t, float(res), bool(np.isfinite(res))
+
+
 def _build(numba: Any) -> None:
     """Compile the solver (or read numba's disk cache), run it once, install it."""
-    global _solve, _batch, _nearest, _far, _mono, _mono_all_k
+    global _solve, _batch, _nearest, _far, _mono, _mono_all_k, _rigid_k
     jit = numba.njit(cache=True, nogil=True)
     g = globals()
     # the callees first: a compiled function calls the compiled functions its globals name
@@ -461,6 +635,7 @@ def _build(numba: Any) -> None:
     g["_mono_camera"] = jit(g["_mono_camera"])
     _mono = g["_mono_camera"]
     _mono_all_k = jit(_mono_all)
+    _rigid_k = jit(_rigid_pose)
     _warm_up()
 
 
@@ -491,6 +666,9 @@ def _warm_up() -> None:
     _mono_all_k(np.zeros((1, 3)), np.eye(3)[None], np.zeros((1, 2)), np.array([0, 1], np.int64),
                 np.ones((1, 1), np.bool_), np.array([[0.0, 0, 100]]), np.array([10.0]), np.zeros((1, 3)), 20.0,
                 np.zeros((1, 3)), np.zeros(1), np.zeros(1, np.int64))
+    ref = np.array([[0.0, 0, 0], [100.0, 0, 0], [0, 100.0, 0]])
+    cam = np.array([[[1.0, 0, 0, 0], [0, 1.0, 0, 0], [0, 0, 1.0, 3000.0]]])
+    _rigid_k(ref, ref + 1.0, np.ones((3, 1), np.bool_), cam, np.ones((1, 2)), True, 2, 3, np.empty((3, 3)), np.empty(3))
     solver._solve_compiled(sk.zero_params(), np.array([[10.0, 0, 0], [0, 10.0, 100.0], [np.nan, np.nan, np.nan]]),
                            sk.zero_params(), SolveConfig(iterations=2))
 

@@ -92,7 +92,8 @@ class ModelStage:
         centres = -np.einsum("cji,cj->ci", R, t)
         # props-only model files have no markers on a skeleton: no actor to fit
         self.aided = ModelAidedTracker(self.model, centres, R, config) if self.model.n_markers else None
-        self.rigid = (RigidTracker(self.model.rigid_bodies, cameras=(P, np.asarray(cams.f, dtype=np.float64)))
+        self.rigid = (RigidTracker(self.model.rigid_bodies, cameras=(P, np.asarray(cams.f, dtype=np.float64)),
+                                   kernel=compiled.rigid_pose)
                       if self.model.rigid_bodies else None)
         self.names = {MODEL_ID_BASE + m: lab for m, lab in enumerate(self.model.labels)}
         for b, body in enumerate(self.model.rigid_bodies):
