@@ -145,8 +145,8 @@ def main() -> int:
                                                             and np.nanmax(np.abs(r["poses"] - ref), initial=0) == 0)
                 print(f"  {name} (pass {p + 1}): after settling median {np.median(settled):.3f} ms, p99 "
                       f"{np.percentile(settled, 99):.3f} ms; start frame {ms[:k0 + 1].sum():.0f} ms, settling "
-                      f"{ms[k0 + 1:k0 + 21].sum():.0f} ms, whole take {ms.sum():.0f} ms; skeleton poses identical to this "
-                      f"code's: {same}")
+                      f"{ms[k0 + 1:k0 + 21].sum():.0f} ms, whole take {ms.sum():.0f} ms; skeleton poses identical "
+                      f"to this code's: {same}")
     return 0
 
 
