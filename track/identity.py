@@ -320,6 +320,44 @@ class RigidGroups:
             ok[blind] = ~(close & ~apart).any(axis=1)
         return ok
 
+    def neighbour_doubt(self, cfg: TrackerConfig, rows: np.ndarray, P: np.ndarray, X: np.ndarray, linked: np.ndarray,
+                        unl: np.ndarray, missing: np.ndarray, pred: np.ndarray) -> np.ndarray:
+        """(L,) tracks about to be re-linked by a weak judgement (fewer than ``FIND_PARTNERS`` members of
+        their group measured: one partner fixes only a sphere, stand-ins only a triangle), (L, 3) their
+        points mm; (T,) unlinked tracks, frames missing, (T, 3) predictions -> (L,) bool doubtful: a
+        marker of the track's cluster (a pair distance <= ``_CLUSTER_MM``) is unlinked too -- lost longer
+        than the track, or in this very frame (a hand-over the glitch hold did not catch), or for any time
+        when no member of the track's group is measured (stand-ins) -- and neither its own group (a
+        partner measured whose distance it misses by more than ``rigid_tolerance_mm``) nor its
+        prediction (lost <= ``max_gap_frames``, the point ``_AMBIGUITY_RATIO`` times farther from it than
+        from the track's own) says the point is not its marker.  Two lost tracks then fit about equally:
+        a new id, not a guess."""
+        out = np.zeros(rows.size, bool)
+        if rows.size == 0:
+            return out
+        cnt0 = self.partners(rows, linked, cfg.rigid_min_frames, cfg.rigid_std_mm)[0].sum(axis=1)
+        n = self.n[rows]
+        with np.errstate(invalid="ignore", divide="ignore"):
+            mean = self.s1[rows] / n
+        near = (n >= 3) & (mean <= _CLUSTER_MM) & unl[None, :]
+        near[np.arange(rows.size), rows] = False
+        r, u = np.nonzero(near)
+        if r.size == 0:
+            return out
+        # the neighbour's own group, where a partner of it is measured, may place the point elsewhere
+        cnt = np.zeros(r.size, np.int64)
+        e = self.own_residual(u, P[r], X, linked, cfg.rigid_min_frames, cfg.rigid_std_mm, cnt)
+        misfit = (cnt > 0) & (e > cfg.rigid_tolerance_mm)
+        t = rows[r]
+        d_own = np.where(missing[t] <= cfg.max_gap_frames, np.linalg.norm(P[r] - pred[t], axis=1), np.inf)
+        d_other = np.linalg.norm(P[r] - pred[u], axis=1)
+        apart = (missing[u] <= cfg.max_gap_frames) & (d_other > _AMBIGUITY_RATIO * d_own + CLEAR_MARGIN_MM)
+        # (a neighbour lost for a shorter time, not in this very frame, is left to the other tests: with
+        # it, the rule cost more fragments than the mislinks it saved)
+        doubt = ~misfit & ~apart & ((missing[u] > missing[t]) | (missing[u] == 0) | (cnt0[r] == 0))
+        out[r[doubt]] = True
+        return out
+
     def relink(self, cfg: TrackerConfig, lost: np.ndarray, P: np.ndarray, X: np.ndarray, linked: np.ndarray,
                last_X: np.ndarray, missing: np.ndarray, first: np.ndarray) -> tuple[np.ndarray, int]:
         """(L,) lost tracks, (Q, 3) new points mm, this frame's (T, 3) positions and (T,) measured, the

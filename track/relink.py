@@ -74,6 +74,11 @@ def link_3d(trk: Tracker, unl: np.ndarray, pred: np.ndarray, own: np.ndarray, ne
         hit = hit[new.support[free[a[hit]]] >= 3]
         if hit.size:  # a neighbour's point keeps other distances to the group than the marker
             a[hit[~rigid_ok(trk, todo[hit], new.X[free[a[hit]]], X, linked)]] = -1
+            if voted is None:  # (tracks with a past; a young track's own second point is the vote's)
+                jump = hit[(a[hit] >= 0) & (trk.missing[todo[hit]] == 0)]
+                jump = jump[np.linalg.norm(new.X[free[a[jump]]] - pred[todo[jump]], axis=1)
+                            > np.maximum(_GAP_BASE_MM, _ERR_SHARE * trk.err[todo[jump]])]
+                a[jump[young_rival(trk, todo[jump], new.X[free[a[jump]]], X, linked)]] = -1
             hit = hit[(a[hit] >= 0) & (trk.missing[todo[hit]] > 0)]
             a[hit[~gap_link_ok(trk, todo[hit], new.X[free[a[hit]]], X, linked, pred)]] = -1
         got = a >= 0
@@ -179,6 +184,26 @@ def rigid_ok(trk: Tracker, rows: np.ndarray, P: np.ndarray, X: np.ndarray, linke
     return ok
 
 
+def young_rival(trk: Tracker, rows: np.ndarray, P: np.ndarray, X: np.ndarray, linked: np.ndarray) -> np.ndarray:
+    """(L,) tracks with a past about to take a point off their prediction (a jump after the fast path lost
+    them, or the spike-skipping prediction's point), (L, 3) the points mm -> (L,) bool refused: fewer than
+    ``FIND_PARTNERS`` members of the track's group measured can place the point, and a track seen once
+    (unlinked yet: its second point is chosen after) lies within its vote's region (``search_3d_mm`` x
+    ``search_scale``) of it: the point may as well be that new marker's next one (taken from it, the new
+    track takes a neighbour's point in turn).  A lost frame is cheap (bridged); a mislink is not."""
+    out = np.zeros(rows.size, bool)
+    cfg = trk.cfg
+    young = np.flatnonzero(~linked & ~trk.vel_ok & (trk.missing == 0))
+    if rows.size == 0 or young.size == 0:
+        return out
+    part, _ = trk.groups.partners(rows, linked, cfg.rigid_min_frames, cfg.rigid_std_mm)
+    weak = part.sum(axis=1) < FIND_PARTNERS
+    if weak.any():
+        d = nearest(P[weak], trk.hist[young, 2])[0]
+        out[weak] = d <= cfg.search_3d_mm * cfg.search_scale
+    return out
+
+
 def skip_glitch(trk: Tracker, new: Points, taken: np.ndarray, X: np.ndarray, obs: np.ndarray, res: np.ndarray,
                  linked: np.ndarray) -> np.ndarray:
     """Tracks lost now that had taken a one-frame spike last frame (a point off their prediction, after
@@ -196,6 +221,7 @@ def skip_glitch(trk: Tracker, new: Points, taken: np.ndarray, X: np.ndarray, obs
     hit = np.flatnonzero(a >= 0)
     if hit.size:
         hit = hit[rigid_ok(trk, u[hit], new.X[free[a[hit]]], X, linked)]
+        hit = hit[~young_rival(trk, u[hit], new.X[free[a[hit]]], X, linked)]
     tr, pt = u[hit], free[a[hit]]
     X[tr], obs[:, tr], res[tr] = new.X[pt], new.obs[:, pt], new.residual[pt]
     linked[tr] = True
@@ -233,6 +259,26 @@ def relink_by_group(trk: Tracker, new: Points, taken: np.ndarray, X: np.ndarray,
     short = np.flatnonzero(ok & (trk.missing[lost] <= _MOTION_FRAMES))
     if short.size:
         ok[short] = moves_ok(trk, lost[short], new.X[free[choice[short]]], pred)
+    # judged by one partner (a sphere) or by stand-ins (a triangle), the point may as well be a lost marker
+    # of the track's cluster: a new id, not a guess
+    weak = np.flatnonzero(ok)
+    if weak.size:
+        part, _ = trk.groups.partners(lost[weak], linked, cfg.rigid_min_frames, cfg.rigid_std_mm)
+        n_part = part.sum(axis=1)
+        weak, n_part = weak[n_part < FIND_PARTNERS], n_part[n_part < FIND_PARTNERS]
+    if weak.size:
+        # one partner's sphere is doubtful when the track's own prediction is against the point (more than
+        # its motion gate off); stand-ins (no partner measured) always are
+        has = trk.missing[lost[weak]] <= cfg.max_gap_frames
+        against = has & ~moves_ok(trk, lost[weak], new.X[free[choice[weak]]], pred)
+        weak = weak[against | (n_part == 0)]
+    if weak.size:
+        # (a neighbour lost past the re-link window, kept to compete only, may long be back as a new id)
+        unl = ~linked & trk.confirmed & (trk.missing <= trk.relink_frames)
+        doubt = trk.groups.neighbour_doubt(cfg, lost[weak], new.X[free[choice[weak]]], X, linked, unl, trk.missing,
+                                           pred)
+        ok[weak[doubt]] = False
+        refused += int(np.count_nonzero(doubt))
     trk.refused += refused
     tr, pt = lost[ok], free[choice[ok]]
     X[tr], obs[:, tr], res[tr] = new.X[pt], new.obs[:, pt], new.residual[pt]

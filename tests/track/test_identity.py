@@ -184,6 +184,62 @@ def test_a_cluster_back_under_new_ids_finds_its_last_marker():
     assert choice.tolist() == [0, -1, -1]
 
 
+def _learned(tri: np.ndarray, extra: int = 0, seed: int = 35) -> RigidGroups:
+    rng = np.random.default_rng(seed)
+    g = RigidGroups()
+    g.grow(tri.shape[0] + extra)
+    for f in range(30):
+        X = np.zeros((tri.shape[0] + extra, 3))
+        X[:tri.shape[0]] = tri + [4.0 * f, 0, 0] + rng.normal(0, 0.1, tri.shape)
+        g.update(X, np.arange(X.shape[0]) < tri.shape[0])
+    return g
+
+
+@pytest.mark.parametrize("apex_x,lost_1,doubt", [
+    (15.0, 20, True),   # 2 is as far from 0 as from 1: the point fits both spheres; 1 lost longer
+    (15.0, 0, True),    # ... 1 lost in this very frame (beyond the glitch hold)
+    (15.0, 3, False),   # ... 1 lost for a shorter time: left to the other tests
+    (0.0, 20, False),   # 1's own partner 2 places the point elsewhere (25 vs 39 mm)
+])
+def test_a_weak_relink_with_a_lost_cluster_neighbour_is_doubtful(apex_x, lost_1, doubt):
+    # markers 0-2 a cluster, 0 and 1 lost, only 2 measured: one partner fixes only a sphere around it
+    tri = np.array([[0, 0, 0], [30, 0, 0], [apex_x, 25, 0.0]])
+    g = _learned(tri)
+    cfg = TrackerConfig()
+    X = tri + [200.0, 0, 0]
+    linked = np.array([False, False, True])
+    P = X[[0]]  # where marker 0 would be
+    missing = np.array([10, lost_1, 0])
+    pred = X + [0, 0, 40.0]  # predictions drifted: they tell nothing apart
+    got = g.neighbour_doubt(cfg, np.array([0]), P, X, linked, ~linked, missing, pred)
+    assert got.tolist() == [doubt]
+    # a prediction that places the point clearly (the neighbour's much farther off) lifts the doubt
+    if doubt:
+        pred2 = pred.copy()
+        pred2[0], pred2[1] = P[0] + [0, 0, 3.0], P[0] + [0, 0, 60.0]
+        missing2 = np.array([5, 8 if lost_1 else 0, 0])
+        assert g.neighbour_doubt(cfg, np.array([0]), P, X, linked, ~linked, missing2, pred2).tolist() == [False]
+
+
+def test_a_jump_near_a_track_seen_once_is_refused():
+    from types import SimpleNamespace
+
+    from cagecap.track.relink import young_rival
+    tri = np.array([[0, 0, 0], [30, 0, 0], [0, 25, 0.0]])
+    g = _learned(tri, extra=1)
+    cfg = TrackerConfig()
+    X = np.vstack([tri + [200.0, 0, 0], [[260.0, 0, 0]]])
+    hist = np.repeat(X[:, None], 3, axis=1)
+    trk = SimpleNamespace(cfg=cfg, groups=g, vel_ok=np.array([True, True, True, False]), missing=np.zeros(4, np.int64),
+                          hist=hist)
+    P = np.array([[240.0, 0, 0]])  # 0 jumped 40 mm; 3 (seen once, unlinked) is 20 mm from the point
+    for linked, refused in (([False, True, False, False], True),   # one partner measured: a sphere
+                            ([False, True, True, False], False)):  # two partners place the point
+        assert young_rival(trk, np.array([0]), P, X, np.array(linked)).tolist() == [refused]
+    far = np.array([[140.0, 0, 0]])  # 120 mm from the new track: beyond its vote's region
+    assert young_rival(trk, np.array([0]), far, X, np.array([False, True, False, False])).tolist() == [False]
+
+
 def test_recording_rows_carry_flags_and_the_report_counts_per_marker(tmp_path):
     from cagecap.track.identity import identity_report
     from cagecap.track.outputs import MarkerRecording
