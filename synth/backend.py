@@ -30,6 +30,7 @@ class SyntheticSource(CameraSource):
         self._fires: queue.SimpleQueue[int] = queue.SimpleQueue()
         self._seq = 0
         self._next_ns = 0
+        self._lost = 0  # frames not delivered since the last one that was: reported with the next frame
         self._running = False
         self.triggered = rig.sync.mode == "software"
 
@@ -48,6 +49,7 @@ class SyntheticSource(CameraSource):
     def start(self) -> None:
         self._running = True
         self._seq = 0
+        self._lost = 0
         self._next_ns = time.monotonic_ns()
 
     def stop(self) -> None:
@@ -64,7 +66,9 @@ class SyntheticSource(CameraSource):
         if not self._running:
             time.sleep(min(timeout_s, 0.01))
             return None
-        lost = 0
+        # ``self._lost`` carries over a read that times out after a dropped frame: the drop is still
+        # reported, before the next delivered frame (a count kept per call lost it, so a camera
+        # dropping 30 % of its frames showed ~9 % when the read timeout was under a frame period)
         deadline = time.monotonic() + timeout_s
         while True:
             if self.triggered:
@@ -76,7 +80,7 @@ class SyntheticSource(CameraSource):
                 if self._fires.qsize() >= MAX_BACKLOG:
                     # rendering fell behind the triggers: like a camera that cannot keep up, this
                     # frame is never exposed and shows as a device gap before the next one
-                    lost += 1
+                    self._lost += 1
                     self._seq = n + 1
                     continue
             else:
@@ -91,9 +95,10 @@ class SyntheticSource(CameraSource):
             self._seq = n + 1
             frame = self._frame(n)
             if self.take.is_dropped(self.camera_id, frame):
-                lost += 1
+                self._lost += 1
                 continue
             image = self.take.render(self.camera_id, frame)
+            lost, self._lost = self._lost, 0
             return stamp(image, n, device_ns=int(self.take.timestamp_ns(frame)), lost_before=lost,
                          device_frame_id=n + 1)
 
