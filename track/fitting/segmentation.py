@@ -170,11 +170,13 @@ def segment_markers(X: np.ndarray, config: SegmentationConfig = SegmentationConf
     # binds them wherever linkage put it: the groups are formed without it, then it joins one
     amb = np.array([m for m in core.tolist() if len(_rigid_with(m, groups, spread, config.tolerance_mm)) >= 2],
                    dtype=np.int64)
-    if amb.size:
-        groups = _place_ambiguous(_complete_linkage(np.setdiff1d(core, amb), spread, config.tolerance_mm), amb, X,
-                                  spread, config)
-    unplaced: dict[int, str] = {}
     rest = np.setdiff1d(usable, core)
+    if amb.size:
+        groups, told = _place_ambiguous(_complete_linkage(np.setdiff1d(core, amb), spread, config.tolerance_mm), amb,
+                                        X, spread, config, rest, mean)
+        rest = np.setdiff1d(rest, told)
+        core = np.setdiff1d(core, told)     # placed by their pieces: not moved to the nearer group again
+    unplaced: dict[int, str] = {}
     if rest.size:
         groups, left, unplaced = _attach(groups, rest, X, spread, config)
         groups += _complete_linkage(left, spread, config.tolerance_mm)
@@ -359,17 +361,27 @@ def _rigid_with(m: int, groups: list[np.ndarray], spread: np.ndarray, tol: float
 
 
 def _place_ambiguous(groups: list[np.ndarray], amb: np.ndarray, X: np.ndarray, spread: np.ndarray,
-                     config: SegmentationConfig) -> list[np.ndarray]:
-    """Markers seen most of the take but rigid with several groups -> each into the group whose
-    markers are nearer by ``nearer_ratio`` among those it is rigid with, else the one with the
-    smallest worst spread, else (rigid with none now) a group of its own."""
+                     config: SegmentationConfig, rest: np.ndarray | None = None, mean: np.ndarray | None = None,
+                     ) -> tuple[list[np.ndarray], np.ndarray]:
+    """Markers seen most of the take but rigid with several groups -> each into the group a piece of
+    its own tells (:func:`_told_by_piece`, the piece joining it too), else the group whose markers are
+    nearer by ``nearer_ratio`` among those it is rigid with, else the one with the smallest worst
+    spread, else (rigid with none now) a group of its own.  Also returned: the markers and pieces placed
+    by pieces."""
     add: list[list[int]] = [[] for _ in groups]
     own = []
+    told: list[int] = []
     for m in amb.tolist():
         ks = _rigid_with(m, groups, spread, config.tolerance_mm)
         if not ks:
             own.append(np.array([m], dtype=np.int64))
             continue
+        if rest is not None and mean is not None and len(ks) >= 2:
+            hit = _told_by_piece(m, ks, groups, np.setdiff1d(rest, told), X, mean, config)
+            if hit is not None:
+                add[hit[0]] += [m, *hit[1]]
+                told += [m, *hit[1]]
+                continue
         near = sorted((float(np.nanmin(np.nanmedian(np.linalg.norm(X[:, groups[k]] - X[:, m][:, None], axis=2),
                                                     axis=0))), k) for k in ks)
         if len(near) == 1 or near[0][0] <= config.nearer_ratio * near[1][0]:
@@ -377,7 +389,49 @@ def _place_ambiguous(groups: list[np.ndarray], amb: np.ndarray, X: np.ndarray, s
         else:
             worst = [float(np.max(np.where(np.isfinite(spread[m, groups[k]]), spread[m, groups[k]], 0.0))) for k in ks]
             add[ks[int(np.argmin(worst))]].append(m)
-    return [np.sort(np.r_[g, np.array(a, dtype=np.int64)]) for g, a in zip(groups, add)] + own
+    return ([np.sort(np.r_[g, np.array(a, dtype=np.int64)]) for g, a in zip(groups, add)] + own,
+            np.array(told, dtype=np.int64))
+
+
+def _told_by_piece(m: int, ks: list[int], groups: list[np.ndarray], rest: np.ndarray, X: np.ndarray,
+                   mean: np.ndarray, config: SegmentationConfig, match_mm: float = 3.0, min_frames: int = 10,
+                   ) -> tuple[int, list[int]] | None:
+    """Marker m, rigid with the groups ``ks`` (seen only while they kept still relative to each other)
+    -> (the group, the pieces) when pieces seen in part of the take and never with m (<= 2 frames) keep
+    m's mean distances (median within ``match_mm``, spread within the tolerance) to >= 2 members of
+    exactly one of them and move (spread above the tolerance) relative to a member of every other:
+    m's marker found again under another id while its segment moved, the only evidence of which
+    segment it is on.  random:7022 upper through the tracker: LHNB (a hand marker 33 mm from the
+    forearm's LWRB, 68 mm from the hand's two others) lost whenever the wrist turned, rigid with both,
+    went to the nearer forearm; its 146 frames seen while the wrist turned stayed a group of its own
+    and hung off the upper arm."""
+    tol = config.tolerance_mm
+    seen = np.all(np.isfinite(X), axis=2)
+    votes: dict[int, list[int]] = {}
+    for s in rest.tolist():
+        if int(np.sum(seen[:, s] & seen[:, m])) > 2:
+            continue
+        agree, moves = {}, {}
+        for k in ks:
+            n_agree, n_move = 0, 0
+            for a in groups[k].tolist():
+                f = seen[:, s] & seen[:, a]
+                if a == m or int(f.sum()) < min_frames or not np.isfinite(mean[m, a]):
+                    continue
+                d = np.linalg.norm(X[f, s] - X[f, a], axis=1)
+                lo, hi = np.percentile(d, [config.trim_percent, 100.0 - config.trim_percent])
+                if hi - lo > tol:
+                    n_move += 1
+                elif abs(float(np.median(d)) - float(mean[m, a])) <= match_mm:
+                    n_agree += 1
+            agree[k], moves[k] = n_agree, n_move
+        good = [k for k in ks if agree[k] >= 2 and moves[k] == 0]
+        if len(good) == 1 and all(moves[k] > 0 for k in ks if k != good[0]):
+            votes.setdefault(good[0], []).append(s)
+    if len(votes) != 1:
+        return None
+    k, pieces = next(iter(votes.items()))
+    return k, pieces
 
 
 def _absorb_singletons(groups: list[np.ndarray], X: np.ndarray, spread: np.ndarray, config: SegmentationConfig

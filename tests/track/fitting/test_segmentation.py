@@ -92,3 +92,33 @@ def test_a_lone_id_that_carried_another_marker_for_a_while_joins_its_group(seed)
     groups = sorted(tuple(int(i) for i in g) for g in seg.groups)
     assert groups == [(0, 1, 2, 3), (4, 5, 6, 7), (8,)], groups
     assert set(seg.dropped) <= {b} and all(np.isin(f, run).all() for f in seg.dropped.values())
+
+
+def _lost_near_parent(seed: int) -> tuple[np.ndarray, int]:
+    """(F, 9, 3): the take of :func:`test_a_marker_lost_whenever_its_segment_moves_goes_to_its_own_segment`
+    with child marker 5 70 mm from parent marker 3 (its child mates >= 120 mm away), seen only while the
+    joint keeps still, and found again under a ninth id for 40 frames while the joint swings."""
+    parent = np.array([[50.0, 0.0, -100.0], [-50.0, 0.0, -100.0], [0.0, 50.0, -160.0], [0.0, -50.0, -200.0]])
+    child = np.array([[50.0, 0.0, -120.0], [0.0, -45.0, -20.0], [-50.0, 0.0, -180.0], [0.0, 50.0, -240.0]])
+    X, _, _, b = _take(seed, pass_mm=30.0, onset=170, parent=parent, child=child)
+    assert b != 5                                   # _take moves marker b: not the one placed here
+    Y = X + np.random.default_rng(seed).normal(0.0, 0.3, X.shape)
+    piece = np.full((F, 1, 3), np.nan)
+    piece[200:240, 0] = Y[200:240, 5]
+    Y[170:, 5] = np.nan
+    return np.concatenate([Y, piece], axis=1), b
+
+
+@pytest.mark.parametrize("seed", [62, 63, 64, 65, 66, 69])
+def test_a_marker_seen_only_while_still_is_placed_by_its_piece_seen_while_moving(seed):
+    """Child marker 5, seen only while the joint keeps still, is rigid with both segments and nearer the
+    parent's markers (70 mm against >= 120 mm to its own): by distance it went to the parent (6 of these
+    6 cases without ``_told_by_piece``).  Its piece seen while the joint swings (a ninth id, never seen
+    with it) keeps 5's distances to the child's markers and moves relative to the parent's: both join
+    the child."""
+    from cagecap.track.fitting.segmentation import segment_markers
+
+    Y, _ = _lost_near_parent(seed)
+    seg = segment_markers(Y)
+    groups = sorted(tuple(int(i) for i in g) for g in seg.groups)
+    assert groups == [(0, 1, 2, 3), (4, 5, 6, 7, 8)], groups
