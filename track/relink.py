@@ -30,6 +30,7 @@ _ERR_SHARE = 2.0         # ... or this many times its usual prediction error, if
 _GAP_BASE_MM = 4.0       # ... and at most this (or that error) plus what this acceleration can add in the gap:
 _MAX_ACCEL_MM_S2 = 30000.0  # a hand's or foot's swing (3 g)
 _MOTION_FRAMES = 2       # ... for gaps up to this long, also when its rigid group finds it
+_OFF_MM = 4.0            # a link this far off its prediction is placed by its group's distances alone
 
 
 def link_3d(trk: Tracker, unl: np.ndarray, pred: np.ndarray, own: np.ndarray, new: Points, taken: np.ndarray,
@@ -115,6 +116,16 @@ def gap_link_ok(trk: Tracker, rows: np.ndarray, P: np.ndarray, X: np.ndarray, li
         part, _ = trk.groups.partners(rows[orphan], trk.born > 0, cfg.rigid_min_frames, cfg.rigid_std_mm)
         orphan[orphan] = part.sum(axis=1) < trk.orphan[rows[orphan]]
     ok: np.ndarray = trk.groups.gap_link_ok(trk.cfg, rows, lost, P, X, linked, orphan, trk.missing, pred)
+    # a point off the track's prediction (by ``_OFF_MM`` and twice its usual error) is placed by the distances
+    # alone: there the tracks kept past the window compete too -- one whose group fits the point about as
+    # well may be that marker, back after its longer gap (a new id, not a guess)
+    off = np.linalg.norm(P - pred[rows], axis=1) > np.maximum(_OFF_MM, _ERR_SHARE * trk.err[rows])
+    off = np.flatnonzero(ok & off)
+    if off.size:
+        kept = np.flatnonzero(~linked & trk.confirmed & (trk.missing > trk.relink_frames))
+        if kept.size:
+            ok[off] = trk.groups.gap_link_ok(trk.cfg, rows[off], np.union1d(lost, kept), P[off], X, linked,
+                                             orphan[off], trk.missing, pred)
     ok &= moves_ok(trk, rows, P, pred)
     # with no rigid partner measured, only the prediction speaks for the link: after a gap past the 2D
     # fast path's few frames it has drifted too far to tell the marker from another one lost longer that

@@ -310,3 +310,31 @@ def test_a_point_the_next_frame_disowns_is_retracted():
             b = np.flatnonzero(fr.ids == idb)
             assert b.size == 1 and np.linalg.norm(fr.X[b[0]] - B[f]) < 1.0
             assert not np.any((fr.ids == ida) & ((fr.flags & MARKER_PREDICTED) == 0))
+
+
+@pytest.mark.parametrize("apex_z,off_mm,refused", [
+    (25.0, 12.0, True),   # 1 sits on 0's circle around partners 2-3: the point fits both groups equally
+    (25.0, 2.0, False),   # ... but the point is on 0's prediction: the motion places it
+    (45.0, 12.0, False),  # 1 is off that circle: its group does not fit the point, 0 is found at it
+])
+def test_a_track_lost_past_the_window_competes_for_a_gap_link(apex_z, off_mm, refused):
+    from types import SimpleNamespace
+
+    from cagecap.track.relink import gap_link_ok
+    # 2 and 3 on the x axis, 0 and 1 around it: two partners' distances fix only a circle
+    tri = np.array([[15, 25, 0], [15, 0, apex_z], [0, 0, 0], [40, 0, 0.0]])
+    g = _learned(tri)
+    cfg = TrackerConfig()
+    X = tri + [200.0, 0, 0]
+    linked = np.array([False, False, True, True])
+    fps = 60.0
+    window = int(round(cfg.relink_window_s * fps))
+    # 0 lost 2 frames (back through the fast path); 1 lost past the re-link window (kept to compete only)
+    missing = np.array([2, window + 11, 0, 0])
+    trk = SimpleNamespace(cfg=cfg, groups=g, confirmed=np.ones(4, bool), missing=missing, relink_frames=window,
+                          orphan=np.zeros(4, np.int64), born=np.zeros(4, np.int64), err=np.full(4, 1.0), fps=fps,
+                          last_X=X.copy())
+    P = X[[1]] if apex_z == 25.0 else X[[0]]  # the point: marker 1 back (0 still hidden), or 0 itself
+    pred = X.copy()
+    pred[0] = P[0] + np.array([0, 0.6, -0.8]) * off_mm  # 0's prediction (within its motion gate either way)
+    assert gap_link_ok(trk, np.array([0]), P, X, linked, pred).tolist() == [not refused]
