@@ -365,9 +365,11 @@ def _place_ambiguous(groups: list[np.ndarray], amb: np.ndarray, X: np.ndarray, s
                      ) -> tuple[list[np.ndarray], np.ndarray]:
     """Markers seen most of the take but rigid with several groups -> each into the group a piece of
     its own tells (:func:`_told_by_piece`, the piece joining it too), else the group whose markers are
-    nearer by ``nearer_ratio`` among those it is rigid with, else the one with the smallest worst
-    spread, else (rigid with none now) a group of its own.  Also returned: the markers and pieces placed
-    by pieces."""
+    nearer by ``nearer_ratio`` among those it is rigid with, else the one of them that has fewer than
+    3 markers without it (its frame needs it: random:7022 pig, RKNE on the knee's axis, 137 and 140 mm
+    from the shank's and thigh's nearest, spreads 1.8 and 2.0 mm, went to the shank and left the thigh
+    two markers and no frame), else the one with the smallest worst spread, else (rigid with none now)
+    a group of its own.  Also returned: the markers and pieces placed by pieces."""
     add: list[list[int]] = [[] for _ in groups]
     own = []
     told: list[int] = []
@@ -384,8 +386,13 @@ def _place_ambiguous(groups: list[np.ndarray], amb: np.ndarray, X: np.ndarray, s
                 continue
         near = sorted((float(np.nanmin(np.nanmedian(np.linalg.norm(X[:, groups[k]] - X[:, m][:, None], axis=2),
                                                     axis=0))), k) for k in ks)
+        small = [k for k in ks if groups[k].size + len(add[k]) < 3]
         if len(near) == 1 or near[0][0] <= config.nearer_ratio * near[1][0]:
             add[near[0][1]].append(m)
+        elif len(small) == 1:
+            # neither nearer: on the joint's axis (a knee marker), rigid with both sides; with it the
+            # group of two gets a frame, while the other has one without it
+            add[small[0]].append(m)
         else:
             worst = [float(np.max(np.where(np.isfinite(spread[m, groups[k]]), spread[m, groups[k]], 0.0))) for k in ks]
             add[ks[int(np.argmin(worst))]].append(m)

@@ -122,3 +122,38 @@ def test_a_marker_seen_only_while_still_is_placed_by_its_piece_seen_while_moving
     seg = segment_markers(Y)
     groups = sorted(tuple(int(i) for i in g) for g in seg.groups)
     assert groups == [(0, 1, 2, 3), (4, 5, 6, 7, 8)], groups
+
+
+def _knee_take(seed: int) -> np.ndarray:
+    """(F, 6, 3) mm: a thigh with 2 markers (0, 1), a marker 2 on the knee's hinge axis, 50 mm out from
+    the joint (rigid with both sides), a shank with 3 (3-5); 119 mm from the shank's nearest marker,
+    150 from the thigh's; the thigh moves and turns in the room, the knee bends 0-70 deg; 0.3 mm noise."""
+    from scipy.spatial.transform import Rotation
+
+    rng = np.random.default_rng(seed)
+    t = np.arange(F) / 100.0
+    R = Rotation.from_rotvec(np.stack([0.4 * np.sin(1.3 * t + rng.uniform(0, 6)), 0.3 * np.sin(0.9 * t),
+                                       0.6 * t], axis=1))
+    p = np.stack([300 * np.sin(0.5 * t), 200 * np.cos(0.4 * t), 900 + 40 * np.sin(t)], axis=1)
+    joint = np.array([0.0, 0.0, -250.0])
+    thigh = np.array([[40.0, 0.0, -100.0], [-40.0, 30.0, -160.0], [50.0, 0.0, -250.0]])
+    shank = np.array([[0.0, 40.0, -100.0], [30.0, -30.0, -160.0], [-30.0, 0.0, -220.0]])
+    ang = np.radians(35.0) * (1 - np.cos(2 * np.pi * 2.0 * t / t[-1] + rng.uniform(0, 1)))
+    bend = Rotation.from_rotvec(ang[:, None] * np.array([1.0, 0.0, 0.0]))
+    local = np.concatenate([np.repeat(thigh[None], F, axis=0),
+                            joint + np.einsum("fij,mj->fmi", bend.as_matrix(), shank)], axis=1)
+    X = p[:, None] + np.einsum("fij,fmj->fmi", R.as_matrix(), local)
+    return X + rng.normal(0.0, 0.3, X.shape)
+
+
+@pytest.mark.parametrize("seed", [81, 82, 83, 84, 85, 86, 87, 88])
+def test_a_marker_on_a_hinge_axis_gives_the_two_marker_side_its_frame(seed):
+    """Marker 2 on the knee's axis is rigid with the thigh and the shank and nearer neither by 0.6: it
+    goes to the thigh, which without it has 2 markers and no frame (by the smaller worst spread, noise
+    alone, it went to the shank on 4 of these 8 cases)."""
+    from cagecap.track.fitting.segmentation import segment_markers
+
+    seg = segment_markers(_knee_take(seed))
+    groups = sorted(tuple(int(i) for i in g) for g in seg.groups)
+    assert max(seg.spread_mm[2, [0, 1, 3, 4, 5]]) <= 10.0
+    assert groups == [(0, 1, 2), (3, 4, 5)], groups
