@@ -39,12 +39,14 @@ the frames that ran the search and of all frames, and whether the frames are the
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import subprocess
 import sys
 import tempfile
 import time
+from collections.abc import Iterator
 from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
@@ -114,17 +116,10 @@ def bench(n_cams: int, n_markers: int, n_frames: int, warm: int = 20, actor: boo
         kernels.ready = loaded
 
 
-def _bench(take: TakeArrays, n_frames: int, warm: int) -> dict:
-    cfg = TrackerConfig()
-    cams = CameraSet.from_models(take.cams, take.volume, cfg.volume_margin_mm)
-    tr = Tracker(cams, cfg)
-    wall, cpu, cpu_norm, out, ts, prep = [], [], [], [], [], []
-    # floor: one batched multi-view DLT of a frame's true points with their visibility, timed
-    # after every frame (interleaved: the machine's speed drifts, the ratio stays honest)
-    x = np.stack([cams.normalise(c, cams.models[c].project(take.X[warm])) for c in range(cams.n)])
-    mask = take.vis[warm]
-    # which frames ran the new-marker search (track.correspondence.reconstruct, in 15-30 % of them):
-    # the slow frames, the step's tail
+@contextlib.contextmanager
+def _counting_searches() -> Iterator[list[int]]:
+    """[n]: how many times the tracker ran the new-marker search (track.correspondence.reconstruct, in
+    15-30 % of frames: the slow frames, the step's tail) while the block runs."""
     from cagecap.track import tracking as tracking_module
 
     searches = [0]
@@ -135,11 +130,24 @@ def _bench(take: TakeArrays, n_frames: int, warm: int) -> dict:
         return search(*a, **k)  # type: ignore[arg-type]
 
     tracking_module.reconstruct = counted  # type: ignore[assignment]
-    searched = []
     try:
-        _frames(tr, cams, take, n_frames, warm, x, mask, searches, searched, wall, cpu, cpu_norm, prep, out, ts)
+        yield searches
     finally:
         tracking_module.reconstruct = search
+
+
+def _bench(take: TakeArrays, n_frames: int, warm: int) -> dict:
+    cfg = TrackerConfig()
+    cams = CameraSet.from_models(take.cams, take.volume, cfg.volume_margin_mm)
+    tr = Tracker(cams, cfg)
+    wall, cpu, cpu_norm, out, ts, prep = [], [], [], [], [], []
+    # floor: one batched multi-view DLT of a frame's true points with their visibility, timed
+    # after every frame (interleaved: the machine's speed drifts, the ratio stays honest)
+    x = np.stack([cams.normalise(c, cams.models[c].project(take.X[warm])) for c in range(cams.n)])
+    mask = take.vis[warm]
+    searched: list[bool] = []
+    with _counting_searches() as searches:
+        _frames(tr, cams, take, n_frames, warm, x, mask, searches, searched, wall, cpu, cpu_norm, prep, out, ts)
     score = score_tracking(take, out)
     ms = lambda v, q: 1e3 * float(np.percentile(v, q))  # noqa: E731
     both = np.array(cpu) + np.array(cpu_norm)
@@ -265,7 +273,6 @@ def search_twins(frames: int, rounds: int) -> int:
     other kernels loaded in both, ``rounds`` interleaved trackers per case over the same frames: the CPU
     of the frames that ran the search, of all frames, and whether the frames are the same."""
     from cagecap.track import correspondence as co
-    from cagecap.track import tracking as tracking_module
     from cagecap.track.frame_blobs import gather
     from cagecap.track.triangulate import constants_of, dlt_linear
 
@@ -291,59 +298,51 @@ def search_twins(frames: int, rounds: int) -> int:
         finally:
             kernels.ready = ready
 
-    searches = [0]
-    search = tracking_module.reconstruct
-
-    def counted(*a: object, **k: object) -> object:
-        searches[0] += 1
-        return search(*a, **k)  # type: ignore[arg-type]
-
-    tracking_module.reconstruct = counted  # type: ignore[assignment]
     warm = 20
-    try:
-        for n_cams, markers, _, actor in _CASES:
-            take = _take(n_cams, None if actor else markers, frames + warm, seed=0 if actor else 1)
-            cfg = TrackerConfig()
-            cams = CameraSet.from_models(take.cams, take.volume, cfg.volume_margin_mm)
-            fbs = [FrameBlobs.from_px(cams, take.blobs[f]) for f in range(frames + warm)]
-            stats: dict[str, list[tuple[float, ...]]] = {"kernels": [], "numpy twins": []}
-            outs: dict[str, list] = {}
-            for r in range(rounds):
-                for mode in (("kernels", "numpy twins") if r % 2 == 0 else ("numpy twins", "kernels")):
-                    pair = (seeds, select) if mode == "kernels" else (numpy_seeds, numpy_select)
-                    kernels.seed_points, co._select = pair  # type: ignore[assignment]
-                    tr = Tracker(cams, cfg)
-                    cpu, hit, out = [], [], []
-                    for f in range(frames + warm):
-                        before = searches[0]
-                        tr.prepare()
-                        c0 = time.thread_time()
-                        fr = tr.step(fbs[f], take.doubtful[f] if take.doubtful else None)
-                        c1 = time.thread_time()
-                        out.append((fr.ids[fr.measured], fr.X[fr.measured]))
-                        if f >= warm:
-                            cpu.append(c1 - c0)
-                            hit.append(searches[0] != before)
-                    outs[mode] = out
-                    c, h = 1e3 * np.array(cpu), np.array(hit, bool)
-                    stats[mode].append((float(np.mean(c[h])), float(np.median(c[h])), float(np.mean(c)),
-                                        float(np.percentile(c, 99)), float(h.mean())))
+    with _counting_searches() as searches:
+        try:
+            for n_cams, markers, _, actor in _CASES:
+                take = _take(n_cams, None if actor else markers, frames + warm, seed=0 if actor else 1)
+                cfg = TrackerConfig()
+                cams = CameraSet.from_models(take.cams, take.volume, cfg.volume_margin_mm)
+                fbs = [FrameBlobs.from_px(cams, take.blobs[f]) for f in range(frames + warm)]
+                stats: dict[str, list[tuple[float, ...]]] = {"kernels": [], "numpy twins": []}
+                outs: dict[str, list] = {}
+                for r in range(rounds):
+                    for mode in (("kernels", "numpy twins") if r % 2 == 0 else ("numpy twins", "kernels")):
+                        pair = (seeds, select) if mode == "kernels" else (numpy_seeds, numpy_select)
+                        kernels.seed_points, co._select = pair  # type: ignore[assignment]
+                        tr = Tracker(cams, cfg)
+                        cpu, hit, out = [], [], []
+                        for f in range(frames + warm):
+                            before = searches[0]
+                            tr.prepare()
+                            c0 = time.thread_time()
+                            fr = tr.step(fbs[f], take.doubtful[f] if take.doubtful else None)
+                            c1 = time.thread_time()
+                            out.append((fr.ids[fr.measured], fr.X[fr.measured]))
+                            if f >= warm:
+                                cpu.append(c1 - c0)
+                                hit.append(searches[0] != before)
+                        outs[mode] = out
+                        c, h = 1e3 * np.array(cpu), np.array(hit, bool)
+                        stats[mode].append((float(np.mean(c[h])), float(np.median(c[h])), float(np.mean(c)),
+                                            float(np.percentile(c, 99)), float(h.mean())))
+                kernels.seed_points, co._select = seeds, select  # type: ignore[assignment]
+                same = all(np.array_equal(a[0], b[0]) and np.allclose(a[1], b[1], atol=1e-6)
+                           for a, b in zip(outs["kernels"], outs["numpy twins"]))
+                med = {k: np.median(np.array(v), axis=0) for k, v in stats.items()}
+                print(f"{n_cams:2d} cams x {take.X.shape[1]:3d} markers, {rounds} rounds, the search in "
+                      f"{100 * med['kernels'][4]:.0f} % of the frames; step CPU (medians of the rounds): frames "
+                      f"with the search mean {med['kernels'][0]:.3f} ms against {med['numpy twins'][0]:.3f} ms "
+                      f"(x{med['kernels'][0] / med['numpy twins'][0]:.2f}; per round "
+                      f"{min(v[0] for v in stats['kernels']):.3f}-{max(v[0] for v in stats['kernels']):.3f} against "
+                      f"{min(v[0] for v in stats['numpy twins']):.3f}-{max(v[0] for v in stats['numpy twins']):.3f}), "
+                      f"p50 {med['kernels'][1]:.3f} against {med['numpy twins'][1]:.3f}; all frames mean "
+                      f"{med['kernels'][2]:.3f} against {med['numpy twins'][2]:.3f} ms, p99 {med['kernels'][3]:.3f} "
+                      f"against {med['numpy twins'][3]:.3f} ms; same frames: {'yes' if same else 'NO'}")
+        finally:
             kernels.seed_points, co._select = seeds, select  # type: ignore[assignment]
-            same = all(np.array_equal(a[0], b[0]) and np.allclose(a[1], b[1], atol=1e-6)
-                       for a, b in zip(outs["kernels"], outs["numpy twins"]))
-            med = {k: np.median(np.array(v), axis=0) for k, v in stats.items()}
-            print(f"{n_cams:2d} cams x {take.X.shape[1]:3d} markers, {rounds} rounds, the search in "
-                  f"{100 * med['kernels'][4]:.0f} % of the frames; step CPU (medians of the rounds): frames with the "
-                  f"search mean {med['kernels'][0]:.3f} ms against {med['numpy twins'][0]:.3f} ms "
-                  f"(x{med['kernels'][0] / med['numpy twins'][0]:.2f}; per round "
-                  f"{min(v[0] for v in stats['kernels']):.3f}-{max(v[0] for v in stats['kernels']):.3f} against "
-                  f"{min(v[0] for v in stats['numpy twins']):.3f}-{max(v[0] for v in stats['numpy twins']):.3f}), "
-                  f"p50 {med['kernels'][1]:.3f} against {med['numpy twins'][1]:.3f}; all frames mean "
-                  f"{med['kernels'][2]:.3f} against {med['numpy twins'][2]:.3f} ms, p99 {med['kernels'][3]:.3f} "
-                  f"against {med['numpy twins'][3]:.3f} ms; same frames: {'yes' if same else 'NO'}")
-    finally:
-        tracking_module.reconstruct = search
-        kernels.seed_points, co._select = seeds, select  # type: ignore[assignment]
     return 0
 
 
